@@ -1,0 +1,110 @@
+"""Input validation shared by every public function: typed errors naming the argument.
+
+The messages always say which argument, what it got and what was expected, e.g.
+``ValueError: position: expected shape (B, 3, H, W), got (2, 4, 8, 8)``.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = [
+    "check_tensor",
+    "check_shape",
+    "check_same_device_dtype",
+    "check_choice",
+    "check_positive",
+    "check_finite",
+    "as_batch_param",
+]
+
+
+def check_tensor(x, name: str) -> torch.Tensor:
+    """Raise ``TypeError`` unless ``x`` is a ``torch.Tensor``."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
+def check_shape(x, name: str, spec: Sequence[int | str | None], *, floating: bool | None = None) -> dict[str, int]:
+    """Check ``x.shape`` against ``spec``; return the sizes bound to named dimensions.
+
+    ``spec`` entries are ints (exact), strings (a named size that must agree wherever the same name
+    appears, e.g. ``("B", 3, "H", "W")``) or ``None`` (any). ``floating=True`` also requires a
+    floating dtype; ``False`` requires a non-floating one.
+    """
+    check_tensor(x, name)
+    want = "(" + ", ".join("*" if s is None else str(s) for s in spec) + ")"
+    if x.dim() != len(spec):
+        raise ValueError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
+    bound: dict[str, int] = {}
+    for size, s in zip(x.shape, spec):
+        if s is None:
+            continue
+        if isinstance(s, int):
+            if size != s:
+                raise ValueError(f"{name}: expected shape {want}, got {tuple(x.shape)}")
+        else:
+            if s in bound and bound[s] != size:
+                raise ValueError(f"{name}: expected shape {want} with consistent {s}, got {tuple(x.shape)}")
+            bound[s] = size
+    if floating is True and not x.is_floating_point():
+        raise TypeError(f"{name}: expected a floating-point tensor, got dtype {x.dtype}")
+    if floating is False and x.is_floating_point():
+        raise TypeError(f"{name}: expected an integer or bool tensor, got dtype {x.dtype}")
+    return bound
+
+
+def check_same_device_dtype(ref: torch.Tensor, ref_name: str, **others: torch.Tensor | None) -> None:
+    """Raise ``ValueError``/``TypeError`` if any of ``others`` differs from ``ref`` in device or float dtype."""
+    for name, t in others.items():
+        if t is None:
+            continue
+        if t.device != ref.device:
+            raise ValueError(f"{name}: expected device {ref.device} (as {ref_name}), got {t.device}")
+        if t.is_floating_point() and t.dtype != ref.dtype:
+            raise TypeError(f"{name}: expected dtype {ref.dtype} (as {ref_name}), got {t.dtype}")
+
+
+def check_choice(value, name: str, choices: Sequence[str]) -> str:
+    """Raise ``ValueError`` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {list(choices)}, got {value!r}")
+    return value
+
+
+def check_positive(value, name: str, *, allow_zero: bool = False) -> None:
+    """Raise ``ValueError`` if a float/tensor ``value`` is negative (or zero, unless allowed) or non-finite."""
+    t = value.detach() if isinstance(value, torch.Tensor) else torch.as_tensor(float(value))
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: expected finite values, got {t.tolist() if t.numel() < 8 else 'non-finite entries'}")
+    bad = (t < 0) if allow_zero else (t <= 0)
+    if bool(bad.any()):
+        rel = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name}: expected {rel}, got {t.tolist() if t.numel() < 8 else t.min().item()}")
+
+
+def check_finite(x: torch.Tensor, name: str, where: torch.Tensor | None = None) -> None:
+    """Raise ``ValueError`` if ``x`` has NaN/inf (restricted to ``where`` if given, broadcastable)."""
+    bad = ~torch.isfinite(x.detach())
+    if where is not None:
+        bad = bad & where
+    if bool(bad.any()):
+        raise ValueError(f"{name}: expected finite values, got {int(bad.sum())} non-finite entries")
+
+
+def as_batch_param(value, name: str, batch: int, *, like: torch.Tensor) -> torch.Tensor:
+    """A float, 0-d tensor or ``(B,)`` tensor → ``(B,)`` tensor on ``like``'s device/dtype (grad kept)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, torch.Tensor)):
+        raise TypeError(f"{name}: expected a float or a tensor of shape () or ({batch},), got {type(value).__name__}")
+    t = torch.as_tensor(value, dtype=like.dtype, device=like.device) if not isinstance(value, torch.Tensor) else value
+    if t.device != like.device:
+        raise ValueError(f"{name}: expected device {like.device}, got {t.device}")
+    if t.dim() == 0:
+        t = t.to(like.dtype).expand(batch)
+    elif t.shape == (batch,):
+        t = t.to(like.dtype)
+    else:
+        raise ValueError(f"{name}: expected shape () or ({batch},), got {tuple(t.shape)}")
+    return t

@@ -1,0 +1,166 @@
+"""Bundled real scenes and scene files (mesh + ground + suggested cameras).
+
+A scene file is TOML::
+
+    name = "sponza"
+    mesh = "sponza_dabrovic.ply"   # relative to the scene file, or absolute
+    kind = "interior"              # or "object"
+    scale = 16.56                  # length that reference distances are quoted against
+    near = 0.05                    # camera clip distances (world units)
+    far = 100.0
+    [ground]                       # optional: a plane under a single object
+    axis = "y"
+    height = 0.0334
+    extent = 4.0
+    [[cameras]]                    # one table per view
+    eye = [x, y, z]
+    target = [x, y, z]
+    up = [x, y, z]
+    fov_y = 60.0                   # degrees, vertical
+
+The bundled scenes live in ``ssao_torch/data/scenes`` (see ``ATTRIBUTION.md`` there):
+``sponza``, ``bunny``, ``cornell_box``, ``living_room``.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from .camera import Camera
+from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
+
+__all__ = ["Scene", "CameraSpec", "load_scene", "bundled_scenes", "SCENE_DIR"]
+
+SCENE_DIR = Path(__file__).parent / "data" / "scenes"
+
+_TOP_KEYS = {"name", "mesh", "kind", "scale", "near", "far", "ground", "cameras"}
+_CAM_KEYS = {"eye", "target", "up", "fov_y"}
+_GROUND_KEYS = {"axis", "height", "extent"}
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One view: eye/target/up in world space, vertical fov in degrees."""
+
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov_y: float
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A loaded scene: the (merged) mesh, its views and its reference length ``scale``."""
+
+    name: str
+    mesh: Mesh
+    cameras: tuple[CameraSpec, ...]
+    scale: float
+    near: float
+    far: float
+    kind: str
+    path: Path
+
+    def camera(self, width: int, height: int, views=None, *, dtype=torch.float32, device=None) -> Camera:
+        """A batched :class:`Camera` of the selected views (indices; default all)."""
+        idx = range(len(self.cameras)) if views is None else views
+        specs = []
+        for i in idx:
+            if not (0 <= i < len(self.cameras)):
+                raise ValueError(f"views: index {i} out of range for scene {self.name!r} with {len(self.cameras)} cameras")
+            specs.append(self.cameras[i])
+        if not specs:
+            raise ValueError("views: expected at least one view")
+        t = lambda k: torch.tensor([getattr(s, k) for s in specs], dtype=torch.float64)
+        return Camera.look_at(t("eye"), t("target"), t("up"), t("fov_y"), width, height,
+                              near=self.near, far=self.far, dtype=dtype, device=device)
+
+
+def bundled_scenes() -> list[str]:
+    """Names of the scenes shipped with the package."""
+    return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
+
+
+def _resolve(name_or_path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.is_file():
+        return p
+    q = SCENE_DIR / f"{name_or_path}.toml"
+    if q.is_file():
+        return q
+    raise FileNotFoundError(f"scene: {str(name_or_path)!r} is neither a scene file nor a bundled scene "
+                            f"(bundled: {bundled_scenes()})")
+
+
+def _float_list(v, key: str, n: int = 3) -> tuple[float, ...]:
+    if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        raise ValueError(f"{key}: expected a list of {n} numbers, got {v!r}")
+    return tuple(float(x) for x in v)
+
+
+def _number(v, key: str, *, positive: bool = True) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{key}: expected a number, got {v!r}")
+    if positive and not v > 0:
+        raise ValueError(f"{key}: expected > 0, got {v!r}")
+    return float(v)
+
+
+_CACHE: dict[tuple[str, str], Scene] = {}
+
+
+def load_scene(name_or_path, *, device=None) -> Scene:
+    """Load a bundled scene by name (``"sponza"``) or a scene TOML file by path.
+
+    Raises ``FileNotFoundError`` for an unknown scene and ``ValueError`` naming the key for an
+    invalid file (unknown keys included). Meshes are cached per process.
+    """
+    path = _resolve(name_or_path).resolve()
+    key = (str(path), str(device))
+    if key in _CACHE:
+        return _CACHE[key]
+    with open(path, "rb") as fh:
+        try:
+            cfg = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"scene file {path}: invalid TOML: {e}") from e
+    where = f"scene file {path}"
+    unknown = set(cfg) - _TOP_KEYS
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; expected {sorted(_TOP_KEYS)}")
+    for k in ("mesh", "scale", "cameras"):
+        if k not in cfg:
+            raise ValueError(f"{where}: missing key {k!r}")
+    mesh_path = Path(cfg["mesh"])
+    if not mesh_path.is_absolute():
+        mesh_path = path.parent / mesh_path
+    mesh = load_mesh(mesh_path, device=device)
+    if "ground" in cfg:
+        g = cfg["ground"]
+        bad = set(g) - _GROUND_KEYS
+        if bad:
+            raise ValueError(f"{where}: unknown key(s) in [ground]: {sorted(bad)}; expected {sorted(_GROUND_KEYS)}")
+        mesh = merge_meshes([mesh, ground_plane(mesh, _number(g.get("height"), "ground.height", positive=False),
+                                                axis=g.get("axis", "y"),
+                                                extent=_number(g.get("extent", 4.0), "ground.extent"))])
+    cams = []
+    if not isinstance(cfg["cameras"], list) or not cfg["cameras"]:
+        raise ValueError(f"{where}: cameras: expected at least one [[cameras]] table")
+    for i, c in enumerate(cfg["cameras"]):
+        bad = set(c) - _CAM_KEYS
+        missing = _CAM_KEYS - set(c)
+        if bad or missing:
+            raise ValueError(f"{where}: cameras[{i}]: unknown {sorted(bad)} / missing {sorted(missing)} keys")
+        cams.append(CameraSpec(_float_list(c["eye"], f"cameras[{i}].eye"), _float_list(c["target"], f"cameras[{i}].target"),
+                               _float_list(c["up"], f"cameras[{i}].up"), _number(c["fov_y"], f"cameras[{i}].fov_y")))
+    kind = cfg.get("kind", "object")
+    if kind not in ("object", "interior"):
+        raise ValueError(f"{where}: kind: expected 'object' or 'interior', got {kind!r}")
+    scene = Scene(name=str(cfg.get("name", path.stem)), mesh=mesh, cameras=tuple(cams),
+                  scale=_number(cfg["scale"], "scale"), near=_number(cfg.get("near", 0.05), "near"),
+                  far=_number(cfg.get("far", 100.0), "far"), kind=kind, path=path)
+    _CACHE[key] = scene
+    return scene
