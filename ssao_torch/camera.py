@@ -92,6 +92,11 @@ class Camera:
             width, height: image size in pixels.
             near, far: clip distances in world units, ``0 < near < far``.
         """
+        for name, v in (("width", width), ("height", height)):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
+            if v < 1:
+                raise ValueError(f"{name}: expected >= 1, got {v}")
         if not (0 < near < far):
             raise ValueError(f"near/far: expected 0 < near < far, got near={near}, far={far}")
         eye, target, up = (_vec3(v, n, dtype) for v, n in ((eye, "eye"), (target, "target"), (up, "up")))

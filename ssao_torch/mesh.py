@@ -134,7 +134,7 @@ def load_mesh(path, *, vertex_normals: bool = False, dtype=torch.float32, device
     faces = torch.as_tensor(np.asarray(tm.faces), dtype=torch.int64, device=device)
     vn = None
     if vertex_normals:
-        vn = torch.as_tensor(np.asarray(tm.vertex_normals), dtype=dtype, device=device)
+        vn = torch.as_tensor(np.array(tm.vertex_normals), dtype=dtype, device=device)
     vc = None
     if getattr(tm.visual, "kind", None) == "vertex":
         c = np.asarray(tm.visual.vertex_colors)[:, :3] / 255.0

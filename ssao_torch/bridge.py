@@ -1,0 +1,581 @@
+"""Torch → JAX bridge: solve a torch least-squares residual with optimistix.
+
+A torch residual ``r(x, args) -> (N,)`` (``x``: ``(P,)`` parameters, ``args``: ``(A,)`` fixed
+data, everything float64) is wrapped **once** as a JAX function :attr:`TorchResidualBridge.fn`:
+
+* the primal is a :func:`jax.pure_callback` that hands ``x``/``args`` to torch through DLPack
+  (no copy on CPU), calls ``residual`` under ``torch.no_grad()`` and hands ``r`` back (detached
+  first: a tensor that requires grad cannot be exported);
+* the derivative is a :func:`jax.custom_jvp` whose tangent is ``J @ t``, with
+  ``J = torch.func.jacfwd(residual)(x, args)`` ``(N, P)`` (or :func:`jacobian_double_vjp` /
+  ``torch.func.jacrev``, see ``jac_mode``) computed by *one* callback that returns ``r`` and ``J``
+  together. Because the tangent is linear in ``t`` and ``J`` is a primal output,
+  JAX can also transpose it, so ``jax.jacfwd``, ``jax.jacrev``, ``jax.grad``, ``jax.linearize``
+  and ``jax.vmap`` all work, and so does every optimistix solver (forward-mode
+  Levenberg–Marquardt / Gauss–Newton as well as reverse-mode BFGS). ``P`` is small (3–4 SSAO
+  parameters), so forward-mode ``J`` costs about ``P`` residual evaluations, vectorised by vmap.
+
+:func:`solve` runs ``optimistix.least_squares`` (``"levenberg_marquardt"``, ``"gauss_newton"``) or
+``optimistix.minimise`` on ``0.5·sum(r²)`` (``"bfgs"``). The jitted solve is built once per
+(method, rtol, atol, max_steps) and cached on the bridge, so repeated solves with the same shapes
+never retrace or recompile (:attr:`TorchResidualBridge.n_traces` counts traces).
+
+The solver itself (a ``P``-dimensional problem) always runs on JAX's CPU device: the callbacks
+receive host arrays anyway, so nothing hops between devices inside the loop. Put large fixed data
+(G-buffers, target images) in the residual's closure as torch tensors on their device rather than
+in ``args``: ``args`` is copied into JAX once per solve and handed to every callback.
+
+Importing this module enables ``jax_enable_x64`` (the bridge works in float64 only). ``import
+ssao_torch`` does not import this module: jax/optimistix are the optional ``[jax]`` extra.
+
+Example:
+    >>> import torch
+    >>> from ssao_torch.bridge import TorchResidualBridge, solve
+    >>> def residual(x, args):   # Rosenbrock: optimum x = (a, a**2)
+    ...     a, b = args[0], args[1]
+    ...     return torch.stack([b * (x[1] - x[0] ** 2), a - x[0]])
+    >>> bridge = TorchResidualBridge(residual, n_params=2, n_residuals=2, n_args=2)
+    >>> sol = solve(bridge, [-1.2, 1.0], [1.0, 10.0], method="levenberg_marquardt")
+    >>> sol.result, [round(float(v), 6) for v in sol.x]
+    ('successful', [1.0, 1.0])
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+# If this is the first JAX import and JAX has a GPU backend, don't let it grab 75 % of the GPU
+# memory that torch (which evaluates the residual) needs. No effect if JAX is already initialised.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optimistix as optx  # noqa: E402
+import torch  # noqa: E402
+from jax.custom_derivatives import SymbolicZero  # noqa: E402
+
+from ._checks import check_choice, check_positive  # noqa: E402
+
+__all__ = [
+    "TorchResidualBridge",
+    "BridgeSolution",
+    "BridgeSolveError",
+    "solve",
+    "jacobian_double_vjp",
+    "METHODS",
+    "JAC_MODES",
+]
+
+#: Solver names accepted by :func:`solve`.
+METHODS = ("levenberg_marquardt", "gauss_newton", "bfgs")
+#: Jacobian strategies accepted by :class:`TorchResidualBridge` (``jac_mode``).
+JAC_MODES = ("jacfwd", "double_vjp", "jacrev")
+
+# optimistix.RESULTS index -> name ("successful", "nonlinear_max_steps_reached", ...).
+_RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
+
+
+def _check_int(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name}: expected a positive int, got {type(value).__name__}")
+    if value <= 0:
+        raise ValueError(f"{name}: expected a positive int, got {value}")
+    return int(value)
+
+
+def _as_vector(value, name: str, size: int) -> np.ndarray:
+    """``value`` (array-like, torch tensor or jax array) → contiguous float64 numpy ``(size,)``."""
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # pragma: no cover - exotic inputs
+        raise TypeError(f"{name}: expected an array-like of shape ({size},), got {type(value).__name__}") from exc
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise TypeError(f"{name}: expected a real float array of shape ({size},), got dtype {arr.dtype}")
+    if arr.shape != (size,):
+        raise ValueError(f"{name}: expected shape ({size},), got {arr.shape}")
+    arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: expected finite values, got {arr.tolist()}")
+    return arr
+
+
+def _fmt(x: torch.Tensor) -> str:
+    return np.array2string(x.detach().cpu().numpy(), precision=6, separator=", ", threshold=8)
+
+
+def jacobian_double_vjp(f: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(r, J)`` of ``f: (P,) → (N,)`` at ``x`` by forward mode built from reverse passes.
+
+    ``g(u) = Jᵀu`` (one backward pass with ``create_graph``) is linear in ``u``, so
+    ``∂⟨g(u), e_j⟩/∂u = J e_j``: the ``P`` columns come from ``P`` double-backward passes, batched
+    into one with ``is_grads_batched`` when every op has a batching rule (else a loop). Works for
+    ops that have double backward but no forward-mode derivative.
+
+    Args:
+        f: ``x (P,) -> r (N,)``. x: ``(P,)`` point (detached and cloned internally).
+
+    Returns:
+        ``r``: ``(N,)`` and ``J``: ``(N, P)``, both detached, dtype/device of ``f``'s output.
+
+    Example:
+        >>> r, J = jacobian_double_vjp(lambda x: torch.stack([x[0] * x[1], x[1] ** 2]), torch.tensor([2.0, 3.0]))
+        >>> J
+        tensor([[3., 2.],
+                [0., 6.]])
+    """
+    with torch.enable_grad():
+        x1 = x.detach().clone().requires_grad_(True)
+        r = f(x1)
+        P = x1.shape[0]
+        if not r.requires_grad:  # r does not depend on x
+            return r.detach(), torch.zeros(r.shape[0], P, dtype=r.dtype, device=r.device)
+        u = torch.zeros_like(r, requires_grad=True)
+        (g,) = torch.autograd.grad(r, x1, u, create_graph=True, allow_unused=True)
+        if g is None or not g.requires_grad:  # r independent of x, or J^T u independent of u
+            return r.detach(), torch.zeros(r.shape[0], P, dtype=r.dtype, device=r.device)
+        eye = torch.eye(P, dtype=g.dtype, device=g.device)
+        try:  # all P columns in one vmapped double-backward pass
+            (jt,) = torch.autograd.grad(g, u, eye, is_grads_batched=True, retain_graph=True, allow_unused=True)
+            cols = list(jt) if jt is not None else [torch.zeros_like(r)] * P
+        except RuntimeError:  # an op without a batching rule: one pass per column
+            cols = []
+            for j in range(P):
+                (c,) = torch.autograd.grad(g, u, eye[j], retain_graph=j < P - 1, allow_unused=True)
+                cols.append(torch.zeros_like(r) if c is None else c)
+    return r.detach(), torch.stack(cols, dim=1).detach()
+
+
+class TorchResidualBridge:
+    """Wraps a torch residual ``r(x, args) -> (N,)`` float64 as a JAX function, built ONCE.
+
+    Args:
+        residual: ``residual(x, args) -> r`` with ``x``: ``(P,)`` float64 tensor (the parameters),
+            ``args``: ``(A,)`` float64 tensor (fixed data, not differentiated) and ``r``: ``(N,)``
+            float64 tensor. Both inputs live on ``device``. It must be traceable by
+            ``torch.func`` (no in-place writes into ``x``, no ``.item()`` on ``x``-dependent
+            values) so that ``torch.func.jacfwd`` (or ``jacrev``) can differentiate it.
+        n_params: ``P``. n_residuals: ``N``. n_args: ``A`` (default 1).
+        device: torch device the residual runs on (default CPU). JAX hands the callback host
+            arrays; they are moved there and ``r``/``J`` are moved back.
+        jac_mode: how ``J`` is computed in torch. ``"jacfwd"`` (default): ``torch.func.jacfwd``,
+            ``P`` vmapped forward-mode passes, best for few parameters. ``"double_vjp"``: forward
+            mode built from reverse mode (``g(u) = Jᵀu`` is linear in ``u``, so ``∂⟨g, e_j⟩/∂u =
+            J e_j``): one forward, one ``create_graph`` backward and ``P`` (batched) double-backward
+            passes; for ops with double backward but no forward-mode rule (e.g. ``grid_sample``)
+            or custom ``autograd.Function``\ s without ``jvp``. ``"jacrev"``:
+            ``torch.func.jacrev``, ``N`` vmapped backward passes (only for small ``N``).
+        on_nonfinite: what a callback does when ``r`` or ``J`` has NaN/inf at an iterate.
+            ``"raise"`` (default): raise ``ValueError`` naming ``residual`` (:func:`solve`
+            re-raises it). ``"reject"``: hand the non-finite values to the solver, whose trust
+            region (Levenberg–Marquardt) or line search (BFGS) rejects the trial point and steps
+            back, and count it in :attr:`n_nonfinite`; :func:`solve` still reports
+            ``result="nonfinite"`` if the *final* iterate or loss is non-finite (never silent).
+            Plain Gauss–Newton always accepts its step, so it cannot recover this way. The
+            eager check at ``x0`` in :func:`solve`/:meth:`check` raises in both modes.
+
+    Attributes:
+        fn: ``fn(x, args) -> r``: ``(P,)``, ``(A,)`` → ``(N,)`` float64 JAX function (a thin
+            shape-checking wrapper around a :func:`jax.custom_jvp` over ``x``). Differentiating
+            with respect to ``args`` raises ``TypeError``. Errors raised inside the torch callback
+            (bad output, NaN) surface from a direct ``fn`` call as ``jax.errors.JaxRuntimeError``
+            carrying the message; :func:`solve` re-raises the original typed error, and
+            :meth:`check` raises it eagerly.
+        n_calls: torch residual evaluations made through ``fn``'s primal callback.
+        n_jac_calls: Jacobian evaluations (each also returns ``r``) made through ``fn``'s tangent.
+        n_nonfinite: callback evaluations that returned non-finite values (``"reject"`` mode).
+        n_traces: how many times a cached jitted solve was traced (a second :func:`solve` with the
+            same method, tolerances, ``max_steps`` and shapes does not increase it).
+        last_error: the exception raised in the most recent failing callback, else ``None``.
+    """
+
+    def __init__(
+        self,
+        residual: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+        n_params: int,
+        n_residuals: int,
+        n_args: int = 1,
+        *,
+        device: torch.device | str | None = None,
+        jac_mode: str = "jacfwd",
+        on_nonfinite: str = "raise",
+    ):
+        if not callable(residual):
+            raise TypeError(f"residual: expected a callable residual(x, args) -> (N,) tensor, got {type(residual).__name__}")
+        self.residual = residual
+        self.n_params = _check_int(n_params, "n_params")
+        self.n_residuals = _check_int(n_residuals, "n_residuals")
+        self.n_args = _check_int(n_args, "n_args")
+        try:
+            self.device = torch.device("cpu" if device is None else device)
+        except (RuntimeError, TypeError) as exc:
+            raise ValueError(f"device: expected a torch device, got {device!r}") from exc
+        self.jac_mode = check_choice(jac_mode, "jac_mode", JAC_MODES)
+        self.on_nonfinite = check_choice(on_nonfinite, "on_nonfinite", ("raise", "reject"))
+        jax.config.update("jax_enable_x64", True)
+
+        self.n_calls = 0
+        self.n_jac_calls = 0
+        self.n_traces = 0
+        self.n_nonfinite = 0
+        self._nonfinite_seen = False
+        self.last_error: BaseException | None = None
+        self._solvers: dict[tuple, Callable] = {}
+
+        P, N = self.n_params, self.n_residuals
+        r_struct = jax.ShapeDtypeStruct((N,), jnp.float64)
+        j_struct = jax.ShapeDtypeStruct((N, P), jnp.float64)
+
+        @jax.custom_jvp
+        def _core(x, args):
+            return jax.pure_callback(self._primal_callback, r_struct, x, args, vmap_method="sequential")
+
+        def _core_jvp(primals, tangents):
+            x, args = primals
+            tx, targs = tangents
+            if not isinstance(targs, SymbolicZero):
+                raise TypeError(
+                    "args: TorchResidualBridge.fn is not differentiable with respect to args "
+                    "(fixed data); differentiate with respect to x only"
+                )
+            r, jac = jax.pure_callback(self._jac_callback, (r_struct, j_struct), x, args, vmap_method="sequential")
+            if isinstance(tx, SymbolicZero):
+                return r, jnp.zeros_like(r)
+            return r, jac @ tx
+
+        _core.defjvp(_core_jvp, symbolic_zeros=True)
+        self._core = _core
+
+        def fn(x, args):
+            """``(P,)`` float64 parameters, ``(A,)`` float64 args → ``(N,)`` float64 residual."""
+            x = jnp.asarray(x, dtype=jnp.float64)
+            args = jnp.asarray(args, dtype=jnp.float64)
+            if x.shape != (P,):
+                raise ValueError(f"x: expected shape ({P},), got {tuple(x.shape)}")
+            if args.shape != (self.n_args,):
+                raise ValueError(f"args: expected shape ({self.n_args},), got {tuple(args.shape)}")
+            return _core(x, args)
+
+        self.fn = fn
+        self._loss = lambda x, args: 0.5 * jnp.sum(fn(x, args) ** 2)
+
+    # ---------------------------------------------------------------- torch side (callbacks)
+    def _to_torch(self, a) -> torch.Tensor:
+        # jax CPU array -> torch tensor sharing memory (DLPack), then onto the residual's device.
+        t = torch.from_dlpack(a)
+        if t.device != self.device or t.dtype != torch.float64:
+            t = t.to(device=self.device, dtype=torch.float64)
+        return t
+
+    @staticmethod
+    def _to_numpy(t: torch.Tensor) -> np.ndarray:
+        # torch -> numpy through DLPack (no copy on CPU); detach first: grad tensors can't export.
+        return np.from_dlpack(t.detach().cpu().contiguous())
+
+    def _check_output(self, r, x: torch.Tensor, *, strict: bool | None = None) -> torch.Tensor:
+        if not isinstance(r, torch.Tensor):
+            raise TypeError(f"residual: expected residual(x, args) to return a torch.Tensor, got {type(r).__name__}")
+        if r.dtype != torch.float64:
+            raise TypeError(f"residual: expected residual(x, args) to return float64, got dtype {r.dtype}")
+        if tuple(r.shape) != (self.n_residuals,):
+            raise ValueError(
+                f"residual: expected residual(x, args) of shape ({self.n_residuals},) (n_residuals), "
+                f"got {tuple(r.shape)}"
+            )
+        if not bool(torch.isfinite(r.detach()).all()):
+            bad = ~torch.isfinite(r.detach())
+            if strict is False:
+                self._nonfinite_seen = True
+                return r
+            raise ValueError(
+                f"residual: expected finite values, got {int(bad.sum())} non-finite entries of "
+                f"{self.n_residuals} at x = {_fmt(x)}{self._hint(strict)}"
+            )
+        return r
+
+    @staticmethod
+    def _hint(strict: bool | None) -> str:
+        if strict is None:  # eager check at a user-given point: nothing a solver could reject
+            return ""
+        return " during the solve (pass on_nonfinite='reject' to TorchResidualBridge to let the solver reject such trial points)"
+
+    def _eval_torch(self, x: torch.Tensor, args: torch.Tensor, *, strict: bool | None = None) -> torch.Tensor:
+        # strict: True = raise on NaN (callback, "raise" mode), False = pass NaN on ("reject"
+        # mode), None = raise, without the on_nonfinite hint (eager check at a user-given x).
+        with torch.no_grad():
+            return self._check_output(self.residual(x, args), x, strict=strict)
+
+    def _jac_torch(
+        self, x: torch.Tensor, args: torch.Tensor, *, strict: bool | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        def f(x_):
+            r = self.residual(x_, args)
+            return r, r
+
+        try:
+            if self.jac_mode == "double_vjp":
+                r, jac = jacobian_double_vjp(lambda x_: self.residual(x_, args), x)
+            else:
+                transform = torch.func.jacfwd if self.jac_mode == "jacfwd" else torch.func.jacrev
+                jac, r = transform(f, has_aux=True)(x)
+        except (RuntimeError, NotImplementedError) as exc:
+            other = "double_vjp" if self.jac_mode == "jacfwd" else "jacfwd"
+            raise RuntimeError(
+                f"residual: jac_mode={self.jac_mode!r} could not differentiate the residual ({exc}). "
+                f"It must be differentiable by torch (for jacfwd/jacrev: torch.func-traceable, no "
+                f"in-place writes into x, no .item()/.numpy() on x-dependent values); if an op "
+                f"lacks this AD mode, try jac_mode={other!r}"
+            ) from exc
+        r = self._check_output(r, x, strict=strict)
+        if not isinstance(jac, torch.Tensor) or tuple(jac.shape) != (self.n_residuals, self.n_params):
+            got = tuple(jac.shape) if isinstance(jac, torch.Tensor) else type(jac).__name__
+            raise ValueError(f"residual: expected a Jacobian of shape ({self.n_residuals}, {self.n_params}), got {got}")
+        if not bool(torch.isfinite(jac.detach()).all()):
+            bad = ~torch.isfinite(jac.detach())
+            if strict is False:
+                self._nonfinite_seen = True
+                return r, jac
+            raise ValueError(
+                f"residual: expected a finite Jacobian, got {int(bad.sum())} non-finite entries at "
+                f"x = {_fmt(x)}{self._hint(strict)}"
+            )
+        return r, jac
+
+    def _primal_callback(self, x, args):
+        try:
+            self.n_calls += 1
+            self._nonfinite_seen = False
+            r = self._eval_torch(self._to_torch(x), self._to_torch(args), strict=self.on_nonfinite == "raise")
+            self.n_nonfinite += self._nonfinite_seen
+            return self._to_numpy(r)
+        except BaseException as exc:
+            self.last_error = exc
+            raise
+
+    def _jac_callback(self, x, args):
+        try:
+            self.n_jac_calls += 1
+            self._nonfinite_seen = False
+            r, jac = self._jac_torch(self._to_torch(x), self._to_torch(args), strict=self.on_nonfinite == "raise")
+            self.n_nonfinite += self._nonfinite_seen
+            return self._to_numpy(r), self._to_numpy(jac)
+        except BaseException as exc:
+            self.last_error = exc
+            raise
+
+    # ---------------------------------------------------------------- public helpers
+    def check(self, x, args) -> tuple[np.ndarray, np.ndarray]:
+        """Evaluate the torch residual and its Jacobian eagerly (not through JAX, not counted).
+
+        Args:
+            x: ``(P,)`` parameters; args: ``(A,)`` fixed data (array-likes, torch or jax arrays).
+
+        Returns:
+            ``(r, J)``: numpy float64 ``(N,)`` and ``(N, P)``.
+
+        Raises:
+            ValueError/TypeError naming ``x``/``args`` (bad input) or ``residual`` (wrong output
+            type, dtype, length, or non-finite residual/Jacobian).
+        """
+        xt = torch.from_numpy(_as_vector(x, "x", self.n_params)).to(self.device)
+        at = torch.from_numpy(_as_vector(args, "args", self.n_args)).to(self.device)
+        self._eval_torch(xt, at)  # primal path (catches output errors with a clear message first)
+        r, jac = self._jac_torch(xt, at)
+        return self._to_numpy(r).copy(), self._to_numpy(jac).copy()
+
+    def _solver_fn(self, method: str, rtol: float, atol: float, max_steps: int) -> Callable:
+        key = (method, rtol, atol, max_steps)
+        cached = self._solvers.get(key)
+        if cached is not None:
+            return cached
+        if method == "levenberg_marquardt":
+            solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+        elif method == "gauss_newton":
+            solver = optx.GaussNewton(rtol=rtol, atol=atol)
+        else:
+            solver = optx.BFGS(rtol=rtol, atol=atol)
+
+        def run(x0, args):
+            self.n_traces += 1  # Python side effect: runs only while tracing
+            if method == "bfgs":
+                sol = optx.minimise(self._loss, solver, x0, args, max_steps=max_steps, throw=False)
+            else:
+                sol = optx.least_squares(self.fn, solver, x0, args, max_steps=max_steps, throw=False)
+            return sol.value, sol.result._value, sol.stats["num_steps"]
+
+        jitted = jax.jit(run)
+        self._solvers[key] = jitted
+        return jitted
+
+    def __repr__(self) -> str:
+        return (
+            f"TorchResidualBridge(n_params={self.n_params}, n_residuals={self.n_residuals}, "
+            f"n_args={self.n_args}, device={self.device}, jac_mode={self.jac_mode!r}, "
+            f"on_nonfinite={self.on_nonfinite!r})"
+        )
+
+
+@dataclass(frozen=True)
+class BridgeSolution:
+    """Outcome of :func:`solve`.
+
+    Attributes:
+        x: ``(P,)`` float64 numpy array, the final iterate.
+        loss: ``0.5 * sum(r(x)**2)`` at ``x`` (not divided by ``N``; the objective optimistix
+            minimises), evaluated directly in torch after the solve.
+        result: optimistix ``RESULTS`` name: ``"successful"`` on convergence, else e.g.
+            ``"nonlinear_max_steps_reached"``, ``"nonlinear_divergence"``, ``"nonfinite"``.
+        message: readable summary, with optimistix's explanation when not successful.
+        steps: solver steps taken (optimistix ``stats["num_steps"]``, rejected steps included).
+        n_calls / n_jac_calls: residual / Jacobian evaluations through the bridge in this solve.
+        wall_time_s: wall time of the jitted solve (includes tracing + compilation the first time).
+        n_nonfinite: callback evaluations in this solve that returned NaN/inf and were handed to
+            the solver to reject (only with ``on_nonfinite="reject"``; else always 0).
+    """
+
+    x: np.ndarray
+    loss: float
+    result: str
+    message: str
+    steps: int
+    n_calls: int
+    n_jac_calls: int
+    wall_time_s: float
+    n_nonfinite: int = 0
+
+    @property
+    def success(self) -> bool:
+        """``True`` iff ``result == "successful"``."""
+        return self.result == "successful"
+
+
+class BridgeSolveError(RuntimeError):
+    """Raised by :func:`solve` with ``throw=True`` when the solver does not succeed.
+
+    ``.solution`` holds the :class:`BridgeSolution` (with the final iterate and the reason).
+    """
+
+    def __init__(self, solution: BridgeSolution):
+        super().__init__(solution.message)
+        self.solution = solution
+
+
+def solve(
+    bridge: TorchResidualBridge,
+    x0,
+    args,
+    *,
+    method: str = "levenberg_marquardt",
+    rtol: float = 1e-6,
+    atol: float = 1e-8,
+    max_steps: int = 100,
+    throw: bool = False,
+) -> BridgeSolution:
+    """Minimise ``0.5 * sum(r(x, args)**2)`` over ``x`` with an optimistix solver.
+
+    Args:
+        bridge: the :class:`TorchResidualBridge` wrapping ``r``.
+        x0: ``(P,)`` initial parameters (array-like / torch / jax; converted to float64).
+        args: ``(A,)`` fixed data passed to ``r`` (converted to float64).
+        method: ``"levenberg_marquardt"`` / ``"gauss_newton"`` (``optimistix.least_squares`` on
+            ``r``; Jacobian by forward mode through the bridge's ``J @ t``) or ``"bfgs"``
+            (``optimistix.minimise`` on ``0.5·sum(r²)``; gradient by reverse mode, ``Jᵀ r``).
+        rtol, atol: optimistix Cauchy termination tolerances (``>= 0``), on the parameter step
+            and on the change of the residual (max-norm, relative/absolute).
+        max_steps: maximum solver steps (``> 0``).
+        throw: if ``True``, raise :class:`BridgeSolveError` when the result is not successful;
+            otherwise return the unsuccessful :class:`BridgeSolution` (its ``message`` says why).
+
+    Returns:
+        :class:`BridgeSolution`.
+
+    Raises:
+        TypeError/ValueError naming the argument for bad input; the residual's typed error
+        (naming ``residual``) when it returns a wrong type/dtype/length or non-finite values,
+        at ``x0`` (the residual is evaluated eagerly there first, outside JAX) or at any iterate
+        during the solve (including Jacobian failures: non-finite ``J``, an AD mode torch lacks).
+
+    The jitted solve is cached on ``bridge`` per ``(method, rtol, atol, max_steps)``; a repeated
+    call with the same settings (any ``x0``/``args`` values) reuses the compiled program.
+    """
+    if not isinstance(bridge, TorchResidualBridge):
+        raise TypeError(f"bridge: expected a TorchResidualBridge, got {type(bridge).__name__}")
+    check_choice(method, "method", METHODS)
+    for name, tol in (("rtol", rtol), ("atol", atol)):
+        if isinstance(tol, bool) or not isinstance(tol, (int, float, np.floating)):
+            raise TypeError(f"{name}: expected a float >= 0, got {type(tol).__name__}")
+        check_positive(float(tol), name, allow_zero=True)
+    if rtol == 0 and atol == 0:
+        raise ValueError("rtol, atol: expected at least one of them > 0, got both 0")
+    max_steps = _check_int(max_steps, "max_steps")
+    if not isinstance(throw, bool):
+        raise TypeError(f"throw: expected a bool, got {type(throw).__name__}")
+    x0_np = _as_vector(x0, "x0", bridge.n_params)
+    args_np = _as_vector(args, "args", bridge.n_args)
+    # typed errors for a bad residual output at x0 before anything is traced (primal only: the
+    # solver's first step computes J at x0 anyway; Jacobian errors are re-raised from the solve).
+    bridge._eval_torch(torch.from_numpy(x0_np).to(bridge.device), torch.from_numpy(args_np).to(bridge.device))
+
+    run = bridge._solver_fn(method, float(rtol), float(atol), max_steps)
+    calls0, jac0, nonfinite0 = bridge.n_calls, bridge.n_jac_calls, bridge.n_nonfinite
+    bridge.last_error = None
+    t0 = time.perf_counter()
+    try:
+        cpu = jax.devices("cpu")[0]  # committed inputs: the jitted solve runs on the CPU backend
+        x0_j, args_j = jax.device_put(x0_np, cpu), jax.device_put(args_np, cpu)
+        value, result_idx, steps = jax.block_until_ready(run(x0_j, args_j))
+    except Exception as exc:
+        if bridge.last_error is not None:
+            err, bridge.last_error = bridge.last_error, None
+            raise err from exc
+        raise
+    wall = time.perf_counter() - t0
+
+    x = np.array(value, dtype=np.float64)
+    steps = int(steps)
+    n_nonfinite = bridge.n_nonfinite - nonfinite0
+    result = _RESULT_NAMES.get(int(result_idx), f"unknown({int(result_idx)})")
+    reason = optx.RESULTS._index_to_message[int(result_idx)] if int(result_idx) in _RESULT_NAMES else ""
+    loss = math.nan
+    if np.isfinite(x).all():
+        with torch.no_grad():
+            r = bridge.residual(torch.from_numpy(x.copy()).to(bridge.device), torch.from_numpy(args_np).to(bridge.device))
+        loss = 0.5 * float((r.detach().to(torch.float64) ** 2).sum())
+    if not math.isfinite(loss) and result == "successful":
+        # optimistix only checks the iterate; a non-finite final loss is a failure, never silent.
+        result = "nonfinite"
+        reason = "the residual is non-finite at the final iterate."
+    rejected = f" ({n_nonfinite} non-finite trial evaluations rejected)" if n_nonfinite else ""
+    if result == "successful":
+        message = (
+            f"{method} converged in {steps} steps (rtol={rtol:g}, atol={atol:g}): "
+            f"loss 0.5*sum(r^2) = {loss:.6g}{rejected}"
+        )
+    else:
+        message = (
+            f"{method} did not converge ({result}) after {steps} of max_steps={max_steps} steps: "
+            f"{reason or 'unknown optimistix result.'} Final loss 0.5*sum(r^2) = {loss:.6g} at "
+            f"x = {np.array2string(x, precision=6, separator=', ')}{rejected}."
+        )
+    sol = BridgeSolution(
+        x=x,
+        loss=loss,
+        result=result,
+        message=message,
+        steps=steps,
+        n_calls=bridge.n_calls - calls0,
+        n_jac_calls=bridge.n_jac_calls - jac0,
+        wall_time_s=wall,
+        n_nonfinite=n_nonfinite,
+    )
+    if throw and not sol.success:
+        raise BridgeSolveError(sol)
+    return sol

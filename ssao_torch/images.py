@@ -1,0 +1,105 @@
+"""Writing tensors as PNGs: the visualisations of G-buffers, AO and errors.
+
+All functions take one view, ``(C, H, W)`` or ``(H, W)`` (row 0 = top), and return or write
+8-bit images. Values are clamped to [0, 1] first; NaN is refused, not written.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+__all__ = ["to_uint8", "save_png", "depth_to_rgb", "normal_to_rgb", "position_to_rgb", "heatmap", "hstack"]
+
+
+def _as_chw(img: torch.Tensor, name: str) -> torch.Tensor:
+    if not isinstance(img, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(img).__name__}")
+    t = img.detach().float().cpu()
+    if t.dim() == 2:
+        t = t[None]
+    if t.dim() != 3 or t.shape[0] not in (1, 3, 4):
+        raise ValueError(f"{name}: expected shape (H, W) or (C, H, W) with C in (1, 3, 4), got {tuple(img.shape)}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name}: expected finite values, got {int((~torch.isfinite(t)).sum())} non-finite")
+    return t
+
+
+def to_uint8(img: torch.Tensor) -> np.ndarray:
+    """``(C, H, W)``/``(H, W)`` float in [0, 1] → ``(H, W, C)``/``(H, W)`` uint8 (values clamped, rounded)."""
+    t = _as_chw(img, "img")
+    a = (t.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(1, 2, 0).numpy()
+    return a[..., 0] if a.shape[2] == 1 else a
+
+
+def save_png(img: torch.Tensor, path) -> Path:
+    """Write ``img`` (``(C, H, W)`` or ``(H, W)``, values in [0, 1], already display-encoded) as PNG."""
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(to_uint8(img)).save(path)
+    return path
+
+
+def depth_to_rgb(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``depth (1, H, W)``, ``mask (1, H, W)`` → ``(3, H, W)``: near bright, far dark, background black.
+
+    Uses log depth normalised between the covered pixels' 1st and 99th percentiles.
+    """
+    d = depth.detach().float()[0]
+    m = mask[0].bool()
+    out = torch.zeros(3, *d.shape)
+    if m.any():
+        ld = torch.log(d[m].clamp_min(1e-12))
+        lo, hi = torch.quantile(ld, 0.01), torch.quantile(ld, 0.99)
+        v = 1.0 - ((torch.log(d.clamp_min(1e-12)) - lo) / (hi - lo).clamp_min(1e-12)).clamp(0, 1)
+        v = 0.1 + 0.9 * v
+        out[:] = torch.where(m, v, torch.zeros_like(v))
+    return out
+
+
+def normal_to_rgb(normal: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``normal (3, H, W)`` unit view-space → ``(3, H, W)`` as ``n·0.5 + 0.5``; background black."""
+    return torch.where(mask.bool(), normal.detach().float() * 0.5 + 0.5, torch.zeros(()))
+
+
+def position_to_rgb(position: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``position (3, H, W)`` view space → ``(3, H, W)``, each axis normalised over covered pixels."""
+    p = position.detach().float()
+    m = mask.bool()[0]
+    out = torch.zeros_like(p)
+    if m.any():
+        for c in range(3):
+            v = p[c][m]
+            lo, hi = v.min(), v.max()
+            out[c] = ((p[c] - lo) / (hi - lo).clamp_min(1e-12)).clamp(0, 1)
+    return torch.where(m, out, torch.zeros(()))
+
+
+def heatmap(value: torch.Tensor, vmax: float = 0.5, cmap: str = "magma") -> torch.Tensor:
+    """``(H, W)`` or ``(1, H, W)`` non-negative values → ``(3, H, W)`` colour map (0 → dark, vmax → bright)."""
+    import matplotlib
+
+    v = _as_chw(value, "value")[0]
+    if not vmax > 0:
+        raise ValueError(f"vmax: expected > 0, got {vmax}")
+    rgba = matplotlib.colormaps[cmap]((v / vmax).clamp(0, 1).numpy())
+    return torch.from_numpy(rgba[..., :3]).permute(2, 0, 1).float()
+
+
+def hstack(images: list[torch.Tensor], gap: int = 2) -> torch.Tensor:
+    """Place ``(C, H, W)`` / ``(H, W)`` images of one height side by side (grey promoted to RGB)."""
+    chw = [_as_chw(im, f"images[{i}]") for i, im in enumerate(images)]
+    chw = [t.expand(3, -1, -1) if t.shape[0] == 1 else t[:3] for t in chw]
+    H = chw[0].shape[1]
+    for i, t in enumerate(chw):
+        if t.shape[1] != H:
+            raise ValueError(f"images[{i}]: expected height {H}, got {t.shape[1]}")
+    parts = []
+    for i, t in enumerate(chw):
+        if i:
+            parts.append(torch.ones(3, H, gap))
+        parts.append(t)
+    return torch.cat(parts, dim=2)

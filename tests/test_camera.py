@@ -1,0 +1,93 @@
+import math
+
+import pytest
+import torch
+
+from ssao_torch import Camera
+from ssao_torch.conventions import ndc_to_grid, ndc_to_pixel, pixel_centers_ndc, uv_to_texel
+
+
+def test_look_at_maps_target_to_image_centre_and_negative_z():
+    cam = Camera.look_at((1.0, 2.0, 3.0), (0.5, 1.0, -2.0), (0.0, 1.0, 0.0), 50.0, 32, 24, near=0.1, far=50.0,
+                         dtype=torch.float64)
+    tgt = torch.tensor([0.5, 1.0, -2.0, 1.0], dtype=torch.float64)
+    pv = cam.view[0] @ tgt
+    assert pv[2] < 0 and abs(pv[0]) < 1e-12 and abs(pv[1]) < 1e-12
+    clip = cam.proj[0] @ pv
+    assert torch.allclose(clip[:2] / clip[3], torch.zeros(2, dtype=torch.float64), atol=1e-12)
+    # view is a rigid transform
+    R = cam.view[0, :3, :3]
+    assert torch.allclose(R @ R.T, torch.eye(3, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(cam.eye[0], torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64), atol=1e-12)
+
+
+def test_projection_near_far_map_to_ndc_minus_one_plus_one():
+    cam = Camera.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), 60.0, 8, 8, near=0.5, far=20.0,
+                         dtype=torch.float64)
+    for z, want in ((-0.5, -1.0), (-20.0, 1.0)):
+        c = cam.proj[0] @ torch.tensor([0.0, 0.0, z, 1.0], dtype=torch.float64)
+        assert abs(c[2] / c[3] - want) < 1e-12
+    near, far = cam.near_far
+    assert abs(near.item() - 0.5) < 1e-12 and abs(far.item() - 20.0) < 1e-9
+    # the top edge of the frustum maps to ndc y = +1 (row 0 = top)
+    t = math.tan(math.radians(30.0))
+    c = cam.proj[0] @ torch.tensor([0.0, t, -1.0, 1.0], dtype=torch.float64)
+    assert abs(c[1] / c[3] - 1.0) < 1e-12
+
+
+def test_batched_look_at_and_explicit_matrices():
+    eye = torch.tensor([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0]])
+    cam = Camera.look_at(eye, (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 45.0, 16, 12)
+    assert cam.batch_size == 2 and cam.view.shape == (2, 4, 4) and cam.proj.shape == (2, 4, 4)
+    single = Camera.look_at(eye[1], (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 45.0, 16, 12)
+    assert torch.allclose(cam[1].view, single.view) and torch.allclose(cam[1].proj, single.proj)
+    explicit = Camera(view=cam.view, proj=cam.proj[0], width=16, height=12)
+    assert explicit.proj.shape == (2, 4, 4)
+    both = Camera.cat([cam[0], cam[1]])
+    assert torch.equal(both.view, cam.view)
+
+
+def test_pixel_centres_and_grid_conventions():
+    H, W = 4, 6
+    xy = pixel_centers_ndc(H, W, dtype=torch.float64)
+    assert xy.shape == (H, W, 2)
+    assert abs(xy[0, 0, 0] - (-1 + 1 / W)) < 1e-12 and abs(xy[0, 0, 1] - (1 - 1 / H)) < 1e-12  # top-left
+    pix = ndc_to_pixel(xy, H, W)
+    assert torch.allclose(pix[2, 3], torch.tensor([3.5, 2.5], dtype=torch.float64))
+    # grid_sample at the pixel centres reproduces the image exactly (align_corners=False)
+    img = torch.arange(H * W, dtype=torch.float64).reshape(1, 1, H, W)
+    out = torch.nn.functional.grid_sample(img, ndc_to_grid(xy)[None], align_corners=False)
+    assert torch.allclose(out, img, atol=1e-9)
+    # GL_NEAREST texel of each pixel centre is that pixel
+    uv = xy * 0.5 + 0.5
+    row, col = uv_to_texel(uv, H, W)
+    assert torch.equal(row, torch.arange(H)[:, None].expand(H, W))
+    assert torch.equal(col, torch.arange(W)[None, :].expand(H, W))
+
+
+@pytest.mark.parametrize("kwargs, exc, text", [
+    (dict(eye=(0, 0, 0), target=(0, 0, 0)), ValueError, "target"),
+    (dict(up=(0, 0, 1)), ValueError, "up"),
+    (dict(fov_y=180.0), ValueError, "fov_y"),
+    (dict(eye=(0.0, 1.0)), ValueError, "eye"),
+    (dict(width=0), ValueError, "width"),
+    (dict(width=8.0), TypeError, "width"),
+    (dict(near=1.0, far=0.5), ValueError, "near"),
+])
+def test_look_at_bad_input(kwargs, exc, text):
+    args = dict(eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_y=60.0, width=8, height=6)
+    # up parallel to the view direction: eye -> target is along -z, up (0,0,1) is parallel
+    args.update(kwargs)
+    with pytest.raises(exc, match=text):
+        Camera.look_at(**args)
+
+
+def test_explicit_matrix_bad_input():
+    with pytest.raises(ValueError, match="view"):
+        Camera(view=torch.eye(3), proj=torch.eye(4), width=4, height=4)
+    with pytest.raises(TypeError, match="proj"):
+        Camera(view=torch.eye(4), proj=torch.eye(4, dtype=torch.int64), width=4, height=4)
+    with pytest.raises(ValueError, match="batch"):
+        Camera(view=torch.eye(4).expand(2, 4, 4), proj=torch.eye(4).expand(3, 4, 4), width=4, height=4)
+    with pytest.raises(TypeError, match="view"):
+        Camera(view=[[1.0]], proj=torch.eye(4), width=4, height=4)
