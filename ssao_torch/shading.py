@@ -1,0 +1,633 @@
+"""Deferred shading: many Blinn–Phong point lights, ambient × AO, tone map, sRGB, 8-bit PNG.
+
+Everything is in **view space** (OpenGL: camera at the origin looking down −Z; see
+:mod:`ssao_torch.conventions`); images are NCHW with row 0 at the top. The pipeline is::
+
+    hdr     = shade(position, normal, ao, lights, albedo=...)      # (B, 3, H, W) linear HDR
+    display = linear_to_srgb(tone_map(hdr, "aces", exposure))       # (B, 3, H, W) in [0, 1]
+    save_png(display, "frame.png")                                  # 8-bit sRGB PNG
+
+or in one call :func:`render_shaded_frame` (what ``ssao-torch shade`` uses). Everything up to the
+8-bit quantisation is differentiable w.r.t. the AO image (hence the SSAO parameters that made it),
+the albedo and the light parameters (positions, colours, intensities, radii).
+
+Per light (position ``q``, colour ``c``, intensity ``I``, radius ``r``) and pixel (position ``p``,
+unit normal ``n``, albedo ``ρ``), with ``d = |q − p|``, ``l = (q − p)/d``, ``v = −p/|p|``,
+``h = (l + v)/|l + v|``::
+
+    att(d)   = clamp(1 − (d/r)⁴, 0, 1)² / (d² + 1)          # UE4 windowed inverse square (Karis 2013);
+                                                             # 0 at and beyond the radius, d in world units
+    L_light  = I · c · att(d) · ( ρ · max(n·l, 0) + k_s · max(n·h, 0)^shininess · [n·l > 0] )
+    hdr      = ambient · ρ · ao + Σ_lights L_light           # covered pixels; background elsewhere
+
+The light sum runs in chunks of ``chunk_size`` lights (working memory ``O(B · chunk · H · W)``,
+independent of the number of lights); when a gradient is recorded each chunk is checkpointed so
+the backward's memory is bounded too.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from ._checks import check_choice, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
+from .blur import blur_4tap
+from .camera import Camera
+
+__all__ = [
+    "PointLights",
+    "random_lights",
+    "material_face_colors",
+    "attenuation",
+    "shade",
+    "shade_reference",
+    "tone_map",
+    "linear_to_srgb",
+    "quantize_8bit",
+    "save_png",
+    "render_shaded_frame",
+    "BlinnPhongShading",
+]
+
+
+# ----------------------------------------------------------------------------------------- lights
+@dataclass(frozen=True, eq=False)
+class PointLights:
+    """L point lights (optionally with per-view positions).
+
+    Attributes:
+        position: ``(L, 3)`` or ``(B, L, 3)`` positions (view space for shading; world space for
+            :func:`random_lights` output, see :meth:`to_view`), world units.
+        color: ``(L, 3)`` linear RGB, ``>= 0``.
+        intensity: ``(L,)`` scalar multipliers, ``>= 0``.
+        radius: ``(L,)`` attenuation radii (world units, ``> 0``): a light contributes nothing at
+            distance ``>= radius``.
+
+    Tensors may require grad; validation looks at detached values. Bad input raises
+    ``ValueError``/``TypeError`` naming the field.
+
+    >>> lights = PointLights(torch.zeros(2, 3), torch.ones(2, 3), torch.ones(2), torch.full((2,), 5.))
+    >>> len(lights)
+    2
+    """
+
+    position: torch.Tensor
+    color: torch.Tensor
+    intensity: torch.Tensor
+    radius: torch.Tensor
+
+    def __post_init__(self):
+        check_tensor(self.position, "position")
+        if self.position.dim() == 2:
+            L = check_shape(self.position, "position", ("L", 3), floating=True)["L"]
+        else:
+            L = check_shape(self.position, "position", (None, "L", 3), floating=True)["L"]
+        for name, spec in (("color", (L, 3)), ("intensity", (L,)), ("radius", (L,))):
+            t = getattr(self, name)
+            check_tensor(t, name)
+            if t.dim() != len(spec) or tuple(t.shape) != spec:
+                raise ValueError(f"{name}: expected shape {spec} to match {L} lights in position "
+                                 f"{tuple(self.position.shape)}, got {tuple(t.shape)}")
+            if not t.is_floating_point():
+                raise TypeError(f"{name}: expected a floating-point tensor, got dtype {t.dtype}")
+        check_same_device_dtype(self.position, "position", color=self.color, intensity=self.intensity,
+                                radius=self.radius)
+        if L == 0:
+            raise ValueError("position: expected at least one light, got 0")
+        check_finite(self.position, "position")
+        check_finite(self.color, "color")
+        if bool((self.color.detach() < 0).any()):
+            raise ValueError(f"color: expected values >= 0, got min {float(self.color.detach().min())}")
+        check_positive(self.intensity, "intensity", allow_zero=True)
+        check_positive(self.radius, "radius")
+
+    def __len__(self) -> int:
+        return self.position.shape[-2]
+
+    @property
+    def num_lights(self) -> int:
+        return len(self)
+
+    @property
+    def batched(self) -> bool:
+        """True when ``position`` is ``(B, L, 3)``."""
+        return self.position.dim() == 3
+
+    def slice(self, start: int, stop: int) -> "PointLights":
+        """Lights ``start:stop`` (keeps the batch dimension of ``position`` if any)."""
+        return PointLights(self.position[..., start:stop, :], self.color[start:stop], self.intensity[start:stop],
+                           self.radius[start:stop])
+
+    def to(self, device=None, dtype=None) -> "PointLights":
+        f = lambda t: t.to(device=device, dtype=dtype)
+        return PointLights(f(self.position), f(self.color), f(self.intensity), f(self.radius))
+
+    def to_view(self, view) -> "PointLights":
+        """World-space lights → view space with a world→view matrix.
+
+        Args:
+            view: ``(B, 4, 4)``/``(4, 4)`` world→view matrices or a :class:`~ssao_torch.camera.Camera`.
+
+        Returns:
+            lights with ``position (B, L, 3)`` in view space (``p_view = view @ [p_world; 1]``); a
+            rigid view keeps distances, so radii are unchanged.
+        """
+        if isinstance(view, Camera):
+            view = view.view
+        check_tensor(view, "view")
+        if view.dim() == 2:
+            view = view[None]
+        check_shape(view, "view", (None, 4, 4), floating=True)
+        if view.device != self.position.device:
+            raise ValueError(f"view: expected device {self.position.device}, got {view.device}")
+        if self.batched:
+            raise ValueError("position: expected world-space (L, 3) positions to transform, got a batched "
+                             f"{tuple(self.position.shape)} (already view space?)")
+        V = view.to(self.position.dtype)
+        p = torch.einsum("bij,lj->bli", V[:, :3, :3], self.position) + V[:, None, :3, 3]
+        return PointLights(p, self.color, self.intensity, self.radius)
+
+
+def _hsv_to_rgb(h: torch.Tensor, s: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    k = torch.stack([(5 + h * 6) % 6, (3 + h * 6) % 6, (1 + h * 6) % 6], -1)
+    return v[:, None] - v[:, None] * s[:, None] * torch.clamp(torch.minimum(k, 4 - k), 0, 1)
+
+
+def random_lights(n: int, bounds, seed: int = 0, *, intensity: tuple[float, float] = (5.0, 12.0),
+                  radius: tuple[float, float] | None = None, saturation: tuple[float, float] = (0.8, 1.0),
+                  margin: float = 0.05, dtype=torch.float32, device=None) -> PointLights:
+    """A seeded random light field in **world** space (the report's figure 6 frame).
+
+    Positions are uniform in the box ``bounds`` shrunk by ``margin`` of its size on every side;
+    colours have a uniform random hue, saturation uniform in ``saturation`` and value 1; intensity
+    uniform in ``intensity``; radius uniform in ``radius`` (default: 2.5 %–7.5 % of the box
+    diagonal, about 1–3 units in Sponza: 128 of them give distinct pools of light). The same ``seed`` gives the same lights on every device (drawn on the CPU).
+
+    Args:
+        n: number of lights (>= 1).
+        bounds: ``(2, 3)`` box (row 0 min, row 1 max) as a tensor/nested sequence, or a
+            :class:`~ssao_torch.mesh.Mesh` (its bounding box).
+        seed: RNG seed.
+
+    Returns:
+        :class:`PointLights` with ``position (n, 3)`` in world space: call :meth:`PointLights.to_view`.
+
+    >>> lights = random_lights(128, [[0., 0., 0.], [10., 5., 4.]], seed=1)
+    >>> lights.position.shape, bool((lights.position[:, 0] <= 10).all())
+    (torch.Size([128, 3]), True)
+    """
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n: expected an int >= 1, got {n!r}")
+    if hasattr(bounds, "bounds") and callable(bounds.bounds):
+        bounds = bounds.bounds()
+    b = torch.as_tensor(bounds.detach().cpu() if isinstance(bounds, torch.Tensor) else bounds, dtype=torch.float64)
+    if tuple(b.shape) != (2, 3):
+        raise ValueError(f"bounds: expected shape (2, 3) (min row, max row), got {tuple(b.shape)}")
+    if not bool(torch.isfinite(b).all()) or not bool((b[1] >= b[0]).all()):
+        raise ValueError(f"bounds: expected finite min <= max, got {b.tolist()}")
+    for name, rng in (("intensity", intensity), ("saturation", saturation)) + ((("radius", radius),) if radius else ()):
+        if len(rng) != 2 or not (0 <= rng[0] <= rng[1]) or not all(math.isfinite(x) for x in rng):
+            raise ValueError(f"{name}: expected a range (lo, hi) with 0 <= lo <= hi, got {rng!r}")
+    if radius is not None and radius[0] <= 0:
+        raise ValueError(f"radius: expected lo > 0, got {radius!r}")
+    if not (0 <= margin < 0.5):
+        raise ValueError(f"margin: expected 0 <= margin < 0.5, got {margin!r}")
+    g = torch.Generator().manual_seed(int(seed))
+    size = b[1] - b[0]
+    lo, hi = b[0] + margin * size, b[1] - margin * size
+    u = torch.rand(n, 3, generator=g, dtype=torch.float64)
+    pos = lo + u * (hi - lo)
+    hue = torch.rand(n, generator=g, dtype=torch.float64)
+    sat = saturation[0] + (saturation[1] - saturation[0]) * torch.rand(n, generator=g, dtype=torch.float64)
+    col = _hsv_to_rgb(hue, sat, torch.ones(n, dtype=torch.float64))
+    inten = intensity[0] + (intensity[1] - intensity[0]) * torch.rand(n, generator=g, dtype=torch.float64)
+    if radius is None:
+        diag = float(size.norm())
+        radius = (0.025 * diag, 0.075 * diag) if diag > 0 else (1.0, 1.0)
+    rad = radius[0] + (radius[1] - radius[0]) * torch.rand(n, generator=g, dtype=torch.float64)
+    f = lambda t: t.to(dtype=dtype, device=device)
+    return PointLights(f(pos), f(col), f(inten), f(rad))
+
+
+def material_face_colors(num_faces: int, default=0.8, groups=None, *, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Per-face albedo ``(F, 3)`` from a scene config's materials (for ``Mesh.face_colors``).
+
+    Args:
+        num_faces: ``F``, the mesh's face count.
+        default: linear RGB in [0, 1] (float or 3 numbers) of faces no group names.
+        groups: optional sequence of ``(start, stop, rgb)`` (or dicts ``{"faces": [start, stop],
+            "albedo": [r, g, b]}``, the TOML form): faces ``start:stop`` get ``rgb``; later groups win.
+            Merged meshes keep their faces in order, so an object's faces are one such range.
+
+    Returns:
+        ``(F, 3)`` linear RGB; the rasterizer turns it into ``GBuffer.albedo``.
+
+    >>> material_face_colors(4, 0.5, [(1, 3, (1.0, 0.0, 0.0))]).tolist()
+    [[0.5, 0.5, 0.5], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.5, 0.5]]
+    """
+    if isinstance(num_faces, bool) or not isinstance(num_faces, int) or num_faces < 1:
+        raise ValueError(f"num_faces: expected an int >= 1, got {num_faces!r}")
+
+    def rgb(v, name):
+        t = torch.as_tensor(v, dtype=torch.float64)
+        if t.dim() == 0:
+            t = t.expand(3)
+        if tuple(t.shape) != (3,) or not bool(torch.isfinite(t).all()) or bool(((t < 0) | (t > 1)).any()):
+            raise ValueError(f"{name}: expected linear RGB in [0, 1] (a float or 3 numbers), got {t.tolist()}")
+        return t
+
+    out = rgb(default, "default").expand(num_faces, 3).clone()
+    for k, g in enumerate(groups or ()):
+        if isinstance(g, dict):
+            if set(g) != {"faces", "albedo"} or len(g["faces"]) != 2:
+                raise ValueError(f"groups[{k}]: expected keys 'faces' = [start, stop] and 'albedo', got {g!r}")
+            start, stop, c = g["faces"][0], g["faces"][1], g["albedo"]
+        else:
+            start, stop, c = g
+        if not all(isinstance(x, int) and not isinstance(x, bool) for x in (start, stop)) or not (
+                0 <= start < stop <= num_faces):
+            raise ValueError(f"groups[{k}]: expected face range 0 <= start < stop <= {num_faces}, got {start}:{stop}")
+        out[start:stop] = rgb(c, f"groups[{k}].albedo")
+    return out.to(dtype=dtype, device=device)
+
+
+# ----------------------------------------------------------------------------------------- shading
+def attenuation(distance_sq: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """UE4 windowed inverse-square falloff ``clamp(1 − (d/r)⁴, 0, 1)² / (d² + 1)`` (Karis 2013).
+
+    Args:
+        distance_sq: squared distances ``d²`` (any shape, world units²).
+        radius: radii ``r`` broadcastable against ``distance_sq``.
+
+    Returns:
+        attenuation of ``distance_sq``'s shape: 1 at ``d = 0``, 0 for ``d >= r``, smooth in between.
+
+    >>> attenuation(torch.tensor([0., 4., 25.]), torch.tensor(5.))
+    tensor([1.0000, 0.1899, 0.0000])
+    """
+    x = distance_sq / (radius * radius)
+    window = torch.clamp(1.0 - x * x, 0.0, 1.0)
+    return window * window / (distance_sq + 1.0)
+
+
+_CHUNK_ELEMENTS = 1 << 22  # default working-set size of one (B, C, N) temporary, elements
+
+
+def _light_chunk(M, pp, pn, pv, nv, lp, rad, inv_r2, specular: float, shininess: float):
+    """Diffuse and specular radiance sums of one chunk of lights.
+
+    Shapes: ``M (B, 3, 3N)`` = the position, normal and view-direction images side by side
+    (``[P | N | V]``, each ``(B, 3, N)``); pp/pn/pv/nv ``(B, N)`` dot products ``p·p, p·n, p·v,
+    n·v``; lp ``(B, C, 3)`` light positions; rad ``(B, C, 3)`` (colour × intensity); inv_r2
+    ``(C,)`` = 1/radius². Returns ``(diffuse, spec)`` each ``(B, N, 3)``.
+
+    Every per-light quantity is a dot product expanded with ``q − p``: ``(q − p)·x = q·x − p·x``,
+    so the chunk needs one batched matmul and only ``(B, C, N)`` tensors, never ``(B, C, 3, N)``.
+    The expansion ``d² = q·q − 2 q·p + p·p`` cancels: its float32 error is about
+    ``1e-7 · (|p|² + |q|²)`` (≈ 1e-4 units² in Sponza's view space), which only matters for a light
+    within ~0.01 units of a surface; float64 inputs are exact to 1e-12 (see the tests).
+    """
+    N = pp.shape[1]
+    q = lp @ M  # (B, C, 3N): q·p | q·n | q·v
+    qp, qn, qv = q[..., :N], q[..., N:2 * N], q[..., 2 * N:]
+    qq = (lp * lp).sum(-1, keepdim=True)  # (B, C, 1)
+    d2 = torch.add(qq + pp[:, None], qp, alpha=-2.0).clamp_min(0.0)  # |q − p|²
+    inv_d = torch.rsqrt(d2.clamp_min(1e-12))
+    ndotl = (qn - pn[:, None]) * inv_d
+    ldotv = (qv - pv[:, None]) * inv_d if specular != 0.0 else None
+    del q, qp, qn, qv, inv_d  # free (B, C, 3N) early: the working set stays a few (B, C, N) blocks
+    # attenuation(d2, r), inlined: clamp(1 − (d²/r²)², 0, 1)² / (d² + 1)
+    x = d2 * inv_r2[None, :, None]
+    window = (1.0 - x * x).clamp(0.0, 1.0)
+    del x
+    att = window * window / (d2 + 1.0)
+    del window, d2
+    out_d = (ndotl.clamp_min(0.0) * att).transpose(1, 2) @ rad  # (B, N, 3)
+    if ldotv is None:
+        return out_d, torch.zeros_like(out_d)
+    # n·h = (n·l + n·v) / |l + v|, |l + v|² = 2 + 2 l·v; gated on n·l > 0
+    ndoth = (ndotl + nv[:, None]) * torch.rsqrt((2.0 + 2.0 * ldotv).clamp_min(1e-12))
+    del ldotv
+    ndoth = torch.where(ndotl > 0, ndoth.clamp(0.0, 1.0), torch.zeros((), dtype=ndoth.dtype, device=ndoth.device))
+    del ndotl
+    spec_w = ndoth.pow(shininess) * (att * specular)
+    return out_d, spec_w.transpose(1, 2) @ rad
+
+
+def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient):
+    d = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
+    B, H, W = d["B"], d["H"], d["W"]
+    check_shape(normal, "normal", (B, 3, H, W), floating=True)
+    if ao is not None:
+        check_shape(ao, "ao", (B, 1, H, W), floating=True)
+    if albedo is not None:
+        check_shape(albedo, "albedo", (B, 3, H, W), floating=True)
+    if not isinstance(lights, PointLights):
+        raise TypeError(f"lights: expected PointLights, got {type(lights).__name__}")
+    if lights.batched and lights.position.shape[0] not in (1, B):
+        raise ValueError(f"lights.position: expected batch 1 or {B}, got {tuple(lights.position.shape)}")
+    check_same_device_dtype(position, "position", normal=normal, ao=ao, albedo=albedo, **{
+        "lights.position": lights.position})
+    if mask is None:
+        mask = torch.ones(B, 1, H, W, dtype=torch.bool, device=position.device)
+    else:
+        check_shape(mask, "mask", (B, 1, H, W))
+        if mask.dtype != torch.bool:
+            raise TypeError(f"mask: expected a bool tensor, got dtype {mask.dtype}")
+    check_finite(position, "position", mask)
+    check_finite(normal, "normal", mask)
+    if ao is not None:
+        check_finite(ao, "ao", mask)
+    if albedo is not None:
+        check_finite(albedo, "albedo", mask)
+    amb = ambient if isinstance(ambient, torch.Tensor) else torch.as_tensor(ambient, dtype=position.dtype)
+    amb = amb.to(device=position.device, dtype=position.dtype) if amb.device != position.device or amb.dtype != position.dtype else amb
+    if amb.dim() == 0:
+        amb = amb.expand(3)
+    if tuple(amb.shape) != (3,):
+        raise ValueError(f"ambient: expected a float or a (3,) RGB tensor, got shape {tuple(amb.shape)}")
+    check_finite(amb, "ambient")
+    if bool((amb.detach() < 0).any()):
+        raise ValueError(f"ambient: expected values >= 0, got {amb.detach().tolist()}")
+    return B, H, W, mask, amb
+
+
+def _material(albedo, default_albedo, B, H, W, like) -> torch.Tensor:
+    if albedo is not None:
+        return albedo
+    a = torch.as_tensor(default_albedo, dtype=like.dtype, device=like.device)
+    if a.dim() == 0:
+        a = a.expand(3)
+    if tuple(a.shape) != (3,) or not bool(torch.isfinite(a).all()) or bool((a < 0).any()):
+        raise ValueError(f"default_albedo: expected a float or (3,) RGB >= 0, got {a.tolist()}")
+    return a.view(1, 3, 1, 1).expand(B, 3, H, W)
+
+
+def _background(background, like) -> torch.Tensor:
+    bg = torch.as_tensor(background, dtype=like.dtype, device=like.device)
+    if bg.dim() == 0:
+        bg = bg.expand(3)
+    if tuple(bg.shape) != (3,) or not bool(torch.isfinite(bg).all()):
+        raise ValueError(f"background: expected a finite float or (3,) RGB, got {bg.tolist()}")
+    return bg.view(1, 3, 1, 1)
+
+
+def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None, lights: PointLights, *,
+          albedo: torch.Tensor | None = None, mask: torch.Tensor | None = None, ambient=0.15,
+          specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "none",
+          default_albedo=0.8, background=0.0, chunk_size: int | None = None) -> torch.Tensor:
+    """Deferred Blinn–Phong shading with point lights and ambient × AO, in linear HDR.
+
+    See the module docstring for the formula (UE4 windowed inverse-square attenuation, Blinn–Phong
+    with ``max(n·h, 0)^shininess`` gated on ``n·l > 0``).
+
+    Args:
+        position: ``(B, 3, H, W)`` view-space positions (world units).
+        normal: ``(B, 3, H, W)`` unit view-space normals.
+        ao: ``(B, 1, H, W)`` ambient occlusion in [0, 1] (1 = unoccluded), or None for 1.
+        lights: :class:`PointLights` in **view** space (``position (L, 3)`` shared by the batch, or
+            ``(B, L, 3)``; see :meth:`PointLights.to_view`).
+        albedo: ``(B, 3, H, W)`` linear RGB in [0, 1], or None for ``default_albedo``.
+        mask: ``(B, 1, H, W)`` bool coverage (default all covered); uncovered pixels get ``background``.
+        ambient: ambient light, a float or ``(3,)`` linear RGB ``>= 0`` (may require grad).
+        specular: specular strength ``k_s >= 0``.
+        shininess: Blinn–Phong exponent ``> 0``.
+        ao_blur: ``"none"`` or ``"4tap"`` — the report's 4-tap (:func:`~ssao_torch.blur.blur_4tap`,
+            mask-aware) applied to ``ao`` inside the shading step.
+        default_albedo: material colour (float or ``(3,)``) used when ``albedo`` is None.
+        background: linear RGB (float or ``(3,)``) of uncovered pixels.
+        chunk_size: lights per chunk (bounds working memory to ``O(B · chunk_size · H · W)``);
+            default ``max(1, 2²² // (B · H · W))`` — about 16 MiB per float32 temporary (5 lights a
+            chunk at 1024×768, the whole light list on small images).
+
+    Returns:
+        ``(B, 3, H, W)`` linear HDR radiance, ``position``'s dtype/device; differentiable w.r.t.
+        ``ao``, ``albedo``, ``ambient`` and the light tensors.
+
+    >>> pos = torch.tensor([0., 0., -2.]).view(1, 3, 1, 1); nrm = torch.tensor([0., 0., 1.]).view(1, 3, 1, 1)
+    >>> lights = PointLights(torch.tensor([[0., 0., 0.]]), torch.ones(1, 3), torch.ones(1), torch.tensor([10.]))
+    >>> shade(pos, nrm, None, lights, ambient=0.0, specular=0.0, default_albedo=1.0).flatten()  # 1 · att(2)
+    tensor([0.1994, 0.1994, 0.1994])
+    """
+    B, H, W, mask, amb = _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient)
+    check_choice(ao_blur, "ao_blur", ("none", "4tap"))
+    for v, n, zero in ((specular, "specular", True), (shininess, "shininess", False)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(f"{n}: expected a float, got {type(v).__name__}")
+        check_positive(v, n, allow_zero=zero)
+    if chunk_size is None:
+        chunk_size = max(1, _CHUNK_ELEMENTS // (B * H * W))
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size: expected an int >= 1 or None, got {chunk_size!r}")
+    rho = _material(albedo, default_albedo, B, H, W, position)
+    if ao is None:
+        ao_used = torch.ones(B, 1, H, W, dtype=position.dtype, device=position.device)
+    else:
+        ao_used = blur_4tap(ao, mask) if ao_blur == "4tap" else ao
+
+    N = H * W
+    m = mask.reshape(B, 1, N)
+    zero = torch.zeros((), dtype=position.dtype, device=position.device)
+    P = torch.where(m, position.reshape(B, 3, N), zero)  # (B, 3, N)
+    Nrm = torch.where(m, normal.reshape(B, 3, N), zero)
+    Vd = -P / P.norm(dim=1, keepdim=True).clamp_min(1e-12)  # unit direction to the eye
+    pp, pn = (P * P).sum(1), (P * Nrm).sum(1)  # (B, N)
+    pv, nv = (P * Vd).sum(1), (Nrm * Vd).sum(1)
+    M = torch.cat((P, Nrm, Vd), dim=2)  # (B, 3, 3N)
+
+    lp_all = lights.position if lights.batched else lights.position[None]
+    lp_all = lp_all.expand(B, -1, 3)
+    rad_all = (lights.color * lights.intensity[:, None])[None].expand(B, -1, 3)
+    inv_r2 = 1.0 / (lights.radius * lights.radius)
+    record = torch.is_grad_enabled() and any(t.requires_grad for t in (
+        position, normal, lights.position, lights.color, lights.intensity, lights.radius))
+    diff = torch.zeros(B, N, 3, dtype=position.dtype, device=position.device)
+    spec = torch.zeros_like(diff)
+    L = len(lights)
+    for s in range(0, L, chunk_size):
+        e = min(s + chunk_size, L)
+        args = (M, pp, pn, pv, nv, lp_all[:, s:e], rad_all[:, s:e], inv_r2[s:e])
+        if record:
+            d_c, s_c = checkpoint(_light_chunk, *args, float(specular), float(shininess), use_reentrant=False)
+        else:
+            d_c, s_c = _light_chunk(*args, float(specular), float(shininess))
+        diff = diff + d_c
+        spec = spec + s_c
+    direct = diff.transpose(1, 2).reshape(B, 3, H, W)
+    direct_spec = spec.transpose(1, 2).reshape(B, 3, H, W)
+    hdr = rho * (amb.view(1, 3, 1, 1) * ao_used + direct) + direct_spec
+    return torch.where(mask, hdr, _background(background, position).expand_as(hdr))
+
+
+def shade_reference(position, normal, ao, lights: PointLights, *, albedo=None, mask=None, ambient=0.15,
+                    specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "none", default_albedo=0.8,
+                    background=0.0) -> torch.Tensor:
+    """Per-pixel, per-light loop of :func:`shade` with explicit vectors (slow; for tests)."""
+    B, H, W, mask, amb = _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient)
+    rho = _material(albedo, default_albedo, B, H, W, position)
+    bg = _background(background, position).view(3)
+    if ao is not None and ao_blur == "4tap":
+        from .blur import blur_4tap_reference
+        ao = blur_4tap_reference(ao, mask)
+    out = torch.zeros(B, 3, H, W, dtype=position.dtype, device=position.device)
+    for b in range(B):
+        lpos = lights.position[b if lights.position.shape[0] > 1 else 0] if lights.batched else lights.position
+        for i in range(H):
+            for j in range(W):
+                if not mask[b, 0, i, j]:
+                    out[b, :, i, j] = bg
+                    continue
+                p, n, a = position[b, :, i, j], normal[b, :, i, j], rho[b, :, i, j]
+                o = ao[b, 0, i, j] if ao is not None else 1.0
+                v = -p / p.norm()
+                c = amb * a * o
+                for k in range(len(lights)):
+                    dv = lpos[k] - p
+                    dist = dv.norm()
+                    l = dv / dist
+                    h = (l + v) / (l + v).norm()
+                    att = torch.clamp(1 - (dist / lights.radius[k]) ** 4, 0, 1) ** 2 / (dist ** 2 + 1)
+                    radiance = lights.color[k] * lights.intensity[k] * att
+                    ndotl = torch.dot(n, l)
+                    if ndotl > 0:
+                        c = c + radiance * (a * ndotl + specular * torch.clamp(torch.dot(n, h), 0, 1) ** shininess)
+                out[b, :, i, j] = c
+    return out
+
+
+# ------------------------------------------------------------------------------ display transform
+def tone_map(hdr: torch.Tensor, method: str = "aces", exposure: float = 1.0) -> torch.Tensor:
+    """HDR → [0, 1] linear display values.
+
+    ``x = exposure · hdr`` (negative values clamped to 0), then
+
+    * ``"aces"``: Narkowicz's ACES filmic fit ``x(2.51x + 0.03) / (x(2.43x + 0.59) + 0.14)``, clamped to [0, 1];
+    * ``"reinhard"``: ``x / (1 + x)``;
+    * ``"clamp"``: ``clamp(x, 0, 1)``.
+
+    Args:
+        hdr: ``(B, 3, H, W)`` (any shape works) linear radiance.
+        method: one of the above.
+        exposure: multiplier ``> 0``.
+
+    >>> tone_map(torch.tensor([0., 1., 1e6]), "reinhard")
+    tensor([0.0000, 0.5000, 1.0000])
+    """
+    check_tensor(hdr, "hdr")
+    check_choice(method, "method", ("aces", "reinhard", "clamp"))
+    check_positive(exposure, "exposure")
+    x = (hdr * exposure).clamp_min(0.0)
+    if method == "aces":
+        return (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0)
+    if method == "reinhard":
+        return x / (1.0 + x)
+    return x.clamp(0.0, 1.0)
+
+
+def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
+    """Linear [0, 1] → sRGB-encoded [0, 1] (IEC 61966-2-1 piecewise curve; finite gradients).
+
+    >>> linear_to_srgb(torch.tensor([0., 0.0031308, 1.]))
+    tensor([0.0000, 0.0404, 1.0000])
+    """
+    check_tensor(x, "x")
+    x = x.clamp(0.0, 1.0)
+    hi = 1.055 * x.clamp_min(0.0031308).pow(1.0 / 2.4) - 0.055
+    return torch.where(x <= 0.0031308, 12.92 * x, hi)
+
+
+def quantize_8bit(img: torch.Tensor) -> torch.Tensor:
+    """Display values in [0, 1] → ``uint8`` by rounding (values are clamped; NaN raises)."""
+    check_tensor(img, "img")
+    check_finite(img, "img")
+    return (img.detach().clamp(0.0, 1.0) * 255.0 + 0.5).floor().to(torch.uint8)
+
+
+def save_png(img: torch.Tensor, path) -> list[Path]:
+    """Write display-encoded image(s) as 8-bit PNG.
+
+    Args:
+        img: ``(3, H, W)``, ``(1, H, W)``, ``(B, C, H, W)`` (C = 1 or 3) floats in [0, 1] (already
+            sRGB-encoded, e.g. :func:`render_shaded_frame` output) or ``uint8``.
+        path: file path; with B > 1 the images go to ``<stem>_<b><suffix>``.
+
+    Returns:
+        the written paths.
+    """
+    from PIL import Image
+
+    check_tensor(img, "img")
+    if img.dim() == 3:
+        img = img[None]
+    if img.dim() != 4 or img.shape[1] not in (1, 3):
+        raise ValueError(f"img: expected shape (C, H, W) or (B, C, H, W) with C in (1, 3), got {tuple(img.shape)}")
+    u8 = img.detach().cpu() if img.dtype == torch.uint8 else quantize_8bit(img).cpu()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    B = u8.shape[0]
+    paths = [path] if B == 1 else [path.with_name(f"{path.stem}_{b}{path.suffix or '.png'}") for b in range(B)]
+    for b, p in enumerate(paths):
+        arr = u8[b].permute(1, 2, 0).numpy()
+        Image.fromarray(arr[..., 0] if arr.shape[-1] == 1 else arr).save(p)
+    return paths
+
+
+def render_shaded_frame(gbuffer, ao: torch.Tensor | None, lights: PointLights, *, lights_space: str = "view",
+                        ambient=0.15, specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "4tap",
+                        default_albedo=0.8, background=0.0, tone_mapping: str = "aces", exposure: float = 0.8,
+                        chunk_size: int | None = None) -> torch.Tensor:
+    """Shade a G-buffer and return the display frame (what ``ssao-torch shade`` writes).
+
+    ``linear_to_srgb(tone_map(shade(...), tone_mapping, exposure))``, using ``gbuffer.position``,
+    ``normal``, ``mask`` and ``albedo`` (the default material where the buffer has none).
+
+    Args:
+        gbuffer: a :class:`~ssao_torch.gbuffer.GBuffer` (view space).
+        ao: ``(B, 1, H, W)`` AO in [0, 1] or None.
+        lights: :class:`PointLights`; in view space (``lights_space="view"``) or in world space
+            (``"world"``: moved with ``gbuffer.camera.view``).
+        Others: as :func:`shade` and :func:`tone_map`; ``ao_blur`` defaults to the report's fused 4-tap.
+
+    Returns:
+        ``(B, 3, H, W)`` sRGB-encoded display values in [0, 1] (differentiable); pass to :func:`save_png`.
+    """
+    check_choice(lights_space, "lights_space", ("view", "world"))
+    if lights_space == "world":
+        if gbuffer.camera is None:
+            raise ValueError("lights_space: 'world' needs gbuffer.camera (the world→view matrix), got None")
+        lights = lights.to_view(gbuffer.camera)
+    hdr = shade(gbuffer.position, gbuffer.normal, ao, lights, albedo=gbuffer.albedo, mask=gbuffer.mask.bool(),
+                ambient=ambient, specular=specular, shininess=shininess, ao_blur=ao_blur,
+                default_albedo=default_albedo, background=background, chunk_size=chunk_size)
+    return linear_to_srgb(tone_map(hdr, tone_mapping, exposure))
+
+
+class BlinnPhongShading(nn.Module):
+    """Module form of :func:`render_shaded_frame` (``display=True``) or :func:`shade` (HDR); stores settings.
+
+    ``forward(gbuffer, ao, lights) -> (B, 3, H, W)``.
+    """
+
+    def __init__(self, ambient=0.15, specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "4tap",
+                 default_albedo=0.8, background=0.0, tone_mapping: str = "aces", exposure: float = 0.8,
+                 lights_space: str = "view", display: bool = True, chunk_size: int | None = None):
+        super().__init__()
+        self.ambient, self.specular, self.shininess, self.ao_blur = ambient, specular, shininess, ao_blur
+        self.default_albedo, self.background = default_albedo, background
+        self.tone_mapping, self.exposure, self.lights_space = tone_mapping, exposure, lights_space
+        self.display, self.chunk_size = display, chunk_size
+
+    def forward(self, gbuffer, ao, lights: PointLights) -> torch.Tensor:
+        kw = dict(ambient=self.ambient, specular=self.specular, shininess=self.shininess, ao_blur=self.ao_blur,
+                  default_albedo=self.default_albedo, background=self.background, chunk_size=self.chunk_size)
+        if self.display:
+            return render_shaded_frame(gbuffer, ao, lights, lights_space=self.lights_space,
+                                       tone_mapping=self.tone_mapping, exposure=self.exposure, **kw)
+        if self.lights_space == "world":
+            lights = lights.to_view(gbuffer.camera)
+        return shade(gbuffer.position, gbuffer.normal, ao, lights, albedo=gbuffer.albedo,
+                     mask=gbuffer.mask.bool(), **kw)

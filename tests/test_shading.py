@@ -1,0 +1,356 @@
+"""Tests of ssao_torch.shading: fast path vs per-pixel loop, analytic cases, memory bound, gradchecks."""
+from __future__ import annotations
+
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from ssao_torch.blur import blur_4tap
+from ssao_torch.camera import Camera
+from ssao_torch.gbuffer import GBuffer
+from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb, material_face_colors,
+                                random_lights,
+                                render_shaded_frame, save_png, shade, shade_reference, quantize_8bit, tone_map)
+
+
+def _g(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def _surface(B=2, H=4, W=5, seed=0, dtype=torch.float64):
+    """Random view-space surface points in front of the camera, normals facing the camera."""
+    g = _g(seed)
+    pos = torch.rand(B, 3, H, W, generator=g, dtype=dtype) * 2 - 1
+    pos[:, 2] = -2.0 - torch.rand(B, H, W, generator=g, dtype=dtype) * 2
+    n = torch.randn(B, 3, H, W, generator=g, dtype=dtype)
+    n = F.normalize(n, dim=1)
+    n = torch.where(((n * pos).sum(1, keepdim=True) > 0), -n, n)  # two-sided: face the camera
+    ao = torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    albedo = torch.rand(B, 3, H, W, generator=g, dtype=dtype)
+    return pos, n, ao, albedo
+
+
+def _lights(L=5, seed=1, dtype=torch.float64, batch=None):
+    g = _g(seed)
+    shape = (L, 3) if batch is None else (batch, L, 3)
+    pos = torch.rand(*shape, generator=g, dtype=dtype) * 4 - 2
+    pos[..., 2] = pos[..., 2] * 0.5 - 1.5
+    col = torch.rand(L, 3, generator=g, dtype=dtype)
+    inten = 0.5 + torch.rand(L, generator=g, dtype=dtype) * 2
+    rad = 1.5 + torch.rand(L, generator=g, dtype=dtype) * 3
+    return PointLights(pos, col, inten, rad)
+
+
+# --------------------------------------------------------------------------------- vs the loop
+@pytest.mark.parametrize("chunk_size", [1, 2, 16])
+def test_shade_equals_per_pixel_loop(chunk_size):
+    pos, n, ao, albedo = _surface()
+    mask = torch.rand(2, 1, 4, 5, generator=_g(3)) > 0.2
+    lights = _lights(5)
+    kw = dict(albedo=albedo, mask=mask, ambient=torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64),
+              specular=0.7, shininess=16.0, background=(0.1, 0.0, 0.5))
+    fast = shade(pos, n, ao, lights, chunk_size=chunk_size, **kw)
+    ref = shade_reference(pos, n, ao, lights, **kw)
+    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
+
+
+def test_shade_batched_light_positions_and_default_material_equal_loop():
+    pos, n, ao, _ = _surface(seed=4)
+    lights = _lights(3, seed=5, batch=2)
+    fast = shade(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
+    ref = shade_reference(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
+    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
+    # each view uses its own light positions
+    one = shade(pos[1:], n[1:], ao[1:], PointLights(lights.position[1], lights.color, lights.intensity,
+                                                      lights.radius), default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
+    torch.testing.assert_close(fast[1:], one, rtol=1e-12, atol=1e-12)
+
+
+def test_fused_4tap_equals_standalone_blur():
+    pos, n, ao, albedo = _surface(seed=6)
+    mask = torch.rand(2, 1, 4, 5, generator=_g(7)) > 0.3
+    lights = _lights(4, seed=8)
+    fused = shade(pos, n, ao, lights, albedo=albedo, mask=mask, ao_blur="4tap")
+    manual = shade(pos, n, blur_4tap(ao, mask), lights, albedo=albedo, mask=mask)
+    torch.testing.assert_close(fused, manual, rtol=0, atol=1e-14)
+
+
+# ------------------------------------------------------------------------------------ analytic
+def test_attenuation_properties():
+    r = torch.tensor(3.0, dtype=torch.float64)
+    d = torch.linspace(0, 5, 101, dtype=torch.float64)
+    a = attenuation(d * d, r)
+    assert a[0] == 1.0
+    assert (a[d >= 3] == 0).all() and (a[d < 3] > 0).all()
+    assert (a[1:] <= a[:-1]).all()  # monotone falloff
+    assert abs(float(a[20]) - (1 - (1 / 3) ** 4) ** 2 / 2) < 1e-12  # d = 1
+
+
+def test_ambient_times_ao_only_when_lights_are_out_of_range():
+    pos, n, ao, albedo = _surface(seed=9)
+    far = PointLights(torch.tensor([[0.0, 0.0, 50.0]], dtype=torch.float64), torch.ones(1, 3, dtype=torch.float64),
+                      torch.ones(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+    out = shade(pos, n, ao, far, albedo=albedo, ambient=0.25)
+    torch.testing.assert_close(out, 0.25 * albedo * ao, rtol=0, atol=1e-15)
+
+
+def test_head_on_light_diffuse_and_specular_analytic():
+    # Surface at z=-2 facing the camera, light at the eye: n·l = n·h = 1, d = 2.
+    pos = torch.tensor([0.0, 0.0, -2.0], dtype=torch.float64).view(1, 3, 1, 1)
+    n = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).view(1, 3, 1, 1)
+    lights = PointLights(torch.zeros(1, 3, dtype=torch.float64), torch.tensor([[1.0, 0.5, 0.25]], dtype=torch.float64),
+                         torch.tensor([2.0], dtype=torch.float64), torch.tensor([4.0], dtype=torch.float64))
+    att = (1 - (2 / 4) ** 4) ** 2 / (4 + 1)
+    out = shade(pos, n, None, lights, ambient=0.0, specular=0.3, default_albedo=0.5).flatten()
+    expect = 2.0 * torch.tensor([1.0, 0.5, 0.25], dtype=torch.float64) * att * (0.5 + 0.3)
+    torch.testing.assert_close(out, expect, rtol=1e-12, atol=0)
+    # a light behind the surface contributes nothing (n·l < 0)
+    behind = PointLights(torch.tensor([[0.0, 0.0, -3.0]], dtype=torch.float64), lights.color, lights.intensity,
+                         lights.radius)
+    assert (shade(pos, n, None, behind, ambient=0.0) == 0).all()
+
+
+def test_background_gets_background_colour_and_nan_does_not_leak():
+    pos, n, ao, albedo = _surface(seed=10)
+    mask = torch.ones(2, 1, 4, 5, dtype=torch.bool)
+    mask[:, :, 0, 0] = False
+    pos[:, :, 0, 0] = float("nan")
+    n[:, :, 0, 0] = float("nan")
+    lights = _lights(3)
+    alb = albedo.clone().requires_grad_()
+    out = shade(pos, n, ao, lights, albedo=alb, mask=mask, background=(0.2, 0.3, 0.4))
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out[:, :, 0, 0], torch.tensor([[0.2, 0.3, 0.4]] * 2, dtype=torch.float64))
+    out.sum().backward()
+    assert torch.isfinite(alb.grad).all()
+
+
+# ------------------------------------------------------------------------------- bounded memory
+class _MaxTensor(TorchDispatchMode):
+    """Records the largest number of elements of any tensor an op produces."""
+
+    def __init__(self):
+        super().__init__()
+        self.max_numel = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        out = func(*args, **(kwargs or {}))
+        for t in (out if isinstance(out, (tuple, list)) else (out,)):
+            if isinstance(t, torch.Tensor):
+                self.max_numel = max(self.max_numel, t.numel())
+        return out
+
+
+def test_128_lights_bounded_memory_and_chunk_invariant():
+    H, W = 16, 20
+    pos, n, ao, albedo = _surface(B=1, H=H, W=W, seed=11, dtype=torch.float32)
+    lights = random_lights(128, [[-2.0, -2.0, -4.0], [2.0, 2.0, -1.0]], seed=3)
+    sizes = {}
+    outs = {}
+    for L in (16, 128):
+        sub = lights.slice(0, L)
+        with _MaxTensor() as mode:
+            outs[L] = shade(pos, n, ao, sub, albedo=albedo, chunk_size=8)
+        sizes[L] = mode.max_numel
+    # No intermediate grows with the number of lights: the largest is one chunk's (chunk, H*W) block.
+    assert sizes[128] == sizes[16] <= 8 * H * W * 3
+    full = shade(pos, n, ao, lights, albedo=albedo, chunk_size=128)
+    torch.testing.assert_close(outs[128], full, rtol=1e-5, atol=1e-6)
+    assert torch.isfinite(full).all() and (full >= 0).all()
+
+
+def test_128_lights_backward_memory_bounded_by_checkpointing():
+    H, W = 8, 10
+    pos, n, ao, albedo = _surface(B=1, H=H, W=W, seed=12, dtype=torch.float32)
+    base = random_lights(128, [[-2.0, -2.0, -4.0], [2.0, 2.0, -1.0]], seed=4)
+    inten = base.intensity.clone().requires_grad_()
+    lights = PointLights(base.position, base.color, inten, base.radius)
+    with _MaxTensor() as mode:
+        shade(pos, n, ao, lights, albedo=albedo, chunk_size=8).sum().backward()
+    assert mode.max_numel <= 8 * H * W * 3
+    assert torch.isfinite(inten.grad).all() and (inten.grad >= 0).all() and (inten.grad > 0).any()
+
+
+# --------------------------------------------------------------------------------------- gradchecks
+def test_gradcheck_ao_albedo_ambient_and_lights():
+    pos, n, ao, albedo = _surface(B=1, H=2, W=3, seed=13)
+    L = _lights(3, seed=14)
+    ao, albedo = ao.requires_grad_(), albedo.requires_grad_()
+    amb = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64, requires_grad=True)
+    lp, lc, li, lr = (t.clone().requires_grad_() for t in (L.position, L.color, L.intensity, L.radius))
+
+    def fn(ao, albedo, amb, lp, lc, li, lr):
+        return shade(pos, n, ao, PointLights(lp, lc, li, lr), albedo=albedo, ambient=amb, specular=0.5,
+                     shininess=8.0, ao_blur="4tap", chunk_size=2)
+
+    assert torch.autograd.gradcheck(fn, (ao, albedo, amb, lp, lc, li, lr))
+
+
+def test_gradcheck_display_transform():
+    x = (torch.rand(12, generator=_g(15), dtype=torch.float64) * 3 + 0.01).requires_grad_()
+    for method in ("aces", "reinhard"):
+        assert torch.autograd.gradcheck(lambda t: linear_to_srgb(tone_map(t, method, 0.7)), (x,))
+    z = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    linear_to_srgb(z).sum().backward()
+    assert torch.isfinite(z.grad).all()
+
+
+# -------------------------------------------------------------------------------- display / PNG
+def test_tone_map_and_srgb_properties():
+    x = torch.linspace(0, 20, 200, dtype=torch.float64)
+    for method in ("aces", "reinhard", "clamp"):
+        y = tone_map(x, method)
+        assert (y >= 0).all() and (y <= 1).all() and (y[1:] >= y[:-1]).all()
+    s = linear_to_srgb(torch.linspace(0, 1, 1001, dtype=torch.float64))
+    assert s[0] == 0 and abs(float(s[-1]) - 1) < 1e-12 and (s[1:] > s[:-1]).all()
+    t = torch.tensor([0.0031308], dtype=torch.float64)
+    assert abs(float(linear_to_srgb(t)) - 12.92 * 0.0031308) < 1e-6  # continuous at the knee
+    assert abs(float(linear_to_srgb(torch.tensor([0.5]))) - 0.7353569) < 1e-6  # standard value
+
+
+def test_save_png_roundtrip(tmp_path):
+    from PIL import Image
+
+    img = torch.rand(2, 3, 5, 7, generator=_g(16))
+    paths = save_png(img, tmp_path / "frame.png")
+    assert [p.name for p in paths] == ["frame_0.png", "frame_1.png"]
+    u8 = quantize_8bit(img)
+    for b, p in enumerate(paths):
+        arr = torch.from_numpy(__import__("numpy").asarray(Image.open(p)).copy())
+        assert arr.shape == (5, 7, 3)
+        assert torch.equal(arr.permute(2, 0, 1), u8[b])
+    single = save_png(img[0], tmp_path / "one.png")
+    assert single == [tmp_path / "one.png"] and single[0].is_file()
+    with pytest.raises(ValueError, match="img"):
+        save_png(torch.rand(2, 5, 7), tmp_path / "bad.png")
+    nan = img.clone()
+    nan[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="img"):
+        save_png(nan, tmp_path / "nan.png")
+
+
+def _gbuffer_with_camera(H=6, W=8):
+    cam = Camera.look_at((0.0, 1.0, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 50.0, W, H, dtype=torch.float64)
+    pos, n, ao, albedo = _surface(B=1, H=H, W=W, seed=17)
+    mask = torch.ones(1, 1, H, W, dtype=torch.bool)
+    mask[..., 0, :] = False
+    return GBuffer(position=pos, normal=n, depth=-pos[:, 2:3], mask=mask, face_id=torch.zeros(1, 1, H, W).long(),
+                   bary=torch.zeros_like(pos), albedo=albedo, camera=cam), ao
+
+
+def test_render_shaded_frame_world_lights_and_module():
+    gb, ao = _gbuffer_with_camera()
+    world = random_lights(16, [[-3.0, -1.0, -3.0], [3.0, 3.0, 3.0]], seed=2, dtype=torch.float64)
+    view = world.to_view(gb.camera)
+    # to_view is view @ [p; 1]
+    manual = (gb.camera.view[0] @ torch.cat([world.position, torch.ones(16, 1, dtype=torch.float64)], 1).T).T[:, :3]
+    torch.testing.assert_close(view.position[0], manual, rtol=1e-12, atol=1e-12)
+    a = render_shaded_frame(gb, ao, world, lights_space="world", exposure=0.8)
+    b = render_shaded_frame(gb, ao, view, exposure=0.8)
+    torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    hdr = shade(gb.position, gb.normal, ao, view, albedo=gb.albedo, mask=gb.mask, ao_blur="4tap")
+    torch.testing.assert_close(b, linear_to_srgb(tone_map(hdr, "aces", 0.8)))
+    assert a.shape == (1, 3, 6, 8) and (a >= 0).all() and (a <= 1).all()
+    mod = BlinnPhongShading(exposure=0.8, lights_space="world")
+    torch.testing.assert_close(mod(gb, ao, world), a)
+    hdr_mod = BlinnPhongShading(lights_space="world", display=False)(gb, ao, world)
+    torch.testing.assert_close(hdr_mod, hdr)
+
+
+def test_random_lights_seeded_and_in_bounds():
+    bounds = torch.tensor([[-1.0, 0.0, 2.0], [3.0, 1.0, 5.0]])
+    a = random_lights(128, bounds, seed=7)
+    b = random_lights(128, bounds, seed=7)
+    c = random_lights(128, bounds, seed=8)
+    assert len(a) == 128 and torch.equal(a.position, b.position) and torch.equal(a.color, b.color)
+    assert not torch.equal(a.position, c.position)
+    assert (a.position >= bounds[0]).all() and (a.position <= bounds[1]).all()
+    assert (a.color >= 0).all() and (a.color <= 1).all() and (a.color.amax(1) > 0.99).all()  # value 1
+    diag = float((bounds[1] - bounds[0]).norm())
+    assert (a.radius >= 0.025 * diag - 1e-5).all() and (a.radius <= 0.075 * diag + 1e-5).all()
+
+
+# -------------------------------------------------------------------------------------- bad inputs
+def test_bad_light_arrays_raise_typed_errors():
+    p, c, i, r = torch.zeros(4, 3), torch.ones(4, 3), torch.ones(4), torch.ones(4)
+    with pytest.raises(ValueError, match="color"):
+        PointLights(p, torch.ones(3, 3), i, r)
+    with pytest.raises(ValueError, match="intensity"):
+        PointLights(p, c, torch.ones(5), r)
+    with pytest.raises(ValueError, match="radius"):
+        PointLights(p, c, i, torch.ones(3))
+    with pytest.raises(ValueError, match="radius"):
+        PointLights(p, c, i, torch.tensor([1.0, -1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="radius"):
+        PointLights(p, c, i, torch.zeros(4))
+    bad = c.clone()
+    bad[1, 2] = float("inf")
+    with pytest.raises(ValueError, match="color"):
+        PointLights(p, bad, i, r)
+    bad[1, 2] = float("nan")
+    with pytest.raises(ValueError, match="color"):
+        PointLights(p, bad, i, r)
+    with pytest.raises(ValueError, match="color"):
+        PointLights(p, -c, i, r)
+    with pytest.raises(ValueError, match="intensity"):
+        PointLights(p, c, -i, r)
+    with pytest.raises(ValueError, match="position"):
+        PointLights(torch.zeros(4, 2), c, i, r)
+    with pytest.raises(TypeError, match="color"):
+        PointLights(p, [[1.0] * 3] * 4, i, r)
+    with pytest.raises(TypeError, match="dtype"):
+        PointLights(p, c.double(), i, r)
+    with pytest.raises(ValueError, match="n"):
+        random_lights(0, [[0.0] * 3, [1.0] * 3])
+    with pytest.raises(ValueError, match="bounds"):
+        random_lights(3, [[0.0, 0.0], [1.0, 1.0]])
+
+
+def test_bad_shading_inputs_raise_typed_errors():
+    pos, n, ao, albedo = _surface(dtype=torch.float32)
+    lights = _lights(3, dtype=torch.float32)
+    with pytest.raises(ValueError, match="normal"):
+        shade(pos, n[:, :, :3], ao, lights)
+    with pytest.raises(ValueError, match="ao"):
+        shade(pos, n, ao[:, :, :3], lights)
+    with pytest.raises(TypeError, match="lights"):
+        shade(pos, n, ao, "lights")
+    with pytest.raises(ValueError, match="ao_blur"):
+        shade(pos, n, ao, lights, ao_blur="gauss")
+    with pytest.raises(ValueError, match="shininess"):
+        shade(pos, n, ao, lights, shininess=0.0)
+    with pytest.raises(ValueError, match="specular"):
+        shade(pos, n, ao, lights, specular=-1.0)
+    with pytest.raises(ValueError, match="chunk_size"):
+        shade(pos, n, ao, lights, chunk_size=0)
+    with pytest.raises(ValueError, match="ambient"):
+        shade(pos, n, ao, lights, ambient=-0.1)
+    with pytest.raises(TypeError, match="lights.position"):
+        shade(pos, n, ao, _lights(3, dtype=torch.float64))
+    bad = ao.clone()
+    bad[0, 0, 1, 1] = float("nan")
+    with pytest.raises(ValueError, match="ao"):
+        shade(pos, n, bad, lights)
+    with pytest.raises(ValueError, match="method"):
+        tone_map(pos, "filmic")
+    with pytest.raises(ValueError, match="exposure"):
+        tone_map(pos, "aces", exposure=0.0)
+    with pytest.raises(ValueError, match="lights_space"):
+        gb, ao64 = _gbuffer_with_camera()
+        render_shaded_frame(gb, ao64, _lights(2), lights_space="screen")
+    with pytest.raises(ValueError, match="batched"):
+        _lights(2, batch=2).to_view(torch.eye(4, dtype=torch.float64))
+
+
+def test_material_face_colors_from_config_groups():
+    fc = material_face_colors(6, (0.2, 0.3, 0.4), [{"faces": [0, 2], "albedo": [1.0, 0.0, 0.0]}, (1, 4, 0.5)])
+    expect = torch.tensor([[1, 0, 0], [0.5] * 3, [0.5] * 3, [0.5] * 3, [0.2, 0.3, 0.4], [0.2, 0.3, 0.4]])
+    torch.testing.assert_close(fc, expect.float())
+    with pytest.raises(ValueError, match="groups"):
+        material_face_colors(6, 0.5, [(4, 9, 0.5)])
+    with pytest.raises(ValueError, match="albedo"):
+        material_face_colors(6, 0.5, [(0, 1, (2.0, 0.0, 0.0))])
+    with pytest.raises(ValueError, match="default"):
+        material_face_colors(6, float("nan"))
