@@ -12,6 +12,12 @@ A scene file is TOML::
     axis = "y"
     height = 0.0334
     extent = 4.0
+    [material]                     # optional: per-face albedo (linear RGB) -> GBuffer.albedo
+    albedo = [0.8, 0.8, 0.8]       # default for faces no group names
+    ground_albedo = 0.5            # the ground plane's faces
+    [[material.groups]]            # faces start:stop (merged meshes keep their face order)
+    faces = [0, 100]
+    albedo = [0.7, 0.2, 0.2]
     [[cameras]]                    # one table per view
     eye = [x, y, z]
     target = [x, y, z]
@@ -32,11 +38,12 @@ import torch
 from .camera import Camera
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 
-__all__ = ["Scene", "CameraSpec", "load_scene", "bundled_scenes", "SCENE_DIR"]
+__all__ = ["Scene", "CameraSpec", "load_scene", "bundled_scenes", "material_face_colors", "SCENE_DIR"]
 
 SCENE_DIR = Path(__file__).parent / "data" / "scenes"
 
-_TOP_KEYS = {"name", "mesh", "kind", "scale", "near", "far", "ground", "cameras"}
+_TOP_KEYS = {"name", "mesh", "kind", "scale", "near", "far", "ground", "cameras", "material"}
+_MATERIAL_KEYS = {"albedo", "ground_albedo", "groups"}
 _CAM_KEYS = {"eye", "target", "up", "fov_y"}
 _GROUND_KEYS = {"axis", "height", "extent"}
 
@@ -109,6 +116,51 @@ def _number(v, key: str, *, positive: bool = True) -> float:
     return float(v)
 
 
+def material_face_colors(num_faces: int, default=0.8, groups=None, *, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Per-face albedo ``(F, 3)`` from a scene config's materials (for ``Mesh.face_colors``).
+
+    Args:
+        num_faces: ``F``, the mesh's face count.
+        default: linear RGB in [0, 1] (float or 3 numbers) of faces no group names.
+        groups: optional sequence of ``(start, stop, rgb)`` (or dicts ``{"faces": [start, stop],
+            "albedo": [r, g, b]}``, the TOML form): faces ``start:stop`` get ``rgb``; later groups win.
+            Merged meshes keep their faces in order, so an object's faces are one such range.
+
+    Returns:
+        ``(F, 3)`` linear RGB; the rasterizer turns it into ``GBuffer.albedo``.
+
+    >>> material_face_colors(4, 0.5, [(1, 3, (1.0, 0.0, 0.0))]).tolist()
+    [[0.5, 0.5, 0.5], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.5, 0.5]]
+    """
+    if isinstance(num_faces, bool) or not isinstance(num_faces, int) or num_faces < 1:
+        raise ValueError(f"num_faces: expected an int >= 1, got {num_faces!r}")
+
+    def rgb(v, name):
+        t = torch.as_tensor(v, dtype=torch.float64)
+        if t.dim() == 0:
+            t = t.expand(3)
+        if tuple(t.shape) != (3,) or not bool(torch.isfinite(t).all()) or bool(((t < 0) | (t > 1)).any()):
+            raise ValueError(f"{name}: expected linear RGB in [0, 1] (a float or 3 numbers), got {t.tolist()}")
+        return t
+
+    out = rgb(default, "default").expand(num_faces, 3).clone()
+    for k, g in enumerate(groups or ()):
+        if isinstance(g, dict):
+            if set(g) != {"faces", "albedo"} or len(g["faces"]) != 2:
+                raise ValueError(f"groups[{k}]: expected keys 'faces' = [start, stop] and 'albedo', got {g!r}")
+            start, stop, c = g["faces"][0], g["faces"][1], g["albedo"]
+        else:
+            start, stop, c = g
+        if not all(isinstance(x, int) and not isinstance(x, bool) for x in (start, stop)) or not (
+                0 <= start < stop <= num_faces):
+            raise ValueError(f"groups[{k}]: expected face range 0 <= start < stop <= {num_faces}, got {start}:{stop}")
+        out[start:stop] = rgb(c, f"groups[{k}].albedo")
+    return out.to(dtype=dtype, device=device)
+
+
+# ----------------------------------------------------------------------------------------- shading
+
+
 _CACHE: dict[tuple[str, str], Scene] = {}
 
 
@@ -146,6 +198,20 @@ def load_scene(name_or_path, *, device=None) -> Scene:
         mesh = merge_meshes([mesh, ground_plane(mesh, _number(g.get("height"), "ground.height", positive=False),
                                                 axis=g.get("axis", "y"),
                                                 extent=_number(g.get("extent", 4.0), "ground.extent"))])
+    if "material" in cfg:
+        mat = cfg["material"]
+        bad = set(mat) - _MATERIAL_KEYS
+        if bad:
+            raise ValueError(f"{where}: unknown key(s) in [material]: {sorted(bad)}; expected {sorted(_MATERIAL_KEYS)}")
+        groups = list(mat.get("groups", []))
+        if "ground" in cfg:  # the ground plane's two faces come last (merge order)
+            groups.append((mesh.num_faces - 2, mesh.num_faces, mat.get("ground_albedo", mat.get("albedo", 0.8))))
+        try:
+            fc = material_face_colors(mesh.num_faces, mat.get("albedo", 0.8), groups,
+                                      dtype=mesh.vertices.dtype, device=mesh.device)
+        except ValueError as e:
+            raise ValueError(f"{where}: material.{e}") from e
+        mesh = Mesh(mesh.vertices, mesh.faces, mesh.vertex_normals, mesh.vertex_colors, fc)
     cams = []
     if not isinstance(cfg["cameras"], list) or not cfg["cameras"]:
         raise ValueError(f"{where}: cameras: expected at least one [[cameras]] table")

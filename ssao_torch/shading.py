@@ -41,7 +41,6 @@ from .camera import Camera
 __all__ = [
     "PointLights",
     "random_lights",
-    "material_face_colors",
     "attenuation",
     "shade",
     "shade_reference",
@@ -213,49 +212,6 @@ def random_lights(n: int, bounds, seed: int = 0, *, intensity: tuple[float, floa
     return PointLights(f(pos), f(col), f(inten), f(rad))
 
 
-def material_face_colors(num_faces: int, default=0.8, groups=None, *, dtype=torch.float32, device=None) -> torch.Tensor:
-    """Per-face albedo ``(F, 3)`` from a scene config's materials (for ``Mesh.face_colors``).
-
-    Args:
-        num_faces: ``F``, the mesh's face count.
-        default: linear RGB in [0, 1] (float or 3 numbers) of faces no group names.
-        groups: optional sequence of ``(start, stop, rgb)`` (or dicts ``{"faces": [start, stop],
-            "albedo": [r, g, b]}``, the TOML form): faces ``start:stop`` get ``rgb``; later groups win.
-            Merged meshes keep their faces in order, so an object's faces are one such range.
-
-    Returns:
-        ``(F, 3)`` linear RGB; the rasterizer turns it into ``GBuffer.albedo``.
-
-    >>> material_face_colors(4, 0.5, [(1, 3, (1.0, 0.0, 0.0))]).tolist()
-    [[0.5, 0.5, 0.5], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 0.5, 0.5]]
-    """
-    if isinstance(num_faces, bool) or not isinstance(num_faces, int) or num_faces < 1:
-        raise ValueError(f"num_faces: expected an int >= 1, got {num_faces!r}")
-
-    def rgb(v, name):
-        t = torch.as_tensor(v, dtype=torch.float64)
-        if t.dim() == 0:
-            t = t.expand(3)
-        if tuple(t.shape) != (3,) or not bool(torch.isfinite(t).all()) or bool(((t < 0) | (t > 1)).any()):
-            raise ValueError(f"{name}: expected linear RGB in [0, 1] (a float or 3 numbers), got {t.tolist()}")
-        return t
-
-    out = rgb(default, "default").expand(num_faces, 3).clone()
-    for k, g in enumerate(groups or ()):
-        if isinstance(g, dict):
-            if set(g) != {"faces", "albedo"} or len(g["faces"]) != 2:
-                raise ValueError(f"groups[{k}]: expected keys 'faces' = [start, stop] and 'albedo', got {g!r}")
-            start, stop, c = g["faces"][0], g["faces"][1], g["albedo"]
-        else:
-            start, stop, c = g
-        if not all(isinstance(x, int) and not isinstance(x, bool) for x in (start, stop)) or not (
-                0 <= start < stop <= num_faces):
-            raise ValueError(f"groups[{k}]: expected face range 0 <= start < stop <= {num_faces}, got {start}:{stop}")
-        out[start:stop] = rgb(c, f"groups[{k}].albedo")
-    return out.to(dtype=dtype, device=device)
-
-
-# ----------------------------------------------------------------------------------------- shading
 def attenuation(distance_sq: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
     """UE4 windowed inverse-square falloff ``clamp(1 − (d/r)⁴, 0, 1)² / (d² + 1)`` (Karis 2013).
 

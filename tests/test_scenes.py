@@ -1,4 +1,5 @@
 import pytest
+import torch
 
 import ssao_torch as st
 
@@ -27,3 +28,18 @@ def test_scene_file_errors(tmp_path):
         st.load_scene(p)
     with pytest.raises(ValueError, match="views"):
         st.load_scene("cornell_box").camera(8, 8, views=[7])
+
+
+def test_material_gives_face_colours_and_ground_albedo(tmp_path):
+    s = st.load_scene("bunny")
+    fc = s.mesh.face_colors
+    assert fc is not None and fc.shape == (s.mesh.num_faces, 3)
+    assert torch.allclose(fc[-2:], torch.full((2, 3), 0.5))          # the ground plane
+    assert torch.allclose(fc[0], torch.tensor([0.80, 0.74, 0.66]))
+    src = (st.scenes.SCENE_DIR / "cornell_box.toml").read_text().replace(
+        'mesh = "cornell_box_original.ply"', f'mesh = "{st.scenes.SCENE_DIR}/cornell_box_original.ply"')
+    p = tmp_path / "c.toml"
+    p.write_text(src.replace("[[cameras]]", "[material]\nalbedo = 0.7\n[[material.groups]]\nfaces = [0, 99]\n"
+                             "albedo = [1.0, 0.0, 0.0]\n\n[[cameras]]", 1))
+    with pytest.raises(ValueError, match="groups"):
+        st.load_scene(p)

@@ -10,7 +10,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from ssao_torch.blur import blur_4tap
 from ssao_torch.camera import Camera
 from ssao_torch.gbuffer import GBuffer
-from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb, material_face_colors,
+from ssao_torch.scenes import material_face_colors
+from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb,
                                 random_lights,
                                 render_shaded_frame, save_png, shade, shade_reference, quantize_8bit, tone_map)
 
