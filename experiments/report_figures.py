@@ -46,24 +46,14 @@ from ssao_torch.camera import Camera  # noqa: E402
 from ssao_torch.kernel import noise_tile  # noqa: E402
 from ssao_torch.raster import rasterize  # noqa: E402
 from ssao_torch.scenes import load_scene  # noqa: E402
-from ssao_torch.shading import random_lights, render_shaded_frame, save_png  # noqa: E402
+from ssao_torch.images import hstack, save_png  # noqa: E402
+from ssao_torch.shading import random_lights, render_shaded_frame  # noqa: E402
 from ssao_torch.ssao import ssao  # noqa: E402
 
 log = logging.getLogger("report_figures")
 
 #: radius presets as multiples of the scene scale (the same as the CLI's ``ssao`` subcommand)
 RANGES = {"short": 0.02, "medium": 0.05, "long": 0.10}
-
-
-def _hstack(images: list[torch.Tensor], gap: int = 4) -> torch.Tensor:
-    """``(C, H, W)`` images (C = 1 or 3) side by side with a white gap → ``(3, H, W_total)``."""
-    ims = [im.expand(3, -1, -1) if im.shape[0] == 1 else im for im in images]
-    H = ims[0].shape[1]
-    sep = torch.ones(3, H, gap, dtype=ims[0].dtype)
-    out = [ims[0]]
-    for im in ims[1:]:
-        out += [sep, im]
-    return torch.cat(out, dim=2)
 
 
 def _flat_mask(gb) -> torch.Tensor:
@@ -110,19 +100,19 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
         aos = {}
         for i, (name, frac) in enumerate(RANGES.items(), start=1):
             aos[name] = run(frac)
-            written += save_png(blur_4tap(aos[name], mask)[0], out / f"fig{i}_{name}_range.png")
+            written.append(save_png(blur_4tap(aos[name], mask)[0], out / f"fig{i}_{name}_range.png"))
             stats[f"mean_ao_{name}"] = float(aos[name][mask].mean())
         # Figures 4–5: range check version 1 (hard) vs version 2 (smooth), long range.
         v1 = run(RANGES["long"], range_check="hard")
-        written += save_png(blur_4tap(v1, mask)[0], out / "fig4_range_check_v1.png")
-        written += save_png(blur_4tap(aos["long"], mask)[0], out / "fig5_range_check_v2.png")
+        written.append(save_png(blur_4tap(v1, mask)[0], out / "fig4_range_check_v1.png"))
+        written.append(save_png(blur_4tap(aos["long"], mask)[0], out / "fig5_range_check_v2.png"))
         stats["mean_ao_long_range_check_v1"] = float(v1[mask].mean())
         stats["mean_ao_long_range_check_v2"] = float(aos["long"][mask].mean())
         # Figure 6: deferred shading with `lights` random point lights, ambient × AO.
         lf = random_lights(lights, sc.mesh.bounds(), seed=seed, device=device)  # defaults: 1–3 unit radii
         frame = render_shaded_frame(gb, aos["medium"], lf, lights_space="world", ambient=0.15, specular=0.5,
                                     shininess=32.0, ao_blur="4tap", exposure=0.8)
-        written += save_png(frame[0], out / f"fig6_shaded_{lights}_lights.png")
+        written.append(save_png(frame[0], out / f"fig6_shaded_{lights}_lights.png"))
         # Hemisphere vs sphere kernel, no range check and no bias (the "flat walls 50 % occluded"
         # remark: half the sphere lies behind a plane; a bias of 0.05·r would spare the short samples).
         hemi0 = run(RANGES["short"], range_check="none", kernel_shape="hemisphere", bias_frac=0.0)
@@ -135,13 +125,13 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
             for key, a in (("hemisphere_bias_0.05r", hemi), ("sphere_bias_0.05r", sph),
                            ("hemisphere_bias0", hemi0), ("sphere_bias0", sph0)):
                 stats[f"mean_ao_flat_{key}"] = float(a[flat].mean())
-        written += save_png(_hstack([blur_4tap(a, mask)[0] for a in (hemi, sph, sph0)]),
-                            out / "kernel_hemisphere_vs_sphere.png")
+        written.append(save_png(hstack([blur_4tap(a, mask)[0] for a in (hemi, sph, sph0)]),
+                            out / "kernel_hemisphere_vs_sphere.png"))
         # Blur family on the medium-range AO.
         raw = aos["medium"]
         panels = [raw, blur_4tap(raw, mask), box_blur_4x4(raw, mask),
                   bilateral_blur(raw, gb.depth, gb.normal, kernel_size=7, sigma_space=2.0, mask=mask)]
-        written += save_png(_hstack([p[0] for p in panels]), out / "blurs.png")
+        written.append(save_png(hstack([p[0] for p in panels]), out / "blurs.png"))
         # Temporal accumulation: static camera, a new noise rotation per frame; then a camera step.
         frames = 8
         hist = None
@@ -166,7 +156,7 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
         vis[0] = torch.where(rejected[0, 0], torch.ones_like(vis[0]), vis[0])
         vis[1:] = torch.where(rejected[0], torch.zeros_like(vis[1:]), vis[1:])
         one = run(RANGES["medium"], noise=noise_tile(seed + 1, device=device))
-        written += save_png(_hstack([one[0], hist[0], vis]), out / "temporal.png")
+        written.append(save_png(hstack([one[0], hist[0], vis]), out / "temporal.png"))
         # noise on flat pixels (where the AO has no geometric detail): the residual of a 4×4 box blur
         sel = flat if flat.any() else mask
         stats["temporal_flat_noise_std_1_frame"] = float((one - box_blur_4x4(one, mask))[sel].std())

@@ -16,7 +16,8 @@ __all__ = ["to_uint8", "save_png", "depth_to_rgb", "normal_to_rgb", "position_to
 def _as_chw(img: torch.Tensor, name: str) -> torch.Tensor:
     if not isinstance(img, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor, got {type(img).__name__}")
-    t = img.detach().float().cpu()
+    t = img.detach().cpu()
+    t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
     if t.dim() == 2:
         t = t[None]
     if t.dim() != 3 or t.shape[0] not in (1, 3, 4):
@@ -27,14 +28,16 @@ def _as_chw(img: torch.Tensor, name: str) -> torch.Tensor:
 
 
 def to_uint8(img: torch.Tensor) -> np.ndarray:
-    """``(C, H, W)``/``(H, W)`` float in [0, 1] → ``(H, W, C)``/``(H, W)`` uint8 (values clamped, rounded)."""
+    """``(C, H, W)``/``(H, W)`` float in [0, 1] (or uint8) → ``(H, W, C)``/``(H, W)`` uint8 (clamped, rounded)."""
     t = _as_chw(img, "img")
     a = (t.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).permute(1, 2, 0).numpy()
     return a[..., 0] if a.shape[2] == 1 else a
 
 
 def save_png(img: torch.Tensor, path) -> Path:
-    """Write ``img`` (``(C, H, W)`` or ``(H, W)``, values in [0, 1], already display-encoded) as PNG."""
+    """Write one view ``img`` (``(C, H, W)`` or ``(H, W)``, C in 1/3/4, floats in [0, 1] already
+    display-encoded, e.g. sRGB from :func:`ssao_torch.shading.render_shaded_frame`, or uint8) as an
+    8-bit PNG; returns the path. NaN raises ``ValueError``."""
     from PIL import Image
 
     path = Path(path)

@@ -5,7 +5,7 @@ Everything is in **view space** (OpenGL: camera at the origin looking down −Z;
 
     hdr     = shade(position, normal, ao, lights, albedo=...)      # (B, 3, H, W) linear HDR
     display = linear_to_srgb(tone_map(hdr, "aces", exposure))       # (B, 3, H, W) in [0, 1]
-    save_png(display, "frame.png")                                  # 8-bit sRGB PNG
+    images.save_png(display[0], "frame.png")                      # 8-bit sRGB PNG
 
 or in one call :func:`render_shaded_frame` (what ``ssao-torch shade`` uses). Everything up to the
 8-bit quantisation is differentiable w.r.t. the AO image (hence the SSAO parameters that made it),
@@ -46,8 +46,6 @@ __all__ = [
     "shade_reference",
     "tone_map",
     "linear_to_srgb",
-    "quantize_8bit",
-    "save_png",
     "render_shaded_frame",
     "BlinnPhongShading",
 ]
@@ -496,42 +494,6 @@ def linear_to_srgb(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x <= 0.0031308, 12.92 * x, hi)
 
 
-def quantize_8bit(img: torch.Tensor) -> torch.Tensor:
-    """Display values in [0, 1] → ``uint8`` by rounding (values are clamped; NaN raises)."""
-    check_tensor(img, "img")
-    check_finite(img, "img")
-    return (img.detach().clamp(0.0, 1.0) * 255.0 + 0.5).floor().to(torch.uint8)
-
-
-def save_png(img: torch.Tensor, path) -> list[Path]:
-    """Write display-encoded image(s) as 8-bit PNG.
-
-    Args:
-        img: ``(3, H, W)``, ``(1, H, W)``, ``(B, C, H, W)`` (C = 1 or 3) floats in [0, 1] (already
-            sRGB-encoded, e.g. :func:`render_shaded_frame` output) or ``uint8``.
-        path: file path; with B > 1 the images go to ``<stem>_<b><suffix>``.
-
-    Returns:
-        the written paths.
-    """
-    from PIL import Image
-
-    check_tensor(img, "img")
-    if img.dim() == 3:
-        img = img[None]
-    if img.dim() != 4 or img.shape[1] not in (1, 3):
-        raise ValueError(f"img: expected shape (C, H, W) or (B, C, H, W) with C in (1, 3), got {tuple(img.shape)}")
-    u8 = img.detach().cpu() if img.dtype == torch.uint8 else quantize_8bit(img).cpu()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    B = u8.shape[0]
-    paths = [path] if B == 1 else [path.with_name(f"{path.stem}_{b}{path.suffix or '.png'}") for b in range(B)]
-    for b, p in enumerate(paths):
-        arr = u8[b].permute(1, 2, 0).numpy()
-        Image.fromarray(arr[..., 0] if arr.shape[-1] == 1 else arr).save(p)
-    return paths
-
-
 def render_shaded_frame(gbuffer, ao: torch.Tensor | None, lights: PointLights, *, lights_space: str = "view",
                         ambient=0.15, specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "4tap",
                         default_albedo=0.8, background=0.0, tone_mapping: str = "aces", exposure: float = 0.8,
@@ -549,7 +511,7 @@ def render_shaded_frame(gbuffer, ao: torch.Tensor | None, lights: PointLights, *
         Others: as :func:`shade` and :func:`tone_map`; ``ao_blur`` defaults to the report's fused 4-tap.
 
     Returns:
-        ``(B, 3, H, W)`` sRGB-encoded display values in [0, 1] (differentiable); pass to :func:`save_png`.
+        ``(B, 3, H, W)`` sRGB-encoded display values in [0, 1] (differentiable); pass one view to :func:`ssao_torch.images.save_png`.
     """
     check_choice(lights_space, "lights_space", ("view", "world"))
     if lights_space == "world":

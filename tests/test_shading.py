@@ -13,7 +13,7 @@ from ssao_torch.gbuffer import GBuffer
 from ssao_torch.scenes import material_face_colors
 from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb,
                                 random_lights,
-                                render_shaded_frame, save_png, shade, shade_reference, quantize_8bit, tone_map)
+                                render_shaded_frame, shade, shade_reference, tone_map)
 
 
 def _g(seed):
@@ -209,27 +209,6 @@ def test_tone_map_and_srgb_properties():
     t = torch.tensor([0.0031308], dtype=torch.float64)
     assert abs(float(linear_to_srgb(t)) - 12.92 * 0.0031308) < 1e-6  # continuous at the knee
     assert abs(float(linear_to_srgb(torch.tensor([0.5]))) - 0.7353569) < 1e-6  # standard value
-
-
-def test_save_png_roundtrip(tmp_path):
-    from PIL import Image
-
-    img = torch.rand(2, 3, 5, 7, generator=_g(16))
-    paths = save_png(img, tmp_path / "frame.png")
-    assert [p.name for p in paths] == ["frame_0.png", "frame_1.png"]
-    u8 = quantize_8bit(img)
-    for b, p in enumerate(paths):
-        arr = torch.from_numpy(__import__("numpy").asarray(Image.open(p)).copy())
-        assert arr.shape == (5, 7, 3)
-        assert torch.equal(arr.permute(2, 0, 1), u8[b])
-    single = save_png(img[0], tmp_path / "one.png")
-    assert single == [tmp_path / "one.png"] and single[0].is_file()
-    with pytest.raises(ValueError, match="img"):
-        save_png(torch.rand(2, 5, 7), tmp_path / "bad.png")
-    nan = img.clone()
-    nan[0, 0, 0, 0] = float("nan")
-    with pytest.raises(ValueError, match="img"):
-        save_png(nan, tmp_path / "nan.png")
 
 
 def _gbuffer_with_camera(H=6, W=8):
