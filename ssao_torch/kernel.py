@@ -1,0 +1,119 @@
+"""SSAO sample kernels and the 4×4 rotation-noise tile, seeded and deterministic.
+
+Both are generated on the CPU from a :class:`torch.Generator` in float64 (so a seed gives the same
+numbers on every device and dtype), then moved to the requested ``device``/``dtype``.
+
+* :func:`hemisphere_kernel` — LearnOpenGL's tangent-space hemisphere:
+  ``v = (U(−1,1), U(−1,1), U(0,1))``, normalised, times ``U(0,1)``, times
+  ``lerp(0.1, 1.0, (i/S)²)`` so samples cluster near the origin.
+* :func:`sphere_kernel` — Crytek's original full sphere (``z ∈ (−1, 1)``); it occludes a flat
+  wall by about one half.
+* :func:`noise_tile` — ``(4, 4, 3)`` rotation vectors ``(U(−1,1), U(−1,1), 0)``; pixel ``(i, j)``
+  (row ``i`` from the top) uses ``tile[i % 4, j % 4]``.
+"""
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_choice
+
+__all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "KERNEL_SHAPES"]
+
+KERNEL_SHAPES = ("hemisphere", "sphere")
+
+#: noise_tile(seed) draws from a generator seeded with ``seed + _NOISE_SEED_OFFSET`` so that the
+#: kernel and the noise of the same seed are not built from the same random numbers.
+_NOISE_SEED_OFFSET = 7919
+
+
+def _check_seed(seed) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed: expected an int, got {type(seed).__name__}")
+    if not (0 <= seed < 2**62):
+        raise ValueError(f"seed: expected an int in [0, 2**62), got {seed}")
+    return seed
+
+
+def _check_samples(samples) -> int:
+    if isinstance(samples, bool) or not isinstance(samples, int):
+        raise TypeError(f"samples: expected an int >= 1, got {type(samples).__name__}")
+    if samples < 1:
+        raise ValueError(f"samples: expected an int >= 1, got {samples}")
+    return samples
+
+
+def _generator(seed: int) -> torch.Generator:
+    g = torch.Generator(device="cpu")
+    g.manual_seed(seed)
+    return g
+
+
+def make_kernel(samples: int = 64, seed: int = 0, shape: str = "hemisphere", *, dtype=torch.float32,
+                device=None) -> torch.Tensor:
+    """A tangent-space sample kernel of the given ``shape`` (``"hemisphere"`` or ``"sphere"``).
+
+    Args:
+        samples: number of samples ``S >= 1``.
+        seed: int seed; the same seed gives the same kernel on every device/dtype.
+        shape: ``"hemisphere"`` (LearnOpenGL, ``z >= 0``) or ``"sphere"`` (Crytek, ``z ∈ (−1, 1)``).
+
+    Returns:
+        ``(S, 3)`` tensor of offsets in units of the SSAO radius (``|k_i| <= 1``); sample ``i`` has
+        length at most ``lerp(0.1, 1, (i/S)²)``. Tangent space: ``z`` along the surface normal.
+
+    >>> k = make_kernel(16, seed=3, shape="sphere")
+    >>> k.shape, bool((k.norm(dim=1) <= 1).all()), bool((k[:, 2] < 0).any())
+    (torch.Size([16, 3]), True, True)
+    """
+    samples = _check_samples(samples)
+    seed = _check_seed(seed)
+    check_choice(shape, "kernel_shape", KERNEL_SHAPES)
+    u = torch.rand(samples, 4, generator=_generator(seed), dtype=torch.float64)
+    z = u[:, 2] if shape == "hemisphere" else 2.0 * u[:, 2] - 1.0
+    v = torch.stack((2.0 * u[:, 0] - 1.0, 2.0 * u[:, 1] - 1.0, z), dim=1)
+    length = v.norm(dim=1, keepdim=True)
+    # A zero-length draw has probability 0; map it to the normal direction rather than NaN.
+    v = torch.where(length > 0, v / length.clamp_min(1e-300), v.new_tensor([0.0, 0.0, 1.0]))
+    i = torch.arange(samples, dtype=torch.float64)
+    s = (i / samples) ** 2
+    scale = 0.1 + (1.0 - 0.1) * s
+    k = v * u[:, 3:4] * scale[:, None]
+    return k.to(device=device, dtype=dtype)
+
+
+def hemisphere_kernel(samples: int = 64, seed: int = 0, *, dtype=torch.float32, device=None) -> torch.Tensor:
+    """LearnOpenGL's hemisphere kernel, ``(S, 3)`` in tangent space (``z >= 0`` along the normal).
+
+    ``v = (U(−1,1), U(−1,1), U(0,1))`` normalised, times ``U(0,1)``, times ``lerp(0.1, 1, (i/S)²)``.
+    Units: multiples of the SSAO radius.
+
+    >>> k = hemisphere_kernel(32, seed=0)
+    >>> k.shape, bool((k[:, 2] >= 0).all()), bool(torch.equal(k, hemisphere_kernel(32, seed=0)))
+    (torch.Size([32, 3]), True, True)
+    """
+    return make_kernel(samples, seed, "hemisphere", dtype=dtype, device=device)
+
+
+def sphere_kernel(samples: int = 64, seed: int = 0, *, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Crytek's full-sphere kernel, ``(S, 3)`` with ``z ∈ (−1, 1)`` (same radial law as the hemisphere).
+
+    >>> sphere_kernel(8, seed=1).shape
+    torch.Size([8, 3])
+    """
+    return make_kernel(samples, seed, "sphere", dtype=dtype, device=device)
+
+
+def noise_tile(seed: int = 0, *, dtype=torch.float32, device=None) -> torch.Tensor:
+    """The ``(4, 4, 3)`` rotation-noise tile: ``(U(−1,1), U(−1,1), 0)`` per entry (not normalised).
+
+    Pixel ``(i, j)`` (row ``i`` counted from the top) uses ``tile[i % 4, j % 4]``. Deterministic in
+    ``seed`` (drawn from a generator seeded with ``seed + 7919``).
+
+    >>> t = noise_tile(0)
+    >>> t.shape, bool((t[..., 2] == 0).all()), bool((t[..., :2].abs() <= 1).all())
+    (torch.Size([4, 4, 3]), True, True)
+    """
+    seed = _check_seed(seed)
+    u = torch.rand(4, 4, 2, generator=_generator(seed + _NOISE_SEED_OFFSET), dtype=torch.float64)
+    t = torch.cat((2.0 * u - 1.0, torch.zeros(4, 4, 1, dtype=torch.float64)), dim=-1)
+    return t.to(device=device, dtype=dtype)

@@ -1,0 +1,662 @@
+"""Tests of the SSAO core (:mod:`ssao_torch.ssao`, :mod:`ssao_torch.kernel`).
+
+Synthetic G-buffers are analytic: every pixel centre's ray is intersected with a set of planes
+(nearest positive hit among the planes facing the camera — the inside of a convex room, so an
+inner corner is two such planes). The slow per-pixel loop :func:`ssao_reference` is the oracle.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from ssao_torch.conventions import perspective, pixel_centers_ndc
+from ssao_torch.kernel import hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
+from ssao_torch.ssao import SSAO, position_from_depth, ssao, ssao_reference
+
+F64 = torch.float64
+
+
+# ----------------------------------------------------------------------------------------------
+# analytic G-buffers
+# ----------------------------------------------------------------------------------------------
+
+def proj_for(H, W, fov=60.0, dtype=F64):
+    return perspective(torch.tensor([fov], dtype=F64), W / H, 0.1, 50.0).to(dtype)
+
+
+def planes_gbuffer(planes, H, W, fov=60.0, dtype=F64, jitter=0.0, seed=0):
+    """Nearest positive hit of each pixel ray with planes ``(normal, point)`` (view space).
+
+    Returns ``position (1, 3, H, W)``, ``normal (1, 3, H, W)``, ``mask (1, 1, H, W)``, ``proj``.
+    Only planes whose normal faces the ray count; pixels hitting nothing are background (0).
+    """
+    P = proj_for(H, W, fov)
+    xy = pixel_centers_ndc(H, W, dtype=F64)
+    f = float(P[0, 1, 1])
+    d = torch.stack((xy[..., 0] * (W / H) / f, xy[..., 1] / f, -torch.ones(H, W, dtype=F64)), dim=-1)  # (H, W, 3)
+    best_t = torch.full((H, W), math.inf, dtype=F64)
+    pos = torch.zeros(H, W, 3, dtype=F64)
+    nrm = torch.zeros(H, W, 3, dtype=F64)
+    for n, q in planes:
+        n = torch.tensor(n, dtype=F64)
+        n = n / n.norm()
+        q = torch.tensor(q, dtype=F64)
+        dn = d @ n
+        t = (q @ n) / dn
+        ok = (dn < 0) & (t > 0) & (t < best_t)
+        best_t = torch.where(ok, t, best_t)
+        pos = torch.where(ok[..., None], t[..., None] * d, pos)
+        nrm = torch.where(ok[..., None], n.expand(H, W, 3), nrm)
+    mask = torch.isfinite(best_t)
+    if jitter:
+        g = torch.Generator().manual_seed(seed)
+        nrm = nrm + jitter * torch.randn(H, W, 3, generator=g, dtype=F64) * mask[..., None]
+    pos = pos.permute(2, 0, 1)[None].to(dtype)
+    nrm = nrm.permute(2, 0, 1)[None].to(dtype)
+    return pos, nrm, mask[None, None], P.to(dtype)
+
+
+def wall(H=12, W=16, z=-2.0, tilt=0.0, **kw):
+    return planes_gbuffer([((math.sin(tilt), 0.0, math.cos(tilt)), (0.0, 0.0, z))], H, W, **kw)
+
+
+def corner(H=12, W=16, **kw):
+    """An inner (concave) vertical corner at x = 0, z = −3, opening towards the camera."""
+    return planes_gbuffer([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0)), ((-1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W, **kw)
+
+
+def room(H=12, W=16, **kw):
+    """The inside of a box: back wall, floor, ceiling and two side walls."""
+    return planes_gbuffer([((0, 0, 1), (0, 0, -4)), ((0, 1, 0), (0, -1, 0)), ((0, -1, 0), (0, 1.2, 0)),
+                           ((1, 0, 0), (-1.5, 0, 0)), ((-1, 0, 0), (1.3, 0, 0))], H, W, **kw)
+
+
+def step(H=12, W=16, **kw):
+    """A floor-like plane with a raised half (depth discontinuity at x = 0) and background above."""
+    pos, nrm, mask, P = planes_gbuffer([((0, 0, 1), (0, 0, -3))], H, W, **kw)
+    cols = torch.arange(W) >= W // 2
+    rows = torch.arange(H) < H // 4
+    pos = pos.clone()
+    pos[:, 2, :, cols] = pos[:, 2, :, cols] * 0.8  # closer (a slab, normal still +z)
+    bg = rows[:, None] & ~cols[None, :]
+    pos[:, :, bg] = 0
+    nrm = nrm.clone()
+    nrm[:, :, bg] = 0
+    mask = mask.clone()
+    mask[:, :, bg] = False
+    return pos, nrm, mask, P
+
+
+def wavy(H=10, W=12, dtype=F64, seed=0):
+    """A smooth bumpy height field seen from the front, with jittered normals (no ties)."""
+    P = proj_for(H, W)
+    xy = pixel_centers_ndc(H, W, dtype=F64)
+    f = float(P[0, 1, 1])
+    g = torch.Generator().manual_seed(seed)
+    depth = 2.0 + 0.3 * torch.sin(3 * xy[..., 0] + 0.3) * torch.cos(2 * xy[..., 1]) \
+        + 1e-3 * torch.rand(H, W, generator=g, dtype=F64)
+    pos = torch.stack((xy[..., 0] * depth * (W / H) / f, xy[..., 1] * depth / f, -depth))[None]
+    nrm = torch.randn(1, 3, H, W, generator=g, dtype=F64) * 0.3
+    nrm[:, 2] += 1.0
+    return pos.to(dtype), nrm.to(dtype), P.to(dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# kernel and noise
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("S", [1, 16, 32, 64, 7])
+def test_hemisphere_kernel_properties(S):
+    k = hemisphere_kernel(S, seed=3)
+    assert k.shape == (S, 3) and k.dtype == torch.float32
+    assert bool((k[:, 2] >= 0).all())
+    i = torch.arange(S, dtype=torch.float32)
+    bound = 0.1 + 0.9 * (i / S) ** 2
+    assert bool((k.norm(dim=1) <= bound + 1e-6).all())
+    assert torch.equal(k, hemisphere_kernel(S, seed=3))
+    assert not torch.equal(k, hemisphere_kernel(S, seed=4))
+
+
+def test_kernel_generation_matches_learnopengl_recipe():
+    # the documented recipe, written out: 4 uniforms per sample from a seeded CPU generator
+    S, seed = 12, 5
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(S, 4, generator=g, dtype=F64)
+    want = []
+    for i in range(S):
+        v = torch.tensor([2 * u[i, 0] - 1, 2 * u[i, 1] - 1, u[i, 2]], dtype=F64)
+        v = v / v.norm() * u[i, 3]
+        s = i / S
+        want.append(v * (0.1 + 0.9 * s * s))
+    torch.testing.assert_close(make_kernel(S, seed, dtype=F64), torch.stack(want), rtol=0, atol=1e-15)
+
+
+def test_sphere_kernel_and_noise():
+    k = sphere_kernel(256, seed=0)
+    assert (k[:, 2] < 0).float().mean().item() == pytest.approx(0.5, abs=0.1)
+    nz = noise_tile(7)
+    assert nz.shape == (4, 4, 3) and bool((nz[..., 2] == 0).all()) and bool((nz.abs() <= 1).all())
+    assert torch.equal(nz, noise_tile(7)) and not torch.equal(nz, noise_tile(8))
+    assert noise_tile(1, dtype=F64).dtype == F64
+
+
+def test_kernel_bad_input():
+    with pytest.raises(ValueError, match="samples"):
+        hemisphere_kernel(0)
+    with pytest.raises(TypeError, match="samples"):
+        hemisphere_kernel(4.0)
+    with pytest.raises(TypeError, match="seed"):
+        noise_tile("a")
+    with pytest.raises(ValueError, match="kernel_shape"):
+        make_kernel(4, 0, "cube")
+
+
+# ----------------------------------------------------------------------------------------------
+# fast path == per-pixel loop
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
+@pytest.mark.parametrize("tau", [0.0, 0.05])
+def test_fast_path_matches_loop(lookup, range_check, tau):
+    pos, nrm, P = wavy()
+    kw = dict(radius=0.4, bias=0.02, power=1.7, samples=8, seed=1, lookup=lookup, range_check=range_check, tau=tau)
+    ao, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
+    ao_ref, occ_ref = ssao_reference(pos, nrm, P, **kw)
+    assert ao.shape == (1, 1, 10, 12)
+    if tau == 0.0 and range_check != "smooth":
+        assert torch.equal(occ, occ_ref)  # integer counts, sample for sample
+    torch.testing.assert_close(occ, occ_ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(ao, ao_ref, rtol=0, atol=1e-12)
+    assert 0 < occ.mean() < 8  # the scene is neither empty nor saturated
+
+
+@pytest.mark.parametrize("scene", [corner, room, step])
+def test_fast_path_matches_loop_scenes(scene):
+    pos, nrm, mask, P = scene(H=10, W=14, jitter=0.05)
+    for lookup in ("nearest", "bilinear"):
+        kw = dict(radius=0.6, samples=8, kernel_shape="sphere", lookup=lookup, mask=mask, range_check="hard")
+        _, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
+        _, occ_ref = ssao_reference(pos, nrm, P, **kw)
+        assert torch.equal(occ, occ_ref)
+
+
+def test_batch_and_per_view_parameters_match_single_views():
+    pos1, nrm1, P1 = wavy(seed=1)
+    pos2, nrm2, mask2, P2 = corner(H=10, W=12)
+    pos = torch.cat((pos1, pos2))
+    nrm = torch.cat((nrm1, nrm2))
+    mask = torch.cat((pos1[:, 2:3] < 0, mask2))
+    P = torch.cat((P1, P2))
+    r = torch.tensor([0.3, 0.7], dtype=F64)
+    b = torch.tensor([0.01, 0.05], dtype=F64)
+    pw = torch.tensor([1.0, 2.0], dtype=F64)
+    ao = ssao(pos, nrm, P, r, b, pw, samples=8, mask=mask)
+    for i in range(2):
+        one = ssao(pos[i:i + 1], nrm[i:i + 1], P[i], float(r[i]), float(b[i]), float(pw[i]), samples=8,
+                   mask=mask[i:i + 1])
+        torch.testing.assert_close(ao[i:i + 1], one, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 16])
+def test_chunking_does_not_change_result(chunk):
+    pos, nrm, P = wavy()
+    full = ssao(pos, nrm, P, samples=16, chunk=16)
+    torch.testing.assert_close(ssao(pos, nrm, P, samples=16, chunk=chunk), full, rtol=0, atol=1e-13)
+
+
+# ----------------------------------------------------------------------------------------------
+# analytic cases
+# ----------------------------------------------------------------------------------------------
+
+def _texel_depth_error(pos):
+    """Largest depth step between neighbouring texels: the bias must exceed about half of it."""
+    z = pos[0, 2]
+    return float((z[:, 1:] - z[:, :-1]).abs().max() + (z[1:] - z[:-1]).abs().max())
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("tilt", [0.0, 0.5])
+def test_flat_plane_hemisphere_unoccluded(lookup, tilt):
+    # On a tilted plane the texel-centre depth differs from the plane at the sample's projection by up
+    # to half a texel times the slope: the classic SSAO self-occlusion that the bias exists for.
+    pos, nrm, mask, P = wall(H=24, W=32, tilt=tilt)
+    assert bool(mask.all())
+    bias = 0.025 + _texel_depth_error(pos)
+    assert (bias == 0.025) == (tilt == 0.0)
+    ao = ssao(pos, nrm, P, radius=0.5, bias=bias, samples=32, lookup=lookup)
+    assert bool((ao == 1).all())
+    # without that allowance the tilted plane self-occludes under the nearest lookup
+    if tilt and lookup == "nearest":
+        assert bool((ssao(pos, nrm, P, radius=0.5, bias=0.0, samples=32, lookup=lookup) < 1).any())
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_flat_plane_sphere_kernel_about_half(lookup):
+    pos, nrm, mask, P = wall(H=16, W=16)
+    ao = ssao(pos, nrm, P, radius=0.3, bias=0.0, samples=64, kernel_shape="sphere", lookup=lookup,
+              range_check="none")
+    frac = 1 - ao.mean().item()
+    k = sphere_kernel(64)
+    assert frac == pytest.approx(0.5, abs=0.1)
+    # at bias 0 each sample below the tangent plane occludes (the wall is exactly planar)
+    assert frac == pytest.approx((k[:, 2] < 0).double().mean().item(), abs=0.05)
+
+
+def test_inner_corner_is_occluded_most_near_the_crease():
+    H, W = 24, 48
+    pos, nrm, mask, P = corner(H=H, W=W)
+    ao = ssao(pos, nrm, P, radius=0.8, samples=32, lookup="nearest")
+    crease = ao[0, 0, :, W // 2 - 1:W // 2 + 1].mean()
+    far = ao[0, 0, :, [0, 1, -2, -1]].mean()
+    assert crease < 0.9
+    assert crease < far
+    # one wall of the corner alone (same pixels, same settings) is much less occluded at the crease:
+    # the occlusion there comes from the other wall
+    posw, nrmw, _, Pw = planes_gbuffer([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W)
+    alone = ssao(posw, nrmw, Pw, radius=0.8, samples=32, lookup="nearest")
+    assert crease < alone[0, 0, :, W // 2 - 1:W // 2 + 1].mean() - 0.05
+
+
+@pytest.mark.parametrize("scene", [corner, room])
+def test_occlusion_grows_with_radius(scene):
+    pos, nrm, mask, P = scene(H=12, W=16)
+    means = [ssao(pos, nrm, P, radius=r, samples=32, range_check="none", mask=mask).mean().item()
+             for r in (0.1, 0.2, 0.4, 0.8)]
+    assert all(a >= b for a, b in zip(means, means[1:]))
+    assert means[0] > means[-1]
+
+
+def test_background_pixels_are_one_and_background_never_occludes():
+    pos, nrm, mask, P = step(H=12, W=16)
+    assert not bool(mask.all())
+    ao = ssao(pos, nrm, P, radius=0.5, samples=16, mask=mask, kernel_shape="sphere")
+    assert bool((ao[~mask] == 1).all())
+    # the plane next to the background is not occluded by it (hemisphere kernel, flat surface)
+    ao_h = ssao(pos, nrm, P, radius=0.5, samples=16, mask=mask, lookup="nearest")
+    left = ~torch.zeros(12, 16, dtype=torch.bool)
+    left[:, 16 // 2 - 2:] = False  # stay away from the step edge
+    assert bool((ao_h[0, 0][left] == 1).all())
+
+
+def test_zero_offset_sample_has_zero_depth_gap():
+    # k = 0 samples the pixel itself: z_s = p.z exactly, smooth range = 1, test fails by the bias.
+    pos, nrm, mask, P = wall()
+    k = torch.zeros(1, 3, dtype=F64)
+    ao, occ = ssao(pos, nrm, P, kernel=k, bias=0.0, lookup="nearest", return_occlusion=True)
+    assert bool((occ == 1).all()) and bool((ao == 0).all())  # z_s >= s.z + 0 holds with equality
+    ao, occ = ssao(pos, nrm, P, kernel=k, bias=0.01, lookup="nearest", return_occlusion=True)
+    assert bool((occ == 0).all())
+
+
+def test_tau_converges_to_hard_result():
+    pos, nrm, P = wavy()
+    kw = dict(radius=0.4, samples=16, lookup="bilinear", range_check="hard")
+    hard = ssao(pos, nrm, P, **kw)
+    errs = [(ssao(pos, nrm, P, tau=t, **kw) - hard).abs().max().item() for t in (1e-1, 1e-2, 1e-3, 1e-6)]
+    assert all(a >= b for a, b in zip(errs, errs[1:]))
+    assert errs[-1] < 1e-6
+
+
+def test_depth_buffer_lookup_and_reconstruction():
+    pos, nrm, mask, P = room(H=10, W=12)
+    depth = -pos[:, 2:3]
+    torch.testing.assert_close(ssao(pos, nrm, P, samples=8, depth=depth), ssao(pos, nrm, P, samples=8),
+                               rtol=0, atol=0)
+    rec = position_from_depth(depth, P)
+    torch.testing.assert_close(rec, pos, rtol=0, atol=1e-12)
+    # a depth buffer alone (positions rebuilt through the inverse projection) gives the same AO
+    torch.testing.assert_close(ssao(rec, nrm, P, samples=8, depth=depth), ssao(pos, nrm, P, samples=8),
+                               rtol=0, atol=1e-10)
+
+
+def test_dtype_and_device_follow_inputs():
+    pos, nrm, P = wavy(dtype=torch.float32)
+    ao = ssao(pos, nrm, P, samples=8)
+    assert ao.dtype == torch.float32 and ao.device == pos.device
+    ao64 = ssao(pos.double(), nrm.double(), P.double(), samples=8)
+    assert (ao.double() - ao64).abs().max() < 1e-3
+
+
+# ----------------------------------------------------------------------------------------------
+# Module
+# ----------------------------------------------------------------------------------------------
+
+def test_module_matches_function_and_learns():
+    pos, nrm, P = wavy()
+    m = SSAO(radius=0.4, bias=0.03, power=1.5, samples=8, seed=2, tau=0.05, dtype=F64)
+    got = m(pos, nrm, P)
+    want = ssao(pos, nrm, P, 0.4, 0.03, 1.5, samples=8, seed=2, tau=0.05)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
+    assert {n for n, _ in m.named_parameters()} == {"raw_radius", "raw_bias", "raw_power"}
+    assert {n for n, _ in m.named_buffers()} == {"kernel", "noise"}
+    got.mean().backward()
+    for p in m.parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+    # softplus parametrisation: any raw value is a positive setting
+    with torch.no_grad():
+        m.raw_bias.fill_(-50.0)
+    assert m.bias.item() > 0
+
+
+def test_module_accepts_gbuffer_and_per_view_parameters():
+    from ssao_torch.camera import Camera
+    from ssao_torch.gbuffer import GBuffer
+
+    pos, nrm, mask, P = room(H=8, W=10)
+    pos, nrm, mask = (torch.cat((x, x)) for x in (pos, nrm, mask))
+    cam = Camera(view=torch.eye(4, dtype=F64), proj=P.expand(2, 4, 4), width=10, height=8)
+    gb = GBuffer(position=pos, normal=nrm, depth=-pos[:, 2:3], mask=mask, face_id=torch.zeros_like(mask, dtype=torch.int64),
+                 bary=torch.zeros_like(pos), camera=cam)
+    m = SSAO(radius=torch.tensor([0.3, 0.6]), samples=8, dtype=F64)
+    ao = m(gb)
+    assert ao.shape == (2, 1, 8, 10)
+    torch.testing.assert_close(ao[1:], ssao(pos[:1], nrm[:1], P, 0.6, samples=8, mask=mask[:1]), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="bias"):
+        SSAO(bias=0.0)
+    with pytest.raises(ValueError, match="normal"):
+        m(gb, nrm)
+
+
+# ----------------------------------------------------------------------------------------------
+# gradients
+# ----------------------------------------------------------------------------------------------
+
+def _grad_inputs(seed=0):
+    pos, nrm, P = wavy(H=5, W=6, seed=seed)
+    return pos, nrm, P
+
+
+@pytest.mark.parametrize("range_check", ["hard", "smooth"])
+def test_gradcheck_parameters(range_check):
+    pos, nrm, P = _grad_inputs()
+    k = hemisphere_kernel(4, seed=1, dtype=F64)
+
+    def f(r, b, pw):
+        return ssao(pos, nrm, P, r, b, pw, kernel=k, tau=0.3, lookup="bilinear", range_check=range_check)
+
+    r = torch.tensor([0.45], dtype=F64, requires_grad=True)
+    b = torch.tensor(0.031, dtype=F64, requires_grad=True)
+    pw = torch.tensor(1.3, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(f, (r, b, pw), eps=1e-6, atol=1e-5)
+
+
+def test_gradcheck_position_and_normal():
+    pos, nrm, P = _grad_inputs(seed=3)
+    k = hemisphere_kernel(3, seed=2, dtype=F64)
+    nz = noise_tile(1, dtype=F64)
+
+    def f(p, n):
+        return ssao(p, n, P, 0.37, 0.02, 1.2, kernel=k, noise=nz, tau=0.3, lookup="bilinear")
+
+    p = pos.clone().requires_grad_(True)
+    n = nrm.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(f, (p, n), eps=1e-7, atol=1e-5)
+
+
+def _finite_grads(ao, *xs):
+    gs = torch.autograd.grad(ao.sum(), xs, allow_unused=True)
+    for g in gs:
+        assert g is None or bool(torch.isfinite(g).all())
+    return gs
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.1])
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_gradients_finite_in_edge_cases(tau, lookup):
+    # background pixels and a depth step; samples leaving the screen (big radius); zero depth gap
+    pos, nrm, mask, P = step(H=8, W=10)
+    p = pos.clone().requires_grad_(True)
+    n = nrm.clone().requires_grad_(True)
+    r = torch.tensor(3.0, dtype=F64, requires_grad=True)
+    b = torch.tensor(0.0, dtype=F64, requires_grad=True)
+    pw = torch.tensor(1e-6, dtype=F64, requires_grad=True)  # power near 0
+    k = torch.cat((torch.zeros(1, 3, dtype=F64), hemisphere_kernel(7, dtype=F64)))  # k = 0: |p.z − z_s| = 0
+    for rc in ("none", "hard", "smooth"):
+        ao = ssao(p, n, P, r, b, pw, kernel=k, mask=mask, tau=tau, lookup=lookup, range_check=rc)
+        gp, gn, gr, gb, gpw = _finite_grads(ao, p, n, r, b, pw)
+        if gp is not None:
+            assert bool((gp[:, :, ~mask[0, 0]] == 0).all())  # background pixels get no gradient
+        if tau > 0:
+            assert gp is not None and gp.abs().sum() > 0
+    # ao = 0 exactly: every sample occludes (a kernel pointing into the surface, no bias)
+    k_in = torch.tensor([[0.0, 0.0, -0.5]] * 4, dtype=F64)
+    ao = ssao(p, n, P, 0.2, b, torch.tensor(0.7, dtype=F64, requires_grad=True), kernel=k_in, mask=mask,
+              tau=0.0, lookup=lookup, range_check="none")
+    assert bool((ao[mask] == 0).all())
+    _finite_grads(ao, p, n, b)
+    pw2 = torch.tensor(0.7, dtype=F64, requires_grad=True)
+    ao = ssao(p, n, P, 0.2, 0.0, pw2, kernel=k_in, mask=mask, lookup=lookup, range_check="none")
+    (g,) = torch.autograd.grad(ao.sum(), pw2)
+    assert torch.isfinite(g)
+
+
+def test_gradients_finite_for_degenerate_noise():
+    pos, nrm, mask, P = wall(H=8, W=8)
+    n = nrm.clone()
+    n[:, :, :4] = torch.tensor([1.0, 0.0, 0.0], dtype=F64).view(1, 3, 1, 1)  # in the noise plane
+    n = n.requires_grad_(True)
+    nz = noise_tile(0, dtype=F64)
+    nz[0] = 0.0                                           # zero-length rotation vectors
+    nz[1] = torch.tensor([1.0, 0.0, 0.0], dtype=F64)      # parallel to the normal above
+    p = pos.clone().requires_grad_(True)
+    ao = ssao(p, n, P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz, tau=0.1)
+    assert bool(torch.isfinite(ao).all())
+    _finite_grads(ao, p, n)
+    _, occ_ref = ssao_reference(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz,
+                                lookup="bilinear", tau=0.1)
+    _, occ = ssao(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz, tau=0.1,
+                  return_occlusion=True)
+    torch.testing.assert_close(occ, occ_ref, rtol=0, atol=1e-12)
+
+
+def test_gradients_reach_position_through_lookup_and_frame():
+    pos, nrm, mask, P = corner(H=8, W=10)
+    p = pos.clone().requires_grad_(True)
+    n = nrm.clone().requires_grad_(True)
+    ao = ssao(p, n, P, 0.8, samples=8, tau=0.1, mask=mask)
+    gp, gn = torch.autograd.grad(ao.sum(), (p, n))
+    assert gp.abs().sum() > 0 and gn.abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------------------------
+# bad input
+# ----------------------------------------------------------------------------------------------
+
+def test_bad_input():
+    pos, nrm, P = wavy(H=4, W=5)
+    with pytest.raises(ValueError, match=r"normal: expected shape"):
+        ssao(pos, nrm[:, :, :3], P)
+    with pytest.raises(TypeError, match=r"normal: expected dtype"):
+        ssao(pos, nrm.float(), P)
+    with pytest.raises(TypeError, match=r"position: expected a torch.Tensor"):
+        ssao(pos.numpy(), nrm, P)
+    with pytest.raises(ValueError, match=r"position: expected shape \(B, 3, H, W\)"):
+        ssao(pos[0], nrm, P)
+    with pytest.raises(ValueError, match=r"proj: expected shape"):
+        ssao(pos, nrm, P[:, :3])
+    with pytest.raises(ValueError, match=r"proj: expected shape"):
+        ssao(pos, nrm, P.expand(3, 4, 4))
+    with pytest.raises(TypeError, match=r"proj: expected dtype"):
+        ssao(pos, nrm, P.float())
+    bad = pos.clone()
+    bad[0, 0, 1, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"position: expected finite"):
+        ssao(bad, nrm, P)
+    zn = nrm.clone()
+    zn[0, :, 2, 2] = 0
+    with pytest.raises(ValueError, match=r"normal: expected non-zero"):
+        ssao(pos, zn, P)
+    with pytest.raises(ValueError, match=r"samples: expected an int >= 1, got 0"):
+        ssao(pos, nrm, P, samples=0)
+    with pytest.raises(ValueError, match=r"kernel: expected at least 1"):
+        ssao(pos, nrm, P, kernel=torch.zeros(0, 3, dtype=F64))
+    with pytest.raises(ValueError, match=r"kernel: expected shape \(S, 3\)"):
+        ssao(pos, nrm, P, kernel=torch.zeros(4, 2, dtype=F64))
+    with pytest.raises(ValueError, match=r"noise: expected shape \(4, 4, 3\)"):
+        ssao(pos, nrm, P, noise=torch.zeros(4, 4, 2, dtype=F64))
+    with pytest.raises(ValueError, match=r"radius: expected > 0, got \[-0.5\]"):
+        ssao(pos, nrm, P, radius=-0.5)
+    with pytest.raises(ValueError, match=r"power: expected >= 0"):
+        ssao(pos, nrm, P, power=-1.0)
+    with pytest.raises(ValueError, match=r"radius: expected shape \(\) or \(1,\)"):
+        ssao(pos, nrm, P, radius=torch.ones(2, dtype=F64))
+    with pytest.raises(ValueError, match=r"bias: expected finite"):
+        ssao(pos, nrm, P, bias=float("inf"))
+    with pytest.raises(ValueError, match=r"range_check: expected one of \['none', 'hard', 'smooth'\], got 'soft'"):
+        ssao(pos, nrm, P, range_check="soft")
+    with pytest.raises(ValueError, match=r"lookup: expected one of"):
+        ssao(pos, nrm, P, lookup="cubic")
+    with pytest.raises(ValueError, match=r"kernel_shape: expected one of"):
+        ssao(pos, nrm, P, kernel_shape="cone")
+    with pytest.raises(ValueError, match=r"tau: expected a finite float >= 0"):
+        ssao(pos, nrm, P, tau=-1.0)
+    with pytest.raises(TypeError, match=r"mask: expected a bool tensor"):
+        ssao(pos, nrm, P, mask=torch.ones(1, 1, 4, 5))
+    with pytest.raises(ValueError, match=r"mask: expected shape"):
+        ssao(pos, nrm, P, mask=torch.ones(1, 1, 4, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"depth: expected shape"):
+        ssao(pos, nrm, P, depth=torch.ones(1, 2, 4, 5, dtype=F64))
+    with pytest.raises(ValueError, match=r"chunk: expected an int >= 1"):
+        ssao(pos, nrm, P, chunk=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# real scenes through the rasterizer
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["bunny", "cornell_box"])
+def test_real_scene_matches_loop(name):
+    raster = pytest.importorskip("ssao_torch.raster")
+    from ssao_torch.scenes import load_scene
+
+    scene = load_scene(name)
+    mesh = scene.mesh
+    mesh = type(mesh)(mesh.vertices.double(), mesh.faces) if mesh.vertices.dtype != F64 else mesh
+    cam = scene.camera(48, 36, views=[0], dtype=F64)
+    gb = raster.rasterize(mesh, cam)
+    assert 0.2 < gb.mask.double().mean() <= 1.0
+    radius = 0.1 * scene.scale
+    kw = dict(radius=radius, bias=0.01 * scene.scale, samples=16, seed=0, lookup="nearest", range_check="hard",
+              mask=gb.mask)
+    ao, occ = ssao(gb.position, gb.normal, gb.camera.proj, return_occlusion=True, **kw)
+    ao_ref, occ_ref = ssao_reference(gb.position, gb.normal, gb.camera.proj, **kw)
+    # same occlusion count on every pixel; a float tie (a sample exactly on a texel edge or exactly at
+    # the biased depth) could flip one sample: none are expected in float64, allow at most 0.1 %.
+    diff = (occ != occ_ref)
+    assert diff.double().mean() <= 1e-3
+    assert (occ - occ_ref).abs().max() <= 1
+    assert occ[gb.mask].mean() > 0.05  # real occlusion happens
+    smooth = dict(kw, range_check="smooth")
+    torch.testing.assert_close(ssao(gb.position, gb.normal, gb.camera.proj, **smooth),
+                               ssao_reference(gb.position, gb.normal, gb.camera.proj, **smooth)[0],
+                               rtol=0, atol=1e-3 if diff.any() else 1e-12)
+
+
+# ----------------------------------------------------------------------------------------------
+# torch.compile
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.slow
+def test_compiled_matches_eager():
+    pos, nrm, P = wavy(H=8, W=8, dtype=torch.float32)
+    kw = dict(radius=0.4, samples=8, tau=0.05)
+    cfn = torch.compile(ssao)
+    torch.testing.assert_close(cfn(pos, nrm, P, **kw), ssao(pos, nrm, P, **kw), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
+@pytest.mark.parametrize("tau", [0.0, 0.1])
+def test_analytic_backward_matches_autograd(monkeypatch, lookup, range_check, tau):
+    import importlib
+
+    mod = importlib.import_module("ssao_torch.ssao")  # the module (ssao_torch.ssao may be the function)
+
+    pos, nrm, mask, P = step(H=8, W=10)
+    pos = torch.cat((pos, pos * 1.1))
+    nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
+
+    def grads(mode):
+        monkeypatch.setattr(mod, "_BACKWARD", mode)
+        p = pos.clone().requires_grad_(True)
+        n = nrm.clone().requires_grad_(True)
+        r = torch.tensor([0.6, 0.9], dtype=F64, requires_grad=True)
+        b = torch.tensor(0.02, dtype=F64, requires_grad=True)
+        pw = torch.tensor(1.5, dtype=F64, requires_grad=True)
+        k = sphere_kernel(6, seed=2, dtype=F64).requires_grad_(True)
+        ao = ssao(p, n, P, r, b, pw, kernel=k, mask=mask, lookup=lookup, range_check=range_check, tau=tau, chunk=4)
+        w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64).view_as(ao)
+        xs = (p, n, r, b, pw, k)
+        gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True)
+        return ao.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
+
+    ao_a, g_a = grads("analytic")
+    ao_c, g_c = grads("checkpoint")
+    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=0)
+    for ga, gc in zip(g_a, g_c):
+        torch.testing.assert_close(ga, gc, rtol=1e-9, atol=1e-10)
+    if tau > 0:
+        assert all(g.abs().sum() > 0 for g in g_a[:3])
+
+
+def test_double_backward():
+    # the fitter builds Jacobians from two reverse passes (create_graph=True)
+    pos, nrm, P = _grad_inputs(seed=5)
+    k = hemisphere_kernel(3, seed=2, dtype=F64)
+
+    def f(r, b):
+        return ssao(pos, nrm, P, r, b, 1.0, kernel=k, tau=0.3, lookup="bilinear", range_check="hard")
+
+    r = torch.tensor(0.41, dtype=F64, requires_grad=True)
+    b = torch.tensor(0.027, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradgradcheck(f, (r, b), eps=1e-6, atol=1e-5)
+
+
+def test_torch_func_jacrev_matches_autograd():
+    # inside torch.func transforms value checks on wrapped parameters are skipped and the plain
+    # autograd graph is used (no custom Function / checkpoint)
+    pos, nrm, P = wavy(H=5, W=6)
+    k = hemisphere_kernel(4, seed=1, dtype=F64)
+    nz = noise_tile(0, dtype=F64)
+
+    def f(x):
+        return ssao(pos, nrm, P, x[0], x[1], x[2], kernel=k, noise=nz, tau=0.2).flatten()
+
+    x = torch.tensor([0.4, 0.02, 1.3], dtype=F64)
+    J = torch.func.jacrev(f)(x)
+    J_ref = torch.autograd.functional.jacobian(f, x)
+    assert J.shape == (30, 3) and J.abs().sum() > 0
+    torch.testing.assert_close(J, J_ref, rtol=1e-10, atol=1e-12)
+
+
+def test_non_finite_background_values_do_not_leak():
+    pos, nrm, mask, P = step(H=8, W=10)
+    pos, nrm = pos.clone(), nrm.clone()
+    bg = ~mask[0, 0]
+    pos[:, :, bg] = float("nan")
+    nrm[:, :, bg] = float("inf")
+    p = pos.requires_grad_(True)
+    n = nrm.requires_grad_(True)
+    r = torch.tensor(0.5, dtype=F64, requires_grad=True)
+    pw = torch.tensor(1.2, dtype=F64, requires_grad=True)
+    for lookup in ("nearest", "bilinear"):
+        ao = ssao(p, n, P, r, 0.02, pw, samples=8, mask=mask, tau=0.1, lookup=lookup)
+        assert bool(torch.isfinite(ao).all()) and bool((ao[~mask] == 1).all())
+        gp, gn, gr, gpw = torch.autograd.grad(ao.sum(), (p, n, r, pw))
+        for g in (gp, gn, gr, gpw):
+            assert bool(torch.isfinite(g).all())
+        assert bool((gp[:, :, bg] == 0).all())
+    clean = pos.detach().clone()
+    clean[:, :, bg] = 0
+    torch.testing.assert_close(ssao(pos.detach(), nrm.detach(), P, samples=8, mask=mask),
+                               ssao(clean, torch.where(mask, nrm.detach(), 0), P, samples=8, mask=mask),
+                               rtol=0, atol=0)
+
+
+def test_module_float32_matches_function():
+    pos, nrm, P = wavy(dtype=torch.float32)
+    m = SSAO(radius=0.4, samples=8, seed=3)
+    torch.testing.assert_close(m(pos, nrm, P), ssao(pos, nrm, P, 0.4, samples=8, seed=3), rtol=0, atol=1e-6)
