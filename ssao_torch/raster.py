@@ -1,0 +1,788 @@
+"""Triangle rasterization into G-buffers, in plain PyTorch (CPU or CUDA, no custom kernels).
+
+The split follows nvdiffrast:
+
+* :func:`rasterize_fragments` decides **visibility**: for every pixel centre the nearest triangle
+  (piecewise constant, no gradient) and its perspective-correct barycentrics (:class:`Fragments`),
+  which *are* differentiable w.r.t. the vertices and camera, as in nvdiffrast.
+* :func:`interpolate` turns per-vertex attributes into images with those barycentrics; it is
+  differentiable w.r.t. the attributes and the barycentrics, so view-space positions interpolated
+  from the vertices carry the exact gradient of "the surface point seen by this pixel centre"
+  back to ``mesh.vertices`` and ``camera.view`` (away from silhouettes and occlusion edges).
+* :func:`rasterize` does both and fills a :class:`~ssao_torch.gbuffer.GBuffer`.
+
+Rules (conventions: :mod:`ssao_torch.conventions`):
+
+* **Coverage** is decided at pixel centres (pixel ``(i, j)`` at pixel coordinates
+  ``(j + 0.5, i + 0.5)``, row 0 at the top) with float64 edge functions. Each edge function is
+  evaluated in a canonical vertex order, so two triangles sharing an edge evaluate bit-identical
+  (negated) values, and exact ties (a centre exactly on an edge) follow the Direct3D
+  **top-left rule** in the y-down pixel frame: a centre on an edge belongs to the triangle that
+  lies to the right of the edge (a "left" edge) or, for a horizontal edge, below it (a "top" edge).
+  Every pixel centre inside a closed edge-sharing patch is therefore covered exactly once (also
+  at a vertex lying exactly on a pixel centre, and for unwelded meshes whose shared edges repeat
+  the coordinates). The one residual case is float64 rounding for centres within ~1e-16 relative
+  of two different edges at once; the tests find none.
+* **Depth**: nearest wins (largest ``1/w``); depth and face id are resolved together as one
+  packed int64 key (``float32`` bits of ``1/w`` | face id) with ``scatter_reduce(amin)``, so two
+  surfaces closer than ~1e-7 relative depth at a pixel (z-fighting) count as a tie, and ties go to
+  the lower face id.
+* **Near plane**: triangles crossing the near plane are clipped (in clip space, in float64) and
+  only their visible part is rasterized; triangles entirely behind it are skipped. **Far plane**:
+  a pixel whose nearest surface lies beyond ``far`` is background, which is what per-fragment
+  far clipping gives (if the nearest fragment is beyond far, all are).
+* **Barycentrics** are recomputed in float64 only for each pixel's winning face, against the
+  original (unclipped) triangle, from its homogeneous clip coordinates.
+* **Memory** is bounded: a triangle whose pixel bounding box fits 32×32 is tested over that box
+  (rounded up to a power-of-two window per axis); a larger one is split into 16×16 screen tiles that
+  are culled against its edges (tiles entirely inside skip the edge test). Candidates are tested
+  in chunks of at most ``chunk_size`` pixels and triangles are taken in bounded batches, so no
+  ``F×H×W`` tensor is ever formed (the 262k-triangle staircase at 1024×768 peaks at about
+  0.45 GB above the loaded mesh).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._checks import check_choice, check_shape, check_tensor
+from .camera import Camera
+from .gbuffer import GBuffer
+from .mesh import Mesh
+
+__all__ = ["Fragments", "rasterize_fragments", "interpolate", "rasterize", "Rasterizer"]
+
+_WINDOW = 32  # a triangle whose pixel bbox fits in _WINDOW × _WINDOW is one work item
+_TILE = 16  # larger triangles are split into _TILE × _TILE screen tiles, each culled
+# Window sizes (per axis) a bbox/tile extent is rounded up to. Powers of two: <= 36 window shapes,
+# so few (and large) tensor ops; finer steps (1, 2, 3, 4, 6, ...) test fewer pixels but run ~3x
+# more, smaller ops, which costs more than it saves (and stalls badly on an oversubscribed CPU).
+_SIZES = (1, 2, 4, 8, 16, 32)
+_DEFAULT_CHUNK = 1 << 22
+# The largest negative double: ``E > _NEG_TINY`` is exactly ``E >= 0`` for doubles.
+_NEG_TINY = -float(np.nextafter(0.0, 1.0))
+_KEY_BG = torch.iinfo(torch.int64).max
+_INF_BITS = 0x7F800000  # float32 +inf bit pattern
+
+
+@dataclass(frozen=True, eq=False)
+class Fragments:
+    """Visibility of B views of H×W pixels: the nearest face per pixel centre.
+
+    Attributes:
+        face_id: ``(B, 1, H, W)`` int64 index into ``mesh.faces`` of the nearest face; −1 background.
+        bary: ``(B, 3, H, W)`` perspective-correct barycentrics of the pixel centre w.r.t. the face's
+            three vertices (in ``faces`` order; sum to 1); 0 on background. Dtype of the camera.
+            Differentiable w.r.t. ``mesh.vertices`` and the camera matrices (the pixel centre is
+            fixed, the triangle moves), as nvdiffrast's barycentric gradients; visibility
+            (``face_id``) is piecewise constant.
+        mask: ``(B, 1, H, W)`` bool, ``face_id >= 0``.
+    """
+
+    face_id: torch.Tensor
+    bary: torch.Tensor
+    mask: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.face_id.shape[0]
+
+    @property
+    def height(self) -> int:
+        return self.face_id.shape[2]
+
+    @property
+    def width(self) -> int:
+        return self.face_id.shape[3]
+
+
+# ----------------------------------------------------------------------------------------------
+# input checks
+
+
+def _check_inputs(mesh, camera) -> None:
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(camera).__name__}")
+    if mesh.vertices.device != camera.device:
+        raise ValueError(f"mesh: expected vertices on the camera's device {camera.device}, got {mesh.vertices.device}")
+    if mesh.vertices.dtype != camera.dtype:
+        raise TypeError(f"mesh: expected vertices of the camera's dtype {camera.dtype}, got {mesh.vertices.dtype}")
+    if mesh.faces.device != camera.device:
+        raise ValueError(f"mesh: expected faces on the camera's device {camera.device}, got {mesh.faces.device}")
+    if mesh.num_faces >= 2**31:
+        raise ValueError(f"mesh: expected fewer than 2**31 faces, got {mesh.num_faces}")
+
+
+def _check_chunk(chunk_size) -> int:
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int):
+        raise TypeError(f"chunk_size: expected an int, got {type(chunk_size).__name__}")
+    if chunk_size < 1024:
+        raise ValueError(f"chunk_size: expected >= 1024 candidate pixels, got {chunk_size}")
+    return chunk_size
+
+
+# ----------------------------------------------------------------------------------------------
+# triangle setup (float64, detached)
+
+
+def _clip_coords(mesh: Mesh, camera: Camera, *, detach: bool = True) -> torch.Tensor:
+    """``(B, V, 4)`` float64 clip coordinates of the vertices (detached unless ``detach=False``)."""
+    m = camera.proj.double() @ camera.view.double()  # (B, 4, 4)
+    v = mesh.vertices.double()
+    if detach:
+        m, v = m.detach(), v.detach()
+    vh = torch.cat([v, torch.ones_like(v[:, :1])], dim=1)  # (V, 4)
+    return torch.einsum("bij,vj->bvi", m, vh)
+
+
+def _near_clip(clip: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Clip triangles against the near plane ``z + w >= 0`` (one view).
+
+    Args:
+        clip: ``(V, 4)`` float64 clip coordinates.
+        faces: ``(F, 3)`` int64.
+
+    Returns:
+        ``tri (T, 3, 4)`` clip coordinates of the triangles in front (clipped ones replaced by 1 or
+        2 sub-triangles) and ``face (T,)`` int64 their original face index.
+    """
+    X, Y, Wc = clip[:, 0], clip[:, 1], clip[:, 3]
+    # frustum culling: a triangle with all vertices beyond one side plane (a half-space of clip
+    # space, so the whole triangle is beyond it) cannot cover a pixel centre
+    out = torch.stack([X > Wc, X < -Wc, Y > Wc, Y < -Wc], 1)  # (V, 4)
+    vis = ~(out[faces[:, 0]] & out[faces[:, 1]] & out[faces[:, 2]]).any(1)
+    fid = vis.nonzero().squeeze(1)
+    faces = faces[fid]
+    d = clip[:, 2] + Wc  # signed distance to the near plane (clip units)
+    inside = (d >= 0)[faces]  # (F', 3)
+    n_in = inside.sum(1)
+    full = n_in == 3
+    tris = [clip.index_select(0, faces[full].reshape(-1)).view(-1, 3, 4)]
+    ids = [fid[full]]
+    part = (n_in == 1) | (n_in == 2)
+    if bool(part.any()):
+        pf = faces[part]
+        pin = inside[part]
+        pid = fid[part]
+        pn = n_in[part]
+
+        def cut(a, b):  # a inside, b outside: the point on segment ab where d = 0 (canonical order)
+            da, db = d[a], d[b]
+            t = (da / (da - db))[:, None]
+            pa, pb = clip[a], clip[b]
+            return pa + t * (pb - pa)
+
+        # one vertex in: rotate it to slot 0 (cyclic, keeps the winding)
+        one = pn == 1
+        if bool(one.any()):
+            f, ins = pf[one], pin[one]
+            k = ins.long().argmax(1)  # the inside vertex
+            r = torch.stack([k, (k + 1) % 3, (k + 2) % 3], 1)
+            v = f.gather(1, r)
+            a = clip[v[:, 0]]
+            tris.append(torch.stack([a, cut(v[:, 0], v[:, 1]), cut(v[:, 0], v[:, 2])], 1))
+            ids.append(pid[one])
+        two = pn == 2
+        if bool(two.any()):
+            f, ins = pf[two], pin[two]
+            k = (~ins).long().argmax(1)  # the outside vertex, rotated to slot 2
+            r = torch.stack([(k + 1) % 3, (k + 2) % 3, k], 1)
+            v = f.gather(1, r)
+            a, b = clip[v[:, 0]], clip[v[:, 1]]
+            pbc, pac = cut(v[:, 1], v[:, 2]), cut(v[:, 0], v[:, 2])
+            tris.append(torch.stack([a, b, pbc], 1))
+            tris.append(torch.stack([a, pbc, pac], 1))
+            ids += [pid[two], pid[two]]
+    return torch.cat(tris), torch.cat(ids)
+
+
+def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, torch.Tensor] | None:
+    """Screen-space setup of front triangles: edges, tie thresholds, 1/w plane, pixel bbox.
+
+    Args:
+        tri: ``(T, 3, 4)`` float64 clip coordinates with ``w > 0``.
+        face: ``(T,)`` original face ids.
+
+    Returns:
+        a dict of per-triangle tensors (``None`` if nothing is on screen): ``xa, ya, A, B, thr``
+        each ``(T, 3)`` (edge e is ``E = A·(py − ya) − B·(px − xa)`` > ``thr`` inside), ``pa, pb,
+        pc`` ``(T,)`` with ``1/w = pa·px + pb·py + pc``, int64 bbox ``j0, j1, i0, i1``, ``face``,
+        and the packed table ``etab (T, 3, 5)`` = (A, B, thr, xa, ya) per edge used by the hot loop
+        (one row gather per work item).
+    """
+    w = tri[..., 3]
+    x = (tri[..., 0] / w + 1.0) * (0.5 * W)  # pixel coordinates (col), (T, 3)
+    y = (1.0 - tri[..., 1] / w) * (0.5 * H)  # (row), row 0 at the top
+    # pixel-centre bbox: centres c = k + 0.5 inside [min, max]
+    fin = torch.isfinite(x).all(1) & torch.isfinite(y).all(1)
+    j0 = torch.ceil(x.amin(1) - 0.5).clamp(0, W - 1)
+    j1 = torch.floor(x.amax(1) - 0.5).clamp(-1, W - 1)
+    i0 = torch.ceil(y.amin(1) - 0.5).clamp(0, H - 1)
+    i1 = torch.floor(y.amax(1) - 0.5).clamp(-1, H - 1)
+    keep = (fin & (j0 <= j1) & (i0 <= i1)).nonzero().squeeze(1)  # misses no pixel centre
+    if keep.numel() == 0:
+        return None
+    x, y, w, face = x[keep], y[keep], w[keep], face[keep]
+    j0, j1, i0, i1 = j0[keep], j1[keep], i0[keep], i1[keep]
+    X = x.unbind(1)
+    Y = y.unbind(1)
+    # edge e joins vertices (e+1)%3 and (e+2)%3 and is opposite vertex e
+    cols = {k: [] for k in ("A", "B", "thr", "xa", "ya")}
+    ok = torch.ones_like(j0, dtype=torch.bool)
+    for e in range(3):
+        i, j = (e + 1) % 3, (e + 2) % 3
+        # canonical order: a = lexicographically smaller endpoint (x, then y), so that two
+        # triangles sharing the edge evaluate bit-identical edge functions (up to sign)
+        swap = (X[j] < X[i]) | ((X[j] == X[i]) & (Y[j] < Y[i]))
+        xa, ya = torch.where(swap, X[j], X[i]), torch.where(swap, Y[j], Y[i])
+        xb, yb = torch.where(swap, X[i], X[j]), torch.where(swap, Y[i], Y[j])
+        dx, dy = xb - xa, yb - ya
+        sgn = torch.sign(dx * (Y[e] - ya) - dy * (X[e] - xa))  # the opposite vertex tests positive
+        ok &= sgn != 0
+        A, B = sgn * dx, sgn * dy  # E = A (py - ya) - B (px - xa); its gradient (-B, A) points inside
+        tl = (B < 0) | ((B == 0) & (A > 0))  # top-left: interior to the right, or below a horizontal edge
+        cols["A"].append(A)
+        cols["B"].append(B)
+        cols["thr"].append(torch.where(tl, torch.full_like(A, _NEG_TINY), torch.zeros_like(A)))
+        cols["xa"].append(xa)
+        cols["ya"].append(ya)
+    # 1/w plane over the screen
+    iw = 1.0 / w
+    x10, x20, y10, y20 = X[1] - X[0], X[2] - X[0], Y[1] - Y[0], Y[2] - Y[0]
+    w10, w20 = iw[:, 1] - iw[:, 0], iw[:, 2] - iw[:, 0]
+    area = x10 * y20 - x20 * y10
+    ok &= area != 0
+    area = torch.where(area == 0, torch.ones_like(area), area)
+    pa = (w10 * y20 - w20 * y10) / area
+    pb = (x10 * w20 - x20 * w10) / area
+    pc = iw[:, 0] - pa * X[0] - pb * Y[0]
+    ok = ok.nonzero().squeeze(1)
+    if ok.numel() == 0:
+        return None
+    out = {k: torch.stack(v, 1)[ok] for k, v in cols.items()}
+    out.update(pa=pa[ok], pb=pb[ok], pc=pc[ok], face=face[ok],
+               j0=j0[ok].long(), j1=j1[ok].long(), i0=i0[ok].long(), i1=i1[ok].long())
+    out["etab"] = torch.stack([out[k] for k in ("A", "B", "thr", "xa", "ya")], 2)  # (T, 3 edges, 5)
+    return out
+
+
+def _tile_counts(S: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """Per triangle: bbox extent ``w, h``, tile columns ``nx``, and ``small`` (a single window)."""
+    w = S["j1"] - S["j0"] + 1
+    h = S["i1"] - S["i0"] + 1
+    nx = (w + _TILE - 1) // _TILE
+    ny = (h + _TILE - 1) // _TILE
+    small = (w <= _WINDOW) & (h <= _WINDOW)
+    return w, h, nx, ny, small
+
+
+def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+    """Work items: a triangle whose bbox fits a ``_WINDOW`` square is one item; a larger one is split
+    into ``_TILE``-square screen tiles, and tiles entirely outside one of its edges are dropped.
+
+    Args:
+        sel: optional int64 indices of the triangles (into ``S``) to process; default all.
+
+    Returns ``(tri, x0, y0, w, h, full)``: int64 ``(N,)`` triangle index (into ``S``), window origin
+    and extent of each work item, and bool ``full``: a whole ``_TILE × _TILE`` tile inside the
+    triangle by a margin (its pixels need no edge test).
+    """
+    w, h, nx, ny, small = _tile_counts(S)
+    n = nx * ny
+    dev = w.device
+    if sel is None:
+        sel = torch.arange(w.shape[0], device=dev)
+    idx_s = sel[small[sel]]
+    items = [(idx_s, S["j0"][idx_s], S["i0"][idx_s], w[idx_s], h[idx_s], torch.zeros_like(idx_s, dtype=torch.bool))]
+    idx_l = sel[~small[sel]]
+    if idx_l.numel():
+        cnt = n[idx_l]
+        t = torch.repeat_interleave(idx_l, cnt)
+        start = torch.cumsum(cnt, 0) - cnt
+        local = torch.arange(t.shape[0], device=dev) - torch.repeat_interleave(start, cnt)
+        nxt = nx[t]
+        tx, ty = local % nxt, local // nxt
+        x0 = S["j0"][t] + tx * _TILE
+        y0 = S["i0"][t] + ty * _TILE
+        tw = torch.minimum(torch.full_like(x0, _TILE), S["j1"][t] + 1 - x0)
+        th = torch.minimum(torch.full_like(y0, _TILE), S["i1"][t] + 1 - y0)
+        # cull: a tile survives if, for every edge, some corner pixel centre is (nearly) inside
+        cx = torch.stack([x0, x0 + tw - 1], 1).double() + 0.5  # (N, 2)
+        cy = torch.stack([y0, y0 + th - 1], 1).double() + 0.5
+        ok = torch.ones_like(t, dtype=torch.bool)
+        full = torch.ones_like(t, dtype=torch.bool)  # every pixel centre of the tile strictly inside
+        et = S["etab"].index_select(0, t)
+        for e in range(3):
+            A, B, _, xa, ya = et[:, e].unbind(1)
+            ey = A[:, None] * (cy - ya[:, None])  # (N, 2)
+            ex = B[:, None] * (cx - xa[:, None])
+            emax = (ey[:, :, None] - ex[:, None, :]).amax((1, 2))
+            emin = (ey[:, :, None] - ex[:, None, :]).amin((1, 2))
+            tol = 1e-7 * (A.abs() + B.abs())
+            ok &= emax > -tol
+            full &= emin > tol
+        full &= (tw == _TILE) & (th == _TILE)
+        items.append((t[ok], x0[ok], y0[ok], tw[ok], th[ok], full[ok]))
+    return tuple(torch.cat([it[k] for it in items]) for k in range(6))
+
+
+def _fragments(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
+    """Yield ``(tri, col, row)`` int64 triples of covered pixel centres (``tri`` indexes ``S``),
+    chunk by chunk. A pixel may repeat for the same triangle (overlapping windows).
+
+    Triangles are taken in batches of at most ``chunk_size // 16`` candidate windows/tiles, so the
+    work-item tables stay bounded too (many huge triangles would otherwise need many tiles)."""
+    _, _, nx, ny, small = _tile_counts(S)
+    cost = torch.where(small, torch.ones_like(nx), nx * ny)
+    bid = (torch.cumsum(cost, 0) - 1) // max(1024, chunk_size // 16)
+    _, cnt = torch.unique_consecutive(bid, return_counts=True)
+    start = 0
+    for c in cnt.tolist():
+        sel = torch.arange(start, start + c, device=nx.device)
+        start += c
+        yield from _fragments_batch(S, H, W, chunk_size, sel)
+
+
+def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int, sel: torch.Tensor):
+    tri, x0, y0, w, h, full = _work_items(S, H, W, sel)
+    if tri.numel() == 0:
+        return
+    dev = tri.device
+    sizes = torch.tensor(_SIZES, device=dev)
+    kx = torch.minimum(sizes[torch.bucketize(w, sizes)], torch.full_like(w, W))
+    ky = torch.minimum(sizes[torch.bucketize(h, sizes)], torch.full_like(h, H))
+    x0 = torch.minimum(x0, W - kx)  # keep the window on screen (overlap is harmless)
+    y0 = torch.minimum(y0, H - ky)
+    # group by window shape; full tiles (no edge test) form their own groups
+    cls = (ky * (W + 1) + kx) * 2 + full.long()
+    order = torch.argsort(cls)
+    etab = S["etab"]
+    uniq, counts = torch.unique_consecutive(cls[order], return_counts=True)
+    start = 0
+    for u, end in zip(uniq.tolist(), torch.cumsum(counts, 0).tolist()):
+        is_full = bool(u & 1)
+        KY, KX = divmod(u >> 1, W + 1)
+        per = max(1, chunk_size // (KX * KY))
+        ar_x = torch.arange(KX, device=dev)
+        ar_y = torch.arange(KY, device=dev)
+        fx = ar_x.double() + 0.5
+        fy = ar_y.double() + 0.5
+        for c0 in range(start, end, per):
+            sel = order[c0:min(end, c0 + per)]
+            t = tri[sel]
+            ox, oy = x0[sel], y0[sel]
+            if is_full:
+                N = t.shape[0]
+                yield (t[:, None, None].expand(N, KY, KX).reshape(-1),
+                       (ox[:, None, None] + ar_x[None, None, :]).expand(N, KY, KX).reshape(-1),
+                       (oy[:, None, None] + ar_y[None, :, None]).expand(N, KY, KX).reshape(-1))
+                continue
+            px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
+            py = oy.double()[:, None] + fy  # (N, KY)
+            et = etab.index_select(0, t)  # (N, 3, 5)
+            m = None
+            for e in range(3):
+                A, B, thr, xa, ya = et[:, e].unbind(1)
+                ey = A[:, None] * (py - ya[:, None])  # (N, KY)
+                ex = B[:, None] * (px - xa[:, None])  # (N, KX)
+                inside = (ey[:, :, None] - ex[:, None, :]) > thr[:, None, None]
+                m = inside if m is None else m.logical_and_(inside)
+            nz = m.nonzero()
+            if nz.shape[0] == 0:
+                continue
+            n, dy, dx = nz.unbind(1)
+            yield t[n], ox[n] + dx, oy[n] + dy
+        start = end
+
+
+def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
+    """``(H*W,)`` int64 face ids (−1 background) of the nearest triangle per pixel centre."""
+    key = torch.full((H * W,), _KEY_BG, dtype=torch.int64, device=device)
+    pa, pb, pc, face = S["pa"], S["pb"], S["pc"], S["face"]  # 1-D gathers from small arrays
+    for t, col, row in _fragments(S, H, W, chunk_size):
+        iw = pa.index_select(0, t) * (col.double() + 0.5)
+        iw += pb.index_select(0, t) * (row.double() + 0.5)
+        iw += pc.index_select(0, t)
+        iw = iw.float().clamp_(min=1e-30, max=3e38)
+        k = ((_INF_BITS - iw.view(torch.int32).long()) << 32) | face.index_select(0, t)
+        key.scatter_reduce_(0, row * W + col, k, reduce="amin", include_self=True)
+    return torch.where(key == _KEY_BG, torch.full_like(key, -1), key & 0xFFFFFFFF)
+
+
+def _coverage_counts(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_CHUNK) -> torch.Tensor:
+    """``(B, 1, H, W)`` int64: how many distinct faces cover each pixel centre (a test helper for
+    the tie rule: a closed patch of edge-sharing triangles must give exactly 1 inside it)."""
+    _check_inputs(mesh, camera)
+    H, W = camera.height, camera.width
+    clip = _clip_coords(mesh, camera)
+    out = torch.zeros(camera.batch_size, H * W, dtype=torch.int64, device=camera.device)
+    for b in range(camera.batch_size):
+        tri, face = _near_clip(clip[b], mesh.faces)
+        S = _setup(tri, face, H, W) if tri.shape[0] else None
+        if S is None:
+            continue
+        pairs = [(row * W + col) * mesh.num_faces + S["face"][t] for t, col, row in _fragments(S, H, W, chunk_size)]
+        if pairs:
+            u = torch.unique(torch.cat(pairs))
+            out[b].index_add_(0, u // mesh.num_faces, torch.ones_like(u))
+    return out.view(camera.batch_size, 1, H, W)
+
+
+def _pixel_ndc(pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat pixel indices → float64 NDC of their centres (conventions.pixel_centers_ndc)."""
+    j = (pix % W).double()
+    i = (pix // W).double()
+    return 2.0 * (j + 0.5) / W - 1.0, 1.0 - 2.0 * (i + 0.5) / H
+
+
+def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tensor, fid: torch.Tensor,
+                      pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Perspective-correct barycentrics ``(P, 3)`` of pixel centres ``pix`` (flat, in view ``bidx``)
+    w.r.t. faces ``fid``, from ``clip (B, V, 4)`` (differentiable through ``clip``), and a bool
+    ``(P,)``: the surface point lies beyond the far plane (clip ``z > w``; detached).
+
+    With ``v_k = (X, Y, W)`` of the face's clip-space vertices and ``p = (x_ndc, y_ndc, 1)``,
+    ``b_k ∝ (v_{k+1} × v_{k+2}) · p`` (rows of the adjugate), normalised to sum 1; valid for
+    triangles crossing the near plane too (the ray hits the plane in front). Computed as the 2D
+    cross product of ``q = (X − x·W, Y − y·W)`` of vertices ``k+1`` and ``k+2``.
+    """
+    Bn, V = clip.shape[0], clip.shape[1]
+    cols = clip.reshape(Bn * V, 4).t().contiguous()  # (4, B*V): small, contiguous gather sources
+    vi = bidx[:, None] * V + faces[fid]  # (P, 3)
+    g = [[cols[c].index_select(0, vi[:, k]) for c in (0, 1, 3, 2)] for k in range(3)]  # X, Y, W, Z (P,)
+    xn, yn = _pixel_ndc(pix, H, W)
+    # rows (x, y, 1), v_j, v_k: subtracting x·col2 and y·col2 leaves the 2D cross of q_j, q_k
+    qx = [g[k][0] - xn * g[k][2] for k in range(3)]
+    qy = [g[k][1] - yn * g[k][2] for k in range(3)]
+    c = [qx[(k + 1) % 3] * qy[(k + 2) % 3] - qy[(k + 1) % 3] * qx[(k + 2) % 3] for k in range(3)]
+    s = c[0] + c[1] + c[2]
+    s = torch.where(s == 0, torch.ones_like(s), s)
+    b = torch.stack(c, 1) / s[:, None]
+    with torch.no_grad():
+        zw = sum(b[:, k] * (g[k][3] - g[k][2]) for k in range(3))  # clip z − w of the point
+    return b, zw > 0
+
+
+def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_CHUNK) -> Fragments:
+    """Visibility: the nearest face and its barycentrics at every pixel centre.
+
+    ``face_id``/``mask`` are piecewise constant (no gradient); ``bary`` is differentiable w.r.t.
+    ``mesh.vertices`` and ``camera.view``/``camera.proj`` (the pixel centre stays fixed).
+
+    Args:
+        mesh: :class:`~ssao_torch.mesh.Mesh` with ``vertices (V, 3)`` in world units, on the
+            camera's device and of its dtype.
+        camera: :class:`~ssao_torch.camera.Camera` with B views of ``height × width`` pixels.
+        chunk_size: at most this many candidate pixels are tested at once (bounds memory:
+            roughly ``40 × chunk_size`` bytes of temporaries).
+
+    Returns:
+        :class:`Fragments` with ``face_id (B, 1, H, W)`` int64 (−1 background), ``bary (B, 3, H, W)``
+        perspective-correct (0 background) and ``mask (B, 1, H, W)`` bool.
+
+    Coverage, tie rule, depth test and near-plane clipping: see the module docstring.
+
+    >>> import torch
+    >>> from ssao_torch import Camera, Mesh
+    >>> quad = Mesh(torch.tensor([[-1., -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]),
+    ...             torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    >>> cam = Camera.look_at((0., 0., 3.), (0., 0., 0.), (0., 1., 0.), 60., width=8, height=6)
+    >>> frag = rasterize_fragments(quad, cam)
+    >>> frag.face_id.shape, int(frag.mask.sum())
+    (torch.Size([1, 1, 6, 8]), 16)
+    >>> bool(torch.allclose(frag.bary.sum(1)[frag.mask[:, 0]], torch.ones(16)))
+    True
+    """
+    _check_inputs(mesh, camera)
+    chunk_size = _check_chunk(chunk_size)
+    H, W, Bn = camera.height, camera.width, camera.batch_size
+    dev = camera.device
+    clip = _clip_coords(mesh, camera)
+    face_id = torch.full((Bn, H * W), -1, dtype=torch.int64, device=dev)
+    for b in range(Bn):
+        tri, face = _near_clip(clip[b], mesh.faces)
+        S = _setup(tri, face, H, W) if tri.shape[0] else None
+        if S is not None:
+            face_id[b] = _zbuffer(S, H, W, chunk_size, dev)
+    # barycentrics of the winners, differentiable w.r.t. vertices and camera (float64 inside)
+    flat = face_id.reshape(-1)
+    pix = (flat >= 0).nonzero().squeeze(1)
+    bary = torch.zeros(Bn * H * W, 3, dtype=camera.dtype, device=dev)
+    if pix.numel():
+        clip_d = _clip_coords(mesh, camera, detach=False)
+        bidx, pl = pix // (H * W), pix % (H * W)
+        bw, far = _bary_homogeneous(clip_d, mesh.faces, bidx, flat[pix], pl, H, W)
+        if bool(far.any()):  # the far plane: nearest surface beyond it → background (as GL's clip)
+            flat[pix[far]] = -1
+            keep = ~far
+            pix, bw = pix[keep], bw[keep]
+        bary = bary.index_put((pix,), bw.to(camera.dtype))
+    face_id = face_id.view(Bn, 1, H, W)
+    return Fragments(face_id=face_id, bary=bary.view(Bn, H, W, 3).permute(0, 3, 1, 2), mask=face_id >= 0)
+
+
+def interpolate(attr: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -> torch.Tensor:
+    """Interpolate per-vertex attributes over the visible faces (differentiable w.r.t. ``attr``).
+
+    Args:
+        attr: ``(V, C)`` attributes shared by all views, or ``(B, V, C)`` per view (e.g. view-space
+            positions), floating point.
+        faces: ``(F, 3)`` int64 vertex indices (the mesh the fragments were rasterized from).
+        fragments: :class:`Fragments` of B views of H×W pixels.
+
+    Returns:
+        ``(B, C, H, W)`` of ``attr``'s dtype: ``Σ_k bary_k · attr[faces[face_id, k]]`` on covered
+        pixels, 0 on background. Gradients flow to ``attr`` and to ``fragments.bary`` (when it
+        carries a graph).
+
+    >>> import torch
+    >>> from ssao_torch import Camera, Mesh
+    >>> tri = Mesh(torch.tensor([[-1., -1, 0], [1, -1, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2]]))
+    >>> cam = Camera.look_at((0., 0., 3.), (0., 0., 0.), (0., 1., 0.), 60., width=8, height=6)
+    >>> frag = rasterize_fragments(tri, cam)
+    >>> out = interpolate(torch.eye(3), tri.faces, frag)  # bary as an image
+    >>> bool(torch.allclose(out, frag.bary))
+    True
+    """
+    if not isinstance(fragments, Fragments):
+        raise TypeError(f"fragments: expected Fragments, got {type(fragments).__name__}")
+    check_tensor(attr, "attr")
+    Bn, H, W = fragments.batch_size, fragments.height, fragments.width
+    if attr.dim() == 2:
+        V, C = check_shape(attr, "attr", ("V", "C"), floating=True).values()
+        per_view = False
+    elif attr.dim() == 3:
+        bnd = check_shape(attr, "attr", ("B", "V", "C"), floating=True)
+        if bnd["B"] != Bn:
+            raise ValueError(f"attr: expected batch {Bn} (as fragments), got {bnd['B']}")
+        V, C = bnd["V"], bnd["C"]
+        per_view = True
+    else:
+        raise ValueError(f"attr: expected shape (V, C) or (B, V, C), got {tuple(attr.shape)}")
+    check_shape(faces, "faces", ("F", 3), floating=False)
+    if faces.dtype in (torch.bool,):
+        raise TypeError(f"faces: expected an integer tensor, got dtype {faces.dtype}")
+    if faces.device != attr.device or fragments.face_id.device != attr.device:
+        raise ValueError(f"faces/fragments: expected device {attr.device} (as attr), got "
+                         f"{faces.device}/{fragments.face_id.device}")
+    if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= V):
+        raise ValueError(f"faces: expected indices in [0, {V}) (attr has V={V}), got range "
+                         f"[{int(faces.min())}, {int(faces.max())}]")
+    fid = fragments.face_id.reshape(-1)
+    if fid.numel() and int(fid.max()) >= faces.shape[0]:
+        raise ValueError(f"fragments: face_id up to {int(fid.max())} but faces has F={faces.shape[0]}")
+    pix = (fid >= 0).nonzero().squeeze(1)
+    out = attr.new_zeros(Bn * H * W, C)
+    if pix.numel():
+        vi = faces.long()[fid[pix]]  # (P, 3)
+        bflat = fragments.bary.reshape(Bn, 3, H * W).transpose(0, 1).reshape(3, Bn * H * W)
+        bary = [bflat[k].index_select(0, pix).to(attr.dtype) for k in range(3)]  # (P,) each
+        if per_view:
+            vi = vi + (pix // (H * W))[:, None] * V
+            src = attr.reshape(Bn * V, C)
+        else:
+            src = attr
+        # channel by channel from contiguous (V,) columns: cache-friendly gathers, contiguous math
+        colsrc = src.t().contiguous()  # (C, V or B*V)
+        vals = torch.stack([sum(bary[k] * colsrc[c].index_select(0, vi[:, k]) for k in range(3))
+                            for c in range(C)], 1)  # (P, C)
+        out = out.index_put((pix,), vals)
+    return out.view(Bn, H, W, C).permute(0, 3, 1, 2)
+
+
+def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise dot product of ``(P, 3)`` tensors → ``(P,)`` (faster than a reduction over 3)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
+def _normal_matrix(view: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, 3)`` inverse-transpose of the view's linear part (normals world → view)."""
+    return torch.linalg.inv(view[:, :3, :3]).transpose(1, 2)
+
+
+def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
+              chunk_size: int = _DEFAULT_CHUNK) -> GBuffer:
+    """Render a G-buffer: view-space positions, normals, depth, ids, barycentrics, albedo.
+
+    Args:
+        mesh: :class:`~ssao_torch.mesh.Mesh`, ``vertices (V, 3)`` world units, on the camera's
+            device and of its dtype. ``vertex_normals (V, 3)`` is needed for ``normals="vertex"``.
+        camera: :class:`~ssao_torch.camera.Camera`, B views of ``height × width``.
+        normals: ``"geometric"`` (the face normal, constant per face) or ``"vertex"``
+            (``mesh.vertex_normals`` interpolated and renormalised; a zero result falls back to
+            the face normal).
+        chunk_size: see :func:`rasterize_fragments`.
+
+    Returns:
+        :class:`~ssao_torch.gbuffer.GBuffer` (all float fields of the camera's dtype, view space):
+
+        * ``position (B, 3, H, W)``: interpolated view-space position; background 0.
+          Differentiable w.r.t. ``mesh.vertices`` and the camera (through the vertices and the
+          barycentrics; visibility is piecewise constant).
+        * ``normal (B, 3, H, W)``: unit normal, two-sided: flipped per pixel so that
+          ``dot(normal, position) <= 0`` (faces the camera); background 0.
+        * ``depth (B, 1, H, W)``: ``−position.z`` (> 0 where covered); background 0.
+        * ``mask (B, 1, H, W)`` bool; ``face_id (B, 1, H, W)`` int64, −1 background;
+          ``bary (B, 3, H, W)``, 0 background (see :class:`Fragments`).
+        * ``albedo (B, 3, H, W)``: ``mesh.face_colors[face_id]`` if present, else interpolated
+          ``mesh.vertex_colors``; background 0; ``None`` when the mesh has no colours.
+        * ``camera``: the ``camera`` argument.
+
+    No NaN is produced: background values are exact zeros (−1 for ``face_id``).
+
+    >>> import torch
+    >>> from ssao_torch import Camera, Mesh
+    >>> quad = Mesh(torch.tensor([[-1., -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]),
+    ...             torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    >>> cam = Camera.look_at((0., 0., 3.), (0., 0., 0.), (0., 1., 0.), 60., width=8, height=6)
+    >>> g = rasterize(quad, cam)
+    >>> bool(torch.allclose(g.depth[g.mask], torch.full((16,), 3.)))
+    True
+    >>> g.normal[0, :, 3, 4].tolist()
+    [0.0, 0.0, 1.0]
+    """
+    check_choice(normals, "normals", ("geometric", "vertex"))
+    _check_inputs(mesh, camera)
+    if normals == "vertex" and mesh.vertex_normals is None:
+        raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
+    frag = rasterize_fragments(mesh, camera, chunk_size=chunk_size)
+    Bn, H, W = camera.batch_size, camera.height, camera.width
+    view = camera.view
+    vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)  # (V, 4)
+    pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)  # (B, V, 3) view space, differentiable
+    position = interpolate(pv, mesh.faces, frag)
+    mask = frag.mask
+    depth = -position[:, 2:3]
+    # geometric face normals of the visible faces, in view space
+    fid = frag.face_id.reshape(Bn, H * W)
+    pix = (fid.reshape(-1) >= 0).nonzero().squeeze(1)
+    bidx = pix // (H * W)
+    f = fid.reshape(-1)[pix]
+    V, F = mesh.num_vertices, mesh.num_faces
+    # unit geometric normals per face and view (face level: cheaper than per pixel), then per pixel
+    boff = (torch.arange(Bn, device=pix.device) * V)[:, None, None]
+    tv = pv.reshape(Bn * V, 3).index_select(0, (mesh.faces[None] + boff).reshape(-1)).view(Bn * F, 3, 3)
+    ngf = torch.linalg.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])  # (B*F, 3)
+    # (clamp before sqrt: degenerate faces get a zero normal and a zero, not NaN, gradient)
+    ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
+    ng = ngf.index_select(0, bidx * F + f)
+    pos_p = position.permute(0, 2, 3, 1).reshape(Bn * H * W, 3).index_select(0, pix)
+    if normals == "geometric":
+        n = ng
+    else:
+        nv = torch.einsum("bij,vj->bvi", _normal_matrix(view), mesh.vertex_normals)
+        ni = interpolate(nv, mesh.faces, frag).permute(0, 2, 3, 1).reshape(Bn * H * W, 3).index_select(0, pix)
+        nn2 = _dot3(ni, ni)[:, None]
+        n = torch.where(nn2 > 1e-24, ni / nn2.clamp_min(1e-24).sqrt(), ng)
+    flip = _dot3(n, pos_p)[:, None] > 0
+    n = torch.where(flip, -n, n)
+    normal = position.new_zeros(Bn * H * W, 3).index_put((pix,), n)
+    normal = normal.view(Bn, H, W, 3).permute(0, 3, 1, 2)
+    albedo = None
+    if mesh.face_colors is not None:
+        al = position.new_zeros(Bn * H * W, 3).index_put((pix,), mesh.face_colors[f].to(position.dtype))
+        albedo = al.view(Bn, H, W, 3).permute(0, 3, 1, 2)
+    elif mesh.vertex_colors is not None:
+        albedo = interpolate(mesh.vertex_colors.to(position.dtype), mesh.faces, frag)
+    return GBuffer(position=position, normal=normal, depth=depth, mask=mask, face_id=frag.face_id,
+                   bary=frag.bary, albedo=albedo, camera=camera)
+
+
+class Rasterizer(nn.Module):
+    """:func:`rasterize` as a module; it only stores the settings.
+
+    >>> import torch
+    >>> from ssao_torch import Camera, Mesh
+    >>> tri = Mesh(torch.tensor([[-1., -1, 0], [1, -1, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2]]))
+    >>> cam = Camera.look_at((0., 0., 3.), (0., 0., 0.), (0., 1., 0.), 60., width=8, height=6)
+    >>> Rasterizer()(tri, cam).position.shape
+    torch.Size([1, 3, 6, 8])
+    """
+
+    def __init__(self, normals: str = "geometric", chunk_size: int = _DEFAULT_CHUNK):
+        super().__init__()
+        self.normals = check_choice(normals, "normals", ("geometric", "vertex"))
+        self.chunk_size = _check_chunk(chunk_size)
+
+    def forward(self, mesh: Mesh, camera: Camera) -> GBuffer:
+        return rasterize(mesh, camera, normals=self.normals, chunk_size=self.chunk_size)
+
+    def extra_repr(self) -> str:
+        return f"normals={self.normals!r}, chunk_size={self.chunk_size}"
+
+
+# ----------------------------------------------------------------------------------------------
+# slow, obviously correct reference
+
+
+def _rasterize_reference(mesh: Mesh, camera: Camera) -> dict[str, np.ndarray]:
+    """Per-pixel ray casting (numpy, float64): for each pixel centre, intersect its camera ray with
+    every triangle (Möller–Trumbore, closed triangles, so exact edge ties hit both) and keep the
+    nearest hit with view depth in [near, far]. Slow; for tests on small meshes and images.
+
+    Returns a dict of numpy arrays, one view each ``(B, H, W, ...)``: ``face_id`` (−1 background),
+    ``depth`` (linear, 0 background), ``position`` (view space), ``bary`` (w.r.t. the face's
+    vertices), ``margin`` (the smallest barycentric of the hit: near 0 means a pixel on an edge)
+    and ``gap`` (depth difference to the second-nearest distinct hit; ``inf`` if none).
+    """
+    _check_inputs(mesh, camera)
+    H, W = camera.height, camera.width
+    Bn = camera.batch_size
+    V = mesh.vertices.detach().cpu().double().numpy()
+    F = mesh.faces.cpu().numpy()
+    out = {k: [] for k in ("face_id", "depth", "position", "bary", "margin", "gap")}
+    near, far = (t.detach().cpu().double().numpy() for t in camera.near_far)
+    for b in range(Bn):
+        view = camera.view[b].detach().cpu().double().numpy()
+        proj = camera.proj[b].detach().cpu().double().numpy()
+        pv = V @ view[:3, :3].T + view[:3, 3]
+        t0, t1, t2 = pv[F[:, 0]], pv[F[:, 1]], pv[F[:, 2]]
+        e1, e2 = t1 - t0, t2 - t0
+        iproj = np.linalg.inv(proj)
+        fid = np.full((H, W), -1, np.int64)
+        dep = np.zeros((H, W))
+        pos = np.zeros((H, W, 3))
+        bar = np.zeros((H, W, 3))
+        mar = np.zeros((H, W))
+        gap = np.full((H, W), np.inf)
+        for i in range(H):
+            for j in range(W):
+                xn, yn = 2 * (j + 0.5) / W - 1, 1 - 2 * (i + 0.5) / H
+                q = iproj @ np.array([xn, yn, 1.0, 1.0])  # a point on the far plane
+                o = np.zeros(3)
+                d = q[:3] / q[3]
+                # Möller–Trumbore against all triangles at once
+                pvec = np.cross(d, e2)
+                det = (e1 * pvec).sum(1)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    inv = 1.0 / det
+                    tvec = o - t0
+                    u = (tvec * pvec).sum(1) * inv
+                    qvec = np.cross(tvec, e1)
+                    v = (qvec * d).sum(1) * inv
+                    t = (e2 * qvec).sum(1) * inv
+                    hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
+                    z = t * d[2]
+                    hit &= (-z >= near[b]) & (-z <= far[b])
+                if not hit.any():
+                    continue
+                k = np.nonzero(hit)[0]
+                o_ = np.argsort(-z[k], kind="stable")
+                best = k[o_[0]]
+                fid[i, j] = best
+                dep[i, j] = -z[best]
+                pos[i, j] = t[best] * d
+                bb = np.array([1 - u[best] - v[best], u[best], v[best]])
+                bar[i, j] = bb
+                mar[i, j] = bb.min()
+                others = -z[k][o_[1:]]
+                if others.size:
+                    gap[i, j] = others[0] - dep[i, j]
+        for k_, v_ in zip(out, (fid, dep, pos, bar, mar, gap)):
+            out[k_].append(v_)
+    return {k: np.stack(v) for k, v in out.items()}
