@@ -4,21 +4,32 @@ Pipeline (data flows one way): :mod:`~ssao_torch.scenes`/:mod:`~ssao_torch.mesh`
 :mod:`~ssao_torch.camera` → :mod:`~ssao_torch.raster` (G-buffer) → :mod:`~ssao_torch.ssao` →
 :mod:`~ssao_torch.blur` → :mod:`~ssao_torch.shading`; :mod:`~ssao_torch.reference` ray-traces the
 ground truth that :mod:`~ssao_torch.fit` tunes SSAO against. Conventions: :mod:`~ssao_torch.conventions`.
+
+Note: ``ssao_torch.ssao`` is the function; the module is ``importlib.import_module("ssao_torch.ssao")``
+(``from ssao_torch.ssao import ...`` works as usual).
 """
+from .blur import (BilateralBlur, Blur4Tap, BoxBlur4x4, TemporalAccumulation, bilateral_blur, blur_4tap,
+                   box_blur_4x4, temporal_accumulate)
 from .camera import Camera
 from .gbuffer import GBuffer
+from .kernel import hemisphere_kernel, noise_tile, sphere_kernel
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
+from .raster import Fragments, Rasterizer, interpolate, rasterize, rasterize_fragments
 from .scenes import Scene, bundled_scenes, load_scene
+from .shading import BlinnPhongShading, PointLights, random_lights, render_shaded_frame, shade, tone_map
+from .ssao import SSAO, position_from_depth, ssao
 
 __all__ = [
-    "Camera",
-    "GBuffer",
-    "Mesh",
-    "load_mesh",
-    "ground_plane",
-    "merge_meshes",
-    "Scene",
-    "load_scene",
-    "bundled_scenes",
+    # scene input
+    "Camera", "Mesh", "load_mesh", "ground_plane", "merge_meshes", "Scene", "load_scene", "bundled_scenes",
+    # rasterization
+    "GBuffer", "Fragments", "rasterize", "rasterize_fragments", "interpolate", "Rasterizer",
+    # SSAO
+    "ssao", "SSAO", "hemisphere_kernel", "sphere_kernel", "noise_tile", "position_from_depth",
+    # blur
+    "blur_4tap", "box_blur_4x4", "bilateral_blur", "temporal_accumulate",
+    "Blur4Tap", "BoxBlur4x4", "BilateralBlur", "TemporalAccumulation",
+    # shading
+    "PointLights", "random_lights", "shade", "render_shaded_frame", "tone_map", "BlinnPhongShading",
 ]
 __version__ = "0.1.0"
