@@ -15,6 +15,7 @@ from .gbuffer import GBuffer
 from .kernel import hemisphere_kernel, noise_tile, sphere_kernel
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 from .raster import Fragments, Rasterizer, interpolate, rasterize, rasterize_fragments
+from .reference import ReferenceAO, reference_ao, write_reference_outputs
 from .scenes import Scene, bundled_scenes, load_scene
 from .shading import BlinnPhongShading, PointLights, random_lights, render_shaded_frame, shade, tone_map
 from .ssao import SSAO, position_from_depth, ssao
@@ -26,6 +27,8 @@ __all__ = [
     "GBuffer", "Fragments", "rasterize", "rasterize_fragments", "interpolate", "Rasterizer",
     # SSAO
     "ssao", "SSAO", "hemisphere_kernel", "sphere_kernel", "noise_tile", "position_from_depth",
+    # ray-traced reference
+    "reference_ao", "ReferenceAO", "write_reference_outputs",
     # blur
     "blur_4tap", "box_blur_4x4", "bilateral_blur", "temporal_accumulate",
     "Blur4Tap", "BoxBlur4x4", "BilateralBlur", "TemporalAccumulation",

@@ -1,0 +1,135 @@
+"""On-disk cache of ray-traced reference AO images (npz + JSON metadata), verified on every load.
+
+An entry is two files in the cache directory, named by the entry's key (a SHA-256 hex digest of
+everything the result depends on, see :func:`make_key`):
+
+* ``<key>.npz`` holds the arrays (``ao`` and ``stderr``, float64 ``(B, 1, H, W)``: a round trip is
+  exact whatever the caller's dtype);
+* ``<key>.json`` holds the metadata: the key, the fields it was made from, the SHA-256 of the npz
+  file's bytes, the arrays' shapes and the format version.
+
+:func:`load_entry` returns ``None`` (and the caller recomputes) unless *all* of these hold: both
+files exist and parse, the JSON's key and fields equal the requested ones, the npz bytes hash to
+the recorded digest, the arrays have the expected names, shapes and dtype, and every value is
+finite and in [0, 1]. A corrupt, tampered or mismatching entry is therefore never used silently:
+a ``UserWarning`` says why it was rejected. Writes are atomic (temporary file + ``os.replace``).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["CACHE_FORMAT_VERSION", "make_key", "load_entry", "save_entry", "entry_paths"]
+
+CACHE_FORMAT_VERSION = 2
+_ARRAYS = ("ao", "stderr")
+
+
+def _canonical(fields: dict) -> str:
+    return json.dumps(fields, sort_keys=True, separators=(",", ":"), allow_nan=True)
+
+
+def make_key(fields: dict) -> str:
+    """SHA-256 hex digest of a JSON-serialisable ``fields`` dict (sorted keys; ``inf`` allowed)."""
+    return hashlib.sha256(_canonical(fields).encode()).hexdigest()
+
+
+def entry_paths(cache_dir, key: str) -> tuple[Path, Path]:
+    """``(npz_path, json_path)`` of the entry ``key`` in ``cache_dir``."""
+    d = Path(cache_dir)
+    return d / f"{key}.npz", d / f"{key}.json"
+
+
+def _reject(path: Path, why: str) -> None:
+    warnings.warn(f"reference cache: ignoring entry {path.name}: {why}; recomputing", UserWarning, stacklevel=3)
+    return None
+
+
+def load_entry(cache_dir, key: str, fields: dict, shape: tuple[int, ...]) -> dict[str, np.ndarray] | None:
+    """Load and verify the entry ``key``; ``None`` if it is absent or fails any check.
+
+    Args:
+        cache_dir: the cache directory.
+        key: ``make_key(fields)``.
+        fields: the fields the key was made from (compared with the stored ones).
+        shape: expected shape of every array, ``(B, 1, H, W)``.
+
+    Returns:
+        ``{"ao": (B, 1, H, W) float64, "stderr": (B, 1, H, W) float64}`` or ``None``.
+    """
+    npz_path, json_path = entry_paths(cache_dir, key)
+    if not npz_path.is_file() and not json_path.is_file():
+        return None
+    if not (npz_path.is_file() and json_path.is_file()):
+        return _reject(npz_path, "one of its two files (.npz/.json) is missing")
+    try:
+        meta = json.loads(json_path.read_text())
+    except (OSError, ValueError) as e:
+        return _reject(json_path, f"unreadable metadata ({type(e).__name__})")
+    if not isinstance(meta, dict):
+        return _reject(json_path, "metadata is not a JSON object")
+    if meta.get("format_version") != CACHE_FORMAT_VERSION:
+        return _reject(json_path, f"format version {meta.get('format_version')!r} != {CACHE_FORMAT_VERSION}")
+    if meta.get("key") != key:
+        return _reject(json_path, "stored key does not match the file name")
+    if _canonical(meta.get("fields")) != _canonical(fields):
+        return _reject(json_path, "stored fields do not match the request")
+    try:
+        raw = npz_path.read_bytes()
+    except OSError as e:
+        return _reject(npz_path, f"unreadable data ({type(e).__name__})")
+    if hashlib.sha256(raw).hexdigest() != meta.get("npz_sha256"):
+        return _reject(npz_path, "data checksum mismatch (file modified or truncated)")
+    try:
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile/numpy raise many types on corrupt data
+        return _reject(npz_path, f"corrupt npz ({type(e).__name__})")
+    if sorted(arrays) != sorted(_ARRAYS):
+        return _reject(npz_path, f"arrays {sorted(arrays)} != {sorted(_ARRAYS)}")
+    for k in _ARRAYS:
+        a = arrays[k]
+        if a.shape != tuple(shape) or a.dtype != np.float64:
+            return _reject(npz_path, f"{k}: shape/dtype {a.shape}/{a.dtype} != {tuple(shape)}/float64")
+        if not (np.isfinite(a).all() and a.min(initial=0.0) >= 0.0 and a.max(initial=0.0) <= 1.0):
+            return _reject(npz_path, f"{k}: values outside [0, 1] or non-finite")
+    return arrays
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def save_entry(cache_dir, key: str, fields: dict, arrays: dict[str, np.ndarray], extra: dict | None = None) -> Path:
+    """Write the entry ``key`` (npz first, then the JSON that vouches for it); return the npz path.
+
+    ``extra`` is stored in the JSON for humans (timings, ray counts) and not checked on load.
+    """
+    npz_path, json_path = entry_paths(cache_dir, key)
+    npz_path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.ascontiguousarray(arrays[k], dtype=np.float64) for k in _ARRAYS})
+    raw = buf.getvalue()
+    _atomic_write(npz_path, raw)
+    meta = {"format_version": CACHE_FORMAT_VERSION, "key": key, "fields": fields,
+            "npz_sha256": hashlib.sha256(raw).hexdigest(),
+            "shapes": {k: list(np.shape(arrays[k])) for k in _ARRAYS}, "info": extra or {}}
+    _atomic_write(json_path, json.dumps(meta, indent=1, sort_keys=True, allow_nan=True).encode())
+    return npz_path

@@ -1,0 +1,810 @@
+"""Ray-traced ambient-occlusion ground truth (Intel Embree through ``embreex``).
+
+Definition
+----------
+For each covered pixel with first-hit point ``p`` (world space) and two-sided geometric normal
+``n`` (the face normal flipped to face the camera)::
+
+    AO_ref(p) = 1 − (1/π) ∫_{hemisphere(n)} V_d(p, ω) cos θ dω
+
+``V_d(p, ω) = 1`` when a ray from ``p + ε·n`` in direction ``ω`` hits any geometry within the max
+distance ``d`` (``d = inf`` allowed). With cosine-weighted directions (pdf ``cos θ / π``) the
+integral is the probability of a hit, so the estimate is ``AO = 1 − k / spp`` for ``k`` occluded
+rays out of ``spp``. ``1`` = unoccluded; background pixels are ``1`` (standard error ``0``).
+
+Surface points
+--------------
+``p`` is reconstructed in float64 from the G-buffer's ``face_id`` and ``bary``:
+``p = Σ_k bary_k · mesh.vertices[mesh.faces[face_id, k]]`` — it lies exactly on the (float32)
+triangle that Embree intersects, which is more precise than mapping ``gbuffer.position`` back
+through the inverse view matrix. ``n`` is the face's normal ``(v1 − v0) × (v2 − v0)`` normalised,
+flipped so that ``dot(n, eye − p) > 0`` (``eye`` from ``camera.view``). Options: ``normals="shading"``
+(hemisphere around the bary-interpolated ``mesh.vertex_normals``) or ``"gbuffer"``
+(``gbuffer.normal`` mapped to world space); both are flipped to the side of the geometric ``n``.
+The ray *origin* is always offset along the geometric ``n``; with a shading normal, rays that dip
+below the geometric tangent plane can hit the surface itself and count as occluded.
+
+Ray-origin offset ε
+-------------------
+Embree works in float32, where a point at distance ``|p|`` from the world origin carries a rounding
+error of about ``|p|·2⁻²⁴``. The default offset is
+``ε = 1e-5 · D + 2⁻¹⁶ · max(|p_x|, |p_y|, |p_z|)`` with ``D`` the mesh's bounding-box diagonal:
+scene-relative, and at least 128 float32 ulps of the point's coordinates (Sponza: ε ≈ 0.7 mm in a
+16.6 m high room). ``offset=`` overrides it (world units). Distances ``d`` are measured from the
+offset origin. On a plane the offset cannot bias anything (the upper hemisphere never returns to the
+plane); near a concave corner it hides occluders closer than ε.
+
+Sampler (version :data:`SAMPLER_VERSION`)
+-----------------------------------------
+Each pixel gets two uniforms ``ξ1, ξ2 ∈ [0, 1)`` from a counter-based hash (SplitMix64) of
+``(seed, b·H·W + row·W + col)``, so results do not depend on chunking or thread count, and a
+fixed seed reproduces bit for bit. ``sampler="lattice"`` (default) uses the Cranley–Patterson
+rotated Fibonacci lattice: sample ``j = 0..spp−1`` has ``u_j = (j + ξ1)/spp`` (stratified) and
+azimuth ``φ_j = 2π(j·g + ξ2)`` (``g = (√5 − 1)/2``); ``"random"`` draws iid ``u, φ/2π`` per ray from
+the same hash. The direction is ``sqrt(u)·(cos φ·t + sin φ·b) + sqrt(1 − u)·n`` (Malley's method:
+cosine-weighted, i.e. uniform on the unit disk), with the tangent frame ``(t, b)`` of Duff et al.
+(2017, "Building an orthonormal basis, revisited"). Every sample is unbiased over the random shift.
+
+Standard error
+--------------
+``stderr = sqrt(q (1 − q) / (spp − 1))`` with ``q = k / spp`` the occluded fraction: the usual
+estimate of the standard error of a mean of ``spp`` iid Bernoulli samples (sample variance with
+Bessel's correction, divided by ``spp``). It is exact in expectation for ``sampler="random"``; for
+the stratified lattice the true error is smaller, so the estimate is conservative. It is 0 where
+all rays agree (e.g. an open plane, or a closed room with ``d = inf``).
+
+Performance
+-----------
+Rays are traced in chunks of about ``chunk_rays`` rays (bounded memory: about 56 bytes per ray
+per thread, 3.5 MiB per thread at the default 2¹⁶, plus ~100 bytes per covered pixel) by ``num_threads`` threads (``embreex`` releases the GIL during traversal; the vectorised
+float32 numpy direction generation releases it too). A tqdm bar shows on long runs.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import threading
+import time
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._checks import check_choice, check_shape
+from .camera import Camera
+from .gbuffer import GBuffer
+from .mesh import Mesh
+
+__all__ = [
+    "SAMPLER_VERSION",
+    "reference_ao",
+    "reference_ao_loop",
+    "ReferenceAO",
+    "write_reference_outputs",
+    "cosine_directions",
+    "default_offset",
+    "embree_gbuffer",
+]
+
+SAMPLER_VERSION = 1
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+_NORMALS = ("geometric", "shading", "gbuffer")
+_SAMPLERS = ("lattice", "random")
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+# ----------------------------------------------------------------------------------------------
+# Hashing (counter-based randomness), frames, directions
+# ----------------------------------------------------------------------------------------------
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64 finaliser on a uint64 array (wrapping arithmetic)."""
+    with np.errstate(over="ignore"):
+        z = x + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+
+def _hash_uniform(seed: int, keys: np.ndarray, stream: int) -> np.ndarray:
+    """Uniforms in [0, 1) (float64, 53 bits) from ``(seed, key, stream)``; ``keys`` uint64 array."""
+    s = _splitmix64(np.array([seed, stream], dtype=np.uint64))
+    with np.errstate(over="ignore"):
+        h = _splitmix64(_splitmix64(keys.astype(np.uint64) ^ s[0]) + s[1])
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def _pixel_shifts(seed: int, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The per-pixel Cranley–Patterson shifts ``(ξ1, ξ2)``, each ``(N,)`` float64 in [0, 1)."""
+    return _hash_uniform(seed, keys, 0), _hash_uniform(seed, keys, 1)
+
+
+def _ray_uniforms(seed: int, keys: np.ndarray, spp: int) -> tuple[np.ndarray, np.ndarray]:
+    """iid per-ray uniforms ``(u, v)`` of shape ``(N, spp)`` for ``sampler="random"``."""
+    k = keys.astype(np.uint64)[:, None] * np.uint64(spp) + np.arange(spp, dtype=np.uint64)[None, :]
+    return _hash_uniform(seed, k, 2), _hash_uniform(seed, k, 3)
+
+
+def _onb(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Duff et al. (2017) orthonormal basis: unit ``n (N, 3)`` → tangents ``t, b (N, 3)``."""
+    x, y, z = n[:, 0], n[:, 1], n[:, 2]
+    sign = np.where(z >= 0, 1.0, -1.0).astype(n.dtype)
+    a = -1.0 / (sign + z)
+    bb = x * y * a
+    t = np.stack((1.0 + sign * x * x * a, sign * bb, -sign * x), axis=1)
+    b = np.stack((bb, sign + y * y * a, -y), axis=1)
+    return t, b
+
+
+def cosine_directions(normal, spp: int, seed: int = 0, *, sampler: str = "lattice", keys=None) -> torch.Tensor:
+    """The reference's cosine-weighted hemisphere directions (for inspection and tests).
+
+    Args:
+        normal: ``(N, 3)`` unit normals (world space), a tensor or array.
+        spp: directions per normal (>= 1).
+        seed: the sampler seed (int >= 0).
+        sampler: ``"lattice"`` or ``"random"`` (see the module docstring).
+        keys: optional ``(N,)`` int pixel keys (``b·H·W + row·W + col``); default ``0..N−1``.
+
+    Returns:
+        ``(N, spp, 3)`` float64 unit directions with ``dot(ω, n) >= 0``, computed the slow direct way
+        (no frame folding), in the same order as :func:`reference_ao_loop` uses them.
+
+    >>> d = cosine_directions(torch.tensor([[0., 0., 1.]]), 1024)
+    >>> bool((d[..., 2] >= 0).all()), round(float(d[..., 2].mean()), 2)  # E[cos θ] = 2/3
+    (True, 0.67)
+    """
+    n = np.asarray(torch.as_tensor(normal).detach().cpu().double().numpy() if isinstance(normal, torch.Tensor)
+                   else normal, dtype=np.float64)
+    if n.ndim != 2 or n.shape[1] != 3:
+        raise ValueError(f"normal: expected shape (N, 3), got {tuple(n.shape)}")
+    spp = _check_int(spp, "spp", 1)
+    seed = _check_int(seed, "seed", 0)
+    check_choice(sampler, "sampler", _SAMPLERS)
+    keys = np.arange(n.shape[0], dtype=np.uint64) if keys is None else np.asarray(keys, dtype=np.uint64)
+    out = np.empty((n.shape[0], spp, 3))
+    for i in range(n.shape[0]):
+        out[i] = _pixel_directions_loop(n[i], spp, seed, int(keys[i]), sampler)
+    return torch.from_numpy(out)
+
+
+def _pixel_directions_loop(n: np.ndarray, spp: int, seed: int, key: int, sampler: str) -> np.ndarray:
+    """``(spp, 3)`` float64 directions of one pixel, straight from the sampler's definition."""
+    t, b = _onb(n[None, :])
+    t, b = t[0], b[0]
+    k = np.array([key], dtype=np.uint64)
+    if sampler == "lattice":
+        xi1, xi2 = (float(v[0]) for v in _pixel_shifts(seed, k))
+        us = [(j + xi1) / spp for j in range(spp)]
+        vs = [j * _GOLDEN + xi2 for j in range(spp)]
+    else:
+        u, v = _ray_uniforms(seed, k, spp)
+        us, vs = list(u[0]), list(v[0])
+    out = np.empty((spp, 3))
+    for j in range(spp):
+        r, z, phi = math.sqrt(us[j]), math.sqrt(max(0.0, 1.0 - us[j])), 2.0 * math.pi * vs[j]
+        out[j] = r * math.cos(phi) * t + r * math.sin(phi) * b + z * n
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Input checks and surface reconstruction
+# ----------------------------------------------------------------------------------------------
+
+def _check_int(v, name: str, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
+    if v < lo:
+        raise ValueError(f"{name}: expected an int >= {lo}, got {v}")
+    return int(v)
+
+
+def _check_distance(d) -> float:
+    if isinstance(d, torch.Tensor):
+        if d.numel() != 1:
+            raise ValueError(f"max_distance: expected a scalar, got shape {tuple(d.shape)}")
+        d = float(d.detach().cpu())
+    if isinstance(d, bool) or not isinstance(d, (int, float, np.floating, np.integer)):
+        raise TypeError(f"max_distance: expected a float (world units, inf allowed), got {type(d).__name__}")
+    d = float(d)
+    if math.isnan(d) or d <= 0:
+        raise ValueError(f"max_distance: expected > 0 (world units, inf allowed), got {d}")
+    return d
+
+
+def default_offset(points: np.ndarray, diagonal: float) -> np.ndarray:
+    """The default ray-origin offset ε per point: ``1e-5·diagonal + 2⁻¹⁶·max|p|`` (world units).
+
+    Args:
+        points: ``(N, 3)`` world-space points.
+        diagonal: the mesh's bounding-box diagonal (world units).
+
+    Returns:
+        ``(N,)`` float64 offsets.
+    """
+    return 1e-5 * float(diagonal) + np.abs(points).max(axis=1) * 2.0 ** -16
+
+
+def _validate(mesh, gbuffer, camera):
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
+    if not isinstance(gbuffer, GBuffer):
+        raise TypeError(f"gbuffer: expected a ssao_torch.GBuffer, got {type(gbuffer).__name__}")
+    cam = camera if camera is not None else gbuffer.camera
+    if cam is None:
+        raise ValueError("camera: expected a Camera (gbuffer.camera is None and no camera= was given)")
+    if not isinstance(cam, Camera):
+        raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(cam).__name__}")
+    sz = check_shape(gbuffer.face_id, "gbuffer.face_id", ("B", 1, "H", "W"), floating=False)
+    B, H, W = sz["B"], sz["H"], sz["W"]
+    check_shape(gbuffer.bary, "gbuffer.bary", (B, 3, H, W), floating=True)
+    check_shape(gbuffer.mask, "gbuffer.mask", (B, 1, H, W))
+    if gbuffer.mask.dtype != torch.bool:
+        raise TypeError(f"gbuffer.mask: expected dtype torch.bool, got {gbuffer.mask.dtype}")
+    if (cam.width, cam.height) != (W, H):
+        raise ValueError(f"camera: expected image size {W}x{H} (as gbuffer), got {cam.width}x{cam.height}")
+    if cam.batch_size not in (1, B):
+        raise ValueError(f"camera: expected batch 1 or {B} (as gbuffer), got {cam.batch_size}")
+    fid = gbuffer.face_id.detach().cpu()
+    F = mesh.num_faces
+    if fid.numel() and (int(fid.min()) < -1 or int(fid.max()) >= F):
+        raise ValueError(f"gbuffer.face_id: expected values in [-1, {F}) for a mesh of {F} faces, "
+                         f"got range [{int(fid.min())}, {int(fid.max())}]")
+    mask = gbuffer.mask.detach().cpu()
+    if not torch.equal(mask, fid >= 0):
+        raise ValueError(f"gbuffer.mask: expected mask == (face_id >= 0), got {int((mask != (fid >= 0)).sum())} "
+                         "disagreeing pixels")
+    return cam, B, H, W
+
+
+def _surface(mesh: Mesh, gbuffer: GBuffer, cam: Camera, normals: str):
+    """Covered pixels → keys ``(N,)`` uint64, world points ``p``, geometric ``ng`` and hemisphere ``nh`` (float64)."""
+    B, _, H, W = gbuffer.face_id.shape
+    fid = gbuffer.face_id.detach().cpu().reshape(-1).numpy()
+    keys = np.flatnonzero(fid >= 0)
+    if keys.size == 0:
+        e = np.zeros((0, 3))
+        return keys.astype(np.uint64), e, e, e
+    f = fid[keys]
+    bview, pix = keys // (H * W), keys % (H * W)
+    bary = gbuffer.bary.detach().cpu().double().permute(0, 2, 3, 1).reshape(-1, 3).numpy()[keys]
+    if not np.isfinite(bary).all():
+        raise ValueError(f"gbuffer.bary: expected finite values on covered pixels, got {int((~np.isfinite(bary)).any(1).sum())} bad pixels")
+    V = mesh.vertices.detach().cpu().double().numpy()
+    tri = V[mesh.faces.cpu().numpy()[f]]  # (N, 3, 3)
+    p = np.einsum("nk,nkc->nc", bary, tri)
+    ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    views = cam.view.detach().cpu().double().numpy()
+    if views.shape[0] == 1:
+        views = np.repeat(views, B, axis=0)
+    eye = np.linalg.inv(views)[:, :3, 3]
+    to_eye = eye[bview] - p
+    need_gb = normals == "gbuffer"
+    ln = np.linalg.norm(ng, axis=1)
+    degenerate = ln <= 1e-300
+    if degenerate.any() or need_gb:
+        check_shape(gbuffer.normal, "gbuffer.normal", (B, 3, H, W), floating=True)
+        nv = gbuffer.normal.detach().cpu().double().permute(0, 2, 3, 1).reshape(-1, 3).numpy()[keys]
+        nw = np.einsum("nji,nj->ni", views[bview, :3, :3], nv)  # M^T n_view
+        nwl = np.linalg.norm(nw, axis=1, keepdims=True)
+        if not (np.isfinite(nw).all() and (nwl > 0).all()):
+            raise ValueError("gbuffer.normal: expected finite non-zero normals on covered pixels")
+        nw = nw / nwl
+    if degenerate.any():  # a hit on a zero-area face: fall back to the G-buffer's normal
+        ng[degenerate] = nw[degenerate]
+        ln = np.where(degenerate, 1.0, ln)
+    ng = ng / ln[:, None]
+    ng = np.where((np.einsum("nc,nc->n", ng, to_eye) < 0)[:, None], -ng, ng)
+    if normals == "geometric":
+        nh = ng
+    else:
+        if normals == "shading":
+            if mesh.vertex_normals is None:
+                raise ValueError("normals: 'shading' needs mesh.vertex_normals, got a mesh without them "
+                                 "(load it with load_mesh(..., vertex_normals=True))")
+            vn = mesh.vertex_normals.detach().cpu().double().numpy()[mesh.faces.cpu().numpy()[f]]
+            nh = np.einsum("nk,nkc->nc", bary, vn)
+        else:
+            nh = nw
+        nl = np.linalg.norm(nh, axis=1, keepdims=True)
+        bad = ~(np.isfinite(nl[:, 0]) & (nl[:, 0] > 1e-12))
+        nh = np.where(bad[:, None], ng, nh / np.where(bad[:, None], 1.0, nl))
+        nh = np.where((np.einsum("nc,nc->n", nh, ng) < 0)[:, None], -nh, nh)
+    return keys.astype(np.uint64), p, ng, nh
+
+
+# ----------------------------------------------------------------------------------------------
+# Embree
+# ----------------------------------------------------------------------------------------------
+
+_SCENES: "OrderedDict[str, tuple]" = OrderedDict()
+_SCENES_LOCK = threading.Lock()
+
+
+def _embree_scene(mesh: Mesh, key: str | None = None):
+    """A committed ``embreex`` scene of ``mesh`` (cached per process by content hash, 4 entries)."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    key = key or mesh.content_hash()
+    with _SCENES_LOCK:
+        if key in _SCENES:
+            _SCENES.move_to_end(key)
+            return _SCENES[key][0]
+        v = np.ascontiguousarray(mesh.vertices.detach().cpu().numpy(), dtype=np.float32)
+        f = np.ascontiguousarray(mesh.faces.cpu().numpy(), dtype=np.int32)
+        scene = rtcore_scene.EmbreeScene()
+        geom = TriangleMesh(scene, v, f)
+        z = np.zeros((1, 3), np.float32)
+        scene.run(z, np.array([[0, 0, 1]], np.float32), query="OCCLUDED")  # commits (not thread-safe)
+        _SCENES[key] = (scene, geom, v, f)
+        while len(_SCENES) > 4:
+            _SCENES.popitem(last=False)
+        return scene
+
+
+def _occluded_ids(scene, origins: np.ndarray, directions: np.ndarray, max_distance: float) -> np.ndarray:
+    """Raw embreex OCCLUDED query: ``(N,)`` int32, ``0`` where a hit lies within d, ``-1`` where none.
+
+    ``origins``/``directions`` are ``(N, 3)`` float32 (any strides). The far distance goes in as
+    a scalar (embreex fills every ray's ``tfar``; it does not check the length of an array).
+    """
+    dists = None if math.isinf(max_distance) else float(np.float32(max_distance))
+    return scene.run(origins, directions, dists=dists, query="OCCLUDED")
+
+
+def _occluded(scene, origins: np.ndarray, directions: np.ndarray, max_distance: float) -> np.ndarray:
+    """Embree OCCLUDED query: ``(N, 3)`` float32 origins/directions → ``(N,)`` bool (hit within d)."""
+    return _occluded_ids(scene, origins, directions, max_distance) != -1
+
+
+def _default_threads() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class _Tracer:
+    """Fast path: chunked float32 direction generation + Embree OCCLUDED, per thread buffers."""
+
+    def __init__(self, scene, org, t, b, n, delta, spp, sampler, seed, keys, max_distance):
+        self.scene = scene
+        c32 = lambda x: np.ascontiguousarray(x.T, dtype=np.float32)  # (3, N) planar
+        self.orgT, self.tT, self.bT, self.nT = c32(org), c32(t), c32(b), c32(n)
+        self.delta, self.spp, self.sampler, self.seed, self.keys = delta, spp, sampler, seed, keys
+        self.max_distance = max_distance
+        j = np.arange(spp, dtype=np.float64)
+        self.a = (j / spp).astype(np.float32)[None, :]
+        ang = 2.0 * np.pi * np.mod(j * _GOLDEN, 1.0)
+        self.c = np.cos(ang).astype(np.float32)[None, :]
+        self.s = np.sin(ang).astype(np.float32)[None, :]
+        self.local = threading.local()
+        self.gen_time = 0.0
+        self.trace_time = 0.0
+        self._lock = threading.Lock()
+
+    def _buffers(self, P: int):
+        L = self.local
+        if getattr(L, "cap", 0) < P:
+            n = P * self.spp
+            L.cap = P
+            L.org = np.empty(3 * n, np.float32)  # planar (3, P, S): x-plane, y-plane, z-plane
+            L.dir = np.empty(3 * n, np.float32)
+            L.tmp3 = np.empty(3 * n, np.float32)
+            L.tmp = [np.empty(n, np.float32) for _ in range(3)]
+        return L
+
+    def directions(self, lo: int, hi: int, L) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and directions of pixels ``lo:hi`` as ``(P·S, 3)`` float32 views of planar buffers."""
+        P, S = hi - lo, self.spp
+        n = P * S
+        org = L.org[: 3 * n].reshape(3, P, S)
+        np.copyto(org, self.orgT[:, lo:hi, None])
+        u, r, z = (tm[:n].reshape(P, S) for tm in L.tmp)
+        if self.sampler == "lattice":
+            np.add(self.a, self.delta[lo:hi, None], out=u)
+            c, s = self.c, self.s
+        else:
+            uu, vv = _ray_uniforms(self.seed, self.keys[lo:hi], S)
+            u[...] = np.minimum(uu, 1.0 - 2.0 ** -24)
+            phi = (2.0 * np.pi) * vv
+            c, s = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
+        np.sqrt(u, out=r)
+        np.subtract(np.float32(1.0), u, out=z)  # u <= 1 after float32 rounding: no clamp needed
+        np.sqrt(z, out=z)
+        d = L.dir[: 3 * n].reshape(3, P, S)
+        tmp = L.tmp3[: 3 * n].reshape(3, P, S)
+        np.multiply(self.tT[:, lo:hi, None], c, out=d)  # r (cos φ t + sin φ b) + z n, per plane
+        np.multiply(self.bT[:, lo:hi, None], s, out=tmp)
+        np.add(d, tmp, out=d)
+        np.multiply(d, r, out=d)
+        np.multiply(self.nT[:, lo:hi, None], z, out=tmp)
+        np.add(d, tmp, out=d)
+        return org.reshape(3, n).T, d.reshape(3, n).T
+
+    def __call__(self, lo: int, hi: int) -> tuple[int, int, np.ndarray]:
+        L = self._buffers(hi - lo)
+        t0 = time.perf_counter()
+        org, dirs = self.directions(lo, hi, L)
+        t1 = time.perf_counter()
+        occ = _occluded_ids(self.scene, org, dirs, self.max_distance)  # 0 occluded, -1 free
+        t2 = time.perf_counter()
+        with self._lock:
+            self.gen_time += t1 - t0
+            self.trace_time += t2 - t1
+        return lo, hi, occ.reshape(hi - lo, self.spp).sum(axis=1, dtype=np.int32) + self.spp
+
+
+def _frames(nh: np.ndarray, xi2: np.ndarray | None):
+    """Tangent frame per point; for the lattice the azimuth shift 2π·ξ2 is folded into it (float32)."""
+    t, b = _onb(nh)
+    if xi2 is not None:
+        ca, sa = np.cos(2 * np.pi * xi2)[:, None], np.sin(2 * np.pi * xi2)[:, None]
+        t, b = ca * t + sa * b, -sa * t + ca * b
+    f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)
+    return f32(t), f32(b), f32(nh)
+
+
+def _hash_tensor(*ts: torch.Tensor) -> str:
+    h = hashlib.sha256()
+    for t in ts:
+        a = t.detach().cpu()
+        a = a.double() if a.is_floating_point() else a.long()
+        h.update(str(tuple(a.shape)).encode())
+        h.update(np.ascontiguousarray(a.numpy()).tobytes())
+    return h.hexdigest()
+
+
+def _cache_fields(mesh, mesh_hash, gbuffer, cam, B, H, W, d, spp, seed, normals, sampler, offset) -> dict:
+    fields = {
+        "what": "ssao_torch.reference_ao", "sampler_version": SAMPLER_VERSION, "mesh": mesh_hash,
+        "camera": _hash_tensor(cam.view, cam.proj), "batch": B, "width": W, "height": H,
+        "gbuffer": _hash_tensor(gbuffer.face_id, gbuffer.bary),
+        "max_distance": "inf" if math.isinf(d) else repr(float(d)), "spp": spp, "seed": seed,
+        "normals": normals, "sampler": sampler, "offset": None if offset is None else repr(float(offset)),
+    }
+    if normals == "shading":
+        fields["vertex_normals"] = _hash_tensor(mesh.vertex_normals)
+    if normals == "gbuffer":
+        fields["gbuffer_normal"] = _hash_tensor(gbuffer.normal)
+    return fields
+
+
+def _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera):
+    cam, B, H, W = _validate(mesh, gbuffer, camera)
+    d = _check_distance(max_distance)
+    spp = _check_int(spp, "spp", 2)
+    seed = _check_int(seed, "seed", 0)
+    if seed >= 2 ** 63:
+        raise ValueError(f"seed: expected an int < 2**63, got {seed}")
+    check_choice(normals, "normals", _NORMALS)
+    check_choice(sampler, "sampler", _SAMPLERS)
+    if offset is not None:
+        ok = not isinstance(offset, bool) and isinstance(offset, (int, float, np.integer, np.floating))
+        if not (ok and math.isfinite(offset) and offset >= 0):
+            raise ValueError(f"offset: expected None or a finite float >= 0 (world units), got {offset!r}")
+    return cam, B, H, W, d, spp, seed
+
+
+def _finish(occ_count, keys, B, H, W, spp, like: torch.Tensor, return_stderr: bool):
+    ao = np.ones(B * H * W, np.float64)
+    se = np.zeros(B * H * W, np.float64)
+    q = occ_count.astype(np.float64) / spp
+    ao[keys.astype(np.int64)] = 1.0 - q
+    se[keys.astype(np.int64)] = np.sqrt(q * (1.0 - q) / (spp - 1))
+    dtype = like.dtype if like.is_floating_point() else torch.float32
+    to = lambda a: torch.from_numpy(a.reshape(B, 1, H, W)).to(device=like.device, dtype=dtype)
+    return (to(ao), to(se)) if return_stderr else to(ao)
+
+
+# ----------------------------------------------------------------------------------------------
+# Public API
+# ----------------------------------------------------------------------------------------------
+
+def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, seed: int = 0, *,
+                 return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
+                 offset: float | None = None, camera: Camera | None = None, cache_dir=None,
+                 num_threads: int | None = None, chunk_rays: int = 1 << 16, progress: bool | None = None,
+                 stats: dict | None = None):
+    """Ray-traced ambient occlusion of every covered G-buffer pixel (Embree, cosine-weighted).
+
+    See the module docstring for the exact definition, the sampler, the offset ε and the error
+    estimate.
+
+    Args:
+        mesh: the :class:`~ssao_torch.mesh.Mesh` the G-buffer was rendered from (world space).
+        gbuffer: a :class:`~ssao_torch.gbuffer.GBuffer` of B views, H×W; only ``face_id``
+            ``(B, 1, H, W)``, ``bary`` ``(B, 3, H, W)`` and ``mask`` ``(B, 1, H, W)`` are read
+            (plus ``normal`` for ``normals="gbuffer"``).
+        max_distance: occluder distance ``d`` in world units, ``> 0``; ``math.inf`` for unbounded.
+        spp: rays per pixel (>= 2).
+        seed: sampler seed (int in [0, 2**63)); same inputs + seed → bit-identical output.
+        return_stderr: also return the per-pixel standard-error estimate.
+        normals: hemisphere normal: ``"geometric"`` (two-sided face normal, default), ``"shading"``
+            (interpolated ``mesh.vertex_normals``) or ``"gbuffer"`` (``gbuffer.normal``).
+        sampler: ``"lattice"`` (rotated Fibonacci lattice, default) or ``"random"`` (iid).
+        offset: ray-origin offset ε in world units (default: :func:`default_offset`).
+        camera: the camera if ``gbuffer.camera`` is None (batch 1 or B, same H×W).
+        cache_dir: directory of the on-disk cache (:mod:`ssao_torch.cache`), ``None`` = no cache.
+            The key hashes the mesh, camera, G-buffer (face ids and barycentrics), resolution, d,
+            spp, seed, sampler, normals, offset and :data:`SAMPLER_VERSION`.
+        num_threads: tracing threads (default: the CPUs this process may use).
+        chunk_rays: about this many rays per work item (memory ~56 B per ray per thread).
+        progress: tqdm bar: ``None`` = only for runs of >= 2·10⁷ rays on a terminal.
+        stats: optional dict filled with timings (``gen_s``, ``trace_s`` summed over threads,
+            ``wall_s``), ``rays``, ``threads`` and ``cache`` (``"hit"``/``"miss"``/``"off"``).
+
+    Returns:
+        ``ao``: ``(B, 1, H, W)`` in [0, 1] on ``gbuffer``'s device and float dtype (1 = unoccluded,
+        background 1); with ``return_stderr=True`` the tuple ``(ao, stderr)``, ``stderr``
+        ``(B, 1, H, W)`` ≥ 0 (background 0). Not differentiable (a fixed target).
+
+    Raises:
+        TypeError / ValueError: naming the argument, for wrong types, shapes or values.
+
+    >>> from ssao_torch import Camera, GBuffer, Mesh
+    >>> import torch
+    >>> plane = Mesh(torch.tensor([[-9., 0, -9], [9, 0, -9], [9, 0, 9], [-9, 0, 9]]),
+    ...              torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    >>> cam = Camera.look_at((0., 2., 0.), (0., 0., 0.), (0., 0., -1.), 30., 1, 1)
+    >>> fid = torch.zeros(1, 1, 1, 1, dtype=torch.int64)
+    >>> bary = torch.tensor([1 / 3, 1 / 3, 1 / 3]).reshape(1, 3, 1, 1)
+    >>> z = torch.zeros(1, 3, 1, 1)
+    >>> gb = GBuffer(z, z, z[:, :1], fid >= 0, fid, bary, camera=cam)
+    >>> ao, se = reference_ao(plane, gb, max_distance=float("inf"), spp=64, return_stderr=True)
+    >>> ao.item(), se.item()  # an open plane is unoccluded
+    (1.0, 0.0)
+    """
+    t_start = time.perf_counter()
+    cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
+    nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
+    chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
+    like = gbuffer.bary
+    shape = (B, 1, H, W)
+    mesh_hash = mesh.content_hash()
+    st = stats if stats is not None else {}
+    st.update(gen_s=0.0, trace_s=0.0, rays=0, threads=nt, cache="off")
+
+    key = fields = None
+    if cache_dir is not None:
+        from . import cache as _cache
+
+        fields = _cache_fields(mesh, mesh_hash, gbuffer, cam, B, H, W, d, spp, seed, normals, sampler, offset)
+        key = _cache.make_key(fields)
+        hit = _cache.load_entry(cache_dir, key, fields, shape)
+        if hit is not None:
+            st.update(cache="hit", wall_s=time.perf_counter() - t_start)
+            dtype = like.dtype
+            ao = torch.from_numpy(hit["ao"]).to(device=like.device, dtype=dtype)
+            se = torch.from_numpy(hit["stderr"]).to(device=like.device, dtype=dtype)
+            return (ao, se) if return_stderr else ao
+        st["cache"] = "miss"
+
+    keys, p, ng, nh = _surface(mesh, gbuffer, cam, normals)
+    N = keys.shape[0]
+    counts = np.zeros(N, np.int64)
+    if N:
+        eps = default_offset(p, mesh.diagonal()) if offset is None else np.full(N, float(offset))
+        org = np.ascontiguousarray(p + eps[:, None] * ng, dtype=np.float32)
+        xi1, xi2 = _pixel_shifts(seed, keys)
+        t, b, n = _frames(nh, xi2 if sampler == "lattice" else None)
+        delta = (xi1 / spp).astype(np.float32)
+        scene = _embree_scene(mesh, mesh_hash)
+        tracer = _Tracer(scene, org, t, b, n, delta, spp, sampler, seed, keys, d)
+        P = max(1, chunk_rays // spp)
+        ranges = [(lo, min(N, lo + P)) for lo in range(0, N, P)]
+        total = N * spp
+        from tqdm.auto import tqdm
+
+        disable = (None if total >= 2e7 else True) if progress is None else (not progress)
+        with tqdm(total=total, unit="ray", unit_scale=True, desc="reference AO", disable=disable, leave=False) as bar:
+            if nt == 1 or len(ranges) == 1:
+                for lo, hi in ranges:
+                    lo, hi, c = tracer(lo, hi)
+                    counts[lo:hi] = c
+                    bar.update((hi - lo) * spp)
+            else:
+                ex = ThreadPoolExecutor(max_workers=nt)
+                try:
+                    futs = [ex.submit(tracer, lo, hi) for lo, hi in ranges]
+                    for fu in as_completed(futs):
+                        lo, hi, c = fu.result()
+                        counts[lo:hi] = c
+                        bar.update((hi - lo) * spp)
+                finally:  # on an error or Ctrl-C, drop the queued chunks instead of tracing them
+                    ex.shutdown(wait=True, cancel_futures=True)
+        st.update(gen_s=tracer.gen_time, trace_s=tracer.trace_time, rays=total)
+    ao64, se64 = _finish(counts, keys, B, H, W, spp, torch.empty(0, dtype=torch.float64), True)
+    st["wall_s"] = time.perf_counter() - t_start
+    if cache_dir is not None:
+        from . import cache as _cache
+
+        _cache.save_entry(cache_dir, key, fields, {"ao": ao64.numpy(), "stderr": se64.numpy()},
+                          extra={k: v for k, v in st.items() if k != "cache"})
+    dtype = like.dtype if like.is_floating_point() else torch.float32
+    ao, se = ao64.to(device=like.device, dtype=dtype), se64.to(device=like.device, dtype=dtype)
+    return (ao, se) if return_stderr else ao
+
+
+def _moller_trumbore_any(o: np.ndarray, dirs: np.ndarray, tri: np.ndarray, tmax: float) -> np.ndarray:
+    """Brute force, float64: does ray ``o + t·dirs[i]`` (``0 < t <= tmax``) hit any triangle? ``(S,)`` bool."""
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]  # (F, 3)
+    pv = np.cross(dirs[:, None, :], e2[None, :, :])  # (S, F, 3)
+    det = np.einsum("sfc,fc->sf", pv, e1)
+    ok = np.abs(det) > 1e-300
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = (o[None, :] - v0)  # (F, 3)
+    u = np.einsum("sfc,fc->sf", pv, tv) * inv
+    qv = np.cross(tv, e1)  # (F, 3)
+    v = np.einsum("sc,fc->sf", dirs, qv) * inv
+    t = np.einsum("fc,fc->f", e2, qv)[None, :] * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t <= tmax)
+    return hit.any(axis=1)
+
+
+def reference_ao_loop(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, seed: int = 0, *,
+                      return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
+                      offset: float | None = None, camera: Camera | None = None):
+    """Slow, obviously correct reference of :func:`reference_ao` (tiny meshes and images only).
+
+    Same arguments, definition and outputs as :func:`reference_ao` (no cache, no threads), but a
+    per-pixel Python loop: the point and normal from the face's vertices and the barycentrics,
+    each direction straight from the sampler's formula (:func:`cosine_directions`, float64, no
+    frame folding), and intersections by brute-force Möller–Trumbore against every triangle in
+    float64 — no Embree. It differs from the fast path only on rays that graze an edge or pass
+    within float32 rounding of the distance ``d``.
+    """
+    cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
+    keys, p, ng, nh = _surface(mesh, gbuffer, cam, normals)
+    tris = mesh.vertices.detach().cpu().double().numpy()[mesh.faces.cpu().numpy()]
+    diag = mesh.diagonal()
+    counts = np.zeros(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        eps = float(default_offset(p[i:i + 1], diag)[0]) if offset is None else float(offset)
+        o = p[i] + eps * ng[i]
+        dirs = _pixel_directions_loop(nh[i], spp, seed, int(keys[i]), sampler)
+        counts[i] = int(_moller_trumbore_any(o, dirs, tris, d).sum())
+    return _finish(counts, keys, B, H, W, spp, gbuffer.bary, return_stderr)
+
+
+def embree_gbuffer(mesh: Mesh, camera: Camera, *, dtype=torch.float32) -> GBuffer:
+    """A ray-cast G-buffer: Embree first hits of rays from the eye through every pixel centre.
+
+    For tests, benchmarks and cross-checking the rasterizer. Pixel centres follow
+    :func:`~ssao_torch.conventions.pixel_centers_ndc`; the ray through pixel (i, j) goes from the
+    camera centre towards the unprojected NDC point (float64 matrices, float32 Embree rays). Hits
+    with a view depth outside the camera's [near, far] count as background (like a clipping
+    rasterizer). ``position``/``normal`` are view space, recomputed in float64 from the hit face and
+    barycentrics; the normal is the two-sided geometric one (``dot(normal, position) <= 0``).
+
+    Args:
+        mesh: world-space mesh.
+        camera: B views of H×W.
+        dtype: float dtype of the returned buffers (on ``mesh``'s device).
+
+    Returns:
+        :class:`~ssao_torch.gbuffer.GBuffer` with ``camera`` set and no albedo.
+    """
+    from .conventions import pixel_centers_ndc
+
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
+    if not isinstance(camera, Camera):
+        raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(camera).__name__}")
+    B, H, W = camera.batch_size, camera.height, camera.width
+    scene = _embree_scene(mesh)
+    V = mesh.vertices.detach().cpu().double().numpy()
+    Fc = mesh.faces.cpu().numpy()
+    view = camera.view.detach().cpu().double().numpy()
+    proj = camera.proj.detach().cpu().double().numpy()
+    near, far = (t.detach().cpu().double().numpy() for t in camera.near_far)
+    ndc = pixel_centers_ndc(H, W, dtype=torch.float64).reshape(-1, 2).numpy()
+    out = {k: np.zeros((B, c, H * W)) for k, c in (("position", 3), ("normal", 3), ("bary", 3))}
+    fid_all = np.full((B, 1, H * W), -1, np.int64)
+    for bi in range(B):
+        inv = np.linalg.inv(proj[bi] @ view[bi])
+        eye = np.linalg.inv(view[bi])[:3, 3]
+        clip = np.concatenate([ndc, np.ones((H * W, 1)), np.ones((H * W, 1))], axis=1)  # far plane
+        pw = clip @ inv.T
+        pw = pw[:, :3] / pw[:, 3:]
+        dirs = pw - eye
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        res = scene.run(np.ascontiguousarray(np.broadcast_to(eye, dirs.shape), dtype=np.float32),
+                        np.ascontiguousarray(dirs, dtype=np.float32), query="INTERSECT", output=True)
+        fid = res["primID"].astype(np.int64)
+        ok = fid >= 0
+        bary = np.stack((1.0 - res["u"] - res["v"], res["u"], res["v"]), axis=1).astype(np.float64)
+        tri = V[Fc[np.where(ok, fid, 0)]]
+        p = np.einsum("nk,nkc->nc", bary, tri)
+        pv = p @ view[bi][:3, :3].T + view[bi][:3, 3]
+        ok &= (-pv[:, 2] >= near[bi]) & (-pv[:, 2] <= far[bi])
+        ng = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) @ view[bi][:3, :3].T
+        ng /= np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-300)
+        ng = np.where((np.einsum("nc,nc->n", ng, pv) > 0)[:, None], -ng, ng)
+        okc = ok[:, None]
+        out["position"][bi] = np.where(okc, pv, 0.0).T
+        out["normal"][bi] = np.where(okc, ng, 0.0).T
+        out["bary"][bi] = np.where(okc, bary, 0.0).T
+        fid_all[bi, 0] = np.where(ok, fid, -1)
+    dev = mesh.device
+    t = lambda a, c: torch.from_numpy(a.reshape(B, c, H, W)).to(device=dev, dtype=dtype)
+    pos = t(out["position"], 3)
+    face_id = torch.from_numpy(fid_all.reshape(B, 1, H, W)).to(dev)
+    return GBuffer(position=pos, normal=t(out["normal"], 3), depth=-pos[:, 2:3], mask=face_id >= 0,
+                   face_id=face_id, bary=t(out["bary"], 3), camera=camera)
+
+
+class ReferenceAO(nn.Module):
+    """Thin module around :func:`reference_ao`: stores the settings, ``forward(mesh, gbuffer)``.
+
+    Args: as :func:`reference_ao` (``max_distance``, ``spp``, ``seed`` and the keyword options).
+    """
+
+    def __init__(self, max_distance, spp: int = 256, seed: int = 0, **options):
+        super().__init__()
+        self.max_distance = _check_distance(max_distance)
+        self.spp = _check_int(spp, "spp", 2)
+        self.seed = _check_int(seed, "seed", 0)
+        self.options = dict(options)
+
+    def forward(self, mesh: Mesh, gbuffer: GBuffer):
+        return reference_ao(mesh, gbuffer, self.max_distance, self.spp, self.seed, **self.options)
+
+    def extra_repr(self) -> str:
+        return f"max_distance={self.max_distance}, spp={self.spp}, seed={self.seed}, options={self.options}"
+
+
+def write_reference_outputs(ao: torch.Tensor, stderr: torch.Tensor | None, out_dir, stem: str,
+                            *, metadata: dict | None = None) -> dict[str, list[Path] | Path]:
+    """Write a reference AO result as 8-bit grey PNGs (one per view) and one npz (+ optional JSON).
+
+    Args:
+        ao: ``(B, 1, H, W)`` AO in [0, 1] (1 = white = unoccluded); written linearly, no gamma.
+        stderr: ``(B, 1, H, W)`` standard errors or ``None``.
+        out_dir: directory (created).
+        stem: file-name stem: ``<stem>.png`` for B = 1, else ``<stem>_view<b>.png``;
+            ``<stem>.npz`` holds float32 ``ao`` (and ``stderr``), both ``(B, 1, H, W)``.
+        metadata: JSON-serialisable dict written to ``<stem>.json``.
+
+    Returns:
+        ``{"png": [paths], "npz": path}`` (and ``"json": path`` with metadata).
+    """
+    from PIL import Image
+
+    check_shape(ao, "ao", ("B", 1, "H", "W"), floating=True)
+    if stderr is not None:
+        check_shape(stderr, "stderr", tuple(ao.shape), floating=True)
+    if not isinstance(stem, str) or not stem or "/" in stem or "\\" in stem:
+        raise ValueError(f"stem: expected a non-empty file-name stem without path separators, got {stem!r}")
+    a = ao.detach().cpu().float().numpy()
+    if not np.isfinite(a).all():
+        raise ValueError(f"ao: expected finite values, got {int((~np.isfinite(a)).sum())} non-finite")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    B = a.shape[0]
+    pngs = []
+    for bi in range(B):
+        img = (np.clip(a[bi, 0], 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        path = out_dir / (f"{stem}.png" if B == 1 else f"{stem}_view{bi}.png")
+        Image.fromarray(img).save(path)
+        pngs.append(path)
+    arrays = {"ao": a}
+    if stderr is not None:
+        s = stderr.detach().cpu().float().numpy()
+        if not np.isfinite(s).all():
+            raise ValueError("stderr: expected finite values")
+        arrays["stderr"] = s
+    npz = out_dir / f"{stem}.npz"
+    np.savez_compressed(npz, **arrays)
+    out: dict = {"png": pngs, "npz": npz}
+    if metadata is not None:
+        jp = out_dir / f"{stem}.json"
+        jp.write_text(json.dumps(metadata, indent=1, sort_keys=True, default=str))
+        out["json"] = jp
+    return out
