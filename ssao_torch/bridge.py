@@ -155,7 +155,7 @@ def jacobian_double_vjp(f: Callable[[torch.Tensor], torch.Tensor], x: torch.Tens
 
 
 class TorchResidualBridge:
-    """Wraps a torch residual ``r(x, args) -> (N,)`` float64 as a JAX function, built ONCE.
+    r"""Wraps a torch residual ``r(x, args) -> (N,)`` float64 as a JAX function, built ONCE.
 
     Args:
         residual: ``residual(x, args) -> r`` with ``x``: ``(P,)`` float64 tensor (the parameters),
