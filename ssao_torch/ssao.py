@@ -20,8 +20,9 @@ here, as the shader does) and the ``S`` kernel offsets ``k`` (tangent space, uni
 Documented deviations from the literal GLSL (all are cases where GLSL yields NaN or garbage):
 
 * **Background texels** never occlude. They are read as a constant depth ``z_bg`` far behind the
-  scene: ``z_bg = −2^ceil(log2(d_max + (|k|_max + 100)·radius_max + |bias|_max + 1))`` with ``d_max``
-  the largest covered depth of the batch (a power of two, so it is locally constant in the inputs).
+  scene: ``z_bg = −2^ceil(log2(d_max + (|k|_max + 100)·radius + |bias| + 1))`` with ``d_max``
+  the largest covered depth of *that view* (a power of two, so it is locally constant in the inputs;
+  per view, so a view's AO never depends on the other views in the batch).
   With ``"nearest"`` a background texel therefore fails both the depth test and the range check;
   with ``"bilinear"`` a sample whose footprint is partly on background reads a depth pulled toward
   ``z_bg``, so it occludes only while the background weight is below about 1 % (the same as a real
@@ -213,14 +214,16 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
 # ----------------------------------------------------------------------------------------------
 
 def _background_z(position, tex_z, covered, radius, bias, kernel) -> torch.Tensor:
-    """The constant view z that background texels read as (0-d, detached, a negative power of two)."""
+    """The constant view z that each view's background texels read as: ``(B, 1, 1, 1)``, detached,
+    negative powers of two. Per view, so a view's result never depends on the rest of the batch."""
+    B = position.shape[0]
     zero = position.new_zeros(())
-    d_pos = torch.where(covered, -position[:, 2:3].detach(), zero).amax()
-    d_tex = torch.where(covered, -tex_z.detach(), zero).amax()
+    d_pos = torch.where(covered, -position[:, 2:3].detach(), zero).amax(dim=(1, 2, 3))
+    d_tex = torch.where(covered, -tex_z.detach(), zero).amax(dim=(1, 2, 3))
     kmax = kernel.detach().norm(dim=1).amax()
-    margin = (kmax + _BG_MARGIN) * radius.detach().amax() + bias.detach().abs().amax()
+    margin = (kmax + _BG_MARGIN) * radius.detach().reshape(-1).expand(B) + bias.detach().abs().reshape(-1).expand(B)
     v = torch.maximum(d_pos, d_tex).clamp_min(0) + margin + 1.0
-    return -torch.exp2(torch.ceil(torch.log2(v)))
+    return -torch.exp2(torch.ceil(torch.log2(v))).reshape(B, 1, 1, 1)
 
 
 def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -704,7 +707,7 @@ def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *,
                        range_check, lookup, tau, mask, depth)
     B, _, H, W = position.shape
     tex_t = position[:, 2:3] if depth is None else -depth
-    z_bg = float(_background_z(position, tex_t, covered, radius, bias, kernel))
+    z_bgs = _background_z(position, tex_t, covered, radius, bias, kernel).reshape(-1).tolist()
     dbl = lambda x: x.detach().to("cpu", torch.float64)
     pos, nrm, P, cov = dbl(position).tolist(), dbl(normal).tolist(), dbl(proj).tolist(), covered.cpu().tolist()
     texz = dbl(tex_t).tolist()
@@ -722,7 +725,7 @@ def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *,
         return a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
 
     for b in range(B):
-        r_, b_ = rad[b], bia[b]
+        r_, b_, z_bg = rad[b], bia[b], z_bgs[b]
         tex = [[texz[b][0][i][j] if cov[b][0][i][j] else z_bg for j in range(W)] for i in range(H)]
 
         def fetch(row, col):

@@ -660,3 +660,18 @@ def test_module_float32_matches_function():
     pos, nrm, P = wavy(dtype=torch.float32)
     m = SSAO(radius=0.4, samples=8, seed=3)
     torch.testing.assert_close(m(pos, nrm, P), ssao(pos, nrm, P, 0.4, samples=8, seed=3), rtol=0, atol=1e-6)
+
+
+def test_view_result_does_not_depend_on_the_rest_of_the_batch():
+    # a view with background pixels, batched with a far-away wall: background texels must read the
+    # same (per-view) background depth either way (review finding: z_bg was batch-wide)
+    pos, nrm, mask, P = step(H=24, W=32)
+    pos2, nrm2, mask2, P2 = wall(H=24, W=32, z=-45.0)
+    assert not bool(mask.all())
+    for seed in range(4):
+        kw = dict(radius=0.5, samples=64, lookup="bilinear", kernel_shape="sphere", range_check="none",
+                  seed=seed, bias=0.0)
+        alone = ssao(pos, nrm, P, mask=mask, **kw)
+        both = ssao(torch.cat((pos, pos2)), torch.cat((nrm, nrm2)), torch.cat((P, P2)),
+                       mask=torch.cat((mask, mask2)), **kw)
+        assert torch.equal(alone, both[:1])
