@@ -134,8 +134,20 @@ class Camera:
         return torch.linalg.inv(self.view)[:, :3, 3]
 
     @property
+    def is_perspective(self) -> bool:
+        """True when every ``proj`` has the OpenGL perspective's last row ``(0, 0, −1, 0)`` (w = −z).
+
+        The rasterizer, the reference and :attr:`near_far` need it; an orthographic ``proj`` is refused there.
+        """
+        last = torch.tensor([0.0, 0.0, -1.0, 0.0], dtype=self.dtype, device=self.device)
+        return bool((self.proj[:, 3] == last).all())
+
+    @property
     def near_far(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B,)`` near and far distances recovered from ``proj`` (OpenGL perspective)."""
+        """``(B,)`` near and far distances recovered from ``proj`` (OpenGL perspective only)."""
+        if not self.is_perspective:
+            raise ValueError(f"proj: expected OpenGL perspective matrices (last row (0, 0, -1, 0)), "
+                             f"got last row(s) {self.proj[:, 3].tolist()}")
         a, b = self.proj[:, 2, 2], self.proj[:, 2, 3]
         return b / (a - 1.0), b / (a + 1.0)
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_choice
+from ._checks import check_choice, check_shape
 
-__all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "KERNEL_SHAPES"]
+__all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "noise_texture_for_gl", "KERNEL_SHAPES"]
 
 KERNEL_SHAPES = ("hemisphere", "sphere")
 
@@ -117,3 +117,29 @@ def noise_tile(seed: int = 0, *, dtype=torch.float32, device=None) -> torch.Tens
     u = torch.rand(4, 4, 2, generator=_generator(seed + _NOISE_SEED_OFFSET), dtype=torch.float64)
     t = torch.cat((2.0 * u - 1.0, torch.zeros(4, 4, 1, dtype=torch.float64)), dim=-1)
     return t.to(device=device, dtype=dtype)
+
+
+def noise_texture_for_gl(noise: torch.Tensor, height: int) -> torch.Tensor:
+    """The 4×4 tile laid out as an OpenGL texture, so an engine rotates the same pixels as here.
+
+    Here pixel ``(i, j)`` (row ``i`` from the **top**) uses ``noise[i % 4, j % 4]``. A GLSL shader
+    samples its ``GL_REPEAT`` noise texture at ``TexCoords · (W/4, H/4)``, i.e. texel row
+    ``r % 4`` with ``r = H − 1 − i`` counted from the **bottom**. So texture row ``t`` (the
+    ``t``-th row passed to ``glTexImage2D``, bottom first) must hold ``noise[(H − 1 − t) % 4]``.
+
+    Args:
+        noise: ``(4, 4, 3)`` tile (e.g. :func:`noise_tile`).
+        height: the framebuffer height ``H`` in pixels the SSAO pass runs at.
+
+    Returns:
+        ``(4, 4, 3)``: ``out[t, s]`` = texel (s, t) of the GL texture (row 0 = bottom row).
+
+    >>> n = noise_tile(0)
+    >>> bool((noise_texture_for_gl(n, 8)[0] == n[3]).all())   # H = 8: bottom texture row = tile row 3
+    True
+    """
+    check_shape(noise, "noise", (4, 4, 3), floating=True)
+    if isinstance(height, bool) or not isinstance(height, int) or height < 1:
+        raise ValueError(f"height: expected an int >= 1, got {height!r}")
+    rows = [(height - 1 - t) % 4 for t in range(4)]
+    return noise[rows]

@@ -114,6 +114,9 @@ def _check_inputs(mesh, camera) -> None:
         raise TypeError(f"mesh: expected vertices of the camera's dtype {camera.dtype}, got {mesh.vertices.dtype}")
     if mesh.faces.device != camera.device:
         raise ValueError(f"mesh: expected faces on the camera's device {camera.device}, got {mesh.faces.device}")
+    if not camera.is_perspective:
+        raise ValueError("camera: expected OpenGL perspective projections (proj[:, 3] = (0, 0, -1, 0): the "
+                         f"depth test keys on 1/w), got proj[:, 3] = {camera.proj[:, 3].tolist()}")
     if mesh.num_faces >= 2**31:
         raise ValueError(f"mesh: expected fewer than 2**31 faces, got {mesh.num_faces}")
 

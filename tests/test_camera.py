@@ -91,3 +91,18 @@ def test_explicit_matrix_bad_input():
         Camera(view=torch.eye(4).expand(2, 4, 4), proj=torch.eye(4).expand(3, 4, 4), width=4, height=4)
     with pytest.raises(TypeError, match="view"):
         Camera(view=[[1.0]], proj=torch.eye(4), width=4, height=4)
+
+
+def test_orthographic_projection_is_refused_where_perspective_is_assumed():
+    from ssao_torch import Mesh, rasterize
+
+    ortho = torch.eye(4)
+    ortho[2, 2] = -0.1
+    cam = Camera(view=torch.eye(4), proj=ortho, width=4, height=4)
+    assert not cam.is_perspective
+    mesh = Mesh(torch.tensor([[0.0, 0.0, -1.0], [1.0, 0.0, -1.0], [0.0, 1.0, -1.0]]), torch.tensor([[0, 1, 2]]))
+    with pytest.raises(ValueError, match="perspective"):
+        rasterize(mesh, cam)
+    with pytest.raises(ValueError, match="proj"):
+        cam.near_far
+    assert Camera.look_at((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, 4, 4).is_perspective

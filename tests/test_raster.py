@@ -281,7 +281,7 @@ def test_camera_inside_closed_box_sees_walls_everywhere(eye, target):
     cam = Camera.look_at(eye, target, (0.0, 1.0, 0.0), 100.0, 40, 30, near=0.05, dtype=torch.float64)
     g = rasterize(mesh, cam)
     assert bool(g.mask.all())
-    assert int(_coverage_counts(mesh, cam).max()) <= 2  # only box corners/edges between walls
+    assert int(_coverage_counts(mesh, cam).max()) == 1  # shared wall edges covered exactly once
     # positions lie on the box, normals unit and facing the camera (inward)
     pw = torch.einsum("ij,bjhw->bihw", torch.linalg.inv(cam.view[0])[:3, :3], g.position) + \
         torch.linalg.inv(cam.view[0])[:3, 3, None, None]

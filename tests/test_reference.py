@@ -181,7 +181,7 @@ def test_fast_path_matches_bruteforce_loop(small_scene, sampler, d):
     diff = (fast - slow).abs()
     # identical rays up to float32 rounding: at most one grazing ray per pixel may flip
     assert float(diff.max()) <= 1.0 / spp + 1e-6
-    assert float((diff > 0).float().mean()) <= 0.1
+    assert int((diff > 0).sum()) <= 1
     assert bool(((fast > 0) & (fast < 1)).any())  # the scene is not trivial
     assert bool((fast[~gb.mask] == 1).all()) and bool((se_f[~gb.mask] == 0).all())
 

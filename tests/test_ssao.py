@@ -675,3 +675,15 @@ def test_view_result_does_not_depend_on_the_rest_of_the_batch():
         both = ssao(torch.cat((pos, pos2)), torch.cat((nrm, nrm2)), torch.cat((P, P2)),
                        mask=torch.cat((mask, mask2)), **kw)
         assert torch.equal(alone, both[:1])
+
+
+@pytest.mark.parametrize("H", [5, 8, 13, 16])
+def test_noise_texture_for_gl_rotates_the_same_pixels(H):
+    from ssao_torch.kernel import noise_texture_for_gl
+
+    n = noise_tile(3)
+    tex = noise_texture_for_gl(n, H)
+    for i in range(H):  # row from the top here; GL row from the bottom is H - 1 - i, texel row (H-1-i) % 4
+        assert torch.equal(tex[(H - 1 - i) % 4], n[i % 4])
+    with pytest.raises(ValueError, match="height"):
+        noise_texture_for_gl(n, 0)
