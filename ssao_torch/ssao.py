@@ -135,6 +135,8 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
     """Validate every argument; return normalised tensors (see :func:`ssao` for the contract)."""
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
+    if min(B, H, W) < 1:
+        raise ValueError(f"position: expected B, H, W >= 1, got shape {tuple(position.shape)}")
     check_shape(normal, "normal", (B, 3, H, W), floating=True)
     check_same_device_dtype(position, "position", normal=normal)
     check_choice(kernel_shape, "kernel_shape", KERNEL_SHAPES)
