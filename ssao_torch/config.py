@@ -1,0 +1,428 @@
+"""Experiment configs for fitting SSAO to the ray-traced reference (TOML, strictly validated).
+
+An experiment config names the scenes (bundled names or scene-file paths: cameras live in the scene
+files, never here), the split of views/scenes into train and test, the resolution, the reference
+(max distance ``d`` as a multiple of each scene's ``scale``, spp, seed, cache), the SSAO settings
+that stay fixed (S, kernel seed and shape, range check, blur) and the fit settings (optimiser,
+steps, learning rate, loss, parameters to fit, tau schedule). Layout::
+
+    name = "sponza_short"          # optional, default: the file's stem
+    seed = 0                       # global seed (recorded in params.json)
+
+    [data]
+    width = 128                    # pixels per view
+    height = 96
+    test_scenes = []               # held-out scenes: all their views are test views
+    [[data.scenes]]                # training scenes, one table each
+    scene = "sponza"               # bundled name or path to a scene TOML (relative to this file)
+    train_views = [0, 1, 2]        # indices into the scene file's [[cameras]]
+    test_views = [3, 4]            # default: train = all but the last, test = the last
+
+    [reference]
+    distance = 0.02                # max distance d as a multiple of each scene's `scale`
+    spp = 64
+    seed = 0
+    cache_dir = ".cache/reference" # relative to the working directory; "" disables the cache
+
+    [ssao]
+    samples = 32                   # S
+    kernel_seed = 0
+    kernel_shape = "hemisphere"    # or "sphere"
+    range_check = "hard"           # "none" | "hard" | "smooth"
+    blur = "box4x4"                # "none" | "box4x4" | "4tap" | "bilateral"
+    eval_lookup = "nearest"        # lookup of the reported (shipped, tau = 0) metrics
+
+    [fit]
+    optimizer = "adam"             # "adam" | "lbfgs" | "levenberg_marquardt" | "gauss_newton" | "bfgs"
+    steps = 150                    # Adam steps / LBFGS outer steps / max solver steps per tau stage
+    lr = 0.1                       # learning rate in the unconstrained space (default 0.1 Adam, 1.0 LBFGS)
+    loss = "l2"                    # "l2" | "l1" | "ssim"
+    params = ["radius", "bias", "power"]   # subset of radius, bias, power, strength
+    tau_start = 0.005              # the tau schedule anneals from tau_start to tau_end (geometric)
+    tau_end = 0.0005
+    tau_schedule = "geometric"     # "geometric" | "linear" | "constant"
+    tau_stages = 3                 # number of tau stages for LBFGS and the optimistix solvers
+    lookup = "bilinear"            # lookup while fitting ("bilinear" gives gradients w.r.t. samples)
+    checkpoint_every = 25          # steps between checkpoints (RUN_DIR/checkpoint.pt)
+    rtol = 1e-5                    # optimistix solver tolerances
+    atol = 1e-7
+    init_grid = false              # start from the best point of a small grid (hard loss, see fit.py)
+    [fit.init]                     # optional starting point as multiples of d (default: the baseline)
+    radius = 1.0
+    bias = 0.05
+    power = 1.0
+    strength = 1.0
+
+Any unknown key or invalid value raises ``ValueError`` naming the key (``fit.optimizer: expected
+one of [...], got 'adamw'``). :func:`load_config` reads a file; :func:`config_from_dict` validates
+a dict (as parsed from TOML); :meth:`ExperimentConfig.to_dict` gives back the validated dict.
+
+>>> cfg = config_from_dict({"data": {"width": 32, "height": 24, "scenes": [{"scene": "cornell_box"}]},
+...                         "reference": {"distance": 0.1}})
+>>> cfg.fit.optimizer, cfg.data.scenes[0].scene, cfg.reference.distance
+('adam', 'cornell_box', 0.1)
+>>> config_from_dict({"fit": {"optimiser": "adam"}})  # doctest: +ELLIPSIS
+Traceback (most recent call last):
+...
+ValueError: config: [fit]: unknown key(s) ['optimiser']; expected [...]
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+__all__ = [
+    "SceneSplit",
+    "DataConfig",
+    "ReferenceConfig",
+    "SSAOConfig",
+    "FitConfig",
+    "ExperimentConfig",
+    "load_config",
+    "config_from_dict",
+    "OPTIMIZERS",
+    "TORCH_OPTIMIZERS",
+    "BRIDGE_OPTIMIZERS",
+    "LOSSES",
+    "PARAMS",
+    "BLURS",
+    "CONFIG_DIR",
+]
+
+#: Bundled experiment configs (``configs/`` at the repository root).
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+TORCH_OPTIMIZERS = ("adam", "lbfgs")
+BRIDGE_OPTIMIZERS = ("levenberg_marquardt", "gauss_newton", "bfgs")
+OPTIMIZERS = TORCH_OPTIMIZERS + BRIDGE_OPTIMIZERS
+LOSSES = ("l2", "l1", "ssim")
+PARAMS = ("radius", "bias", "power", "strength")
+BLURS = ("none", "box4x4", "4tap", "bilateral")
+KERNEL_SHAPES = ("hemisphere", "sphere")
+RANGE_CHECKS = ("none", "hard", "smooth")
+LOOKUPS = ("nearest", "bilinear")
+TAU_SCHEDULES = ("geometric", "linear", "constant")
+
+
+@dataclass(frozen=True)
+class SceneSplit:
+    """One training scene and its split of views (indices into the scene file's cameras).
+
+    ``train_views``/``test_views`` of ``None`` mean the default: train = all but the last view,
+    test = the last view (resolved by :mod:`ssao_torch.dataset` once the scene is loaded).
+    """
+
+    scene: str
+    train_views: tuple[int, ...] | None = None
+    test_views: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Scenes, split and resolution (``width`` × ``height`` pixels per view)."""
+
+    scenes: tuple[SceneSplit, ...] = (SceneSplit("sponza"),)
+    test_scenes: tuple[str, ...] = ()
+    width: int = 128
+    height: int = 96
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """Ray-traced reference: ``d = distance · scene.scale`` (world units), ``spp`` rays per pixel."""
+
+    distance: float = 0.1
+    spp: int = 64
+    seed: int = 0
+    cache_dir: str = ".cache/reference"
+
+
+@dataclass(frozen=True)
+class SSAOConfig:
+    """The SSAO settings that are not fitted (S, kernel, range check, blur, shipped lookup)."""
+
+    samples: int = 32
+    kernel_seed: int = 0
+    kernel_shape: str = "hemisphere"
+    range_check: str = "hard"
+    blur: str = "box4x4"
+    eval_lookup: str = "nearest"
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Optimiser and objective settings. ``init`` holds starting values as multiples of d
+    (radius, bias) or absolute (power, strength); missing entries take the baseline's value.
+    ``init_grid``: start instead from the best point (hard training loss) of
+    :data:`ssao_torch.fit.INIT_GRID` over the fitted parameters (the start included)."""
+
+    optimizer: str = "adam"
+    steps: int = 150
+    lr: float = 0.1
+    loss: str = "l2"
+    params: tuple[str, ...] = ("radius", "bias", "power")
+    tau_start: float = 0.005
+    tau_end: float = 0.0005
+    tau_schedule: str = "geometric"
+    tau_stages: int = 3
+    lookup: str = "bilinear"
+    checkpoint_every: int = 25
+    rtol: float = 1e-5
+    atol: float = 1e-7
+    init: dict = field(default_factory=dict)
+    init_grid: bool = False
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole experiment. ``source`` is the file it was read from (``None`` for a dict)."""
+
+    name: str = "experiment"
+    seed: int = 0
+    data: DataConfig = field(default_factory=DataConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    ssao: SSAOConfig = field(default_factory=SSAOConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+    source: str | None = None
+
+    def to_dict(self) -> dict:
+        """The validated config as plain data (TOML/JSON-serialisable; ``None`` entries dropped)."""
+
+        def clean(v):
+            if isinstance(v, dict):
+                return {k: clean(x) for k, x in v.items() if x is not None}
+            if isinstance(v, (list, tuple)):
+                return [clean(x) for x in v]
+            return v
+
+        d = clean(asdict(self))
+        d.pop("source", None)
+        return d
+
+    def replace(self, **sections) -> "ExperimentConfig":
+        """A copy with some sections/fields overridden, re-validated, e.g.
+        ``cfg.replace(fit={"optimizer": "lbfgs"})`` (dict entries merge into the section)."""
+        d = self.to_dict()
+        for k, v in sections.items():
+            if isinstance(v, dict) and isinstance(d.get(k), dict):
+                d[k] = {**d[k], **v}
+            else:
+                d[k] = v
+        return config_from_dict(d, base_dir=None if self.source is None else Path(self.source).parent,
+                                source=self.source)
+
+
+# ----------------------------------------------------------------------------------------------
+# validation helpers
+
+
+def _check_keys(d, where: str, allowed) -> None:
+    if not isinstance(d, dict):
+        raise ValueError(f"config: {where}: expected a table, got {type(d).__name__}")
+    unknown = set(d) - set(allowed)
+    if unknown:
+        raise ValueError(f"config: {where}: unknown key(s) {sorted(unknown)}; expected {sorted(allowed)}")
+
+
+def _int(v, key: str, *, lo: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"config: {key}: expected an integer, got {v!r}")
+    if lo is not None and v < lo:
+        raise ValueError(f"config: {key}: expected an integer >= {lo}, got {v!r}")
+    return int(v)
+
+
+def _float(v, key: str, *, positive: bool = True, allow_zero: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"config: {key}: expected a number, got {v!r}")
+    v = float(v)
+    if v != v or v in (float("inf"), float("-inf")):
+        raise ValueError(f"config: {key}: expected a finite number, got {v!r}")
+    if positive and not (v > 0 or (allow_zero and v == 0)):
+        raise ValueError(f"config: {key}: expected {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    return v
+
+
+def _choice(v, key: str, choices) -> str:
+    if v not in choices:
+        raise ValueError(f"config: {key}: expected one of {list(choices)}, got {v!r}")
+    return v
+
+
+def _bool(v, key: str) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"config: {key}: expected true or false, got {v!r}")
+    return v
+
+
+def _str(v, key: str) -> str:
+    if not isinstance(v, str):
+        raise ValueError(f"config: {key}: expected a string, got {v!r}")
+    return v
+
+
+def _views(v, key: str) -> tuple[int, ...] | None:
+    if v is None:
+        return None
+    if not isinstance(v, list) or not v:
+        raise ValueError(f"config: {key}: expected a non-empty list of view indices, got {v!r}")
+    out = tuple(_int(x, f"{key}[{i}]", lo=0) for i, x in enumerate(v))
+    if len(set(out)) != len(out):
+        raise ValueError(f"config: {key}: expected distinct view indices, got {list(out)}")
+    return out
+
+
+def _scene_ref(v, key: str, base_dir: Path | None) -> str:
+    """A bundled name stays a name; a path (has a suffix or a separator) is resolved against the
+    config file's folder when relative."""
+    s = _str(v, key)
+    if not s:
+        raise ValueError(f"config: {key}: expected a bundled scene name or a scene file path, got ''")
+    if (s.endswith(".toml") or "/" in s) and base_dir is not None and not Path(s).is_absolute():
+        cand = (base_dir / s)
+        if cand.is_file():
+            return str(cand.resolve())
+    return s
+
+
+_TOP = {"name", "seed", "data", "reference", "ssao", "fit"}
+_DATA = {"scenes", "test_scenes", "width", "height"}
+_SCENE = {"scene", "train_views", "test_views"}
+_REF = {"distance", "spp", "seed", "cache_dir"}
+_SSAO = {"samples", "kernel_seed", "kernel_shape", "range_check", "blur", "eval_lookup"}
+_FIT = {"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
+        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid"}
+
+
+def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name: str | None = None) -> ExperimentConfig:
+    """Validate a config dict (as parsed from TOML) into an :class:`ExperimentConfig`.
+
+    Args:
+        d: the parsed config; missing sections/keys take the defaults of the dataclasses above.
+        base_dir: folder that relative scene paths are resolved against (the config's folder).
+        source: recorded as ``ExperimentConfig.source``.
+        name: default for ``name`` when the dict has none.
+
+    Raises:
+        ValueError: an unknown key or an invalid value, naming it (``config: fit.lr: ...``).
+    """
+    _check_keys(d, "top level", _TOP)
+    base_dir = None if base_dir is None else Path(base_dir)
+
+    # [data]
+    dd = d.get("data", {})
+    _check_keys(dd, "[data]", _DATA)
+    scenes_raw = dd.get("scenes", [{"scene": "sponza"}])
+    if not isinstance(scenes_raw, list):
+        raise ValueError(f"config: data.scenes: expected a list of [[data.scenes]] tables, got {scenes_raw!r}")
+    scenes = []
+    for i, s in enumerate(scenes_raw):
+        if isinstance(s, str):
+            s = {"scene": s}
+        _check_keys(s, f"data.scenes[{i}]", _SCENE)
+        if "scene" not in s:
+            raise ValueError(f"config: data.scenes[{i}]: missing key 'scene'")
+        tv = _views(s.get("train_views"), f"data.scenes[{i}].train_views")
+        sv = _views(s.get("test_views"), f"data.scenes[{i}].test_views")
+        if tv is not None and sv is not None and set(tv) & set(sv):
+            raise ValueError(f"config: data.scenes[{i}]: train_views and test_views overlap: "
+                             f"{sorted(set(tv) & set(sv))}")
+        scenes.append(SceneSplit(_scene_ref(s["scene"], f"data.scenes[{i}].scene", base_dir), tv, sv))
+    if not scenes:
+        raise ValueError("config: data.scenes: expected at least one training scene")
+    test_raw = dd.get("test_scenes", [])
+    if not isinstance(test_raw, list):
+        raise ValueError(f"config: data.test_scenes: expected a list of scene names/paths, got {test_raw!r}")
+    test_scenes = tuple(_scene_ref(s, f"data.test_scenes[{i}]", base_dir) for i, s in enumerate(test_raw))
+    names = [s.scene for s in scenes] + list(test_scenes)
+    if len(set(names)) != len(names):
+        raise ValueError(f"config: data: a scene is listed twice across scenes/test_scenes: {names}")
+    data = DataConfig(tuple(scenes), test_scenes, _int(dd.get("width", 128), "data.width", lo=4),
+                      _int(dd.get("height", 96), "data.height", lo=4))
+
+    # [reference]
+    rd = d.get("reference", {})
+    _check_keys(rd, "[reference]", _REF)
+    ref = ReferenceConfig(_float(rd.get("distance", 0.1), "reference.distance"),
+                          _int(rd.get("spp", 64), "reference.spp", lo=2),
+                          _int(rd.get("seed", 0), "reference.seed", lo=0),
+                          _str(rd.get("cache_dir", ".cache/reference"), "reference.cache_dir"))
+
+    # [ssao]
+    sd = d.get("ssao", {})
+    _check_keys(sd, "[ssao]", _SSAO)
+    ssao = SSAOConfig(_int(sd.get("samples", 32), "ssao.samples", lo=1),
+                      _int(sd.get("kernel_seed", 0), "ssao.kernel_seed", lo=0),
+                      _choice(sd.get("kernel_shape", "hemisphere"), "ssao.kernel_shape", KERNEL_SHAPES),
+                      _choice(sd.get("range_check", "hard"), "ssao.range_check", RANGE_CHECKS),
+                      _choice(sd.get("blur", "box4x4"), "ssao.blur", BLURS),
+                      _choice(sd.get("eval_lookup", "nearest"), "ssao.eval_lookup", LOOKUPS))
+
+    # [fit]
+    fd = d.get("fit", {})
+    _check_keys(fd, "[fit]", _FIT)
+    opt = _choice(fd.get("optimizer", "adam"), "fit.optimizer", OPTIMIZERS)
+    loss = _choice(fd.get("loss", "l2"), "fit.loss", LOSSES)
+    if loss == "ssim" and opt in ("levenberg_marquardt", "gauss_newton", "bfgs"):
+        raise ValueError(f"config: fit.loss: 'ssim' has no residual form for the optimistix solvers "
+                         f"(fit.optimizer = {opt!r}); use 'l2' or 'l1', or optimizer 'adam'/'lbfgs'")
+    params = fd.get("params", ["radius", "bias", "power"])
+    if not isinstance(params, list) or not params:
+        raise ValueError(f"config: fit.params: expected a non-empty list from {list(PARAMS)}, got {params!r}")
+    for i, p in enumerate(params):
+        _choice(p, f"fit.params[{i}]", PARAMS)
+    if len(set(params)) != len(params):
+        raise ValueError(f"config: fit.params: expected distinct names, got {params}")
+    params = tuple(p for p in PARAMS if p in params)  # canonical order
+    init = fd.get("init", {})
+    _check_keys(init, "[fit.init]", PARAMS)
+    init = {k: _float(v, f"fit.init.{k}", allow_zero=(k == "bias")) for k, v in init.items()}
+    tau_start = _float(fd.get("tau_start", 0.005), "fit.tau_start", allow_zero=True)
+    tau_end = _float(fd.get("tau_end", 0.0005), "fit.tau_end", allow_zero=True)
+    sched = _choice(fd.get("tau_schedule", "geometric"), "fit.tau_schedule", TAU_SCHEDULES)
+    if sched == "geometric" and (tau_start == 0) != (tau_end == 0):
+        raise ValueError(f"config: fit.tau_end: a geometric schedule needs tau_start and tau_end both > 0 "
+                         f"(or both 0), got tau_start={tau_start}, tau_end={tau_end}")
+    if tau_end > tau_start:
+        raise ValueError(f"config: fit.tau_end: expected <= tau_start ({tau_start}) (annealing towards hard), got {tau_end}")
+    lr_default = 1.0 if opt == "lbfgs" else 0.1
+    fit = FitConfig(opt, _int(fd.get("steps", 150), "fit.steps", lo=1), _float(fd.get("lr", lr_default), "fit.lr"),
+                    loss, params, tau_start, tau_end, sched, _int(fd.get("tau_stages", 3), "fit.tau_stages", lo=1),
+                    _choice(fd.get("lookup", "bilinear"), "fit.lookup", LOOKUPS),
+                    _int(fd.get("checkpoint_every", 25), "fit.checkpoint_every", lo=1),
+                    _float(fd.get("rtol", 1e-5), "fit.rtol"), _float(fd.get("atol", 1e-7), "fit.atol"), init,
+                    _bool(fd.get("init_grid", False), "fit.init_grid"))
+
+    nm = d.get("name", name if name is not None else "experiment")
+    return ExperimentConfig(_str(nm, "name"), _int(d.get("seed", 0), "seed", lo=0), data, ref, ssao, fit, source)
+
+
+def load_config(path_or_name) -> ExperimentConfig:
+    """Read and validate an experiment config.
+
+    Args:
+        path_or_name: a TOML file path, or the stem of a bundled config in ``configs/``
+            (``"demo"`` → ``configs/demo.toml``).
+
+    Raises:
+        FileNotFoundError: no such file or bundled config.
+        ValueError: invalid TOML, an unknown key or a bad value (the message names it).
+    """
+    if isinstance(path_or_name, ExperimentConfig):
+        return path_or_name
+    p = Path(path_or_name)
+    if not p.is_file():
+        q = CONFIG_DIR / f"{path_or_name}.toml"
+        if q.is_file():
+            p = q
+        else:
+            avail = sorted(x.stem for x in CONFIG_DIR.glob("*.toml")) if CONFIG_DIR.is_dir() else []
+            raise FileNotFoundError(f"config: {str(path_or_name)!r} is neither a file nor a bundled config "
+                                    f"(bundled: {avail})")
+    with open(p, "rb") as fh:
+        try:
+            raw = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"config: {p}: invalid TOML: {e}") from e
+    return config_from_dict(raw, base_dir=p.parent, source=str(p.resolve()), name=p.stem)

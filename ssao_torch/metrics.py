@@ -1,0 +1,123 @@
+"""Masked image metrics and losses between an AO estimate and the reference.
+
+Every function takes ``pred`` and ``target`` of shape ``(B, 1, H, W)`` (AO in [0, 1], 1 =
+unoccluded) and ``mask`` ``(B, 1, H, W)`` bool (the covered pixels, ``GBuffer.mask``), and
+averages **over the covered pixels of all views pooled** (each covered pixel weighs the same; a
+view with more coverage weighs more). Background pixels never count, whatever they hold, and a
+NaN/inf on a covered pixel raises ``ValueError`` rather than leaking into the mean.
+
+* :func:`mae`, :func:`rmse`, :func:`mse` — plain masked statistics of ``pred − target``.
+* :func:`ssim_loss` — ``(1 − SSIM) / 2`` (kornia's SSIM map, window 7 by default) averaged over
+  the covered pixels; windows straddling the background see the background values of both images.
+* :func:`image_loss` — the fit objective by name (``"l2"`` = MSE, ``"l1"`` = MAE, ``"ssim"``).
+* :func:`evaluate` — a dict of MAE, RMSE and bias (mean signed error) as Python floats.
+
+>>> import torch
+>>> p = torch.tensor([[[[0.5, 1.0], [0.2, 0.0]]]]); t = torch.tensor([[[[0.7, 1.0], [0.2, 9.0]]]])
+>>> m = torch.tensor([[[[True, True], [True, False]]]])
+>>> round(float(mae(p, t, m)), 6), round(float(rmse(p, t, m)), 6)
+(0.066667, 0.11547)
+"""
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_shape, check_choice
+
+__all__ = ["masked_mean", "mae", "mse", "rmse", "ssim_loss", "image_loss", "evaluate", "per_view_mae"]
+
+
+def _check(pred, target, mask) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    check_shape(pred, "pred", ("B", 1, "H", "W"), floating=True)
+    check_shape(target, "target", (pred.shape[0], 1, pred.shape[2], pred.shape[3]), floating=True)
+    check_shape(mask, "mask", (pred.shape[0], 1, pred.shape[2], pred.shape[3]))
+    if mask.dtype != torch.bool:
+        raise TypeError(f"mask: expected a bool tensor, got dtype {mask.dtype}")
+    if target.device != pred.device or mask.device != pred.device:
+        raise ValueError(f"target/mask: expected device {pred.device} (as pred), got {target.device}/{mask.device}")
+    if target.dtype != pred.dtype:
+        target = target.to(pred.dtype)
+    if not bool(mask.any()):
+        raise ValueError("mask: expected at least one covered pixel, got none")
+    for t, n in ((pred, "pred"), (target, "target")):
+        bad = ~torch.isfinite(t.detach()) & mask
+        if bool(bad.any()):
+            raise ValueError(f"{n}: expected finite values on covered pixels, got {int(bad.sum())} non-finite")
+    # background → 0 first, so that whatever it held (NaN included) reaches neither values nor gradients
+    zero = torch.zeros((), dtype=pred.dtype, device=pred.device)
+    return torch.where(mask, pred, zero), torch.where(mask, target, zero), mask
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` ``(B, C, H, W)`` over the pixels where ``mask`` ``(B, 1, H, W)`` is True.
+
+    Non-covered entries are zeroed with ``torch.where`` first, so a NaN there cannot leak into
+    the value or the gradient. Returns a 0-d tensor.
+    """
+    check_shape(mask, "mask", (x.shape[0], 1, x.shape[2], x.shape[3]))
+    m = mask.expand_as(x)
+    n = m.sum()
+    if int(n) == 0:
+        raise ValueError("mask: expected at least one covered pixel, got none")
+    return torch.where(m, x, torch.zeros((), dtype=x.dtype, device=x.device)).sum() / n
+
+
+def mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over covered pixels. Shapes ``(B, 1, H, W)``; returns a 0-d tensor."""
+    pred, target, mask = _check(pred, target, mask)
+    return masked_mean((pred - target) ** 2, mask)
+
+
+def mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean absolute error over covered pixels. Shapes ``(B, 1, H, W)``; returns a 0-d tensor."""
+    pred, target, mask = _check(pred, target, mask)
+    return masked_mean((pred - target).abs(), mask)
+
+
+def rmse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Root mean squared error over covered pixels (``sqrt(mse)``); returns a 0-d tensor."""
+    return mse(pred, target, mask).sqrt()
+
+
+def ssim_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, window_size: int = 7) -> torch.Tensor:
+    """``(1 − SSIM(pred, target)) / 2`` averaged over covered pixels (kornia's SSIM map,
+    Gaussian window ``window_size`` (odd), ``max_val = 1``). In [0, 1]; 0 for identical images."""
+    import kornia
+
+    pred, target, mask = _check(pred, target, mask)
+    if isinstance(window_size, bool) or not isinstance(window_size, int) or window_size < 3 or window_size % 2 == 0:
+        raise ValueError(f"window_size: expected an odd int >= 3, got {window_size!r}")
+    # background is made identical in both images so that it adds no structure of its own
+    one = torch.ones((), dtype=pred.dtype, device=pred.device)
+    p = torch.where(mask, pred, one)
+    t = torch.where(mask, target, one)
+    s = kornia.metrics.ssim(p, t, window_size, max_val=1.0)
+    return masked_mean((1.0 - s) * 0.5, mask)
+
+
+_LOSSES = {"l2": mse, "l1": mae, "ssim": ssim_loss}
+
+
+def image_loss(name: str, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The fit objective ``name`` ∈ {"l2" (MSE), "l1" (MAE), "ssim"} over covered pixels (0-d tensor)."""
+    check_choice(name, "loss", list(_LOSSES))
+    return _LOSSES[name](pred, target, mask)
+
+
+@torch.no_grad()
+def evaluate(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> dict[str, float]:
+    """``{"mae", "rmse", "mean_error"}`` (floats) over covered pixels; ``mean_error = mean(pred − target)``
+    (positive: the estimate is too bright, i.e. under-occludes)."""
+    pred, target, mask = _check(pred, target, mask)
+    e = (pred - target).double()
+    return {"mae": float(masked_mean(e.abs(), mask)), "rmse": float(masked_mean(e * e, mask).sqrt()),
+            "mean_error": float(masked_mean(e, mask)), "pixels": int(mask.sum())}
+
+
+@torch.no_grad()
+def per_view_mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> list[float]:
+    """MAE of each view separately (``B`` floats; NaN-free: a view with no coverage gives 0.0)."""
+    pred, target, mask = _check(pred, target, mask)
+    e = torch.where(mask, (pred - target).abs(), torch.zeros((), dtype=pred.dtype, device=pred.device))
+    n = mask.flatten(1).sum(1).clamp_min(1)
+    return (e.flatten(1).sum(1) / n).double().tolist()

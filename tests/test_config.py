@@ -1,0 +1,136 @@
+"""Experiment configs: parsing, defaults, strict validation, the bundled configs."""
+import pytest
+
+from ssao_torch.config import (CONFIG_DIR, ExperimentConfig, OPTIMIZERS, config_from_dict, load_config)
+from ssao_torch.scenes import load_scene
+
+
+def _minimal(**over):
+    d = {"data": {"width": 32, "height": 24, "scenes": [{"scene": "cornell_box"}]}}
+    d.update(over)
+    return d
+
+
+def test_defaults_and_roundtrip():
+    cfg = config_from_dict(_minimal())
+    assert isinstance(cfg, ExperimentConfig)
+    assert cfg.fit.optimizer == "adam" and cfg.fit.loss == "l2"
+    assert cfg.fit.params == ("radius", "bias", "power")
+    assert cfg.ssao.eval_lookup == "nearest" and cfg.ssao.range_check == "hard"
+    # to_dict -> config_from_dict is the identity
+    again = config_from_dict(cfg.to_dict())
+    assert again.to_dict() == cfg.to_dict()
+
+
+def test_lr_default_depends_on_optimizer():
+    assert config_from_dict(_minimal(fit={"optimizer": "lbfgs"})).fit.lr == 1.0
+    assert config_from_dict(_minimal(fit={"optimizer": "adam"})).fit.lr == 0.1
+    assert config_from_dict(_minimal(fit={"optimizer": "adam", "lr": 0.3})).fit.lr == 0.3
+
+
+def test_params_canonical_order_and_replace():
+    cfg = config_from_dict(_minimal(fit={"params": ["power", "radius", "strength"]}))
+    assert cfg.fit.params == ("radius", "power", "strength")
+    c2 = cfg.replace(fit={"optimizer": "levenberg_marquardt"})
+    assert c2.fit.optimizer == "levenberg_marquardt" and c2.fit.params == cfg.fit.params
+
+
+@pytest.mark.parametrize("section,bad,needle", [
+    ("top", {"optimiser": 1}, "unknown key(s) ['optimiser']"),
+    ("fit", {"optimizer": "adamw"}, "fit.optimizer"),
+    ("fit", {"lr": -1.0}, "fit.lr"),
+    ("fit", {"lr": True}, "fit.lr"),
+    ("fit", {"steps": 0}, "fit.steps"),
+    ("fit", {"loss": "huber"}, "fit.loss"),
+    ("fit", {"params": ["radius", "gamma"]}, "fit.params[1]"),
+    ("fit", {"params": []}, "fit.params"),
+    ("fit", {"tau_start": 0.01, "tau_end": 0.1}, "fit.tau_end"),
+    ("fit", {"tau_start": 0.1, "tau_end": 0.0}, "fit.tau_end"),
+    ("fit", {"init": {"radius": 0.0}}, "fit.init.radius"),
+    ("fit", {"init": {"sharpness": 1.0}}, "[fit.init]"),
+    ("fit", {"optimizer": "levenberg_marquardt", "loss": "ssim"}, "fit.loss"),
+    ("fit", {"tau_schedule": "cosine"}, "fit.tau_schedule"),
+    ("fit", {"init_grid": 1}, "fit.init_grid"),
+    ("ssao", {"samples": 0}, "ssao.samples"),
+    ("ssao", {"blur": "gauss"}, "ssao.blur"),
+    ("ssao", {"range_check": "soft"}, "ssao.range_check"),
+    ("ssao", {"kernel_shape": "cube"}, "ssao.kernel_shape"),
+    ("ssao", {"eval_lookup": "cubic"}, "ssao.eval_lookup"),
+    ("ssao", {"radius": 1.0}, "[ssao]: unknown key(s) ['radius']"),
+    ("reference", {"distance": 0.0}, "reference.distance"),
+    ("reference", {"distance": float("nan")}, "reference.distance"),
+    ("reference", {"spp": 1}, "reference.spp"),
+    ("reference", {"max_distance": 1.0}, "[reference]: unknown key(s)"),
+    ("data", {"width": 2}, "data.width"),
+    ("data", {"height": 1.5}, "data.height"),
+    ("data", {"scenes": []}, "data.scenes"),
+    ("data", {"scenes": [{"scene": "sponza", "views": [0]}]}, "data.scenes[0]: unknown key(s) ['views']"),
+    ("data", {"scenes": [{"train_views": [0]}]}, "data.scenes[0]: missing key 'scene'"),
+    ("data", {"scenes": [{"scene": "sponza", "train_views": [0, 1], "test_views": [1]}]}, "overlap"),
+    ("data", {"scenes": [{"scene": "sponza", "train_views": [0, 0]}]}, "distinct"),
+    ("data", {"scenes": [{"scene": "sponza", "train_views": [-1]}]}, "train_views[0]"),
+    ("data", {"scenes": [{"scene": "sponza"}], "test_scenes": ["sponza"]}, "listed twice"),
+])
+def test_bad_values_name_the_key(section, bad, needle):
+    d = _minimal()
+    if section == "top":
+        d.update(bad)
+    else:
+        d.setdefault(section, {})
+        d[section] = {**d[section], **bad}
+    with pytest.raises(ValueError) as e:
+        config_from_dict(d)
+    assert needle in str(e.value)
+
+
+def test_load_config_file_and_errors(tmp_path):
+    p = tmp_path / "x.toml"
+    p.write_text('[data]\nwidth = 32\nheight = 24\n[[data.scenes]]\nscene = "bunny"\n[fit]\nsteps = 3\n')
+    cfg = load_config(p)
+    assert cfg.name == "x" and cfg.fit.steps == 3 and cfg.source == str(p.resolve())
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[fit\n")
+    with pytest.raises(ValueError, match="invalid TOML"):
+        load_config(bad)
+    typo = tmp_path / "typo.toml"
+    typo.write_text('[fit]\nstep = 3\n')
+    with pytest.raises(ValueError, match=r"\[fit\]: unknown key\(s\) \['step'\]"):
+        load_config(typo)
+    with pytest.raises(FileNotFoundError, match="neither a file nor a bundled config"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_relative_scene_path_resolved_against_config(tmp_path):
+    import shutil
+    from ssao_torch.scenes import SCENE_DIR
+
+    (tmp_path / "scenes").mkdir()
+    for f in ("cornell_box.toml", "cornell_box_original.ply"):
+        shutil.copy(SCENE_DIR / f, tmp_path / "scenes" / f)
+    p = tmp_path / "e.toml"
+    p.write_text('[[data.scenes]]\nscene = "scenes/cornell_box.toml"\n')
+    cfg = load_config(p)
+    assert cfg.data.scenes[0].scene == str((tmp_path / "scenes" / "cornell_box.toml").resolve())
+
+
+BUNDLED = sorted(CONFIG_DIR.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
+def test_bundled_configs_are_valid(path):
+    cfg = load_config(path)
+    assert cfg.fit.optimizer in OPTIMIZERS
+    for i, s in enumerate(cfg.data.scenes):
+        scene = load_scene(s.scene)
+        n = len(scene.cameras)
+        assert n >= 4, "at least 4 cameras per scene"
+        for v in (s.train_views or ()) + (s.test_views or ()):
+            assert 0 <= v < n
+    for s in cfg.data.test_scenes:
+        load_scene(s)
+
+
+def test_bundled_demo_by_name():
+    cfg = load_config("demo")
+    assert cfg.name == "demo" and cfg.data.scenes[0].scene == "sponza"
+    assert cfg.data.width * cfg.data.height <= 160 * 120  # a few minutes on 2 cores

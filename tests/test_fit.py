@@ -1,0 +1,384 @@
+"""Fitting SSAO to a target: parametrisation, objective/residuals, Jacobians through the bridge,
+parameter recovery per optimiser, a real-scene fit that beats the baseline, run outputs,
+checkpoint/resume and Ctrl-C.
+
+All cases are CI-sized: tiny images (32×24 to 48×36), S = 8, spp ≤ 32.
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ssao_torch import fit as F
+from ssao_torch.config import config_from_dict
+from ssao_torch.dataset import ViewSet, build_dataset
+
+TAU = 0.05
+
+
+def _cfg(tmp_cache, **fit):
+    return config_from_dict({
+        "name": "t",
+        "data": {"width": 32, "height": 24, "scenes": [{"scene": "cornell_box", "train_views": [0, 1], "test_views": [3]}]},
+        "reference": {"distance": 0.1, "spp": 16, "cache_dir": str(tmp_cache)},
+        "ssao": {"samples": 8, "blur": "box4x4", "range_check": "hard"},
+        "fit": {"tau_schedule": "constant", "tau_start": TAU, "tau_end": TAU, "tau_stages": 1, **fit},
+    })
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def data(cache):
+    return build_dataset(_cfg(cache))
+
+
+TRUE = {"radius": 1.6, "bias": 0.12, "power": 2.0, "strength": 1.0}
+
+
+@pytest.fixture(scope="module")
+def synthetic(cache, data):
+    """Targets rendered by SSAO itself (same settings as the fit, tau = TAU) at TRUE."""
+    cfg = _cfg(cache)
+    tr = data.train
+    vals = {k: torch.tensor(v) for k, v in TRUE.items()}
+    tgt = F.render(vals, tr, cfg, tau=TAU, lookup="bilinear").detach()
+    return ViewSet(tr.gbuffer, tgt, tr.stderr, tr.distance, tr.scenes, tr.views).select("cornell_box")
+
+
+# ------------------------------------------------------------------------------ parametrisation
+def test_encode_decode_roundtrip():
+    vals = {"radius": 1.85, "bias": 0.06, "power": 4.0, "strength": 0.7}
+    enc = F.encode_params(vals)
+    dec = F.decode_params({k: torch.tensor(v, dtype=torch.float64) for k, v in enc.items()})
+    for k in vals:
+        assert float(dec[k]) == pytest.approx(vals[k], rel=1e-12)
+    # bias may be 0 (softplus: encoded to a large negative number, decoded to ~0)
+    assert float(F.decode_params({"bias": torch.tensor(F.encode_params({"bias": 0.0})["bias"])})["bias"]) < 1e-5
+    with pytest.raises(ValueError, match="values\\['radius'\\]"):
+        F.encode_params({"radius": 0.0})
+    with pytest.raises(ValueError, match="values\\['power'\\]"):
+        F.encode_params({"power": float("nan")})
+    with pytest.raises(ValueError, match="unknown parameter 'gamma'"):
+        F.encode_params({"gamma": 1.0})
+
+
+def test_baseline_and_param_space(cache):
+    b = F.baseline_params()
+    assert b == {"radius": 1.0, "bias": 0.05, "power": 1.0, "strength": 1.0}
+    cfg = _cfg(cache, params=["radius", "power"], init={"bias": 0.2})
+    sp = F.ParamSpace.from_config(cfg)
+    assert sp.fitted == ("radius", "power")
+    th = sp.theta0()
+    v = sp.values_float(th)
+    assert v["radius"] == pytest.approx(1.0) and v["power"] == pytest.approx(1.0)
+    assert v["bias"] == pytest.approx(0.2) and v["strength"] == 1.0  # fixed ones keep their start
+    with pytest.raises(ValueError, match="theta: expected shape \\(2,\\)"):
+        sp.values(torch.zeros(3))
+    # huge steps are clamped, never overflow
+    big = sp.values(torch.tensor([1e4, -1e4]))
+    assert all(torch.isfinite(x) and x > 0 for x in big.values())
+
+
+def test_tau_schedule(cache):
+    cfg = _cfg(cache, tau_schedule="geometric", tau_start=0.2, tau_end=0.02, tau_stages=3)
+    assert F.tau_at(0, 10, cfg) == pytest.approx(0.2) and F.tau_at(9, 10, cfg) == pytest.approx(0.02)
+    seq = [F.tau_at(i, 10, cfg) for i in range(10)]
+    assert all(a > b for a, b in zip(seq, seq[1:]))
+    assert F.tau_stages(cfg) == pytest.approx([0.2, 0.2 * 0.1 ** 0.5, 0.02])
+    lin = _cfg(cache, tau_schedule="linear", tau_start=0.2, tau_end=0.0)
+    assert F.tau_at(5, 11, lin) == pytest.approx(0.1)
+    assert F.tau_stages(_cfg(cache)) == [TAU]
+
+
+# ------------------------------------------------------------------------------ objective / residuals
+def test_render_matches_ssao_and_blur(cache, data):
+    """render() = ssao (world-unit radius/bias = multiples of each view's d) → box blur → strength."""
+    from ssao_torch.blur import box_blur_4x4
+    from ssao_torch.ssao import ssao
+
+    cfg = _cfg(cache)
+    tr = data.train
+    vals = {"radius": torch.tensor(1.3), "bias": torch.tensor(0.07), "power": torch.tensor(1.5),
+            "strength": torch.tensor(0.8)}
+    got = F.render(vals, tr, cfg, tau=0.0, lookup="nearest")
+    g = tr.gbuffer
+    d = tr.distance
+    ao = ssao(g.position, g.normal, g.camera.proj, 1.3 * d, 0.07 * d, 1.5, samples=8, seed=0,
+              kernel_shape="hemisphere", range_check="hard", lookup="nearest", tau=0.0, mask=g.mask)
+    want = 1 - 0.8 * (1 - box_blur_4x4(ao))
+    assert torch.allclose(got, want, atol=1e-6)
+
+
+def test_residual_matches_objective(cache, data):
+    cfg = _cfg(cache)
+    tr64 = data.train.to(dtype=torch.float64)
+    sp = F.ParamSpace.from_config(cfg)
+    th = sp.theta0(dtype=torch.float64) + torch.tensor([0.2, 0.3, -0.1], dtype=torch.float64)
+    r = F.residual(th, sp, tr64, cfg, tau=TAU)
+    assert r.shape == (tr64.n_covered,) and r.dtype == torch.float64
+    assert float((r * r).sum()) == pytest.approx(float(F.objective(th, sp, tr64, cfg, tau=TAU)), rel=1e-10)
+    # l1: r² is the pseudo-Huber loss, within delta of |e| per pixel
+    c1 = _cfg(cache, loss="l1")
+    r1 = F.residual(th, sp, tr64, c1, tau=TAU)
+    mae = float(F.objective(th, sp, tr64, c1, tau=TAU))
+    assert abs(float((r1 * r1).sum()) - mae) <= F.L1_DELTA
+    with pytest.raises(ValueError, match="loss"):
+        F.residual(th, sp, tr64, _cfg(cache, loss="ssim"), tau=TAU)
+
+
+def test_objective_gradients_finite_and_match_fd(cache, data):
+    cfg = _cfg(cache, params=["radius", "bias", "power", "strength"])
+    tr64 = data.train.to(dtype=torch.float64)
+    sp = F.ParamSpace.from_config(cfg)
+    th = (sp.theta0(dtype=torch.float64) + 0.1).requires_grad_()
+    L = F.objective(th, sp, tr64, cfg, tau=TAU)
+    (g,) = torch.autograd.grad(L, th)
+    assert torch.isfinite(g).all() and (g != 0).all()
+    h = 1e-6
+    for i in range(4):
+        e = torch.zeros(4, dtype=torch.float64)
+        e[i] = h
+        fd = (F.objective(th.detach() + e, sp, tr64, cfg, tau=TAU) - F.objective(th.detach() - e, sp, tr64, cfg, tau=TAU)) / (2 * h)
+        assert float(g[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
+
+
+def test_double_vjp_jacobian_equals_torch():
+    """jacobian_double_vjp gives torch.func.jacfwd's Jacobian (on a function jacfwd can handle)."""
+    A = torch.randn(7, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    f = lambda x: torch.sin(A @ x) * torch.exp(0.3 * x).sum() + (A @ x) ** 2
+    x = torch.tensor([0.1, -0.4, 0.7], dtype=torch.float64)
+    r, J = F.jacobian_double_vjp(f, x)
+    assert torch.allclose(r, f(x))
+    assert torch.allclose(J, torch.func.jacfwd(f)(x), atol=1e-12)
+
+
+def test_bridge_jacobian_equals_torch(cache, data):
+    """Jacobians through the bridge (jax.jacfwd and jax.jacrev of bridge.fn) equal torch's
+    (finite differences of the float64 torch residual) on a real G-buffer."""
+    jax = pytest.importorskip("jax")
+    pytest.importorskip("optimistix")
+    cfg = _cfg(cache, optimizer="levenberg_marquardt")
+    tr64 = data.train.to(dtype=torch.float64)
+    sp = F.ParamSpace.from_config(cfg)
+    F._kernel_noise(cfg, torch.float64, "cpu")
+    f = lambda x, a: F.residual(x, sp, tr64, cfg, tau=float(a[0]))
+    Bridge = F._recording_bridge_class()
+    rec = F._Recorder([])
+    br = Bridge(rec, f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=F._jac_mode(cfg, sp, tr64))
+    x = np.array([0.2, -2.5, 0.3])
+    args = np.array([TAU])
+    Jf = np.asarray(jax.jacfwd(br.fn)(x, args))
+    Jr = np.asarray(jax.jacrev(br.fn)(x, args))
+    xt = torch.tensor(x)
+    h = 1e-6
+    Jfd = torch.stack([(f(xt + h * e, torch.tensor(args)) - f(xt - h * e, torch.tensor(args))) / (2 * h)
+                       for e in torch.eye(3, dtype=torch.float64)], 1).numpy()
+    scale = np.abs(Jfd).max()
+    assert np.abs(Jf - Jfd).max() <= 1e-5 * scale
+    assert np.abs(Jr - Jf).max() <= 1e-12 * scale
+    assert br.n_jac_calls >= 2 and len(rec.history) >= 2  # evaluations are recorded
+
+
+# ------------------------------------------------------------------------------ recovery
+# (optimiser, steps, relative tolerance on radius/power, absolute tolerance on bias/d).
+# Adam, first-order, crawls along the ill-conditioned radius–bias valley: it gets radius and power
+# with the bias fixed at its true value (the second-order methods get all three from the baseline).
+RECOVERY = [
+    ("levenberg_marquardt", 40, 1e-3, 1e-3),
+    ("gauss_newton", 40, 1e-3, 1e-3),
+    ("lbfgs", 40, 1e-2, 2e-3),
+    ("bfgs", 30, 0.1, 0.03),
+    ("adam", 60, 0.1, None),
+]
+
+
+@pytest.mark.parametrize("opt,steps,rtol,btol", RECOVERY, ids=[r[0] for r in RECOVERY])
+def test_parameter_recovery(cache, synthetic, opt, steps, rtol, btol):
+    if opt in ("levenberg_marquardt", "gauss_newton", "bfgs"):
+        pytest.importorskip("optimistix")
+    extra = {"lr": 0.1, "params": ["radius", "power"], "init": {"bias": TRUE["bias"]}} if opt == "adam" else {}
+    cfg = _cfg(cache, optimizer=opt, steps=steps, rtol=1e-8, atol=1e-10, **extra)
+    out = F.fit(cfg, synthetic, progress=False)
+    v = out.values
+    assert out.status == "completed"
+    assert v["radius"] == pytest.approx(TRUE["radius"], rel=rtol)
+    assert v["power"] == pytest.approx(TRUE["power"], rel=rtol)
+    if btol is not None:
+        assert v["bias"] == pytest.approx(TRUE["bias"], abs=btol)
+    if opt in ("levenberg_marquardt", "gauss_newton"):  # converged, by optimistix's own criterion
+        assert [m["result"] for m in out.messages] == ["successful"]
+    assert out.n_evals == len(out.history) > 0
+    t = [h["time_s"] for h in out.history]
+    assert t == sorted(t)
+
+
+# ------------------------------------------------------------------------------ real scene
+def test_real_scene_fit_beats_baseline_on_test_views(tmp_path, cache):
+    """Cornell box at 40×30 against its 32-spp reference: the bundled configs' recipe (Adam, L1,
+    nearest lookup, tau annealed 0.005 → 0.0005) gives a lower hard-algorithm test-view MAE than
+    the baseline."""
+    cfg = config_from_dict({
+        "name": "real",
+        "data": {"width": 40, "height": 30, "scenes": [{"scene": "cornell_box", "train_views": [0, 1], "test_views": [3]}]},
+        "reference": {"distance": 0.1, "spp": 32, "cache_dir": str(cache)},
+        "ssao": {"samples": 8},
+        "fit": {"optimizer": "adam", "steps": 40, "lookup": "nearest", "loss": "l1"},
+    })
+    res = F.run_fit(cfg, tmp_path / "run", progress=False, panels=False, hard_trace_points=3)
+    m = res.metrics
+    assert m["fitted"]["test"]["mae"] < m["baseline"]["test"]["mae"]
+    assert m["fitted"]["train"]["mae"] < m["baseline"]["train"]["mae"]
+
+
+def test_run_outputs_and_resume(tmp_path, cache):
+    cfg = _cfg(cache, optimizer="adam", steps=6, checkpoint_every=2)
+    run = tmp_path / "run"
+    res = F.run_fit(cfg, run, progress=False)
+    for f in ("params.json", "report.md", "loss_curve.png", "checkpoint.pt", "fit.log"):
+        assert (run / f).is_file(), f
+    pngs = sorted((run / "views").glob("*.png"))
+    assert len(pngs) == 3  # 2 train + 1 test view
+    info = json.loads((run / "params.json").read_text())
+    assert info["status"] == "completed"
+    for k in ("radius_over_d", "bias_over_d", "power", "strength"):
+        assert math.isfinite(info["fitted"][k])
+    d = info["fitted_absolute"]["cornell_box"]["d"]
+    assert d == pytest.approx(0.1 * 1.99)
+    assert info["fitted_absolute"]["cornell_box"]["radius"] == pytest.approx(info["fitted"]["radius_over_d"] * d)
+    assert info["baseline"]["bias_over_d"] == pytest.approx(0.05)
+    for who in ("baseline", "fitted"):
+        for split in ("train", "test"):
+            assert {"mae", "rmse"} <= set(info["metrics"][who][split])
+    assert info["ssao"]["eval_lookup"] == "nearest" and info["ssao"]["eval_tau"] == 0.0
+    assert info["ssao"]["samples"] == 8 and info["ssao"]["blur"] == "box4x4"
+    assert info["versions"]["torch"] and info["config"]["fit"]["optimizer"] == "adam"
+    assert "MAE" in (run / "report.md").read_text()
+    # resume: a longer run continues from the checkpoint instead of starting again
+    cfg2 = cfg.replace(fit={"steps": 6})
+    res2 = F.run_fit(cfg2, run, resume=True, progress=False, panels=False)
+    assert res2.outcome.n_evals == 6  # nothing left to do: the history was restored, not re-run
+    # a different config is refused
+    with pytest.raises(ValueError, match="different config"):
+        F.run_fit(cfg.replace(fit={"lr": 0.5}), run, resume=True, progress=False)
+
+
+def test_resume_continues_adam(tmp_path, cache, data):
+    cfg = _cfg(cache, optimizer="adam", steps=8, checkpoint_every=1)
+    ck = tmp_path / "checkpoint.pt"
+    stop = {"n": 0}
+
+    def cb(step, theta):
+        if step == 4:
+            raise KeyboardInterrupt
+
+    part = F.fit(cfg, data.train, checkpoint=ck, progress=False, callback=cb)
+    assert part.status == "interrupted" and part.n_evals == 4
+    full_resumed = F.fit(cfg, data.train, checkpoint=ck, resume=True, progress=False)
+    straight = F.fit(cfg, data.train, progress=False)
+    assert full_resumed.status == "completed" and full_resumed.n_evals == 8
+    # same iterates as an uninterrupted run (Adam state restored)
+    for a, b in zip(full_resumed.history, straight.history):
+        assert a["theta"] == pytest.approx(b["theta"], abs=1e-6)
+
+
+def test_ctrl_c_leaves_valid_partial_result(tmp_path, cache):
+    cfg = _cfg(cache, optimizer="adam", steps=50)
+
+    def cb(step, theta):
+        if step == 3:
+            raise KeyboardInterrupt
+
+    run = tmp_path / "run"
+    res = F.run_fit(cfg, run, progress=False, callback=cb, panels=False)
+    info = json.loads((run / "params.json").read_text())
+    assert info["status"] == "interrupted" == res.status
+    assert info["optimizer"]["n_evals"] == 3
+    assert (run / "report.md").is_file() and (run / "checkpoint.pt").is_file()
+    # the best-so-far parameters are never worse on the training views than the start
+    assert info["metrics"]["fitted"]["train"]["loss"] <= info["metrics"]["baseline"]["train"]["loss"] + 1e-12
+
+
+def test_ctrl_c_in_bridge_solver(tmp_path, cache, synthetic):
+    pytest.importorskip("optimistix")
+    cfg = _cfg(cache, optimizer="levenberg_marquardt", steps=30, tau_stages=2)
+
+    def cb(step, theta):
+        raise KeyboardInterrupt
+
+    out = F.fit(cfg, synthetic, checkpoint=tmp_path / "c.pt", progress=False, callback=cb)
+    assert out.status == "interrupted" and len(out.messages) == 1
+    resumed = F.fit(cfg, synthetic, checkpoint=tmp_path / "c.pt", resume=True, progress=False)
+    assert resumed.status == "completed" and len(resumed.messages) == 2
+
+
+# ------------------------------------------------------------------------------ data set
+def test_gbuffer_cache_roundtrip_and_corrupt_entry(tmp_path):
+    from ssao_torch.dataset import gbuffer_cached
+    from ssao_torch.raster import rasterize
+    from ssao_torch.scenes import load_scene
+
+    sc = load_scene("cornell_box")
+    cam = sc.camera(16, 12, views=[0, 1])
+    direct = rasterize(sc.mesh, cam)
+    g1 = gbuffer_cached(sc.mesh, cam, tmp_path)
+    files = list(tmp_path.glob("*.pt"))
+    assert len(files) == 1
+    g2 = gbuffer_cached(sc.mesh, cam, tmp_path)  # hit
+    for g in (g1, g2):
+        assert torch.equal(g.position, direct.position) and torch.equal(g.mask, direct.mask)
+        assert g.camera is not None
+    files[0].write_bytes(b"not a torch file")
+    g3 = gbuffer_cached(sc.mesh, cam, tmp_path)  # corrupt: recomputed, never used
+    assert torch.equal(g3.face_id, direct.face_id)
+    # another camera is another entry
+    gbuffer_cached(sc.mesh, sc.camera(16, 12, views=[2]), tmp_path)
+    assert len(list(tmp_path.glob("*.pt"))) == 2
+
+
+def test_resolve_views_and_dataset_split(cache, data):
+    from ssao_torch.dataset import resolve_views
+
+    assert resolve_views(5, None, None, "s") == ((0, 1, 2, 3), (4,))
+    assert resolve_views(5, None, (1,), "s") == ((0, 2, 3, 4), (1,))
+    with pytest.raises(ValueError, match="s.test_views: view 7 out of range"):
+        resolve_views(5, (0,), (7,), "s")
+    assert data.train.views == (0, 1) and data.test.views == (3,)
+    assert data.train.scenes == ("cornell_box",) * 2
+    assert torch.allclose(data.train.distance, torch.full((2,), 0.1 * 1.99))
+    assert data.train.reference.shape == (2, 1, 24, 32)
+    assert ((data.train.reference >= 0) & (data.train.reference <= 1)).all()
+
+
+def test_second_fit_reuses_compiled_solver(cache, synthetic):
+    """The bridge is built once per shape: a second fit (another start) does not retrace."""
+    pytest.importorskip("optimistix")
+    cfg = _cfg(cache, optimizer="levenberg_marquardt", steps=3)
+    F.fit(cfg, synthetic, progress=False)
+    (br, _), = F._BRIDGES.values()
+    traces = br.n_traces
+    F.fit(cfg.replace(fit={"init": {"radius": 1.2}}), synthetic, progress=False)
+    (br2, _), = F._BRIDGES.values()
+    assert br2 is br and br.n_traces == traces
+
+
+def test_init_grid_start(cache, data):
+    cfg = _cfg(cache, optimizer="adam", steps=2, init_grid=True)
+    out = F.fit(cfg, data.train, progress=False)
+    grid = [h for h in out.history if h["kind"] == "grid"]
+    start = F.baseline_params()
+    want = math.prod(len(set(F.INIT_GRID[k]) | {start[k]}) for k in ("radius", "bias", "power"))
+    assert len(grid) == want == 3 * 4 * 4  # the grid values plus the start, per parameter
+    assert len(out.history) == len(grid) + 2
+    sp = F.ParamSpace.from_config(cfg)
+    base = float(F.objective(sp.theta0(), sp, data.train, cfg, tau=0.0, lookup="nearest"))
+    assert min(h["loss"] for h in grid) <= base + 1e-12
+    with torch.no_grad():
+        sel = float(F.objective(torch.tensor(out.theta, dtype=torch.float32), sp, data.train, cfg, tau=0.0,
+                                lookup="nearest"))
+    assert sel <= min(h["loss"] for h in grid) + 1e-6

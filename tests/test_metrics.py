@@ -1,0 +1,119 @@
+"""Masked metrics and losses: against per-pixel loops, masking, NaN handling, bad input."""
+import math
+
+import pytest
+import torch
+
+from ssao_torch.metrics import evaluate, image_loss, mae, masked_mean, mse, per_view_mae, rmse, ssim_loss
+
+
+def _data(seed=0, B=2, H=9, W=11, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    p = torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    t = torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    m = torch.rand(B, 1, H, W, generator=g) > 0.3
+    return p, t, m
+
+
+def _loop(p, t, m, f):
+    acc, n = 0.0, 0
+    for b in range(p.shape[0]):
+        for i in range(p.shape[2]):
+            for j in range(p.shape[3]):
+                if m[b, 0, i, j]:
+                    acc += f(float(p[b, 0, i, j]) - float(t[b, 0, i, j]))
+                    n += 1
+    return acc / n
+
+
+def test_against_loops():
+    p, t, m = _data()
+    assert float(mae(p, t, m)) == pytest.approx(_loop(p, t, m, abs), rel=1e-12)
+    assert float(mse(p, t, m)) == pytest.approx(_loop(p, t, m, lambda e: e * e), rel=1e-12)
+    assert float(rmse(p, t, m)) == pytest.approx(math.sqrt(_loop(p, t, m, lambda e: e * e)), rel=1e-12)
+    ev = evaluate(p, t, m)
+    assert ev["mae"] == pytest.approx(_loop(p, t, m, abs), rel=1e-12)
+    assert ev["mean_error"] == pytest.approx(_loop(p, t, m, lambda e: e), rel=1e-12)
+    assert ev["pixels"] == int(m.sum())
+    pv = per_view_mae(p, t, m)
+    for b in range(2):
+        assert pv[b] == pytest.approx(_loop(p[b:b + 1], t[b:b + 1], m[b:b + 1], abs), rel=1e-12)
+
+
+def test_background_is_ignored_even_if_nan():
+    p, t, m = _data()
+    p2, t2 = p.clone(), t.clone()
+    p2[~m] = float("nan")
+    t2[~m] = 123.0
+    for f in (mae, mse, rmse, ssim_loss):
+        assert float(f(p2, t2, m)) == pytest.approx(float(f(p, t, m)), rel=1e-10)
+    # and the gradient of the loss does not see the NaNs either
+    q = p2.clone().requires_grad_()
+    mse(q, t2, m).backward()
+    assert torch.isfinite(q.grad).all() and (q.grad[~m] == 0).all()
+
+
+def test_nan_on_covered_pixel_raises():
+    p, t, m = _data()
+    idx = m.nonzero()[0].tolist()
+    p[tuple(idx)] = float("nan")
+    with pytest.raises(ValueError, match="pred: expected finite values on covered pixels"):
+        mae(p, t, m)
+    p, t, m = _data()
+    t[tuple(idx)] = float("inf")
+    with pytest.raises(ValueError, match="target"):
+        mse(p, t, m)
+
+
+def test_ssim_properties():
+    p, t, m = _data(H=16, W=16)
+    assert float(ssim_loss(p, p, m)) == pytest.approx(0.0, abs=1e-7)
+    l1 = float(ssim_loss(p, t, m))
+    assert 0.0 < l1 <= 1.0
+    # closer images have a lower loss
+    closer = p + 0.1 * (t - p)
+    assert float(ssim_loss(closer, p, m)) < l1
+    # differentiable
+    q = t.clone().requires_grad_()
+    ssim_loss(q, p, m).backward()
+    assert torch.isfinite(q.grad).all()
+
+
+def test_image_loss_dispatch():
+    p, t, m = _data(H=12, W=12)
+    assert float(image_loss("l2", p, t, m)) == float(mse(p, t, m))
+    assert float(image_loss("l1", p, t, m)) == float(mae(p, t, m))
+    assert float(image_loss("ssim", p, t, m)) == float(ssim_loss(p, t, m))
+    with pytest.raises(ValueError, match="loss: expected one of"):
+        image_loss("huber", p, t, m)
+
+
+def test_pooled_over_views():
+    # pooled mean: a view with more covered pixels weighs more
+    p = torch.zeros(2, 1, 2, 2)
+    t = torch.zeros(2, 1, 2, 2)
+    t[0] = 1.0
+    m = torch.zeros(2, 1, 2, 2, dtype=torch.bool)
+    m[0, 0, 0, 0] = True
+    m[1] = True
+    assert float(mae(p, t, m)) == pytest.approx(1 / 5)
+
+
+def test_bad_input():
+    p, t, m = _data()
+    with pytest.raises(ValueError, match="target: expected shape"):
+        mae(p, t[:, :, :-1], m)
+    with pytest.raises(ValueError, match="pred: expected shape"):
+        mae(p[:, 0], t, m)
+    with pytest.raises(TypeError, match="mask: expected a bool tensor"):
+        mae(p, t, m.float())
+    with pytest.raises(TypeError, match="pred: expected a torch.Tensor"):
+        mae(p.numpy(), t, m)
+    with pytest.raises(TypeError, match="pred: expected a floating-point tensor"):
+        mae(p.long(), t, m)
+    with pytest.raises(ValueError, match="mask: expected at least one covered pixel"):
+        mae(p, t, torch.zeros_like(m))
+    with pytest.raises(ValueError, match="window_size"):
+        ssim_loss(p, t, m, window_size=4)
+    with pytest.raises(ValueError, match="mask"):
+        masked_mean(p, m[:, :, :-1])
