@@ -11,7 +11,9 @@ Note: ``ssao_torch.ssao`` is the function; the module is ``importlib.import_modu
 from .blur import (BilateralBlur, Blur4Tap, BoxBlur4x4, TemporalAccumulation, bilateral_blur, blur_4tap,
                    box_blur_4x4, temporal_accumulate)
 from .camera import Camera
+from .config import ExperimentConfig, load_config
 from .gbuffer import GBuffer
+from .fit import FitResult, run_fit
 from .kernel import hemisphere_kernel, noise_tile, sphere_kernel
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 from .raster import Fragments, Rasterizer, interpolate, rasterize, rasterize_fragments
@@ -29,6 +31,8 @@ __all__ = [
     "ssao", "SSAO", "hemisphere_kernel", "sphere_kernel", "noise_tile", "position_from_depth",
     # ray-traced reference
     "reference_ao", "ReferenceAO", "write_reference_outputs",
+    # fitting
+    "load_config", "ExperimentConfig", "run_fit", "FitResult",
     # blur
     "blur_4tap", "box_blur_4x4", "bilateral_blur", "temporal_accumulate",
     "Blur4Tap", "BoxBlur4x4", "BilateralBlur", "TemporalAccumulation",
