@@ -103,7 +103,6 @@ __all__ = [
     "run_fit",
     "run_demo",
     "apply_blur",
-    "jacobian_double_vjp",
     "time_to_within",
     "INIT_GRID",
     "THETA_MAX",
@@ -545,34 +544,6 @@ def _run_lbfgs(cfg, space, views, theta, start_stage, rec, bar, ck) -> int:
     return len(taus)
 
 
-def jacobian_double_vjp(f, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(r, J)`` of ``f: (P,) → (N,)`` at ``x`` by forward mode built from two reverse passes.
-
-    ``g(u) = Jᵀu`` is linear in ``u``, so ``∂⟨g(u), t⟩/∂u = J t``: one forward, one backward with
-    ``create_graph`` and P backward-of-backward passes give the P columns. Used instead of
-    ``torch.func.jacfwd`` because ``grid_sample`` (SSAO's bilinear lookup) has no forward-mode
-    derivative in torch; it needs double backward only, which ``grid_sample`` has.
-    """
-    with torch.enable_grad():
-        x1 = x.detach().clone().requires_grad_(True)
-        r = f(x1)
-        u = torch.zeros_like(r, requires_grad=True)
-        (g,) = torch.autograd.grad(r, x1, u, create_graph=True)
-        P = x1.shape[0]
-        if not g.requires_grad:
-            return r.detach(), torch.zeros(r.shape[0], P, dtype=r.dtype, device=r.device)
-        eye = torch.eye(P, dtype=g.dtype, device=g.device)
-        try:  # all P columns in one vmapped backward pass
-            (jt,) = torch.autograd.grad(g, u, eye, is_grads_batched=True, allow_unused=True)
-            cols = list(jt) if jt is not None else [torch.zeros_like(r)] * P
-        except RuntimeError:  # an op without a batching rule: one pass per column
-            cols = []
-            for j in range(P):
-                (c,) = torch.autograd.grad(g, u, eye[j], retain_graph=j < P - 1, allow_unused=True)
-                cols.append(torch.zeros_like(r) if c is None else c)
-    return r.detach(), torch.stack(cols, dim=1).detach()
-
-
 _BRIDGE_CLASS = None
 _BRIDGES: dict = {}
 
@@ -586,9 +557,8 @@ def _recording_bridge_class():
     class _RecordingBridge(TorchResidualBridge):
         """The bridge, also recording every torch evaluation (value or Jacobian) with its loss."""
 
-        def __init__(self, rec, *a, jac_mode="jacfwd", **kw):
-            super().__init__(*a, jac_mode="jacfwd" if jac_mode == "jacfwd" else "jacrev", **kw)
-            self.jac_mode = jac_mode
+        def __init__(self, rec, *a, **kw):
+            super().__init__(*a, **kw)
             self._rec = rec
 
         def _record(self, x, args, r, kind):
@@ -602,14 +572,7 @@ def _recording_bridge_class():
             return r
 
         def _jac_torch(self, x, args, **kw):
-            if self.jac_mode == "jacfwd":
-                r, J = super()._jac_torch(x, args, **kw)
-            else:  # double-vjp forward mode (see jacobian_double_vjp); same output checks
-                r, J = jacobian_double_vjp(lambda x_: self.residual(x_, args), x)
-                r = self._check_output(r, x, **kw)
-                if not bool(torch.isfinite(J).all()):
-                    raise ValueError(f"residual: expected a finite Jacobian, got {int((~torch.isfinite(J)).sum())} "
-                                     f"non-finite entries at x = {x.tolist()}")
+            r, J = super()._jac_torch(x, args, **kw)
             self._record(x, args, r, "jacobian")
             return r, J
 
@@ -678,7 +641,7 @@ _JAC_MODE: dict = {}
 
 def _jac_mode(cfg, space, views) -> str:
     """``"jacfwd"`` when SSAO's ops support forward-mode AD (probed once per lookup on a tiny
-    slice), else ``"double_vjp"`` (:func:`jacobian_double_vjp`, same columns from reverse passes)."""
+    slice), else ``"double_vjp"`` (:func:`ssao_torch.bridge.jacobian_double_vjp`, same columns from reverse passes)."""
     lk = cfg.fit.lookup
     if lk not in _JAC_MODE:
         small = views.to(dtype=torch.float64)

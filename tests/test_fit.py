@@ -148,16 +148,6 @@ def test_objective_gradients_finite_and_match_fd(cache, data):
         assert float(g[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
 
 
-def test_double_vjp_jacobian_equals_torch():
-    """jacobian_double_vjp gives torch.func.jacfwd's Jacobian (on a function jacfwd can handle)."""
-    A = torch.randn(7, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    f = lambda x: torch.sin(A @ x) * torch.exp(0.3 * x).sum() + (A @ x) ** 2
-    x = torch.tensor([0.1, -0.4, 0.7], dtype=torch.float64)
-    r, J = F.jacobian_double_vjp(f, x)
-    assert torch.allclose(r, f(x))
-    assert torch.allclose(J, torch.func.jacfwd(f)(x), atol=1e-12)
-
-
 def test_bridge_jacobian_equals_torch(cache, data):
     """Jacobians through the bridge (jax.jacfwd and jax.jacrev of bridge.fn) equal torch's
     (finite differences of the float64 torch residual) on a real G-buffer."""
