@@ -146,9 +146,40 @@ def cmd_figures(args) -> list[Path]:
     return list(render_report_figures(Path(args.out), width=args.width or 512, height=args.height or 384))
 
 
+#: Resolution of the demo's images (the fit itself runs at the config's, smaller, resolution).
+DEMO_IMAGE_SIZE = (512, 384)
+
+
+def _demo_comparison(cfg, out: Path, fit_dir: Path) -> list[Path]:
+    """Reference | SSAO with baseline constants | SSAO with the fitted ones | |error|, on view 0 at
+    :data:`DEMO_IMAGE_SIZE` (hard shader, the config's blur), with the MAE of each logged."""
+    import json
+
+    import torch
+
+    from .dataset import ViewSet
+    from .fit import baseline_params, evaluate_params
+    from .images import heatmap, hstack, save_png
+
+    scene, gb = _scene_and_gbuffer(cfg, views=[0])
+    ref, err = _reference(cfg, scene, gb)
+    d = cfg.reference.distance * scene.scale
+    views = ViewSet(gbuffer=gb, reference=ref, stderr=err, distance=torch.tensor([d], dtype=ref.dtype),
+                    scenes=(scene.name,), views=(0,))
+    fitted = json.loads((fit_dir / "params.json").read_text())["fitted"]
+    values = {"radius": fitted["radius_over_d"], "bias": fitted["bias_over_d"], "power": fitted["power"],
+              "strength": fitted["strength"]}
+    m0, ao0 = evaluate_params(baseline_params(), views, cfg)
+    m1, ao1 = evaluate_params(values, views, cfg)
+    log.info("view 0 at %dx%d: MAE baseline %.4f -> fitted %.4f", gb.width, gb.height, m0["mae"], m1["mae"])
+    panel = hstack([ref[0], ao0[0], ao1[0], heatmap((ao1[0] - ref[0]).abs() * gb.mask[0])])
+    return [save_png(panel, out / f"{scene.name}_reference_baseline_fitted_error.png")]
+
+
 def cmd_demo(args) -> list[Path]:
     out = Path(args.out)
-    ns = argparse.Namespace(config=args.config, scene=None, width=None, height=None, views=[0], out=out / "gbuffer",
+    W, H = DEMO_IMAGE_SIZE
+    ns = argparse.Namespace(config=args.config, scene=None, width=W, height=H, views=[0], out=out / "gbuffer",
                             preset="all", spp=None, resume=False, lights=128, seed=0)
     written = cmd_gbuffer(ns)
     ns.out = out / "ssao"
@@ -156,9 +187,11 @@ def cmd_demo(args) -> list[Path]:
     ns.out = out / "reference"
     written += cmd_reference(ns)
     written += cmd_fit(argparse.Namespace(config=args.config, out=out / "fit", resume=False))
+    written += _demo_comparison(_load_cfg(ns), out / "compare", out / "fit")
     ns.out = out / "shade"
     written += cmd_shade(ns)
-    print(f"demo finished; report: {out / 'fit' / 'report.md'}")
+    print(f"demo finished; report: {out / 'fit' / 'report.md'}; "
+          f"reference vs SSAO: {out / 'compare'}")
     return written
 
 
