@@ -38,6 +38,11 @@ def _load_cfg(args):
     return cfg
 
 
+def _view_ids(args, batch: int) -> list[int]:
+    """The scene camera index of each rendered view (for file names)."""
+    return list(args.views) if args.views else list(range(batch))
+
+
 def _scene_and_gbuffer(cfg, views=None):
     from .raster import rasterize
     from .scenes import load_scene
@@ -59,7 +64,7 @@ def cmd_gbuffer(args) -> list[Path]:
     out = Path(args.out)
     written = []
     for b in range(gb.batch_size):
-        stem = f"{scene.name}_view{(args.views or list(range(gb.batch_size)))[b]}"
+        stem = f"{scene.name}_view{_view_ids(args, gb.batch_size)[b]}"
         written += [save_png(depth_to_rgb(gb.depth[b], gb.mask[b]), out / f"{stem}_depth.png"),
                     save_png(normal_to_rgb(gb.normal[b], gb.mask[b]), out / f"{stem}_normal.png"),
                     save_png(position_to_rgb(gb.position[b], gb.mask[b]), out / f"{stem}_position.png")]
@@ -89,8 +94,8 @@ def cmd_ssao(args) -> list[Path]:
     out = Path(args.out)
     written = []
     for name, ao in _ssao_images(cfg, scene, gb, presets).items():
-        for b in range(ao.shape[0]):
-            written.append(save_png(ao[b], out / f"{scene.name}_view{b}_ssao_{name}.png"))
+        for b, v in enumerate(_view_ids(args, ao.shape[0])):
+            written.append(save_png(ao[b], out / f"{scene.name}_view{v}_ssao_{name}.png"))
     return written
 
 
@@ -113,17 +118,18 @@ def cmd_reference(args) -> list[Path]:
     ao, err = _reference(cfg, scene, gb, spp=args.spp)
     meta = {"scene": scene.name, "max_distance": cfg.reference.distance * scene.scale,
             "spp": args.spp or cfg.reference.spp, "seed": cfg.reference.seed, "views": args.views}
-    out = write_reference_outputs(ao, err, Path(args.out), f"{scene.name}_reference", metadata=meta)
+    out = write_reference_outputs(ao, err, Path(args.out), f"{scene.name}_reference", metadata=meta,
+                                  view_ids=_view_ids(args, ao.shape[0]))
     return [p for v in out.values() for p in (v if isinstance(v, list) else [v])]
 
 
 def cmd_fit(args) -> list[Path]:
     from .fit import run_fit
 
-    result = run_fit(args.config, Path(args.out), resume=args.resume)
+    run_fit(args.config, Path(args.out), resume=args.resume)
     report = Path(args.out) / "report.md"
     print(f"fit finished: {report}")
-    return [report] if result is not None else []
+    return [report]
 
 
 def cmd_shade(args) -> list[Path]:
@@ -136,7 +142,7 @@ def cmd_shade(args) -> list[Path]:
     lights = random_lights(args.lights, scene.mesh.bounds(), seed=args.seed)
     img = render_shaded_frame(gb, ao, lights, lights_space="world")
     out = Path(args.out)
-    return [save_png(img[b], out / f"{scene.name}_view{b}_shaded.png") for b in range(img.shape[0])]
+    return [save_png(img[b], out / f"{scene.name}_view{v}_shaded.png") for b, v in enumerate(_view_ids(args, img.shape[0]))]
 
 
 def cmd_figures(args) -> list[Path]:

@@ -761,21 +761,22 @@ class ReferenceAO(nn.Module):
 
 
 def write_reference_outputs(ao: torch.Tensor, stderr: torch.Tensor | None, out_dir, stem: str,
-                            *, metadata: dict | None = None) -> dict[str, list[Path] | Path]:
+                            *, metadata: dict | None = None, view_ids=None) -> dict[str, list[Path] | Path]:
     """Write a reference AO result as 8-bit grey PNGs (one per view) and one npz (+ optional JSON).
 
     Args:
         ao: ``(B, 1, H, W)`` AO in [0, 1] (1 = white = unoccluded); written linearly, no gamma.
         stderr: ``(B, 1, H, W)`` standard errors or ``None``.
         out_dir: directory (created).
-        stem: file-name stem: ``<stem>.png`` for B = 1, else ``<stem>_view<b>.png``;
-            ``<stem>.npz`` holds float32 ``ao`` (and ``stderr``), both ``(B, 1, H, W)``.
+        stem: file-name stem: ``<stem>_view<v>.png`` per view (``v`` from ``view_ids``, default
+            ``0..B−1``); ``<stem>.npz`` holds float32 ``ao`` (and ``stderr``), both ``(B, 1, H, W)``.
         metadata: JSON-serialisable dict written to ``<stem>.json``.
+        view_ids: ``B`` ints naming the views in the PNG file names (e.g. the scene's camera indices).
 
     Returns:
         ``{"png": [paths], "npz": path}`` (and ``"json": path`` with metadata).
     """
-    from PIL import Image
+    from .images import save_png
 
     check_shape(ao, "ao", ("B", 1, "H", "W"), floating=True)
     if stderr is not None:
@@ -788,12 +789,10 @@ def write_reference_outputs(ao: torch.Tensor, stderr: torch.Tensor | None, out_d
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     B = a.shape[0]
-    pngs = []
-    for bi in range(B):
-        img = (np.clip(a[bi, 0], 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-        path = out_dir / (f"{stem}.png" if B == 1 else f"{stem}_view{bi}.png")
-        Image.fromarray(img).save(path)
-        pngs.append(path)
+    ids = list(range(B)) if view_ids is None else [int(v) for v in view_ids]
+    if len(ids) != B:
+        raise ValueError(f"view_ids: expected {B} ids (one per view), got {len(ids)}")
+    pngs = [save_png(ao[bi, 0], out_dir / f"{stem}_view{ids[bi]}.png") for bi in range(B)]
     arrays = {"ao": a}
     if stderr is not None:
         s = stderr.detach().cpu().float().numpy()

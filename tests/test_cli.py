@@ -5,24 +5,25 @@ from PIL import Image
 
 from ssao_torch.cli import main
 
-SMALL = ["--scene", "cornell_box", "--width", "32", "--height", "24", "--views", "0"]
+SMALL = ["--scene", "cornell_box", "--width", "32", "--height", "24", "--views", "2"]
 
 
 def test_gbuffer_ssao_reference_shade_write_their_files(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the config's reference cache is relative to the working directory
     assert main(["gbuffer", *SMALL, "--out", "gb"]) == 0
-    depth = np.asarray(Image.open(tmp_path / "gb" / "cornell_box_view0_depth.png"))
+    depth = np.asarray(Image.open(tmp_path / "gb" / "cornell_box_view2_depth.png"))
     assert depth.shape == (24, 32, 3) and depth.max() > depth.min()
     assert main(["ssao", *SMALL, "--preset", "long", "--out", "ao"]) == 0
-    ao = np.asarray(Image.open(tmp_path / "ao" / "cornell_box_view0_ssao_long.png"))
+    ao = np.asarray(Image.open(tmp_path / "ao" / "cornell_box_view2_ssao_long.png"))
     assert ao.shape == (24, 32) and ao.min() < 255  # the box's corners are occluded
     assert main(["reference", *SMALL, "--spp", "16", "--out", "ref"]) == 0
+    assert (tmp_path / "ref" / "cornell_box_reference_view2.png").is_file()  # named by camera index
     npz = np.load(tmp_path / "ref" / "cornell_box_reference.npz")
     assert {"ao", "stderr"} <= set(npz.files)
     meta = json.loads((tmp_path / "ref" / "cornell_box_reference.json").read_text())
     assert meta["spp"] == 16
     assert main(["shade", *SMALL, "--lights", "8", "--out", "sh"]) == 0
-    assert (tmp_path / "sh" / "cornell_box_view0_shaded.png").is_file()
+    assert (tmp_path / "sh" / "cornell_box_view2_shaded.png").is_file()
 
 
 def test_bad_input_is_an_error_exit_not_a_traceback(tmp_path, capsys):

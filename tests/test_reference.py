@@ -432,8 +432,10 @@ def test_write_reference_outputs(small_scene, tmp_path):
         np.testing.assert_array_equal(z["ao"], ao.numpy())
         np.testing.assert_array_equal(z["stderr"], se.numpy())
     assert json.loads(out["json"].read_text()) == {"spp": 16}
-    one = write_reference_outputs(ao[:1], None, tmp_path / "p", "x")
-    assert [p.name for p in one["png"]] == ["x.png"]
+    one = write_reference_outputs(ao[:1], None, tmp_path / "p", "x", view_ids=[3])
+    assert [p.name for p in one["png"]] == ["x_view3.png"]
+    with pytest.raises(ValueError, match="view_ids"):
+        write_reference_outputs(ao, None, tmp_path / "q", "y", view_ids=[1])
     with pytest.raises(ValueError, match="stem"):
         write_reference_outputs(ao, se, tmp_path, "a/b")
     with pytest.raises(ValueError, match="ao"):
