@@ -22,8 +22,7 @@ from pathlib import Path
 
 log = logging.getLogger("ssao_torch.cli")
 
-#: Radius presets as multiples of the scene's ``scale`` (bias = 0.05·radius, LearnOpenGL's ratio).
-RANGE_PRESETS = {"short": 0.02, "medium": 0.05, "long": 0.10}
+from .figures import RANGES as RANGE_PRESETS  # noqa: E402  (radius presets, multiples of scene.scale)
 DEFAULT_CONFIG = "demo"
 
 
@@ -146,8 +145,7 @@ def cmd_shade(args) -> list[Path]:
 
 
 def cmd_figures(args) -> list[Path]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
-    from report_figures import render_report_figures
+    from .figures import render_report_figures
 
     return list(render_report_figures(Path(args.out), width=args.width or 512, height=args.height or 384))
 

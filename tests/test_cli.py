@@ -29,3 +29,14 @@ def test_gbuffer_ssao_reference_shade_write_their_files(tmp_path, monkeypatch):
 def test_bad_input_is_an_error_exit_not_a_traceback(tmp_path, capsys):
     assert main(["gbuffer", "--scene", "no_such_scene", "--out", str(tmp_path)]) == 2
     assert main(["gbuffer", "--config", "no_such_config", "--out", str(tmp_path)]) == 2
+
+
+def test_figures_subcommand_renders_every_figure(tmp_path):
+    assert main(["figures", "--out", str(tmp_path), "--width", "64", "--height", "48"]) == 0
+    names = {p.name for p in tmp_path.iterdir()}
+    for stem in ("fig1_short_range", "fig2_medium_range", "fig3_long_range", "fig4_range_check_v1",
+                 "fig5_range_check_v2", "fig6_shaded_128_lights", "kernel_hemisphere_vs_sphere", "blurs", "temporal"):
+        assert f"{stem}.png" in names
+    stats = json.loads((tmp_path / "figures.json").read_text())
+    # the report's remark: sphere sampling leaves flat walls far more occluded than the hemisphere
+    assert stats["mean_ao_flat_sphere_bias0"] < stats["mean_ao_flat_hemisphere_bias0"]
