@@ -609,7 +609,7 @@ def _run_bridge(cfg, space, views, theta, start_stage, rec, bar, ck, messages) -
     def wrapped(x, args):
         return residual(x, space, views, cfg, tau=float(args[0]))
 
-    bridge, holder = _shared_bridge(space.size, n_res, _jac_mode(cfg, space, views), views.reference.device)
+    bridge, holder = _shared_bridge(space.size, n_res, _jac_mode(cfg), views.reference.device)
     holder["fn"], holder["rec"] = wrapped, rec
     try:
         x = theta.detach().double().cpu().numpy()
@@ -636,24 +636,12 @@ def _run_bridge(cfg, space, views, theta, start_stage, rec, bar, ck, messages) -
     return len(taus)
 
 
-_JAC_MODE: dict = {}
-
-
-def _jac_mode(cfg, space, views) -> str:
-    """``"jacfwd"`` when SSAO's ops support forward-mode AD (probed once per lookup on a tiny
-    slice), else ``"double_vjp"`` (:func:`ssao_torch.bridge.jacobian_double_vjp`, same columns from reverse passes)."""
-    lk = cfg.fit.lookup
-    if lk not in _JAC_MODE:
-        small = views.to(dtype=torch.float64)
-        x = space.theta0(dtype=torch.float64, device=views.reference.device)
-        try:
-            torch.func.jacfwd(lambda x_: residual(x_, space, small, cfg, tau=max(cfg.fit.tau_end, 1e-3)))(x)
-            _JAC_MODE[lk] = "jacfwd"
-        except (NotImplementedError, RuntimeError) as e:
-            log.info("torch.func.jacfwd unavailable through SSAO (%s); Jacobians by double-vjp",
-                     str(e).splitlines()[0][:120])
-            _JAC_MODE[lk] = "double_vjp"
-    return _JAC_MODE[lk]
+def _jac_mode(cfg) -> str:
+    """How the bridge gets the residual's Jacobian: ``"jacfwd"`` (``torch.func.jacfwd``) for the
+    nearest lookup; ``"double_vjp"`` (:func:`ssao_torch.bridge.jacobian_double_vjp`, the same
+    columns from reverse passes) for the bilinear one, since ``grid_sample`` has no forward-mode AD
+    and neither has the kornia bilateral blur."""
+    return "jacfwd" if cfg.fit.lookup == "nearest" and cfg.ssao.blur != "bilateral" else "double_vjp"
 
 
 # ------------------------------------------------------------------------------ evaluation
