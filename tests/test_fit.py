@@ -160,7 +160,7 @@ def test_bridge_jacobian_equals_torch(cache, data):
     f = lambda x, a: F.residual(x, sp, tr64, cfg, tau=float(a[0]))
     Bridge = F._recording_bridge_class()
     rec = F._Recorder([])
-    br = Bridge(rec, f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=F._jac_mode(cfg, sp, tr64))
+    br = Bridge(rec, f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=F._jac_mode(cfg))
     x = np.array([0.2, -2.5, 0.3])
     args = np.array([TAU])
     Jf = np.asarray(jax.jacfwd(br.fn)(x, args))
