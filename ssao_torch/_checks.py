@@ -17,6 +17,8 @@ __all__ = [
     "check_positive",
     "check_finite",
     "as_batch_param",
+    "check_proj",
+    "check_mask",
 ]
 
 
@@ -108,3 +110,31 @@ def as_batch_param(value, name: str, batch: int, *, like: torch.Tensor) -> torch
     else:
         raise ValueError(f"{name}: expected shape () or ({batch},), got {tuple(t.shape)}")
     return t
+
+
+def check_proj(proj, batch: int, like: torch.Tensor, name: str = "proj") -> torch.Tensor:
+    """A ``(4, 4)``, ``(1, 4, 4)`` or ``(B, 4, 4)`` finite float matrix on ``like``'s device and
+    dtype → ``(B, 4, 4)`` (expanded, not copied)."""
+    if not isinstance(proj, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor of shape (4, 4) or ({batch}, 4, 4), got {type(proj).__name__}")
+    if proj.dim() == 2:
+        check_shape(proj, name, (4, 4), floating=True)
+        proj = proj[None]
+    elif proj.dim() == 3 and proj.shape[0] in (1, batch) and proj.shape[1:] == (4, 4):
+        check_shape(proj, name, (None, 4, 4), floating=True)
+    else:
+        raise ValueError(f"{name}: expected shape (4, 4), (1, 4, 4) or ({batch}, 4, 4), got {tuple(proj.shape)}")
+    check_same_device_dtype(like, "the image tensors", **{name: proj})
+    check_finite(proj, name)
+    return proj.expand(batch, 4, 4)
+
+
+def check_mask(mask, shape: tuple[int, int, int], like: torch.Tensor, name: str = "mask") -> torch.Tensor:
+    """A bool ``(B, 1, H, W)`` tensor on ``like``'s device (``shape`` = ``(B, H, W)``)."""
+    B, H, W = shape
+    check_shape(mask, name, (B, 1, H, W))
+    if mask.dtype != torch.bool:
+        raise TypeError(f"{name}: expected a bool tensor, got dtype {mask.dtype}")
+    if mask.device != like.device:
+        raise ValueError(f"{name}: expected device {like.device}, got {mask.device}")
+    return mask

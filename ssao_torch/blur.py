@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from kornia.filters import joint_bilateral_blur
 from torch import nn
 
-from ._checks import as_batch_param, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
+from ._checks import as_batch_param, check_mask, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
 from .camera import Camera
 from .conventions import ndc_to_grid
 
@@ -54,14 +54,7 @@ def _check_ao(ao, name: str = "ao") -> tuple[int, int, int]:
 
 
 def _check_mask(mask, B: int, H: int, W: int, like: torch.Tensor, name: str = "mask") -> torch.Tensor | None:
-    if mask is None:
-        return None
-    check_shape(mask, name, (B, 1, H, W))
-    if mask.dtype != torch.bool:
-        raise TypeError(f"{name}: expected a bool tensor, got dtype {mask.dtype}")
-    if mask.device != like.device:
-        raise ValueError(f"{name}: expected device {like.device}, got {mask.device}")
-    return mask
+    return None if mask is None else check_mask(mask, (B, H, W), like, name)
 
 
 def _masked_window_mean(ao: torch.Tensor, mask: torch.Tensor | None, pads: tuple[int, int, int, int],

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_shape, check_choice
+from ._checks import check_choice, check_mask, check_shape
 
 __all__ = ["masked_mean", "mae", "mse", "rmse", "ssim_loss", "image_loss", "evaluate", "per_view_mae"]
 
@@ -30,11 +30,9 @@ __all__ = ["masked_mean", "mae", "mse", "rmse", "ssim_loss", "image_loss", "eval
 def _check(pred, target, mask) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     check_shape(pred, "pred", ("B", 1, "H", "W"), floating=True)
     check_shape(target, "target", (pred.shape[0], 1, pred.shape[2], pred.shape[3]), floating=True)
-    check_shape(mask, "mask", (pred.shape[0], 1, pred.shape[2], pred.shape[3]))
-    if mask.dtype != torch.bool:
-        raise TypeError(f"mask: expected a bool tensor, got dtype {mask.dtype}")
-    if target.device != pred.device or mask.device != pred.device:
-        raise ValueError(f"target/mask: expected device {pred.device} (as pred), got {target.device}/{mask.device}")
+    check_mask(mask, (pred.shape[0], pred.shape[2], pred.shape[3]), pred)
+    if target.device != pred.device:
+        raise ValueError(f"target: expected device {pred.device} (as pred), got {target.device}")
     if target.dtype != pred.dtype:
         target = target.to(pred.dtype)
     if not bool(mask.any()):

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import check_choice, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
+from ._checks import check_choice, check_mask, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
 from .blur import blur_4tap
 from .camera import Camera
 
@@ -289,9 +289,7 @@ def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient):
     if mask is None:
         mask = torch.ones(B, 1, H, W, dtype=torch.bool, device=position.device)
     else:
-        check_shape(mask, "mask", (B, 1, H, W))
-        if mask.dtype != torch.bool:
-            raise TypeError(f"mask: expected a bool tensor, got dtype {mask.dtype}")
+        check_mask(mask, (B, H, W), position)
     check_finite(position, "position", mask)
     check_finite(normal, "normal", mask)
     if ao is not None:

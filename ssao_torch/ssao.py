@@ -60,7 +60,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import as_batch_param, check_choice, check_finite, check_positive, check_same_device_dtype, check_shape
+from ._checks import as_batch_param, check_mask, check_proj, check_choice, check_finite, check_positive, check_same_device_dtype, check_shape
 from .conventions import pixel_centers_ndc
 from .kernel import KERNEL_SHAPES, _check_samples, _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 
@@ -144,28 +144,8 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
     check_choice(lookup, "lookup", LOOKUPS)
     tau = _check_tau(tau)
 
-    if not isinstance(proj, torch.Tensor):
-        raise TypeError(f"proj: expected a torch.Tensor of shape (4, 4) or ({B}, 4, 4), got {type(proj).__name__}")
-    if proj.dim() == 2:
-        check_shape(proj, "proj", (4, 4), floating=True)
-        proj = proj[None]
-    elif proj.dim() == 3 and proj.shape[0] in (1, B) and proj.shape[1:] == (4, 4):
-        check_shape(proj, "proj", (None, 4, 4), floating=True)
-    else:
-        raise ValueError(f"proj: expected shape (4, 4), (1, 4, 4) or ({B}, 4, 4), got {tuple(proj.shape)}")
-    check_same_device_dtype(position, "position", proj=proj)
-    check_finite(proj, "proj")
-    proj = proj.expand(B, 4, 4)
-
-    if mask is None:
-        covered = position[:, 2:3] < 0
-    else:
-        check_shape(mask, "mask", (B, 1, H, W))
-        if mask.dtype != torch.bool:
-            raise TypeError(f"mask: expected a bool tensor, got dtype {mask.dtype}")
-        if mask.device != position.device:
-            raise ValueError(f"mask: expected device {position.device} (as position), got {mask.device}")
-        covered = mask
+    proj = check_proj(proj, B, position)
+    covered = position[:, 2:3] < 0 if mask is None else check_mask(mask, (B, H, W), position)
     check_finite(position, "position", where=covered)
     check_finite(normal, "normal", where=covered)
     nlen2 = _dot3(normal.detach(), normal.detach())
@@ -825,22 +805,13 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
     """
     dims = check_shape(depth, "depth", ("B", 1, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
-    if not isinstance(proj, torch.Tensor):
-        raise TypeError(f"proj: expected a torch.Tensor, got {type(proj).__name__}")
-    if proj.dim() == 2:
-        check_shape(proj, "proj", (4, 4), floating=True)
-        proj = proj[None]
-    elif not (proj.dim() == 3 and proj.shape[0] in (1, B) and proj.shape[1:] == (4, 4)):
-        raise ValueError(f"proj: expected shape (4, 4), (1, 4, 4) or ({B}, 4, 4), got {tuple(proj.shape)}")
-    check_same_device_dtype(depth, "depth", proj=proj)
-    if mask is None:
-        mask = depth > 0
-    else:
-        check_shape(mask, "mask", (B, 1, H, W))
-        if mask.dtype != torch.bool:
-            raise TypeError(f"mask: expected a bool tensor, got dtype {mask.dtype}")
+    proj = check_proj(proj, B, depth)
+    mask = depth > 0 if mask is None else check_mask(mask, (B, H, W), depth)
     check_finite(depth, "depth", where=mask)
-    inv = torch.linalg.inv(proj.expand(B, 4, 4))                                   # (B, 4, 4)
+    try:
+        inv = torch.linalg.inv(proj)                                               # (B, 4, 4)
+    except torch.linalg.LinAlgError as e:
+        raise ValueError(f"proj: expected invertible matrices, got a singular one ({e})") from e
     xy = pixel_centers_ndc(H, W, device=depth.device, dtype=depth.dtype).reshape(-1, 2)  # (N, 2)
     ends = []
     for zn in (-1.0, 1.0):
