@@ -105,11 +105,6 @@ class Camera:
             if t.shape[0] not in (1, B):
                 raise ValueError(f"{n}: batch {t.shape[0]} does not match batch {B}")
         eye, target, up = (t.expand(B, 3).to(device=device, dtype=dtype) for t in (eye, target, up))
-        fwd = target - eye
-        if bool((fwd.norm(dim=-1) == 0).any()):
-            raise ValueError("target: expected a point different from eye, got eye == target")
-        if bool((torch.linalg.cross(fwd, up).norm(dim=-1) <= 1e-12 * fwd.norm(dim=-1)).any()):
-            raise ValueError("up: expected a direction not parallel to target - eye")
         fov = torch.as_tensor(fov_y, dtype=dtype, device=device).reshape(-1).expand(B)
         if bool(((fov <= 0) | (fov >= 180)).any()):
             raise ValueError(f"fov_y: expected degrees in (0, 180), got {fov.tolist()}")

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import torch
 
+from ._checks import check_shape
+
 __all__ = [
     "pixel_centers_ndc",
     "ndc_to_grid",
@@ -45,6 +47,7 @@ def pixel_centers_ndc(height: int, width: int, *, device=None, dtype=torch.float
 
 def ndc_to_grid(xy_ndc: torch.Tensor) -> torch.Tensor:
     """NDC ``(..., 2)`` → ``torch.nn.functional.grid_sample`` grid ``(..., 2)`` (align_corners=False)."""
+    _check_xy(xy_ndc, "xy_ndc")
     return torch.stack((xy_ndc[..., 0], -xy_ndc[..., 1]), dim=-1)
 
 
@@ -53,6 +56,7 @@ def ndc_to_pixel(xy_ndc: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
     Pixel (i, j)'s centre maps to ``(j + 0.5, i + 0.5)``; the top-left image corner to ``(0, 0)``.
     """
+    _check_xy(xy_ndc, "xy_ndc")
     col = (xy_ndc[..., 0] + 1.0) * 0.5 * width
     row = (1.0 - xy_ndc[..., 1]) * 0.5 * height
     return torch.stack((col, row), dim=-1)
@@ -64,6 +68,7 @@ def uv_to_texel(uv: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor
     The texel is ``(floor(uv.x·W), floor(uv.y·H))`` counted from the bottom row, clamped to the
     image, then converted to a top-row-0 row index.
     """
+    _check_xy(uv, "uv")
     tx = torch.floor(uv[..., 0] * width).clamp(0, width - 1).long()
     ty = torch.floor(uv[..., 1] * height).clamp(0, height - 1).long()
     return (height - 1 - ty), tx
@@ -80,6 +85,11 @@ def perspective(fov_y_deg: torch.Tensor, aspect: float, near: float, far: float)
     Returns:
         ``(B, 4, 4)`` matrix; NDC z = −1 at the near plane and +1 at the far plane.
     """
+    check_shape(fov_y_deg, "fov_y_deg", ("B",), floating=True)
+    if not bool(((fov_y_deg > 0) & (fov_y_deg < 180)).all()):
+        raise ValueError(f"fov_y_deg: expected degrees in (0, 180), got {fov_y_deg.tolist()}")
+    if not (aspect > 0 and 0 < near < far):
+        raise ValueError(f"aspect/near/far: expected aspect > 0 and 0 < near < far, got {aspect}, {near}, {far}")
     f = 1.0 / torch.tan(torch.deg2rad(fov_y_deg) * 0.5)
     B = fov_y_deg.shape[0]
     P = torch.zeros(B, 4, 4, dtype=fov_y_deg.dtype, device=fov_y_deg.device)
@@ -92,8 +102,17 @@ def perspective(fov_y_deg: torch.Tensor, aspect: float, near: float, far: float)
 
 
 def look_at_view(eye: torch.Tensor, target: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
-    """World→view matrices (``gluLookAt``): ``(B, 3)`` eye/target/up → ``(B, 4, 4)``."""
+    """World→view matrices (``gluLookAt``): ``(B, 3)`` eye/target/up → ``(B, 4, 4)``.
+
+    Raises ``ValueError`` if ``eye == target`` or ``up`` is parallel to ``target − eye``.
+    """
+    for t, n in ((eye, "eye"), (target, "target"), (up, "up")):
+        check_shape(t, n, ("B", 3), floating=True)
     f = target - eye
+    if bool((f.norm(dim=-1) == 0).any()):
+        raise ValueError("target: expected a point different from eye, got eye == target")
+    if bool((torch.linalg.cross(f, up).norm(dim=-1) <= 1e-12 * f.norm(dim=-1) * up.norm(dim=-1)).any()):
+        raise ValueError("up: expected a direction not parallel to target - eye")
     f = f / f.norm(dim=-1, keepdim=True)
     s = torch.linalg.cross(f, up)
     s = s / s.norm(dim=-1, keepdim=True)
@@ -108,3 +127,9 @@ def look_at_view(eye: torch.Tensor, target: torch.Tensor, up: torch.Tensor) -> t
     V[:, 2, 3] = (f * eye).sum(-1)
     V[:, 3, 3] = 1.0
     return V
+
+
+def _check_xy(xy: torch.Tensor, name: str) -> None:
+    if not isinstance(xy, torch.Tensor) or xy.dim() < 1 or xy.shape[-1] != 2:
+        got = tuple(xy.shape) if isinstance(xy, torch.Tensor) else type(xy).__name__
+        raise ValueError(f"{name}: expected shape (..., 2), got {got}")

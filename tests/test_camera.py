@@ -106,3 +106,19 @@ def test_orthographic_projection_is_refused_where_perspective_is_assumed():
     with pytest.raises(ValueError, match="proj"):
         cam.near_far
     assert Camera.look_at((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 40.0, 4, 4).is_perspective
+
+
+def test_convention_helpers_raise_typed_errors():
+    from ssao_torch.conventions import look_at_view, perspective
+
+    with pytest.raises(ValueError, match="fov_y_deg"):
+        perspective(torch.tensor([0.0]), 1.0, 0.1, 10.0)
+    with pytest.raises(ValueError, match="near"):
+        perspective(torch.tensor([40.0]), 1.0, 1.0, 0.5)
+    e = torch.zeros(1, 3)
+    with pytest.raises(ValueError, match="target"):
+        look_at_view(e, e, torch.tensor([[0.0, 1.0, 0.0]]))
+    with pytest.raises(ValueError, match="up"):
+        look_at_view(e, torch.tensor([[0.0, 1.0, 0.0]]), torch.tensor([[0.0, 2.0, 0.0]]))
+    with pytest.raises(ValueError, match="xy_ndc"):
+        ndc_to_grid(torch.zeros(3))
