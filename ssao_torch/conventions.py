@@ -1,6 +1,8 @@
 """The coordinate conventions of ssao_torch, written once.
 
-Every module converts through the helpers here; nothing else spells out a flip or a half-pixel.
+The helpers here are the definitions; the hot paths of the rasterizer, SSAO's nearest lookup and
+the blurs inline the same formulas for speed and are tested against slow references that follow
+these conventions literally.
 
 * **View space** is OpenGL's: right-handed, the camera sits at the origin and looks down −Z,
   +Y is up, +X is right. Visible points have ``z < 0``; *linear depth* is ``−z`` (positive).
