@@ -48,8 +48,8 @@ form and is refused for these solvers. The bridge is built once per fit; tau is 
 the stages do not retrace.
 
 **Start.** ``fit.init`` (default the baseline), or with ``fit.init_grid = true`` the best point —
-by hard training loss — of a small grid (:data:`INIT_GRID`, 36 SSAO evaluations for three
-parameters, counted in the history): the L1 objective has a basin where SSAO is nearly switched
+by hard training loss — of a small grid (:data:`INIT_GRID` plus the start value of each parameter: 4 × 4 × 3 = 48 SSAO
+evaluations from the baseline, counted in the history): the L1 objective has a basin where SSAO is nearly switched
 off (radius ≈ 0.2 d, power ≈ 0.2) that a start at the baseline can fall into.
 
 **Selection.** When the optimiser stops (or is interrupted with Ctrl-C) the returned parameters
@@ -101,7 +101,6 @@ __all__ = [
     "evaluate_params",
     "FitResult",
     "run_fit",
-    "run_demo",
     "apply_blur",
     "time_to_within",
     "INIT_GRID",
@@ -114,7 +113,8 @@ log = logging.getLogger("ssao_torch.fit")
 PARAM_NAMES = ("radius", "bias", "power", "strength")
 L1_DELTA = 1e-3
 #: ``fit.init_grid``: candidate starting values per parameter (relative), all combinations over the
-#: fitted parameters (3 × 3 × 4 = 36 hard SSAO evaluations for radius, bias, power)
+#: fitted parameters, each also with its start value (from the baseline: 4 × 4 × 3 = 48 hard SSAO
+#: evaluations for radius, bias, power)
 INIT_GRID = {"radius": (0.5, 1.0, 2.0), "bias": (0.02, 0.1, 0.25), "power": (0.5, 1.0, 2.0, 4.0),
              "strength": (0.5, 1.0)}
 #: θ is clamped to [−THETA_MAX, THETA_MAX] before decoding (e^12 ≈ 1.6·10⁵: never a real optimum)
@@ -870,11 +870,3 @@ def run_fit(config, out_dir, *, resume: bool = False, progress: bool = True, cal
     finally:
         log.removeHandler(handler)
         handler.close()
-
-
-def run_demo(out_dir="out/demo", *, progress: bool = True) -> FitResult:
-    """The README's demo: ``configs/demo.toml`` (Sponza, small resolution) through :func:`run_fit`;
-    logs and returns where the report is (``result.report_path``)."""
-    res = run_fit("demo", out_dir, progress=progress)
-    log.info("demo report: %s", res.report_path)
-    return res

@@ -66,10 +66,6 @@ def plot_loss_curve(history: list[dict], path, *, hard_trace: list[dict] | None 
     if history:
         ev = [h["eval"] for h in history]
         ax.plot(ev, [max(h["loss"], 1e-12) for h in history], lw=1.0, label="training loss (relaxed, at tau)")
-        best, run = [], float("inf")
-        for h in history:
-            run = min(run, h["loss"])
-            best.append(max(run, 1e-12))
     if hard_trace:
         ax.plot([h["eval"] for h in hard_trace], [max(h["hard_loss"], 1e-12) for h in hard_trace], "o-", ms=3,
                 lw=1.0, label="training loss, hard (tau = 0, shipped lookup)")
