@@ -72,6 +72,9 @@ import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from .kernel import KERNEL_SHAPES
+from .ssao import LOOKUPS, RANGE_CHECKS
+
 __all__ = [
     "SceneSplit",
     "DataConfig",
@@ -99,9 +102,6 @@ OPTIMIZERS = TORCH_OPTIMIZERS + BRIDGE_OPTIMIZERS
 LOSSES = ("l2", "l1", "ssim")
 PARAMS = ("radius", "bias", "power", "strength")
 BLURS = ("none", "box4x4", "4tap", "bilateral")
-KERNEL_SHAPES = ("hemisphere", "sphere")
-RANGE_CHECKS = ("none", "hard", "smooth")
-LOOKUPS = ("nearest", "bilinear")
 TAU_SCHEDULES = ("geometric", "linear", "constant")
 
 

@@ -48,7 +48,7 @@ form and is refused for these solvers. The bridge is built once per fit; tau is 
 the stages do not retrace.
 
 **Start.** ``fit.init`` (default the baseline), or with ``fit.init_grid = true`` the best point —
-by hard training loss — of a small grid (:data:`INIT_GRID` plus the start value of each parameter: 4 × 4 × 3 = 48 SSAO
+by hard training loss — of a small grid (:data:`INIT_GRID` plus the start value of each parameter: 3 × 4 × 4 = 48 SSAO
 evaluations from the baseline, counted in the history): the L1 objective has a basin where SSAO is nearly switched
 off (radius ≈ 0.2 d, power ≈ 0.2) that a start at the baseline can fall into.
 
@@ -80,7 +80,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import BRIDGE_OPTIMIZERS, ExperimentConfig, load_config
+from .config import BLURS, BRIDGE_OPTIMIZERS, PARAMS, ExperimentConfig, load_config
 from .dataset import Dataset, ViewSet, build_dataset
 from .metrics import evaluate, image_loss
 
@@ -110,10 +110,10 @@ __all__ = [
 
 log = logging.getLogger("ssao_torch.fit")
 
-PARAM_NAMES = ("radius", "bias", "power", "strength")
+PARAM_NAMES = PARAMS
 L1_DELTA = 1e-3
 #: ``fit.init_grid``: candidate starting values per parameter (relative), all combinations over the
-#: fitted parameters, each also with its start value (from the baseline: 4 × 4 × 3 = 48 hard SSAO
+#: fitted parameters, each also with its start value (from the baseline: 3 × 4 × 4 = 48 hard SSAO
 #: evaluations for radius, bias, power)
 INIT_GRID = {"radius": (0.5, 1.0, 2.0), "bias": (0.02, 0.1, 0.25), "power": (0.5, 1.0, 2.0, 4.0),
              "strength": (0.5, 1.0)}
@@ -206,7 +206,7 @@ def apply_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
         return blur.blur_4tap(ao)
     if name == "bilateral":
         return blur.bilateral_blur(ao, gbuffer.depth.to(ao.dtype), gbuffer.normal.to(ao.dtype), mask=gbuffer.mask)
-    raise ValueError(f"blur: expected one of ['none', 'box4x4', '4tap', 'bilateral'], got {name!r}")
+    raise ValueError(f"blur: expected one of {list(BLURS)}, got {name!r}")
 
 
 _KN_CACHE: dict = {}
