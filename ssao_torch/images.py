@@ -51,7 +51,9 @@ def depth_to_rgb(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
     Uses log depth normalised between the covered pixels' 1st and 99th percentiles.
     """
-    d = depth.detach().float()[0]
+    if tuple(mask.shape) != tuple(depth.shape) or depth.dim() != 3 or depth.shape[0] != 1:
+        raise ValueError(f"depth/mask: expected two (1, H, W) tensors, got {tuple(depth.shape)} and {tuple(mask.shape)}")
+    d = _as_chw(torch.where(mask.bool(), depth, torch.zeros((), dtype=depth.dtype)), "depth")[0]
     m = mask[0].bool()
     out = torch.zeros(3, *d.shape)
     if m.any():
@@ -94,6 +96,8 @@ def heatmap(value: torch.Tensor, vmax: float = 0.5, cmap: str = "magma") -> torc
 
 def hstack(images: list[torch.Tensor], gap: int = 2) -> torch.Tensor:
     """Place ``(C, H, W)`` / ``(H, W)`` images of one height side by side (grey promoted to RGB)."""
+    if not images:
+        raise ValueError("images: expected at least one image, got an empty list")
     chw = [_as_chw(im, f"images[{i}]") for i, im in enumerate(images)]
     chw = [t.expand(3, -1, -1) if t.shape[0] == 1 else t[:3] for t in chw]
     H = chw[0].shape[1]

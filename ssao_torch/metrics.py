@@ -52,7 +52,8 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     Non-covered entries are zeroed with ``torch.where`` first, so a NaN there cannot leak into
     the value or the gradient. Returns a 0-d tensor.
     """
-    check_shape(mask, "mask", (x.shape[0], 1, x.shape[2], x.shape[3]))
+    check_shape(x, "x", ("B", "C", "H", "W"))
+    check_mask(mask, (x.shape[0], x.shape[2], x.shape[3]), x)
     m = mask.expand_as(x)
     n = m.sum()
     if int(n) == 0:
@@ -73,13 +74,15 @@ def mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.T
 
 
 def rmse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Root mean squared error over covered pixels (``sqrt(mse)``); returns a 0-d tensor."""
+    """Root mean squared error over covered pixels (``sqrt(mse)``); returns a 0-d tensor.
+    ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
     return mse(pred, target, mask).sqrt()
 
 
 def ssim_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, window_size: int = 7) -> torch.Tensor:
     """``(1 − SSIM(pred, target)) / 2`` averaged over covered pixels (kornia's SSIM map,
-    Gaussian window ``window_size`` (odd), ``max_val = 1``). In [0, 1]; 0 for identical images."""
+    Gaussian window ``window_size`` (odd), ``max_val = 1``). In [0, 1]; 0 for identical images.
+    ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool. Returns a 0-d tensor."""
     import kornia
 
     pred, target, mask = _check(pred, target, mask)
@@ -97,15 +100,17 @@ _LOSSES = {"l2": mse, "l1": mae, "ssim": ssim_loss}
 
 
 def image_loss(name: str, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The fit objective ``name`` ∈ {"l2" (MSE), "l1" (MAE), "ssim"} over covered pixels (0-d tensor)."""
+    """The fit objective ``name`` ∈ {"l2" (MSE), "l1" (MAE), "ssim"} over covered pixels (0-d tensor).
+    ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
     check_choice(name, "loss", list(_LOSSES))
     return _LOSSES[name](pred, target, mask)
 
 
 @torch.no_grad()
 def evaluate(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> dict[str, float]:
-    """``{"mae", "rmse", "mean_error"}`` (floats) over covered pixels; ``mean_error = mean(pred − target)``
-    (positive: the estimate is too bright, i.e. under-occludes)."""
+    """``{"mae", "rmse", "mean_error"}`` (floats) over covered pixels of all views pooled, and
+    ``"pixels"`` (int, their count); ``mean_error = mean(pred − target)`` (positive: the estimate is
+    too bright, i.e. under-occludes). ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
     pred, target, mask = _check(pred, target, mask)
     e = (pred - target).double()
     return {"mae": float(masked_mean(e.abs(), mask)), "rmse": float(masked_mean(e * e, mask).sqrt()),
@@ -114,7 +119,8 @@ def evaluate(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> di
 
 @torch.no_grad()
 def per_view_mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> list[float]:
-    """MAE of each view separately (``B`` floats; NaN-free: a view with no coverage gives 0.0)."""
+    """MAE of each view separately (``B`` floats; NaN-free: a view with no coverage gives 0.0).
+    ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
     pred, target, mask = _check(pred, target, mask)
     e = torch.where(mask, (pred - target).abs(), torch.zeros((), dtype=pred.dtype, device=pred.device))
     n = mask.flatten(1).sum(1).clamp_min(1)

@@ -42,3 +42,14 @@ def test_visualisations_keep_background_black():
     assert hstack([torch.rand(4, 4), torch.rand(3, 4, 5)], gap=1).shape == (3, 4, 10)
     with pytest.raises(ValueError, match="height"):
         hstack([torch.rand(4, 4), torch.rand(3, 5, 5)])
+
+
+def test_visualisation_bad_input():
+    mask = torch.ones(1, 4, 4, dtype=torch.bool)
+    nan = torch.full((1, 4, 4), float("nan"))
+    with pytest.raises(ValueError, match="depth"):
+        depth_to_rgb(nan, mask)
+    with pytest.raises(ValueError, match="depth/mask"):
+        depth_to_rgb(torch.ones(1, 4, 4), torch.ones(1, 4, 5, dtype=torch.bool))
+    with pytest.raises(ValueError, match="images"):
+        hstack([])
