@@ -20,9 +20,9 @@ import sys
 import time
 from pathlib import Path
 
-log = logging.getLogger("ssao_torch.cli")
+from .figures import RANGES as RANGE_PRESETS  # radius presets, multiples of the scene's scale
 
-from .figures import RANGES as RANGE_PRESETS  # noqa: E402  (radius presets, multiples of scene.scale)
+log = logging.getLogger("ssao_torch.cli")
 DEFAULT_CONFIG = "demo"
 
 
