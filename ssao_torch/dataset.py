@@ -71,15 +71,9 @@ class ViewSet:
 
     def to(self, device=None, dtype=None) -> "ViewSet":
         """A copy on ``device`` with float tensors (G-buffer and camera included) cast to ``dtype``."""
-        def f(t):
-            if t is None:
-                return None
-            if isinstance(t, Camera):
-                return t.to(device=device, dtype=dtype)
-            return t.to(device=device, dtype=dtype) if t.is_floating_point() else t.to(device=device)
-
-        g = GBuffer(**{fl.name: f(getattr(self.gbuffer, fl.name)) for fl in fields(self.gbuffer)})
-        return ViewSet(g, f(self.reference), f(self.stderr), f(self.distance), self.scenes, self.views)
+        f = lambda t: t.to(device=device, dtype=dtype)
+        return ViewSet(self.gbuffer.to(device, dtype), f(self.reference), f(self.stderr), f(self.distance),
+                       self.scenes, self.views)
 
     def select(self, scene: str) -> "ViewSet":
         """The views of one scene."""
@@ -237,12 +231,5 @@ def build_dataset(cfg: ExperimentConfig, *, device=None) -> Dataset:
 
 def _subset(vs: ViewSet, idx: list[int]) -> ViewSet:
     t = torch.tensor(idx, device=vs.reference.device)
-    g = vs.gbuffer
-    kw = {fl.name: (None if getattr(g, fl.name) is None else getattr(g, fl.name)) for fl in fields(g)}
-    for k, v in kw.items():
-        if isinstance(v, torch.Tensor):
-            kw[k] = v[t]
-    if g.camera is not None:
-        kw["camera"] = Camera(view=g.camera.view[t], proj=g.camera.proj[t], width=g.camera.width, height=g.camera.height)
-    return ViewSet(GBuffer(**kw), vs.reference[t], vs.stderr[t], vs.distance[t],
+    return ViewSet(vs.gbuffer[t], vs.reference[t], vs.stderr[t], vs.distance[t],
                    tuple(vs.scenes[i] for i in idx), tuple(vs.views[i] for i in idx))

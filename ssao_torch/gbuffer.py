@@ -74,6 +74,13 @@ class GBuffer:
                 out[f.name] = Camera.cat(vals) if f.name == "camera" else torch.cat(vals)
         return GBuffer(**out)
 
-    def to(self, device=None) -> "GBuffer":
-        return GBuffer(**{f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).to(device))
-                          for f in fields(self)})  # Camera.to takes the same device argument
+    def to(self, device=None, dtype=None) -> "GBuffer":
+        """A copy on ``device``; ``dtype`` (if given) casts the float fields and the camera."""
+        def f(t):
+            if t is None:
+                return None
+            if isinstance(t, Camera):
+                return t.to(device=device, dtype=dtype)
+            return t.to(device=device, dtype=dtype) if t.is_floating_point() else t.to(device=device)
+
+        return GBuffer(**{fl.name: f(getattr(self, fl.name)) for fl in fields(self)})
