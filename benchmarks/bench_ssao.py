@@ -161,6 +161,13 @@ def main(argv=None):
         ao = ssao(pg, ng, P, radius=r, samples=S, tau=0.05)
         ao.mean().backward()
     rows["forward_backward_eager"] = median_time(fwd_bwd, a.repeats)
+
+    rb = torch.tensor(0.3, requires_grad=True)
+
+    def fwd_bwd_params():  # the fitting case: gradients to the parameters only, not to the G-buffer
+        ao = ssao(pos, nrm, P, radius=rb, samples=S, tau=0.05)
+        ao.mean().backward()
+    rows["forward_backward_params_only"] = median_time(fwd_bwd_params, a.repeats)
     with torch.no_grad():
         rows["forward_eager_tau"] = median_time(lambda: ssao(pos, nrm, P, radius=0.3, samples=S, tau=0.05), a.repeats)
 
@@ -179,6 +186,8 @@ def main(argv=None):
         "forward_eager / baseline": rows["forward_eager"] / b,
         "forward_eager_nearest / baseline": rows["forward_eager_nearest"] / b,
         "forward_backward / forward (tau=0.05)": rows["forward_backward_eager"] / rows["forward_eager_tau"],
+        "forward_backward params only / forward (tau=0.05)":
+            rows["forward_backward_params_only"] / rows["forward_eager_tau"],
     }
     if "forward_compiled" in rows:
         ratios["forward_compiled / baseline"] = rows["forward_compiled"] / b
