@@ -181,6 +181,9 @@ class TorchResidualBridge:
             ``result="nonfinite"`` if the *final* iterate or loss is non-finite (never silent).
             Plain Gauss–Newton always accepts its step, so it cannot recover this way. The
             eager check at ``x0`` in :func:`solve`/:meth:`check` raises in both modes.
+        on_eval: optional hook ``on_eval(x, args, r, kind)`` called after every checked torch
+            evaluation (``kind`` = ``"value"`` or ``"jacobian"``; ``x`` ``(P,)``, ``r`` ``(N,)``),
+            e.g. to record a loss history. Also an attribute, so it can be swapped between solves.
 
     Attributes:
         fn: ``fn(x, args) -> r``: ``(P,)``, ``(A,)`` → ``(N,)`` float64 JAX function (a thin
@@ -207,6 +210,7 @@ class TorchResidualBridge:
         device: torch.device | str | None = None,
         jac_mode: str = "jacfwd",
         on_nonfinite: str = "raise",
+        on_eval: Callable[[torch.Tensor, torch.Tensor, torch.Tensor, str], None] | None = None,
     ):
         if not callable(residual):
             raise TypeError(f"residual: expected a callable residual(x, args) -> (N,) tensor, got {type(residual).__name__}")
@@ -220,6 +224,9 @@ class TorchResidualBridge:
             raise ValueError(f"device: expected a torch device, got {device!r}") from exc
         self.jac_mode = check_choice(jac_mode, "jac_mode", JAC_MODES)
         self.on_nonfinite = check_choice(on_nonfinite, "on_nonfinite", ("raise", "reject"))
+        if on_eval is not None and not callable(on_eval):
+            raise TypeError(f"on_eval: expected a callable on_eval(x, args, r, kind) or None, got {type(on_eval).__name__}")
+        self.on_eval = on_eval
         jax.config.update("jax_enable_x64", True)
 
         self.n_calls = 0
@@ -311,7 +318,10 @@ class TorchResidualBridge:
         # strict: True = raise on NaN (callback, "raise" mode), False = pass NaN on ("reject"
         # mode), None = raise, without the on_nonfinite hint (eager check at a user-given x).
         with torch.no_grad():
-            return self._check_output(self.residual(x, args), x, strict=strict)
+            r = self._check_output(self.residual(x, args), x, strict=strict)
+        if self.on_eval is not None:
+            self.on_eval(x, args, r, "value")
+        return r
 
     def _jac_torch(
         self, x: torch.Tensor, args: torch.Tensor, *, strict: bool | None = None
@@ -342,11 +352,15 @@ class TorchResidualBridge:
             bad = ~torch.isfinite(jac.detach())
             if strict is False:
                 self._nonfinite_seen = True
+                if self.on_eval is not None:
+                    self.on_eval(x, args, r, "jacobian")
                 return r, jac
             raise ValueError(
                 f"residual: expected a finite Jacobian, got {int(bad.sum())} non-finite entries at "
                 f"x = {_fmt(x)}{self._hint(strict)}"
             )
+        if self.on_eval is not None:
+            self.on_eval(x, args, r, "jacobian")
         return r, jac
 
     def _primal_callback(self, x, args):

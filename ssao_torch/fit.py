@@ -544,40 +544,7 @@ def _run_lbfgs(cfg, space, views, theta, start_stage, rec, bar, ck) -> int:
     return len(taus)
 
 
-_BRIDGE_CLASS = None
 _BRIDGES: dict = {}
-
-
-def _recording_bridge_class():
-    global _BRIDGE_CLASS
-    if _BRIDGE_CLASS is not None:
-        return _BRIDGE_CLASS
-    from .bridge import TorchResidualBridge
-
-    class _RecordingBridge(TorchResidualBridge):
-        """The bridge, also recording every torch evaluation (value or Jacobian) with its loss."""
-
-        def __init__(self, rec, *a, **kw):
-            super().__init__(*a, **kw)
-            self._rec = rec
-
-        def _record(self, x, args, r, kind):
-            rec = self._rec() if callable(self._rec) else self._rec
-            if rec is not None:
-                rec.add(x, float((r.detach() ** 2).sum()), float(args[0]), kind)
-
-        def _eval_torch(self, x, args, **kw):
-            r = super()._eval_torch(x, args, **kw)
-            self._record(x, args, r, "value")
-            return r
-
-        def _jac_torch(self, x, args, **kw):
-            r, J = super()._jac_torch(x, args, **kw)
-            self._record(x, args, r, "jacobian")
-            return r, J
-
-    _BRIDGE_CLASS = _RecordingBridge
-    return _RecordingBridge
 
 
 def _shared_bridge(n_params: int, n_res: int, jac_mode: str, device):
@@ -591,8 +558,15 @@ def _shared_bridge(n_params: int, n_res: int, jac_mode: str, device):
         def res(x, args):
             return holder["fn"](x, args)
 
-        br = _recording_bridge_class()(lambda: holder["rec"], res, n_params=n_params, n_residuals=n_res, n_args=1,
-                                       device=device, jac_mode=jac_mode)
+        def on_eval(x, args, r, kind):
+            rec = holder["rec"]
+            if rec is not None:
+                rec.add(x, float((r.detach() ** 2).sum()), float(args[0]), kind)
+
+        from .bridge import TorchResidualBridge
+
+        br = TorchResidualBridge(res, n_params=n_params, n_residuals=n_res, n_args=1, device=device,
+                                 jac_mode=jac_mode, on_eval=on_eval)
         _BRIDGES.clear()  # keep one: each holds compiled solvers
         _BRIDGES[key] = (br, holder)
     return _BRIDGES[key]

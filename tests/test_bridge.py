@@ -443,3 +443,17 @@ def test_jacobian_double_vjp_matches_jacfwd():
     M = torch.arange(6.0, dtype=torch.float64).reshape(2, 3)
     _, JM = jacobian_double_vjp(lambda x_: M @ x_, x)
     torch.testing.assert_close(JM, M)
+
+
+def test_on_eval_hook_sees_every_checked_evaluation():
+    seen = []
+    args = exp_args()
+    br = TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, n_args=args.shape[0],
+                             on_eval=lambda x, a, r, kind: seen.append((kind, tuple(r.shape))))
+    sol = solve(br, np.array([1.0, 1.0, 0.0]), args, method="levenberg_marquardt", max_steps=50)
+    assert sol.success
+    kinds = [k for k, _ in seen]
+    assert kinds.count("jacobian") == sol.n_jac_calls and kinds.count("value") == sol.n_calls + 1  # + eager x0 check
+    assert all(shape == (N_T,) for _, shape in seen)
+    with pytest.raises(TypeError, match="on_eval"):
+        TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, on_eval=3)

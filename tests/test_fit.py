@@ -158,9 +158,11 @@ def test_bridge_jacobian_equals_torch(cache, data):
     sp = F.ParamSpace.from_config(cfg)
     F._kernel_noise(cfg, torch.float64, "cpu")
     f = lambda x, a: F.residual(x, sp, tr64, cfg, tau=float(a[0]))
-    Bridge = F._recording_bridge_class()
+    from ssao_torch.bridge import TorchResidualBridge
+
     rec = F._Recorder([])
-    br = Bridge(rec, f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=F._jac_mode(cfg))
+    br = TorchResidualBridge(f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=F._jac_mode(cfg),
+                             on_eval=lambda x_, a, r, kind: rec.add(x_, float((r ** 2).sum()), float(a[0]), kind))
     x = np.array([0.2, -2.5, 0.3])
     args = np.array([TAU])
     Jf = np.asarray(jax.jacfwd(br.fn)(x, args))
