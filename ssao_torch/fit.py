@@ -486,6 +486,18 @@ def _grid_start(cfg, space: ParamSpace, train: ViewSet, rec) -> torch.Tensor:
     return best
 
 
+def _loss_and_grad(p, space, views, cfg, tau: float, rec, bar) -> torch.Tensor:
+    """One objective evaluation with its gradient into ``p.grad``; recorded and shown on the bar.
+    A non-finite loss raises (never silently optimised on)."""
+    loss = objective(p, space, views, cfg, tau=tau)
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {p.detach().tolist()}")
+    loss.backward()
+    rec.add(p, float(loss.detach()), tau)
+    bar.set_postfix(loss=f"{float(loss.detach()):.4g}", tau=f"{tau:.3g}")
+    return loss
+
+
 def _run_adam(cfg, space, views, theta, start_step, state, rec, bar, ck) -> int:
     p = torch.nn.Parameter(theta.clone())
     optim = torch.optim.Adam([p], lr=cfg.fit.lr)
@@ -499,14 +511,9 @@ def _run_adam(cfg, space, views, theta, start_step, state, rec, bar, ck) -> int:
         for gr in optim.param_groups:  # cosine decay lr -> lr/10 (stills the noise of late steps)
             gr["lr"] = cfg.fit.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
         optim.zero_grad(set_to_none=True)
-        loss = objective(p, space, views, cfg, tau=tau)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {p.detach().tolist()}")
-        loss.backward()
-        rec.add(p, float(loss.detach()), tau)
+        _loss_and_grad(p, space, views, cfg, tau, rec, bar)
         optim.step()
         bar.update(1)
-        bar.set_postfix(loss=f"{float(loss.detach()):.4g}", tau=f"{tau:.3g}")
         ck(step + 1, p, {"adam_state": optim.state_dict()}, save=(step + 1) % cfg.fit.checkpoint_every == 0)
         if rec.callback is not None:
             rec.callback(step + 1, p.detach())
@@ -528,12 +535,7 @@ def _run_lbfgs(cfg, space, views, theta, start_stage, rec, bar, ck) -> int:
 
         def closure():
             optim.zero_grad(set_to_none=True)
-            loss = objective(x, space, views, cfg, tau=tau)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {x.detach().tolist()}")
-            loss.backward()
-            rec.add(x, float(loss.detach()), tau)
-            bar.set_postfix(loss=f"{float(loss.detach()):.4g}", tau=f"{tau:.3g}")
+            loss = _loss_and_grad(x, space, views, cfg, tau, rec, bar)
             if rec.callback is not None:
                 rec.callback(len(rec.history), x.detach())
             return loss
