@@ -19,6 +19,7 @@ __all__ = [
     "as_batch_param",
     "check_proj",
     "check_mask",
+    "check_int",
 ]
 
 
@@ -138,3 +139,16 @@ def check_mask(mask, shape: tuple[int, int, int], like: torch.Tensor, name: str 
     if mask.device != like.device:
         raise ValueError(f"{name}: expected device {like.device}, got {mask.device}")
     return mask
+
+
+def check_int(value, name: str, *, minimum: int | None = None, below: int | None = None) -> int:
+    """An ``int`` (numpy integers accepted, ``bool`` refused) with ``minimum <= value < below``."""
+    import numbers
+
+    rng = f" >= {minimum}" if minimum is not None else ""
+    rng += f" and < {below}" if below is not None else ""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name}: expected an int{rng}, got {type(value).__name__}")
+    if (minimum is not None and value < minimum) or (below is not None and value >= below):
+        raise ValueError(f"{name}: expected an int{rng}, got {value}")
+    return int(value)

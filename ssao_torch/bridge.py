@@ -61,7 +61,7 @@ import optimistix as optx  # noqa: E402
 import torch  # noqa: E402
 from jax.custom_derivatives import SymbolicZero  # noqa: E402
 
-from ._checks import check_choice, check_positive  # noqa: E402
+from ._checks import check_choice, check_int, check_positive  # noqa: E402
 
 __all__ = [
     "TorchResidualBridge",
@@ -83,11 +83,7 @@ _RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_
 
 
 def _check_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name}: expected a positive int, got {type(value).__name__}")
-    if value <= 0:
-        raise ValueError(f"{name}: expected a positive int, got {value}")
-    return int(value)
+    return check_int(value, name, minimum=1)
 
 
 def _as_vector(value, name: str, size: int) -> np.ndarray:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_choice, check_shape
+from ._checks import check_choice, check_int, check_shape
 
 __all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "noise_texture_for_gl", "KERNEL_SHAPES"]
 
@@ -27,19 +27,11 @@ _NOISE_SEED_OFFSET = 7919
 
 
 def _check_seed(seed) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise TypeError(f"seed: expected an int, got {type(seed).__name__}")
-    if not (0 <= seed < 2**62):
-        raise ValueError(f"seed: expected an int in [0, 2**62), got {seed}")
-    return seed
+    return check_int(seed, "seed", minimum=0, below=2**62)
 
 
 def _check_samples(samples) -> int:
-    if isinstance(samples, bool) or not isinstance(samples, int):
-        raise TypeError(f"samples: expected an int >= 1, got {type(samples).__name__}")
-    if samples < 1:
-        raise ValueError(f"samples: expected an int >= 1, got {samples}")
-    return samples
+    return check_int(samples, "samples", minimum=1)
 
 
 def _generator(seed: int) -> torch.Generator:

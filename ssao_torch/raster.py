@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import check_choice, check_shape, check_tensor
+from ._checks import check_choice, check_int, check_shape, check_tensor
 from .camera import Camera
 from .gbuffer import GBuffer
 from .mesh import Mesh
@@ -122,11 +122,7 @@ def _check_inputs(mesh, camera) -> None:
 
 
 def _check_chunk(chunk_size) -> int:
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int):
-        raise TypeError(f"chunk_size: expected an int, got {type(chunk_size).__name__}")
-    if chunk_size < 1024:
-        raise ValueError(f"chunk_size: expected >= 1024 candidate pixels, got {chunk_size}")
-    return chunk_size
+    return check_int(chunk_size, "chunk_size", minimum=1024)  # candidate pixels per chunk
 
 
 # ----------------------------------------------------------------------------------------------
