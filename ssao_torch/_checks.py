@@ -5,6 +5,7 @@ The messages always say which argument, what it got and what was expected, e.g.
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import torch
@@ -20,6 +21,9 @@ __all__ = [
     "check_proj",
     "check_mask",
     "check_int",
+    "memory_limit",
+    "check_alloc",
+    "MEMORY_LIMIT_ENV",
 ]
 
 
@@ -152,3 +156,52 @@ def check_int(value, name: str, *, minimum: int | None = None, below: int | None
     if (minimum is not None and value < minimum) or (below is not None and value >= below):
         raise ValueError(f"{name}: expected an int{rng}, got {value}")
     return int(value)
+
+
+#: Environment variable that overrides :func:`memory_limit` (bytes; suffixes K, M, G, T accepted).
+MEMORY_LIMIT_ENV = "SSAO_TORCH_MAX_BYTES"
+
+
+def _parse_bytes(text: str) -> int:
+    s = text.strip().upper().removesuffix("B")
+    mult = {"K": 2 ** 10, "M": 2 ** 20, "G": 2 ** 30, "T": 2 ** 40}
+    f = mult.get(s[-1:], 1)
+    try:
+        v = float(s[:-1] if s[-1:] in mult else s) * f
+    except ValueError:
+        v = float("nan")
+    if not (v > 0 and v < float("inf")):
+        raise ValueError(f"{MEMORY_LIMIT_ENV}: expected a positive byte count such as 8G or 500000000, got {text!r}")
+    return int(v)
+
+
+def memory_limit(device=None) -> int:
+    """The largest allocation (bytes) an entry point may estimate before refusing.
+
+    ``$SSAO_TORCH_MAX_BYTES`` if set (e.g. ``64G``); otherwise 75 % of the physical memory of the
+    machine (CPU) or of the CUDA device ``device``.
+    """
+    env = os.environ.get(MEMORY_LIMIT_ENV)
+    if env:
+        return _parse_bytes(env)
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    if dev.type == "cuda" and torch.cuda.is_available():
+        total = torch.cuda.get_device_properties(dev).total_memory
+    else:
+        try:
+            total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):
+            total = 16 * 2 ** 30
+    return int(0.75 * total)
+
+
+def check_alloc(nbytes: float, what: str, *, device=None) -> None:
+    """Raise ``ValueError`` if an estimated allocation of ``nbytes`` exceeds :func:`memory_limit`.
+
+    ``what`` names the arguments that set the size, e.g. ``"width × height (20000 × 20000)"``; the
+    message gives the estimate, the limit and how to raise it.
+    """
+    limit = memory_limit(device)
+    if not nbytes <= limit:
+        raise ValueError(f"{what}: would need about {nbytes / 2 ** 30:.3g} GiB, more than the limit of "
+                         f"{limit / 2 ** 30:.3g} GiB (set {MEMORY_LIMIT_ENV} to raise it)")
