@@ -1,12 +1,46 @@
 """Test-session settings.
 
-Under pytest-xdist (``make test`` runs ``-n 2`` on CI's 2 cores) each worker gets one intra-op
-thread: two workers × torch's default threads would oversubscribe the cores, and this code base's
-many small ops then spend their time in thread hand-offs.
+* Under pytest-xdist (``make test`` runs ``-n 2`` on CI's 2 cores) each worker gets one intra-op
+  thread: two workers × torch's default threads would oversubscribe the cores, and this code base's
+  many small ops then spend their time in thread hand-offs.
+* Hermetic compiler caches: every test process compiles into its own ``TORCHINDUCTOR_CACHE_DIR``
+  (and Triton cache) under pytest's temporary directory, so nothing compiled by an earlier run, by
+  another program or under another ``ATEN_CPU_CAPABILITY`` is reused.
+* ``--device cuda`` runs the device-parametrised tests on CUDA (default: ``cpu``).
 """
 import os
+import tempfile
 
-import torch
+import pytest
+
+# set before torch is imported anywhere in this process: inductor reads it when it first compiles
+_CACHE_ROOT = tempfile.mkdtemp(prefix=f"ssao_torch_compile_{os.environ.get('ATEN_CPU_CAPABILITY', 'best')}_")
+os.environ["TORCHINDUCTOR_CACHE_DIR"] = os.path.join(_CACHE_ROOT, "inductor")
+os.environ["TRITON_CACHE_DIR"] = os.path.join(_CACHE_ROOT, "triton")
+
+import torch  # noqa: E402
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
+
+
+def pytest_addoption(parser):
+    parser.addoption("--device", default="cpu", help="torch device for device-parametrised tests (cpu, cuda)")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _hermetic_compile_cache(tmp_path_factory):
+    """Move the compile caches under pytest's temporary directory for this session."""
+    d = tmp_path_factory.mktemp("compile_cache")
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(d / "inductor")
+    os.environ["TRITON_CACHE_DIR"] = str(d / "triton")
+    yield d
+
+
+@pytest.fixture(scope="session")
+def device(request):
+    """The torch device the suite runs on (``pytest --device cuda``)."""
+    name = request.config.getoption("--device")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        pytest.skip("--device cuda given but no CUDA device is available")
+    return torch.device(name)
