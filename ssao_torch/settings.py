@@ -1,0 +1,215 @@
+"""Settings of the classic SSAO estimator: one frozen object that every consumer reads and writes.
+
+:class:`SSAOSettings` holds every setting of :func:`ssao_torch.ssao.ssao` — the three constants of
+the report (radius, bias, power), the optional strength, the sample kernel (size, shape, seed or
+explicit offsets), the rotation noise, the range check, the depth lookup and the relaxation
+temperature. The :class:`~ssao_torch.ssao.SSAO` module, the experiment config's ``[ssao]`` table,
+the fitter's parametrisation and the shader exporter all go through it, so a setting, its valid
+range and its default are declared here once (XeGTAO's ``GTAOSettings`` style).
+
+Units: radius and bias are **world units** (the G-buffer's view space), power and strength are
+dimensionless, ``tau`` is relative to the radius.
+
+>>> s = SSAOSettings(radius=0.3, samples=16, range_check="hard")
+>>> s.radius, s.samples, s.kernel_shape
+(0.3, 16, 'hemisphere')
+>>> s.replace(power=2.0).power
+2.0
+>>> SSAOSettings(samples=0)  # doctest: +ELLIPSIS
+Traceback (most recent call last):
+...
+ValueError: samples: expected an int >= 1 and < 4097, got 0
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ._checks import check_choice, check_int, check_shape
+from .kernel import KERNEL_SHAPES
+
+__all__ = ["SSAOSettings", "RANGE_CHECKS", "LOOKUPS", "KERNEL_SHAPES", "MAX_SAMPLES", "SETTINGS_FORMAT"]
+
+#: ``range_check``: ``"none"`` (no range check), ``"hard"`` (LearnOpenGL/the report's version 1:
+#: ``|p.z − z_s| < radius``), ``"smooth"`` (LearnOpenGL's ``smoothstep(0, 1, radius / |p.z − z_s|)``)
+RANGE_CHECKS = ("none", "hard", "smooth")
+#: ``lookup``: ``"nearest"`` (``GL_NEAREST`` + ``CLAMP_TO_EDGE``, what the shader does) or
+#: ``"bilinear"`` (``grid_sample`` with border padding: gradients through the sample positions)
+LOOKUPS = ("nearest", "bilinear")
+#: the largest kernel ``samples`` accepted (engines use 8–64; 4096 is far beyond any real shader)
+MAX_SAMPLES = 4096
+#: version of :meth:`SSAOSettings.to_dict`'s layout (``"format"`` key)
+SETTINGS_FORMAT = 1
+
+_SCALARS = ("radius", "bias", "power", "strength")
+
+
+def _check_scalar(value, name: str, *, lo: float | None, lo_open: bool) -> float | torch.Tensor:
+    """A float (checked here) or a ``()``/``(B,)`` tensor (values checked by :func:`ssao`)."""
+    if isinstance(value, torch.Tensor):
+        if value.dim() > 1:
+            raise ValueError(f"{name}: expected a float or a tensor of shape () or (B,), got shape {tuple(value.shape)}")
+        if not value.is_floating_point():
+            raise TypeError(f"{name}: expected a floating-point tensor, got dtype {value.dtype}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name}: expected a float or a tensor of shape () or (B,), got {type(value).__name__}")
+    v = float(value)
+    bad = not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo))
+    if bad:
+        rel = "" if lo is None else (f" > {lo:g}" if lo_open else f" >= {lo:g}")
+        raise ValueError(f"{name}: expected a finite float{rel}, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class SSAOSettings:
+    """Every setting of the classic (LearnOpenGL / Chapman) hemisphere SSAO estimator.
+
+    Immutable: derive variants with :meth:`replace`. Float settings may also be tensors (``()``
+    or one value per view ``(B,)``) that carry gradients — that is how the fitter and the
+    :class:`~ssao_torch.ssao.SSAO` module differentiate through them. Equality is identity
+    (tensors inside); compare :meth:`to_dict` outputs instead.
+
+    Attributes:
+        radius: sampling radius, world units, ``> 0``. Default ``0.5``: LearnOpenGL's ``radius``
+            (Chapman's tutorial uses 1.0; scale it to the scene, e.g. the fitter uses ``d``).
+        bias: depth bias, world units, any finite value (``>= 0`` in practice; fights the acne of
+            the nearest lookup on slanted surfaces). Default ``0.025``: LearnOpenGL's ``bias``.
+        power: exponent on ``1 − occlusion``, ``>= 0``. Default ``1.0`` (LearnOpenGL's fragment
+            shader; its demo raises it to ``power`` as a uniform with the same default).
+        strength: ``ao' = 1 − strength · (1 − ao)`` on covered pixels, ``>= 0`` (not clamped).
+            Default ``1.0`` (off). Engines call it *intensity*.
+        samples: kernel size ``S``, ``1 ≤ S ≤`` :data:`MAX_SAMPLES`, used when ``kernel`` is
+            ``None``. Default ``64``: LearnOpenGL's ``kernelSize``.
+        kernel_shape: ``"hemisphere"`` (LearnOpenGL/Chapman: normal-oriented, ``z ≥ 0``, lengths
+            ramped ``lerp(0.1, 1, (i/S)²)``) or ``"sphere"`` (Crytek's original full sphere).
+            Default ``"hemisphere"``.
+        kernel_seed: seed of the generated kernel and of the noise tile (``int ≥ 0``). Default 0.
+        kernel: explicit ``(S, 3)`` tangent-space offsets in radii (overrides ``samples``,
+            ``kernel_shape`` and the kernel part of ``kernel_seed``); ``None`` = generated.
+        noise: explicit ``(4, 4, 3)`` rotation tile (pixel ``(i, j)`` uses ``noise[i % 4, j % 4]``,
+            row 0 = top); ``None`` = generated from ``kernel_seed`` (LearnOpenGL: ``(±1, ±1, 0)``
+            uniform).
+        range_check: one of :data:`RANGE_CHECKS`. Default ``"smooth"`` (LearnOpenGL's final
+            shader; the report's version 1 is ``"hard"``).
+        lookup: one of :data:`LOOKUPS`. Default ``"bilinear"`` (differentiable in the sample
+            positions); ``"nearest"`` is the shipped shader.
+        tau: relaxation temperature of the hard steps, relative to ``radius``, ``>= 0``; 0 is the
+            exact shader. Default 0. Not differentiated.
+    """
+
+    radius: float | torch.Tensor = 0.5
+    bias: float | torch.Tensor = 0.025
+    power: float | torch.Tensor = 1.0
+    strength: float | torch.Tensor = 1.0
+    samples: int = 64
+    kernel_shape: str = "hemisphere"
+    kernel_seed: int = 0
+    kernel: torch.Tensor | None = field(default=None, repr=False)
+    noise: torch.Tensor | None = field(default=None, repr=False)
+    range_check: str = "smooth"
+    lookup: str = "bilinear"
+    tau: float = 0.0
+
+    def __post_init__(self):
+        _check_scalar(self.radius, "radius", lo=0.0, lo_open=True)
+        _check_scalar(self.bias, "bias", lo=None, lo_open=False)
+        _check_scalar(self.power, "power", lo=0.0, lo_open=False)
+        _check_scalar(self.strength, "strength", lo=0.0, lo_open=False)
+        check_int(self.samples, "samples", minimum=1, below=MAX_SAMPLES + 1)
+        check_choice(self.kernel_shape, "kernel_shape", KERNEL_SHAPES)
+        check_int(self.kernel_seed, "kernel_seed", minimum=0, below=2 ** 63)
+        check_choice(self.range_check, "range_check", RANGE_CHECKS)
+        check_choice(self.lookup, "lookup", LOOKUPS)
+        tau = self.tau
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(float(tau)) or tau < 0:
+            raise ValueError(f"tau: expected a finite float >= 0, got {tau!r}")
+        object.__setattr__(self, "tau", float(tau))
+        if self.kernel is not None:
+            check_shape(self.kernel, "kernel", ("S", 3), floating=True)
+            n = self.kernel.shape[0]
+            if not 1 <= n <= MAX_SAMPLES:
+                raise ValueError(f"kernel: expected 1 <= S <= {MAX_SAMPLES} samples, got shape {tuple(self.kernel.shape)}")
+            object.__setattr__(self, "samples", int(n))
+        if self.noise is not None:
+            check_shape(self.noise, "noise", (4, 4, 3), floating=True)
+
+    # -------------------------------------------------------------------------------- variants
+    def replace(self, **changes) -> "SSAOSettings":
+        """A copy with ``changes`` applied (re-validated). Setting ``samples``/``kernel_shape``
+        drops an explicit ``kernel`` unless one is given too."""
+        if ("samples" in changes or "kernel_shape" in changes) and "kernel" not in changes:
+            changes["kernel"] = None
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def scaled(cls, distance: float, **changes) -> "SSAOSettings":
+        """LearnOpenGL's defaults scaled to a length ``distance`` (world units): ``radius =
+        distance``, ``bias = distance · 0.025/0.5`` (the defaults' bias-to-radius ratio), the
+        rest as given. The fitter's baseline is this with ``distance = d``."""
+        d = _check_scalar(distance, "distance", lo=0.0, lo_open=True)
+        base = cls()
+        return cls(**{"radius": d, "bias": d * (base.bias / base.radius), **changes})
+
+    # -------------------------------------------------------------------------------- tensors
+    def kernel_tensor(self, *, dtype=torch.float32, device=None) -> torch.Tensor:
+        """The ``(S, 3)`` kernel: ``kernel`` if given, else generated (in float64, then cast, so
+        every dtype sees the same offsets) from ``samples``/``kernel_shape``/``kernel_seed``."""
+        if self.kernel is not None:
+            return self.kernel.to(dtype=dtype, device=device)
+        from .kernel import make_kernel
+
+        return make_kernel(self.samples, self.kernel_seed, self.kernel_shape, dtype=torch.float64).to(
+            dtype=dtype, device=device)
+
+    def noise_tensor(self, *, dtype=torch.float32, device=None) -> torch.Tensor:
+        """The ``(4, 4, 3)`` rotation tile: ``noise`` if given, else generated from ``kernel_seed``."""
+        if self.noise is not None:
+            return self.noise.to(dtype=dtype, device=device)
+        from .kernel import noise_tile
+
+        return noise_tile(self.kernel_seed, dtype=torch.float64).to(dtype=dtype, device=device)
+
+    # -------------------------------------------------------------------------------- plain data
+    def to_dict(self, *, include_tensors: bool = True) -> dict:
+        """JSON-serialisable dict (``"format"`` = :data:`SETTINGS_FORMAT`). Tensor scalars become
+        floats (a ``(B,)`` tensor a list); ``kernel``/``noise`` nested lists (or ``None``)."""
+
+        def plain(v):
+            if isinstance(v, torch.Tensor):
+                return v.detach().cpu().double().tolist()
+            return v
+
+        d = {"format": SETTINGS_FORMAT, "estimator": "ssao"}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("kernel", "noise") and not include_tensors:
+                continue
+            d[f.name] = plain(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SSAOSettings":
+        """Inverse of :meth:`to_dict` (unknown keys, another estimator or format refused)."""
+        if not isinstance(d, dict):
+            raise TypeError(f"settings: expected a dict, got {type(d).__name__}")
+        if d.get("estimator", "ssao") != "ssao":
+            raise ValueError(f"settings: expected estimator 'ssao', got {d.get('estimator')!r}")
+        if d.get("format", SETTINGS_FORMAT) != SETTINGS_FORMAT:
+            raise ValueError(f"settings: expected format {SETTINGS_FORMAT}, got {d.get('format')!r}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        kw = {k: v for k, v in d.items() if k not in ("format", "estimator")}
+        unknown = set(kw) - names
+        if unknown:
+            raise ValueError(f"settings: unknown key(s) {sorted(unknown)}; expected {sorted(names)}")
+        for k in ("kernel", "noise"):
+            if kw.get(k) is not None:
+                kw[k] = torch.tensor(kw[k], dtype=torch.float64)
+        for k in _SCALARS:
+            if isinstance(kw.get(k), list):
+                kw[k] = torch.tensor(kw[k], dtype=torch.float64)
+        return cls(**kw)
