@@ -11,35 +11,105 @@ Subcommands (each reads an experiment config, ``configs/*.toml``; ``--scene`` ov
 * ``demo``      the whole pipeline on Sponza: G-buffer → SSAO → reference → fit → report
 
 Run ``ssao-torch <subcommand> --help`` for options.
+
+Exit status: 0 done; 2 a usage or input mistake (bad option, config, scene file or output folder:
+one line ``ssao-torch: error: <message>`` on stderr, ``-v`` adds the traceback); 130 interrupted
+(Ctrl-C; ``fit`` prints the command that resumes it). Every output file lands inside ``--out``
+(:func:`ssao_torch._io.path_under`); names taken from scene files and configs are file-name stems.
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import shlex
 import sys
 import time
 from pathlib import Path
 
+from . import __version__
+from ._io import check_stem, path_under
 from .figures import RANGES as RANGE_PRESETS  # radius presets, multiples of the scene's scale
 
 log = logging.getLogger("ssao_torch.cli")
 DEFAULT_CONFIG = "demo"
+PROG = "ssao-torch"
+
+#: Exit statuses: a user mistake (argparse's convention) and an interrupted run (128 + SIGINT).
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+#: What counts as a user mistake (one line, exit 2) rather than a bug (traceback): the library's
+#: argument errors (``RunFolderError``/``CheckpointError`` of the fit are ``ValueError``\ s) and
+#: operating-system errors on the paths the user named (``PermissionError`` on ``--out``, ...).
+USER_ERRORS = (ValueError, TypeError, OSError)
+
+
+# ------------------------------------------------------------------------------ option types
+def _int_type(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return v
+
+    parse.__name__ = f"int>={minimum}"
+    return parse
+
+
+#: argparse ``type=`` functions: ``0`` (or ``-1``) is refused with exit 2, never taken for "unset".
+positive_int = _int_type(1)
+nonnegative_int = _int_type(0)
+
+
+class Interrupted(Exception):
+    """A command stopped by Ctrl-C after writing a consistent state (the fit's run folder)."""
+
+
+# ------------------------------------------------------------------------------ helpers
+def _out_dir(args, *parts: str) -> Path:
+    """``--out`` (a folder, created by the writers), or a sub-folder of it."""
+    return path_under(Path(args.out), *parts) if parts else Path(args.out)
+
+
+def _check_out(out) -> None:
+    """Refuse an ``--out`` that cannot be a folder before any work is done."""
+    if str(out) == "":
+        raise ValueError("--out: expected a folder path, got ''")
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--out: {str(p)!r} exists and is not a folder")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"--out: {str(parent)!r} exists and is not a folder")
+            break
 
 
 def _load_cfg(args):
     from .config import load_config
 
     cfg = load_config(args.config)
-    if getattr(args, "scene", None):
-        cfg = cfg.replace(data={"scenes": [{"scene": args.scene}], "test_scenes": []})
-    if getattr(args, "width", None) or getattr(args, "height", None):
-        cfg = cfg.replace(data={"width": args.width or cfg.data.width, "height": args.height or cfg.data.height})
+    if getattr(args, "scene", None) is not None:
+        try:
+            cfg = cfg.replace(data={"scenes": [{"scene": args.scene}], "test_scenes": []})
+        except ValueError as e:
+            raise ValueError(f"--scene: {e}") from e
+    w, h = getattr(args, "width", None), getattr(args, "height", None)
+    if w is not None or h is not None:
+        try:
+            cfg = cfg.replace(data={"width": cfg.data.width if w is None else w,
+                                    "height": cfg.data.height if h is None else h})
+        except ValueError as e:
+            raise ValueError(f"--width/--height: {e}") from e
     return cfg
 
 
 def _view_ids(args, batch: int) -> list[int]:
     """The scene camera index of each rendered view (for file names)."""
-    return list(args.views) if args.views else list(range(batch))
+    return list(args.views) if args.views is not None else list(range(batch))
 
 
 def _scene_and_gbuffer(cfg, views=None):
@@ -55,18 +125,24 @@ def _scene_and_gbuffer(cfg, views=None):
     return scene, gb
 
 
+def _stem(scene, *suffix) -> str:
+    """An output file-name stem ``<scene>_...`` (the scene name is checked again: it came from a file)."""
+    return check_stem("_".join([scene.name, *map(str, suffix)]), "scene name")
+
+
+# ------------------------------------------------------------------------------ subcommands
 def cmd_gbuffer(args) -> list[Path]:
     from .images import depth_to_rgb, normal_to_rgb, position_to_rgb, save_png
 
     cfg = _load_cfg(args)
     scene, gb = _scene_and_gbuffer(cfg, views=args.views)
-    out = Path(args.out)
+    out = _out_dir(args)
     written = []
     for b in range(gb.batch_size):
-        stem = f"{scene.name}_view{_view_ids(args, gb.batch_size)[b]}"
-        written += [save_png(depth_to_rgb(gb.depth[b], gb.mask[b]), out / f"{stem}_depth.png"),
-                    save_png(normal_to_rgb(gb.normal[b], gb.mask[b]), out / f"{stem}_normal.png"),
-                    save_png(position_to_rgb(gb.position[b], gb.mask[b]), out / f"{stem}_position.png")]
+        stem = _stem(scene, f"view{_view_ids(args, gb.batch_size)[b]}")
+        written += [save_png(depth_to_rgb(gb.depth[b], gb.mask[b]), path_under(out, f"{stem}_depth.png")),
+                    save_png(normal_to_rgb(gb.normal[b], gb.mask[b]), path_under(out, f"{stem}_normal.png")),
+                    save_png(position_to_rgb(gb.position[b], gb.mask[b]), path_under(out, f"{stem}_position.png"))]
     return written
 
 
@@ -90,22 +166,23 @@ def cmd_ssao(args) -> list[Path]:
     cfg = _load_cfg(args)
     scene, gb = _scene_and_gbuffer(cfg, views=args.views)
     presets = list(RANGE_PRESETS) if args.preset == "all" else [args.preset]
-    out = Path(args.out)
+    out = _out_dir(args)
     written = []
     for name, ao in _ssao_images(cfg, scene, gb, presets).items():
         for b, v in enumerate(_view_ids(args, ao.shape[0])):
-            written.append(save_png(ao[b], out / f"{scene.name}_view{v}_ssao_{name}.png"))
+            written.append(save_png(ao[b], path_under(out, f"{_stem(scene, f'view{v}', 'ssao', name)}.png")))
     return written
 
 
 def _reference(cfg, scene, gb, spp=None):
     from .reference import reference_ao
 
+    spp = cfg.reference.spp if spp is None else spp
     d = cfg.reference.distance * scene.scale
     t0 = time.perf_counter()
-    ao, err = reference_ao(scene.mesh, gb, d, spp=spp or cfg.reference.spp, seed=cfg.reference.seed,
+    ao, err = reference_ao(scene.mesh, gb, d, spp=spp, seed=cfg.reference.seed,
                            cache_dir=cfg.reference.cache_dir or None, return_stderr=True)
-    log.info("reference AO (d = %.3g, %d spp) in %.2f s", d, spp or cfg.reference.spp, time.perf_counter() - t0)
+    log.info("reference AO (d = %.3g, %d spp) in %.2f s", d, spp, time.perf_counter() - t0)
     return ao, err
 
 
@@ -114,21 +191,37 @@ def cmd_reference(args) -> list[Path]:
 
     cfg = _load_cfg(args)
     scene, gb = _scene_and_gbuffer(cfg, views=args.views)
+    stem = _stem(scene, "reference")
+    out = _out_dir(args)
+    path_under(out, f"{stem}.npz")  # the writer below places <stem>* in out
     ao, err = _reference(cfg, scene, gb, spp=args.spp)
     meta = {"scene": scene.name, "max_distance": cfg.reference.distance * scene.scale,
-            "spp": args.spp or cfg.reference.spp, "seed": cfg.reference.seed, "views": args.views}
-    out = write_reference_outputs(ao, err, Path(args.out), f"{scene.name}_reference", metadata=meta,
-                                  view_ids=_view_ids(args, ao.shape[0]))
-    return [p for v in out.values() for p in (v if isinstance(v, list) else [v])]
+            "spp": cfg.reference.spp if args.spp is None else args.spp, "seed": cfg.reference.seed,
+            "views": args.views}
+    res = write_reference_outputs(ao, err, out, stem, metadata=meta, view_ids=_view_ids(args, ao.shape[0]))
+    return [p for v in res.values() for p in (v if isinstance(v, list) else [v])]
+
+
+def _resume_hint(config, out) -> str:
+    return (f"interrupted, resume with: {PROG} fit --config {shlex.quote(str(config))} "
+            f"--out {shlex.quote(str(out))} --resume")
 
 
 def cmd_fit(args) -> list[Path]:
+    from .config import load_config
     from .fit import run_fit
 
-    run_fit(args.config, Path(args.out), resume=args.resume)
-    report = Path(args.out) / "report.md"
+    load_config(args.config)  # a bad config is refused before the run folder is touched
+    out = _out_dir(args)
+    import inspect  # TODO(#9): pass overwrite=args.overwrite unconditionally once run_fit has it
+
+    kw = {"overwrite": args.overwrite} if "overwrite" in inspect.signature(run_fit).parameters else {}
+    res = run_fit(args.config, out, resume=args.resume, **kw)
+    if getattr(res, "status", "completed") == "interrupted":
+        raise Interrupted(_resume_hint(args.config, out))
+    report = getattr(res, "report_path", None) or path_under(out, "report.md")
     print(f"fit finished: {report}")
-    return [report]
+    return [Path(report)]
 
 
 def cmd_shade(args) -> list[Path]:
@@ -140,14 +233,16 @@ def cmd_shade(args) -> list[Path]:
     ao = _ssao_images(cfg, scene, gb, ["medium"])["medium"]
     lights = random_lights(args.lights, scene.mesh.bounds(), seed=args.seed)
     img = render_shaded_frame(gb, ao, lights, lights_space="world")
-    out = Path(args.out)
-    return [save_png(img[b], out / f"{scene.name}_view{v}_shaded.png") for b, v in enumerate(_view_ids(args, img.shape[0]))]
+    out = _out_dir(args)
+    return [save_png(img[b], path_under(out, f"{_stem(scene, f'view{v}', 'shaded')}.png"))
+            for b, v in enumerate(_view_ids(args, img.shape[0]))]
 
 
 def cmd_figures(args) -> list[Path]:
     from .figures import render_report_figures
 
-    return list(render_report_figures(Path(args.out), width=args.width or 512, height=args.height or 384))
+    return list(render_report_figures(_out_dir(args), width=512 if args.width is None else args.width,
+                                      height=384 if args.height is None else args.height, scene=args.scene))
 
 
 #: Resolution of the demo's images (the fit itself runs at the config's, smaller, resolution).
@@ -170,38 +265,46 @@ def _demo_comparison(cfg, out: Path, fit_dir: Path) -> list[Path]:
     d = cfg.reference.distance * scene.scale
     views = ViewSet(gbuffer=gb, reference=ref, stderr=err, distance=torch.tensor([d], dtype=ref.dtype),
                     scenes=(scene.name,), views=(0,))
-    fitted = json.loads((fit_dir / "params.json").read_text())["fitted"]
+    fitted = json.loads(path_under(fit_dir, "params.json").read_text())["fitted"]
     values = {"radius": fitted["radius_over_d"], "bias": fitted["bias_over_d"], "power": fitted["power"],
               "strength": fitted["strength"]}
     m0, ao0 = evaluate_params(baseline_params(), views, cfg)
     m1, ao1 = evaluate_params(values, views, cfg)
     log.info("view 0 at %dx%d: MAE baseline %.4f -> fitted %.4f", gb.width, gb.height, m0["mae"], m1["mae"])
     panel = hstack([ref[0], ao0[0], ao1[0], heatmap((ao1[0] - ref[0]).abs() * gb.mask[0])])
-    return [save_png(panel, out / f"{scene.name}_reference_baseline_fitted_error.png")]
+    return [save_png(panel, path_under(out, f"{_stem(scene, 'reference_baseline_fitted_error')}.png"))]
 
 
 def cmd_demo(args) -> list[Path]:
-    out = Path(args.out)
+    from .config import load_config
+
+    cfg = load_config(args.config)  # refused before anything is written
+    from .scenes import load_scene
+
+    load_scene(cfg.data.scenes[0].scene)
+    out = _out_dir(args)
     W, H = DEMO_IMAGE_SIZE
-    ns = argparse.Namespace(config=args.config, scene=None, width=W, height=H, views=[0], out=out / "gbuffer",
-                            preset="all", spp=None, resume=False, lights=128, seed=0)
+    ns = argparse.Namespace(config=args.config, scene=None, width=W, height=H, views=[0],
+                            out=path_under(out, "gbuffer"), preset="all", spp=None, resume=False, lights=128, seed=0)
     written = cmd_gbuffer(ns)
-    ns.out = out / "ssao"
+    ns.out = path_under(out, "ssao")
     written += cmd_ssao(ns)
-    ns.out = out / "reference"
+    ns.out = path_under(out, "reference")
     written += cmd_reference(ns)
-    written += cmd_fit(argparse.Namespace(config=args.config, out=out / "fit", resume=False))
-    written += _demo_comparison(_load_cfg(ns), out / "compare", out / "fit")
-    ns.out = out / "shade"
+    fit_dir = path_under(out, "fit")
+    written += cmd_fit(argparse.Namespace(config=args.config, out=fit_dir, resume=False, overwrite=True))
+    written += _demo_comparison(_load_cfg(ns), path_under(out, "compare"), fit_dir)
+    ns.out = path_under(out, "shade")
     written += cmd_shade(ns)
-    print(f"demo finished; report: {out / 'fit' / 'report.md'}; "
-          f"reference vs SSAO: {out / 'compare'}")
+    print(f"demo finished; report: {path_under(fit_dir, 'report.md')}; reference vs SSAO: {path_under(out, 'compare')}")
     return written
 
 
+# ------------------------------------------------------------------------------ parser and main
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ssao-torch", description=__doc__.split("\n\n")[0])
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging (and tracebacks of errors)")
+    p.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     def add(name, fn, help_, *, scene=True):
@@ -211,9 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="experiment config: a path or a name in configs/ (default: %(default)s)")
         if scene:
             sp.add_argument("--scene", help="bundled scene name or scene TOML (overrides the config's first scene)")
-            sp.add_argument("--width", type=int, help="image width (overrides the config)")
-            sp.add_argument("--height", type=int, help="image height (overrides the config)")
-            sp.add_argument("--views", type=int, nargs="+", help="camera indices (default: all)")
+            sp.add_argument("--width", type=positive_int, help="image width (overrides the config)")
+            sp.add_argument("--height", type=positive_int, help="image height (overrides the config)")
+            sp.add_argument("--views", type=nonnegative_int, nargs="+", help="camera indices (default: all)")
         return sp
 
     sp = add("gbuffer", cmd_gbuffer, "rasterize and write depth/normal/position PNGs")
@@ -223,19 +326,22 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--preset", choices=[*RANGE_PRESETS, "all"], default="all")
     sp = add("reference", cmd_reference, "ray-trace the reference AO (PNG + npz)")
     sp.add_argument("--out", default="out/reference")
-    sp.add_argument("--spp", type=int, help="rays per pixel (overrides the config)")
+    sp.add_argument("--spp", type=positive_int, help="rays per pixel (overrides the config)")
     sp = add("fit", cmd_fit, "fit SSAO parameters to the reference", scene=False)
     sp.add_argument("--out", required=True, help="run folder")
-    sp.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    g = sp.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    g.add_argument("--overwrite", action="store_true", help="replace the run folder's previous results")
     sp = add("shade", cmd_shade, "deferred shading with random point lights")
     sp.add_argument("--out", default="out/shade")
-    sp.add_argument("--lights", type=int, default=128)
-    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--lights", type=positive_int, default=128)
+    sp.add_argument("--seed", type=nonnegative_int, default=0)
     sp = sub.add_parser("figures", help="render the source report's figures on Sponza")
     sp.set_defaults(func=cmd_figures)
     sp.add_argument("--out", default="out/figures")
-    sp.add_argument("--width", type=int)
-    sp.add_argument("--height", type=int)
+    sp.add_argument("--width", type=positive_int, help="image width (default 512)")
+    sp.add_argument("--height", type=positive_int, help="image height (default 384)")
+    sp.add_argument("--scene", default="sponza", help="bundled scene name or scene TOML (default: %(default)s)")
     sp = sub.add_parser("demo", help="the whole pipeline on the bundled Sponza")
     sp.set_defaults(func=cmd_demo)
     sp.add_argument("--config", default=DEFAULT_CONFIG)
@@ -243,16 +349,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+        msg = f"{e.filename}: {e.strerror}" + (f" (-> {e.filename2})" if e.filename2 is not None else "")
+    else:
+        msg = str(e) or type(e).__name__
+    return " ".join(msg.split())
+
+
+def error(message: str) -> int:
+    """Print ``ssao-torch: error: <message>`` (one line) on stderr; return the usage exit status."""
+    print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
+    return EXIT_USAGE
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:  # --help, --version, or a usage error argparse has already printed
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_USAGE)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("jax").setLevel(logging.WARNING)  # its backend probing is not news
     try:
+        _check_out(args.out)
         written = args.func(args)
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        log.error("%s", e)
-        return 2
+    except Interrupted as e:
+        print(str(e) if args.command == "fit" else "interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        print(_resume_hint(args.config, args.out) if args.command == "fit" else "interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except USER_ERRORS as e:
+        log.debug("%s: %s", type(e).__name__, e, exc_info=True)  # -v: the traceback too
+        return error(_one_line(e))
     for p in written:
         log.info("wrote %s", p)
     return 0

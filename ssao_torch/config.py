@@ -6,7 +6,7 @@ files, never here), the split of views/scenes into train and test, the resolutio
 that stay fixed (S, kernel seed and shape, range check, blur) and the fit settings (optimiser,
 steps, learning rate, loss, parameters to fit, tau schedule). Layout::
 
-    name = "sponza_short"          # optional, default: the file's stem
+    name = "sponza_short"          # optional, default: the file's stem; a file-name stem (no "/", "..")
     seed = 0                       # global seed (recorded in params.json)
 
     [data]
@@ -54,7 +54,8 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     strength = 1.0
 
 Any unknown key or invalid value raises ``ValueError`` naming the key (``fit.optimizer: expected
-one of [...], got 'adamw'``). :func:`load_config` reads a file; :func:`config_from_dict` validates
+one of [...], got 'adamw'``); numbers must be finite and in a sensible range (``reference.distance
+<= 100``, sizes, spp, steps and seeds bounded, see the ``*_BELOW`` constants). :func:`load_config` reads a file; :func:`config_from_dict` validates
 a dict (as parsed from TOML); :meth:`ExperimentConfig.to_dict` gives back the validated dict.
 
 >>> cfg = config_from_dict({"data": {"width": 32, "height": 24, "scenes": [{"scene": "cornell_box"}]},
@@ -68,10 +69,13 @@ ValueError: config: [fit]: unknown key(s) ['optimiser']; expected [...]
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from ._checks import check_choice, check_int
+from ._io import check_stem
 from .kernel import KERNEL_SHAPES
 from .ssao import LOOKUPS, RANGE_CHECKS
 
@@ -225,29 +229,48 @@ def _check_keys(d, where: str, allowed) -> None:
         raise ValueError(f"config: {where}: unknown key(s) {sorted(unknown)}; expected {sorted(allowed)}")
 
 
-def _int(v, key: str, *, lo: int | None = None) -> int:
+#: Upper bounds of the config's numbers: generous, but a typo (``distance = 1e300``, ``spp =
+#: 10000000000``) is refused here instead of overflowing or exhausting memory later.
+SEED_BELOW = 2 ** 62       # every seed (the kernel's limit)
+SIZE_BELOW = 2 ** 15       # data.width / data.height
+SPP_BELOW = 10 ** 6
+SAMPLES_BELOW = 10 ** 4
+STEPS_BELOW = 10 ** 7      # fit.steps, fit.checkpoint_every
+MAX_DISTANCE = 100.0      # reference.distance, a multiple of the scene's scale
+MAX_INIT = 1e5            # fit.init.* (the fit clamps θ to ±12: e^12 ≈ 1.6e5)
+
+
+def _int(v, key: str, *, lo: int | None = None, below: int | None = None) -> int:
     if isinstance(v, bool) or not isinstance(v, int):
         raise ValueError(f"config: {key}: expected an integer, got {v!r}")
-    if lo is not None and v < lo:
-        raise ValueError(f"config: {key}: expected an integer >= {lo}, got {v!r}")
-    return int(v)
+    return check_int(v, f"config: {key}", minimum=lo, below=below)
 
 
-def _float(v, key: str, *, positive: bool = True, allow_zero: bool = False) -> float:
+def _float(v, key: str, *, positive: bool = True, allow_zero: bool = False, hi: float | None = None,
+           below: float | None = None, lo: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"config: {key}: expected a number, got {v!r}")
-    v = float(v)
-    if v != v or v in (float("inf"), float("-inf")):
+    try:
+        v = float(v)
+    except OverflowError:  # a TOML integer too large for a float
+        raise ValueError(f"config: {key}: expected a finite number, got {v!r}") from None
+    if not math.isfinite(v):
         raise ValueError(f"config: {key}: expected a finite number, got {v!r}")
     if positive and not (v > 0 or (allow_zero and v == 0)):
         raise ValueError(f"config: {key}: expected {'>= 0' if allow_zero else '> 0'}, got {v!r}")
+    if lo is not None and v < lo and not (allow_zero and v == 0):
+        raise ValueError(f"config: {key}: expected >= {lo:g}{' (or 0)' if allow_zero else ''}, got {v!r}")
+    if hi is not None and v > hi:
+        raise ValueError(f"config: {key}: expected <= {hi:g}, got {v!r}")
+    if below is not None and not v < below:
+        raise ValueError(f"config: {key}: expected < {below:g}, got {v!r}")
     return v
 
 
 def _choice(v, key: str, choices) -> str:
-    if v not in choices:
+    if not isinstance(v, str):
         raise ValueError(f"config: {key}: expected one of {list(choices)}, got {v!r}")
-    return v
+    return check_choice(v, f"config: {key}", choices)
 
 
 def _bool(v, key: str) -> bool:
@@ -338,22 +361,22 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     names = [s.scene for s in scenes] + list(test_scenes)
     if len(set(names)) != len(names):
         raise ValueError(f"config: data: a scene is listed twice across scenes/test_scenes: {names}")
-    data = DataConfig(tuple(scenes), test_scenes, _int(dd.get("width", 128), "data.width", lo=4),
-                      _int(dd.get("height", 96), "data.height", lo=4))
+    data = DataConfig(tuple(scenes), test_scenes, _int(dd.get("width", 128), "data.width", lo=4, below=SIZE_BELOW),
+                      _int(dd.get("height", 96), "data.height", lo=4, below=SIZE_BELOW))
 
     # [reference]
     rd = d.get("reference", {})
     _check_keys(rd, "[reference]", _REF)
-    ref = ReferenceConfig(_float(rd.get("distance", 0.1), "reference.distance"),
-                          _int(rd.get("spp", 64), "reference.spp", lo=2),
-                          _int(rd.get("seed", 0), "reference.seed", lo=0),
+    ref = ReferenceConfig(_float(rd.get("distance", 0.1), "reference.distance", hi=MAX_DISTANCE),
+                          _int(rd.get("spp", 64), "reference.spp", lo=2, below=SPP_BELOW),
+                          _int(rd.get("seed", 0), "reference.seed", lo=0, below=SEED_BELOW),
                           _str(rd.get("cache_dir", ".cache/reference"), "reference.cache_dir"))
 
     # [ssao]
     sd = d.get("ssao", {})
     _check_keys(sd, "[ssao]", _SSAO)
-    ssao = SSAOConfig(_int(sd.get("samples", 32), "ssao.samples", lo=1),
-                      _int(sd.get("kernel_seed", 0), "ssao.kernel_seed", lo=0),
+    ssao = SSAOConfig(_int(sd.get("samples", 32), "ssao.samples", lo=1, below=SAMPLES_BELOW),
+                      _int(sd.get("kernel_seed", 0), "ssao.kernel_seed", lo=0, below=SEED_BELOW),
                       _choice(sd.get("kernel_shape", "hemisphere"), "ssao.kernel_shape", KERNEL_SHAPES),
                       _choice(sd.get("range_check", "hard"), "ssao.range_check", RANGE_CHECKS),
                       _choice(sd.get("blur", "box4x4"), "ssao.blur", BLURS),
@@ -377,9 +400,10 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     params = tuple(p for p in PARAMS if p in params)  # canonical order
     init = fd.get("init", {})
     _check_keys(init, "[fit.init]", PARAMS)
-    init = {k: _float(v, f"fit.init.{k}", allow_zero=(k == "bias")) for k, v in init.items()}
-    tau_start = _float(fd.get("tau_start", 0.005), "fit.tau_start", allow_zero=True)
-    tau_end = _float(fd.get("tau_end", 0.0005), "fit.tau_end", allow_zero=True)
+    init = {k: _float(v, f"fit.init.{k}", allow_zero=(k == "bias"), lo=1.0 / MAX_INIT, hi=MAX_INIT)
+            for k, v in init.items()}
+    tau_start = _float(fd.get("tau_start", 0.005), "fit.tau_start", allow_zero=True, hi=10.0)
+    tau_end = _float(fd.get("tau_end", 0.0005), "fit.tau_end", allow_zero=True, hi=10.0)
     sched = _choice(fd.get("tau_schedule", "geometric"), "fit.tau_schedule", TAU_SCHEDULES)
     if sched == "geometric" and (tau_start == 0) != (tau_end == 0):
         raise ValueError(f"config: fit.tau_end: a geometric schedule needs tau_start and tau_end both > 0 "
@@ -387,15 +411,17 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     if tau_end > tau_start:
         raise ValueError(f"config: fit.tau_end: expected <= tau_start ({tau_start}) (annealing towards hard), got {tau_end}")
     lr_default = 1.0 if opt == "lbfgs" else 0.1
-    fit = FitConfig(opt, _int(fd.get("steps", 150), "fit.steps", lo=1), _float(fd.get("lr", lr_default), "fit.lr"),
-                    loss, params, tau_start, tau_end, sched, _int(fd.get("tau_stages", 3), "fit.tau_stages", lo=1),
+    fit = FitConfig(opt, _int(fd.get("steps", 150), "fit.steps", lo=1, below=STEPS_BELOW),
+                    _float(fd.get("lr", lr_default), "fit.lr", hi=1e3), loss, params, tau_start, tau_end, sched,
+                    _int(fd.get("tau_stages", 3), "fit.tau_stages", lo=1, below=1000),
                     _choice(fd.get("lookup", "bilinear"), "fit.lookup", LOOKUPS),
-                    _int(fd.get("checkpoint_every", 25), "fit.checkpoint_every", lo=1),
-                    _float(fd.get("rtol", 1e-5), "fit.rtol"), _float(fd.get("atol", 1e-7), "fit.atol"), init,
-                    _bool(fd.get("init_grid", False), "fit.init_grid"))
+                    _int(fd.get("checkpoint_every", 25), "fit.checkpoint_every", lo=1, below=STEPS_BELOW),
+                    _float(fd.get("rtol", 1e-5), "fit.rtol", below=1.0), _float(fd.get("atol", 1e-7), "fit.atol", below=1.0),
+                    init, _bool(fd.get("init_grid", False), "fit.init_grid"))
 
     nm = d.get("name", name if name is not None else "experiment")
-    return ExperimentConfig(_str(nm, "name"), _int(d.get("seed", 0), "seed", lo=0), data, ref, ssao, fit, source)
+    check_stem(_str(nm, "name"), "config: name")  # run names go into file names
+    return ExperimentConfig(nm, _int(d.get("seed", 0), "seed", lo=0, below=SEED_BELOW), data, ref, ssao, fit, source)
 
 
 def load_config(path_or_name) -> ExperimentConfig:
@@ -407,22 +433,26 @@ def load_config(path_or_name) -> ExperimentConfig:
 
     Raises:
         FileNotFoundError: no such file or bundled config.
-        ValueError: invalid TOML, an unknown key or a bad value (the message names it).
+        ValueError: not UTF-8, invalid TOML, an unknown key or a bad value (the message names the
+            file or the key).
     """
     if isinstance(path_or_name, ExperimentConfig):
         return path_or_name
     p = Path(path_or_name)
     if not p.is_file():
-        q = CONFIG_DIR / f"{path_or_name}.toml"
-        if q.is_file():
-            p = q
+        # a bundled config is named by its bare stem ("../x" never reaches outside configs/)
+        avail = sorted(x.stem for x in CONFIG_DIR.glob("*.toml")) if CONFIG_DIR.is_dir() else []
+        if str(path_or_name) in avail:
+            p = CONFIG_DIR / f"{path_or_name}.toml"
         else:
-            avail = sorted(x.stem for x in CONFIG_DIR.glob("*.toml")) if CONFIG_DIR.is_dir() else []
-            raise FileNotFoundError(f"config: {str(path_or_name)!r} is neither a file nor a bundled config "
-                                    f"(bundled: {avail})")
+            what = "a folder" if p.is_dir() else "neither a file nor a bundled config"
+            raise FileNotFoundError(f"config: {str(path_or_name)!r} is {what} (expected a TOML file or a "
+                                    f"bundled config: {avail})")
     with open(p, "rb") as fh:
         try:
             raw = tomllib.load(fh)
+        except UnicodeDecodeError as e:
+            raise ValueError(f"config: {p}: not a UTF-8 text file (TOML expected): {e}") from e
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"config: {p}: invalid TOML: {e}") from e
     return config_from_dict(raw, base_dir=p.parent, source=str(p.resolve()), name=p.stem)

@@ -37,6 +37,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from ._io import atomic_write_text, path_under
 from .blur import bilateral_blur, blur_4tap, box_blur_4x4, temporal_accumulate
 from .camera import Camera
 from .images import hstack, save_png
@@ -76,9 +77,9 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
         device: torch device (default CPU).
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    sc = load_scene(scene, device=device)
+    sc = load_scene(scene, device=device)  # a bad scene is refused before anything is created
+    out.mkdir(parents=True, exist_ok=True)
     cam = sc.camera(width, height, views=[view], device=device)
     gb = rasterize(sc.mesh, cam)
     log.info("rasterized %s at %dx%d in %.1f s", sc.name, width, height, time.perf_counter() - t_start)
@@ -97,19 +98,19 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
         aos = {}
         for i, (name, frac) in enumerate(RANGES.items(), start=1):
             aos[name] = run(frac)
-            written.append(save_png(blur_4tap(aos[name], mask)[0], out / f"fig{i}_{name}_range.png"))
+            written.append(save_png(blur_4tap(aos[name], mask)[0], path_under(out, f"fig{i}_{name}_range.png")))
             stats[f"mean_ao_{name}"] = float(aos[name][mask].mean())
         # Figures 4–5: range check version 1 (hard) vs version 2 (smooth), long range.
         v1 = run(RANGES["long"], range_check="hard")
-        written.append(save_png(blur_4tap(v1, mask)[0], out / "fig4_range_check_v1.png"))
-        written.append(save_png(blur_4tap(aos["long"], mask)[0], out / "fig5_range_check_v2.png"))
+        written.append(save_png(blur_4tap(v1, mask)[0], path_under(out, "fig4_range_check_v1.png")))
+        written.append(save_png(blur_4tap(aos["long"], mask)[0], path_under(out, "fig5_range_check_v2.png")))
         stats["mean_ao_long_range_check_v1"] = float(v1[mask].mean())
         stats["mean_ao_long_range_check_v2"] = float(aos["long"][mask].mean())
         # Figure 6: deferred shading with `lights` random point lights, ambient × AO.
         lf = random_lights(lights, sc.mesh.bounds(), seed=seed, device=device)  # defaults: 1–3 unit radii
         frame = render_shaded_frame(gb, aos["medium"], lf, lights_space="world", ambient=0.15, specular=0.5,
                                     shininess=32.0, ao_blur="4tap", exposure=0.8)
-        written.append(save_png(frame[0], out / f"fig6_shaded_{lights}_lights.png"))
+        written.append(save_png(frame[0], path_under(out, f"fig6_shaded_{lights}_lights.png")))
         # Hemisphere vs sphere kernel, no range check and no bias (the "flat walls 50 % occluded"
         # remark: half the sphere lies behind a plane; a bias of 0.05·r would spare the short samples).
         hemi0 = run(RANGES["short"], range_check="none", kernel_shape="hemisphere", bias_frac=0.0)
@@ -123,12 +124,12 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
                            ("hemisphere_bias0", hemi0), ("sphere_bias0", sph0)):
                 stats[f"mean_ao_flat_{key}"] = float(a[flat].mean())
         written.append(save_png(hstack([blur_4tap(a, mask)[0] for a in (hemi, sph, sph0)]),
-                            out / "kernel_hemisphere_vs_sphere.png"))
+                            path_under(out, "kernel_hemisphere_vs_sphere.png")))
         # Blur family on the medium-range AO.
         raw = aos["medium"]
         panels = [raw, blur_4tap(raw, mask), box_blur_4x4(raw, mask),
                   bilateral_blur(raw, gb.depth, gb.normal, kernel_size=7, sigma_space=2.0, mask=mask)]
-        written.append(save_png(hstack([p[0] for p in panels]), out / "blurs.png"))
+        written.append(save_png(hstack([p[0] for p in panels]), path_under(out, "blurs.png")))
         # Temporal accumulation: static camera, a new noise rotation per frame; then a camera step.
         frames = 8
         hist = None
@@ -153,30 +154,31 @@ def render_report_figures(out_dir, width: int = 512, height: int = 384, *, scene
         vis[0] = torch.where(rejected[0, 0], torch.ones_like(vis[0]), vis[0])
         vis[1:] = torch.where(rejected[0], torch.zeros_like(vis[1:]), vis[1:])
         one = run(RANGES["medium"], noise=noise_tile(seed + 1, device=device))
-        written.append(save_png(hstack([one[0], hist[0], vis]), out / "temporal.png"))
+        written.append(save_png(hstack([one[0], hist[0], vis]), path_under(out, "temporal.png")))
         # noise on flat pixels (where the AO has no geometric detail): the residual of a 4×4 box blur
         sel = flat if flat.any() else mask
         stats["temporal_flat_noise_std_1_frame"] = float((one - box_blur_4x4(one, mask))[sel].std())
         stats[f"temporal_flat_noise_std_{frames}_frames"] = float((hist - box_blur_4x4(hist, mask))[sel].std())
         stats["temporal_rejected_fraction_after_step"] = float(rejected.sum() / gb2.mask.sum())
     stats["seconds"] = time.perf_counter() - t_start
-    jp = out / "figures.json"
-    jp.write_text(json.dumps(stats, indent=2))
+    jp = atomic_write_text(path_under(out, "figures.json"), json.dumps(stats, indent=2))
     written.append(jp)
     log.info("wrote %d files to %s in %.1f s", len(written), out, stats["seconds"])
     return written
 
 
 def main(argv=None) -> list[Path]:
+    from .cli import nonnegative_int, positive_int
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="out/figures")
-    ap.add_argument("--width", type=int, default=512)
-    ap.add_argument("--height", type=int, default=384)
+    ap.add_argument("--width", type=positive_int, default=512)
+    ap.add_argument("--height", type=positive_int, default=384)
     ap.add_argument("--scene", default="sponza")
-    ap.add_argument("--view", type=int, default=0)
-    ap.add_argument("--samples", type=int, default=32)
-    ap.add_argument("--lights", type=int, default=128)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--view", type=nonnegative_int, default=0)
+    ap.add_argument("--samples", type=positive_int, default=32)
+    ap.add_argument("--lights", type=positive_int, default=128)
+    ap.add_argument("--seed", type=nonnegative_int, default=0)
     ap.add_argument("--device", default=None)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._io import atomic_write
+
 __all__ = ["to_uint8", "save_png", "depth_to_rgb", "normal_to_rgb", "position_to_rgb", "heatmap", "hstack"]
 
 
@@ -37,13 +39,14 @@ def to_uint8(img: torch.Tensor) -> np.ndarray:
 def save_png(img: torch.Tensor, path) -> Path:
     """Write one view ``img`` (``(C, H, W)`` or ``(H, W)``, C in 1/3/4, floats in [0, 1] already
     display-encoded, e.g. sRGB from :func:`ssao_torch.shading.render_shaded_frame`, or uint8) as an
-    8-bit PNG; returns the path. NaN raises ``ValueError``."""
+    8-bit PNG; returns the path. NaN raises ``ValueError`` (before anything is written).
+
+    The write is atomic (:func:`ssao_torch._io.atomic_write`): an interrupted run never leaves a
+    truncated PNG, and an existing file is replaced only once the new one is complete."""
     from PIL import Image
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(to_uint8(img)).save(path)
-    return path
+    im = Image.fromarray(to_uint8(img))
+    return atomic_write(Path(path), lambda tmp: im.save(tmp, format="PNG"))
 
 
 def depth_to_rgb(depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

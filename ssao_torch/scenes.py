@@ -2,7 +2,7 @@
 
 A scene file is TOML::
 
-    name = "sponza"
+    name = "sponza"                # optional, default the file's stem; a file-name stem (no "/", "..")
     mesh = "sponza_dabrovic.ply"   # relative to the scene file, or absolute
     kind = "interior"              # or "object"
     scale = 16.56                  # length that reference distances are quoted against
@@ -29,12 +29,14 @@ The bundled scenes live in ``ssao_torch/data/scenes`` (see ``ATTRIBUTION.md`` th
 """
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from ._io import check_stem
 from .camera import Camera
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 
@@ -95,24 +97,30 @@ def _resolve(name_or_path) -> Path:
     p = Path(name_or_path)
     if p.suffix == ".toml" and p.is_file():
         return p
-    q = SCENE_DIR / f"{name_or_path}.toml"
-    if q.is_file():
-        return q
+    name = str(name_or_path)
+    # a bundled name is a bare stem: "../x" or "/abs/x" never reach outside SCENE_DIR
+    if name in bundled_scenes():
+        return SCENE_DIR / f"{name}.toml"
     raise FileNotFoundError(f"scene: {str(name_or_path)!r} is neither a scene file nor a bundled scene "
                             f"(bundled: {bundled_scenes()})")
 
 
 def _float_list(v, key: str, n: int = 3) -> tuple[float, ...]:
-    if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-        raise ValueError(f"{key}: expected a list of {n} numbers, got {v!r}")
+    if not (isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                         and math.isfinite(x) for x in v)):
+        raise ValueError(f"{key}: expected a list of {n} finite numbers, got {v!r}")
     return tuple(float(x) for x in v)
 
 
-def _number(v, key: str, *, positive: bool = True) -> float:
+def _number(v, key: str, *, positive: bool = True, below: float | None = None) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise ValueError(f"{key}: expected a number, got {v!r}")
+    if not math.isfinite(v):
+        raise ValueError(f"{key}: expected a finite number, got {v!r}")
     if positive and not v > 0:
         raise ValueError(f"{key}: expected > 0, got {v!r}")
+    if below is not None and not v < below:
+        raise ValueError(f"{key}: expected < {below}, got {v!r}")
     return float(v)
 
 
@@ -161,72 +169,101 @@ def material_face_colors(num_faces: int, default=0.8, groups=None, *, dtype=torc
 # ----------------------------------------------------------------------------------------- shading
 
 
-_CACHE: dict[tuple[str, str], Scene] = {}
+_CACHE: dict[tuple[str, int, str], Scene] = {}
 
 
 def load_scene(name_or_path, *, device=None) -> Scene:
     """Load a bundled scene by name (``"sponza"``) or a scene TOML file by path.
 
-    Raises ``FileNotFoundError`` for an unknown scene and ``ValueError`` naming the key for an
-    invalid file (unknown keys included). Meshes are cached per process.
+    Raises ``FileNotFoundError`` for an unknown scene and ``ValueError`` naming the file and the
+    key for an invalid file (unknown keys, non-finite numbers, a ``name`` that is not a file-name
+    stem, see :func:`ssao_torch._io.check_stem`: it goes into output file names). Scenes are
+    cached per process (and per file modification time).
     """
     path = _resolve(name_or_path).resolve()
-    key = (str(path), str(device))
+    key = (str(path), path.stat().st_mtime_ns, str(device))  # an edited file is read again
     if key in _CACHE:
         return _CACHE[key]
     with open(path, "rb") as fh:
         try:
             cfg = tomllib.load(fh)
+        except UnicodeDecodeError as e:
+            raise ValueError(f"scene file {path}: not a UTF-8 text file (TOML expected): {e}") from e
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"scene file {path}: invalid TOML: {e}") from e
     where = f"scene file {path}"
+    # the name goes into output file names: a stem, refused here rather than at every writer
+    name = cfg.get("name", path.stem)
+    if not isinstance(name, str):
+        raise ValueError(f"{where}: name: expected a string, got {name!r}")
+    check_stem(name, f"{where}: name")
     unknown = set(cfg) - _TOP_KEYS
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; expected {sorted(_TOP_KEYS)}")
     for k in ("mesh", "scale", "cameras"):
         if k not in cfg:
             raise ValueError(f"{where}: missing key {k!r}")
+    for k in ("ground", "material"):
+        if k in cfg and not isinstance(cfg[k], dict):
+            raise ValueError(f"{where}: {k}: expected a [{k}] table, got {cfg[k]!r}")
+    # the cheap checks first: a typo is reported before the mesh is read
+    kind = cfg.get("kind", "object")
+    if kind not in ("object", "interior"):
+        raise ValueError(f"{where}: kind: expected 'object' or 'interior', got {kind!r}")
+    scale = _number(cfg["scale"], f"{where}: scale")
+    near, far = _number(cfg.get("near", 0.05), f"{where}: near"), _number(cfg.get("far", 100.0), f"{where}: far")
+    if not near < far:
+        raise ValueError(f"{where}: near/far: expected near < far, got near={near}, far={far}")
+    cams = []
+    if not isinstance(cfg["cameras"], list) or not cfg["cameras"]:
+        raise ValueError(f"{where}: cameras: expected at least one [[cameras]] table")
+    for i, c in enumerate(cfg["cameras"]):
+        at = f"{where}: cameras[{i}]"
+        if not isinstance(c, dict):
+            raise ValueError(f"{at}: expected a [[cameras]] table, got {c!r}")
+        bad = set(c) - _CAM_KEYS
+        missing = _CAM_KEYS - set(c)
+        if bad or missing:
+            raise ValueError(f"{at}: unknown {sorted(bad)} / missing {sorted(missing)} keys")
+        cams.append(CameraSpec(_float_list(c["eye"], f"{at}.eye"), _float_list(c["target"], f"{at}.target"),
+                               _float_list(c["up"], f"{at}.up"), _number(c["fov_y"], f"{at}.fov_y", below=180.0)))
+    if not isinstance(cfg["mesh"], str) or not cfg["mesh"]:
+        raise ValueError(f"{where}: mesh: expected a mesh file path, got {cfg['mesh']!r}")
     mesh_path = Path(cfg["mesh"])
     if not mesh_path.is_absolute():
         mesh_path = path.parent / mesh_path
-    mesh = load_mesh(mesh_path, device=device)
+    try:
+        mesh = load_mesh(mesh_path, device=device)
+    except (FileNotFoundError, ValueError) as e:
+        raise type(e)(f"{where}: mesh: {e}") from e
     if "ground" in cfg:
         g = cfg["ground"]
         bad = set(g) - _GROUND_KEYS
         if bad:
             raise ValueError(f"{where}: unknown key(s) in [ground]: {sorted(bad)}; expected {sorted(_GROUND_KEYS)}")
-        mesh = merge_meshes([mesh, ground_plane(mesh, _number(g.get("height"), "ground.height", positive=False),
-                                                axis=g.get("axis", "y"),
-                                                extent=_number(g.get("extent", 4.0), "ground.extent"))])
+        try:
+            plane = ground_plane(mesh, _number(g.get("height"), "ground.height", positive=False),
+                                 axis=g.get("axis", "y"), extent=_number(g.get("extent", 4.0), "ground.extent"))
+        except ValueError as e:
+            raise ValueError(f"{where}: {e if str(e).startswith('ground.') else f'ground.{e}'}") from e
+        mesh = merge_meshes([mesh, plane])
     if "material" in cfg:
         mat = cfg["material"]
         bad = set(mat) - _MATERIAL_KEYS
         if bad:
             raise ValueError(f"{where}: unknown key(s) in [material]: {sorted(bad)}; expected {sorted(_MATERIAL_KEYS)}")
-        groups = list(mat.get("groups", []))
+        groups = mat.get("groups", [])
+        if not isinstance(groups, list):
+            raise ValueError(f"{where}: material.groups: expected a list of [[material.groups]] tables, got {groups!r}")
+        groups = list(groups)
         if "ground" in cfg:  # the ground plane's two faces come last (merge order)
             groups.append((mesh.num_faces - 2, mesh.num_faces, mat.get("ground_albedo", mat.get("albedo", 0.8))))
         try:
             fc = material_face_colors(mesh.num_faces, mat.get("albedo", 0.8), groups,
                                       dtype=mesh.vertices.dtype, device=mesh.device)
-        except ValueError as e:
+        except (ValueError, TypeError) as e:
             raise ValueError(f"{where}: material.{e}") from e
         mesh = Mesh(mesh.vertices, mesh.faces, mesh.vertex_normals, mesh.vertex_colors, fc)
-    cams = []
-    if not isinstance(cfg["cameras"], list) or not cfg["cameras"]:
-        raise ValueError(f"{where}: cameras: expected at least one [[cameras]] table")
-    for i, c in enumerate(cfg["cameras"]):
-        bad = set(c) - _CAM_KEYS
-        missing = _CAM_KEYS - set(c)
-        if bad or missing:
-            raise ValueError(f"{where}: cameras[{i}]: unknown {sorted(bad)} / missing {sorted(missing)} keys")
-        cams.append(CameraSpec(_float_list(c["eye"], f"cameras[{i}].eye"), _float_list(c["target"], f"cameras[{i}].target"),
-                               _float_list(c["up"], f"cameras[{i}].up"), _number(c["fov_y"], f"cameras[{i}].fov_y")))
-    kind = cfg.get("kind", "object")
-    if kind not in ("object", "interior"):
-        raise ValueError(f"{where}: kind: expected 'object' or 'interior', got {kind!r}")
-    scene = Scene(name=str(cfg.get("name", path.stem)), mesh=mesh, cameras=tuple(cams),
-                  scale=_number(cfg["scale"], "scale"), near=_number(cfg.get("near", 0.05), "near"),
-                  far=_number(cfg.get("far", 100.0), "far"), kind=kind, path=path)
+    scene = Scene(name=name, mesh=mesh, cameras=tuple(cams), scale=scale, near=near, far=far, kind=kind, path=path)
     _CACHE[key] = scene
     return scene

@@ -134,3 +134,57 @@ def test_bundled_demo_by_name():
     cfg = load_config("demo")
     assert cfg.name == "demo" and cfg.data.scenes[0].scene == "sponza"
     assert cfg.data.width * cfg.data.height <= 160 * 120  # a few minutes on 2 cores
+
+
+# ------------------------------------------------------------------------------ reliability (#9)
+@pytest.mark.parametrize("name", ["../../evil", "/abs/evil", "a/b", "..", "", ".hidden", "a\nb", 3])
+def test_name_must_be_a_file_name_stem(name):
+    with pytest.raises((ValueError, TypeError), match="name"):
+        config_from_dict(_minimal(name=name))
+    assert config_from_dict(_minimal(name="sponza short-2")).name == "sponza short-2"
+
+
+@pytest.mark.parametrize("section,bad,needle", [
+    ("reference", {"distance": 1e300}, "config: reference.distance: expected <= 100"),
+    ("reference", {"distance": float("inf")}, "config: reference.distance: expected a finite number"),
+    ("reference", {"spp": 10 ** 12}, "config: reference.spp: expected an int >= 2 and < 1000000"),
+    ("reference", {"seed": 2 ** 70}, "config: reference.seed: expected an int >= 0 and < "),
+    ("data", {"width": 10 ** 9}, "config: data.width: expected an int >= 4 and < 32768"),
+    ("ssao", {"samples": 10 ** 9}, "config: ssao.samples"),
+    ("ssao", {"kernel_shape": ["hemisphere"]}, "config: ssao.kernel_shape: expected one of"),
+    ("fit", {"steps": 10 ** 12}, "config: fit.steps"),
+    ("fit", {"lr": 1e300}, "config: fit.lr: expected <= 1000"),
+    ("fit", {"lr": 10 ** 400}, "config: fit.lr: expected a finite number"),
+    ("fit", {"rtol": 2.0}, "config: fit.rtol: expected < 1"),
+    ("fit", {"tau_start": 1e300, "tau_end": 0.1}, "config: fit.tau_start: expected <= 10"),
+    ("fit", {"init": {"radius": 1e300}}, "config: fit.init.radius: expected <= 100000"),
+    ("fit", {"init": {"power": 1e-300}}, "config: fit.init.power: expected >= 1e-05"),
+])
+def test_config_numbers_have_sensible_ranges(section, bad, needle):
+    d = _minimal()
+    d[section] = {**d.get(section, {}), **bad}
+    with pytest.raises(ValueError) as e:
+        config_from_dict(d)
+    assert needle in str(e.value)
+    # the boundary values themselves are fine
+    assert config_from_dict(_minimal(reference={"distance": 100.0, "spp": 999_999})).reference.distance == 100.0
+    assert config_from_dict(_minimal(fit={"init": {"bias": 0.0}})).fit.init == {"bias": 0.0}
+
+
+@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n\x00\xff", b'name = "caf\xe9"\n'])
+def test_non_utf8_config_is_a_value_error_naming_the_file(tmp_path, content):
+    p = tmp_path / "bin.toml"
+    p.write_bytes(content)
+    with pytest.raises(ValueError, match="not a UTF-8 text file") as e:
+        load_config(p)
+    assert str(p) in str(e.value)
+
+
+def test_bundled_config_names_cannot_leave_the_configs_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert load_config("demo").name == "demo"
+    for name in ("../configs/demo", f"../{CONFIG_DIR.name}/demo", str(CONFIG_DIR / "demo")):
+        with pytest.raises(FileNotFoundError, match="neither a file nor a bundled config"):
+            load_config(name)
+    with pytest.raises(FileNotFoundError, match="is a folder"):
+        load_config(tmp_path)

@@ -53,3 +53,33 @@ def test_visualisation_bad_input():
         depth_to_rgb(torch.ones(1, 4, 4), torch.ones(1, 4, 5, dtype=torch.bool))
     with pytest.raises(ValueError, match="images"):
         hstack([])
+
+
+# ------------------------------------------------------------------------------ reliability (#9)
+def test_save_png_is_atomic(tmp_path, monkeypatch):
+    """A failed or interrupted write leaves the previous file and no temporary file behind; the
+    format does not depend on the suffix."""
+    img = torch.rand(3, 4, 5, generator=torch.Generator().manual_seed(1))
+    p = save_png(img, tmp_path / "sub" / "a.png")
+    good = p.read_bytes()
+    assert sorted(x.name for x in p.parent.iterdir()) == ["a.png"]
+
+    def boom(self, fp, *a, **k):
+        with open(fp, "wb") as fh:
+            fh.write(b"half a png")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Image.Image, "save", boom)
+    with pytest.raises(KeyboardInterrupt):
+        save_png(torch.zeros(3, 4, 5), p)
+    assert p.read_bytes() == good and sorted(x.name for x in p.parent.iterdir()) == ["a.png"]
+    monkeypatch.undo()
+    q = save_png(img, tmp_path / "no_suffix")
+    assert Image.open(q).format == "PNG"
+
+
+def test_save_png_validates_before_creating_anything(tmp_path):
+    nan = torch.full((3, 2, 2), float("nan"))
+    with pytest.raises(ValueError, match="non-finite"):
+        save_png(nan, tmp_path / "new" / "x.png")
+    assert not (tmp_path / "new").exists()
