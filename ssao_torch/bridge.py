@@ -41,8 +41,12 @@ Example:
 """
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -56,6 +60,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
+import lineax as lx  # noqa: E402
 import numpy as np  # noqa: E402
 import optimistix as optx  # noqa: E402
 import torch  # noqa: E402
@@ -69,14 +74,20 @@ __all__ = [
     "BridgeSolveError",
     "solve",
     "jacobian_double_vjp",
+    "gauss_newton_inverse_hessian",
     "METHODS",
     "JAC_MODES",
+    "HESSIAN_INITS",
 ]
 
 #: Solver names accepted by :func:`solve`.
 METHODS = ("levenberg_marquardt", "gauss_newton", "bfgs")
 #: Jacobian strategies accepted by :class:`TorchResidualBridge` (``jac_mode``).
 JAC_MODES = ("jacfwd", "double_vjp", "jacrev")
+#: Initial inverse Hessians of ``method="bfgs"`` accepted by :func:`solve` (``hessian_init``).
+HESSIAN_INITS = ("gauss_newton", "identity")
+#: BFGS updates the inverse Hessian only when ``s·y > BFGS_MIN_COS·|s|·|y|`` (scale-invariant).
+BFGS_MIN_COS = 1e-8
 
 # optimistix.RESULTS index -> name ("successful", "nonlinear_max_steps_reached", ...).
 _RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
@@ -148,6 +159,86 @@ def jacobian_double_vjp(f: Callable[[torch.Tensor], torch.Tensor], x: torch.Tens
                 (c,) = torch.autograd.grad(g, u, eye[j], retain_graph=j < P - 1, allow_unused=True)
                 cols.append(torch.zeros_like(r) if c is None else c)
     return r.detach(), torch.stack(cols, dim=1).detach()
+
+
+def gauss_newton_inverse_hessian(jac, *, damping: float = 1e-8) -> np.ndarray:
+    """``(JᵀJ + λI)⁻¹`` ``(P, P)``: the Gauss–Newton inverse Hessian of ``0.5·|r|²`` from ``J (N, P)``.
+
+    ``λ = damping · trace(JᵀJ) / P`` (relative, so the result is invariant to the scale of ``r``
+    up to the factor ``1/scale²`` it should carry) keeps it positive definite when a parameter has
+    no effect. A ``J`` that is non-finite or all zero gives the identity (optimistix's default).
+
+    Example:
+        >>> gauss_newton_inverse_hessian(np.array([[2.0, 0.0], [0.0, 0.1]]), damping=0.0)
+        array([[  0.25,   0.  ],
+               [  0.  , 100.  ]])
+    """
+    J = np.asarray(jac, dtype=np.float64)
+    if J.ndim != 2:
+        raise ValueError(f"jac: expected shape (N, P), got {J.shape}")
+    P = J.shape[1]
+    A = J.T @ J
+    tr = float(np.trace(A))
+    if not np.isfinite(A).all() or not tr > 0:
+        return np.eye(P)
+    w, V = np.linalg.eigh(0.5 * (A + A.T))
+    w = np.clip(w, 0.0, None) + damping * tr / P + np.finfo(np.float64).tiny
+    return (V / w) @ V.T
+
+
+class _BFGS(optx.AbstractBFGS):
+    """``optimistix.BFGS`` (inverse-Hessian form, Newton descent, backtracking Armijo) with two
+    changes that make it independent of the scale of the objective.
+
+    * ``hessian_inv0``: the initial inverse Hessian (``optimistix.BFGS`` always starts from the
+      identity). :func:`solve` passes the Gauss–Newton one, ``(J₀ᵀJ₀ + λI)⁻¹`` at ``x0``, so the
+      first step is a Gauss–Newton step and the updates only refine the curvature.
+    * The update is skipped unless ``s·y > min_cos·|s|·|y|`` (``s`` the step, ``y`` the change of
+      the gradient): optimistix tests ``s·y > eps`` with an *absolute* ``eps = 2.2e-16``, which for
+      an objective of size 1e-5 accepts updates whose curvature is pure noise.
+
+    Why it matters (the SSAO fit, ``0.5·MSE`` ≈ 1e-3 … 1e-7, Hessian eigenvalues ≈ 1e-2 … 1e-6):
+    from the identity, BFGS spent ~20 rank-two updates learning a scale that is off by 10²–10⁵,
+    many of them from tiny, poorly aligned Armijo steps (cos(s, y) ≈ 0.02–0.2), until the inverse
+    Hessian had an eigenvalue ~5·10⁴ along the radius–bias valley; one step along it left the basin,
+    the next trial jumped 40 units (to the ``THETA_MAX`` clamp) and the rest of the step budget went
+    into halving it. Each of those updates amplifies differences in the last bits of the loss, so
+    where the run ended depended on the CPU's SIMD code path (``ATEN_CPU_CAPABILITY``).
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable
+    use_inverse: bool
+    descent: optx.NewtonDescent
+    search: optx.BacktrackingArmijo
+    verbose: Callable
+    hessian_inv0: jax.Array
+    min_cos: float
+
+    def __init__(self, rtol: float, atol: float, hessian_inv0, min_cos: float = BFGS_MIN_COS):
+        self.rtol = rtol
+        self.atol = atol
+        self.norm = optx.max_norm
+        self.use_inverse = True
+        self.descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
+        self.search = optx.BacktrackingArmijo()
+        self.verbose = lambda **kwargs: None
+        self.hessian_inv0 = hessian_inv0
+        self.min_cos = min_cos
+
+    def init_hessian(self, y, f, grad):
+        op = lx.PyTreeLinearOperator(jnp.asarray(self.hessian_inv0, dtype=y.dtype), jax.eval_shape(lambda: y),
+                                     lx.positive_semidefinite_tag)
+        return optx.FunctionInfo.EvalGradHessianInv(f, grad, op), None
+
+    def update_hessian(self, y, y_eval, f_info, f_eval_info, hessian_update_state):
+        new, state = super().update_hessian(y, y_eval, f_info, f_eval_info, hessian_update_state)
+        s = y_eval - y
+        dg = f_eval_info.grad - f_info.grad
+        ok = jnp.dot(s, dg) > self.min_cos * jnp.linalg.norm(s) * jnp.linalg.norm(dg)
+        keep = optx.FunctionInfo.EvalGradHessianInv(new.f, new.grad, f_info.hessian_inv)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, keep), state
 
 
 class TorchResidualBridge:
@@ -231,6 +322,8 @@ class TorchResidualBridge:
         self.n_nonfinite = 0
         self._nonfinite_seen = False
         self.last_error: BaseException | None = None
+        self._in_torch = False  # inside the torch evaluation of a callback (see _interrupt_guard)
+        self._sigint_pending = False  # a Ctrl-C arrived outside it during solve()
         self._solvers: dict[tuple, Callable] = {}
 
         P, N = self.n_params, self.n_residuals
@@ -359,14 +452,29 @@ class TorchResidualBridge:
             self.on_eval(x, args, r, "jacobian")
         return r, jac
 
+    def _check_interrupt(self) -> None:
+        if self._sigint_pending:
+            raise KeyboardInterrupt
+
+    def _run_torch(self, fn, *a, **kw):
+        # the torch evaluation proper: a Ctrl-C in here raises at once (see _interrupt_guard)
+        self._check_interrupt()
+        self._in_torch = True
+        try:
+            return fn(*a, **kw)
+        finally:
+            self._in_torch = False
+            self._check_interrupt()
+
     def _primal_callback(self, x, args):
         try:
             self.n_calls += 1
             self._nonfinite_seen = False
-            r = self._eval_torch(self._to_torch(x), self._to_torch(args), strict=self.on_nonfinite == "raise")
+            r = self._run_torch(self._eval_torch, self._to_torch(x), self._to_torch(args),
+                                strict=self.on_nonfinite == "raise")
             self.n_nonfinite += self._nonfinite_seen
             return self._to_numpy(r)
-        except BaseException as exc:
+        except BaseException as exc:  # KeyboardInterrupt included: solve() re-raises it
             self.last_error = exc
             raise
 
@@ -374,7 +482,8 @@ class TorchResidualBridge:
         try:
             self.n_jac_calls += 1
             self._nonfinite_seen = False
-            r, jac = self._jac_torch(self._to_torch(x), self._to_torch(args), strict=self.on_nonfinite == "raise")
+            r, jac = self._run_torch(self._jac_torch, self._to_torch(x), self._to_torch(args),
+                                     strict=self.on_nonfinite == "raise")
             self.n_nonfinite += self._nonfinite_seen
             return self._to_numpy(r), self._to_numpy(jac)
         except BaseException as exc:
@@ -406,18 +515,14 @@ class TorchResidualBridge:
         cached = self._solvers.get(key)
         if cached is not None:
             return cached
-        if method == "levenberg_marquardt":
-            solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-        elif method == "gauss_newton":
-            solver = optx.GaussNewton(rtol=rtol, atol=atol)
-        else:
-            solver = optx.BFGS(rtol=rtol, atol=atol)
-
-        def run(x0, args):
+        def run(x0, args, hessian_inv0):
             self.n_traces += 1  # Python side effect: runs only while tracing
             if method == "bfgs":
+                solver = _BFGS(rtol=rtol, atol=atol, hessian_inv0=hessian_inv0)
                 sol = optx.minimise(self._loss, solver, x0, args, max_steps=max_steps, throw=False)
             else:
+                solver = (optx.LevenbergMarquardt(rtol=rtol, atol=atol) if method == "levenberg_marquardt"
+                          else optx.GaussNewton(rtol=rtol, atol=atol))
                 sol = optx.least_squares(self.fn, solver, x0, args, max_steps=max_steps, throw=False)
             return sol.value, sol.result._value, sol.stats["num_steps"]
 
@@ -431,6 +536,68 @@ class TorchResidualBridge:
             f"n_args={self.n_args}, device={self.device}, jac_mode={self.jac_mode!r}, "
             f"on_nonfinite={self.on_nonfinite!r})"
         )
+
+
+class _DropReraised(logging.Filter):
+    """Drops JAX's ``"jax.pure_callback failed"`` log record (with the callback's traceback) for
+    the exception :func:`solve` re-raises itself: the caller gets it once, typed, and nothing is
+    printed on the way."""
+
+    def __init__(self, bridge: "TorchResidualBridge"):
+        super().__init__()
+        self.bridge = bridge
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not (exc is not None and exc is self.bridge.last_error)
+
+
+def _raisable(frame) -> bool:
+    """Whether a ``KeyboardInterrupt`` raised in ``frame`` reaches its caller: not inside a gc
+    callback or a ``__del__``, where Python would print it as "Exception ignored" and drop it."""
+    import gc
+
+    hooks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in hooks or frame.f_code.co_name == "__del__":
+            return False
+        frame = frame.f_back
+    return True
+
+
+@contextlib.contextmanager
+def _interrupt_guard(bridge: "TorchResidualBridge"):
+    """What :func:`solve` runs the jitted solve under, so that Ctrl-C always ends it as a plain
+    ``KeyboardInterrupt`` with no traceback printed.
+
+    The callbacks run on the calling (main) thread, inside XLA. A ``KeyboardInterrupt`` raised in
+    the torch evaluation is caught by the callback, recorded in ``last_error`` and re-raised by
+    :func:`solve` after XLA has unwound (and JAX's log of it is dropped, :class:`_DropReraised`).
+    But Python runs the SIGINT handler at the next bytecode, and when the signal arrives while XLA
+    itself runs, that bytecode is in JAX's callback machinery, outside the callback: the
+    interrupt would come back as a ``JaxRuntimeError`` with a logged traceback. So while the solve
+    runs (main thread, default handler only) SIGINT raises at once inside the torch evaluation
+    (unless that bytecode is a gc callback or ``__del__``, see :func:`_raisable`) and is otherwise
+    deferred to the end of the current evaluation, the next callback entry or the end of the solve.
+    """
+    flt = _DropReraised(bridge)
+    jax_log = logging.getLogger("jax._src.callback")
+    jax_log.addFilter(flt)
+    old = None
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        def on_sigint(signum, frame):
+            bridge._sigint_pending = True
+            if bridge._in_torch and _raisable(frame):
+                raise KeyboardInterrupt
+
+        old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGINT, old)
+        jax_log.removeFilter(flt)
 
 
 @dataclass(frozen=True)
@@ -488,6 +655,7 @@ def solve(
     atol: float = 1e-8,
     max_steps: int = 100,
     throw: bool = False,
+    hessian_init: str = "gauss_newton",
 ) -> BridgeSolution:
     """Minimise ``0.5 * sum(r(x, args)**2)`` over ``x`` with an optimistix solver.
 
@@ -503,6 +671,11 @@ def solve(
         max_steps: maximum solver steps (``> 0``).
         throw: if ``True``, raise :class:`BridgeSolveError` when the result is not successful;
             otherwise return the unsuccessful :class:`BridgeSolution` (its ``message`` says why).
+        hessian_init: BFGS's initial inverse Hessian (ignored by the least-squares methods).
+            ``"gauss_newton"`` (default): :func:`gauss_newton_inverse_hessian` of the Jacobian at
+            ``x0`` (one eager Jacobian evaluation, counted in ``n_jac_calls``), so the first step
+            is a Gauss–Newton step and the result does not depend on the scale of ``r``;
+            ``"identity"``: optimistix's default (a gradient step of length ``|∇f|`` first).
 
     Returns:
         :class:`BridgeSolution`.
@@ -512,6 +685,9 @@ def solve(
         (naming ``residual``) when it returns a wrong type/dtype/length or non-finite values,
         at ``x0`` (the residual is evaluated eagerly there first, outside JAX) or at any iterate
         during the solve (including Jacobian failures: non-finite ``J``, an AD mode torch lacks).
+        ``KeyboardInterrupt`` (Ctrl-C, or raised by the residual or ``on_eval``) ends the solve
+        as a plain ``KeyboardInterrupt``, never as a JAX error, with nothing logged or printed
+        (see :func:`_interrupt_guard`); the bridge stays usable.
 
     The jitted solve is cached on ``bridge`` per ``(method, rtol, atol, max_steps)``; a repeated
     call with the same settings (any ``x0``/``args`` values) reuses the compiled program.
@@ -528,24 +704,40 @@ def solve(
     max_steps = _check_int(max_steps, "max_steps")
     if not isinstance(throw, bool):
         raise TypeError(f"throw: expected a bool, got {type(throw).__name__}")
+    check_choice(hessian_init, "hessian_init", HESSIAN_INITS)
     x0_np = _as_vector(x0, "x0", bridge.n_params)
     args_np = _as_vector(args, "args", bridge.n_args)
+    x0_t, args_t = torch.from_numpy(x0_np).to(bridge.device), torch.from_numpy(args_np).to(bridge.device)
     # typed errors for a bad residual output at x0 before anything is traced (primal only: the
     # solver's first step computes J at x0 anyway; Jacobian errors are re-raised from the solve).
-    bridge._eval_torch(torch.from_numpy(x0_np).to(bridge.device), torch.from_numpy(args_np).to(bridge.device))
+    bridge._eval_torch(x0_t, args_t)
 
     run = bridge._solver_fn(method, float(rtol), float(atol), max_steps)
     calls0, jac0, nonfinite0 = bridge.n_calls, bridge.n_jac_calls, bridge.n_nonfinite
+    h0 = np.eye(bridge.n_params)
+    if method == "bfgs" and hessian_init == "gauss_newton":
+        bridge.n_jac_calls += 1
+        _, jac = bridge._jac_torch(x0_t, args_t)
+        h0 = gauss_newton_inverse_hessian(bridge._to_numpy(jac))
     bridge.last_error = None
+    bridge._sigint_pending = interrupted = False
     t0 = time.perf_counter()
     try:
-        cpu = jax.devices("cpu")[0]  # committed inputs: the jitted solve runs on the CPU backend
-        x0_j, args_j = jax.device_put(x0_np, cpu), jax.device_put(args_np, cpu)
-        value, result_idx, steps = jax.block_until_ready(run(x0_j, args_j))
+        with _interrupt_guard(bridge):
+            try:
+                cpu = jax.devices("cpu")[0]  # committed inputs: the jitted solve runs on the CPU backend
+                x0_j, args_j, h0_j = (jax.device_put(a, cpu) for a in (x0_np, args_np, h0))
+                value, result_idx, steps = jax.block_until_ready(run(x0_j, args_j, h0_j))
+            finally:
+                interrupted, bridge._sigint_pending = bridge._sigint_pending, False
+            if interrupted:  # a Ctrl-C after the last callback
+                raise KeyboardInterrupt
     except Exception as exc:
-        if bridge.last_error is not None:
-            err, bridge.last_error = bridge.last_error, None
+        err, bridge.last_error = bridge.last_error, None
+        if err is not None:
             raise err from exc
+        if interrupted or "KeyboardInterrupt" in str(exc):
+            raise KeyboardInterrupt from exc  # an interrupt that XLA passed on as its own error
         raise
     wall = time.perf_counter() - t0
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from ._io import atomic_write
 from .camera import Camera
 from .config import ExperimentConfig
 from .gbuffer import GBuffer
@@ -166,11 +167,9 @@ def gbuffer_cached(mesh, camera: Camera, cache_dir: str | Path | None) -> GBuffe
         except Exception as e:  # a corrupt file: recompute, never use
             log.warning("G-buffer cache entry %s unreadable (%s); recomputing", path, e)
     g = rasterize(mesh, camera)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save({"key": key, "fields": {fl.name: getattr(g, fl.name) for fl in fields(g)
-                                       if fl.name != "camera" and getattr(g, fl.name) is not None}}, tmp)
-    tmp.replace(path)
+    blob = {"key": key, "fields": {fl.name: getattr(g, fl.name) for fl in fields(g)
+                                   if fl.name != "camera" and getattr(g, fl.name) is not None}}
+    atomic_write(path, lambda p: torch.save(blob, p))  # a unique temporary: concurrent builders don't collide
     if g.camera is None:
         g = GBuffer(**{**{fl.name: getattr(g, fl.name) for fl in fields(g)}, "camera": camera})
     return g

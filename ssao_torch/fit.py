@@ -80,6 +80,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ._io import atomic_write, atomic_write_text, check_stem, path_under
 from .config import BLURS, BRIDGE_OPTIMIZERS, PARAMS, ExperimentConfig, load_config
 from .dataset import Dataset, ViewSet, build_dataset
 from .metrics import evaluate, image_loss
@@ -101,6 +102,10 @@ __all__ = [
     "evaluate_params",
     "FitResult",
     "run_fit",
+    "CheckpointError",
+    "RunFolderError",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
     "apply_blur",
     "time_to_within",
     "INIT_GRID",
@@ -343,13 +348,26 @@ class _Recorder:
                              "kind": kind, "step": self.step})
 
 
+class CheckpointError(ValueError):
+    """A ``checkpoint.pt`` that cannot be resumed from: unreadable (truncated, empty, not a torch
+    file), holding Python objects other than tensors/numbers/strings/lists/dicts (refused
+    unexecuted), not an ssao_torch fit checkpoint, another format version, another config, or
+    malformed fields. The message is one line naming the file and what is wrong."""
+
+
+#: ``checkpoint.pt`` identification: ``{"format": CHECKPOINT_FORMAT, "format_version":
+#: CHECKPOINT_VERSION, "fingerprint": ..., ...}``, plain data and tensors only (loaded with
+#: ``torch.load(weights_only=True)``). Version 1 (no ``format`` key) was loaded with
+#: ``weights_only=False`` and is refused.
+CHECKPOINT_FORMAT = "ssao_torch.fit.checkpoint"
+CHECKPOINT_VERSION = 2
+
+
 def _save_checkpoint(path: Path | None, state: dict) -> None:
     if path is None:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    state = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, **state}
+    atomic_write(path, lambda p: torch.save(state, p))
 
 
 def _fit_fingerprint(cfg: ExperimentConfig) -> dict:
@@ -359,15 +377,91 @@ def _fit_fingerprint(cfg: ExperimentConfig) -> dict:
     return d
 
 
-def _load_checkpoint(path: Path, cfg: ExperimentConfig) -> dict | None:
-    if not path.is_file():
+def _one_line(exc: BaseException, limit: int = 160) -> str:
+    text = " ".join(str(exc).split())
+    if "Unsupported global" in text or "Weights only load failed" in text:
+        i = text.find("Unsupported global")
+        what = text[i:].split(" was not an allowed global")[0] if i >= 0 else "an object"
+        return f"it holds a Python object other than tensors and plain data ({what}), refused without unpickling it"
+    text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_theta(v, n: int) -> bool:
+    return isinstance(v, list) and len(v) == n and all(_is_num(x) and math.isfinite(x) for x in v)
+
+
+_HISTORY_KEYS = {"eval": _is_int, "time_s": _is_num, "loss": _is_num, "tau": _is_num, "kind": lambda v: isinstance(v, str),
+                 "step": _is_int}
+
+
+def _load_checkpoint(path: Path, cfg: ExperimentConfig, space: ParamSpace | None = None) -> dict | None:
+    """The state in ``path`` if it is a checkpoint of this config, ``None`` if there is none.
+
+    The file is loaded with ``torch.load(weights_only=True)`` (tensors and plain data only: a
+    pickled class or function is refused *before* anything in it runs), then checked in this
+    order before any other field is used: a dict, ``format``/``format_version``, the config
+    fingerprint, the field types. Anything wrong raises :class:`CheckpointError`.
+    """
+    space = space or ParamSpace.from_config(cfg)
+    if not path.exists():
         log.info("no checkpoint at %s: starting from scratch", path)
         return None
-    state = torch.load(path, weights_only=False)
+
+    def bad(what: str) -> CheckpointError:
+        return CheckpointError(f"checkpoint {path}: {what}")
+
+    if not path.is_file():
+        raise bad("expected a file, got a folder")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated, empty, garbage, pickled objects, ...
+        raise bad(f"not a readable fit checkpoint ({_one_line(e)}); delete it or resume=False") from None
+    if not isinstance(state, dict):
+        raise bad(f"expected a dict, got {type(state).__name__}; not a fit checkpoint")
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise bad(f"not an ssao_torch fit checkpoint of format version {CHECKPOINT_VERSION} (old format or another "
+                  f"file: no format {CHECKPOINT_FORMAT!r}); delete it or resume=False")
+    if state.get("format_version") != CHECKPOINT_VERSION:
+        raise bad(f"format version {state.get('format_version')!r}, expected {CHECKPOINT_VERSION}; delete it or "
+                  f"resume=False")
     if state.get("fingerprint") != _fit_fingerprint(cfg):
-        raise ValueError(f"resume: checkpoint {path} was written by a different config; "
-                         f"use another RUN_DIR or resume=False")
-    log.info("resuming from %s (step %s, %d evaluations)", path, state.get("step"), len(state.get("history", [])))
+        raise bad("was written by a different config; use another RUN_DIR or resume=False")
+    P = space.size
+    if not _is_theta(state.get("theta"), P):
+        raise bad(f"field 'theta': expected a list of {P} finite numbers")
+    if not _is_int(state.get("step")) or state["step"] < 0:
+        raise bad("field 'step': expected an int >= 0")
+    if not _is_num(state.get("wall_time_s", 0.0)) or not state.get("wall_time_s", 0.0) >= 0:
+        raise bad("field 'wall_time_s': expected a number >= 0")
+    hist = state.get("history")
+    if not isinstance(hist, list):
+        raise bad("field 'history': expected a list")
+    for i, h in enumerate(hist):
+        if (not isinstance(h, dict) or not _is_theta(h.get("theta"), P)
+                or not all(k in h and ok(h[k]) for k, ok in _HISTORY_KEYS.items())):
+            raise bad(f"field 'history[{i}]': expected a dict with {sorted(_HISTORY_KEYS) + ['theta']}")
+    msgs = state.get("messages", [])
+    if not isinstance(msgs, list) or not all(isinstance(m, dict) for m in msgs):
+        raise bad("field 'messages': expected a list of dicts")
+    adam = state.get("adam_state")
+    if adam is not None:
+        try:  # the structure Adam.load_state_dict accepts, with (P,) moments
+            torch.optim.Adam([torch.nn.Parameter(torch.zeros(P, dtype=torch.float64))]).load_state_dict(adam)
+            for st in adam["state"].values():
+                if any(st[k].shape != (P,) for k in ("exp_avg", "exp_avg_sq")):
+                    raise ValueError(f"moments of shape {tuple(st['exp_avg'].shape)}, expected ({P},)")
+        except Exception as e:
+            raise bad(f"field 'adam_state': not an Adam state for {P} parameters ({_one_line(e)})") from None
+    log.info("resuming from %s (step %s, %d evaluations)", path, state["step"], len(hist))
     return state
 
 
@@ -393,15 +487,13 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
 
     space = ParamSpace.from_config(cfg)
     ckpt = None if checkpoint is None else Path(checkpoint)
-    state = _load_checkpoint(ckpt, cfg) if (resume and ckpt is not None) else None
+    state = _load_checkpoint(ckpt, cfg, space) if (resume and ckpt is not None) else None
     history: list = [] if state is None else list(state["history"])
     rec = _Recorder(history, 0.0 if state is None else float(state.get("wall_time_s", 0.0)), callback)
     dtype = torch.float64 if cfg.fit.optimizer in BRIDGE_OPTIMIZERS else train.reference.dtype
     views = train.to(dtype=dtype)
     theta0 = space.theta0(dtype=dtype, device=train.reference.device)
     theta = theta0.clone() if state is None else torch.as_tensor(state["theta"], dtype=dtype, device=theta0.device)
-    if state is None and cfg.fit.init_grid:
-        theta = _grid_start(cfg, space, train, rec).to(dtype=dtype, device=theta0.device)
     start_step = 0 if state is None else int(state["step"])
     status = "completed"
     messages: list = [] if state is None else list(state.get("messages", []))
@@ -425,6 +517,9 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
         _save_checkpoint(ckpt, s)
 
     try:
+        if state is None and cfg.fit.init_grid:
+            theta = _grid_start(cfg, space, train, rec).to(dtype=dtype, device=theta0.device)
+            live["theta"] = theta.clone()
         if opt == "adam":
             steps_done = _run_adam(cfg, space, views, theta, start_step, state, rec, bar, ck)
         elif opt == "lbfgs":
@@ -449,12 +544,15 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
         finite = [h for h in history if math.isfinite(h["loss"])]
         if finite:  # the lowest relaxed loss anywhere (Adam anneals tau every step)
             cands.append(torch.tensor(min(finite, key=lambda h: h["loss"])["theta"], dtype=dtype, device=dev))
+    hard: list = []
     try:
         with torch.no_grad():
-            hard = [float(objective(c.to(device=dev, dtype=train.reference.dtype), space, train, cfg, tau=0.0,
-                                    lookup=cfg.ssao.eval_lookup)) for c in cands]
-    except KeyboardInterrupt:
-        status, hard = "interrupted", [0.0] + [float("inf")] * (len(cands) - 1)
+            for c in cands:
+                hard.append(float(objective(c.to(device=dev, dtype=train.reference.dtype), space, train, cfg, tau=0.0,
+                                            lookup=cfg.ssao.eval_lookup)))
+    except KeyboardInterrupt:  # a second Ctrl-C: choose among those evaluated (else the start)
+        status = "interrupted"
+        hard = (hard or [0.0]) + [float("inf")] * (len(cands) - max(len(hard), 1))
     best = cands[min(range(len(cands)), key=lambda i: hard[i])]
     if ckpt is not None:
         ck(live["step"], live["theta"], {**(live["extra"] or {}), "status": status})
@@ -502,7 +600,7 @@ def _run_adam(cfg, space, views, theta, start_step, state, rec, bar, ck) -> int:
     p = torch.nn.Parameter(theta.clone())
     optim = torch.optim.Adam([p], lr=cfg.fit.lr)
     if state is not None and state.get("adam_state") is not None:
-        optim.load_state_dict(state["adam_state"])
+        optim.load_state_dict(state["adam_state"])  # checked by _load_checkpoint
     steps = cfg.fit.steps
     step = start_step
     for step in range(start_step, steps):
@@ -742,7 +840,63 @@ def _absolute(values: dict, distances: dict) -> dict:
                  "strength": values["strength"]} for sc, d in distances.items()}
 
 
-def run_fit(config, out_dir, *, resume: bool = False, progress: bool = True, callback=None,
+class RunFolderError(ValueError):
+    """A run folder :func:`run_fit` refuses as given: a path that is a file, a non-empty folder
+    without ``resume=True``/``overwrite=True``, both at once, or ``overwrite=True`` on a folder that
+    holds no run. The message is one line naming the folder and what to do."""
+
+
+#: Files a run writes into its folder (``views/`` holds the PNG panels); ``overwrite=True``
+#: removes exactly these (and the temporaries of an interrupted write), nothing else.
+RUN_FILES = ("params.json", "report.md", "loss_curve.png", "checkpoint.pt", "fit.log")
+_RUN_MARKERS = ("params.json", "checkpoint.pt", "fit.log")
+
+
+def _is_run_temp(name: str) -> bool:
+    # _io.atomic_write's temporaries (".<name>.<random>.tmp<suffix>") and the old fixed ones
+    return (name.startswith(".") and ".tmp" in name) or name.endswith((".pt.tmp", ".json.tmp"))
+
+
+def _prepare_run_folder(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
+    """Check ``out`` against ``resume``/``overwrite`` and create it; returns the previous run's
+    files removed (``overwrite=True``). Raises :class:`RunFolderError`."""
+    if not isinstance(resume, bool) or not isinstance(overwrite, bool):
+        raise TypeError(f"resume, overwrite: expected bools, got {type(resume).__name__}, {type(overwrite).__name__}")
+    if resume and overwrite:
+        raise RunFolderError(f"run folder {out}: resume=True continues it and overwrite=True replaces it; pass one of them")
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"run folder {out}: exists and is not a folder; choose another path")
+    out.mkdir(parents=True, exist_ok=True)
+    entries = sorted(out.iterdir())
+    if not entries or resume:
+        return []
+    if not overwrite:
+        raise RunFolderError(f"run folder {out} is not empty ({len(entries)} entries); pass resume=True to continue "
+                             f"it or overwrite=True to replace it (CLI: --resume / --overwrite)")
+    if not any((out / m).is_file() for m in _RUN_MARKERS):
+        raise RunFolderError(f"run folder {out}: overwrite=True, but it holds no run ({', '.join(_RUN_MARKERS)} "
+                             f"missing); refusing to delete anything in it, choose an empty or new folder")
+    removed = []
+    for p in entries:
+        if p.is_file() and (p.name in RUN_FILES or _is_run_temp(p.name)):
+            removed.append(p)
+    views = out / "views"
+    if views.is_dir() and not views.is_symlink():
+        removed += [p for p in sorted(views.iterdir()) if p.is_file() and (p.suffix == ".png" or _is_run_temp(p.name))]
+    for p in removed:
+        p.unlink()
+    if views.is_dir() and not views.is_symlink() and not any(views.iterdir()):
+        views.rmdir()
+    return removed
+
+
+def _panel_names(split: str, vs: ViewSet) -> list[str]:
+    """``<split>_<scene>_<view>`` stems of the view panels (scene names checked: no paths)."""
+    return [check_stem(f"{split}_{sc}_{v}", f"view panel name (split {split!r}, scene {sc!r}, view {v})")
+            for sc, v in zip(vs.scenes, vs.views)]
+
+
+def run_fit(config, out_dir, *, resume: bool = False, overwrite: bool = False, progress: bool = True, callback=None,
             dataset: Dataset | None = None, device=None, panels: bool = True, hard_trace_points: int = 25) -> FitResult:
     """The whole pipeline: data set (cached) → fit → evaluation → run folder.
 
@@ -752,8 +906,14 @@ def run_fit(config, out_dir, *, resume: bool = False, progress: bool = True, cal
             strength as multiples of d and absolute per scene; S, kernel seed/shape, range check,
             blur, lookups; hard-algorithm metrics before/after on train and test views; the
             config, seed and versions; status), ``views/<split>_<scene>_<view>.png`` panels, a
-            loss-curve plot ``loss_curve.png``, ``report.md``, ``fit.log`` and ``checkpoint.pt``.
-        resume: continue from ``out_dir/checkpoint.pt`` (same config required).
+            loss-curve plot ``loss_curve.png``, ``report.md``, ``fit.log`` and ``checkpoint.pt``,
+            each written atomically (a temporary file, then a rename: an interrupted write never
+            leaves a half file). Panel names are built from scene names, which must be file-name
+            stems (:func:`ssao_torch._io.check_stem`): nothing is written outside ``out_dir``.
+        resume: continue from ``out_dir/checkpoint.pt`` (same config required; a folder without
+            one starts from scratch).
+        overwrite: replace the previous run in a non-empty ``out_dir``: its files
+            (:data:`RUN_FILES`, ``views/*.png``) are removed first; other files are kept.
         progress: show tqdm progress bars.
         callback: passed to :func:`fit` (``callback(step, theta)`` after each step).
         dataset: a prebuilt :class:`~ssao_torch.dataset.Dataset` (default: :func:`build_dataset`).
@@ -762,41 +922,54 @@ def run_fit(config, out_dir, *, resume: bool = False, progress: bool = True, cal
         hard_trace_points: iterates re-evaluated with the hard algorithm for the loss plot.
 
     Returns:
-        :class:`FitResult`. A Ctrl-C during the optimisation still writes a valid run folder with
-        ``"status": "interrupted"`` and the best parameters so far.
+        :class:`FitResult`. A Ctrl-C during the optimisation (or the loss-curve trace) still writes
+        a valid run folder with ``"status": "interrupted"`` and the best parameters so far.
+
+    Raises:
+        RunFolderError: ``out_dir`` is a file, or a non-empty folder and neither ``resume`` nor
+            ``overwrite`` is set (or both are), or ``overwrite`` names a folder without a run.
+        CheckpointError: ``resume=True`` and ``checkpoint.pt`` is unusable (see :func:`fit`).
+        ValueError: a scene name that is not a file-name stem (with ``panels=True``).
     """
     cfg = load_config(config)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    handler = logging.FileHandler(out / "fit.log")
+    removed = _prepare_run_folder(out, resume=resume, overwrite=overwrite)
+    handler = logging.FileHandler(path_under(out, "fit.log"))
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     log.addHandler(handler)
     if log.level == logging.NOTSET or log.level > logging.INFO:
         log.setLevel(logging.INFO)
     try:
+        if overwrite and removed:
+            log.warning("overwriting existing run folder %s (removed %d files of the previous run)", out, len(removed))
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
         data = dataset if dataset is not None else build_dataset(cfg, device=device)
         t_data = time.perf_counter() - t0
+        splits = [(sp, vs) for sp, vs in (("train", data.train), ("test", data.test)) if vs is not None]
+        names = {sp: _panel_names(sp, vs) for sp, vs in splits} if panels else {}  # before any work
         log.info("data set: %d train views, %d test views (%.1f s)", data.train.batch_size,
                  0 if data.test is None else data.test.batch_size, t_data)
         space = ParamSpace.from_config(cfg)
-        outcome = fit(cfg, data.train, checkpoint=out / "checkpoint.pt", resume=resume, progress=progress,
+        outcome = fit(cfg, data.train, checkpoint=path_under(out, "checkpoint.pt"), resume=resume, progress=progress,
                       callback=callback)
+        status = outcome.status
         base = baseline_params()
         metrics = {"baseline": {}, "fitted": {}}
         imgs = {}
-        for split, vs in (("train", data.train), ("test", data.test)):
-            if vs is None:
-                continue
+        for split, vs in splits:
             mb, aob = evaluate_params(base, vs, cfg)
             mf, aof = evaluate_params(outcome.values, vs, cfg)
             metrics["baseline"][split], metrics["fitted"][split] = mb, mf
             imgs[split] = (vs, aob, aof)
-        trace = hard_loss_trace(outcome, data.train, cfg, max_points=hard_trace_points, space=space)
+        try:
+            trace = hard_loss_trace(outcome, data.train, cfg, max_points=hard_trace_points, space=space)
+        except KeyboardInterrupt:  # only the loss plot's hard points are lost; resume recomputes them
+            log.warning("interrupted while tracing the hard loss: the loss curve has no hard-loss points")
+            status, trace = "interrupted", []
         info = {
             "name": cfg.name,
-            "status": outcome.status,
+            "status": status,
             "seed": cfg.seed,
             "fitted": _param_block(outcome.values, space),
             "baseline": _param_block(base),
@@ -823,26 +996,23 @@ def run_fit(config, out_dir, *, resume: bool = False, progress: bool = True, cal
             "config_source": cfg.source,
             "versions": _versions(),
         }
-        params_path = out / "params.json"
-        tmp = params_path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(info, indent=2))
-        tmp.replace(params_path)
+        params_path = atomic_write_text(path_under(out, "params.json"), json.dumps(info, indent=2))
         from .report import plot_loss_curve, save_panels, write_markdown
 
         images = []
         if panels:
+            views_dir = path_under(out, "views")
             for split, (vs, aob, aof) in imgs.items():
-                names = [f"{split}_{s}_{v}" for s, v in zip(vs.scenes, vs.views)]
-                ps = save_panels(vs.reference, aob, aof, vs.mask, names, out / "views")
-                images += [str(p.relative_to(out)) for p in ps]
-        plot_loss_curve(outcome.history, out / "loss_curve.png", hard_trace=trace,
+                ps = save_panels(vs.reference, aob, aof, vs.mask, names[split], views_dir)
+                images += [p.relative_to(out).as_posix() for p in ps]
+        plot_loss_curve(outcome.history, path_under(out, "loss_curve.png"), hard_trace=trace,
                         title=f"{cfg.name}: {outcome.optimizer}, loss {cfg.fit.loss}")
-        report_path = write_markdown(info, out / "report.md", images=images, loss_plot="loss_curve.png")
+        report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
         ft, bt = metrics["fitted"].get("test") or metrics["fitted"]["train"], \
             metrics["baseline"].get("test") or metrics["baseline"]["train"]
         log.info("%s: MAE baseline %.4f -> fitted %.4f (%s views); report %s", cfg.name, bt["mae"], ft["mae"],
                  "test" if "test" in metrics["fitted"] else "train", report_path)
-        return FitResult(outcome.status, outcome.values, metrics, outcome, info, out, params_path, report_path)
+        return FitResult(status, outcome.values, metrics, outcome, info, out, params_path, report_path)
     finally:
         log.removeHandler(handler)
         handler.close()

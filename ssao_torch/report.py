@@ -7,6 +7,11 @@
   evaluation count (log scale), the tau schedule, and the hard (tau = 0) training loss of sampled
   iterates when given.
 * :func:`write_markdown` — a short ``report.md`` from the ``params.json`` contents.
+
+Every file is written atomically (:func:`ssao_torch._io.atomic_write`: a temporary file beside
+it, then a rename), so an interrupted run never leaves a half-written PNG or report; panel names
+must be file-name stems (:func:`ssao_torch._io.check_stem`) and land inside ``out_dir``
+(:func:`ssao_torch._io.path_under`).
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from ._io import atomic_write, atomic_write_text, check_stem, path_under
 from .images import heatmap, hstack, save_png
 
 __all__ = ["save_panels", "plot_loss_curve", "write_markdown"]
@@ -26,7 +32,8 @@ def save_panels(reference: torch.Tensor, baseline: torch.Tensor, fitted: torch.T
     Args:
         reference, baseline, fitted: ``(B, 1, H, W)`` AO in [0, 1].
         mask: ``(B, 1, H, W)`` bool covered pixels (the error panel is 0 elsewhere).
-        names: B file stems.
+        names: B file stems (:func:`ssao_torch._io.check_stem`: no path separators, no leading
+            ``.``; ``ValueError`` otherwise, before anything is written).
         out_dir: folder (created).
         vmax: error value shown at full brightness.
 
@@ -39,11 +46,12 @@ def save_panels(reference: torch.Tensor, baseline: torch.Tensor, fitted: torch.T
     if len(names) != reference.shape[0]:
         raise ValueError(f"names: expected {reference.shape[0]} names, got {len(names)}")
     out = Path(out_dir)
+    targets = [path_under(out, f"{check_stem(nm, f'names[{b}]')}.png") for b, nm in enumerate(names)]
     paths = []
-    for b, nm in enumerate(names):
+    for b, target in enumerate(targets):
         err = torch.where(mask[b], (fitted[b] - reference[b]).abs(), torch.zeros_like(fitted[b]))
         panel = hstack([reference[b].float(), baseline[b].float(), fitted[b].float(), heatmap(err.float(), vmax=vmax)])
-        paths.append(save_png(panel, out / f"{nm}.png"))
+        paths.append(atomic_write(target, lambda p, panel=panel: save_png(panel, p)))
     return paths
 
 
@@ -61,7 +69,6 @@ def plot_loss_curve(history: list[dict], path, *, hard_trace: list[dict] | None 
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=110)
     if history:
         ev = [h["eval"] for h in history]
@@ -81,8 +88,10 @@ def plot_loss_curve(history: list[dict], path, *, hard_trace: list[dict] | None 
     if title:
         ax.set_title(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, format="png"))
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -130,5 +139,5 @@ def write_markdown(info: dict, path, *, images: list[str] = (), loss_plot: str |
         lines += ["", "## Views", "", "Each image: reference | SSAO baseline | SSAO fitted | |fitted − reference| "
                   "(heatmap, full scale = 0.5)", ""]
         lines += [f"![{Path(p).stem}]({p})" for p in images]
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
