@@ -65,7 +65,9 @@ __all__ = [
     "settings_from_params",
     "export_shader",
     "export_run",
+    "export_summary",
     "load_export",
+    "torch_reference",
     "verify_export",
     "verify_scene",
     "VerifyReport",
@@ -844,12 +846,28 @@ def _check_out_dir(out_dir, overwrite: bool) -> Path:
     if not isinstance(out_dir, (str, os.PathLike)):
         raise ValueError(f"out_dir: expected a folder path, got {type(out_dir).__name__}")
     out = Path(out_dir)
+    res = out.resolve()
+    cwd = Path.cwd().resolve()
+    if res == cwd or res in cwd.parents or not res.name:
+        raise ValueError(f"out_dir: {str(out)!r} is the current folder or one above it; give a new folder")
     if out.exists() or out.is_symlink():
         if not out.is_dir():
             raise ValueError(f"out_dir: {str(out)!r} exists and is not a folder")
-        if any(out.iterdir()) and not overwrite:
-            raise ValueError(f"out_dir: {str(out)!r} exists and is not empty (pass overwrite=True / --overwrite)")
+        if any(out.iterdir()):
+            if not overwrite:
+                raise ValueError(f"out_dir: {str(out)!r} exists and is not empty (pass overwrite=True / --overwrite)")
+            if not _is_export(out):
+                raise ValueError(f"out_dir: {str(out)!r} is not empty and not an ssao_torch export folder; "
+                                 "refusing to overwrite it")
     return out
+
+
+def _is_export(p: Path) -> bool:
+    try:
+        doc = json.loads((p / FILES["settings"]).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(doc, dict) and doc.get("format") == _EXPORT_FORMAT
 
 
 def _umask() -> int:
@@ -924,11 +942,29 @@ def export_run(run_dir, out_dir, *, distance=None, scene=None, overwrite: bool =
     (``run_dir``, ``params``, ``distance``, ``scene``, ``out_dir``) before anything is written.
     """
     params = load_params(run_dir)
+    if isinstance(out_dir, (str, os.PathLike)):
+        out_r, run_r = Path(out_dir).resolve(), Path(run_dir).resolve()
+        if out_r == run_r or out_r in run_r.parents:
+            raise ValueError(f"out_dir: {str(out_dir)!r} is the run folder or contains it; give a folder of its own")
     _check_out_dir(out_dir, overwrite)
     where = _resolve_distance(params, distance, scene)
     s = settings_from_params(params, distance=distance, scene=scene)
     prov = _run_provenance(params, run_dir, where)
     return export_shader(s, out_dir, provenance=prov, overwrite=overwrite)
+
+
+def export_summary(files: dict) -> str:
+    """One line describing what :func:`export_shader` / :func:`export_run` wrote (for the CLI)."""
+    paths = list(files.values())
+    folder = paths[0].parent if paths else Path(".")
+    s, doc = load_export(folder)
+    prov = doc.get("provenance", {})
+    run = f" from run {prov['run_name']!r}" if prov.get("run_name") else ""
+    d = f", d = {prov['d']:.6g} ({prov.get('d_source')}{' ' + prov['d_scene'] if prov.get('d_scene') else ''})" \
+        if isinstance(prov.get("d"), (int, float)) else ""
+    return (f"exported{run} to {folder}: {', '.join(p.name for p in paths)} (S = {s.samples}, radius = {s.radius:.6g}, "
+            f"bias = {s.bias:.6g}, power = {s.power:.6g}, strength = {s.strength:.6g}, {s.range_check} range check, "
+            f"blur {s.blur}{d})")
 
 
 def load_export(export_dir) -> tuple[ExportSettings, dict]:

@@ -39,7 +39,7 @@ def runner():
 
 
 def _synthetic_gbuffer(H: int = 30, W: int = 37) -> GBuffer:
-    """An analytic view-space scene (floor, back wall, a sphere; background above and beside it),
+    """An analytic view-space scene (floor, back wall, a sphere, a box; background above and beside it),
     two views (the sphere moves), H not a multiple of 4 (exercises the noise row shift)."""
     fov = 60.0
     proj = perspective(torch.tensor([fov, fov], dtype=torch.float64), W / H, 0.1, 20.0)
@@ -76,10 +76,19 @@ def _synthetic_gbuffer(H: int = 30, W: int = 37) -> GBuffer:
         t_s = torch.where(disc >= 0, (-b - torch.sqrt(disc.clamp_min(0))) / (2 * a), inf)
         ps = dvec * t_s
         take(t_s, disc >= 0, (ps - c) / 0.6)
+        lo = torch.tensor([-1.9, -1.0, -3.0], dtype=torch.float64).view(3, 1, 1)   # a box on the floor
+        hi = torch.tensor([-0.9, 0.3, -2.2], dtype=torch.float64).view(3, 1, 1)
+        with torch.no_grad():
+            t1, t2 = lo / dvec, hi / dvec
+        tmin, tmax = torch.minimum(t1, t2), torch.maximum(t1, t2)
+        t_near, axis = tmin.max(0)
+        t_far = tmax.min(0).values
+        n_box = -torch.nn.functional.one_hot(axis, 3).permute(2, 0, 1).double() * torch.sign(dvec)
+        take(t_near, (t_near <= t_far), n_box)
         hit = torch.isfinite(best_t)
         pos_v.append(torch.where(hit[None], dvec * best_t, torch.zeros(())))
         nrm_v.append(torch.where(hit[None], best_n, torch.zeros(())))
-    pos = torch.stack(pos_v).float()
+    pos = (torch.stack(pos_v) * 0.25).float()   # room ~1.5 units deep: radius 0.25 spans a few pixels
     nrm = torch.stack(nrm_v).float()
     mask = pos[:, 2:3] < 0
     cam = Camera(torch.eye(4, dtype=torch.float32).expand(2, 4, 4).clone(), proj.float(), W, H)
@@ -361,6 +370,8 @@ def test_export_run_writes_everything(tmp_path, runner):
     assert doc["settings"]["blur"] == "box4x4" and len(doc["settings"]["kernel"]) == 32
     assert "LearnOpenGL's SSAO blur" in files["ssao_blur.frag"].read_text()
     assert "ssao-torch verify" in files["README.md"].read_text()
+    line = ex.export_summary(files)
+    assert "\n" not in line and line.startswith("exported from run 'demo' to ") and "S = 32" in line and "d = 0.05" in line
     s, _ = ex.load_export(tmp_path / "out")
     assert s.radius == ex.settings_from_params(_params(), scene="bunny").radius
     # the default-d export verifies on a bundled scene (the CLI's verify path)
@@ -454,6 +465,21 @@ def test_out_dir_rules_and_atomicity(tmp_path, monkeypatch):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match=r"^out_dir: .* not a folder"):
         ex.export_shader(s, tmp_path / "file", overwrite=True)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match=r"^out_dir: .* not an ssao_torch export folder"):
+        ex.export_shader(s, tmp_path / "mine", overwrite=True)   # overwrite never deletes a foreign folder
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
+    monkeypatch.chdir(out)
+    for bad in (".", ".."):
+        with pytest.raises(ValueError, match=r"^out_dir: .* current folder"):
+            ex.export_shader(s, bad, overwrite=True)
+    monkeypatch.chdir(tmp_path)
+    run = _run_dir(tmp_path / "r")
+    for bad in (run, run.parent):
+        with pytest.raises(ValueError, match=r"^out_dir: .* run folder"):
+            ex.export_run(run, bad, overwrite=True)
+    assert (run / "params.json").is_file()
 
     def boom(*a, **k):
         raise RuntimeError("disk full")
