@@ -115,7 +115,7 @@ def glsl_float(x) -> str:
     case exists: the float32 rounding midpoints are 2^29 double ulps away).
 
     >>> glsl_float(0.1), glsl_float(1), glsl_float(-2.5e-7)
-    ('0.10000000149011612', '1.0', '-2.5000000654630037e-07')
+    ('0.10000000149011612', '1.0', '-2.499999993688107e-07')
     """
     f = np.float32(x)
     if not np.isfinite(f):
@@ -422,6 +422,7 @@ def _run_provenance(params: dict, run_dir, where: dict) -> dict:
             "radius_over_d": fitted["radius_over_d"], "bias_over_d": fitted["bias_over_d"],
             "distance_over_scale": params.get("distance_over_scale"),
             "fitted_mae": mae, "fitted_mae_per_scene": per_scene,
+            "fit_ssao": params.get("ssao"),
             "fit_loss": params.get("fit", {}).get("loss"), "optimizer": params.get("optimizer", {}).get("name"),
             "fit_versions": params.get("versions")}
 

@@ -500,6 +500,11 @@ def test_verify_bad_input(tmp_path, runner, gbuffers):
     ex.export_shader(_settings(samples=16), tmp_path / "e")
     with pytest.raises(ValueError, match=r"^gbuffer:"):
         ex.verify_export(tmp_path / "e", "not a gbuffer", runner=runner)
+    g = gbuffers["synthetic"]
+    bad_mask = GBuffer(**{**{k: getattr(g, k) for k in ("position", "normal", "depth", "face_id", "bary", "camera")},
+                          "mask": torch.zeros_like(g.mask)})
+    with pytest.raises(ValueError, match=r"^gbuffer: the shader reads coverage as position.z < 0"):
+        ex.verify_export(tmp_path / "e", bad_mask, runner=runner)
     with pytest.raises(ValueError, match=r"^threshold:"):
         ex.verify_export(tmp_path / "e", gbuffers["synthetic"], runner=runner, threshold=2)
     with pytest.raises(ValueError, match=r"^scene:"):
