@@ -25,7 +25,6 @@ from ssao_torch.conventions import perspective
 from ssao_torch.gbuffer import GBuffer
 from ssao_torch.gl import GLRunner, GLUnavailableError, create_context
 from ssao_torch.kernel import make_kernel, noise_texture_for_gl, noise_tile
-from ssao_torch.ssao import _noise_image
 
 THRESHOLD = 0.999
 
@@ -194,7 +193,7 @@ def test_noise_row_order_on_gl(runner):
                     f"void main() {{\n    ivec2 size = textureSize(gPosition, 0);\n{idx}\n"
                     f"    FragColor = noise[4 * noiseIndex.y + noiseIndex.x][{c}];\n}}\n")
             out = runner.run(frag, {"gPosition": np.zeros((H, 9, 3), np.float32)})
-            want = _noise_image(noise, H, 9)[0, c].numpy()
+            want = np.array([[float(noise[i % 4, j % 4, c]) for j in range(9)] for i in range(H)], np.float32)
             assert np.array_equal(out, want), H
 
 
