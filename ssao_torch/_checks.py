@@ -19,6 +19,12 @@ __all__ = [
     "check_finite",
     "as_batch_param",
     "check_proj",
+    "check_perspective",
+    "perspective_rows",
+    "PERSPECTIVE_LAST_ROW",
+    "check_finite_many",
+    "compute_dtype",
+    "HALF_DTYPES",
     "check_mask",
     "check_int",
     "memory_limit",
@@ -117,9 +123,101 @@ def as_batch_param(value, name: str, batch: int, *, like: torch.Tensor) -> torch
     return t
 
 
-def check_proj(proj, batch: int, like: torch.Tensor, name: str = "proj") -> torch.Tensor:
+def check_finite_many(tensors: dict, where: torch.Tensor | None = None) -> None:
+    """:func:`check_finite` of several tensors with **one** host sync (``None`` entries skipped).
+
+    ``where`` (broadcastable against each tensor) restricts the test, e.g. to the covered pixels.
+    The error names the first offending tensor, as :func:`check_finite` would.
+    """
+    items = [(n, t) for n, t in tensors.items() if t is not None]
+    if not items:
+        return
+    flags = []
+    for _, t in items:
+        bad = ~torch.isfinite(t.detach())
+        flags.append((bad & where).any() if where is not None else bad.any())
+    if not bool(torch.stack(flags).any()):
+        return
+    for name, t in items:
+        check_finite(t, name, where)
+
+
+#: The last row of an OpenGL perspective matrix: clip ``w = −z_view``. The rasterizer's depth test
+#: keys on ``1/w``, SSAO divides by ``w``, and ``near``/``far`` are read from the third row.
+PERSPECTIVE_LAST_ROW = (0.0, 0.0, -1.0, 0.0)
+
+#: half dtypes: the image stages compute them in float32 (see :func:`compute_dtype`).
+HALF_DTYPES = (torch.float16, torch.bfloat16)
+
+
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype the image stages (SSAO, shading, bilateral/temporal blur) compute in: float32 for
+    ``float16``/``bfloat16`` inputs (their range and precision break the relaxed steps' and the
+    light sums' gradients), the input dtype otherwise. Results are returned in the input dtype."""
+    return torch.float32 if dtype in HALF_DTYPES else dtype
+
+
+def perspective_rows(proj: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: which of the ``(B, 4, 4)`` matrices has the perspective last row
+    :data:`PERSPECTIVE_LAST_ROW` exactly (no host sync). The one definition of "perspective"."""
+    last = torch.tensor(PERSPECTIVE_LAST_ROW, dtype=proj.dtype, device=proj.device)
+    return (proj.detach()[:, 3] == last).all(dim=1)
+
+
+def _proj_status(proj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per matrix of a ``(B, 4, 4)`` float tensor: finite, perspective, non-singular, and the
+    relative determinant (no host sync).
+
+    With the last row ``(0, 0, −1, 0)``, ``det(P)`` equals the determinant of the 3×3 block of
+    rows 0–2 and columns 0, 1, 3; it is compared with its Hadamard bound (the product of that
+    block's row norms): a ratio at or below the dtype's epsilon counts as singular (e.g. a zero
+    focal length, or ``P[2, 3] = 0``, i.e. ``near = 0``)."""
+    P = proj.detach()
+    if P.dtype in HALF_DTYPES:
+        P = P.float()
+    finite = torch.isfinite(P).flatten(1).all(dim=1)
+    persp = perspective_rows(P)
+    M = P[:, :3][:, :, (0, 1, 3)]
+    a, b, c = M[:, 0].unbind(1)
+    d, e, f = M[:, 1].unbind(1)
+    g, h, i = M[:, 2].unbind(1)
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    bound = M.norm(dim=2).prod(dim=1)
+    rel = det.abs() / torch.where(bound > 0, bound, torch.ones_like(bound))
+    nonsing = (bound > 0) & (rel > torch.finfo(P.dtype).eps)
+    return finite, persp, nonsing, rel
+
+
+def check_perspective(proj: torch.Tensor, name: str = "proj") -> None:
+    """Raise ``ValueError`` unless every matrix of the ``(B, 4, 4)`` float tensor ``proj`` is a
+    finite, non-singular OpenGL perspective projection (last row exactly ``(0, 0, −1, 0)``).
+
+    One host sync on success. This is the rule of the rasterizer, :attr:`Camera.near_far`,
+    :func:`~ssao_torch.ssao.ssao`, :func:`~ssao_torch.ssao.position_from_depth` and the reference:
+    an all-zero, identity or orthographic matrix is refused.
+    """
+    finite, persp, nonsing, rel = _proj_status(proj)
+    if bool((finite & persp & nonsing).all()):
+        return
+    if not bool(finite.all()):
+        bad = int((~torch.isfinite(proj.detach())).sum())
+        raise ValueError(f"{name}: expected finite values, got {bad} non-finite entries")
+    if not bool(persp.all()):
+        rows = proj.detach()[:, 3]
+        got = rows[~persp][:4].tolist()
+        raise ValueError(f"{name}: expected OpenGL perspective matrices (last row (0, 0, -1, 0)); an "
+                         f"orthographic or other matrix is not supported, got last row(s) {got}")
+    k = int((~nonsing).nonzero()[0, 0])
+    raise ValueError(f"{name}: expected a non-singular perspective matrix, got a singular one (matrix {k}: "
+                     f"|det| / Hadamard bound = {float(rel[k]):.3g}; e.g. a zero focal length or near = 0)")
+
+
+def check_proj(proj, batch: int, like: torch.Tensor, name: str = "proj", *, perspective: bool = False) -> torch.Tensor:
     """A ``(4, 4)``, ``(1, 4, 4)`` or ``(B, 4, 4)`` finite float matrix on ``like``'s device and
-    dtype → ``(B, 4, 4)`` (expanded, not copied)."""
+    dtype → ``(B, 4, 4)`` (expanded, not copied).
+
+    ``perspective=True`` also requires a non-singular OpenGL perspective (:func:`check_perspective`);
+    either way the value checks cost one host sync."""
     if not isinstance(proj, torch.Tensor):
         raise TypeError(f"{name}: expected a torch.Tensor of shape (4, 4) or ({batch}, 4, 4), got {type(proj).__name__}")
     if proj.dim() == 2:
@@ -130,7 +228,10 @@ def check_proj(proj, batch: int, like: torch.Tensor, name: str = "proj") -> torc
     else:
         raise ValueError(f"{name}: expected shape (4, 4), (1, 4, 4) or ({batch}, 4, 4), got {tuple(proj.shape)}")
     check_same_device_dtype(like, "the image tensors", **{name: proj})
-    check_finite(proj, name)
+    if perspective:
+        check_perspective(proj, name)
+    else:
+        check_finite(proj, name)
     return proj.expand(batch, 4, 4)
 
 

@@ -16,6 +16,22 @@ compare the fast path against:
   temporal blur", GTAO).
 
 Conventions are :mod:`ssao_torch.conventions`'s: NCHW, row 0 = top, OpenGL view space (−Z forward).
+
+Robustness rules shared by the four:
+
+* **Background never leaks**: with a mask, uncovered pixels are returned unchanged and their
+  values (NaN included) never reach a covered output or its gradient. A NaN/inf on a *covered*
+  ``ao`` pixel is not searched for by the 4-tap and box blurs (that would cost a host sync per
+  call in the training loop): it propagates to the outputs whose window contains it. The bilateral
+  and temporal filters refuse non-finite covered ``ao``/guides (``ValueError``), folded into the
+  host sync they already had.
+* **Dtypes**: ``float16``/``bfloat16`` inputs of :func:`bilateral_blur` and
+  :func:`temporal_accumulate` are computed in float32 (exponentials of guide distances, the
+  inverse view matrix) and the result is cast back; the 4-tap and box blurs are plain means of
+  at most 16 taps and run in the input dtype.
+* **Size**: each function estimates its working memory first and raises ``ValueError`` (naming
+  ``ao``) beyond :func:`ssao_torch._checks.memory_limit` (``$SSAO_TORCH_MAX_BYTES``), e.g. for a
+  stride-0 expanded input whose real size is tiny.
 """
 from __future__ import annotations
 
@@ -26,7 +42,8 @@ import torch.nn.functional as F
 from kornia.filters import joint_bilateral_blur
 from torch import nn
 
-from ._checks import as_batch_param, check_mask, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
+from ._checks import (as_batch_param, check_alloc, check_finite, check_finite_many, check_mask, check_positive,
+                      check_same_device_dtype, check_shape, check_tensor, compute_dtype)
 from .camera import Camera
 from .conventions import ndc_to_grid
 
@@ -64,10 +81,14 @@ def _masked_window_mean(ao: torch.Tensor, mask: torch.Tensor | None, pads: tuple
     With ``mask`` the mean runs over covered taps only and uncovered pixels keep their input value
     (every window used here contains its own centre, so a covered pixel has at least one tap).
     """
+    B, _, H, W = ao.shape
+    check_alloc(B * H * W * ao.dtype.itemsize * 8, f"ao ({B} view(s) of {W} x {H} pixels)", device=ao.device)
     if mask is None:
         return F.avg_pool2d(F.pad(ao, pads, mode="replicate"), k, stride=1)
     m = mask.to(ao.dtype)
-    num = F.avg_pool2d(F.pad(ao * m, pads, mode="replicate"), k, stride=1)
+    # where, not ao · m: a NaN/inf on a background pixel must not turn into NaN (NaN · 0)
+    num = F.avg_pool2d(F.pad(torch.where(mask, ao, torch.zeros((), dtype=ao.dtype, device=ao.device)), pads,
+                             mode="replicate"), k, stride=1)
     den = F.avg_pool2d(F.pad(m, pads, mode="replicate"), k, stride=1)
     out = num / den.clamp_min(torch.finfo(ao.dtype).tiny)
     return torch.where(mask & (den > 0), out, ao)
@@ -231,9 +252,12 @@ def _check_bilateral(ao, depth, normal, mask, kernel_size, sigma_space, sigma_de
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise TypeError(f"{n}: expected a float, got {type(v).__name__}")
         check_positive(v, n)
-    check_finite(depth, "depth", mask)
-    if normal is not None:
-        check_finite(normal, "normal", mask)
+    c_guide = 1 + (3 if normal is not None else 0)
+    # kornia unfolds every k×k window of the image and the guide: (C_guide + 5) · k² values per pixel
+    check_alloc(B * H * W * compute_dtype(ao.dtype).itemsize * ((c_guide + 5) * kernel_size ** 2 + 16),
+                f"ao/kernel_size ({B} view(s) of {W} x {H} pixels, {kernel_size}x{kernel_size} window)",
+                device=ao.device)
+    check_finite_many({"ao": ao, "depth": depth, "normal": normal}, where=mask)
     return B, H, W, mask
 
 
@@ -265,7 +289,9 @@ def bilateral_blur(ao: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor |
         mask: optional ``(B, 1, H, W)`` bool coverage (default ``depth > 0``).
 
     Returns:
-        ``(B, 1, H, W)``, same dtype/device as ``ao``; differentiable w.r.t. ``ao`` (and the guides).
+        ``(B, 1, H, W)``, same dtype/device as ``ao`` (half dtypes computed in float32);
+        differentiable w.r.t. ``ao`` (and the guides). ``ValueError`` for NaN/inf in ``ao``,
+        ``depth`` or ``normal`` on covered pixels.
 
     >>> ao = torch.rand(1, 1, 8, 8); depth = torch.ones(1, 1, 8, 8); depth[..., 4:] = 3.0
     >>> out = bilateral_blur(ao, depth)
@@ -273,10 +299,14 @@ def bilateral_blur(ao: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor |
     torch.Size([1, 1, 8, 8])
     """
     B, H, W, mask = _check_bilateral(ao, depth, normal, mask, kernel_size, sigma_space, sigma_depth, sigma_normal)
-    guide = _bilateral_guide(depth, normal, mask, sigma_depth, sigma_normal, ao.dtype)
-    out = joint_bilateral_blur(ao, guide, (kernel_size, kernel_size), 1.0, (float(sigma_space), float(sigma_space)),
+    cdt = compute_dtype(ao.dtype)
+    a = ao.to(cdt)
+    guide = _bilateral_guide(depth, normal, mask, sigma_depth, sigma_normal, cdt)
+    # background taps get zero weight; zeroing their values keeps a NaN there from becoming 0 · NaN
+    a_in = torch.where(mask, a, torch.zeros((), dtype=cdt, device=a.device))
+    out = joint_bilateral_blur(a_in, guide, (kernel_size, kernel_size), 1.0, (float(sigma_space), float(sigma_space)),
                                border_type="replicate", color_distance_type="l2")
-    return torch.where(mask, out, ao)
+    return torch.where(mask, out.to(ao.dtype), ao)
 
 
 def bilateral_blur_reference(ao, depth, normal=None, *, kernel_size: int = 7, sigma_space: float = 2.0,
@@ -381,7 +411,17 @@ def _check_temporal(ao, history, gbuffer, prev_view_proj, prev_depth, alpha, dep
     if isinstance(depth_tolerance, bool) or not isinstance(depth_tolerance, (int, float)):
         raise TypeError(f"depth_tolerance: expected a float, got {type(depth_tolerance).__name__}")
     check_positive(depth_tolerance, "depth_tolerance")
-    check_finite(gbuffer.position, "gbuffer.position", gbuffer.mask.bool())
+    check_alloc(B * H * W * compute_dtype(ao.dtype).itemsize * 40, f"ao ({B} view(s) of {W} x {H} pixels)",
+                device=ao.device)
+    m = gbuffer.mask.bool()
+    flags = [(~torch.isfinite(gbuffer.position.detach()) & m).any(), (~torch.isfinite(ao.detach()) & m).any()]
+    if history is not None:
+        flags += [~torch.isfinite(history.detach()).all(), ~torch.isfinite(prev_depth.detach()).all()]
+    if bool(torch.stack(flags).any()):  # one host sync for all four
+        check_finite(gbuffer.position, "gbuffer.position", m)
+        check_finite(ao, "ao", m)
+        check_finite(history, "history")
+        check_finite(prev_depth, "prev_depth")
     return B, H, W, a
 
 
@@ -442,7 +482,9 @@ def temporal_accumulate(ao: torch.Tensor, history: torch.Tensor | None, gbuffer,
 
     Returns:
         ``(new_history (B, 1, H, W), valid (B, 1, H, W) bool)``; differentiable w.r.t. ``ao`` and
-        ``history``.
+        ``history``; ``ao``'s dtype (half dtypes are computed in float32). ``ValueError`` for
+        NaN/inf in ``gbuffer.position``/``ao`` on covered pixels or anywhere in ``history`` and
+        ``prev_depth`` (one host sync for the four).
     """
     if history_mode not in ("bilinear", "nearest"):
         raise ValueError(f"history_mode: expected one of ['bilinear', 'nearest'], got {history_mode!r}")
@@ -450,9 +492,11 @@ def temporal_accumulate(ao: torch.Tensor, history: torch.Tensor | None, gbuffer,
     mask = gbuffer.mask.bool()
     if history is None:
         return ao, torch.zeros_like(mask)
-    V = _current_view(gbuffer, view, B, ao)
-    PV = _prev_view_proj(prev_view_proj, B, ao)
-    ndc, w = reproject(gbuffer.position, V, PV)
+    out_dtype, cdt = ao.dtype, compute_dtype(ao.dtype)
+    ao_c, history, prev_depth, a = ao.to(cdt), history.to(cdt), prev_depth.to(cdt), a.to(cdt)
+    V = _current_view(gbuffer, view, B, ao_c)
+    PV = _prev_view_proj(prev_view_proj, B, ao_c)
+    ndc, w = reproject(gbuffer.position.to(cdt), V, PV)
     inside = (w > 1e-6) & (ndc.abs() < 1).all(-1)
     grid = ndc_to_grid(torch.where(inside[..., None], ndc, torch.zeros_like(ndc)))
     d_prev = F.grid_sample(prev_depth, grid, mode="nearest", padding_mode="border", align_corners=False)[:, 0]
@@ -460,8 +504,8 @@ def temporal_accumulate(ao: torch.Tensor, history: torch.Tensor | None, gbuffer,
     valid = inside & (d_prev > 0) & ((w - d_prev).abs() <= depth_tolerance * w)
     valid = valid[:, None] & mask
     a = a.view(B, 1, 1, 1)
-    blended = (1 - a) * h_prev + a * ao
-    return torch.where(valid, blended, ao), valid
+    blended = (1 - a) * h_prev + a * ao_c
+    return torch.where(valid, blended.to(out_dtype), ao), valid
 
 
 def temporal_accumulate_reference(ao, history, gbuffer, prev_view_proj, prev_depth, *, alpha=0.1,

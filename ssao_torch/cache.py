@@ -19,12 +19,12 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from ._io import atomic_write_bytes
 
 __all__ = ["CACHE_FORMAT_VERSION", "make_key", "load_entry", "save_entry", "entry_paths"]
 
@@ -65,9 +65,13 @@ def load_entry(cache_dir, key: str, fields: dict, shape: tuple[int, ...]) -> dic
         ``{"ao": (B, 1, H, W) float64, "stderr": (B, 1, H, W) float64}`` or ``None``.
     """
     npz_path, json_path = entry_paths(cache_dir, key)
-    if not npz_path.is_file() and not json_path.is_file():
+    try:
+        have_npz, have_json = npz_path.is_file(), json_path.is_file()
+    except OSError as e:  # e.g. a folder without search permission: treat as absent, recompute
+        return _reject(npz_path, f"cannot look it up in {str(npz_path.parent)!r} ({type(e).__name__}: {e})")
+    if not have_npz and not have_json:
         return None
-    if not (npz_path.is_file() and json_path.is_file()):
+    if not (have_npz and have_json):
         return _reject(npz_path, "one of its two files (.npz/.json) is missing")
     try:
         meta = json.loads(json_path.read_text())
@@ -104,23 +108,15 @@ def load_entry(cache_dir, key: str, fields: dict, shape: tuple[int, ...]) -> dic
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write_bytes(path, data)  # temporary file beside it + os.replace (ssao_torch._io)
 
 
 def save_entry(cache_dir, key: str, fields: dict, arrays: dict[str, np.ndarray], extra: dict | None = None) -> Path:
     """Write the entry ``key`` (npz first, then the JSON that vouches for it); return the npz path.
 
-    ``extra`` is stored in the JSON for humans (timings, ray counts) and not checked on load.
+    ``extra`` is stored in the JSON for humans (timings, ray counts) and not checked on load. Each
+    file is written atomically; an ``OSError`` (unwritable folder, a file in the way, disk full)
+    propagates — :func:`~ssao_torch.reference.reference_ao` turns it into a warning.
     """
     npz_path, json_path = entry_paths(cache_dir, key)
     npz_path.parent.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import check_shape, check_tensor
+from ._checks import check_perspective, check_shape, check_tensor, perspective_rows
 from .conventions import look_at_view, perspective
 
 __all__ = ["Camera"]
@@ -132,17 +132,17 @@ class Camera:
     def is_perspective(self) -> bool:
         """True when every ``proj`` has the OpenGL perspective's last row ``(0, 0, −1, 0)`` (w = −z).
 
-        The rasterizer, the reference and :attr:`near_far` need it; an orthographic ``proj`` is refused there.
+        The rasterizer, SSAO, the reference and :attr:`near_far` need it (and a non-singular matrix:
+        :func:`ssao_torch._checks.check_perspective`, the one rule); an orthographic ``proj`` is
+        refused there.
         """
-        last = torch.tensor([0.0, 0.0, -1.0, 0.0], dtype=self.dtype, device=self.device)
-        return bool((self.proj[:, 3] == last).all())
+        return bool(perspective_rows(self.proj).all())
 
     @property
     def near_far(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B,)`` near and far distances recovered from ``proj`` (OpenGL perspective only)."""
-        if not self.is_perspective:
-            raise ValueError(f"proj: expected OpenGL perspective matrices (last row (0, 0, -1, 0)), "
-                             f"got last row(s) {self.proj[:, 3].tolist()}")
+        """``(B,)`` near and far distances recovered from ``proj`` (OpenGL perspective only:
+        ``ValueError`` naming ``proj`` otherwise, see :func:`~ssao_torch._checks.check_perspective`)."""
+        check_perspective(self.proj, "proj")
         a, b = self.proj[:, 2, 2], self.proj[:, 2, 3]
         return b / (a - 1.0), b / (a + 1.0)
 

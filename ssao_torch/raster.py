@@ -48,9 +48,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import check_choice, check_int, check_shape, check_tensor
+from ._checks import check_alloc, check_choice, check_int, check_perspective, check_shape, check_tensor
 from .camera import Camera
-from .gbuffer import GBuffer
+from .gbuffer import GBuffer, mesh_fingerprint
 from .mesh import Mesh
 
 __all__ = ["Fragments", "rasterize_fragments", "interpolate", "rasterize", "Rasterizer"]
@@ -114,15 +114,46 @@ def _check_inputs(mesh, camera) -> None:
         raise TypeError(f"mesh: expected vertices of the camera's dtype {camera.dtype}, got {mesh.vertices.dtype}")
     if mesh.faces.device != camera.device:
         raise ValueError(f"mesh: expected faces on the camera's device {camera.device}, got {mesh.faces.device}")
-    if not camera.is_perspective:
-        raise ValueError("camera: expected OpenGL perspective projections (proj[:, 3] = (0, 0, -1, 0): the "
-                         f"depth test keys on 1/w), got proj[:, 3] = {camera.proj[:, 3].tolist()}")
+    check_perspective(camera.proj, "camera.proj")  # the depth test keys on 1/w = −1/z
     if mesh.num_faces >= 2**31:
         raise ValueError(f"mesh: expected fewer than 2**31 faces, got {mesh.num_faces}")
 
 
 def _check_chunk(chunk_size) -> int:
     return check_int(chunk_size, "chunk_size", minimum=1024)  # candidate pixels per chunk
+
+
+def _raster_bytes(mesh: Mesh, camera: Camera, chunk_size: int, *, gbuffer: bool) -> int:
+    """Estimated peak bytes of :func:`rasterize` (``gbuffer=True``) or :func:`rasterize_fragments`.
+
+    Per pixel of the ``B·H·W`` output (``s`` = bytes of the camera's dtype): ``300 + 8s`` without a
+    graph, ``600 + 24s`` when ``mesh.vertices`` or the camera require grad (the int64 z-buffer keys,
+    the float64 barycentric set-up of the winners, the G-buffer fields and their scatter copies,
+    and what autograd keeps); measured at 1–4 Mpixel, full coverage: 322–334 B/pixel without and
+    680–700 B/pixel with a graph (float32/float64). Plus ``600`` bytes per face (the float64
+    triangle set-up of one view; measured ≤ 600 B/face with 0.5–1 M faces), ``64·B·V`` (clip
+    coordinates), ``18·s·B·F`` (per-view face normals) and ``48`` bytes per candidate pixel of one
+    chunk (``≤ chunk_size``)."""
+    B, H, W = camera.batch_size, camera.height, camera.width
+    s = camera.dtype.itemsize
+    V, F = mesh.num_vertices, mesh.num_faces
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (mesh.vertices, camera.view, camera.proj))
+    n = B * H * W
+    per_px = (600 + 24 * s) if grad else (300 + 8 * s)
+    if not gbuffer:
+        per_px -= 4 * s
+    cand = min(chunk_size, F * max(_WINDOW * _WINDOW, (H + _TILE) * (W + _TILE)))
+    total = n * per_px + 600 * F + 64 * B * V + 48 * cand
+    if gbuffer:
+        total += 18 * s * B * F + 3 * s * B * V
+    return total
+
+
+def _check_size(mesh: Mesh, camera: Camera, chunk_size: int, *, gbuffer: bool) -> None:
+    """Refuse (``ValueError``) before allocating when :func:`_raster_bytes` exceeds the memory limit."""
+    check_alloc(_raster_bytes(mesh, camera, chunk_size, gbuffer=gbuffer),
+                f"camera/mesh ({camera.batch_size} view(s) of {camera.width} x {camera.height} pixels, "
+                f"{mesh.num_faces} faces)", device=camera.device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -499,6 +530,7 @@ def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAUL
     """
     _check_inputs(mesh, camera)
     chunk_size = _check_chunk(chunk_size)
+    _check_size(mesh, camera, chunk_size, gbuffer=False)
     H, W, Bn = camera.height, camera.width, camera.batch_size
     dev = camera.device
     clip = _clip_coords(mesh, camera)
@@ -630,7 +662,13 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
           ``bary (B, 3, H, W)``, 0 background (see :class:`Fragments`).
         * ``albedo (B, 3, H, W)``: ``mesh.face_colors[face_id]`` if present, else interpolated
           ``mesh.vertex_colors``; background 0; ``None`` when the mesh has no colours.
-        * ``camera``: the ``camera`` argument.
+        * ``camera``: the ``camera`` argument; ``mesh_fingerprint``: :func:`~ssao_torch.gbuffer.mesh_fingerprint`
+          of ``mesh`` (the reference refuses another mesh with this buffer).
+
+    Raises ``ValueError`` (naming ``camera/mesh``, with the estimate) before allocating when the
+    estimated peak memory (:func:`_raster_bytes`: about 330 bytes per pixel, 700 with a graph)
+    exceeds :func:`ssao_torch._checks.memory_limit` (``$SSAO_TORCH_MAX_BYTES`` overrides it), e.g.
+    a 20000 × 20000 image.
 
     No NaN is produced: background values are exact zeros (−1 for ``face_id``).
 
@@ -649,6 +687,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     _check_inputs(mesh, camera)
     if normals == "vertex" and mesh.vertex_normals is None:
         raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
+    _check_size(mesh, camera, _check_chunk(chunk_size), gbuffer=True)
     frag = rasterize_fragments(mesh, camera, chunk_size=chunk_size)
     Bn, H, W = camera.batch_size, camera.height, camera.width
     view = camera.view
@@ -688,8 +727,9 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
         albedo = al.view(Bn, H, W, 3).permute(0, 3, 1, 2)
     elif mesh.vertex_colors is not None:
         albedo = interpolate(mesh.vertex_colors.to(position.dtype), mesh.faces, frag)
+    fp = None if torch._C._functorch.is_functorch_wrapped_tensor(mesh.vertices) else mesh_fingerprint(mesh)
     return GBuffer(position=position, normal=normal, depth=depth, mask=mask, face_id=frag.face_id,
-                   bary=frag.bary, albedo=albedo, camera=camera)
+                   bary=frag.bary, albedo=albedo, camera=camera, mesh_fingerprint=fp)
 
 
 class Rasterizer(nn.Module):

@@ -75,13 +75,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import check_choice, check_shape
+from ._checks import check_alloc, check_choice, check_perspective, check_shape
 from .camera import Camera
-from .gbuffer import GBuffer
+from .gbuffer import GBuffer, mesh_fingerprint
 from .mesh import Mesh
 
 __all__ = [
     "SAMPLER_VERSION",
+    "MAX_SPP",
     "reference_ao",
     "reference_ao_loop",
     "ReferenceAO",
@@ -92,6 +93,12 @@ __all__ = [
 ]
 
 SAMPLER_VERSION = 1
+#: The largest ``spp`` accepted (2²⁰ rays per pixel: the standard error is then below 5·10⁻⁴, and
+#: the run time grows as pixels · spp, so larger values are refused as a mistake rather than traced).
+MAX_SPP = 2 ** 20
+#: Distances beyond float32's range (~3.4e38) are unbounded for Embree's float32 rays: such a
+#: ``max_distance`` is treated exactly as ``math.inf`` (same result, same cache key).
+_F32_MAX = float(np.finfo(np.float32).max)
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _NORMALS = ("geometric", "shading", "gbuffer")
 _SAMPLERS = ("lattice", "random")
@@ -163,9 +170,10 @@ def cosine_directions(normal, spp: int, seed: int = 0, *, sampler: str = "lattic
                    else normal, dtype=np.float64)
     if n.ndim != 2 or n.shape[1] != 3:
         raise ValueError(f"normal: expected shape (N, 3), got {tuple(n.shape)}")
-    spp = _check_int(spp, "spp", 1)
+    spp = _check_spp(spp, 1)
     seed = _check_int(seed, "seed", 0)
     check_choice(sampler, "sampler", _SAMPLERS)
+    check_alloc(n.shape[0] * spp * 3 * 8 * 2, f"normal/spp ({n.shape[0]} normals x {spp} directions)")
     keys = np.arange(n.shape[0], dtype=np.uint64) if keys is None else np.asarray(keys, dtype=np.uint64)
     out = np.empty((n.shape[0], spp, 3))
     for i in range(n.shape[0]):
@@ -205,16 +213,32 @@ def _check_int(v, name: str, lo: int) -> int:
 
 
 def _check_distance(d) -> float:
+    """``max_distance`` → a float in ``(0, inf]``; values beyond float32's range become ``inf``."""
     if isinstance(d, torch.Tensor):
         if d.numel() != 1:
             raise ValueError(f"max_distance: expected a scalar, got shape {tuple(d.shape)}")
         d = float(d.detach().cpu())
     if isinstance(d, bool) or not isinstance(d, (int, float, np.floating, np.integer)):
         raise TypeError(f"max_distance: expected a float (world units, inf allowed), got {type(d).__name__}")
-    d = float(d)
+    try:
+        d = float(d)
+    except OverflowError:  # an int beyond float range: unbounded as well
+        d = math.inf
     if math.isnan(d) or d <= 0:
         raise ValueError(f"max_distance: expected > 0 (world units, inf allowed), got {d}")
-    return d
+    return math.inf if d > _F32_MAX else d
+
+
+def _check_spp(spp, lo: int = 2) -> int:
+    spp = _check_int(spp, "spp", lo)
+    if spp > MAX_SPP:
+        raise ValueError(f"spp: expected an int in [{lo}, {MAX_SPP}] (MAX_SPP = 2**20 rays per pixel), got {spp}")
+    return spp
+
+
+_BYTES_PER_PIXEL = 480  # reference set-up per G-buffer pixel (see _validate)
+_BYTES_PER_RAY = 100    # a work item's buffers per ray: planar float32 origins/directions/temporaries
+                        # (48 B), Embree's ids (4 B), the random sampler's uint64 hashes (~48 B)
 
 
 def default_offset(points: np.ndarray, diagonal: float) -> np.ndarray:
@@ -250,6 +274,15 @@ def _validate(mesh, gbuffer, camera):
         raise ValueError(f"camera: expected image size {W}x{H} (as gbuffer), got {cam.width}x{cam.height}")
     if cam.batch_size not in (1, B):
         raise ValueError(f"camera: expected batch 1 or {B} (as gbuffer), got {cam.batch_size}")
+    # float64 surface set-up: ~480 B per pixel bound (the full bary/face-id copies, then per
+    # covered pixel points, normals, frames, offsets and counts), before any copy is made
+    check_alloc(B * H * W * _BYTES_PER_PIXEL, f"gbuffer ({B} view(s) of {W} x {H} pixels)")
+    fp = getattr(gbuffer, "mesh_fingerprint", None)
+    if fp is not None:
+        got = mesh_fingerprint(mesh)
+        if got != fp:
+            raise ValueError(f"mesh: expected the mesh the G-buffer was rasterized from ({fp}), got a different "
+                             f"mesh ({got}); face ids and barycentrics only make sense with their own mesh")
     fid = gbuffer.face_id.detach().cpu()
     F = mesh.num_faces
     if fid.numel() and (int(fid.min()) < -1 or int(fid.max()) >= F):
@@ -479,7 +512,7 @@ def _cache_fields(mesh, mesh_hash, gbuffer, cam, B, H, W, d, spp, seed, normals,
 def _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera):
     cam, B, H, W = _validate(mesh, gbuffer, camera)
     d = _check_distance(max_distance)
-    spp = _check_int(spp, "spp", 2)
+    spp = _check_spp(spp)
     seed = _check_int(seed, "seed", 0)
     if seed >= 2 ** 63:
         raise ValueError(f"seed: expected an int < 2**63, got {seed}")
@@ -522,8 +555,10 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
         gbuffer: a :class:`~ssao_torch.gbuffer.GBuffer` of B views, H×W; only ``face_id``
             ``(B, 1, H, W)``, ``bary`` ``(B, 3, H, W)`` and ``mask`` ``(B, 1, H, W)`` are read
             (plus ``normal`` for ``normals="gbuffer"``).
-        max_distance: occluder distance ``d`` in world units, ``> 0``; ``math.inf`` for unbounded.
-        spp: rays per pixel (>= 2).
+        max_distance: occluder distance ``d`` in world units, ``> 0``; ``math.inf`` for unbounded
+            (any value beyond float32's range, ~3.4e38, e.g. ``1e300``, is treated as ``math.inf``:
+            Embree's rays are float32). NaN and values ``<= 0`` raise ``ValueError``.
+        spp: rays per pixel, in ``[2, MAX_SPP]`` (:data:`MAX_SPP` = 2²⁰).
         seed: sampler seed (int in [0, 2**63)); same inputs + seed → bit-identical output.
         return_stderr: also return the per-pixel standard-error estimate.
         normals: hemisphere normal: ``"geometric"`` (two-sided face normal, default), ``"shading"``
@@ -533,12 +568,16 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
         camera: the camera if ``gbuffer.camera`` is None (batch 1 or B, same H×W).
         cache_dir: directory of the on-disk cache (:mod:`ssao_torch.cache`), ``None`` = no cache.
             The key hashes the mesh, camera, G-buffer (face ids and barycentrics), resolution, d,
-            spp, seed, sampler, normals, offset and :data:`SAMPLER_VERSION`.
+            spp, seed, sampler, normals, offset and :data:`SAMPLER_VERSION`. A cache that cannot
+            be read or written (a read-only folder, a file in the way) never loses the result:
+            it is computed (and returned) with a ``UserWarning`` naming the path and the reason
+            (``stats["cache"] == "write-failed"`` when the write failed).
         num_threads: tracing threads (default: the CPUs this process may use).
         chunk_rays: about this many rays per work item (memory ~56 B per ray per thread).
         progress: tqdm bar: ``None`` = only for runs of >= 2·10⁷ rays on a terminal.
         stats: optional dict filled with timings (``gen_s``, ``trace_s`` summed over threads,
-            ``wall_s``), ``rays``, ``threads`` and ``cache`` (``"hit"``/``"miss"``/``"off"``).
+            ``wall_s``), ``rays``, ``threads`` and ``cache`` (``"hit"``/``"miss"``/``"off"``, or
+            ``"write-failed"``).
 
     Returns:
         ``ao``: ``(B, 1, H, W)`` in [0, 1] on ``gbuffer``'s device and float dtype (1 = unoccluded,
@@ -546,7 +585,11 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
         ``(B, 1, H, W)`` ≥ 0 (background 0). Not differentiable (a fixed target).
 
     Raises:
-        TypeError / ValueError: naming the argument, for wrong types, shapes or values.
+        TypeError / ValueError: naming the argument, for wrong types, shapes or values; ``mesh``
+        when ``gbuffer.mesh_fingerprint`` (set by the rasterizer) names another mesh than
+        ``mesh``; ``gbuffer`` or ``spp/chunk_rays/num_threads`` when the estimated memory
+        (480 bytes per G-buffer pixel; 100 bytes per ray in flight, ``num_threads ·
+        max(chunk_rays, spp)`` rays) exceeds :func:`ssao_torch._checks.memory_limit`.
 
     >>> from ssao_torch import Camera, GBuffer, Mesh
     >>> import torch
@@ -565,6 +608,12 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
     cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
     nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
     chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
+    if cache_dir is not None and not isinstance(cache_dir, (str, os.PathLike)):
+        raise TypeError(f"cache_dir: expected None, a str or an os.PathLike, got {type(cache_dir).__name__}")
+    # rays in flight: each of nt threads holds one work item of max(1, chunk_rays // spp) pixels
+    rays_per_item = max(1, chunk_rays // spp) * spp
+    check_alloc(min(nt, max(1, B * H * W)) * rays_per_item * _BYTES_PER_RAY,
+                f"spp/chunk_rays/num_threads ({nt} thread(s) x {rays_per_item} rays in flight)")
     like = gbuffer.bary
     shape = (B, 1, H, W)
     mesh_hash = mesh.content_hash()
@@ -625,8 +674,15 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
     if cache_dir is not None:
         from . import cache as _cache
 
-        _cache.save_entry(cache_dir, key, fields, {"ao": ao64.numpy(), "stderr": se64.numpy()},
-                          extra={k: v for k, v in st.items() if k != "cache"})
+        try:
+            _cache.save_entry(cache_dir, key, fields, {"ao": ao64.numpy(), "stderr": se64.numpy()},
+                              extra={k: v for k, v in st.items() if k != "cache"})
+        except OSError as e:  # an unwritable cache must not lose the traced result
+            import warnings
+
+            warnings.warn(f"reference cache: could not write entry {key[:16]}... to {os.fspath(cache_dir)!r} "
+                          f"({type(e).__name__}: {e}); returning the result uncached", UserWarning, stacklevel=2)
+            st["cache"] = "write-failed"
     dtype = like.dtype if like.is_floating_point() else torch.float32
     ao, se = ao64.to(device=like.device, dtype=dtype), se64.to(device=like.device, dtype=dtype)
     return (ao, se) if return_stderr else ao
@@ -689,7 +745,7 @@ def embree_gbuffer(mesh: Mesh, camera: Camera, *, dtype=torch.float32) -> GBuffe
         dtype: float dtype of the returned buffers (on ``mesh``'s device).
 
     Returns:
-        :class:`~ssao_torch.gbuffer.GBuffer` with ``camera`` set and no albedo.
+        :class:`~ssao_torch.gbuffer.GBuffer` with ``camera`` and ``mesh_fingerprint`` set, no albedo.
     """
     from .conventions import pixel_centers_ndc
 
@@ -698,6 +754,10 @@ def embree_gbuffer(mesh: Mesh, camera: Camera, *, dtype=torch.float32) -> GBuffe
     if not isinstance(camera, Camera):
         raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(camera).__name__}")
     B, H, W = camera.batch_size, camera.height, camera.width
+    check_perspective(camera.proj, "camera.proj")
+    # float64 per-view ray set-up and hit records (~300 B per pixel of one view) + the outputs
+    check_alloc(H * W * 300 + B * H * W * (9 * 8 + 8 + 10 * dtype.itemsize),
+                f"camera ({B} view(s) of {W} x {H} pixels)")
     scene = _embree_scene(mesh)
     V = mesh.vertices.detach().cpu().double().numpy()
     Fc = mesh.faces.cpu().numpy()
@@ -737,7 +797,7 @@ def embree_gbuffer(mesh: Mesh, camera: Camera, *, dtype=torch.float32) -> GBuffe
     pos = t(out["position"], 3)
     face_id = torch.from_numpy(fid_all.reshape(B, 1, H, W)).to(dev)
     return GBuffer(position=pos, normal=t(out["normal"], 3), depth=-pos[:, 2:3], mask=face_id >= 0,
-                   face_id=face_id, bary=t(out["bary"], 3), camera=camera)
+                   face_id=face_id, bary=t(out["bary"], 3), camera=camera, mesh_fingerprint=mesh_fingerprint(mesh))
 
 
 class ReferenceAO(nn.Module):
@@ -749,7 +809,7 @@ class ReferenceAO(nn.Module):
     def __init__(self, max_distance, spp: int = 256, seed: int = 0, **options):
         super().__init__()
         self.max_distance = _check_distance(max_distance)
-        self.spp = _check_int(spp, "spp", 2)
+        self.spp = _check_spp(spp)
         self.seed = _check_int(seed, "seed", 0)
         self.options = dict(options)
 

@@ -34,11 +34,13 @@ import torch
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import check_choice, check_mask, check_finite, check_positive, check_same_device_dtype, check_shape, check_tensor
+from ._checks import (check_alloc, check_choice, check_finite, check_finite_many, check_int, check_mask, check_positive,
+                      check_same_device_dtype, check_shape, check_tensor, compute_dtype)
 from .blur import blur_4tap
 from .camera import Camera
 
 __all__ = [
+    "MAX_LIGHTS",
     "PointLights",
     "random_lights",
     "attenuation",
@@ -50,6 +52,10 @@ __all__ = [
     "BlinnPhongShading",
 ]
 
+
+#: The most lights :func:`random_lights` draws and :func:`shade` evaluates (2²⁴ ≈ 16.8 M): every
+#: light is evaluated at every pixel, so beyond this the run time (not only memory) is absurd.
+MAX_LIGHTS = 2 ** 24
 
 # ----------------------------------------------------------------------------------------- lights
 @dataclass(frozen=True, eq=False)
@@ -165,7 +171,8 @@ def random_lights(n: int, bounds, seed: int = 0, *, intensity: tuple[float, floa
     diagonal, about 1–3 units in Sponza: 128 of them give distinct pools of light). The same ``seed`` gives the same lights on every device (drawn on the CPU).
 
     Args:
-        n: number of lights (>= 1).
+        n: number of lights, in ``[1, MAX_LIGHTS]``; the estimated memory (about 230 bytes per
+            light) must also fit :func:`ssao_torch._checks.memory_limit` (``ValueError`` naming ``n``).
         bounds: ``(2, 3)`` box (row 0 min, row 1 max) as a tensor/nested sequence, or a
             :class:`~ssao_torch.mesh.Mesh` (its bounding box).
         seed: RNG seed.
@@ -177,8 +184,10 @@ def random_lights(n: int, bounds, seed: int = 0, *, intensity: tuple[float, floa
     >>> lights.position.shape, bool((lights.position[:, 0] <= 10).all())
     (torch.Size([128, 3]), True)
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n: expected an int >= 1, got {n!r}")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1 or n > MAX_LIGHTS:
+        raise ValueError(f"n: expected an int in [1, {MAX_LIGHTS}] (MAX_LIGHTS), got {n!r}")
+    # float64 draws and colour temporaries (~200 B per light, measured 160) + the outputs
+    check_alloc(n * (200 + 8 * getattr(dtype, "itemsize", 8)), f"n ({n} lights)", device=device)
     if hasattr(bounds, "bounds") and callable(bounds.bounds):
         bounds = bounds.bounds()
     b = torch.as_tensor(bounds.detach().cpu() if isinstance(bounds, torch.Tensor) else bounds, dtype=torch.float64)
@@ -290,12 +299,7 @@ def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient):
         mask = torch.ones(B, 1, H, W, dtype=torch.bool, device=position.device)
     else:
         check_mask(mask, (B, H, W), position)
-    check_finite(position, "position", mask)
-    check_finite(normal, "normal", mask)
-    if ao is not None:
-        check_finite(ao, "ao", mask)
-    if albedo is not None:
-        check_finite(albedo, "albedo", mask)
+    check_finite_many({"position": position, "normal": normal, "ao": ao, "albedo": albedo}, where=mask)
     amb = ambient if isinstance(ambient, torch.Tensor) else torch.as_tensor(ambient, dtype=position.dtype)
     amb = amb.to(device=position.device, dtype=position.dtype) if amb.device != position.device or amb.dtype != position.dtype else amb
     if amb.dim() == 0:
@@ -358,7 +362,15 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
 
     Returns:
         ``(B, 3, H, W)`` linear HDR radiance, ``position``'s dtype/device; differentiable w.r.t.
-        ``ao``, ``albedo``, ``ambient`` and the light tensors.
+        ``ao``, ``albedo``, ``ambient`` and the light tensors. ``float16``/``bfloat16`` inputs are
+        computed in float32 and the result cast back (in half the light sums' ``1e-12`` guards
+        underflow and the light gradients turn NaN); float32/float64 are computed as given.
+
+    Raises:
+        TypeError / ValueError: naming the argument: shapes, dtypes, devices, NaN/inf on covered
+        pixels of ``position``/``normal``/``ao``/``albedo`` (one host sync for the four; background
+        values are never read), more than :data:`MAX_LIGHTS` lights, or an estimated peak memory
+        (:func:`_shade_bytes`) above :func:`ssao_torch._checks.memory_limit`.
 
     >>> pos = torch.tensor([0., 0., -2.]).view(1, 3, 1, 1); nrm = torch.tensor([0., 0., 1.]).view(1, 3, 1, 1)
     >>> lights = PointLights(torch.tensor([[0., 0., 0.]]), torch.ones(1, 3), torch.ones(1), torch.tensor([10.]))
@@ -375,6 +387,20 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
         chunk_size = max(1, _CHUNK_ELEMENTS // (B * H * W))
     if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size: expected an int >= 1 or None, got {chunk_size!r}")
+    L = len(lights)
+    if L > MAX_LIGHTS:
+        raise ValueError(f"lights: expected at most {MAX_LIGHTS} lights (MAX_LIGHTS: each is evaluated at every "
+                         f"pixel), got {L}")
+    lpos, lcol, lint, lrad = lights.position, lights.color, lights.intensity, lights.radius
+    record = torch.is_grad_enabled() and any(t.requires_grad for t in (position, normal, lpos, lcol, lint, lrad))
+    out_dtype, cdt = position.dtype, compute_dtype(position.dtype)
+    check_alloc(_shade_bytes(B, H, W, L, min(chunk_size, L), cdt.itemsize, record),
+                f"position/lights/chunk_size ({B} view(s) of {W} x {H} pixels, {L} lights, "
+                f"{min(chunk_size, L)} per chunk)", device=position.device)
+    if cdt != out_dtype:  # half inputs: computed in float32 (differentiable casts), returned as given
+        f = lambda t: None if t is None else t.to(cdt)
+        position, normal, ao, albedo, amb = f(position), f(normal), f(ao), f(albedo), f(amb)
+        lpos, lcol, lint, lrad = f(lpos), f(lcol), f(lint), f(lrad)
     rho = _material(albedo, default_albedo, B, H, W, position)
     if ao is None:
         ao_used = torch.ones(B, 1, H, W, dtype=position.dtype, device=position.device)
@@ -391,15 +417,12 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
     pv, nv = (P * Vd).sum(1), (Nrm * Vd).sum(1)
     M = torch.cat((P, Nrm, Vd), dim=2)  # (B, 3, 3N)
 
-    lp_all = lights.position if lights.batched else lights.position[None]
+    lp_all = lpos if lights.batched else lpos[None]
     lp_all = lp_all.expand(B, -1, 3)
-    rad_all = (lights.color * lights.intensity[:, None])[None].expand(B, -1, 3)
-    inv_r2 = 1.0 / (lights.radius * lights.radius)
-    record = torch.is_grad_enabled() and any(t.requires_grad for t in (
-        position, normal, lights.position, lights.color, lights.intensity, lights.radius))
+    rad_all = (lcol * lint[:, None])[None].expand(B, -1, 3)
+    inv_r2 = 1.0 / (lrad * lrad)
     diff = torch.zeros(B, N, 3, dtype=position.dtype, device=position.device)
     spec = torch.zeros_like(diff)
-    L = len(lights)
     for s in range(0, L, chunk_size):
         e = min(s + chunk_size, L)
         args = (M, pp, pn, pv, nv, lp_all[:, s:e], rad_all[:, s:e], inv_r2[s:e])
@@ -412,7 +435,17 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
     direct = diff.transpose(1, 2).reshape(B, 3, H, W)
     direct_spec = spec.transpose(1, 2).reshape(B, 3, H, W)
     hdr = rho * (amb.view(1, 3, 1, 1) * ao_used + direct) + direct_spec
-    return torch.where(mask, hdr, _background(background, position).expand_as(hdr))
+    return torch.where(mask, hdr, _background(background, position).expand_as(hdr)).to(out_dtype)
+
+
+def _shade_bytes(B: int, H: int, W: int, L: int, chunk: int, s: int, grad: bool) -> int:
+    """Estimated peak bytes of :func:`shade` (inputs excluded; ``s`` = bytes of the compute dtype):
+    per pixel ``24·s`` (the packed ``[P | N | V]`` images, dot products, sums, output) or ``48·s``
+    with a graph, per light of a chunk and pixel ``8·s`` (``12·s`` with a graph: the checkpointed
+    recomputation), per light ``8·s``. Measured (float32, 1024², 16 lights in chunks of 4): 158
+    B/pixel without and 346 B/pixel with a graph (the estimate: 224 and 384)."""
+    n = B * H * W
+    return n * s * (48 if grad else 24) + chunk * n * s * (12 if grad else 8) + L * s * 8
 
 
 def shade_reference(position, normal, ao, lights: PointLights, *, albedo=None, mask=None, ambient=0.15,

@@ -60,7 +60,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import as_batch_param, check_mask, check_proj, check_choice, check_finite, check_positive, check_same_device_dtype, check_shape
+from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_mask, check_positive, check_proj,
+                      check_same_device_dtype, check_shape, compute_dtype)
 from .conventions import pixel_centers_ndc
 from .kernel import KERNEL_SHAPES, _check_samples, _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 
@@ -132,7 +133,10 @@ def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
 
 def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
              range_check, lookup, tau, mask, depth):
-    """Validate every argument; return normalised tensors (see :func:`ssao` for the contract)."""
+    """Validate every argument; return normalised tensors (see :func:`ssao` for the contract).
+
+    The returned float tensors are in the compute dtype (:func:`~ssao_torch._checks.compute_dtype`:
+    float32 for half inputs; the casts are differentiable, so gradients reach the half inputs)."""
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
     if min(B, H, W) < 1:
@@ -144,20 +148,30 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
     check_choice(lookup, "lookup", LOOKUPS)
     tau = _check_tau(tau)
 
-    proj = check_proj(proj, B, position)
+    proj = check_proj(proj, B, position, perspective=True)
     covered = position[:, 2:3] < 0 if mask is None else check_mask(mask, (B, H, W), position)
-    check_finite(position, "position", where=covered)
-    check_finite(normal, "normal", where=covered)
-    nlen2 = _dot3(normal.detach(), normal.detach())
-    bad = covered & ~(nlen2 > 0)
-    if bool(bad.any()):
-        raise ValueError(f"normal: expected non-zero normals on covered pixels, got {int(bad.sum())} zero-length")
-
     if depth is not None:
         check_shape(depth, "depth", (B, 1, H, W), floating=True)
         check_same_device_dtype(position, "position", depth=depth)
-        check_finite(depth, "depth", where=covered)
+    # NaN/inf on covered pixels and zero normals: one host sync for all of them (in the compute
+    # dtype: a half normal whose squared length underflows is still fine in float32)
+    cdt = compute_dtype(position.dtype)
+    nd = normal.detach().to(cdt)
+    nlen2 = _dot3(nd, nd)
+    bad_n = covered & ~((nlen2 > 0) & (nlen2 < math.inf))
+    checked = (position, normal) if depth is None else (position, normal, depth)
+    flags = [(~torch.isfinite(t.detach()) & covered).any() for t in checked] + [bad_n.any()]
+    if bool(torch.stack(flags).any()):
+        check_finite(position, "position", where=covered)
+        check_finite(normal, "normal", where=covered)
+        if depth is not None:
+            check_finite(depth, "depth", where=covered)
+        raise ValueError(f"normal: expected non-zero normals of finite length on covered pixels, got "
+                         f"{int(bad_n.sum())} zero-length (or overflowing)")
 
+    if cdt != position.dtype:
+        position, normal, proj = position.to(cdt), normal.to(cdt), proj.to(cdt)
+        depth = None if depth is None else depth.to(cdt)
     # value checks need a concrete tensor: skipped for torch.func-wrapped (vmap/grad/jvp) parameters
     radius = as_batch_param(radius, "radius", B, like=position)
     if not _wrapped(radius):
@@ -189,6 +203,28 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
         check_finite(noise, "noise")
         noise = noise.to(position.dtype)
     return position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered, depth
+
+
+def _ssao_bytes(position, normal, proj, radius, bias, power, kernel, depth, lookup: str, chunk: int) -> int:
+    """Estimated peak bytes of :func:`ssao` (inputs excluded), ``s`` = bytes of the compute dtype:
+
+    * per pixel of the ``B·H·W`` batch: ``20·s`` without a graph (frame, coefficients, lookup
+      texture, outputs); with one ``115·s`` (bilinear) or ``40·s`` (nearest): what autograd keeps;
+    * per sample point of one chunk (``chunk·H·W``, one view at a time): ``14·s`` without a graph,
+      ``22·s`` with one (the recomputation in backward), plus 8 bytes of texel indices (nearest).
+
+    Measured (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk B/pixel bilinear and
+    52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk with one. Inside
+    ``torch.func`` transforms the whole kernel is one chunk."""
+    B, _, H, W = position.shape
+    s = position.dtype.itemsize
+    grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in (position, normal, proj, radius, bias, power, kernel, depth))
+    if _in_functorch():
+        chunk, grad = kernel.shape[0], True
+    base = (115 if lookup == "bilinear" else 40) if grad else 20
+    per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
+    return B * H * W * base * s + chunk * H * W * per_sample
 
 
 # ----------------------------------------------------------------------------------------------
@@ -620,8 +656,8 @@ def ssao(position: torch.Tensor, normal: torch.Tensor, proj: torch.Tensor, radiu
         position: ``(B, 3, H, W)`` view-space positions (OpenGL, ``z < 0`` in front of the camera),
             world units. Must be finite on covered pixels.
         normal: ``(B, 3, H, W)`` view-space normals (normalised here; non-zero on covered pixels).
-        proj: ``(4, 4)``, ``(1, 4, 4)`` or ``(B, 4, 4)`` OpenGL projection (column vectors), the one
-            the G-buffer was rendered with.
+        proj: ``(4, 4)``, ``(1, 4, 4)`` or ``(B, 4, 4)`` OpenGL perspective projection (column
+            vectors), the one the G-buffer was rendered with.
         radius: sampling radius in world units, ``> 0``; a float, ``()`` or ``(B,)`` tensor (grad ok).
         bias: depth bias in world units (any finite value; the shader default 0.025); float/``()``/``(B,)``.
         power: exponent on ``1 − occlusion``, ``>= 0``; float/``()``/``(B,)``.
@@ -646,6 +682,20 @@ def ssao(position: torch.Tensor, normal: torch.Tensor, proj: torch.Tensor, radiu
         ``(B, 1, H, W)`` ambient-occlusion factor in ``[0, 1]`` (1 = unoccluded, background 1), in
         ``position``'s dtype and device; with ``return_occlusion`` the pair ``(ao, occlusion)``.
 
+    Dtypes: ``float16``/``bfloat16`` inputs are computed in **float32** (kernel, noise and the
+    relaxed steps included) and the result is cast back to the input dtype; gradients w.r.t. the
+    half inputs and parameters are finite (the casts are differentiable). float32/float64 are
+    computed as given. ``proj`` must have ``position``'s dtype.
+
+    Raises:
+        TypeError / ValueError: naming the argument, for wrong types, shapes or values: non-finite
+        position/normal/depth on covered pixels (background values are never read), zero normals,
+        a ``proj`` that is not a finite, non-singular OpenGL perspective (last row
+        ``(0, 0, −1, 0)``; orthographic, identity and zero matrices are refused, as by the
+        rasterizer), or an estimated peak memory (:func:`_ssao_bytes`, about ``B·H·W·20·s +
+        chunk·H·W·14·s`` bytes without a graph) above :func:`ssao_torch._checks.memory_limit`
+        (``$SSAO_TORCH_MAX_BYTES``).
+
     >>> import torch
     >>> from ssao_torch.conventions import perspective
     >>> P = perspective(torch.tensor([60.0]), 1.0, 0.1, 10.0)
@@ -655,19 +705,25 @@ def ssao(position: torch.Tensor, normal: torch.Tensor, proj: torch.Tensor, radiu
     >>> ao.shape, bool((ao == 1).all())                                 # flat: no occlusion
     (torch.Size([1, 1, 8, 8]), True)
     """
+    out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
     (position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered,
      depth) = _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
                        range_check, lookup, tau, mask, depth)
     if isinstance(return_occlusion, torch.Tensor) or not isinstance(return_occlusion, bool):
         raise TypeError(f"return_occlusion: expected a bool, got {type(return_occlusion).__name__}")
-    occ = _occlusion_sum(position, normal, proj, radius, bias, kernel, noise, range_check, lookup, tau, covered,
-                         depth, chunk)
+    B, _, H, W = position.shape
     S = kernel.shape[0]
+    C = _check_chunk(chunk, S, H * W, position.device)
+    check_alloc(_ssao_bytes(position, normal, proj, radius, bias, power, kernel, depth, lookup, C),
+                f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})",
+                device=position.device)
+    occ = _occlusion_sum(position, normal, proj, radius, bias, kernel, noise, range_check, lookup, tau, covered,
+                         depth, C)
     ao = _safe_pow(1.0 - occ / S, power.view(-1, 1, 1))
     cov = covered[:, 0]
-    ao = torch.where(cov, ao, torch.ones_like(ao))[:, None]
+    ao = torch.where(cov, ao, torch.ones_like(ao))[:, None].to(out_dtype)
     if return_occlusion:
-        return ao, torch.where(cov, occ, torch.zeros_like(occ))[:, None]
+        return ao, torch.where(cov, occ, torch.zeros_like(occ))[:, None].to(out_dtype)
     return ao
 
 
@@ -787,15 +843,18 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
     """View-space positions from linear depth through the inverse projection.
 
     Each pixel centre's ray is unprojected at NDC ``z = −1`` and ``z = +1`` with ``proj⁻¹`` and the
-    point at view ``z = −depth`` is taken on that line (works for perspective and orthographic).
+    point at view ``z = −depth`` is taken on that line.
 
     Args:
         depth: ``(B, 1, H, W)`` linear view depth ``−z`` (world units, ``> 0`` on covered pixels).
-        proj: ``(4, 4)`` or ``(B, 4, 4)`` OpenGL projection.
+        proj: ``(4, 4)`` or ``(B, 4, 4)`` OpenGL perspective projection: finite and non-singular
+            with the last row ``(0, 0, −1, 0)``, the rule of the rasterizer and :func:`ssao` (an
+            orthographic, identity or zero matrix raises ``ValueError`` naming ``proj``).
         mask: optional ``(B, 1, H, W)`` bool coverage; default ``depth > 0``. Background → 0.
 
     Returns:
-        ``(B, 3, H, W)`` view-space positions.
+        ``(B, 3, H, W)`` view-space positions in ``depth``'s dtype (half dtypes are computed in
+        float32).
 
     >>> from ssao_torch.conventions import perspective
     >>> P = perspective(torch.tensor([90.0]), 1.0, 0.1, 10.0)
@@ -805,9 +864,13 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
     """
     dims = check_shape(depth, "depth", ("B", 1, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
-    proj = check_proj(proj, B, depth)
+    proj = check_proj(proj, B, depth, perspective=True)
     mask = depth > 0 if mask is None else check_mask(mask, (B, H, W), depth)
     check_finite(depth, "depth", where=mask)
+    check_alloc(B * H * W * 40 * compute_dtype(depth.dtype).itemsize, f"depth ({B} view(s) of {W} x {H} pixels)",
+                device=depth.device)
+    out_dtype, cdt = depth.dtype, compute_dtype(depth.dtype)
+    depth, proj = depth.to(cdt), proj.to(cdt)
     try:
         inv = torch.linalg.inv(proj)                                               # (B, 4, 4)
     except torch.linalg.LinAlgError as e:
@@ -822,7 +885,7 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
     dz = e[:, 2:3] - a[:, 2:3]
     t = (-depth.reshape(B, 1, -1) - a[:, 2:3]) / dz
     pos = (a + t * (e - a)).reshape(B, 3, H, W)
-    return torch.where(mask, pos, torch.zeros_like(pos))
+    return torch.where(mask, pos, torch.zeros_like(pos)).to(out_dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -938,7 +1001,7 @@ class SSAO(nn.Module):
             position = x
             if normal is None or proj is None:
                 raise ValueError("normal/proj: expected tensors when position is given as a tensor, got None")
-        dt = position.dtype if isinstance(position, torch.Tensor) else None
+        dt = compute_dtype(position.dtype) if isinstance(position, torch.Tensor) else None
         kern = self.kernel.to(device=position.device, dtype=dt) if dt is not None else self.kernel
         nz = self.noise.to(device=position.device, dtype=dt) if dt is not None else self.noise
         return ssao(position, normal, proj, self.radius.to(dt) if dt else self.radius,
