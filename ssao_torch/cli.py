@@ -213,10 +213,7 @@ def cmd_fit(args) -> list[Path]:
 
     load_config(args.config)  # a bad config is refused before the run folder is touched
     out = _out_dir(args)
-    import inspect  # TODO(#9): pass overwrite=args.overwrite unconditionally once run_fit has it
-
-    kw = {"overwrite": args.overwrite} if "overwrite" in inspect.signature(run_fit).parameters else {}
-    res = run_fit(args.config, out, resume=args.resume, **kw)
+    res = run_fit(args.config, out, resume=args.resume, overwrite=args.overwrite)
     if getattr(res, "status", "completed") == "interrupted":
         raise Interrupted(_resume_hint(args.config, out))
     report = getattr(res, "report_path", None) or path_under(out, "report.md")

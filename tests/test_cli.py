@@ -282,16 +282,17 @@ def test_fit_resume_and_overwrite_exclude_each_other(sandbox, capsys, monkeypatc
 
 
 def test_fit_into_a_non_empty_folder_needs_resume_or_overwrite(sandbox, capsys):
-    import ssao_torch.fit
-
-    if not hasattr(ssao_torch.fit, "RunFolderError"):
-        pytest.skip("run_fit has no RunFolderError yet")
+    """The real run_fit: a previous run is never silently mixed with a new one."""
     sandbox.out.mkdir(parents=True)
     (sandbox.out / "params.json").write_text("{}")
     config = _config_file(sandbox.inp, "cornell_box")
     assert main(["fit", "--config", config, "--out", str(sandbox.out)]) == 2
-    _error_line(capsys.readouterr().err)
+    line = _error_line(capsys.readouterr().err)
+    assert str(sandbox.out) in line and "--resume" in line and "--overwrite" in line
     assert (sandbox.out / "params.json").read_text() == "{}"
+    assert main(["fit", "--config", config, "--out", str(sandbox.out), "--overwrite"]) == 0
+    assert f"fit finished: {sandbox.out / 'report.md'}" in capsys.readouterr().out
+    assert json.loads((sandbox.out / "params.json").read_text())["status"] == "completed"
 
 
 @pytest.mark.parametrize("how", ["status", "keyboard_interrupt"])
