@@ -379,11 +379,17 @@ def _fit_fingerprint(cfg: ExperimentConfig) -> dict:
 
 def _one_line(exc: BaseException, limit: int = 160) -> str:
     text = " ".join(str(exc).split())
-    if "Unsupported global" in text or "Weights only load failed" in text:
+    if "Weights only load failed" in text:  # torch's restricted unpickler said no
         i = text.find("Unsupported global")
-        what = text[i:].split(" was not an allowed global")[0] if i >= 0 else "an object"
-        return f"it holds a Python object other than tensors and plain data ({what}), refused without unpickling it"
-    text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+        if i >= 0:
+            what = text[i:].split(" was not an allowed global")[0]
+            return f"it holds a Python object other than tensors and plain data ({what}), refused without unpickling it"
+        i = text.find("WeightsUnpickler error:")
+        j = text.find(" Check the documentation", i)
+        text = "unpickling error: " + (text[i + 23:j].strip() if i >= 0 and j > i else "not a pickle")
+        return text if len(text) <= limit else text[: limit - 1] + "…"
+    text = text.split(". ")[0]  # the first sentence
+    text = f"{type(exc).__name__}: {text}" if text else f"{type(exc).__name__}: empty or truncated file"
     return text if len(text) <= limit else text[: limit - 1] + "…"
 
 

@@ -1,8 +1,17 @@
-"""Tests for ssao_torch.bridge: torch residual → JAX custom_jvp → optimistix solvers."""
+"""Tests for ssao_torch.bridge: torch residual → JAX custom_jvp → optimistix solvers.
+
+The ``numerics`` tests (solver results and comparisons of solver paths) are re-run by CI under
+each ``ATEN_CPU_CAPABILITY``.
+"""
 from __future__ import annotations
 
+import logging
+import os
+import signal
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -14,10 +23,12 @@ optx = pytest.importorskip("optimistix")
 import jax.numpy as jnp  # noqa: E402
 
 from ssao_torch.bridge import (  # noqa: E402
+    HESSIAN_INITS,
     METHODS,
     BridgeSolution,
     BridgeSolveError,
     TorchResidualBridge,
+    gauss_newton_inverse_hessian,
     solve,
 )
 
@@ -177,6 +188,7 @@ def test_jac_modes_and_grad_requiring_closure():
         np.testing.assert_allclose(np.asarray(b.fn(x0, np.array([2.0]))), w.detach().numpy() * np.sin(2 * x0))
 
 
+@pytest.mark.numerics
 # ----------------------------------------------------------------------------- solvers
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("name", list(PROBLEMS))
@@ -198,6 +210,7 @@ def test_solvers_converge_to_known_optimum(bridges, name, method):
         assert sol.n_calls == 0 and sol.n_jac_calls <= sol.steps + 1
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("method", ["levenberg_marquardt", "gauss_newton"])
 def test_bridge_follows_pure_jax_reference(bridges, method):
     """Same residual written natively in JAX, same optimistix solver: identical iterates."""
@@ -209,6 +222,7 @@ def test_bridge_follows_pure_jax_reference(bridges, method):
     np.testing.assert_allclose(sol.x, np.asarray(ref.value), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.numerics
 def test_noisy_fit_matches_scipy():
     """Noisy exponential decay: the optimum is not the generating value; scipy's LM is the reference."""
     scipy_opt = pytest.importorskip("scipy.optimize")
@@ -225,6 +239,7 @@ def test_noisy_fit_matches_scipy():
     assert sol.loss > 1e-4  # a genuinely non-zero residual at the optimum
 
 
+@pytest.mark.numerics
 def test_second_solve_does_not_retrace(bridges):
     _, _, P, N, args, x0, xopt = PROBLEMS["expdecay"]
     b = bridges["expdecay"]
@@ -241,6 +256,7 @@ def test_second_solve_does_not_retrace(bridges):
     assert b.n_traces == traces + 1
 
 
+@pytest.mark.numerics
 def test_non_converging_reports_readable_failure(bridges):
     _, _, P, N, args, x0, xopt = PROBLEMS["rosenbrock"]
     b = bridges["rosenbrock"]
@@ -292,6 +308,8 @@ def test_bad_solve_arguments(bridges):
         solve(b, [0.0, 0.0], ROSEN_ARGS, max_steps=0)
     with pytest.raises(TypeError, match="throw"):
         solve(b, [0.0, 0.0], ROSEN_ARGS, throw="yes")
+    with pytest.raises(ValueError, match="hessian_init: expected one of"):
+        solve(b, [0.0, 0.0], ROSEN_ARGS, method="bfgs", hessian_init="newton")
     with pytest.raises(TypeError, match="bridge"):
         solve(rosen_residual, [0.0, 0.0], ROSEN_ARGS)
     # int / float32 / torch / jax inputs of the right shape are accepted and promoted to float64
@@ -327,8 +345,9 @@ def test_bad_residual_output(bad, exc, pattern):
         b.check([0.0, 0.0], [1.0, 1.0])
 
 
-def test_nan_during_solve_raises_typed_error():
-    """NaN only beyond x > 3 (the optimum is at 5): the solve aborts with the residual's ValueError."""
+def test_nan_during_solve_raises_typed_error(caplog):
+    """NaN only beyond x > 3 (the optimum is at 5): the solve aborts with the residual's ValueError
+    (once, typed: JAX's log of the failed callback, with its traceback, is dropped)."""
 
     def res(x, args):
         return torch.where(x > 3.0, torch.full_like(x, torch.nan), x - args)
@@ -336,22 +355,25 @@ def test_nan_during_solve_raises_typed_error():
     b = TorchResidualBridge(res, 1, 1, 1)
     with pytest.raises(ValueError, match=r"residual: expected finite values, got 1 non-finite .* at x = \[.*during the solve"):
         solve(b, [0.0], [5.0], method="gauss_newton")
+    assert "pure_callback failed" not in caplog.text and "Traceback" not in caplog.text
     # the bridge stays usable afterwards
     sol = solve(b, [0.0], [2.0], method="gauss_newton")
     assert sol.success and abs(sol.x[0] - 2.0) < 1e-8
 
 
 def _steep_log(x, args):
-    """r = 10 (log x - log a): NaN for x < 0. From x0 = 5, BFGS's first (identity-Hessian) step lands at x < 0."""
+    """r = 10 (log x - log a): NaN for x < 0. From x0 = 5, BFGS's first identity-Hessian step
+    (``hessian_init="identity"``, a step of -∇f = -18.3) lands at x < 0."""
     return 10.0 * (torch.log(x) - torch.log(args))
 
 
+@pytest.mark.numerics
 def test_on_nonfinite_reject_lets_line_search_recover():
     strict = TorchResidualBridge(_steep_log, 1, 1, 1)
     with pytest.raises(ValueError, match="during the solve .*on_nonfinite='reject'"):
-        solve(strict, [5.0], [2.0], method="bfgs")
+        solve(strict, [5.0], [2.0], method="bfgs", hessian_init="identity")
     b = TorchResidualBridge(_steep_log, 1, 1, 1, on_nonfinite="reject")
-    sol = solve(b, [5.0], [2.0], method="bfgs", rtol=1e-10, atol=1e-12, max_steps=200)
+    sol = solve(b, [5.0], [2.0], method="bfgs", rtol=1e-10, atol=1e-12, max_steps=200, hessian_init="identity")
     assert sol.success, sol.message
     assert sol.n_nonfinite >= 1 and "non-finite trial evaluations rejected" in sol.message
     assert abs(sol.x[0] - 2.0) < 1e-6 and np.isfinite(sol.loss)
@@ -360,6 +382,7 @@ def test_on_nonfinite_reject_lets_line_search_recover():
         solve(b, [-1.0], [2.0], method="bfgs")
 
 
+@pytest.mark.numerics
 def test_on_nonfinite_reject_reports_nonfinite_end():
     """Plain Gauss–Newton accepts a step into the NaN region: reported as a failure, not raised, not silent."""
 
@@ -457,3 +480,93 @@ def test_on_eval_hook_sees_every_checked_evaluation():
     assert all(shape == (N_T,) for _, shape in seen)
     with pytest.raises(TypeError, match="on_eval"):
         TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, on_eval=3)
+
+
+# ----------------------------------------------------------------------------- BFGS start
+def test_gauss_newton_inverse_hessian():
+    J = np.array([[2.0, 0.0], [0.0, 0.1], [0.0, 0.0]])
+    np.testing.assert_allclose(gauss_newton_inverse_hessian(J, damping=0.0), np.diag([0.25, 100.0]), rtol=1e-12)
+    H = gauss_newton_inverse_hessian(np.array([[1.0, 0.0], [2.0, 0.0]]))  # a parameter without effect
+    assert np.isfinite(H).all() and (np.linalg.eigvalsh(H) > 0).all()
+    np.testing.assert_array_equal(gauss_newton_inverse_hessian(np.zeros((4, 3))), np.eye(3))
+    np.testing.assert_array_equal(gauss_newton_inverse_hessian(np.full((4, 3), np.nan)), np.eye(3))
+    assert HESSIAN_INITS == ("gauss_newton", "identity")
+
+
+@pytest.mark.numerics
+def test_bfgs_does_not_depend_on_the_scale_of_the_residual():
+    """BFGS from the Gauss–Newton inverse Hessian: c·r gives the same iterates for c = 1e-6 … 1e3
+    (the SSAO fit's 0.5·MSE is ~1e-3 … 1e-7). From the identity (optimistix's default) the first
+    step is -∇f, 10⁶× too long at c = 1e3: it lands where the model is NaN."""
+    args = exp_args(noise=0.05, seed=3)
+    ref = None
+    for c in (1.0, 1e-6, 1e-3, 1e3):
+        b = TorchResidualBridge(lambda x, a, c=c: c * exp_residual(x, a), 3, N_T, 2 * N_T)
+        sol = solve(b, [1.0, 1.0, 0.0], args, method="bfgs", rtol=1e-8, atol=0.0, max_steps=100)
+        assert sol.success and sol.steps <= 30, sol.message
+        ref = sol.x if ref is None else ref
+        np.testing.assert_allclose(sol.x, ref, rtol=1e-6)
+        assert sol.loss / c**2 == pytest.approx(0.0347049436352214, rel=1e-9)
+    b = TorchResidualBridge(lambda x, a: 1e3 * exp_residual(x, a), 3, N_T, 2 * N_T)
+    with pytest.raises(ValueError, match="non-finite"):
+        solve(b, [1.0, 1.0, 0.0], args, method="bfgs", rtol=1e-8, atol=0.0, max_steps=100, hessian_init="identity")
+
+
+# ----------------------------------------------------------------------------- Ctrl-C
+def _assert_nothing_logged(caplog, capsys):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    assert "pure_callback failed" not in caplog.text and "Traceback" not in caplog.text, caplog.text
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("where", ["residual", "on_eval"])
+def test_keyboard_interrupt_in_a_callback_is_a_plain_keyboard_interrupt(method, where, caplog, capsys):
+    """Raised inside the jitted solve's callback: solve() raises KeyboardInterrupt itself (not a
+    JaxRuntimeError), nothing is printed or logged, and the bridge can solve again."""
+    n = {"calls": 0, "armed": True}
+
+    def res(x, args):
+        n["calls"] += 1
+        if where == "residual" and n["armed"] and n["calls"] == 4:
+            raise KeyboardInterrupt
+        return rosen_residual(x, args)
+
+    def hook(x, a, r, kind):
+        if where == "on_eval" and n["armed"] and n["calls"] == 4:
+            raise KeyboardInterrupt
+
+    b = TorchResidualBridge(res, 2, 2, 2, on_eval=hook)
+    with pytest.raises(KeyboardInterrupt) as info:
+        solve(b, [-1.2, 1.0], ROSEN_ARGS, method=method, max_steps=200)
+    assert type(info.value) is KeyboardInterrupt
+    _assert_nothing_logged(caplog, capsys)
+    n["armed"] = False
+    sol = solve(b, [-1.2, 1.0], ROSEN_ARGS, method=method, rtol=1e-10, atol=1e-12, max_steps=500)
+    assert sol.success and np.allclose(sol.x, ROSEN_OPT, atol=1e-5)
+
+
+@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="signals need the main thread")
+@pytest.mark.parametrize("method", ["levenberg_marquardt", "bfgs"])
+def test_real_sigint_during_a_solve(method, caplog, capsys):
+    """A real SIGINT at varying moments of a long solve (inside and outside the torch evaluation)
+    always ends it as a plain KeyboardInterrupt, with nothing logged; the handler is restored."""
+    k = {"n": 0}
+
+    def res(x, args):  # never converges (the target moves every call); slow enough to be interrupted
+        k["n"] += 1
+        time.sleep(0.002)
+        return x - args - torch.full_like(x, 1e-3 * np.sin(k["n"]))
+
+    b = TorchResidualBridge(res, 2, 2, 2)
+    handler = signal.getsignal(signal.SIGINT)
+    for i in range(6):
+        timer = threading.Timer(0.05 + 0.013 * i, os.kill, (os.getpid(), signal.SIGINT))
+        timer.start()
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                solve(b, [1.0, 2.0], [0.0, 0.0], method=method, rtol=1e-300, atol=1e-300, max_steps=100_000)
+        finally:
+            timer.join()
+        assert signal.getsignal(signal.SIGINT) is handler
+    _assert_nothing_logged(caplog, capsys)

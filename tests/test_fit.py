@@ -1,11 +1,16 @@
 """Fitting SSAO to a target: parametrisation, objective/residuals, Jacobians through the bridge,
 parameter recovery per optimiser, a real-scene fit that beats the baseline, run outputs,
-checkpoint/resume and Ctrl-C.
+checkpoint/resume, run folders and Ctrl-C.
 
-All cases are CI-sized: tiny images (32×24 to 48×36), S = 8, spp ≤ 32.
+All cases are CI-sized: tiny images (32×24 to 48×36), S = 8, spp ≤ 32. The ``numerics`` tests
+(optimiser results, comparisons of optimiser paths) are re-run by CI under each
+``ATEN_CPU_CAPABILITY`` (default, avx2, avx512).
 """
 import json
+import logging
 import math
+import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +18,7 @@ import torch
 
 from ssao_torch import fit as F
 from ssao_torch.config import config_from_dict
-from ssao_torch.dataset import ViewSet, build_dataset
+from ssao_torch.dataset import Dataset, ViewSet, build_dataset
 
 TAU = 0.05
 
@@ -148,6 +153,7 @@ def test_objective_gradients_finite_and_match_fd(cache, data):
         assert float(g[i]) == pytest.approx(float(fd), rel=1e-4, abs=1e-9)
 
 
+@pytest.mark.numerics
 def test_bridge_jacobian_equals_torch(cache, data):
     """Jacobians through the bridge (jax.jacfwd and jax.jacrev of bridge.fn) equal torch's
     (finite differences of the float64 torch residual) on a real G-buffer."""
@@ -181,15 +187,19 @@ def test_bridge_jacobian_equals_torch(cache, data):
 # (optimiser, steps, relative tolerance on radius/power, absolute tolerance on bias/d).
 # Adam, first-order, crawls along the ill-conditioned radius–bias valley: it gets radius and power
 # with the bias fixed at its true value (the second-order methods get all three from the baseline).
+# BFGS starts from the Gauss–Newton inverse Hessian (see ssao_torch.bridge._BFGS; from the
+# identity it stalled, CPU-dependently, at radius 2.9 on AVX2/AVX-512): it converges in ~25 steps
+# to ~1e-5, so its tolerances were tightened from (0.1, 0.03).
 RECOVERY = [
     ("levenberg_marquardt", 40, 1e-3, 1e-3),
     ("gauss_newton", 40, 1e-3, 1e-3),
     ("lbfgs", 40, 1e-2, 2e-3),
-    ("bfgs", 30, 0.1, 0.03),
+    ("bfgs", 30, 1e-2, 2e-3),
     ("adam", 60, 0.1, None),
 ]
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("opt,steps,rtol,btol", RECOVERY, ids=[r[0] for r in RECOVERY])
 def test_parameter_recovery(cache, synthetic, opt, steps, rtol, btol):
     if opt in ("levenberg_marquardt", "gauss_newton", "bfgs"):
@@ -211,6 +221,7 @@ def test_parameter_recovery(cache, synthetic, opt, steps, rtol, btol):
 
 
 # ------------------------------------------------------------------------------ real scene
+@pytest.mark.numerics
 def test_real_scene_fit_beats_baseline_on_test_views(tmp_path, cache):
     """Cornell box at 40×30 against its 32-spp reference: the bundled configs' recipe (Adam, L1,
     nearest lookup, tau annealed 0.005 → 0.0005) gives a lower hard-algorithm test-view MAE than
@@ -260,6 +271,7 @@ def test_run_outputs_and_resume(tmp_path, cache):
         F.run_fit(cfg.replace(fit={"lr": 0.5}), run, resume=True, progress=False)
 
 
+@pytest.mark.numerics
 def test_resume_continues_adam(tmp_path, cache, data):
     cfg = _cfg(cache, optimizer="adam", steps=8, checkpoint_every=1)
     ck = tmp_path / "checkpoint.pt"
@@ -374,3 +386,250 @@ def test_init_grid_start(cache, data):
         sel = float(F.objective(torch.tensor(out.theta, dtype=torch.float32), sp, data.train, cfg, tau=0.0,
                                 lookup="nearest"))
     assert sel <= min(h["loss"] for h in grid) + 1e-6
+
+
+# ------------------------------------------------------------------------------ checkpoints
+def _pwn(marker):
+    """What a malicious checkpoint would run on unpickling: writes ``marker``."""
+    with open(marker, "w") as f:
+        f.write("pwned")
+    return {}
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (_pwn, (self.marker,))
+
+
+def _valid_state(cfg, **over):
+    sp = F.ParamSpace.from_config(cfg)
+    st = {"theta": [float(x) for x in sp.theta0(dtype=torch.float64)], "step": 1,
+          "history": [{"eval": 1, "time_s": 0.1, "loss": 0.01, "tau": TAU, "theta": [0.0] * sp.size, "kind": "value",
+                       "step": 0}],
+          "fingerprint": F._fit_fingerprint(cfg), "wall_time_s": 0.1, "messages": [], "optimizer": cfg.fit.optimizer,
+          "params": list(sp.fitted)}
+    st.update(over)
+    return st
+
+
+def _write_bad(kind, path, cfg, marker):
+    if kind == "truncated":
+        F._save_checkpoint(path, _valid_state(cfg))
+        data = path.read_bytes()
+        path.write_bytes(data[: len(data) // 2])
+    elif kind == "garbage":
+        path.write_bytes(b"\x00\x01not a torch file at all" * 10)
+    elif kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "list":
+        torch.save([1.0, 2.0, 3.0], path)
+    elif kind == "pickle_class":  # torch's zip format, a class inside
+        torch.save({**_valid_state(cfg), "format": F.CHECKPOINT_FORMAT, "format_version": F.CHECKPOINT_VERSION,
+                    "evil": _Payload(marker)}, path)
+    elif kind == "raw_pickle":  # a plain pickle file (torch's legacy format), code at the top level
+        path.write_bytes(pickle.dumps(_Payload(marker), protocol=2))
+    elif kind == "other_config":
+        F._save_checkpoint(path, _valid_state(cfg, fingerprint=F._fit_fingerprint(cfg.replace(fit={"lr": 0.5}))))
+    elif kind == "old_format":  # version 1: the same dict, no format keys
+        torch.save(_valid_state(cfg), path)
+    elif kind == "future_version":
+        torch.save({**_valid_state(cfg), "format": F.CHECKPOINT_FORMAT, "format_version": 99}, path)
+    elif kind == "bad_theta":
+        F._save_checkpoint(path, _valid_state(cfg, theta=[0.0]))
+    elif kind == "bad_history":
+        F._save_checkpoint(path, _valid_state(cfg, history=[{"eval": "one"}]))
+    elif kind == "bad_adam_state":
+        F._save_checkpoint(path, _valid_state(cfg, adam_state={"state": {}, "param_groups": "nope"}))
+    else:  # pragma: no cover
+        raise AssertionError(kind)
+
+
+BAD_CHECKPOINTS = {
+    "truncated": "not a readable fit checkpoint", "garbage": "not a readable fit checkpoint",
+    "empty": "not a readable fit checkpoint", "list": "expected a dict, got list",
+    "pickle_class": "Python object other than tensors", "raw_pickle": "Python object other than tensors",
+    "other_config": "different config", "old_format": "old format", "future_version": "format version 99",
+    "bad_theta": "field 'theta'", "bad_history": "field 'history\\[0\\]'", "bad_adam_state": "field 'adam_state'",
+}
+
+
+def test_checkpoint_roundtrip_is_plain_data(tmp_path, cache):
+    cfg = _cfg(cache, optimizer="adam")
+    path = tmp_path / "checkpoint.pt"
+    F._save_checkpoint(path, _valid_state(cfg))
+    raw = torch.load(path, weights_only=True)  # plain data and tensors only
+    assert raw["format"] == F.CHECKPOINT_FORMAT and raw["format_version"] == F.CHECKPOINT_VERSION
+    st = F._load_checkpoint(path, cfg)
+    assert st["step"] == 1 and st["theta"] == _valid_state(cfg)["theta"]
+    assert F._load_checkpoint(tmp_path / "missing.pt", cfg) is None
+    assert list(tmp_path.iterdir()) == [path]  # no temporary left behind
+
+
+@pytest.mark.parametrize("kind", list(BAD_CHECKPOINTS))
+def test_bad_checkpoint_raises_checkpoint_error(tmp_path, cache, kind):
+    cfg = _cfg(cache, optimizer="adam")
+    path = tmp_path / "checkpoint.pt"
+    marker = tmp_path / "pwned.txt"
+    _write_bad(kind, path, cfg, marker)
+    with pytest.raises(F.CheckpointError, match=BAD_CHECKPOINTS[kind]) as info:
+        F._load_checkpoint(path, cfg)
+    msg = str(info.value)
+    assert isinstance(info.value, ValueError)
+    assert str(path) in msg and "\n" not in msg and len(msg) < 400
+    assert not marker.exists()  # nothing in the file ran
+
+
+def test_malicious_checkpoint_does_not_run_code(tmp_path, cache, data):
+    """A checkpoint whose unpickling would run code: fit(resume=True) refuses it without running it."""
+    cfg = _cfg(cache, optimizer="adam", steps=2)
+    for kind in ("pickle_class", "raw_pickle"):
+        ck = tmp_path / f"{kind}.pt"
+        marker = tmp_path / f"{kind}.marker"
+        _write_bad(kind, ck, cfg, marker)
+        with pytest.raises(F.CheckpointError, match="refused without unpickling"):
+            F.fit(cfg, data.train, checkpoint=ck, resume=True, progress=False)
+        assert not marker.exists()
+    # the payload is live: a plain unpickling (what weights_only=False does) runs it
+    pickle.loads((tmp_path / "raw_pickle.pt").read_bytes())
+    assert (tmp_path / "raw_pickle.marker").read_text() == "pwned"
+
+
+def test_interrupted_checkpoint_write_keeps_the_old_file(tmp_path, cache, monkeypatch):
+    cfg = _cfg(cache, optimizer="adam")
+    path = tmp_path / "checkpoint.pt"
+    F._save_checkpoint(path, _valid_state(cfg, step=3))
+    real_save = torch.save
+
+    def dying_save(obj, f, *a, **k):
+        Path(f).write_bytes(b"half a checkpoint")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        F._save_checkpoint(path, _valid_state(cfg, step=4))
+    monkeypatch.setattr(torch, "save", real_save)
+    assert F._load_checkpoint(path, cfg)["step"] == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+
+# ------------------------------------------------------------------------------ run folders
+def test_run_folder_rules(tmp_path, cache):
+    cfg = _cfg(cache, optimizer="adam", steps=1)
+    f = tmp_path / "a_file"
+    f.write_text("x")
+    with pytest.raises(F.RunFolderError, match="exists and is not a folder") as info:
+        F.run_fit(cfg, f, progress=False)
+    assert "\n" not in str(info.value) and isinstance(info.value, ValueError)
+    other = tmp_path / "notes"
+    other.mkdir()
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(F.RunFolderError, match="not empty .* resume=True .* overwrite=True"):
+        F.run_fit(cfg, other, progress=False)
+    with pytest.raises(F.RunFolderError, match="holds no run"):  # never deletes in a folder that is not a run
+        F.run_fit(cfg, other, overwrite=True, progress=False)
+    with pytest.raises(F.RunFolderError, match="pass one of them"):
+        F.run_fit(cfg, other, resume=True, overwrite=True, progress=False)
+    assert sorted(p.name for p in other.iterdir()) == ["notes.txt"]
+
+
+def test_overwrite_replaces_previous_run(tmp_path, cache, data, caplog):
+    cfg = _cfg(cache, optimizer="adam", steps=2)
+    run = tmp_path / "run"
+    F.run_fit(cfg, run, progress=False, dataset=data, hard_trace_points=2)
+    (run / "views" / "train_stale_0.png").write_bytes(b"old panel")
+    (run / "notes.txt").write_text("mine")
+    with pytest.raises(F.RunFolderError, match="not empty"):
+        F.run_fit(cfg, run, progress=False, dataset=data)
+    before = json.loads((run / "params.json").read_text())
+    with caplog.at_level(logging.INFO, logger="ssao_torch.fit"):
+        res = F.run_fit(cfg.replace(fit={"steps": 1}), run, overwrite=True, progress=False, dataset=data,
+                        hard_trace_points=2)
+    assert "overwriting existing run folder" in caplog.text
+    assert res.status == "completed" and res.outcome.n_evals == 1  # started again, not resumed
+    assert json.loads((run / "params.json").read_text())["optimizer"]["n_evals"] == 1 != before["optimizer"]["n_evals"]
+    assert not (run / "views" / "train_stale_0.png").exists()  # the previous run's files are gone
+    assert (run / "notes.txt").read_text() == "mine"  # other files are kept
+    assert "resuming" not in (run / "fit.log").read_text()
+    names = sorted(p.name for p in run.rglob("*"))
+    assert not [n for n in names if ".tmp" in n]  # every write was atomic: no temporaries left
+
+
+@pytest.mark.parametrize("bad", ["../../evil", "/tmp/x", "a/b", "c:\\x"])
+def test_scene_names_cannot_write_outside_the_run_folder(tmp_path, cache, data, bad):
+    from ssao_torch.report import save_panels
+
+    cfg = _cfg(cache, optimizer="adam", steps=1)
+    tr = data.train
+    vs = ViewSet(tr.gbuffer, tr.reference, tr.stderr, tr.distance, (bad,) * tr.batch_size, tr.views)
+    ds = Dataset(vs, None, {bad: 1.99}, {bad: float(tr.distance[0])})
+    box = tmp_path / "box"
+    run = box / "sub" / "run"
+    with pytest.raises(ValueError, match="view panel name"):
+        F.run_fit(cfg, run, progress=False, dataset=ds)
+    written = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file())
+    assert written == ["box/sub/run/fit.log"]  # refused before any work
+    assert not Path("/tmp/x_0.png").exists() and not Path("/tmp/x.png").exists()
+    with pytest.raises(ValueError, match="names\\[0\\]"):
+        save_panels(tr.reference, tr.reference, tr.reference, tr.mask, [f"train_{bad}_0", "ok"], run / "views")
+    assert not (run / "views").exists() or not any((run / "views").iterdir())
+
+
+# ------------------------------------------------------------------------------ Ctrl-C on every path
+def _no_traceback(capsys, caplog):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    assert "Traceback" not in caplog.text and "pure_callback failed" not in caplog.text, caplog.text
+    assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records if r.exc_info]
+
+
+CTRL_C = ["adam", "lbfgs", "levenberg_marquardt", "gauss_newton", "bfgs"]
+
+
+@pytest.mark.parametrize("opt", CTRL_C)
+def test_ctrl_c_on_every_optimiser_path(tmp_path, cache, synthetic, opt, capsys, caplog):
+    if opt in F.BRIDGE_OPTIMIZERS:
+        pytest.importorskip("optimistix")
+    cfg = _cfg(cache, optimizer=opt, steps=3, tau_stages=2)
+    ds = Dataset(synthetic, None, {"cornell_box": 1.99}, {"cornell_box": float(synthetic.distance[0])})
+
+    def cb(step, theta):
+        raise KeyboardInterrupt
+
+    run = tmp_path / "run"
+    res = F.run_fit(cfg, run, progress=False, callback=cb, dataset=ds, panels=False, hard_trace_points=2)
+    info = json.loads((run / "params.json").read_text())
+    assert res.status == info["status"] == "interrupted"
+    assert (run / "checkpoint.pt").is_file() and (run / "report.md").is_file()
+    assert F._load_checkpoint(run / "checkpoint.pt", cfg)["status"] == "interrupted"
+    assert all(math.isfinite(v) for v in res.values.values())
+    assert info["metrics"]["fitted"]["train"]["loss"] <= info["metrics"]["baseline"]["train"]["loss"] + 1e-12
+    _no_traceback(capsys, caplog)
+
+
+@pytest.mark.parametrize("opt,at", [("levenberg_marquardt", 3), ("gauss_newton", 2), ("bfgs", 4)])
+def test_ctrl_c_inside_the_bridge_residual(tmp_path, cache, synthetic, monkeypatch, opt, at, capsys, caplog):
+    """A KeyboardInterrupt raised inside the residual evaluation (a jax pure_callback, through the
+    bridge's on_eval hook) ends the fit as "interrupted", with no traceback printed or logged."""
+    pytest.importorskip("optimistix")
+    cfg = _cfg(cache, optimizer=opt, steps=20, tau_stages=2)
+    real_add = F._Recorder.add
+    seen = {"n": 0}
+
+    def add(self, *a, **k):
+        real_add(self, *a, **k)
+        seen["n"] += 1
+        if seen["n"] == at:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(F._Recorder, "add", add)
+    ck = tmp_path / "c.pt"
+    out = F.fit(cfg, synthetic, checkpoint=ck, progress=False)
+    assert out.status == "interrupted" and out.n_evals == at and out.messages == []
+    assert all(math.isfinite(v) for v in out.values.values())
+    _no_traceback(capsys, caplog)
+    monkeypatch.setattr(F._Recorder, "add", real_add)
+    resumed = F.fit(cfg, synthetic, checkpoint=ck, resume=True, progress=False)  # the bridge is still usable
+    assert resumed.status == "completed" and len(resumed.messages) == 2
