@@ -244,19 +244,19 @@ def _check_bilateral(ao, depth, normal, mask, kernel_size, sigma_space, sigma_de
         check_shape(normal, "normal", (B, 3, H, W), floating=True)
     check_same_device_dtype(ao, "ao", depth=depth, normal=normal)
     mask = _check_mask(mask, B, H, W, ao)
-    if mask is None:
-        mask = depth > 0
     if isinstance(kernel_size, bool) or not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
         raise ValueError(f"kernel_size: expected a positive odd int, got {kernel_size!r}")
-    for v, n in ((sigma_space, "sigma_space"), (sigma_depth, "sigma_depth"), (sigma_normal, "sigma_normal")):
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise TypeError(f"{n}: expected a float, got {type(v).__name__}")
-        check_positive(v, n)
     c_guide = 1 + (3 if normal is not None else 0)
     # kornia unfolds every k×k window of the image and the guide: (C_guide + 5) · k² values per pixel
     check_alloc(B * H * W * compute_dtype(ao.dtype).itemsize * ((c_guide + 5) * kernel_size ** 2 + 16),
                 f"ao/kernel_size ({B} view(s) of {W} x {H} pixels, {kernel_size}x{kernel_size} window)",
                 device=ao.device)
+    if mask is None:
+        mask = depth > 0
+    for v, n in ((sigma_space, "sigma_space"), (sigma_depth, "sigma_depth"), (sigma_normal, "sigma_normal")):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise TypeError(f"{n}: expected a float, got {type(v).__name__}")
+        check_positive(v, n)
     check_finite_many({"ao": ao, "depth": depth, "normal": normal}, where=mask)
     return B, H, W, mask
 
@@ -411,8 +411,10 @@ def _check_temporal(ao, history, gbuffer, prev_view_proj, prev_depth, alpha, dep
     if isinstance(depth_tolerance, bool) or not isinstance(depth_tolerance, (int, float)):
         raise TypeError(f"depth_tolerance: expected a float, got {type(depth_tolerance).__name__}")
     check_positive(depth_tolerance, "depth_tolerance")
-    check_alloc(B * H * W * compute_dtype(ao.dtype).itemsize * 40, f"ao ({B} view(s) of {W} x {H} pixels)",
-                device=ao.device)
+    # reprojection (clip coordinates, grids, lookups, blend: ~40 values per pixel) + half-dtype copies
+    hist_px = 0 if history is None else B * history.shape[2] * history.shape[3]
+    check_alloc((B * H * W * 40 + hist_px * 2) * compute_dtype(ao.dtype).itemsize,
+                f"ao/history ({B} view(s) of {W} x {H} pixels)", device=ao.device)
     m = gbuffer.mask.bool()
     flags = [(~torch.isfinite(gbuffer.position.detach()) & m).any(), (~torch.isfinite(ao.detach()) & m).any()]
     if history is not None:

@@ -281,7 +281,7 @@ def _light_chunk(M, pp, pn, pv, nv, lp, rad, inv_r2, specular: float, shininess:
     return out_d, spec_w.transpose(1, 2) @ rad
 
 
-def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient):
+def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient, size_check=None):
     d = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = d["B"], d["H"], d["W"]
     check_shape(normal, "normal", (B, 3, H, W), floating=True)
@@ -295,6 +295,8 @@ def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient):
         raise ValueError(f"lights.position: expected batch 1 or {B}, got {tuple(lights.position.shape)}")
     check_same_device_dtype(position, "position", normal=normal, ao=ao, albedo=albedo, **{
         "lights.position": lights.position})
+    if size_check is not None:  # before any value check reads (or materialises) the images
+        size_check(B, H, W)
     if mask is None:
         mask = torch.ones(B, 1, H, W, dtype=torch.bool, device=position.device)
     else:
@@ -377,26 +379,35 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
     >>> shade(pos, nrm, None, lights, ambient=0.0, specular=0.0, default_albedo=1.0).flatten()  # 1 · att(2)
     tensor([0.1994, 0.1994, 0.1994])
     """
-    B, H, W, mask, amb = _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient)
     check_choice(ao_blur, "ao_blur", ("none", "4tap"))
     for v, n, zero in ((specular, "specular", True), (shininess, "shininess", False)):
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise TypeError(f"{n}: expected a float, got {type(v).__name__}")
         check_positive(v, n, allow_zero=zero)
-    if chunk_size is None:
-        chunk_size = max(1, _CHUNK_ELEMENTS // (B * H * W))
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size: expected an int >= 1 or None, got {chunk_size!r}")
+    if not isinstance(lights, PointLights):
+        raise TypeError(f"lights: expected PointLights, got {type(lights).__name__}")
     L = len(lights)
     if L > MAX_LIGHTS:
         raise ValueError(f"lights: expected at most {MAX_LIGHTS} lights (MAX_LIGHTS: each is evaluated at every "
                          f"pixel), got {L}")
     lpos, lcol, lint, lrad = lights.position, lights.color, lights.intensity, lights.radius
-    record = torch.is_grad_enabled() and any(t.requires_grad for t in (position, normal, lpos, lcol, lint, lrad))
+
+    def recording() -> bool:
+        return torch.is_grad_enabled() and any(t.requires_grad for t in (position, normal, lpos, lcol, lint, lrad))
+
+    def size_check(B, H, W):  # called once the shapes are known, before the value checks
+        c = min(L, max(1, _CHUNK_ELEMENTS // (B * H * W)) if chunk_size is None else chunk_size)
+        check_alloc(_shade_bytes(B, H, W, L, c, compute_dtype(position.dtype).itemsize, recording()),
+                    f"position/lights/chunk_size ({B} view(s) of {W} x {H} pixels, {L} lights, {c} per chunk)",
+                    device=position.device)
+
+    B, H, W, mask, amb = _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient, size_check)
+    record = recording()
     out_dtype, cdt = position.dtype, compute_dtype(position.dtype)
-    check_alloc(_shade_bytes(B, H, W, L, min(chunk_size, L), cdt.itemsize, record),
-                f"position/lights/chunk_size ({B} view(s) of {W} x {H} pixels, {L} lights, "
-                f"{min(chunk_size, L)} per chunk)", device=position.device)
+    if chunk_size is None:
+        chunk_size = max(1, _CHUNK_ELEMENTS // (B * H * W))
     if cdt != out_dtype:  # half inputs: computed in float32 (differentiable casts), returned as given
         f = lambda t: None if t is None else t.to(cdt)
         position, normal, ao, albedo, amb = f(position), f(normal), f(ao), f(albedo), f(amb)

@@ -132,11 +132,14 @@ def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
 
 
 def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
-             range_check, lookup, tau, mask, depth):
+             range_check, lookup, tau, mask, depth, chunk=False):
     """Validate every argument; return normalised tensors (see :func:`ssao` for the contract).
 
     The returned float tensors are in the compute dtype (:func:`~ssao_torch._checks.compute_dtype`:
-    float32 for half inputs; the casts are differentiable, so gradients reach the half inputs)."""
+    float32 for half inputs; the casts are differentiable, so gradients reach the half inputs).
+    Unless ``chunk`` is ``False`` the memory estimate (:func:`_ssao_bytes`, for that ``chunk``
+    argument of :func:`ssao`) is checked right after the shapes, before any value check reads
+    (or materialises) the images."""
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
     if min(B, H, W) < 1:
@@ -148,11 +151,20 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
     check_choice(lookup, "lookup", LOOKUPS)
     tau = _check_tau(tau)
 
-    proj = check_proj(proj, B, position, perspective=True)
-    covered = position[:, 2:3] < 0 if mask is None else check_mask(mask, (B, H, W), position)
     if depth is not None:
         check_shape(depth, "depth", (B, 1, H, W), floating=True)
         check_same_device_dtype(position, "position", depth=depth)
+    if chunk is not False:
+        if kernel is not None:
+            check_shape(kernel, "kernel", ("S", 3), floating=True)
+        S = kernel.shape[0] if kernel is not None else _check_samples(samples)
+        C = _check_chunk(chunk, max(S, 1), H * W, position.device)
+        tens = [t for t in (radius, bias, power) if isinstance(t, torch.Tensor)]
+        check_alloc(_ssao_bytes(position, normal, proj, tens, kernel, depth, lookup, C, S),
+                    f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})",
+                    device=position.device)
+    proj = check_proj(proj, B, position, perspective=True)
+    covered = position[:, 2:3] < 0 if mask is None else check_mask(mask, (B, H, W), position)
     # NaN/inf on covered pixels and zero normals: one host sync for all of them (in the compute
     # dtype: a half normal whose squared length underflows is still fine in float32)
     cdt = compute_dtype(position.dtype)
@@ -205,7 +217,7 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
     return position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered, depth
 
 
-def _ssao_bytes(position, normal, proj, radius, bias, power, kernel, depth, lookup: str, chunk: int) -> int:
+def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chunk: int, samples: int) -> int:
     """Estimated peak bytes of :func:`ssao` (inputs excluded), ``s`` = bytes of the compute dtype:
 
     * per pixel of the ``B·H·W`` batch: ``20·s`` without a graph (frame, coefficients, lookup
@@ -217,11 +229,11 @@ def _ssao_bytes(position, normal, proj, radius, bias, power, kernel, depth, look
     52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk with one. Inside
     ``torch.func`` transforms the whole kernel is one chunk."""
     B, _, H, W = position.shape
-    s = position.dtype.itemsize
-    grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for t in (position, normal, proj, radius, bias, power, kernel, depth))
+    s = compute_dtype(position.dtype).itemsize
+    grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
+                                           for t in (position, normal, proj, kernel, depth, *params))
     if _in_functorch():
-        chunk, grad = kernel.shape[0], True
+        chunk, grad = samples, True
     base = (115 if lookup == "bilinear" else 40) if grad else 20
     per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
     return B * H * W * base * s + chunk * H * W * per_sample
@@ -708,17 +720,12 @@ def ssao(position: torch.Tensor, normal: torch.Tensor, proj: torch.Tensor, radiu
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
     (position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered,
      depth) = _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
-                       range_check, lookup, tau, mask, depth)
+                       range_check, lookup, tau, mask, depth, chunk=chunk)
     if isinstance(return_occlusion, torch.Tensor) or not isinstance(return_occlusion, bool):
         raise TypeError(f"return_occlusion: expected a bool, got {type(return_occlusion).__name__}")
-    B, _, H, W = position.shape
     S = kernel.shape[0]
-    C = _check_chunk(chunk, S, H * W, position.device)
-    check_alloc(_ssao_bytes(position, normal, proj, radius, bias, power, kernel, depth, lookup, C),
-                f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})",
-                device=position.device)
     occ = _occlusion_sum(position, normal, proj, radius, bias, kernel, noise, range_check, lookup, tau, covered,
-                         depth, C)
+                         depth, chunk)
     ao = _safe_pow(1.0 - occ / S, power.view(-1, 1, 1))
     cov = covered[:, 0]
     ao = torch.where(cov, ao, torch.ones_like(ao))[:, None].to(out_dtype)
