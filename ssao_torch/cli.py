@@ -8,7 +8,9 @@ Subcommands (each reads an experiment config, ``configs/*.toml``; ``--scene`` ov
 * ``fit``       fit radius / bias / power to the reference, write a run folder with a report
 * ``shade``     deferred shading with 128 random point lights, AO on the ambient term
 * ``figures``   the source report's figures on the bundled Sponza
-* ``demo``      the whole pipeline on Sponza: G-buffer → SSAO → reference → fit → report
+* ``export``    a run folder → self-contained GLSL shaders + C header (:mod:`ssao_torch.export`)
+* ``verify``    run an export on the real OpenGL driver against ``ssao()`` (exit 1 below threshold)
+* ``demo``      the whole pipeline on Sponza: G-buffer → SSAO → reference → fit → export → verify
 
 Run ``ssao-torch <subcommand> --help`` for options.
 
@@ -42,6 +44,17 @@ EXIT_INTERRUPTED = 130
 #: argument errors (``RunFolderError``/``CheckpointError`` of the fit are ``ValueError``\ s) and
 #: operating-system errors on the paths the user named (``PermissionError`` on ``--out``, ...).
 USER_ERRORS = (ValueError, TypeError, OSError)
+
+
+def _gl_errors() -> tuple:
+    try:
+        from .export import GLUnavailableError
+    except ImportError:  # pragma: no cover - export is part of the package
+        return ()
+    return (GLUnavailableError,)
+
+
+GL_ERRORS = _gl_errors()
 
 
 # ------------------------------------------------------------------------------ option types
@@ -242,6 +255,33 @@ def cmd_figures(args) -> list[Path]:
                                       height=384 if args.height is None else args.height, scene=args.scene))
 
 
+def cmd_export(args) -> list[Path]:
+    from .export import export_run, export_summary
+
+    files = export_run(args.run_dir, args.out, distance=args.distance, scene=args.scene, overwrite=args.overwrite)
+    print(export_summary(files))
+    return list(files.values())
+
+
+class VerifyFailed(Exception):
+    """The exported shader differs from the torch model beyond the threshold (exit 1)."""
+
+
+def cmd_verify(args) -> list[Path]:
+    from .export import verify_scene
+
+    diff = path_under(args.export_dir, "verify") if args.diff is None else Path(args.diff)
+    rep = verify_scene(args.export_dir, args.scene, views=args.views, width=args.width, height=args.height,
+                       depth_only=args.depth_only, diff_dir=diff, threshold=args.threshold)
+    if not args.quiet:
+        for line in rep.lines():
+            print(line)
+    print(rep.summary())
+    if not rep.passed:
+        raise VerifyFailed(rep.summary())
+    return []
+
+
 #: Resolution of the demo's images (the fit itself runs at the config's, smaller, resolution).
 DEMO_IMAGE_SIZE = (512, 384)
 
@@ -293,6 +333,10 @@ def cmd_demo(args) -> list[Path]:
     written += _demo_comparison(_load_cfg(ns), path_under(out, "compare"), fit_dir)
     ns.out = path_under(out, "shade")
     written += cmd_shade(ns)
+    exp = path_under(out, "export")
+    written += cmd_export(argparse.Namespace(run_dir=fit_dir, out=exp, distance=None, scene=None, overwrite=True))
+    cmd_verify(argparse.Namespace(export_dir=exp, scene=cfg.data.scenes[0].scene, views=None, width=cfg.data.width,
+                                  height=cfg.data.height, depth_only=False, diff=None, threshold=0.999, quiet=True))
     print(f"demo finished; report: {path_under(fit_dir, 'report.md')}; reference vs SSAO: {path_under(out, 'compare')}")
     return written
 
@@ -339,6 +383,30 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--width", type=positive_int, help="image width (default 512)")
     sp.add_argument("--height", type=positive_int, help="image height (default 384)")
     sp.add_argument("--scene", default="sponza", help="bundled scene name or scene TOML (default: %(default)s)")
+    sp = sub.add_parser("export", help="export a fitted run as GLSL shaders + a C header",
+                        description="write ssao.frag, ssao_blur.frag, ssao_constants.h, settings.json and a "
+                                    "README into --out (a new folder), with the run's constants baked in")
+    sp.set_defaults(func=cmd_export)
+    sp.add_argument("run_dir", help="run folder of `ssao-torch fit` (holds params.json)")
+    sp.add_argument("--out", required=True, help="export folder (created; must not exist or be empty)")
+    g = sp.add_mutually_exclusive_group()
+    g.add_argument("--distance", type=float, help="d in world units: radius/bias = the run's multiples of d times D")
+    g.add_argument("--scene", help="take d from this scene (a run scene, a bundled name or a scene TOML)")
+    sp.add_argument("--overwrite", action="store_true", help="replace an existing export folder")
+    sp = sub.add_parser("verify", help="run an export on the real OpenGL driver and compare with ssao()",
+                        description="rasterize the scene's views, run the exported shaders on a headless "
+                                    "OpenGL 3.3 context and compare with ssao() at tau = 0 (nearest) + the blur; "
+                                    "exit 1 if a view has fewer than --threshold of covered pixels within 1/S")
+    sp.set_defaults(func=cmd_verify)
+    sp.add_argument("export_dir", help="folder written by `ssao-torch export`")
+    sp.add_argument("--scene", required=True, help="bundled scene name or scene TOML")
+    sp.add_argument("--views", type=nonnegative_int, nargs="+", help="camera indices (default: all)")
+    sp.add_argument("--width", type=positive_int, default=256)
+    sp.add_argument("--height", type=positive_int, default=192)
+    sp.add_argument("--depth-only", action="store_true", help="check the SSAO_DEPTH_ONLY variant")
+    sp.add_argument("--diff", help="folder for the diff images (default: EXPORT_DIR/verify)")
+    sp.add_argument("--threshold", type=float, default=0.999, help="minimum fraction within 1/S (default 0.999)")
+    sp.add_argument("--quiet", action="store_true", help="print only the summary line")
     sp = sub.add_parser("demo", help="the whole pipeline on the bundled Sponza")
     sp.set_defaults(func=cmd_demo)
     sp.add_argument("--config", default=DEFAULT_CONFIG)
@@ -369,14 +437,19 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("jax").setLevel(logging.WARNING)  # its backend probing is not news
     try:
-        _check_out(args.out)
+        if getattr(args, "out", None) is not None:
+            _check_out(args.out)
         written = args.func(args)
+    except VerifyFailed:
+        return 1
     except Interrupted as e:
         print(str(e) if args.command == "fit" else "interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except KeyboardInterrupt:
         print(_resume_hint(args.config, args.out) if args.command == "fit" else "interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except GL_ERRORS as e:  # no OpenGL context: what to install, one line
+        return error(_one_line(e))
     except USER_ERRORS as e:
         log.debug("%s: %s", type(e).__name__, e, exc_info=True)  # -v: the traceback too
         return error(_one_line(e))

@@ -339,3 +339,61 @@ def test_console_exit_statuses(tmp_path):
                                "'utf-8' codec can't decode byte 0xff in position 0: invalid start byte"
     r = run("gbuffer", "--width", "0")
     assert r.returncode == 2 and "argument --width: expected an integer >= 1, got '0'" in r.stderr
+
+
+# ------------------------------------------------------------------------------ export / verify (#11)
+def _tiny_run(tmp_path):
+    """A real (tiny) fitted run folder: Cornell box 32×24, S = 8, 3 Adam steps."""
+    from ssao_torch.config import config_from_dict
+    from ssao_torch.fit import run_fit
+
+    cfg = config_from_dict({
+        "name": "tiny",
+        "data": {"width": 32, "height": 24, "scenes": [{"scene": "cornell_box", "train_views": [0], "test_views": [1]}]},
+        "reference": {"distance": 0.1, "spp": 8, "cache_dir": str(tmp_path / "cache")},
+        "ssao": {"samples": 8, "blur": "box4x4", "range_check": "hard"},
+        "fit": {"optimizer": "adam", "steps": 3},
+    })
+    run = tmp_path / "run"
+    run_fit(cfg, run, progress=False, panels=False, hard_trace_points=2)
+    return run
+
+
+def test_export_then_verify_on_the_real_driver(tmp_path, capsys):
+    run = _tiny_run(tmp_path)
+    exp = tmp_path / "export"
+    assert main(["export", str(run), "--out", str(exp)]) == 0
+    out = capsys.readouterr().out
+    assert "exported from run 'tiny'" in out and "S = 8" in out
+    for f in ("ssao.frag", "ssao_blur.frag", "ssao_constants.h", "settings.json", "README.md"):
+        assert (exp / f).is_file(), f
+    assert main(["verify", str(exp), "--scene", "cornell_box", "--views", "0", "1", "--width", "32",
+                 "--height", "24"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 3 and "cornell_box_view0" in lines[0]  # one line per view, then the summary
+    # a second export into the same folder must be asked for
+    assert main(["export", str(run), "--out", str(exp)]) == 2
+    assert main(["export", str(run), "--out", str(exp), "--overwrite", "--scene", "cornell_box"]) == 0
+    # an impossible threshold fails the check with exit 1 (the comparison can fail)
+    assert main(["verify", str(exp), "--scene", "cornell_box", "--views", "0", "--width", "32", "--height", "24",
+                 "--threshold", "1.5", "--quiet"]) in (1, 2)
+
+
+@pytest.mark.parametrize("extra,needle", [
+    (["--distance", "0"], "distance"), (["--distance", "nan"], "distance"), (["--distance", "-1"], "distance"),
+    (["--scene", "no_such_scene"], "scene"),
+])
+def test_export_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys, extra, needle):
+    run = _tiny_run(tmp_path)
+    exp = tmp_path / "export"
+    assert main(["export", str(run), "--out", str(exp), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ssao-torch: error:") and needle in err[0]
+    assert not exp.exists()
+
+
+def test_export_without_params_is_one_line(tmp_path, capsys):
+    (tmp_path / "run").mkdir()
+    assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "params.json" in err and "\n" not in err
