@@ -1205,13 +1205,15 @@ def build_reference_ao(draw) -> Call:
                "num_threads", "chunk_rays"]
     for t in mutation_targets(draw, targets):
         if t == "mesh":
-            kind = draw(st.sampled_from(["pytype", "other_mesh", "no_vertex_normals"]))
+            kind = draw(st.sampled_from(["pytype", "other_mesh", "moved_mesh", "no_vertex_normals"]))
             if kind == "pytype":
                 kw[t], d = mutate_pytype(draw, None)
             elif kind == "other_mesh":
                 tri = Mesh(torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=mesh.vertices.dtype),
                            torch.tensor([[0, 1, 2]]))
                 kw[t], d = tri, "a different mesh (1 triangle) than the G-buffer's"
+            elif kind == "moved_mesh":     # same faces, moved vertices: only a fingerprint can tell
+                kw[t], d = Mesh(mesh.vertices + 0.25, mesh.faces, mesh.vertex_normals), "the G-buffer's mesh, moved"
             else:
                 kw[t], d = Mesh(mesh.vertices, mesh.faces), "no vertex_normals"
                 if kw["normals"] != "shading":

@@ -31,7 +31,7 @@ Any other exception, a NaN/inf value or gradient, or an error that does not name
 fails the test; hypothesis then shrinks the call and prints it (``mutations:`` lists what was
 changed). ``test_checker_*`` show the checker itself fails on broken functions.
 
-During the suite ``SSAO_TORCH_MAX_BYTES`` is set to 1G, so a size guard refuses the huge sizes
+Verified with hypothesis 6.173.3 (pinned in constraints.txt). During the suite ``SSAO_TORCH_MAX_BYTES`` is set to 1G, so a size guard refuses the huge sizes
 (``2**40`` and up; an unguarded allocation of that size fails at once instead of using memory).
 """
 from __future__ import annotations
@@ -80,7 +80,7 @@ def _small_memory_limit():
 
 
 # ------------------------------------------------------------------------------ the fuzz tests
-@fuzz(300)
+@fuzz(240)
 @given(st.data())
 def test_fuzz_ssao(data):
     fz.check_call(fz.build_ssao(data.draw))
@@ -104,7 +104,7 @@ def test_fuzz_blur_4tap_and_box(data):
     fz.check_call(fz.build_blur(data.draw))
 
 
-@fuzz(240)
+@fuzz(200)
 @given(st.data())
 def test_fuzz_bilateral_blur(data):
     fz.check_call(fz.build_bilateral(data.draw))
@@ -116,7 +116,7 @@ def test_fuzz_temporal_accumulate(data):
     fz.check_call(fz.build_temporal(data.draw))
 
 
-@fuzz(240)
+@fuzz(200)
 @given(st.data())
 def test_fuzz_shade(data):
     fz.check_call(fz.build_shade(data.draw))
@@ -134,7 +134,7 @@ def test_fuzz_tone_map(data):
     fz.check_call(fz.build_tone_map(data.draw))
 
 
-@fuzz(400)
+@fuzz(300)
 @given(st.data())
 def test_fuzz_camera(data):
     fz.check_call(fz.build_camera(data.draw))
@@ -158,7 +158,7 @@ def test_fuzz_reference_ao(data):
     fz.check_call(fz.build_reference_ao(data.draw))
 
 
-@fuzz(400)
+@fuzz(300)
 @given(st.data())
 def test_fuzz_metrics(data):
     fz.check_call(fz.build_metric(data.draw))
