@@ -31,8 +31,9 @@ Any other exception, a NaN/inf value or gradient, or an error that does not name
 fails the test; hypothesis then shrinks the call and prints it (``mutations:`` lists what was
 changed). ``test_checker_*`` show the checker itself fails on broken functions.
 
-Verified with hypothesis 6.173.3 (pinned in constraints.txt). During the suite ``SSAO_TORCH_MAX_BYTES`` is set to 1G, so a size guard refuses the huge sizes
-(``2**40`` and up; an unguarded allocation of that size fails at once instead of using memory).
+Verified with hypothesis 6.173.3 (pinned in constraints.txt). During the suite
+``SSAO_TORCH_MAX_BYTES`` is set to 1G, so a size guard refuses the huge sizes (``2**40`` and up;
+an unguarded allocation of that size fails at once instead of using memory).
 """
 from __future__ import annotations
 
