@@ -302,8 +302,9 @@ def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient, siz
     else:
         check_mask(mask, (B, H, W), position)
     check_finite_many({"position": position, "normal": normal, "ao": ao, "albedo": albedo}, where=mask)
-    amb = ambient if isinstance(ambient, torch.Tensor) else torch.as_tensor(ambient, dtype=position.dtype)
-    amb = amb.to(device=position.device, dtype=position.dtype) if amb.device != position.device or amb.dtype != position.dtype else amb
+    cdt = compute_dtype(position.dtype)  # a float ambient is made in the compute dtype (float32 for half)
+    amb = ambient if isinstance(ambient, torch.Tensor) else torch.as_tensor(ambient, dtype=cdt)
+    amb = amb.to(device=position.device, dtype=cdt) if amb.device != position.device or amb.dtype != cdt else amb
     if amb.dim() == 0:
         amb = amb.expand(3)
     if tuple(amb.shape) != (3,):

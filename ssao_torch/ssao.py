@@ -871,11 +871,11 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
     """
     dims = check_shape(depth, "depth", ("B", 1, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
+    check_alloc(B * H * W * 40 * compute_dtype(depth.dtype).itemsize, f"depth ({B} view(s) of {W} x {H} pixels)",
+                device=depth.device)
     proj = check_proj(proj, B, depth, perspective=True)
     mask = depth > 0 if mask is None else check_mask(mask, (B, H, W), depth)
     check_finite(depth, "depth", where=mask)
-    check_alloc(B * H * W * 40 * compute_dtype(depth.dtype).itemsize, f"depth ({B} view(s) of {W} x {H} pixels)",
-                device=depth.device)
     out_dtype, cdt = depth.dtype, compute_dtype(depth.dtype)
     depth, proj = depth.to(cdt), proj.to(cdt)
     try:

@@ -363,3 +363,83 @@ def test_modules_match_functions():
     ao = _rand(1, 1, 5, 5, seed=21)
     torch.testing.assert_close(Blur4Tap()(ao), blur_4tap(ao))
     torch.testing.assert_close(BoxBlur4x4()(ao), box_blur_4x4(ao))
+
+
+# ------------------------------------------------------------------------ reliability (issue #9)
+def test_background_nan_never_reaches_covered_outputs_or_gradients():
+    ao = _rand(1, 1, 6, 7, seed=21).requires_grad_()
+    mask = torch.ones(1, 1, 6, 7, dtype=torch.bool)
+    mask[..., 2, 3] = False
+    depth = torch.full((1, 1, 6, 7), 2.0, dtype=ao.dtype)
+    for fn in (blur_4tap, box_blur_4x4, lambda a, m: bilateral_blur(a, depth, mask=m)):
+        nan_ao = torch.where(mask, ao, torch.tensor(float("nan"), dtype=ao.dtype))
+        out = fn(nan_ao, mask)
+        assert bool(torch.isfinite(out[mask]).all()) and bool(torch.isnan(out[~mask]).all())  # kept unchanged
+        g, = torch.autograd.grad(out[mask].sum(), ao)
+        assert bool(torch.isfinite(g).all())
+        # and the covered values are those of any finite background value
+        torch.testing.assert_close(out[mask], fn(torch.where(mask, ao, 0.25), mask)[mask], rtol=0, atol=1e-12)
+
+
+def test_nan_on_covered_pixels_of_bilateral_and_temporal_inputs_is_refused():
+    ao = _rand(1, 1, 5, 6, seed=3)
+    bad = ao.clone()
+    bad[0, 0, 2, 2] = float("nan")
+    depth = torch.full_like(ao, 2.0)
+    with pytest.raises(ValueError, match=r"^ao: expected finite values"):
+        bilateral_blur(bad, depth)
+    gb0, gb1 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 5, 6)), _planes_gbuffer(_cam((0.4, 0.1, 6.0), 5, 6))
+    with pytest.raises(ValueError, match=r"^ao: expected finite values"):
+        temporal_accumulate(bad, ao, gb1, gb0.camera, gb0.depth)
+    with pytest.raises(ValueError, match=r"^history: expected finite values"):
+        temporal_accumulate(ao, bad, gb1, gb0.camera, gb0.depth)
+    bad_depth = gb0.depth.clone()
+    bad_depth[0, 0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match=r"^prev_depth: expected finite values"):
+        temporal_accumulate(ao, ao, gb1, gb0.camera, bad_depth)
+
+
+def test_size_guards_refuse_stride0_giants_fast(monkeypatch):
+    import time
+
+    from ssao_torch._checks import MEMORY_LIMIT_ENV, memory_limit
+
+    monkeypatch.delenv(MEMORY_LIMIT_ENV, raising=False)
+    if memory_limit() > 2 * 4e8 * 8 * 8:  # 8 float64 temporaries per pixel
+        pytest.skip("the default limit of this machine accepts two 20000 x 20000 float64 blurs")
+    one = torch.ones(1, 1, 1, 1, dtype=torch.float64)
+    big = one.expand(2, 1, 20000, 20000)
+    big_mask = torch.ones(1, 1, 1, 1, dtype=torch.bool).expand(2, 1, 20000, 20000)
+    t0 = time.perf_counter()
+    for fn in (blur_4tap, box_blur_4x4):
+        with pytest.raises(ValueError, match=r"^ao \(2 view\(s\) of 20000 x 20000 pixels\).*SSAO_TORCH_MAX_BYTES"):
+            fn(big, big_mask)
+    with pytest.raises(ValueError, match=r"^ao/kernel_size \(2 view\(s\) of 20000 x 20000 pixels, 7x7 window\)"):
+        bilateral_blur(big, big)
+    assert time.perf_counter() - t0 < 1.0
+    # the bilateral blur's unfolded windows grow with kernel_size², and the env var moves the limit
+    ao, depth = _rand(1, 1, 32, 32, seed=1), torch.full((1, 1, 32, 32), 2.0, dtype=torch.float64)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "2M")
+    assert bilateral_blur(ao, depth, kernel_size=3).shape == ao.shape
+    with pytest.raises(ValueError, match=r"^ao/kernel_size \(1 view\(s\) of 32 x 32 pixels, 15x15 window\)"):
+        bilateral_blur(ao, depth, kernel_size=15)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "64M")
+    assert bilateral_blur(ao, depth, kernel_size=15).shape == ao.shape
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_inputs_of_bilateral_and_temporal_are_computed_in_float32(dtype):
+    ao = _rand(1, 1, 6, 8, seed=4).to(dtype)
+    depth = (1.0 + _rand(1, 1, 6, 8, seed=5)).to(dtype)
+    out = bilateral_blur(ao, depth)
+    assert out.dtype == dtype
+    assert torch.equal(out, bilateral_blur(ao.float(), depth.float()).to(dtype))
+    assert blur_4tap(ao).dtype == dtype and box_blur_4x4(ao).dtype == dtype  # plain means: native
+    gb0, gb1 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 6, 8)), _planes_gbuffer(_cam((0.4, 0.1, 6.0), 6, 8))
+    h = lambda g: GBuffer(position=g.position.to(dtype), normal=g.normal.to(dtype), depth=g.depth.to(dtype),
+                          mask=g.mask, face_id=g.face_id, bary=g.bary.to(dtype), camera=g.camera.to(dtype=dtype))
+    hist = _rand(1, 1, 6, 8, seed=6).to(dtype).requires_grad_()
+    new, valid = temporal_accumulate(ao, hist, h(gb1), h(gb0).camera, h(gb0).depth, alpha=0.25)
+    assert new.dtype == dtype and valid.any() and bool(torch.isfinite(new).all())
+    g, = torch.autograd.grad(new.float().sum(), hist)
+    assert g.dtype == dtype and bool(torch.isfinite(g).all())

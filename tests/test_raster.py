@@ -559,3 +559,35 @@ def test_fragments_is_frozen():
     assert isinstance(frag, Fragments) and frag.face_id.dtype == torch.int64 and frag.mask.dtype == torch.bool
     with pytest.raises(Exception):
         frag.face_id = None
+
+
+def test_size_guard_refuses_huge_images_fast_and_env_var_overrides(monkeypatch):
+    """Reliability #9: rasterize estimates its peak memory (about 330 B/pixel) before allocating."""
+    import time
+
+    from ssao_torch._checks import MEMORY_LIMIT_ENV, memory_limit
+    from ssao_torch.raster import _raster_bytes
+
+    mesh = Mesh(torch.tensor([[-1.0, -1, 0], [1, -1, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2]]))
+    monkeypatch.delenv(MEMORY_LIMIT_ENV, raising=False)
+    huge = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 20000, 20000)
+    if memory_limit(huge.device) > 2 ** 40:
+        pytest.skip("more than 1 TiB allowed by default on this machine")
+    t0 = time.perf_counter()
+    for fn in (rasterize, rasterize_fragments):
+        with pytest.raises(ValueError, match=r"^camera/mesh \(1 view\(s\) of 20000 x 20000 pixels, 1 faces\): would "
+                                             r"need about .* GiB, more than the limit .* SSAO_TORCH_MAX_BYTES"):
+            fn(mesh, huge)
+    assert time.perf_counter() - t0 < 1.0
+    assert _raster_bytes(mesh, huge, 1 << 22, gbuffer=True) > 4e8 * 300  # ~330 bytes per pixel
+    # the limit is the environment's: just above the estimate passes, just below refuses
+    cam = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 64, 48)
+    need = _raster_bytes(mesh, cam, 1 << 22, gbuffer=True)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, str(need - 1))
+    with pytest.raises(ValueError, match="camera/mesh"):
+        rasterize(mesh, cam)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, str(need))
+    assert rasterize(mesh, cam).mask.any()
+    # a graph (vertices that require grad) costs more and is estimated so
+    mv = Mesh(mesh.vertices.clone().requires_grad_(), mesh.faces)
+    assert _raster_bytes(mv, cam, 1 << 22, gbuffer=True) > need

@@ -546,3 +546,100 @@ def test_cache_round_trip_is_exact_for_float64_and_any_spp(small_scene, tmp_path
     st = {}
     c = reference_ao(mesh, gb, 0.5, spp=10, cache_dir=tmp_path, stats=st)  # same bary values: same key
     assert st["cache"] == "hit" and c.dtype == torch.float32 and torch.equal(c, a.float())
+
+
+# ------------------------------------------------------------------------------------------------
+# Reliability (issue #9): distances, spp and memory limits, unwritable caches
+# ------------------------------------------------------------------------------------------------
+
+def test_huge_max_distance_is_unbounded_and_bad_ones_are_refused(small_scene):
+    mesh, gb = small_scene
+    want = reference_ao(mesh, gb, INF, spp=16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no numpy overflow warning, no Embree traceback
+        for d in (1e300, 1e39, np.float64(1e308), 10 ** 400, torch.tensor(1e300, dtype=torch.float64)):
+            assert torch.equal(reference_ao(mesh, gb, d, spp=16), want)
+            assert torch.equal(reference_ao_loop(mesh, gb, d, spp=4), reference_ao_loop(mesh, gb, INF, spp=4))
+        assert ReferenceAO(1e300, spp=16).max_distance == INF
+    for bad in (-INF, float("nan"), -1e300, 0):
+        with pytest.raises(ValueError, match=r"^max_distance: expected > 0"):
+            reference_ao(mesh, gb, bad)
+
+
+def test_spp_beyond_the_documented_maximum_is_refused_fast(small_scene):
+    import time
+
+    from ssao_torch.reference import MAX_SPP
+
+    mesh, gb = small_scene
+    t0 = time.perf_counter()
+    for spp in (10 ** 9, MAX_SPP + 1):
+        with pytest.raises(ValueError, match=r"^spp: expected an int in \[2, 1048576\]"):
+            reference_ao(mesh, gb, 1.0, spp=spp)
+        with pytest.raises(ValueError, match=r"^spp: "):
+            reference_ao_loop(mesh, gb, 1.0, spp=spp)
+        with pytest.raises(ValueError, match=r"^spp: "):
+            ReferenceAO(1.0, spp=spp)
+        with pytest.raises(ValueError, match=r"^spp: "):
+            cosine_directions(torch.tensor([[0.0, 0.0, 1.0]]), spp)
+    assert time.perf_counter() - t0 < 1.0
+    one = point_gbuffer(wall_scene(), [(-1.0, 0.0, 0.0)], eye=(-2.0, 2.0, 0.0), target=(-1.0, 0.0, 0.0))
+    ao = reference_ao(wall_scene(), one, 2.0, spp=MAX_SPP, num_threads=1)  # the maximum itself is traced
+    assert abs(float(ao) - wall_ao(1.0 / 2.0)) < 1e-3
+
+
+def test_memory_guard_names_the_argument_and_the_env_var(small_scene, monkeypatch):
+    from ssao_torch._checks import MEMORY_LIMIT_ENV
+
+    mesh, gb = small_scene
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "16K")  # 10 x 8 pixels x 480 B = 38 KB
+    with pytest.raises(ValueError, match=r"^gbuffer \(1 view\(s\) of 10 x 8 pixels\): would need .* "
+                                         r"SSAO_TORCH_MAX_BYTES"):
+        reference_ao(mesh, gb, 1.0, spp=16)
+    with pytest.raises(ValueError, match=r"^camera \(1 view\(s\) of 10 x 8 pixels\)"):
+        embree_gbuffer(mesh, gb.camera)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "2M")  # the G-buffer fits; 2 threads x 65536 rays x 100 B do not
+    with pytest.raises(ValueError, match=r"^spp/chunk_rays/num_threads \(2 thread\(s\) x 65536 rays in flight\)"):
+        reference_ao(mesh, gb, 1.0, spp=16, num_threads=2)
+    ok = reference_ao(mesh, gb, 1.0, spp=16, num_threads=2, chunk_rays=1024)  # smaller work items fit
+    monkeypatch.delenv(MEMORY_LIMIT_ENV)
+    assert torch.equal(ok, reference_ao(mesh, gb, 1.0, spp=16))  # chunking never changes the result
+
+
+def test_unwritable_cache_warns_and_keeps_the_result(small_scene, tmp_path, monkeypatch):
+    mesh, gb = small_scene
+    want = reference_ao(mesh, gb, 0.5, spp=16)
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("a file where the cache folder should be")
+    st = {}
+    with pytest.warns(UserWarning, match=r"reference cache: could not write .*not_a_dir.*returning the result uncached"):
+        got = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=blocker, stats=st)
+    assert torch.equal(got, want) and st["cache"] == "write-failed"
+    assert blocker.read_text().startswith("a file")  # nothing clobbered
+
+    # a read-only folder (simulated: root ignores permission bits) behaves the same
+    from ssao_torch import cache as cache_mod
+
+    def refuse(*a, **k):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "ro"))
+
+    monkeypatch.setattr(cache_mod, "_atomic_write", refuse)
+    with pytest.warns(UserWarning, match=r"PermissionError"):
+        got = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path / "ro", return_stderr=True)
+    assert torch.equal(got[0], want)
+    assert not list((tmp_path / "ro").glob("*.npz"))
+    # a cache folder that cannot even be searched: a miss with a warning, then the same result
+    monkeypatch.undo()
+    real_is_file = type(tmp_path).is_file
+
+    def no_search(self):
+        if "ro2" in str(self):
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_is_file(self)
+
+    monkeypatch.setattr(type(tmp_path), "is_file", no_search)
+    with pytest.warns(UserWarning, match=r"cannot look it up"):
+        got = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path / "ro2")
+    assert torch.equal(got, want)
+    with pytest.raises(TypeError, match=r"^cache_dir: expected None, a str or an os.PathLike, got int"):
+        reference_ao(mesh, gb, 0.5, spp=16, cache_dir=123)

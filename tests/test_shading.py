@@ -334,3 +334,97 @@ def test_material_face_colors_from_config_groups():
         material_face_colors(6, 0.5, [(0, 1, (2.0, 0.0, 0.0))])
     with pytest.raises(ValueError, match="default"):
         material_face_colors(6, float("nan"))
+
+
+# ------------------------------------------------------------------ reliability (issue #9)
+def test_light_count_and_memory_guards_refuse_fast_without_allocating(monkeypatch):
+    import time
+
+    from ssao_torch._checks import MEMORY_LIMIT_ENV, memory_limit
+    from ssao_torch.shading import MAX_LIGHTS
+
+    box = [[0.0, 0.0, 0.0], [10.0, 5.0, 4.0]]
+    monkeypatch.delenv(MEMORY_LIMIT_ENV, raising=False)
+    t0 = time.perf_counter()
+    with _MaxTensor() as mt:
+        with pytest.raises(ValueError, match=r"^n: expected an int in \[1, 16777216\] \(MAX_LIGHTS\), got 100000000"):
+            random_lights(100_000_000, box)
+    assert time.perf_counter() - t0 < 1.0 and mt.max_numel < 1000
+    # within the count limit the memory estimate (~230 B per light) decides, under the env var
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "100K")
+    with pytest.raises(ValueError, match=r"^n \(1000 lights\): would need about .*SSAO_TORCH_MAX_BYTES"):
+        random_lights(1000, box)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "1M")
+    assert len(random_lights(1000, box)) == 1000
+    if memory_limit() < MAX_LIGHTS * 240:
+        with pytest.raises(ValueError, match=r"^n \("):
+            random_lights(MAX_LIGHTS, box)
+    # shade: more than MAX_LIGHTS lights are refused before any work (the limit lowered to keep
+    # the test's PointLights small; the real one is 2**24)
+    import ssao_torch.shading as shading_mod
+
+    assert MAX_LIGHTS == 2 ** 24
+    monkeypatch.setattr(shading_mod, "MAX_LIGHTS", 1000)
+    pos, n, ao, albedo = _surface(B=1, H=2, W=3)
+    many = _lights(1001)
+    with _MaxTensor() as mt:
+        with pytest.raises(ValueError, match=r"^lights: expected at most 1000 lights"):
+            shade(pos, n, ao, many)
+    assert mt.max_numel < 1000
+    assert shade(pos, n, ao, _lights(1000)).shape == (1, 3, 2, 3)
+    monkeypatch.undo()
+    monkeypatch.delenv(MEMORY_LIMIT_ENV, raising=False)
+    # shade's working memory: refused under a small limit, fine under a larger one
+    pos, n, ao, albedo = _surface(B=2, H=16, W=20)
+    lights = _lights(8)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "8K")
+    with pytest.raises(ValueError, match=r"^position/lights/chunk_size \(2 view\(s\) of 20 x 16 pixels, 8 lights"):
+        shade(pos, n, ao, lights)
+    with pytest.raises(ValueError, match=r"^position/lights/chunk_size"):
+        render_shaded_frame(GBuffer(position=pos, normal=n, depth=-pos[:, 2:3], mask=torch.ones_like(ao, dtype=torch.bool),
+                                    face_id=torch.zeros_like(ao, dtype=torch.int64), bary=pos), ao, lights)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "8M")
+    assert torch.isfinite(shade(pos, n, ao, lights)).all()
+    # a stride-0 20000 x 20000 image under the default limit: refused before reading it
+    monkeypatch.delenv(MEMORY_LIMIT_ENV)
+    if memory_limit() < 4e8 * 24 * 8:
+        big = lambda t: t[:1, :, :1, :1].expand(1, t.shape[1], 20000, 20000)
+        t0 = time.perf_counter()
+        with pytest.raises(ValueError, match=r"^position/lights/chunk_size \(1 view\(s\) of 20000 x 20000"):
+            shade(big(pos), big(n), big(ao), lights)
+        assert time.perf_counter() - t0 < 1.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_inputs_are_shaded_in_float32_with_finite_light_gradients(dtype):
+    """In half precision the ``1e-12`` guards underflow: a pixel at the eye (background, zeroed)
+    gave 0/0 in the view direction and NaN light-position gradients (float16)."""
+    pos, n, ao, albedo = _surface(B=1, H=6, W=8, seed=3)
+    mask = torch.ones(1, 1, 6, 8, dtype=torch.bool)
+    mask[..., :2, :2] = False
+    pos = torch.where(mask, pos, 0.0)
+    h = lambda t: t.to(dtype)
+    lights = _lights(4)
+    lp = h(lights.position).requires_grad_()
+    hl = PointLights(lp, h(lights.color), h(lights.intensity), h(lights.radius))
+    a = h(ao).requires_grad_()
+    out = shade(h(pos), h(n), a, hl, albedo=h(albedo), mask=mask, ao_blur="4tap")
+    assert out.dtype == dtype and bool(torch.isfinite(out).all())
+    out.float().sum().backward()
+    assert bool(torch.isfinite(lp.grad).all()) and bool(torch.isfinite(a.grad).all()) and lp.grad.abs().sum() > 0
+    f = lambda t: t.detach().float()
+    ref = shade(f(h(pos)), f(h(n)), f(a), PointLights(f(lp), f(hl.color), f(hl.intensity), f(hl.radius)),
+                albedo=f(h(albedo)), mask=mask, ao_blur="4tap")
+    assert torch.equal(out, ref.to(dtype))  # exactly the float32 computation, cast back
+
+
+def test_nan_on_covered_pixels_is_refused():
+    pos, n, ao, albedo = _surface(B=1, H=3, W=4)
+    lights = _lights(2)
+    for name in ("position", "normal", "ao", "albedo"):
+        args = dict(position=pos, normal=n, ao=ao, albedo=albedo)
+        bad = args[name].clone()
+        bad[0, 0, 1, 1] = float("nan")
+        args[name] = bad
+        with pytest.raises(ValueError, match=rf"^{name}: expected finite values"):
+            shade(args["position"], args["normal"], args["ao"], lights, albedo=args["albedo"])

@@ -560,6 +560,7 @@ def test_real_scene_matches_loop(name):
 # ----------------------------------------------------------------------------------------------
 
 @pytest.mark.slow
+@pytest.mark.numerics
 def test_compiled_matches_eager():
     pos, nrm, P = wavy(H=8, W=8, dtype=torch.float32)
     kw = dict(radius=0.4, samples=8, tau=0.05)
@@ -687,3 +688,124 @@ def test_noise_texture_for_gl_rotates_the_same_pixels(H):
         assert torch.equal(tex[(H - 1 - i) % 4], n[i % 4])
     with pytest.raises(ValueError, match="height"):
         noise_texture_for_gl(n, 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# reliability (issue #9): one projection rule, size guard, half dtypes
+# ----------------------------------------------------------------------------------------------
+
+def _bad_projs(P):
+    """Matrices that are not finite non-singular OpenGL perspectives, keyed by what is wrong."""
+    ortho = torch.eye(4, dtype=P.dtype)
+    ortho[2, 2] = -0.1
+    near0 = P.clone()
+    near0[..., 2, 3] = 0.0  # near = 0: depth collapses, det = 0
+    focal0 = P.clone()
+    focal0[..., 0, 0] = 0.0
+    nan = P.clone()
+    nan[..., 1, 1] = float("nan")
+    scaled_w = P.clone()
+    scaled_w[..., 3, 2] = -2.0  # w = −2z: not the OpenGL convention the rasterizer keys on
+    return {"zero": torch.zeros(4, 4, dtype=P.dtype), "identity": torch.eye(4, dtype=P.dtype), "ortho": ortho,
+            "near0": near0, "focal0": focal0, "nan": nan, "scaled_w": scaled_w}
+
+
+@pytest.mark.parametrize("kind", ["zero", "identity", "ortho", "near0", "focal0", "nan", "scaled_w"])
+def test_proj_must_be_a_finite_nonsingular_perspective(kind):
+    pos, nrm, P = wavy(H=4, W=5)
+    bad = _bad_projs(P)[kind]
+    with pytest.raises(ValueError, match=r"^proj: expected (finite values|OpenGL perspective|a non-singular)"):
+        ssao(pos, nrm, bad)
+    with pytest.raises(ValueError, match=r"^proj: expected (finite values|OpenGL perspective|a non-singular)"):
+        ssao_reference(pos, nrm, bad, samples=2)
+    with pytest.raises(ValueError, match=r"^proj: expected (finite values|OpenGL perspective|a non-singular)"):
+        position_from_depth(-pos[:, 2:3], bad)
+    with pytest.raises(ValueError, match=r"^proj: "):
+        SSAO(samples=4)(pos.float(), nrm.float(), bad.float())
+    # one bad matrix in a batch is enough
+    batch = torch.cat([P, bad.reshape(1, 4, 4)])
+    with pytest.raises(ValueError, match=r"^proj: "):
+        ssao(pos.expand(2, 3, 4, 5), nrm.expand(2, 3, 4, 5), batch)
+
+
+def test_proj_rule_is_the_rasterizers():
+    from ssao_torch import Camera, Mesh
+    from ssao_torch._checks import check_perspective
+    from ssao_torch.raster import rasterize
+
+    pos, nrm, P = wavy(H=4, W=5)
+    check_perspective(P)  # a real perspective passes, in float64 and float16
+    check_perspective(P.half())
+    mesh = Mesh(torch.tensor([[-1.0, -1, 0], [1, -1, 0], [0, 1, 0]], dtype=F64), torch.tensor([[0, 1, 2]]))
+    view = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 5, 4, dtype=F64).view
+    for kind, bad in _bad_projs(P).items():
+        cam = Camera(view=view, proj=bad.reshape(1, 4, 4), width=5, height=4) if kind != "nan" else None
+        if cam is None:
+            continue  # Camera itself refuses non-finite matrices
+        with pytest.raises(ValueError, match=r"^camera\.proj: .*perspective"):
+            rasterize(mesh, cam)
+        with pytest.raises(ValueError, match=r"^proj: "):
+            cam.near_far
+
+
+def test_size_guard_refuses_before_allocating_and_env_var_overrides(monkeypatch):
+    from ssao_torch._checks import MEMORY_LIMIT_ENV, memory_limit
+
+    pos, nrm, P = wavy(H=8, W=8)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "64K")
+    with pytest.raises(ValueError, match=r"^position/samples/chunk \(1 view\(s\) of 8 x 8 pixels, 16 samples.*"
+                                         r"GiB.*SSAO_TORCH_MAX_BYTES"):
+        ssao(pos, nrm, P, samples=16)
+    with pytest.raises(ValueError, match="position/samples/chunk"):
+        SSAO(samples=16, dtype=F64)(pos, nrm, P)
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "64M")
+    assert ssao(pos, nrm, P, samples=16).shape == (1, 1, 8, 8)
+    # a stride-0 20000 × 20000 G-buffer costs nothing to pass in; the default limit refuses it fast
+    monkeypatch.delenv(MEMORY_LIMIT_ENV)
+    if memory_limit() > 2 ** 40:
+        pytest.skip("this machine has more than 1 TiB: the default limit would accept 20000 x 20000")
+    big_p = pos[:, :, :1, :1].expand(1, 3, 20000, 20000)
+    big_n = nrm[:, :, :1, :1].expand(1, 3, 20000, 20000)
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"^position/samples/chunk \(1 view\(s\) of 20000 x 20000"):
+        ssao(big_p, big_n, P)
+    with pytest.raises(ValueError, match=r"^depth \(1 view\(s\) of 20000 x 20000"):
+        position_from_depth(torch.ones(1, 1, 1, 1, dtype=F64).expand(1, 1, 20000, 20000), P)
+    assert time.perf_counter() - t0 < 1.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_inputs_are_computed_in_float32_with_finite_gradients(dtype):
+    """Half inputs run the float32 path: computed natively in half, the parameter gradients' sums
+    lost their sign (48 × 64, 64 samples in one chunk) or overflowed to NaN (192 × 256), and the
+    nearest lookup's index arithmetic left the texture (IndexError at 48 × 64)."""
+    pos, nrm, mask, P = room(H=48, W=64, dtype=dtype)
+    r = torch.tensor(0.5, dtype=dtype, requires_grad=True)
+    b = torch.tensor(0.025, dtype=dtype, requires_grad=True)
+    pw = torch.tensor(1.5, dtype=dtype, requires_grad=True)
+    p = pos.clone().requires_grad_()
+    kw = dict(samples=64, tau=0.05, range_check="hard", mask=mask, chunk=64)
+    ao = ssao(p, nrm, P, radius=r, bias=b, power=pw, **kw)
+    assert ao.dtype == dtype and bool(torch.isfinite(ao).all())
+    grads = torch.autograd.grad(ao.mean(), (r, b, pw, p))
+    for g, like in zip(grads, (r, b, pw, p)):
+        assert g.dtype == like.dtype and bool(torch.isfinite(g).all())
+    # the same as the float32 computation on the (rounded) half inputs
+    f = lambda t: t.detach().float().requires_grad_()
+    r32, b32, pw32, p32 = f(r), f(b), f(pw), f(p)
+    ref = ssao(p32, nrm.float(), P.float(), radius=r32, bias=b32, power=pw32, **kw)
+    assert torch.equal(ao, ref.to(dtype))
+    ref_grads = torch.autograd.grad(ref.mean(), (r32, b32, pw32))
+    for g, g32 in zip(grads[:3], ref_grads):
+        assert abs(float(g) - float(g32)) <= 1e-2 * abs(float(g32)) + 1e-3
+    assert float(grads[0]) < 0  # a larger radius occludes more
+    # nearest lookup
+    ao = ssao(pos, nrm, P, samples=16, lookup="nearest", mask=mask)
+    assert ao.dtype == dtype and bool(torch.isfinite(ao).all())
+    # the module and position_from_depth follow the same rule
+    assert SSAO(samples=8)(pos, nrm, P, mask=mask).dtype == dtype
+    rec = position_from_depth(-pos[:, 2:3], P, mask)
+    assert rec.dtype == dtype
+    torch.testing.assert_close(rec.float(), pos.float(), rtol=2e-2, atol=2e-2)
