@@ -45,7 +45,13 @@ residuals::
 
 with ``e = ssao_blurred − reference`` on the N covered training pixels; ``"ssim"`` has no residual
 form and is refused for these solvers. The bridge is built once per fit; tau is its argument, so
-the stages do not retrace.
+the stages do not retrace. BFGS starts each stage from the Gauss–Newton inverse Hessian
+``(JᵀJ)⁻¹`` at the stage's start (:func:`ssao_torch.bridge.solve`, ``hessian_init``), not from
+optimistix's identity: ``0.5·MSE`` is ~1e-3…1e-7 with Hessian eigenvalues ~1e-2…1e-6 along the
+ill-conditioned radius–bias valley, and from the identity BFGS spent its step budget learning that
+scale from noisy Armijo steps, then jumped out of the basin — where it ended depended on the last
+bits of the loss, i.e. on the CPU's SIMD path (``ATEN_CPU_CAPABILITY``); see
+:class:`ssao_torch.bridge._BFGS`.
 
 **Start.** ``fit.init`` (default the baseline), or with ``fit.init_grid = true`` the best point —
 by hard training loss — of a small grid (:data:`INIT_GRID` plus the start value of each parameter: 3 × 4 × 4 = 48 SSAO
@@ -64,7 +70,16 @@ are measured on (``benchmarks/bench_fit.py``).
 
 Entry point: :func:`run_fit` (``ssao-torch fit --config CONFIG --out RUN_DIR`` and
 ``experiments/train.py``) writes ``params.json``, PNG panels, a loss-curve plot, a markdown report
-and ``checkpoint.pt`` (resume with ``resume=True``) into the run folder.
+and ``checkpoint.pt`` into the run folder, each atomically. A non-empty run folder is refused
+(:class:`RunFolderError`) unless ``resume=True`` (continue from its checkpoint) or
+``overwrite=True`` (remove the previous run's files first). ``checkpoint.pt`` holds tensors and plain
+data only, is loaded with ``torch.load(weights_only=True)`` and checked (format version, config
+fingerprint, fields) before use; anything else is a :class:`CheckpointError`.
+
+**Ctrl-C** during :func:`fit` / :func:`run_fit`, on every optimiser path, ends the optimisation with
+``status = "interrupted"``, the best parameters so far and a valid run folder, with no traceback
+(on the optimistix path the interrupt arrives inside a JAX callback; :func:`ssao_torch.bridge.solve`
+turns it back into a plain ``KeyboardInterrupt``).
 """
 from __future__ import annotations
 
@@ -401,8 +416,8 @@ def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_theta(v, n: int) -> bool:
-    return isinstance(v, list) and len(v) == n and all(_is_num(x) and math.isfinite(x) for x in v)
+def _is_theta(v, n: int, finite: bool = True) -> bool:
+    return isinstance(v, list) and len(v) == n and all(_is_num(x) and (math.isfinite(x) or not finite) for x in v)
 
 
 _HISTORY_KEYS = {"eval": _is_int, "time_s": _is_num, "loss": _is_num, "tau": _is_num, "kind": lambda v: isinstance(v, str),
@@ -452,7 +467,7 @@ def _load_checkpoint(path: Path, cfg: ExperimentConfig, space: ParamSpace | None
     if not isinstance(hist, list):
         raise bad("field 'history': expected a list")
     for i, h in enumerate(hist):
-        if (not isinstance(h, dict) or not _is_theta(h.get("theta"), P)
+        if (not isinstance(h, dict) or not _is_theta(h.get("theta"), P, finite=False)
                 or not all(k in h and ok(h[k]) for k, ok in _HISTORY_KEYS.items())):
             raise bad(f"field 'history[{i}]': expected a dict with {sorted(_HISTORY_KEYS) + ['theta']}")
     msgs = state.get("messages", [])
@@ -860,7 +875,9 @@ _RUN_MARKERS = ("params.json", "checkpoint.pt", "fit.log")
 
 def _is_run_temp(name: str) -> bool:
     # _io.atomic_write's temporaries (".<name>.<random>.tmp<suffix>") and the old fixed ones
-    return (name.startswith(".") and ".tmp" in name) or name.endswith((".pt.tmp", ".json.tmp"))
+    import re
+
+    return bool(re.fullmatch(r"\..+\.tmp(\.[A-Za-z0-9]+)?", name)) or name.endswith((".pt.tmp", ".json.tmp"))
 
 
 def _prepare_run_folder(out: Path, *, resume: bool, overwrite: bool) -> list[Path]:
