@@ -16,7 +16,10 @@ data, everything float64) is wrapped **once** as a JAX function :attr:`TorchResi
   parameters), so forward-mode ``J`` costs about ``P`` residual evaluations, vectorised by vmap.
 
 :func:`solve` runs ``optimistix.least_squares`` (``"levenberg_marquardt"``, ``"gauss_newton"``) or
-``optimistix.minimise`` on ``0.5·sum(r²)`` (``"bfgs"``). The jitted solve is built once per
+``optimistix.minimise`` on ``0.5·sum(r²)`` (``"bfgs"``: optimistix's BFGS started from the
+Gauss–Newton inverse Hessian ``(J₀ᵀJ₀)⁻¹`` instead of the identity, with a scale-invariant update
+test, :class:`_BFGS`, so that it does not depend on the scale of ``r``). A Ctrl-C during a solve
+comes back as a plain ``KeyboardInterrupt`` (see :func:`_interrupt_guard`). The jitted solve is built once per
 (method, rtol, atol, max_steps) and cached on the bridge, so repeated solves with the same shapes
 never retrace or recompile (:attr:`TorchResidualBridge.n_traces` counts traces).
 
