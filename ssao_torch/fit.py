@@ -420,8 +420,8 @@ def _is_theta(v, n: int, finite: bool = True) -> bool:
     return isinstance(v, list) and len(v) == n and all(_is_num(x) and (math.isfinite(x) or not finite) for x in v)
 
 
-_HISTORY_KEYS = {"eval": _is_int, "time_s": _is_num, "loss": _is_num, "tau": _is_num, "kind": lambda v: isinstance(v, str),
-                 "step": _is_int}
+_HISTORY_KEYS = {"eval": _is_int, "time_s": _is_num, "loss": _is_num, "tau": _is_num,
+                 "kind": lambda v: isinstance(v, str), "step": _is_int}
 
 
 def _load_checkpoint(path: Path, cfg: ExperimentConfig, space: ParamSpace | None = None) -> dict | None:
@@ -886,7 +886,8 @@ def _prepare_run_folder(out: Path, *, resume: bool, overwrite: bool) -> list[Pat
     if not isinstance(resume, bool) or not isinstance(overwrite, bool):
         raise TypeError(f"resume, overwrite: expected bools, got {type(resume).__name__}, {type(overwrite).__name__}")
     if resume and overwrite:
-        raise RunFolderError(f"run folder {out}: resume=True continues it and overwrite=True replaces it; pass one of them")
+        raise RunFolderError(f"run folder {out}: resume=True continues it and overwrite=True replaces it; "
+                             f"pass one of them")
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"run folder {out}: exists and is not a folder; choose another path")
     out.mkdir(parents=True, exist_ok=True)
