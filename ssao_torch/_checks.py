@@ -170,21 +170,23 @@ def _proj_status(proj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
 
     With the last row ``(0, 0, −1, 0)``, ``det(P)`` equals the determinant of the 3×3 block of
     rows 0–2 and columns 0, 1, 3; it is compared with its Hadamard bound (the product of that
-    block's row norms): a ratio at or below the dtype's epsilon counts as singular (e.g. a zero
-    focal length, or ``P[2, 3] = 0``, i.e. ``near = 0``)."""
+    block's row norms, computed in float64): a ratio at or below the epsilon of the compute dtype
+    (float32 for half matrices) counts as singular, e.g. a zero focal length, or ``P[2, 3] = 0``
+    (``near = 0``). A gluPerspective (or off-centre frustum) matrix has ratio 1: its block is
+    diagonal."""
     P = proj.detach()
-    if P.dtype in HALF_DTYPES:
-        P = P.float()
+    eps = torch.finfo(compute_dtype(P.dtype)).eps
     finite = torch.isfinite(P).flatten(1).all(dim=1)
     persp = perspective_rows(P)
-    M = P[:, :3][:, :, (0, 1, 3)]
+    M = P[:, :3][:, :, (0, 1, 3)]  # a 3×3 per view: float64 (where the device has it) keeps large entries finite
+    M = M.double() if M.device.type != "mps" else M.float()
     a, b, c = M[:, 0].unbind(1)
     d, e, f = M[:, 1].unbind(1)
     g, h, i = M[:, 2].unbind(1)
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     bound = M.norm(dim=2).prod(dim=1)
     rel = det.abs() / torch.where(bound > 0, bound, torch.ones_like(bound))
-    nonsing = (bound > 0) & (rel > torch.finfo(P.dtype).eps)
+    nonsing = (bound > 0) & (rel > eps)
     return finite, persp, nonsing, rel
 
 
@@ -276,6 +278,7 @@ def _parse_bytes(text: str) -> int:
     return int(v)
 
 
+@torch.compiler.disable  # reads the environment and the OS: evaluated eagerly, not traced by dynamo
 def memory_limit(device=None) -> int:
     """The largest allocation (bytes) an entry point may estimate before refusing.
 

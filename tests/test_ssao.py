@@ -562,10 +562,21 @@ def test_real_scene_matches_loop(name):
 @pytest.mark.slow
 @pytest.mark.numerics
 def test_compiled_matches_eager():
-    pos, nrm, P = wavy(H=8, W=8, dtype=torch.float32)
+    """Inductor's fused elementwise form and eager's GEMMs round float32 differently, and so do the
+    ATEN_CPU_CAPABILITY levels (default/avx2/avx512): measured |compiled − eager| <= 1e-6 and
+    |float32 − float64| <= 1.4e-6 on these G-buffers under all three. Both paths are compared with
+    the float64 result at 1e-5 (~7x the measured error, ~80 float32 ulps at 1; a wrong formula is
+    off by 1e-2 or more) rather than with each other's last bits."""
     kw = dict(radius=0.4, samples=8, tau=0.05)
     cfn = torch.compile(ssao)
-    torch.testing.assert_close(cfn(pos, nrm, P, **kw), ssao(pos, nrm, P, **kw), rtol=1e-5, atol=1e-5)
+    for seed in (0, 1):
+        pos, nrm, P = wavy(H=8, W=8, dtype=torch.float32, seed=seed)
+        got, eager = cfn(pos, nrm, P, **kw), ssao(pos, nrm, P, **kw)
+        ref = ssao(pos.double(), nrm.double(), P.double(), **kw)
+        assert float(ref.min()) < 0.95  # real occlusion: the comparison is not of constants
+        torch.testing.assert_close(eager.double(), ref, rtol=0, atol=1e-5)
+        torch.testing.assert_close(got.double(), ref, rtol=0, atol=1e-5)
+        torch.testing.assert_close(got, eager, rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
