@@ -263,6 +263,8 @@ def _positions(draw, t: torch.Tensor, where) -> tuple[str, torch.Tensor]:
     if mode == "all":
         return "all", allowed
     idx = allowed.reshape(-1).nonzero().squeeze(1)
+    if idx.numel() == 0:
+        return "all", allowed
     k = draw(st.integers(0, idx.numel() - 1))
     sel = torch.zeros(t.numel(), dtype=torch.bool)
     sel[idx[k]] = True
@@ -368,7 +370,8 @@ def background_nonfinite(draw, call: Call, names, covered: torch.Tensor, mask_ke
         return
     B, _, H, W = covered.shape
     cands = [n for n in names if isinstance(call.kwargs.get(n), torch.Tensor) and call.kwargs[n].is_floating_point()
-             and call.kwargs[n].dim() == 4 and call.kwargs[n].shape[0] == B and call.kwargs[n].shape[2:] == (H, W)]
+             and call.kwargs[n].dim() == 4 and call.kwargs[n].shape[0] == B and call.kwargs[n].shape[2:] == (H, W)
+             and call.kwargs[n].numel() > 0]
     if not cands:
         return
     n = draw(st.sampled_from(cands))
@@ -399,11 +402,14 @@ def grad_leaf(v):
     return v
 
 
-def mutate_value(draw, call: Call, name: str, *, group=(), kinds=TENSOR_KINDS, where=None, label="") -> None:
-    """Mutate ``call.kwargs[name]`` (a tensor) in place, recording the allowed names."""
+def mutate_value(draw, call: Call, name: str, *, group=(), kinds=TENSOR_KINDS, where=None, label="",
+                 coverage=False) -> None:
+    """Mutate ``call.kwargs[name]`` (a tensor) in place, recording the allowed names: ``name``, and
+    ``group`` for shape/dtype mutations (or for any mutation of a ``coverage``-defining argument,
+    since it changes which pixels the other per-pixel arguments must be valid on)."""
     v, kind, d = mutate_tensor(draw, call.kwargs[name], kinds=kinds, where=where, label=label)
     call.kwargs[name] = v
-    call.mutated(f"{name}: {d}", name, *(group if kind in ("shape", "dtype") else ()))
+    call.mutated(f"{name}: {d}", name, *(group if coverage or kind in ("shape", "dtype") else ()))
 
 
 def global_dtype(draw, call: Call, names) -> None:
@@ -601,7 +607,7 @@ def build_ssao(draw, fn=None) -> Call:
     for t in mutation_targets(draw, targets):
         if t in ("position", "normal", "depth"):
             kw.setdefault(t, gb[t])
-            mutate_value(draw, call, t, group=image)
+            mutate_value(draw, call, t, group=image, coverage=t == "position" and "mask" not in kw)
         elif t == "proj":
             mutate_proj(draw, call, "proj", group=image)
         elif t == "mask":
@@ -727,7 +733,7 @@ def build_bilateral(draw) -> Call:
         if t == "ao":
             mutate_value(draw, call, "ao", group=image, kinds=("shape", "dtype", "extreme", "pytype"))
         elif t == "depth":
-            mutate_value(draw, call, "depth", group=image)
+            mutate_value(draw, call, "depth", group=image, coverage=kw["mask"] is None)
         elif t == "normal":
             if kw["normal"] is None:
                 kw["normal"] = gb["normal"]
@@ -1138,12 +1144,11 @@ def build_rasterize(draw) -> Call:
             kw[t], d = bad_int(draw)
             call.mutated(f"chunk_size: {d}", t)
         elif t == "normals":
-            kw[t] = draw(st.sampled_from(["vertex", "bogus", None, 3]))
-            if kw[t] == "vertex" and "vertex_normals" in kw:
+            v = draw(st.sampled_from(["vertex", "bogus", None, 3]))
+            if fn is ssao_torch.rasterize and v == "vertex" and "vertex_normals" in kw:
                 continue
-            call.mutated(f"normals: {kw[t]!r}", t)
-            if fn is ssao_torch.rasterize_fragments:
-                call.names.add("normals")
+            kw[t] = v           # (rasterize_fragments has no such argument: a TypeError naming it)
+            call.mutated(f"normals: {v!r}", t)
     call.outputs = _raster_outputs
     return call
 
