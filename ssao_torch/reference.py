@@ -58,6 +58,12 @@ Performance
 Rays are traced in chunks of about ``chunk_rays`` rays (bounded memory: about 56 bytes per ray
 per thread, 3.5 MiB per thread at the default 2¹⁶, plus ~100 bytes per covered pixel) by ``num_threads`` threads (``embreex`` releases the GIL during traversal; the vectorised
 float32 numpy direction generation releases it too). A tqdm bar shows on long runs.
+
+Limits: ``spp <= MAX_SPP`` (2²⁰); ``max_distance`` beyond float32's range counts as ``inf``; the
+estimated memory (480 B per G-buffer pixel, 100 B per ray in flight, ``num_threads ·
+max(chunk_rays, spp)`` rays) must fit :func:`ssao_torch._checks.memory_limit`
+(``$SSAO_TORCH_MAX_BYTES``), else ``ValueError`` before any work. An unreadable or unwritable
+cache directory costs a ``UserWarning``, never the traced result.
 """
 from __future__ import annotations
 
