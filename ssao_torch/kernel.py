@@ -17,7 +17,8 @@ import torch
 
 from ._checks import check_choice, check_int, check_shape
 
-__all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "noise_texture_for_gl", "KERNEL_SHAPES"]
+__all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "noise_texture_for_gl", "KERNEL_SHAPES",
+           "MAX_SAMPLES"]
 
 KERNEL_SHAPES = ("hemisphere", "sphere")
 
@@ -30,8 +31,16 @@ def _check_seed(seed) -> int:
     return check_int(seed, "seed", minimum=0, below=2**62)
 
 
+#: The most SSAO samples a kernel may have (2²⁰): the kernel costs ~60 bytes per sample to make,
+#: and SSAO's run time grows linearly in it (a real shader uses 8–256), so more is refused as a mistake.
+MAX_SAMPLES = 2 ** 20
+
+
 def _check_samples(samples) -> int:
-    return check_int(samples, "samples", minimum=1)
+    samples = check_int(samples, "samples", minimum=1)
+    if samples > MAX_SAMPLES:
+        raise ValueError(f"samples: expected an int in [1, {MAX_SAMPLES}] (MAX_SAMPLES = 2**20), got {samples}")
+    return samples
 
 
 def _generator(seed: int) -> torch.Generator:
@@ -45,7 +54,7 @@ def make_kernel(samples: int = 64, seed: int = 0, shape: str = "hemisphere", *, 
     """A tangent-space sample kernel of the given ``shape`` (``"hemisphere"`` or ``"sphere"``).
 
     Args:
-        samples: number of samples ``S >= 1``.
+        samples: number of samples, ``1 <= S <= MAX_SAMPLES`` (2²⁰).
         seed: int seed; the same seed gives the same kernel on every device/dtype.
         shape: ``"hemisphere"`` (LearnOpenGL, ``z >= 0``) or ``"sphere"`` (Crytek, ``z ∈ (−1, 1)``).
 

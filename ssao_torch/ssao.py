@@ -63,7 +63,7 @@ from torch.utils.checkpoint import checkpoint
 from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_mask, check_positive, check_proj,
                       check_same_device_dtype, check_shape, compute_dtype)
 from .conventions import pixel_centers_ndc
-from .kernel import KERNEL_SHAPES, _check_samples, _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
+from .kernel import KERNEL_SHAPES, MAX_SAMPLES, _check_samples, _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 
 __all__ = [
     "ssao",
@@ -202,6 +202,9 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
         check_shape(kernel, "kernel", ("S", 3), floating=True)
         if kernel.shape[0] < 1:
             raise ValueError(f"kernel: expected at least 1 sample (S >= 1), got shape {tuple(kernel.shape)}")
+        if kernel.shape[0] > MAX_SAMPLES:
+            raise ValueError(f"kernel: expected at most {MAX_SAMPLES} samples (MAX_SAMPLES), got shape "
+                             f"{tuple(kernel.shape)}")
         if kernel.device != position.device:
             raise ValueError(f"kernel: expected device {position.device} (as position), got {kernel.device}")
         check_finite(kernel, "kernel")
@@ -236,7 +239,7 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
         chunk, grad = samples, True
     base = (115 if lookup == "bilinear" else 40) if grad else 20
     per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
-    return B * H * W * base * s + chunk * H * W * per_sample
+    return B * H * W * base * s + chunk * H * W * per_sample + samples * 64  # + the kernel and its (1, k) rows
 
 
 # ----------------------------------------------------------------------------------------------
