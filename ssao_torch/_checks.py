@@ -89,7 +89,13 @@ def check_choice(value, name: str, choices: Sequence[str]) -> str:
 
 def check_positive(value, name: str, *, allow_zero: bool = False) -> None:
     """Raise ``ValueError`` if a float/tensor ``value`` is negative (or zero, unless allowed) or non-finite."""
-    t = value.detach() if isinstance(value, torch.Tensor) else torch.as_tensor(float(value))
+    if isinstance(value, torch.Tensor):
+        t = value.detach()
+    else:
+        try:
+            t = torch.as_tensor(float(value))
+        except (TypeError, ValueError, OverflowError):
+            raise TypeError(f"{name}: expected a float or a tensor, got {type(value).__name__} {value!r:.40}") from None
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: expected finite values, got {t.tolist() if t.numel() < 8 else 'non-finite entries'}")
     bad = (t < 0) if allow_zero else (t <= 0)
@@ -172,8 +178,8 @@ def _proj_status(proj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
     rows 0–2 and columns 0, 1, 3; it is compared with its Hadamard bound (the product of that
     block's row norms, computed in float64): a ratio at or below the epsilon of the compute dtype
     (float32 for half matrices) counts as singular, e.g. a zero focal length, or ``P[2, 3] = 0``
-    (``near = 0``). A gluPerspective (or off-centre frustum) matrix has ratio 1: its block is
-    diagonal."""
+    (``near = 0``); so is a singular 2×2 block ``P[:2, :2]`` (an image axis that ignores x and y).
+    A gluPerspective (or off-centre frustum) matrix has both ratios 1: its blocks are diagonal."""
     P = proj.detach()
     eps = torch.finfo(compute_dtype(P.dtype)).eps
     finite = torch.isfinite(P).flatten(1).all(dim=1)
@@ -186,8 +192,13 @@ def _proj_status(proj: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     bound = M.norm(dim=2).prod(dim=1)
     rel = det.abs() / torch.where(bound > 0, bound, torch.ones_like(bound))
-    nonsing = (bound > 0) & (rel > eps)
-    return finite, persp, nonsing, rel
+    # the image axes must see x and y: the 2×2 block P[:2, :2] non-singular as well (every real
+    # camera's is diagonal; position_from_depth solves with it)
+    det2 = a * e - b * d
+    bound2 = M[:, :2, :2].norm(dim=2).prod(dim=1)
+    rel2 = det2.abs() / torch.where(bound2 > 0, bound2, torch.ones_like(bound2))
+    nonsing = (bound > 0) & (rel > eps) & (bound2 > 0) & (rel2 > eps)
+    return finite, persp, nonsing, torch.minimum(rel, rel2)
 
 
 def check_perspective(proj: torch.Tensor, name: str = "proj") -> None:

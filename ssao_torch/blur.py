@@ -67,6 +67,8 @@ __all__ = [
 # ----------------------------------------------------------------------------------------- helpers
 def _check_ao(ao, name: str = "ao") -> tuple[int, int, int]:
     d = check_shape(ao, name, ("B", 1, "H", "W"), floating=True)
+    if min(d["B"], d["H"], d["W"]) < 1:
+        raise ValueError(f"{name}: expected B, H, W >= 1, got shape {tuple(ao.shape)}")
     return d["B"], d["H"], d["W"]
 
 
@@ -440,7 +442,10 @@ def reproject(position: torch.Tensor, view: torch.Tensor, prev_view_proj: torch.
         ``w (B, H, W)`` = previous clip ``w`` = the previous linear depth ``−z_prev`` for a
         perspective ``proj``.
     """
-    M = prev_view_proj @ torch.linalg.inv(view)  # current view → previous clip
+    inv, info = torch.linalg.inv_ex(view)
+    if bool((info != 0).any()):
+        raise ValueError(f"view: expected invertible world→view matrices, got {int((info != 0).sum())} singular")
+    M = prev_view_proj @ inv  # current view → previous clip
     p = position.permute(0, 2, 3, 1)  # (B, H, W, 3)
     clip = torch.einsum("bij,bhwj->bhwi", M[:, :, :3], p) + M[:, None, None, :, 3]
     w = clip[..., 3]

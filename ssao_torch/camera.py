@@ -26,15 +26,42 @@ def _vec3(x, name: str, dtype) -> torch.Tensor:
 
 
 def _mat4(x, name: str) -> torch.Tensor:
+    """Shape and dtype of a ``(4, 4)``/``(B, 4, 4)`` float matrix → ``(B, 4, 4)`` (values: see
+    :func:`_check_values`)."""
     check_tensor(x, name)
     if x.dim() == 2:
         check_shape(x, name, (4, 4), floating=True)
         x = x[None]
     else:
         check_shape(x, name, ("B", 4, 4), floating=True)
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name}: expected finite values")
     return x
+
+
+def _check_values(view: torch.Tensor, proj: torch.Tensor) -> None:
+    """Finite ``view``/``proj`` and an invertible ``view`` (its 3×3 linear part: |det| above float32
+    epsilon times the Hadamard bound, in float64; the whole matrix: det != 0), one host sync."""
+    v = view.detach()
+    fin_v, fin_p = torch.isfinite(v).all(), torch.isfinite(proj.detach()).all()
+    vd = v.double() if v.device.type != "mps" else v.float()
+    eps = torch.finfo(torch.float32).eps
+
+    def singular(m):
+        bound = m.norm(dim=-1).prod(dim=-1)
+        return ~(torch.linalg.det(m).abs() > eps * bound) | ~(bound > 0)
+
+    # the linear part relative to its scale (translations far from the origin are fine); the whole
+    # matrix only exactly (for an affine view, last row (0, 0, 0, 1), the two determinants agree)
+    bad_v = (singular(vd[:, :3, :3]) | ~(torch.linalg.det(vd) != 0)).any() if v.shape[0] \
+        else torch.zeros((), dtype=torch.bool)
+    flags = torch.stack((~fin_v, ~fin_p, bad_v.to(fin_v.device) & fin_v))
+    if not bool(flags.any()):
+        return
+    f_v, f_p, s_v = flags.tolist()
+    if f_v:
+        raise ValueError("view: expected finite values")
+    if f_p:
+        raise ValueError("proj: expected finite values")
+    raise ValueError("view: expected invertible world→view matrices (a rigid or affine transform), got a singular one")
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,6 +92,7 @@ class Camera:
         proj = _mat4(self.proj, "proj")
         if view.device != proj.device or view.dtype != proj.dtype:
             raise ValueError(f"proj: expected device/dtype {view.device}/{view.dtype} (as view), got {proj.device}/{proj.dtype}")
+        _check_values(view, proj)
         if view.shape[0] != proj.shape[0]:
             if view.shape[0] == 1:
                 view = view.expand(proj.shape[0], 4, 4)
@@ -97,16 +125,24 @@ class Camera:
                 raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
             if v < 1:
                 raise ValueError(f"{name}: expected >= 1, got {v}")
-        if not (0 < near < far):
-            raise ValueError(f"near/far: expected 0 < near < far, got near={near}, far={far}")
+        for name, v in (("near", near), ("far", far)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise TypeError(f"{name}: expected a float, got {type(v).__name__}")
+        if not (0 < near < far < float("inf")):
+            raise ValueError(f"near/far: expected 0 < near < far < inf, got near={near}, far={far}")
         eye, target, up = (_vec3(v, n, dtype) for v, n in ((eye, "eye"), (target, "target"), (up, "up")))
         B = max(eye.shape[0], target.shape[0], up.shape[0])
         for t, n in ((eye, "eye"), (target, "target"), (up, "up")):
             if t.shape[0] not in (1, B):
                 raise ValueError(f"{n}: batch {t.shape[0]} does not match batch {B}")
         eye, target, up = (t.expand(B, 3).to(device=device, dtype=dtype) for t in (eye, target, up))
-        fov = torch.as_tensor(fov_y, dtype=dtype, device=device).reshape(-1).expand(B)
-        if bool(((fov <= 0) | (fov >= 180)).any()):
+        if isinstance(fov_y, bool) or not isinstance(fov_y, (int, float, torch.Tensor)):
+            raise TypeError(f"fov_y: expected a float or a (B,) tensor of degrees, got {type(fov_y).__name__}")
+        fov = torch.as_tensor(fov_y, dtype=dtype, device=device).reshape(-1)
+        if fov.shape[0] not in (1, B):
+            raise ValueError(f"fov_y: expected a float or {B} values, got shape {tuple(torch.as_tensor(fov_y).shape)}")
+        fov = fov.expand(B)
+        if not bool(((fov > 0) & (fov < 180)).all()):  # NaN fails too
             raise ValueError(f"fov_y: expected degrees in (0, 180), got {fov.tolist()}")
         return cls(view=look_at_view(eye, target, up), proj=perspective(fov, width / height, near, far),
                    width=width, height=height)
@@ -141,10 +177,12 @@ class Camera:
     @property
     def near_far(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(B,)`` near and far distances recovered from ``proj`` (OpenGL perspective only:
-        ``ValueError`` naming ``proj`` otherwise, see :func:`~ssao_torch._checks.check_perspective`)."""
+        ``ValueError`` naming ``proj`` otherwise, see :func:`~ssao_torch._checks.check_perspective`).
+        An infinite-far projection (``proj[2, 2] = −1``) has ``far = inf``."""
         check_perspective(self.proj, "proj")
         a, b = self.proj[:, 2, 2], self.proj[:, 2, 3]
-        return b / (a - 1.0), b / (a + 1.0)
+        far = torch.where(a == -1.0, torch.full_like(b, float("inf")), b / (a + 1.0))  # not −inf from b / +0
+        return b / (a - 1.0), far
 
     def to(self, device=None, dtype=None) -> "Camera":
         return Camera(view=self.view.to(device=device, dtype=dtype), proj=self.proj.to(device=device, dtype=dtype),

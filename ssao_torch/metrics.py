@@ -75,8 +75,10 @@ def mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.T
 
 def rmse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Root mean squared error over covered pixels (``sqrt(mse)``); returns a 0-d tensor.
-    ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
-    return mse(pred, target, mask).sqrt()
+    ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool. At ``pred ==
+    target`` (rmse 0, where ``sqrt`` has no derivative) the gradient is 0, not NaN."""
+    m = mse(pred, target, mask)
+    return torch.where(m > 0, m.clamp_min(torch.finfo(m.dtype).tiny).sqrt(), m * 0)
 
 
 def ssim_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, window_size: int = 7) -> torch.Tensor:

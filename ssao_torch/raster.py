@@ -86,6 +86,19 @@ class Fragments:
     bary: torch.Tensor
     mask: torch.Tensor
 
+    def __post_init__(self):  # shapes and dtypes only: no host sync
+        d = check_shape(self.face_id, "fragments.face_id", ("B", 1, "H", "W"), floating=False)
+        if self.face_id.dtype == torch.bool:
+            raise TypeError(f"fragments.face_id: expected an integer tensor, got dtype {self.face_id.dtype}")
+        B, H, W = d["B"], d["H"], d["W"]
+        check_shape(self.bary, "fragments.bary", (B, 3, H, W), floating=True)
+        check_shape(self.mask, "fragments.mask", (B, 1, H, W))
+        if self.mask.dtype != torch.bool:
+            raise TypeError(f"fragments.mask: expected a bool tensor, got dtype {self.mask.dtype}")
+        if not (self.bary.device == self.mask.device == self.face_id.device):
+            raise ValueError(f"fragments: expected one device, got face_id on {self.face_id.device}, bary on "
+                             f"{self.bary.device}, mask on {self.mask.device}")
+
     @property
     def batch_size(self) -> int:
         return self.face_id.shape[0]
@@ -120,7 +133,7 @@ def _check_inputs(mesh, camera) -> None:
 
 
 def _check_chunk(chunk_size) -> int:
-    return check_int(chunk_size, "chunk_size", minimum=1024)  # candidate pixels per chunk
+    return check_int(chunk_size, "chunk_size", minimum=1024, below=2 ** 48)  # candidate pixels per chunk
 
 
 def _raster_bytes(mesh: Mesh, camera: Camera, chunk_size: int, *, gbuffer: bool) -> int:

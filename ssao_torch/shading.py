@@ -190,16 +190,27 @@ def random_lights(n: int, bounds, seed: int = 0, *, intensity: tuple[float, floa
     check_alloc(n * (200 + 8 * getattr(dtype, "itemsize", 8)), f"n ({n} lights)", device=device)
     if hasattr(bounds, "bounds") and callable(bounds.bounds):
         bounds = bounds.bounds()
-    b = torch.as_tensor(bounds.detach().cpu() if isinstance(bounds, torch.Tensor) else bounds, dtype=torch.float64)
+    try:
+        b = torch.as_tensor(bounds.detach().cpu() if isinstance(bounds, torch.Tensor) else bounds, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise TypeError(f"bounds: expected a (2, 3) box (tensor or nested sequence) or a Mesh, got "
+                        f"{type(bounds).__name__}") from e
     if tuple(b.shape) != (2, 3):
         raise ValueError(f"bounds: expected shape (2, 3) (min row, max row), got {tuple(b.shape)}")
     if not bool(torch.isfinite(b).all()) or not bool((b[1] >= b[0]).all()):
         raise ValueError(f"bounds: expected finite min <= max, got {b.tolist()}")
-    for name, rng in (("intensity", intensity), ("saturation", saturation)) + ((("radius", radius),) if radius else ()):
+    for name, rng in (("intensity", intensity), ("saturation", saturation)) + ((("radius", radius),) if radius is not None else ()):
+        if not isinstance(rng, (tuple, list)) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                         for x in rng):
+            raise TypeError(f"{name}: expected a range (lo, hi) of two floats, got {rng!r:.60}")
         if len(rng) != 2 or not (0 <= rng[0] <= rng[1]) or not all(math.isfinite(x) for x in rng):
             raise ValueError(f"{name}: expected a range (lo, hi) with 0 <= lo <= hi, got {rng!r}")
+        if name == "saturation" and rng[1] > 1:
+            raise ValueError(f"saturation: expected a range within [0, 1], got {rng!r}")
     if radius is not None and radius[0] <= 0:
         raise ValueError(f"radius: expected lo > 0, got {radius!r}")
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)):
+        raise TypeError(f"margin: expected a float in [0, 0.5), got {type(margin).__name__}")
     if not (0 <= margin < 0.5):
         raise ValueError(f"margin: expected 0 <= margin < 0.5, got {margin!r}")
     g = torch.Generator().manual_seed(int(seed))
@@ -303,7 +314,12 @@ def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient, siz
         check_mask(mask, (B, H, W), position)
     check_finite_many({"position": position, "normal": normal, "ao": ao, "albedo": albedo}, where=mask)
     cdt = compute_dtype(position.dtype)  # a float ambient is made in the compute dtype (float32 for half)
-    amb = ambient if isinstance(ambient, torch.Tensor) else torch.as_tensor(ambient, dtype=cdt)
+    if isinstance(ambient, bool) or not isinstance(ambient, (int, float, torch.Tensor, tuple, list)):
+        raise TypeError(f"ambient: expected a float or a (3,) RGB tensor, got {type(ambient).__name__}")
+    try:
+        amb = ambient if isinstance(ambient, torch.Tensor) else torch.as_tensor(ambient, dtype=cdt)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"ambient: expected a float or a (3,) RGB tensor, got {ambient!r:.60}") from e
     amb = amb.to(device=position.device, dtype=cdt) if amb.device != position.device or amb.dtype != cdt else amb
     if amb.dim() == 0:
         amb = amb.expand(3)
@@ -413,15 +429,17 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
         f = lambda t: None if t is None else t.to(cdt)
         position, normal, ao, albedo, amb = f(position), f(normal), f(ao), f(albedo), f(amb)
         lpos, lcol, lint, lrad = f(lpos), f(lcol), f(lint), f(lrad)
-    rho = _material(albedo, default_albedo, B, H, W, position)
+    zero = torch.zeros((), dtype=position.dtype, device=position.device)
+    # background values (NaN included) must reach neither the output nor a gradient (0 · NaN):
+    # every per-pixel input is zeroed there before it is used
+    rho = torch.where(mask, _material(albedo, default_albedo, B, H, W, position), zero)
     if ao is None:
         ao_used = torch.ones(B, 1, H, W, dtype=position.dtype, device=position.device)
     else:
-        ao_used = blur_4tap(ao, mask) if ao_blur == "4tap" else ao
+        ao_used = torch.where(mask, blur_4tap(ao, mask) if ao_blur == "4tap" else ao, zero)
 
     N = H * W
     m = mask.reshape(B, 1, N)
-    zero = torch.zeros((), dtype=position.dtype, device=position.device)
     P = torch.where(m, position.reshape(B, 3, N), zero)  # (B, 3, N)
     Nrm = torch.where(m, normal.reshape(B, 3, N), zero)
     Vd = -P / P.norm(dim=1, keepdim=True).clamp_min(1e-12)  # unit direction to the eye
@@ -516,6 +534,8 @@ def tone_map(hdr: torch.Tensor, method: str = "aces", exposure: float = 1.0) -> 
     """
     check_tensor(hdr, "hdr")
     check_choice(method, "method", ("aces", "reinhard", "clamp"))
+    if isinstance(exposure, torch.Tensor) and exposure.numel() != 1:
+        raise ValueError(f"exposure: expected a scalar, got a tensor of shape {tuple(exposure.shape)}")
     check_positive(exposure, "exposure")
     x = (hdr * exposure).clamp_min(0.0)
     if method == "aces":

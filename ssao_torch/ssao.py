@@ -852,8 +852,9 @@ def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *,
 def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """View-space positions from linear depth through the inverse projection.
 
-    Each pixel centre's ray is unprojected at NDC ``z = −1`` and ``z = +1`` with ``proj⁻¹`` and the
-    point at view ``z = −depth`` is taken on that line.
+    The point at view ``z = −depth`` on each pixel centre's ray: with ``w = −z`` (the perspective's
+    last row) the first two rows of ``proj`` give a 2×2 linear system for ``x, y`` (exact, finite
+    for a far plane at infinity too; the same point as unprojecting through ``proj⁻¹``).
 
     Args:
         depth: ``(B, 1, H, W)`` linear view depth ``−z`` (world units, ``> 0`` on covered pixels).
@@ -881,20 +882,21 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
     check_finite(depth, "depth", where=mask)
     out_dtype, cdt = depth.dtype, compute_dtype(depth.dtype)
     depth, proj = depth.to(cdt), proj.to(cdt)
-    try:
-        inv = torch.linalg.inv(proj)                                               # (B, 4, 4)
-    except torch.linalg.LinAlgError as e:
-        raise ValueError(f"proj: expected invertible matrices, got a singular one ({e})") from e
-    xy = pixel_centers_ndc(H, W, device=depth.device, dtype=depth.dtype).reshape(-1, 2)  # (N, 2)
-    ends = []
-    for zn in (-1.0, 1.0):
-        h = torch.cat((xy, xy.new_full((xy.shape[0], 1), zn), xy.new_ones(xy.shape[0], 1)), dim=1)  # (N, 4)
-        q = inv @ h.T                                                              # (B, 4, N)
-        ends.append(q[:, :3] / q[:, 3:4])
-    a, e = ends
-    dz = e[:, 2:3] - a[:, 2:3]
-    t = (-depth.reshape(B, 1, -1) - a[:, 2:3]) / dz
-    pos = (a + t * (e - a)).reshape(B, 3, H, W)
+    # On the pixel centre's ray, with w = −z = d (the perspective's last row):
+    #   P00 x + P01 y = x_ndc·d − P02 z − P03,   P10 x + P11 y = y_ndc·d − P12 z − P13,
+    # a 2×2 solve (non-singular by check_perspective). Exact for any finite depth, also for a
+    # far plane at infinity (where unprojecting NDC z = +1 would divide by zero).
+    xy = pixel_centers_ndc(H, W, device=depth.device, dtype=cdt).reshape(1, H * W, 2)
+    d = torch.where(mask, depth, torch.zeros((), dtype=cdt, device=depth.device)).reshape(B, H * W)
+    z = -d
+    Pm = proj.reshape(B, 4, 4, 1)
+    rx = xy[..., 0] * d - Pm[:, 0, 2] * z - Pm[:, 0, 3]
+    ry = xy[..., 1] * d - Pm[:, 1, 2] * z - Pm[:, 1, 3]
+    a, b, c, e = Pm[:, 0, 0], Pm[:, 0, 1], Pm[:, 1, 0], Pm[:, 1, 1]
+    det = a * e - b * c
+    x = (e * rx - b * ry) / det
+    y = (a * ry - c * rx) / det
+    pos = torch.stack((x, y, z), dim=1).reshape(B, 3, H, W)
     return torch.where(mask, pos, torch.zeros_like(pos)).to(out_dtype)
 
 

@@ -443,3 +443,14 @@ def test_half_inputs_of_bilateral_and_temporal_are_computed_in_float32(dtype):
     assert new.dtype == dtype and valid.any() and bool(torch.isfinite(new).all())
     g, = torch.autograd.grad(new.float().sum(), hist)
     assert g.dtype == dtype and bool(torch.isfinite(g).all())
+
+
+def test_empty_images_and_singular_views_raise_typed_errors():
+    """Reliability #9 (fuzz): zero-size images and a singular current view name the argument."""
+    for fn in (blur_4tap, box_blur_4x4):
+        with pytest.raises(ValueError, match=r"^ao: expected B, H, W >= 1"):
+            fn(torch.zeros(2, 1, 0, 5))
+    gb0, gb1 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 5, 6)), _planes_gbuffer(_cam((0.4, 0.1, 6.0), 5, 6))
+    ao = _rand(1, 1, 5, 6, seed=8)
+    with pytest.raises(ValueError, match=r"^view: expected invertible"):
+        temporal_accumulate(ao, ao, gb1, gb0.camera, gb0.depth, view=torch.zeros(1, 4, 4, dtype=ao.dtype))

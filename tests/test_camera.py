@@ -122,3 +122,26 @@ def test_convention_helpers_raise_typed_errors():
         look_at_view(e, torch.tensor([[0.0, 1.0, 0.0]]), torch.tensor([[0.0, 2.0, 0.0]]))
     with pytest.raises(ValueError, match="xy_ndc"):
         ndc_to_grid(torch.zeros(3))
+
+
+def test_hostile_camera_arguments_raise_typed_errors_naming_them():
+    """Reliability #9 (fuzz): a singular view, NaN/str field of view, tensor near/far."""
+    P = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4).proj
+    with pytest.raises(ValueError, match=r"^view: expected invertible"):
+        Camera(view=torch.zeros(4, 4), proj=P, width=4, height=4)
+    far_away = torch.eye(4)
+    far_away[:3, 3] = torch.tensor([700.0, -300.0, 1200.0])  # a translation far from the origin is fine
+    assert Camera(view=far_away, proj=P, width=4, height=4).eye.abs().max() > 1000
+    args = ((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    with pytest.raises(ValueError, match=r"^fov_y: expected degrees"):
+        Camera.look_at(*args, float("nan"), 4, 4)
+    with pytest.raises(TypeError, match=r"^fov_y: "):
+        Camera.look_at(*args, "60", 4, 4)
+    with pytest.raises(TypeError, match=r"^far: expected a float"):
+        Camera.look_at(*args, 60.0, 4, 4, far=torch.tensor([10.0, 20.0]))
+    with pytest.raises(ValueError, match=r"^near/far"):
+        Camera.look_at(*args, 60.0, 4, 4, far=float("inf"))
+    infinite_far = P.clone()
+    infinite_far[0, 2, 2] = -1.0  # lim far → inf of gluPerspective
+    near, far = Camera(view=torch.eye(4), proj=infinite_far, width=4, height=4).near_far
+    assert float(far) == math.inf and abs(float(near) - 0.05) < 1e-4  # documented: far = inf

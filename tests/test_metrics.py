@@ -117,3 +117,18 @@ def test_bad_input():
         ssim_loss(p, t, m, window_size=4)
     with pytest.raises(ValueError, match="mask"):
         masked_mean(p, m[:, :, :-1])
+
+
+def test_rmse_gradient_is_finite_at_zero_error():
+    """Reliability #9 (fuzz): sqrt has no derivative at 0; rmse's gradient there is 0, not NaN."""
+    from ssao_torch.metrics import rmse
+
+    t = torch.rand(1, 1, 4, 5)
+    p = t.clone().requires_grad_()
+    m = torch.ones(1, 1, 4, 5, dtype=torch.bool)
+    r = rmse(p, t, m)
+    r.backward()
+    assert float(r.detach()) == 0.0 and bool(torch.isfinite(p.grad).all()) and float(p.grad.abs().max()) == 0.0
+    p2 = (t + 0.1).requires_grad_()
+    rmse(p2, t, m).backward()
+    torch.testing.assert_close(p2.grad, torch.full_like(t, 1 / 20))  # d sqrt(mean(e²)) / dp = e / (N · rmse)

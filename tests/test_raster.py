@@ -591,3 +591,18 @@ def test_size_guard_refuses_huge_images_fast_and_env_var_overrides(monkeypatch):
     # a graph (vertices that require grad) costs more and is estimated so
     mv = Mesh(mesh.vertices.clone().requires_grad_(), mesh.faces)
     assert _raster_bytes(mv, cam, 1 << 22, gbuffer=True) > need
+
+
+def test_hostile_fragments_and_chunk_sizes_raise_typed_errors():
+    """Reliability #9 (fuzz): Fragments check their fields; an absurd chunk_size is refused."""
+    sc = load_scene("cornell_box")
+    cam = sc.camera(8, 6, views=[0])
+    frag = rasterize_fragments(sc.mesh, cam)
+    with pytest.raises(TypeError, match=r"^fragments\.face_id: expected an integer or bool tensor"):
+        Fragments(face_id=frag.face_id.double(), bary=frag.bary, mask=frag.mask)
+    with pytest.raises(TypeError, match=r"^fragments\.mask: expected a bool tensor"):
+        Fragments(face_id=frag.face_id, bary=frag.bary, mask=frag.mask.float())
+    with pytest.raises(ValueError, match=r"^fragments\.bary: expected shape"):
+        Fragments(face_id=frag.face_id, bary=frag.bary[:, :2], mask=frag.mask)
+    with pytest.raises(ValueError, match=r"^chunk_size: expected an int >= 1024 and < 281474976710656"):
+        rasterize(sc.mesh, cam, chunk_size=2 ** 70)

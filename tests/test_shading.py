@@ -428,3 +428,32 @@ def test_nan_on_covered_pixels_is_refused():
         args[name] = bad
         with pytest.raises(ValueError, match=rf"^{name}: expected finite values"):
             shade(args["position"], args["normal"], args["ao"], lights, albedo=args["albedo"])
+
+
+def test_hostile_shading_arguments_and_background_nan_gradients():
+    """Reliability #9 (fuzz): arguments of the wrong type are named; NaN on background pixels of
+    ``ao``/``albedo`` reaches no gradient (it used to, as 0 · NaN, through the fused 4-tap)."""
+    box = [[0.0, 0.0, 0.0], [10.0, 5.0, 4.0]]
+    with pytest.raises(TypeError, match=r"^radius: expected a range"):
+        random_lights(2, box, radius=3.0)
+    with pytest.raises(ValueError, match=r"^saturation: expected a range within \[0, 1\]"):
+        random_lights(2, box, saturation=(1.0, 1e30))
+    with pytest.raises(TypeError, match=r"^bounds: "):
+        random_lights(2, None)
+    with pytest.raises(TypeError, match=r"^margin: "):
+        random_lights(2, box, margin="0.1")
+    with pytest.raises(TypeError, match=r"^exposure: expected a float"):
+        tone_map(torch.ones(1, 3, 2, 2), exposure=[0.5])
+    with pytest.raises(ValueError, match=r"^exposure: expected a scalar"):
+        tone_map(torch.ones(1, 3, 2, 2), exposure=torch.ones(2))
+    pos, n, ao, albedo = _surface(B=1, H=5, W=6, seed=4)
+    with pytest.raises(TypeError, match=r"^ambient: "):
+        shade(pos, n, ao, _lights(2), ambient=None)
+    mask = torch.ones(1, 1, 5, 6, dtype=torch.bool)
+    mask[..., 2, 3] = False
+    nan = torch.tensor(float("nan"), dtype=pos.dtype)
+    a = torch.where(mask, ao, nan).requires_grad_()
+    alb = torch.where(mask, albedo, nan).requires_grad_()
+    out = shade(pos, n, a, _lights(3), albedo=alb, mask=mask, ao_blur="4tap")
+    out.sum().backward()
+    assert bool(torch.isfinite(out).all()) and bool(torch.isfinite(a.grad).all()) and bool(torch.isfinite(alb.grad).all())

@@ -820,3 +820,33 @@ def test_half_inputs_are_computed_in_float32_with_finite_gradients(dtype):
     rec = position_from_depth(-pos[:, 2:3], P, mask)
     assert rec.dtype == dtype
     torch.testing.assert_close(rec.float(), pos.float(), rtol=2e-2, atol=2e-2)
+
+
+def test_position_from_depth_with_a_far_plane_at_infinity_and_other_hostile_projs():
+    """Reliability #9 (fuzz): unprojecting NDC z = +1 of an infinite-far perspective divided by
+    zero (every output NaN); the 2×2 solve is exact there. A proj whose image axes ignore x/y and
+    a kernel with more than MAX_SAMPLES samples are refused."""
+    from ssao_torch.kernel import MAX_SAMPLES
+
+    pos, nrm, mask, P = room(H=6, W=8)
+    inf_far = P.clone()
+    inf_far[0, 2, 2] = -1.0
+    inf_far[0, 2, 3] = -2 * 0.1
+    rec = position_from_depth(-pos[:, 2:3], inf_far, mask)
+    torch.testing.assert_close(rec, pos, rtol=0, atol=1e-12)  # x, y only depend on rows 0, 1 and w
+    assert bool(torch.isfinite(ssao(pos, nrm, inf_far, mask=mask, samples=4)).all())
+    skew = P.clone()
+    skew[0, 0, :2] = torch.tensor([1.0, 2.0])
+    skew[0, 1, :2] = torch.tensor([0.5, 1.0])  # rank-1 2×2 block: x_ndc and y_ndc see one direction
+    with pytest.raises(ValueError, match=r"^proj: expected a non-singular"):
+        position_from_depth(-pos[:, 2:3], skew, mask)
+    import time
+
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"^samples: expected an int in \[1, 1048576\]"):
+        ssao(pos, nrm, P, samples=2 ** 40)
+    with pytest.raises(ValueError, match=r"^samples: "):
+        SSAO(samples=MAX_SAMPLES + 1)
+    with pytest.raises(ValueError, match=r"^kernel: expected at most 1048576 samples"):
+        ssao(pos, nrm, P, kernel=torch.zeros(1, 3, dtype=F64).expand(MAX_SAMPLES + 1, 3))
+    assert time.perf_counter() - t0 < 1.0
