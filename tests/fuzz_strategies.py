@@ -53,6 +53,20 @@ class FuzzFailure(AssertionError):
 _MISSING = object()
 
 
+class Build:
+    """An argument built inside the call (``cls(**fields)``), so that the constructor's own checks
+    are part of what is fuzzed (e.g. a GBuffer or Fragments of mutated fields)."""
+
+    def __init__(self, cls, **fields):
+        self.cls, self.fields = cls, fields
+
+    def make(self):
+        return self.cls(**self.fields)
+
+    def __repr__(self) -> str:
+        return f"{self.cls.__name__}(...)"
+
+
 # ----------------------------------------------------------------------------------------------
 # the call record and the property checker
 # ----------------------------------------------------------------------------------------------
@@ -71,8 +85,8 @@ def _describe(v) -> str:
         elif v.numel() and v.numel() <= 4:
             s += f"{v.tolist()}"
         return s
-    if isinstance(v, (Mesh, Camera, GBuffer, Fragments, PointLights)):
-        return type(v).__name__
+    if isinstance(v, (Mesh, Camera, GBuffer, Fragments, PointLights, Build)):
+        return repr(v) if isinstance(v, Build) else type(v).__name__
     if isinstance(v, (list, tuple)) and len(v) > 4:
         return f"{type(v).__name__}[{len(v)}]"
     if isinstance(v, np.ndarray):
@@ -166,7 +180,8 @@ def check_call(call: Call) -> str:
     if currently_in_test_context():
         note(call.summary())
     try:
-        out = call.fn(*call.args, **call.kwargs)
+        kwargs = {k: v.make() if isinstance(v, Build) else v for k, v in call.kwargs.items()}
+        out = call.fn(*call.args, **kwargs)
     except (ValueError, TypeError) as e:
         msg = str(e)
         if call.valid:
@@ -769,7 +784,9 @@ def build_temporal(draw) -> Call:
     view = torch.eye(4, dtype=dtype).expand(B, 4, 4).contiguous()
     cam = Camera(view=view, proj=gb["proj"], width=W, height=H)
     gbuf = GBuffer(position=gb["position"], normal=gb["normal"], depth=gb["depth"], mask=gb["mask"],
-                   face_id=torch.where(gb["mask"], 0, -1), bary=torch.zeros(B, 3, H, W, dtype=dtype), camera=cam)
+                   face_id=torch.where(gb["mask"], 0, -1), camera=cam,
+                   bary=torch.where(gb["mask"], torch.tensor([1.0, 0.0, 0.0], dtype=dtype).view(1, 3, 1, 1),
+                                    torch.zeros((), dtype=dtype)))
     prev_view = torch.eye(4, dtype=dtype).expand(B, 4, 4).clone()
     prev_view[:, 0, 3] = draw(st.sampled_from([0.0, 0.05, 0.3]))
     pvp = gb["proj"] @ prev_view
@@ -805,15 +822,15 @@ def build_temporal(draw) -> Call:
                 kw[t], d = mutate_pytype(draw, None)
             elif kind == "position_nonfinite":
                 p, d = mutate_nonfinite(draw, gbuf.position, gbuf.mask if bool(gbuf.mask.any()) else None)
-                kw[t] = GBuffer(**{**gbuf.__dict__, "position": p})
+                kw[t] = Build(GBuffer, **{**gbuf.__dict__, "position": p})
             elif kind == "position_shape":
                 p, d = mutate_shape(draw, gbuf.position)
-                kw[t] = GBuffer(**{**gbuf.__dict__, "position": p})
+                kw[t] = Build(GBuffer, **{**gbuf.__dict__, "position": p})
             elif kind == "mask_shape":
                 mm, d = mutate_shape(draw, gbuf.mask)
-                kw[t] = GBuffer(**{**gbuf.__dict__, "mask": mm})
+                kw[t] = Build(GBuffer, **{**gbuf.__dict__, "mask": mm})
             else:
-                kw[t], d = GBuffer(**{**gbuf.__dict__, "camera": None}), "camera None"
+                kw[t], d = Build(GBuffer, **{**gbuf.__dict__, "camera": None}), "camera None"
                 kw["view"] = None
                 call.names.add("view")
             call.mutated(f"gbuffer: {kind} {d}", "gbuffer", "ao")
@@ -1175,19 +1192,21 @@ def build_interpolate(draw) -> Call:
                 f[0, 0] = V if kind == "out_of_range" else -1
                 kw["faces"] = f
                 call.mutated(f"faces: {kind}", "faces")
-        else:
+        else:   # a Fragments built inside the call (its own checks are fuzzed too), or not a Fragments
             kind = draw(st.sampled_from(["pytype", "bary_shape", "face_id_range", "face_id_dtype"]))
             if kind == "pytype":
                 kw[t], d = mutate_pytype(draw, None)
             elif kind == "bary_shape":
                 b, d = mutate_shape(draw, frag.bary)
-                kw[t] = Fragments(face_id=frag.face_id, bary=b, mask=frag.mask)
+                kw[t] = Build(Fragments, face_id=frag.face_id, bary=b, mask=frag.mask)
             elif kind == "face_id_range":
                 fid = frag.face_id.clone().reshape(-1)
                 fid[0] = mesh.num_faces + 5
-                kw[t], d = Fragments(face_id=fid.view_as(frag.face_id), bary=frag.bary, mask=frag.mask), "face_id >= F"
+                kw[t], d = Build(Fragments, face_id=fid.view_as(frag.face_id), bary=frag.bary, mask=frag.mask), \
+                    "face_id >= F"
             else:
-                kw[t], d = Fragments(face_id=frag.face_id.double(), bary=frag.bary, mask=frag.mask), "float face_id"
+                kw[t], d = Build(Fragments, face_id=frag.face_id.double(), bary=frag.bary, mask=frag.mask), \
+                    "float face_id"
             call.mutated(f"fragments: {kind} {d}", "fragments", "attr")
     call.outputs = lambda out: [(out, frag.mask)]
     kw["attr"] = grad_leaf(kw["attr"])
@@ -1214,13 +1233,14 @@ def build_reference_ao(draw) -> Call:
             if kind == "pytype":
                 kw[t], d = mutate_pytype(draw, None)
             elif kind == "other_mesh":
-                tri = Mesh(torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=mesh.vertices.dtype),
-                           torch.tensor([[0, 1, 2]]))
+                tri = Build(Mesh, vertices=torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]],
+                                                        dtype=mesh.vertices.dtype), faces=torch.tensor([[0, 1, 2]]))
                 kw[t], d = tri, "a different mesh (1 triangle) than the G-buffer's"
             elif kind == "moved_mesh":     # same faces, moved vertices: only a fingerprint can tell
-                kw[t], d = Mesh(mesh.vertices + 0.25, mesh.faces, mesh.vertex_normals), "the G-buffer's mesh, moved"
+                kw[t], d = Build(Mesh, vertices=mesh.vertices + 0.25, faces=mesh.faces,
+                                 vertex_normals=mesh.vertex_normals), "the G-buffer's mesh, moved"
             else:
-                kw[t], d = Mesh(mesh.vertices, mesh.faces), "no vertex_normals"
+                kw[t], d = Build(Mesh, vertices=mesh.vertices, faces=mesh.faces), "no vertex_normals"
                 if kw["normals"] != "shading":
                     continue
             call.mutated(f"mesh: {d}", "mesh", "gbuffer", "normals")
@@ -1249,7 +1269,7 @@ def build_reference_ao(draw) -> Call:
                 else:
                     f["camera"] = None
                     call.names.add("camera")
-                kw[t], d = GBuffer(**f), kind
+                kw[t], d = Build(GBuffer, **f), kind
             call.mutated(f"gbuffer: {d}", "gbuffer")
         elif t in ("max_distance", "offset"):
             kw[t], d = bad_scalar(draw, B)
@@ -1269,10 +1289,10 @@ def build_reference_ao(draw) -> Call:
                 if kw[t] is None:
                     continue
             elif kind == "size":
-                kw[t], d = Camera(view=cam.view, proj=cam.proj, width=W + 1, height=H), "width + 1"
+                kw[t], d = Build(Camera, view=cam.view, proj=cam.proj, width=W + 1, height=H), "width + 1"
             else:
-                kw[t], d = Camera(view=cam.view[:1].expand(B + 1, 4, 4), proj=cam.proj[:1].expand(B + 1, 4, 4),
-                                  width=W, height=H), "batch + 1"
+                kw[t], d = Build(Camera, view=cam.view[:1].expand(B + 1, 4, 4), proj=cam.proj[:1].expand(B + 1, 4, 4),
+                                 width=W, height=H), "batch + 1"
             call.mutated(f"camera: {d}", "camera")
     return call
 
