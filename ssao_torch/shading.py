@@ -213,7 +213,7 @@ def random_lights(n: int, bounds, seed: int = 0, *, intensity: tuple[float, floa
         raise TypeError(f"margin: expected a float in [0, 0.5), got {type(margin).__name__}")
     if not (0 <= margin < 0.5):
         raise ValueError(f"margin: expected 0 <= margin < 0.5, got {margin!r}")
-    g = torch.Generator().manual_seed(int(seed))
+    g = torch.Generator().manual_seed(check_int(seed, "seed", minimum=-(2 ** 63), below=2 ** 64))
     size = b[1] - b[0]
     lo, hi = b[0] + margin * size, b[1] - margin * size
     u = torch.rand(n, 3, generator=g, dtype=torch.float64)
