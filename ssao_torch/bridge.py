@@ -325,8 +325,7 @@ class TorchResidualBridge:
         self.n_nonfinite = 0
         self._nonfinite_seen = False
         self.last_error: BaseException | None = None
-        self._in_torch = False  # inside the torch evaluation of a callback (see _interrupt_guard)
-        self._sigint_pending = False  # a Ctrl-C arrived outside it during solve()
+        self._sigint_pending = False  # a Ctrl-C arrived during solve() (see _interrupt_guard)
         self._solvers: dict[tuple, Callable] = {}
 
         P, N = self.n_params, self.n_residuals
@@ -460,14 +459,11 @@ class TorchResidualBridge:
             raise KeyboardInterrupt
 
     def _run_torch(self, fn, *a, **kw):
-        # the torch evaluation proper: a Ctrl-C in here raises at once (see _interrupt_guard)
+        # one torch evaluation between two safe points for a deferred Ctrl-C (see _interrupt_guard)
         self._check_interrupt()
-        self._in_torch = True
-        try:
-            return fn(*a, **kw)
-        finally:
-            self._in_torch = False
-            self._check_interrupt()
+        out = fn(*a, **kw)
+        self._check_interrupt()
+        return out
 
     def _primal_callback(self, x, args):
         try:
@@ -555,33 +551,21 @@ class _DropReraised(logging.Filter):
         return not (exc is not None and exc is self.bridge.last_error)
 
 
-def _raisable(frame) -> bool:
-    """Whether a ``KeyboardInterrupt`` raised in ``frame`` reaches its caller: not inside a gc
-    callback or a ``__del__``, where Python would print it as "Exception ignored" and drop it."""
-    import gc
-
-    hooks = {getattr(cb, "__code__", None) for cb in gc.callbacks}
-    while frame is not None:
-        if frame.f_code in hooks or frame.f_code.co_name == "__del__":
-            return False
-        frame = frame.f_back
-    return True
-
-
 @contextlib.contextmanager
 def _interrupt_guard(bridge: "TorchResidualBridge"):
-    """What :func:`solve` runs the jitted solve under, so that Ctrl-C always ends it as a plain
-    ``KeyboardInterrupt`` with no traceback printed.
+    """What :func:`solve` runs under, so that Ctrl-C always ends it as a plain
+    ``KeyboardInterrupt``, with no traceback printed or logged.
 
     The callbacks run on the calling (main) thread, inside XLA. A ``KeyboardInterrupt`` raised in
-    the torch evaluation is caught by the callback, recorded in ``last_error`` and re-raised by
-    :func:`solve` after XLA has unwound (and JAX's log of it is dropped, :class:`_DropReraised`).
-    But Python runs the SIGINT handler at the next bytecode, and when the signal arrives while XLA
-    itself runs, that bytecode is in JAX's callback machinery, outside the callback: the
-    interrupt would come back as a ``JaxRuntimeError`` with a logged traceback. So while the solve
-    runs (main thread, default handler only) SIGINT raises at once inside the torch evaluation
-    (unless that bytecode is a gc callback or ``__del__``, see :func:`_raisable`) and is otherwise
-    deferred to the end of the current evaluation, the next callback entry or the end of the solve.
+    a callback is recorded in ``last_error`` and re-raised by :func:`solve` once XLA has unwound
+    (JAX's log of it is dropped, :class:`_DropReraised`). But Python raises the default handler's
+    ``KeyboardInterrupt`` at whatever bytecode runs next: in JAX's callback machinery (outside
+    our callback, so it came back as a ``JaxRuntimeError`` with a logged traceback), in a gc
+    callback (printed as "Exception ignored" and *lost*: the solve ran on) or in the middle of a
+    first-call compile (a ``SystemError``). So while the solve runs (main thread, default handler
+    only) the first SIGINT only sets a flag, which raises at the next safe point: the end of the
+    current torch evaluation, the next callback, or the end of the solve. A second SIGINT raises at
+    once.
     """
     flt = _DropReraised(bridge)
     jax_log = logging.getLogger("jax._src.callback")
@@ -590,9 +574,9 @@ def _interrupt_guard(bridge: "TorchResidualBridge"):
     if (threading.current_thread() is threading.main_thread()
             and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
         def on_sigint(signum, frame):
-            bridge._sigint_pending = True
-            if bridge._in_torch and _raisable(frame):
+            if bridge._sigint_pending:  # pressed again: don't wait for the evaluation to finish
                 raise KeyboardInterrupt
+            bridge._sigint_pending = True
 
         old = signal.signal(signal.SIGINT, on_sigint)
     try:
@@ -711,49 +695,47 @@ def solve(
     x0_np = _as_vector(x0, "x0", bridge.n_params)
     args_np = _as_vector(args, "args", bridge.n_args)
     x0_t, args_t = torch.from_numpy(x0_np).to(bridge.device), torch.from_numpy(args_np).to(bridge.device)
-    # typed errors for a bad residual output at x0 before anything is traced (primal only: the
-    # solver's first step computes J at x0 anyway; Jacobian errors are re-raised from the solve).
-    bridge._eval_torch(x0_t, args_t)
-
-    run = bridge._solver_fn(method, float(rtol), float(atol), max_steps)
-    calls0, jac0, nonfinite0 = bridge.n_calls, bridge.n_jac_calls, bridge.n_nonfinite
-    h0 = np.eye(bridge.n_params)
-    if method == "bfgs" and hessian_init == "gauss_newton":
-        bridge.n_jac_calls += 1
-        _, jac = bridge._jac_torch(x0_t, args_t)
-        h0 = gauss_newton_inverse_hessian(bridge._to_numpy(jac))
     bridge.last_error = None
-    bridge._sigint_pending = interrupted = False
-    t0 = time.perf_counter()
-    try:
-        with _interrupt_guard(bridge):
+    bridge._sigint_pending = False
+    with _interrupt_guard(bridge):  # a Ctrl-C from here on ends the solve as a plain KeyboardInterrupt
+        try:
+            # typed errors for a bad residual output at x0 before anything is traced (primal only:
+            # the solver's first step computes J at x0 anyway; Jacobian errors are re-raised).
+            bridge._run_torch(bridge._eval_torch, x0_t, args_t)
+            run = bridge._solver_fn(method, float(rtol), float(atol), max_steps)
+            calls0, jac0, nonfinite0 = bridge.n_calls, bridge.n_jac_calls, bridge.n_nonfinite
+            h0 = np.eye(bridge.n_params)
+            if method == "bfgs" and hessian_init == "gauss_newton":
+                bridge.n_jac_calls += 1
+                _, jac = bridge._run_torch(bridge._jac_torch, x0_t, args_t)
+                h0 = gauss_newton_inverse_hessian(bridge._to_numpy(jac))
+            t0 = time.perf_counter()
             try:
                 cpu = jax.devices("cpu")[0]  # committed inputs: the jitted solve runs on the CPU backend
                 x0_j, args_j, h0_j = (jax.device_put(a, cpu) for a in (x0_np, args_np, h0))
                 value, result_idx, steps = jax.block_until_ready(run(x0_j, args_j, h0_j))
-            finally:
-                interrupted, bridge._sigint_pending = bridge._sigint_pending, False
-            if interrupted:  # a Ctrl-C after the last callback
-                raise KeyboardInterrupt
-    except Exception as exc:
-        err, bridge.last_error = bridge.last_error, None
-        if err is not None:
-            raise err from exc
-        if interrupted or "KeyboardInterrupt" in str(exc):
-            raise KeyboardInterrupt from exc  # an interrupt that XLA passed on as its own error
-        raise
-    wall = time.perf_counter() - t0
+            except Exception as exc:
+                err, bridge.last_error = bridge.last_error, None
+                if err is not None:
+                    raise err from exc
+                if bridge._sigint_pending or "KeyboardInterrupt" in str(exc):
+                    raise KeyboardInterrupt from exc  # an interrupt that XLA passed on as its own error
+                raise
+            wall = time.perf_counter() - t0
+            bridge._check_interrupt()  # a Ctrl-C after the last callback
 
-    x = np.array(value, dtype=np.float64)
-    steps = int(steps)
-    n_nonfinite = bridge.n_nonfinite - nonfinite0
-    result = _RESULT_NAMES.get(int(result_idx), f"unknown({int(result_idx)})")
-    reason = optx.RESULTS._index_to_message[int(result_idx)] if int(result_idx) in _RESULT_NAMES else ""
-    loss = math.nan
-    if np.isfinite(x).all():
-        with torch.no_grad():
-            r = bridge.residual(torch.from_numpy(x.copy()).to(bridge.device), torch.from_numpy(args_np).to(bridge.device))
-        loss = 0.5 * float((r.detach().to(torch.float64) ** 2).sum())
+            x = np.array(value, dtype=np.float64)
+            steps = int(steps)
+            n_nonfinite = bridge.n_nonfinite - nonfinite0
+            result = _RESULT_NAMES.get(int(result_idx), f"unknown({int(result_idx)})")
+            reason = optx.RESULTS._index_to_message[int(result_idx)] if int(result_idx) in _RESULT_NAMES else ""
+            loss = math.nan
+            if np.isfinite(x).all():
+                with torch.no_grad():
+                    r = bridge._run_torch(bridge.residual, torch.from_numpy(x.copy()).to(bridge.device), args_t)
+                loss = 0.5 * float((r.detach().to(torch.float64) ** 2).sum())
+        finally:
+            bridge._sigint_pending = False
     if not math.isfinite(loss) and result == "successful":
         # optimistix only checks the iterate; a non-finite final loss is a failure, never silent.
         result = "nonfinite"

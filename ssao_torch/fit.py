@@ -83,10 +83,13 @@ turns it back into a plain ``KeyboardInterrupt``).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
 import platform
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -353,6 +356,7 @@ class _Recorder:
         self.t0 = time.perf_counter() - t_offset
         self.step = 0
         self.callback = callback
+        self.interrupt_pending = False  # a Ctrl-C, deferred by _deferred_sigint
 
     def elapsed(self) -> float:
         return time.perf_counter() - self.t0
@@ -361,6 +365,37 @@ class _Recorder:
         self.history.append({"eval": len(self.history) + 1, "time_s": self.elapsed(), "loss": float(loss),
                              "tau": float(tau), "theta": [float(x) for x in theta.detach().double().cpu()],
                              "kind": kind, "step": self.step})
+        self.check_interrupt()  # every evaluation, on every path, is a safe point for Ctrl-C
+
+    def check_interrupt(self) -> None:
+        if self.interrupt_pending:
+            raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _deferred_sigint(rec: _Recorder):
+    """While the optimisation runs (main thread, default handler only), the first Ctrl-C only sets
+    ``rec.interrupt_pending``; it raises ``KeyboardInterrupt`` at the next safe point — after the
+    current SSAO evaluation is recorded (:meth:`_Recorder.add`, also inside the optimistix bridge's
+    callbacks) or after the current step — which :func:`fit` turns into ``status="interrupted"``.
+    Python's own handler raises at whatever bytecode runs next: inside JAX's callback machinery
+    (a ``JaxRuntimeError`` with a logged traceback), in a gc callback ("Exception ignored", and the
+    interrupt is lost) or half-way through writing a checkpoint. A second Ctrl-C raises at once."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+
+    def on_sigint(signum, frame):
+        if rec.interrupt_pending:
+            raise KeyboardInterrupt
+        rec.interrupt_pending = True
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 class CheckpointError(ValueError):
@@ -528,30 +563,33 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
 
     def ck(step, theta_, extra=None, *, save=True):
         live.update(step=step, theta=theta_.detach().clone(), extra=extra)
-        if not save:
-            return
-        s = {"theta": [float(x) for x in theta_.detach().double().cpu()], "step": step, "history": history,
-             "fingerprint": _fit_fingerprint(cfg), "wall_time_s": rec.elapsed(), "messages": messages,
-             "optimizer": opt, "params": list(space.fitted)}
-        if extra:
-            s.update(extra)
-        _save_checkpoint(ckpt, s)
+        if save:
+            s = {"theta": [float(x) for x in theta_.detach().double().cpu()], "step": step, "history": history,
+                 "fingerprint": _fit_fingerprint(cfg), "wall_time_s": rec.elapsed(), "messages": messages,
+                 "optimizer": opt, "params": list(space.fitted)}
+            if extra:
+                s.update(extra)
+            _save_checkpoint(ckpt, s)
+        rec.check_interrupt()  # after each step / stage: a safe point for Ctrl-C
 
     try:
-        if state is None and cfg.fit.init_grid:
-            theta = _grid_start(cfg, space, train, rec).to(dtype=dtype, device=theta0.device)
-            live["theta"] = theta.clone()
-        if opt == "adam":
-            steps_done = _run_adam(cfg, space, views, theta, start_step, state, rec, bar, ck)
-        elif opt == "lbfgs":
-            steps_done = _run_lbfgs(cfg, space, views, theta, start_step, rec, bar, ck)
-        else:
-            steps_done = _run_bridge(cfg, space, views, theta, start_step, rec, bar, ck, messages)
+        with _deferred_sigint(rec):
+            if state is None and cfg.fit.init_grid:
+                theta = _grid_start(cfg, space, train, rec).to(dtype=dtype, device=theta0.device)
+                live["theta"] = theta.clone()
+            if opt == "adam":
+                steps_done = _run_adam(cfg, space, views, theta, start_step, state, rec, bar, ck)
+            elif opt == "lbfgs":
+                steps_done = _run_lbfgs(cfg, space, views, theta, start_step, rec, bar, ck)
+            else:
+                steps_done = _run_bridge(cfg, space, views, theta, start_step, rec, bar, ck, messages)
+            rec.check_interrupt()
     except KeyboardInterrupt:
         status = "interrupted"
         log.warning("interrupted after %d evaluations: keeping the best parameters so far", len(history))
     finally:
         bar.close()
+        rec.interrupt_pending = False  # handled: the final checkpoint below must not raise again
     wall = rec.elapsed()
     # selection among candidates by the hard training loss (start, last iterate, best at the last tau)
     dev = train.reference.device

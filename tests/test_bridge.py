@@ -546,11 +546,62 @@ def test_keyboard_interrupt_in_a_callback_is_a_plain_keyboard_interrupt(method, 
     assert sol.success and np.allclose(sol.x, ROSEN_OPT, atol=1e-5)
 
 
-@pytest.mark.skipif(threading.current_thread() is not threading.main_thread(), reason="signals need the main thread")
+MAIN_THREAD = pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
+                                 reason="signals need the main thread")
+
+
+@MAIN_THREAD
+@pytest.mark.parametrize("method", ["levenberg_marquardt", "bfgs"])
+@pytest.mark.parametrize("where", ["residual", "gc_callback", "twice"])
+def test_sigint_is_deferred_to_a_safe_point(method, where, caplog, capsys, monkeypatch):
+    """A SIGINT during the solve raises at the next safe point (the end of the torch evaluation),
+    also when Python would run the handler inside a gc callback (where a KeyboardInterrupt is
+    "ignored" and lost); a second SIGINT raises at once."""
+    import gc
+
+    state = {"calls": 0, "after": 0, "gc": False}
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: unraisable.append(u))
+
+    def on_gc(phase, info):
+        if state["gc"]:
+            state["gc"] = False
+            signal.raise_signal(signal.SIGINT)
+
+    def res(x, args):
+        state["calls"] += 1
+        if state["calls"] == 4:
+            if where == "gc_callback":
+                state["gc"] = True
+                gc.collect()
+            else:
+                signal.raise_signal(signal.SIGINT)
+                if where == "twice":
+                    signal.raise_signal(signal.SIGINT)  # raises here
+            state["after"] += 1
+        return rosen_residual(x, args)
+
+    gc.callbacks.append(on_gc)
+    try:
+        b = TorchResidualBridge(res, 2, 2, 2)
+        handler = signal.getsignal(signal.SIGINT)
+        with pytest.raises(KeyboardInterrupt):
+            solve(b, [-1.2, 1.0], ROSEN_ARGS, method=method, max_steps=200)
+    finally:
+        gc.callbacks.remove(on_gc)
+    assert state["after"] == (0 if where == "twice" else 1)  # deferred: the evaluation finished first
+    assert signal.getsignal(signal.SIGINT) is handler and not unraisable
+    _assert_nothing_logged(caplog, capsys)
+    sol = solve(b, [-1.2, 1.0], ROSEN_ARGS, method=method, rtol=1e-10, atol=1e-12, max_steps=500)
+    assert sol.success
+
+
+@MAIN_THREAD
 @pytest.mark.parametrize("method", ["levenberg_marquardt", "bfgs"])
 def test_real_sigint_during_a_solve(method, caplog, capsys):
-    """A real SIGINT at varying moments of a long solve (inside and outside the torch evaluation)
-    always ends it as a plain KeyboardInterrupt, with nothing logged; the handler is restored."""
+    """A real SIGINT (from another thread) at varying moments of a long solve — first-call tracing
+    and compiling included — always ends it as a plain KeyboardInterrupt, with nothing logged; the
+    handler is restored."""
     k = {"n": 0}
 
     def res(x, args):  # never converges (the target moves every call); slow enough to be interrupted

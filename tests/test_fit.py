@@ -10,6 +10,8 @@ import json
 import logging
 import math
 import pickle
+import signal
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -586,17 +588,29 @@ def _no_traceback(capsys, caplog):
 
 
 CTRL_C = ["adam", "lbfgs", "levenberg_marquardt", "gauss_newton", "bfgs"]
+MAIN_THREAD = pytest.mark.skipif(threading.current_thread() is not threading.main_thread(),
+                                 reason="signals need the main thread")
 
 
+def _interrupt(how):
+    """A Ctrl-C: the KeyboardInterrupt itself, or a real SIGINT (handled by fit's deferral)."""
+    if how == "raise":
+        raise KeyboardInterrupt
+    signal.raise_signal(signal.SIGINT)
+
+
+@MAIN_THREAD
+@pytest.mark.parametrize("how", ["raise", "sigint"])
 @pytest.mark.parametrize("opt", CTRL_C)
-def test_ctrl_c_on_every_optimiser_path(tmp_path, cache, synthetic, opt, capsys, caplog):
+def test_ctrl_c_on_every_optimiser_path(tmp_path, cache, synthetic, opt, how, capsys, caplog):
     if opt in F.BRIDGE_OPTIMIZERS:
         pytest.importorskip("optimistix")
     cfg = _cfg(cache, optimizer=opt, steps=3, tau_stages=2)
     ds = Dataset(synthetic, None, {"cornell_box": 1.99}, {"cornell_box": float(synthetic.distance[0])})
+    handler = signal.getsignal(signal.SIGINT)
 
     def cb(step, theta):
-        raise KeyboardInterrupt
+        _interrupt(how)
 
     run = tmp_path / "run"
     res = F.run_fit(cfg, run, progress=False, callback=cb, dataset=ds, panels=False, hard_trace_points=2)
@@ -606,23 +620,30 @@ def test_ctrl_c_on_every_optimiser_path(tmp_path, cache, synthetic, opt, capsys,
     assert F._load_checkpoint(run / "checkpoint.pt", cfg)["status"] == "interrupted"
     assert all(math.isfinite(v) for v in res.values.values())
     assert info["metrics"]["fitted"]["train"]["loss"] <= info["metrics"]["baseline"]["train"]["loss"] + 1e-12
+    assert signal.getsignal(signal.SIGINT) is handler  # restored
     _no_traceback(capsys, caplog)
 
 
+@MAIN_THREAD
+@pytest.mark.parametrize("how", ["raise", "sigint"])
 @pytest.mark.parametrize("opt,at", [("levenberg_marquardt", 3), ("gauss_newton", 2), ("bfgs", 4)])
-def test_ctrl_c_inside_the_bridge_residual(tmp_path, cache, synthetic, monkeypatch, opt, at, capsys, caplog):
-    """A KeyboardInterrupt raised inside the residual evaluation (a jax pure_callback, through the
-    bridge's on_eval hook) ends the fit as "interrupted", with no traceback printed or logged."""
+def test_ctrl_c_inside_the_bridge_residual(tmp_path, cache, synthetic, monkeypatch, opt, at, how, capsys, caplog):
+    """A Ctrl-C inside the residual evaluation (a jax pure_callback; here through the bridge's
+    on_eval hook) ends the fit as "interrupted", with no traceback printed or logged."""
     pytest.importorskip("optimistix")
     cfg = _cfg(cache, optimizer=opt, steps=20, tau_stages=2)
     real_add = F._Recorder.add
     seen = {"n": 0}
 
     def add(self, *a, **k):
-        real_add(self, *a, **k)
         seen["n"] += 1
         if seen["n"] == at:
-            raise KeyboardInterrupt
+            if how == "sigint":  # deferred by fit: raised by the recorder after this evaluation
+                signal.raise_signal(signal.SIGINT)
+            else:
+                real_add(self, *a, **k)
+                raise KeyboardInterrupt
+        real_add(self, *a, **k)
 
     monkeypatch.setattr(F._Recorder, "add", add)
     ck = tmp_path / "c.pt"
