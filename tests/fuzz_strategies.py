@@ -262,7 +262,7 @@ def cast(t: torch.Tensor, dtype) -> torch.Tensor:
     if dtype == torch.bool:
         return t != 0
     if not dtype.is_floating_point and t.is_floating_point():
-        return torch.nan_to_num(t, 0.0, 0.0, 0.0).clamp(-1e6, 1e6).to(dtype)
+        return torch.nan_to_num(t.double(), 0.0, 0.0, 0.0).clamp(-1e6, 1e6).to(dtype)
     return t.to(dtype)
 
 
@@ -289,7 +289,7 @@ def _positions(draw, t: torch.Tensor, where) -> tuple[str, torch.Tensor]:
 def mutate_nonfinite(draw, t: torch.Tensor, where=None, label: str = "") -> tuple[torch.Tensor, str]:
     v = draw(st.sampled_from(NONFINITE))
     at, sel = _positions(draw, t, where)
-    return torch.where(sel, torch.tensor(v, dtype=t.dtype), t), f"{v} at {at}" + (f" ({label})" if label else "")
+    return torch.where(sel, torch.tensor(v).to(t.dtype), t), f"{v} at {at}" + (f" ({label})" if label else "")
 
 
 def mutate_extreme(draw, t: torch.Tensor) -> tuple[torch.Tensor, str]:
@@ -298,7 +298,7 @@ def mutate_extreme(draw, t: torch.Tensor) -> tuple[torch.Tensor, str]:
     if mode == "scale":
         return t * v, f"scaled by {v}"
     at, sel = _positions(draw, t, None)
-    return torch.where(sel, torch.tensor(v, dtype=t.dtype), t), f"{v} at {at}"
+    return torch.where(sel, torch.tensor(v).to(t.dtype), t), f"{v} at {at}"      # (inf in float16)
 
 
 def mutate_pytype(draw, t) -> tuple[Any, str]:
@@ -1149,8 +1149,9 @@ def build_rasterize(draw) -> Call:
         elif t == "view_proj":
             V = look_at_view(torch.tensor(e, dtype=torch.float64), torch.zeros(B, 3, dtype=torch.float64),
                              torch.tensor(u, dtype=torch.float64)).to(dtype)
-            P = perspective(torch.full((B,), 60.0, dtype=torch.float64), kw["width"] / kw["height"] if isinstance(
-                kw["width"], int) and isinstance(kw["height"], int) and kw["height"] > 0 else 1.0, 0.05, 100.0).to(dtype)
+            w, h = kw["width"], kw["height"]
+            ok = all(type(x) is int and 0 < x <= 16 for x in (w, h))
+            P = perspective(torch.full((B,), 60.0, dtype=torch.float64), w / h if ok else 1.0, 0.05, 100.0).to(dtype)
             kw["view"], kw["proj"] = V, P
             if draw(st.booleans()):
                 mutate_proj(draw, call, "proj", group=("view", "camera"))
