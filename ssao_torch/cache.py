@@ -13,20 +13,27 @@ files exist and parse, the JSON's key and fields equal the requested ones, the n
 the recorded digest, the arrays have the expected names, shapes and dtype, and every value is
 finite and in [0, 1]. A corrupt, tampered or mismatching entry is therefore never used silently:
 a ``UserWarning`` says why it was rejected. Writes are atomic (temporary file + ``os.replace``).
+
+:func:`cached_reference_ao` is :func:`~ssao_torch.reference.reference_ao` through this cache: the
+core op itself does no file I/O.
 """
 from __future__ import annotations
 
 import hashlib
 import io
 import json
+import math
+import os
+import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ._io import atomic_write_bytes
 
-__all__ = ["CACHE_FORMAT_VERSION", "make_key", "load_entry", "save_entry", "entry_paths"]
+__all__ = ["CACHE_FORMAT_VERSION", "make_key", "load_entry", "save_entry", "entry_paths", "cached_reference_ao"]
 
 CACHE_FORMAT_VERSION = 2
 _ARRAYS = ("ao", "stderr")
@@ -116,7 +123,7 @@ def save_entry(cache_dir, key: str, fields: dict, arrays: dict[str, np.ndarray],
 
     ``extra`` is stored in the JSON for humans (timings, ray counts) and not checked on load. Each
     file is written atomically; an ``OSError`` (unwritable folder, a file in the way, disk full)
-    propagates — :func:`~ssao_torch.reference.reference_ao` turns it into a warning.
+    propagates — :func:`cached_reference_ao` turns it into a warning.
     """
     npz_path, json_path = entry_paths(cache_dir, key)
     npz_path.parent.mkdir(parents=True, exist_ok=True)
@@ -129,3 +136,101 @@ def save_entry(cache_dir, key: str, fields: dict, arrays: dict[str, np.ndarray],
             "shapes": {k: list(np.shape(arrays[k])) for k in _ARRAYS}, "info": extra or {}}
     _atomic_write(json_path, json.dumps(meta, indent=1, sort_keys=True, allow_nan=True).encode())
     return npz_path
+
+
+# ----------------------------------------------------------------------------------------------
+# reference_ao through the cache
+# ----------------------------------------------------------------------------------------------
+
+def _hash_tensor(*ts: torch.Tensor) -> str:
+    h = hashlib.sha256()
+    for t in ts:
+        a = t.detach().cpu()
+        a = a.double() if a.is_floating_point() else a.long()
+        h.update(str(tuple(a.shape)).encode())
+        h.update(np.ascontiguousarray(a.numpy()).tobytes())
+    return h.hexdigest()
+
+
+def _reference_fields(mesh, gbuffer, cam, B, H, W, d, spp, seed, normals, sampler, offset) -> dict:
+    """The fields a reference entry's key is made from (everything the result depends on)."""
+    from .reference import SAMPLER_VERSION
+
+    fields = {
+        "what": "ssao_torch.reference_ao", "sampler_version": SAMPLER_VERSION, "mesh": mesh.content_hash(),
+        "camera": _hash_tensor(cam.view, cam.proj), "batch": B, "width": W, "height": H,
+        "gbuffer": _hash_tensor(gbuffer.face_id, gbuffer.bary),
+        "max_distance": "inf" if math.isinf(d) else repr(float(d)), "spp": spp, "seed": seed,
+        "normals": normals, "sampler": sampler, "offset": None if offset is None else repr(float(offset)),
+    }
+    if normals == "shading":
+        fields["vertex_normals"] = _hash_tensor(mesh.vertex_normals)
+    if normals == "gbuffer":
+        fields["gbuffer_normal"] = _hash_tensor(gbuffer.normal)
+    return fields
+
+
+def cached_reference_ao(mesh, gbuffer, max_distance, spp: int = 256, seed: int = 0, *, cache_dir,
+                        return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
+                        offset: float | None = None, camera=None, num_threads: int | None = None,
+                        chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None):
+    """:func:`~ssao_torch.reference.reference_ao` through the on-disk cache in ``cache_dir``.
+
+    Same arguments, checks and return values as ``reference_ao``, plus:
+
+    Args:
+        cache_dir: directory of the cache (a str or an ``os.PathLike``; created on the first
+            write); ``None`` computes without a cache (``stats["cache"] == "off"``). The key
+            hashes the mesh, camera, G-buffer (face ids and barycentrics), resolution, d, spp,
+            seed, sampler, normals, offset and :data:`~ssao_torch.reference.SAMPLER_VERSION`
+            (:func:`make_key`). A cache that cannot be read or written (a read-only folder, a file
+            in the way) never loses the result: it is computed (and returned) with a
+            ``UserWarning`` naming the path and the reason (``stats["cache"] == "write-failed"``
+            when the write failed).
+        stats: as ``reference_ao``'s; ``stats["cache"]`` is ``"hit"``, ``"miss"``, ``"off"`` or
+            ``"write-failed"``. On a hit only ``cache`` and ``wall_s`` are updated (``rays`` stays 0).
+
+    Returns:
+        As ``reference_ao``: ``ao`` (or ``(ao, stderr)``) ``(B, 1, H, W)`` on ``gbuffer``'s device
+        and float dtype. The stored entry is float64, so a hit is exact whatever the dtype.
+    """
+    from .reference import _check_call, make_tracer
+
+    t_start = time.perf_counter()
+    call = _check_call(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera, num_threads,
+                       chunk_rays)
+    if cache_dir is not None and not isinstance(cache_dir, (str, os.PathLike)):
+        raise TypeError(f"cache_dir: expected None, a str or an os.PathLike, got {type(cache_dir).__name__}")
+    kw = dict(normals=normals, sampler=sampler, offset=offset, camera=camera, num_threads=num_threads,
+              chunk_rays=chunk_rays, progress=progress)
+    tracer = make_tracer(mesh)
+    if cache_dir is None:
+        return tracer.trace_pixels(gbuffer, max_distance, spp, seed, return_stderr=return_stderr, stats=stats, **kw)
+    st = stats if stats is not None else {}
+    st.update(gen_s=0.0, trace_s=0.0, rays=0, threads=call.num_threads, cache="off")
+    like = gbuffer.bary
+    fields = _reference_fields(mesh, gbuffer, call.camera, call.B, call.H, call.W, call.max_distance, call.spp,
+                               call.seed, normals, sampler, offset)
+    key = make_key(fields)
+    hit = load_entry(cache_dir, key, fields, (call.B, 1, call.H, call.W))
+    if hit is not None:
+        st.update(cache="hit", wall_s=time.perf_counter() - t_start)
+        ao = torch.from_numpy(hit["ao"]).to(device=like.device, dtype=like.dtype)
+        se = torch.from_numpy(hit["stderr"]).to(device=like.device, dtype=like.dtype)
+        return (ao, se) if return_stderr else ao
+    st["cache"] = "miss"
+    run: dict = {}
+    ao64, se64 = tracer.trace_pixels(gbuffer, max_distance, spp, seed, return_stderr=True, stats=run,
+                                     dtype=torch.float64, **kw)
+    st.update({k: v for k, v in run.items() if k not in ("cache", "wall_s")})
+    st["wall_s"] = time.perf_counter() - t_start
+    try:
+        save_entry(cache_dir, key, fields, {"ao": ao64.cpu().numpy(), "stderr": se64.cpu().numpy()},
+                   extra={k: v for k, v in st.items() if k != "cache"})
+    except OSError as e:  # an unwritable cache must not lose the traced result
+        warnings.warn(f"reference cache: could not write entry {key[:16]}... to {os.fspath(cache_dir)!r} "
+                      f"({type(e).__name__}: {e}); returning the result uncached", UserWarning, stacklevel=2)
+        st["cache"] = "write-failed"
+    dtype = like.dtype if like.is_floating_point() else torch.float32
+    ao, se = ao64.to(dtype=dtype), se64.to(dtype=dtype)
+    return (ao, se) if return_stderr else ao

@@ -188,19 +188,19 @@ def cmd_ssao(args) -> list[Path]:
 
 
 def _reference(cfg, scene, gb, spp=None):
-    from .reference import reference_ao
+    from .cache import cached_reference_ao
 
     spp = cfg.reference.spp if spp is None else spp
     d = cfg.reference.distance * scene.scale
     t0 = time.perf_counter()
-    ao, err = reference_ao(scene.mesh, gb, d, spp=spp, seed=cfg.reference.seed,
-                           cache_dir=cfg.reference.cache_dir or None, return_stderr=True)
+    ao, err = cached_reference_ao(scene.mesh, gb, d, spp=spp, seed=cfg.reference.seed,
+                                  cache_dir=cfg.reference.cache_dir or None, return_stderr=True)
     log.info("reference AO (d = %.3g, %d spp) in %.2f s", d, spp, time.perf_counter() - t0)
     return ao, err
 
 
 def cmd_reference(args) -> list[Path]:
-    from .reference import write_reference_outputs
+    from .images import write_reference_outputs
 
     cfg = _load_cfg(args)
     scene, gb = _scene_and_gbuffer(cfg, views=args.views)

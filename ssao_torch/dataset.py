@@ -2,7 +2,7 @@
 
 :func:`build_dataset` loads each scene of an :class:`~ssao_torch.config.ExperimentConfig`,
 rasterises the selected views (:func:`ssao_torch.raster.rasterize`) and ray-traces their
-references (:func:`ssao_torch.reference.reference_ao`, with ``d = reference.distance ·
+references (:func:`ssao_torch.cache.cached_reference_ao`, with ``d = reference.distance ·
 scene.scale``). Both are cached on disk under ``reference.cache_dir``: the reference by the
 reference's own cache (keyed by mesh, camera, resolution, d, spp, seed and sampler version), the
 G-buffers in ``<cache_dir>/gbuffers/<key>.pt`` keyed by a SHA-256 of the mesh contents, the camera
@@ -26,7 +26,7 @@ import torch
 from ._io import atomic_write
 from .camera import Camera
 from .config import ExperimentConfig
-from .gbuffer import GBuffer
+from .gbuffer import GBuffer, mesh_fingerprint
 from .scenes import load_scene
 
 __all__ = ["ViewSet", "Dataset", "build_dataset", "gbuffer_cached", "resolve_views"]
@@ -159,7 +159,8 @@ def gbuffer_cached(mesh, camera: Camera, cache_dir: str | Path | None) -> GBuffe
         try:
             blob = torch.load(path, map_location=camera.device, weights_only=True)
             if blob.get("key") == key:
-                g = GBuffer(**blob["fields"], camera=camera)
+                # the fingerprint is recomputed, not trusted: an entry of older code may carry a stale one
+                g = GBuffer(**{**blob["fields"], "mesh_fingerprint": mesh_fingerprint(mesh)}, camera=camera)
                 if g.position.shape == (camera.batch_size, 3, camera.height, camera.width):
                     log.debug("G-buffer cache hit %s", path)
                     return g
@@ -176,7 +177,7 @@ def gbuffer_cached(mesh, camera: Camera, cache_dir: str | Path | None) -> GBuffe
 
 
 def _scene_views(scene_ref: str, views: tuple[int, ...], cfg: ExperimentConfig, device) -> ViewSet:
-    from .reference import reference_ao
+    from .cache import cached_reference_ao
 
     scene = load_scene(scene_ref, device=device)
     cam = scene.camera(cfg.data.width, cfg.data.height, views=list(views), device=device)
@@ -185,8 +186,8 @@ def _scene_views(scene_ref: str, views: tuple[int, ...], cfg: ExperimentConfig, 
     d = cfg.reference.distance * scene.scale
     log.info("scene %s: views %s, %dx%d, d = %.4g (%.3g x scale %.4g), %d spp", scene.name, list(views),
              cfg.data.width, cfg.data.height, d, cfg.reference.distance, scene.scale, cfg.reference.spp)
-    ref, err = reference_ao(scene.mesh, g, d, spp=cfg.reference.spp, seed=cfg.reference.seed,
-                            cache_dir=cache, return_stderr=True)
+    ref, err = cached_reference_ao(scene.mesh, g, d, spp=cfg.reference.spp, seed=cfg.reference.seed,
+                                   cache_dir=cache, return_stderr=True)
     ref = ref.to(g.position.dtype)
     err = err.to(g.position.dtype)
     dist = torch.full((len(views),), d, dtype=g.position.dtype, device=g.position.device)

@@ -2,17 +2,21 @@
 
 All functions take one view, ``(C, H, W)`` or ``(H, W)`` (row 0 = top), and return or write
 8-bit images. Values are clamped to [0, 1] first; NaN is refused, not written.
+:func:`write_reference_outputs` writes a (batched) reference AO result: PNGs, npz and JSON.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ._checks import check_shape
 from ._io import atomic_write
 
-__all__ = ["to_uint8", "save_png", "depth_to_rgb", "normal_to_rgb", "position_to_rgb", "heatmap", "hstack"]
+__all__ = ["to_uint8", "save_png", "depth_to_rgb", "normal_to_rgb", "position_to_rgb", "heatmap", "hstack",
+           "write_reference_outputs"]
 
 
 def _as_chw(img: torch.Tensor, name: str) -> torch.Tensor:
@@ -113,3 +117,50 @@ def hstack(images: list[torch.Tensor], gap: int = 2) -> torch.Tensor:
             parts.append(torch.ones(3, H, gap))
         parts.append(t)
     return torch.cat(parts, dim=2)
+
+
+def write_reference_outputs(ao: torch.Tensor, stderr: torch.Tensor | None, out_dir, stem: str,
+                            *, metadata: dict | None = None, view_ids=None) -> dict[str, list[Path] | Path]:
+    """Write a reference AO result as 8-bit grey PNGs (one per view) and one npz (+ optional JSON).
+
+    Args:
+        ao: ``(B, 1, H, W)`` AO in [0, 1] (1 = white = unoccluded); written linearly, no gamma.
+        stderr: ``(B, 1, H, W)`` standard errors or ``None``.
+        out_dir: directory (created).
+        stem: file-name stem: ``<stem>_view<v>.png`` per view (``v`` from ``view_ids``, default
+            ``0..B−1``); ``<stem>.npz`` holds float32 ``ao`` (and ``stderr``), both ``(B, 1, H, W)``.
+        metadata: JSON-serialisable dict written to ``<stem>.json``.
+        view_ids: ``B`` ints naming the views in the PNG file names (e.g. the scene's camera indices).
+
+    Returns:
+        ``{"png": [paths], "npz": path}`` (and ``"json": path`` with metadata).
+    """
+    check_shape(ao, "ao", ("B", 1, "H", "W"), floating=True)
+    if stderr is not None:
+        check_shape(stderr, "stderr", tuple(ao.shape), floating=True)
+    if not isinstance(stem, str) or not stem or "/" in stem or "\\" in stem:
+        raise ValueError(f"stem: expected a non-empty file-name stem without path separators, got {stem!r}")
+    a = ao.detach().cpu().float().numpy()
+    if not np.isfinite(a).all():
+        raise ValueError(f"ao: expected finite values, got {int((~np.isfinite(a)).sum())} non-finite")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    B = a.shape[0]
+    ids = list(range(B)) if view_ids is None else [int(v) for v in view_ids]
+    if len(ids) != B:
+        raise ValueError(f"view_ids: expected {B} ids (one per view), got {len(ids)}")
+    pngs = [save_png(ao[bi, 0], out_dir / f"{stem}_view{ids[bi]}.png") for bi in range(B)]
+    arrays = {"ao": a}
+    if stderr is not None:
+        s = stderr.detach().cpu().float().numpy()
+        if not np.isfinite(s).all():
+            raise ValueError("stderr: expected finite values")
+        arrays["stderr"] = s
+    npz = out_dir / f"{stem}.npz"
+    np.savez_compressed(npz, **arrays)
+    out: dict = {"png": pngs, "npz": npz}
+    if metadata is not None:
+        jp = out_dir / f"{stem}.json"
+        jp.write_text(json.dumps(metadata, indent=1, sort_keys=True, default=str))
+        out["json"] = jp
+    return out

@@ -67,7 +67,6 @@ cache directory costs a ``UserWarning``, never the traced result.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -75,13 +74,17 @@ import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch import nn
 
-from ._checks import check_alloc, check_choice, check_perspective, check_shape
+from ._checks import check_alloc, check_choice, check_int, check_perspective, check_shape
+from ._geometry import ray_triangle
 from .camera import Camera
 from .gbuffer import GBuffer, mesh_fingerprint
 from .mesh import Mesh
@@ -90,8 +93,10 @@ __all__ = [
     "SAMPLER_VERSION",
     "MAX_SPP",
     "reference_ao",
-    "reference_ao_loop",
     "ReferenceAO",
+    "make_tracer",
+    "Tracer",
+    "PixelRays",
     "write_reference_outputs",
     "cosine_directions",
     "default_offset",
@@ -409,34 +414,35 @@ def _default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-class _Tracer:
-    """Fast path: chunked float32 direction generation + Embree OCCLUDED, per thread buffers."""
+class _RayGen:
+    """Fast path: chunked float32 direction generation into planar (per-thread) buffers."""
 
-    def __init__(self, scene, org, t, b, n, delta, spp, sampler, seed, keys, max_distance):
-        self.scene = scene
+    def __init__(self, org, t, b, n, delta, spp, sampler, seed, keys):
         c32 = lambda x: np.ascontiguousarray(x.T, dtype=np.float32)  # (3, N) planar
         self.orgT, self.tT, self.bT, self.nT = c32(org), c32(t), c32(b), c32(n)
         self.delta, self.spp, self.sampler, self.seed, self.keys = delta, spp, sampler, seed, keys
-        self.max_distance = max_distance
         j = np.arange(spp, dtype=np.float64)
         self.a = (j / spp).astype(np.float32)[None, :]
         ang = 2.0 * np.pi * np.mod(j * _GOLDEN, 1.0)
         self.c = np.cos(ang).astype(np.float32)[None, :]
         self.s = np.sin(ang).astype(np.float32)[None, :]
         self.local = threading.local()
-        self.gen_time = 0.0
-        self.trace_time = 0.0
-        self._lock = threading.Lock()
 
-    def _buffers(self, P: int):
+    def new_buffers(self, P: int, L=None):
+        n = P * self.spp
+        L = L if L is not None else SimpleNamespace()
+        L.cap = P
+        L.org = np.empty(3 * n, np.float32)  # planar (3, P, S): x-plane, y-plane, z-plane
+        L.dir = np.empty(3 * n, np.float32)
+        L.tmp3 = np.empty(3 * n, np.float32)
+        L.tmp = [np.empty(n, np.float32) for _ in range(3)]
+        return L
+
+    def buffers(self, P: int):
+        """This thread's buffers for ``P`` pixels (reused, grown on demand)."""
         L = self.local
         if getattr(L, "cap", 0) < P:
-            n = P * self.spp
-            L.cap = P
-            L.org = np.empty(3 * n, np.float32)  # planar (3, P, S): x-plane, y-plane, z-plane
-            L.dir = np.empty(3 * n, np.float32)
-            L.tmp3 = np.empty(3 * n, np.float32)
-            L.tmp = [np.empty(n, np.float32) for _ in range(3)]
+            self.new_buffers(P, L)
         return L
 
     def directions(self, lo: int, hi: int, L) -> tuple[np.ndarray, np.ndarray]:
@@ -467,10 +473,20 @@ class _Tracer:
         np.add(d, tmp, out=d)
         return org.reshape(3, n).T, d.reshape(3, n).T
 
+
+class _Work:
+    """One tracing pass: per work item, directions then Embree OCCLUDED; timings summed over threads."""
+
+    def __init__(self, gen: _RayGen, scene, max_distance: float):
+        self.gen, self.scene, self.max_distance, self.spp = gen, scene, max_distance, gen.spp
+        self.gen_time = 0.0
+        self.trace_time = 0.0
+        self._lock = threading.Lock()
+
     def __call__(self, lo: int, hi: int) -> tuple[int, int, np.ndarray]:
-        L = self._buffers(hi - lo)
+        L = self.gen.buffers(hi - lo)
         t0 = time.perf_counter()
-        org, dirs = self.directions(lo, hi, L)
+        org, dirs = self.gen.directions(lo, hi, L)
         t1 = time.perf_counter()
         occ = _occluded_ids(self.scene, org, dirs, self.max_distance)  # 0 occluded, -1 free
         t2 = time.perf_counter()
@@ -490,29 +506,210 @@ def _frames(nh: np.ndarray, xi2: np.ndarray | None):
     return f32(t), f32(b), f32(nh)
 
 
-def _hash_tensor(*ts: torch.Tensor) -> str:
-    h = hashlib.sha256()
-    for t in ts:
-        a = t.detach().cpu()
-        a = a.double() if a.is_floating_point() else a.long()
-        h.update(str(tuple(a.shape)).encode())
-        h.update(np.ascontiguousarray(a.numpy()).tobytes())
-    return h.hexdigest()
+@dataclass(frozen=True, eq=False)
+class PixelRays:
+    """The reference's rays from the covered pixels of a G-buffer (:meth:`Tracer.pixel_rays`).
+
+    Attributes:
+        keys: ``(N,)`` uint64 keys ``b·H·W + row·W + col`` of the covered pixels, ascending.
+        points: ``(N, 3)`` float64 world-space surface points ``p`` (from ``face_id`` and ``bary``).
+        geometric_normals: ``(N, 3)`` float64 unit two-sided face normals (facing the camera).
+        normals: ``(N, 3)`` float64 unit hemisphere normals (the geometric ones for
+            ``normals="geometric"``; see the module docstring).
+        origins: ``(N, 3)`` float32 ray origins ``p + ε·n_g``.
+        spp, seed, sampler: the sampler's settings; ``shape``: the G-buffer's ``(B, 1, H, W)``.
+    """
+
+    keys: np.ndarray
+    points: np.ndarray
+    geometric_normals: np.ndarray
+    normals: np.ndarray
+    origins: np.ndarray
+    spp: int
+    seed: int
+    sampler: str
+    shape: tuple[int, int, int, int]
+    _gen: _RayGen = field(repr=False)
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
+
+    def chunk(self, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Origins and directions of pixels ``lo:hi`` (``0 <= lo <= hi <= len(self)``).
+
+        Returns two ``((hi − lo)·spp, 3)`` float32 arrays (ray ``j`` of pixel ``i`` at row
+        ``(i − lo)·spp + j``), freshly allocated: views of planar ``(3, n)`` storage, exactly the
+        rays :meth:`Tracer.count_occluded` traces (float32 unit directions, cosine-weighted).
+        """
+        lo = check_int(lo, "lo", minimum=0)
+        hi = check_int(hi, "hi", minimum=lo)
+        if hi > len(self):
+            raise ValueError(f"hi: expected <= {len(self)} (the number of covered pixels), got {hi}")
+        return self._gen.directions(lo, hi, self._gen.new_buffers(hi - lo))
 
 
-def _cache_fields(mesh, mesh_hash, gbuffer, cam, B, H, W, d, spp, seed, normals, sampler, offset) -> dict:
-    fields = {
-        "what": "ssao_torch.reference_ao", "sampler_version": SAMPLER_VERSION, "mesh": mesh_hash,
-        "camera": _hash_tensor(cam.view, cam.proj), "batch": B, "width": W, "height": H,
-        "gbuffer": _hash_tensor(gbuffer.face_id, gbuffer.bary),
-        "max_distance": "inf" if math.isinf(d) else repr(float(d)), "spp": spp, "seed": seed,
-        "normals": normals, "sampler": sampler, "offset": None if offset is None else repr(float(offset)),
-    }
-    if normals == "shading":
-        fields["vertex_normals"] = _hash_tensor(mesh.vertex_normals)
-    if normals == "gbuffer":
-        fields["gbuffer_normal"] = _hash_tensor(gbuffer.normal)
-    return fields
+class Tracer:
+    """Ray queries against one world-space mesh with Embree (float32 rays): the reference's engine.
+
+    Built by :func:`make_tracer`; :func:`reference_ao` is ``make_tracer(mesh).trace_pixels(...)``.
+    The Embree scene is built on first use from the mesh as it is then (later in-place edits of
+    ``mesh`` are not seen; make a new tracer) and shared by tracers of meshes with the same
+    content (a per-process cache of 4 scenes). Methods may be called from several threads.
+
+    Attributes:
+        mesh: the :class:`~ssao_torch.mesh.Mesh`.
+    """
+
+    def __init__(self, mesh: Mesh):
+        if not isinstance(mesh, Mesh):
+            raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
+        self.mesh = mesh
+        self._scene_obj = None
+        self._scene_lock = threading.Lock()
+
+    def __repr__(self) -> str:
+        return f"Tracer(mesh with {self.mesh.num_vertices} vertices, {self.mesh.num_faces} faces)"
+
+    @property
+    def scene(self):
+        """The committed ``embreex`` scene (built on first access)."""
+        if self._scene_obj is None:
+            with self._scene_lock:
+                if self._scene_obj is None:
+                    self._scene_obj = _embree_scene(self.mesh)
+        return self._scene_obj
+
+    def occluded(self, origins, directions, max_distance=math.inf) -> np.ndarray:
+        """Does the ray ``origins[i] + t·directions[i]``, ``0 <= t <= max_distance``, hit any triangle?
+
+        Args:
+            origins, directions: ``(N, 3)`` arrays (converted to float32; any strides). Distances
+                are in units of ``|directions[i]|`` (unit directions: world units).
+            max_distance: ``> 0``, ``math.inf`` for unbounded (as :func:`reference_ao`'s).
+
+        Returns:
+            ``(N,)`` bool.
+        """
+        o = np.asarray(origins, dtype=np.float32)
+        dr = np.asarray(directions, dtype=np.float32)
+        if o.ndim != 2 or o.shape[1] != 3:
+            raise ValueError(f"origins: expected shape (N, 3), got {tuple(o.shape)}")
+        if dr.shape != o.shape:
+            raise ValueError(f"directions: expected shape {tuple(o.shape)} (as origins), got {tuple(dr.shape)}")
+        d = _check_distance(max_distance)
+        if o.shape[0] == 0:
+            return np.zeros(0, bool)
+        return _occluded_ids(self.scene, o, dr, d) != -1
+
+    def pixel_rays(self, gbuffer: GBuffer, spp: int = 256, seed: int = 0, *, normals: str = "geometric",
+                   sampler: str = "lattice", offset: float | None = None, camera: Camera | None = None) -> PixelRays:
+        """The rays :func:`reference_ao` traces for ``gbuffer`` (arguments and checks as there)."""
+        cam, B, H, W, _, spp, seed = _prepare(self.mesh, gbuffer, math.inf, spp, seed, normals, sampler, offset, camera)
+        return self._pixel_rays(gbuffer, cam, (B, 1, H, W), spp, seed, normals, sampler, offset)
+
+    def _pixel_rays(self, gbuffer, cam, shape, spp, seed, normals, sampler, offset) -> PixelRays:
+        mesh = self.mesh
+        keys, p, ng, nh = _surface(mesh, gbuffer, cam, normals)
+        N = keys.shape[0]
+        eps = (default_offset(p, mesh.diagonal()) if offset is None else np.full(N, float(offset))) if N \
+            else np.zeros(0)
+        org = np.ascontiguousarray(p + eps[:, None] * ng, dtype=np.float32)
+        xi1, xi2 = _pixel_shifts(seed, keys)
+        t, b, n = _frames(nh, xi2 if sampler == "lattice" else None)
+        delta = (xi1 / spp).astype(np.float32)
+        gen = _RayGen(org, t, b, n, delta, spp, sampler, seed, keys)
+        return PixelRays(keys, p, ng, nh, org, spp, seed, sampler, tuple(shape), gen)
+
+    def count_occluded(self, rays: PixelRays, max_distance, *, num_threads: int | None = None,
+                       chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None) -> np.ndarray:
+        """Trace ``rays`` (from :meth:`pixel_rays`): ``(N,)`` int64 occluded rays per pixel.
+
+        ``max_distance``, ``num_threads``, ``chunk_rays``, ``progress`` and ``stats`` (``gen_s``,
+        ``trace_s``, ``rays``, ``threads``) as :func:`reference_ao`'s. The counts do not depend on
+        the threads or the chunking.
+        """
+        if not isinstance(rays, PixelRays):
+            raise TypeError(f"rays: expected PixelRays (from Tracer.pixel_rays), got {type(rays).__name__}")
+        d = _check_distance(max_distance)
+        nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
+        chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
+        _check_rays_in_flight(nt, chunk_rays, rays.spp, max(1, len(rays)))
+        return self._count(rays, d, nt, chunk_rays, progress, stats if stats is not None else {})
+
+    def _count(self, rays: PixelRays, d: float, nt: int, chunk_rays: int, progress, st: dict) -> np.ndarray:
+        N, spp = len(rays), rays.spp
+        counts = np.zeros(N, np.int64)
+        st.update(threads=nt)
+        if not N:
+            st.update(gen_s=0.0, trace_s=0.0, rays=0)
+            return counts
+        work = _Work(rays._gen, self.scene, d)
+        P = max(1, chunk_rays // spp)
+        ranges = [(lo, min(N, lo + P)) for lo in range(0, N, P)]
+        total = N * spp
+        from tqdm.auto import tqdm
+
+        disable = (None if total >= 2e7 else True) if progress is None else (not progress)
+        with tqdm(total=total, unit="ray", unit_scale=True, desc="reference AO", disable=disable, leave=False) as bar:
+            if nt == 1 or len(ranges) == 1:
+                for lo, hi in ranges:
+                    lo, hi, c = work(lo, hi)
+                    counts[lo:hi] = c
+                    bar.update((hi - lo) * spp)
+            else:
+                ex = ThreadPoolExecutor(max_workers=nt)
+                try:
+                    futs = [ex.submit(work, lo, hi) for lo, hi in ranges]
+                    for fu in as_completed(futs):
+                        lo, hi, c = fu.result()
+                        counts[lo:hi] = c
+                        bar.update((hi - lo) * spp)
+                finally:  # on an error or Ctrl-C, drop the queued chunks instead of tracing them
+                    ex.shutdown(wait=True, cancel_futures=True)
+        st.update(gen_s=work.gen_time, trace_s=work.trace_time, rays=total)
+        return counts
+
+    def trace_pixels(self, gbuffer: GBuffer, max_distance, spp: int = 256, seed: int = 0, *,
+                     return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
+                     offset: float | None = None, camera: Camera | None = None, num_threads: int | None = None,
+                     chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None,
+                     dtype: torch.dtype | None = None):
+        """:func:`reference_ao` of :attr:`mesh`: same arguments, checks and results.
+
+        ``dtype`` (default: ``gbuffer.bary``'s float dtype) is the dtype of the returned images;
+        ``torch.float64`` gives the exact occluded fractions.
+        """
+        t_start = time.perf_counter()
+        call = _check_call(self.mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera,
+                           num_threads, chunk_rays)
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise TypeError(f"dtype: expected None or a floating torch.dtype, got {dtype!r}")
+        B, H, W, spp = call.B, call.H, call.W, call.spp
+        st = stats if stats is not None else {}
+        st.update(gen_s=0.0, trace_s=0.0, rays=0, threads=call.num_threads, cache="off")
+        rays = self._pixel_rays(gbuffer, call.camera, (B, 1, H, W), spp, call.seed, normals, sampler, offset)
+        counts = self._count(rays, call.max_distance, call.num_threads, call.chunk_rays, progress, st)
+        ao64, se64 = _finish(counts, rays.keys, B, H, W, spp, torch.empty(0, dtype=torch.float64), True)
+        st["wall_s"] = time.perf_counter() - t_start
+        like = gbuffer.bary
+        if dtype is None:
+            dtype = like.dtype if like.is_floating_point() else torch.float32
+        ao, se = ao64.to(device=like.device, dtype=dtype), se64.to(device=like.device, dtype=dtype)
+        return (ao, se) if return_stderr else ao
+
+
+def make_tracer(mesh: Mesh) -> Tracer:
+    """A :class:`Tracer` of ``mesh`` (world space): Embree occlusion queries and the reference's rays.
+
+    >>> import math, numpy as np, torch
+    >>> from ssao_torch import Mesh
+    >>> plane = Mesh(torch.tensor([[-1., 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]]),
+    ...              torch.tensor([[0, 1, 2], [0, 2, 3]]))
+    >>> tr = make_tracer(plane)
+    >>> tr.occluded(np.array([[0., 1, 0], [0., 1, 0]]), np.array([[0., -1, 0], [0., 1, 0]]), math.inf).tolist()
+    [True, False]
+    """
+    return Tracer(mesh)
 
 
 def _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera):
@@ -529,6 +726,37 @@ def _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, c
         if not (ok and math.isfinite(offset) and offset >= 0):
             raise ValueError(f"offset: expected None or a finite float >= 0 (world units), got {offset!r}")
     return cam, B, H, W, d, spp, seed
+
+
+class _Call(NamedTuple):
+    """The checked arguments of one reference call."""
+
+    camera: Camera
+    B: int
+    H: int
+    W: int
+    max_distance: float
+    spp: int
+    seed: int
+    num_threads: int
+    chunk_rays: int
+
+
+def _check_rays_in_flight(nt: int, chunk_rays: int, spp: int, items: int) -> None:
+    # rays in flight: each of nt threads holds one work item of max(1, chunk_rays // spp) pixels
+    rays_per_item = max(1, chunk_rays // spp) * spp
+    check_alloc(min(nt, items) * rays_per_item * _BYTES_PER_RAY,
+                f"spp/chunk_rays/num_threads ({nt} thread(s) x {rays_per_item} rays in flight)")
+
+
+def _check_call(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera, num_threads,
+                chunk_rays) -> _Call:
+    """Every check of :func:`reference_ao` (also used by :func:`ssao_torch.cache.cached_reference_ao`)."""
+    cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
+    nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
+    chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
+    _check_rays_in_flight(nt, chunk_rays, spp, max(1, B * H * W))
+    return _Call(cam, B, H, W, d, spp, seed, nt, chunk_rays)
 
 
 def _finish(occ_count, keys, B, H, W, spp, like: torch.Tensor, return_stderr: bool):
@@ -548,13 +776,13 @@ def _finish(occ_count, keys, B, H, W, spp, like: torch.Tensor, return_stderr: bo
 
 def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, seed: int = 0, *,
                  return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
-                 offset: float | None = None, camera: Camera | None = None, cache_dir=None,
-                 num_threads: int | None = None, chunk_rays: int = 1 << 16, progress: bool | None = None,
-                 stats: dict | None = None):
+                 offset: float | None = None, camera: Camera | None = None, num_threads: int | None = None,
+                 chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None):
     """Ray-traced ambient occlusion of every covered G-buffer pixel (Embree, cosine-weighted).
 
     See the module docstring for the exact definition, the sampler, the offset ε and the error
-    estimate.
+    estimate. No file I/O: :func:`ssao_torch.cache.cached_reference_ao` is the same call through
+    the on-disk cache. ``reference_ao(mesh, ...)`` is ``make_tracer(mesh).trace_pixels(...)``.
 
     Args:
         mesh: the :class:`~ssao_torch.mesh.Mesh` the G-buffer was rendered from (world space).
@@ -572,18 +800,12 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
         sampler: ``"lattice"`` (rotated Fibonacci lattice, default) or ``"random"`` (iid).
         offset: ray-origin offset ε in world units (default: :func:`default_offset`).
         camera: the camera if ``gbuffer.camera`` is None (batch 1 or B, same H×W).
-        cache_dir: directory of the on-disk cache (:mod:`ssao_torch.cache`), ``None`` = no cache.
-            The key hashes the mesh, camera, G-buffer (face ids and barycentrics), resolution, d,
-            spp, seed, sampler, normals, offset and :data:`SAMPLER_VERSION`. A cache that cannot
-            be read or written (a read-only folder, a file in the way) never loses the result:
-            it is computed (and returned) with a ``UserWarning`` naming the path and the reason
-            (``stats["cache"] == "write-failed"`` when the write failed).
         num_threads: tracing threads (default: the CPUs this process may use).
         chunk_rays: about this many rays per work item (memory ~56 B per ray per thread).
         progress: tqdm bar: ``None`` = only for runs of >= 2·10⁷ rays on a terminal.
         stats: optional dict filled with timings (``gen_s``, ``trace_s`` summed over threads,
-            ``wall_s``), ``rays``, ``threads`` and ``cache`` (``"hit"``/``"miss"``/``"off"``, or
-            ``"write-failed"``).
+            ``wall_s``), ``rays``, ``threads`` and ``cache`` (always ``"off"`` here; see
+            :func:`~ssao_torch.cache.cached_reference_ao`).
 
     Returns:
         ``ao``: ``(B, 1, H, W)`` in [0, 1] on ``gbuffer``'s device and float dtype (1 = unoccluded,
@@ -610,119 +832,32 @@ def reference_ao(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, see
     >>> ao.item(), se.item()  # an open plane is unoccluded
     (1.0, 0.0)
     """
-    t_start = time.perf_counter()
-    cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
-    nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
-    chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
-    if cache_dir is not None and not isinstance(cache_dir, (str, os.PathLike)):
-        raise TypeError(f"cache_dir: expected None, a str or an os.PathLike, got {type(cache_dir).__name__}")
-    # rays in flight: each of nt threads holds one work item of max(1, chunk_rays // spp) pixels
-    rays_per_item = max(1, chunk_rays // spp) * spp
-    check_alloc(min(nt, max(1, B * H * W)) * rays_per_item * _BYTES_PER_RAY,
-                f"spp/chunk_rays/num_threads ({nt} thread(s) x {rays_per_item} rays in flight)")
-    like = gbuffer.bary
-    shape = (B, 1, H, W)
-    mesh_hash = mesh.content_hash()
-    st = stats if stats is not None else {}
-    st.update(gen_s=0.0, trace_s=0.0, rays=0, threads=nt, cache="off")
-
-    key = fields = None
-    if cache_dir is not None:
-        from . import cache as _cache
-
-        fields = _cache_fields(mesh, mesh_hash, gbuffer, cam, B, H, W, d, spp, seed, normals, sampler, offset)
-        key = _cache.make_key(fields)
-        hit = _cache.load_entry(cache_dir, key, fields, shape)
-        if hit is not None:
-            st.update(cache="hit", wall_s=time.perf_counter() - t_start)
-            dtype = like.dtype
-            ao = torch.from_numpy(hit["ao"]).to(device=like.device, dtype=dtype)
-            se = torch.from_numpy(hit["stderr"]).to(device=like.device, dtype=dtype)
-            return (ao, se) if return_stderr else ao
-        st["cache"] = "miss"
-
-    keys, p, ng, nh = _surface(mesh, gbuffer, cam, normals)
-    N = keys.shape[0]
-    counts = np.zeros(N, np.int64)
-    if N:
-        eps = default_offset(p, mesh.diagonal()) if offset is None else np.full(N, float(offset))
-        org = np.ascontiguousarray(p + eps[:, None] * ng, dtype=np.float32)
-        xi1, xi2 = _pixel_shifts(seed, keys)
-        t, b, n = _frames(nh, xi2 if sampler == "lattice" else None)
-        delta = (xi1 / spp).astype(np.float32)
-        scene = _embree_scene(mesh, mesh_hash)
-        tracer = _Tracer(scene, org, t, b, n, delta, spp, sampler, seed, keys, d)
-        P = max(1, chunk_rays // spp)
-        ranges = [(lo, min(N, lo + P)) for lo in range(0, N, P)]
-        total = N * spp
-        from tqdm.auto import tqdm
-
-        disable = (None if total >= 2e7 else True) if progress is None else (not progress)
-        with tqdm(total=total, unit="ray", unit_scale=True, desc="reference AO", disable=disable, leave=False) as bar:
-            if nt == 1 or len(ranges) == 1:
-                for lo, hi in ranges:
-                    lo, hi, c = tracer(lo, hi)
-                    counts[lo:hi] = c
-                    bar.update((hi - lo) * spp)
-            else:
-                ex = ThreadPoolExecutor(max_workers=nt)
-                try:
-                    futs = [ex.submit(tracer, lo, hi) for lo, hi in ranges]
-                    for fu in as_completed(futs):
-                        lo, hi, c = fu.result()
-                        counts[lo:hi] = c
-                        bar.update((hi - lo) * spp)
-                finally:  # on an error or Ctrl-C, drop the queued chunks instead of tracing them
-                    ex.shutdown(wait=True, cancel_futures=True)
-        st.update(gen_s=tracer.gen_time, trace_s=tracer.trace_time, rays=total)
-    ao64, se64 = _finish(counts, keys, B, H, W, spp, torch.empty(0, dtype=torch.float64), True)
-    st["wall_s"] = time.perf_counter() - t_start
-    if cache_dir is not None:
-        from . import cache as _cache
-
-        try:
-            _cache.save_entry(cache_dir, key, fields, {"ao": ao64.numpy(), "stderr": se64.numpy()},
-                              extra={k: v for k, v in st.items() if k != "cache"})
-        except OSError as e:  # an unwritable cache must not lose the traced result
-            import warnings
-
-            warnings.warn(f"reference cache: could not write entry {key[:16]}... to {os.fspath(cache_dir)!r} "
-                          f"({type(e).__name__}: {e}); returning the result uncached", UserWarning, stacklevel=2)
-            st["cache"] = "write-failed"
-    dtype = like.dtype if like.is_floating_point() else torch.float32
-    ao, se = ao64.to(device=like.device, dtype=dtype), se64.to(device=like.device, dtype=dtype)
-    return (ao, se) if return_stderr else ao
-
-
-def _moller_trumbore_any(o: np.ndarray, dirs: np.ndarray, tri: np.ndarray, tmax: float) -> np.ndarray:
-    """Brute force, float64: does ray ``o + t·dirs[i]`` (``0 < t <= tmax``) hit any triangle? ``(S,)`` bool."""
-    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]  # (F, 3)
-    pv = np.cross(dirs[:, None, :], e2[None, :, :])  # (S, F, 3)
-    det = np.einsum("sfc,fc->sf", pv, e1)
-    ok = np.abs(det) > 1e-300
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    tv = (o[None, :] - v0)  # (F, 3)
-    u = np.einsum("sfc,fc->sf", pv, tv) * inv
-    qv = np.cross(tv, e1)  # (F, 3)
-    v = np.einsum("sc,fc->sf", dirs, qv) * inv
-    t = np.einsum("fc,fc->f", e2, qv)[None, :] * inv
-    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0) & (t <= tmax)
-    return hit.any(axis=1)
+    return make_tracer(mesh).trace_pixels(
+        gbuffer, max_distance, spp, seed, return_stderr=return_stderr, normals=normals, sampler=sampler,
+        offset=offset, camera=camera, num_threads=num_threads, chunk_rays=chunk_rays, progress=progress, stats=stats)
 
 
 def reference_ao_loop(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256, seed: int = 0, *,
                       return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
-                      offset: float | None = None, camera: Camera | None = None):
-    """Slow, obviously correct reference of :func:`reference_ao` (tiny meshes and images only).
+                      offset: float | None = None, camera: Camera | None = None, num_threads: int | None = None,
+                      chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None):
+    """Slow, obviously correct oracle of :func:`reference_ao` (tiny meshes and images only).
 
-    Same arguments, definition and outputs as :func:`reference_ao` (no cache, no threads), but a
-    per-pixel Python loop: the point and normal from the face's vertices and the barycentrics,
-    each direction straight from the sampler's formula (:func:`cosine_directions`, float64, no
-    frame folding), and intersections by brute-force Möller–Trumbore against every triangle in
-    float64 — no Embree. It differs from the fast path only on rays that graze an edge or pass
-    within float32 rounding of the distance ``d``.
+    Same signature, checks, definition and outputs as :func:`reference_ao`, but a per-pixel
+    Python loop: the point and normal from the face's vertices and the barycentrics, each
+    direction straight from the sampler's formula (:func:`cosine_directions`, float64, no frame
+    folding), and intersections by brute-force Möller–Trumbore
+    (:func:`ssao_torch._geometry.ray_triangle`) against every triangle in float64 — no Embree.
+    It differs from the fast path only on rays that graze an edge or pass within float32
+    rounding of the distance ``d``. ``num_threads``/``chunk_rays`` are checked but the loop is
+    single-threaded; ``progress`` is ignored; ``stats`` gets ``rays``, ``threads`` (1), ``cache``
+    (``"off"``), ``gen_s`` (0), ``trace_s`` and ``wall_s``.
     """
+    t_start = time.perf_counter()
     cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
+    if num_threads is not None:
+        _check_int(num_threads, "num_threads", 1)
+    _check_int(chunk_rays, "chunk_rays", 1)
     keys, p, ng, nh = _surface(mesh, gbuffer, cam, normals)
     tris = mesh.vertices.detach().cpu().double().numpy()[mesh.faces.cpu().numpy()]
     diag = mesh.diagonal()
@@ -731,7 +866,11 @@ def reference_ao_loop(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256
         eps = float(default_offset(p[i:i + 1], diag)[0]) if offset is None else float(offset)
         o = p[i] + eps * ng[i]
         dirs = _pixel_directions_loop(nh[i], spp, seed, int(keys[i]), sampler)
-        counts[i] = int(_moller_trumbore_any(o, dirs, tris, d).sum())
+        t, _, _, hit = ray_triangle(o, dirs, tris)
+        counts[i] = int((hit & (t > 0) & (t <= d)).any(axis=1).sum())
+    if stats is not None:
+        wall = time.perf_counter() - t_start
+        stats.update(gen_s=0.0, trace_s=wall, rays=int(keys.shape[0]) * spp, threads=1, cache="off", wall_s=wall)
     return _finish(counts, keys, B, H, W, spp, gbuffer.bary, return_stderr)
 
 

@@ -18,8 +18,10 @@ import pytest
 import torch
 
 from ssao_torch import Camera, GBuffer, Mesh
+from ssao_torch.cache import cached_reference_ao
 from ssao_torch.reference import (SAMPLER_VERSION, ReferenceAO, cosine_directions, default_offset, embree_gbuffer,
-                                  reference_ao, reference_ao_loop, write_reference_outputs)
+                                  make_tracer, reference_ao, reference_ao_loop)
+from ssao_torch.images import write_reference_outputs
 
 INF = math.inf
 
@@ -188,19 +190,13 @@ def test_fast_path_matches_bruteforce_loop(small_scene, sampler, d):
 
 def test_fast_directions_equal_definition(small_scene):
     """The fast path's float32 planar directions equal the sampler's direct float64 formula."""
-    import ssao_torch.reference as R
-
     mesh, gb = small_scene
-    cam = gb.camera
-    keys, p, ng, nh = R._surface(mesh, gb, cam, "geometric")
+    tracer = make_tracer(mesh)
     spp, seed = 16, 7
     for sampler in ("lattice", "random"):
-        xi1, xi2 = R._pixel_shifts(seed, keys)
-        t, b, n = R._frames(nh, xi2 if sampler == "lattice" else None)
-        tr = R._Tracer(None, p.astype(np.float32), t, b, n, (xi1 / spp).astype(np.float32), spp, sampler, seed,
-                       keys, 1.0)
-        L = tr._buffers(len(keys))
-        org, dirs = tr.directions(0, len(keys), L)
+        rays = tracer.pixel_rays(gb, spp, seed, sampler=sampler, offset=0.0)  # origins = the points p
+        keys, p, nh = rays.keys, rays.points, rays.normals
+        org, dirs = rays.chunk(0, len(keys))
         want = cosine_directions(torch.from_numpy(nh), spp, seed, sampler=sampler, keys=keys).numpy()
         np.testing.assert_allclose(dirs.reshape(len(keys), spp, 3), want, atol=2e-6)
         np.testing.assert_array_equal(org.reshape(len(keys), spp, 3), np.repeat(p.astype(np.float32)[:, None], spp, 1))
@@ -348,7 +344,7 @@ def test_cache_round_trip_and_rejects_tampering(small_scene, tmp_path):
     mesh, gb = small_scene
     kw = dict(spp=16, seed=1, return_stderr=True, cache_dir=tmp_path)
     st = {}
-    ao, se = reference_ao(mesh, gb, 0.5, stats=st, **kw)
+    ao, se = cached_reference_ao(mesh, gb, 0.5, stats=st, **kw)
     assert st["cache"] == "miss"
     npz = list(tmp_path.glob("*.npz"))
     js = list(tmp_path.glob("*.json"))
@@ -356,7 +352,7 @@ def test_cache_round_trip_and_rejects_tampering(small_scene, tmp_path):
     meta = json.loads(js[0].read_text())
     assert meta["fields"]["sampler_version"] == SAMPLER_VERSION and meta["fields"]["spp"] == 16
     st = {}
-    ao2, se2 = reference_ao(mesh, gb, 0.5, stats=st, **kw)
+    ao2, se2 = cached_reference_ao(mesh, gb, 0.5, stats=st, **kw)
     assert st["cache"] == "hit" and torch.equal(ao, ao2) and torch.equal(se, se2)
 
     # tamper with the data: a flipped byte → checksum mismatch → recomputed (and rewritten)
@@ -365,7 +361,7 @@ def test_cache_round_trip_and_rejects_tampering(small_scene, tmp_path):
     npz[0].write_bytes(bytes(raw))
     st = {}
     with pytest.warns(UserWarning, match="checksum"):
-        ao3, _ = reference_ao(mesh, gb, 0.5, stats=st, **kw)
+        ao3, _ = cached_reference_ao(mesh, gb, 0.5, stats=st, **kw)
     assert st["cache"] == "miss" and torch.equal(ao, ao3)
 
     # a consistent-looking but forged entry (data replaced, checksum updated, fields changed)
@@ -373,22 +369,22 @@ def test_cache_round_trip_and_rejects_tampering(small_scene, tmp_path):
     meta["fields"]["spp"] = 17
     js[0].write_text(json.dumps(meta))
     with pytest.warns(UserWarning, match="fields"):
-        reference_ao(mesh, gb, 0.5, **kw)
+        cached_reference_ao(mesh, gb, 0.5, **kw)
 
     # corrupt JSON
     js[0].write_text("{not json")
     with pytest.warns(UserWarning, match="metadata"):
-        reference_ao(mesh, gb, 0.5, **kw)
+        cached_reference_ao(mesh, gb, 0.5, **kw)
 
     # missing half of an entry
     js[0].unlink()
     with pytest.warns(UserWarning, match="missing"):
-        reference_ao(mesh, gb, 0.5, **kw)
+        cached_reference_ao(mesh, gb, 0.5, **kw)
 
     # a different request is a different key: no warning, a second entry
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        reference_ao(mesh, gb, 0.5, **{**kw, "seed": 2})
+        cached_reference_ao(mesh, gb, 0.5, **{**kw, "seed": 2})
     assert len(list(tmp_path.glob("*.npz"))) == 2
 
 
@@ -398,7 +394,7 @@ def test_cache_rejects_out_of_range_data(small_scene, tmp_path):
     import io
 
     mesh, gb = small_scene
-    reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path)
+    cached_reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path)
     npz, js = next(tmp_path.glob("*.npz")), next(tmp_path.glob("*.json"))
     with np.load(npz) as z:
         arrays = {k: z[k] for k in z.files}
@@ -410,7 +406,7 @@ def test_cache_rejects_out_of_range_data(small_scene, tmp_path):
     meta["npz_sha256"] = hashlib.sha256(buf.getvalue()).hexdigest()
     js.write_text(json.dumps(meta))
     with pytest.warns(UserWarning, match="outside"):
-        ao = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path)
+        ao = cached_reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path)
     assert bool(torch.isfinite(ao).all())
 
 
@@ -538,13 +534,13 @@ def test_cache_round_trip_is_exact_for_float64_and_any_spp(small_scene, tmp_path
     mesh, gb = small_scene
     g64 = GBuffer(**{k: getattr(gb, k) for k in ("position", "normal", "depth", "mask", "face_id", "camera")},
                   bary=gb.bary.double())
-    a, sa = reference_ao(mesh, g64, 0.5, spp=10, return_stderr=True, cache_dir=tmp_path)
+    a, sa = cached_reference_ao(mesh, g64, 0.5, spp=10, return_stderr=True, cache_dir=tmp_path)
     st = {}
-    b, sb = reference_ao(mesh, g64, 0.5, spp=10, return_stderr=True, cache_dir=tmp_path, stats=st)
+    b, sb = cached_reference_ao(mesh, g64, 0.5, spp=10, return_stderr=True, cache_dir=tmp_path, stats=st)
     assert st["cache"] == "hit" and a.dtype == b.dtype == torch.float64
     assert torch.equal(a, b) and torch.equal(sa, sb)
     st = {}
-    c = reference_ao(mesh, gb, 0.5, spp=10, cache_dir=tmp_path, stats=st)  # same bary values: same key
+    c = cached_reference_ao(mesh, gb, 0.5, spp=10, cache_dir=tmp_path, stats=st)  # same bary values: same key
     assert st["cache"] == "hit" and c.dtype == torch.float32 and torch.equal(c, a.float())
 
 
@@ -613,7 +609,7 @@ def test_unwritable_cache_warns_and_keeps_the_result(small_scene, tmp_path, monk
     blocker.write_text("a file where the cache folder should be")
     st = {}
     with pytest.warns(UserWarning, match=r"reference cache: could not write .*not_a_dir.*returning the result uncached"):
-        got = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=blocker, stats=st)
+        got = cached_reference_ao(mesh, gb, 0.5, spp=16, cache_dir=blocker, stats=st)
     assert torch.equal(got, want) and st["cache"] == "write-failed"
     assert blocker.read_text().startswith("a file")  # nothing clobbered
 
@@ -625,7 +621,7 @@ def test_unwritable_cache_warns_and_keeps_the_result(small_scene, tmp_path, monk
 
     monkeypatch.setattr(cache_mod, "_atomic_write", refuse)
     with pytest.warns(UserWarning, match=r"PermissionError"):
-        got = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path / "ro", return_stderr=True)
+        got = cached_reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path / "ro", return_stderr=True)
     assert torch.equal(got[0], want)
     assert not list((tmp_path / "ro").glob("*.npz"))
     # a cache folder that cannot even be searched: a miss with a warning, then the same result
@@ -639,7 +635,7 @@ def test_unwritable_cache_warns_and_keeps_the_result(small_scene, tmp_path, monk
 
     monkeypatch.setattr(type(tmp_path), "is_file", no_search)
     with pytest.warns(UserWarning, match=r"cannot look it up"):
-        got = reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path / "ro2")
+        got = cached_reference_ao(mesh, gb, 0.5, spp=16, cache_dir=tmp_path / "ro2")
     assert torch.equal(got, want)
     with pytest.raises(TypeError, match=r"^cache_dir: expected None, a str or an os.PathLike, got int"):
-        reference_ao(mesh, gb, 0.5, spp=16, cache_dir=123)
+        cached_reference_ao(mesh, gb, 0.5, spp=16, cache_dir=123)
