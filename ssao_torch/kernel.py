@@ -18,7 +18,7 @@ import torch
 from ._checks import check_choice, check_int, check_shape
 
 __all__ = ["hemisphere_kernel", "sphere_kernel", "noise_tile", "make_kernel", "noise_texture_for_gl", "KERNEL_SHAPES",
-           "MAX_SAMPLES"]
+           "MAX_SAMPLES", "SEED_BELOW"]
 
 KERNEL_SHAPES = ("hemisphere", "sphere")
 
@@ -27,8 +27,12 @@ KERNEL_SHAPES = ("hemisphere", "sphere")
 _NOISE_SEED_OFFSET = 7919
 
 
-def _check_seed(seed) -> int:
-    return check_int(seed, "seed", minimum=0, below=2**62)
+#: seeds of the kernel and noise generators are ints in ``[0, SEED_BELOW)``
+SEED_BELOW = 2 ** 62
+
+
+def _check_seed(seed, name: str = "seed") -> int:
+    return check_int(seed, name, minimum=0, below=SEED_BELOW)
 
 
 #: The most SSAO samples a kernel may have (2²⁰): the kernel costs ~60 bytes per sample to make,

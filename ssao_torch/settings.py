@@ -18,7 +18,12 @@ dimensionless, ``tau`` is relative to the radius.
 >>> SSAOSettings(samples=0)  # doctest: +ELLIPSIS
 Traceback (most recent call last):
 ...
-ValueError: samples: expected an int >= 1 and < 4097, got 0
+ValueError: samples: expected an int >= 1, got 0
+
+Validation: every field is checked when the object is made (``TypeError``/``ValueError`` naming the
+field, the same messages as :func:`~ssao_torch.ssao.ssao`'s keywords). Tensor-valued
+radius/bias/power/strength are checked for their shape here and for their values by
+:func:`~ssao_torch.ssao.ssao` (which knows the batch size and must not sync a traced tensor).
 """
 from __future__ import annotations
 
@@ -28,8 +33,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from ._checks import check_choice, check_int, check_shape
-from .kernel import KERNEL_SHAPES
+from ._checks import check_choice, check_shape
+from .kernel import KERNEL_SHAPES, MAX_SAMPLES, _check_samples, _check_seed
 
 __all__ = ["SSAOSettings", "RANGE_CHECKS", "LOOKUPS", "KERNEL_SHAPES", "MAX_SAMPLES", "SETTINGS_FORMAT"]
 
@@ -39,30 +44,61 @@ RANGE_CHECKS = ("none", "hard", "smooth")
 #: ``lookup``: ``"nearest"`` (``GL_NEAREST`` + ``CLAMP_TO_EDGE``, what the shader does) or
 #: ``"bilinear"`` (``grid_sample`` with border padding: gradients through the sample positions)
 LOOKUPS = ("nearest", "bilinear")
-#: the largest kernel ``samples`` accepted (engines use 8–64; 4096 is far beyond any real shader)
-MAX_SAMPLES = 4096
 #: version of :meth:`SSAOSettings.to_dict`'s layout (``"format"`` key)
 SETTINGS_FORMAT = 1
 
-_SCALARS = ("radius", "bias", "power", "strength")
+#: the float-or-tensor settings and their rule (what :func:`ssao` checks again on tensors)
+_SCALARS = {"radius": "> 0", "bias": "finite", "power": ">= 0", "strength": ">= 0"}
 
 
-def _check_scalar(value, name: str, *, lo: float | None, lo_open: bool) -> float | torch.Tensor:
-    """A float (checked here) or a ``()``/``(B,)`` tensor (values checked by :func:`ssao`)."""
+def _check_scalar(value, name: str, rule: str) -> float | torch.Tensor:
+    """A float (checked here against ``rule``: ``"> 0"``, ``">= 0"`` or ``"finite"``; returned as a
+    ``float``) or a ``()``/``(B,)`` real tensor (returned as is: its values are checked by
+    :func:`~ssao_torch.ssao.ssao`, which knows the batch). The messages are those that
+    :func:`~ssao_torch._checks.check_positive` gives for the per-view values (a one-item list)."""
     if isinstance(value, torch.Tensor):
         if value.dim() > 1:
             raise ValueError(f"{name}: expected a float or a tensor of shape () or (B,), got shape {tuple(value.shape)}")
-        if not value.is_floating_point():
-            raise TypeError(f"{name}: expected a floating-point tensor, got dtype {value.dtype}")
+        if value.is_complex():
+            raise TypeError(f"{name}: expected a real tensor, got dtype {value.dtype}")
         return value
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TypeError(f"{name}: expected a float or a tensor of shape () or (B,), got {type(value).__name__}")
-    v = float(value)
-    bad = not math.isfinite(v) or (lo is not None and (v <= lo if lo_open else v < lo))
-    if bad:
-        rel = "" if lo is None else (f" > {lo:g}" if lo_open else f" >= {lo:g}")
-        raise ValueError(f"{name}: expected a finite float{rel}, got {value!r}")
+    try:
+        v = float(value)
+    except OverflowError:  # an int beyond the float range
+        raise ValueError(f"{name}: expected finite values, got an int of {value.bit_length()} bits") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: expected finite values, got {[v]}")
+    if (rule == "> 0" and not v > 0) or (rule == ">= 0" and not v >= 0):
+        raise ValueError(f"{name}: expected {rule}, got {[v]}")
     return v
+
+
+def _check_tau(tau) -> float:
+    """``tau``: a float ``>= 0`` (a one-element tensor is read as its value: not differentiated)."""
+    if isinstance(tau, torch.Tensor):
+        if tau.numel() != 1:
+            raise ValueError(f"tau: expected a scalar, got a tensor of shape {tuple(tau.shape)}")
+        tau = float(tau.detach())
+    if isinstance(tau, bool) or not isinstance(tau, (int, float)):
+        raise TypeError(f"tau: expected a float >= 0, got {type(tau).__name__}")
+    tau = float(tau)
+    if not math.isfinite(tau) or tau < 0:
+        raise ValueError(f"tau: expected a finite float >= 0, got {tau}")
+    return tau
+
+
+def _check_kernel(kernel) -> int:
+    """An explicit ``(S, 3)`` floating kernel with ``1 <= S <=`` :data:`MAX_SAMPLES`; returns ``S``."""
+    check_shape(kernel, "kernel", ("S", 3), floating=True)
+    n = kernel.shape[0]
+    if n < 1:
+        raise ValueError(f"kernel: expected at least 1 sample (S >= 1), got shape {tuple(kernel.shape)}")
+    if n > MAX_SAMPLES:
+        raise ValueError(f"kernel: expected at most {MAX_SAMPLES} samples (MAX_SAMPLES), got shape "
+                         f"{tuple(kernel.shape)}")
+    return int(n)
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,12 +119,14 @@ class SSAOSettings:
             shader; its demo raises it to ``power`` as a uniform with the same default).
         strength: ``ao' = 1 − strength · (1 − ao)`` on covered pixels, ``>= 0`` (not clamped).
             Default ``1.0`` (off). Engines call it *intensity*.
-        samples: kernel size ``S``, ``1 ≤ S ≤`` :data:`MAX_SAMPLES`, used when ``kernel`` is
-            ``None``. Default ``64``: LearnOpenGL's ``kernelSize``.
+        samples: kernel size ``S``, ``1 ≤ S ≤`` :data:`MAX_SAMPLES` (2²⁰, defined in
+            :mod:`ssao_torch.kernel`), used when ``kernel`` is ``None`` (with an explicit kernel it
+            is set to the kernel's ``S``). Default ``64``: LearnOpenGL's ``kernelSize``.
         kernel_shape: ``"hemisphere"`` (LearnOpenGL/Chapman: normal-oriented, ``z ≥ 0``, lengths
             ramped ``lerp(0.1, 1, (i/S)²)``) or ``"sphere"`` (Crytek's original full sphere).
             Default ``"hemisphere"``.
-        kernel_seed: seed of the generated kernel and of the noise tile (``int ≥ 0``). Default 0.
+        kernel_seed: seed of the generated kernel and of the noise tile (``0 ≤ int < 2⁶²``; the
+            ``seed=`` keyword of :func:`~ssao_torch.ssao.ssao`). Default 0.
         kernel: explicit ``(S, 3)`` tangent-space offsets in radii (overrides ``samples``,
             ``kernel_shape`` and the kernel part of ``kernel_seed``); ``None`` = generated.
         noise: explicit ``(4, 4, 3)`` rotation tile (pixel ``(i, j)`` uses ``noise[i % 4, j % 4]``,
@@ -99,7 +137,7 @@ class SSAOSettings:
         lookup: one of :data:`LOOKUPS`. Default ``"bilinear"`` (differentiable in the sample
             positions); ``"nearest"`` is the shipped shader.
         tau: relaxation temperature of the hard steps, relative to ``radius``, ``>= 0``; 0 is the
-            exact shader. Default 0. Not differentiated.
+            exact shader. Default 0. Not differentiated (a one-element tensor is read as a float).
     """
 
     radius: float | torch.Tensor = 0.5
@@ -116,25 +154,18 @@ class SSAOSettings:
     tau: float = 0.0
 
     def __post_init__(self):
-        _check_scalar(self.radius, "radius", lo=0.0, lo_open=True)
-        _check_scalar(self.bias, "bias", lo=None, lo_open=False)
-        _check_scalar(self.power, "power", lo=0.0, lo_open=False)
-        _check_scalar(self.strength, "strength", lo=0.0, lo_open=False)
-        check_int(self.samples, "samples", minimum=1, below=MAX_SAMPLES + 1)
+        for name, rule in _SCALARS.items():
+            object.__setattr__(self, name, _check_scalar(getattr(self, name), name, rule))
+        if self.kernel is not None:
+            # an explicit kernel decides the sample count (``samples`` is then not read)
+            object.__setattr__(self, "samples", _check_kernel(self.kernel))
+        else:
+            object.__setattr__(self, "samples", _check_samples(self.samples))
         check_choice(self.kernel_shape, "kernel_shape", KERNEL_SHAPES)
-        check_int(self.kernel_seed, "kernel_seed", minimum=0, below=2 ** 63)
+        object.__setattr__(self, "kernel_seed", _check_seed(self.kernel_seed, "kernel_seed"))
         check_choice(self.range_check, "range_check", RANGE_CHECKS)
         check_choice(self.lookup, "lookup", LOOKUPS)
-        tau = self.tau
-        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not math.isfinite(float(tau)) or tau < 0:
-            raise ValueError(f"tau: expected a finite float >= 0, got {tau!r}")
-        object.__setattr__(self, "tau", float(tau))
-        if self.kernel is not None:
-            check_shape(self.kernel, "kernel", ("S", 3), floating=True)
-            n = self.kernel.shape[0]
-            if not 1 <= n <= MAX_SAMPLES:
-                raise ValueError(f"kernel: expected 1 <= S <= {MAX_SAMPLES} samples, got shape {tuple(self.kernel.shape)}")
-            object.__setattr__(self, "samples", int(n))
+        object.__setattr__(self, "tau", _check_tau(self.tau))
         if self.noise is not None:
             check_shape(self.noise, "noise", (4, 4, 3), floating=True)
 
@@ -151,7 +182,9 @@ class SSAOSettings:
         """LearnOpenGL's defaults scaled to a length ``distance`` (world units): ``radius =
         distance``, ``bias = distance · 0.025/0.5`` (the defaults' bias-to-radius ratio), the
         rest as given. The fitter's baseline is this with ``distance = d``."""
-        d = _check_scalar(distance, "distance", lo=0.0, lo_open=True)
+        d = _check_scalar(distance, "distance", "> 0")
+        if isinstance(d, torch.Tensor):
+            raise TypeError("distance: expected a float > 0, got a tensor")
         base = cls()
         return cls(**{"radius": d, "bias": d * (base.bias / base.radius), **changes})
 

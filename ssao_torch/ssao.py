@@ -50,25 +50,36 @@ between forward and backward), so memory is ``O(B·H·W·chunk)`` in forward and
 is itself differentiable (double backward works). Inside ``torch.func`` transforms (``vmap``,
 ``jacrev``, ...) the plain autograd graph is used instead (memory ``O(B·H·W·S)``).
 ``grid_sample`` receives the chunk as its batch (its CPU kernel parallelises over the batch).
+
+Entry point: :func:`ssao` in two forms, both running the same implementation — ``ssao(gbuffer,
+settings)`` (a :class:`~ssao_torch.gbuffer.GBuffer` and an
+:class:`~ssao_torch.settings.SSAOSettings`) and the keyword convenience ``ssao(position, normal,
+proj, radius=..., samples=..., ...)``, which builds the settings object. :class:`SSAO` (the Module)
+holds a settings object and learnable radius/bias/power; :func:`ssao_loop` is the slow
+per-pixel oracle of the same semantics. The per-chunk kernel (projection, lookup, its two
+backwards) lives in :mod:`ssao_torch._ssao_chunk`.
 """
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.utils.checkpoint import checkpoint
 
-from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_mask, check_positive, check_proj,
+from ._checks import (as_batch_param, check_alloc, check_finite, check_mask, check_positive, check_proj,
                       check_same_device_dtype, check_shape, compute_dtype)
+from ._math import inv_softplus
+from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, occlusion_sums
 from .conventions import pixel_centers_ndc
-from .kernel import KERNEL_SHAPES, MAX_SAMPLES, _check_samples, _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
+from .kernel import _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
+from .settings import LOOKUPS, RANGE_CHECKS, SSAOSettings
 
 __all__ = [
     "ssao",
     "SSAO",
-    "ssao_reference",
+    "SSAOSettings",
     "position_from_depth",
     "hemisphere_kernel",
     "sphere_kernel",
@@ -77,53 +88,83 @@ __all__ = [
     "LOOKUPS",
 ]
 
-RANGE_CHECKS = ("none", "hard", "smooth")
-LOOKUPS = ("nearest", "bilinear")
-
-_W_EPS = 1e-6          # minimum clip w of a sample (eye-plane guard)
 _GS_EPS2 = 1e-10       # Gram–Schmidt: squared tangent length below which the fallback tangent is used
 _BG_MARGIN = 100.0     # background depth margin, in radii
 # auto chunk: about this many sample points (chunk · H · W) per chunk. On the CPU the chunk's buffers
 # stay below glibc's mmap threshold (32 MiB) so they are recycled instead of page-faulted each time,
 # and the chunk is at least the thread count (grid_sample parallelises over its batch).
-_DEFAULT_POINTS = {"cpu": 2 ** 20, "other": 2 ** 24}
+_DEFAULT_POINTS_CPU = 2 ** 20
+_DEFAULT_POINTS_OTHER = 2 ** 24
+
+#: the keywords of :func:`ssao` that are settings (``seed`` is ``SSAOSettings.kernel_seed``)
+_SETTING_KEYWORDS = ("radius", "bias", "power", "strength", "samples", "kernel", "noise", "seed", "kernel_shape",
+                     "range_check", "lookup", "tau")
+
+
+# ----------------------------------------------------------------------------------------------
+# the two call forms → (settings, tensors)
+# ----------------------------------------------------------------------------------------------
+
+def _settings_from_keywords(given: dict) -> SSAOSettings:
+    """The keyword form's settings: :class:`SSAOSettings` defaults, overridden by the keywords given."""
+    if "seed" in given:
+        given["kernel_seed"] = _check_seed(given.pop("seed"))     # named "seed", as the keyword
+    if given.get("kernel") is not None:
+        given.pop("samples", None)                                 # an explicit kernel: samples unread
+    return SSAOSettings(**given)
+
+
+def _resolve_settings(settings, keywords: dict) -> SSAOSettings:
+    """``settings`` (an :class:`SSAOSettings`) or one built from the setting ``keywords`` that are
+    not ``None``; both at once is a ``TypeError``."""
+    given = {k: v for k, v in keywords.items() if v is not None}
+    if settings is None:
+        return _settings_from_keywords(given)
+    if not isinstance(settings, SSAOSettings):
+        raise TypeError(f"settings: expected an SSAOSettings, got {type(settings).__name__}")
+    if given:
+        raise TypeError(f"settings: got an SSAOSettings and the setting keyword(s) {', '.join(given)}; pass one "
+                        f"or the other (settings.replace(...) derives a variant)")
+    return settings
+
+
+def _resolve_call(x, normal, proj, settings, keywords: dict, mask):
+    """Both forms of :func:`ssao` → ``(settings, position, normal, proj, mask)``."""
+    from .gbuffer import GBuffer
+
+    if isinstance(normal, SSAOSettings):
+        if settings is not None:
+            raise TypeError("settings: given twice (as the second argument and as settings=)")
+        if not isinstance(x, GBuffer):
+            raise TypeError("normal: expected a tensor (the form ssao(position, normal, proj, ...)), got an "
+                            "SSAOSettings; its form is ssao(gbuffer, settings) or settings=")
+        settings, normal = normal, None
+    settings = _resolve_settings(settings, keywords)
+    if isinstance(x, GBuffer):
+        if normal is not None:
+            raise ValueError("normal: expected None when a GBuffer is given (its normal is used)")
+        if proj is None:
+            if x.camera is None:
+                raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
+            proj = x.camera.proj
+        return settings, x.position, x.normal, proj, (x.mask if mask is None else mask)
+    return settings, x, normal, proj, mask
 
 
 # ----------------------------------------------------------------------------------------------
 # validation
 # ----------------------------------------------------------------------------------------------
 
-def _compiling() -> bool:
-    return torch.compiler.is_compiling()
-
-
 def _wrapped(t: torch.Tensor) -> bool:
     """True for a tensor wrapped by a ``torch.func`` transform (its values cannot be inspected)."""
     return not _compiling() and bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
 
 
-def _in_functorch() -> bool:
-    return not _compiling() and torch._C._functorch.peek_interpreter_stack() is not None
-
-
-def _check_tau(tau) -> float:
-    if isinstance(tau, torch.Tensor):
-        if tau.numel() != 1:
-            raise ValueError(f"tau: expected a scalar, got a tensor of shape {tuple(tau.shape)}")
-        tau = float(tau.detach())
-    if isinstance(tau, bool) or not isinstance(tau, (int, float)):
-        raise TypeError(f"tau: expected a float >= 0, got {type(tau).__name__}")
-    tau = float(tau)
-    if not math.isfinite(tau) or tau < 0:
-        raise ValueError(f"tau: expected a finite float >= 0, got {tau}")
-    return tau
-
-
 def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
     if chunk is None:
         if device is not None and torch.device(device).type != "cpu":
-            return max(1, min(samples, _DEFAULT_POINTS["other"] // n_pixels))
-        return max(1, min(samples, max(torch.get_num_threads(), _DEFAULT_POINTS["cpu"] // n_pixels)))
+            return max(1, min(samples, _DEFAULT_POINTS_OTHER // n_pixels))
+        return max(1, min(samples, max(torch.get_num_threads(), _DEFAULT_POINTS_CPU // n_pixels)))
     if isinstance(chunk, bool) or not isinstance(chunk, int):
         raise TypeError(f"chunk: expected an int >= 1 or None, got {type(chunk).__name__}")
     if chunk < 1:
@@ -131,36 +172,50 @@ def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
     return min(chunk, samples)
 
 
-def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
-             range_check, lookup, tau, mask, depth, chunk=False):
-    """Validate every argument; return normalised tensors (see :func:`ssao` for the contract).
+class _Prepared(NamedTuple):
+    """What :func:`_prepare` returns: validated tensors in the compute dtype."""
+
+    position: torch.Tensor             # (B, 3, H, W)
+    normal: torch.Tensor               # (B, 3, H, W)
+    proj: torch.Tensor                 # (B, 4, 4)
+    radius: torch.Tensor               # (B,)
+    bias: torch.Tensor                 # (B,)
+    power: torch.Tensor                # (B,)
+    strength: torch.Tensor | None      # (B,), or None for the float 1 (no-op: not even evaluated)
+    kernel: torch.Tensor               # (S, 3)
+    noise: torch.Tensor                # (4, 4, 3)
+    covered: torch.Tensor              # (B, 1, H, W) bool
+    depth: torch.Tensor | None         # (B, 1, H, W)
+    range_check: str
+    lookup: str
+    tau: float
+
+
+def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=None, chunk=False) -> _Prepared:
+    """Validate the tensors (the settings object validated its own fields; tensor-valued
+    radius/bias/power/strength get their value checks here) and normalise them (see :func:`ssao`).
 
     The returned float tensors are in the compute dtype (:func:`~ssao_torch._checks.compute_dtype`:
     float32 for half inputs; the casts are differentiable, so gradients reach the half inputs).
     Unless ``chunk`` is ``False`` the memory estimate (:func:`_ssao_bytes`, for that ``chunk``
     argument of :func:`ssao`) is checked right after the shapes, before any value check reads
     (or materialises) the images."""
+    s = settings
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
     if min(B, H, W) < 1:
         raise ValueError(f"position: expected B, H, W >= 1, got shape {tuple(position.shape)}")
     check_shape(normal, "normal", (B, 3, H, W), floating=True)
     check_same_device_dtype(position, "position", normal=normal)
-    check_choice(kernel_shape, "kernel_shape", KERNEL_SHAPES)
-    check_choice(range_check, "range_check", RANGE_CHECKS)
-    check_choice(lookup, "lookup", LOOKUPS)
-    tau = _check_tau(tau)
 
     if depth is not None:
         check_shape(depth, "depth", (B, 1, H, W), floating=True)
         check_same_device_dtype(position, "position", depth=depth)
     if chunk is not False:
-        if kernel is not None:
-            check_shape(kernel, "kernel", ("S", 3), floating=True)
-        S = kernel.shape[0] if kernel is not None else _check_samples(samples)
-        C = _check_chunk(chunk, max(S, 1), H * W, position.device)
-        tens = [t for t in (radius, bias, power) if isinstance(t, torch.Tensor)]
-        check_alloc(_ssao_bytes(position, normal, proj, tens, kernel, depth, lookup, C, S),
+        S = s.samples
+        C = _check_chunk(chunk, S, H * W, position.device)
+        tens = [t for t in (s.radius, s.bias, s.power, s.strength) if isinstance(t, torch.Tensor)]
+        check_alloc(_ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S),
                     f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})",
                     device=position.device)
     proj = check_proj(proj, B, position, perspective=True)
@@ -169,7 +224,7 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
     # dtype: a half normal whose squared length underflows is still fine in float32)
     cdt = compute_dtype(position.dtype)
     nd = normal.detach().to(cdt)
-    nlen2 = _dot3(nd, nd)
+    nlen2 = _channel_dot(nd, nd)
     bad_n = covered & ~((nlen2 > 0) & (nlen2 < math.inf))
     checked = (position, normal) if depth is None else (position, normal, depth)
     flags = [(~torch.isfinite(t.detach()) & covered).any() for t in checked] + [bad_n.any()]
@@ -185,39 +240,39 @@ def _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise
         position, normal, proj = position.to(cdt), normal.to(cdt), proj.to(cdt)
         depth = None if depth is None else depth.to(cdt)
     # value checks need a concrete tensor: skipped for torch.func-wrapped (vmap/grad/jvp) parameters
-    radius = as_batch_param(radius, "radius", B, like=position)
+    radius = as_batch_param(s.radius, "radius", B, like=position)
     if not _wrapped(radius):
         check_positive(radius, "radius")
-    bias = as_batch_param(bias, "bias", B, like=position)
+    bias = as_batch_param(s.bias, "bias", B, like=position)
     if not _wrapped(bias):
         check_finite(bias, "bias")
-    power = as_batch_param(power, "power", B, like=position)
+    power = as_batch_param(s.power, "power", B, like=position)
     if not _wrapped(power):
         check_positive(power, "power", allow_zero=True)
+    strength = None
+    if isinstance(s.strength, torch.Tensor) or s.strength != 1.0:
+        strength = as_batch_param(s.strength, "strength", B, like=position)
+        if not _wrapped(strength):
+            check_positive(strength, "strength", allow_zero=True)
 
-    if kernel is None:
-        samples = _check_samples(samples)
-        kernel = make_kernel(samples, _check_seed(seed), kernel_shape, dtype=position.dtype, device=position.device)
+    if s.kernel is None:
+        kernel = make_kernel(s.samples, s.kernel_seed, s.kernel_shape, dtype=position.dtype, device=position.device)
     else:
-        check_shape(kernel, "kernel", ("S", 3), floating=True)
-        if kernel.shape[0] < 1:
-            raise ValueError(f"kernel: expected at least 1 sample (S >= 1), got shape {tuple(kernel.shape)}")
-        if kernel.shape[0] > MAX_SAMPLES:
-            raise ValueError(f"kernel: expected at most {MAX_SAMPLES} samples (MAX_SAMPLES), got shape "
-                             f"{tuple(kernel.shape)}")
+        kernel = s.kernel
         if kernel.device != position.device:
             raise ValueError(f"kernel: expected device {position.device} (as position), got {kernel.device}")
         check_finite(kernel, "kernel")
         kernel = kernel.to(position.dtype)
-    if noise is None:
-        noise = noise_tile(_check_seed(seed), dtype=position.dtype, device=position.device)
+    if s.noise is None:
+        noise = noise_tile(s.kernel_seed, dtype=position.dtype, device=position.device)
     else:
-        check_shape(noise, "noise", (4, 4, 3), floating=True)
+        noise = s.noise
         if noise.device != position.device:
             raise ValueError(f"noise: expected device {position.device} (as position), got {noise.device}")
         check_finite(noise, "noise")
         noise = noise.to(position.dtype)
-    return position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered, depth
+    return _Prepared(position, normal, proj, radius, bias, power, strength, kernel, noise, covered, depth,
+                     s.range_check, s.lookup, s.tau)
 
 
 def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chunk: int, samples: int) -> int:
@@ -259,8 +314,8 @@ def _background_z(position, tex_z, covered, radius, bias, kernel) -> torch.Tenso
     return -torch.exp2(torch.ceil(torch.log2(v))).reshape(B, 1, 1, 1)
 
 
-def _dot3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Channel dot product of ``(B, 3, H, W)`` tensors → ``(B, 1, H, W)`` (faster than a dim-1 reduction)."""
+def _channel_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Channel (dim 1) dot product of ``(B, 3, H, W)`` tensors → ``(B, 1, H, W)`` (faster than a dim-1 reduction)."""
     return a[:, 0:1] * b[:, 0:1] + a[:, 1:2] * b[:, 1:2] + a[:, 2:3] * b[:, 2:3]
 
 
@@ -276,18 +331,18 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     _, _, H, W = normal.shape
     ez = normal.new_tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
     n = torch.where(covered, normal, ez)
-    n = n / torch.sqrt(_dot3(n, n))
+    n = n / torch.sqrt(_channel_dot(n, n))
     r = _noise_image(noise, H, W)
-    r2 = _dot3(r, r)
+    r2 = _channel_dot(r, r)
     rh = r / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))
-    t = rh - n * _dot3(rh, n)
-    t2 = _dot3(t, t)
+    t = rh - n * _channel_dot(rh, n)
+    t2 = _channel_dot(t, t)
     ok = t2 > _GS_EPS2
     ex = normal.new_tensor([1.0, 0.0, 0.0]).view(1, 3, 1, 1)
     ey = normal.new_tensor([0.0, 1.0, 0.0]).view(1, 3, 1, 1)
     a = torch.where(n[:, 0:1].abs() < 0.9, ex, ey)
-    f = a - n * _dot3(a, n)
-    f = f / torch.sqrt(_dot3(f, f))
+    f = a - n * _channel_dot(a, n)
+    f = f / torch.sqrt(_channel_dot(f, f))
     t = torch.where(ok, t / torch.sqrt(torch.where(ok, t2, torch.ones_like(t2))), f)
     n0, n1, n2 = n[:, 0:1], n[:, 1:2], n[:, 2:3]
     t0, t1, t2 = t[:, 0:1], t[:, 1:2], t[:, 2:3]
@@ -323,379 +378,117 @@ def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
     return torch.where(pos, bc ** power, zero_val)
 
 
+
+def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
+    """``(B, H, W)`` occlusion sums → the ``(B, 1, H, W)`` result of :func:`ssao`: the power, the
+    strength (``1 − strength · (1 − ao)``, after the power), 1 on background pixels."""
+    S = p.kernel.shape[0]
+    ao = _safe_pow(1.0 - occ / S, p.power.view(-1, 1, 1))
+    if p.strength is not None:
+        ao = 1.0 - p.strength.view(-1, 1, 1) * (1.0 - ao)
+    cov = p.covered[:, 0]
+    ao = torch.where(cov, ao, torch.ones_like(ao))[:, None].to(out_dtype)
+    if return_occlusion:
+        return ao, torch.where(cov, occ, torch.zeros_like(occ))[:, None].to(out_dtype)
+    return ao
+
+
+def _check_return_occlusion(return_occlusion) -> bool:
+    if isinstance(return_occlusion, torch.Tensor) or not isinstance(return_occlusion, bool):
+        raise TypeError(f"return_occlusion: expected a bool, got {type(return_occlusion).__name__}")
+    return return_occlusion
+
+
 # ----------------------------------------------------------------------------------------------
 # fast path
 # ----------------------------------------------------------------------------------------------
 
-def _nearest_index(gx: torch.Tensor, gy: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """GL_NEAREST + CLAMP_TO_EDGE texel of grid coordinates, as a flat row-major (top row 0) index.
-
-    ``uv = ndc · 0.5 + 0.5`` (``ndc.y = −gy``); texel ``(floor(uv.x·W), floor(uv.y·H))`` from the bottom
-    row, clamped. The index arithmetic runs in floating point (exact for images below 2^24 pixels in
-    float32) and is converted to int64 once.
-    """
-    with torch.no_grad():  # piecewise constant: no gradient
-        if H * W >= 2 ** 24 and gx.dtype != torch.float64:
-            gx, gy = gx.double(), gy.double()
-        tx = torch.mul(gx, 0.5).add_(0.5).mul_(W).floor_().clamp_(0, W - 1)
-        ty = torch.mul(gy, -0.5).add_(0.5).mul_(H).floor_().clamp_(0, H - 1)
-        return ty.mul_(-W).add_(tx).add_((H - 1) * W).long()
-
-
-@torch.library.custom_op("ssao_torch::border_grid_sample", mutates_args=())
-def _border_grid_sample(tex: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """``grid_sample`` (bilinear, border, align_corners=False) of one ``(1, 1, H, W)`` texture at a
-    ``(C, H, W, 2)`` grid. An opaque op for ``torch.compile``: inductor would otherwise decompose
-    grid_sample into scalar gathers, which on the CPU is slower than ATen's vectorised kernel. Used
-    only without autograd (the chunk's gradient comes from :class:`_ChunkOcclusion`)."""
-    return F.grid_sample(tex.expand(grid.shape[0], 1, tex.shape[2], tex.shape[3]), grid, mode="bilinear",
-                         padding_mode="border", align_corners=False)
-
-
-@_border_grid_sample.register_fake
-def _(tex, grid):
-    return tex.new_empty(grid.shape[0], 1, grid.shape[1], grid.shape[2])
-
-
-def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H: int, W: int, range_check: str, lookup: str,
-                     tau: float):
-    """Σ over a chunk of samples of occluded · range for one view.
-
-    A0..A3: ``(4, N)`` coefficient rows (see :func:`_coefficients`); tex: ``(1, 1, H, W)`` lookup z
-    (background = z_bg); pz: ``(N,)`` pixel z; radius: 0-d; kh: ``(C, 4)`` homogeneous kernel.
-    Returns ``(N,)``. Without autograd the temporaries are updated in place (same operations, same
-    order, so the same numbers) to keep the number of full-size buffers small.
-    """
-    ip = not torch.is_grad_enabled() and not _compiling()
-    C = kh.shape[0]
-    if _compiling():  # elementwise form: inductor fuses it into the consumers (no (4, C, N) buffer)
-        def row(Ar):
-            return Ar[0] + kh[:, 1:2] * Ar[1] + kh[:, 2:3] * Ar[2] + kh[:, 3:4] * Ar[3]
-        w = row(A2).clamp_min(_W_EPS)
-        xy = (row(A0) / w, row(A1) / w)
-        sz = row(A3)
-    elif ip:  # one (4, C, N) buffer, four small GEMMs (a broadcast bmm is several times slower on CPU)
-        out = kh.new_empty(4, C, A0.shape[-1])
-        for r, Ar in enumerate((A0, A1, A2, A3)):
-            torch.mm(kh, Ar, out=out[r])
-        w = out[2].clamp_min_(_W_EPS)
-        xy = out[:2].div_(w)                                     # (2, C, N) grid_sample coords
-        sz = out[3]                                              # s.z + bias
-    else:
-        w = (kh @ A2).clamp_min(_W_EPS)
-        xy = (kh @ A0 / w, kh @ A1 / w)
-        sz = kh @ A3
-    if lookup == "bilinear" and _compiling() and not torch.is_grad_enabled():
-        zs = _border_grid_sample(tex, torch.stack(xy, dim=-1).view(C, H, W, 2)).view(C, -1)
-    elif lookup == "bilinear":
-        if ip:
-            grid = xy.view(2, C, H, W).permute(1, 2, 3, 0)       # planar grid, strided view
-        else:
-            grid = torch.stack(xy, dim=-1).view(C, H, W, 2)
-        zs = F.grid_sample(tex.expand(C, 1, H, W), grid, mode="bilinear", padding_mode="border",
-                           align_corners=False).view(C, -1)
-    else:
-        zs = tex.reshape(-1).index_select(0, _nearest_index(xy[0], xy[1], H, W).reshape(-1)).view(C, -1)
-    if tau == 0.0:
-        occ = zs >= sz
-    else:
-        occ = torch.sigmoid((zs - sz) / (tau * radius))
-    if range_check == "none":
-        return occ.sum(0, dtype=zs.dtype)
-    d = zs - pz
-    d = d.abs_() if ip else d.abs()
-    if range_check == "hard":
-        if tau == 0.0:
-            return (occ & (d < radius)).sum(0, dtype=zs.dtype)
-        rng = torch.sigmoid((radius - d) / (tau * radius))
-    else:  # smoothstep(0, 1, radius / |p.z − z_s|), exactly 1 where |p.z − z_s| <= radius
-        if ip:
-            x = torch.div(radius, d.clamp_min_(radius), out=d)
-            s3 = torch.mul(x, -2.0).add_(3.0)
-            rng = x.mul_(x).mul_(s3)
-        else:
-            x = radius / torch.maximum(d, radius)
-            rng = x * x * (3.0 - 2.0 * x)
-    if ip:
-        return rng.mul_(occ).sum(0)
-    return (rng * occ).sum(0)
-
-
-def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau, needs):
-    """The backward of :class:`_ChunkOcclusion` without autograd: the same formulas as its
-    differentiable version (used under ``create_graph``), evaluated in place in fewer passes."""
-    C, N = kh.shape[0], A0.shape[-1]
-    out = kh.new_empty(4, C, N)
-    for r, Ar in enumerate((A0, A1, A2, A3)):
-        torch.mm(kh, Ar, out=out[r])
-    valid = out[2] > _W_EPS
-    w = out[2].clamp_min_(_W_EPS)
-    xy = out[:2].div_(w)
-    gx, gy, sz = xy[0], xy[1], out[3]
-    if lookup == "bilinear":
-        grid = xy.view(2, C, H, W).permute(1, 2, 3, 0)
-        zs = F.grid_sample(tex.expand(C, 1, H, W), grid, mode="bilinear", padding_mode="border",
-                           align_corners=False).view(C, N)
-    else:
-        idx = _nearest_index(gx, gy, H, W)
-        zs = tex.reshape(-1).index_select(0, idx.reshape(-1)).view(C, N)
-    G = g[None, :]
-    dr = torch.zeros_like(radius)
-    inv = 1.0 / (tau * radius) if tau > 0.0 else None
-    if tau > 0.0:
-        e = zs - sz
-        occ = torch.mul(e, inv).sigmoid_()
-    else:
-        occ = zs >= sz
-    dzs = dpz = None
-    rng = None
-    if range_check != "none":
-        d = zs - pz
-        sgn = torch.sign(d)
-        ad = d.abs_()
-        if range_check == "hard":
-            if tau == 0.0:
-                rng = (ad < radius).to(zs.dtype)
-            else:
-                rng = torch.sub(radius, ad).mul_(inv).sigmoid_()
-                t = torch.ops.aten.sigmoid_backward(G * occ, rng)        # drng · rng (1 − rng)
-                dr = dr + (t * ad).sum() * inv / radius
-                dzs = t.mul_(sgn).mul_(-inv)
-        else:
-            m = ad.clamp_min_(radius)
-            x = torch.div(radius, m)
-            rng = x.mul(-2.0).add_(3.0).mul_(x).mul_(x)                 # x² (3 − 2x)
-            q = torch.rsub(x, 1.0).mul_(x).mul_(6.0).div_(m)            # d rng / d radius
-            t = (G * occ).mul_(q)
-            dr = dr + t.sum()
-            dzs = t.mul_(x).mul_(sgn).neg_()
-        if dzs is not None:
-            dpz = -dzs.sum(0)
-    de = None
-    if tau > 0.0:
-        docc = G.expand(C, N) if rng is None else G * rng
-        de = torch.ops.aten.sigmoid_backward(docc, occ)
-        dr = dr - (de * e).sum() * inv / radius
-        de.mul_(inv)
-        dzs = de if dzs is None else dzs.add_(de)
-    if dzs is None:
-        return (None,) * 8
-    need_tex = needs[4]
-    dX = dY = dWr = None
-    if lookup == "bilinear":
-        gi, gg = torch.ops.aten.grid_sampler_2d_backward(
-            dzs.view(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [need_tex, True])
-        dtex = gi.sum(0, keepdim=True) if need_tex else None
-        gg = gg.view(C, N, 2)
-        dX = torch.div(gg[..., 0], w)
-        dY = torch.div(gg[..., 1], w)
-        dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
-    else:
-        dtex = tex.new_zeros(tex.numel()).index_add_(0, idx.reshape(-1), dzs.reshape(-1)).view_as(tex) \
-            if need_tex else None
-    khT = kh.t().contiguous()
-    nkhT = -khT                                                          # signs folded into (4, C)
-    dA = [None if dX is None else khT @ dX, None if dY is None else khT @ dY,
-          None if dWr is None else nkhT @ dWr, None if de is None else nkhT @ de]
-    dA = [None if (t is None or not needs[i]) else t for i, t in enumerate(dA)]
-    dkh = None
-    if needs[7]:
-        dkh = torch.zeros_like(kh)
-        for dRow, Ar, sgn_ in ((dX, A0, 1.0), (dY, A1, 1.0), (dWr, A2, -1.0), (de, A3, -1.0)):
-            if dRow is not None:
-                dkh = dkh + sgn_ * (dRow @ Ar.t())
-    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh)
-
-
-class _ChunkOcclusion(torch.autograd.Function):
-    """:func:`_chunk_occlusion` with a hand-derived backward that recomputes the chunk.
-
-    Nothing of size ``chunk · N`` is kept between forward and backward (memory ``O(B·H·W·chunk)``).
-    The backward is written with differentiable torch ops (the lookup's gradient through
-    ``grid_sampler_2d_backward``, which has its own derivative), so double backward
-    (``create_graph=True``) works as well.
-    """
-
-    @staticmethod
-    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau):
-        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh)
-        ctx.settings = (H, W, range_check, lookup, tau)
-        return _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau)
-
-    @staticmethod
-    def backward(ctx, g):
-        A0, A1, A2, A3, tex, pz, radius, kh = ctx.saved_tensors
-        H, W, range_check, lookup, tau = ctx.settings
-        C = kh.shape[0]
-        none = (None,) * 5
-        if tau == 0.0 and range_check != "smooth":
-            return (None,) * 8 + none                          # piecewise constant: zero gradient
-        if not torch.is_grad_enabled():                        # plain backward: the in-place version
-            return _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup,
-                                           tau, ctx.needs_input_grad) + none
-        X, Y, Wr, sz = kh @ A0, kh @ A1, kh @ A2, kh @ A3
-        w = Wr.clamp_min(_W_EPS)
-        gx, gy = X / w, Y / w
-        if lookup == "bilinear":
-            grid = torch.stack((gx, gy), dim=-1).view(C, H, W, 2)
-            zs = F.grid_sample(tex.expand(C, 1, H, W), grid, mode="bilinear", padding_mode="border",
-                               align_corners=False).view(C, -1)
-        else:
-            idx = _nearest_index(gx, gy, H, W)
-            zs = tex.reshape(-1)[idx]
-        G = g[None, :]
-        e = zs - sz
-        if tau > 0.0:
-            inv = 1.0 / (tau * radius)
-            occ = torch.sigmoid(e * inv)
-        else:
-            occ = (e >= 0).to(zs.dtype)
-        dzs = None
-        dsz = None
-        dr = torch.zeros_like(radius)
-        dpz = None
-        rng = 1.0
-        if range_check != "none":
-            d = zs - pz
-            ad = d.abs()
-            if range_check == "hard":
-                if tau == 0.0:
-                    rng = (ad < radius).to(zs.dtype)
-                    drng_dad = drng_dr = None
-                else:
-                    rng = torch.sigmoid((radius - ad) * inv)
-                    s_ = rng * (1.0 - rng) * inv
-                    drng_dad, drng_dr = -s_, s_ * ad / radius
-            else:
-                m = torch.maximum(ad, radius)
-                x = radius / m
-                rng = x * x * (3.0 - 2.0 * x)
-                dx = 6.0 * x * (1.0 - x) / m                     # 0 where |d| <= radius (x = 1)
-                drng_dad, drng_dr = -dx * x, dx
-            if drng_dad is not None:
-                drng = G * occ
-                dd = drng * drng_dad * torch.sign(d)
-                dzs = dd
-                dpz = -dd.sum(0)
-                dr = dr + (drng * drng_dr).sum()
-        if tau > 0.0:
-            docc = G * rng
-            de = docc * occ * (1.0 - occ)
-            dr = dr - (de * e).sum() * inv / radius
-            de = de * inv
-            dzs = de if dzs is None else dzs + de
-            dsz = -de
-        if dzs is None:
-            return (None,) * 8 + none
-        need_tex = ctx.needs_input_grad[4]
-        if lookup == "bilinear":
-            gi, gg = torch.ops.aten.grid_sampler_2d_backward(
-                dzs.reshape(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [need_tex, True])
-            dtex = gi.sum(0, keepdim=True) if need_tex else None
-            gg = gg.view(C, -1, 2)
-            dgx, dgy = gg[..., 0], gg[..., 1]
-            valid = (Wr > _W_EPS).to(zs.dtype)
-            dX, dY = dgx / w, dgy / w
-            dWr = -(dX * gx + dY * gy) * valid
-        else:
-            dtex = tex.new_zeros(tex.numel()).index_add(0, idx.reshape(-1), dzs.reshape(-1)).view_as(tex) \
-                if need_tex else None
-            dX = dY = dWr = None
-        khT = kh.t()
-        mmT = lambda dRow: None if dRow is None else khT @ dRow
-        dA = [mmT(dX), mmT(dY), mmT(dWr), mmT(dsz)]
-        dkh = None
-        if ctx.needs_input_grad[7]:
-            dkh = torch.zeros_like(kh)
-            for dRow, Ar in zip((dX, dY, dWr, dsz), (A0, A1, A2, A3)):
-                if dRow is not None:
-                    dkh = dkh + dRow @ Ar.t()
-        dA = [None if (t is None or not ctx.needs_input_grad[i]) else t for i, t in enumerate(dA)]
-        return (*dA, dtex, dpz if ctx.needs_input_grad[5] else None,
-                dr if ctx.needs_input_grad[6] else None, dkh) + none
-
-
-#: how gradients of the chunked loop are computed: "analytic" (:class:`_ChunkOcclusion`) or
-#: "checkpoint" (``torch.utils.checkpoint`` of :func:`_chunk_occlusion`); tests compare the two.
-_BACKWARD = "analytic"
-
-
-def _occlusion_sum(position, normal, proj, radius, bias, kernel, noise, range_check, lookup, tau, covered,
-                   depth, chunk):
+def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Tensor:
     """``(B, H, W)`` Σ_k occluded · range (background pixels: whatever, masked by the caller)."""
+    position, covered = p.position, p.covered
     B, _, H, W = position.shape
-    S = kernel.shape[0]
+    S = p.kernel.shape[0]
     chunk = _check_chunk(chunk, S, H * W, position.device)
-    A = _coefficients(position, normal, covered, noise, proj, radius, bias)          # (B, 4, 4, N)
-    tex_z = position[:, 2:3] if depth is None else -depth
-    z_bg = _background_z(position, tex_z, covered, radius, bias, kernel)
+    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias)     # (B, 4, 4, N)
+    tex_z = position[:, 2:3] if p.depth is None else -p.depth
+    z_bg = _background_z(position, tex_z, covered, p.radius, p.bias, p.kernel)
     tex = torch.where(covered, tex_z, z_bg)
     # background pixels are masked at the end; keep their values finite so that no NaN/inf of an
     # unused background entry can reach a gradient (0 · NaN)
     pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
-    kh = torch.cat((kernel.new_ones(S, 1), kernel), dim=1)
-    # checkpointing (recompute in backward) keeps memory O(B·H·W·chunk); torch.func transforms do
-    # not support it, so under them the graph is kept whole (memory O(B·H·W·S)).
-    need_grad = torch.is_grad_enabled() and not _in_functorch() and any(
-        x.requires_grad for x in (A, tex, pz, radius, kh))
-    # split once (unbind), not per chunk: indexing inside the loop would make autograd zero-fill a
-    # full-size gradient buffer for every chunk
-    rows = [t.unbind(0) for t in A.unbind(1)]                                        # [r][b] (4, N)
-    texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
-    khs = kh.split(chunk)
-    views = []
-    for bi in range(B):
-        acc = None
-        for khc in khs:
-            args = (rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None], pzs[bi], radii[bi], khc,
-                    H, W, range_check, lookup, tau)
-            if need_grad and _BACKWARD == "analytic":
-                part = _ChunkOcclusion.apply(*args)
-            elif need_grad:
-                part = checkpoint(_chunk_occlusion, *args, use_reentrant=False)
-            else:
-                part = _chunk_occlusion(*args)
-            acc = part if acc is None else acc + part
-        views.append(acc)
-    return torch.stack(views).view(B, H, W)
+    kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
+    return occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
+                          chunk=chunk, backward=backward)
 
 
-def ssao(position: torch.Tensor, normal: torch.Tensor, proj: torch.Tensor, radius=0.5, bias=0.025, power=1.0, *,
-         samples: int = 64, kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int = 0,
-         kernel_shape: str = "hemisphere", range_check: str = "smooth", lookup: str = "bilinear", tau: float = 0.0,
-         mask: torch.Tensor | None = None, depth: torch.Tensor | None = None, chunk: int | None = None,
-         return_occlusion: bool = False):
+def _ssao(settings: SSAOSettings, position, normal, proj, *, mask=None, depth=None, chunk=None,
+          return_occlusion: bool = False, backward: str = "analytic"):
+    """The implementation behind every form of :func:`ssao` (``backward``: how a chunk's gradient
+    is computed, see :data:`ssao_torch._ssao_chunk.BACKWARDS`; the tests compare the two)."""
+    out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
+    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk)
+    return_occlusion = _check_return_occlusion(return_occlusion)
+    return _finish(_occlusion_sum(p, chunk, backward), p, out_dtype, return_occlusion)
+
+
+def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, bias=None, power=None, *,
+         settings: SSAOSettings | None = None, strength=None, samples: int | None = None,
+         kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int | None = None,
+         kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
+         tau: float | None = None, mask: torch.Tensor | None = None, depth: torch.Tensor | None = None,
+         chunk: int | None = None, return_occlusion: bool = False):
     """Screen-space ambient occlusion of a view-space G-buffer (see the module docstring).
+
+    Two forms, one implementation:
+
+    * ``ssao(gbuffer, settings)``: a :class:`~ssao_torch.gbuffer.GBuffer` (its position, normal,
+      mask and ``camera.proj``; ``proj=``/``mask=`` override them) and an
+      :class:`~ssao_torch.settings.SSAOSettings` (default ``SSAOSettings()``; also ``settings=``);
+    * ``ssao(position, normal, proj, radius=..., bias=..., power=..., samples=..., ...)``: the
+      tensors and the settings as keywords (a convenience that builds the ``SSAOSettings``;
+      ``settings=`` works here too).
+
+    A setting keyword together with a settings object is a ``TypeError``. A setting keyword that
+    is ``None`` (or left out) takes the :class:`~ssao_torch.settings.SSAOSettings` default.
+    The settings' documentation there gives each one's unit, range and default; in short:
 
     Args:
         position: ``(B, 3, H, W)`` view-space positions (OpenGL, ``z < 0`` in front of the camera),
-            world units. Must be finite on covered pixels.
-        normal: ``(B, 3, H, W)`` view-space normals (normalised here; non-zero on covered pixels).
+            world units, finite on covered pixels — or a GBuffer.
+        normal: ``(B, 3, H, W)`` view-space normals (normalised here; non-zero on covered pixels)
+            — or, with a GBuffer, the settings (or ``None``).
         proj: ``(4, 4)``, ``(1, 4, 4)`` or ``(B, 4, 4)`` OpenGL perspective projection (column
-            vectors), the one the G-buffer was rendered with.
-        radius: sampling radius in world units, ``> 0``; a float, ``()`` or ``(B,)`` tensor (grad ok).
-        bias: depth bias in world units (any finite value; the shader default 0.025); float/``()``/``(B,)``.
-        power: exponent on ``1 − occlusion``, ``>= 0``; float/``()``/``(B,)``.
-        samples: kernel size ``S >= 1`` when ``kernel`` is generated.
+            vectors), the one the G-buffer was rendered with (default with a GBuffer: its camera's).
+        radius: sampling radius in world units, ``> 0`` (default 0.5); a float, ``()`` or ``(B,)``
+            tensor (grad ok).
+        bias: depth bias in world units (any finite value; default 0.025); float/``()``/``(B,)``.
+        power: exponent on ``1 − occlusion``, ``>= 0`` (default 1); float/``()``/``(B,)``.
+        settings: an :class:`~ssao_torch.settings.SSAOSettings` instead of the setting keywords.
+        strength: ``ao' = 1 − strength · (1 − ao)`` on covered pixels, after the power, ``>= 0``
+            (default 1: off; not clamped); float/``()``/``(B,)``.
+        samples: kernel size ``S >= 1`` when ``kernel`` is generated (default 64).
         kernel: optional ``(S, 3)`` tangent-space offsets in radii (overrides ``samples``/``kernel_shape``).
         noise: optional ``(4, 4, 3)`` rotation tile; pixel (i, j) uses ``noise[i % 4, j % 4]``.
-        seed: int seed for the generated kernel and noise.
-        kernel_shape: ``"hemisphere"`` (LearnOpenGL) or ``"sphere"`` (Crytek).
-        range_check: ``"none"``, ``"hard"`` or ``"smooth"``.
-        lookup: ``"nearest"`` (GL_NEAREST, exact shader) or ``"bilinear"`` (grid_sample, border).
-        tau: sigmoid temperature **relative to radius** (dimensionless, ``>= 0``); 0 = exact hard steps.
-            A setting, not differentiated.
-        mask: optional ``(B, 1, H, W)`` bool coverage; default ``position.z < 0``.
+        seed: int seed for the generated kernel and noise (``SSAOSettings.kernel_seed``; default 0).
+        kernel_shape: ``"hemisphere"`` (LearnOpenGL, default) or ``"sphere"`` (Crytek).
+        range_check: ``"none"``, ``"hard"`` or ``"smooth"`` (default).
+        lookup: ``"nearest"`` (GL_NEAREST, exact shader) or ``"bilinear"`` (grid_sample, border;
+            default).
+        tau: sigmoid temperature **relative to radius** (dimensionless, ``>= 0``); 0 = exact hard
+            steps (default). A setting, not differentiated.
+        mask: optional ``(B, 1, H, W)`` bool coverage; default ``position.z < 0`` (the GBuffer's mask).
         depth: optional ``(B, 1, H, W)`` linear view depth (``−z``, as :attr:`GBuffer.depth`); when
             given the sample depth ``z_s = −depth(uv)`` is looked up in it instead of ``position.z``
-            (use :func:`position_from_depth` to rebuild positions from depth alone).
+            (use :func:`position_from_depth` to rebuild positions from depth alone). Not taken
+            from a GBuffer unless given.
         chunk: samples per chunk (memory ``O(B·H·W·chunk)``); default ``max(threads, 2^20 / (H·W))``
             on the CPU, ``2^24 / (H·W)`` on other devices.
         return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background).
 
     Returns:
-        ``(B, 1, H, W)`` ambient-occlusion factor in ``[0, 1]`` (1 = unoccluded, background 1), in
-        ``position``'s dtype and device; with ``return_occlusion`` the pair ``(ao, occlusion)``.
+        ``(B, 1, H, W)`` ambient-occlusion factor in ``[0, 1]`` (1 = unoccluded, background 1;
+        below 0 only for ``strength > 1``), in ``position``'s dtype and device; with
+        ``return_occlusion`` the pair ``(ao, occlusion)``.
 
     Dtypes: ``float16``/``bfloat16`` inputs are computed in **float32** (kernel, noise and the
     relaxed steps included) and the result is cast back to the input dtype; gradients w.r.t. the
@@ -719,40 +512,54 @@ def ssao(position: torch.Tensor, normal: torch.Tensor, proj: torch.Tensor, radiu
     >>> ao = ssao(pos, nrm, P, radius=0.3, samples=16, lookup="nearest")
     >>> ao.shape, bool((ao == 1).all())                                 # flat: no occlusion
     (torch.Size([1, 1, 8, 8]), True)
+    >>> s = SSAOSettings(radius=0.3, samples=16, lookup="nearest")
+    >>> bool(torch.equal(ssao(pos, nrm, P, settings=s), ao))         # the same call, settings form
+    True
     """
+    keywords = dict(radius=radius, bias=bias, power=power, strength=strength, samples=samples, kernel=kernel,
+                    noise=noise, seed=seed, kernel_shape=kernel_shape, range_check=range_check, lookup=lookup,
+                    tau=tau)
+    settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
+    return _ssao(settings, position, normal, proj, mask=mask, depth=depth, chunk=chunk,
+                 return_occlusion=return_occlusion)
+
+
+# ----------------------------------------------------------------------------------------------
+# slow oracle: a per-pixel, per-sample Python loop of the same semantics (float64)
+# ----------------------------------------------------------------------------------------------
+
+def _vdot(a, c) -> float:
+    """Dot product of two 3-lists (the loop's vectors are Python lists)."""
+    return a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
+
+
+def _vnorm(v) -> float:
+    return math.sqrt(_vdot(v, v))
+
+
+def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=None, bias=None, power=None, *,
+              settings: SSAOSettings | None = None, strength=None, samples: int | None = None,
+              kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int | None = None,
+              kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
+              tau: float | None = None, mask: torch.Tensor | None = None, depth: torch.Tensor | None = None,
+              chunk: int | None = None, return_occlusion: bool = False):
+    """The semantics of :func:`ssao` as a plain Python loop over pixels and samples (slow; for tests).
+
+    Same signature, forms and return type as :func:`ssao` (``chunk`` is accepted and ignored);
+    computed in float64 on the CPU and returned in ``position``'s dtype and device. Meant for
+    small images (it runs about ``10^5`` samples per second).
+    """
+    keywords = dict(radius=radius, bias=bias, power=power, strength=strength, samples=samples, kernel=kernel,
+                    noise=noise, seed=seed, kernel_shape=kernel_shape, range_check=range_check, lookup=lookup,
+                    tau=tau)
+    settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    (position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered,
-     depth) = _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
-                       range_check, lookup, tau, mask, depth, chunk=chunk)
-    if isinstance(return_occlusion, torch.Tensor) or not isinstance(return_occlusion, bool):
-        raise TypeError(f"return_occlusion: expected a bool, got {type(return_occlusion).__name__}")
-    S = kernel.shape[0]
-    occ = _occlusion_sum(position, normal, proj, radius, bias, kernel, noise, range_check, lookup, tau, covered,
-                         depth, chunk)
-    ao = _safe_pow(1.0 - occ / S, power.view(-1, 1, 1))
-    cov = covered[:, 0]
-    ao = torch.where(cov, ao, torch.ones_like(ao))[:, None].to(out_dtype)
-    if return_occlusion:
-        return ao, torch.where(cov, occ, torch.zeros_like(occ))[:, None].to(out_dtype)
-    return ao
-
-
-# ----------------------------------------------------------------------------------------------
-# slow reference: a per-pixel, per-sample Python loop of the same semantics (float64)
-# ----------------------------------------------------------------------------------------------
-
-def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *, samples: int = 64, kernel=None,
-                   noise=None, seed: int = 0, kernel_shape: str = "hemisphere", range_check: str = "smooth",
-                   lookup: str = "nearest", tau: float = 0.0, mask=None, depth=None):
-    """The semantics of :func:`ssao` as a plain Python loop over pixels and samples (float64; slow).
-
-    Same arguments and conventions as :func:`ssao`; returns ``(ao, occlusion)``, both
-    ``(B, 1, H, W)`` float64 CPU tensors. Meant for tests on small images (it runs about
-    ``10^5`` samples per second).
-    """
-    (position, normal, proj, radius, bias, power, kernel, noise, range_check, lookup, tau, covered,
-     depth) = _prepare(position, normal, proj, radius, bias, power, samples, kernel, noise, seed, kernel_shape,
-                       range_check, lookup, tau, mask, depth)
+    prep = _prepare(settings, position, normal, proj, mask, depth)
+    return_occlusion = _check_return_occlusion(return_occlusion)
+    position, normal, proj, radius, bias, power = prep.position, prep.normal, prep.proj, prep.radius, prep.bias, prep.power
+    kernel, noise, covered, depth = prep.kernel, prep.noise, prep.covered, prep.depth
+    range_check, lookup, tau = prep.range_check, prep.lookup, prep.tau
+    device = position.device
     B, _, H, W = position.shape
     tex_t = position[:, 2:3] if depth is None else -depth
     z_bgs = _background_z(position, tex_t, covered, radius, bias, kernel).reshape(-1).tolist()
@@ -765,12 +572,6 @@ def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *,
     sig = lambda x: 1.0 / (1.0 + math.exp(-x)) if x >= 0 else math.exp(x) / (1.0 + math.exp(x))
     ao = torch.ones(B, 1, H, W, dtype=torch.float64)
     occ_out = torch.zeros(B, 1, H, W, dtype=torch.float64)
-
-    def norm3(v):
-        return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
-
-    def dot3(a, c):
-        return a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
 
     for b in range(B):
         r_, b_, z_bg = rad[b], bia[b], z_bgs[b]
@@ -785,21 +586,21 @@ def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *,
                     continue
                 p = [pos[b][c][i][j] for c in range(3)]
                 n = [nrm[b][c][i][j] for c in range(3)]
-                ln = norm3(n)
+                ln = _vnorm(n)
                 n = [x / ln for x in n]
                 rv = NZ[i % 4][j % 4]
-                lr2 = dot3(rv, rv)
+                lr2 = _vdot(rv, rv)
                 rh = [x / math.sqrt(lr2) for x in rv] if lr2 > 0 else [0.0, 0.0, 0.0]
-                d = dot3(rh, n)
+                d = _vdot(rh, n)
                 t = [rh[c] - n[c] * d for c in range(3)]
-                lt2 = dot3(t, t)
+                lt2 = _vdot(t, t)
                 if lt2 > _GS_EPS2:
                     t = [x / math.sqrt(lt2) for x in t]
                 else:
                     a = [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0]
-                    da = dot3(a, n)
+                    da = _vdot(a, n)
                     f = [a[c] - n[c] * da for c in range(3)]
-                    lf = norm3(f)
+                    lf = _vnorm(f)
                     t = [x / lf for x in f]
                 bt = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
                 total = 0.0
@@ -842,7 +643,11 @@ def ssao_reference(position, normal, proj, radius=0.5, bias=0.025, power=1.0, *,
                 base = 1.0 - total / S
                 ao[b, 0, i, j] = (max(base, torch.finfo(torch.float64).eps ** 2) ** pw[b]) if base > 0 else \
                     (1.0 if pw[b] == 0 else 0.0)
-    return ao, occ_out
+    if prep.strength is not None:
+        k = prep.strength.detach().to("cpu", torch.float64).view(B, 1, 1, 1)
+        ao = torch.where(covered.cpu(), 1.0 - k * (1.0 - ao), ao)
+    ao, occ_out = ao.to(device, out_dtype), occ_out.to(device, out_dtype)
+    return (ao, occ_out) if return_occlusion else ao
 
 
 # ----------------------------------------------------------------------------------------------
@@ -904,11 +709,6 @@ def position_from_depth(depth: torch.Tensor, proj: torch.Tensor, mask: torch.Ten
 # module
 # ----------------------------------------------------------------------------------------------
 
-def _inv_softplus(x: torch.Tensor) -> torch.Tensor:
-    """``softplus⁻¹(x) = x + log(−expm1(−x))`` for ``x > 0``."""
-    return x + torch.log(-torch.expm1(-x))
-
-
 class SSAO(nn.Module):
     """:func:`ssao` with ``radius``, ``bias`` and ``power`` as learnable, positive parameters.
 
@@ -938,44 +738,55 @@ class SSAO(nn.Module):
     0.3
     """
 
-    def __init__(self, radius=0.5, bias=0.025, power=1.0, *, samples: int = 64, kernel=None, noise=None,
-                 seed: int = 0, kernel_shape: str = "hemisphere", range_check: str = "smooth",
-                 lookup: str = "bilinear", tau: float = 0.0, chunk: int | None = None, dtype=torch.float32):
+    def __init__(self, radius=None, bias=None, power=None, *, settings: SSAOSettings | None = None, strength=None,
+                 samples: int | None = None, kernel=None, noise=None, seed: int | None = None,
+                 kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
+                 tau: float | None = None, chunk: int | None = None, dtype=torch.float32):
         super().__init__()
-        check_choice(kernel_shape, "kernel_shape", KERNEL_SHAPES)
-        check_choice(range_check, "range_check", RANGE_CHECKS)
-        check_choice(lookup, "lookup", LOOKUPS)
-        self.tau = _check_tau(tau)
-        self.kernel_shape, self.range_check, self.lookup = kernel_shape, range_check, lookup
-        self.seed = _check_seed(seed)
+        keywords = dict(radius=radius, bias=bias, power=power, strength=strength, samples=samples, kernel=kernel,
+                        noise=noise, seed=seed, kernel_shape=kernel_shape, range_check=range_check, lookup=lookup,
+                        tau=tau)
+        s = _resolve_settings(settings, keywords)
         if chunk is not None:
             _check_chunk(chunk, 1, 1)
         self.chunk = chunk
-        for name, v in (("radius", radius), ("bias", bias), ("power", power)):
-            if isinstance(v, bool) or not isinstance(v, (int, float, torch.Tensor)):
-                raise TypeError(f"{name}: expected a float or a tensor of shape () or (B,), got {type(v).__name__}")
+        for name in ("radius", "bias", "power"):
+            v = getattr(s, name)
             t = torch.as_tensor(v, dtype=dtype).detach().clone() if not isinstance(v, torch.Tensor) \
                 else v.detach().to(dtype).clone()
-            if t.dim() > 1:
-                raise ValueError(f"{name}: expected shape () or (B,), got {tuple(t.shape)}")
             check_positive(t, name)
-            self.register_parameter(f"raw_{name}", nn.Parameter(_inv_softplus(t)))
+            self.register_parameter(f"raw_{name}", nn.Parameter(inv_softplus(t)))
         # generated buffers are kept in float64 (the generator's precision) and cast to the input's
         # dtype in forward, so the Module matches ssao(..., seed=seed) in every dtype
-        if kernel is None:
-            kernel = make_kernel(_check_samples(samples), self.seed, kernel_shape, dtype=torch.float64)
+        if s.kernel is None:
+            kern = s.kernel_tensor(dtype=torch.float64)
         else:
-            check_shape(kernel, "kernel", ("S", 3), floating=True)
-            if kernel.shape[0] < 1:
-                raise ValueError(f"kernel: expected at least 1 sample (S >= 1), got shape {tuple(kernel.shape)}")
-            check_finite(kernel, "kernel")
-        if noise is None:
-            noise = noise_tile(self.seed, dtype=torch.float64)
+            check_finite(s.kernel, "kernel")
+            kern = s.kernel
+        if s.noise is None:
+            nz = s.noise_tensor(dtype=torch.float64)
         else:
-            check_shape(noise, "noise", (4, 4, 3), floating=True)
-            check_finite(noise, "noise")
-        self.register_buffer("kernel", kernel.detach().clone())
-        self.register_buffer("noise", noise.detach().clone())
+            check_finite(s.noise, "noise")
+            nz = s.noise
+        self.register_buffer("kernel", kern.detach().clone())
+        self.register_buffer("noise", nz.detach().clone())
+        strength_ = s.strength.detach().clone() if isinstance(s.strength, torch.Tensor) else s.strength
+        # the fixed settings; radius/bias/power (parameters) and kernel/noise (buffers) are filled in
+        # by :attr:`settings`
+        self._fixed = s.replace(radius=1.0, bias=0.0, power=1.0, strength=strength_, kernel=None, noise=None)
+
+    @classmethod
+    def from_settings(cls, settings: SSAOSettings, *, chunk: int | None = None, dtype=torch.float32) -> "SSAO":
+        """The Module of an :class:`~ssao_torch.settings.SSAOSettings`: its radius/bias/power
+        (``> 0``) start the learnable parameters, the rest is kept as is."""
+        return cls(settings=settings, chunk=chunk, dtype=dtype)
+
+    @property
+    def settings(self) -> SSAOSettings:
+        """The current settings: the parameters' radius/bias/power (tensors, with grad) and the
+        kernel/noise buffers."""
+        return self._fixed.replace(radius=self.radius, bias=self.bias, power=self.power, kernel=self.kernel,
+                                   noise=self.noise)
 
     @property
     def radius(self) -> torch.Tensor:
@@ -993,6 +804,13 @@ class SSAO(nn.Module):
     def samples(self) -> int:
         return self.kernel.shape[0]
 
+    strength = property(lambda self: self._fixed.strength, doc="``SSAOSettings.strength`` (fixed).")
+    kernel_shape = property(lambda self: self._fixed.kernel_shape, doc="``SSAOSettings.kernel_shape``.")
+    range_check = property(lambda self: self._fixed.range_check, doc="``SSAOSettings.range_check``.")
+    lookup = property(lambda self: self._fixed.lookup, doc="``SSAOSettings.lookup``.")
+    tau = property(lambda self: self._fixed.tau, doc="``SSAOSettings.tau``.")
+    seed = property(lambda self: self._fixed.kernel_seed, doc="``SSAOSettings.kernel_seed``.")
+
     def extra_repr(self) -> str:
         return (f"samples={self.samples}, kernel_shape={self.kernel_shape!r}, range_check={self.range_check!r}, "
                 f"lookup={self.lookup!r}, tau={self.tau}, seed={self.seed}")
@@ -1000,23 +818,11 @@ class SSAO(nn.Module):
     def forward(self, x, normal=None, proj=None, *, mask=None, depth=None):
         from .gbuffer import GBuffer
 
-        if isinstance(x, GBuffer):
-            if normal is not None:
-                raise ValueError("normal: expected None when a GBuffer is given (its normal is used)")
-            if proj is None:
-                if x.camera is None:
-                    raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
-                proj = x.camera.proj
-            position, normal = x.position, x.normal
-            mask = x.mask if mask is None else mask
-        else:
-            position = x
-            if normal is None or proj is None:
-                raise ValueError("normal/proj: expected tensors when position is given as a tensor, got None")
+        position = x.position if isinstance(x, GBuffer) else x
         dt = compute_dtype(position.dtype) if isinstance(position, torch.Tensor) else None
-        kern = self.kernel.to(device=position.device, dtype=dt) if dt is not None else self.kernel
-        nz = self.noise.to(device=position.device, dtype=dt) if dt is not None else self.noise
-        return ssao(position, normal, proj, self.radius.to(dt) if dt else self.radius,
-                    self.bias.to(dt) if dt else self.bias, self.power.to(dt) if dt else self.power,
-                    kernel=kern, noise=nz, range_check=self.range_check, lookup=self.lookup, tau=self.tau,
-                    mask=mask, depth=depth, chunk=self.chunk)
+        dev = position.device if isinstance(position, torch.Tensor) else None
+        cast = (lambda t: t.to(dtype=dt)) if dt is not None else (lambda t: t)          # parameters: dtype only
+        move = (lambda t: t.to(device=dev, dtype=dt)) if dt is not None else (lambda t: t)  # buffers: both
+        s = self._fixed.replace(radius=cast(self.radius), bias=cast(self.bias), power=cast(self.power),
+                                kernel=move(self.kernel), noise=move(self.noise))
+        return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk)

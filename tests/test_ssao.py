@@ -2,7 +2,7 @@
 
 Synthetic G-buffers are analytic: every pixel centre's ray is intersected with a set of planes
 (nearest positive hit among the planes facing the camera — the inside of a convex room, so an
-inner corner is two such planes). The slow per-pixel loop :func:`ssao_reference` is the oracle.
+inner corner is two such planes). The slow per-pixel loop :func:`ssao_loop` is the oracle.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import torch
 
 from ssao_torch.conventions import perspective, pixel_centers_ndc
 from ssao_torch.kernel import hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
-from ssao_torch.ssao import SSAO, position_from_depth, ssao, ssao_reference
+from ssao_torch.ssao import SSAO, position_from_depth, ssao, ssao_loop
 
 F64 = torch.float64
 
@@ -164,7 +164,7 @@ def test_fast_path_matches_loop(lookup, range_check, tau):
     pos, nrm, P = wavy()
     kw = dict(radius=0.4, bias=0.02, power=1.7, samples=8, seed=1, lookup=lookup, range_check=range_check, tau=tau)
     ao, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
-    ao_ref, occ_ref = ssao_reference(pos, nrm, P, **kw)
+    ao_ref, occ_ref = ssao_loop(pos, nrm, P, return_occlusion=True, **kw)
     assert ao.shape == (1, 1, 10, 12)
     if tau == 0.0 and range_check != "smooth":
         assert torch.equal(occ, occ_ref)  # integer counts, sample for sample
@@ -179,7 +179,7 @@ def test_fast_path_matches_loop_scenes(scene):
     for lookup in ("nearest", "bilinear"):
         kw = dict(radius=0.6, samples=8, kernel_shape="sphere", lookup=lookup, mask=mask, range_check="hard")
         _, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
-        _, occ_ref = ssao_reference(pos, nrm, P, **kw)
+        _, occ_ref = ssao_loop(pos, nrm, P, return_occlusion=True, **kw)
         assert torch.equal(occ, occ_ref)
 
 
@@ -445,8 +445,8 @@ def test_gradients_finite_for_degenerate_noise():
     ao = ssao(p, n, P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz, tau=0.1)
     assert bool(torch.isfinite(ao).all())
     _finite_grads(ao, p, n)
-    _, occ_ref = ssao_reference(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz,
-                                lookup="bilinear", tau=0.1)
+    _, occ_ref = ssao_loop(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz,
+                           lookup="bilinear", tau=0.1, return_occlusion=True)
     _, occ = ssao(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz, tau=0.1,
                   return_occlusion=True)
     torch.testing.assert_close(occ, occ_ref, rtol=0, atol=1e-12)
@@ -542,7 +542,7 @@ def test_real_scene_matches_loop(name):
     kw = dict(radius=radius, bias=0.01 * scene.scale, samples=16, seed=0, lookup="nearest", range_check="hard",
               mask=gb.mask)
     ao, occ = ssao(gb.position, gb.normal, gb.camera.proj, return_occlusion=True, **kw)
-    ao_ref, occ_ref = ssao_reference(gb.position, gb.normal, gb.camera.proj, **kw)
+    ao_ref, occ_ref = ssao_loop(gb, return_occlusion=True, **kw)
     # same occlusion count on every pixel; a float tie (a sample exactly on a texel edge or exactly at
     # the biased depth) could flip one sample: none are expected in float64, allow at most 0.1 %.
     diff = (occ != occ_ref)
@@ -551,7 +551,7 @@ def test_real_scene_matches_loop(name):
     assert occ[gb.mask].mean() > 0.05  # real occlusion happens
     smooth = dict(kw, range_check="smooth")
     torch.testing.assert_close(ssao(gb.position, gb.normal, gb.camera.proj, **smooth),
-                               ssao_reference(gb.position, gb.normal, gb.camera.proj, **smooth)[0],
+                               ssao_loop(gb.position, gb.normal, gb.camera.proj, **smooth),
                                rtol=0, atol=1e-3 if diff.any() else 1e-12)
 
 
@@ -582,24 +582,23 @@ def test_compiled_matches_eager():
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
 @pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
 @pytest.mark.parametrize("tau", [0.0, 0.1])
-def test_analytic_backward_matches_autograd(monkeypatch, lookup, range_check, tau):
-    import importlib
-
-    mod = importlib.import_module("ssao_torch.ssao")  # the module (ssao_torch.ssao may be the function)
+def test_analytic_backward_matches_autograd(lookup, range_check, tau):
+    from ssao_torch.settings import SSAOSettings
+    from ssao_torch.ssao import _ssao  # the one implementation, with the backward mode as an argument
 
     pos, nrm, mask, P = step(H=8, W=10)
     pos = torch.cat((pos, pos * 1.1))
     nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
 
     def grads(mode):
-        monkeypatch.setattr(mod, "_BACKWARD", mode)
         p = pos.clone().requires_grad_(True)
         n = nrm.clone().requires_grad_(True)
         r = torch.tensor([0.6, 0.9], dtype=F64, requires_grad=True)
         b = torch.tensor(0.02, dtype=F64, requires_grad=True)
         pw = torch.tensor(1.5, dtype=F64, requires_grad=True)
         k = sphere_kernel(6, seed=2, dtype=F64).requires_grad_(True)
-        ao = ssao(p, n, P, r, b, pw, kernel=k, mask=mask, lookup=lookup, range_check=range_check, tau=tau, chunk=4)
+        s = SSAOSettings(radius=r, bias=b, power=pw, kernel=k, lookup=lookup, range_check=range_check, tau=tau)
+        ao = _ssao(s, p, n, P, mask=mask, chunk=4, backward=mode)
         w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64).view_as(ao)
         xs = (p, n, r, b, pw, k)
         gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True)
@@ -728,7 +727,7 @@ def test_proj_must_be_a_finite_nonsingular_perspective(kind):
     with pytest.raises(ValueError, match=r"^proj: expected (finite values|OpenGL perspective|a non-singular)"):
         ssao(pos, nrm, bad)
     with pytest.raises(ValueError, match=r"^proj: expected (finite values|OpenGL perspective|a non-singular)"):
-        ssao_reference(pos, nrm, bad, samples=2)
+        ssao_loop(pos, nrm, bad, samples=2)
     with pytest.raises(ValueError, match=r"^proj: expected (finite values|OpenGL perspective|a non-singular)"):
         position_from_depth(-pos[:, 2:3], bad)
     with pytest.raises(ValueError, match=r"^proj: "):

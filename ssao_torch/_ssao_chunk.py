@@ -1,0 +1,404 @@
+"""The chunk kernel of :func:`ssao_torch.ssao.ssao` (private): Σ over a chunk of samples of
+``occluded · range`` for one view, its two hand-derived backwards, and the loop over chunks.
+
+Inputs of a chunk (see :func:`ssao_torch.ssao._coefficients`): the four ``(4, N)`` coefficient
+rows ``A0..A3`` of one view (rows: grid x, grid y, clip w, biased view z; columns: the homogeneous
+kernel coordinate), the ``(1, 1, H, W)`` lookup texture ``tex`` (background = ``z_bg``), the
+``(N,)`` pixel z ``pz``, the 0-d ``radius`` and the ``(C, 4)`` homogeneous kernel rows ``kh``.
+
+Every path — the forward, the in-place backward and the differentiable backward (the one used
+under ``create_graph``) — projects the chunk and looks its depths up through the one helper
+:func:`_project_and_lookup`; the three differ only in how they evaluate it (fused elementwise
+under ``torch.compile``, in place without a graph, or with autograd ops).
+
+How gradients of a chunk are computed is the ``backward`` argument of :func:`occlusion_sums`:
+``"analytic"`` (:class:`_ChunkOcclusion`: recompute the chunk in backward with the hand-derived
+formulas; nothing of size ``chunk · N`` is kept) or ``"checkpoint"`` (``torch.utils.checkpoint``
+of the forward: autograd's own derivative of the same recomputation; the tests compare the two).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+from ._checks import check_choice
+
+__all__ = ["BACKWARDS", "occlusion_sums"]
+
+#: the ways gradients of the chunked loop are computed (see the module docstring)
+BACKWARDS = ("analytic", "checkpoint")
+
+_W_EPS = 1e-6          # minimum clip w of a sample (eye-plane guard)
+
+
+def _compiling() -> bool:
+    return torch.compiler.is_compiling()
+
+
+def _in_functorch() -> bool:
+    """True inside a ``torch.func`` transform (vmap, grad, jacrev, ...)."""
+    return not _compiling() and torch._C._functorch.peek_interpreter_stack() is not None
+
+
+# ----------------------------------------------------------------------------------------------
+# projection and lookup (the one helper of the forward and both backwards)
+# ----------------------------------------------------------------------------------------------
+
+def _nearest_index(gx: torch.Tensor, gy: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """GL_NEAREST + CLAMP_TO_EDGE texel of grid coordinates, as a flat row-major (top row 0) index.
+
+    ``uv = ndc · 0.5 + 0.5`` (``ndc.y = −gy``); texel ``(floor(uv.x·W), floor(uv.y·H))`` from the bottom
+    row, clamped. The index arithmetic runs in floating point (exact for images below 2^24 pixels in
+    float32) and is converted to int64 once.
+    """
+    with torch.no_grad():  # piecewise constant: no gradient
+        if H * W >= 2 ** 24 and gx.dtype != torch.float64:
+            gx, gy = gx.double(), gy.double()
+        tx = torch.mul(gx, 0.5).add_(0.5).mul_(W).floor_().clamp_(0, W - 1)
+        ty = torch.mul(gy, -0.5).add_(0.5).mul_(H).floor_().clamp_(0, H - 1)
+        return ty.mul_(-W).add_(tx).add_((H - 1) * W).long()
+
+
+@torch.library.custom_op("ssao_torch::border_grid_sample", mutates_args=())
+def _border_grid_sample(tex: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``grid_sample`` (bilinear, border, align_corners=False) of one ``(1, 1, H, W)`` texture at a
+    ``(C, H, W, 2)`` grid. An opaque op for ``torch.compile``: inductor would otherwise decompose
+    grid_sample into scalar gathers, which on the CPU is slower than ATen's vectorised kernel. Used
+    only without autograd (the chunk's gradient comes from :class:`_ChunkOcclusion`)."""
+    return F.grid_sample(tex.expand(grid.shape[0], 1, tex.shape[2], tex.shape[3]), grid, mode="bilinear",
+                         padding_mode="border", align_corners=False)
+
+
+@_border_grid_sample.register_fake
+def _(tex, grid):
+    return tex.new_empty(grid.shape[0], 1, grid.shape[1], grid.shape[2])
+
+
+class _Projected(NamedTuple):
+    """One chunk projected and looked up; every tensor ``(C, N)`` unless noted."""
+
+    w: torch.Tensor                    # clip w, clamped to >= _W_EPS
+    gx: torch.Tensor                   # grid_sample x (= ndc x)
+    gy: torch.Tensor                   # grid_sample y (= −ndc y)
+    sz: torch.Tensor                   # the sample's view z + bias
+    zs: torch.Tensor                   # the looked-up view z
+    grid: torch.Tensor | None          # (C, H, W, 2) grid (bilinear), else None
+    idx: torch.Tensor | None           # (C, N) flat texel index (nearest), else None
+    valid: torch.Tensor | None         # bool: clip w > _W_EPS before the clamp (when asked for)
+
+
+#: how :func:`_project_and_lookup` evaluates: "fused" (elementwise, for inductor), "inplace" (no
+#: graph: one (4, C, N) buffer, four GEMMs, in-place divides), "graph" (autograd ops)
+_MODES = ("fused", "inplace", "graph")
+
+
+def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mode: str,
+                        want_valid: bool = False) -> _Projected:
+    """Project a chunk of samples (``c = Σ_m kh[:, m] A[:, m]``, the perspective divide with the
+    eye-plane guard) and look their depths up in ``tex`` (``lookup``: ``"bilinear"`` grid_sample
+    with border padding, or ``"nearest"`` GL texel). ``mode`` is one of :data:`_MODES`; all give
+    the same numbers up to the rounding of the fused form."""
+    C, N = kh.shape[0], A0.shape[-1]
+    bilinear = lookup == "bilinear"
+    valid = None
+    if mode == "fused":  # elementwise form: inductor fuses it into the consumers (no (4, C, N) buffer)
+        def row(Ar):
+            return Ar[0] + kh[:, 1:2] * Ar[1] + kh[:, 2:3] * Ar[2] + kh[:, 3:4] * Ar[3]
+        wr = row(A2)
+        w = wr.clamp_min(_W_EPS)
+        gx, gy = row(A0) / w, row(A1) / w
+        sz = row(A3)
+        grid = torch.stack((gx, gy), dim=-1).view(C, H, W, 2) if bilinear else None
+    elif mode == "inplace":  # one (4, C, N) buffer, four small GEMMs (a broadcast bmm is several times slower on CPU)
+        out = kh.new_empty(4, C, N)
+        for r, Ar in enumerate((A0, A1, A2, A3)):
+            torch.mm(kh, Ar, out=out[r])
+        wr = out[2]
+        if want_valid:
+            valid = wr > _W_EPS
+        w = wr.clamp_min_(_W_EPS)
+        xy = out[:2].div_(w)                                     # (2, C, N) grid_sample coords
+        gx, gy, sz = xy[0], xy[1], out[3]                        # sz = s.z + bias
+        grid = xy.view(2, C, H, W).permute(1, 2, 3, 0) if bilinear else None   # planar grid, strided view
+    else:
+        wr = kh @ A2
+        w = wr.clamp_min(_W_EPS)
+        gx, gy = kh @ A0 / w, kh @ A1 / w
+        sz = kh @ A3
+        grid = torch.stack((gx, gy), dim=-1).view(C, H, W, 2) if bilinear else None
+    if want_valid and valid is None:
+        valid = wr > _W_EPS
+    idx = None
+    if bilinear and mode == "fused" and not torch.is_grad_enabled():
+        zs = _border_grid_sample(tex, grid).view(C, N)
+    elif bilinear:
+        zs = F.grid_sample(tex.expand(C, 1, H, W), grid, mode="bilinear", padding_mode="border",
+                           align_corners=False).view(C, N)
+    else:
+        idx = _nearest_index(gx, gy, H, W)
+        zs = tex.reshape(-1).index_select(0, idx.reshape(-1)).view(C, N)
+    return _Projected(w, gx, gy, sz, zs, grid, idx, valid)
+
+
+# ----------------------------------------------------------------------------------------------
+# forward
+# ----------------------------------------------------------------------------------------------
+
+def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H: int, W: int, range_check: str, lookup: str,
+                     tau: float):
+    """Σ over a chunk of samples of occluded · range for one view: ``(N,)``.
+
+    Without autograd the temporaries are updated in place (same operations, same order, so the
+    same numbers) to keep the number of full-size buffers small.
+    """
+    ip = not torch.is_grad_enabled() and not _compiling()
+    mode = "fused" if _compiling() else "inplace" if ip else "graph"
+    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, mode)
+    zs, sz = pr.zs, pr.sz
+    if tau == 0.0:
+        occ = zs >= sz
+    else:
+        occ = torch.sigmoid((zs - sz) / (tau * radius))
+    if range_check == "none":
+        return occ.sum(0, dtype=zs.dtype)
+    d = zs - pz
+    d = d.abs_() if ip else d.abs()
+    if range_check == "hard":
+        if tau == 0.0:
+            return (occ & (d < radius)).sum(0, dtype=zs.dtype)
+        rng = torch.sigmoid((radius - d) / (tau * radius))
+    else:  # smoothstep(0, 1, radius / |p.z − z_s|), exactly 1 where |p.z − z_s| <= radius
+        if ip:
+            x = torch.div(radius, d.clamp_min_(radius), out=d)
+            s3 = torch.mul(x, -2.0).add_(3.0)
+            rng = x.mul_(x).mul_(s3)
+        else:
+            x = radius / torch.maximum(d, radius)
+            rng = x * x * (3.0 - 2.0 * x)
+    if ip:
+        return rng.mul_(occ).sum(0)
+    return (rng * occ).sum(0)
+
+
+# ----------------------------------------------------------------------------------------------
+# backward: in place (plain backward) and with autograd ops (create_graph, double backward)
+# ----------------------------------------------------------------------------------------------
+
+def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau, needs):
+    """The backward of :class:`_ChunkOcclusion` without autograd: the same formulas as
+    :func:`_chunk_backward_graph`, evaluated in place in fewer passes. Returns the gradients of
+    ``(A0, A1, A2, A3, tex, pz, radius, kh)`` (``None`` where not needed)."""
+    C, N = kh.shape[0], A0.shape[-1]
+    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=True)
+    w, gx, gy, sz, zs, grid, idx, valid = pr
+    G = g[None, :]
+    dr = torch.zeros_like(radius)
+    inv = 1.0 / (tau * radius) if tau > 0.0 else None
+    if tau > 0.0:
+        e = zs - sz
+        occ = torch.mul(e, inv).sigmoid_()
+    else:
+        occ = zs >= sz
+    dzs = dpz = None
+    rng = None
+    if range_check != "none":
+        d = zs - pz
+        sgn = torch.sign(d)
+        ad = d.abs_()
+        if range_check == "hard":
+            if tau == 0.0:
+                rng = (ad < radius).to(zs.dtype)
+            else:
+                rng = torch.sub(radius, ad).mul_(inv).sigmoid_()
+                t = torch.ops.aten.sigmoid_backward(G * occ, rng)        # drng · rng (1 − rng)
+                dr = dr + (t * ad).sum() * inv / radius
+                dzs = t.mul_(sgn).mul_(-inv)
+        else:
+            m = ad.clamp_min_(radius)
+            x = torch.div(radius, m)
+            rng = x.mul(-2.0).add_(3.0).mul_(x).mul_(x)                 # x² (3 − 2x)
+            q = torch.rsub(x, 1.0).mul_(x).mul_(6.0).div_(m)            # d rng / d radius
+            t = (G * occ).mul_(q)
+            dr = dr + t.sum()
+            dzs = t.mul_(x).mul_(sgn).neg_()
+        if dzs is not None:
+            dpz = -dzs.sum(0)
+    de = None
+    if tau > 0.0:
+        docc = G.expand(C, N) if rng is None else G * rng
+        de = torch.ops.aten.sigmoid_backward(docc, occ)
+        dr = dr - (de * e).sum() * inv / radius
+        de.mul_(inv)
+        dzs = de if dzs is None else dzs.add_(de)
+    if dzs is None:
+        return (None,) * 8
+    need_tex = needs[4]
+    dX = dY = dWr = None
+    if lookup == "bilinear":
+        gi, gg = torch.ops.aten.grid_sampler_2d_backward(
+            dzs.view(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [need_tex, True])
+        dtex = gi.sum(0, keepdim=True) if need_tex else None
+        gg = gg.view(C, N, 2)
+        dX = torch.div(gg[..., 0], w)
+        dY = torch.div(gg[..., 1], w)
+        dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
+    else:
+        dtex = tex.new_zeros(tex.numel()).index_add_(0, idx.reshape(-1), dzs.reshape(-1)).view_as(tex) \
+            if need_tex else None
+    khT = kh.t().contiguous()
+    nkhT = -khT                                                          # signs folded into (4, C)
+    dA = [None if dX is None else khT @ dX, None if dY is None else khT @ dY,
+          None if dWr is None else nkhT @ dWr, None if de is None else nkhT @ de]
+    dA = [None if (t is None or not needs[i]) else t for i, t in enumerate(dA)]
+    dkh = None
+    if needs[7]:
+        dkh = torch.zeros_like(kh)
+        for dRow, Ar, sgn_ in ((dX, A0, 1.0), (dY, A1, 1.0), (dWr, A2, -1.0), (de, A3, -1.0)):
+            if dRow is not None:
+                dkh = dkh + sgn_ * (dRow @ Ar.t())
+    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh)
+
+
+def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau, needs):
+    """The backward of :class:`_ChunkOcclusion` written with differentiable torch ops (the lookup's
+    gradient through ``grid_sampler_2d_backward``, which has its own derivative), so that double
+    backward (``create_graph=True``) works. Same returns as :func:`_chunk_backward_inplace`."""
+    C = kh.shape[0]
+    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "graph", want_valid=True)
+    w, gx, gy, sz, zs, grid, idx, valid = pr
+    G = g[None, :]
+    e = zs - sz
+    if tau > 0.0:
+        inv = 1.0 / (tau * radius)
+        occ = torch.sigmoid(e * inv)
+    else:
+        occ = (e >= 0).to(zs.dtype)
+    dzs = None
+    dsz = None
+    dr = torch.zeros_like(radius)
+    dpz = None
+    rng = 1.0
+    if range_check != "none":
+        d = zs - pz
+        ad = d.abs()
+        if range_check == "hard":
+            if tau == 0.0:
+                rng = (ad < radius).to(zs.dtype)
+                drng_dad = drng_dr = None
+            else:
+                rng = torch.sigmoid((radius - ad) * inv)
+                s_ = rng * (1.0 - rng) * inv
+                drng_dad, drng_dr = -s_, s_ * ad / radius
+        else:
+            m = torch.maximum(ad, radius)
+            x = radius / m
+            rng = x * x * (3.0 - 2.0 * x)
+            dx = 6.0 * x * (1.0 - x) / m                     # 0 where |d| <= radius (x = 1)
+            drng_dad, drng_dr = -dx * x, dx
+        if drng_dad is not None:
+            drng = G * occ
+            dd = drng * drng_dad * torch.sign(d)
+            dzs = dd
+            dpz = -dd.sum(0)
+            dr = dr + (drng * drng_dr).sum()
+    if tau > 0.0:
+        docc = G * rng
+        de = docc * occ * (1.0 - occ)
+        dr = dr - (de * e).sum() * inv / radius
+        de = de * inv
+        dzs = de if dzs is None else dzs + de
+        dsz = -de
+    if dzs is None:
+        return (None,) * 8
+    need_tex = needs[4]
+    if lookup == "bilinear":
+        gi, gg = torch.ops.aten.grid_sampler_2d_backward(
+            dzs.reshape(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [need_tex, True])
+        dtex = gi.sum(0, keepdim=True) if need_tex else None
+        gg = gg.view(C, -1, 2)
+        dgx, dgy = gg[..., 0], gg[..., 1]
+        dX, dY = dgx / w, dgy / w
+        dWr = -(dX * gx + dY * gy) * valid.to(zs.dtype)
+    else:
+        dtex = tex.new_zeros(tex.numel()).index_add(0, idx.reshape(-1), dzs.reshape(-1)).view_as(tex) \
+            if need_tex else None
+        dX = dY = dWr = None
+    khT = kh.t()
+    mmT = lambda dRow: None if dRow is None else khT @ dRow
+    dA = [mmT(dX), mmT(dY), mmT(dWr), mmT(dsz)]
+    dkh = None
+    if needs[7]:
+        dkh = torch.zeros_like(kh)
+        for dRow, Ar in zip((dX, dY, dWr, dsz), (A0, A1, A2, A3)):
+            if dRow is not None:
+                dkh = dkh + dRow @ Ar.t()
+    dA = [None if (t is None or not needs[i]) else t for i, t in enumerate(dA)]
+    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh)
+
+
+class _ChunkOcclusion(torch.autograd.Function):
+    """:func:`_chunk_occlusion` with a hand-derived backward that recomputes the chunk.
+
+    Nothing of size ``chunk · N`` is kept between forward and backward (memory ``O(B·H·W·chunk)``).
+    A plain backward runs :func:`_chunk_backward_inplace`; under ``create_graph=True`` the
+    differentiable :func:`_chunk_backward_graph`, so double backward works as well.
+    """
+
+    @staticmethod
+    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau):
+        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh)
+        ctx.settings = (H, W, range_check, lookup, tau)
+        return _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau)
+
+    @staticmethod
+    def backward(ctx, g):
+        H, W, range_check, lookup, tau = ctx.settings
+        none = (None,) * 5
+        if tau == 0.0 and range_check != "smooth":
+            return (None,) * 8 + none                          # piecewise constant: zero gradient
+        # plain backward: the in-place version; create_graph: the differentiable one
+        fn = _chunk_backward_graph if torch.is_grad_enabled() else _chunk_backward_inplace
+        return fn(g, *ctx.saved_tensors, H, W, range_check, lookup, tau, ctx.needs_input_grad[:8]) + none
+
+
+# ----------------------------------------------------------------------------------------------
+# the loop over views and chunks
+# ----------------------------------------------------------------------------------------------
+
+def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, lookup: str, tau: float,
+                   chunk: int, backward: str = "analytic") -> torch.Tensor:
+    """``(B, H, W)`` Σ_k occluded · range, in chunks of ``chunk`` samples, one view at a time.
+
+    ``A (B, 4, 4, N)`` coefficients, ``tex (B, 1, H, W)`` lookup z, ``pz (B, N)`` pixel z,
+    ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel. With a graph to record, each chunk's
+    gradient comes from ``backward`` (:data:`BACKWARDS`); inside ``torch.func`` transforms the
+    plain autograd graph is kept whole instead (neither a custom Function nor checkpointing is
+    supported there; memory ``O(B·H·W·S)``).
+    """
+    check_choice(backward, "backward", BACKWARDS)
+    B = A.shape[0]
+    need_grad = torch.is_grad_enabled() and not _in_functorch() and any(
+        x.requires_grad for x in (A, tex, pz, radius, kh))
+    # split once (unbind), not per chunk: indexing inside the loop would make autograd zero-fill a
+    # full-size gradient buffer for every chunk
+    rows = [t.unbind(0) for t in A.unbind(1)]                                        # [r][b] (4, N)
+    texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
+    khs = kh.split(chunk)
+    views = []
+    for bi in range(B):
+        acc = None
+        for khc in khs:
+            args = (rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None], pzs[bi], radii[bi], khc,
+                    H, W, range_check, lookup, tau)
+            if need_grad and backward == "analytic":
+                part = _ChunkOcclusion.apply(*args)
+            elif need_grad:
+                part = checkpoint(_chunk_occlusion, *args, use_reentrant=False)
+            else:
+                part = _chunk_occlusion(*args)
+            acc = part if acc is None else acc + part
+        views.append(acc)
+    return torch.stack(views).view(B, H, W)
