@@ -192,7 +192,7 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_
     :func:`_chunk_backward_graph`, evaluated in place in fewer passes. Returns the gradients of
     ``(A0, A1, A2, A3, tex, pz, radius, kh)`` (``None`` where not needed)."""
     C, N = kh.shape[0], A0.shape[-1]
-    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=True)
+    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=lookup == "bilinear")
     w, gx, gy, sz, zs, grid, idx, valid = pr
     G = g[None, :]
     dr = torch.zeros_like(radius)
@@ -267,7 +267,7 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_ch
     gradient through ``grid_sampler_2d_backward``, which has its own derivative), so that double
     backward (``create_graph=True``) works. Same returns as :func:`_chunk_backward_inplace`."""
     C = kh.shape[0]
-    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "graph", want_valid=True)
+    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "graph", want_valid=lookup == "bilinear")
     w, gx, gy, sz, zs, grid, idx, valid = pr
     G = g[None, :]
     e = zs - sz

@@ -1,8 +1,8 @@
 """Blurs for an ambient-occlusion image: ``(B, 1, H, W) → (B, 1, H, W)``, all differentiable.
 
 Four filters, each a function plus a thin :class:`torch.nn.Module` that only stores settings
-(kornia style), and each with a slow per-pixel reference loop (``*_reference``) that the tests
-compare the fast path against:
+(kornia style), and each with a slow per-pixel loop (``*_loop``: the fast path's signature and
+return type, not exported) that the tests compare the fast path against:
 
 * :func:`blur_4tap` — the report's 4-tap: the mean of the 2×2 block of texels nearest to the
   half-texel-shifted fragment (one bilinear tap), the version :func:`ssao_torch.shading.shade`
@@ -42,24 +42,20 @@ import torch.nn.functional as F
 from kornia.filters import joint_bilateral_blur
 from torch import nn
 
-from ._checks import (as_batch_param, check_alloc, check_finite, check_finite_many, check_mask, check_positive,
-                      check_same_device_dtype, check_shape, check_tensor, compute_dtype)
+from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_finite_many, check_mask,
+                      check_positive, check_same_device_dtype, check_shape, check_tensor, compute_dtype)
 from .camera import Camera
 from .conventions import ndc_to_grid
 
 __all__ = [
     "blur_4tap",
-    "blur_4tap_reference",
     "Blur4Tap",
     "box_blur_4x4",
-    "box_blur_4x4_reference",
     "BoxBlur4x4",
     "bilateral_blur",
-    "bilateral_blur_reference",
     "BilateralBlur",
     "reproject",
     "temporal_accumulate",
-    "temporal_accumulate_reference",
     "TemporalAccumulation",
 ]
 
@@ -126,7 +122,7 @@ def blur_4tap(ao: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tenso
     return _masked_window_mean(ao, mask, (0, 1, 0, 1), 2)
 
 
-def blur_4tap_reference(ao: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+def blur_4tap_loop(ao: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Per-pixel loop of :func:`blur_4tap`'s definition (slow; for tests)."""
     B, H, W = _check_ao(ao)
     mask = _check_mask(mask, B, H, W, ao)
@@ -193,7 +189,7 @@ def box_blur_4x4(ao: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Te
     return _masked_window_mean(ao, mask, (2, 1, 1, 2), 4)
 
 
-def box_blur_4x4_reference(ao: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+def box_blur_4x4_loop(ao: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Per-pixel loop written from the GLSL (GL ``y`` up, ``CLAMP_TO_EDGE``); slow, for tests."""
     B, H, W = _check_ao(ao)
     mask = _check_mask(mask, B, H, W, ao)
@@ -311,8 +307,8 @@ def bilateral_blur(ao: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor |
     return torch.where(mask, out.to(ao.dtype), ao)
 
 
-def bilateral_blur_reference(ao, depth, normal=None, *, kernel_size: int = 7, sigma_space: float = 2.0,
-                             sigma_depth: float = 0.05, sigma_normal: float = 0.4, mask=None) -> torch.Tensor:
+def bilateral_blur_loop(ao, depth, normal=None, *, kernel_size: int = 7, sigma_space: float = 2.0,
+                        sigma_depth: float = 0.05, sigma_normal: float = 0.4, mask=None) -> torch.Tensor:
     """Per-pixel loop of :func:`bilateral_blur`'s weight formula, written without kornia (slow)."""
     B, H, W, mask = _check_bilateral(ao, depth, normal, mask, kernel_size, sigma_space, sigma_depth, sigma_normal)
     r = kernel_size // 2
@@ -393,6 +389,14 @@ def _current_view(gbuffer, view, B: int, like: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"view: expected device {like.device}, got {view.device}")
     check_finite(view, "view")
     return view.to(like.dtype).expand(B, 4, 4)
+
+
+#: ``history_mode`` of :func:`temporal_accumulate`: how the history is read at the reprojected point
+HISTORY_MODES = ("bilinear", "nearest")
+
+
+def _check_history_mode(history_mode) -> str:
+    return check_choice(history_mode, "history_mode", HISTORY_MODES)
 
 
 def _check_temporal(ao, history, gbuffer, prev_view_proj, prev_depth, alpha, depth_tolerance, view):
@@ -493,8 +497,7 @@ def temporal_accumulate(ao: torch.Tensor, history: torch.Tensor | None, gbuffer,
         NaN/inf in ``gbuffer.position``/``ao`` on covered pixels or anywhere in ``history`` and
         ``prev_depth`` (one host sync for the four).
     """
-    if history_mode not in ("bilinear", "nearest"):
-        raise ValueError(f"history_mode: expected one of ['bilinear', 'nearest'], got {history_mode!r}")
+    _check_history_mode(history_mode)
     B, H, W, a = _check_temporal(ao, history, gbuffer, prev_view_proj, prev_depth, alpha, depth_tolerance, view)
     mask = gbuffer.mask.bool()
     if history is None:
@@ -515,13 +518,17 @@ def temporal_accumulate(ao: torch.Tensor, history: torch.Tensor | None, gbuffer,
     return torch.where(valid, blended.to(out_dtype), ao), valid
 
 
-def temporal_accumulate_reference(ao, history, gbuffer, prev_view_proj, prev_depth, *, alpha=0.1,
-                                  depth_tolerance: float = 0.05, view=None):
-    """Per-pixel loop of :func:`temporal_accumulate` with ``history_mode="nearest"`` (slow, for tests).
+def temporal_accumulate_loop(ao, history, gbuffer, prev_view_proj, prev_depth, *, alpha=0.1,
+                             depth_tolerance: float = 0.05, view=None, history_mode: str = "bilinear"):
+    """Per-pixel loop of :func:`temporal_accumulate` (slow, for tests): the same signature and
+    return type.
 
-    Reprojects each pixel with explicit matrix products and picks texels with the GL rule
-    (``floor(uv·size)``), independently of ``grid_sample``.
+    Reprojects each pixel with explicit matrix products and picks the previous depth's texel with
+    the GL rule (``floor(uv·size)``), independently of ``grid_sample``; the history is read the same
+    way (``history_mode="nearest"``) or bilinearly between the four texel centres around the point
+    (``"bilinear"``, clamped to the edge texels).
     """
+    _check_history_mode(history_mode)
     B, H, W, a = _check_temporal(ao, history, gbuffer, prev_view_proj, prev_depth, alpha, depth_tolerance, view)
     mask = gbuffer.mask.bool()
     valid = torch.zeros_like(mask)
@@ -531,6 +538,20 @@ def temporal_accumulate_reference(ao, history, gbuffer, prev_view_proj, prev_dep
     PV = _prev_view_proj(prev_view_proj, B, ao)
     Hp, Wp = history.shape[-2:]
     out = ao.clone()
+
+    def bilinear(img, x, y):
+        """``img (Hp, Wp)`` at NDC ``(x, y)``: texel centres at ``(col + ½, row + ½)`` (row 0 on top)."""
+        fx = min(max((x * 0.5 + 0.5) * Wp - 0.5, 0.0), Wp - 1.0)
+        fy = min(max((0.5 - y * 0.5) * Hp - 0.5, 0.0), Hp - 1.0)
+        x0, y0 = int(math.floor(fx)), int(math.floor(fy))
+        tx, ty = fx - x0, fy - y0
+        v = img.new_zeros(())
+        for yy, wy in ((y0, 1.0 - ty), (y0 + 1, ty)):
+            for xx, wx in ((x0, 1.0 - tx), (x0 + 1, tx)):
+                if yy < Hp and xx < Wp and wy * wx != 0.0:
+                    v = v + wy * wx * img[yy, xx]
+        return v
+
     for b in range(B):
         inv = torch.linalg.inv(V[b])
         for i in range(H):
@@ -551,7 +572,8 @@ def temporal_accumulate_reference(ao, history, gbuffer, prev_view_proj, prev_dep
                 if not (d > 0 and abs(c[3] - d) <= depth_tolerance * c[3]):
                     continue
                 valid[b, 0, i, j] = True
-                out[b, 0, i, j] = (1 - a[b]) * history[b, 0, row, tx] + a[b] * ao[b, 0, i, j]
+                h = history[b, 0, row, tx] if history_mode == "nearest" else bilinear(history[b, 0], float(x), float(y))
+                out[b, 0, i, j] = (1 - a[b]) * h + a[b] * ao[b, 0, i, j]
     return out, valid
 
 

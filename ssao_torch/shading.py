@@ -45,7 +45,6 @@ __all__ = [
     "random_lights",
     "attenuation",
     "shade",
-    "shade_reference",
     "tone_map",
     "linear_to_srgb",
     "render_shaded_frame",
@@ -478,16 +477,18 @@ def _shade_bytes(B: int, H: int, W: int, L: int, chunk: int, s: int, grad: bool)
     return n * s * (48 if grad else 24) + chunk * n * s * (12 if grad else 8) + L * s * 8
 
 
-def shade_reference(position, normal, ao, lights: PointLights, *, albedo=None, mask=None, ambient=0.15,
-                    specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "none", default_albedo=0.8,
-                    background=0.0) -> torch.Tensor:
-    """Per-pixel, per-light loop of :func:`shade` with explicit vectors (slow; for tests)."""
+def shade_loop(position, normal, ao, lights: PointLights, *, albedo=None, mask=None, ambient=0.15,
+               specular: float = 0.5, shininess: float = 32.0, ao_blur: str = "none", default_albedo=0.8,
+               background=0.0, chunk_size: int | None = None) -> torch.Tensor:
+    """Per-pixel, per-light loop of :func:`shade` with explicit vectors (slow; for tests).
+
+    :func:`shade`'s signature and return type (``chunk_size`` is accepted and ignored)."""
     B, H, W, mask, amb = _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient)
     rho = _material(albedo, default_albedo, B, H, W, position)
     bg = _background(background, position).view(3)
     if ao is not None and ao_blur == "4tap":
-        from .blur import blur_4tap_reference
-        ao = blur_4tap_reference(ao, mask)
+        from .blur import blur_4tap_loop
+        ao = blur_4tap_loop(ao, mask)
     out = torch.zeros(B, 3, H, W, dtype=position.dtype, device=position.device)
     for b in range(B):
         lpos = lights.position[b if lights.position.shape[0] > 1 else 0] if lights.batched else lights.position

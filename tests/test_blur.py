@@ -8,11 +8,13 @@ import torch
 import torch.nn.functional as F
 
 from ssao_torch.blur import (BilateralBlur, Blur4Tap, BoxBlur4x4, TemporalAccumulation, bilateral_blur,
-                             bilateral_blur_reference, blur_4tap, blur_4tap_reference, box_blur_4x4,
-                             box_blur_4x4_reference, reproject, temporal_accumulate, temporal_accumulate_reference)
+                             bilateral_blur_loop, blur_4tap, blur_4tap_loop, box_blur_4x4, box_blur_4x4_loop,
+                             reproject, temporal_accumulate, temporal_accumulate_loop)
 from ssao_torch.camera import Camera
 from ssao_torch.conventions import ndc_to_grid, pixel_centers_ndc
 from ssao_torch.gbuffer import GBuffer
+
+from helpers import DTYPES, planes_gbuffer, tol
 
 
 def _rand(*shape, seed=0, dtype=torch.float64):
@@ -28,7 +30,7 @@ def _rand_mask(B, H, W, seed=1):
 def test_4tap_equals_loop(with_mask):
     ao = _rand(2, 1, 5, 7)
     mask = _rand_mask(2, 5, 7) if with_mask else None
-    torch.testing.assert_close(blur_4tap(ao, mask), blur_4tap_reference(ao, mask), rtol=0, atol=1e-12)
+    torch.testing.assert_close(blur_4tap(ao, mask), blur_4tap_loop(ao, mask), rtol=0, atol=1e-12)
 
 
 def test_4tap_is_one_bilinear_tap_at_half_texel_offset():
@@ -59,7 +61,7 @@ def test_box_equals_glsl_loop(hw, with_mask):
     H, W = hw
     ao = _rand(2, 1, H, W, seed=H * W)
     mask = _rand_mask(2, H, W) if with_mask else None
-    torch.testing.assert_close(box_blur_4x4(ao, mask), box_blur_4x4_reference(ao, mask), rtol=0, atol=1e-12)
+    torch.testing.assert_close(box_blur_4x4(ao, mask), box_blur_4x4_loop(ao, mask), rtol=0, atol=1e-12)
 
 
 def test_box_window_is_learnopengl_offsets():
@@ -103,7 +105,7 @@ def test_bilateral_equals_loop(with_normal):
     normal = F.normalize(_rand(B, 3, H, W, seed=4) - 0.5, dim=1) if with_normal else None
     kw = dict(kernel_size=5, sigma_space=1.5, sigma_depth=0.1, sigma_normal=0.5)
     torch.testing.assert_close(bilateral_blur(ao, depth, normal, **kw),
-                               bilateral_blur_reference(ao, depth, normal, **kw), rtol=1e-9, atol=1e-9)
+                               bilateral_blur_loop(ao, depth, normal, **kw), rtol=1e-9, atol=1e-9)
 
 
 def test_bilateral_keeps_depth_edge_that_box_smears():
@@ -174,33 +176,7 @@ _QUAD = 0.5  # half-size of the occluder quad at z = 2 (the wall is z = 0)
 
 def _planes_gbuffer(camera: Camera, quad_half=_QUAD) -> GBuffer:
     """Analytic G-buffer: a wall z = 0 (|x|, |y| < 20) and an occluding quad z = 2, |x|, |y| < quad_half."""
-    B, H, W = camera.batch_size, camera.height, camera.width
-    dt = camera.dtype
-    ndc = pixel_centers_ndc(H, W, dtype=dt)
-    inv = torch.linalg.inv(camera.view)
-    pos, nrm, msk = [], [], []
-    for b in range(B):
-        P = camera.proj[b]
-        d_view = torch.stack((ndc[..., 0] / P[0, 0], ndc[..., 1] / P[1, 1], -torch.ones(H, W, dtype=dt)), -1)
-        d_world = d_view @ inv[b, :3, :3].T
-        o = inv[b, :3, 3]
-        best_t = torch.full((H, W), math.inf, dtype=dt)
-        for zc, half in ((0.0, 20.0), (2.0, quad_half)):
-            t = (zc - o[2]) / d_world[..., 2]
-            hit = o + t[..., None] * d_world
-            ok = (t > 0) & (hit[..., 0].abs() < half) & (hit[..., 1].abs() < half) & (t < best_t)
-            best_t = torch.where(ok, t, best_t)
-        m = torch.isfinite(best_t)
-        hit_w = o + torch.where(m, best_t, torch.zeros_like(best_t))[..., None] * d_world
-        p_view = hit_w @ camera.view[b, :3, :3].T + camera.view[b, :3, 3]
-        n_view = (camera.view[b, :3, :3] @ torch.tensor([0.0, 0.0, 1.0], dtype=dt)).expand(H, W, 3)
-        pos.append(torch.where(m[..., None], p_view, 0.0).permute(2, 0, 1))
-        nrm.append(torch.where(m[..., None], n_view, 0.0).permute(2, 0, 1))
-        msk.append(m[None])
-    position, normal, mask = torch.stack(pos), torch.stack(nrm), torch.stack(msk)
-    depth = torch.where(mask, -position[:, 2:3], 0.0)
-    return GBuffer(position=position, normal=normal, depth=depth, mask=mask,
-                   face_id=torch.where(mask, 0, -1).long(), bary=torch.zeros_like(position), camera=camera)
+    return planes_gbuffer(camera, [((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 20.0), ((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), quad_half)])
 
 
 def _cam(eye, H=40, W=48):
@@ -301,7 +277,7 @@ def test_temporal_equals_loop_nearest():
     ao = _rand(1, 1, 12, 14, seed=6)
     fast = temporal_accumulate(ao, hist, gb1, gb0.camera.proj @ gb0.camera.view, gb0.depth, alpha=0.3,
                                history_mode="nearest")
-    ref = temporal_accumulate_reference(ao, hist, gb1, gb0.camera, gb0.depth, alpha=0.3)
+    ref = temporal_accumulate_loop(ao, hist, gb1, gb0.camera, gb0.depth, alpha=0.3, history_mode="nearest")
     assert torch.equal(fast[1], ref[1])
     torch.testing.assert_close(fast[0], ref[0], rtol=0, atol=1e-12)
     assert 0 < int(fast[1].sum()) < int(gb1.mask.sum())  # some accepted, some rejected

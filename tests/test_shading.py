@@ -13,7 +13,7 @@ from ssao_torch.gbuffer import GBuffer
 from ssao_torch.scenes import material_face_colors
 from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb,
                                 random_lights,
-                                render_shaded_frame, shade, shade_reference, tone_map)
+                                render_shaded_frame, shade, shade_loop, tone_map)
 
 
 def _g(seed):
@@ -53,7 +53,7 @@ def test_shade_equals_per_pixel_loop(chunk_size):
     kw = dict(albedo=albedo, mask=mask, ambient=torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64),
               specular=0.7, shininess=16.0, background=(0.1, 0.0, 0.5))
     fast = shade(pos, n, ao, lights, chunk_size=chunk_size, **kw)
-    ref = shade_reference(pos, n, ao, lights, **kw)
+    ref = shade_loop(pos, n, ao, lights, **kw)
     torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
 
 
@@ -61,7 +61,7 @@ def test_shade_batched_light_positions_and_default_material_equal_loop():
     pos, n, ao, _ = _surface(seed=4)
     lights = _lights(3, seed=5, batch=2)
     fast = shade(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
-    ref = shade_reference(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
+    ref = shade_loop(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
     torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
     # each view uses its own light positions
     one = shade(pos[1:], n[1:], ao[1:], PointLights(lights.position[1], lights.color, lights.intensity,

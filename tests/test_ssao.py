@@ -1,8 +1,8 @@
 """Tests of the SSAO core (:mod:`ssao_torch.ssao`, :mod:`ssao_torch.kernel`).
 
-Synthetic G-buffers are analytic: every pixel centre's ray is intersected with a set of planes
-(nearest positive hit among the planes facing the camera — the inside of a convex room, so an
-inner corner is two such planes). The slow per-pixel loop :func:`ssao_loop` is the oracle.
+Synthetic G-buffers are analytic (:func:`helpers.planes_gbuffer`): every pixel centre's ray is
+intersected with a set of planes (nearest positive hit among the planes facing the camera — the
+inside of a convex room, so an inner corner is two such planes). The slow per-pixel loop :func:`ssao_loop` is the oracle.
 """
 from __future__ import annotations
 
@@ -11,9 +11,11 @@ import math
 import pytest
 import torch
 
-from ssao_torch.conventions import perspective, pixel_centers_ndc
+from ssao_torch.conventions import pixel_centers_ndc
 from ssao_torch.kernel import hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 from ssao_torch.ssao import SSAO, position_from_depth, ssao, ssao_loop
+
+from helpers import DTYPES, planes_gbuffer, tol, view_camera
 
 F64 = torch.float64
 
@@ -23,59 +25,34 @@ F64 = torch.float64
 # ----------------------------------------------------------------------------------------------
 
 def proj_for(H, W, fov=60.0, dtype=F64):
-    return perspective(torch.tensor([fov], dtype=F64), W / H, 0.1, 50.0).to(dtype)
+    return view_camera(H, W, fov, dtype=dtype).proj
 
 
-def planes_gbuffer(planes, H, W, fov=60.0, dtype=F64, jitter=0.0, seed=0):
-    """Nearest positive hit of each pixel ray with planes ``(normal, point)`` (view space).
-
-    Returns ``position (1, 3, H, W)``, ``normal (1, 3, H, W)``, ``mask (1, 1, H, W)``, ``proj``.
-    Only planes whose normal faces the ray count; pixels hitting nothing are background (0).
-    """
-    P = proj_for(H, W, fov)
-    xy = pixel_centers_ndc(H, W, dtype=F64)
-    f = float(P[0, 1, 1])
-    d = torch.stack((xy[..., 0] * (W / H) / f, xy[..., 1] / f, -torch.ones(H, W, dtype=F64)), dim=-1)  # (H, W, 3)
-    best_t = torch.full((H, W), math.inf, dtype=F64)
-    pos = torch.zeros(H, W, 3, dtype=F64)
-    nrm = torch.zeros(H, W, 3, dtype=F64)
-    for n, q in planes:
-        n = torch.tensor(n, dtype=F64)
-        n = n / n.norm()
-        q = torch.tensor(q, dtype=F64)
-        dn = d @ n
-        t = (q @ n) / dn
-        ok = (dn < 0) & (t > 0) & (t < best_t)
-        best_t = torch.where(ok, t, best_t)
-        pos = torch.where(ok[..., None], t[..., None] * d, pos)
-        nrm = torch.where(ok[..., None], n.expand(H, W, 3), nrm)
-    mask = torch.isfinite(best_t)
-    if jitter:
-        g = torch.Generator().manual_seed(seed)
-        nrm = nrm + jitter * torch.randn(H, W, 3, generator=g, dtype=F64) * mask[..., None]
-    pos = pos.permute(2, 0, 1)[None].to(dtype)
-    nrm = nrm.permute(2, 0, 1)[None].to(dtype)
-    return pos, nrm, mask[None, None], P.to(dtype)
+def planes(planes_, H, W, fov=60.0, dtype=F64, jitter=0.0, seed=0, device=None):
+    """:func:`helpers.planes_gbuffer` of an identity-view camera as ``(position, normal, mask, proj)``
+    (``(1, 3, H, W)``, ``(1, 3, H, W)``, ``(1, 1, H, W)``, ``(1, 4, 4)``; view space = world space)."""
+    gb = planes_gbuffer(view_camera(H, W, fov), planes_, jitter=jitter, seed=seed, dtype=dtype, device=device)
+    return gb.position, gb.normal, gb.mask, gb.camera.proj
 
 
 def wall(H=12, W=16, z=-2.0, tilt=0.0, **kw):
-    return planes_gbuffer([((math.sin(tilt), 0.0, math.cos(tilt)), (0.0, 0.0, z))], H, W, **kw)
+    return planes([((math.sin(tilt), 0.0, math.cos(tilt)), (0.0, 0.0, z))], H, W, **kw)
 
 
 def corner(H=12, W=16, **kw):
     """An inner (concave) vertical corner at x = 0, z = −3, opening towards the camera."""
-    return planes_gbuffer([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0)), ((-1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W, **kw)
+    return planes([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0)), ((-1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W, **kw)
 
 
 def room(H=12, W=16, **kw):
     """The inside of a box: back wall, floor, ceiling and two side walls."""
-    return planes_gbuffer([((0, 0, 1), (0, 0, -4)), ((0, 1, 0), (0, -1, 0)), ((0, -1, 0), (0, 1.2, 0)),
+    return planes([((0, 0, 1), (0, 0, -4)), ((0, 1, 0), (0, -1, 0)), ((0, -1, 0), (0, 1.2, 0)),
                            ((1, 0, 0), (-1.5, 0, 0)), ((-1, 0, 0), (1.3, 0, 0))], H, W, **kw)
 
 
 def step(H=12, W=16, **kw):
     """A floor-like plane with a raised half (depth discontinuity at x = 0) and background above."""
-    pos, nrm, mask, P = planes_gbuffer([((0, 0, 1), (0, 0, -3))], H, W, **kw)
+    pos, nrm, mask, P = planes([((0, 0, 1), (0, 0, -3))], H, W, **kw)
     cols = torch.arange(W) >= W // 2
     rows = torch.arange(H) < H // 4
     pos = pos.clone()
@@ -255,7 +232,7 @@ def test_inner_corner_is_occluded_most_near_the_crease():
     assert crease < far
     # one wall of the corner alone (same pixels, same settings) is much less occluded at the crease:
     # the occlusion there comes from the other wall
-    posw, nrmw, _, Pw = planes_gbuffer([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W)
+    posw, nrmw, _, Pw = planes([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W)
     alone = ssao(posw, nrmw, Pw, radius=0.8, samples=32, lookup="nearest")
     assert crease < alone[0, 0, :, W // 2 - 1:W // 2 + 1].mean() - 0.05
 
