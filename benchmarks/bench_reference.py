@@ -42,32 +42,27 @@ import ssao_torch.reference as R  # noqa: E402
 from ssao_torch import load_scene  # noqa: E402
 
 
-def make_rays(mesh, gb, spp, seed, d, chunk_rays):
-    """The reference's own rays, as a list of ``(origins (n,3), directions (n,3), P)`` chunks."""
-    cam = gb.camera
-    keys, p, ng, nh = R._surface(mesh, gb, cam, "geometric")
-    eps = R.default_offset(p, mesh.diagonal())
-    org = np.ascontiguousarray(p + eps[:, None] * ng, dtype=np.float32)
-    xi1, xi2 = R._pixel_shifts(seed, keys)
-    t, b, n = R._frames(nh, xi2)
-    tr = R._Tracer(None, org, t, b, n, (xi1 / spp).astype(np.float32), spp, "lattice", seed, keys, d)
+def make_rays(tracer, gb, spp, seed, chunk_rays):
+    """The reference's own rays (:meth:`Tracer.pixel_rays`), as a list of ``(origins (n,3),
+    directions (n,3), P)`` chunks of ``P`` pixels, and the 1-thread generation time."""
+    rays = tracer.pixel_rays(gb, spp, seed)
+    N = len(rays)
     P = max(1, chunk_rays // spp)
     chunks = []
-    t0 = time.perf_counter()
-    for lo in range(0, len(keys), P):
-        hi = min(len(keys), lo + P)
-        L = tr._buffers(hi - lo)
-        o, dd = tr.directions(lo, hi, L)
-        chunks.append((o.copy(), dd.copy(), hi - lo))  # contiguous copies, outside the timing below
-    gen_1thread = time.perf_counter() - t0
+    gen_1thread = 0.0
+    for lo in range(0, N, P):
+        hi = min(N, lo + P)
+        t0 = time.perf_counter()
+        o, dd = rays.chunk(lo, hi)
+        gen_1thread += time.perf_counter() - t0
+        chunks.append((o.copy(), dd.copy(), hi - lo))  # contiguous copies, outside the timing
     return chunks, gen_1thread
 
 
-def raw_pass(scene, chunks, d, threads, spp):
+def raw_pass(tracer, chunks, d, threads, spp):
     def one(c):
         o, dd, P = c
-        ids = R._occluded_ids(scene, o, dd, d)  # the bare embreex call: 0 occluded, -1 free
-        return int(ids.sum(dtype=np.int64)) + ids.shape[0]
+        return int(tracer.occluded(o, dd, d).sum())  # the embreex OCCLUDED call on the same rays
 
     t0, c0 = time.perf_counter(), time.process_time()
     if threads == 1:
@@ -100,9 +95,10 @@ def main(argv=None):
     else:
         gb = R.embree_gbuffer(sc.mesh, cam)
     gbuffer_s = time.perf_counter() - t0
-    scene = R._embree_scene(sc.mesh)
-    threads = R._default_threads()
+    tracer = R.make_tracer(sc.mesh)
+    tracer.scene  # build the Embree scene outside the timings
     covered = int(gb.mask.sum())
+    threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     results = {"scene": "sponza", "view": 0, "width": args.width, "height": args.height, "spp": args.spp,
                "covered_pixels": covered, "rays": covered * args.spp, "threads": threads,
                "gbuffer": args.gbuffer, "gbuffer_s": gbuffer_s, "chunk_rays": args.chunk_rays,
@@ -112,18 +108,20 @@ def main(argv=None):
     rows = []
     for ds in args.distances.split(","):
         d = math.inf if ds.strip() == "inf" else float(ds)
-        chunks, gen1 = make_rays(sc.mesh, gb, args.spp, 0, d, args.chunk_rays)
+        chunks, gen1 = make_rays(tracer, gb, args.spp, 0, args.chunk_rays)
         nrays = sum(c[2] for c in chunks) * args.spp
         reps = []
         for r in range(args.repeats):
-            t_raw1, c_raw1, occ1 = raw_pass(scene, chunks, d, 1, args.spp)
-            t_raw2, c_raw2, occ2 = raw_pass(scene, chunks, d, 2, args.spp)
+            t_raw1, c_raw1, occ1 = raw_pass(tracer, chunks, d, 1, args.spp)
+            t_raw2, c_raw2, occ2 = raw_pass(tracer, chunks, d, 2, args.spp)
             st = {}
             t1, c1 = time.perf_counter(), time.process_time()
             ao = R.reference_ao(sc.mesh, gb, d, spp=args.spp, seed=0, stats=st, progress=False,
                                 chunk_rays=args.chunk_rays)
             t_full, c_full = time.perf_counter() - t1, time.process_time() - c1
             occ_full = int(round(float((1.0 - ao.double()).sum()) * args.spp))
+            if st["threads"] != threads:
+                raise RuntimeError(f"reference_ao used {st['threads']} threads, expected {threads}")
             if not (occ1 == occ2 == occ_full):
                 raise RuntimeError(f"occluded counts differ: raw1 {occ1}, raw2 {occ2}, reference {occ_full}")
             reps.append({"raw1_s": t_raw1, "raw2_s": t_raw2, "full_s": t_full, "raw1_cpu_s": c_raw1,

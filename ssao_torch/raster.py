@@ -49,6 +49,7 @@ import torch
 from torch import nn
 
 from ._checks import check_alloc, check_choice, check_int, check_perspective, check_shape, check_tensor
+from ._geometry import ray_triangle
 from .camera import Camera
 from .gbuffer import GBuffer, mesh_fingerprint
 from .mesh import Mesh
@@ -769,72 +770,118 @@ class Rasterizer(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------
-# slow, obviously correct reference
+# slow, obviously correct oracle
 
 
-def _rasterize_reference(mesh: Mesh, camera: Camera) -> dict[str, np.ndarray]:
-    """Per-pixel ray casting (numpy, float64): for each pixel centre, intersect its camera ray with
-    every triangle (Möller–Trumbore, closed triangles, so exact edge ties hit both) and keep the
-    nearest hit with view depth in [near, far]. Slow; for tests on small meshes and images.
+def _cast_loop(mesh: Mesh, camera: Camera) -> dict[str, np.ndarray]:
+    """Per-pixel ray casting (numpy, float64) against every triangle; the core of :func:`rasterize_loop`.
 
-    Returns a dict of numpy arrays, one view each ``(B, H, W, ...)``: ``face_id`` (−1 background),
-    ``depth`` (linear, 0 background), ``position`` (view space), ``bary`` (w.r.t. the face's
-    vertices), ``margin`` (the smallest barycentric of the hit: near 0 means a pixel on an edge)
-    and ``gap`` (depth difference to the second-nearest distinct hit; ``inf`` if none).
+    Returns numpy arrays ``(B, H, W, ...)``: ``face_id`` (−1 background), ``t`` (the hit's ray
+    parameter along the pixel's ray ``dirs``), ``dirs`` (``(B, H, W, 3)`` view-space ray to the far
+    plane), ``bary`` (w.r.t. the face's vertices, 0 background) and ``gap`` (depth difference to
+    the second-nearest hit, which may be the same surface through a shared edge: 0; ``inf`` if none).
     """
-    _check_inputs(mesh, camera)
     H, W = camera.height, camera.width
     Bn = camera.batch_size
     V = mesh.vertices.detach().cpu().double().numpy()
     F = mesh.faces.cpu().numpy()
-    out = {k: [] for k in ("face_id", "depth", "position", "bary", "margin", "gap")}
     near, far = (t.detach().cpu().double().numpy() for t in camera.near_far)
+    i, j = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    ndc = np.stack([2 * (j.reshape(-1) + 0.5) / W - 1, 1 - 2 * (i.reshape(-1) + 0.5) / H,
+                    np.ones(H * W), np.ones(H * W)], 1)  # pixel centres on the far plane
+    S = max(1, (1 << 20) // max(1, F.shape[0]))  # pixels per batch: bounded (S, F) temporaries
+    out = {k: np.zeros((Bn, H * W) + s) for k, s in (("t", ()), ("dirs", (3,)), ("bary", (3,)))}
+    out["face_id"] = np.full((Bn, H * W), -1, np.int64)
+    out["gap"] = np.full((Bn, H * W), np.inf)
     for b in range(Bn):
         view = camera.view[b].detach().cpu().double().numpy()
         proj = camera.proj[b].detach().cpu().double().numpy()
-        pv = V @ view[:3, :3].T + view[:3, 3]
-        t0, t1, t2 = pv[F[:, 0]], pv[F[:, 1]], pv[F[:, 2]]
-        e1, e2 = t1 - t0, t2 - t0
-        iproj = np.linalg.inv(proj)
-        fid = np.full((H, W), -1, np.int64)
-        dep = np.zeros((H, W))
-        pos = np.zeros((H, W, 3))
-        bar = np.zeros((H, W, 3))
-        mar = np.zeros((H, W))
-        gap = np.full((H, W), np.inf)
-        for i in range(H):
-            for j in range(W):
-                xn, yn = 2 * (j + 0.5) / W - 1, 1 - 2 * (i + 0.5) / H
-                q = iproj @ np.array([xn, yn, 1.0, 1.0])  # a point on the far plane
-                o = np.zeros(3)
-                d = q[:3] / q[3]
-                # Möller–Trumbore against all triangles at once
-                pvec = np.cross(d, e2)
-                det = (e1 * pvec).sum(1)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    inv = 1.0 / det
-                    tvec = o - t0
-                    u = (tvec * pvec).sum(1) * inv
-                    qvec = np.cross(tvec, e1)
-                    v = (qvec * d).sum(1) * inv
-                    t = (e2 * qvec).sum(1) * inv
-                    hit = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
-                    z = t * d[2]
-                    hit &= (-z >= near[b]) & (-z <= far[b])
-                if not hit.any():
-                    continue
-                k = np.nonzero(hit)[0]
-                o_ = np.argsort(-z[k], kind="stable")
-                best = k[o_[0]]
-                fid[i, j] = best
-                dep[i, j] = -z[best]
-                pos[i, j] = t[best] * d
-                bb = np.array([1 - u[best] - v[best], u[best], v[best]])
-                bar[i, j] = bb
-                mar[i, j] = bb.min()
-                others = -z[k][o_[1:]]
-                if others.size:
-                    gap[i, j] = others[0] - dep[i, j]
-        for k_, v_ in zip(out, (fid, dep, pos, bar, mar, gap)):
-            out[k_].append(v_)
-    return {k: np.stack(v) for k, v in out.items()}
+        tri = (V @ view[:3, :3].T + view[:3, 3])[F]  # (F, 3, 3) view space
+        q = ndc @ np.linalg.inv(proj).T
+        dirs = q[:, :3] / q[:, 3:]  # from the eye (view-space origin) to the far plane
+        out["dirs"][b] = dirs
+        for lo in range(0, H * W, S):
+            d = dirs[lo:lo + S]
+            t, u, v, hit = ray_triangle(np.zeros(3), d, tri)
+            depth = -t * d[:, 2:3]
+            hit &= (depth >= near[b]) & (depth <= far[b])
+            depth = np.where(hit, depth, np.inf)
+            best = np.argmin(depth, axis=1)  # nearest; ties go to the lower face id
+            r = np.arange(d.shape[0])
+            ok = hit[r, best]
+            dep = depth[r, best]
+            depth[r, best] = np.inf
+            second = depth.min(axis=1)
+            sl = slice(lo, lo + d.shape[0])
+            out["face_id"][b, sl] = np.where(ok, best, -1)
+            out["t"][b, sl] = np.where(ok, t[r, best], 0.0)
+            uu, vv = u[r, best], v[r, best]
+            out["bary"][b, sl] = np.where(ok[:, None], np.stack([1 - uu - vv, uu, vv], 1), 0.0)
+            out["gap"][b, sl] = np.where(ok & np.isfinite(second), second - np.where(ok, dep, 0.0), np.inf)
+    return {k: v.reshape((Bn, H, W) + v.shape[2:]) for k, v in out.items()}
+
+
+def _depth_gaps_loop(mesh: Mesh, camera: Camera) -> np.ndarray:
+    """``(B, H, W)`` float64: per pixel, the depth from its nearest hit to the second-nearest one
+    (0 for a pixel centre on an edge shared by two faces; ``inf`` without a second hit or on
+    background). With ``bary.min()`` (distance to an edge) it tells the pixels where the nearest
+    face is ambiguous: the tie diagnostics of the tests that compare against :func:`rasterize_loop`."""
+    _check_inputs(mesh, camera)
+    return _cast_loop(mesh, camera)["gap"]
+
+
+def rasterize_loop(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
+                   chunk_size: int = _DEFAULT_CHUNK) -> GBuffer:
+    """Slow, obviously correct oracle of :func:`rasterize`: same signature, checks and result type.
+
+    Per-pixel ray casting in numpy float64: the ray through each pixel centre is intersected with
+    every triangle (Möller–Trumbore, :func:`ssao_torch._geometry.ray_triangle`, closed triangles,
+    so a centre exactly on an edge hits both faces) and the nearest hit with view depth in
+    ``[near, far]`` wins (ties: the lower face id). The G-buffer's fields follow from that hit as
+    :func:`rasterize` documents them (position, two-sided normal, depth, ids, barycentrics,
+    albedo, ``camera``, ``mesh_fingerprint``), cast to the camera's dtype and device. No gradient;
+    ``chunk_size`` is checked, not used. It can differ from :func:`rasterize` only on pixel
+    centres on (or within rounding of) an edge or a depth tie. For tests on small meshes and
+    images (time ~ pixels × faces).
+    """
+    check_choice(normals, "normals", ("geometric", "vertex"))
+    _check_inputs(mesh, camera)
+    if normals == "vertex" and mesh.vertex_normals is None:
+        raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
+    _check_chunk(chunk_size)
+    Bn, H, W = camera.batch_size, camera.height, camera.width
+    hit = _cast_loop(mesh, camera)
+    fid = hit["face_id"]  # (B, H, W)
+    ok = fid >= 0
+    f = np.where(ok, fid, 0)
+    pos = np.where(ok[..., None], hit["t"][..., None] * hit["dirs"], 0.0)  # view space
+    bary = hit["bary"]
+    V = mesh.vertices.detach().cpu().double().numpy()
+    F = mesh.faces.cpu().numpy()
+    nrm = np.zeros((Bn, H, W, 3))
+    for b in range(Bn):
+        view = camera.view[b].detach().cpu().double().numpy()
+        tri = (V @ view[:3, :3].T + view[:3, 3])[F[f[b]]]  # (H, W, 3, 3) the hit faces, view space
+        ng = np.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+        ng = ng / np.maximum(np.linalg.norm(ng, axis=-1, keepdims=True), 1e-300)
+        n = ng
+        if normals == "vertex":
+            nv = mesh.vertex_normals.detach().cpu().double().numpy() @ np.linalg.inv(view[:3, :3])
+            ni = np.einsum("hwk,hwkc->hwc", bary[b], nv[F[f[b]]])
+            ln = np.linalg.norm(ni, axis=-1, keepdims=True)
+            n = np.where(ln ** 2 > 1e-24, ni / np.maximum(ln, 1e-300), ng)
+        n = np.where((np.einsum("hwc,hwc->hw", n, pos[b]) > 0)[..., None], -n, n)
+        nrm[b] = np.where(ok[b][..., None], n, 0.0)
+    albedo = None
+    if mesh.face_colors is not None:
+        albedo = np.where(ok[..., None], mesh.face_colors.detach().cpu().double().numpy()[f], 0.0)
+    elif mesh.vertex_colors is not None:
+        vc = mesh.vertex_colors.detach().cpu().double().numpy()
+        albedo = np.where(ok[..., None], np.einsum("bhwk,bhwkc->bhwc", bary, vc[F[f]]), 0.0)
+    dev, dt = camera.device, camera.dtype
+    img = lambda a: torch.from_numpy(np.ascontiguousarray(a)).to(device=dev, dtype=dt).permute(0, 3, 1, 2)
+    face_id = torch.from_numpy(fid[:, None]).to(dev)
+    position = img(pos)
+    return GBuffer(position=position, normal=img(nrm), depth=-position[:, 2:3], mask=face_id >= 0,
+                   face_id=face_id, bary=img(bary), albedo=None if albedo is None else img(albedo), camera=camera,
+                   mesh_fingerprint=mesh_fingerprint(mesh))

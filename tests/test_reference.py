@@ -202,6 +202,90 @@ def test_fast_directions_equal_definition(small_scene):
         np.testing.assert_array_equal(org.reshape(len(keys), spp, 3), np.repeat(p.astype(np.float32)[:, None], spp, 1))
 
 
+def test_loop_oracle_has_the_fast_paths_signature():
+    import inspect
+
+    import ssao_torch.reference as R
+
+    assert inspect.signature(reference_ao_loop).parameters.keys() == inspect.signature(reference_ao).parameters.keys()
+    assert "reference_ao_loop" not in R.__all__
+
+
+def test_loop_oracle_checks_and_stats_like_the_fast_path(small_scene):
+    mesh, gb = small_scene
+    st = {}
+    reference_ao_loop(mesh, gb, 0.5, spp=4, stats=st, num_threads=3, chunk_rays=7, progress=True)
+    assert st["rays"] == int(gb.mask.sum()) * 4 and st["threads"] == 1 and st["cache"] == "off"
+    for kw, err in ((dict(num_threads=0), ValueError), (dict(chunk_rays=1.5), TypeError), (dict(spp=1), ValueError)):
+        with pytest.raises(err, match=next(iter(kw))):
+            reference_ao_loop(mesh, gb, 0.5, **{"spp": 4, **kw})
+
+
+def test_tracer_seam_is_what_reference_ao_runs(small_scene):
+    """make_tracer: trace_pixels == reference_ao; pixel_rays + count_occluded give its counts;
+    occluded() is the bare query on the same rays."""
+    mesh, gb = small_scene
+    tracer = make_tracer(mesh)
+    assert "faces" in repr(tracer) and tracer.mesh is mesh
+    spp, d = 16, 0.8
+    want, se = reference_ao(mesh, gb, d, spp=spp, seed=3, return_stderr=True)
+    st = {}
+    got = tracer.trace_pixels(gb, d, spp, 3, return_stderr=True, stats=st)
+    assert torch.equal(got[0], want) and torch.equal(got[1], se) and st["cache"] == "off"
+    exact = tracer.trace_pixels(gb, d, spp, 3, dtype=torch.float64)
+    assert exact.dtype == torch.float64 and torch.equal(exact.float(), want)
+    rays = tracer.pixel_rays(gb, spp, 3)
+    assert len(rays) == int(gb.mask.sum()) and rays.shape == tuple(gb.mask.shape) and rays.spp == spp
+    st = {}
+    counts = tracer.count_occluded(rays, d, num_threads=1, chunk_rays=40, stats=st)
+    assert st["rays"] == len(rays) * spp and st["threads"] == 1
+    flat = torch.ones(gb.mask.numel(), dtype=torch.float64)
+    flat[torch.from_numpy(rays.keys.astype(np.int64))] = 1.0 - torch.from_numpy(counts).double() / spp
+    assert torch.equal(flat.view_as(want).float(), want)
+    o, dr = rays.chunk(0, len(rays))
+    occ = tracer.occluded(o, dr, d).reshape(len(rays), spp)
+    assert np.array_equal(occ.sum(1), counts)
+    assert o.shape == dr.shape == (len(rays) * spp, 3) and o.dtype == dr.dtype == np.float32
+    np.testing.assert_array_equal(o.reshape(len(rays), spp, 3)[:, 0], rays.origins)
+    lo, hi = 3, 7
+    o2, d2 = rays.chunk(lo, hi)
+    np.testing.assert_array_equal(d2, dr[lo * spp:hi * spp])
+    assert tracer.occluded(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(TypeError, match="^mesh: expected a ssao_torch.Mesh"):
+        make_tracer("mesh")
+    with pytest.raises(ValueError, match="^hi: expected <="):
+        rays.chunk(0, len(rays) + 1)
+    with pytest.raises(ValueError, match="^directions: expected shape"):
+        tracer.occluded(o, dr[:-1])
+    with pytest.raises(ValueError, match="^max_distance"):
+        tracer.occluded(o, dr, -1.0)
+    with pytest.raises(TypeError, match="^rays: expected PixelRays"):
+        tracer.count_occluded(o, d)
+    with pytest.raises(TypeError, match="^dtype"):
+        tracer.trace_pixels(gb, d, spp, dtype=torch.int64)
+
+
+def test_gbuffer_cache_entry_with_a_stale_fingerprint_still_matches_its_mesh(tmp_path):
+    """The fit data set's G-buffer cache recomputes mesh_fingerprint on load (an entry written by
+    older code may carry a fingerprint of another definition): reference_ao accepts the buffer."""
+    from dataclasses import fields
+
+    from ssao_torch.dataset import gbuffer_cached
+
+    mesh = box_mesh()
+    cam = Camera.look_at((0.3, -0.2, 0.5), (-1.0, -1.0, -1.0), (0.0, 1.0, 0.0), 90.0, 6, 5)
+    g = gbuffer_cached(mesh, cam, tmp_path)
+    (path,) = tmp_path.glob("*.pt")
+    blob = torch.load(path, weights_only=True)
+    blob["fields"]["mesh_fingerprint"] = "V=1,F=1,0000000000000000"  # as if older code wrote it
+    torch.save(blob, path)
+    g2 = gbuffer_cached(mesh, cam, tmp_path)
+    assert g2.mesh_fingerprint == g.mesh_fingerprint
+    assert all(torch.equal(getattr(g, f.name), getattr(g2, f.name)) for f in fields(g)
+               if isinstance(getattr(g, f.name), torch.Tensor))
+    assert torch.equal(reference_ao(mesh, g2, 1.0, spp=4), reference_ao(mesh, g, 1.0, spp=4))
+
+
 @pytest.mark.parametrize("sampler", ["lattice", "random"])
 def test_directions_are_cosine_weighted(sampler):
     n = torch.nn.functional.normalize(torch.tensor([[0.0, 0.0, 1.0], [0.3, -0.8, 0.2], [0.0, 0.0, -1.0]]), dim=1)
