@@ -326,6 +326,8 @@ class TorchResidualBridge:
         self._nonfinite_seen = False
         self.last_error: BaseException | None = None
         self._sigint_pending = False  # a Ctrl-C arrived during solve() (see _interrupt_guard)
+        self._sigint_calls = 0  # SIGINT handler calls during solve()
+        self._wakeup_fd: int | None = None  # read end of the signal wake-up pipe during solve()
         self._solvers: dict[tuple, Callable] = {}
 
         P, N = self.n_params, self.n_residuals
@@ -455,6 +457,14 @@ class TorchResidualBridge:
         return r, jac
 
     def _check_interrupt(self) -> None:
+        # the wake-up pipe sees a SIGINT even where Python's handler cannot run (see _interrupt_guard)
+        if self._wakeup_fd is not None and not self._sigint_pending:
+            try:
+                data = os.read(self._wakeup_fd, 512)
+            except OSError:  # BlockingIOError: nothing arrived
+                data = b""
+            if int(signal.SIGINT) in data:
+                self._sigint_pending = True
         if self._sigint_pending:
             raise KeyboardInterrupt
 
@@ -551,40 +561,95 @@ class _DropReraised(logging.Filter):
         return not (exc is not None and exc is self.bridge.last_error)
 
 
+def _run_pending_signal_handlers() -> None:
+    """Run Python's signal handlers for signals that already arrived (``PyErr_CheckSignals``)."""
+    import ctypes
+
+    ctypes.pythonapi.PyErr_CheckSignals()  # raises what a handler raises
+
+
 @contextlib.contextmanager
 def _interrupt_guard(bridge: "TorchResidualBridge"):
     """What :func:`solve` runs under, so that Ctrl-C always ends it as a plain
-    ``KeyboardInterrupt``, with no traceback printed or logged.
+    ``KeyboardInterrupt``, promptly, with no traceback printed or logged.
 
-    The callbacks run on the calling (main) thread, inside XLA. A ``KeyboardInterrupt`` raised in
-    a callback is recorded in ``last_error`` and re-raised by :func:`solve` once XLA has unwound
-    (JAX's log of it is dropped, :class:`_DropReraised`). But Python raises the default handler's
-    ``KeyboardInterrupt`` at whatever bytecode runs next: in JAX's callback machinery (outside
-    our callback, so it came back as a ``JaxRuntimeError`` with a logged traceback), in a gc
-    callback (printed as "Exception ignored" and *lost*: the solve ran on) or in the middle of a
-    first-call compile (a ``SystemError``). So while the solve runs (main thread, default handler
-    only) the first SIGINT only sets a flag, which raises at the next safe point: the end of the
-    current torch evaluation, the next callback, or the end of the solve. A second SIGINT raises at
-    once.
+    A ``KeyboardInterrupt`` raised in a callback is recorded in ``last_error`` and re-raised by
+    :func:`solve` once XLA has unwound (JAX's log of it is dropped, :class:`_DropReraised`). But
+    Python's default SIGINT handler raises at whatever bytecode runs next: in JAX's callback
+    machinery outside our callback (it came back as a ``JaxRuntimeError`` with a logged
+    traceback), in a gc callback ("Exception ignored", and the interrupt is *lost*) or half-way
+    through a first-call compile (a ``SystemError``). And XLA may run the callbacks where CPython
+    does not run signal handlers at all (``pthread_self()`` differs from the main thread's, so
+    the handler only ran after the whole solve). So while the solve runs (main thread; default
+    handler or another deferring one, e.g. :func:`ssao_torch.fit.fit`'s):
+
+    * SIGINT only sets a flag, and a signal wake-up pipe (:func:`signal.set_wakeup_fd`, written
+      by CPython's C-level handler on any thread) records it too;
+    * both are checked at safe points — before and after every torch evaluation, after the
+      solve — which raise ``KeyboardInterrupt`` there;
+    * a second SIGINT (handler called twice) raises at once, not waiting for the evaluation.
     """
     flt = _DropReraised(bridge)
     jax_log = logging.getLogger("jax._src.callback")
     jax_log.addFilter(flt)
-    old = None
+    old_handler = pipe = None
+    current = signal.getsignal(signal.SIGINT)
     if (threading.current_thread() is threading.main_thread()
-            and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
-        def on_sigint(signum, frame):
-            if bridge._sigint_pending:  # pressed again: don't wait for the evaluation to finish
-                raise KeyboardInterrupt
-            bridge._sigint_pending = True
+            and (current is signal.default_int_handler or getattr(current, "_ssao_deferring", False))):
+        bridge._sigint_calls = 0
 
-        old = signal.signal(signal.SIGINT, on_sigint)
+        def on_sigint(signum, frame):
+            bridge._sigint_calls += 1
+            bridge._sigint_pending = True
+            if bridge._sigint_calls > 1:  # pressed again: don't wait for the evaluation to finish
+                raise KeyboardInterrupt
+
+        on_sigint._ssao_deferring = True
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+        try:
+            r, w = os.pipe()
+            os.set_blocking(r, False)
+            os.set_blocking(w, False)
+            old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+            if old_fd != -1:  # someone else's (an asyncio loop): leave it to them
+                signal.set_wakeup_fd(old_fd)
+                os.close(r)
+                os.close(w)
+            else:
+                pipe = (r, w)
+                bridge._wakeup_fd = r
+        except (OSError, ValueError):
+            pipe = None
+
+    def restore() -> tuple[bool, bool]:  # (a SIGINT arrived, one arrived twice)
+        seen = again = False
+        if old_handler is not None:
+            try:  # a late handler call for a SIGINT seen through the pipe runs now, still ours
+                _run_pending_signal_handlers()
+            except KeyboardInterrupt:
+                again = True
+            seen = bridge._sigint_calls > 0
+            signal.signal(signal.SIGINT, old_handler)
+        if pipe is not None:
+            try:
+                seen = seen or int(signal.SIGINT) in os.read(pipe[0], 512)
+            except OSError:
+                pass
+            signal.set_wakeup_fd(-1)
+            bridge._wakeup_fd = None
+            for fd in pipe:
+                os.close(fd)
+        jax_log.removeFilter(flt)
+        return seen, again
+
     try:
         yield
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGINT, old)
-        jax_log.removeFilter(flt)
+    except BaseException:
+        if restore()[1]:
+            raise KeyboardInterrupt from None
+        raise
+    if any(restore()):  # a Ctrl-C that arrived at the very end of the solve is not dropped
+        raise KeyboardInterrupt
 
 
 @dataclass(frozen=True)

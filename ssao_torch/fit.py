@@ -380,7 +380,9 @@ def _deferred_sigint(rec: _Recorder):
     callbacks) or after the current step — which :func:`fit` turns into ``status="interrupted"``.
     Python's own handler raises at whatever bytecode runs next: inside JAX's callback machinery
     (a ``JaxRuntimeError`` with a logged traceback), in a gc callback ("Exception ignored", and the
-    interrupt is lost) or half-way through writing a checkpoint. A second Ctrl-C raises at once."""
+    interrupt is lost) or half-way through writing a checkpoint. A second Ctrl-C raises at once.
+    During an optimistix solve :func:`ssao_torch.bridge.solve` takes over (its handler and a signal
+    wake-up pipe, because CPython may not run handlers inside XLA's callbacks)."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
         yield
@@ -391,6 +393,7 @@ def _deferred_sigint(rec: _Recorder):
             raise KeyboardInterrupt
         rec.interrupt_pending = True
 
+    on_sigint._ssao_deferring = True  # ssao_torch.bridge.solve defers in its own way over it
     old = signal.signal(signal.SIGINT, on_sigint)
     try:
         yield
@@ -561,7 +564,7 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
 
     live = {"step": start_step, "theta": theta, "extra": None}
 
-    def ck(step, theta_, extra=None, *, save=True):
+    def ck(step, theta_, extra=None, *, save=True, check=True):
         live.update(step=step, theta=theta_.detach().clone(), extra=extra)
         if save:
             s = {"theta": [float(x) for x in theta_.detach().double().cpu()], "step": step, "history": history,
@@ -570,7 +573,8 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
             if extra:
                 s.update(extra)
             _save_checkpoint(ckpt, s)
-        rec.check_interrupt()  # after each step / stage: a safe point for Ctrl-C
+        if check:
+            rec.check_interrupt()  # after each step / stage: a safe point for Ctrl-C
 
     try:
         with _deferred_sigint(rec):
@@ -614,7 +618,7 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
         hard = (hard or [0.0]) + [float("inf")] * (len(cands) - max(len(hard), 1))
     best = cands[min(range(len(cands)), key=lambda i: hard[i])]
     if ckpt is not None:
-        ck(live["step"], live["theta"], {**(live["extra"] or {}), "status": status})
+        ck(live["step"], live["theta"], {**(live["extra"] or {}), "status": status}, check=False)
     log.info("fit %s [%s] %s: %d evaluations, %.1f s; hard train loss start %.5g -> selected %.5g",
              cfg.name, opt, status, len(history), wall, hard[0], min(hard))
     n_steps = sum(int(m["steps"]) for m in messages) if opt in BRIDGE_OPTIMIZERS else steps_done

@@ -589,7 +589,9 @@ def test_sigint_is_deferred_to_a_safe_point(method, where, caplog, capsys, monke
             solve(b, [-1.2, 1.0], ROSEN_ARGS, method=method, max_steps=200)
     finally:
         gc.callbacks.remove(on_gc)
-    assert state["after"] == (0 if where == "twice" else 1)  # deferred: the evaluation finished first
+    # deferred: the evaluation finished first. A second SIGINT raises at once where CPython runs
+    # the handler (not in every XLA callback context; then the pipe ends it after the evaluation)
+    assert state["after"] in ((0, 1) if where == "twice" else (1,))
     assert signal.getsignal(signal.SIGINT) is handler and not unraisable
     _assert_nothing_logged(caplog, capsys)
     sol = solve(b, [-1.2, 1.0], ROSEN_ARGS, method=method, rtol=1e-10, atol=1e-12, max_steps=500)
