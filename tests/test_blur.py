@@ -17,29 +17,36 @@ from ssao_torch.gbuffer import GBuffer
 from helpers import DTYPES, planes_gbuffer, tol
 
 
-def _rand(*shape, seed=0, dtype=torch.float64):
-    return torch.rand(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype)
+def _rand(*shape, seed=0, dtype=torch.float64, device=None):
+    return torch.rand(*shape, generator=torch.Generator().manual_seed(seed), dtype=dtype).to(device)
 
 
-def _rand_mask(B, H, W, seed=1):
-    return _rand(B, 1, H, W, seed=seed) > 0.3
+def _rand_mask(B, H, W, seed=1, device=None):
+    return _rand(B, 1, H, W, seed=seed, device=device) > 0.3
+
+
+def _cpu(t):
+    return None if t is None else t.cpu()
 
 
 # ------------------------------------------------------------------------------------------- 4-tap
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("with_mask", [False, True])
-def test_4tap_equals_loop(with_mask):
-    ao = _rand(2, 1, 5, 7)
-    mask = _rand_mask(2, 5, 7) if with_mask else None
-    torch.testing.assert_close(blur_4tap(ao, mask), blur_4tap_loop(ao, mask), rtol=0, atol=1e-12)
+def test_4tap_equals_loop(device, dtype, with_mask):
+    ao = _rand(2, 1, 5, 7, dtype=dtype, device=device)
+    mask = _rand_mask(2, 5, 7, device=device) if with_mask else None
+    fast = blur_4tap(ao, mask)
+    assert fast.dtype == dtype and fast.device == ao.device
+    torch.testing.assert_close(fast.cpu(), blur_4tap_loop(ao.cpu(), _cpu(mask)), **tol(dtype))
 
 
-def test_4tap_is_one_bilinear_tap_at_half_texel_offset():
+def test_4tap_is_one_bilinear_tap_at_half_texel_offset(device):
     # Definition check independent of the loop: a bilinear fetch (clamp-to-edge) at the pixel
     # centre shifted by +1/2 texel right and +1/2 texel down is the 2x2 mean.
     H, W = 6, 5
-    ao = _rand(1, 1, H, W, seed=3)
-    ndc = pixel_centers_ndc(H, W, dtype=ao.dtype)
-    ndc = ndc + torch.tensor([1.0 / W, -1.0 / H], dtype=ao.dtype)  # +1/2 texel in x, 1/2 texel down
+    ao = _rand(1, 1, H, W, seed=3, device=device)
+    ndc = pixel_centers_ndc(H, W, dtype=ao.dtype, device=device)
+    ndc = ndc + torch.tensor([1.0 / W, -1.0 / H], dtype=ao.dtype, device=device)  # +1/2 texel in x, 1/2 texel down
     tap = F.grid_sample(ao, ndc_to_grid(ndc)[None], mode="bilinear", padding_mode="border", align_corners=False)
     torch.testing.assert_close(blur_4tap(ao), tap, rtol=0, atol=1e-12)
 
@@ -55,13 +62,16 @@ def test_4tap_mask_keeps_background_and_ignores_it():
 
 
 # --------------------------------------------------------------------------------------------- box
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("with_mask", [False, True])
 @pytest.mark.parametrize("hw", [(7, 9), (3, 2), (1, 1)])
-def test_box_equals_glsl_loop(hw, with_mask):
+def test_box_equals_glsl_loop(device, dtype, hw, with_mask):
     H, W = hw
-    ao = _rand(2, 1, H, W, seed=H * W)
-    mask = _rand_mask(2, H, W) if with_mask else None
-    torch.testing.assert_close(box_blur_4x4(ao, mask), box_blur_4x4_loop(ao, mask), rtol=0, atol=1e-12)
+    ao = _rand(2, 1, H, W, seed=H * W, dtype=dtype, device=device)
+    mask = _rand_mask(2, H, W, device=device) if with_mask else None
+    fast = box_blur_4x4(ao, mask)
+    assert fast.dtype == dtype and fast.device == ao.device
+    torch.testing.assert_close(fast.cpu(), box_blur_4x4_loop(ao.cpu(), _cpu(mask)), **tol(dtype))
 
 
 def test_box_window_is_learnopengl_offsets():
@@ -96,20 +106,24 @@ def _edge_scene(H=12, W=16, dtype=torch.float64):
     return ao + noise, ao, depth
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("with_normal", [False, True])
-def test_bilateral_equals_loop(with_normal):
+def test_bilateral_equals_loop(device, dtype, with_normal):
     B, H, W = 2, 6, 7
     ao = _rand(B, 1, H, W, seed=2)
     depth = 1.0 + _rand(B, 1, H, W, seed=3) * 0.2
     depth[0, 0, :2, :3] = 0.0  # background
     normal = F.normalize(_rand(B, 3, H, W, seed=4) - 0.5, dim=1) if with_normal else None
+    ao, depth, normal = (None if t is None else t.to(device, dtype) for t in (ao, depth, normal))
     kw = dict(kernel_size=5, sigma_space=1.5, sigma_depth=0.1, sigma_normal=0.5)
-    torch.testing.assert_close(bilateral_blur(ao, depth, normal, **kw),
-                               bilateral_blur_loop(ao, depth, normal, **kw), rtol=1e-9, atol=1e-9)
+    fast = bilateral_blur(ao, depth, normal, **kw)
+    assert fast.dtype == dtype and fast.device == ao.device
+    torch.testing.assert_close(fast.cpu(), bilateral_blur_loop(ao.cpu(), depth.cpu(), _cpu(normal), **kw),
+                               **(dict(rtol=1e-9, atol=1e-9) if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5)))
 
 
-def test_bilateral_keeps_depth_edge_that_box_smears():
-    noisy, clean, depth = _edge_scene()
+def test_bilateral_keeps_depth_edge_that_box_smears(device):
+    noisy, clean, depth = (t.to(device) for t in _edge_scene())
     bil = bilateral_blur(noisy, depth, kernel_size=7, sigma_space=2.0, sigma_depth=0.05)
     box = box_blur_4x4(noisy)
     W = noisy.shape[-1]
@@ -146,8 +160,8 @@ def test_bilateral_background_untouched_and_not_bleeding():
     assert torch.isfinite(out).all()
 
 
-def test_bilateral_module_and_dtype_float32():
-    noisy, _, depth = _edge_scene(dtype=torch.float32)
+def test_bilateral_module_and_dtype_float32(device):
+    noisy, _, depth = (t.to(device) for t in _edge_scene(dtype=torch.float32))
     m = BilateralBlur(kernel_size=5, sigma_space=1.0, sigma_depth=0.1)
     out = m(noisy, depth)
     assert out.dtype == torch.float32 and out.shape == noisy.shape
@@ -174,9 +188,10 @@ def test_gradchecks_spatial_blurs():
 _QUAD = 0.5  # half-size of the occluder quad at z = 2 (the wall is z = 0)
 
 
-def _planes_gbuffer(camera: Camera, quad_half=_QUAD) -> GBuffer:
+def _planes_gbuffer(camera: Camera, quad_half=_QUAD, device=None) -> GBuffer:
     """Analytic G-buffer: a wall z = 0 (|x|, |y| < 20) and an occluding quad z = 2, |x|, |y| < quad_half."""
-    return planes_gbuffer(camera, [((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 20.0), ((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), quad_half)])
+    return planes_gbuffer(camera, [((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 20.0), ((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), quad_half)],
+                          device=device)
 
 
 def _cam(eye, H=40, W=48):
@@ -199,20 +214,20 @@ def _hidden_from(eye, pw: torch.Tensor, half: float) -> torch.Tensor:
     return (q[..., 0].abs() < half) & (q[..., 1].abs() < half)
 
 
-def test_reproject_static_is_identity():
-    gb = _planes_gbuffer(_cam((0.0, 0.0, 6.0)))
+def test_reproject_static_is_identity(device):
+    gb = _planes_gbuffer(_cam((0.0, 0.0, 6.0)), device=device)
     cam = gb.camera
     ndc, w = reproject(gb.position, cam.view, cam.proj @ cam.view)
     H, W = gb.height, gb.width
     m = gb.mask[0, 0]
-    torch.testing.assert_close(ndc[0][m], pixel_centers_ndc(H, W, dtype=ndc.dtype)[m], rtol=0, atol=1e-9)
+    torch.testing.assert_close(ndc[0][m], pixel_centers_ndc(H, W, dtype=ndc.dtype, device=device)[m], rtol=0, atol=1e-9)
     torch.testing.assert_close(w[0][m], gb.depth[0, 0][m], rtol=0, atol=1e-9)
 
 
-def test_temporal_static_camera_converges_to_mean_over_rotations():
-    gb = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 20, 24))
+def test_temporal_static_camera_converges_to_mean_over_rotations(device):
+    gb = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 20, 24), device=device)
     cam = gb.camera
-    frames = [_rand(1, 1, gb.height, gb.width, seed=100 + k) for k in range(6)]  # 6 noise rotations
+    frames = [_rand(1, 1, gb.height, gb.width, seed=100 + k, device=device) for k in range(6)]  # 6 noise rotations
     hist, valid = temporal_accumulate(frames[0], None, gb, cam, None)
     assert not valid.any()
     for k, ao in enumerate(frames[1:], start=1):
@@ -232,7 +247,7 @@ def test_temporal_static_camera_converges_to_mean_over_rotations():
     assert (hist - mean).abs()[m].mean() < 0.1 * (frames[-1] - mean).abs()[m].mean()
 
 
-def test_temporal_moving_camera_rejects_disocclusion_and_reprojects_history():
+def test_temporal_moving_camera_rejects_disocclusion_and_reprojects_history(device):
     eye0, eye1 = (0.0, 0.0, 6.0), (1.9, 0.13, 6.0)
     gb0, gb1 = _planes_gbuffer(_cam(eye0)), _planes_gbuffer(_cam(eye1))
     # History of frame 0 = a smooth function of the world position; frame 1's AO = 0.
@@ -241,7 +256,10 @@ def test_temporal_moving_camera_rejects_disocclusion_and_reprojects_history():
     history = torch.where(gb0.mask, f(pw0)[None, None], 0.0)
     ao1 = torch.zeros(1, 1, gb1.height, gb1.width, dtype=torch.float64)
     alpha = 0.25
-    new, valid = temporal_accumulate(ao1, history, gb1, gb0.camera, gb0.depth, alpha=alpha, depth_tolerance=0.05)
+    on = lambda t: t.to(device)
+    new, valid = temporal_accumulate(on(ao1), on(history), gb1.to(device), gb0.camera.to(device), on(gb0.depth),
+                                     alpha=alpha, depth_tolerance=0.05)
+    new, valid = new.cpu(), valid.cpu()
 
     pw1 = _world(gb1)
     on_wall = gb1.mask[0, 0] & (pw1[..., 2].abs() < 1e-9)
@@ -270,17 +288,38 @@ def test_temporal_moving_camera_rejects_disocclusion_and_reprojects_history():
     assert torch.equal(new[0, 0][~v], ao1[0, 0][~v])
 
 
-def test_temporal_equals_loop_nearest():
+def test_temporal_equals_loop_nearest(device):
     eye0, eye1 = (0.0, 0.0, 6.0), (1.3, -0.21, 5.7)
     gb0, gb1 = _planes_gbuffer(_cam(eye0, 12, 14)), _planes_gbuffer(_cam(eye1, 12, 14))
     hist = _rand(1, 1, 12, 14, seed=5)
     ao = _rand(1, 1, 12, 14, seed=6)
-    fast = temporal_accumulate(ao, hist, gb1, gb0.camera.proj @ gb0.camera.view, gb0.depth, alpha=0.3,
-                               history_mode="nearest")
+    on = lambda t: t.to(device)
+    fast = temporal_accumulate(on(ao), on(hist), gb1.to(device), on(gb0.camera.proj @ gb0.camera.view), on(gb0.depth),
+                               alpha=0.3, history_mode="nearest")
+    fast = tuple(t.cpu() for t in fast)
     ref = temporal_accumulate_loop(ao, hist, gb1, gb0.camera, gb0.depth, alpha=0.3, history_mode="nearest")
     assert torch.equal(fast[1], ref[1])
     torch.testing.assert_close(fast[0], ref[0], rtol=0, atol=1e-12)
     assert 0 < int(fast[1].sum()) < int(gb1.mask.sum())  # some accepted, some rejected
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_temporal_equals_loop_bilinear(device, dtype):
+    # the loop's own bilinear read of the history (texel centres, clamped) against grid_sample's
+    eye0, eye1 = (0.0, 0.0, 6.0), (1.3, -0.21, 5.7)
+    gb0, gb1 = _planes_gbuffer(_cam(eye0, 12, 14)), _planes_gbuffer(_cam(eye1, 12, 14))
+    gb0, gb1 = gb0.to(dtype=dtype), gb1.to(dtype=dtype)
+    hist = _rand(1, 1, 12, 14, seed=5, dtype=dtype)
+    ao = _rand(1, 1, 12, 14, seed=6, dtype=dtype)
+    fast = temporal_accumulate(ao.to(device), hist.to(device), gb1.to(device), gb0.camera.to(device),
+                               gb0.depth.to(device), alpha=0.3)
+    ref = temporal_accumulate_loop(ao, hist, gb1, gb0.camera, gb0.depth, alpha=0.3)
+    assert fast[0].dtype == dtype and fast[0].device == ao.to(device).device
+    assert torch.equal(fast[1].cpu(), ref[1])
+    torch.testing.assert_close(fast[0].cpu(), ref[0], **tol(dtype))
+    assert 0 < int(ref[1].sum()) < int(gb1.mask.sum())
+    assert not torch.equal(ref[0], temporal_accumulate_loop(ao, hist, gb1, gb0.camera, gb0.depth, alpha=0.3,
+                                                            history_mode="nearest")[0])
 
 
 def test_temporal_gradcheck_and_module():
@@ -342,13 +381,13 @@ def test_modules_match_functions():
 
 
 # ------------------------------------------------------------------------ reliability (issue #9)
-def test_background_nan_never_reaches_covered_outputs_or_gradients():
-    ao = _rand(1, 1, 6, 7, seed=21).requires_grad_()
-    mask = torch.ones(1, 1, 6, 7, dtype=torch.bool)
+def test_background_nan_never_reaches_covered_outputs_or_gradients(device):
+    ao = _rand(1, 1, 6, 7, seed=21, device=device).requires_grad_()
+    mask = torch.ones(1, 1, 6, 7, dtype=torch.bool, device=device)
     mask[..., 2, 3] = False
-    depth = torch.full((1, 1, 6, 7), 2.0, dtype=ao.dtype)
+    depth = torch.full((1, 1, 6, 7), 2.0, dtype=ao.dtype, device=device)
     for fn in (blur_4tap, box_blur_4x4, lambda a, m: bilateral_blur(a, depth, mask=m)):
-        nan_ao = torch.where(mask, ao, torch.tensor(float("nan"), dtype=ao.dtype))
+        nan_ao = torch.where(mask, ao, torch.tensor(float("nan"), dtype=ao.dtype, device=device))
         out = fn(nan_ao, mask)
         assert bool(torch.isfinite(out[mask]).all()) and bool(torch.isnan(out[~mask]).all())  # kept unchanged
         g, = torch.autograd.grad(out[mask].sum(), ao)
@@ -404,17 +443,17 @@ def test_size_guards_refuse_stride0_giants_fast(monkeypatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-def test_half_inputs_of_bilateral_and_temporal_are_computed_in_float32(dtype):
-    ao = _rand(1, 1, 6, 8, seed=4).to(dtype)
-    depth = (1.0 + _rand(1, 1, 6, 8, seed=5)).to(dtype)
+def test_half_inputs_of_bilateral_and_temporal_are_computed_in_float32(device, dtype):
+    ao = _rand(1, 1, 6, 8, seed=4, device=device).to(dtype)
+    depth = (1.0 + _rand(1, 1, 6, 8, seed=5, device=device)).to(dtype)
     out = bilateral_blur(ao, depth)
     assert out.dtype == dtype
     assert torch.equal(out, bilateral_blur(ao.float(), depth.float()).to(dtype))
     assert blur_4tap(ao).dtype == dtype and box_blur_4x4(ao).dtype == dtype  # plain means: native
-    gb0, gb1 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 6, 8)), _planes_gbuffer(_cam((0.4, 0.1, 6.0), 6, 8))
+    gb0, gb1 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 6, 8), device=device), _planes_gbuffer(_cam((0.4, 0.1, 6.0), 6, 8), device=device)
     h = lambda g: GBuffer(position=g.position.to(dtype), normal=g.normal.to(dtype), depth=g.depth.to(dtype),
                           mask=g.mask, face_id=g.face_id, bary=g.bary.to(dtype), camera=g.camera.to(dtype=dtype))
-    hist = _rand(1, 1, 6, 8, seed=6).to(dtype).requires_grad_()
+    hist = _rand(1, 1, 6, 8, seed=6, device=device).to(dtype).requires_grad_()
     new, valid = temporal_accumulate(ao, hist, h(gb1), h(gb0).camera, h(gb0).depth, alpha=0.25)
     assert new.dtype == dtype and valid.any() and bool(torch.isfinite(new).all())
     g, = torch.autograd.grad(new.float().sum(), hist)

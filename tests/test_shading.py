@@ -11,16 +11,17 @@ from ssao_torch.blur import blur_4tap
 from ssao_torch.camera import Camera
 from ssao_torch.gbuffer import GBuffer
 from ssao_torch.scenes import material_face_colors
-from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb,
-                                random_lights,
+from ssao_torch.shading import (BlinnPhongShading, PointLights, attenuation, linear_to_srgb, random_lights,
                                 render_shaded_frame, shade, shade_loop, tone_map)
+
+from helpers import DTYPES
 
 
 def _g(seed):
     return torch.Generator().manual_seed(seed)
 
 
-def _surface(B=2, H=4, W=5, seed=0, dtype=torch.float64):
+def _surface(B=2, H=4, W=5, seed=0, dtype=torch.float64, device=None):
     """Random view-space surface points in front of the camera, normals facing the camera."""
     g = _g(seed)
     pos = torch.rand(B, 3, H, W, generator=g, dtype=dtype) * 2 - 1
@@ -30,10 +31,10 @@ def _surface(B=2, H=4, W=5, seed=0, dtype=torch.float64):
     n = torch.where(((n * pos).sum(1, keepdim=True) > 0), -n, n)  # two-sided: face the camera
     ao = torch.rand(B, 1, H, W, generator=g, dtype=dtype)
     albedo = torch.rand(B, 3, H, W, generator=g, dtype=dtype)
-    return pos, n, ao, albedo
+    return pos.to(device), n.to(device), ao.to(device), albedo.to(device)
 
 
-def _lights(L=5, seed=1, dtype=torch.float64, batch=None):
+def _lights(L=5, seed=1, dtype=torch.float64, batch=None, device=None):
     g = _g(seed)
     shape = (L, 3) if batch is None else (batch, L, 3)
     pos = torch.rand(*shape, generator=g, dtype=dtype) * 4 - 2
@@ -41,38 +42,56 @@ def _lights(L=5, seed=1, dtype=torch.float64, batch=None):
     col = torch.rand(L, 3, generator=g, dtype=dtype)
     inten = 0.5 + torch.rand(L, generator=g, dtype=dtype) * 2
     rad = 1.5 + torch.rand(L, generator=g, dtype=dtype) * 3
-    return PointLights(pos, col, inten, rad)
+    return PointLights(pos, col, inten, rad).to(device=device)
+
+
+def _cpu_lights(lights: PointLights) -> PointLights:
+    return lights.to(device="cpu")
 
 
 # --------------------------------------------------------------------------------- vs the loop
 @pytest.mark.parametrize("chunk_size", [1, 2, 16])
-def test_shade_equals_per_pixel_loop(chunk_size):
-    pos, n, ao, albedo = _surface()
-    mask = torch.rand(2, 1, 4, 5, generator=_g(3)) > 0.2
-    lights = _lights(5)
-    kw = dict(albedo=albedo, mask=mask, ambient=torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64),
+def test_shade_equals_per_pixel_loop(device, chunk_size):
+    pos, n, ao, albedo = _surface(device=device)
+    mask = (torch.rand(2, 1, 4, 5, generator=_g(3)) > 0.2).to(device)
+    lights = _lights(5, device=device)
+    kw = dict(albedo=albedo, mask=mask, ambient=torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64, device=device),
               specular=0.7, shininess=16.0, background=(0.1, 0.0, 0.5))
     fast = shade(pos, n, ao, lights, chunk_size=chunk_size, **kw)
-    ref = shade_loop(pos, n, ao, lights, **kw)
-    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
+    cpu = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in kw.items()}
+    ref = shade_loop(pos.cpu(), n.cpu(), ao.cpu(), _cpu_lights(lights), **cpu)
+    torch.testing.assert_close(fast.cpu(), ref, rtol=1e-10, atol=1e-12)
 
 
-def test_shade_batched_light_positions_and_default_material_equal_loop():
-    pos, n, ao, _ = _surface(seed=4)
-    lights = _lights(3, seed=5, batch=2)
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_shade_equals_per_pixel_loop_in_each_dtype(device, dtype):
+    pos, n, ao, albedo = _surface(dtype=dtype, device=device)
+    lights = _lights(5, dtype=dtype, device=device)
+    kw = dict(albedo=albedo, specular=0.7, shininess=16.0, ao_blur="4tap")
+    fast = shade(pos, n, ao, lights, chunk_size=2, **kw)
+    assert fast.dtype == dtype and fast.device == pos.device
+    ref = shade_loop(pos.cpu(), n.cpu(), ao.cpu(), _cpu_lights(lights), albedo=albedo.cpu(), specular=0.7,
+                     shininess=16.0, ao_blur="4tap")
+    torch.testing.assert_close(fast.cpu(), ref, **(dict(rtol=1e-10, atol=1e-12) if dtype == torch.float64 else
+                                                   dict(rtol=1e-4, atol=1e-5)))
+
+
+def test_shade_batched_light_positions_and_default_material_equal_loop(device):
+    pos, n, ao, _ = _surface(seed=4, device=device)
+    lights = _lights(3, seed=5, batch=2, device=device)
     fast = shade(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
-    ref = shade_loop(pos, n, ao, lights, default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
-    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
+    ref = shade_loop(pos.cpu(), n.cpu(), ao.cpu(), _cpu_lights(lights), default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
+    torch.testing.assert_close(fast.cpu(), ref, rtol=1e-10, atol=1e-12)
     # each view uses its own light positions
     one = shade(pos[1:], n[1:], ao[1:], PointLights(lights.position[1], lights.color, lights.intensity,
                                                       lights.radius), default_albedo=(0.9, 0.5, 0.2), ao_blur="4tap")
     torch.testing.assert_close(fast[1:], one, rtol=1e-12, atol=1e-12)
 
 
-def test_fused_4tap_equals_standalone_blur():
-    pos, n, ao, albedo = _surface(seed=6)
-    mask = torch.rand(2, 1, 4, 5, generator=_g(7)) > 0.3
-    lights = _lights(4, seed=8)
+def test_fused_4tap_equals_standalone_blur(device):
+    pos, n, ao, albedo = _surface(seed=6, device=device)
+    mask = (torch.rand(2, 1, 4, 5, generator=_g(7)) > 0.3).to(device)
+    lights = _lights(4, seed=8, device=device)
     fused = shade(pos, n, ao, lights, albedo=albedo, mask=mask, ao_blur="4tap")
     manual = shade(pos, n, blur_4tap(ao, mask), lights, albedo=albedo, mask=mask)
     torch.testing.assert_close(fused, manual, rtol=0, atol=1e-14)
@@ -89,10 +108,10 @@ def test_attenuation_properties():
     assert abs(float(a[20]) - (1 - (1 / 3) ** 4) ** 2 / 2) < 1e-12  # d = 1
 
 
-def test_ambient_times_ao_only_when_lights_are_out_of_range():
-    pos, n, ao, albedo = _surface(seed=9)
+def test_ambient_times_ao_only_when_lights_are_out_of_range(device):
+    pos, n, ao, albedo = _surface(seed=9, device=device)
     far = PointLights(torch.tensor([[0.0, 0.0, 50.0]], dtype=torch.float64), torch.ones(1, 3, dtype=torch.float64),
-                      torch.ones(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64))
+                      torch.ones(1, dtype=torch.float64), torch.ones(1, dtype=torch.float64)).to(device=device)
     out = shade(pos, n, ao, far, albedo=albedo, ambient=0.25)
     torch.testing.assert_close(out, 0.25 * albedo * ao, rtol=0, atol=1e-15)
 
@@ -113,17 +132,17 @@ def test_head_on_light_diffuse_and_specular_analytic():
     assert (shade(pos, n, None, behind, ambient=0.0) == 0).all()
 
 
-def test_background_gets_background_colour_and_nan_does_not_leak():
-    pos, n, ao, albedo = _surface(seed=10)
-    mask = torch.ones(2, 1, 4, 5, dtype=torch.bool)
+def test_background_gets_background_colour_and_nan_does_not_leak(device):
+    pos, n, ao, albedo = _surface(seed=10, device=device)
+    mask = torch.ones(2, 1, 4, 5, dtype=torch.bool, device=device)
     mask[:, :, 0, 0] = False
     pos[:, :, 0, 0] = float("nan")
     n[:, :, 0, 0] = float("nan")
-    lights = _lights(3)
+    lights = _lights(3, device=device)
     alb = albedo.clone().requires_grad_()
     out = shade(pos, n, ao, lights, albedo=alb, mask=mask, background=(0.2, 0.3, 0.4))
     assert torch.isfinite(out).all()
-    torch.testing.assert_close(out[:, :, 0, 0], torch.tensor([[0.2, 0.3, 0.4]] * 2, dtype=torch.float64))
+    torch.testing.assert_close(out[:, :, 0, 0], torch.tensor([[0.2, 0.3, 0.4]] * 2, dtype=torch.float64, device=device))
     out.sum().backward()
     assert torch.isfinite(alb.grad).all()
 
@@ -175,11 +194,11 @@ def test_128_lights_backward_memory_bounded_by_checkpointing():
 
 
 # --------------------------------------------------------------------------------------- gradchecks
-def test_gradcheck_ao_albedo_ambient_and_lights():
-    pos, n, ao, albedo = _surface(B=1, H=2, W=3, seed=13)
-    L = _lights(3, seed=14)
+def test_gradcheck_ao_albedo_ambient_and_lights(device):
+    pos, n, ao, albedo = _surface(B=1, H=2, W=3, seed=13, device=device)
+    L = _lights(3, seed=14, device=device)
     ao, albedo = ao.requires_grad_(), albedo.requires_grad_()
-    amb = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64, requires_grad=True)
+    amb = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64, device=device, requires_grad=True)
     lp, lc, li, lr = (t.clone().requires_grad_() for t in (L.position, L.color, L.intensity, L.radius))
 
     def fn(ao, albedo, amb, lp, lc, li, lr):
@@ -396,15 +415,15 @@ def test_light_count_and_memory_guards_refuse_fast_without_allocating(monkeypatc
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-def test_half_inputs_are_shaded_in_float32_with_finite_light_gradients(dtype):
+def test_half_inputs_are_shaded_in_float32_with_finite_light_gradients(device, dtype):
     """In half precision the ``1e-12`` guards underflow: a pixel at the eye (background, zeroed)
     gave 0/0 in the view direction and NaN light-position gradients (float16)."""
-    pos, n, ao, albedo = _surface(B=1, H=6, W=8, seed=3)
-    mask = torch.ones(1, 1, 6, 8, dtype=torch.bool)
+    pos, n, ao, albedo = _surface(B=1, H=6, W=8, seed=3, device=device)
+    mask = torch.ones(1, 1, 6, 8, dtype=torch.bool, device=device)
     mask[..., :2, :2] = False
     pos = torch.where(mask, pos, 0.0)
     h = lambda t: t.to(dtype)
-    lights = _lights(4)
+    lights = _lights(4, device=device)
     lp = h(lights.position).requires_grad_()
     hl = PointLights(lp, h(lights.color), h(lights.intensity), h(lights.radius))
     a = h(ao).requires_grad_()
@@ -418,9 +437,9 @@ def test_half_inputs_are_shaded_in_float32_with_finite_light_gradients(dtype):
     assert torch.equal(out, ref.to(dtype))  # exactly the float32 computation, cast back
 
 
-def test_nan_on_covered_pixels_is_refused():
-    pos, n, ao, albedo = _surface(B=1, H=3, W=4)
-    lights = _lights(2)
+def test_nan_on_covered_pixels_is_refused(device):
+    pos, n, ao, albedo = _surface(B=1, H=3, W=4, device=device)
+    lights = _lights(2, device=device)
     for name in ("position", "normal", "ao", "albedo"):
         args = dict(position=pos, normal=n, ao=ao, albedo=albedo)
         bad = args[name].clone()

@@ -50,7 +50,7 @@ def room(H=12, W=16, **kw):
                            ((1, 0, 0), (-1.5, 0, 0)), ((-1, 0, 0), (1.3, 0, 0))], H, W, **kw)
 
 
-def step(H=12, W=16, **kw):
+def step(H=12, W=16, device=None, **kw):
     """A floor-like plane with a raised half (depth discontinuity at x = 0) and background above."""
     pos, nrm, mask, P = planes([((0, 0, 1), (0, 0, -3))], H, W, **kw)
     cols = torch.arange(W) >= W // 2
@@ -63,10 +63,10 @@ def step(H=12, W=16, **kw):
     nrm[:, :, bg] = 0
     mask = mask.clone()
     mask[:, :, bg] = False
-    return pos, nrm, mask, P
+    return pos.to(device), nrm.to(device), mask.to(device), P.to(device)
 
 
-def wavy(H=10, W=12, dtype=F64, seed=0):
+def wavy(H=10, W=12, dtype=F64, seed=0, device=None):
     """A smooth bumpy height field seen from the front, with jittered normals (no ties)."""
     P = proj_for(H, W)
     xy = pixel_centers_ndc(H, W, dtype=F64)
@@ -77,7 +77,7 @@ def wavy(H=10, W=12, dtype=F64, seed=0):
     pos = torch.stack((xy[..., 0] * depth * (W / H) / f, xy[..., 1] * depth / f, -depth))[None]
     nrm = torch.randn(1, 3, H, W, generator=g, dtype=F64) * 0.3
     nrm[:, 2] += 1.0
-    return pos.to(dtype), nrm.to(dtype), P.to(dtype)
+    return pos.to(device, dtype), nrm.to(device, dtype), P.to(device, dtype)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -110,7 +110,10 @@ def test_kernel_generation_matches_learnopengl_recipe():
     torch.testing.assert_close(make_kernel(S, seed, dtype=F64), torch.stack(want), rtol=0, atol=1e-15)
 
 
-def test_sphere_kernel_and_noise():
+def test_sphere_kernel_and_noise(device):
+    # drawn on the CPU: the same numbers on every device
+    assert torch.equal(hemisphere_kernel(16, seed=2, device=device).cpu(), hemisphere_kernel(16, seed=2))
+    assert torch.equal(noise_tile(2, device=device).cpu(), noise_tile(2))
     k = sphere_kernel(256, seed=0)
     assert (k[:, 2] < 0).float().mean().item() == pytest.approx(0.5, abs=0.1)
     nz = noise_tile(7)
@@ -137,8 +140,8 @@ def test_kernel_bad_input():
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
 @pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
 @pytest.mark.parametrize("tau", [0.0, 0.05])
-def test_fast_path_matches_loop(lookup, range_check, tau):
-    pos, nrm, P = wavy()
+def test_fast_path_matches_loop(device, lookup, range_check, tau):
+    pos, nrm, P = wavy(device=device)
     kw = dict(radius=0.4, bias=0.02, power=1.7, samples=8, seed=1, lookup=lookup, range_check=range_check, tau=tau)
     ao, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
     ao_ref, occ_ref = ssao_loop(pos, nrm, P, return_occlusion=True, **kw)
@@ -150,9 +153,22 @@ def test_fast_path_matches_loop(lookup, range_check, tau):
     assert 0 < occ.mean() < 8  # the scene is neither empty nor saturated
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_fast_path_matches_loop_in_each_dtype(device, dtype, lookup):
+    # the loop reads the same (rounded) inputs in float64: float32 agrees to float32 rounding
+    pos, nrm, P = wavy(dtype=dtype, device=device)
+    kw = dict(radius=0.4, bias=0.02, power=1.7, samples=8, seed=1, lookup=lookup, range_check="smooth", tau=0.05)
+    ao, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
+    ao_ref, occ_ref = ssao_loop(pos, nrm, P, return_occlusion=True, **kw)
+    assert ao.dtype == ao_ref.dtype == dtype and ao.device == ao_ref.device == pos.device
+    torch.testing.assert_close(ao, ao_ref, **tol(dtype))
+    torch.testing.assert_close(occ, occ_ref, **(tol(dtype) if dtype == F64 else dict(rtol=0, atol=2e-4)))
+
+
 @pytest.mark.parametrize("scene", [corner, room, step])
-def test_fast_path_matches_loop_scenes(scene):
-    pos, nrm, mask, P = scene(H=10, W=14, jitter=0.05)
+def test_fast_path_matches_loop_scenes(device, scene):
+    pos, nrm, mask, P = scene(H=10, W=14, jitter=0.05, device=device)
     for lookup in ("nearest", "bilinear"):
         kw = dict(radius=0.6, samples=8, kernel_shape="sphere", lookup=lookup, mask=mask, range_check="hard")
         _, occ = ssao(pos, nrm, P, return_occlusion=True, **kw)
@@ -160,16 +176,16 @@ def test_fast_path_matches_loop_scenes(scene):
         assert torch.equal(occ, occ_ref)
 
 
-def test_batch_and_per_view_parameters_match_single_views():
-    pos1, nrm1, P1 = wavy(seed=1)
-    pos2, nrm2, mask2, P2 = corner(H=10, W=12)
+def test_batch_and_per_view_parameters_match_single_views(device):
+    pos1, nrm1, P1 = wavy(seed=1, device=device)
+    pos2, nrm2, mask2, P2 = corner(H=10, W=12, device=device)
     pos = torch.cat((pos1, pos2))
     nrm = torch.cat((nrm1, nrm2))
     mask = torch.cat((pos1[:, 2:3] < 0, mask2))
     P = torch.cat((P1, P2))
-    r = torch.tensor([0.3, 0.7], dtype=F64)
-    b = torch.tensor([0.01, 0.05], dtype=F64)
-    pw = torch.tensor([1.0, 2.0], dtype=F64)
+    r = torch.tensor([0.3, 0.7], dtype=F64, device=device)
+    b = torch.tensor([0.01, 0.05], dtype=F64, device=device)
+    pw = torch.tensor([1.0, 2.0], dtype=F64, device=device)
     ao = ssao(pos, nrm, P, r, b, pw, samples=8, mask=mask)
     for i in range(2):
         one = ssao(pos[i:i + 1], nrm[i:i + 1], P[i], float(r[i]), float(b[i]), float(pw[i]), samples=8,
@@ -178,8 +194,8 @@ def test_batch_and_per_view_parameters_match_single_views():
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 16])
-def test_chunking_does_not_change_result(chunk):
-    pos, nrm, P = wavy()
+def test_chunking_does_not_change_result(device, chunk):
+    pos, nrm, P = wavy(device=device)
     full = ssao(pos, nrm, P, samples=16, chunk=16)
     torch.testing.assert_close(ssao(pos, nrm, P, samples=16, chunk=chunk), full, rtol=0, atol=1e-13)
 
@@ -196,10 +212,10 @@ def _texel_depth_error(pos):
 
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
 @pytest.mark.parametrize("tilt", [0.0, 0.5])
-def test_flat_plane_hemisphere_unoccluded(lookup, tilt):
+def test_flat_plane_hemisphere_unoccluded(device, lookup, tilt):
     # On a tilted plane the texel-centre depth differs from the plane at the sample's projection by up
     # to half a texel times the slope: the classic SSAO self-occlusion that the bias exists for.
-    pos, nrm, mask, P = wall(H=24, W=32, tilt=tilt)
+    pos, nrm, mask, P = wall(H=24, W=32, tilt=tilt, device=device)
     assert bool(mask.all())
     bias = 0.025 + _texel_depth_error(pos)
     assert (bias == 0.025) == (tilt == 0.0)
@@ -211,8 +227,8 @@ def test_flat_plane_hemisphere_unoccluded(lookup, tilt):
 
 
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
-def test_flat_plane_sphere_kernel_about_half(lookup):
-    pos, nrm, mask, P = wall(H=16, W=16)
+def test_flat_plane_sphere_kernel_about_half(device, lookup):
+    pos, nrm, mask, P = wall(H=16, W=16, device=device)
     ao = ssao(pos, nrm, P, radius=0.3, bias=0.0, samples=64, kernel_shape="sphere", lookup=lookup,
               range_check="none")
     frac = 1 - ao.mean().item()
@@ -222,9 +238,9 @@ def test_flat_plane_sphere_kernel_about_half(lookup):
     assert frac == pytest.approx((k[:, 2] < 0).double().mean().item(), abs=0.05)
 
 
-def test_inner_corner_is_occluded_most_near_the_crease():
+def test_inner_corner_is_occluded_most_near_the_crease(device):
     H, W = 24, 48
-    pos, nrm, mask, P = corner(H=H, W=W)
+    pos, nrm, mask, P = corner(H=H, W=W, device=device)
     ao = ssao(pos, nrm, P, radius=0.8, samples=32, lookup="nearest")
     crease = ao[0, 0, :, W // 2 - 1:W // 2 + 1].mean()
     far = ao[0, 0, :, [0, 1, -2, -1]].mean()
@@ -232,44 +248,44 @@ def test_inner_corner_is_occluded_most_near_the_crease():
     assert crease < far
     # one wall of the corner alone (same pixels, same settings) is much less occluded at the crease:
     # the occlusion there comes from the other wall
-    posw, nrmw, _, Pw = planes([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W)
+    posw, nrmw, _, Pw = planes([((1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], H, W, device=device)
     alone = ssao(posw, nrmw, Pw, radius=0.8, samples=32, lookup="nearest")
     assert crease < alone[0, 0, :, W // 2 - 1:W // 2 + 1].mean() - 0.05
 
 
 @pytest.mark.parametrize("scene", [corner, room])
-def test_occlusion_grows_with_radius(scene):
-    pos, nrm, mask, P = scene(H=12, W=16)
+def test_occlusion_grows_with_radius(device, scene):
+    pos, nrm, mask, P = scene(H=12, W=16, device=device)
     means = [ssao(pos, nrm, P, radius=r, samples=32, range_check="none", mask=mask).mean().item()
              for r in (0.1, 0.2, 0.4, 0.8)]
     assert all(a >= b for a, b in zip(means, means[1:]))
     assert means[0] > means[-1]
 
 
-def test_background_pixels_are_one_and_background_never_occludes():
-    pos, nrm, mask, P = step(H=12, W=16)
+def test_background_pixels_are_one_and_background_never_occludes(device):
+    pos, nrm, mask, P = step(H=12, W=16, device=device)
     assert not bool(mask.all())
     ao = ssao(pos, nrm, P, radius=0.5, samples=16, mask=mask, kernel_shape="sphere")
     assert bool((ao[~mask] == 1).all())
     # the plane next to the background is not occluded by it (hemisphere kernel, flat surface)
     ao_h = ssao(pos, nrm, P, radius=0.5, samples=16, mask=mask, lookup="nearest")
-    left = ~torch.zeros(12, 16, dtype=torch.bool)
+    left = ~torch.zeros(12, 16, dtype=torch.bool, device=device)
     left[:, 16 // 2 - 2:] = False  # stay away from the step edge
     assert bool((ao_h[0, 0][left] == 1).all())
 
 
-def test_zero_offset_sample_has_zero_depth_gap():
+def test_zero_offset_sample_has_zero_depth_gap(device):
     # k = 0 samples the pixel itself: z_s = p.z exactly, smooth range = 1, test fails by the bias.
-    pos, nrm, mask, P = wall()
-    k = torch.zeros(1, 3, dtype=F64)
+    pos, nrm, mask, P = wall(device=device)
+    k = torch.zeros(1, 3, dtype=F64, device=device)
     ao, occ = ssao(pos, nrm, P, kernel=k, bias=0.0, lookup="nearest", return_occlusion=True)
     assert bool((occ == 1).all()) and bool((ao == 0).all())  # z_s >= s.z + 0 holds with equality
     ao, occ = ssao(pos, nrm, P, kernel=k, bias=0.01, lookup="nearest", return_occlusion=True)
     assert bool((occ == 0).all())
 
 
-def test_tau_converges_to_hard_result():
-    pos, nrm, P = wavy()
+def test_tau_converges_to_hard_result(device):
+    pos, nrm, P = wavy(device=device)
     kw = dict(radius=0.4, samples=16, lookup="bilinear", range_check="hard")
     hard = ssao(pos, nrm, P, **kw)
     errs = [(ssao(pos, nrm, P, tau=t, **kw) - hard).abs().max().item() for t in (1e-1, 1e-2, 1e-3, 1e-6)]
@@ -277,8 +293,8 @@ def test_tau_converges_to_hard_result():
     assert errs[-1] < 1e-6
 
 
-def test_depth_buffer_lookup_and_reconstruction():
-    pos, nrm, mask, P = room(H=10, W=12)
+def test_depth_buffer_lookup_and_reconstruction(device):
+    pos, nrm, mask, P = room(H=10, W=12, device=device)
     depth = -pos[:, 2:3]
     torch.testing.assert_close(ssao(pos, nrm, P, samples=8, depth=depth), ssao(pos, nrm, P, samples=8),
                                rtol=0, atol=0)
@@ -289,8 +305,8 @@ def test_depth_buffer_lookup_and_reconstruction():
                                rtol=0, atol=1e-10)
 
 
-def test_dtype_and_device_follow_inputs():
-    pos, nrm, P = wavy(dtype=torch.float32)
+def test_dtype_and_device_follow_inputs(device):
+    pos, nrm, P = wavy(dtype=torch.float32, device=device)
     ao = ssao(pos, nrm, P, samples=8)
     assert ao.dtype == torch.float32 and ao.device == pos.device
     ao64 = ssao(pos.double(), nrm.double(), P.double(), samples=8)
@@ -301,9 +317,9 @@ def test_dtype_and_device_follow_inputs():
 # Module
 # ----------------------------------------------------------------------------------------------
 
-def test_module_matches_function_and_learns():
-    pos, nrm, P = wavy()
-    m = SSAO(radius=0.4, bias=0.03, power=1.5, samples=8, seed=2, tau=0.05, dtype=F64)
+def test_module_matches_function_and_learns(device):
+    pos, nrm, P = wavy(device=device)
+    m = SSAO(radius=0.4, bias=0.03, power=1.5, samples=8, seed=2, tau=0.05, dtype=F64).to(device)
     got = m(pos, nrm, P)
     want = ssao(pos, nrm, P, 0.4, 0.03, 1.5, samples=8, seed=2, tau=0.05)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
@@ -318,16 +334,16 @@ def test_module_matches_function_and_learns():
     assert m.bias.item() > 0
 
 
-def test_module_accepts_gbuffer_and_per_view_parameters():
+def test_module_accepts_gbuffer_and_per_view_parameters(device):
     from ssao_torch.camera import Camera
     from ssao_torch.gbuffer import GBuffer
 
-    pos, nrm, mask, P = room(H=8, W=10)
+    pos, nrm, mask, P = room(H=8, W=10, device=device)
     pos, nrm, mask = (torch.cat((x, x)) for x in (pos, nrm, mask))
-    cam = Camera(view=torch.eye(4, dtype=F64), proj=P.expand(2, 4, 4), width=10, height=8)
+    cam = Camera(view=torch.eye(4, dtype=F64, device=device), proj=P.expand(2, 4, 4), width=10, height=8)
     gb = GBuffer(position=pos, normal=nrm, depth=-pos[:, 2:3], mask=mask, face_id=torch.zeros_like(mask, dtype=torch.int64),
                  bary=torch.zeros_like(pos), camera=cam)
-    m = SSAO(radius=torch.tensor([0.3, 0.6]), samples=8, dtype=F64)
+    m = SSAO(radius=torch.tensor([0.3, 0.6]), samples=8, dtype=F64).to(device)
     ao = m(gb)
     assert ao.shape == (2, 1, 8, 10)
     torch.testing.assert_close(ao[1:], ssao(pos[:1], nrm[:1], P, 0.6, samples=8, mask=mask[:1]), rtol=0, atol=1e-12)
@@ -341,29 +357,29 @@ def test_module_accepts_gbuffer_and_per_view_parameters():
 # gradients
 # ----------------------------------------------------------------------------------------------
 
-def _grad_inputs(seed=0):
-    pos, nrm, P = wavy(H=5, W=6, seed=seed)
+def _grad_inputs(seed=0, device=None):
+    pos, nrm, P = wavy(H=5, W=6, seed=seed, device=device)
     return pos, nrm, P
 
 
 @pytest.mark.parametrize("range_check", ["hard", "smooth"])
-def test_gradcheck_parameters(range_check):
-    pos, nrm, P = _grad_inputs()
-    k = hemisphere_kernel(4, seed=1, dtype=F64)
+def test_gradcheck_parameters(device, range_check):
+    pos, nrm, P = _grad_inputs(device=device)
+    k = hemisphere_kernel(4, seed=1, dtype=F64, device=device)
 
     def f(r, b, pw):
         return ssao(pos, nrm, P, r, b, pw, kernel=k, tau=0.3, lookup="bilinear", range_check=range_check)
 
-    r = torch.tensor([0.45], dtype=F64, requires_grad=True)
-    b = torch.tensor(0.031, dtype=F64, requires_grad=True)
-    pw = torch.tensor(1.3, dtype=F64, requires_grad=True)
+    r = torch.tensor([0.45], dtype=F64, device=device, requires_grad=True)
+    b = torch.tensor(0.031, dtype=F64, device=device, requires_grad=True)
+    pw = torch.tensor(1.3, dtype=F64, device=device, requires_grad=True)
     assert torch.autograd.gradcheck(f, (r, b, pw), eps=1e-6, atol=1e-5)
 
 
-def test_gradcheck_position_and_normal():
-    pos, nrm, P = _grad_inputs(seed=3)
-    k = hemisphere_kernel(3, seed=2, dtype=F64)
-    nz = noise_tile(1, dtype=F64)
+def test_gradcheck_position_and_normal(device):
+    pos, nrm, P = _grad_inputs(seed=3, device=device)
+    k = hemisphere_kernel(3, seed=2, dtype=F64, device=device)
+    nz = noise_tile(1, dtype=F64, device=device)
 
     def f(p, n):
         return ssao(p, n, P, 0.37, 0.02, 1.2, kernel=k, noise=nz, tau=0.3, lookup="bilinear")
@@ -382,15 +398,16 @@ def _finite_grads(ao, *xs):
 
 @pytest.mark.parametrize("tau", [0.0, 0.1])
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
-def test_gradients_finite_in_edge_cases(tau, lookup):
+def test_gradients_finite_in_edge_cases(device, tau, lookup):
     # background pixels and a depth step; samples leaving the screen (big radius); zero depth gap
-    pos, nrm, mask, P = step(H=8, W=10)
+    pos, nrm, mask, P = step(H=8, W=10, device=device)
     p = pos.clone().requires_grad_(True)
     n = nrm.clone().requires_grad_(True)
-    r = torch.tensor(3.0, dtype=F64, requires_grad=True)
-    b = torch.tensor(0.0, dtype=F64, requires_grad=True)
-    pw = torch.tensor(1e-6, dtype=F64, requires_grad=True)  # power near 0
-    k = torch.cat((torch.zeros(1, 3, dtype=F64), hemisphere_kernel(7, dtype=F64)))  # k = 0: |p.z − z_s| = 0
+    t64 = lambda v: torch.tensor(v, dtype=F64, device=device)
+    r = t64(3.0).requires_grad_(True)
+    b = t64(0.0).requires_grad_(True)
+    pw = t64(1e-6).requires_grad_(True)  # power near 0
+    k = torch.cat((torch.zeros(1, 3, dtype=F64), hemisphere_kernel(7, dtype=F64))).to(device)  # k = 0: |p.z − z_s| = 0
     for rc in ("none", "hard", "smooth"):
         ao = ssao(p, n, P, r, b, pw, kernel=k, mask=mask, tau=tau, lookup=lookup, range_check=rc)
         gp, gn, gr, gb, gpw = _finite_grads(ao, p, n, r, b, pw)
@@ -399,38 +416,39 @@ def test_gradients_finite_in_edge_cases(tau, lookup):
         if tau > 0:
             assert gp is not None and gp.abs().sum() > 0
     # ao = 0 exactly: every sample occludes (a kernel pointing into the surface, no bias)
-    k_in = torch.tensor([[0.0, 0.0, -0.5]] * 4, dtype=F64)
-    ao = ssao(p, n, P, 0.2, b, torch.tensor(0.7, dtype=F64, requires_grad=True), kernel=k_in, mask=mask,
+    k_in = t64([[0.0, 0.0, -0.5]] * 4)
+    ao = ssao(p, n, P, 0.2, b, t64(0.7).requires_grad_(True), kernel=k_in, mask=mask,
               tau=0.0, lookup=lookup, range_check="none")
     assert bool((ao[mask] == 0).all())
     _finite_grads(ao, p, n, b)
-    pw2 = torch.tensor(0.7, dtype=F64, requires_grad=True)
+    pw2 = t64(0.7).requires_grad_(True)
     ao = ssao(p, n, P, 0.2, 0.0, pw2, kernel=k_in, mask=mask, lookup=lookup, range_check="none")
     (g,) = torch.autograd.grad(ao.sum(), pw2)
     assert torch.isfinite(g)
 
 
-def test_gradients_finite_for_degenerate_noise():
-    pos, nrm, mask, P = wall(H=8, W=8)
+def test_gradients_finite_for_degenerate_noise(device):
+    pos, nrm, mask, P = wall(H=8, W=8, device=device)
     n = nrm.clone()
-    n[:, :, :4] = torch.tensor([1.0, 0.0, 0.0], dtype=F64).view(1, 3, 1, 1)  # in the noise plane
+    n[:, :, :4] = torch.tensor([1.0, 0.0, 0.0], dtype=F64, device=device).view(1, 3, 1, 1)  # in the noise plane
     n = n.requires_grad_(True)
-    nz = noise_tile(0, dtype=F64)
+    nz = noise_tile(0, dtype=F64, device=device)
     nz[0] = 0.0                                           # zero-length rotation vectors
     nz[1] = torch.tensor([1.0, 0.0, 0.0], dtype=F64)      # parallel to the normal above
     p = pos.clone().requires_grad_(True)
-    ao = ssao(p, n, P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz, tau=0.1)
+    k8 = sphere_kernel(8, dtype=F64, device=device)
+    ao = ssao(p, n, P, 0.5, kernel=k8, noise=nz, tau=0.1)
     assert bool(torch.isfinite(ao).all())
     _finite_grads(ao, p, n)
-    _, occ_ref = ssao_loop(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz,
+    _, occ_ref = ssao_loop(pos, n.detach(), P, 0.5, kernel=k8, noise=nz,
                            lookup="bilinear", tau=0.1, return_occlusion=True)
-    _, occ = ssao(pos, n.detach(), P, 0.5, kernel=sphere_kernel(8, dtype=F64), noise=nz, tau=0.1,
+    _, occ = ssao(pos, n.detach(), P, 0.5, kernel=k8, noise=nz, tau=0.1,
                   return_occlusion=True)
     torch.testing.assert_close(occ, occ_ref, rtol=0, atol=1e-12)
 
 
-def test_gradients_reach_position_through_lookup_and_frame():
-    pos, nrm, mask, P = corner(H=8, W=10)
+def test_gradients_reach_position_through_lookup_and_frame(device):
+    pos, nrm, mask, P = corner(H=8, W=10, device=device)
     p = pos.clone().requires_grad_(True)
     n = nrm.clone().requires_grad_(True)
     ao = ssao(p, n, P, 0.8, samples=8, tau=0.1, mask=mask)
@@ -538,7 +556,7 @@ def test_real_scene_matches_loop(name):
 
 @pytest.mark.slow
 @pytest.mark.numerics
-def test_compiled_matches_eager():
+def test_compiled_matches_eager(device):
     """Inductor's fused elementwise form and eager's GEMMs round float32 differently, and so do the
     ATEN_CPU_CAPABILITY levels (default/avx2/avx512): measured |compiled − eager| <= 1e-6 and
     |float32 − float64| <= 1.4e-6 on these G-buffers under all three. Both paths are compared with
@@ -547,7 +565,7 @@ def test_compiled_matches_eager():
     kw = dict(radius=0.4, samples=8, tau=0.05)
     cfn = torch.compile(ssao)
     for seed in (0, 1):
-        pos, nrm, P = wavy(H=8, W=8, dtype=torch.float32, seed=seed)
+        pos, nrm, P = wavy(H=8, W=8, dtype=torch.float32, seed=seed, device=device)
         got, eager = cfn(pos, nrm, P, **kw), ssao(pos, nrm, P, **kw)
         ref = ssao(pos.double(), nrm.double(), P.double(), **kw)
         assert float(ref.min()) < 0.95  # real occlusion: the comparison is not of constants
@@ -559,24 +577,24 @@ def test_compiled_matches_eager():
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
 @pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
 @pytest.mark.parametrize("tau", [0.0, 0.1])
-def test_analytic_backward_matches_autograd(lookup, range_check, tau):
+def test_analytic_backward_matches_autograd(device, lookup, range_check, tau):
     from ssao_torch.settings import SSAOSettings
     from ssao_torch.ssao import _ssao  # the one implementation, with the backward mode as an argument
 
-    pos, nrm, mask, P = step(H=8, W=10)
+    pos, nrm, mask, P = step(H=8, W=10, device=device)
     pos = torch.cat((pos, pos * 1.1))
     nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
 
     def grads(mode):
         p = pos.clone().requires_grad_(True)
         n = nrm.clone().requires_grad_(True)
-        r = torch.tensor([0.6, 0.9], dtype=F64, requires_grad=True)
-        b = torch.tensor(0.02, dtype=F64, requires_grad=True)
-        pw = torch.tensor(1.5, dtype=F64, requires_grad=True)
-        k = sphere_kernel(6, seed=2, dtype=F64).requires_grad_(True)
+        r = torch.tensor([0.6, 0.9], dtype=F64, device=device, requires_grad=True)
+        b = torch.tensor(0.02, dtype=F64, device=device, requires_grad=True)
+        pw = torch.tensor(1.5, dtype=F64, device=device, requires_grad=True)
+        k = sphere_kernel(6, seed=2, dtype=F64, device=device).requires_grad_(True)
         s = SSAOSettings(radius=r, bias=b, power=pw, kernel=k, lookup=lookup, range_check=range_check, tau=tau)
         ao = _ssao(s, p, n, P, mask=mask, chunk=4, backward=mode)
-        w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64).view_as(ao)
+        w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64, device=device).view_as(ao)
         xs = (p, n, r, b, pw, k)
         gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True)
         return ao.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
@@ -590,46 +608,46 @@ def test_analytic_backward_matches_autograd(lookup, range_check, tau):
         assert all(g.abs().sum() > 0 for g in g_a[:3])
 
 
-def test_double_backward():
+def test_double_backward(device):
     # the fitter builds Jacobians from two reverse passes (create_graph=True)
-    pos, nrm, P = _grad_inputs(seed=5)
-    k = hemisphere_kernel(3, seed=2, dtype=F64)
+    pos, nrm, P = _grad_inputs(seed=5, device=device)
+    k = hemisphere_kernel(3, seed=2, dtype=F64, device=device)
 
     def f(r, b):
         return ssao(pos, nrm, P, r, b, 1.0, kernel=k, tau=0.3, lookup="bilinear", range_check="hard")
 
-    r = torch.tensor(0.41, dtype=F64, requires_grad=True)
-    b = torch.tensor(0.027, dtype=F64, requires_grad=True)
+    r = torch.tensor(0.41, dtype=F64, device=device, requires_grad=True)
+    b = torch.tensor(0.027, dtype=F64, device=device, requires_grad=True)
     assert torch.autograd.gradgradcheck(f, (r, b), eps=1e-6, atol=1e-5)
 
 
-def test_torch_func_jacrev_matches_autograd():
+def test_torch_func_jacrev_matches_autograd(device):
     # inside torch.func transforms value checks on wrapped parameters are skipped and the plain
     # autograd graph is used (no custom Function / checkpoint)
-    pos, nrm, P = wavy(H=5, W=6)
-    k = hemisphere_kernel(4, seed=1, dtype=F64)
-    nz = noise_tile(0, dtype=F64)
+    pos, nrm, P = wavy(H=5, W=6, device=device)
+    k = hemisphere_kernel(4, seed=1, dtype=F64, device=device)
+    nz = noise_tile(0, dtype=F64, device=device)
 
     def f(x):
         return ssao(pos, nrm, P, x[0], x[1], x[2], kernel=k, noise=nz, tau=0.2).flatten()
 
-    x = torch.tensor([0.4, 0.02, 1.3], dtype=F64)
+    x = torch.tensor([0.4, 0.02, 1.3], dtype=F64, device=device)
     J = torch.func.jacrev(f)(x)
     J_ref = torch.autograd.functional.jacobian(f, x)
     assert J.shape == (30, 3) and J.abs().sum() > 0
     torch.testing.assert_close(J, J_ref, rtol=1e-10, atol=1e-12)
 
 
-def test_non_finite_background_values_do_not_leak():
-    pos, nrm, mask, P = step(H=8, W=10)
+def test_non_finite_background_values_do_not_leak(device):
+    pos, nrm, mask, P = step(H=8, W=10, device=device)
     pos, nrm = pos.clone(), nrm.clone()
     bg = ~mask[0, 0]
     pos[:, :, bg] = float("nan")
     nrm[:, :, bg] = float("inf")
     p = pos.requires_grad_(True)
     n = nrm.requires_grad_(True)
-    r = torch.tensor(0.5, dtype=F64, requires_grad=True)
-    pw = torch.tensor(1.2, dtype=F64, requires_grad=True)
+    r = torch.tensor(0.5, dtype=F64, device=device, requires_grad=True)
+    pw = torch.tensor(1.2, dtype=F64, device=device, requires_grad=True)
     for lookup in ("nearest", "bilinear"):
         ao = ssao(p, n, P, r, 0.02, pw, samples=8, mask=mask, tau=0.1, lookup=lookup)
         assert bool(torch.isfinite(ao).all()) and bool((ao[~mask] == 1).all())
@@ -644,17 +662,17 @@ def test_non_finite_background_values_do_not_leak():
                                rtol=0, atol=0)
 
 
-def test_module_float32_matches_function():
-    pos, nrm, P = wavy(dtype=torch.float32)
-    m = SSAO(radius=0.4, samples=8, seed=3)
+def test_module_float32_matches_function(device):
+    pos, nrm, P = wavy(dtype=torch.float32, device=device)
+    m = SSAO(radius=0.4, samples=8, seed=3).to(device)
     torch.testing.assert_close(m(pos, nrm, P), ssao(pos, nrm, P, 0.4, samples=8, seed=3), rtol=0, atol=1e-6)
 
 
-def test_view_result_does_not_depend_on_the_rest_of_the_batch():
+def test_view_result_does_not_depend_on_the_rest_of_the_batch(device):
     # a view with background pixels, batched with a far-away wall: background texels must read the
     # same (per-view) background depth either way (review finding: z_bg was batch-wide)
-    pos, nrm, mask, P = step(H=24, W=32)
-    pos2, nrm2, mask2, P2 = wall(H=24, W=32, z=-45.0)
+    pos, nrm, mask, P = step(H=24, W=32, device=device)
+    pos2, nrm2, mask2, P2 = wall(H=24, W=32, z=-45.0, device=device)
     assert not bool(mask.all())
     for seed in range(4):
         kw = dict(radius=0.5, samples=64, lookup="bilinear", kernel_shape="sphere", range_check="none",
@@ -764,14 +782,14 @@ def test_size_guard_refuses_before_allocating_and_env_var_overrides(monkeypatch)
 
 
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-def test_half_inputs_are_computed_in_float32_with_finite_gradients(dtype):
+def test_half_inputs_are_computed_in_float32_with_finite_gradients(device, dtype):
     """Half inputs run the float32 path: computed natively in half, the parameter gradients' sums
     lost their sign (48 × 64, 64 samples in one chunk) or overflowed to NaN (192 × 256), and the
     nearest lookup's index arithmetic left the texture (IndexError at 48 × 64)."""
-    pos, nrm, mask, P = room(H=48, W=64, dtype=dtype)
-    r = torch.tensor(0.5, dtype=dtype, requires_grad=True)
-    b = torch.tensor(0.025, dtype=dtype, requires_grad=True)
-    pw = torch.tensor(1.5, dtype=dtype, requires_grad=True)
+    pos, nrm, mask, P = room(H=48, W=64, dtype=dtype, device=device)
+    r = torch.tensor(0.5, dtype=dtype, device=device, requires_grad=True)
+    b = torch.tensor(0.025, dtype=dtype, device=device, requires_grad=True)
+    pw = torch.tensor(1.5, dtype=dtype, device=device, requires_grad=True)
     p = pos.clone().requires_grad_()
     kw = dict(samples=64, tau=0.05, range_check="hard", mask=mask, chunk=64)
     ao = ssao(p, nrm, P, radius=r, bias=b, power=pw, **kw)
@@ -792,7 +810,7 @@ def test_half_inputs_are_computed_in_float32_with_finite_gradients(dtype):
     ao = ssao(pos, nrm, P, samples=16, lookup="nearest", mask=mask)
     assert ao.dtype == dtype and bool(torch.isfinite(ao).all())
     # the module and position_from_depth follow the same rule
-    assert SSAO(samples=8)(pos, nrm, P, mask=mask).dtype == dtype
+    assert SSAO(samples=8).to(device)(pos, nrm, P, mask=mask).dtype == dtype
     rec = position_from_depth(-pos[:, 2:3], P, mask)
     assert rec.dtype == dtype
     torch.testing.assert_close(rec.float(), pos.float(), rtol=2e-2, atol=2e-2)
