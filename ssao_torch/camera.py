@@ -64,6 +64,22 @@ def _check_values(view: torch.Tensor, proj: torch.Tensor) -> None:
     raise ValueError("view: expected invertible world→view matrices (a rigid or affine transform), got a singular one")
 
 
+def _check_size(v, name: str) -> int:
+    """An image size: a Python ``int >= 1``."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
+    if v < 1:
+        raise ValueError(f"{name}: expected >= 1, got {v}")
+    return v
+
+
+def check_camera(camera, name: str = "camera") -> "Camera":
+    """Raise ``TypeError`` (naming ``name``) unless ``camera`` is a :class:`Camera`; return it."""
+    if not isinstance(camera, Camera):
+        raise TypeError(f"{name}: expected a ssao_torch.Camera, got {type(camera).__name__}")
+    return camera
+
+
 @dataclass(frozen=True, eq=False)
 class Camera:
     """B pinhole cameras sharing one image size.
@@ -101,11 +117,7 @@ class Camera:
             else:
                 raise ValueError(f"proj: batch {proj.shape[0]} does not match view batch {view.shape[0]}")
         for name in ("width", "height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
-            if v < 1:
-                raise ValueError(f"{name}: expected >= 1, got {v}")
+            _check_size(getattr(self, name), name)
         object.__setattr__(self, "view", view.contiguous())
         object.__setattr__(self, "proj", proj.contiguous())
 
@@ -121,10 +133,7 @@ class Camera:
             near, far: clip distances in world units, ``0 < near < far``.
         """
         for name, v in (("width", width), ("height", height)):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
-            if v < 1:
-                raise ValueError(f"{name}: expected >= 1, got {v}")
+            _check_size(v, name)
         for name, v in (("near", near), ("far", far)):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{name}: expected a float, got {type(v).__name__}")

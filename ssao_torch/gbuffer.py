@@ -7,6 +7,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
+from ._checks import check_shape
 from .camera import Camera
 
 __all__ = ["GBuffer", "mesh_fingerprint"]
@@ -67,6 +68,24 @@ def mesh_fingerprint(mesh) -> str:
     except TypeError:
         pass
     return fp
+
+
+def check_visibility(face_id, bary, mask, prefix: str) -> tuple[int, int, int]:
+    """Check the visibility fields shared by :class:`GBuffer` and :class:`~ssao_torch.raster.Fragments`.
+
+    ``face_id`` ``(B, 1, H, W)`` integer (not bool), ``bary`` ``(B, 3, H, W)`` floating, ``mask``
+    ``(B, 1, H, W)`` bool; errors name ``<prefix>.<field>``. Shapes and dtypes only (no host
+    sync). Returns ``(B, H, W)``.
+    """
+    d = check_shape(face_id, f"{prefix}.face_id", ("B", 1, "H", "W"), floating=False)
+    if face_id.dtype == torch.bool:
+        raise TypeError(f"{prefix}.face_id: expected an integer tensor, got dtype {face_id.dtype}")
+    B, H, W = d["B"], d["H"], d["W"]
+    check_shape(bary, f"{prefix}.bary", (B, 3, H, W), floating=True)
+    check_shape(mask, f"{prefix}.mask", (B, 1, H, W))
+    if mask.dtype != torch.bool:
+        raise TypeError(f"{prefix}.mask: expected a bool tensor, got dtype {mask.dtype}")
+    return B, H, W
 
 
 @dataclass(frozen=True, eq=False)

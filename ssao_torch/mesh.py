@@ -95,6 +95,13 @@ class Mesh:
         return h.hexdigest()
 
 
+def check_mesh(mesh, name: str = "mesh") -> Mesh:
+    """Raise ``TypeError`` (naming ``name``) unless ``mesh`` is a :class:`Mesh`; return it."""
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"{name}: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
+    return mesh
+
+
 def load_mesh(path, *, vertex_normals: bool = False, dtype=torch.float32, device=None) -> Mesh:
     """Load a mesh file through trimesh (OBJ, PLY, STL, GLB/GLTF, ...).
 

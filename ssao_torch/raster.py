@@ -50,9 +50,9 @@ from torch import nn
 
 from ._checks import check_alloc, check_choice, check_int, check_perspective, check_shape, check_tensor
 from ._geometry import ray_triangle
-from .camera import Camera
-from .gbuffer import GBuffer, mesh_fingerprint
-from .mesh import Mesh
+from .camera import Camera, check_camera
+from .gbuffer import GBuffer, check_visibility, mesh_fingerprint
+from .mesh import Mesh, check_mesh
 
 __all__ = ["Fragments", "rasterize_fragments", "interpolate", "rasterize", "Rasterizer"]
 
@@ -88,14 +88,7 @@ class Fragments:
     mask: torch.Tensor
 
     def __post_init__(self):  # shapes and dtypes only: no host sync
-        d = check_shape(self.face_id, "fragments.face_id", ("B", 1, "H", "W"), floating=False)
-        if self.face_id.dtype == torch.bool:
-            raise TypeError(f"fragments.face_id: expected an integer tensor, got dtype {self.face_id.dtype}")
-        B, H, W = d["B"], d["H"], d["W"]
-        check_shape(self.bary, "fragments.bary", (B, 3, H, W), floating=True)
-        check_shape(self.mask, "fragments.mask", (B, 1, H, W))
-        if self.mask.dtype != torch.bool:
-            raise TypeError(f"fragments.mask: expected a bool tensor, got dtype {self.mask.dtype}")
+        check_visibility(self.face_id, self.bary, self.mask, "fragments")
         if not (self.bary.device == self.mask.device == self.face_id.device):
             raise ValueError(f"fragments: expected one device, got face_id on {self.face_id.device}, bary on "
                              f"{self.bary.device}, mask on {self.mask.device}")
@@ -118,10 +111,8 @@ class Fragments:
 
 
 def _check_inputs(mesh, camera) -> None:
-    if not isinstance(mesh, Mesh):
-        raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(camera).__name__}")
+    check_mesh(mesh)
+    check_camera(camera)
     if mesh.vertices.device != camera.device:
         raise ValueError(f"mesh: expected vertices on the camera's device {camera.device}, got {mesh.vertices.device}")
     if mesh.vertices.dtype != camera.dtype:

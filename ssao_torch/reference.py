@@ -85,9 +85,9 @@ from torch import nn
 
 from ._checks import check_alloc, check_choice, check_int, check_perspective, check_shape
 from ._geometry import ray_triangle
-from .camera import Camera
-from .gbuffer import GBuffer, mesh_fingerprint
-from .mesh import Mesh
+from .camera import Camera, check_camera
+from .gbuffer import GBuffer, check_visibility, mesh_fingerprint
+from .mesh import Mesh, check_mesh
 
 __all__ = [
     "SAMPLER_VERSION",
@@ -182,7 +182,7 @@ def cosine_directions(normal, spp: int, seed: int = 0, *, sampler: str = "lattic
     if n.ndim != 2 or n.shape[1] != 3:
         raise ValueError(f"normal: expected shape (N, 3), got {tuple(n.shape)}")
     spp = _check_spp(spp, 1)
-    seed = _check_int(seed, "seed", 0)
+    seed = check_int(seed, "seed", minimum=0)
     check_choice(sampler, "sampler", _SAMPLERS)
     check_alloc(n.shape[0] * spp * 3 * 8 * 2, f"normal/spp ({n.shape[0]} normals x {spp} directions)")
     keys = np.arange(n.shape[0], dtype=np.uint64) if keys is None else np.asarray(keys, dtype=np.uint64)
@@ -215,14 +215,6 @@ def _pixel_directions_loop(n: np.ndarray, spp: int, seed: int, key: int, sampler
 # Input checks and surface reconstruction
 # ----------------------------------------------------------------------------------------------
 
-def _check_int(v, name: str, lo: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-        raise TypeError(f"{name}: expected an int, got {type(v).__name__}")
-    if v < lo:
-        raise ValueError(f"{name}: expected an int >= {lo}, got {v}")
-    return int(v)
-
-
 def _check_distance(d) -> float:
     """``max_distance`` → a float in ``(0, inf]``; values beyond float32's range become ``inf``."""
     if isinstance(d, torch.Tensor):
@@ -241,7 +233,7 @@ def _check_distance(d) -> float:
 
 
 def _check_spp(spp, lo: int = 2) -> int:
-    spp = _check_int(spp, "spp", lo)
+    spp = check_int(spp, "spp", minimum=lo)
     if spp > MAX_SPP:
         raise ValueError(f"spp: expected an int in [{lo}, {MAX_SPP}] (MAX_SPP = 2**20 rays per pixel), got {spp}")
     return spp
@@ -266,21 +258,14 @@ def default_offset(points: np.ndarray, diagonal: float) -> np.ndarray:
 
 
 def _validate(mesh, gbuffer, camera):
-    if not isinstance(mesh, Mesh):
-        raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
+    check_mesh(mesh)
     if not isinstance(gbuffer, GBuffer):
         raise TypeError(f"gbuffer: expected a ssao_torch.GBuffer, got {type(gbuffer).__name__}")
     cam = camera if camera is not None else gbuffer.camera
     if cam is None:
         raise ValueError("camera: expected a Camera (gbuffer.camera is None and no camera= was given)")
-    if not isinstance(cam, Camera):
-        raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(cam).__name__}")
-    sz = check_shape(gbuffer.face_id, "gbuffer.face_id", ("B", 1, "H", "W"), floating=False)
-    B, H, W = sz["B"], sz["H"], sz["W"]
-    check_shape(gbuffer.bary, "gbuffer.bary", (B, 3, H, W), floating=True)
-    check_shape(gbuffer.mask, "gbuffer.mask", (B, 1, H, W))
-    if gbuffer.mask.dtype != torch.bool:
-        raise TypeError(f"gbuffer.mask: expected dtype torch.bool, got {gbuffer.mask.dtype}")
+    check_camera(cam)
+    B, H, W = check_visibility(gbuffer.face_id, gbuffer.bary, gbuffer.mask, "gbuffer")
     if (cam.width, cam.height) != (W, H):
         raise ValueError(f"camera: expected image size {W}x{H} (as gbuffer), got {cam.width}x{cam.height}")
     if cam.batch_size not in (1, B):
@@ -561,9 +546,7 @@ class Tracer:
     """
 
     def __init__(self, mesh: Mesh):
-        if not isinstance(mesh, Mesh):
-            raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
-        self.mesh = mesh
+        self.mesh = check_mesh(mesh)
         self._scene_obj = None
         self._scene_lock = threading.Lock()
 
@@ -631,8 +614,8 @@ class Tracer:
         if not isinstance(rays, PixelRays):
             raise TypeError(f"rays: expected PixelRays (from Tracer.pixel_rays), got {type(rays).__name__}")
         d = _check_distance(max_distance)
-        nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
-        chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
+        nt = _default_threads() if num_threads is None else check_int(num_threads, "num_threads", minimum=1)
+        chunk_rays = check_int(chunk_rays, "chunk_rays", minimum=1)
         _check_rays_in_flight(nt, chunk_rays, rays.spp, max(1, len(rays)))
         return self._count(rays, d, nt, chunk_rays, progress, stats if stats is not None else {})
 
@@ -716,7 +699,7 @@ def _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, c
     cam, B, H, W = _validate(mesh, gbuffer, camera)
     d = _check_distance(max_distance)
     spp = _check_spp(spp)
-    seed = _check_int(seed, "seed", 0)
+    seed = check_int(seed, "seed", minimum=0)
     if seed >= 2 ** 63:
         raise ValueError(f"seed: expected an int < 2**63, got {seed}")
     check_choice(normals, "normals", _NORMALS)
@@ -753,8 +736,8 @@ def _check_call(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset
                 chunk_rays) -> _Call:
     """Every check of :func:`reference_ao` (also used by :func:`ssao_torch.cache.cached_reference_ao`)."""
     cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
-    nt = _default_threads() if num_threads is None else _check_int(num_threads, "num_threads", 1)
-    chunk_rays = _check_int(chunk_rays, "chunk_rays", 1)
+    nt = _default_threads() if num_threads is None else check_int(num_threads, "num_threads", minimum=1)
+    chunk_rays = check_int(chunk_rays, "chunk_rays", minimum=1)
     _check_rays_in_flight(nt, chunk_rays, spp, max(1, B * H * W))
     return _Call(cam, B, H, W, d, spp, seed, nt, chunk_rays)
 
@@ -856,8 +839,8 @@ def reference_ao_loop(mesh: Mesh, gbuffer: GBuffer, max_distance, spp: int = 256
     t_start = time.perf_counter()
     cam, B, H, W, d, spp, seed = _prepare(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera)
     if num_threads is not None:
-        _check_int(num_threads, "num_threads", 1)
-    _check_int(chunk_rays, "chunk_rays", 1)
+        check_int(num_threads, "num_threads", minimum=1)
+    check_int(chunk_rays, "chunk_rays", minimum=1)
     keys, p, ng, nh = _surface(mesh, gbuffer, cam, normals)
     tris = mesh.vertices.detach().cpu().double().numpy()[mesh.faces.cpu().numpy()]
     diag = mesh.diagonal()
@@ -894,10 +877,8 @@ def embree_gbuffer(mesh: Mesh, camera: Camera, *, dtype=torch.float32) -> GBuffe
     """
     from .conventions import pixel_centers_ndc
 
-    if not isinstance(mesh, Mesh):
-        raise TypeError(f"mesh: expected a ssao_torch.Mesh, got {type(mesh).__name__}")
-    if not isinstance(camera, Camera):
-        raise TypeError(f"camera: expected a ssao_torch.Camera, got {type(camera).__name__}")
+    check_mesh(mesh)
+    check_camera(camera)
     B, H, W = camera.batch_size, camera.height, camera.width
     check_perspective(camera.proj, "camera.proj")
     # float64 per-view ray set-up and hit records (~300 B per pixel of one view) + the outputs
@@ -955,7 +936,7 @@ class ReferenceAO(nn.Module):
         super().__init__()
         self.max_distance = _check_distance(max_distance)
         self.spp = _check_spp(spp)
-        self.seed = _check_int(seed, "seed", 0)
+        self.seed = check_int(seed, "seed", minimum=0)
         self.options = dict(options)
 
     def forward(self, mesh: Mesh, gbuffer: GBuffer):
