@@ -19,7 +19,6 @@ import platform
 import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -27,34 +26,9 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._common import median_time as _median_time, synthetic_gbuffer  # noqa: E402
 from ssao_torch.blur import bilateral_blur, blur_4tap, box_blur_4x4, temporal_accumulate  # noqa: E402
-from ssao_torch.camera import Camera  # noqa: E402
-from ssao_torch.conventions import pixel_centers_ndc  # noqa: E402
-from ssao_torch.gbuffer import GBuffer  # noqa: E402
 from ssao_torch.shading import random_lights, shade  # noqa: E402
-
-
-def synthetic_gbuffer(H: int, W: int, dtype=torch.float32, device="cpu", eye_x: float = 0.0) -> GBuffer:
-    """A wavy wall (depth ≈ 3) with a box (depth 2.2) in front, seen by a camera at (eye_x, 0, 0)."""
-    cam = Camera.look_at((eye_x, 0.0, 0.0), (eye_x, 0.0, -1.0), (0.0, 1.0, 0.0), 60.0, W, H, near=0.1, far=20.0,
-                         dtype=torch.float64)
-    P = cam.proj[0]
-    xy = pixel_centers_ndc(H, W, dtype=torch.float64)
-    x, y = xy[..., 0], xy[..., 1]
-    depth = 3.0 + 0.25 * torch.sin(6 * x) * torch.cos(5 * y)
-    depth = torch.where((x.abs() < 0.3) & (y.abs() < 0.3), torch.full_like(depth, 2.2), depth)
-    pos = torch.stack((x * depth / P[0, 0], y * depth / P[1, 1], -depth))[None]
-    dx, dy = torch.zeros_like(pos), torch.zeros_like(pos)
-    dx[..., :, 1:-1] = pos[..., :, 2:] - pos[..., :, :-2]
-    dy[..., 1:-1, :] = pos[..., :-2, :] - pos[..., 2:, :]
-    n = torch.linalg.cross(dx, dy, dim=1)
-    n = torch.where(n.norm(dim=1, keepdim=True) > 0, n, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).view(1, 3, 1, 1))
-    n = n / n.norm(dim=1, keepdim=True)
-    mask = torch.ones(1, 1, H, W, dtype=torch.bool)
-    f = lambda t: t.to(device=device, dtype=dtype)
-    return GBuffer(position=f(pos), normal=f(n), depth=f(depth[None, None]), mask=mask.to(device),
-                   face_id=torch.zeros(1, 1, H, W, dtype=torch.int64, device=device), bary=f(torch.zeros_like(pos)),
-                   albedo=f(torch.full_like(pos, 0.7)), camera=cam.to(device=device, dtype=dtype))
 
 
 def view_lights(n: int, device, dtype):
@@ -63,27 +37,15 @@ def view_lights(n: int, device, dtype):
                          dtype=dtype, device=device)
 
 
-def _sync(device):
-    if torch.device(device).type == "cuda":
-        torch.cuda.synchronize()
-
-
 def median_time(fn, repeats: int, device) -> float:
-    fn()
-    _sync(device)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return _median_time(fn, repeats, device=device)
 
 
 _CHILD = r"""
 import json, resource, sys, torch
 sys.path.insert(0, {root!r})
-from benchmarks.bench_shading import synthetic_gbuffer, view_lights
+from benchmarks._common import synthetic_gbuffer
+from benchmarks.bench_shading import view_lights
 from ssao_torch.shading import PointLights, shade
 dev = {device!r}
 gb = synthetic_gbuffer({H}, {W}, device=dev)

@@ -29,41 +29,16 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ssao_torch.conventions import perspective, pixel_centers_ndc  # noqa: E402
+from benchmarks._common import median_time as _median_time, synthetic_gbuffer  # noqa: E402
+from ssao_torch.conventions import pixel_centers_ndc  # noqa: E402
 from ssao_torch.ssao import ssao  # noqa: E402
-
-
-def synthetic_gbuffer(H: int, W: int, dtype=torch.float32, device="cpu"):
-    """A wavy wall with a box in front of it: ``(position, normal, proj)`` (B = 1)."""
-    P = perspective(torch.tensor([60.0], dtype=torch.float64), W / H, 0.1, 20.0)
-    xy = pixel_centers_ndc(H, W, dtype=torch.float64)
-    f = float(P[0, 1, 1])
-    x, y = xy[..., 0], xy[..., 1]
-    depth = 3.0 + 0.25 * torch.sin(6 * x) * torch.cos(5 * y)
-    box = (x.abs() < 0.3) & (y.abs() < 0.3)
-    depth = torch.where(box, torch.full_like(depth, 2.2), depth)
-    pos = torch.stack((x * depth * (W / H) / f, y * depth / f, -depth))[None]
-    # normals from finite differences of the position image (cross of the two tangents)
-    dx = torch.zeros_like(pos); dy = torch.zeros_like(pos)
-    dx[..., :, 1:-1] = pos[..., :, 2:] - pos[..., :, :-2]
-    dy[..., 1:-1, :] = pos[..., :-2, :] - pos[..., 2:, :]
-    n = torch.linalg.cross(dx, dy, dim=1)
-    n = torch.where(n.norm(dim=1, keepdim=True) > 0, n, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).view(1, 3, 1, 1))
-    n = n / n.norm(dim=1, keepdim=True)
-    return pos.to(device, dtype), n.to(device, dtype), P.to(device, dtype)
 
 
 CLOCK = time.perf_counter  # --clock cpu switches to process CPU time (robust on a shared machine)
 
 
 def median_time(fn, repeats: int) -> float:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = CLOCK()
-        fn()
-        ts.append(CLOCK() - t0)
-    return statistics.median(ts)
+    return _median_time(fn, repeats, clock=CLOCK)
 
 
 def baseline_lookup(pos, S: int, radius_ndc: float = 0.05, seed: int = 0):
@@ -90,13 +65,14 @@ def peak_memory_child(size: int, samples: int) -> dict:
     code = f"""
 import gc, json, sys, torch
 sys.path.insert(0, {str(ROOT)!r})
-from benchmarks.bench_ssao import synthetic_gbuffer
+from benchmarks._common import synthetic_gbuffer
 from ssao_torch.ssao import ssao
 def status(key):
     for line in open("/proc/self/status"):
         if line.startswith(key):
             return int(line.split()[1]) * 1024
-pos, nrm, P = synthetic_gbuffer({size}, {size})
+gb = synthetic_gbuffer({size}, {size})
+pos, nrm, P = gb.position, gb.normal, gb.camera.proj
 pos.requires_grad_(True); nrm.requires_grad_(True)
 r = torch.tensor(0.3, requires_grad=True)
 gc.collect()
@@ -140,7 +116,8 @@ def main(argv=None):
 
     H = W = a.size
     S = a.samples
-    pos, nrm, P = synthetic_gbuffer(H, W)
+    gb = synthetic_gbuffer(H, W)
+    pos, nrm, P = gb.position, gb.normal, gb.camera.proj
     kw = dict(radius=0.3, samples=S)
     rows = {}
 

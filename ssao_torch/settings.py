@@ -58,7 +58,8 @@ def _check_scalar(value, name: str, rule: str) -> float | torch.Tensor:
     :func:`~ssao_torch._checks.check_positive` gives for the per-view values (a one-item list)."""
     if isinstance(value, torch.Tensor):
         if value.dim() > 1:
-            raise ValueError(f"{name}: expected a float or a tensor of shape () or (B,), got shape {tuple(value.shape)}")
+            raise ValueError(f"{name}: expected a float or a tensor of shape () or (B,), got shape "
+                             f"{tuple(value.shape)}")
         if value.is_complex():
             raise TypeError(f"{name}: expected a real tensor, got dtype {value.dtype}")
         return value

@@ -556,7 +556,8 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
     prep = _prepare(settings, position, normal, proj, mask, depth)
     return_occlusion = _check_return_occlusion(return_occlusion)
-    position, normal, proj, radius, bias, power = prep.position, prep.normal, prep.proj, prep.radius, prep.bias, prep.power
+    position, normal, proj = prep.position, prep.normal, prep.proj
+    radius, bias, power = prep.radius, prep.bias, prep.power
     kernel, noise, covered, depth = prep.kernel, prep.noise, prep.covered, prep.depth
     range_check, lookup, tau = prep.range_check, prep.lookup, prep.tau
     device = position.device

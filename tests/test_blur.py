@@ -190,8 +190,8 @@ _QUAD = 0.5  # half-size of the occluder quad at z = 2 (the wall is z = 0)
 
 def _planes_gbuffer(camera: Camera, quad_half=_QUAD, device=None) -> GBuffer:
     """Analytic G-buffer: a wall z = 0 (|x|, |y| < 20) and an occluding quad z = 2, |x|, |y| < quad_half."""
-    return planes_gbuffer(camera, [((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 20.0), ((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), quad_half)],
-                          device=device)
+    wall, quad = ((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), 20.0), ((0.0, 0.0, 1.0), (0.0, 0.0, 2.0), quad_half)
+    return planes_gbuffer(camera, [wall, quad], device=device)
 
 
 def _cam(eye, H=40, W=48):
@@ -450,7 +450,8 @@ def test_half_inputs_of_bilateral_and_temporal_are_computed_in_float32(device, d
     assert out.dtype == dtype
     assert torch.equal(out, bilateral_blur(ao.float(), depth.float()).to(dtype))
     assert blur_4tap(ao).dtype == dtype and box_blur_4x4(ao).dtype == dtype  # plain means: native
-    gb0, gb1 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 6, 8), device=device), _planes_gbuffer(_cam((0.4, 0.1, 6.0), 6, 8), device=device)
+    gb0 = _planes_gbuffer(_cam((0.0, 0.0, 6.0), 6, 8), device=device)
+    gb1 = _planes_gbuffer(_cam((0.4, 0.1, 6.0), 6, 8), device=device)
     h = lambda g: GBuffer(position=g.position.to(dtype), normal=g.normal.to(dtype), depth=g.depth.to(dtype),
                           mask=g.mask, face_id=g.face_id, bary=g.bary.to(dtype), camera=g.camera.to(dtype=dtype))
     hist = _rand(1, 1, 6, 8, seed=6, device=device).to(dtype).requires_grad_()

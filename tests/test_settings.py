@@ -288,13 +288,15 @@ def test_strength_scales_the_occlusion_after_the_power(device, dtype):
     assert float(ao1[m].min()) < 0.9                                   # real occlusion
     for k in (0.0, 0.5, 2.0):
         got = ssao(gb, base.replace(strength=k))
-        torch.testing.assert_close(got[m], 1.0 - k * (1.0 - ao1[m]), rtol=0, atol=1e-6 if dtype == torch.float32 else 1e-14)
+        torch.testing.assert_close(got[m], 1.0 - k * (1.0 - ao1[m]), rtol=0,
+                                   atol=1e-6 if dtype == torch.float32 else 1e-14)
         assert bool((got[~m] == 1).all())
     assert bool((ssao(gb, base.replace(strength=0.0))[m] == 1).all())
     # the loop agrees
     small = room_gbuffer(H=5, W=6, dtype=dtype, device=device)
     s = base.replace(strength=0.4)
-    torch.testing.assert_close(ssao_loop(small, s), ssao(small, s), rtol=0, atol=2e-5 if dtype == torch.float32 else 1e-12)
+    torch.testing.assert_close(ssao_loop(small, s), ssao(small, s), rtol=0,
+                               atol=2e-5 if dtype == torch.float32 else 1e-12)
 
 
 def test_strength_tensor_per_view_with_gradient(device):
