@@ -113,7 +113,6 @@ _F32_MAX = float(np.finfo(np.float32).max)
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 _NORMALS = ("geometric", "shading", "gbuffer")
 _SAMPLERS = ("lattice", "random")
-_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -385,11 +384,6 @@ def _occluded_ids(scene, origins: np.ndarray, directions: np.ndarray, max_distan
     """
     dists = None if math.isinf(max_distance) else float(np.float32(max_distance))
     return scene.run(origins, directions, dists=dists, query="OCCLUDED")
-
-
-def _occluded(scene, origins: np.ndarray, directions: np.ndarray, max_distance: float) -> np.ndarray:
-    """Embree OCCLUDED query: ``(N, 3)`` float32 origins/directions → ``(N,)`` bool (hit within d)."""
-    return _occluded_ids(scene, origins, directions, max_distance) != -1
 
 
 def _default_threads() -> int:

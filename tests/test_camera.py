@@ -145,3 +145,22 @@ def test_hostile_camera_arguments_raise_typed_errors_naming_them():
     infinite_far[0, 2, 2] = -1.0  # lim far → inf of gluPerspective
     near, far = Camera(view=torch.eye(4), proj=infinite_far, width=4, height=4).near_far
     assert float(far) == math.inf and abs(float(near) - 0.05) < 1e-4  # documented: far = inf
+
+
+def test_image_size_and_type_checks_are_one_rule():
+    """width/height: the same check in the constructor and in look_at; check_camera names its argument."""
+    from ssao_torch.camera import check_camera
+
+    P = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4).proj
+    for make in (lambda w, h: Camera(view=torch.eye(4), proj=P, width=w, height=h),
+                 lambda w, h: Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, w, h)):
+        with pytest.raises(TypeError, match=r"^width: expected an int, got float"):
+            make(4.0, 4)
+        with pytest.raises(TypeError, match=r"^height: expected an int, got bool"):
+            make(4, True)
+        with pytest.raises(ValueError, match=r"^height: expected >= 1, got 0"):
+            make(4, 0)
+    cam = Camera(view=torch.eye(4), proj=P, width=4, height=4)
+    assert check_camera(cam) is cam
+    with pytest.raises(TypeError, match=r"^prev: expected a ssao_torch.Camera, got Tensor"):
+        check_camera(torch.eye(4), "prev")

@@ -79,3 +79,14 @@ def test_content_hash_changes_with_geometry():
     v[0, 0] += 1e-3
     assert m.content_hash() == load_mesh(SCENE_DIR / "cornell_box_original.ply").content_hash()
     assert m.content_hash() != Mesh(v, m.faces).content_hash()
+
+
+def test_check_mesh_names_its_argument():
+    from ssao_torch.mesh import check_mesh
+
+    m = Mesh(torch.tensor([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]), torch.tensor([[0, 1, 2]]))
+    assert check_mesh(m) is m
+    with pytest.raises(TypeError, match=r"^mesh: expected a ssao_torch.Mesh, got str"):
+        check_mesh("bunny.ply")
+    with pytest.raises(TypeError, match=r"^other: expected a ssao_torch.Mesh, got NoneType"):
+        check_mesh(None, "other")
