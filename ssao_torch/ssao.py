@@ -15,7 +15,8 @@ here, as the shader does) and the ``S`` kernel offsets ``k`` (tangent space, uni
   clamped), ``"bilinear"`` is ``grid_sample(..., padding_mode="border", align_corners=False)``.
 * occluded ``= [z_s ≥ s.z + bias]``; range ``"none"`` = 1, ``"hard"`` = ``[|p.z − z_s| < radius]``,
   ``"smooth"`` = ``smoothstep(0, 1, radius / |p.z − z_s|)`` (1 at ``|p.z − z_s| = 0``).
-* ``ao = (1 − Σ occluded · range / S) ^ power``; background pixels get 1. 1 = unoccluded.
+* ``ao = (1 − Σ occluded · range / S) ^ power``, then ``1 − strength · (1 − ao)`` (strength 1:
+  unchanged); background pixels get 1. 1 = unoccluded.
 
 Documented deviations from the literal GLSL (all are cases where GLSL yields NaN or garbage):
 
@@ -716,13 +717,20 @@ class SSAO(nn.Module):
     Parametrisation: ``radius = softplus(raw_radius)``, ``bias = softplus(raw_bias)``,
     ``power = softplus(raw_power)`` (``softplus(x) = log(1 + eˣ)``), so any real raw value gives a
     strictly positive setting; the raw parameters are initialised with ``softplus⁻¹`` of the given
-    values (which must therefore be ``> 0``; use e.g. ``bias=1e-4`` for "almost no bias"). A float
-    gives a scalar parameter shared by all views, a ``(B,)`` tensor one value per view.
+    values (which must therefore be ``> 0``, and are raised to
+    :data:`~ssao_torch._math.SOFTPLUS_MIN` = 1e-6 below it; use e.g. ``bias=1e-4`` for "almost no
+    bias"). A float gives a scalar parameter shared by all views, a ``(B,)`` tensor one value per view.
+
+    Settings: the constructor takes the keywords of :func:`ssao` (defaults: those of
+    :class:`~ssao_torch.settings.SSAOSettings`) or ``settings=`` (also :meth:`from_settings`), not
+    both. The Module stores that settings object and the parameters; :attr:`settings` gives the
+    current one (radius/bias/power from the parameters, with grad) and ``forward`` calls
+    :func:`ssao` with it. ``strength`` and the rest are fixed settings, not parameters.
 
     The kernel and noise are buffers (``kernel``: ``(S, 3)``, ``noise``: ``(4, 4, 3)``) generated
     from ``samples``/``kernel_shape``/``seed`` unless given (generated ones are float64, cast to the
-    input's dtype in forward); the other settings are stored as-is. ``dtype`` is the parameters'
-    dtype; radius/bias/power are cast to the input's dtype in forward.
+    input's dtype in forward). ``dtype`` is the parameters' dtype; radius/bias/power are cast to the
+    input's dtype in forward.
 
     ``forward(x, normal=None, proj=None, *, mask=None, depth=None)`` takes either a
     :class:`~ssao_torch.gbuffer.GBuffer` (its position, normal, mask and ``camera.proj``; ``proj=``
@@ -737,6 +745,9 @@ class SSAO(nn.Module):
     torch.Size([1, 1, 4, 4])
     >>> round(float(m.radius.detach()), 6)
     0.3
+    >>> m2 = SSAO.from_settings(SSAOSettings(radius=0.3, samples=8))
+    >>> round(float(m2.settings.radius.detach()), 6), m2.settings.samples
+    (0.3, 8)
     """
 
     def __init__(self, radius=None, bias=None, power=None, *, settings: SSAOSettings | None = None, strength=None,
