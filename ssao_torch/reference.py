@@ -581,7 +581,8 @@ class Tracer:
     def pixel_rays(self, gbuffer: GBuffer, spp: int = 256, seed: int = 0, *, normals: str = "geometric",
                    sampler: str = "lattice", offset: float | None = None, camera: Camera | None = None) -> PixelRays:
         """The rays :func:`reference_ao` traces for ``gbuffer`` (arguments and checks as there)."""
-        cam, B, H, W, _, spp, seed = _prepare(self.mesh, gbuffer, math.inf, spp, seed, normals, sampler, offset, camera)
+        cam, B, H, W, _, spp, seed = _prepare(self.mesh, gbuffer, math.inf, spp, seed, normals, sampler, offset,
+                                              camera)
         return self._pixel_rays(gbuffer, cam, (B, 1, H, W), spp, seed, normals, sampler, offset)
 
     def _pixel_rays(self, gbuffer, cam, shape, spp, seed, normals, sampler, offset) -> PixelRays:
@@ -598,7 +599,8 @@ class Tracer:
         return PixelRays(keys, p, ng, nh, org, spp, seed, sampler, tuple(shape), gen)
 
     def count_occluded(self, rays: PixelRays, max_distance, *, num_threads: int | None = None,
-                       chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None) -> np.ndarray:
+                       chunk_rays: int = 1 << 16, progress: bool | None = None,
+                       stats: dict | None = None) -> np.ndarray:
         """Trace ``rays`` (from :meth:`pixel_rays`): ``(N,)`` int64 occluded rays per pixel.
 
         ``max_distance``, ``num_threads``, ``chunk_rays``, ``progress`` and ``stats`` (``gen_s``,

@@ -76,8 +76,8 @@ def _loop(mesh, cam, **kw):
     """:func:`rasterize_loop` as numpy ``(B, H, W, ...)`` arrays, with the tie diagnostics: ``margin``
     (the hit's smallest barycentric: near 0 on an edge) and ``gap`` (depth to the next hit)."""
     g = rasterize_loop(mesh, cam, **kw)
-    out = {"face_id": _np(g.face_id[:, 0]), "depth": _np(g.depth[:, 0]), "position": _np(g.position.permute(0, 2, 3, 1)),
-           "bary": _np(g.bary.permute(0, 2, 3, 1)), "normal": _np(g.normal.permute(0, 2, 3, 1))}
+    out = {"face_id": _np(g.face_id[:, 0]), "depth": _np(g.depth[:, 0])}
+    out.update({k: _np(getattr(g, k).permute(0, 2, 3, 1)) for k in ("position", "bary", "normal")})
     out["margin"] = out["bary"].min(axis=-1)
     out["gap"] = _depth_gaps_loop(mesh, cam)
     return out
@@ -182,8 +182,8 @@ def test_jittered_grid_in_depth_covered_exactly_once(device):
     interior = torch.nn.functional.max_pool2d(1 - cov, 3, 1, 1)[0, 0] == 0
     assert int(interior.sum()) > 300
     # every pixel strictly inside the convex outline (the square's image) is covered exactly once
-    ref = _loop(Mesh(torch.tensor([[-1., -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], dtype=torch.float64, device=device),
-                     torch.tensor([[0, 1, 2], [0, 2, 3]], device=device)), cam)
+    square = torch.tensor([[-1., -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], dtype=torch.float64, device=device)
+    ref = _loop(Mesh(square, torch.tensor([[0, 1, 2], [0, 2, 3]], device=device)), cam)
     # (the square's outline is the grid's outline: its border vertices are not moved)
     strictly = torch.from_numpy((ref["face_id"][0] >= 0) & (ref["margin"][0] > 1e-3)).to(device)
     assert bool((cnt[strictly] == 1).all())
@@ -309,7 +309,8 @@ def test_camera_inside_closed_box_sees_walls_everywhere(eye, target, device):
     # positions lie on the box, normals unit and facing the camera (inward)
     pw = torch.einsum("ij,bjhw->bihw", torch.linalg.inv(cam.view[0])[:3, :3], g.position) + \
         torch.linalg.inv(cam.view[0])[:3, 3, None, None]
-    assert torch.allclose(pw.abs().amax(1), torch.full((1, 30, 40), 2.0, dtype=torch.float64, device=device), atol=1e-9)
+    two = torch.full((1, 30, 40), 2.0, dtype=torch.float64, device=device)
+    assert torch.allclose(pw.abs().amax(1), two, atol=1e-9)
     assert torch.allclose(g.normal.norm(dim=1), torch.ones((), dtype=torch.float64, device=device))
     assert bool(((g.normal * g.position).sum(1) <= 0).all())
     # and the oracle agrees on (a crop of) it
@@ -350,8 +351,8 @@ def test_chunk_size_does_not_change_the_result(scene, size, device):
 
 def test_large_triangles_use_tiles_and_match_small_windows(device):
     """A screen-filling quad at a size that needs many tiles: full coverage, exact planarity."""
-    mesh = Mesh(torch.tensor([[-5.0, -5.0, -2.0], [5.0, -5.0, -2.5], [5.0, 5.0, -3.0], [-5.0, 5.0, -2.5]], device=device),
-                torch.tensor([[0, 1, 2], [0, 2, 3]], device=device))
+    mesh = Mesh(torch.tensor([[-5.0, -5.0, -2.0], [5.0, -5.0, -2.5], [5.0, 5.0, -3.0], [-5.0, 5.0, -2.5]],
+                             device=device), torch.tensor([[0, 1, 2], [0, 2, 3]], device=device))
     cam = Camera.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), 60.0, 150, 110, device=device)
     g = rasterize(mesh, cam)
     assert bool(g.mask.all())
@@ -668,7 +669,8 @@ def test_loop_oracle_has_the_fast_paths_signature_and_result_type(device):
         for name, tol in (("position", 1e-5), ("normal", 1e-4), ("depth", 1e-5), ("albedo", 0.0)):
             a, b = (_np(getattr(x, name)).transpose(0, 2, 3, 1)[clear] for x in (g, ref))
             np.testing.assert_allclose(a, b, atol=tol, err_msg=name)
-        assert torch.equal(ref.mask, ref.face_id >= 0) and bool((ref.normal[~ref.mask.expand(-1, 3, -1, -1)] == 0).all())
+        assert torch.equal(ref.mask, ref.face_id >= 0)
+        assert bool((ref.normal[~ref.mask.expand(-1, 3, -1, -1)] == 0).all())
     with pytest.raises(ValueError, match="normals"):
         rasterize_loop(mesh, cam, normals="smooth")
     with pytest.raises(ValueError, match="chunk_size"):
