@@ -62,12 +62,20 @@ float32 numpy direction generation releases it too). A tqdm bar shows on long ru
 Limits: ``spp <= MAX_SPP`` (2²⁰); ``max_distance`` beyond float32's range counts as ``inf``; the
 estimated memory (480 B per G-buffer pixel, 100 B per ray in flight, ``num_threads ·
 max(chunk_rays, spp)`` rays) must fit :func:`ssao_torch._checks.memory_limit`
-(``$SSAO_TORCH_MAX_BYTES``), else ``ValueError`` before any work. An unreadable or unwritable
-cache directory costs a ``UserWarning``, never the traced result.
+(``$SSAO_TORCH_MAX_BYTES``), else ``ValueError`` before any work.
+
+API and layering
+----------------
+A core op: no file I/O, no config. :func:`reference_ao` is ``make_tracer(mesh).trace_pixels(...)``;
+the :class:`Tracer` (:func:`make_tracer`) is the seam for tests and benchmarks: its
+:meth:`~Tracer.pixel_rays` are the exact rays traced (:class:`PixelRays`, chunk by chunk), its
+:meth:`~Tracer.count_occluded` traces them, :meth:`~Tracer.occluded` is the bare Embree query.
+The on-disk cache is :func:`ssao_torch.cache.cached_reference_ao`; the PNG/npz/JSON writer is
+:func:`ssao_torch.images.write_reference_outputs`. The slow oracle :func:`reference_ao_loop` has
+:func:`reference_ao`'s signature.
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import threading
@@ -75,7 +83,6 @@ import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import SimpleNamespace
 from typing import NamedTuple
 
@@ -97,7 +104,6 @@ __all__ = [
     "make_tracer",
     "Tracer",
     "PixelRays",
-    "write_reference_outputs",
     "cosine_directions",
     "default_offset",
     "embree_gbuffer",
@@ -940,52 +946,3 @@ class ReferenceAO(nn.Module):
 
     def extra_repr(self) -> str:
         return f"max_distance={self.max_distance}, spp={self.spp}, seed={self.seed}, options={self.options}"
-
-
-def write_reference_outputs(ao: torch.Tensor, stderr: torch.Tensor | None, out_dir, stem: str,
-                            *, metadata: dict | None = None, view_ids=None) -> dict[str, list[Path] | Path]:
-    """Write a reference AO result as 8-bit grey PNGs (one per view) and one npz (+ optional JSON).
-
-    Args:
-        ao: ``(B, 1, H, W)`` AO in [0, 1] (1 = white = unoccluded); written linearly, no gamma.
-        stderr: ``(B, 1, H, W)`` standard errors or ``None``.
-        out_dir: directory (created).
-        stem: file-name stem: ``<stem>_view<v>.png`` per view (``v`` from ``view_ids``, default
-            ``0..B−1``); ``<stem>.npz`` holds float32 ``ao`` (and ``stderr``), both ``(B, 1, H, W)``.
-        metadata: JSON-serialisable dict written to ``<stem>.json``.
-        view_ids: ``B`` ints naming the views in the PNG file names (e.g. the scene's camera indices).
-
-    Returns:
-        ``{"png": [paths], "npz": path}`` (and ``"json": path`` with metadata).
-    """
-    from .images import save_png
-
-    check_shape(ao, "ao", ("B", 1, "H", "W"), floating=True)
-    if stderr is not None:
-        check_shape(stderr, "stderr", tuple(ao.shape), floating=True)
-    if not isinstance(stem, str) or not stem or "/" in stem or "\\" in stem:
-        raise ValueError(f"stem: expected a non-empty file-name stem without path separators, got {stem!r}")
-    a = ao.detach().cpu().float().numpy()
-    if not np.isfinite(a).all():
-        raise ValueError(f"ao: expected finite values, got {int((~np.isfinite(a)).sum())} non-finite")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    B = a.shape[0]
-    ids = list(range(B)) if view_ids is None else [int(v) for v in view_ids]
-    if len(ids) != B:
-        raise ValueError(f"view_ids: expected {B} ids (one per view), got {len(ids)}")
-    pngs = [save_png(ao[bi, 0], out_dir / f"{stem}_view{ids[bi]}.png") for bi in range(B)]
-    arrays = {"ao": a}
-    if stderr is not None:
-        s = stderr.detach().cpu().float().numpy()
-        if not np.isfinite(s).all():
-            raise ValueError("stderr: expected finite values")
-        arrays["stderr"] = s
-    npz = out_dir / f"{stem}.npz"
-    np.savez_compressed(npz, **arrays)
-    out: dict = {"png": pngs, "npz": npz}
-    if metadata is not None:
-        jp = out_dir / f"{stem}.json"
-        jp.write_text(json.dumps(metadata, indent=1, sort_keys=True, default=str))
-        out["json"] = jp
-    return out
