@@ -17,7 +17,8 @@ from .fit import FitResult, run_fit
 from .kernel import hemisphere_kernel, noise_tile, sphere_kernel
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 from .raster import Fragments, Rasterizer, interpolate, rasterize, rasterize_fragments
-from .reference import ReferenceAO, reference_ao, write_reference_outputs
+from .images import write_reference_outputs
+from .reference import ReferenceAO, make_tracer, reference_ao
 from .scenes import Scene, bundled_scenes, load_scene
 from .shading import BlinnPhongShading, PointLights, random_lights, render_shaded_frame, shade, tone_map
 from .ssao import SSAO, position_from_depth, ssao
