@@ -356,22 +356,25 @@ class BilateralBlur(nn.Module):
 
 
 # -------------------------------------------------------------------------------------- temporal
-def _prev_view_proj(prev, B: int, like: torch.Tensor) -> torch.Tensor:
-    if isinstance(prev, Camera):
-        m = prev.proj @ prev.view
-    else:
-        check_tensor(prev, "prev_view_proj")
-        if prev.dim() == 2:
-            check_shape(prev, "prev_view_proj", (4, 4), floating=True)
-            prev = prev[None]
-        check_shape(prev, "prev_view_proj", (None, 4, 4), floating=True)
-        m = prev
+def _batch_matrices(m, name: str, B: int, like: torch.Tensor) -> torch.Tensor:
+    """A finite ``(4, 4)`` or ``(1 or B, 4, 4)`` float matrix on ``like``'s device → ``(B, 4, 4)`` in
+    ``like``'s dtype (expanded, not copied)."""
+    check_tensor(m, name)
+    if m.dim() == 2:
+        check_shape(m, name, (4, 4), floating=True)
+        m = m[None]
+    check_shape(m, name, (None, 4, 4), floating=True)
     if m.shape[0] not in (1, B):
-        raise ValueError(f"prev_view_proj: expected batch 1 or {B}, got {m.shape[0]}")
+        raise ValueError(f"{name}: expected batch 1 or {B}, got {m.shape[0]}")
     if m.device != like.device:
-        raise ValueError(f"prev_view_proj: expected device {like.device}, got {m.device}")
-    check_finite(m, "prev_view_proj")
+        raise ValueError(f"{name}: expected device {like.device}, got {m.device}")
+    check_finite(m, name)
     return m.to(like.dtype).expand(B, 4, 4)
+
+
+def _prev_view_proj(prev, B: int, like: torch.Tensor) -> torch.Tensor:
+    m = prev.proj @ prev.view if isinstance(prev, Camera) else prev
+    return _batch_matrices(m, "prev_view_proj", B, like)
 
 
 def _current_view(gbuffer, view, B: int, like: torch.Tensor) -> torch.Tensor:
@@ -379,16 +382,7 @@ def _current_view(gbuffer, view, B: int, like: torch.Tensor) -> torch.Tensor:
         if gbuffer.camera is None:
             raise ValueError("view: expected a (B, 4, 4) world→view matrix when gbuffer.camera is None, got None")
         view = gbuffer.camera.view
-    check_tensor(view, "view")
-    if view.dim() == 2:
-        view = view[None]
-    check_shape(view, "view", (None, 4, 4), floating=True)
-    if view.shape[0] not in (1, B):
-        raise ValueError(f"view: expected batch 1 or {B}, got {view.shape[0]}")
-    if view.device != like.device:
-        raise ValueError(f"view: expected device {like.device}, got {view.device}")
-    check_finite(view, "view")
-    return view.to(like.dtype).expand(B, 4, 4)
+    return _batch_matrices(view, "view", B, like)
 
 
 #: ``history_mode`` of :func:`temporal_accumulate`: how the history is read at the reprojected point
