@@ -158,6 +158,7 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H: int, W: int, range_
     mode = "fused" if _compiling() else "inplace" if ip else "graph"
     pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, mode)
     zs, sz = pr.zs, pr.sz
+    del pr  # frees the (C, N) texel indices of the nearest lookup now: the range check reuses their memory
     if tau == 0.0:
         occ = zs >= sz
     else:
