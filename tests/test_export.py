@@ -526,3 +526,21 @@ def test_no_gl_context_is_one_clear_line(monkeypatch):
     monkeypatch.setitem(__import__("sys").modules, "moderngl", None)
     with pytest.raises(GLUnavailableError, match="moderngl is not installed"):
         create_context()
+
+
+def test_ssao_settings_export_and_verify(tmp_path, runner, gbuffers, record_property):
+    """The settings object of the estimator (SSAOSettings) exports directly; its shader equals
+    ssao(gbuffer, settings) on the real driver, and the baked kernel/tile are its tensors."""
+    from ssao_torch.settings import SSAOSettings
+
+    s = SSAOSettings(radius=0.3, bias=0.015, power=1.7, strength=0.8, samples=16, kernel_seed=3,
+                     range_check="smooth", lookup="nearest")
+    e = ex.as_export_settings(s, blur="box4x4")
+    assert torch.equal(e.kernel, s.kernel_tensor(dtype=torch.float32))
+    assert torch.equal(e.noise, s.noise_tensor(dtype=torch.float32))
+    assert (e.radius, e.power, e.strength) == (np.float32(0.3), np.float32(1.7), np.float32(0.8))
+    ex.export_shader(e, tmp_path / "exp")
+    rep = ex.verify_export(tmp_path / "exp", gbuffers["cornell_box"], runner=runner)
+    _check(rep, record_property, "ssao-settings")
+    with pytest.raises(ValueError, match="settings.lookup"):
+        ex.as_export_settings(s.replace(lookup="bilinear"))
