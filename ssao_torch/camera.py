@@ -5,16 +5,27 @@ from dataclasses import dataclass
 
 import torch
 
-from ._checks import check_perspective, check_shape, check_tensor, perspective_rows
+from ._checks import _proj_status, check_perspective, check_shape, check_tensor, compute_dtype, \
+    perspective_rows
 from .conventions import look_at_view, perspective
 
 __all__ = ["Camera"]
 
 
 def _vec3(x, name: str, dtype) -> torch.Tensor:
-    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=dtype)
-    if not t.is_floating_point():
-        t = t.to(dtype)
+    if isinstance(x, torch.Tensor):
+        t = x
+    else:
+        if x is None or isinstance(x, (str, bytes)):
+            raise TypeError(f"{name}: expected a (3,) or (B, 3) sequence or tensor of floats, got {type(x).__name__}")
+        try:
+            t = torch.as_tensor(x, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError, OverflowError) as e:
+            raise TypeError(f"{name}: expected a (3,) or (B, 3) sequence or tensor of floats, got "
+                            f"{type(x).__name__} ({e})") from None
+    if t.is_complex() or t.dtype == torch.bool:
+        raise TypeError(f"{name}: expected real float values, got dtype {t.dtype}")
+    t = t.to(dtype) if not isinstance(x, torch.Tensor) or not t.is_floating_point() else t
     if t.dim() == 1:
         check_shape(t, name, (3,))
         t = t[None]
@@ -131,30 +142,51 @@ class Camera:
             fov_y: vertical field of view in degrees, in (0, 180); a float or ``(B,)``.
             width, height: image size in pixels.
             near, far: clip distances in world units, ``0 < near < far``.
+            dtype: a floating dtype. ``float16``/``bfloat16`` matrices are built in float32 and
+                cast (see :attr:`eye` and :attr:`near_far` for their derived quantities).
+
+        A ``far`` so large relative to ``near`` that ``proj[2, 2] = (far + near) / (near − far)``
+        rounds to −1 in ``dtype`` gives the infinite-far projection (``near_far`` reports
+        ``far = inf``). Raises ``ValueError`` naming ``near/far`` when the projection is not
+        representable in ``dtype`` (e.g. ``near = 1e-30`` in float16: ``proj[2, 3]`` underflows to 0).
         """
         for name, v in (("width", width), ("height", height)):
             _check_size(v, name)
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise TypeError(f"dtype: expected a floating torch.dtype, got {dtype!r}")
         for name, v in (("near", near), ("far", far)):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise TypeError(f"{name}: expected a float, got {type(v).__name__}")
         if not (0 < near < far < float("inf")):
             raise ValueError(f"near/far: expected 0 < near < far < inf, got near={near}, far={far}")
-        eye, target, up = (_vec3(v, n, dtype) for v, n in ((eye, "eye"), (target, "target"), (up, "up")))
+        cdt = compute_dtype(dtype)  # half matrices: built in float32, then cast
+        eye, target, up = (_vec3(v, n, cdt) for v, n in ((eye, "eye"), (target, "target"), (up, "up")))
         B = max(eye.shape[0], target.shape[0], up.shape[0])
         for t, n in ((eye, "eye"), (target, "target"), (up, "up")):
             if t.shape[0] not in (1, B):
                 raise ValueError(f"{n}: batch {t.shape[0]} does not match batch {B}")
-        eye, target, up = (t.expand(B, 3).to(device=device, dtype=dtype) for t in (eye, target, up))
+        eye, target, up = (t.expand(B, 3).to(device=device, dtype=cdt) for t in (eye, target, up))
         if isinstance(fov_y, bool) or not isinstance(fov_y, (int, float, torch.Tensor)):
             raise TypeError(f"fov_y: expected a float or a (B,) tensor of degrees, got {type(fov_y).__name__}")
-        fov = torch.as_tensor(fov_y, dtype=dtype, device=device).reshape(-1)
+        if isinstance(fov_y, torch.Tensor) and (fov_y.is_complex() or fov_y.dtype == torch.bool):
+            raise TypeError(f"fov_y: expected real degrees, got dtype {fov_y.dtype}")
+        fov = (fov_y.to(device=device, dtype=cdt) if isinstance(fov_y, torch.Tensor)
+               else torch.as_tensor(fov_y, dtype=cdt, device=device)).reshape(-1)
         if fov.shape[0] not in (1, B):
             raise ValueError(f"fov_y: expected a float or {B} values, got shape {tuple(torch.as_tensor(fov_y).shape)}")
         fov = fov.expand(B)
         if not bool(((fov > 0) & (fov < 180)).all()):  # NaN fails too
             raise ValueError(f"fov_y: expected degrees in (0, 180), got {fov.tolist()}")
-        return cls(view=look_at_view(eye, target, up), proj=perspective(fov, width / height, near, far),
-                   width=width, height=height)
+        view = look_at_view(eye, target, up).to(dtype)
+        proj = perspective(fov, width / height, near, far).to(dtype)
+        if not bool(torch.isfinite(view).all()):
+            raise ValueError(f"eye/target/up: the view matrix is not finite in {dtype} (|eye| too large)")
+        finite, _, nonsing, _ = _proj_status(proj)
+        if not bool((finite & nonsing).all()):
+            raise ValueError(f"near/far: the projection of near={near}, far={far} (fov_y {fov.tolist()}) is not "
+                             f"representable in {dtype} (an entry overflows, or proj[2, 3] = 2 far near / "
+                             f"(near - far) underflows)")
+        return cls(view=view, proj=proj, width=width, height=height)
 
     @property
     def batch_size(self) -> int:
@@ -170,8 +202,10 @@ class Camera:
 
     @property
     def eye(self) -> torch.Tensor:
-        """``(B, 3)`` camera centres in world space."""
-        return torch.linalg.inv(self.view)[:, :3, 3]
+        """``(B, 3)`` camera centres in world space (the camera's dtype; ``float32`` for a
+        ``float16``/``bfloat16`` camera: computed in float32, as ``linalg.inv`` has no half kernel,
+        and kept there, as a centre may lie beyond half's range)."""
+        return torch.linalg.inv(self.view.to(compute_dtype(self.dtype)))[:, :3, 3]
 
     @property
     def is_perspective(self) -> bool:
@@ -185,13 +219,31 @@ class Camera:
 
     @property
     def near_far(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B,)`` near and far distances recovered from ``proj`` (OpenGL perspective only:
-        ``ValueError`` naming ``proj`` otherwise, see :func:`~ssao_torch._checks.check_perspective`).
-        An infinite-far projection (``proj[2, 2] = −1``) has ``far = inf``."""
+        """``(B,)`` near and far distances recovered from ``proj``: ``near = P[2, 3] / (P[2, 2] − 1)``,
+        ``far = P[2, 3] / (P[2, 2] + 1)``, computed in float64 (float32 on MPS).
+
+        An infinite-far projection (``proj[2, 2] = −1`` exactly, e.g. ``look_at`` with a far
+        plane beyond the dtype's resolution) has ``far = +inf``; that is the only non-finite
+        value returned. ``ValueError`` naming ``proj`` for a matrix that is not an OpenGL
+        perspective (see :func:`~ssao_torch._checks.check_perspective`) or whose near/far are not
+        ``0 < near < far`` with a finite ``near`` (e.g. ``proj[2, 2] = 1``: near at infinity;
+        ``proj[2, 2] > −1``: far behind the camera). Returned in the camera's dtype (``float32``
+        for ``float16``/``bfloat16`` cameras: ``far`` may exceed half's range).
+        """
         check_perspective(self.proj, "proj")
-        a, b = self.proj[:, 2, 2], self.proj[:, 2, 3]
-        far = torch.where(a == -1.0, torch.full_like(b, float("inf")), b / (a + 1.0))  # not −inf from b / +0
-        return b / (a - 1.0), far
+        wide = torch.float64 if self.device.type != "mps" else torch.float32
+        a, b = self.proj[:, 2, 2].to(wide), self.proj[:, 2, 3].to(wide)
+        inf_far = a == -1.0
+        near = b / (a - 1.0)
+        far = torch.where(inf_far, torch.full_like(b, float("inf")), b / torch.where(inf_far, torch.ones_like(a), a + 1.0))
+        ok = torch.isfinite(near) & (near > 0) & (inf_far | (torch.isfinite(far) & (far > near)))
+        if not bool(ok.all()):
+            k = int((~ok).nonzero()[0, 0])
+            raise ValueError(f"proj: expected a perspective with 0 < near < far (far = inf only for "
+                             f"proj[2, 2] = -1), got near = {float(near[k]):.6g}, far = {float(far[k]):.6g} "
+                             f"(matrix {k}: proj[2, 2] = {float(a[k]):.6g}, proj[2, 3] = {float(b[k]):.6g})")
+        out = compute_dtype(self.dtype)
+        return near.to(out), far.to(out)
 
     def to(self, device=None, dtype=None) -> "Camera":
         return Camera(view=self.view.to(device=device, dtype=dtype), proj=self.proj.to(device=device, dtype=dtype),

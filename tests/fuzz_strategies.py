@@ -994,9 +994,16 @@ def build_tone_map(draw) -> Call:
 
 
 def _camera_outputs(cam) -> list:
+    """view, proj, eye and near_far must be finite, except ``far = +inf`` for exactly the documented
+    infinite-far projection (``proj[2, 2] = -1``); never -inf or NaN."""
     items = [(cam.view, None), (cam.proj, None), (cam.eye, None)]
     if cam.is_perspective:
-        items += [(t, None) for t in cam.near_far]
+        near, far = cam.near_far
+        inf_far = cam.proj[:, 2, 2].detach() == -1.0
+        if not bool(torch.equal(far[inf_far], torch.full_like(far[inf_far], math.inf))):
+            raise FuzzFailure(f"near_far: an infinite-far proj (proj[2, 2] = -1) must give far = +inf, got "
+                              f"{far[inf_far].tolist()}")
+        items += [(near, None), (far, ~inf_far)]           # +inf allowed only where proj[2, 2] == -1
     return items
 
 

@@ -1,3 +1,4 @@
+import contextlib
 import math
 
 import pytest
@@ -164,3 +165,71 @@ def test_image_size_and_type_checks_are_one_rule():
     assert check_camera(cam) is cam
     with pytest.raises(TypeError, match=r"^prev: expected a ssao_torch.Camera, got Tensor"):
         check_camera(torch.eye(4), "prev")
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_cameras_compute_eye_and_near_far_in_float32(dtype):
+    """Fuzz (issue #9): a half camera was accepted but ``.eye`` raised (linalg.inv has no Half).
+    Documented choice: half cameras are accepted; eye/near_far are computed and returned in float32."""
+    from ssao_torch.conventions import perspective
+
+    P = perspective(torch.tensor([60.0]), 1.0, 0.1, 10.0)[0]
+    cam = Camera(view=torch.eye(4).to(dtype), proj=P.to(dtype), width=4, height=4)
+    assert cam.dtype == dtype and cam.eye.dtype == torch.float32 and torch.equal(cam.eye, torch.zeros(1, 3))
+    near, far = cam.near_far
+    assert near.dtype == far.dtype == torch.float32 and abs(float(near) - 0.1) < 1e-3
+    assert math.isfinite(float(far)) and float(far) > float(near)
+    cam = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4, dtype=dtype)
+    assert cam.view.dtype == cam.proj.dtype == dtype
+    assert torch.allclose(cam.eye, torch.tensor([[0.0, 0.0, 3.0]]), atol=1e-2)
+    assert abs(float(cam.near_far[0]) - 0.05) < 1e-3
+    # a projection float16 cannot represent names near/far (proj[2, 3] underflows to 0)
+    with pytest.raises(ValueError, match=r"^near/far: .*not representable") if dtype == torch.float16 \
+            else contextlib.nullcontext():  # bfloat16 has float32's exponent range
+        Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4, 1e-30, 100.0, dtype=dtype)
+    for bad in (torch.int64, torch.bool, "float32"):
+        with pytest.raises(TypeError, match=r"^dtype: "):
+            Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4, dtype=bad)
+
+
+def test_near_far_is_float64_finite_or_plus_inf_for_an_infinite_far_projection():
+    """Fuzz (issue #9): near_far returned inf (far 1e30 in float32) and -inf (proj[2, 2] = 1).
+    Documented: far = +inf exactly when proj[2, 2] = -1 (the infinite-far projection); a proj
+    whose near/far are not 0 < near < far is refused (ValueError naming proj); never -inf or NaN."""
+    from ssao_torch.conventions import perspective
+
+    cam = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4, 0.5, 1e30)
+    assert float(cam.proj[0, 2, 2]) == -1.0  # (far + near) / (near - far) rounds to -1 in float32
+    near, far = cam.near_far
+    assert abs(float(near) - 0.5) < 1e-6 and float(far) == math.inf
+    # float64 keeps that far plane finite
+    near, far = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 4, 4, 0.5, 1e10,
+                               dtype=torch.float64).near_far
+    assert abs(float(far) / 1e10 - 1.0) < 1e-5
+    # a float32 matrix with a large far ratio: computed in float64, no overflow/rounding to inf
+    P = perspective(torch.tensor([60.0], dtype=torch.float64), 1.0, 1e-2, 1e4).float()
+    near, far = Camera(view=torch.eye(4), proj=P, width=4, height=4).near_far
+    assert near.dtype == torch.float32 and abs(float(far) / 1e4 - 1.0) < 0.1
+    for a in (1.0, 0.5, -0.5, 3.0):  # near at infinity / far behind the camera / near > far
+        Q = perspective(torch.tensor([60.0]), 1.0, 0.1, 10.0)[0]
+        Q[2, 2] = a
+        with pytest.raises(ValueError, match=r"^proj: expected a perspective with 0 < near < far"):
+            Camera(view=torch.eye(4), proj=Q, width=4, height=4).near_far
+    Q = perspective(torch.tensor([60.0]), 1.0, 0.1, 10.0)[0]
+    Q[2, 3] = 0.2  # near < 0
+    with pytest.raises(ValueError, match=r"^proj: "):
+        Camera(view=torch.eye(4), proj=Q, width=4, height=4).near_far
+
+
+@pytest.mark.parametrize("name, value, exc", [
+    ("up", None, TypeError), ("target", "abc", TypeError), ("eye", b"xyz", TypeError),
+    ("eye", [[0.0, 0.0], [1.0]], TypeError), ("up", object(), TypeError),
+    ("target", torch.tensor([1.0, 2.0, 3.0]) * 1j, TypeError), ("eye", (0.0, math.nan, 3.0), ValueError),
+])
+def test_look_at_errors_name_the_argument(name, value, exc):
+    """Fuzz (issue #9): up=None gave 'must be real number, not NoneType', target='abc' gave
+    "new(): invalid data type 'str'"; both name the argument now."""
+    args = dict(eye=(0.0, 0.0, 3.0), target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), fov_y=60.0, width=4, height=4)
+    args[name] = value
+    with pytest.raises(exc, match=rf"^{name}: "):
+        Camera.look_at(**args)
