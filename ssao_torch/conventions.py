@@ -110,7 +110,11 @@ def look_at_view(eye: torch.Tensor, target: torch.Tensor, up: torch.Tensor) -> t
     """
     for t, n in ((eye, "eye"), (target, "target"), (up, "up")):
         check_shape(t, n, ("B", 3), floating=True)
-    f = target - eye
+    # f and up divided by a power of two near their largest |component| (exact: the results are
+    # bit-identical) so that the norms and cross products neither overflow (|f| ~ 1e20 in float32)
+    # nor underflow
+    f = _pow2_normalised(target - eye)
+    up = _pow2_normalised(up)
     if bool((f.norm(dim=-1) == 0).any()):
         raise ValueError("target: expected a point different from eye, got eye == target")
     if bool((torch.linalg.cross(f, up).norm(dim=-1) <= 1e-12 * f.norm(dim=-1) * up.norm(dim=-1)).any()):
@@ -129,6 +133,13 @@ def look_at_view(eye: torch.Tensor, target: torch.Tensor, up: torch.Tensor) -> t
     V[:, 2, 3] = (f * eye).sum(-1)
     V[:, 3, 3] = 1.0
     return V
+
+
+def _pow2_normalised(v: torch.Tensor) -> torch.Tensor:
+    """``v / 2**e`` per row, ``2**e`` the power of two of the row's largest ``|component|`` (exact)."""
+    m = v.detach().abs().amax(dim=-1, keepdim=True)
+    _, e = torch.frexp(torch.where(torch.isfinite(m) & (m > 0), m, torch.ones_like(m)))
+    return v * torch.ldexp(torch.ones_like(m), -e)
 
 
 def _check_xy(xy: torch.Tensor, name: str) -> None:

@@ -573,7 +573,7 @@ def interpolate(attr: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -
 
     Returns:
         ``(B, C, H, W)`` of ``attr``'s dtype: ``Σ_k bary_k · attr[faces[face_id, k]]`` on covered
-        pixels, 0 on background. Gradients flow to ``attr`` and to ``fragments.bary`` (when it
+        pixels, 0 on background (``C = 0``: an empty ``(B, 0, H, W)`` tensor). Gradients flow to ``attr`` and to ``fragments.bary`` (when it
         carries a graph).
 
     >>> import torch
@@ -614,7 +614,7 @@ def interpolate(attr: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -
         raise ValueError(f"fragments: face_id up to {int(fid.max())} but faces has F={faces.shape[0]}")
     pix = (fid >= 0).nonzero().squeeze(1)
     out = attr.new_zeros(Bn * H * W, C)
-    if pix.numel():
+    if pix.numel() and C:  # C = 0 channels: an empty (B, 0, H, W) result
         vi = faces.long()[fid[pix]]  # (P, 3)
         bflat = fragments.bary.reshape(Bn, 3, H * W).transpose(0, 1).reshape(3, Bn * H * W)
         bary = [bflat[k].index_select(0, pix).to(attr.dtype) for k in range(3)]  # (P,) each
@@ -710,7 +710,14 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     # unit geometric normals per face and view (face level: cheaper than per pixel), then per pixel
     boff = (torch.arange(Bn, device=pix.device) * V)[:, None, None]
     tv = pv.reshape(Bn * V, 3).index_select(0, (mesh.faces[None] + boff).reshape(-1)).view(Bn * F, 3, 3)
-    ngf = torch.linalg.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])  # (B*F, 3)
+    # each edge divided by its (detached) largest |component| first: the cross product of raw
+    # edges overflows (edges ~1e20 in float32) or underflows (~1e-20); the unit normal, and its
+    # gradient, are unchanged by a positive per-edge scale
+    e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
+    tiny = torch.finfo(e1.dtype).tiny
+    e1 = e1 / e1.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
+    e2 = e2 / e2.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
+    ngf = torch.linalg.cross(e1, e2)  # (B*F, 3)
     # (clamp before sqrt: degenerate faces get a zero normal and a zero, not NaN, gradient)
     ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
     ng = ngf.index_select(0, bidx * F + f)

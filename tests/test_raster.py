@@ -675,3 +675,39 @@ def test_loop_oracle_has_the_fast_paths_signature_and_result_type(device):
         rasterize_loop(mesh, cam, normals="smooth")
     with pytest.raises(ValueError, match="chunk_size"):
         rasterize_loop(mesh, cam, chunk_size=10)
+
+
+@pytest.mark.parametrize("scale", [1e30, 1e-20])
+def test_normals_of_huge_and_tiny_float32_scenes_are_unit_and_match_float64(scale, device):
+    """Fuzz (issue #9): a float32 box scaled by 1e30 gave NaN normals on covered pixels (the edge
+    cross product overflowed to inf; a 1e-20 scene underflowed to a zero normal). The edges are
+    scaled by their largest component before the cross product."""
+    import trimesh
+
+    b = trimesh.creation.box()
+    faces = torch.tensor(b.faces, device=device)
+    out = {}
+    for dt in (torch.float32, torch.float64):
+        cam = Camera.look_at(tuple(scale * x for x in (0.01, 0.02, 0.03)), (0.0, 0.0, -scale), (0.0, 1.0, 0.0), 60.0,
+                             16, 5, 0.05 * scale, 100.0 * scale, dtype=dt, device=device)
+        v = (torch.tensor(b.vertices, dtype=torch.float64, device=device) * scale).to(dt).requires_grad_(True)
+        g = rasterize(Mesh(v, faces), cam)
+        cov = g.mask.expand_as(g.normal)
+        assert bool(g.mask.all()) and bool(torch.isfinite(g.normal).all())
+        assert float((g.normal.detach().norm(dim=1) - 1).abs().max()) < 1e-5
+        (gv,) = torch.autograd.grad(g.normal[cov].sum(), v)
+        assert bool(torch.isfinite(gv).all())
+        out[dt] = g.normal.detach().double()
+    assert float((out[torch.float32] - out[torch.float64]).detach().abs().max()) < 1e-5
+
+
+def test_interpolate_of_zero_channels_is_an_empty_image(device):
+    """Fuzz (issue #9): ``interpolate(torch.rand(V, 0), ...)`` raised RuntimeError (``stack expects a
+    non-empty TensorList``); zero attribute channels give an empty ``(B, 0, H, W)`` tensor."""
+    cam = Camera.look_at((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0, 8, 6, device=device)
+    tri = Mesh(torch.tensor([[-1.0, -1, 0], [1, -1, 0], [0, 1, 0]], device=device), torch.tensor([[0, 1, 2]], device=device))
+    frag = rasterize_fragments(tri, cam)
+    assert bool(frag.mask.any())
+    for attr in (torch.rand(3, 0, device=device), torch.rand(1, 3, 0, device=device, dtype=torch.float64)):
+        out = interpolate(attr, tri.faces, frag)
+        assert out.shape == (1, 0, 6, 8) and out.dtype == attr.dtype
