@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import torch
 
-from ssao_torch.bridge import METHODS, TorchResidualBridge, solve
+from ssao_torch.fit.bridge import METHODS, TorchResidualBridge, solve
 
 
 def _median_time(f, repeats: int, inner: int = 1) -> float:

@@ -27,8 +27,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from ssao_torch import fit as F  # noqa: E402
-from ssao_torch.config import OPTIMIZERS, load_config  # noqa: E402
-from ssao_torch.dataset import build_dataset  # noqa: E402
+from ssao_torch.fit.config import OPTIMIZERS, load_config  # noqa: E402
+from ssao_torch.fit.dataset import build_dataset  # noqa: E402
 
 SETTINGS = {  # per optimiser: fit overrides
     "adam": {"steps": 150, "lr": 0.1},
@@ -67,11 +67,12 @@ def main(argv=None) -> int:
     base_loss = float(F.objective(F.ParamSpace.from_config(cfg).theta0(), F.ParamSpace.from_config(cfg), train, cfg,
                                   tau=0.0, lookup=cfg.ssao.eval_lookup))
     runs = {}
+    bridges = F.BridgeCache()  # repeats of an optimistix solver reuse its compiled solver (as before)
     for opt in a.optimizers:
         c = cfg.replace(fit={"optimizer": opt, "init_grid": False, **SETTINGS[opt]})
         reps = []
         for r in range(a.repeats):
-            out = F.fit(c, train, progress=False)
+            out = F.fit(c, train, progress=False, bridges=bridges)
             trace = F.hard_loss_trace(out, train, c, max_points=a.trace_points)
             reps.append({"outcome": out, "trace": trace})
             print(f"  {opt} run {r}: {out.n_evals} evals, {out.wall_time_s:.1f} s, final hard loss "

@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ssao_torch.config import OPTIMIZERS, load_config  # noqa: E402
+from ssao_torch.fit.config import OPTIMIZERS, load_config  # noqa: E402
 from ssao_torch.fit import run_fit  # noqa: E402
 
 log = logging.getLogger("ssao_torch.fit")

@@ -3,7 +3,7 @@
 Pipeline (data flows one way): :mod:`~ssao_torch.scenes`/:mod:`~ssao_torch.mesh` +
 :mod:`~ssao_torch.camera` → :mod:`~ssao_torch.raster` (G-buffer) → :mod:`~ssao_torch.ssao` →
 :mod:`~ssao_torch.blur` → :mod:`~ssao_torch.shading`; :mod:`~ssao_torch.reference` ray-traces the
-ground truth that :mod:`~ssao_torch.fit` tunes SSAO against. Conventions: :mod:`~ssao_torch.conventions`.
+ground truth that the :mod:`~ssao_torch.fit` package tunes SSAO against. Conventions: :mod:`~ssao_torch.conventions`.
 
 Note: ``ssao_torch.ssao`` is the function; the module is ``importlib.import_module("ssao_torch.ssao")``
 (``from ssao_torch.ssao import ...`` works as usual).
@@ -11,9 +11,8 @@ Note: ``ssao_torch.ssao`` is the function; the module is ``importlib.import_modu
 from .blur import (BilateralBlur, Blur4Tap, BoxBlur4x4, TemporalAccumulation, bilateral_blur, blur_4tap,
                    box_blur_4x4, temporal_accumulate)
 from .camera import Camera
-from .config import ExperimentConfig, load_config
 from .gbuffer import GBuffer
-from .fit import FitResult, run_fit
+from .fit import ExperimentConfig, FitResult, load_config, run_fit
 from .kernel import hemisphere_kernel, noise_tile, sphere_kernel
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 from .raster import Fragments, Rasterizer, interpolate, rasterize, rasterize_fragments

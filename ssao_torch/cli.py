@@ -102,7 +102,7 @@ def _check_out(out) -> None:
 
 
 def _load_cfg(args):
-    from .config import load_config
+    from .fit import load_config
 
     cfg = load_config(args.config)
     if getattr(args, "scene", None) is not None:
@@ -221,7 +221,7 @@ def _resume_hint(config, out) -> str:
 
 
 def cmd_fit(args) -> list[Path]:
-    from .config import load_config
+    from .fit import load_config
     from .fit import run_fit
 
     load_config(args.config)  # a bad config is refused before the run folder is touched
@@ -293,8 +293,7 @@ def _demo_comparison(cfg, out: Path, fit_dir: Path) -> list[Path]:
 
     import torch
 
-    from .dataset import ViewSet
-    from .fit import baseline_params, evaluate_params
+    from .fit import ViewSet, baseline_params, evaluate_params
     from .images import heatmap, hstack, save_png
 
     scene, gb = _scene_and_gbuffer(cfg, views=[0])
@@ -313,7 +312,7 @@ def _demo_comparison(cfg, out: Path, fit_dir: Path) -> list[Path]:
 
 
 def cmd_demo(args) -> list[Path]:
-    from .config import load_config
+    from .fit import load_config
 
     cfg = load_config(args.config)  # refused before anything is written
     from .scenes import load_scene

@@ -1,4 +1,4 @@
-"""Tests for ssao_torch.bridge: torch residual → JAX custom_jvp → optimistix solvers.
+"""Tests for ssao_torch.fit.bridge: torch residual → JAX custom_jvp → optimistix solvers.
 
 The ``numerics`` tests (solver results and comparisons of solver paths) are re-run by CI under
 each ``ATEN_CPU_CAPABILITY``.
@@ -22,7 +22,7 @@ optx = pytest.importorskip("optimistix")
 
 import jax.numpy as jnp  # noqa: E402
 
-from ssao_torch.bridge import (  # noqa: E402
+from ssao_torch.fit.bridge import (  # noqa: E402
     HESSIAN_INITS,
     METHODS,
     BridgeSolution,
@@ -451,7 +451,7 @@ def test_residual_without_forward_ad_gets_readable_error_and_other_modes_work():
 
 
 def test_jacobian_double_vjp_matches_jacfwd():
-    from ssao_torch.bridge import jacobian_double_vjp
+    from ssao_torch.fit.bridge import jacobian_double_vjp
 
     a = torch.tensor(exp_args(noise=0.01))
     x = torch.tensor([1.7, 0.9, 0.3], dtype=torch.float64)

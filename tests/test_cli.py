@@ -344,7 +344,7 @@ def test_console_exit_statuses(tmp_path):
 # ------------------------------------------------------------------------------ export / verify (#11)
 def _tiny_run(tmp_path):
     """A real (tiny) fitted run folder: Cornell box 32×24, S = 8, 3 Adam steps."""
-    from ssao_torch.config import config_from_dict
+    from ssao_torch.fit.config import config_from_dict
     from ssao_torch.fit import run_fit
 
     cfg = config_from_dict({

@@ -1,7 +1,7 @@
 """Experiment configs: parsing, defaults, strict validation, the bundled configs."""
 import pytest
 
-from ssao_torch.config import (CONFIG_DIR, ExperimentConfig, OPTIMIZERS, config_from_dict, load_config)
+from ssao_torch.fit.config import (CONFIG_DIR, ExperimentConfig, OPTIMIZERS, config_from_dict, load_config)
 from ssao_torch.scenes import load_scene
 
 

@@ -19,8 +19,10 @@ import pytest
 import torch
 
 from ssao_torch import fit as F
-from ssao_torch.config import config_from_dict
-from ssao_torch.dataset import Dataset, ViewSet, build_dataset
+from ssao_torch.fit import checkpoint as C
+from ssao_torch.fit import optimizers as O
+from ssao_torch.fit.config import config_from_dict
+from ssao_torch.fit.dataset import Dataset, ViewSet, build_dataset
 
 TAU = 0.05
 
@@ -164,12 +166,12 @@ def test_bridge_jacobian_equals_torch(cache, data):
     cfg = _cfg(cache, optimizer="levenberg_marquardt")
     tr64 = data.train.to(dtype=torch.float64)
     sp = F.ParamSpace.from_config(cfg)
-    F._kernel_noise(cfg, torch.float64, "cpu")
-    f = lambda x, a: F.residual(x, sp, tr64, cfg, tau=float(a[0]))
-    from ssao_torch.bridge import TorchResidualBridge
+    fixed = F.fixed_settings(cfg, dtype=torch.float64, device="cpu")
+    f = lambda x, a: F.residual(x, sp, tr64, cfg, tau=float(a[0]), fixed=fixed)
+    from ssao_torch.fit.bridge import TorchResidualBridge
 
-    rec = F._Recorder([])
-    br = TorchResidualBridge(f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=F._jac_mode(cfg),
+    rec = O._Recorder([])
+    br = TorchResidualBridge(f, n_params=3, n_residuals=tr64.n_covered, n_args=1, jac_mode=O.jac_mode(cfg),
                              on_eval=lambda x_, a, r, kind: rec.add(x_, float((r ** 2).sum()), float(a[0]), kind))
     x = np.array([0.2, -2.5, 0.3])
     args = np.array([TAU])
@@ -189,7 +191,7 @@ def test_bridge_jacobian_equals_torch(cache, data):
 # (optimiser, steps, relative tolerance on radius/power, absolute tolerance on bias/d).
 # Adam, first-order, crawls along the ill-conditioned radius–bias valley: it gets radius and power
 # with the bias fixed at its true value (the second-order methods get all three from the baseline).
-# BFGS starts from the Gauss–Newton inverse Hessian (see ssao_torch.bridge._BFGS; from the
+# BFGS starts from the Gauss–Newton inverse Hessian (see ssao_torch.fit.bridge._BFGS; from the
 # identity it stalled, CPU-dependently, at radius 2.9 on AVX2/AVX-512): it converges in ~25 steps
 # to ~1e-5, so its tolerances were tightened from (0.1, 0.03).
 RECOVERY = [
@@ -325,7 +327,7 @@ def test_ctrl_c_in_bridge_solver(tmp_path, cache, synthetic):
 
 # ------------------------------------------------------------------------------ data set
 def test_gbuffer_cache_roundtrip_and_corrupt_entry(tmp_path):
-    from ssao_torch.dataset import gbuffer_cached
+    from ssao_torch.fit.dataset import gbuffer_cached
     from ssao_torch.raster import rasterize
     from ssao_torch.scenes import load_scene
 
@@ -348,7 +350,7 @@ def test_gbuffer_cache_roundtrip_and_corrupt_entry(tmp_path):
 
 
 def test_resolve_views_and_dataset_split(cache, data):
-    from ssao_torch.dataset import resolve_views
+    from ssao_torch.fit.dataset import resolve_views
 
     assert resolve_views(5, None, None, "s") == ((0, 1, 2, 3), (4,))
     assert resolve_views(5, None, (1,), "s") == ((0, 2, 3, 4), (1,))
@@ -365,11 +367,12 @@ def test_second_fit_reuses_compiled_solver(cache, synthetic):
     """The bridge is built once per shape: a second fit (another start) does not retrace."""
     pytest.importorskip("optimistix")
     cfg = _cfg(cache, optimizer="levenberg_marquardt", steps=3)
-    F.fit(cfg, synthetic, progress=False)
-    (br, _), = F._BRIDGES.values()
+    bridges = F.BridgeCache()
+    F.fit(cfg, synthetic, progress=False, bridges=bridges)
+    (br,) = bridges.bridges
     traces = br.n_traces
-    F.fit(cfg.replace(fit={"init": {"radius": 1.2}}), synthetic, progress=False)
-    (br2, _), = F._BRIDGES.values()
+    F.fit(cfg.replace(fit={"init": {"radius": 1.2}}), synthetic, progress=False, bridges=bridges)
+    (br2,) = bridges.bridges
     assert br2 is br and br.n_traces == traces
 
 
@@ -411,7 +414,7 @@ def _valid_state(cfg, **over):
     st = {"theta": [float(x) for x in sp.theta0(dtype=torch.float64)], "step": 1,
           "history": [{"eval": 1, "time_s": 0.1, "loss": 0.01, "tau": TAU, "theta": [0.0] * sp.size, "kind": "value",
                        "step": 0}],
-          "fingerprint": F._fit_fingerprint(cfg), "wall_time_s": 0.1, "messages": [], "optimizer": cfg.fit.optimizer,
+          "fingerprint": C.fit_fingerprint(cfg), "wall_time_s": 0.1, "messages": [], "optimizer": cfg.fit.optimizer,
           "params": list(sp.fitted)}
     st.update(over)
     return st
@@ -419,7 +422,7 @@ def _valid_state(cfg, **over):
 
 def _write_bad(kind, path, cfg, marker):
     if kind == "truncated":
-        F._save_checkpoint(path, _valid_state(cfg))
+        C.save_checkpoint(path, _valid_state(cfg))
         data = path.read_bytes()
         path.write_bytes(data[: len(data) // 2])
     elif kind == "garbage":
@@ -434,17 +437,17 @@ def _write_bad(kind, path, cfg, marker):
     elif kind == "raw_pickle":  # a plain pickle file (torch's legacy format), code at the top level
         path.write_bytes(pickle.dumps(_Payload(marker), protocol=2))
     elif kind == "other_config":
-        F._save_checkpoint(path, _valid_state(cfg, fingerprint=F._fit_fingerprint(cfg.replace(fit={"lr": 0.5}))))
+        C.save_checkpoint(path, _valid_state(cfg, fingerprint=C.fit_fingerprint(cfg.replace(fit={"lr": 0.5}))))
     elif kind == "old_format":  # version 1: the same dict, no format keys
         torch.save(_valid_state(cfg), path)
     elif kind == "future_version":
         torch.save({**_valid_state(cfg), "format": F.CHECKPOINT_FORMAT, "format_version": 99}, path)
     elif kind == "bad_theta":
-        F._save_checkpoint(path, _valid_state(cfg, theta=[0.0]))
+        C.save_checkpoint(path, _valid_state(cfg, theta=[0.0]))
     elif kind == "bad_history":
-        F._save_checkpoint(path, _valid_state(cfg, history=[{"eval": "one"}]))
+        C.save_checkpoint(path, _valid_state(cfg, history=[{"eval": "one"}]))
     elif kind == "bad_adam_state":
-        F._save_checkpoint(path, _valid_state(cfg, adam_state={"state": {}, "param_groups": "nope"}))
+        C.save_checkpoint(path, _valid_state(cfg, adam_state={"state": {}, "param_groups": "nope"}))
     else:  # pragma: no cover
         raise AssertionError(kind)
 
@@ -461,12 +464,12 @@ BAD_CHECKPOINTS = {
 def test_checkpoint_roundtrip_is_plain_data(tmp_path, cache):
     cfg = _cfg(cache, optimizer="adam")
     path = tmp_path / "checkpoint.pt"
-    F._save_checkpoint(path, _valid_state(cfg))
+    C.save_checkpoint(path, _valid_state(cfg))
     raw = torch.load(path, weights_only=True)  # plain data and tensors only
     assert raw["format"] == F.CHECKPOINT_FORMAT and raw["format_version"] == F.CHECKPOINT_VERSION
-    st = F._load_checkpoint(path, cfg)
+    st = C.load_checkpoint(path, cfg)
     assert st["step"] == 1 and st["theta"] == _valid_state(cfg)["theta"]
-    assert F._load_checkpoint(tmp_path / "missing.pt", cfg) is None
+    assert C.load_checkpoint(tmp_path / "missing.pt", cfg) is None
     assert list(tmp_path.iterdir()) == [path]  # no temporary left behind
 
 
@@ -477,7 +480,7 @@ def test_bad_checkpoint_raises_checkpoint_error(tmp_path, cache, kind):
     marker = tmp_path / "pwned.txt"
     _write_bad(kind, path, cfg, marker)
     with pytest.raises(F.CheckpointError, match=BAD_CHECKPOINTS[kind]) as info:
-        F._load_checkpoint(path, cfg)
+        C.load_checkpoint(path, cfg)
     msg = str(info.value)
     assert isinstance(info.value, ValueError)
     assert str(path) in msg and "\n" not in msg and len(msg) < 400
@@ -502,7 +505,7 @@ def test_malicious_checkpoint_does_not_run_code(tmp_path, cache, data):
 def test_interrupted_checkpoint_write_keeps_the_old_file(tmp_path, cache, monkeypatch):
     cfg = _cfg(cache, optimizer="adam")
     path = tmp_path / "checkpoint.pt"
-    F._save_checkpoint(path, _valid_state(cfg, step=3))
+    C.save_checkpoint(path, _valid_state(cfg, step=3))
     real_save = torch.save
 
     def dying_save(obj, f, *a, **k):
@@ -511,9 +514,9 @@ def test_interrupted_checkpoint_write_keeps_the_old_file(tmp_path, cache, monkey
 
     monkeypatch.setattr(torch, "save", dying_save)
     with pytest.raises(KeyboardInterrupt):
-        F._save_checkpoint(path, _valid_state(cfg, step=4))
+        C.save_checkpoint(path, _valid_state(cfg, step=4))
     monkeypatch.setattr(torch, "save", real_save)
-    assert F._load_checkpoint(path, cfg)["step"] == 3
+    assert C.load_checkpoint(path, cfg)["step"] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
 
 
@@ -561,7 +564,7 @@ def test_overwrite_replaces_previous_run(tmp_path, cache, data, caplog):
 
 @pytest.mark.parametrize("bad", ["../../evil", "/tmp/x", "a/b", "c:\\x"])
 def test_scene_names_cannot_write_outside_the_run_folder(tmp_path, cache, data, bad):
-    from ssao_torch.report import save_panels
+    from ssao_torch.fit.report import save_panels
 
     cfg = _cfg(cache, optimizer="adam", steps=1)
     tr = data.train
@@ -575,7 +578,8 @@ def test_scene_names_cannot_write_outside_the_run_folder(tmp_path, cache, data, 
     assert written == ["box/sub/run/fit.log"]  # refused before any work
     assert not Path("/tmp/x_0.png").exists() and not Path("/tmp/x.png").exists()
     with pytest.raises(ValueError, match="names\\[0\\]"):
-        save_panels(tr.reference, tr.reference, tr.reference, tr.mask, [f"train_{bad}_0", "ok"], run / "views")
+        save_panels(tr.reference, tr.reference, tr.reference, tr.mask, names=[f"train_{bad}_0", "ok"],
+                    out_dir=run / "views")
     assert not (run / "views").exists() or not any((run / "views").iterdir())
 
 
@@ -617,7 +621,7 @@ def test_ctrl_c_on_every_optimiser_path(tmp_path, cache, synthetic, opt, how, ca
     info = json.loads((run / "params.json").read_text())
     assert res.status == info["status"] == "interrupted"
     assert (run / "checkpoint.pt").is_file() and (run / "report.md").is_file()
-    assert F._load_checkpoint(run / "checkpoint.pt", cfg)["status"] == "interrupted"
+    assert C.load_checkpoint(run / "checkpoint.pt", cfg)["status"] == "interrupted"
     assert all(math.isfinite(v) for v in res.values.values())
     assert info["metrics"]["fitted"]["train"]["loss"] <= info["metrics"]["baseline"]["train"]["loss"] + 1e-12
     assert signal.getsignal(signal.SIGINT) is handler  # restored
@@ -632,7 +636,7 @@ def test_ctrl_c_inside_the_bridge_residual(tmp_path, cache, synthetic, monkeypat
     on_eval hook) ends the fit as "interrupted", with no traceback printed or logged."""
     pytest.importorskip("optimistix")
     cfg = _cfg(cache, optimizer=opt, steps=20, tau_stages=2)
-    real_add = F._Recorder.add
+    real_add = O._Recorder.add
     seen = {"n": 0}
 
     def add(self, *a, **k):
@@ -645,12 +649,12 @@ def test_ctrl_c_inside_the_bridge_residual(tmp_path, cache, synthetic, monkeypat
                 raise KeyboardInterrupt
         real_add(self, *a, **k)
 
-    monkeypatch.setattr(F._Recorder, "add", add)
+    monkeypatch.setattr(O._Recorder, "add", add)
     ck = tmp_path / "c.pt"
     out = F.fit(cfg, synthetic, checkpoint=ck, progress=False)
     assert out.status == "interrupted" and out.n_evals == at and out.messages == []
     assert all(math.isfinite(v) for v in out.values.values())
     _no_traceback(capsys, caplog)
-    monkeypatch.setattr(F._Recorder, "add", real_add)
+    monkeypatch.setattr(O._Recorder, "add", real_add)
     resumed = F.fit(cfg, synthetic, checkpoint=ck, resume=True, progress=False)  # the bridge is still usable
     assert resumed.status == "completed" and len(resumed.messages) == 2

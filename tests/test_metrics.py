@@ -4,7 +4,7 @@ import math
 import pytest
 import torch
 
-from ssao_torch.metrics import evaluate, image_loss, mae, masked_mean, mse, per_view_mae, rmse, ssim_loss
+from ssao_torch.fit.metrics import evaluate, image_loss, mae, masked_mean, mse, per_view_mae, rmse, ssim_loss
 
 
 def _data(seed=0, B=2, H=9, W=11, dtype=torch.float64):
@@ -121,7 +121,7 @@ def test_bad_input():
 
 def test_rmse_gradient_is_finite_at_zero_error():
     """Reliability #9 (fuzz): sqrt has no derivative at 0; rmse's gradient there is 0, not NaN."""
-    from ssao_torch.metrics import rmse
+    from ssao_torch.fit.metrics import rmse
 
     t = torch.rand(1, 1, 4, 5)
     p = t.clone().requires_grad_()

@@ -270,7 +270,7 @@ def test_gbuffer_cache_entry_with_a_stale_fingerprint_still_matches_its_mesh(tmp
     older code may carry a fingerprint of another definition): reference_ao accepts the buffer."""
     from dataclasses import fields
 
-    from ssao_torch.dataset import gbuffer_cached
+    from ssao_torch.fit.dataset import gbuffer_cached
 
     mesh = box_mesh()
     cam = Camera.look_at((0.3, -0.2, 0.5), (-1.0, -1.0, -1.0), (0.0, 1.0, 0.0), 90.0, 6, 5)

@@ -20,9 +20,11 @@ NaN/inf on a covered pixel raises ``ValueError`` rather than leaking into the me
 """
 from __future__ import annotations
 
+from types import MappingProxyType
+
 import torch
 
-from ._checks import check_choice, check_mask, check_shape
+from .._checks import check_choice, check_mask, check_shape
 
 __all__ = ["masked_mean", "mae", "mse", "rmse", "ssim_loss", "image_loss", "evaluate", "per_view_mae"]
 
@@ -98,7 +100,7 @@ def ssim_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, w
     return masked_mean((1.0 - s) * 0.5, mask)
 
 
-_LOSSES = {"l2": mse, "l1": mae, "ssim": ssim_loss}
+_LOSSES = MappingProxyType({"l2": mse, "l1": mae, "ssim": ssim_loss})
 
 
 def image_loss(name: str, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

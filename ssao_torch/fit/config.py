@@ -24,7 +24,7 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     seed = 0
     cache_dir = ".cache/reference" # relative to the working directory; "" disables the cache
 
-    [ssao]
+    [ssao]                         # SSAOSettings fields (validated there; cfg.ssao.settings) + blur, eval_lookup
     samples = 32                   # S
     kernel_seed = 0
     kernel_shape = "hemisphere"    # or "sphere"
@@ -46,7 +46,7 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     checkpoint_every = 25          # steps between checkpoints (RUN_DIR/checkpoint.pt)
     rtol = 1e-5                    # optimistix solver tolerances
     atol = 1e-7
-    init_grid = false              # start from the best point of a small grid (hard loss, see fit.py)
+    init_grid = false              # start from the best point of a small grid (hard loss, see fit/optimizers.py)
     [fit.init]                     # optional starting point as multiples of d (default: the baseline)
     radius = 1.0
     bias = 0.05
@@ -71,19 +71,20 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
+from types import MappingProxyType
 
-from ._checks import check_choice, check_int
-from ._io import check_stem
-from .kernel import KERNEL_SHAPES
-from .ssao import LOOKUPS, RANGE_CHECKS
+from .._checks import check_choice, check_int
+from .._io import check_stem
+from ..settings import LOOKUPS, SSAOSettings
 
 __all__ = [
     "SceneSplit",
     "DataConfig",
     "ReferenceConfig",
-    "SSAOConfig",
+    "SSAOTable",
+    "SETTINGS_KEYS",
     "FitConfig",
     "ExperimentConfig",
     "load_config",
@@ -98,7 +99,7 @@ __all__ = [
 ]
 
 #: Bundled experiment configs (``configs/`` at the repository root).
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 TORCH_OPTIMIZERS = ("adam", "lbfgs")
 BRIDGE_OPTIMIZERS = ("levenberg_marquardt", "gauss_newton", "bfgs")
@@ -114,7 +115,7 @@ class SceneSplit:
     """One training scene and its split of views (indices into the scene file's cameras).
 
     ``train_views``/``test_views`` of ``None`` mean the default: train = all but the last view,
-    test = the last view (resolved by :mod:`ssao_torch.dataset` once the scene is loaded).
+    test = the last view (resolved by :mod:`ssao_torch.fit.dataset` once the scene is loaded).
     """
 
     scene: str
@@ -142,16 +143,37 @@ class ReferenceConfig:
     cache_dir: str = ".cache/reference"
 
 
-@dataclass(frozen=True)
-class SSAOConfig:
-    """The SSAO settings that are not fitted (S, kernel, range check, blur, shipped lookup)."""
+#: The ``[ssao]`` keys that are :class:`~ssao_torch.settings.SSAOSettings` fields (validated there);
+#: the table's other keys (``blur``, ``eval_lookup``) belong to the fitting pipeline, not the estimator.
+SETTINGS_KEYS = ("samples", "kernel_seed", "kernel_shape", "range_check")
+#: The ``[ssao]`` table's defaults where they differ from :class:`~ssao_torch.settings.SSAOSettings`'s
+#: (LearnOpenGL's ``kernelSize = 64`` and ``"smooth"`` range check): S = 32, the report's hard check.
+SETTINGS_DEFAULTS = MappingProxyType({"samples": 32, "range_check": "hard"})
 
-    samples: int = 32
-    kernel_seed: int = 0
-    kernel_shape: str = "hemisphere"
-    range_check: str = "hard"
+
+@dataclass(frozen=True)
+class SSAOTable:
+    """The ``[ssao]`` table: the estimator settings that are not fitted, as ``settings`` (an
+    :class:`~ssao_torch.settings.SSAOSettings` with radius/bias/power/strength at their defaults:
+    the fitter sets them per view; ``lookup`` = ``eval_lookup`` and ``tau = 0``, i.e. the shipped
+    shader), plus the pipeline's ``blur`` (one of :data:`BLURS`, applied after SSAO) and
+    ``eval_lookup`` (the lookup of the reported, hard metrics). The settings' fields read through:
+    ``table.samples`` is ``table.settings.samples``."""
+
+    settings: SSAOSettings = field(default_factory=lambda: SSAOSettings(**SETTINGS_DEFAULTS, lookup="nearest"))
     blur: str = "box4x4"
     eval_lookup: str = "nearest"
+
+    def __getattr__(self, name: str):
+        # only reached for names that are not fields (samples, kernel_seed, ...): the settings'
+        if name.startswith("__") or name == "settings":
+            raise AttributeError(name)
+        return getattr(self.settings, name)
+
+    def to_dict(self) -> dict:
+        """The table as plain data (the keys a config file may hold)."""
+        return {**{k: getattr(self.settings, k) for k in SETTINGS_KEYS}, "blur": self.blur,
+                "eval_lookup": self.eval_lookup}
 
 
 @dataclass(frozen=True)
@@ -159,7 +181,7 @@ class FitConfig:
     """Optimiser and objective settings. ``init`` holds starting values as multiples of d
     (radius, bias) or absolute (power, strength); missing entries take the baseline's value.
     ``init_grid``: start instead from the best point (hard training loss) of
-    :data:`ssao_torch.fit.INIT_GRID` over the fitted parameters (the start included)."""
+    :data:`ssao_torch.fit.params.INIT_GRID` over the fitted parameters (the start included)."""
 
     optimizer: str = "adam"
     steps: int = 150
@@ -186,7 +208,7 @@ class ExperimentConfig:
     seed: int = 0
     data: DataConfig = field(default_factory=DataConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    ssao: SSAOConfig = field(default_factory=SSAOConfig)
+    ssao: SSAOTable = field(default_factory=SSAOTable)
     fit: FitConfig = field(default_factory=FitConfig)
     source: str | None = None
 
@@ -200,7 +222,13 @@ class ExperimentConfig:
                 return [clean(x) for x in v]
             return v
 
-        d = clean(asdict(self))
+        d = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, SSAOTable):  # holds an SSAOSettings: only the table's keys
+                d[f.name] = v.to_dict()
+            else:
+                d[f.name] = clean(asdict(v)) if is_dataclass(v) else v
         d.pop("source", None)
         return d
 
@@ -309,13 +337,25 @@ def _scene_ref(v, key: str, base_dir: Path | None) -> str:
     return s
 
 
-_TOP = {"name", "seed", "data", "reference", "ssao", "fit"}
-_DATA = {"scenes", "test_scenes", "width", "height"}
-_SCENE = {"scene", "train_views", "test_views"}
-_REF = {"distance", "spp", "seed", "cache_dir"}
-_SSAO = {"samples", "kernel_seed", "kernel_shape", "range_check", "blur", "eval_lookup"}
-_FIT = {"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
-        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid"}
+_TOP = frozenset({"name", "seed", "data", "reference", "ssao", "fit"})
+_DATA = frozenset({"scenes", "test_scenes", "width", "height"})
+_SCENE = frozenset({"scene", "train_views", "test_views"})
+_REF = frozenset({"distance", "spp", "seed", "cache_dir"})
+_SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup"})
+_FIT = frozenset({"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
+        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid"})
+
+
+def _ssao_table(sd: dict) -> SSAOTable:
+    """``[ssao]`` → :class:`SSAOTable`; the estimator's keys are validated by
+    :class:`~ssao_torch.settings.SSAOSettings` (its message, prefixed ``config: ssao.``)."""
+    kw = {**SETTINGS_DEFAULTS, **{k: sd[k] for k in SETTINGS_KEYS if k in sd}}
+    try:
+        settings = SSAOSettings(**kw, lookup=_choice(sd.get("eval_lookup", "nearest"), "ssao.eval_lookup", LOOKUPS))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"config: ssao.{e}") from None
+    _int(settings.samples, "ssao.samples", lo=1, below=SAMPLES_BELOW)  # the config's own, tighter cap
+    return SSAOTable(settings, _choice(sd.get("blur", "box4x4"), "ssao.blur", BLURS), settings.lookup)
 
 
 def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name: str | None = None) -> ExperimentConfig:
@@ -375,12 +415,7 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     # [ssao]
     sd = d.get("ssao", {})
     _check_keys(sd, "[ssao]", _SSAO)
-    ssao = SSAOConfig(_int(sd.get("samples", 32), "ssao.samples", lo=1, below=SAMPLES_BELOW),
-                      _int(sd.get("kernel_seed", 0), "ssao.kernel_seed", lo=0, below=SEED_BELOW),
-                      _choice(sd.get("kernel_shape", "hemisphere"), "ssao.kernel_shape", KERNEL_SHAPES),
-                      _choice(sd.get("range_check", "hard"), "ssao.range_check", RANGE_CHECKS),
-                      _choice(sd.get("blur", "box4x4"), "ssao.blur", BLURS),
-                      _choice(sd.get("eval_lookup", "nearest"), "ssao.eval_lookup", LOOKUPS))
+    ssao = _ssao_table(sd)
 
     # [fit]
     fd = d.get("fit", {})

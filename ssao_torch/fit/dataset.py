@@ -1,6 +1,6 @@
 """The fitting data set: G-buffers and ray-traced references of the configured views, built once.
 
-:func:`build_dataset` loads each scene of an :class:`~ssao_torch.config.ExperimentConfig`,
+:func:`build_dataset` loads each scene of an :class:`~ssao_torch.fit.config.ExperimentConfig`,
 rasterises the selected views (:func:`ssao_torch.raster.rasterize`) and ray-traces their
 references (:func:`ssao_torch.cache.cached_reference_ao`, with ``d = reference.distance ·
 scene.scale``). Both are cached on disk under ``reference.cache_dir``: the reference by the
@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-from ._io import atomic_write
-from .camera import Camera
+from .._io import atomic_write
+from ..camera import Camera
 from .config import ExperimentConfig
-from .gbuffer import GBuffer, mesh_fingerprint
-from .scenes import load_scene
+from ..gbuffer import GBuffer, mesh_fingerprint
+from ..scenes import load_scene
 
 __all__ = ["ViewSet", "Dataset", "build_dataset", "gbuffer_cached", "resolve_views"]
 
@@ -125,7 +125,7 @@ def resolve_views(n_cameras: int, train_views, test_views, where: str) -> tuple[
 
 
 def _raster_source_hash() -> str:
-    from . import raster
+    from .. import raster
 
     try:
         return hashlib.sha256(Path(raster.__file__).read_bytes()).hexdigest()[:16]
@@ -144,7 +144,7 @@ def gbuffer_cached(mesh, camera: Camera, cache_dir: str | Path | None) -> GBuffe
     Returns:
         The :class:`GBuffer` (``camera`` set to ``camera``).
     """
-    from .raster import rasterize
+    from ..raster import rasterize
 
     if cache_dir is None:
         return rasterize(mesh, camera)
@@ -177,7 +177,7 @@ def gbuffer_cached(mesh, camera: Camera, cache_dir: str | Path | None) -> GBuffe
 
 
 def _scene_views(scene_ref: str, views: tuple[int, ...], cfg: ExperimentConfig, device) -> ViewSet:
-    from .cache import cached_reference_ao
+    from ..cache import cached_reference_ao
 
     scene = load_scene(scene_ref, device=device)
     cam = scene.camera(cfg.data.width, cfg.data.height, views=list(views), device=device)

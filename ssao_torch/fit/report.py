@@ -19,14 +19,14 @@ from pathlib import Path
 
 import torch
 
-from ._io import atomic_write, atomic_write_text, check_stem, path_under
-from .images import heatmap, hstack, save_png
+from .._io import atomic_write, atomic_write_text, check_stem, path_under
+from ..images import heatmap, hstack, save_png
 
 __all__ = ["save_panels", "plot_loss_curve", "write_markdown"]
 
 
-def save_panels(reference: torch.Tensor, baseline: torch.Tensor, fitted: torch.Tensor, mask: torch.Tensor,
-                names: list[str], out_dir, *, vmax: float = 0.5) -> list[Path]:
+def save_panels(reference: torch.Tensor, baseline: torch.Tensor, fitted: torch.Tensor, mask: torch.Tensor, *,
+                names: list[str], out_dir, vmax: float = 0.5) -> list[Path]:
     """Write ``<out_dir>/<names[b]>.png`` for each view b.
 
     Args:

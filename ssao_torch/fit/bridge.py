@@ -33,7 +33,7 @@ ssao_torch`` does not import this module: jax/optimistix are the optional ``[jax
 
 Example:
     >>> import torch
-    >>> from ssao_torch.bridge import TorchResidualBridge, solve
+    >>> from ssao_torch.fit.bridge import TorchResidualBridge, solve
     >>> def residual(x, args):   # Rosenbrock: optimum x = (a, a**2)
     ...     a, b = args[0], args[1]
     ...     return torch.stack([b * (x[1] - x[0] ** 2), a - x[0]])
@@ -53,6 +53,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from types import MappingProxyType
 
 # If this is the first JAX import and JAX has a GPU backend, don't let it grab 75 % of the GPU
 # memory that torch (which evaluates the residual) needs. No effect if JAX is already initialised.
@@ -69,7 +70,7 @@ import optimistix as optx  # noqa: E402
 import torch  # noqa: E402
 from jax.custom_derivatives import SymbolicZero  # noqa: E402
 
-from ._checks import check_choice, check_int, check_positive  # noqa: E402
+from .._checks import check_choice, check_int, check_positive  # noqa: E402
 
 __all__ = [
     "TorchResidualBridge",
@@ -93,7 +94,7 @@ HESSIAN_INITS = ("gauss_newton", "identity")
 BFGS_MIN_COS = 1e-8
 
 # optimistix.RESULTS index -> name ("successful", "nonlinear_max_steps_reached", ...).
-_RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
+_RESULT_NAMES = MappingProxyType({int(item._value): name for name, item in optx.RESULTS._name_to_item.items()})
 
 
 def _check_int(value, name: str) -> int:

@@ -1,0 +1,110 @@
+r"""The fitter's forward model: SSAO of the training views with given relative settings, the
+configured blur, and the objective/residuals on the covered pixels.
+
+**Objective.** For the training views (G-buffers + references, :mod:`ssao_torch.fit.dataset`) the
+loss is the mean over covered pixels (all views pooled, :mod:`ssao_torch.fit.metrics`) of a loss
+between SSAO — after the configured blur — and the reference: L2 (MSE, default), L1 (MAE) or SSIM
+(``(1 − SSIM)/2``, kornia). The optimistix solvers minimise ``0.5·|r|²`` of the residuals::
+
+    l2: r_i = e_i / sqrt(N)                                  (0.5·|r|² = 0.5·MSE)
+    l1: r_i = e_i / sqrt(sqrt(e_i² + δ²) + δ) / sqrt(N)      (r_i² = pseudo-Huber(e_i) ≈ |e_i|, δ = 1e-3)
+
+with ``e = ssao_blurred − reference`` on the N covered training pixels; ``"ssim"`` has no residual
+form and is refused for these solvers.
+
+The fixed settings (``cfg.ssao.settings``) are materialised once with their kernel and noise
+tensors (:func:`fixed_settings`): pass them as ``fixed=`` wherever the model runs inside a
+``torch.func`` transform (the optimistix bridge), where the random generation of the kernel may
+not run. Without ``fixed`` each call builds them from ``cfg``.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..settings import SSAOSettings
+from .config import BLURS, ExperimentConfig
+from .dataset import ViewSet
+from .metrics import image_loss
+from .params import ParamSpace
+
+__all__ = ["L1_DELTA", "apply_blur", "fixed_settings", "render", "objective", "residual"]
+
+L1_DELTA = 1e-3
+
+
+def apply_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
+    """The configured blur: ``"none"``, ``"box4x4"`` (:func:`ssao_torch.blur.box_blur_4x4`, exactly
+    LearnOpenGL's, background included as the shader does), ``"4tap"``
+    (:func:`ssao_torch.blur.blur_4tap`) or ``"bilateral"`` (:func:`ssao_torch.blur.bilateral_blur`
+    guided by the G-buffer's depth and normals, covered pixels only). ``(B, 1, H, W)`` → same."""
+    from .. import blur
+
+    if name == "none":
+        return ao
+    if name == "box4x4":
+        return blur.box_blur_4x4(ao)
+    if name == "4tap":
+        return blur.blur_4tap(ao)
+    if name == "bilateral":
+        return blur.bilateral_blur(ao, gbuffer.depth.to(ao.dtype), gbuffer.normal.to(ao.dtype), mask=gbuffer.mask)
+    raise ValueError(f"blur: expected one of {list(BLURS)}, got {name!r}")
+
+
+def fixed_settings(cfg: ExperimentConfig, *, dtype=torch.float32, device=None) -> SSAOSettings:
+    """``cfg.ssao.settings`` with its kernel and noise tile as explicit tensors of ``dtype`` on
+    ``device`` (generated in float64 as :func:`~ssao_torch.ssao.ssao` would, then cast)."""
+    s = cfg.ssao.settings
+    return s.replace(kernel=s.kernel_tensor(dtype=dtype, device=device),
+                     noise=s.noise_tensor(dtype=dtype, device=device))
+
+
+def render(values: dict[str, torch.Tensor], views: ViewSet, cfg: ExperimentConfig, *, tau: float,
+           lookup: str, fixed: SSAOSettings | None = None) -> torch.Tensor:
+    """SSAO of ``views`` with relative parameter ``values`` (see :class:`ParamSpace`; strength
+    applied by :func:`~ssao_torch.ssao.ssao`), then the configured blur.
+
+    Args:
+        values: ``{radius, bias, power, strength}`` 0-d tensors (radius/bias as multiples of d).
+        views: the views; ``views.distance`` ``(B,)`` converts to world units per view.
+        cfg: the experiment (``cfg.ssao``: settings and blur).
+        tau: relaxation temperature (0 = the exact algorithm).
+        lookup: ``"nearest"`` or ``"bilinear"``.
+        fixed: the fixed settings with explicit kernel/noise (:func:`fixed_settings`; default
+            built here from ``cfg``).
+
+    Returns:
+        ``(B, 1, H, W)`` AO in the G-buffer's dtype (1 = unoccluded; background 1 before the blur).
+    """
+    from ..ssao import ssao
+
+    g = views.gbuffer
+    dt = g.position.dtype
+    if fixed is None:
+        fixed = fixed_settings(cfg, dtype=dt, device=g.position.device)
+    settings = ParamSpace.settings(values, views.distance.to(dt), fixed.replace(lookup=lookup, tau=float(tau)))
+    return apply_blur(ssao(g, settings), cfg.ssao.blur, g)
+
+
+def objective(theta: torch.Tensor, space: ParamSpace, views: ViewSet, cfg: ExperimentConfig, *, tau: float,
+              lookup: str | None = None, loss: str | None = None, fixed: SSAOSettings | None = None) -> torch.Tensor:
+    """The fit loss (0-d tensor, differentiable in ``theta (P,)``) over covered pixels."""
+    ao = render(space.values(theta), views, cfg, tau=tau, lookup=lookup or cfg.fit.lookup, fixed=fixed)
+    return image_loss(loss or cfg.fit.loss, ao, views.reference.to(ao.dtype), views.mask)
+
+
+def residual(theta: torch.Tensor, space: ParamSpace, views: ViewSet, cfg: ExperimentConfig, *, tau: float,
+             lookup: str | None = None, fixed: SSAOSettings | None = None) -> torch.Tensor:
+    """``(N,)`` residuals over the N covered pixels (see the module docstring: l2 or pseudo-Huber
+    l1), such that ``0.5·|r|²`` is half the (l2) loss or ≈ half the (l1) loss."""
+    loss = cfg.fit.loss
+    if loss not in ("l2", "l1"):
+        raise ValueError(f"loss: expected 'l2' or 'l1' for a residual, got {loss!r}")
+    ao = render(space.values(theta), views, cfg, tau=tau, lookup=lookup or cfg.fit.lookup, fixed=fixed)
+    m = views.mask
+    e = (ao - views.reference.to(ao.dtype))[m]
+    n = e.shape[0]
+    if loss == "l1":
+        e = e / torch.sqrt(torch.sqrt(e * e + L1_DELTA ** 2) + L1_DELTA)
+    return e / math.sqrt(n)

@@ -1,0 +1,482 @@
+r"""The optimisation: torch Adam and LBFGS, and the optimistix solvers through the bridge.
+
+:func:`fit` builds one :class:`FitRun` (the run state) and calls its optimiser method.
+
+**tau schedule.** The optimisation runs the relaxed algorithm (``tau > 0``, relative to the
+radius, see :func:`ssao_torch.ssao.ssao`) with ``fit.lookup``: ``"bilinear"`` by default (gradients
+also through the sample positions), ``"nearest"`` in the bundled configs — with nearest texels the
+gradient still flows through the sample depth and the bias inside the relaxed comparisons, and on
+Sponza at 128×96 it reached a lower hard (nearest) loss than bilinear (bilinear interpolates the
+depth of slanted surfaces and so hides the depth acne that the shipped nearest lookup shows). Adam anneals tau every step from ``tau_start`` to ``tau_end``
+(geometric or linear); LBFGS and the optimistix solvers run ``tau_stages`` stages at fixed tau
+(geometric/linear spacing from ``tau_start`` to ``tau_end``), each stage warm-started from the
+previous one. Keep tau small: LearnOpenGL's kernel puts many samples close to the tangent plane,
+whose relaxed depth test sits near sigmoid(0) = ½, so a large tau falsely occludes flat surfaces —
+at the baseline, the relaxed L2 loss on the Cornell box (96×72, d = 0.1·scale) was 0.142 / 0.099 /
+0.085 / 0.084 at tau = 0.05 / 0.02 / 0.005 / 0.001 against 0.0836 hard. The defaults anneal
+0.005 → 0.0005. **All reported metrics use the hard algorithm (tau = 0) with the shipped lookup
+``ssao.eval_lookup`` (``"nearest"``, as the GLSL shader does)**, because that is what ships.
+
+**Optimisers.** torch Adam (learning rate ``fit.lr`` with a cosine decay to ``lr/10``) and
+LBFGS (one ``step`` of ``max_iter = fit.steps`` per tau stage, strong-Wolfe line search) in float32; optimistix
+Levenberg–Marquardt, Gauss–Newton and BFGS in float64 through :mod:`ssao_torch.fit.bridge` on the
+residuals::
+
+    l2: r_i = e_i / sqrt(N)                                  (0.5·|r|² = 0.5·MSE)
+    l1: r_i = e_i / sqrt(sqrt(e_i² + δ²) + δ) / sqrt(N)      (r_i² = pseudo-Huber(e_i) ≈ |e_i|, δ = 1e-3)
+
+(:mod:`ssao_torch.fit.model`). The bridge is built once per fit (or once per :class:`BridgeCache`
+passed to several fits); tau is its argument, so the stages do not retrace. BFGS starts each stage from the Gauss–Newton inverse Hessian
+``(JᵀJ)⁻¹`` at the stage's start (:func:`ssao_torch.fit.bridge.solve`, ``hessian_init``), not from
+optimistix's identity: ``0.5·MSE`` is ~1e-3…1e-7 with Hessian eigenvalues ~1e-2…1e-6 along the
+ill-conditioned radius–bias valley, and from the identity BFGS spent its step budget learning that
+scale from noisy Armijo steps, then jumped out of the basin — where it ended depended on the last
+bits of the loss, i.e. on the CPU's SIMD path (``ATEN_CPU_CAPABILITY``); see
+:class:`ssao_torch.fit.bridge._BFGS`.
+
+**Start.** ``fit.init`` (default the baseline), or with ``fit.init_grid = true`` the best point —
+by hard training loss — of a small grid (:data:`~ssao_torch.fit.params.INIT_GRID` plus the start value of each parameter: 3 × 4 × 4 = 48 SSAO
+evaluations from the baseline, counted in the history): the L1 objective has a basin where SSAO is nearly switched
+off (radius ≈ 0.2 d, power ≈ 0.2) that a start at the baseline can fall into.
+
+**Selection.** When the optimiser stops (or is interrupted with Ctrl-C) the returned parameters
+are the candidate with the lowest *hard* training loss among the start, the last iterate(s), the
+lowest-loss iterate of the last tau stage and the lowest-loss iterate overall (training data only;
+the test views never choose).
+
+**Counting.** Every SSAO evaluation of the objective is recorded (wall time since the start,
+``θ``, the relaxed loss, tau): ``FitOutcome.history``. :func:`~ssao_torch.fit.evaluation.hard_loss_trace` re-evaluates those
+iterates with the hard algorithm, which is what "iterations/time to within 1 % of the best loss"
+are measured on (``benchmarks/bench_fit.py``).
+
+**Ctrl-C** during :func:`fit` / :func:`~ssao_torch.fit.run.run_fit`, on every optimiser path, ends the optimisation with
+``status = "interrupted"``, the best parameters so far and a valid run folder, with no traceback
+(on the optimistix path the interrupt arrives inside a JAX callback; :func:`ssao_torch.fit.bridge.solve`
+turns it back into a plain ``KeyboardInterrupt``).
+"""
+from __future__ import annotations
+
+import contextlib
+import itertools
+import logging
+import math
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import fit_fingerprint, load_checkpoint, save_checkpoint
+from .config import BRIDGE_OPTIMIZERS, ExperimentConfig
+from .dataset import ViewSet
+from .model import fixed_settings, objective, residual
+from .params import INIT_GRID, ParamSpace, encode_params
+
+__all__ = ["tau_at", "tau_stages", "FitOutcome", "BridgeCache", "FitRun", "fit", "jac_mode"]
+
+log = logging.getLogger("ssao_torch.fit")
+
+
+def tau_at(step: int, steps: int, cfg: ExperimentConfig) -> float:
+    """Adam's tau at ``step`` (0-based) of ``steps``: ``tau_start`` → ``tau_end`` (geometric/linear)."""
+    f = cfg.fit
+    if f.tau_schedule == "constant" or steps <= 1:
+        return f.tau_end if f.tau_schedule != "constant" or steps <= 1 else f.tau_start
+    a = min(max(step / (steps - 1), 0.0), 1.0)
+    if f.tau_schedule == "linear" or f.tau_start == 0:
+        return f.tau_start + a * (f.tau_end - f.tau_start)
+    return f.tau_start * (f.tau_end / f.tau_start) ** a
+
+
+def tau_stages(cfg: ExperimentConfig) -> list[float]:
+    """The fixed-tau stages of LBFGS and the optimistix solvers (``tau_stages`` values)."""
+    n = cfg.fit.tau_stages
+    if cfg.fit.tau_schedule == "constant":
+        return [cfg.fit.tau_start] * n
+    return [tau_at(i, n, cfg) for i in range(n)]
+
+
+def jac_mode(cfg: ExperimentConfig) -> str:
+    """How the bridge gets the residual's Jacobian: ``"jacfwd"`` (``torch.func.jacfwd``) for the
+    nearest lookup; ``"double_vjp"`` (:func:`ssao_torch.fit.bridge.jacobian_double_vjp`, the same
+    columns from reverse passes) for the bilinear one, since ``grid_sample`` has no forward-mode AD
+    and neither has the kornia bilateral blur."""
+    return "jacfwd" if cfg.fit.lookup == "nearest" and cfg.ssao.blur != "bilateral" else "double_vjp"
+
+
+@dataclass
+class FitOutcome:
+    """What :func:`fit` returns.
+
+    Attributes:
+        theta: ``(P,)`` list, the selected unconstrained parameters (see "Selection").
+        values: their relative values ``{radius, bias, power, strength}`` (radius/bias ÷ d).
+        status: ``"completed"`` or ``"interrupted"``.
+        optimizer: the optimiser's name.
+        history: one dict per objective evaluation: ``eval`` (1-based count), ``time_s`` (wall
+            time since the start, excluding setup), ``loss`` (relaxed, at ``tau``), ``tau``,
+            ``theta`` (list), ``kind`` (``"value"`` or ``"jacobian"``), ``step`` (optimiser step).
+        n_evals: SSAO evaluations (Jacobian evaluations count once each).
+        steps: optimiser steps (Adam steps, LBFGS iterations, solver steps summed over stages).
+        wall_time_s: optimisation wall time.
+        messages: solver messages (optimistix results per stage).
+    """
+
+    theta: list
+    values: dict
+    status: str
+    optimizer: str
+    history: list = field(default_factory=list)
+    n_evals: int = 0
+    steps: int = 0
+    wall_time_s: float = 0.0
+    messages: list = field(default_factory=list)
+
+
+class _Recorder:
+    def __init__(self, history: list, t_offset: float = 0.0, callback=None):
+        self.history = history
+        self.t0 = time.perf_counter() - t_offset
+        self.step = 0
+        self.callback = callback
+        self.interrupt_pending = False  # a Ctrl-C, deferred by _deferred_sigint
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def add(self, theta: torch.Tensor, loss: float, tau: float, kind: str = "value") -> None:
+        self.history.append({"eval": len(self.history) + 1, "time_s": self.elapsed(), "loss": float(loss),
+                             "tau": float(tau), "theta": [float(x) for x in theta.detach().double().cpu()],
+                             "kind": kind, "step": self.step})
+        self.check_interrupt()  # every evaluation, on every path, is a safe point for Ctrl-C
+
+    def check_interrupt(self) -> None:
+        if self.interrupt_pending:
+            raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _deferred_sigint(rec: _Recorder):
+    """While the optimisation runs (main thread, default handler only), the first Ctrl-C only sets
+    ``rec.interrupt_pending``; it raises ``KeyboardInterrupt`` at the next safe point — after the
+    current SSAO evaluation is recorded (:meth:`_Recorder.add`, also inside the optimistix bridge's
+    callbacks) or after the current step — which :func:`fit` turns into ``status="interrupted"``.
+    Python's own handler raises at whatever bytecode runs next: inside JAX's callback machinery
+    (a ``JaxRuntimeError`` with a logged traceback), in a gc callback ("Exception ignored", and the
+    interrupt is lost) or half-way through writing a checkpoint. A second Ctrl-C raises at once.
+    During an optimistix solve :func:`ssao_torch.fit.bridge.solve` takes over (its handler and a
+    signal wake-up pipe, because CPython may not run handlers inside XLA's callbacks)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+
+    def on_sigint(signum, frame):
+        if rec.interrupt_pending:
+            raise KeyboardInterrupt
+        rec.interrupt_pending = True
+
+    on_sigint._ssao_deferring = True  # ssao_torch.fit.bridge.solve defers in its own way over it
+    old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+class BridgeCache:
+    """The compiled optimistix bridges of a caller's fits, one per (P, N, Jacobian mode, device)
+    (only the last one is kept: each holds compiled solvers). Pass the same cache to several
+    :func:`fit` calls so that a second fit of the same shapes reuses the jitted solvers instead of
+    retracing/recompiling them; the residual and the recorder it calls are swapped per fit."""
+
+    def __init__(self):
+        self._key = None
+        self._bridge = None
+        self._fn = None
+        self._rec = None
+
+    @property
+    def bridges(self) -> list:
+        """The bridges held (at most one)."""
+        return [] if self._bridge is None else [self._bridge]
+
+    def _res(self, x, args):
+        return self._fn(x, args)
+
+    def _on_eval(self, x, args, r, kind):
+        if self._rec is not None:
+            self._rec.add(x, float((r.detach() ** 2).sum()), float(args[0]), kind)
+
+    @contextlib.contextmanager
+    def use(self, fn, rec: _Recorder, *, n_params: int, n_residuals: int, jac_mode: str, device):
+        """The bridge for these shapes (built on first use) calling ``fn(x, args)`` and recording
+        into ``rec`` while the ``with`` block runs."""
+        key = (n_params, n_residuals, jac_mode, str(device))
+        if key != self._key:
+            from .bridge import TorchResidualBridge
+
+            self._bridge = TorchResidualBridge(self._res, n_params=n_params, n_residuals=n_residuals, n_args=1,
+                                               device=device, jac_mode=jac_mode, on_eval=self._on_eval)
+            self._key = key
+        self._fn, self._rec = fn, rec
+        try:
+            yield self._bridge
+        finally:
+            self._fn, self._rec = None, None
+
+
+class FitRun:
+    """The state of one optimisation: config, parameter space, views, the current ``θ``, the
+    start step (a resumed checkpoint's), the recorder, the progress bar, the checkpoint path and
+    the solver messages; one method per optimiser (:meth:`adam`, :meth:`lbfgs`, :meth:`bridge`),
+    each returning the number of steps done. :func:`fit` drives it."""
+
+    def __init__(self, cfg: ExperimentConfig, train: ViewSet, *, checkpoint: Path | None = None,
+                 state: dict | None = None, callback=None, progress: bool = True):
+        from tqdm.auto import tqdm
+
+        self.cfg, self.train = cfg, train
+        self.space = ParamSpace.from_config(cfg)
+        self.optimizer = cfg.fit.optimizer
+        self.checkpoint = checkpoint
+        self.state = state
+        self.history: list = [] if state is None else list(state["history"])
+        self.rec = _Recorder(self.history, 0.0 if state is None else float(state.get("wall_time_s", 0.0)), callback)
+        self.dtype = torch.float64 if self.optimizer in BRIDGE_OPTIMIZERS else train.reference.dtype
+        self.device = train.reference.device
+        self.views = train.to(dtype=self.dtype)
+        self.fixed = fixed_settings(cfg, dtype=self.dtype, device=self.device)
+        self.theta0 = self.space.theta0(dtype=self.dtype, device=self.device)
+        self.theta = (self.theta0.clone() if state is None
+                      else torch.as_tensor(state["theta"], dtype=self.dtype, device=self.device))
+        self.start = 0 if state is None else int(state["step"])
+        self.messages: list = [] if state is None else list(state.get("messages", []))
+        total = cfg.fit.steps if self.optimizer == "adam" else len(tau_stages(cfg))
+        self.bar = tqdm(total=total, initial=min(self.start, total), disable=not progress,
+                        desc=f"fit {cfg.name} [{self.optimizer}]", leave=False, dynamic_ncols=True)
+        # the last completed step and its θ and optimiser state (what the final checkpoint holds)
+        self.last_step, self.last_theta, self.last_extra = self.start, self.theta.clone(), None
+
+    # ------------------------------------------------------------------------------ helpers
+    def _objective(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None) -> torch.Tensor:
+        return objective(theta, self.space, self.views, self.cfg, tau=tau, lookup=lookup, fixed=self.fixed)
+
+    def step_done(self, step: int, theta: torch.Tensor, extra: dict | None = None, *, save: bool = True,
+                  check: bool = True) -> None:
+        """Record a completed step (and write the checkpoint when ``save``); a safe point for Ctrl-C."""
+        self.last_step, self.last_theta, self.last_extra = step, theta.detach().clone(), extra
+        if save and self.checkpoint is not None:
+            s = {"theta": [float(x) for x in theta.detach().double().cpu()], "step": step, "history": self.history,
+                 "fingerprint": fit_fingerprint(self.cfg), "wall_time_s": self.rec.elapsed(),
+                 "messages": self.messages, "optimizer": self.optimizer, "params": list(self.space.fitted)}
+            if extra:
+                s.update(extra)
+            save_checkpoint(self.checkpoint, s)
+        if check:
+            self.rec.check_interrupt()  # after each step / stage: a safe point for Ctrl-C
+
+    def _loss_and_grad(self, p: torch.Tensor, tau: float) -> torch.Tensor:
+        """One objective evaluation with its gradient into ``p.grad``; recorded and shown on the
+        bar. A non-finite loss raises (never silently optimised on)."""
+        loss = self._objective(p, tau=tau)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {p.detach().tolist()}")
+        loss.backward()
+        self.rec.add(p, float(loss.detach()), tau)
+        self.bar.set_postfix(loss=f"{float(loss.detach()):.4g}", tau=f"{tau:.3g}")
+        return loss
+
+    # ------------------------------------------------------------------------------ start
+    @torch.no_grad()
+    def grid_start(self) -> None:
+        """Set ``θ`` to the best start (hard training loss, shipped lookup) among
+        :data:`~ssao_torch.fit.params.INIT_GRID`'s combinations over the fitted parameters and
+        ``space.start``; each evaluation is recorded (``kind="grid"``)."""
+        space, train = self.space, self.train
+        fixed = fixed_settings(self.cfg, dtype=train.reference.dtype, device=self.device)
+        grids = [sorted(set(INIT_GRID[k]) | {float(space.start[k])}) for k in space.fitted]
+        best, best_loss = None, float("inf")
+        for combo in itertools.product(*grids):
+            enc = encode_params(dict(zip(space.fitted, combo)))
+            th = torch.tensor([enc[k] for k in space.fitted], dtype=train.reference.dtype, device=self.device)
+            loss = float(objective(th, space, train, self.cfg, tau=0.0, lookup=self.cfg.ssao.eval_lookup, fixed=fixed))
+            self.rec.add(th, loss, 0.0, "grid")
+            if loss < best_loss:
+                best, best_loss = th, loss
+        log.info("init grid: %d starts, best %s (hard loss %.5g)", len(self.rec.history),
+                 {k: round(v, 3) for k, v in space.values_float(best).items()}, best_loss)
+        self.theta = best.to(dtype=self.dtype, device=self.device)
+        self.last_theta = self.theta.clone()
+
+    # ------------------------------------------------------------------------------ optimisers
+    def adam(self) -> int:
+        """torch Adam, ``fit.steps`` steps, tau annealed every step, cosine lr decay to lr/10."""
+        cfg, rec = self.cfg, self.rec
+        p = torch.nn.Parameter(self.theta.clone())
+        optim = torch.optim.Adam([p], lr=cfg.fit.lr)
+        if self.state is not None and self.state.get("adam_state") is not None:
+            optim.load_state_dict(self.state["adam_state"])  # checked by load_checkpoint
+        steps = cfg.fit.steps
+        for step in range(self.start, steps):
+            rec.step = step
+            tau = tau_at(step, steps, cfg)
+            for gr in optim.param_groups:  # cosine decay lr -> lr/10 (stills the noise of late steps)
+                gr["lr"] = cfg.fit.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
+            optim.zero_grad(set_to_none=True)
+            self._loss_and_grad(p, tau)
+            optim.step()
+            self.bar.update(1)
+            self.step_done(step + 1, p, {"adam_state": optim.state_dict()},
+                           save=(step + 1) % cfg.fit.checkpoint_every == 0)
+            if rec.callback is not None:
+                rec.callback(step + 1, p.detach())
+        return steps
+
+    def lbfgs(self) -> int:
+        """One ``LBFGS.step`` per tau stage (``max_iter = fit.steps``, strong-Wolfe line search);
+        checkpoints and resumes at stage granularity."""
+        cfg, rec = self.cfg, self.rec
+        taus = tau_stages(cfg)
+        per = cfg.fit.steps
+        x = torch.nn.Parameter(self.theta.clone())
+        for si, tau in enumerate(taus):
+            if si < self.start:
+                continue
+            rec.step = si
+            optim = torch.optim.LBFGS([x], lr=cfg.fit.lr, max_iter=per, max_eval=2 * per, history_size=10,
+                                      line_search_fn="strong_wolfe", tolerance_grad=1e-10, tolerance_change=1e-12)
+
+            def closure(optim=optim, tau=tau):
+                optim.zero_grad(set_to_none=True)
+                loss = self._loss_and_grad(x, tau)
+                if rec.callback is not None:
+                    rec.callback(len(rec.history), x.detach())
+                return loss
+
+            optim.step(closure)
+            self.bar.update(1)
+            self.step_done(si + 1, x)
+        return len(taus)
+
+    def bridge(self, cache: BridgeCache) -> int:
+        """Levenberg–Marquardt, Gauss–Newton or BFGS (optimistix, float64) through ``cache``'s
+        bridge, one solve per tau stage, each warm-started from the previous one."""
+        from .bridge import solve
+
+        cfg, rec, views = self.cfg, self.rec, self.views
+        taus = tau_stages(cfg)
+
+        def res(x, args):
+            return residual(x, self.space, views, cfg, tau=float(args[0]), fixed=self.fixed)
+
+        with cache.use(res, rec, n_params=self.space.size, n_residuals=views.n_covered, jac_mode=jac_mode(cfg),
+                       device=self.device) as bridge:
+            x = self.theta.detach().double().cpu().numpy()
+            for si, tau in enumerate(taus):
+                if si < self.start:
+                    continue
+                rec.step = si
+                sol = solve(bridge, x, [tau], method=cfg.fit.optimizer, rtol=cfg.fit.rtol, atol=cfg.fit.atol,
+                            max_steps=cfg.fit.steps, throw=False)
+                self.messages.append({"stage": si, "tau": tau, "result": sol.result, "message": sol.message,
+                                      "steps": sol.steps, "n_calls": sol.n_calls, "n_jac_calls": sol.n_jac_calls,
+                                      "wall_time_s": sol.wall_time_s})
+                log.info("stage %d (tau %.3g): %s after %d steps (%d + %d evaluations)", si, tau, sol.result,
+                         sol.steps, sol.n_calls, sol.n_jac_calls)
+                if np.isfinite(sol.x).all():
+                    x = sol.x
+                self.bar.update(1)
+                self.step_done(si + 1, torch.as_tensor(x))
+                if rec.callback is not None:
+                    rec.callback(si + 1, torch.as_tensor(x))
+        return len(taus)
+
+    # ------------------------------------------------------------------------------ selection
+    def candidates(self) -> list[torch.Tensor]:
+        """The start, the current and last completed iterates, the last evaluation, the lowest
+        relaxed loss at the last tau and anywhere."""
+        dtype, dev, history = self.dtype, self.device, self.history
+        cands = [self.theta0, self.theta, self.last_theta.to(dtype)]
+        if history:
+            cands.append(torch.tensor(history[-1]["theta"], dtype=dtype, device=dev))
+            last_tau = history[-1]["tau"]
+            same = [h for h in history if h["tau"] == last_tau and math.isfinite(h["loss"])]
+            if same:
+                cands.append(torch.tensor(min(same, key=lambda h: h["loss"])["theta"], dtype=dtype, device=dev))
+            finite = [h for h in history if math.isfinite(h["loss"])]
+            if finite:  # the lowest relaxed loss anywhere (Adam anneals tau every step)
+                cands.append(torch.tensor(min(finite, key=lambda h: h["loss"])["theta"], dtype=dtype, device=dev))
+        return cands
+
+
+def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None = None, resume: bool = False,
+        progress: bool = True, callback=None, bridges: BridgeCache | None = None) -> FitOutcome:
+    """Optimise the parameters of ``cfg.fit.params`` on the ``train`` views.
+
+    Args:
+        cfg: the experiment config (optimiser, steps, lr, loss, tau schedule, SSAO settings).
+        train: training views (float32 G-buffers; the optimistix path converts to float64).
+        checkpoint: path of ``checkpoint.pt`` (written every ``fit.checkpoint_every`` Adam/LBFGS
+            steps, after every solver stage, and on interrupt); ``None``: no checkpoints.
+        resume: continue from ``checkpoint`` if it exists (same config required).
+        progress: show a tqdm progress bar.
+        callback: optional ``callback(step, theta)`` called after every optimiser step (a
+            ``KeyboardInterrupt`` raised there behaves like Ctrl-C).
+        bridges: a :class:`BridgeCache` for the optimistix solvers (default: a new one, compiled
+            for this fit only); pass the same one to later fits to reuse the compiled solvers.
+
+    Returns:
+        :class:`FitOutcome`. Ctrl-C (``KeyboardInterrupt``) during the optimisation stops it and
+        returns ``status="interrupted"`` with the best parameters so far (never raises).
+    """
+    ckpt = None if checkpoint is None else Path(checkpoint)
+    space = ParamSpace.from_config(cfg)
+    state = load_checkpoint(ckpt, cfg, space) if (resume and ckpt is not None) else None
+    run = FitRun(cfg, train, checkpoint=ckpt, state=state, callback=callback, progress=progress)
+    rec, opt = run.rec, run.optimizer
+    status = "completed"
+    steps_done = run.start
+    try:
+        with _deferred_sigint(rec):
+            if state is None and cfg.fit.init_grid:
+                run.grid_start()
+            if opt == "adam":
+                steps_done = run.adam()
+            elif opt == "lbfgs":
+                steps_done = run.lbfgs()
+            else:
+                steps_done = run.bridge(bridges if bridges is not None else BridgeCache())
+            rec.check_interrupt()
+    except KeyboardInterrupt:
+        status = "interrupted"
+        log.warning("interrupted after %d evaluations: keeping the best parameters so far", len(run.history))
+    finally:
+        run.bar.close()
+        rec.interrupt_pending = False  # handled: the final checkpoint below must not raise again
+    wall = rec.elapsed()
+    # selection among candidates by the hard training loss (start, last iterate, best at the last tau)
+    cands = run.candidates()
+    dt = train.reference.dtype
+    fixed = fixed_settings(cfg, dtype=dt, device=run.device)
+    hard: list = []
+    try:
+        with torch.no_grad():
+            for c in cands:
+                hard.append(float(objective(c.to(device=run.device, dtype=dt), space, train, cfg, tau=0.0,
+                                            lookup=cfg.ssao.eval_lookup, fixed=fixed)))
+    except KeyboardInterrupt:  # a second Ctrl-C: choose among those evaluated (else the start)
+        status = "interrupted"
+        hard = (hard or [0.0]) + [float("inf")] * (len(cands) - max(len(hard), 1))
+    best = cands[min(range(len(cands)), key=lambda i: hard[i])]
+    if ckpt is not None:
+        run.step_done(run.last_step, run.last_theta, {**(run.last_extra or {}), "status": status}, check=False)
+    log.info("fit %s [%s] %s: %d evaluations, %.1f s; hard train loss start %.5g -> selected %.5g",
+             cfg.name, opt, status, len(run.history), wall, hard[0], min(hard))
+    n_steps = sum(int(m["steps"]) for m in run.messages) if opt in BRIDGE_OPTIMIZERS else steps_done
+    return FitOutcome(theta=[float(x) for x in best.double()], values=space.values_float(best), status=status,
+                      optimizer=opt, history=run.history, n_evals=len(run.history), steps=n_steps, wall_time_s=wall,
+                      messages=run.messages)
