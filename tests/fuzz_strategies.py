@@ -28,7 +28,7 @@ from hypothesis import currently_in_test_context, note
 from hypothesis import strategies as st
 
 import ssao_torch
-from ssao_torch import metrics
+from ssao_torch.fit import metrics
 from ssao_torch.camera import Camera
 from ssao_torch.conventions import look_at_view, perspective, pixel_centers_ndc
 from ssao_torch.gbuffer import GBuffer
