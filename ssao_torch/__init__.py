@@ -20,7 +20,9 @@ from .images import write_reference_outputs
 from .reference import ReferenceAO, make_tracer, reference_ao
 from .scenes import Scene, bundled_scenes, load_scene
 from .shading import BlinnPhongShading, PointLights, random_lights, render_shaded_frame, shade, tone_map
+from .settings import SSAOSettings
 from .ssao import SSAO, position_from_depth, ssao
+from .cache import cached_reference_ao
 
 __all__ = [
     # scene input
@@ -28,9 +30,9 @@ __all__ = [
     # rasterization
     "GBuffer", "Fragments", "rasterize", "rasterize_fragments", "interpolate", "Rasterizer",
     # SSAO
-    "ssao", "SSAO", "hemisphere_kernel", "sphere_kernel", "noise_tile", "position_from_depth",
+    "ssao", "SSAO", "SSAOSettings", "hemisphere_kernel", "sphere_kernel", "noise_tile", "position_from_depth",
     # ray-traced reference
-    "reference_ao", "ReferenceAO", "write_reference_outputs",
+    "reference_ao", "ReferenceAO", "make_tracer", "cached_reference_ao", "write_reference_outputs",
     # fitting
     "load_config", "ExperimentConfig", "run_fit", "FitResult",
     # blur
