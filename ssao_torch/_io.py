@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["check_stem", "path_under", "atomic_write", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["check_stem", "path_under", "atomic_write", "atomic_write_bytes", "atomic_write_text", "read_toml"]
 
 _STEM_MAX = 128
 _BAD_CHARS = re.compile(r"[/\\\x00-\x1f\x7f:]")
@@ -88,3 +88,18 @@ def atomic_write_bytes(path, data: bytes) -> Path:
 def atomic_write_text(path, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically (see :func:`atomic_write`)."""
     return atomic_write(path, lambda p: p.write_text(text, encoding="utf-8"))
+
+
+def read_toml(path, what: str) -> dict:
+    """Parse the TOML file ``path``; a non-UTF-8 or invalid file is a one-line ``ValueError``
+    starting with ``what`` (e.g. ``"config: configs/x.toml"``). TOML is data only: nothing in it
+    can execute code."""
+    import tomllib
+
+    with open(path, "rb") as fh:
+        try:
+            return tomllib.load(fh)
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{what}: not a UTF-8 text file (TOML expected): {e}") from e
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{what}: invalid TOML: {e}") from e

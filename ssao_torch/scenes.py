@@ -30,13 +30,12 @@ The bundled scenes live in ``ssao_torch/data/scenes`` (see ``ATTRIBUTION.md`` th
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from ._io import check_stem
+from ._io import check_stem, read_toml
 from .camera import Camera
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 
@@ -184,13 +183,7 @@ def load_scene(name_or_path, *, device=None) -> Scene:
     key = (str(path), path.stat().st_mtime_ns, str(device))  # an edited file is read again
     if key in _CACHE:
         return _CACHE[key]
-    with open(path, "rb") as fh:
-        try:
-            cfg = tomllib.load(fh)
-        except UnicodeDecodeError as e:
-            raise ValueError(f"scene file {path}: not a UTF-8 text file (TOML expected): {e}") from e
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"scene file {path}: invalid TOML: {e}") from e
+    cfg = read_toml(path, f"scene file {path}")
     where = f"scene file {path}"
     # the name goes into output file names: a stem, refused here rather than at every writer
     name = cfg.get("name", path.stem)

@@ -70,13 +70,12 @@ ValueError: config: [fit]: unknown key(s) ['optimiser']; expected [...]
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from types import MappingProxyType
 
 from .._checks import check_choice, check_int
-from .._io import check_stem
+from .._io import check_stem, read_toml
 from ..settings import LOOKUPS, SSAOSettings
 
 __all__ = [
@@ -483,11 +482,5 @@ def load_config(path_or_name) -> ExperimentConfig:
             what = "a folder" if p.is_dir() else "neither a file nor a bundled config"
             raise FileNotFoundError(f"config: {str(path_or_name)!r} is {what} (expected a TOML file or a "
                                     f"bundled config: {avail})")
-    with open(p, "rb") as fh:
-        try:
-            raw = tomllib.load(fh)
-        except UnicodeDecodeError as e:
-            raise ValueError(f"config: {p}: not a UTF-8 text file (TOML expected): {e}") from e
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"config: {p}: invalid TOML: {e}") from e
+    raw = read_toml(p, f"config: {p}")
     return config_from_dict(raw, base_dir=p.parent, source=str(p.resolve()), name=p.stem)
