@@ -8,6 +8,7 @@ Subcommands (each reads an experiment config, ``configs/*.toml``; ``--scene`` ov
 * ``fit``       fit radius / bias / power to the reference, write a run folder with a report
 * ``shade``     deferred shading with 128 random point lights, AO on the ambient term
 * ``figures``   the source report's figures on the bundled Sponza
+* ``evaluate``  a run's fitted constants on any scene: MAE / RMSE per view against the reference
 * ``export``    a run folder → self-contained GLSL shaders + C header (:mod:`ssao_torch.export`)
 * ``verify``    run an export on the real OpenGL driver against ``ssao()`` (exit 1 below threshold)
 * ``demo``      the whole pipeline on Sponza: G-buffer → SSAO → reference → fit → export → verify
@@ -173,9 +174,57 @@ def _ssao_images(cfg, scene, gb, presets):
     return imgs
 
 
+def _fitted_views(args, *, with_reference: bool):
+    """The scene's views (``--scene`` or the run's first scene) with the fitted parameters of
+    ``--params``: returns ``(cfg, scene, views, values, d)``; ``d`` is ``--distance`` or the run's
+    ``distance_over_scale`` × the scene's scale."""
+    import math
+
+    import torch
+
+    from .export import load_params
+    from .fit.config import config_from_dict
+    from .fit.dataset import ViewSet
+
+    params = load_params(args.params)
+    try:
+        cfg = config_from_dict(params["config"])
+        f = params["fitted"]
+        values = {"radius": f["radius_over_d"], "bias": f["bias_over_d"], "power": f["power"],
+                  "strength": f["strength"]}
+    except (KeyError, TypeError) as e:
+        raise ValueError(f"--params: {args.params}: not a params.json of ssao-torch fit ({e})") from None
+    args = argparse.Namespace(**{**vars(args), "config": None})
+    cfg = cfg.replace(data={"scenes": [{"scene": args.scene or cfg.data.scenes[0].scene}], "test_scenes": []})
+    w, h = getattr(args, "width", None), getattr(args, "height", None)
+    if w is not None or h is not None:
+        cfg = cfg.replace(data={"width": cfg.data.width if w is None else w, "height": cfg.data.height if h is None else h})
+    scene, gb = _scene_and_gbuffer(cfg, views=args.views)
+    d = cfg.reference.distance * scene.scale if args.distance is None else float(args.distance)
+    if not (math.isfinite(d) and d > 0):
+        raise ValueError(f"--distance: expected a finite number > 0 (world units), got {args.distance!r}")
+    if with_reference:
+        ref, err = _reference(cfg, scene, gb, distance=d)
+    else:
+        ref = torch.ones_like(gb.depth)
+        err = torch.zeros_like(gb.depth)
+    views = ViewSet(gbuffer=gb, reference=ref.to(gb.position.dtype), stderr=err.to(gb.position.dtype),
+                    distance=torch.full((gb.batch_size,), d, dtype=gb.position.dtype),
+                    scenes=(scene.name,) * gb.batch_size, views=tuple(_view_ids(args, gb.batch_size)))
+    return cfg, scene, views, values, d
+
+
 def cmd_ssao(args) -> list[Path]:
     from .images import save_png
 
+    if args.params is not None:  # the fitted constants of a run, on any scene (hard shader + the run's blur)
+        from .fit import evaluate_params
+
+        cfg, scene, views, values, d = _fitted_views(args, with_reference=False)
+        _, ao = evaluate_params(values, views, cfg)
+        out = _out_dir(args)
+        return [save_png(ao[b], path_under(out, f"{_stem(scene, f'view{v}', 'ssao', 'fitted')}.png"))
+                for b, v in enumerate(views.views)]
     cfg = _load_cfg(args)
     scene, gb = _scene_and_gbuffer(cfg, views=args.views)
     presets = list(RANGE_PRESETS) if args.preset == "all" else [args.preset]
@@ -187,11 +236,11 @@ def cmd_ssao(args) -> list[Path]:
     return written
 
 
-def _reference(cfg, scene, gb, spp=None):
+def _reference(cfg, scene, gb, spp=None, distance=None):
     from .cache import cached_reference_ao
 
     spp = cfg.reference.spp if spp is None else spp
-    d = cfg.reference.distance * scene.scale
+    d = cfg.reference.distance * scene.scale if distance is None else distance
     t0 = time.perf_counter()
     ao, err = cached_reference_ao(scene.mesh, gb, d, spp=spp, seed=cfg.reference.seed,
                                   cache_dir=cfg.reference.cache_dir or None, return_stderr=True)
@@ -213,6 +262,35 @@ def cmd_reference(args) -> list[Path]:
             "views": args.views}
     res = write_reference_outputs(ao, err, out, stem, metadata=meta, view_ids=_view_ids(args, ao.shape[0]))
     return [p for v in res.values() for p in (v if isinstance(v, list) else [v])]
+
+
+def cmd_evaluate(args) -> list[Path]:
+    """MAE / RMSE / mean error of a run's fitted constants against the (cached) reference, per view."""
+    import json
+
+    from ._io import atomic_write_text
+    from .fit import evaluate_params
+    from .fit.metrics import evaluate
+
+    cfg, scene, views, values, d = _fitted_views(args, with_reference=True)
+    _, ao = evaluate_params(values, views, cfg)
+    ref, m = views.reference.to(ao.dtype), views.mask
+    rows = []
+    for b, v in enumerate(views.views):
+        r = evaluate(ao[b:b + 1], ref[b:b + 1], m[b:b + 1])
+        rows.append({"scene": scene.name, "view": v, **r})
+    pooled = evaluate(ao, ref, m)
+    print(f"{'view':<28} {'MAE':>8} {'RMSE':>8} {'mean err':>9}")
+    for r in rows:
+        print(f"{scene.name + '_view' + str(r['view']):<28} {r['mae']:8.4f} {r['rmse']:8.4f} {r.get('mean_error', float('nan')):9.4f}")
+    print(f"{'all views':<28} {pooled['mae']:8.4f} {pooled['rmse']:8.4f} {pooled.get('mean_error', float('nan')):9.4f}"
+          f"   (d = {d:.6g}, {cfg.data.width}x{cfg.data.height}, hard shader, {cfg.ssao.eval_lookup} lookup)")
+    if args.out is None:
+        return []
+    doc = {"params": str(args.params), "scene": scene.name, "d": d, "width": cfg.data.width,
+           "height": cfg.data.height, "values": values, "views": rows, "all": pooled}
+    path = path_under(Path(args.out), f"{_stem(scene, 'evaluate')}.json")
+    return [atomic_write_text(path, json.dumps(doc, indent=2))]
 
 
 def _resume_hint(config, out) -> str:
@@ -361,8 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = add("gbuffer", cmd_gbuffer, "rasterize and write depth/normal/position PNGs")
     sp.add_argument("--out", default="out/gbuffer")
-    sp = add("ssao", cmd_ssao, "write SSAO PNGs at the range presets")
+    sp = add("ssao", cmd_ssao, "write SSAO PNGs at the range presets, or with a run's fitted constants")
     sp.add_argument("--out", default="out/ssao")
+    sp.add_argument("--params", help="RUN_DIR or RUN_DIR/params.json: render the fitted constants instead of the presets")
+    sp.add_argument("--distance", type=float, help="with --params: d in world units (default: the run's d/scale × the scene's scale)")
     sp.add_argument("--preset", choices=[*RANGE_PRESETS, "all"], default="all")
     sp = add("reference", cmd_reference, "ray-trace the reference AO (PNG + npz)")
     sp.add_argument("--out", default="out/reference")
@@ -372,6 +452,11 @@ def build_parser() -> argparse.ArgumentParser:
     g = sp.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     g.add_argument("--overwrite", action="store_true", help="replace the run folder's previous results")
+    sp = add("evaluate", cmd_evaluate, "MAE/RMSE of a run's fitted constants against the reference, per view",
+             scene=True)
+    sp.add_argument("--params", required=True, help="RUN_DIR or RUN_DIR/params.json")
+    sp.add_argument("--distance", type=float, help="d in world units (default: the run's d/scale × the scene's scale)")
+    sp.add_argument("--out", help="folder for <scene>_evaluate.json (default: print only)")
     sp = add("shade", cmd_shade, "deferred shading with random point lights")
     sp.add_argument("--out", default="out/shade")
     sp.add_argument("--lights", type=positive_int, default=128)

@@ -397,3 +397,27 @@ def test_export_without_params_is_one_line(tmp_path, capsys):
     assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err.strip()
     assert "params.json" in err and "\n" not in err
+
+
+def test_fitted_constants_on_any_scene_ssao_and_evaluate(tmp_path, capsys):
+    """`ssao --params` renders a run's fitted constants on another scene; `evaluate --params`
+    prints MAE/RMSE per view against the reference and writes the same numbers as JSON."""
+    run = _tiny_run(tmp_path)
+    capsys.readouterr()
+    assert main(["ssao", "--params", str(run), "--scene", "bunny", "--views", "0", "--width", "32", "--height", "24",
+                 "--out", str(tmp_path / "ao")]) == 0
+    png = tmp_path / "ao" / "bunny_view0_ssao_fitted.png"
+    assert png.is_file()
+    assert main(["evaluate", "--params", str(run / "params.json"), "--scene", "cornell_box", "--views", "0", "1",
+                 "--width", "32", "--height", "24", "--out", str(tmp_path / "ev")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert any(l.startswith("cornell_box_view0") for l in out) and any(l.startswith("all views") for l in out)
+    doc = json.loads((tmp_path / "ev" / "cornell_box_evaluate.json").read_text())
+    assert [r["view"] for r in doc["views"]] == [0, 1]
+    assert 0 < doc["all"]["mae"] < 1 and doc["all"]["rmse"] >= doc["all"]["mae"]
+    # the run's own fitted test-view MAE is what `evaluate` reports on the same view/size/d
+    info = json.loads((run / "params.json").read_text())
+    assert doc["views"][1]["mae"] == pytest.approx(info["metrics"]["fitted"]["test"]["mae"], rel=1e-5)
+    # bad input: one line, exit 2
+    assert main(["evaluate", "--params", str(tmp_path / "nope"), "--scene", "cornell_box"]) == 2
+    assert main(["evaluate", "--params", str(run), "--scene", "cornell_box", "--distance", "-1"]) == 2
