@@ -9,16 +9,9 @@
 * ``--device cuda`` runs the device-parametrised tests on CUDA (default: ``cpu``).
 """
 import os
-import tempfile
 
 import pytest
-
-# set before torch is imported anywhere in this process: inductor reads it when it first compiles
-_CACHE_ROOT = tempfile.mkdtemp(prefix=f"ssao_torch_compile_{os.environ.get('ATEN_CPU_CAPABILITY', 'best')}_")
-os.environ["TORCHINDUCTOR_CACHE_DIR"] = os.path.join(_CACHE_ROOT, "inductor")
-os.environ["TRITON_CACHE_DIR"] = os.path.join(_CACHE_ROOT, "triton")
-
-import torch  # noqa: E402
+import torch
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
@@ -30,7 +23,8 @@ def pytest_addoption(parser):
 
 @pytest.fixture(scope="session", autouse=True)
 def _hermetic_compile_cache(tmp_path_factory):
-    """Move the compile caches under pytest's temporary directory for this session."""
+    """Point the compile caches at pytest's temporary directory for this session (inductor reads
+    the variables when it compiles, i.e. inside tests, after this fixture has run)."""
     d = tmp_path_factory.mktemp("compile_cache")
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(d / "inductor")
     os.environ["TRITON_CACHE_DIR"] = str(d / "triton")
