@@ -194,7 +194,6 @@ def _fitted_views(args, *, with_reference: bool):
                   "strength": f["strength"]}
     except (KeyError, TypeError) as e:
         raise ValueError(f"--params: {args.params}: not a params.json of ssao-torch fit ({e})") from None
-    args = argparse.Namespace(**{**vars(args), "config": None})
     cfg = cfg.replace(data={"scenes": [{"scene": args.scene or cfg.data.scenes[0].scene}], "test_scenes": []})
     w, h = getattr(args, "width", None), getattr(args, "height", None)
     if w is not None or h is not None:
