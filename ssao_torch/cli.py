@@ -216,7 +216,7 @@ def _fitted_views(args, *, with_reference: bool):
 def cmd_ssao(args) -> list[Path]:
     from .images import save_png
 
-    if args.params is not None:  # the fitted constants of a run, on any scene (hard shader + the run's blur)
+    if getattr(args, "params", None) is not None:  # the fitted constants of a run, on any scene (hard shader + the run's blur)
         from .fit import evaluate_params
 
         cfg, scene, views, values, d = _fitted_views(args, with_reference=False)
@@ -398,7 +398,8 @@ def cmd_demo(args) -> list[Path]:
     out = _out_dir(args)
     W, H = DEMO_IMAGE_SIZE
     ns = argparse.Namespace(config=args.config, scene=None, width=W, height=H, views=[0],
-                            out=path_under(out, "gbuffer"), preset="all", spp=None, resume=False, lights=128, seed=0)
+                            out=path_under(out, "gbuffer"), preset="all", spp=None, resume=False, lights=128, seed=0,
+                            params=None, distance=None)
     written = cmd_gbuffer(ns)
     ns.out = path_under(out, "ssao")
     written += cmd_ssao(ns)

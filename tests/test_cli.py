@@ -421,3 +421,23 @@ def test_fitted_constants_on_any_scene_ssao_and_evaluate(tmp_path, capsys):
     # bad input: one line, exit 2
     assert main(["evaluate", "--params", str(tmp_path / "nope"), "--scene", "cornell_box"]) == 2
     assert main(["evaluate", "--params", str(run), "--scene", "cornell_box", "--distance", "-1"]) == 2
+
+
+def test_demo_runs_end_to_end_and_exports_a_verified_shader(tmp_path, monkeypatch, capsys):
+    """`ssao-torch demo` (what `make demo` runs) at a tiny size: every stage, then the export of its
+    fitted shader and the check on the real driver, each reporting one line."""
+    monkeypatch.setattr(cli, "DEMO_IMAGE_SIZE", (32, 24))
+    cfg = tmp_path / "tiny_demo.toml"
+    cfg.write_text(
+        'name = "tiny_demo"\n[data]\nwidth = 32\nheight = 24\n'
+        '[[data.scenes]]\nscene = "cornell_box"\ntrain_views = [0]\ntest_views = [1]\n'
+        f'[reference]\ndistance = 0.1\nspp = 8\ncache_dir = "{tmp_path / "cache"}"\n'
+        '[ssao]\nsamples = 8\n[fit]\noptimizer = "adam"\nsteps = 3\n')
+    out = tmp_path / "demo"
+    assert main(["demo", "--config", str(cfg), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "exported from run 'tiny_demo'" in printed
+    assert "verify PASSED" in printed
+    for sub in ("gbuffer", "ssao", "reference", "fit", "compare", "shade", "export"):
+        assert (out / sub).is_dir(), sub
+    assert (out / "export" / "ssao.frag").is_file() and (out / "fit" / "params.json").is_file()
