@@ -329,10 +329,21 @@ def _check_shade_inputs(position, normal, ao, lights, albedo, mask, ambient, siz
     return B, H, W, mask, amb
 
 
+def _rgb_arg(value, name: str, like) -> torch.Tensor:
+    """A float, a length-3 sequence or a ``()``/``(3,)`` tensor → a tensor on ``like`` (TypeError
+    naming ``name`` for anything else: None, str, ...)."""
+    ok = isinstance(value, (int, float, torch.Tensor)) and not isinstance(value, bool)
+    ok = ok or (isinstance(value, (list, tuple)) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                        for v in value))
+    if not ok:
+        raise TypeError(f"{name}: expected a float or (3,) RGB, got {type(value).__name__}")
+    return torch.as_tensor(value, dtype=like.dtype, device=like.device)
+
+
 def _material(albedo, default_albedo, B, H, W, like) -> torch.Tensor:
     if albedo is not None:
         return albedo
-    a = torch.as_tensor(default_albedo, dtype=like.dtype, device=like.device)
+    a = _rgb_arg(default_albedo, "default_albedo", like)
     if a.dim() == 0:
         a = a.expand(3)
     if tuple(a.shape) != (3,) or not bool(torch.isfinite(a).all()) or bool((a < 0).any()):
@@ -341,7 +352,7 @@ def _material(albedo, default_albedo, B, H, W, like) -> torch.Tensor:
 
 
 def _background(background, like) -> torch.Tensor:
-    bg = torch.as_tensor(background, dtype=like.dtype, device=like.device)
+    bg = _rgb_arg(background, "background", like)
     if bg.dim() == 0:
         bg = bg.expand(3)
     if tuple(bg.shape) != (3,) or not bool(torch.isfinite(bg).all()):
@@ -534,11 +545,16 @@ def tone_map(hdr: torch.Tensor, method: str = "aces", exposure: float = 1.0) -> 
     """
     check_tensor(hdr, "hdr")
     check_choice(method, "method", ("aces", "reinhard", "clamp"))
+    if isinstance(exposure, bool) or not isinstance(exposure, (int, float, torch.Tensor)):
+        raise TypeError(f"exposure: expected a float > 0, got {type(exposure).__name__}")
     if isinstance(exposure, torch.Tensor) and exposure.numel() != 1:
         raise ValueError(f"exposure: expected a scalar, got a tensor of shape {tuple(exposure.shape)}")
     check_positive(exposure, "exposure")
     x = (hdr * exposure).clamp_min(0.0)
     if method == "aces":
+        # the fit reaches 1 at x ≈ 7.24 and is clamped there, so capping x at 64 changes no value
+        # or gradient and keeps x² finite for huge inputs (and in float16)
+        x = x.clamp_max(64.0)
         return (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0.0, 1.0)
     if method == "reinhard":
         return x / (1.0 + x)

@@ -476,3 +476,27 @@ def test_hostile_shading_arguments_and_background_nan_gradients():
     out = shade(pos, n, a, _lights(3), albedo=alb, mask=mask, ao_blur="4tap")
     out.sum().backward()
     assert bool(torch.isfinite(out).all()) and bool(torch.isfinite(a.grad).all()) and bool(torch.isfinite(alb.grad).all())
+
+
+def test_tone_map_aces_is_finite_for_huge_inputs_and_names_bad_exposure():
+    """Fuzz findings: ACES was inf/inf = NaN for inputs ≥ ~1e19 (float32) and a str exposure gave an
+    unnamed error. Capping x at 64 (the fit is clamped to 1 from x ≈ 7.24 on) changes no value."""
+    x = torch.tensor([0.0, 0.5, 7.0, 7.3, 100.0, 1e30, float("inf")])
+    y = tone_map(x, "aces")
+    assert torch.isfinite(y).all() and float(y[-3:].min()) == 1.0
+    ref = x[:4] * (2.51 * x[:4] + 0.03) / (x[:4] * (2.43 * x[:4] + 0.59) + 0.14)
+    assert torch.equal(y[:4], ref.clamp(0, 1))
+    assert torch.isfinite(tone_map(torch.full((4,), 6e4, dtype=torch.float16), "aces")).all()
+    with pytest.raises(TypeError, match="exposure"):
+        tone_map(x, "aces", exposure="0.5")
+
+
+@pytest.mark.parametrize("kw", [{"background": "red"}, {"background": None}, {"default_albedo": "red"}])
+def test_shade_names_bad_colour_arguments(kw):
+    pos = torch.zeros(1, 3, 2, 2)
+    pos[:, 2] = -2.0
+    nrm = torch.zeros(1, 3, 2, 2)
+    nrm[:, 2] = 1.0
+    lights = PointLights(torch.tensor([[0.0, 0.0, 0.0]]), torch.ones(1, 3), torch.ones(1), torch.tensor([5.0]))
+    with pytest.raises(TypeError, match=next(iter(kw))):
+        shade(pos, nrm, None, lights, **kw)
