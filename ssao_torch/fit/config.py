@@ -130,6 +130,8 @@ class DataConfig:
     test_scenes: tuple[str, ...] = ()
     width: int = 128
     height: int = 96
+    #: views per batch when the fitter streams views from the reference cache (0: all views at once)
+    batch_views: int = 0
 
 
 @dataclass(frozen=True)
@@ -337,7 +339,7 @@ def _scene_ref(v, key: str, base_dir: Path | None) -> str:
 
 
 _TOP = frozenset({"name", "seed", "data", "reference", "ssao", "fit"})
-_DATA = frozenset({"scenes", "test_scenes", "width", "height"})
+_DATA = frozenset({"scenes", "test_scenes", "width", "height", "batch_views"})
 _SCENE = frozenset({"scene", "train_views", "test_views"})
 _REF = frozenset({"distance", "spp", "seed", "cache_dir"})
 _SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup"})
@@ -401,7 +403,8 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     if len(set(names)) != len(names):
         raise ValueError(f"config: data: a scene is listed twice across scenes/test_scenes: {names}")
     data = DataConfig(tuple(scenes), test_scenes, _int(dd.get("width", 128), "data.width", lo=4, below=SIZE_BELOW),
-                      _int(dd.get("height", 96), "data.height", lo=4, below=SIZE_BELOW))
+                      _int(dd.get("height", 96), "data.height", lo=4, below=SIZE_BELOW),
+                      _int(dd.get("batch_views", 0), "data.batch_views", lo=0, below=1 << 20))
 
     # [reference]
     rd = d.get("reference", {})
