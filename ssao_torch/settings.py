@@ -34,9 +34,10 @@ from dataclasses import dataclass, field
 import torch
 
 from ._checks import check_choice, check_shape
-from .kernel import KERNEL_SHAPES, MAX_SAMPLES, _check_samples, _check_seed
+from .kernel import KERNEL_PATTERNS, KERNEL_SHAPES, MAX_SAMPLES, _check_samples, _check_seed
 
-__all__ = ["SSAOSettings", "RANGE_CHECKS", "LOOKUPS", "KERNEL_SHAPES", "MAX_SAMPLES", "SETTINGS_FORMAT"]
+__all__ = ["SSAOSettings", "RANGE_CHECKS", "LOOKUPS", "KERNEL_SHAPES", "KERNEL_PATTERNS", "MAX_SAMPLES",
+           "SETTINGS_FORMAT"]
 
 #: ``range_check``: ``"none"`` (no range check), ``"hard"`` (LearnOpenGL/the report's version 1:
 #: ``|p.z − z_s| < radius``), ``"smooth"`` (LearnOpenGL's ``smoothstep(0, 1, radius / |p.z − z_s|)``)
@@ -102,6 +103,34 @@ def _check_kernel(kernel) -> int:
     return int(n)
 
 
+def _opaque(t: torch.Tensor) -> bool:
+    """True while compiling or for a ``torch.func``-wrapped tensor: its values cannot be read."""
+    if torch.compiler.is_compiling():
+        return True
+    return bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
+
+
+def _check_weights(weights, samples: int) -> torch.Tensor:
+    """Per-sample weights: a real ``(S,)`` floating tensor matching the kernel's ``S``, finite,
+    ``>= 0`` and not all zero (the values are not read for a traced / ``torch.func``-wrapped tensor)."""
+    if not isinstance(weights, torch.Tensor):
+        raise TypeError(f"weights: expected a tensor of shape ({samples},) or None, got {type(weights).__name__}")
+    if weights.is_complex() or not weights.is_floating_point():
+        raise TypeError(f"weights: expected a real floating-point tensor, got dtype {weights.dtype}")
+    if tuple(weights.shape) != (samples,):
+        raise ValueError(f"weights: expected shape ({samples},) (one weight per kernel sample, S = {samples}), got "
+                         f"{tuple(weights.shape)}")
+    if not _opaque(weights):
+        w = weights.detach()
+        if not bool(torch.isfinite(w).all()):
+            raise ValueError(f"weights: expected finite values, got {int((~torch.isfinite(w)).sum())} non-finite entries")
+        if bool((w < 0).any()):
+            raise ValueError(f"weights: expected values >= 0, got min {float(w.min())}")
+        if not bool((w > 0).any()):
+            raise ValueError("weights: expected at least one weight > 0, got all zero")
+    return weights
+
+
 @dataclass(frozen=True, eq=False)
 class SSAOSettings:
     """Every setting of the classic (LearnOpenGL / Chapman) hemisphere SSAO estimator.
@@ -139,6 +168,15 @@ class SSAOSettings:
             positions); ``"nearest"`` is the shipped shader.
         tau: relaxation temperature of the hard steps, relative to ``radius``, ``>= 0``; 0 is the
             exact shader. Default 0. Not differentiated (a one-element tensor is read as a float).
+        kernel_pattern: how the kernel is generated when ``kernel`` is ``None``, one of
+            :data:`~ssao_torch.kernel.KERNEL_PATTERNS`: ``"random"`` (LearnOpenGL's draw from
+            ``kernel_seed``), or the deterministic ``"fibonacci"``, ``"fibonacci_cosine"``,
+            ``"hammersley"`` (low-discrepancy directions, Chapman's length ramp; see
+            :func:`~ssao_torch.kernel.make_kernel`). Default ``"random"``. The noise tile comes from
+            ``kernel_seed`` for every pattern.
+        weights: per-sample weights ``(S,)``, finite, ``>= 0``, not all zero, or ``None`` (all
+            equal): ``AO = (1 − Σ_k w_k occ_k / Σ_k w_k)^power``. Default ``None`` (today's
+            estimator). Dimensionless; their scale does not matter (only ``w / Σw``).
     """
 
     radius: float | torch.Tensor = 0.5
@@ -153,6 +191,8 @@ class SSAOSettings:
     range_check: str = "smooth"
     lookup: str = "bilinear"
     tau: float = 0.0
+    kernel_pattern: str = "random"
+    weights: torch.Tensor | None = field(default=None, repr=False)
 
     def __post_init__(self):
         for name, rule in _SCALARS.items():
@@ -169,13 +209,23 @@ class SSAOSettings:
         object.__setattr__(self, "tau", _check_tau(self.tau))
         if self.noise is not None:
             check_shape(self.noise, "noise", (4, 4, 3), floating=True)
+        check_choice(self.kernel_pattern, "kernel_pattern", KERNEL_PATTERNS)
+        if self.weights is not None:
+            _check_weights(self.weights, self.samples)
 
     # -------------------------------------------------------------------------------- variants
     def replace(self, **changes) -> "SSAOSettings":
-        """A copy with ``changes`` applied (re-validated). Setting ``samples``/``kernel_shape``
-        drops an explicit ``kernel`` unless one is given too."""
-        if ("samples" in changes or "kernel_shape" in changes) and "kernel" not in changes:
+        """A copy with ``changes`` applied (re-validated). Setting ``samples``/``kernel_shape``/
+        ``kernel_pattern`` drops an explicit ``kernel`` unless one is given too; a change of the
+        sample count (``samples``, or a ``kernel`` of another ``S``) drops ``weights`` unless
+        they are given too."""
+        if any(k in changes for k in ("samples", "kernel_shape", "kernel_pattern")) and "kernel" not in changes:
             changes["kernel"] = None
+        if "weights" not in changes and self.weights is not None:
+            k = changes.get("kernel", self.kernel)
+            n = k.shape[0] if isinstance(k, torch.Tensor) and k.dim() == 2 else changes.get("samples", self.samples)
+            if n != self.samples:
+                changes["weights"] = None
         return dataclasses.replace(self, **changes)
 
     @classmethod
@@ -192,13 +242,18 @@ class SSAOSettings:
     # -------------------------------------------------------------------------------- tensors
     def kernel_tensor(self, *, dtype=torch.float32, device=None) -> torch.Tensor:
         """The ``(S, 3)`` kernel: ``kernel`` if given, else generated (in float64, then cast, so
-        every dtype sees the same offsets) from ``samples``/``kernel_shape``/``kernel_seed``."""
+        every dtype sees the same offsets) from ``samples``/``kernel_shape``/``kernel_seed``/
+        ``kernel_pattern``."""
         if self.kernel is not None:
             return self.kernel.to(dtype=dtype, device=device)
         from .kernel import make_kernel
 
-        return make_kernel(self.samples, self.kernel_seed, self.kernel_shape, dtype=torch.float64).to(
-            dtype=dtype, device=device)
+        return make_kernel(self.samples, self.kernel_seed, self.kernel_shape, dtype=torch.float64,
+                           pattern=self.kernel_pattern).to(dtype=dtype, device=device)
+
+    def weights_tensor(self, *, dtype=torch.float32, device=None) -> torch.Tensor | None:
+        """The ``(S,)`` per-sample weights as given (cast), or ``None`` (all equal)."""
+        return None if self.weights is None else self.weights.to(dtype=dtype, device=device)
 
     def noise_tensor(self, *, dtype=torch.float32, device=None) -> torch.Tensor:
         """The ``(4, 4, 3)`` rotation tile: ``noise`` if given, else generated from ``kernel_seed``."""
@@ -211,7 +266,8 @@ class SSAOSettings:
     # -------------------------------------------------------------------------------- plain data
     def to_dict(self, *, include_tensors: bool = True) -> dict:
         """JSON-serialisable dict (``"format"`` = :data:`SETTINGS_FORMAT`). Tensor scalars become
-        floats (a ``(B,)`` tensor a list); ``kernel``/``noise`` nested lists (or ``None``)."""
+        floats (a ``(B,)`` tensor a list); ``kernel``/``noise``/``weights`` nested lists (or ``None``;
+        left out with ``include_tensors=False``)."""
 
         def plain(v):
             if isinstance(v, torch.Tensor):
@@ -221,7 +277,7 @@ class SSAOSettings:
         d = {"format": SETTINGS_FORMAT, "estimator": "ssao"}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.name in ("kernel", "noise") and not include_tensors:
+            if f.name in ("kernel", "noise", "weights") and not include_tensors:
                 continue
             d[f.name] = plain(v)
         return d
@@ -240,7 +296,7 @@ class SSAOSettings:
         unknown = set(kw) - names
         if unknown:
             raise ValueError(f"settings: unknown key(s) {sorted(unknown)}; expected {sorted(names)}")
-        for k in ("kernel", "noise"):
+        for k in ("kernel", "noise", "weights"):
             if kw.get(k) is not None:
                 kw[k] = torch.tensor(kw[k], dtype=torch.float64)
         for k in _SCALARS:
