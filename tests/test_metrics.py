@@ -4,6 +4,7 @@ import math
 import pytest
 import torch
 
+from ssao_torch.fit import metrics
 from ssao_torch.fit.metrics import evaluate, image_loss, mae, masked_mean, mse, per_view_mae, rmse, ssim_loss
 
 
@@ -132,3 +133,55 @@ def test_rmse_gradient_is_finite_at_zero_error():
     p2 = (t + 0.1).requires_grad_()
     rmse(p2, t, m).backward()
     torch.testing.assert_close(p2.grad, torch.full_like(t, 1 / 20))  # d sqrt(mean(e²)) / dp = e / (N · rmse)
+
+
+# ---------------------------------------------------------------- overflow (fuzz findings)
+def test_masked_mean_refuses_inf_on_covered_pixels_only():
+    x = torch.ones(1, 1, 4, 4)
+    mask = torch.ones(1, 1, 4, 4, dtype=torch.bool)
+    x[0, 0, 0, 0] = math.inf
+    with pytest.raises(ValueError, match=r"^x: .*1 non-finite"):
+        metrics.masked_mean(x, mask)
+    mask[0, 0, 0, 0] = False
+    assert float(metrics.masked_mean(x, mask)) == 1.0
+
+
+def test_half_mean_over_many_pixels_does_not_overflow():
+    # 2^17 ones: a float16 sum is inf (max 65504); the accumulation is float64
+    x = torch.ones(1, 1, 256, 512, dtype=torch.float16)
+    mask = torch.ones(1, 1, 256, 512, dtype=torch.bool)
+    out = metrics.masked_mean(x, mask)
+    assert out.dtype == torch.float16 and float(out) == 1.0
+    assert float(metrics.mae(x * 0.5, x, mask)) == 0.5
+
+
+@pytest.mark.parametrize("fn", ["mse", "rmse", "mae", "ssim_loss"])
+def test_overflowing_metric_raises_naming_the_inputs(fn):
+    pred = torch.full((1, 1, 8, 8), 1e30)
+    target = torch.zeros(1, 1, 8, 8)
+    mask = torch.ones(1, 1, 8, 8, dtype=torch.bool)
+    f = getattr(metrics, fn)
+    if fn == "mae":   # 1e30 fits float32: a finite, exact answer
+        assert float(f(pred, target, mask)) == pytest.approx(1e30, rel=1e-6)
+        return
+    if fn == "ssim_loss":  # computed in float64: finite and in [0, 1]
+        v = float(f(pred, target, mask))
+        assert 0.0 <= v <= 1.0
+        with pytest.raises(ValueError, match=r"pred/target: .*too large"):   # 1e200² overflows float64
+            f(pred.double() * 1e170, target.double(), mask)
+        return
+    if fn == "rmse":  # the MSE (1e60) would overflow float32, the RMSE does not
+        assert float(f(pred, target, mask)) == pytest.approx(1e30, rel=1e-6)
+        return
+    with pytest.raises(ValueError, match=r"pred/target: .*too large"):
+        f(pred, target, mask)
+
+
+def test_large_values_keep_finite_gradients():
+    pred = torch.full((1, 1, 4, 4), 1e18, requires_grad=True)
+    target = torch.zeros(1, 1, 4, 4)
+    mask = torch.ones(1, 1, 4, 4, dtype=torch.bool)
+    loss = metrics.mse(pred, target, mask)   # 1e36 < 3.4e38
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(pred.grad).all()
+    assert float(pred.grad[0, 0, 0, 0]) == pytest.approx(2e18 / 16, rel=1e-6)

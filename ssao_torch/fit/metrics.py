@@ -20,6 +20,7 @@ NaN/inf on a covered pixel raises ``ValueError`` rather than leaking into the me
 """
 from __future__ import annotations
 
+import math
 from types import MappingProxyType
 
 import torch
@@ -48,39 +49,72 @@ def _check(pred, target, mask) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
     return torch.where(mask, pred, zero), torch.where(mask, target, zero), mask
 
 
+def _acc(dtype: torch.dtype) -> torch.dtype:
+    """The accumulation dtype of the metrics: float64 (a loss is one reduction per step, cheap
+    next to the SSAO that produced it; float16/float32 sums and squares overflow long before the
+    values stop being meaningful)."""
+    return torch.float64
+
+
+def _fits(value: torch.Tensor, dtype: torch.dtype, names: str) -> torch.Tensor:
+    """``value`` (0-d, accumulation dtype) cast back to ``dtype``; a value that is not finite or
+    does not fit ``dtype`` raises ValueError naming ``names`` (one host sync)."""
+    v = float(value.detach())
+    if not abs(v) <= torch.finfo(dtype).max:
+        raise ValueError(f"{names}: expected values whose metric is finite in {dtype} (|values| of order 1, AO in "
+                         f"[0, 1]); got a metric of {v:.3g}: the inputs are too large (pass float64 tensors, or "
+                         f"rescale)")
+    return value.to(dtype)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean over ``mask`` (broadcast to ``x``), accumulated in float64, no checks."""
+    m = mask.expand_as(x)
+    xa = torch.where(m, x.to(_acc(x.dtype)), torch.zeros((), dtype=_acc(x.dtype), device=x.device))
+    return xa.sum() / m.sum()
+
+
 def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of ``x`` ``(B, C, H, W)`` over the pixels where ``mask`` ``(B, 1, H, W)`` is True.
 
     Non-covered entries are zeroed with ``torch.where`` first, so a NaN there cannot leak into
-    the value or the gradient. Returns a 0-d tensor.
+    the value or the gradient; a NaN/inf on a covered entry raises ``ValueError``. Accumulated in
+    float64, returned as a 0-d tensor of ``x``'s dtype (differentiable).
     """
-    check_shape(x, "x", ("B", "C", "H", "W"))
+    check_shape(x, "x", ("B", "C", "H", "W"), floating=True)
     check_mask(mask, (x.shape[0], x.shape[2], x.shape[3]), x)
     m = mask.expand_as(x)
-    n = m.sum()
-    if int(n) == 0:
+    n, bad = (int(v) for v in torch.stack((m.sum(), (~torch.isfinite(x.detach()) & m).sum())).tolist())
+    if n == 0:
         raise ValueError("mask: expected at least one covered pixel, got none")
-    return torch.where(m, x, torch.zeros((), dtype=x.dtype, device=x.device)).sum() / n
+    if bad:
+        raise ValueError(f"x: expected finite values on covered pixels, got {bad} non-finite")
+    return _fits(_masked_mean(x, mask), x.dtype, "x")
 
 
 def mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean squared error over covered pixels. Shapes ``(B, 1, H, W)``; returns a 0-d tensor."""
     pred, target, mask = _check(pred, target, mask)
-    return masked_mean((pred - target) ** 2, mask)
+    a = _acc(pred.dtype)
+    return _fits(_masked_mean((pred.to(a) - target.to(a)) ** 2, mask), pred.dtype, "pred/target")
 
 
 def mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean absolute error over covered pixels. Shapes ``(B, 1, H, W)``; returns a 0-d tensor."""
     pred, target, mask = _check(pred, target, mask)
-    return masked_mean((pred - target).abs(), mask)
+    a = _acc(pred.dtype)
+    return _fits(_masked_mean((pred.to(a) - target.to(a)).abs(), mask), pred.dtype, "pred/target")
 
 
 def rmse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Root mean squared error over covered pixels (``sqrt(mse)``); returns a 0-d tensor.
     ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool. At ``pred ==
     target`` (rmse 0, where ``sqrt`` has no derivative) the gradient is 0, not NaN."""
-    m = mse(pred, target, mask)
-    return torch.where(m > 0, m.clamp_min(torch.finfo(m.dtype).tiny).sqrt(), m * 0)
+    pred, target, mask = _check(pred, target, mask)
+    a = _acc(pred.dtype)
+    m = _masked_mean((pred.to(a) - target.to(a)) ** 2, mask)
+    r = torch.where(m > 0, m.clamp_min(torch.finfo(a).tiny).sqrt(), m * 0)
+    return _fits(r, pred.dtype, "pred/target")
 
 
 def ssim_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, window_size: int = 7) -> torch.Tensor:
@@ -96,8 +130,8 @@ def ssim_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, *, w
     one = torch.ones((), dtype=pred.dtype, device=pred.device)
     p = torch.where(mask, pred, one)
     t = torch.where(mask, target, one)
-    s = kornia.metrics.ssim(p, t, window_size, max_val=1.0)
-    return masked_mean((1.0 - s) * 0.5, mask)
+    s = kornia.metrics.ssim(p.to(_acc(p.dtype)), t.to(_acc(p.dtype)), window_size, max_val=1.0)
+    return _fits(_masked_mean((1.0 - s) * 0.5, mask), pred.dtype, "pred/target")
 
 
 _LOSSES = MappingProxyType({"l2": mse, "l1": mae, "ssim": ssim_loss})
@@ -116,9 +150,13 @@ def evaluate(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> di
     ``"pixels"`` (int, their count); ``mean_error = mean(pred − target)`` (positive: the estimate is
     too bright, i.e. under-occludes). ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
     pred, target, mask = _check(pred, target, mask)
-    e = (pred - target).double()
-    return {"mae": float(masked_mean(e.abs(), mask)), "rmse": float(masked_mean(e * e, mask).sqrt()),
-            "mean_error": float(masked_mean(e, mask)), "pixels": int(mask.sum())}
+    e = pred.double() - target.double()
+    out = {"mae": float(_masked_mean(e.abs(), mask)), "rmse": float(_masked_mean(e * e, mask).sqrt()),
+           "mean_error": float(_masked_mean(e, mask)), "pixels": int(mask.sum())}
+    bad = [k for k in ("mae", "rmse", "mean_error") if not math.isfinite(out[k])]
+    if bad:
+        raise ValueError(f"pred/target: expected values whose metrics are finite, got {bad} overflowing float64")
+    return out
 
 
 @torch.no_grad()
@@ -126,6 +164,10 @@ def per_view_mae(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -
     """MAE of each view separately (``B`` floats; NaN-free: a view with no coverage gives 0.0).
     ``pred``, ``target``: ``(B, 1, H, W)`` float; ``mask``: ``(B, 1, H, W)`` bool."""
     pred, target, mask = _check(pred, target, mask)
-    e = torch.where(mask, (pred - target).abs(), torch.zeros((), dtype=pred.dtype, device=pred.device))
+    e = torch.where(mask, (pred.double() - target.double()).abs(), torch.zeros((), dtype=torch.float64,
+                                                                                 device=pred.device))
     n = mask.flatten(1).sum(1).clamp_min(1)
-    return (e.flatten(1).sum(1) / n).double().tolist()
+    out = (e.flatten(1).sum(1) / n).tolist()
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError("pred/target: expected values whose per-view MAE is finite, got an overflow in float64")
+    return out
