@@ -188,3 +188,49 @@ def test_bundled_config_names_cannot_leave_the_configs_folder(tmp_path, monkeypa
             load_config(name)
     with pytest.raises(FileNotFoundError, match="is a folder"):
         load_config(tmp_path)
+
+
+# ----------------------------------------------------------------------------------------------
+# kernel patterns and the learned kernel / weights (issue 12)
+
+@pytest.mark.parametrize("pattern", ["random", "fibonacci", "fibonacci_cosine", "hammersley"])
+def test_kernel_pattern_key(pattern):
+    import torch
+
+    from ssao_torch.kernel import make_kernel
+
+    cfg = config_from_dict(_minimal(ssao={"kernel_pattern": pattern, "samples": 16}))
+    assert cfg.ssao.kernel_pattern == pattern and cfg.ssao.settings.kernel_pattern == pattern
+    assert cfg.to_dict()["ssao"]["kernel_pattern"] == pattern
+    assert config_from_dict(cfg.to_dict()).to_dict() == cfg.to_dict()
+    k = cfg.ssao.settings.kernel_tensor(dtype=torch.float64)
+    assert torch.equal(k, make_kernel(16, 0, "hemisphere", pattern=pattern, dtype=torch.float64))
+
+
+def test_kernel_pattern_default_and_bad_value():
+    assert config_from_dict(_minimal()).ssao.kernel_pattern == "random"
+    with pytest.raises(ValueError, match=r"ssao\.kernel_pattern"):
+        config_from_dict(_minimal(ssao={"kernel_pattern": "sobol"}))
+
+
+def test_tensor_params_accepted_in_canonical_order():
+    cfg = config_from_dict(_minimal(fit={"params": ["weights", "power", "kernel", "radius"]}))
+    assert cfg.fit.params == ("radius", "power", "kernel", "weights")
+    cfg = config_from_dict(_minimal(fit={"optimizer": "lbfgs", "params": ["kernel"]}))
+    assert cfg.fit.params == ("kernel",)
+
+
+@pytest.mark.parametrize("opt", ["levenberg_marquardt", "gauss_newton", "bfgs"])
+@pytest.mark.parametrize("tensor", ["kernel", "weights"])
+def test_tensor_params_refused_with_the_solvers(opt, tensor):
+    with pytest.raises(ValueError, match=r"^config: fit\.params: .*" + tensor):
+        config_from_dict(_minimal(fit={"optimizer": opt, "params": ["radius", tensor]}))
+    # and the scalars alone are fine with the same solver
+    config_from_dict(_minimal(fit={"optimizer": opt, "params": ["radius"]}))
+
+
+def test_tensor_params_refuse_init_grid_and_init():
+    with pytest.raises(ValueError, match=r"fit\.init_grid"):
+        config_from_dict(_minimal(fit={"params": ["radius", "kernel"], "init_grid": True}))
+    with pytest.raises(ValueError, match=r"\[fit\.init\]: unknown key\(s\) \['kernel'\]"):
+        config_from_dict(_minimal(fit={"params": ["kernel"], "init": {"kernel": 1.0}}))

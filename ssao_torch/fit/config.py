@@ -28,6 +28,7 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     samples = 32                   # S
     kernel_seed = 0
     kernel_shape = "hemisphere"    # or "sphere"
+    kernel_pattern = "random"      # "random" (from kernel_seed) | "fibonacci" | "fibonacci_cosine" | "hammersley"
     range_check = "hard"           # "none" | "hard" | "smooth"
     blur = "box4x4"                # "none" | "box4x4" | "4tap" | "bilateral"
     eval_lookup = "nearest"        # lookup of the reported (shipped, tau = 0) metrics
@@ -37,7 +38,7 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     steps = 150                    # Adam steps / LBFGS outer steps / max solver steps per tau stage
     lr = 0.1                       # learning rate in the unconstrained space (default 0.1 Adam, 1.0 LBFGS)
     loss = "l2"                    # "l2" | "l1" | "ssim"
-    params = ["radius", "bias", "power"]   # subset of radius, bias, power, strength
+    params = ["radius", "bias", "power"]   # subset of radius, bias, power, strength, kernel, weights
     tau_start = 0.005              # the tau schedule anneals from tau_start to tau_end (geometric)
     tau_end = 0.0005
     tau_schedule = "geometric"     # "geometric" | "linear" | "constant"
@@ -52,6 +53,11 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     bias = 0.05
     power = 1.0
     strength = 1.0
+
+``fit.params`` may also name ``"kernel"`` (the S tangent-space offsets, fitted from the configured
+kernel) and ``"weights"`` (one weight per sample, from all equal): see
+:class:`ssao_torch.fit.params.ParamSpace`. Those two are fitted by ``"adam"``/``"lbfgs"`` only (the
+optimistix solvers and ``init_grid`` are refused with them).
 
 Any unknown key or invalid value raises ``ValueError`` naming the key (``fit.optimizer: expected
 one of [...], got 'adamw'``); numbers must be finite and in a sensible range (``reference.distance
@@ -93,6 +99,8 @@ __all__ = [
     "BRIDGE_OPTIMIZERS",
     "LOSSES",
     "PARAMS",
+    "SCALAR_PARAMS",
+    "TENSOR_PARAMS",
     "BLURS",
     "CONFIG_DIR",
 ]
@@ -104,7 +112,11 @@ TORCH_OPTIMIZERS = ("adam", "lbfgs")
 BRIDGE_OPTIMIZERS = ("levenberg_marquardt", "gauss_newton", "bfgs")
 OPTIMIZERS = TORCH_OPTIMIZERS + BRIDGE_OPTIMIZERS
 LOSSES = ("l2", "l1", "ssim")
-PARAMS = ("radius", "bias", "power", "strength")
+#: the fitted scalars (``[fit.init]`` keys) and the per-sample tensors (``"kernel"``: (S, 3) offsets,
+#: ``"weights"``: (S,)); ``fit.params`` is a subset of all of them
+SCALAR_PARAMS = ("radius", "bias", "power", "strength")
+TENSOR_PARAMS = ("kernel", "weights")
+PARAMS = SCALAR_PARAMS + TENSOR_PARAMS
 BLURS = ("none", "box4x4", "4tap", "bilateral")
 TAU_SCHEDULES = ("geometric", "linear", "constant")
 
@@ -146,7 +158,7 @@ class ReferenceConfig:
 
 #: The ``[ssao]`` keys that are :class:`~ssao_torch.settings.SSAOSettings` fields (validated there);
 #: the table's other keys (``blur``, ``eval_lookup``) belong to the fitting pipeline, not the estimator.
-SETTINGS_KEYS = ("samples", "kernel_seed", "kernel_shape", "range_check")
+SETTINGS_KEYS = ("samples", "kernel_seed", "kernel_shape", "kernel_pattern", "range_check")
 #: The ``[ssao]`` table's defaults where they differ from :class:`~ssao_torch.settings.SSAOSettings`'s
 #: (LearnOpenGL's ``kernelSize = 64`` and ``"smooth"`` range check): S = 32, the report's hard check.
 SETTINGS_DEFAULTS = MappingProxyType({"samples": 32, "range_check": "hard"})
@@ -435,8 +447,15 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     if len(set(params)) != len(params):
         raise ValueError(f"config: fit.params: expected distinct names, got {params}")
     params = tuple(p for p in PARAMS if p in params)  # canonical order
+    tensors = [p for p in params if p in TENSOR_PARAMS]
+    if tensors and opt in BRIDGE_OPTIMIZERS:
+        raise ValueError(f"config: fit.params: {tensors} (per-sample tensors) are fitted by 'adam' or 'lbfgs' only, "
+                         f"not by fit.optimizer = {opt!r}; drop them from fit.params or change the optimizer")
+    if tensors and fd.get("init_grid", False) is True:
+        raise ValueError(f"config: fit.init_grid: the start grid covers the scalars only; not available with "
+                         f"{tensors} in fit.params (set init_grid = false)")
     init = fd.get("init", {})
-    _check_keys(init, "[fit.init]", PARAMS)
+    _check_keys(init, "[fit.init]", SCALAR_PARAMS)
     init = {k: _float(v, f"fit.init.{k}", allow_zero=(k == "bias"), lo=1.0 / MAX_INIT, hi=MAX_INIT)
             for k, v in init.items()}
     tau_start = _float(fd.get("tau_start", 0.005), "fit.tau_start", allow_zero=True, hi=10.0)
