@@ -5,7 +5,7 @@ import math
 
 import torch
 
-__all__ = ["inv_softplus", "SOFTPLUS_MIN"]
+__all__ = ["inv_softplus", "SOFTPLUS_MIN", "to_compute"]
 
 #: the smallest value :func:`inv_softplus` inverts (smaller inputs are raised to it: softplus⁻¹
 #: of 0 is −∞)
@@ -26,3 +26,32 @@ def inv_softplus(y):
         return y + torch.log(-torch.expm1(-y))
     y = max(float(y), SOFTPLUS_MIN)
     return y + math.log(-math.expm1(-y))
+
+
+class _SaturatingCast(torch.autograd.Function):
+    """``x.to(dtype)`` whose backward casts the gradient back to ``x``'s dtype saturating at
+    ``±finfo(x.dtype).max`` (NaN stays NaN) instead of overflowing to ±inf."""
+
+    @staticmethod
+    def forward(ctx, x, dtype):
+        ctx.src = x.dtype
+        return x.to(dtype)
+
+    @staticmethod
+    def backward(ctx, g):
+        big = torch.finfo(ctx.src).max
+        return g.clamp(-big, big).to(ctx.src), None
+
+
+def to_compute(t, dtype: torch.dtype):
+    """``t`` (a tensor or ``None``) in the compute ``dtype`` (see ``_checks.compute_dtype``):
+    float16/bfloat16 inputs are computed in float32 and their gradients come back through this
+    cast. A float32 gradient beyond the half's range (a light exactly on a surface has a derivative
+    of ~1e6) would overflow to ±inf in float16; it saturates at ±65504 instead, the nearest value
+    the input's dtype can hold. Same dtype: ``t`` itself."""
+    if t is None or t.dtype == dtype:
+        return t
+    if t.requires_grad and torch.is_grad_enabled() and t.is_floating_point() and \
+            torch.finfo(t.dtype).max < torch.finfo(dtype).max:
+        return _SaturatingCast.apply(t, dtype)
+    return t.to(dtype)

@@ -35,6 +35,7 @@ from torch.utils.checkpoint import checkpoint
 
 from ._checks import (check_alloc, check_choice, check_finite, check_finite_many, check_int, check_mask, check_positive,
                       check_same_device_dtype, check_shape, check_tensor, compute_dtype)
+from ._math import to_compute
 from .blur import blur_4tap
 from .camera import Camera
 
@@ -435,7 +436,7 @@ def shade(position: torch.Tensor, normal: torch.Tensor, ao: torch.Tensor | None,
     if chunk_size is None:
         chunk_size = max(1, _CHUNK_ELEMENTS // (B * H * W))
     if cdt != out_dtype:  # half inputs: computed in float32 (differentiable casts), returned as given
-        f = lambda t: None if t is None else t.to(cdt)
+        f = lambda t: to_compute(t, cdt)  # gradients saturate at the half's range instead of ±inf
         position, normal, ao, albedo, amb = f(position), f(normal), f(ao), f(albedo), f(amb)
         lpos, lcol, lint, lrad = f(lpos), f(lcol), f(lint), f(lrad)
     zero = torch.zeros((), dtype=position.dtype, device=position.device)

@@ -500,3 +500,39 @@ def test_shade_names_bad_colour_arguments(kw):
     lights = PointLights(torch.tensor([[0.0, 0.0, 0.0]]), torch.ones(1, 3), torch.ones(1), torch.tensor([5.0]))
     with pytest.raises(TypeError, match=next(iter(kw))):
         shade(pos, nrm, None, lights, **kw)
+
+
+def test_half_gradient_saturates_instead_of_inf_with_a_light_on_the_surface():
+    """A light exactly on a surface: the float32 derivative is ~1e6, beyond float16's range; the
+    half input's gradient saturates at ±65504 (fuzz finding: it was −inf)."""
+    from ssao_torch.shading import PointLights, shade
+    pos = torch.zeros(1, 3, 4, 4)
+    pos[:, 2] = -2
+    pos[:, 0] = torch.linspace(-1, 1, 4)[None]
+    nrm = torch.zeros(1, 3, 4, 4)
+    nrm[:, 2] = 1
+    grads = {}
+    for dt in (torch.float32, torch.float16):
+        p = pos.clone().to(dt).requires_grad_()
+        lights = PointLights(position=torch.tensor([[float(pos[0, 0, 1, 1]), 0.0, -2.0]], dtype=dt),
+                             color=torch.ones(1, 3, dtype=dt), intensity=torch.ones(1, dtype=dt),
+                             radius=torch.full((1,), 5.0, dtype=dt))
+        shade(p, nrm.to(dt), None, lights).sum().backward()
+        grads[dt] = p.grad
+    assert grads[torch.float32].abs().max() > 65504           # the case really is out of float16's range
+    g16 = grads[torch.float16]
+    assert torch.isfinite(g16).all() and g16.abs().max() == 65504
+    # away from the clamp the half gradient is the float32 one rounded
+    ok = grads[torch.float32].abs() < 1000
+    torch.testing.assert_close(g16[ok].float(), grads[torch.float32][ok], rtol=2e-2, atol=2e-2)
+
+
+def test_to_compute_saturating_cast():
+    from ssao_torch._math import to_compute
+    x = torch.ones(3, dtype=torch.float16, requires_grad=True)
+    y = to_compute(x, torch.float32)
+    assert y.dtype == torch.float32
+    (y * torch.tensor([1e6, -1e6, float("nan")])).sum().backward()
+    assert x.grad[0] == 65504 and x.grad[1] == -65504 and torch.isnan(x.grad[2])   # NaN is not hidden
+    z = torch.ones(2)
+    assert to_compute(z, torch.float32) is z and to_compute(None, torch.float32) is None
