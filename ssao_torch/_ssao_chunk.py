@@ -147,9 +147,17 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
 # forward
 # ----------------------------------------------------------------------------------------------
 
-def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H: int, W: int, range_check: str, lookup: str,
+def _wsum(x: torch.Tensor, wk: torch.Tensor | None, dtype) -> torch.Tensor:
+    """Σ over the chunk (dim 0) of ``x (C, N)``: plain (``wk`` None) or weighted by ``wk (C,)``."""
+    if wk is None:
+        return x.sum(0, dtype=dtype)
+    return wk @ (x if x.dtype == dtype else x.to(dtype))
+
+
+def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str, lookup: str,
                      tau: float):
-    """Σ over a chunk of samples of occluded · range for one view: ``(N,)``.
+    """Σ over a chunk of samples of occluded · range for one view: ``(N,)``; with per-sample
+    weights ``wk (C,)`` (else ``None``) the weighted sum ``Σ_k wk[k] · occluded_k · range_k``.
 
     Without autograd the temporaries are updated in place (same operations, same order, so the
     same numbers) to keep the number of full-size buffers small.
@@ -164,12 +172,12 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H: int, W: int, range_
     else:
         occ = torch.sigmoid((zs - sz) / (tau * radius))
     if range_check == "none":
-        return occ.sum(0, dtype=zs.dtype)
+        return _wsum(occ, wk, zs.dtype)
     d = zs - pz
     d = d.abs_() if ip else d.abs()
     if range_check == "hard":
         if tau == 0.0:
-            return (occ & (d < radius)).sum(0, dtype=zs.dtype)
+            return _wsum(occ & (d < radius), wk, zs.dtype)
         rng = torch.sigmoid((radius - d) / (tau * radius))
     else:  # smoothstep(0, 1, radius / |p.z − z_s|), exactly 1 where |p.z − z_s| <= radius
         if ip:
@@ -180,22 +188,28 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H: int, W: int, range_
             x = radius / torch.maximum(d, radius)
             rng = x * x * (3.0 - 2.0 * x)
     if ip:
-        return rng.mul_(occ).sum(0)
-    return (rng * occ).sum(0)
+        return _wsum(rng.mul_(occ), wk, zs.dtype)
+    return _wsum(rng * occ, wk, zs.dtype)
 
 
 # ----------------------------------------------------------------------------------------------
 # backward: in place (plain backward) and with autograd ops (create_graph, double backward)
 # ----------------------------------------------------------------------------------------------
 
-def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau, needs):
+def _weight_grad(g, occ, rng):
+    """``d/d wk`` of ``Σ_k wk[k] occ_k rng_k`` against the incoming ``g (N,)``: ``(C,)``."""
+    c = occ.to(g.dtype) if rng is None else rng * occ
+    return c @ g
+
+
+def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, needs):
     """The backward of :class:`_ChunkOcclusion` without autograd: the same formulas as
     :func:`_chunk_backward_graph`, evaluated in place in fewer passes. Returns the gradients of
-    ``(A0, A1, A2, A3, tex, pz, radius, kh)`` (``None`` where not needed)."""
+    ``(A0, A1, A2, A3, tex, pz, radius, kh, wk)`` (``None`` where not needed)."""
     C, N = kh.shape[0], A0.shape[-1]
     pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=lookup == "bilinear")
     w, gx, gy, sz, zs, grid, idx, valid = pr
-    G = g[None, :]
+    G = g[None, :] if wk is None else torch.outer(wk, g)              # d out / d (occ · rng) per sample
     dr = torch.zeros_like(radius)
     inv = 1.0 / (tau * radius) if tau > 0.0 else None
     if tau > 0.0:
@@ -227,6 +241,7 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_
             dzs = t.mul_(x).mul_(sgn).neg_()
         if dzs is not None:
             dpz = -dzs.sum(0)
+    dwk = _weight_grad(g, occ, rng) if needs[8] else None
     de = None
     if tau > 0.0:
         docc = G.expand(C, N) if rng is None else G * rng
@@ -235,7 +250,7 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_
         de.mul_(inv)
         dzs = de if dzs is None else dzs.add_(de)
     if dzs is None:
-        return (None,) * 8
+        return (None,) * 8 + (dwk,)
     need_tex = needs[4]
     dX = dY = dWr = None
     if lookup == "bilinear":
@@ -260,17 +275,17 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_
         for dRow, Ar, sgn_ in ((dX, A0, 1.0), (dY, A1, 1.0), (dWr, A2, -1.0), (de, A3, -1.0)):
             if dRow is not None:
                 dkh = dkh + sgn_ * (dRow @ Ar.t())
-    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh)
+    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh, dwk)
 
 
-def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau, needs):
+def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, needs):
     """The backward of :class:`_ChunkOcclusion` written with differentiable torch ops (the lookup's
     gradient through ``grid_sampler_2d_backward``, which has its own derivative), so that double
     backward (``create_graph=True``) works. Same returns as :func:`_chunk_backward_inplace`."""
     C = kh.shape[0]
     pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "graph", want_valid=lookup == "bilinear")
     w, gx, gy, sz, zs, grid, idx, valid = pr
-    G = g[None, :]
+    G = g[None, :] if wk is None else wk[:, None] * g[None, :]
     e = zs - sz
     if tau > 0.0:
         inv = 1.0 / (tau * radius)
@@ -281,7 +296,7 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_ch
     dsz = None
     dr = torch.zeros_like(radius)
     dpz = None
-    rng = 1.0
+    rng = None
     if range_check != "none":
         d = zs - pz
         ad = d.abs()
@@ -305,15 +320,16 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_ch
             dzs = dd
             dpz = -dd.sum(0)
             dr = dr + (drng * drng_dr).sum()
+    dwk = _weight_grad(g, occ, rng) if needs[8] else None
     if tau > 0.0:
-        docc = G * rng
+        docc = G if rng is None else G * rng
         de = docc * occ * (1.0 - occ)
         dr = dr - (de * e).sum() * inv / radius
         de = de * inv
         dzs = de if dzs is None else dzs + de
         dsz = -de
     if dzs is None:
-        return (None,) * 8
+        return (None,) * 8 + (dwk,)
     need_tex = needs[4]
     if lookup == "bilinear":
         gi, gg = torch.ops.aten.grid_sampler_2d_backward(
@@ -337,7 +353,7 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_ch
             if dRow is not None:
                 dkh = dkh + dRow @ Ar.t()
     dA = [None if (t is None or not needs[i]) else t for i, t in enumerate(dA)]
-    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh)
+    return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh, dwk)
 
 
 class _ChunkOcclusion(torch.autograd.Function):
@@ -349,20 +365,21 @@ class _ChunkOcclusion(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau):
-        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh)
+    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau):
+        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk)
         ctx.settings = (H, W, range_check, lookup, tau)
-        return _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, H, W, range_check, lookup, tau)
+        return _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau)
 
     @staticmethod
     def backward(ctx, g):
         H, W, range_check, lookup, tau = ctx.settings
         none = (None,) * 5
-        if tau == 0.0 and range_check != "smooth":
-            return (None,) * 8 + none                          # piecewise constant: zero gradient
+        needs = ctx.needs_input_grad[:9]
+        if tau == 0.0 and range_check != "smooth" and not needs[8]:
+            return (None,) * 9 + none                          # piecewise constant: zero gradient
         # plain backward: the in-place version; create_graph: the differentiable one
         fn = _chunk_backward_graph if torch.is_grad_enabled() else _chunk_backward_inplace
-        return fn(g, *ctx.saved_tensors, H, W, range_check, lookup, tau, ctx.needs_input_grad[:8]) + none
+        return fn(g, *ctx.saved_tensors, H, W, range_check, lookup, tau, needs) + none
 
 
 # ----------------------------------------------------------------------------------------------
@@ -370,11 +387,13 @@ class _ChunkOcclusion(torch.autograd.Function):
 # ----------------------------------------------------------------------------------------------
 
 def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, lookup: str, tau: float,
-                   chunk: int, backward: str = "analytic") -> torch.Tensor:
-    """``(B, H, W)`` Σ_k occluded · range, in chunks of ``chunk`` samples, one view at a time.
+                   chunk: int, backward: str = "analytic", weights: torch.Tensor | None = None) -> torch.Tensor:
+    """``(B, H, W)`` Σ_k occluded · range (``Σ_k weights[k] · occluded · range`` with ``weights``),
+    in chunks of ``chunk`` samples, one view at a time.
 
     ``A (B, 4, 4, N)`` coefficients, ``tex (B, 1, H, W)`` lookup z, ``pz (B, N)`` pixel z,
-    ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel. With a graph to record, each chunk's
+    ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel, ``weights`` ``(S,)`` or ``None`` (the plain
+    sum, evaluated as before: no multiply by ones). With a graph to record, each chunk's
     gradient comes from ``backward`` (:data:`BACKWARDS`); inside ``torch.func`` transforms the
     plain autograd graph is kept whole instead (neither a custom Function nor checkpointing is
     supported there; memory ``O(B·H·W·S)``).
@@ -382,18 +401,19 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     check_choice(backward, "backward", BACKWARDS)
     B = A.shape[0]
     need_grad = torch.is_grad_enabled() and not _in_functorch() and any(
-        x.requires_grad for x in (A, tex, pz, radius, kh))
+        x.requires_grad for x in (A, tex, pz, radius, kh, weights) if x is not None)
     # split once (unbind), not per chunk: indexing inside the loop would make autograd zero-fill a
     # full-size gradient buffer for every chunk
     rows = [t.unbind(0) for t in A.unbind(1)]                                        # [r][b] (4, N)
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
     khs = kh.split(chunk)
+    wks = (None,) * len(khs) if weights is None else weights.split(chunk)
     views = []
     for bi in range(B):
         acc = None
-        for khc in khs:
+        for khc, wkc in zip(khs, wks):
             args = (rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None], pzs[bi], radii[bi], khc,
-                    H, W, range_check, lookup, tau)
+                    wkc, H, W, range_check, lookup, tau)
             if need_grad and backward == "analytic":
                 part = _ChunkOcclusion.apply(*args)
             elif need_grad:

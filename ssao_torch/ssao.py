@@ -184,6 +184,7 @@ class _Prepared(NamedTuple):
     power: torch.Tensor                # (B,)
     strength: torch.Tensor | None      # (B,), or None for the float 1 (no-op: not even evaluated)
     kernel: torch.Tensor               # (S, 3)
+    weights: torch.Tensor | None       # (S,) per-sample weights, or None (uniform: the plain sum)
     noise: torch.Tensor                # (4, 4, 3)
     covered: torch.Tensor              # (B, 1, H, W) bool
     depth: torch.Tensor | None         # (B, 1, H, W)
@@ -264,6 +265,7 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
             raise ValueError(f"kernel: expected device {position.device} (as position), got {kernel.device}")
         check_finite(kernel, "kernel")
         kernel = kernel.to(position.dtype)
+    weights = _check_weights(getattr(s, "weights", None), kernel.shape[0], position)
     if s.noise is None:
         noise = noise_tile(s.kernel_seed, dtype=position.dtype, device=position.device)
     else:
@@ -272,8 +274,33 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
             raise ValueError(f"noise: expected device {position.device} (as position), got {noise.device}")
         check_finite(noise, "noise")
         noise = noise.to(position.dtype)
-    return _Prepared(position, normal, proj, radius, bias, power, strength, kernel, noise, covered, depth,
+    return _Prepared(position, normal, proj, radius, bias, power, strength, kernel, weights, noise, covered, depth,
                      s.range_check, s.lookup, s.tau)
+
+
+def _check_weights(weights, S: int, position) -> torch.Tensor | None:
+    """Per-sample kernel weights: ``None`` or a real floating ``(S,)`` tensor on ``position``'s
+    device, finite, ``>= 0`` and not all zero (values skipped for ``torch.func``-wrapped tensors);
+    returned in ``position``'s (compute) dtype."""
+    if weights is None:
+        return None
+    if not isinstance(weights, torch.Tensor):
+        raise TypeError(f"weights: expected a tensor of shape ({S},) or None, got {type(weights).__name__}")
+    if not weights.is_floating_point():
+        raise TypeError(f"weights: expected a floating tensor, got dtype {weights.dtype}")
+    if tuple(weights.shape) != (S,):
+        raise ValueError(f"weights: expected shape ({S},) (one weight per kernel sample, S = {S}), got shape "
+                         f"{tuple(weights.shape)}")
+    if weights.device != position.device:
+        raise ValueError(f"weights: expected device {position.device} (as position), got {weights.device}")
+    if not _wrapped(weights):
+        check_finite(weights, "weights")
+        wd = weights.detach()
+        if bool((wd < 0).any()):
+            raise ValueError(f"weights: expected values >= 0, got {int((wd < 0).sum())} negative")
+        if not bool((wd > 0).any()):
+            raise ValueError("weights: expected at least one weight > 0, got all zero")
+    return weights.to(position.dtype)
 
 
 def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chunk: int, samples: int) -> int:
@@ -384,7 +411,12 @@ def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
     """``(B, H, W)`` occlusion sums → the ``(B, 1, H, W)`` result of :func:`ssao`: the power, the
     strength (``1 − strength · (1 − ao)``, after the power), 1 on background pixels."""
     S = p.kernel.shape[0]
-    ao = _safe_pow(1.0 - occ / S, p.power.view(-1, 1, 1))
+    if p.weights is None:
+        ao = _safe_pow(1.0 - occ / S, p.power.view(-1, 1, 1))
+    else:  # occ = Σ w_k occ_k range_k: normalised by Σ w; reported as S · occ / Σ w (uniform w: unchanged)
+        wsum = p.weights.sum()
+        ao = _safe_pow(1.0 - occ / wsum, p.power.view(-1, 1, 1))
+        occ = occ * (S / wsum)
     if p.strength is not None:
         ao = 1.0 - p.strength.view(-1, 1, 1) * (1.0 - ao)
     cov = p.covered[:, 0]
@@ -419,7 +451,7 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
     return occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
-                          chunk=chunk, backward=backward)
+                          chunk=chunk, backward=backward, weights=p.weights)
 
 
 def _ssao(settings: SSAOSettings, position, normal, proj, *, mask=None, depth=None, chunk=None,
@@ -569,6 +601,7 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
     pos, nrm, P, cov = dbl(position).tolist(), dbl(normal).tolist(), dbl(proj).tolist(), covered.cpu().tolist()
     texz = dbl(tex_t).tolist()
     K, NZ = dbl(kernel).tolist(), dbl(noise).tolist()
+    WK = None if prep.weights is None else dbl(prep.weights).tolist()
     rad, bia, pw = dbl(radius).tolist(), dbl(bias).tolist(), dbl(power).tolist()
     S = len(K)
     sig = lambda x: 1.0 / (1.0 + math.exp(-x)) if x >= 0 else math.exp(x) / (1.0 + math.exp(x))
@@ -606,7 +639,7 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
                     t = [x / lf for x in f]
                 bt = [n[1] * t[2] - n[2] * t[1], n[2] * t[0] - n[0] * t[2], n[0] * t[1] - n[1] * t[0]]
                 total = 0.0
-                for k in K:
+                for ki, k in enumerate(K):
                     s = [p[c] + (t[c] * k[0] + bt[c] * k[1] + n[c] * k[2]) * r_ for c in range(3)]
                     clip = [P[b][row][0] * s[0] + P[b][row][1] * s[1] + P[b][row][2] * s[2] + P[b][row][3]
                             for row in range(4)]
@@ -640,9 +673,13 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
                     else:
                         x = 1.0 if dz <= r_ else r_ / dz
                         rc = x * x * (3.0 - 2.0 * x)
-                    total += o * rc
+                    total += o * rc if WK is None else WK[ki] * o * rc
+                if WK is None:
+                    base = 1.0 - total / S
+                else:  # weighted: Σ w occ range / Σ w, reported as S · Σ w occ range / Σ w
+                    base = 1.0 - total / math.fsum(WK)
+                    total = total * S / math.fsum(WK)
                 occ_out[b, 0, i, j] = total
-                base = 1.0 - total / S
                 ao[b, 0, i, j] = (max(base, torch.finfo(torch.float64).eps ** 2) ** pw[b]) if base > 0 else \
                     (1.0 if pw[b] == 0 else 0.0)
     if prep.strength is not None:
@@ -727,7 +764,8 @@ class SSAO(nn.Module):
     current one (radius/bias/power from the parameters, with grad) and ``forward`` calls
     :func:`ssao` with it. ``strength`` and the rest are fixed settings, not parameters.
 
-    The kernel and noise are buffers (``kernel``: ``(S, 3)``, ``noise``: ``(4, 4, 3)``) generated
+    The kernel, noise and the optional per-sample weights are buffers (``kernel``: ``(S, 3)``,
+    ``noise``: ``(4, 4, 3)``, ``weights``: ``(S,)`` or ``None``; fixed, not parameters), generated
     from ``samples``/``kernel_shape``/``seed`` unless given (generated ones are float64, cast to the
     input's dtype in forward). ``dtype`` is the parameters' dtype; radius/bias/power are cast to the
     input's dtype in forward.
@@ -782,10 +820,15 @@ class SSAO(nn.Module):
             nz = s.noise
         self.register_buffer("kernel", kern.detach().clone())
         self.register_buffer("noise", nz.detach().clone())
+        wts = getattr(s, "weights", None)
+        if wts is not None:
+            _check_weights(wts, kern.shape[0], wts)
+        self.register_buffer("weights", None if wts is None else wts.detach().clone())
         strength_ = s.strength.detach().clone() if isinstance(s.strength, torch.Tensor) else s.strength
-        # the fixed settings; radius/bias/power (parameters) and kernel/noise (buffers) are filled in
-        # by :attr:`settings`
-        self._fixed = s.replace(radius=1.0, bias=0.0, power=1.0, strength=strength_, kernel=None, noise=None)
+        # the fixed settings; radius/bias/power (parameters) and kernel/noise/weights (buffers) are
+        # filled in by :attr:`settings`
+        self._fixed = s.replace(radius=1.0, bias=0.0, power=1.0, strength=strength_, kernel=None, noise=None,
+                                **self._weights_setting(None))
 
     @classmethod
     def from_settings(cls, settings: SSAOSettings, *, chunk: int | None = None, dtype=torch.float32) -> "SSAO":
@@ -798,7 +841,12 @@ class SSAO(nn.Module):
         """The current settings: the parameters' radius/bias/power (tensors, with grad) and the
         kernel/noise buffers."""
         return self._fixed.replace(radius=self.radius, bias=self.bias, power=self.power, kernel=self.kernel,
-                                   noise=self.noise)
+                                   noise=self.noise, **self._weights_setting(self.weights))
+
+    def _weights_setting(self, value) -> dict:
+        """``{"weights": value}`` for :meth:`SSAOSettings.replace` when the Module has weights, else
+        ``{}`` (the unweighted estimator: the settings are left as they are)."""
+        return {} if self.weights is None else {"weights": value}
 
     @property
     def radius(self) -> torch.Tensor:
@@ -835,6 +883,7 @@ class SSAO(nn.Module):
         dev = position.device if isinstance(position, torch.Tensor) else None
         cast = (lambda t: t.to(dtype=dt)) if dt is not None else (lambda t: t)          # parameters: dtype only
         move = (lambda t: t.to(device=dev, dtype=dt)) if dt is not None else (lambda t: t)  # buffers: both
+        wts = None if self.weights is None else move(self.weights)
         s = self._fixed.replace(radius=cast(self.radius), bias=cast(self.bias), power=cast(self.power),
-                                kernel=move(self.kernel), noise=move(self.noise))
+                                kernel=move(self.kernel), noise=move(self.noise), **self._weights_setting(wts))
         return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk)
