@@ -33,7 +33,8 @@ import torch
 
 from ._io import atomic_write_bytes
 
-__all__ = ["CACHE_FORMAT_VERSION", "make_key", "load_entry", "save_entry", "entry_paths", "cached_reference_ao"]
+__all__ = ["CACHE_FORMAT_VERSION", "make_key", "load_entry", "save_entry", "entry_paths", "cached_reference_ao",
+           "reference_key", "load_reference"]
 
 CACHE_FORMAT_VERSION = 2
 _ARRAYS = ("ao", "stderr")
@@ -170,10 +171,36 @@ def _reference_fields(mesh, gbuffer, cam, B, H, W, d, spp, seed, normals, sample
     return fields
 
 
+def reference_key(mesh, gbuffer, max_distance, spp: int = 256, seed: int = 0, *, normals: str = "geometric",
+                  sampler: str = "lattice", offset: float | None = None, camera=None) -> tuple[str, dict, tuple]:
+    """The cache entry of ``reference_ao(mesh, gbuffer, ...)`` without tracing anything:
+    ``(key, fields, shape)`` with ``shape = (B, 1, H, W)`` — what :func:`load_reference` takes
+    (the streamed fitter keeps these per view instead of the images). Same checks as
+    :func:`cached_reference_ao`."""
+    from .reference import _check_call
+
+    call = _check_call(mesh, gbuffer, max_distance, spp, seed, normals, sampler, offset, camera, None, 1 << 16)
+    fields = _reference_fields(mesh, gbuffer, call.camera, call.B, call.H, call.W, call.max_distance, call.spp,
+                               call.seed, normals, sampler, offset)
+    return make_key(fields), fields, (call.B, 1, call.H, call.W)
+
+
+def load_reference(cache_dir, key: str, fields: dict, shape: tuple[int, ...], *, dtype=torch.float32,
+                   device=None) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(ao, stderr)`` ``shape`` tensors of ``dtype`` from the verified entry ``key`` of
+    :func:`reference_key`, or ``None`` when it is absent or fails a check (:func:`load_entry`)."""
+    hit = load_entry(cache_dir, key, fields, shape)
+    if hit is None:
+        return None
+    return (torch.from_numpy(hit["ao"]).to(device=device, dtype=dtype),
+            torch.from_numpy(hit["stderr"]).to(device=device, dtype=dtype))
+
+
 def cached_reference_ao(mesh, gbuffer, max_distance, spp: int = 256, seed: int = 0, *, cache_dir,
                         return_stderr: bool = False, normals: str = "geometric", sampler: str = "lattice",
                         offset: float | None = None, camera=None, num_threads: int | None = None,
-                        chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None):
+                        chunk_rays: int = 1 << 16, progress: bool | None = None, stats: dict | None = None,
+                        tracer=None):
     """:func:`~ssao_torch.reference.reference_ao` through the on-disk cache in ``cache_dir``.
 
     Same arguments, checks and return values as ``reference_ao``, plus:
@@ -189,6 +216,14 @@ def cached_reference_ao(mesh, gbuffer, max_distance, spp: int = 256, seed: int =
             when the write failed).
         stats: as ``reference_ao``'s; ``stats["cache"]`` is ``"hit"``, ``"miss"``, ``"off"`` or
             ``"write-failed"``. On a hit only ``cache`` and ``wall_s`` are updated (``rays`` stays 0).
+        tracer: a :func:`~ssao_torch.reference.make_tracer` of ``mesh`` to reuse (default: built
+            here, and only on a miss: a hit builds no BVH). Several views of one scene share one.
+
+    Concurrent callers (several processes, ranks of a distributed run on a shared folder) are
+    safe: every file is written to a unique temporary and renamed, the JSON that vouches for the
+    npz last, so a reader sees a complete entry or none; two writers of one key write the same
+    bytes (the result is deterministic), and a writer killed half-way leaves at most an npz
+    without its JSON, which is rejected and recomputed.
 
     Returns:
         As ``reference_ao``: ``ao`` (or ``(ao, stderr)``) ``(B, 1, H, W)`` on ``gbuffer``'s device
@@ -203,8 +238,8 @@ def cached_reference_ao(mesh, gbuffer, max_distance, spp: int = 256, seed: int =
         raise TypeError(f"cache_dir: expected None, a str or an os.PathLike, got {type(cache_dir).__name__}")
     kw = dict(normals=normals, sampler=sampler, offset=offset, camera=camera, num_threads=num_threads,
               chunk_rays=chunk_rays, progress=progress)
-    tracer = make_tracer(mesh)
     if cache_dir is None:
+        tracer = tracer if tracer is not None else make_tracer(mesh)
         return tracer.trace_pixels(gbuffer, max_distance, spp, seed, return_stderr=return_stderr, stats=stats, **kw)
     st = stats if stats is not None else {}
     st.update(gen_s=0.0, trace_s=0.0, rays=0, threads=call.num_threads, cache="off")
@@ -219,6 +254,7 @@ def cached_reference_ao(mesh, gbuffer, max_distance, spp: int = 256, seed: int =
         se = torch.from_numpy(hit["stderr"]).to(device=like.device, dtype=like.dtype)
         return (ao, se) if return_stderr else ao
     st["cache"] = "miss"
+    tracer = tracer if tracer is not None else make_tracer(mesh)
     run: dict = {}
     ao64, se64 = tracer.trace_pixels(gbuffer, max_distance, spp, seed, return_stderr=True, stats=run,
                                      dtype=torch.float64, **kw)

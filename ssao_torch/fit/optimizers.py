@@ -159,7 +159,7 @@ class _Recorder:
 
 
 @contextlib.contextmanager
-def _deferred_sigint(rec: _Recorder):
+def _deferred_sigint(rec: _Recorder, distributed: bool = False):
     """While the optimisation runs (main thread, default handler only), the first Ctrl-C only sets
     ``rec.interrupt_pending``; it raises ``KeyboardInterrupt`` at the next safe point — after the
     current SSAO evaluation is recorded (:meth:`_Recorder.add`, also inside the optimistix bridge's
@@ -168,7 +168,9 @@ def _deferred_sigint(rec: _Recorder):
     (a ``JaxRuntimeError`` with a logged traceback), in a gc callback ("Exception ignored", and the
     interrupt is lost) or half-way through writing a checkpoint. A second Ctrl-C raises at once.
     During an optimistix solve :func:`ssao_torch.fit.bridge.solve` takes over (its handler and a
-    signal wake-up pipe, because CPython may not run handlers inside XLA's callbacks)."""
+    signal wake-up pipe, because CPython may not run handlers inside XLA's callbacks). In a
+    distributed run (``distributed``) a second Ctrl-C is only logged too: raising half-way through
+    an evaluation would leave rank 0 at another collective than the ranks it drives."""
     if (threading.current_thread() is not threading.main_thread()
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
         yield
@@ -176,11 +178,30 @@ def _deferred_sigint(rec: _Recorder):
 
     def on_sigint(signum, frame):
         if rec.interrupt_pending:
+            if distributed:
+                log.warning("interrupt already pending: stopping at the end of this evaluation")
+                return
             raise KeyboardInterrupt
         rec.interrupt_pending = True
 
     on_sigint._ssao_deferring = True  # ssao_torch.fit.bridge.solve defers in its own way over it
     old = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+@contextlib.contextmanager
+def _quiet_sigint(loss_fn):
+    """In a distributed run (rank 0 drives every other rank's evaluations), a Ctrl-C during the
+    final selection is only logged: raising there would leave the ranks at different collectives."""
+    ctx = getattr(loss_fn, "ctx", None)
+    if (ctx is None or not ctx.enabled or threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield
+        return
+    old = signal.signal(signal.SIGINT, lambda s, f: log.warning("interrupt: finishing the run folder first"))
     try:
         yield
     finally:
@@ -235,20 +256,37 @@ class FitRun:
     the solver messages; one method per optimiser (:meth:`adam`, :meth:`lbfgs`, :meth:`bridge`),
     each returning the number of steps done. :func:`fit` drives it."""
 
-    def __init__(self, cfg: ExperimentConfig, train: ViewSet, *, checkpoint: Path | None = None,
-                 state: dict | None = None, callback=None, progress: bool = True):
+    def __init__(self, cfg: ExperimentConfig, train, *, checkpoint: Path | None = None,
+                 state: dict | None = None, callback=None, progress: bool = True, objective_fn=None):
         from tqdm.auto import tqdm
 
-        self.cfg, self.train = cfg, train
+        from .dataset import InMemoryViews
+
+        self.cfg = cfg
         self.space = ParamSpace.from_config(cfg)
         self.optimizer = cfg.fit.optimizer
+        # train: a ViewSet, or a view source (InMemoryViews / StreamedViews) with the objective over it
+        self.source = InMemoryViews(train) if isinstance(train, ViewSet) else train
+        self.train = train if isinstance(train, ViewSet) else getattr(train, "views_set", None)
+        if objective_fn is None:
+            from .distributed import ShardedObjective
+
+            objective_fn = ShardedObjective(cfg, self.space, self.source)
+        self.loss_fn = objective_fn
         self.checkpoint = checkpoint
         self.state = state
         self.history: list = [] if state is None else list(state["history"])
         self.rec = _Recorder(self.history, 0.0 if state is None else float(state.get("wall_time_s", 0.0)), callback)
-        self.dtype = torch.float64 if self.optimizer in BRIDGE_OPTIMIZERS else train.reference.dtype
-        self.device = train.reference.device
-        self.views = train.to(dtype=self.dtype)
+        self.train_dtype = self.source.dtype
+        self.dtype = torch.float64 if self.optimizer in BRIDGE_OPTIMIZERS else self.train_dtype
+        self.device = self.source.device
+        if self.optimizer in BRIDGE_OPTIMIZERS:
+            if self.train is None or self.source.batch > 0:
+                raise ValueError(f"data.batch_views: the optimistix solvers (fit.optimizer = {self.optimizer!r}) need "
+                                 f"every residual of every view at once; use batch_views = 0 or optimizer adam/lbfgs")
+            self.views = self.train.to(dtype=self.dtype)
+        else:
+            self.views = None
         self.fixed = fixed_settings(cfg, dtype=self.dtype, device=self.device)
         self.theta0 = self.space.theta0(dtype=self.dtype, device=self.device)
         self.theta = (self.theta0.clone() if state is None
@@ -262,8 +300,14 @@ class FitRun:
         self.last_step, self.last_theta, self.last_extra = self.start, self.theta.clone(), None
 
     # ------------------------------------------------------------------------------ helpers
-    def _objective(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None) -> torch.Tensor:
-        return objective(theta, self.space, self.views, self.cfg, tau=tau, lookup=lookup, fixed=self.fixed)
+    def _objective(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None,
+                   grad: bool = False) -> torch.Tensor:
+        """The loss over all views (every batch, every rank: :class:`~ssao_torch.fit.distributed.ShardedObjective`);
+        ``grad``: ``∂loss/∂θ`` into ``theta.grad``. A Ctrl-C on another rank arms the interrupt."""
+        loss = self.loss_fn(theta, tau=tau, lookup=lookup, grad=grad)
+        if getattr(self.loss_fn, "interrupted", False):
+            self.rec.interrupt_pending = True  # raised by rec.add below, as on this rank
+        return loss
 
     def step_done(self, step: int, theta: torch.Tensor, extra: dict | None = None, *, save: bool = True,
                   check: bool = True) -> None:
@@ -282,10 +326,9 @@ class FitRun:
     def _loss_and_grad(self, p: torch.Tensor, tau: float) -> torch.Tensor:
         """One objective evaluation with its gradient into ``p.grad``; recorded and shown on the
         bar. A non-finite loss raises (never silently optimised on)."""
-        loss = self._objective(p, tau=tau)
+        loss = self._objective(p, tau=tau, grad=True)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {p.detach().tolist()}")
-        loss.backward()
         self.rec.add(p, float(loss.detach()), tau)
         self.bar.set_postfix(loss=f"{float(loss.detach()):.4g}", tau=f"{tau:.3g}")
         return loss
@@ -296,14 +339,13 @@ class FitRun:
         """Set ``θ`` to the best start (hard training loss, shipped lookup) among
         :data:`~ssao_torch.fit.params.INIT_GRID`'s combinations over the fitted parameters and
         ``space.start``; each evaluation is recorded (``kind="grid"``)."""
-        space, train = self.space, self.train
-        fixed = fixed_settings(self.cfg, dtype=train.reference.dtype, device=self.device)
+        space, dt = self.space, self.train_dtype
         grids = [sorted(set(INIT_GRID[k]) | {float(space.start[k])}) for k in space.fitted]
         best, best_loss = None, float("inf")
         for combo in itertools.product(*grids):
             enc = encode_params(dict(zip(space.fitted, combo)))
-            th = torch.tensor([enc[k] for k in space.fitted], dtype=train.reference.dtype, device=self.device)
-            loss = float(objective(th, space, train, self.cfg, tau=0.0, lookup=self.cfg.ssao.eval_lookup, fixed=fixed))
+            th = torch.tensor([enc[k] for k in space.fitted], dtype=dt, device=self.device)
+            loss = float(self._objective(th, tau=0.0, lookup=self.cfg.ssao.eval_lookup))
             self.rec.add(th, loss, 0.0, "grid")
             if loss < best_loss:
                 best, best_loss = th, loss
@@ -413,13 +455,19 @@ class FitRun:
         return cands
 
 
-def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None = None, resume: bool = False,
-        progress: bool = True, callback=None, bridges: BridgeCache | None = None) -> FitOutcome:
+def fit(cfg: ExperimentConfig, train, *, checkpoint: str | Path | None = None, resume: bool = False,
+        progress: bool = True, callback=None, bridges: BridgeCache | None = None, objective_fn=None) -> FitOutcome:
     """Optimise the parameters of ``cfg.fit.params`` on the ``train`` views.
 
     Args:
         cfg: the experiment config (optimiser, steps, lr, loss, tau schedule, SSAO settings).
-        train: training views (float32 G-buffers; the optimistix path converts to float64).
+        train: training views (float32 G-buffers; the optimistix path converts to float64): a
+            :class:`ViewSet`, or a view source (:class:`~ssao_torch.fit.dataset.InMemoryViews`,
+            :class:`~ssao_torch.fit.dataset.StreamedViews`: batches of ``data.batch_views`` views,
+            the gradient accumulated over the batches of a step — the same step as one batch).
+        objective_fn: the loss over ``train`` (default: a single-process
+            :class:`~ssao_torch.fit.distributed.ShardedObjective`); a distributed run passes rank
+            0's, whose evaluations the other ranks serve.
         checkpoint: path of ``checkpoint.pt`` (written every ``fit.checkpoint_every`` Adam/LBFGS
             steps, after every solver stage, and on interrupt); ``None``: no checkpoints.
         resume: continue from ``checkpoint`` if it exists (same config required).
@@ -436,12 +484,13 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
     ckpt = None if checkpoint is None else Path(checkpoint)
     space = ParamSpace.from_config(cfg)
     state = load_checkpoint(ckpt, cfg, space) if (resume and ckpt is not None) else None
-    run = FitRun(cfg, train, checkpoint=ckpt, state=state, callback=callback, progress=progress)
+    run = FitRun(cfg, train, checkpoint=ckpt, state=state, callback=callback, progress=progress,
+                 objective_fn=objective_fn)
     rec, opt = run.rec, run.optimizer
     status = "completed"
     steps_done = run.start
     try:
-        with _deferred_sigint(rec):
+        with _deferred_sigint(rec, distributed=bool(getattr(getattr(run.loss_fn, "ctx", None), "enabled", False))):
             if state is None and cfg.fit.init_grid:
                 run.grid_start()
             if opt == "adam":
@@ -460,14 +509,14 @@ def fit(cfg: ExperimentConfig, train: ViewSet, *, checkpoint: str | Path | None 
     wall = rec.elapsed()
     # selection among candidates by the hard training loss (start, last iterate, best at the last tau)
     cands = run.candidates()
-    dt = train.reference.dtype
-    fixed = fixed_settings(cfg, dtype=dt, device=run.device)
+    dt = run.train_dtype
     hard: list = []
     try:
-        with torch.no_grad():
-            for c in cands:
-                hard.append(float(objective(c.to(device=run.device, dtype=dt), space, train, cfg, tau=0.0,
-                                            lookup=cfg.ssao.eval_lookup, fixed=fixed)))
+        with _quiet_sigint(run.loss_fn):
+            with torch.no_grad():
+                for c in cands:
+                    hard.append(float(run.loss_fn(c.to(device=run.device, dtype=dt), tau=0.0,
+                                                  lookup=cfg.ssao.eval_lookup)))
     except KeyboardInterrupt:  # a second Ctrl-C: choose among those evaluated (else the start)
         status = "interrupted"
         hard = (hard or [0.0]) + [float("inf")] * (len(cands) - max(len(hard), 1))
