@@ -4,7 +4,8 @@ Subcommands (each reads an experiment config, ``configs/*.toml``; ``--scene`` ov
 
 * ``gbuffer``   rasterize the scene's views, write depth / normal / position PNGs
 * ``ssao``      SSAO PNGs at the short / medium / long range presets (report figures 1–3)
-* ``reference`` ray-traced AO (Embree) PNG + npz
+* ``reference`` ray-traced AO (Embree) PNG + npz; ``--fill-cache`` (implied under ``torchrun``):
+  fill the reference cache for every view of the config instead, sharded over the ranks
 * ``fit``       fit radius / bias / power to the reference, write a run folder with a report
 * ``shade``     deferred shading with 128 random point lights, AO on the ambient term
 * ``figures``   the source report's figures on the bundled Sponza
@@ -14,6 +15,11 @@ Subcommands (each reads an experiment config, ``configs/*.toml``; ``--scene`` ov
 * ``demo``      the whole pipeline on Sponza: G-buffer → SSAO → reference → fit → export → verify
 
 Run ``ssao-torch <subcommand> --help`` for options.
+
+``fit`` and ``reference`` also run under ``torchrun`` (``torchrun --nproc_per_node N -m
+ssao_torch.cli fit --config ... --out RUN``; :mod:`ssao_torch.fit.distributed`): the views are
+sharded over the ranks, rank 0 alone writes the run folder and prints; an error is printed once,
+by rank 0, and every rank exits with status 2 (130 when interrupted).
 
 Exit status: 0 done; 2 a usage or input mistake (bad option, config, scene file or output folder:
 one line ``ssao-torch: error: <message>`` on stderr, ``-v`` adds the traceback); 130 interrupted
@@ -247,9 +253,47 @@ def _reference(cfg, scene, gb, spp=None, distance=None):
     return ao, err
 
 
+def _dist_config(args, *, what: str):
+    """The config on every rank of a distributed run (``args._dist``), a load error on any rank
+    refused on all of them (one message, printed by rank 0)."""
+    from .fit.distributed import SINGLE
+
+    ctx = getattr(args, "_dist", SINGLE)
+    cfg, err = None, None
+    try:
+        cfg = _load_cfg(args)
+    except USER_ERRORS as e:
+        err = f"{what}: {_one_line(e)}"
+    ctx.agree(err)
+    return cfg
+
+
+def cmd_fill_cache(args) -> list[Path]:
+    """Every view's G-buffer and reference into ``reference.cache_dir``, sharded over the ranks."""
+    from .fit.distributed import fill_reference_cache
+
+    for opt in ("views", "spp"):
+        if getattr(args, opt, None) is not None:
+            raise ValueError(f"--{opt}: not used when filling the cache (every view of the config at its "
+                             f"reference.spp is cached; the fit reads exactly those)")
+    from .fit.distributed import SINGLE
+
+    ctx = getattr(args, "_dist", SINGLE)
+    cfg = _dist_config(args, what="--config")
+    res = fill_reference_cache(cfg, ctx)
+    if ctx.is_main:
+        print(f"reference cache {cfg.reference.cache_dir}: {res['views']} views on {ctx.world_size} rank(s), "
+              f"views per rank {[len(v) for v in res['views_per_rank']]}")
+    return []
+
+
 def cmd_reference(args) -> list[Path]:
     from .images import write_reference_outputs
 
+    from .fit.distributed import SINGLE
+
+    if getattr(args, "fill_cache", False) or getattr(args, "_dist", SINGLE).enabled:
+        return cmd_fill_cache(args)
     cfg = _load_cfg(args)
     scene, gb = _scene_and_gbuffer(cfg, views=args.views)
     stem = _stem(scene, "reference")
@@ -293,19 +337,34 @@ def cmd_evaluate(args) -> list[Path]:
 
 
 def _resume_hint(config, out) -> str:
-    return (f"interrupted, resume with: {PROG} fit --config {shlex.quote(str(config))} "
+    import os
+
+    prog = PROG
+    if os.environ.get("WORLD_SIZE", "1") not in ("", "1") and "RANK" in os.environ:
+        prog = f"torchrun --nproc_per_node {os.environ.get('LOCAL_WORLD_SIZE', os.environ['WORLD_SIZE'])} -m ssao_torch.cli"
+    return (f"interrupted, resume with: {prog} fit --config {shlex.quote(str(config))} "
             f"--out {shlex.quote(str(out))} --resume")
 
 
 def cmd_fit(args) -> list[Path]:
+    import torch
+
     from .fit import load_config
     from .fit import run_fit
 
-    load_config(args.config)  # a bad config is refused before the run folder is touched
+    ctx = getattr(args, "_dist", None)
+    dtype = {None: None, "float32": torch.float32, "float64": torch.float64}[getattr(args, "dtype", None)]
+    if ctx is not None and ctx.enabled:
+        cfg = _dist_config(args, what="--config")
+    else:
+        cfg = load_config(args.config)  # a bad config is refused before the run folder is touched
     out = _out_dir(args)
-    res = run_fit(args.config, out, resume=args.resume, overwrite=args.overwrite)
+    res = run_fit(cfg, out, resume=args.resume, overwrite=args.overwrite, dist=ctx, dtype=dtype,
+                  progress=ctx is None or ctx.is_main)
     if getattr(res, "status", "completed") == "interrupted":
         raise Interrupted(_resume_hint(args.config, out))
+    if ctx is not None and not ctx.is_main:
+        return []
     report = getattr(res, "report_path", None) or path_under(out, "report.md")
     print(f"fit finished: {report}")
     return [Path(report)]
@@ -444,14 +503,19 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--params", help="RUN_DIR or RUN_DIR/params.json: render the fitted constants instead of the presets")
     sp.add_argument("--distance", type=float, help="with --params: d in world units (default: the run's d/scale × the scene's scale)")
     sp.add_argument("--preset", choices=[*RANGE_PRESETS, "all"], default="all")
-    sp = add("reference", cmd_reference, "ray-trace the reference AO (PNG + npz)")
+    sp = add("reference", cmd_reference, "ray-trace the reference AO (PNG + npz), or fill the cache (--fill-cache)")
     sp.add_argument("--out", default="out/reference")
     sp.add_argument("--spp", type=positive_int, help="rays per pixel (overrides the config)")
+    sp.add_argument("--fill-cache", action="store_true",
+                    help="cache the G-buffer and reference of every view of the config (train and test) instead of "
+                         "writing images; implied under torchrun, where the views are sharded over the ranks")
     sp = add("fit", cmd_fit, "fit SSAO parameters to the reference", scene=False)
     sp.add_argument("--out", required=True, help="run folder")
     g = sp.add_mutually_exclusive_group()
     g.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     g.add_argument("--overwrite", action="store_true", help="replace the run folder's previous results")
+    sp.add_argument("--dtype", choices=["float32", "float64"],
+                    help="float type of the fit (default: float32; the optimistix solvers always use float64)")
     sp = add("evaluate", cmd_evaluate, "MAE/RMSE of a run's fitted constants against the reference, per view",
              scene=True)
     sp.add_argument("--params", required=True, help="RUN_DIR or RUN_DIR/params.json")
@@ -517,26 +581,45 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except SystemExit as e:  # --help, --version, or a usage error argparse has already printed
         return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_USAGE)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(name)s %(levelname)s: %(message)s", datefmt="%H:%M:%S")
+    from .fit.distributed import SINGLE, init_distributed, launched_by_torchrun
+
+    ctx = SINGLE
+    if args.command in ("fit", "reference") and launched_by_torchrun():
+        try:
+            ctx = init_distributed()
+        except (RuntimeError, ValueError) as e:
+            return error(f"torch.distributed: {_one_line(e)}")
+    args._dist = ctx
+    level = logging.DEBUG if args.verbose else logging.INFO
+    fmt = "%(asctime)s %(name)s %(levelname)s: %(message)s"
+    if ctx.enabled:
+        fmt = f"%(asctime)s [rank {ctx.rank}] %(name)s %(levelname)s: %(message)s"
+        if not ctx.is_main and not args.verbose:
+            level = logging.WARNING
+    logging.basicConfig(level=level, format=fmt, datefmt="%H:%M:%S")
     logging.getLogger("jax").setLevel(logging.WARNING)  # its backend probing is not news
+    quiet = not ctx.is_main  # ranks > 0: exit status only, rank 0 says what happened
     try:
-        if getattr(args, "out", None) is not None:
+        if getattr(args, "out", None) is not None and ctx.is_main:
             _check_out(args.out)
         written = args.func(args)
     except VerifyFailed:
         return 1
     except Interrupted as e:
-        print(str(e) if args.command == "fit" else "interrupted", file=sys.stderr)
+        if not quiet:
+            print(str(e) if args.command == "fit" else "interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except KeyboardInterrupt:
-        print(_resume_hint(args.config, args.out) if args.command == "fit" else "interrupted", file=sys.stderr)
+        if not quiet:
+            print(_resume_hint(args.config, args.out) if args.command == "fit" else "interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except GL_ERRORS as e:  # no OpenGL context: what to install, one line
         return error(_one_line(e))
     except USER_ERRORS as e:
         log.debug("%s: %s", type(e).__name__, e, exc_info=True)  # -v: the traceback too
-        return error(_one_line(e))
+        return EXIT_USAGE if quiet else error(_one_line(e))
+    finally:
+        ctx.close()
     for p in written:
         log.info("wrote %s", p)
     return 0

@@ -277,6 +277,7 @@ class ViewRecord:
     ref_key: str
     ref_fields: dict
     ref_shape: tuple
+    n_covered: int = 0
 
 
 def _one_view(scene, ref: ViewRef, cfg: ExperimentConfig, device, tracer_box: list, *, record: bool = False):
@@ -311,7 +312,7 @@ def _one_view(scene, ref: ViewRef, cfg: ExperimentConfig, device, tracer_box: li
     if not record:
         return vs, None
     gkey = _gbuffer_key(scene.mesh, cam)
-    rec = ViewRecord(ref, cam, d, gdir / f"{gkey}.pt", gkey, g.mesh_fingerprint, *rk)
+    rec = ViewRecord(ref, cam, d, gdir / f"{gkey}.pt", gkey, g.mesh_fingerprint, *rk, n_covered=vs.n_covered)
     return vs, rec
 
 
@@ -365,14 +366,14 @@ class StreamedViews:
     (:func:`build_views`), never used. ``n_covered`` (covered pixels) is counted once at build.
     """
 
-    def __init__(self, records: list, batch: int, cfg: ExperimentConfig, n_covered: int, *, device=None,
-                 scenes: dict | None = None, dtype=torch.float32):
+    def __init__(self, records: list, batch: int, cfg: ExperimentConfig, n_covered: int | None = None, *,
+                 device=None, scenes: dict | None = None, dtype=torch.float32):
         if batch < 1:
             raise ValueError(f"batch: expected views per batch >= 1, got {batch}")
         self.records, self.batch, self.cfg = list(records), int(batch), cfg
         self.device = torch.device("cpu") if device is None else torch.device(device)
         self.dtype = dtype
-        self.n_covered = int(n_covered)
+        self.n_covered = int(sum(r.n_covered for r in self.records) if n_covered is None else n_covered)
         self._scenes = dict(scenes or {})
 
     @property

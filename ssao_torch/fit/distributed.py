@@ -318,8 +318,9 @@ _DTYPES = (torch.float32, torch.float64)
 
 
 class _Flag:
-    """A SIGINT flag for serving ranks (main thread, default handler only): the first Ctrl-C
-    sets it (sent to rank 0 with the next evaluation), a second raises."""
+    """A SIGINT flag for serving ranks (main thread, default handler only): a Ctrl-C sets it
+    (sent to rank 0 with the next evaluation; rank 0 then stops the run for every rank). Further
+    ones are only logged: raising would leave this rank at another collective than rank 0."""
 
     def __init__(self):
         self.pending = False
@@ -330,7 +331,7 @@ class _Flag:
                 and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
             def on(signum, frame):
                 if self.pending:
-                    raise KeyboardInterrupt
+                    log.warning("rank %s: interrupt pending, rank 0 is finishing the run", os.environ.get("RANK"))
                 self.pending = True
 
             self._old = signal.signal(signal.SIGINT, on)

@@ -9,6 +9,16 @@ and ``checkpoint.pt`` into the run folder, each atomically. A non-empty run fold
 data only, is loaded with ``torch.load(weights_only=True)`` and checked (format version, config
 fingerprint, fields) before use (:mod:`ssao_torch.fit.checkpoint`).
 
+**Distributed and streamed runs** (``dist=`` a :class:`~ssao_torch.fit.distributed.DistContext`
+of ``world_size > 1``, launched by ``torchrun``, or ``data.batch_views > 0``): every rank plans
+the views, builds and caches its shard (:func:`~ssao_torch.fit.distributed.shard`), and serves
+the evaluations rank 0 asks for (:class:`~ssao_torch.fit.distributed.ShardedObjective`); rank 0
+alone writes the run folder, its log, progress bar and checkpoint. Metrics are pooled over all
+ranks from per-batch sums (each covered pixel weighs the same); panels are written for rank 0's
+own views. With ``batch_views > 0`` a rank never holds more than one batch of views.
+``params.json`` records ``"distributed": {"world_size": N, "views_per_rank": [[ids], ...],
+"batch_views": B}`` (view ids ``"<scene>:<view>"``; one list in one process).
+
 ``params.json`` records ``"estimator": "ssao"``, ``"format_version"`` (:data:`PARAMS_FORMAT_VERSION`)
 and ``"settings"``: the first scene's fitted :class:`~ssao_torch.settings.SSAOSettings` in world
 units (:meth:`~ssao_torch.settings.SSAOSettings.to_dict` without the kernel/noise tensors), next
@@ -27,8 +37,9 @@ from pathlib import Path
 import torch
 
 from .._io import atomic_write_text, check_stem, path_under
-from .config import load_config
-from .dataset import Dataset, ViewSet, build_dataset
+from .config import BRIDGE_OPTIMIZERS, load_config
+from .dataset import Dataset, InMemoryViews, StreamedViews, ViewSet, build_dataset, build_views, plan_views
+from .distributed import SINGLE, DistContext, DistributedSetupError, ShardedObjective, preflight, shard
 from .evaluation import evaluate_params, hard_loss_trace
 from .optimizers import BridgeCache, FitOutcome, fit
 from .params import ParamSpace, baseline_params
@@ -78,9 +89,22 @@ def _versions() -> dict:
     return v
 
 
+def _plain(v):
+    """A JSON value: tensors (e.g. a learned kernel with dims) become nested lists."""
+    if isinstance(v, torch.Tensor):
+        return v.detach().cpu().tolist()
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    return v
+
+
 def _param_block(values: dict, space: ParamSpace | None = None) -> dict:
     out = {"radius_over_d": values["radius"], "bias_over_d": values["bias"], "power": values["power"],
            "strength": values["strength"]}
+    # values beyond the four scalars (tensor-valued ones included) are kept under their own names
+    out.update({k: _plain(v) for k, v in values.items() if k not in ("radius", "bias", "power", "strength")})
     if space is not None:
         out["fitted_parameters"] = list(space.fitted)
     return out
@@ -148,9 +172,18 @@ def _panel_names(split: str, vs: ViewSet) -> list[str]:
             for sc, v in zip(vs.scenes, vs.views)]
 
 
+def _setup_log(out: Path):
+    handler = logging.FileHandler(path_under(out, "fit.log"))
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    log.addHandler(handler)
+    if log.level == logging.NOTSET or log.level > logging.INFO:
+        log.setLevel(logging.INFO)
+    return handler
+
+
 def run_fit(config, out_dir, *, resume: bool = False, overwrite: bool = False, progress: bool = True, callback=None,
             dataset: Dataset | None = None, device=None, panels: bool = True, hard_trace_points: int = 25,
-            bridges: BridgeCache | None = None) -> FitResult:
+            bridges: BridgeCache | None = None, dist: DistContext | None = None, dtype=None) -> FitResult:
     """The whole pipeline: data set (cached) → fit → evaluation → run folder.
 
     Args:
@@ -163,43 +196,60 @@ def run_fit(config, out_dir, *, resume: bool = False, overwrite: bool = False, p
             each written atomically (a temporary file, then a rename: an interrupted write never
             leaves a half file). Panel names are built from scene names, which must be file-name
             stems (:func:`ssao_torch._io.check_stem`): nothing is written outside ``out_dir``.
+            In a distributed run only rank 0 touches it.
         resume: continue from ``out_dir/checkpoint.pt`` (same config required; a folder without
-            one starts from scratch).
+            one starts from scratch; any world size may resume any run).
         overwrite: replace the previous run in a non-empty ``out_dir``: its files
             (:data:`RUN_FILES`, ``views/*.png``) are removed first; other files are kept.
-        progress: show tqdm progress bars.
-        callback: passed to :func:`fit` (``callback(step, theta)`` after each step).
-        dataset: a prebuilt :class:`~ssao_torch.fit.dataset.Dataset` (default: :func:`build_dataset`).
+        progress: show tqdm progress bars (rank 0 only).
+        callback: passed to :func:`fit` (``callback(step, theta)`` after each step; rank 0).
+        dataset: a prebuilt :class:`~ssao_torch.fit.dataset.Dataset` (default: :func:`build_dataset`;
+            one process only).
         device: torch device of the data set when it is built here.
         panels: write the PNG panels.
         hard_trace_points: iterates re-evaluated with the hard algorithm for the loss plot.
         bridges: passed to :func:`fit` (reuse compiled optimistix solvers across runs).
+        dist: the :class:`~ssao_torch.fit.distributed.DistContext` (default: one process).
+        dtype: the float dtype of the fit (default: the data set's, float32); e.g.
+            ``torch.float64`` (the optimistix solvers always run in float64).
 
     Returns:
         :class:`FitResult`. A Ctrl-C during the optimisation (or the loss-curve trace) still writes
-        a valid run folder with ``"status": "interrupted"`` and the best parameters so far.
+        a valid run folder with ``"status": "interrupted"`` and the best parameters so far. On
+        ranks > 0 of a distributed run: ``status`` and ``values`` only (``info`` empty).
 
     Raises:
         RunFolderError: ``out_dir`` is a file, or a non-empty folder and neither ``resume`` nor
             ``overwrite`` is set (or both are), or ``overwrite`` names a folder without a run.
         CheckpointError: ``resume=True`` and ``checkpoint.pt`` is unusable (see
             :func:`~ssao_torch.fit.checkpoint.load_checkpoint`).
+        DistributedSetupError: a distributed run refused (see :mod:`ssao_torch.fit.distributed`),
+            on every rank; also the optimistix solvers with ``world_size > 1``.
         ValueError: a scene name that is not a file-name stem (with ``panels=True``).
     """
     cfg = load_config(config)
+    ctx = SINGLE if dist is None else dist
+    if dtype is not None and dtype not in (torch.float32, torch.float64):
+        raise TypeError(f"dtype: expected None, torch.float32 or torch.float64, got {dtype!r}")
+    if ctx.enabled or cfg.data.batch_views > 0:
+        if dataset is not None and ctx.enabled:
+            raise ValueError("dataset: a prebuilt data set cannot be used by a distributed run (each rank builds "
+                             "its shard); pass dataset=None")
+        return _run_sharded(cfg, Path(out_dir), ctx, resume=resume, overwrite=overwrite, progress=progress,
+                            callback=callback, dataset=dataset, device=device, panels=panels,
+                            hard_trace_points=hard_trace_points, dtype=dtype)
     out = Path(out_dir)
     removed = _prepare_run_folder(out, resume=resume, overwrite=overwrite)
-    handler = logging.FileHandler(path_under(out, "fit.log"))
-    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-    log.addHandler(handler)
-    if log.level == logging.NOTSET or log.level > logging.INFO:
-        log.setLevel(logging.INFO)
+    handler = _setup_log(out)
     try:
         if overwrite and removed:
             log.warning("overwriting existing run folder %s (removed %d files of the previous run)", out, len(removed))
         torch.manual_seed(cfg.seed)
         t0 = time.perf_counter()
         data = dataset if dataset is not None else build_dataset(cfg, device=device)
+        if dtype is not None:
+            data = Dataset(data.train.to(dtype=dtype), None if data.test is None else data.test.to(dtype=dtype),
+                           data.scales, data.distances)
         t_data = time.perf_counter() - t0
         splits = [(sp, vs) for sp, vs in (("train", data.train), ("test", data.test)) if vs is not None]
         names = {sp: _panel_names(sp, vs) for sp, vs in splits} if panels else {}  # before any work
@@ -222,61 +272,350 @@ def run_fit(config, out_dir, *, resume: bool = False, overwrite: bool = False, p
         except KeyboardInterrupt:  # only the loss plot's hard points are lost; resume recomputes them
             log.warning("interrupted while tracing the hard loss: the loss curve has no hard-loss points")
             status, trace = "interrupted", []
-        first = next(iter(data.distances))
-        fitted_settings = ParamSpace.settings(outcome.values, torch.tensor([float(data.distances[first])],
-                                                                           dtype=torch.float64), cfg.ssao.settings)
-        settings = fitted_settings.to_dict(include_tensors=False)
-        settings.update({k: settings[k][0] for k in ("radius", "bias")})  # one scene: floats, not lists
-        info = {
-            "estimator": "ssao",
-            "format_version": PARAMS_FORMAT_VERSION,
-            "name": cfg.name,
-            "status": status,
-            "seed": cfg.seed,
-            "fitted": _param_block(outcome.values, space),
-            "baseline": _param_block(base),
-            "fitted_absolute": _absolute(outcome.values, data.distances),
-            "baseline_absolute": _absolute(base, data.distances),
-            "distance_over_scale": cfg.reference.distance,
-            "ssao": {"samples": cfg.ssao.samples, "kernel_seed": cfg.ssao.kernel_seed,
-                     "kernel_shape": cfg.ssao.kernel_shape, "range_check": cfg.ssao.range_check,
-                     "blur": cfg.ssao.blur, "eval_lookup": cfg.ssao.eval_lookup, "eval_tau": 0.0,
-                     "fit_lookup": cfg.fit.lookup},
-            "fit": {"loss": cfg.fit.loss, "tau_start": cfg.fit.tau_start, "tau_end": cfg.fit.tau_end,
-                    "tau_schedule": cfg.fit.tau_schedule},
-            "metrics": metrics,
-            "metrics_note": "hard algorithm (tau = 0) with ssao.eval_lookup, mean over covered pixels of all views",
-            "optimizer": {"name": outcome.optimizer, "n_evals": outcome.n_evals, "steps": outcome.steps,
-                          "wall_time_s": outcome.wall_time_s, "messages": outcome.messages,
-                          "theta": outcome.theta},
-            "hard_loss_trace": [{k: t[k] for k in ("eval", "time_s", "hard_loss")} for t in trace],
-            "reference_noise_mae": float((data.train.stderr[data.train.mask]).mean()),
-            "dataset_time_s": t_data,
-            "views": {"train": [f"{s}:{v}" for s, v in zip(data.train.scenes, data.train.views)],
-                      "test": [] if data.test is None else [f"{s}:{v}" for s, v in zip(data.test.scenes, data.test.views)]},
-            "settings": settings,
-            "settings_scene": first,
-            "config": cfg.to_dict(),
-            "config_source": cfg.source,
-            "versions": _versions(),
-        }
-        params_path = atomic_write_text(path_under(out, "params.json"), json.dumps(info, indent=2))
-        from .report import plot_loss_curve, save_panels, write_markdown
-
         images = []
         if panels:
+            from .report import save_panels
+
             views_dir = path_under(out, "views")
             for split, (vs, aob, aof) in imgs.items():
                 ps = save_panels(vs.reference, aob, aof, vs.mask, names=names[split], out_dir=views_dir)
                 images += [p.relative_to(out).as_posix() for p in ps]
-        plot_loss_curve(outcome.history, path_under(out, "loss_curve.png"), hard_trace=trace,
-                        title=f"{cfg.name}: {outcome.optimizer}, loss {cfg.fit.loss}")
-        report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
-        ft, bt = metrics["fitted"].get("test") or metrics["fitted"]["train"], \
-            metrics["baseline"].get("test") or metrics["baseline"]["train"]
-        log.info("%s: MAE baseline %.4f -> fitted %.4f (%s views); report %s", cfg.name, bt["mae"], ft["mae"],
-                 "test" if "test" in metrics["fitted"] else "train", report_path)
-        return FitResult(status, outcome.values, metrics, outcome, info, out, params_path, report_path)
+        ids = {"train": [f"{s}:{v}" for s, v in zip(data.train.scenes, data.train.views)],
+               "test": [] if data.test is None else [f"{s}:{v}" for s, v in zip(data.test.scenes, data.test.views)]}
+        dist_info = {"world_size": 1, "views_per_rank": [ids["train"]], "test_views_per_rank": [ids["test"]],
+                     "batch_views": cfg.data.batch_views}
+        noise = float((data.train.stderr[data.train.mask]).mean())
+        return _write_run(cfg, out, outcome, status, metrics, trace, images, data.distances, ids, dist_info, noise,
+                          t_data, space)
     finally:
         log.removeHandler(handler)
         handler.close()
+
+
+def _write_run(cfg, out: Path, outcome: FitOutcome, status: str, metrics: dict, trace: list, images: list,
+               distances: dict, ids: dict, dist_info: dict, noise: float, t_data: float, space: ParamSpace) -> FitResult:
+    """``params.json``, the loss curve and ``report.md`` (rank 0)."""
+    base = baseline_params()
+    first = next(iter(distances))
+    fitted_settings = ParamSpace.settings(outcome.values, torch.tensor([float(distances[first])],
+                                                                       dtype=torch.float64), cfg.ssao.settings)
+    settings = fitted_settings.to_dict(include_tensors=False)
+    settings.update({k: settings[k][0] for k in ("radius", "bias")})  # one scene: floats, not lists
+    info = {
+        "estimator": "ssao",
+        "format_version": PARAMS_FORMAT_VERSION,
+        "name": cfg.name,
+        "status": status,
+        "seed": cfg.seed,
+        "fitted": _param_block(outcome.values, space),
+        "baseline": _param_block(base),
+        "fitted_absolute": _absolute(outcome.values, distances),
+        "baseline_absolute": _absolute(base, distances),
+        "distance_over_scale": cfg.reference.distance,
+        "ssao": {"samples": cfg.ssao.samples, "kernel_seed": cfg.ssao.kernel_seed,
+                 "kernel_shape": cfg.ssao.kernel_shape, "range_check": cfg.ssao.range_check,
+                 "blur": cfg.ssao.blur, "eval_lookup": cfg.ssao.eval_lookup, "eval_tau": 0.0,
+                 "fit_lookup": cfg.fit.lookup},
+        "fit": {"loss": cfg.fit.loss, "tau_start": cfg.fit.tau_start, "tau_end": cfg.fit.tau_end,
+                "tau_schedule": cfg.fit.tau_schedule},
+        "metrics": metrics,
+        "metrics_note": "hard algorithm (tau = 0) with ssao.eval_lookup, mean over covered pixels of all views",
+        "optimizer": {"name": outcome.optimizer, "n_evals": outcome.n_evals, "steps": outcome.steps,
+                      "wall_time_s": outcome.wall_time_s, "messages": outcome.messages,
+                      "theta": outcome.theta},
+        "hard_loss_trace": [{k: t[k] for k in ("eval", "time_s", "hard_loss")} for t in trace],
+        "reference_noise_mae": noise,
+        "dataset_time_s": t_data,
+        "views": ids,
+        "distributed": dist_info,
+        "settings": settings,
+        "settings_scene": first,
+        "config": cfg.to_dict(),
+        "config_source": cfg.source,
+        "versions": _versions(),
+    }
+    params_path = atomic_write_text(path_under(out, "params.json"), json.dumps(info, indent=2))
+    from .report import plot_loss_curve, write_markdown
+
+    plot_loss_curve(outcome.history, path_under(out, "loss_curve.png"), hard_trace=trace,
+                    title=f"{cfg.name}: {outcome.optimizer}, loss {cfg.fit.loss}")
+    report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
+    ft, bt = metrics["fitted"].get("test") or metrics["fitted"]["train"], \
+        metrics["baseline"].get("test") or metrics["baseline"]["train"]
+    log.info("%s: MAE baseline %.4f -> fitted %.4f (%s views); report %s", cfg.name, bt["mae"], ft["mae"],
+             "test" if "test" in metrics["fitted"] else "train", report_path)
+    return FitResult(status, outcome.values, metrics, outcome, info, out, params_path, report_path)
+
+
+# ------------------------------------------------------------------------------ sharded / streamed runs
+def _metric_sums(m: dict) -> dict:
+    """A pooled metrics dict (:func:`~ssao_torch.fit.metrics.evaluate` + ``loss``) → sums over its
+    pixels (means × pixels; RMSE as the sum of squares) that add across batches and ranks."""
+    n = int(m.get("pixels", 0))
+    out = {"pixels": n}
+    for k, v in m.items():
+        if k in ("pixels", "per_scene") or isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        out[k] = (v * v if k == "rmse" else v) * n
+    if "per_scene" in m:
+        out["per_scene"] = {sc: _metric_sums(x) for sc, x in m["per_scene"].items()}
+    return out
+
+
+def _add_sums(a: dict | None, b: dict) -> dict:
+    if a is None:
+        return b
+    out = dict(a)
+    for k, v in b.items():
+        if k == "per_scene":
+            ps = dict(a.get("per_scene", {}))
+            for sc, x in v.items():
+                ps[sc] = _add_sums(ps.get(sc), x)
+            out[k] = ps
+        else:
+            out[k] = a.get(k, 0) + v
+    return out
+
+
+def _from_sums(s: dict) -> dict:
+    n = s["pixels"]
+    out = {}
+    for k, v in s.items():
+        if k in ("pixels", "per_scene"):
+            continue
+        out[k] = (v / n) ** 0.5 if k == "rmse" else v / n
+    out["pixels"] = n
+    if "per_scene" in s:
+        out["per_scene"] = {sc: _from_sums(x) for sc, x in s["per_scene"].items()}
+    return out
+
+
+def _evaluate_source(src, cfg, base: dict, fitted: dict, on_batch=None) -> tuple[dict | None, dict | None]:
+    """Metric sums of the baseline and fitted values over a view source (batch by batch);
+    ``on_batch(vs, ao_base, ao_fitted)`` after each batch (panels)."""
+    sb = sf = None
+    if src is None:
+        return None, None
+    for vs in src.batches(src.dtype):
+        if vs.n_covered == 0:
+            continue
+        mb, aob = evaluate_params(base, vs, cfg)
+        mf, aof = evaluate_params(fitted, vs, cfg)
+        sb, sf = _add_sums(sb, _metric_sums(mb)), _add_sums(sf, _metric_sums(mf))
+        if on_batch is not None:
+            on_batch(vs, aob, aof)
+    return sb, sf
+
+
+def _noise_sums(src) -> tuple[float, int]:
+    s, n = 0.0, 0
+    for vs in src.batches(src.dtype):
+        s += float(vs.stderr[vs.mask].double().sum())
+        n += vs.n_covered
+    return s, n
+
+
+@torch.no_grad()
+def _hard_trace(obj: ShardedObjective, outcome: FitOutcome, cfg, dtype, max_points: int | None) -> list[dict]:
+    """:func:`~ssao_torch.fit.evaluation.hard_loss_trace` through the sharded objective."""
+    hist = outcome.history
+    if not hist:
+        return []
+    idx = list(range(len(hist)))
+    if max_points is not None and len(idx) > max_points:
+        step = (len(idx) - 1) / max(max_points - 1, 1)
+        idx = sorted({round(i * step) for i in range(max_points)} | {len(hist) - 1})
+    out, seen = [], {}
+    for i in idx:
+        h = hist[i]
+        key = tuple(h["theta"])
+        if key not in seen:
+            seen[key] = float(obj(torch.tensor(h["theta"], dtype=dtype), tau=0.0, lookup=cfg.ssao.eval_lookup))
+        out.append({"eval": h["eval"], "time_s": h["time_s"], "hard_loss": seen[key], "theta": h["theta"]})
+    return out
+
+
+class _QuietSigint:
+    """Rank 0 of a distributed run after the optimisation: a Ctrl-C is logged, never raised
+    (the ranks it drives wait at the same collectives)."""
+
+    def __init__(self, on: bool):
+        self.on, self.old = on, None
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if (self.on and threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self.old = signal.signal(signal.SIGINT, lambda s, f: log.warning("interrupt: finishing the run folder"))
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            import signal
+
+            signal.signal(signal.SIGINT, self.old)
+        return False
+
+
+def _err(e: BaseException) -> str:
+    return " ".join((str(e) or type(e).__name__).split())
+
+
+def _run_sharded(cfg, out: Path, ctx: DistContext, *, resume, overwrite, progress, callback, dataset, device, panels,
+                 hard_trace_points, dtype) -> FitResult:
+    main = ctx.is_main
+    handler, removed, err = None, [], None
+    if main:
+        try:
+            removed = _prepare_run_folder(out, resume=resume, overwrite=overwrite)
+            handler = _setup_log(out)
+        except (ValueError, TypeError, OSError) as e:
+            err = e
+    if ctx.enabled:
+        ctx.agree(None if err is None else _err(err))
+    elif err is not None:
+        raise err
+    try:
+        if overwrite and removed:
+            log.warning("overwriting existing run folder %s (removed %d files of the previous run)", out, len(removed))
+        if ctx.enabled and cfg.fit.optimizer in BRIDGE_OPTIMIZERS:
+            raise DistributedSetupError(
+                f"fit.optimizer = {cfg.fit.optimizer!r}: the optimistix solvers run in one process only (their "
+                f"Jacobian is taken inside the bridge, where no collective can run); use optimizer 'adam' or 'lbfgs' "
+                f"with torchrun, or run this config without torchrun")
+        torch.manual_seed(cfg.seed)
+        t0 = time.perf_counter()
+        batch = cfg.data.batch_views
+        dt = dtype or torch.float32
+        space = ParamSpace.from_config(cfg)
+        if dataset is not None:  # one process, batch_views > 0 over a prebuilt data set: slices in memory
+            tr = InMemoryViews(dataset.train if dtype is None else dataset.train.to(dtype=dtype), batch)
+            te = None if dataset.test is None else InMemoryViews(
+                dataset.test if dtype is None else dataset.test.to(dtype=dtype), batch)
+            distances = dataset.distances
+            ids = {"train": [f"{s}:{v}" for s, v in zip(dataset.train.scenes, dataset.train.views)],
+                   "test": [] if dataset.test is None else [f"{s}:{v}" for s, v in zip(dataset.test.scenes,
+                                                                                         dataset.test.views)]}
+            per_rank, per_rank_test = [ids["train"]], [ids["test"]]
+        else:
+            plan, err = None, None
+            try:
+                plan = plan_views(cfg, device=device)
+                if panels and main:
+                    for r in plan.train + plan.test:
+                        check_stem(f"{r.split}_{r.scene}_{r.view}", f"view panel name (split {r.split!r}, "
+                                                                    f"scene {r.scene!r}, view {r.view})")
+            except (ValueError, OSError) as e:
+                if not ctx.enabled:
+                    raise
+                err = _err(e)
+            ctx.agree(err)
+            preflight(ctx, cfg, n_views=len(plan.train), extra={"command": "fit", "dtype": str(dt),
+                                                                 "batch_views": batch})
+            W = ctx.world_size
+            tr_sh = [[plan.train[i] for i in shard(len(plan.train), W, r)] for r in range(W)]
+            te_sh = [[plan.test[i] for i in shard(len(plan.test), W, r)] for r in range(W)]
+            per_rank = [[x.id for x in s] for s in tr_sh]
+            per_rank_test = [[x.id for x in s] for s in te_sh]
+            ids = {"train": [x.id for x in plan.train], "test": [x.id for x in plan.test]}
+            distances = plan.distances
+            if main:
+                log.info("distributed: %d rank(s), train views per rank %s, batch_views %d", W,
+                         [len(s) for s in tr_sh], batch)
+            err = None
+            tr = te = None
+            try:
+                mine_tr, mine_te = tr_sh[ctx.rank], te_sh[ctx.rank]
+                stream = batch > 0
+                if stream:
+                    _, rtr = build_views(mine_tr, cfg, device=device, scenes=plan.scenes, keep=False, record=True)
+                    _, rte = build_views(mine_te, cfg, device=device, scenes=plan.scenes, keep=False, record=True)
+                    tr = StreamedViews(rtr, batch, cfg, device=device, scenes=plan.scenes, dtype=dt)
+                    te = StreamedViews(rte, batch, cfg, device=device, scenes=plan.scenes, dtype=dt) if plan.test else None
+                else:
+                    vtr, _ = build_views(mine_tr, cfg, device=device, scenes=plan.scenes)
+                    vte, _ = build_views(mine_te, cfg, device=device, scenes=plan.scenes) if mine_te else (None, [])
+                    tr = InMemoryViews(None if vtr is None else vtr.to(dtype=dt), dtype=dt, device=device)
+                    te = (InMemoryViews(None if vte is None else vte.to(dtype=dt), dtype=dt, device=device)
+                          if plan.test else None)
+            except (ValueError, OSError, RuntimeError) as e:
+                if not ctx.enabled:
+                    raise
+                err = f"building its views: {_err(e)}"
+            ctx.agree(err)
+        t_data = time.perf_counter() - t0
+        if main:
+            log.info("data set: %d train views, %d test views (%.1f s)", len(ids["train"]), len(ids["test"]), t_data)
+        base = baseline_params()
+        panel_paths: list = []
+        views_dir = path_under(out, "views") if (panels and main) else None
+
+        def on_batch(split):
+            def cb(vs, aob, aof):
+                if views_dir is None:
+                    return
+                from .report import save_panels
+
+                ps = save_panels(vs.reference, aob, aof, vs.mask, names=_panel_names(split, vs), out_dir=views_dir)
+                panel_paths.extend(p.relative_to(out).as_posix() for p in ps)
+            return cb
+
+        sources = {"train": tr, "test": te}
+        calls = {"metrics": lambda _s, split, fitted: _evaluate_source(sources[split], cfg, base, fitted,
+                                                                       on_batch(split) if main else None),
+                 "noise": lambda _s: _noise_sums(tr)}
+        obj = ShardedObjective(cfg, space, tr, ctx, calls=calls)
+        if not main:
+            obj.serve()
+            final = ctx.broadcast_object(None)
+            if final.get("error") == "interrupted":
+                raise KeyboardInterrupt
+            if final.get("error"):
+                raise DistributedSetupError(f"rank 0: {final['error']}")
+            return FitResult(final["status"], final["values"], {}, None, {}, out, None, None)
+        final = {"status": "failed", "values": {}, "error": None}
+        try:
+            outcome = fit(cfg, tr, checkpoint=path_under(out, "checkpoint.pt"), resume=resume, progress=progress,
+                          callback=callback, objective_fn=obj)
+            status = outcome.status
+            with _QuietSigint(ctx.enabled):
+                metrics = {"baseline": {}, "fitted": {}}
+                for split in ("train", "test"):
+                    if split == "test" and te is None:
+                        continue
+                    parts = obj.call("metrics", split, outcome.values)
+                    sb = sf = None
+                    for b, f in parts:
+                        if b is not None:
+                            sb, sf = _add_sums(sb, b), _add_sums(sf, f)
+                    if sb is not None:
+                        metrics["baseline"][split], metrics["fitted"][split] = _from_sums(sb), _from_sums(sf)
+                s_n = [x for x in obj.call("noise")]
+                noise = sum(a for a, _ in s_n) / max(sum(n for _, n in s_n), 1)
+                if status == "interrupted" and ctx.enabled:
+                    log.warning("interrupted: the loss curve has no hard-loss points (distributed run)")
+                    trace = []
+                else:
+                    try:
+                        trace = _hard_trace(obj, outcome, cfg, tr.dtype, hard_trace_points)
+                    except KeyboardInterrupt:
+                        log.warning("interrupted while tracing the hard loss: the loss curve has no hard-loss points")
+                        status, trace = "interrupted", []
+            final = {"status": status, "values": outcome.values, "error": None}
+        except BaseException as e:
+            final["error"] = _err(e) if isinstance(e, Exception) else "interrupted"
+            raise
+        finally:
+            obj.stop()
+            if ctx.enabled:
+                ctx.broadcast_object(final)
+        dist_info = {"world_size": ctx.world_size, "views_per_rank": per_rank, "test_views_per_rank": per_rank_test,
+                     "batch_views": batch}
+        return _write_run(cfg, out, outcome, status, metrics, trace, panel_paths, distances, ids, dist_info, noise,
+                          t_data, space)
+    finally:
+        if handler is not None:
+            log.removeHandler(handler)
+            handler.close()
