@@ -10,7 +10,18 @@ Reported per case: the first-call time, the median (and min/max) of ``--repeats`
 and, measured in the same process, the ratio of the warm median to a fixed calibration workload
 (20 passes of a 16M-element float64 multiply-add) so that runs on busy machines can be compared.
 
+The OpenGL comparison (same process, same run, interleaved with the torch G-buffer runs): the same
+G-buffer (view-space position and depth, two-sided flat normal, face id, depth test) drawn by the
+system's OpenGL driver through headless EGL (Mesa llvmpipe on a CPU machine), timed as clear + draw
++ ``glFinish`` and with the read-back of the three targets; ``gbuffer_over_gl`` is the torch
+G-buffer's median over the driver's render median (the issue's target: <= 2.5 on Sponza 1024×768).
+Skipped (``gl_error``) where no OpenGL context can be created.
+
+``--profile CASE`` prints a torch.profiler summary of one warm ``rasterize`` call instead: time per
+raster.py function (inclusive) and per (innermost raster.py function, op) (self), one thread.
+
     python benchmarks/bench_raster.py [--repeats 5] [--cases sponza_1024x768,...] [--threads N]
+    python benchmarks/bench_raster.py --profile sponza_1024x768
 
 Writes ``benchmarks/results/raster.json`` and prints a table. Targets (from the issue): Sponza
 1024×768 ≤ 0.5 s warm, staircase 1024×768 ≤ 2 s, peak memory ≤ 3 GB.
@@ -54,6 +65,85 @@ def _scene(name: str, W: int, H: int):
             raise FileNotFoundError(f"staircase mesh not found at {STAIRCASE}")
         return load_mesh(STAIRCASE), Camera.look_at(width=W, height=H, **STAIRCASE_CAM)
     raise ValueError(f"scene: expected one of {SCENES}, got {name!r}")
+
+
+_GL_VS = """#version 330 core
+layout (location = 0) in vec3 aPos;
+uniform mat4 view;
+uniform mat4 proj;
+out vec3 vpos;
+void main()
+{
+    vec4 p = view * vec4(aPos, 1.0);
+    vpos = p.xyz;
+    gl_Position = proj * p;
+}
+"""
+_GL_FS = """#version 330 core
+in vec3 vpos;
+layout (location = 0) out vec4 gPosition;
+layout (location = 1) out vec4 gNormal;
+layout (location = 2) out int gFace;
+void main()
+{
+    vec3 n = normalize(cross(dFdx(vpos), dFdy(vpos)));
+    if (dot(n, vpos) > 0.0) n = -n;
+    gPosition = vec4(vpos, -vpos.z);
+    gNormal = vec4(n, 1.0);
+    gFace = gl_PrimitiveID;
+}
+"""
+
+
+def gl_gbuffer(mesh, cam, repeats: int) -> dict:
+    """The same G-buffer (view-space position + depth, two-sided flat normal, face id, depth test)
+    drawn by the OpenGL driver (headless EGL; Mesa llvmpipe on a CPU machine), timed as
+    clear + draw + glFinish (``render``) and with the read-back of the three targets into numpy
+    (``render_read``: what the torch rasterizer's result, in memory, compares with)."""
+    import numpy as np
+
+    from ssao_torch.gl import create_context
+
+    ctx = create_context()
+    try:
+        H, W = cam.height, cam.width
+        prog = ctx.program(vertex_shader=_GL_VS, fragment_shader=_GL_FS)
+        prog["view"].write(np.ascontiguousarray(cam.view[0].detach().cpu().numpy().astype("f4").T).tobytes())
+        prog["proj"].write(np.ascontiguousarray(cam.proj[0].detach().cpu().numpy().astype("f4").T).tobytes())
+        vbo = ctx.buffer(mesh.vertices.detach().cpu().numpy().astype("f4").tobytes())
+        ibo = ctx.buffer(mesh.faces.cpu().numpy().astype("u4").tobytes())
+        vao = ctx.vertex_array(prog, [(vbo, "3f", "aPos")], index_buffer=ibo, index_element_size=4)
+        cols = [ctx.texture((W, H), 4, dtype="f4"), ctx.texture((W, H), 4, dtype="f4"), ctx.texture((W, H), 1, dtype="i4")]
+        fbo = ctx.framebuffer(color_attachments=cols, depth_attachment=ctx.depth_texture((W, H)))
+        fbo.use()
+        ctx.viewport = (0, 0, W, H)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
+
+        def render(read: bool):
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            vao.render()
+            ctx.finish()
+            if read:
+                return [np.frombuffer(fbo.read(components=c, attachment=i, dtype=d, alignment=1), dtype=d)
+                        for i, (c, d) in enumerate(((4, "f4"), (4, "f4"), (1, "i4")))]
+
+        out = render(True)
+        cover = float((out[1].reshape(H, W, 4)[..., 3] > 0).mean())
+        tr, trr = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            render(False)
+            tr.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            render(True)
+            trr.append(time.perf_counter() - t0)
+        info = ctx.info
+        return {"renderer": f"{info.get('GL_RENDERER', '?')} / {info.get('GL_VERSION', '?')}", "coverage": cover,
+                "render_median_s": statistics.median(tr), "render_read_median_s": statistics.median(trr),
+                "render_runs_s": tr, "render_read_runs_s": trr}
+    finally:
+        ctx.release()
 
 
 def _maxrss_mb() -> float:
@@ -107,6 +197,14 @@ def child(case: str, repeats: int, threads: int | None) -> dict:
         g = rasterize(mesh, cam)
         tg.append(time.perf_counter() - t0)
     peak = _maxrss_mb()
+    try:
+        gl = gl_gbuffer(mesh, cam, repeats)
+        for _ in range(repeats - len(tg)):  # as many torch G-buffer runs as GL runs, after them
+            t0 = time.perf_counter()
+            rasterize(mesh, cam)
+            tg.append(time.perf_counter() - t0)
+    except Exception as e:  # no GL driver/context here: the torch figures stand alone
+        gl = {"gl_error": " ".join(str(e).split())[:300]}
     calib = _calibration()
     med = statistics.median(ts)
     return {
@@ -119,7 +217,54 @@ def child(case: str, repeats: int, threads: int | None) -> dict:
         "peak_rss_delta_mb": peak - base, "calibration_s": calib,
         "fragments_over_calibration": med / calib,
         "finite": bool(torch.isfinite(g.position).all() and torch.isfinite(g.normal).all()),
+        "gl": gl,
+        "gbuffer_over_gl": (statistics.median(tg) / gl["render_median_s"]) if "render_median_s" in gl else None,
+        "gbuffer_over_gl_read": (statistics.median(tg) / gl["render_read_median_s"]) if "render_median_s" in gl else None,
     }
+
+
+def profile_case(case: str, out=sys.stdout) -> None:
+    """A textual flame summary of one warm ``rasterize`` call of ``case`` (one thread)."""
+    import collections
+    import re
+    import tempfile
+
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from ssao_torch.raster import rasterize
+
+    torch.set_num_threads(1)
+    scene, size = case.split("_")
+    W, H = SIZES[size]
+    mesh, cam = _scene(scene, W, H)
+    rasterize(mesh, cam)
+    cfg = torch._C._profiler._ExperimentalConfig(verbose=True)  # python frames in the stacks
+    with profile(activities=[ProfilerActivity.CPU], with_stack=True, experimental_config=cfg) as prof:
+        rasterize(mesh, cam)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "stacks.txt"
+        prof.export_stacks(str(path), "self_cpu_time_total")
+        lines = path.read_text().splitlines()
+    incl, selfc, tot = collections.Counter(), collections.Counter(), 0
+    for line in lines:
+        stack, v = line.rsplit(" ", 1)
+        v = int(v)
+        tot += v
+        fr = stack.split(";")
+        rf = [re.sub(r"^.*raster\.py\((\d+)\):_", r"\1 ", f) for f in fr if "ssao_torch/raster.py" in f]
+        for f in dict.fromkeys(rf):
+            incl[f] += v
+        leaf = re.sub(r"<built-in_method_(\w+?)_of.*", r"\1", fr[-1])
+        leaf = "(python arithmetic)" if "raster.py" in leaf else leaf[:40]
+        selfc[(rf[-1] if rf else "-") + " | " + leaf] += v
+    print(f"{case}: one warm rasterize(), 1 thread, profiled total {tot / 1000:.1f} ms", file=out)
+    print("inclusive, per raster.py function (def line):", file=out)
+    for k, v in sorted(incl.items(), key=lambda kv: -kv[1])[:15]:
+        print(f"  {100 * v / tot:5.1f}% {v / 1000:8.1f} ms  {k}", file=out)
+    print("self, per innermost raster.py function | op:", file=out)
+    for k, v in selfc.most_common(20):
+        print(f"  {100 * v / tot:5.1f}% {v / 1000:8.1f} ms  {k}", file=out)
 
 
 def main(argv=None) -> int:
@@ -130,7 +275,11 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each case")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "raster.json"))
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--profile", default=None, metavar="CASE", help="print a torch.profiler summary of one case")
     args = ap.parse_args(argv)
+    if args.profile:
+        profile_case(args.profile)
+        return 0
     if args.child:
         print(json.dumps(child(args.child, args.repeats, args.threads)))
         return 0
@@ -157,7 +306,7 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     hdr = (f"{'case':<20}{'faces':>8}{'first s':>9}{'vis med s':>11}{'vis min s':>11}{'gbuf med s':>12}"
-           f"{'peak MB':>9}{'/calib':>8}")
+           f"{'peak MB':>9}{'/calib':>8}{'GL s':>8}{'GL+read':>9}{'/GL':>7}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
@@ -166,7 +315,9 @@ def main(argv=None) -> int:
             continue
         print(f"{r['case']:<20}{r['faces']:>8}{r['first_call_s']:>9.3f}{r['fragments_median_s']:>11.3f}"
               f"{r['fragments_min_s']:>11.3f}{r['gbuffer_median_s']:>12.3f}{r['peak_rss_delta_mb']:>9.0f}"
-              f"{r['fragments_over_calibration']:>8.2f}")
+              f"{r['fragments_over_calibration']:>8.2f}"
+              + (f"{r['gl']['render_median_s']:>8.3f}{r['gl']['render_read_median_s']:>9.3f}{r['gbuffer_over_gl']:>7.2f}"
+                 if r.get("gbuffer_over_gl") else "      (no GL)"))
     print(f"load average during the run: {out['load_average']}; wrote {args.out}")
     return 0
 

@@ -356,8 +356,11 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
             A, B, _, xa, ya = et[:, e].unbind(1)
             ey = A[:, None] * (cy - ya[:, None])  # (N, 2)
             ex = B[:, None] * (cx - xa[:, None])
-            emax = (ey[:, :, None] - ex[:, None, :]).amax((1, 2))
-            emin = (ey[:, :, None] - ex[:, None, :]).amin((1, 2))
+            ey0, ey1 = ey.unbind(1)
+            ex0, ex1 = ex.unbind(1)
+            # max/min over the 4 corners of ey - ex: rounded subtraction is monotone in each operand
+            emax = torch.maximum(ey0, ey1) - torch.minimum(ex0, ex1)
+            emin = torch.minimum(ey0, ey1) - torch.maximum(ex0, ex1)
             tol = 1e-7 * (A.abs() + B.abs())
             ok &= emax > -tol
             full &= emin > tol
@@ -366,9 +369,37 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
     return tuple(torch.cat([it[k] for it in items]) for k in range(6))
 
 
+def _divmod(a: torch.Tensor, d: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(a // d, a % d)`` of a non-negative int64 tensor ``a < 2**53`` and an int ``d >= 1``, without
+    int64 division (not vectorised on CPUs): shifts for a power of two, else the float64 quotient
+    (``floor(fl(a / d))`` is exact for ``a, d < 2**53``: ``a / d`` below an integer ``q`` is at least
+    ``1/d`` below it, more than half an ulp of ``q``)."""
+    if d & (d - 1) == 0:
+        s = d.bit_length() - 1
+        return a >> s, a & (d - 1)
+    q = torch.div(a.double(), float(d)).floor_().long()
+    return q, a - q * d
+
+
+def _div(a: torch.Tensor, d: int) -> torch.Tensor:
+    """``a // d`` as :func:`_divmod`."""
+    if d & (d - 1) == 0:
+        return a >> (d.bit_length() - 1)
+    return torch.div(a.double(), float(d)).floor_().long()
+
+
 def _fragments(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
     """Yield ``(tri, col, row)`` int64 triples of covered pixel centres (``tri`` indexes ``S``),
-    chunk by chunk. A pixel may repeat for the same triangle (overlapping windows).
+    chunk by chunk. A pixel may repeat for the same triangle (overlapping windows). (The z-buffer
+    uses :func:`_fragment_groups` directly; this form is for the tests' coverage counts.)"""
+    for g in _fragment_groups(S, H, W, chunk_size):
+        t, n, iy, dx = g["tri"], g["n"], g["iy"], g["dx"]
+        ky = g["KY"]
+        yield t[n], g["ox"][n] + dx, g["oy"][n] + (iy - n * ky)
+
+
+def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
+    """The covered pixel centres, as groups of equal-shape windows (see :func:`_fragments_batch`).
 
     Triangles are taken in batches of at most ``chunk_size // 16`` candidate windows/tiles, so the
     work-item tables stay bounded too (many huge triangles would otherwise need many tiles)."""
@@ -384,6 +415,16 @@ def _fragments(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
 
 
 def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int, sel: torch.Tensor):
+    """Yield one dict per group of ``N`` equal-shape windows ``KY × KX`` (origins ``ox, oy (N,)``,
+    triangles ``tri (N,)`` into ``S``) with its covered candidates as ``n`` (window index), ``iy``
+    (``n·KY + dy``: the window's row) and ``dx`` (column in the window), each ``(P,)`` int64.
+
+    Edge test: ``E = A·(py − ya) − B·(px − xa) > thr`` with ``thr`` 0 or the largest negative
+    double is, for doubles, exactly ``ey > ex`` or ``ey >= ex`` (``ey = A·(py − ya)``, ``ex =
+    B·(px − xa)``: a rounded difference is 0 only for equal operands and has the exact
+    difference's sign), and ``ey >= ex`` is ``ey > nextafter(ex, −inf)``: one comparison of two
+    small separable tables per edge instead of forming ``E``. (Equal for finite ``ey, ex``; they
+    are, unless a pixel coordinate exceeds ~1e150.)"""
     tri, x0, y0, w, h, full = _work_items(S, H, W, sel)
     if tri.numel() == 0:
         return
@@ -399,54 +440,73 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     etab = S["etab"]
     uniq, counts = torch.unique_consecutive(cls[order], return_counts=True)
     start = 0
+    neg_inf = torch.tensor(-float("inf"), dtype=torch.float64, device=dev)
     for u, end in zip(uniq.tolist(), torch.cumsum(counts, 0).tolist()):
         is_full = bool(u & 1)
         KY, KX = divmod(u >> 1, W + 1)
         per = max(1, chunk_size // (KX * KY))
-        ar_x = torch.arange(KX, device=dev)
-        ar_y = torch.arange(KY, device=dev)
-        fx = ar_x.double() + 0.5
-        fy = ar_y.double() + 0.5
+        fx = torch.arange(KX, device=dev, dtype=torch.float64) + 0.5
+        fy = torch.arange(KY, device=dev, dtype=torch.float64) + 0.5
         for c0 in range(start, end, per):
             sel = order[c0:min(end, c0 + per)]
             t = tri[sel]
             ox, oy = x0[sel], y0[sel]
+            N = t.shape[0]
             if is_full:
-                N = t.shape[0]
-                yield (t[:, None, None].expand(N, KY, KX).reshape(-1),
-                       (ox[:, None, None] + ar_x[None, None, :]).expand(N, KY, KX).reshape(-1),
-                       (oy[:, None, None] + ar_y[None, :, None]).expand(N, KY, KX).reshape(-1))
+                iy, dx = _divmod(torch.arange(N * KY * KX, device=dev), KX)
+                yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, n=_div(iy, KY), iy=iy, dx=dx)
                 continue
             px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
             py = oy.double()[:, None] + fy  # (N, KY)
             et = etab.index_select(0, t)  # (N, 3, 5)
-            m = None
+            m = torch.empty(N, KY, KX, dtype=torch.bool, device=dev)
+            tmp = torch.empty_like(m)
             for e in range(3):
                 A, B, thr, xa, ya = et[:, e].unbind(1)
                 ey = A[:, None] * (py - ya[:, None])  # (N, KY)
                 ex = B[:, None] * (px - xa[:, None])  # (N, KX)
-                inside = (ey[:, :, None] - ex[:, None, :]) > thr[:, None, None]
-                m = inside if m is None else m.logical_and_(inside)
-            nz = m.nonzero()
-            if nz.shape[0] == 0:
+                ex = torch.where((thr < 0)[:, None], torch.nextafter(ex, neg_inf), ex)
+                torch.gt(ey[:, :, None], ex[:, None, :], out=m if e == 0 else tmp)
+                if e:
+                    m.logical_and_(tmp)
+            f = m.view(-1).nonzero().squeeze(1)  # (n·KY + dy)·KX + dx
+            if f.shape[0] == 0:
                 continue
-            n, dy, dx = nz.unbind(1)
-            yield t[n], ox[n] + dx, oy[n] + dy
+            iy, dx = _divmod(f, KX)
+            yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, n=_div(iy, KY), iy=iy, dx=dx)
         start = end
 
 
 def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
-    """``(H*W,)`` int64 face ids (−1 background) of the nearest triangle per pixel centre."""
-    key = torch.full((H * W,), _KEY_BG, dtype=torch.int64, device=device)
-    pa, pb, pc, face = S["pa"], S["pb"], S["pc"], S["face"]  # 1-D gathers from small arrays
-    for t, col, row in _fragments(S, H, W, chunk_size):
-        iw = pa.index_select(0, t) * (col.double() + 0.5)
-        iw += pb.index_select(0, t) * (row.double() + 0.5)
-        iw += pc.index_select(0, t)
-        iw = iw.float().clamp_(min=1e-30, max=3e38)
-        k = ((_INF_BITS - iw.view(torch.int32).long()) << 32) | face.index_select(0, t)
-        key.scatter_reduce_(0, row * W + col, k, reduce="amin", include_self=True)
-    return torch.where(key == _KEY_BG, torch.full_like(key, -1), key & 0xFFFFFFFF)
+    """``(H*W,)`` int64 face ids (−1 background) of the nearest triangle per pixel centre.
+
+    Per fragment ``1/w = pa·(col + ½) + pb·(row + ½) + pc`` (in this order, float64): the two
+    products are taken from per-window tables (``(N, KX)`` and ``(N, KY)``), so each fragment costs
+    a few gathers and one add; the key is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)`` and
+    the largest key wins (``scatter_reduce(amax)``): nearest first, ties to the lower face id."""
+    key = torch.full((H * W,), -1, dtype=torch.int64, device=device)
+    pa, pb, pc, face = S["pa"], S["pb"], S["pc"], S["face"]
+    low = 0xFFFFFFFF - face  # ties: the lower face id has the larger low word
+    for g in _fragment_groups(S, H, W, chunk_size):
+        t, n, iy, dx = g["tri"], g["n"], g["iy"], g["dx"]
+        KX, KY = g["KX"], g["KY"]
+        fx = torch.arange(KX, device=device, dtype=torch.float64) + 0.5
+        fy = torch.arange(KY, device=device, dtype=torch.float64) + 0.5
+        ox, oy = g["ox"], g["oy"]
+        ax = pa.index_select(0, t)[:, None] * (ox.double()[:, None] + fx)  # (N, KX)
+        by = pb.index_select(0, t)[:, None] * (oy.double()[:, None] + fy)  # (N, KY)
+        ix = n * KX + dx
+        iw = ax.view(-1).index_select(0, ix)
+        iw += by.view(-1).index_select(0, iy)
+        iw += pc.index_select(0, t).index_select(0, n)
+        k = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32).long()  # positive: bits grow with 1/w
+        k <<= 32
+        k |= low.index_select(0, t).index_select(0, n)
+        rowpix = ((oy[:, None] + torch.arange(KY, device=device)) * W + ox[:, None]).view(-1)  # (N*KY,)
+        pix = rowpix.index_select(0, iy)
+        pix += dx
+        key.scatter_reduce_(0, pix, k, reduce="amax", include_self=True)
+    return torch.where(key < 0, torch.full_like(key, -1), 0xFFFFFFFF - (key & 0xFFFFFFFF))
 
 
 def _coverage_counts(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_CHUNK) -> torch.Tensor:
@@ -470,8 +530,8 @@ def _coverage_counts(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_C
 
 def _pixel_ndc(pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Flat pixel indices → float64 NDC of their centres (conventions.pixel_centers_ndc)."""
-    j = (pix % W).double()
-    i = (pix // W).double()
+    i, j = _divmod(pix, W)
+    i, j = i.double(), j.double()
     return 2.0 * (j + 0.5) / W - 1.0, 1.0 - 2.0 * (i + 0.5) / H
 
 
@@ -487,9 +547,13 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
     cross product of ``q = (X − x·W, Y − y·W)`` of vertices ``k+1`` and ``k+2``.
     """
     Bn, V = clip.shape[0], clip.shape[1]
-    cols = clip.reshape(Bn * V, 4).t().contiguous()  # (4, B*V): small, contiguous gather sources
-    vi = bidx[:, None] * V + faces[fid]  # (P, 3)
-    g = [[cols[c].index_select(0, vi[:, k]) for c in (0, 1, 3, 2)] for k in range(3)]  # X, Y, W, Z (P,)
+    F = faces.shape[0]
+    # per face and view, the 12 clip coordinates (X, Y, W, Z of its 3 vertices) as contiguous rows,
+    # gathered with one shared index (cheaper than per-vertex gathers through faces[fid])
+    tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
+    tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
+    rows = fid if Bn == 1 else bidx * F + fid
+    g = [[tab[4 * k + c].index_select(0, rows) for c in range(4)] for k in range(3)]  # X, Y, W, Z (P,)
     xn, yn = _pixel_ndc(pix, H, W)
     # rows (x, y, 1), v_j, v_k: subtracting x·col2 and y·col2 leaves the 2D cross of q_j, q_k
     qx = [g[k][0] - xn * g[k][2] for k in range(3)]
@@ -536,6 +600,13 @@ def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAUL
     _check_inputs(mesh, camera)
     chunk_size = _check_chunk(chunk_size)
     _check_size(mesh, camera, chunk_size, gbuffer=False)
+    return _visibility(mesh, camera, chunk_size)[0]
+
+
+def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
+    """:func:`rasterize_fragments` without the checks; also returns the covered pixels compactly:
+    ``(fragments, pix, bw)`` with ``pix (P,)`` flat indices into ``B·H·W`` and ``bw (P, 3)`` their
+    barycentrics (camera dtype, with the graph), which :func:`rasterize` interpolates with directly."""
     H, W, Bn = camera.height, camera.width, camera.batch_size
     dev = camera.device
     clip = _clip_coords(mesh, camera)
@@ -549,17 +620,20 @@ def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAUL
     flat = face_id.reshape(-1)
     pix = (flat >= 0).nonzero().squeeze(1)
     bary = torch.zeros(Bn * H * W, 3, dtype=camera.dtype, device=dev)
+    bw = bary[:0]
     if pix.numel():
         clip_d = _clip_coords(mesh, camera, detach=False)
-        bidx, pl = pix // (H * W), pix % (H * W)
+        bidx, pl = _divmod(pix, H * W)
         bw, far = _bary_homogeneous(clip_d, mesh.faces, bidx, flat[pix], pl, H, W)
         if bool(far.any()):  # the far plane: nearest surface beyond it → background (as GL's clip)
             flat[pix[far]] = -1
             keep = ~far
             pix, bw = pix[keep], bw[keep]
-        bary = bary.index_put((pix,), bw.to(camera.dtype))
+        bw = bw.to(camera.dtype)
+        bary = bary.index_put((pix,), bw)
     face_id = face_id.view(Bn, 1, H, W)
-    return Fragments(face_id=face_id, bary=bary.view(Bn, H, W, 3).permute(0, 3, 1, 2), mask=face_id >= 0)
+    frag = Fragments(face_id=face_id, bary=bary.view(Bn, H, W, 3).permute(0, 3, 1, 2), mask=face_id >= 0)
+    return frag, pix, bw
 
 
 def interpolate(attr: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -> torch.Tensor:
@@ -692,24 +766,27 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     _check_inputs(mesh, camera)
     if normals == "vertex" and mesh.vertex_normals is None:
         raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
-    _check_size(mesh, camera, _check_chunk(chunk_size), gbuffer=True)
-    frag = rasterize_fragments(mesh, camera, chunk_size=chunk_size)
+    chunk_size = _check_chunk(chunk_size)
+    _check_size(mesh, camera, chunk_size, gbuffer=True)
+    frag, pix, bw = _visibility(mesh, camera, chunk_size)
     Bn, H, W = camera.batch_size, camera.height, camera.width
     view = camera.view
+    V, F = mesh.num_vertices, mesh.num_faces
     vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)  # (V, 4)
     pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)  # (B, V, 3) view space, differentiable
-    position = interpolate(pv, mesh.faces, frag)
     mask = frag.mask
+    fidp = frag.face_id.reshape(-1).index_select(0, pix)  # (P,) the visible face of each covered pixel
+    rows = fidp if Bn == 1 else _div(pix, H * W) * F + fidp  # (P,) into the (B·F) face tables
+    bk = bw.unbind(1)  # (P,) each
+    # the visible faces' vertices, per view, as 9 contiguous (B·F,) rows: one shared gather index
+    tv = pv[:, mesh.faces.reshape(-1)].view(Bn * F, 3, 3)  # (B*F, vertex, xyz)
+    tab = tv.permute(1, 2, 0).reshape(9, Bn * F)
+    g = [[tab[3 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # vertex k, coord c (P,)
+    # position: Σ_k b_k · v_k (the order of interpolate)
+    pos_p = torch.stack([bk[0] * g[0][c] + bk[1] * g[1][c] + bk[2] * g[2][c] for c in range(3)], 1)  # (P, 3)
+    position = pv.new_zeros(Bn * H * W, 3).index_put((pix,), pos_p).view(Bn, H, W, 3).permute(0, 3, 1, 2)
     depth = -position[:, 2:3]
-    # geometric face normals of the visible faces, in view space
-    fid = frag.face_id.reshape(Bn, H * W)
-    pix = (fid.reshape(-1) >= 0).nonzero().squeeze(1)
-    bidx = pix // (H * W)
-    f = fid.reshape(-1)[pix]
-    V, F = mesh.num_vertices, mesh.num_faces
     # unit geometric normals per face and view (face level: cheaper than per pixel), then per pixel
-    boff = (torch.arange(Bn, device=pix.device) * V)[:, None, None]
-    tv = pv.reshape(Bn * V, 3).index_select(0, (mesh.faces[None] + boff).reshape(-1)).view(Bn * F, 3, 3)
     # each edge divided by its (detached) largest |component| first: the cross product of raw
     # edges overflows (edges ~1e20 in float32) or underflows (~1e-20); the unit normal, and its
     # gradient, are unchanged by a positive per-edge scale
@@ -720,8 +797,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     ngf = torch.linalg.cross(e1, e2)  # (B*F, 3)
     # (clamp before sqrt: degenerate faces get a zero normal and a zero, not NaN, gradient)
     ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
-    ng = ngf.index_select(0, bidx * F + f)
-    pos_p = position.permute(0, 2, 3, 1).reshape(Bn * H * W, 3).index_select(0, pix)
+    ng = ngf.index_select(0, rows)
     if normals == "geometric":
         n = ng
     else:
@@ -735,7 +811,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     normal = normal.view(Bn, H, W, 3).permute(0, 3, 1, 2)
     albedo = None
     if mesh.face_colors is not None:
-        al = position.new_zeros(Bn * H * W, 3).index_put((pix,), mesh.face_colors[f].to(position.dtype))
+        al = position.new_zeros(Bn * H * W, 3).index_put((pix,), mesh.face_colors[fidp].to(position.dtype))
         albedo = al.view(Bn, H, W, 3).permute(0, 3, 1, 2)
     elif mesh.vertex_colors is not None:
         albedo = interpolate(mesh.vertex_colors.to(position.dtype), mesh.faces, frag)
