@@ -1,0 +1,951 @@
+"""Differentiable GTAO: XeGTAO's main pass (Intel's ``XeGTAO.hlsli``, ``XeGTAO_MainPass``) in torch.
+
+Ground-truth-based ambient occlusion (Jimenez et al. 2016, *Practical Real-Time Strategies for
+Accurate Indirect Occlusion*, Algorithm 1) as Intel's XeGTAO implements it: per pixel, ``slices``
+directions over the half circle (rotated by a per-pixel noise), ``steps`` samples per side of each
+slice, spaced by ``SampleDistributionPower``; each side keeps its highest horizon cosine, samples
+fading towards the side's *low horizon* ``cos(n ± π/2)`` over the last ``FalloffRange`` of the
+effective radius ``Radius · RadiusMultiplier``; the cosine-weighted visibility of the arc between
+the two horizons is integrated analytically against the normal projected into the slice, averaged
+over the slices and raised to ``FinalValuePower`` (floored at 0.03; the working term may overshoot
+1 and is kept below ``XE_GTAO_OCCLUSION_TERM_SCALE`` = 1.5, the range XeGTAO stores it in).
+
+The settings (:class:`GTAOSettings`) carry XeGTAO's names (``snake_case``), defaults and ranges.
+
+Conventions (converted once, at the input)
+-------------------------------------------
+XeGTAO works in a **+Z-forward** view space (x right, y up, ``z`` = positive linear depth) with
+D3D screen coordinates (``(0, 0)`` = top-left corner, pixel centres at ``(i + 0.5)/size``). This
+repository's view space looks down −Z (OpenGL), row 0 is the top, pixel centres at +0.5, OpenGL
+projection, NCHW. The conversion, done once on the inputs:
+
+* depth ``z = −position.z`` (or the given linear depth), XeGTAO's ``viewspaceZ``;
+* normals ``(n.x, n.y, −n.z)`` (the mirror image; all quantities of the pass are dot products and
+  lengths, and its one cross product only enters through a projection that does not depend on its
+  sign, so the mirrored pass is the same pass);
+* screen position of pixel ``(i, j)``: ``((j + 0.5)/W, (i + 0.5)/H)`` — D3D's, as the rows are
+  already top-down;
+* ``NDCToViewMul = (2/P00, −2/P11)``, ``NDCToViewAdd = ((P02 − 1)/P00, (1 + P12)/P11)`` from the
+  OpenGL ``proj`` (XeGTAO: ``(2 tan½fovx, −2 tan½fovy)``, ``(−tan½fovx, tan½fovy)``; the
+  ``P02``/``P12`` terms add off-centre projections, 0 for symmetric ones). Skewed projections
+  (``P01``, ``P10``, ``P03``, ``P13`` ≠ 0) are refused.
+
+Documented deviations from the literal HLSL
+--------------------------------------------
+* **No depth MIPs**: every sample reads the full-resolution depth (XeGTAO's MIP chain and
+  ``DepthMIPSamplingOffset`` are a bandwidth optimisation; on full resolution the result is the
+  exact main pass without it). Lookups go through ``grid_sample`` (border padding = the HLSL's
+  clamp sampler): ``lookup="nearest"`` is XeGTAO's (offsets rounded to whole pixels with
+  round-half-even, point sampler), ``"bilinear"`` skips the rounding and reads bilinear depth
+  (gradients through the sample positions, e.g. to ``sample_distribution_power``).
+* **No denoiser and no bent normals** (``DenoisePasses``: use :mod:`ssao_torch.blur`; the edges
+  output exists only for XeGTAO's denoiser). Normals come from the G-buffer (not generated
+  in place). Depths are FP32: the centre is pulled by ``viewspaceZ *= 0.99999``
+  (``XE_GTAO_FP32_DEPTHS``).
+* **Noise**: ``noise="hilbert"`` is XeGTAO's sample ``SpatioTemporalNoise`` (a Hilbert-curve index
+  of level 6, ``+ 288 · noise_index``, driving the R2 sequence: 64×64 period); ``"tile4"`` the
+  same on a 4×4 tile (the paper's 4×4 spatial rotation); ``"none"`` noise ``(0, 0)``.
+* **Background** texels (``mask`` False) read as a far depth ``z_bg = 2^ceil(log2(z_max + 100 R
+  + 1))`` per view (``R`` the effective radius): a sample there is out of range (weight 0), as a
+  far plane would be; background pixels return 1.
+* **Finite everywhere** (the HLSL can make NaN where a GPU's ``saturate``/``max`` swallow it):
+  ``sqrt`` of ``1 − |x|`` in ``FastACos`` is taken of ``max(·, 0)``, the projected-normal length
+  is divided as ``max(len, 1e-30)`` (a normal orthogonal to the slice plane: cos n = 0), ``pow``
+  of a non-positive visibility gives the 0.03 floor, ``FalloffRange = 0`` is the hard edge
+  ``[falloffBase < R]``. Square roots have a finite gradient at 0 (0 below ``_SQRT_EPS``).
+
+Differentiability
+-----------------
+``tau > 0`` replaces each side's ``max`` over its horizon cosines (the low horizon and the
+``steps`` samples) by a softmax-weighted mean ``Σ softmax(h/τ)·h`` (never above the max, so the
+cosine stays in ``[−1, 1]``; ``tau`` in cosine units; ``tau = 0`` is the exact max). The falloff is
+already piecewise linear. Gradients reach every continuous setting (``radius``,
+``radius_multiplier``, ``falloff_range``, ``sample_distribution_power`` — through the positions,
+so only with ``"bilinear"``; with ``"nearest"`` the rounded positions are piecewise constant —,
+``thin_occluder_compensation``, ``final_value_power``) and the G-buffer (depth, normal).
+
+Cost and memory: the pass runs in chunks of slices × rows of pixels (about ``2^20`` sample
+points each on the CPU); with gradients each chunk is checkpointed (recomputed in backward), so
+memory is ``O(B·H·W)`` plus one chunk. :func:`gtao_loop` is the slow, literal per-pixel loop.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_mask, check_perspective,
+                      check_positive, check_same_device_dtype, check_shape, compute_dtype)
+
+__all__ = ["GTAOSettings", "GTAO", "gtao", "QUALITY_PRESETS", "LOOKUPS", "NOISES", "PARAM_NAMES",
+           "hilbert_index", "gtao_noise"]
+
+#: XeGTAO's quality levels → ``(slice_count, steps_per_slice)`` (``XeGTAO.hlsli``'s
+#: ``XeGTAO_MainPass`` callers: Low 1×2, Medium 2×2, High 3×3, Ultra 9×3)
+QUALITY_PRESETS = {"low": (1, 2), "medium": (2, 2), "high": (3, 3), "ultra": (9, 3)}
+#: ``lookup``: ``"nearest"`` (XeGTAO: whole-pixel offsets, point sampler) or ``"bilinear"``
+LOOKUPS = ("nearest", "bilinear")
+#: ``noise``: ``"hilbert"`` (XeGTAO's sample), ``"tile4"`` (4×4 tile), ``"none"``
+NOISES = ("hilbert", "tile4", "none")
+#: the continuous settings (what the fitter may learn), XeGTAO's names in snake_case
+PARAM_NAMES = ("radius", "radius_multiplier", "falloff_range", "sample_distribution_power",
+               "thin_occluder_compensation", "final_value_power")
+
+# constants of XeGTAO.hlsli (XeGTAO_MainPass, XeGTAO_FastACos)
+_PI = 3.1415926535897932384626433832795
+_PI_HALF = 1.5707963267948966192313216916398
+_FAST_PI = 3.141593          # XeGTAO_FastACos's own PI / HALF_PI literals
+_FAST_HALF_PI = 1.570796
+_FAST_K = -0.156583
+_CENTER_Z_SCALE = 0.99999    # XE_GTAO_FP32_DEPTHS
+_PIXEL_TOO_CLOSE = 1.3       # pixelTooCloseThreshold
+_R1 = 0.6180339887498948482  # R1 sequence step (stepBaseNoise)
+_R2 = (0.75487766624669276005, 0.5698402909980532659114)   # R2 sequence (SpatioTemporalNoise)
+_NOISE_TEMPORAL = 288        # index += 288 * (temporalIndex % 64)
+_PROJ_NORMAL_FUDGE = 0.05    # projectedNormalVecLength = lerp(len, 1, 0.05)
+_MIN_VISIBILITY = 0.03       # max(0.03, visibility)
+_TERM_SCALE = 1.5            # XE_GTAO_OCCLUSION_TERM_SCALE: the working term is stored as saturate(v / 1.5)
+_BG_MARGIN = 100.0           # background depth margin, in effective radii
+_LEN_FLOOR = 1e-30           # projected-normal length floor (division)
+_SQRT_EPS = 1e-30            # below it a square root's gradient is 0 (finite at 0)
+_POINTS_CPU = 2 ** 16        # sample points per chunk (CPU: the chunk's tensors stay in cache)
+_POINTS_OTHER = 2 ** 24
+
+#: the float settings and their rule: (rule, XeGTAO's default, XeGTAO's UI range)
+_RULES = {
+    "radius": "> 0",
+    "radius_multiplier": "> 0",
+    "falloff_range": "[0, 1]",
+    "sample_distribution_power": "> 0",
+    "thin_occluder_compensation": ">= 0",
+    "final_value_power": ">= 0",
+}
+
+
+def _check_float(value, name: str, rule: str):
+    """A float (checked against ``rule``) or a ``()``/``(B,)`` real tensor (values checked in :func:`gtao`)."""
+    if isinstance(value, torch.Tensor):
+        if value.dim() > 1:
+            raise ValueError(f"{name}: expected a float or a tensor of shape () or (B,), got shape {tuple(value.shape)}")
+        if value.is_complex() or not value.is_floating_point():
+            raise TypeError(f"{name}: expected a real floating-point tensor, got dtype {value.dtype}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"{name}: expected a float or a tensor of shape () or (B,), got {type(value).__name__}")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ValueError(f"{name}: expected a finite float, got an int of {value.bit_length()} bits") from None
+    if not math.isfinite(v):
+        raise ValueError(f"{name}: expected a finite float, got {v}")
+    if not _rule_ok(v, rule):
+        raise ValueError(f"{name}: expected {rule}, got {v}")
+    return v
+
+
+def _rule_ok(v, rule: str):
+    """``v`` (float or tensor) satisfies ``rule`` (elementwise for tensors)."""
+    if rule == "> 0":
+        return v > 0
+    if rule == ">= 0":
+        return v >= 0
+    return (v >= 0) & (v <= 1) if isinstance(v, torch.Tensor) else 0 <= v <= 1
+
+
+def _check_count(value, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"{name}: expected an int in [{lo}, {hi}], got {type(value).__name__}")
+    if not lo <= value <= hi:
+        raise ValueError(f"{name}: expected an int in [{lo}, {hi}], got {value}")
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class GTAOSettings:
+    """Every setting of XeGTAO's main pass (:func:`gtao`), with XeGTAO's names and defaults.
+
+    Immutable (derive variants with :meth:`replace`); float settings may be floats or ``()`` /
+    ``(B,)`` tensors with gradients (how the fitter and :class:`GTAO` differentiate them).
+    Equality is identity; compare :meth:`to_dict` outputs.
+
+    Attributes (XeGTAO's ``GTAOSettings`` in ``XeGTAO.h``; default, valid range here, XeGTAO's UI range):
+        radius: ``Radius``, view-space (world) units, ``> 0``. Default 0.5 (XeGTAO). XeGTAO's
+            ray-traced reference uses ray length = ``Radius``; :meth:`scaled` sets it to ``d``.
+        radius_multiplier: ``RadiusMultiplier``, ``> 0`` (UI 0.3–3.0). Default 1.457 (XeGTAO's
+            auto-tuned value). Effective radius ``R = radius · radius_multiplier``.
+        falloff_range: ``FalloffRange``, ``[0, 1]``. Default 0.615. A sample's weight falls
+            linearly from 1 to 0 over the last ``falloff_range · R`` of ``R``; 0 = hard edge.
+        sample_distribution_power: ``SampleDistributionPower``, ``> 0`` (UI 1–3). Default 2.0.
+            Step ``k`` of ``N`` sits at ``((k + noise)/N)^power`` of the screen radius.
+        thin_occluder_compensation: ``ThinOccluderCompensation``, ``>= 0`` (UI 0–0.7). Default
+            0.0. The sample's view-z difference is scaled by ``1 + c`` in the falloff distance.
+        final_value_power: ``FinalValuePower``, ``>= 0`` (UI 0.5–5). Default 2.2. Output
+            ``max(0.03, visibility ^ power)``.
+        quality: ``QualityLevel`` as a name, one of :data:`QUALITY_PRESETS` (``"low"`` 1×2,
+            ``"medium"`` 2×2, ``"high"`` 3×3, ``"ultra"`` 9×3 slices × steps). Default ``"high"``
+            (XeGTAO's default level 2).
+        slice_count, steps_per_slice: explicit counts (1–64 and 1–32) overriding the preset;
+            ``None`` = the preset's. After construction both hold the values in use.
+        noise: one of :data:`NOISES`. Default ``"hilbert"`` (XeGTAO's sample application).
+        noise_index: XeGTAO's ``NoiseIndex`` (temporal index, ``frame % 64`` with TAA), 0–63.
+            Default 0 (no TAA).
+        lookup: one of :data:`LOOKUPS`. Default ``"nearest"`` (XeGTAO).
+        tau: temperature of the per-side max (cosine units), ``>= 0``; 0 = the exact max
+            (XeGTAO). Default 0. Not differentiated.
+
+    ``DenoisePasses`` and ``DepthMIPSamplingOffset`` are not settings here (no denoiser, no depth
+    MIPs: see the module docstring).
+
+    >>> s = GTAOSettings(quality="ultra")
+    >>> s.slice_count, s.steps_per_slice, s.radius_multiplier
+    (9, 3, 1.457)
+    >>> GTAOSettings(falloff_range=1.5)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: falloff_range: expected [0, 1], got 1.5
+    """
+
+    radius: float | torch.Tensor = 0.5
+    radius_multiplier: float | torch.Tensor = 1.457
+    falloff_range: float | torch.Tensor = 0.615
+    sample_distribution_power: float | torch.Tensor = 2.0
+    thin_occluder_compensation: float | torch.Tensor = 0.0
+    final_value_power: float | torch.Tensor = 2.2
+    quality: str = "high"
+    slice_count: int | None = None
+    steps_per_slice: int | None = None
+    noise: str = "hilbert"
+    noise_index: int = 0
+    lookup: str = "nearest"
+    tau: float = 0.0
+
+    def __post_init__(self):
+        for name, rule in _RULES.items():
+            object.__setattr__(self, name, _check_float(getattr(self, name), name, rule))
+        check_choice(self.quality, "quality", tuple(QUALITY_PRESETS))
+        ps, pt = QUALITY_PRESETS[self.quality]
+        object.__setattr__(self, "slice_count",
+                           ps if self.slice_count is None else _check_count(self.slice_count, "slice_count", 1, 64))
+        object.__setattr__(self, "steps_per_slice", pt if self.steps_per_slice is None
+                           else _check_count(self.steps_per_slice, "steps_per_slice", 1, 32))
+        check_choice(self.noise, "noise", NOISES)
+        _check_count(self.noise_index, "noise_index", 0, 63)
+        check_choice(self.lookup, "lookup", LOOKUPS)
+        tau = self.tau
+        if isinstance(tau, torch.Tensor):
+            if tau.numel() != 1:
+                raise ValueError(f"tau: expected a scalar, got a tensor of shape {tuple(tau.shape)}")
+            tau = float(tau.detach())
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)):
+            raise TypeError(f"tau: expected a float >= 0, got {type(tau).__name__}")
+        if not (math.isfinite(float(tau)) and tau >= 0):
+            raise ValueError(f"tau: expected a finite float >= 0, got {tau}")
+        object.__setattr__(self, "tau", float(tau))
+
+    def replace(self, **changes) -> "GTAOSettings":
+        """A copy with ``changes`` (re-validated). Changing ``quality`` resets the counts to the
+        new preset unless they are given too."""
+        if "quality" in changes:
+            changes.setdefault("slice_count", None)
+            changes.setdefault("steps_per_slice", None)
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def scaled(cls, distance: float, **changes) -> "GTAOSettings":
+        """XeGTAO's defaults with ``radius = distance`` (world units): the reference's ray length
+        (XeGTAO's ``ReferenceRTAOConstants`` uses ``Radius``), the rest as given."""
+        d = _check_float(distance, "distance", "> 0")
+        if isinstance(d, torch.Tensor):
+            raise TypeError("distance: expected a float > 0, got a tensor")
+        return cls(**{"radius": d, **changes})
+
+    @property
+    def effective_radius(self):
+        """``radius · radius_multiplier`` (world units)."""
+        return self.radius * self.radius_multiplier
+
+    def to_dict(self) -> dict:
+        """JSON-ready: every field, tensors as floats (scalars) or lists (per view)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                v = v.detach().cpu().tolist()
+            out[f.name] = v
+        out["estimator"] = "gtao"
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GTAOSettings":
+        """Inverse of :meth:`to_dict` (unknown keys are a ``ValueError`` naming them)."""
+        if not isinstance(d, dict):
+            raise TypeError(f"d: expected a dict, got {type(d).__name__}")
+        d = dict(d)
+        est = d.pop("estimator", "gtao")
+        if est != "gtao":
+            raise ValueError(f"estimator: expected 'gtao', got {est!r}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"d: unknown GTAO setting(s) {unknown}; expected some of {sorted(names)}")
+        for k in PARAM_NAMES:
+            if isinstance(d.get(k), list):
+                d[k] = torch.tensor(d[k], dtype=torch.float64)
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------------------------
+# noise (XeGTAO's sample: Hilbert curve index driving R2)
+# ----------------------------------------------------------------------------------------------
+
+def hilbert_index(x: int, y: int, level: int = 6) -> int:
+    """XeGTAO's ``HilbertIndex(posX, posY)`` for a ``2^level`` square (level 6: 64×64), literally."""
+    width = 1 << level
+    x, y = x % width, y % width
+    index = 0
+    cur = width // 2
+    while cur > 0:
+        rx = 1 if (x & cur) > 0 else 0
+        ry = 1 if (y & cur) > 0 else 0
+        index += cur * cur * ((3 * rx) ^ ry)
+        if ry == 0:
+            if rx == 1:
+                x = width - 1 - x
+                y = width - 1 - y
+            x, y = y, x
+        cur //= 2
+    return index
+
+
+@functools.lru_cache(maxsize=16)
+def _noise_index_table(kind: str, noise_index: int) -> tuple:
+    """The integer R2 index of each pixel of one period (rows = y), before the R2 map."""
+    level = 6 if kind == "hilbert" else 2
+    n = 1 << level
+    return tuple(tuple(hilbert_index(x, y, level) + _NOISE_TEMPORAL * (noise_index % 64) for x in range(n))
+                 for y in range(n))
+
+
+def gtao_noise(height: int, width: int, kind: str = "hilbert", noise_index: int = 0, *,
+               dtype=torch.float32, device=None) -> torch.Tensor:
+    """Per-pixel ``(noiseSlice, noiseSample)`` of XeGTAO's ``SpatioTemporalNoise``: ``(H, W, 2)``.
+
+    ``frac(0.5 + index · (0.7548776662, 0.5698402910))`` in float32 (the HLSL's ``float2``), with
+    ``index`` the Hilbert index of ``(x mod 64, y mod 64)`` (``"hilbert"``) or of ``(x mod 4, y mod
+    4)`` on a level-2 curve (``"tile4"``) plus ``288 · noise_index``; ``"none"`` is all zero.
+    Pixel ``(i, j)`` (row i from the top) is XeGTAO's ``pixCoord = (j, i)``.
+    """
+    check_choice(kind, "noise", NOISES)
+    if kind == "none":
+        return torch.zeros(height, width, 2, dtype=dtype, device=device)
+    table = torch.tensor(_noise_index_table(kind, noise_index), dtype=torch.float32)
+    n = table.shape[0]
+    idx = table[torch.arange(height) % n][:, torch.arange(width) % n]
+    a = torch.tensor(_R2, dtype=torch.float32)
+    v = 0.5 + idx[..., None] * a
+    return (v - torch.floor(v)).to(dtype=dtype, device=device)
+
+
+# ----------------------------------------------------------------------------------------------
+# validation
+# ----------------------------------------------------------------------------------------------
+
+def _split_input(x, normal, proj, mask):
+    """Both forms → ``(depth (B,1,H,W), normal, proj, mask, name of the depth argument)``."""
+    from .gbuffer import GBuffer
+
+    if isinstance(x, GBuffer):
+        if normal is not None:
+            raise ValueError("normal: expected None when a GBuffer is given (its normal is used)")
+        if proj is None:
+            if x.camera is None:
+                raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
+            proj = x.camera.proj
+        return -x.position[:, 2:3], x.normal, proj, (x.mask if mask is None else mask), "position"
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"position: expected a GBuffer or a (B, 3, H, W) position / (B, 1, H, W) depth tensor, "
+                        f"got {type(x).__name__}")
+    if x.dim() == 4 and x.shape[1] == 1:
+        return x, normal, proj, mask, "depth"
+    check_shape(x, "position", ("B", 3, "H", "W"), floating=True)
+    return -x[:, 2:3], normal, proj, mask, "position"
+
+
+def _proj_consts(proj: torch.Tensor, B: int, like: torch.Tensor):
+    """``(B, 4, 4)`` OpenGL perspective → ``(B, 4)``: NDCToViewMul.xy, NDCToViewAdd.xy (XeGTAO)."""
+    if not isinstance(proj, torch.Tensor):
+        raise TypeError(f"proj: expected a torch.Tensor of shape (4, 4) or ({B}, 4, 4), got {type(proj).__name__}")
+    if proj.dim() == 2:
+        check_shape(proj, "proj", (4, 4), floating=True)
+        proj = proj[None]
+    elif not (proj.dim() == 3 and proj.shape[0] in (1, B) and proj.shape[1:] == (4, 4)):
+        raise ValueError(f"proj: expected shape (4, 4), (1, 4, 4) or ({B}, 4, 4), got {tuple(proj.shape)}")
+    check_same_device_dtype(like, "the image tensors", proj=proj)
+    check_perspective(proj, "proj")
+    skew = proj[:, [0, 1, 0, 1], [1, 0, 3, 3]].detach()
+    if bool((skew != 0).any()):
+        raise ValueError(f"proj: expected P01 = P10 = P03 = P13 = 0 (no skew or shift, as XeGTAO assumes), got "
+                         f"{skew[0].tolist()}")
+    proj = proj.expand(B, 4, 4)
+    p00, p11, p02, p12 = proj[:, 0, 0], proj[:, 1, 1], proj[:, 0, 2], proj[:, 1, 2]
+    return torch.stack((2.0 / p00, -2.0 / p11, (p02 - 1.0) / p00, (1.0 + p12) / p11), dim=1)
+
+
+class _Prepared:
+    """Validated inputs in the compute dtype (attributes documented in :func:`_prepare`)."""
+
+    __slots__ = ("depth", "normal", "consts", "covered", "params", "slices", "steps", "lookup", "tau", "noise",
+                 "out_dtype")
+
+
+def _prepare(settings, x, normal, proj, mask) -> _Prepared:
+    if not isinstance(settings, GTAOSettings):
+        raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
+    depth, normal, proj, mask, dname = _split_input(x, normal, proj, mask)
+    dims = check_shape(depth, dname if dname == "depth" else "position", ("B", 1, "H", "W"), floating=True)
+    B, H, W = dims["B"], dims["H"], dims["W"]
+    if min(B, H, W) < 1:
+        raise ValueError(f"{dname}: expected B, H, W >= 1, got shape {tuple(depth.shape)}")
+    check_shape(normal, "normal", (B, 3, H, W), floating=True)
+    check_same_device_dtype(depth, dname, normal=normal)
+    out_dtype = depth.dtype
+    cdt = compute_dtype(depth.dtype)
+    covered = depth > 0 if mask is None else check_mask(mask, (B, H, W), depth)
+    pts = B * H * W * settings.slice_count * settings.steps_per_slice * 2
+    check_alloc(B * H * W * 200 * cdt.itemsize + min(pts, _POINTS_OTHER) * 60 * cdt.itemsize,
+                f"{dname}/quality ({B} view(s) of {W} x {H} pixels, {settings.slice_count} x "
+                f"{settings.steps_per_slice} slices x steps)", device=depth.device)
+    consts = _proj_consts(proj, B, depth).to(cdt)
+    check_finite(depth, dname, where=covered)
+    check_finite(normal, "normal", where=covered)
+    dd = depth.detach()
+    if bool(((dd <= 0) & covered).any()):
+        raise ValueError(f"{dname}: expected a positive linear depth (view z < 0) on covered pixels, got "
+                         f"{int(((dd <= 0) & covered).sum())} pixel(s) at or behind the eye")
+    nd = normal.detach().to(cdt)
+    n2 = (nd * nd).sum(1, keepdim=True)
+    bad = covered & ~((n2 > 0) & (n2 < math.inf))
+    if bool(bad.any()):
+        raise ValueError(f"normal: expected non-zero normals of finite length on covered pixels, got "
+                         f"{int(bad.sum())} zero-length (or overflowing)")
+    like = depth.to(cdt)
+    params = {}
+    for name, rule in _RULES.items():
+        t = as_batch_param(getattr(settings, name), name, B, like=like)
+        if not _opaque(t):
+            td = t.detach()
+            if not bool(torch.isfinite(td).all()):
+                raise ValueError(f"{name}: expected finite values, got {td.tolist()}")
+            if not bool(_rule_ok(td, rule).all()):
+                raise ValueError(f"{name}: expected {rule}, got {td.tolist()}")
+        params[name] = t
+    p = _Prepared()
+    p.depth, p.normal, p.consts, p.covered, p.params = like, normal.to(cdt), consts, covered, params
+    p.slices, p.steps, p.lookup, p.tau = settings.slice_count, settings.steps_per_slice, settings.lookup, settings.tau
+    p.noise = gtao_noise(H, W, settings.noise, settings.noise_index, dtype=cdt, device=depth.device)
+    p.out_dtype = out_dtype
+    return p
+
+
+def _opaque(t: torch.Tensor) -> bool:
+    if torch.compiler.is_compiling():
+        return True
+    return bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
+
+
+def _background_depth(depth, covered, eff_radius) -> torch.Tensor:
+    """``(B, 1, 1, 1)`` far depth for background texels (detached, a power of two per view)."""
+    zmax = torch.where(covered, depth.detach(), torch.zeros((), dtype=depth.dtype, device=depth.device)).amax(
+        dim=(1, 2, 3))
+    v = zmax + _BG_MARGIN * eff_radius.detach() + 1.0
+    return torch.exp2(torch.ceil(torch.log2(v))).reshape(-1, 1, 1, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# the pass (vectorised): helpers
+# ----------------------------------------------------------------------------------------------
+
+def _safe_sqrt(x: torch.Tensor) -> torch.Tensor:
+    """``sqrt(max(x, _SQRT_EPS))``: finite value and gradient at 0 (the gradient is 0 below the floor)."""
+    return torch.sqrt(x.clamp_min(_SQRT_EPS))
+
+
+def _fast_acos(x: torch.Tensor) -> torch.Tensor:
+    """XeGTAO_FastACos: ``res = (−0.156583|x| + π/2)·sqrt(1 − |x|)``; ``x >= 0 ? res : π − res``."""
+    a = x.abs()
+    res = (_FAST_K * a + _FAST_HALF_PI) * _safe_sqrt(1.0 - a)
+    return torch.where(x >= 0, res, _FAST_PI - res)
+
+
+def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float) -> torch.Tensor:
+    """``max(low, max_dim vals)`` (tau = 0) or the softmax-weighted mean ``Σ softmax(v/τ) v`` of
+    ``low`` and ``vals`` along ``dim`` (never above the max, so it stays in the values' range)."""
+    if tau == 0.0:
+        return torch.maximum(low.squeeze(dim), vals.amax(dim=dim))
+    allv = torch.cat((low, vals), dim=dim)
+    w = torch.softmax(allv / tau, dim=dim)
+    return (w * allv).sum(dim=dim)
+
+
+def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids, rows, H: int, W: int,
+               slices: int, steps: int, lookup: str, tau: float, hard_edge: bool | None) -> torch.Tensor:
+    """Σ over the slices ``slice_ids`` of ``projectedNormalVecLength · (iarc0 + iarc1)`` for the
+    pixel rows ``rows = (r0, r1)``: ``(B, r1 − r0, W)``.
+
+    ``tex``: ``(B, 1, H, W)`` sample depths (background = far); ``depth``/``normal``: the block's
+    ``(B, 1, h, W)`` / ``(B, 3, h, W)`` (XeGTAO space, normalised); ``noise``: ``(h, W, 2)``;
+    ``consts``: ``(B, 4)``; ``effr, fr, sdp, thin``: ``(B,)``. ``hard_edge``: ``False`` when every
+    ``falloff_range > 0`` (known on the host), ``None`` when unknown (both branches, selected).
+
+    The sample position is reconstructed from the grid coordinate ``g = 2·screen − 1``:
+    ``NDCToViewMul·screen + NDCToViewAdd = (Mul/2)·g + (Mul/2 + Add)`` (the same value).
+    """
+    r0, r1 = rows
+    h = r1 - r0
+    B = depth.shape[0]
+    dt, dev = depth.dtype, depth.device
+    # pixel-level, shape (B, 1, 1, h, W)  [dims: view, slice, step, row, col]
+    pv = lambda t: t.reshape(B, 1, 1, 1, 1)
+    mx, my, ax, ay = (pv(consts[:, k]) for k in range(4))
+    u = ((torch.arange(W, device=dev, dtype=dt) + 0.5) * (1.0 / W)).view(1, 1, 1, 1, W)
+    v = ((torch.arange(r0, r1, device=dev, dtype=dt) + 0.5) * (1.0 / H)).view(1, 1, 1, h, 1)
+    z = depth.reshape(B, 1, 1, h, W) * _CENTER_Z_SCALE
+    cx, cy, cz = (mx * u + ax) * z, (my * v + ay) * z, z
+    inv_c = 1.0 / _safe_sqrt(cx * cx + cy * cy + cz * cz)
+    vx, vy, vz = -cx * inv_c, -cy * inv_c, -cz * inv_c
+    nx, ny, nz = (normal[:, k].reshape(B, 1, 1, h, W) for k in range(3))
+    R = pv(effr)
+    ssr = R / (z * (mx * (1.0 / W)))                     # screenspaceRadius (pixels)
+    min_s = _PIXEL_TOO_CLOSE / ssr
+    n_slice = noise[..., 0].reshape(1, 1, 1, h, W)
+    n_sample = noise[..., 1].reshape(1, 1, 1, h, W)
+    # slice-level (B, K, 1, h, W)
+    K = len(slice_ids)
+    ks = torch.tensor(slice_ids, device=dev, dtype=dt).view(1, K, 1, 1, 1)
+    phi = (ks + n_slice) / slices * _PI
+    cphi, sphi = torch.cos(phi), torch.sin(phi)
+    dv = cphi * vx + sphi * vy
+    ox, oy, oz = cphi - dv * vx, sphi - dv * vy, -dv * vz            # orthoDirectionVec
+    axx, axy, axz = oy * vz - oz * vy, oz * vx - ox * vz, ox * vy - oy * vx   # cross(ortho, viewVec)
+    ainv = 1.0 / _safe_sqrt(axx * axx + axy * axy + axz * axz)
+    axx, axy, axz = axx * ainv, axy * ainv, axz * ainv
+    nda = nx * axx + ny * axy + nz * axz
+    px, py, pz = nx - axx * nda, ny - axy * nda, nz - axz * nda    # projectedNormalVec
+    sign_n = torch.sign(ox * px + oy * py + oz * pz)
+    plen = _safe_sqrt(px * px + py * py + pz * pz)
+    cos_n = ((px * vx + py * vy + pz * vz) / plen.clamp_min(_LEN_FLOOR)).clamp(0.0, 1.0)
+    n_ang = sign_n * _fast_acos(cos_n)
+    low = torch.stack((torch.cos(n_ang + _PI_HALF), torch.cos(n_ang - _PI_HALF)), dim=1)   # (B, 2, K, 1, h, W)
+    # step-level (B, K, T, h, W): screen offsets in grid units (2 · offset / size)
+    js = torch.arange(steps, device=dev, dtype=dt).view(1, 1, steps, 1, 1)
+    sn = n_sample + (ks + js * steps) * _R1
+    sn = sn - torch.floor(sn)
+    s = ((js + sn) / steps) ** pv(sdp) + min_s
+    s_ssr = s * ssr
+    offx, offy = s_ssr * cphi, s_ssr * (-sphi)                        # s · omega (pixels)
+    if lookup == "nearest":
+        offx, offy = torch.round(offx), torch.round(offy)
+    sgn = torch.tensor([1.0, -1.0], device=dev, dtype=dt).view(1, 2, 1, 1, 1, 1)
+    gx = (2.0 * u - 1.0).unsqueeze(1) + sgn * (offx * (2.0 / W)).unsqueeze(1)      # (B, 2, K, T, h, W)
+    gy = (2.0 * v - 1.0).unsqueeze(1) + sgn * (offy * (2.0 / H)).unsqueeze(1)
+    grid = torch.stack((gx, gy), dim=-1).reshape(B, 2 * K * steps * h, W, 2)
+    sz = F.grid_sample(tex, grid, mode="nearest" if lookup == "nearest" else "bilinear", padding_mode="border",
+                       align_corners=False).reshape(B, 2, K, steps, h, W)
+    e = lambda t: t.unsqueeze(1)                                      # against the side dim
+    hx, hy = e(mx) * 0.5, e(my) * 0.5
+    dx = (hx * gx + (hx + e(ax))) * sz - e(cx)
+    dy = (hy * gy + (hy + e(ay))) * sz - e(cy)
+    dz = sz - e(cz)
+    dz2 = dz * dz
+    dxy2 = dx * dx + dy * dy
+    dist = _safe_sqrt(dxy2 + dz2)
+    shc = (dx * e(vx) + dy * e(vy) + dz * e(vz)) / dist
+    tk = e(pv(thin)) + 1.0
+    fbase = _safe_sqrt(dxy2 + dz2 * (tk * tk))
+    Re, fr_abs = e(R), e(pv(fr)) * e(R)
+    if hard_edge is False:
+        wgt = ((Re - fbase) * (1.0 / fr_abs)).clamp(0.0, 1.0)
+    else:
+        pos = fr_abs > 0
+        soft = ((Re - fbase) / torch.where(pos, fr_abs, torch.ones_like(fr_abs))).clamp(0.0, 1.0)
+        wgt = torch.where(pos, soft, (fbase < Re).to(dt))
+    shc = low + wgt * (shc - low)                                    # lerp(low, shc, weight)
+    hc = _smooth_max(low, shc, 3, tau)                               # (B, 2, K, h, W)
+    plen = plen + _PROJ_NORMAL_FUDGE * (1.0 - plen)
+    h0 = -_fast_acos(hc[:, 1])
+    h1 = _fast_acos(hc[:, 0])
+    n_ang, cos_n, plen = n_ang[:, :, 0], cos_n[:, :, 0], plen[:, :, 0]
+    sin_n = torch.sin(n_ang)
+    iarc0 = (cos_n + 2.0 * h0 * sin_n - torch.cos(2.0 * h0 - n_ang)) / 4.0
+    iarc1 = (cos_n + 2.0 * h1 * sin_n - torch.cos(2.0 * h1 - n_ang)) / 4.0
+    return (plen * (iarc0 + iarc1)).sum(dim=1)
+
+
+def _fade(depth, consts, effr, W: int) -> torch.Tensor:
+    """``saturate((10 − screenspaceRadius)/100) · 0.5`` per pixel: ``(B, 1, H, W)``."""
+    B = depth.shape[0]
+    z = depth * _CENTER_Z_SCALE
+    ssr = effr.view(B, 1, 1, 1) / (z * (consts[:, 0].view(B, 1, 1, 1) * (1.0 / W)))
+    return ((10.0 - ssr) / 100.0).clamp(0.0, 1.0) * 0.5
+
+
+def _plan(p: _Prepared, chunk, B: int, H: int, W: int):
+    """Chunks: lists of slice ids × row ranges, about ``_POINTS_*`` sample points each."""
+    K, T = p.slices, p.steps
+    target = _POINTS_CPU if p.depth.device.type == "cpu" else _POINTS_OTHER
+    if chunk is None:
+        kc = max(1, min(K, target // max(1, B * H * W * T * 2)))
+    else:
+        if isinstance(chunk, bool) or not isinstance(chunk, int):
+            raise TypeError(f"chunk: expected an int >= 1 (slices per chunk) or None, got {type(chunk).__name__}")
+        if chunk < 1:
+            raise ValueError(f"chunk: expected an int >= 1 (slices per chunk) or None, got {chunk}")
+        kc = min(chunk, K)
+    rows = max(1, min(H, target // max(1, B * W * T * 2 * kc))) if chunk is None else H
+    out = []
+    for k0 in range(0, K, kc):
+        ids = list(range(k0, min(K, k0 + kc)))
+        for r0 in range(0, H, rows):
+            out.append((ids, (r0, min(H, r0 + rows))))
+    return out
+
+
+def _in_functorch() -> bool:
+    return not torch.compiler.is_compiling() and torch._C._functorch.peek_interpreter_stack() is not None
+
+
+def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk=None,
+          return_visibility: bool = False):
+    p = _prepare(settings, x, normal, proj, mask)
+    depth, covered = p.depth, p.covered
+    B, _, H, W = depth.shape
+    one = torch.ones((), dtype=depth.dtype, device=depth.device)
+    effr = p.params["radius"] * p.params["radius_multiplier"]
+    z_bg = _background_depth(depth, covered, effr)
+    d_c = torch.where(covered, depth, one)                           # background: dummy finite centre
+    tex = torch.where(covered, depth, z_bg)
+    ez = torch.tensor([0.0, 0.0, 1.0], dtype=depth.dtype, device=depth.device).view(1, 3, 1, 1)
+    nrm = torch.where(covered, p.normal, ez)
+    nrm = nrm / torch.sqrt((nrm * nrm).sum(1, keepdim=True))
+    nrm = nrm * torch.tensor([1.0, 1.0, -1.0], dtype=depth.dtype, device=depth.device).view(1, 3, 1, 1)  # → +Z fwd
+    fr, sdp, thin = (p.params[k] for k in ("falloff_range", "sample_distribution_power", "thin_occluder_compensation"))
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (tex, d_c, nrm, effr, fr, sdp, thin))
+    use_ckpt = grad and not _in_functorch()
+    hard_edge = None if _opaque(fr) else bool((fr.detach() <= 0).any())
+    hard_edge = None if hard_edge else False
+    blocks = []
+    for ids, (r0, r1) in _plan(p, chunk, B, H, W):
+        args = (tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], p.noise[r0:r1], p.consts, effr, fr, sdp, thin)
+        fn = (lambda *a, _ids=ids, _r=(r0, r1): _chunk_sum(*a, _ids, _r, H, W, p.slices, p.steps, p.lookup, p.tau,
+                                                            hard_edge))
+        blocks.append(((r0, r1), checkpoint(fn, *args, use_reentrant=False) if use_ckpt else fn(*args)))
+    # assemble rows, summing slice chunks
+    by_rows: dict = {}
+    for rr, val in blocks:
+        by_rows[rr] = val if rr not in by_rows else by_rows[rr] + val
+    total = torch.cat([by_rows[k] for k in sorted(by_rows)], dim=1)[:, None]      # (B, 1, H, W)
+    vis = (_fade(d_c, p.consts, effr, W) + total) / p.slices
+    fvp = p.params["final_value_power"].view(B, 1, 1, 1)
+    pos = vis > 0
+    vis_p = torch.where(pos, torch.where(pos, vis, one).clamp_min(1e-30) ** fvp, (fvp == 0).to(vis.dtype).expand_as(vis))
+    ao = vis_p.clamp(_MIN_VISIBILITY, _TERM_SCALE)
+    ao = torch.where(covered, ao, one).to(p.out_dtype)
+    if return_visibility:
+        return ao, torch.where(covered, vis, one).to(p.out_dtype)
+    return ao
+
+
+def gtao(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mask=None, chunk=None,
+         return_visibility: bool = False):
+    """XeGTAO's main pass on a G-buffer (see the module docstring): ``(B, 1, H, W)`` visibility.
+
+    Forms: ``gtao(gbuffer, settings)`` (a :class:`~ssao_torch.gbuffer.GBuffer`: its
+    ``position.z``, normal, mask and ``camera.proj``) or ``gtao(position_or_depth, settings,
+    normal, proj)`` with tensors.
+
+    Args:
+        x: a GBuffer, a ``(B, 3, H, W)`` view-space position (only ``−z`` is read: the pass
+            reconstructs positions from depth, as XeGTAO does) or a ``(B, 1, H, W)`` linear depth
+            ``−z`` (world units, ``> 0`` on covered pixels).
+        settings: a :class:`GTAOSettings` (default ``GTAOSettings()``: XeGTAO's defaults, which
+            assume metres; use :meth:`GTAOSettings.scaled` for other scales).
+        normal: ``(B, 3, H, W)`` view-space normals (repo convention; normalised here).
+        proj: ``(4, 4)``/``(1, 4, 4)``/``(B, 4, 4)`` OpenGL perspective (no skew).
+        mask: ``(B, 1, H, W)`` bool coverage (default: the GBuffer's mask, else ``depth > 0``).
+        chunk: slices per chunk (``None``: automatic, about ``2^20`` sample points per chunk on
+            the CPU, rows split as needed).
+        return_visibility: also return the visibility before the power and the floor.
+
+    Returns:
+        ``(B, 1, H, W)`` XeGTAO's working term in ``[0.03, 1.5]`` (1 = unoccluded; background 1),
+        the input's dtype. As in XeGTAO the raw term overshoots 1 on tilted normals (``cos n + n
+        sin n`` for an open slice: "can overshoot 1 but will later average out", the HLSL's
+        comment; it is stored as ``saturate(v / 1.5)``, ``XE_GTAO_OCCLUSION_TERM_SCALE``).
+
+    Raises:
+        TypeError / ValueError naming the argument: wrong types/shapes, non-finite or
+        out-of-range settings, non-finite depth/normal on covered pixels, zero normals, a depth
+        ``<= 0`` on a covered pixel, a non-perspective or skewed ``proj``.
+
+    >>> import torch
+    >>> from ssao_torch.conventions import perspective
+    >>> P = perspective(torch.tensor([60.0]), 1.0, 0.1, 10.0)
+    >>> d = torch.full((1, 1, 8, 8), 2.0); n = torch.zeros(1, 3, 8, 8); n[:, 2] = 1.0
+    >>> ao = gtao(d, GTAOSettings(radius=0.3), n, P)
+    >>> ao.shape, bool((ao > 0.9).all())                 # a wall facing the camera: unoccluded
+    (torch.Size([1, 1, 8, 8]), True)
+    """
+    settings = GTAOSettings() if settings is None else settings
+    if isinstance(return_visibility, torch.Tensor) or not isinstance(return_visibility, bool):
+        raise TypeError(f"return_visibility: expected a bool, got {type(return_visibility).__name__}")
+    return _gtao(settings, x, normal, proj, mask=mask, chunk=chunk, return_visibility=return_visibility)
+
+
+# ----------------------------------------------------------------------------------------------
+# module
+# ----------------------------------------------------------------------------------------------
+
+class GTAO(nn.Module):
+    """:func:`gtao` as a Module that only stores its :class:`GTAOSettings` (no parameters: learn
+    settings by passing tensors in the settings, as :mod:`ssao_torch.fit` does).
+
+    ``forward(x, normal=None, proj=None, *, mask=None)`` = ``gtao(x, self.settings, normal, proj,
+    mask=mask, chunk=self.chunk)``.
+
+    >>> GTAO(GTAOSettings(quality="low")).settings.slice_count
+    1
+    """
+
+    def __init__(self, settings: GTAOSettings | None = None, *, chunk: int | None = None):
+        super().__init__()
+        settings = GTAOSettings() if settings is None else settings
+        if not isinstance(settings, GTAOSettings):
+            raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
+        self.settings = settings
+        self.chunk = chunk
+
+    def extra_repr(self) -> str:
+        s = self.settings
+        return f"slices={s.slice_count}, steps={s.steps_per_slice}, lookup={s.lookup!r}, tau={s.tau}"
+
+    def forward(self, x, normal=None, proj=None, *, mask=None):
+        return gtao(x, self.settings, normal, proj, mask=mask, chunk=self.chunk)
+
+
+# ----------------------------------------------------------------------------------------------
+# slow oracle: XeGTAO_MainPass written literally, one pixel at a time (float64 Python)
+# ----------------------------------------------------------------------------------------------
+
+def _l_fast_acos(in_x: float) -> float:
+    x = abs(in_x)
+    res = _FAST_K * x + _FAST_HALF_PI
+    res *= math.sqrt(max(1.0 - x, 0.0))
+    return res if in_x >= 0 else _FAST_PI - res
+
+
+def _l_saturate(x: float) -> float:
+    return min(max(x, 0.0), 1.0)
+
+
+def _l_lerp(a: float, b: float, t: float) -> float:
+    return a + t * (b - a)
+
+
+def _l_len(a) -> float:
+    return math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+
+
+def _l_dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _l_sign(x: float) -> float:
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+def _l_max_relaxed(vals, tau: float) -> float:
+    if tau == 0.0:
+        return max(vals)
+    m = max(vals)
+    w = [math.exp((v - m) / tau) for v in vals]
+    return sum(wi * v for wi, v in zip(w, vals)) / sum(w)
+
+
+def gtao_loop(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mask=None, chunk=None,
+              return_visibility: bool = False):
+    """:func:`gtao` as XeGTAO's ``XeGTAO_MainPass`` written out per pixel (slow; for tests).
+
+    Same forms and result as :func:`gtao` (``chunk`` ignored); float64 Python on the CPU, the
+    result in the input's dtype and device. The body follows the HLSL line by line (names kept)
+    with the deviations documented in the module docstring; meant for images of a few hundred
+    pixels.
+    """
+    settings = GTAOSettings() if settings is None else settings
+    p = _prepare(settings, x, normal, proj, mask)
+    B, _, H, W = p.depth.shape
+    dev = p.depth.device
+    dbl = lambda t: t.detach().to("cpu", torch.float64)
+    effr_t = p.params["radius"] * p.params["radius_multiplier"]
+    zbg = _background_depth(p.depth, p.covered, effr_t).reshape(-1).tolist()
+    D, N, C, cov = dbl(p.depth).tolist(), dbl(p.normal).tolist(), dbl(p.consts).tolist(), p.covered.cpu().tolist()
+    prm = {k: dbl(v).tolist() for k, v in p.params.items()}
+    noise = dbl(p.noise).tolist()
+    slice_count, steps_per_slice, tau = p.slices, p.steps, p.tau
+    out = torch.ones(B, 1, H, W, dtype=torch.float64)
+    vis_out = torch.ones(B, 1, H, W, dtype=torch.float64)
+    pixel_size = (1.0 / W, 1.0 / H)
+
+    for b in range(B):
+        ndc_mul, ndc_add = (C[b][0], C[b][1]), (C[b][2], C[b][3])
+        ndc_mul_x_pixel_size = (ndc_mul[0] * pixel_size[0], ndc_mul[1] * pixel_size[1])
+
+        def depth_at(sx: float, sy: float) -> float:
+            """``sourceViewspaceDepth.SampleLevel(clamp sampler, (sx, sy), 0)`` (point or bilinear)."""
+            if settings.lookup == "nearest":
+                tx = min(max(math.floor(sx * W), 0), W - 1)
+                ty = min(max(math.floor(sy * H), 0), H - 1)
+                return D[b][0][ty][tx] if cov[b][0][ty][tx] else zbg[b]
+            fx = min(max(sx * W - 0.5, 0.0), W - 1.0)
+            fy = min(max(sy * H - 0.5, 0.0), H - 1.0)
+            x0, y0 = math.floor(fx), math.floor(fy)
+            ax_, ay_ = fx - x0, fy - y0
+            acc = 0.0
+            for yy, wy in ((y0, 1.0 - ay_), (y0 + 1, ay_)):
+                for xx, wx in ((x0, 1.0 - ax_), (x0 + 1, ax_)):
+                    if 0 <= yy < H and 0 <= xx < W and wy * wx != 0.0:
+                        acc += wy * wx * (D[b][0][yy][xx] if cov[b][0][yy][xx] else zbg[b])
+            return acc
+
+        def view_pos(sx: float, sy: float, z: float):
+            """XeGTAO_ComputeViewspacePosition."""
+            return ((ndc_mul[0] * sx + ndc_add[0]) * z, (ndc_mul[1] * sy + ndc_add[1]) * z, z)
+
+        effect_radius = prm["radius"][b] * prm["radius_multiplier"][b]
+        sample_distribution_power = prm["sample_distribution_power"][b]
+        thin_occluder_compensation = prm["thin_occluder_compensation"][b]
+        falloff_range = prm["falloff_range"][b] * effect_radius
+        falloff_from = effect_radius * (1.0 - prm["falloff_range"][b])
+        final_value_power = prm["final_value_power"][b]
+
+        for i in range(H):
+            for j in range(W):
+                if not cov[b][0][i][j]:
+                    continue
+                normalized_screen_pos = ((j + 0.5) * pixel_size[0], (i + 0.5) * pixel_size[1])
+                viewspace_z = D[b][0][i][j]
+                nn_ = N[b][0][i][j], N[b][1][i][j], -N[b][2][i][j]          # repo → +Z-forward
+                ln = _l_len(nn_)
+                viewspace_normal = (nn_[0] / ln, nn_[1] / ln, nn_[2] / ln)
+                viewspace_z *= _CENTER_Z_SCALE
+                pix_center_pos = view_pos(normalized_screen_pos[0], normalized_screen_pos[1], viewspace_z)
+                lc = _l_len(pix_center_pos)
+                view_vec = (-pix_center_pos[0] / lc, -pix_center_pos[1] / lc, -pix_center_pos[2] / lc)
+
+                visibility = 0.0
+                noise_slice, noise_sample = noise[i][j]
+                pixel_dir_rb_viewspace_size_at_center_z = (viewspace_z * ndc_mul_x_pixel_size[0],
+                                                           viewspace_z * ndc_mul_x_pixel_size[1])
+                screenspace_radius = effect_radius / pixel_dir_rb_viewspace_size_at_center_z[0]
+                visibility += _l_saturate((10 - screenspace_radius) / 100) * 0.5
+                min_s = _PIXEL_TOO_CLOSE / screenspace_radius
+
+                for slice_ in range(slice_count):
+                    slice_k = (slice_ + noise_slice) / slice_count
+                    phi = slice_k * _PI
+                    cos_phi, sin_phi = math.cos(phi), math.sin(phi)
+                    omega = (cos_phi * screenspace_radius, -sin_phi * screenspace_radius)
+                    direction_vec = (cos_phi, sin_phi, 0.0)
+                    dvv = _l_dot(direction_vec, view_vec)
+                    ortho_direction_vec = tuple(direction_vec[k] - dvv * view_vec[k] for k in range(3))
+                    o, vv = ortho_direction_vec, view_vec
+                    axis = (o[1] * vv[2] - o[2] * vv[1], o[2] * vv[0] - o[0] * vv[2], o[0] * vv[1] - o[1] * vv[0])
+                    la = _l_len(axis)
+                    axis_vec = (axis[0] / la, axis[1] / la, axis[2] / la)
+                    nda = _l_dot(viewspace_normal, axis_vec)
+                    projected_normal_vec = tuple(viewspace_normal[k] - axis_vec[k] * nda for k in range(3))
+                    sign_norm = _l_sign(_l_dot(ortho_direction_vec, projected_normal_vec))
+                    projected_normal_vec_length = _l_len(projected_normal_vec)
+                    cos_norm = _l_saturate(_l_dot(projected_normal_vec, view_vec)
+                                           / max(projected_normal_vec_length, _LEN_FLOOR))
+                    n = sign_norm * _l_fast_acos(cos_norm)
+                    low_horizon_cos0 = math.cos(n + _PI_HALF)
+                    low_horizon_cos1 = math.cos(n - _PI_HALF)
+                    cands0, cands1 = [low_horizon_cos0], [low_horizon_cos1]
+
+                    for step in range(steps_per_slice):
+                        step_base_noise = float(slice_ + step * steps_per_slice) * _R1
+                        step_noise = noise_sample + step_base_noise
+                        step_noise -= math.floor(step_noise)
+                        s = (step + step_noise) / steps_per_slice
+                        s = s ** sample_distribution_power
+                        s += min_s
+                        sample_offset = (s * omega[0], s * omega[1])
+                        if settings.lookup == "nearest":
+                            sample_offset = (round(sample_offset[0]), round(sample_offset[1]))   # half to even
+                        sample_offset = (sample_offset[0] * pixel_size[0], sample_offset[1] * pixel_size[1])
+                        sp0 = (normalized_screen_pos[0] + sample_offset[0], normalized_screen_pos[1] + sample_offset[1])
+                        sp1 = (normalized_screen_pos[0] - sample_offset[0], normalized_screen_pos[1] - sample_offset[1])
+                        if settings.lookup == "nearest":  # the exact texel of the offset (no float floor ties)
+                            oi = round(sample_offset[1] * H)
+                            oj = round(sample_offset[0] * W)
+                            t0 = (min(max(i + oi, 0), H - 1), min(max(j + oj, 0), W - 1))
+                            t1 = (min(max(i - oi, 0), H - 1), min(max(j - oj, 0), W - 1))
+                            SZ0 = D[b][0][t0[0]][t0[1]] if cov[b][0][t0[0]][t0[1]] else zbg[b]
+                            SZ1 = D[b][0][t1[0]][t1[1]] if cov[b][0][t1[0]][t1[1]] else zbg[b]
+                        else:
+                            SZ0, SZ1 = depth_at(*sp0), depth_at(*sp1)
+                        sample_pos0 = view_pos(sp0[0], sp0[1], SZ0)
+                        sample_pos1 = view_pos(sp1[0], sp1[1], SZ1)
+                        sample_delta0 = tuple(sample_pos0[k] - pix_center_pos[k] for k in range(3))
+                        sample_delta1 = tuple(sample_pos1[k] - pix_center_pos[k] for k in range(3))
+                        sample_dist0, sample_dist1 = _l_len(sample_delta0), _l_len(sample_delta1)
+                        sample_horizon_vec0 = tuple(c / sample_dist0 for c in sample_delta0)
+                        sample_horizon_vec1 = tuple(c / sample_dist1 for c in sample_delta1)
+                        falloff_base0 = _l_len((sample_delta0[0], sample_delta0[1],
+                                                sample_delta0[2] * (1 + thin_occluder_compensation)))
+                        falloff_base1 = _l_len((sample_delta1[0], sample_delta1[1],
+                                                sample_delta1[2] * (1 + thin_occluder_compensation)))
+                        if falloff_range > 0:
+                            falloff_mul = -1.0 / falloff_range
+                            falloff_add = falloff_from / falloff_range + 1.0
+                            weight0 = _l_saturate(falloff_base0 * falloff_mul + falloff_add)
+                            weight1 = _l_saturate(falloff_base1 * falloff_mul + falloff_add)
+                        else:  # FalloffRange = 0: the hard edge (the limit of the ramp)
+                            weight0 = 1.0 if falloff_base0 < effect_radius else 0.0
+                            weight1 = 1.0 if falloff_base1 < effect_radius else 0.0
+                        shc0 = _l_dot(sample_horizon_vec0, view_vec)
+                        shc1 = _l_dot(sample_horizon_vec1, view_vec)
+                        shc0 = _l_lerp(low_horizon_cos0, shc0, weight0)
+                        shc1 = _l_lerp(low_horizon_cos1, shc1, weight1)
+                        cands0.append(shc0)
+                        cands1.append(shc1)
+
+                    horizon_cos0 = _l_max_relaxed(cands0, tau)
+                    horizon_cos1 = _l_max_relaxed(cands1, tau)
+                    projected_normal_vec_length = _l_lerp(projected_normal_vec_length, 1, _PROJ_NORMAL_FUDGE)
+                    h0 = -_l_fast_acos(horizon_cos1)
+                    h1 = _l_fast_acos(horizon_cos0)
+                    iarc0 = (cos_norm + 2 * h0 * math.sin(n) - math.cos(2 * h0 - n)) / 4
+                    iarc1 = (cos_norm + 2 * h1 * math.sin(n) - math.cos(2 * h1 - n)) / 4
+                    local_visibility = projected_normal_vec_length * (iarc0 + iarc1)
+                    visibility += local_visibility
+
+                visibility /= slice_count
+                vis_out[b, 0, i, j] = visibility
+                if visibility > 0:
+                    visibility = max(visibility, 1e-30) ** final_value_power
+                else:
+                    visibility = 1.0 if final_value_power == 0 else 0.0
+                visibility = max(_MIN_VISIBILITY, visibility)
+                visibility = min(visibility, _TERM_SCALE)      # XeGTAO_OutputWorkingTerm's packing range
+                out[b, 0, i, j] = visibility
+    out = out.to(dev, p.out_dtype)
+    if return_visibility:
+        return out, vis_out.to(dev, p.out_dtype)
+    return out
