@@ -242,15 +242,34 @@ def cmd_ssao(args) -> list[Path]:
 
 
 def _reference(cfg, scene, gb, spp=None, distance=None):
-    from .cache import cached_reference_ao
+    """The reference AO of ``gb``'s views, each view traced (and cached) on its own — the same
+    entries the fitter uses (:mod:`ssao_torch.fit.dataset`), so ``reference``, ``evaluate`` and a
+    fit agree on every view whichever views are asked for together."""
+    import torch
+
+    from .cache import cached_reference_ao, load_reference, reference_key
+    from .reference import make_tracer
 
     spp = cfg.reference.spp if spp is None else spp
     d = cfg.reference.distance * scene.scale if distance is None else distance
+    cache = cfg.reference.cache_dir or None
     t0 = time.perf_counter()
-    ao, err = cached_reference_ao(scene.mesh, gb, d, spp=spp, seed=cfg.reference.seed,
-                                  cache_dir=cfg.reference.cache_dir or None, return_stderr=True)
-    log.info("reference AO (d = %.3g, %d spp) in %.2f s", d, spp, time.perf_counter() - t0)
-    return ao, err
+    tracer, aos, errs = [], [], []
+    for b in range(gb.batch_size):
+        g = gb[b]
+        hit = None
+        if cache is not None:  # a hit builds no BVH; the misses share one
+            hit = load_reference(cache, *reference_key(scene.mesh, g, d, spp, cfg.reference.seed), dtype=g.bary.dtype,
+                                 device=g.bary.device)
+        if hit is None:
+            if not tracer:
+                tracer.append(make_tracer(scene.mesh))
+            hit = cached_reference_ao(scene.mesh, g, d, spp=spp, seed=cfg.reference.seed, cache_dir=cache,
+                                      return_stderr=True, tracer=tracer[0])
+        aos.append(hit[0])
+        errs.append(hit[1])
+    log.info("reference AO (d = %.3g, %d spp, %d views) in %.2f s", d, spp, gb.batch_size, time.perf_counter() - t0)
+    return torch.cat(aos), torch.cat(errs)
 
 
 def _dist_config(args, *, what: str):

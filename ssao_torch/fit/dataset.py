@@ -280,6 +280,22 @@ class ViewRecord:
     n_covered: int = 0
 
 
+def _trace_threads() -> int | None:
+    """Embree threads per process: the reference's default (every core of this process's
+    affinity) in one process; under torchrun that share divided by the ranks of this node
+    (``LOCAL_WORLD_SIZE``), so N ranks on a node do not run N × cores threads."""
+    import os
+
+    local = os.environ.get("LOCAL_WORLD_SIZE")
+    if not local or "RANK" not in os.environ:
+        return None
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, int(local)))
+
+
 def _one_view(scene, ref: ViewRef, cfg: ExperimentConfig, device, tracer_box: list, *, record: bool = False):
     """G-buffer and reference of one view (each through its cache), as a 1-view :class:`ViewSet`
     (and its :class:`ViewRecord` when ``record``). One view per cache entry: the reference of a
@@ -306,7 +322,7 @@ def _one_view(scene, ref: ViewRef, cfg: ExperimentConfig, device, tracer_box: li
         if not tracer_box:
             tracer_box.append(make_tracer(scene.mesh))
         ref_ao, err = cached_reference_ao(scene.mesh, g, d, cache_dir=cache, return_stderr=True, tracer=tracer_box[0],
-                                          **kw)
+                                          num_threads=_trace_threads(), **kw)
     vs = ViewSet(g, ref_ao.to(g.position.dtype), err.to(g.position.dtype),
                  torch.full((1,), d, dtype=g.position.dtype, device=g.position.device), (ref.scene,), (ref.view,))
     if not record:
