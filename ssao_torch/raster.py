@@ -63,6 +63,10 @@ _TILE = 16  # larger triangles are split into _TILE × _TILE screen tiles, each 
 # more, smaller ops, which costs more than it saves (and stalls badly on an oversubscribed CPU).
 _SIZES = (1, 2, 4, 8, 16, 32)
 _DEFAULT_CHUNK = 1 << 22
+# The hot loops work on at most this many candidates/pixels at a time, whatever ``chunk_size``:
+# temporaries of a few MB stay in the cache and are recycled by the allocator (larger ones are
+# fresh pages each time: page faults cost about as much as the arithmetic).
+_BLOCK = int(__import__("os").environ.get("SSAO_TORCH_RASTER_BLOCK", 1 << 18))
 # The largest negative double: ``E > _NEG_TINY`` is exactly ``E >= 0`` for doubles.
 _NEG_TINY = -float(np.nextafter(0.0, 1.0))
 _KEY_BG = torch.iinfo(torch.int64).max
@@ -480,30 +484,27 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
 def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
     """``(H*W,)`` int64 face ids (−1 background) of the nearest triangle per pixel centre.
 
-    Per fragment ``1/w = pa·(col + ½) + pb·(row + ½) + pc`` (in this order, float64): the two
-    products are taken from per-window tables (``(N, KX)`` and ``(N, KY)``), so each fragment costs
-    a few gathers and one add; the key is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)`` and
-    the largest key wins (``scatter_reduce(amax)``): nearest first, ties to the lower face id."""
+    Per fragment ``1/w = pa·(col + ½) + (pb·(row + ½) + pc)`` (float64) from two per-window
+    tables (``(N, KX)`` and ``(N, KY)``), so each fragment costs two gathers and one add; the key
+    is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)`` and the largest key wins
+    (``scatter_reduce(amax)``): nearest first, ties to the lower face id."""
     key = torch.full((H * W,), -1, dtype=torch.int64, device=device)
     pa, pb, pc, face = S["pa"], S["pb"], S["pc"], S["face"]
     low = 0xFFFFFFFF - face  # ties: the lower face id has the larger low word
     for g in _fragment_groups(S, H, W, chunk_size):
         t, n, iy, dx = g["tri"], g["n"], g["iy"], g["dx"]
         KX, KY = g["KX"], g["KY"]
-        fx = torch.arange(KX, device=device, dtype=torch.float64) + 0.5
-        fy = torch.arange(KY, device=device, dtype=torch.float64) + 0.5
+        ar_y = torch.arange(KY, device=device)
         ox, oy = g["ox"], g["oy"]
-        ax = pa.index_select(0, t)[:, None] * (ox.double()[:, None] + fx)  # (N, KX)
-        by = pb.index_select(0, t)[:, None] * (oy.double()[:, None] + fy)  # (N, KY)
-        ix = n * KX + dx
-        iw = ax.view(-1).index_select(0, ix)
+        ax = pa.index_select(0, t)[:, None] * (ox.double()[:, None] + (torch.arange(KX, device=device) + 0.5))
+        by = pb.index_select(0, t)[:, None] * (oy.double()[:, None] + (ar_y + 0.5))  # (N, KY)
+        by += pc.index_select(0, t)[:, None]
+        iw = ax.view(-1).index_select(0, n * KX + dx)
         iw += by.view(-1).index_select(0, iy)
-        iw += pc.index_select(0, t).index_select(0, n)
         k = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32).long()  # positive: bits grow with 1/w
         k <<= 32
         k |= low.index_select(0, t).index_select(0, n)
-        rowpix = ((oy[:, None] + torch.arange(KY, device=device)) * W + ox[:, None]).view(-1)  # (N*KY,)
-        pix = rowpix.index_select(0, iy)
+        pix = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1).index_select(0, iy)  # row starts (N*KY,)
         pix += dx
         key.scatter_reduce_(0, pix, k, reduce="amax", include_self=True)
     return torch.where(key < 0, torch.full_like(key, -1), 0xFFFFFFFF - (key & 0xFFFFFFFF))
@@ -553,6 +554,15 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
     tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
     tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
     rows = fid if Bn == 1 else bidx * F + fid
+    out = [_bary_block(tab, rows[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, rows.shape[0], _BLOCK)]
+    if len(out) == 1:
+        return out[0]
+    return torch.cat([o[0] for o in out]), torch.cat([o[1] for o in out])
+
+
+def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int, W: int):
+    """:func:`_bary_homogeneous` of one block of pixels (bounded temporaries) from the face table
+    ``tab (12, B·F)`` (X, Y, W, Z of the 3 vertices) and the pixels' rows into it."""
     g = [[tab[4 * k + c].index_select(0, rows) for c in range(4)] for k in range(3)]  # X, Y, W, Z (P,)
     xn, yn = _pixel_ndc(pix, H, W)
     # rows (x, y, 1), v_j, v_k: subtracting x·col2 and y·col2 leaves the 2D cross of q_j, q_k
