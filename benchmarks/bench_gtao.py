@@ -1,0 +1,148 @@
+"""Benchmark of :func:`ssao_torch.gtao.gtao` (XeGTAO's main pass) against classic SSAO, same run.
+
+Measured, medians of ``--repeats`` after a warm-up, the SSAO baseline timed three times
+interleaved with the GTAO rows (its median is used):
+
+* classic SSAO, ``S = 32`` (the shipped shader: hard range check, nearest lookup), forward;
+* GTAO High (3×3) forward (nearest, τ = 0: XeGTAO's) and bilinear;
+* GTAO High fwd+bwd (τ = 0.05, gradients to the 6 settings and to depth + normal) against the
+  forward of the same call without a graph; also gradients to the settings only (the fitting case);
+* peak resident memory of GTAO High fwd+bwd at ``--memory-size`` (1024²) in a fresh subprocess.
+
+The scene is the synthetic wavy wall with a box (:func:`benchmarks._common.synthetic_gbuffer`),
+radius 0.3 world units at depth ~3. The machine may be shared: prefer ``--threads 1 --clock cpu``
+there (process CPU time), and read the ratios, not the absolute times.
+
+    python benchmarks/bench_gtao.py [--size 512] [--repeats 7] [--threads 1 --clock cpu]
+
+Writes ``benchmarks/results/gtao.json`` and prints a table.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._common import median_time, synthetic_gbuffer  # noqa: E402
+from ssao_torch.gtao import PARAM_NAMES, GTAOSettings, gtao  # noqa: E402
+from ssao_torch.settings import SSAOSettings  # noqa: E402
+from ssao_torch.ssao import ssao  # noqa: E402
+
+TARGETS = {"gtao_high_forward / ssao_s32_forward": 1.5, "gtao_fwd_bwd / gtao_forward (tau=0.05)": 3.0,
+           "peak_memory_gb_1024_high": 1.5}
+
+
+def peak_memory_child(size: int) -> dict:
+    """GTAO High fwd+bwd (τ = 0.05, grads to settings, depth, normal) in a fresh process: peak RSS
+    above the inputs (Linux ``/proc/self/clear_refs`` resets ``VmHWM`` after the inputs are built)."""
+    code = f"""
+import gc, json, sys, torch
+sys.path.insert(0, {str(ROOT)!r})
+from benchmarks._common import synthetic_gbuffer
+from ssao_torch.gtao import GTAOSettings, gtao
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) * 1024
+gb = synthetic_gbuffer({size}, {size})
+dep = gb.depth.clone().requires_grad_(True); nrm = gb.normal.clone().requires_grad_(True)
+r = torch.tensor(0.3, requires_grad=True)
+gc.collect()
+try:
+    open("/proc/self/clear_refs", "w").write("5"); method = "VmHWM after clear_refs"
+except OSError:
+    method = "VmHWM (not reset)"
+base = status("VmRSS:")
+ao = gtao(dep, GTAOSettings(radius=r, tau=0.05), nrm, gb.camera.proj, mask=gb.mask)
+ao.mean().backward()
+peak = status("VmHWM:")
+print(json.dumps({{"input_bytes": (dep.numel() + nrm.numel()) * 4, "rss_before": base, "rss_peak": peak,
+                  "method": method}}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    d = json.loads(out.stdout.strip().splitlines()[-1])
+    d["peak_above_inputs_bytes"] = d["rss_peak"] - d["rss_before"]
+    d["size"] = size
+    return d
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall")
+    ap.add_argument("--no-memory", action="store_true")
+    ap.add_argument("--memory-size", type=int, default=1024)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "gtao.json"))
+    a = ap.parse_args(argv)
+    clock = time.process_time if a.clock == "cpu" else time.perf_counter
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    t = lambda fn: median_time(fn, a.repeats, clock=clock)
+
+    gb = synthetic_gbuffer(a.size, a.size)
+    dep, nrm, P, mask = gb.depth, gb.normal, gb.camera.proj, gb.mask
+    ss = SSAOSettings(radius=0.3, samples=32, range_check="hard", lookup="nearest")
+    gs = GTAOSettings(radius=0.3)
+    rows = {}
+    with torch.no_grad():
+        rows["ssao_s32_forward"] = t(lambda: ssao(gb, ss))
+        rows["gtao_high_forward"] = t(lambda: gtao(gb, gs))
+        rows["ssao_s32_forward_2"] = t(lambda: ssao(gb, ss))
+        rows["gtao_high_forward_bilinear"] = t(lambda: gtao(gb, gs.replace(lookup="bilinear")))
+        rows["gtao_forward_tau"] = t(lambda: gtao(gb, gs.replace(tau=0.05)))
+    dg, ng = dep.clone().requires_grad_(True), nrm.clone().requires_grad_(True)
+
+    def fwd_bwd(full: bool):
+        ps = {k: torch.tensor(float(getattr(gs, k)), requires_grad=True) for k in PARAM_NAMES}
+        s = gs.replace(tau=0.05, **ps)
+        ao = gtao(dg if full else dep, s, ng if full else nrm, P, mask=mask)
+        ao.mean().backward()
+    rows["gtao_fwd_bwd"] = t(lambda: fwd_bwd(True))
+    rows["gtao_fwd_bwd_settings_only"] = t(lambda: fwd_bwd(False))
+    with torch.no_grad():
+        rows["ssao_s32_forward_3"] = t(lambda: ssao(gb, ss))
+    base = statistics.median([rows[k] for k in rows if k.startswith("ssao_s32_forward")])
+    ratios = {
+        "gtao_high_forward / ssao_s32_forward": rows["gtao_high_forward"] / base,
+        "gtao_high_forward_bilinear / ssao_s32_forward": rows["gtao_high_forward_bilinear"] / base,
+        "gtao_fwd_bwd / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd"] / rows["gtao_forward_tau"],
+        "gtao_fwd_bwd settings only / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd_settings_only"]
+        / rows["gtao_forward_tau"],
+    }
+    mem = None if a.no_memory else peak_memory_child(a.memory_size)
+    result = {
+        "size": [a.size, a.size], "repeats": a.repeats, "threads": torch.get_num_threads(), "clock": a.clock,
+        "load_average": os.getloadavg(), "torch": torch.__version__,
+        "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+        "times_s": rows, "ssao_baseline_s": base, "ratios": ratios, "targets": TARGETS, "memory": mem,
+    }
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(result, indent=2))
+    print(f"gtao benchmark {a.size}x{a.size}, {torch.get_num_threads()} threads, {a.clock} clock "
+          f"(medians of {a.repeats}; load average {os.getloadavg()[0]:.1f})")
+    for k, v in rows.items():
+        print(f"  {k:34s} {v * 1e3:10.2f} ms")
+    for k, v in ratios.items():
+        print(f"  {k:54s} {v:6.2f}x  (target <= {TARGETS.get(k, '-')})")
+    if mem:
+        print(f"  peak memory above inputs, GTAO High fwd+bwd {a.memory_size}^2: "
+              f"{mem['peak_above_inputs_bytes'] / 2 ** 30:.3f} GiB (target <= 1.5)")
+    print(f"wrote {a.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
