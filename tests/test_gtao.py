@@ -352,3 +352,59 @@ def test_bad_input_raises_typed_errors(scene_gbuffers):
         gtao(gb, s, return_visibility=1)
     with pytest.raises(TypeError, match="normal: expected dtype"):
         gtao(gb.depth, s, gb.normal.float(), P)
+
+
+# ----------------------------------------------------------------------------------------------
+# the GLSL port on the real driver (Mesa llvmpipe through EGL; no mock, no skip)
+# ----------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def gl_runner():
+    from ssao_torch.gl import GLRunner
+
+    r = GLRunner()
+    yield r
+    r.release()
+
+
+@pytest.fixture(scope="module")
+def gl_gbuffers():
+    sc = st.load_scene("sponza")
+    gb = st.rasterize(sc.mesh, sc.camera(48, 36, views=[0, 2]))
+    return gb, 0.1 * float(sc.scale)
+
+
+@pytest.mark.parametrize("over", [{}, {"quality": "low", "noise": "tile4"},
+                                  {"quality": "medium", "noise": "none", "falloff_range": 0.0,
+                                   "thin_occluder_compensation": 0.5, "final_value_power": 1.0, "noise_index": 7}])
+def test_glsl_port_equals_gtao_on_the_real_driver(gl_runner, gl_gbuffers, over, record_property):
+    from ssao_torch.gtao_glsl import verify_gtao_glsl
+
+    gb, d = gl_gbuffers
+    checks, ok = verify_gtao_glsl(gb, GTAOSettings.scaled(d, **over), runner=gl_runner)
+    record_property("gtao_glsl", [(c.within, c.exact, c.max_abs) for c in checks])
+    assert ok, checks
+    assert all(c.within >= 0.999 and c.covered > 100 and c.background_ok for c in checks)
+
+
+def test_glsl_verify_detects_a_wrong_shader(gl_runner, gl_gbuffers):
+    from ssao_torch.gtao_glsl import gtao_fragment_shader, verify_gtao_glsl
+
+    gb, d = gl_gbuffers
+    s = GTAOSettings.scaled(d)
+    wrong = gtao_fragment_shader(s.replace(radius_multiplier=1.2))
+    checks, ok = verify_gtao_glsl(gb, s, runner=gl_runner, source=wrong)
+    assert not ok and max(c.max_abs for c in checks) > 1e-2
+
+
+def test_glsl_refuses_what_it_does_not_implement():
+    from ssao_torch.gtao_glsl import gtao_fragment_shader
+
+    with pytest.raises(ValueError, match="lookup"):
+        gtao_fragment_shader(GTAOSettings(lookup="bilinear"))
+    with pytest.raises(ValueError, match="tau"):
+        gtao_fragment_shader(GTAOSettings(tau=0.1))
+    with pytest.raises(ValueError, match="radius: expected one value"):
+        gtao_fragment_shader(GTAOSettings(radius=torch.tensor([0.1, 0.2])))
+    with pytest.raises(TypeError, match="settings"):
+        gtao_fragment_shader({"radius": 1.0})
