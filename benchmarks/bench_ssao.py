@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(os.path.abspath(__file__)).parents[1]   # not resolve(): a symlinked copy benchmarks its own tree
 sys.path.insert(0, str(ROOT))
 
 from benchmarks._common import median_time as _median_time, synthetic_gbuffer  # noqa: E402

@@ -383,6 +383,138 @@ class _ChunkOcclusion(torch.autograd.Function):
 
 
 # ----------------------------------------------------------------------------------------------
+# forward with the per-pixel Jacobian (no recomputation in backward)
+# ----------------------------------------------------------------------------------------------
+
+def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
+                            JA, Jpz, Jr):
+    """:func:`_chunk_occlusion` (the same operations in the same order, so the same numbers) that
+    also adds the chunk's per-pixel derivatives of its ``(N,)`` output to ``JA (4, 4, N)``
+    (d out / d A, rows × homogeneous kernel coordinate), ``Jpz (N,)`` (d out / d pz, or ``None``)
+    and ``Jr (N,)`` (d out / d radius through the relaxed steps and the range check).
+
+    Each output pixel depends only on its own coefficients, pixel z and the shared radius (the
+    texture is constant here: this path is taken only when ``tex``, ``kh`` and ``wk`` need no
+    gradient), so the backward is ``g · J``: one product per pixel instead of recomputing the chunk.
+    The formulas are those of :func:`_chunk_backward_inplace` with ``g = 1``."""
+    C, N = kh.shape[0], A0.shape[-1]
+    bilinear = lookup == "bilinear"
+    pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=bilinear)
+    w, gx, gy, sz, zs, grid, idx, valid = pr
+    del idx
+    G = None if wk is None else wk[:, None]                        # d out / d (occ · rng) per sample
+    inv = 1.0 / (tau * radius) if tau > 0.0 else None
+    if tau == 0.0:
+        occ = zs >= sz
+    else:
+        e = zs - sz
+        occ = torch.sigmoid(e / (tau * radius))
+    dzs = None
+    rng = None
+    if range_check == "none":
+        out = _wsum(occ, wk, zs.dtype)
+    else:
+        d = zs - pz
+        sgn = torch.sign(d)
+        ad = d.abs_()
+        if range_check == "hard":
+            if tau == 0.0:
+                return _wsum(occ & (ad < radius), wk, zs.dtype)   # piecewise constant: J = 0
+            rng = torch.sigmoid((radius - ad) / (tau * radius))
+            t = torch.ops.aten.sigmoid_backward(occ if G is None else G * occ, rng)
+            Jr.add_((t * ad).sum(0) * (inv / radius))
+            dzs = t.mul_(sgn).mul_(-inv)
+        else:
+            m = ad.clamp_min_(radius)
+            x = torch.div(radius, m)
+            s3 = torch.mul(x, -2.0).add_(3.0)
+            rng = (x * x).mul_(s3)
+            q = torch.rsub(x, 1.0).mul_(x).mul_(6.0).div_(m)          # d rng / d radius
+            t = q.mul_(occ) if G is None else q.mul_(occ).mul_(G)
+            Jr.add_(t.sum(0))
+            dzs = t.mul_(x).mul_(sgn).neg_()
+        out = _wsum(rng * occ, wk, zs.dtype)
+        if Jpz is not None and dzs is not None:
+            Jpz.sub_(dzs.sum(0))
+    de = None
+    if tau > 0.0:
+        if rng is None:
+            docc = torch.ones_like(occ) if G is None else G.expand(C, N)
+        else:
+            docc = rng if G is None else G * rng
+        de = torch.ops.aten.sigmoid_backward(docc, occ)
+        Jr.sub_((de * e).sum(0) * (inv / radius))
+        de.mul_(inv)
+        dzs = de if dzs is None else dzs.add_(de)
+    if dzs is None:
+        return out
+    khT = kh.t().contiguous()
+    if bilinear:
+        _, gg = torch.ops.aten.grid_sampler_2d_backward(
+            dzs.view(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [False, True])
+        gg = gg.view(C, N, 2)
+        dX = torch.div(gg[..., 0], w)
+        dY = torch.div(gg[..., 1], w)
+        dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
+        JA[0].addmm_(khT, dX)
+        JA[1].addmm_(khT, dY)
+        JA[2].addmm_(khT, dWr, alpha=-1.0)
+    if de is not None:
+        JA[3].addmm_(khT, de, alpha=-1.0)
+    return out
+
+
+class _ViewOcclusion(torch.autograd.Function):
+    """All chunks of one view, forward with the per-pixel Jacobian (:func:`_chunk_forward_jacobian`).
+
+    Used when only the coefficients, the pixel z and the radius need gradients (the fitting case:
+    gradients to radius/bias/power, or to the normals): the forward keeps ``(4, 4, N)`` + 2 ``(N,)``
+    derivatives per view (instead of the inputs needed to recompute the chunks) and a plain
+    backward is ``g · J``. Under ``create_graph=True`` the backward recomputes every chunk with
+    :func:`_chunk_backward_graph`, so double backward works as before.
+    """
+
+    @staticmethod
+    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk):
+        N = A0.shape[-1]
+        needs = ctx.needs_input_grad
+        JA = A0.new_zeros(4, 4, N)
+        Jpz = A0.new_zeros(N) if needs[5] else None
+        Jr = A0.new_zeros(N)
+        acc = None
+        khs = kh.split(chunk)
+        wks = (None,) * len(khs) if wk is None else wk.split(chunk)
+        for khc, wkc in zip(khs, wks):
+            part = _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
+                                           tau, JA, Jpz, Jr)
+            acc = part if acc is None else acc + part
+        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
+        ctx.settings = (H, W, range_check, lookup, tau, chunk)
+        return acc
+
+    @staticmethod
+    def backward(ctx, g):
+        A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr = ctx.saved_tensors
+        H, W, range_check, lookup, tau, chunk = ctx.settings
+        needs = ctx.needs_input_grad
+        none = (None,) * 6
+        if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, chunk by chunk
+            total = None
+            khs = kh.split(chunk)
+            wks = (None,) * len(khs) if wk is None else wk.split(chunk)
+            for khc, wkc in zip(khs, wks):
+                part = _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
+                                             tau, needs[:7] + (False, False))
+                total = list(part) if total is None else [
+                    b if a is None else a if b is None else a + b for a, b in zip(total, part)]
+            return tuple(total[:7]) + (None, None) + none
+        dA = [JA[r] * g[None, :] if needs[r] else None for r in range(4)]
+        dpz = Jpz * g if needs[5] else None
+        dr = torch.dot(Jr, g).reshape(radius.shape) if needs[6] else None
+        return (*dA, None, dpz, dr, None, None) + none
+
+
+# ----------------------------------------------------------------------------------------------
 # the loop over views and chunks
 # ----------------------------------------------------------------------------------------------
 
@@ -408,8 +540,15 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
     khs = kh.split(chunk)
     wks = (None,) * len(khs) if weights is None else weights.split(chunk)
+    # only the coefficients / pixel z / radius need gradients: the forward keeps per-pixel Jacobians
+    jacobian = need_grad and backward == "analytic" and not tex.requires_grad and not kh.requires_grad and not (
+        weights is not None and weights.requires_grad)
     views = []
     for bi in range(B):
+        if jacobian:
+            views.append(_ViewOcclusion.apply(rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None],
+                                              pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau, chunk))
+            continue
         acc = None
         for khc, wkc in zip(khs, wks):
             args = (rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None], pzs[bi], radii[bi], khc,

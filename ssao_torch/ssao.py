@@ -69,8 +69,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._checks import (as_batch_param, check_alloc, check_finite, check_mask, check_positive, check_proj,
-                      check_same_device_dtype, check_shape, compute_dtype)
+from ._checks import (_proj_status, as_batch_param, check_alloc, check_finite, check_mask, check_perspective,
+                      check_positive, check_proj, check_same_device_dtype, check_shape, compute_dtype)
 from ._math import inv_softplus
 from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, occlusion_sums
 from .conventions import pixel_centers_ndc
@@ -161,11 +161,52 @@ def _wrapped(t: torch.Tensor) -> bool:
     return not _compiling() and bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
 
 
+@torch._dynamo.assume_constant_result
+def _check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
+    """:func:`~ssao_torch._checks.check_alloc` under ``torch.compile``: run once while tracing (the
+    byte estimate depends only on shapes, which the compiled graph is specialised on)."""
+    check_alloc(nbytes, what, device=torch.device(device))
+    return True
+
+
+def _generated_kernel(samples: int, seed: int, shape: str, dtype, device, validate: bool) -> torch.Tensor:
+    """:func:`~ssao_torch.kernel.make_kernel`; under ``torch.compile`` with ``validate=False``
+    generated while tracing and kept as a constant of the graph (a ``torch.Generator`` cannot be
+    traced). With ``validate=True`` the value checks break the graph anyway, and a graph constant
+    live across that break trips a dynamo bug (torch 2.13: "not in co_names"), so it is not used."""
+    if _compiling() and not validate:
+        return _constant_kernel(samples, seed, shape, dtype, str(device))
+    return make_kernel(samples, seed, shape, dtype=dtype, device=device)
+
+
+def _generated_noise(seed: int, dtype, device, validate: bool) -> torch.Tensor:
+    """:func:`~ssao_torch.kernel.noise_tile`, a graph constant under ``torch.compile`` (as above)."""
+    if _compiling() and not validate:
+        return _constant_noise(seed, dtype, str(device))
+    return noise_tile(seed, dtype=dtype, device=device)
+
+
+@torch._dynamo.assume_constant_result
+def _constant_kernel(samples, seed, shape, dtype, device):
+    return make_kernel(samples, seed, shape, dtype=dtype, device=torch.device(device))
+
+
+@torch._dynamo.assume_constant_result
+def _constant_noise(seed, dtype, device):
+    return noise_tile(seed, dtype=dtype, device=torch.device(device))
+
+
+@torch._dynamo.assume_constant_result
+def _num_threads() -> int:
+    """``torch.get_num_threads()``, read as a constant under ``torch.compile`` (it is not traceable)."""
+    return torch.get_num_threads()
+
+
 def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
     if chunk is None:
         if device is not None and torch.device(device).type != "cpu":
             return max(1, min(samples, _DEFAULT_POINTS_OTHER // n_pixels))
-        return max(1, min(samples, max(torch.get_num_threads(), _DEFAULT_POINTS_CPU // n_pixels)))
+        return max(1, min(samples, max(_num_threads(), _DEFAULT_POINTS_CPU // n_pixels)))
     if isinstance(chunk, bool) or not isinstance(chunk, int):
         raise TypeError(f"chunk: expected an int >= 1 or None, got {type(chunk).__name__}")
     if chunk < 1:
@@ -193,7 +234,8 @@ class _Prepared(NamedTuple):
     tau: float
 
 
-def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=None, chunk=False) -> _Prepared:
+def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=None, chunk=False,
+             validate: bool = True) -> _Prepared:
     """Validate the tensors (the settings object validated its own fields; tensor-valued
     radius/bias/power/strength get their value checks here) and normalise them (see :func:`ssao`).
 
@@ -201,7 +243,12 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
     float32 for half inputs; the casts are differentiable, so gradients reach the half inputs).
     Unless ``chunk`` is ``False`` the memory estimate (:func:`_ssao_bytes`, for that ``chunk``
     argument of :func:`ssao`) is checked right after the shapes, before any value check reads
-    (or materialises) the images."""
+    (or materialises) the images.
+
+    Types, shapes, devices and dtypes are always checked (host-side metadata, no sync). The value
+    checks (finite inputs on covered pixels, non-zero normals, a non-singular perspective, radius
+    > 0, power/strength >= 0, finite kernel/noise/weights) cost **one** host sync together
+    (:func:`_check_values`); ``validate=False`` skips them (no device→host sync at all)."""
     s = settings
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
@@ -217,71 +264,134 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
         S = s.samples
         C = _check_chunk(chunk, S, H * W, position.device)
         tens = [t for t in (s.radius, s.bias, s.power, s.strength) if isinstance(t, torch.Tensor)]
-        check_alloc(_ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S),
-                    f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})",
-                    device=position.device)
-    proj = check_proj(proj, B, position, perspective=True)
+        nbytes = _ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S)
+        what = f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})"
+        if _compiling():
+            _check_alloc_traced(nbytes, what, str(position.device))
+        else:
+            check_alloc(nbytes, what, device=position.device)
+    proj = _check_proj_shape(proj, B, position)
     covered = position[:, 2:3] < 0 if mask is None else check_mask(mask, (B, H, W), position)
-    # NaN/inf on covered pixels and zero normals: one host sync for all of them (in the compute
-    # dtype: a half normal whose squared length underflows is still fine in float32)
     cdt = compute_dtype(position.dtype)
-    nd = normal.detach().to(cdt)
-    nlen2 = _channel_dot(nd, nd)
-    bad_n = covered & ~((nlen2 > 0) & (nlen2 < math.inf))
-    checked = (position, normal) if depth is None else (position, normal, depth)
-    flags = [(~torch.isfinite(t.detach()) & covered).any() for t in checked] + [bad_n.any()]
-    if bool(torch.stack(flags).any()):
-        check_finite(position, "position", where=covered)
-        check_finite(normal, "normal", where=covered)
-        if depth is not None:
-            check_finite(depth, "depth", where=covered)
-        raise ValueError(f"normal: expected non-zero normals of finite length on covered pixels, got "
-                         f"{int(bad_n.sum())} zero-length (or overflowing)")
-
     if cdt != position.dtype:
         position, normal, proj = position.to(cdt), normal.to(cdt), proj.to(cdt)
         depth = None if depth is None else depth.to(cdt)
-    # value checks need a concrete tensor: skipped for torch.func-wrapped (vmap/grad/jvp) parameters
     radius = as_batch_param(s.radius, "radius", B, like=position)
-    if not _wrapped(radius):
-        check_positive(radius, "radius")
     bias = as_batch_param(s.bias, "bias", B, like=position)
-    if not _wrapped(bias):
-        check_finite(bias, "bias")
     power = as_batch_param(s.power, "power", B, like=position)
-    if not _wrapped(power):
-        check_positive(power, "power", allow_zero=True)
     strength = None
     if isinstance(s.strength, torch.Tensor) or s.strength != 1.0:
         strength = as_batch_param(s.strength, "strength", B, like=position)
-        if not _wrapped(strength):
-            check_positive(strength, "strength", allow_zero=True)
-
     if s.kernel is None:
-        kernel = make_kernel(s.samples, s.kernel_seed, s.kernel_shape, dtype=position.dtype, device=position.device)
+        kernel = _generated_kernel(s.samples, s.kernel_seed, s.kernel_shape, position.dtype, position.device, validate)
     else:
-        kernel = s.kernel
-        if kernel.device != position.device:
-            raise ValueError(f"kernel: expected device {position.device} (as position), got {kernel.device}")
-        check_finite(kernel, "kernel")
-        kernel = kernel.to(position.dtype)
+        if s.kernel.device != position.device:
+            raise ValueError(f"kernel: expected device {position.device} (as position), got {s.kernel.device}")
+        kernel = s.kernel.to(position.dtype)
     weights = _check_weights(getattr(s, "weights", None), kernel.shape[0], position)
     if s.noise is None:
-        noise = noise_tile(s.kernel_seed, dtype=position.dtype, device=position.device)
+        noise = _generated_noise(s.kernel_seed, position.dtype, position.device, validate)
     else:
-        noise = s.noise
-        if noise.device != position.device:
-            raise ValueError(f"noise: expected device {position.device} (as position), got {noise.device}")
-        check_finite(noise, "noise")
-        noise = noise.to(position.dtype)
-    return _Prepared(position, normal, proj, radius, bias, power, strength, kernel, weights, noise, covered, depth,
+        if s.noise.device != position.device:
+            raise ValueError(f"noise: expected device {position.device} (as position), got {s.noise.device}")
+        noise = s.noise.to(position.dtype)
+    prep = _Prepared(position, normal, proj, radius, bias, power, strength, kernel, weights, noise, covered, depth,
                      s.range_check, s.lookup, s.tau)
+    if validate:
+        _check_values(prep, explicit_kernel=s.kernel is not None, explicit_noise=s.noise is not None)
+    return prep
+
+
+def _check_proj_shape(proj, B: int, like: torch.Tensor) -> torch.Tensor:
+    """``proj``'s type, shape, device and dtype (:func:`~ssao_torch._checks.check_proj` without its
+    value checks, which :func:`_check_values` folds into its one host sync) → ``(B, 4, 4)``."""
+    if not isinstance(proj, torch.Tensor):
+        raise TypeError(f"proj: expected a torch.Tensor of shape (4, 4) or ({B}, 4, 4), got {type(proj).__name__}")
+    if proj.dim() == 2:
+        check_shape(proj, "proj", (4, 4), floating=True)
+        proj = proj[None]
+    elif proj.dim() == 3 and proj.shape[0] in (1, B) and proj.shape[1:] == (4, 4):
+        check_shape(proj, "proj", (None, 4, 4), floating=True)
+    else:
+        raise ValueError(f"proj: expected shape (4, 4), (1, 4, 4) or ({B}, 4, 4), got {tuple(proj.shape)}")
+    check_same_device_dtype(like, "the image tensors", proj=proj)
+    return proj.expand(B, 4, 4)
+
+
+def _value_flags(p: _Prepared, explicit_kernel: bool, explicit_noise: bool) -> list:
+    """0-d bool tensors, one per value rule of :func:`ssao`'s inputs (``True`` = violated), computed
+    on the device without a host sync. Parameters wrapped by ``torch.func`` are skipped (their
+    values cannot be inspected)."""
+    finite, persp, nonsing, _ = _proj_status(p.proj)
+    flags = [~(finite & persp & nonsing).all()]
+    cov = p.covered
+    # NaN/inf on covered pixels and zero normals (a half normal whose squared length underflows is
+    # still fine in the float32 compute dtype)
+    nd = p.normal.detach()
+    nlen2 = _channel_dot(nd, nd)
+    for t in (p.position, p.normal) + (() if p.depth is None else (p.depth,)):
+        flags.append((~torch.isfinite(t.detach()) & cov).any())
+    flags.append((cov & ~((nlen2 > 0) & (nlen2 < math.inf))).any())
+    for t, allow_zero in ((p.radius, False), (p.bias, None), (p.power, True), (p.strength, True)):
+        if t is None or _wrapped(t):
+            continue
+        t = t.detach()
+        bad = ~torch.isfinite(t)
+        if allow_zero is not None:
+            bad = bad | ((t < 0) if allow_zero else (t <= 0))
+        flags.append(bad.any())
+    if explicit_kernel and not _wrapped(p.kernel):
+        flags.append((~torch.isfinite(p.kernel.detach())).any())
+    if p.weights is not None and not _wrapped(p.weights):
+        w = p.weights.detach()
+        flags.append((~torch.isfinite(w) | (w < 0)).any() | ~(w > 0).any())
+    if explicit_noise and not _wrapped(p.noise):
+        flags.append((~torch.isfinite(p.noise.detach())).any())
+    return flags
+
+
+def _check_values(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) -> None:
+    """Every value check of :func:`ssao` with **one** host sync: the rules are evaluated on the
+    device (:func:`_value_flags`) and read back together; only when one is violated do the
+    individual checks run again (more syncs, on the error path only) to raise the first error in
+    the documented order (proj, position, normal, depth, zero normals, radius, bias, power,
+    strength, kernel, weights, noise)."""
+    flags = _value_flags(p, explicit_kernel, explicit_noise)
+    if not bool(torch.stack(flags).any()):       # the one host sync of a valid call
+        return
+    check_perspective(p.proj, "proj")
+    cov = p.covered
+    check_finite(p.position, "position", where=cov)
+    check_finite(p.normal, "normal", where=cov)
+    if p.depth is not None:
+        check_finite(p.depth, "depth", where=cov)
+    nd = p.normal.detach()
+    nlen2 = _channel_dot(nd, nd)
+    bad_n = cov & ~((nlen2 > 0) & (nlen2 < math.inf))
+    if bool(bad_n.any()):
+        raise ValueError(f"normal: expected non-zero normals of finite length on covered pixels, got "
+                         f"{int(bad_n.sum())} zero-length (or overflowing)")
+    if not _wrapped(p.radius):
+        check_positive(p.radius, "radius")
+    if not _wrapped(p.bias):
+        check_finite(p.bias, "bias")
+    if not _wrapped(p.power):
+        check_positive(p.power, "power", allow_zero=True)
+    if p.strength is not None and not _wrapped(p.strength):
+        check_positive(p.strength, "strength", allow_zero=True)
+    if explicit_kernel and not _wrapped(p.kernel):
+        check_finite(p.kernel, "kernel")
+    if p.weights is not None and not _wrapped(p.weights):
+        _check_weight_values(p.weights)
+    if explicit_noise and not _wrapped(p.noise):
+        check_finite(p.noise, "noise")
+    raise ValueError("ssao: a value check failed without a checker naming the input (please report)")
 
 
 def _check_weights(weights, S: int, position) -> torch.Tensor | None:
     """Per-sample kernel weights: ``None`` or a real floating ``(S,)`` tensor on ``position``'s
-    device, finite, ``>= 0`` and not all zero (values skipped for ``torch.func``-wrapped tensors);
-    returned in ``position``'s (compute) dtype."""
+    device (type, shape and device; the values — finite, ``>= 0``, not all zero — are checked by
+    :func:`_check_values`); returned in ``position``'s (compute) dtype."""
     if weights is None:
         return None
     if not isinstance(weights, torch.Tensor):
@@ -293,14 +403,18 @@ def _check_weights(weights, S: int, position) -> torch.Tensor | None:
                          f"{tuple(weights.shape)}")
     if weights.device != position.device:
         raise ValueError(f"weights: expected device {position.device} (as position), got {weights.device}")
-    if not _wrapped(weights):
-        check_finite(weights, "weights")
-        wd = weights.detach()
-        if bool((wd < 0).any()):
-            raise ValueError(f"weights: expected values >= 0, got {int((wd < 0).sum())} negative")
-        if not bool((wd > 0).any()):
-            raise ValueError("weights: expected at least one weight > 0, got all zero")
     return weights.to(position.dtype)
+
+
+def _check_weight_values(weights: torch.Tensor) -> None:
+    """``weights``' values: finite, ``>= 0`` and not all zero (host syncs: the error path of
+    :func:`_check_values`, and the Module's constructor)."""
+    check_finite(weights, "weights")
+    wd = weights.detach()
+    if bool((wd < 0).any()):
+        raise ValueError(f"weights: expected values >= 0, got {int((wd < 0).sum())} negative")
+    if not bool((wd > 0).any()):
+        raise ValueError("weights: expected at least one weight > 0, got all zero")
 
 
 def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chunk: int, samples: int) -> int:
@@ -454,12 +568,18 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
                           chunk=chunk, backward=backward, weights=p.weights)
 
 
+def _check_validate(validate) -> bool:
+    if not isinstance(validate, bool):
+        raise TypeError(f"validate: expected a bool, got {type(validate).__name__}")
+    return validate
+
+
 def _ssao(settings: SSAOSettings, position, normal, proj, *, mask=None, depth=None, chunk=None,
-          return_occlusion: bool = False, backward: str = "analytic"):
+          return_occlusion: bool = False, backward: str = "analytic", validate: bool = True):
     """The implementation behind every form of :func:`ssao` (``backward``: how a chunk's gradient
     is computed, see :data:`ssao_torch._ssao_chunk.BACKWARDS`; the tests compare the two)."""
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk)
+    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk, validate=_check_validate(validate))
     return_occlusion = _check_return_occlusion(return_occlusion)
     return _finish(_occlusion_sum(p, chunk, backward), p, out_dtype, return_occlusion)
 
@@ -469,7 +589,7 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
          kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int | None = None,
          kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
          tau: float | None = None, mask: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-         chunk: int | None = None, return_occlusion: bool = False):
+         chunk: int | None = None, return_occlusion: bool = False, validate: bool = True):
     """Screen-space ambient occlusion of a view-space G-buffer (see the module docstring).
 
     Two forms, one implementation:
@@ -516,7 +636,16 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
             from a GBuffer unless given.
         chunk: samples per chunk (memory ``O(B·H·W·chunk)``); default ``max(threads, 2^20 / (H·W))``
             on the CPU, ``2^24 / (H·W)`` on other devices.
-        return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background).
+        return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background;
+            with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
+        validate: ``True`` (default): check the input *values* (finite position/normal/depth on
+            covered pixels, non-zero normals, a finite non-singular perspective ``proj``, radius
+            ``> 0``, finite bias, power/strength ``>= 0``, finite kernel/noise, weights ``>= 0``
+            and not all zero) — **one** device→host sync per call for all of them. ``False``:
+            skip them — **no** device→host sync on the whole call (for training loops and
+            ``torch.compile(fullgraph=True)``; kornia's ``disable_checks`` pattern); types,
+            shapes, devices and dtypes are still checked (host metadata), and invalid values then
+            give undefined results (NaN, garbage) instead of an error.
 
     Returns:
         ``(B, 1, H, W)`` ambient-occlusion factor in ``[0, 1]`` (1 = unoccluded, background 1;
@@ -554,7 +683,7 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
                     tau=tau)
     settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
     return _ssao(settings, position, normal, proj, mask=mask, depth=depth, chunk=chunk,
-                 return_occlusion=return_occlusion)
+                 return_occlusion=return_occlusion, validate=validate)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -575,7 +704,7 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
               kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int | None = None,
               kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
               tau: float | None = None, mask: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-              chunk: int | None = None, return_occlusion: bool = False):
+              chunk: int | None = None, return_occlusion: bool = False, validate: bool = True):
     """The semantics of :func:`ssao` as a plain Python loop over pixels and samples (slow; for tests).
 
     Same signature, forms and return type as :func:`ssao` (``chunk`` is accepted and ignored);
@@ -587,7 +716,7 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
                     tau=tau)
     settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    prep = _prepare(settings, position, normal, proj, mask, depth)
+    prep = _prepare(settings, position, normal, proj, mask, depth, validate=_check_validate(validate))
     return_occlusion = _check_return_occlusion(return_occlusion)
     position, normal, proj = prep.position, prep.normal, prep.proj
     radius, bias, power = prep.radius, prep.bias, prep.power
@@ -768,7 +897,8 @@ class SSAO(nn.Module):
     ``noise``: ``(4, 4, 3)``, ``weights``: ``(S,)`` or ``None``; fixed, not parameters), generated
     from ``samples``/``kernel_shape``/``seed`` unless given (generated ones are float64, cast to the
     input's dtype in forward). ``dtype`` is the parameters' dtype; radius/bias/power are cast to the
-    input's dtype in forward.
+    input's dtype in forward. ``validate`` (default ``True``) is :func:`ssao`'s switch: ``False``
+    skips the value checks (no device→host sync per forward; the attribute can be changed later).
 
     ``forward(x, normal=None, proj=None, *, mask=None, depth=None)`` takes either a
     :class:`~ssao_torch.gbuffer.GBuffer` (its position, normal, mask and ``camera.proj``; ``proj=``
@@ -791,8 +921,9 @@ class SSAO(nn.Module):
     def __init__(self, radius=None, bias=None, power=None, *, settings: SSAOSettings | None = None, strength=None,
                  samples: int | None = None, kernel=None, noise=None, seed: int | None = None,
                  kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
-                 tau: float | None = None, chunk: int | None = None, dtype=torch.float32):
+                 tau: float | None = None, chunk: int | None = None, dtype=torch.float32, validate: bool = True):
         super().__init__()
+        self.validate = _check_validate(validate)
         keywords = dict(radius=radius, bias=bias, power=power, strength=strength, samples=samples, kernel=kernel,
                         noise=noise, seed=seed, kernel_shape=kernel_shape, range_check=range_check, lookup=lookup,
                         tau=tau)
@@ -823,6 +954,7 @@ class SSAO(nn.Module):
         wts = getattr(s, "weights", None)
         if wts is not None:
             _check_weights(wts, kern.shape[0], wts)
+            _check_weight_values(wts)
         self.register_buffer("weights", None if wts is None else wts.detach().clone())
         strength_ = s.strength.detach().clone() if isinstance(s.strength, torch.Tensor) else s.strength
         # the fixed settings; radius/bias/power (parameters) and kernel/noise/weights (buffers) are
@@ -831,10 +963,11 @@ class SSAO(nn.Module):
                                 **self._weights_setting(None))
 
     @classmethod
-    def from_settings(cls, settings: SSAOSettings, *, chunk: int | None = None, dtype=torch.float32) -> "SSAO":
+    def from_settings(cls, settings: SSAOSettings, *, chunk: int | None = None, dtype=torch.float32,
+                      validate: bool = True) -> "SSAO":
         """The Module of an :class:`~ssao_torch.settings.SSAOSettings`: its radius/bias/power
         (``> 0``) start the learnable parameters, the rest is kept as is."""
-        return cls(settings=settings, chunk=chunk, dtype=dtype)
+        return cls(settings=settings, chunk=chunk, dtype=dtype, validate=validate)
 
     @property
     def settings(self) -> SSAOSettings:
@@ -886,4 +1019,4 @@ class SSAO(nn.Module):
         wts = None if self.weights is None else move(self.weights)
         s = self._fixed.replace(radius=cast(self.radius), bias=cast(self.bias), power=cast(self.power),
                                 kernel=move(self.kernel), noise=move(self.noise), **self._weights_setting(wts))
-        return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk)
+        return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk, validate=self.validate)

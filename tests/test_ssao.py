@@ -608,6 +608,72 @@ def test_analytic_backward_matches_autograd(device, lookup, range_check, tau):
         assert all(g.abs().sum() > 0 for g in g_a[:3])
 
 
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
+@pytest.mark.parametrize("tau", [0.0, 0.1])
+@pytest.mark.parametrize("weighted", [False, True])
+def test_forward_jacobian_backward_matches_autograd(device, lookup, range_check, tau, weighted):
+    """Gradients to the parameters and normals only (the texture, kernel and weights need none):
+    the forward keeps per-pixel Jacobians (``_ViewOcclusion``) and the backward is ``g · J``;
+    against the checkpoint backward (autograd's own derivative of the recomputed chunks), and the
+    forward value is bit-identical to the no-grad forward."""
+    from ssao_torch.settings import SSAOSettings
+    from ssao_torch.ssao import _ssao
+
+    pos, nrm, mask, P = step(H=8, W=10, device=device)
+    pos = torch.cat((pos, pos * 1.1))
+    nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
+    k = sphere_kernel(7, seed=2, dtype=F64, device=device)
+    wts = torch.linspace(0.3, 2.0, 7, dtype=F64, device=device) if weighted else None
+
+    def grads(mode):
+        n = nrm.clone().requires_grad_(True)
+        r = torch.tensor([0.6, 0.9], dtype=F64, device=device, requires_grad=True)
+        b = torch.tensor(0.02, dtype=F64, device=device, requires_grad=True)
+        pw = torch.tensor(1.5, dtype=F64, device=device, requires_grad=True)
+        s = SSAOSettings(radius=r, bias=b, power=pw, kernel=k, lookup=lookup, range_check=range_check, tau=tau)
+        if wts is not None:
+            object.__setattr__(s, "weights", wts)      # SSAOSettings.weights (settings.py may not have it yet)
+        ao = _ssao(s, pos, n, P, mask=mask, chunk=3, backward=mode)
+        w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64, device=device).view_as(ao)
+        xs = (n, r, b, pw)
+        gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True)
+        with torch.no_grad():
+            ao0 = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
+        torch.testing.assert_close(ao.detach(), ao0, rtol=0, atol=0)
+        return ao.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
+
+    ao_a, g_a = grads("analytic")
+    ao_c, g_c = grads("checkpoint")
+    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=0)
+    for ga, gc in zip(g_a, g_c):
+        torch.testing.assert_close(ga, gc, rtol=1e-9, atol=1e-10)
+    if tau > 0:
+        assert all(g.abs().sum() > 0 for g in g_a[:3])
+
+
+def test_forward_jacobian_path_is_taken_only_without_texture_gradients():
+    from ssao_torch import _ssao_chunk
+
+    pos, nrm, P = wavy(H=4, W=5)
+    calls = []
+    orig = _ssao_chunk._ViewOcclusion.apply
+
+    def spy(*a):
+        calls.append(1)
+        return orig(*a)
+
+    _ssao_chunk._ViewOcclusion.apply = spy
+    try:
+        r = torch.tensor(0.4, dtype=F64, requires_grad=True)
+        ssao(pos, nrm, P, r, samples=4, tau=0.1).sum().backward()
+        assert len(calls) == 1 and r.grad is not None
+        ssao(pos.clone().requires_grad_(True), nrm, P, r, samples=4, tau=0.1).sum().backward()
+        assert len(calls) == 1                          # position (the texture) needs a gradient
+    finally:
+        _ssao_chunk._ViewOcclusion.apply = orig
+
+
 def test_double_backward(device):
     # the fitter builds Jacobians from two reverse passes (create_graph=True)
     pos, nrm, P = _grad_inputs(seed=5, device=device)
