@@ -631,9 +631,8 @@ def test_forward_jacobian_backward_matches_autograd(device, lookup, range_check,
         r = torch.tensor([0.6, 0.9], dtype=F64, device=device, requires_grad=True)
         b = torch.tensor(0.02, dtype=F64, device=device, requires_grad=True)
         pw = torch.tensor(1.5, dtype=F64, device=device, requires_grad=True)
-        s = SSAOSettings(radius=r, bias=b, power=pw, kernel=k, lookup=lookup, range_check=range_check, tau=tau)
-        if wts is not None:
-            object.__setattr__(s, "weights", wts)      # SSAOSettings.weights (settings.py may not have it yet)
+        s = SSAOSettings(radius=r, bias=b, power=pw, kernel=k, lookup=lookup, range_check=range_check, tau=tau,
+                         weights=wts)
         ao = _ssao(s, pos, n, P, mask=mask, chunk=3, backward=mode)
         w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64, device=device).view_as(ao)
         xs = (n, r, b, pw)

@@ -81,7 +81,7 @@ def test_one_sync_with_checks_and_none_without(form):
     s = SSAOSettings(radius=r, bias=torch.tensor(0.02, dtype=F64), power=torch.tensor(1.3, dtype=F64),
                      strength=torch.tensor(0.8, dtype=F64), kernel=k, noise=nz, tau=0.1)
     if form == "weights":
-        object.__setattr__(s, "weights", torch.linspace(0.5, 1.5, 8, dtype=F64))
+        s = s.replace(weights=torch.linspace(0.5, 1.5, 8, dtype=F64))
     m = SSAO.from_settings(s, dtype=F64) if form == "module" else None
 
     def call(validate):

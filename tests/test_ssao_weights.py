@@ -204,6 +204,12 @@ def test_module_keeps_weights_as_a_buffer(device):
 def test_bad_weights_raise_naming_weights(bad, err, msg):
     pos, nrm, mask, P = _inputs()
     s0 = SSAOSettings(radius=0.6, kernel=sphere_kernel(6, seed=1, dtype=F64))
+    if isinstance(bad, torch.Tensor) and bad.device.type == "meta":   # values of a meta tensor cannot be read: set after the settings' checks
+        s = with_weights(s0, torch.ones(6, dtype=F64))
+        object.__setattr__(s, "weights", bad)
+        with pytest.raises(err, match=msg):
+            _ssao(s, pos, nrm, P, mask=mask)
+        return
     try:
         s = with_weights(s0, bad)
     except (TypeError, ValueError) as e:        # settings.py validates some of these itself
