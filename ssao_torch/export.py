@@ -23,6 +23,15 @@ The export folder holds:
   written when the run used no blur. The strength ``ao' = 1 − k (1 − ao)`` is applied by the last
   pass (the blur if there is one, else the SSAO pass), where the fit applied it.
 * ``ssao_constants.h`` — the same constants as ``constexpr`` arrays (C++; ``static const`` in C).
+
+**Learned kernels and per-sample weights.** The kernel is baked as it is (a run that fitted
+``"kernel"`` exports its learned offsets: ``fitted.kernel`` in ``params.json``, checked to be
+``(S, 3)``, inside the unit ball and, for a hemisphere run, ``z >= 0``). Per-sample weights (a run
+that fitted ``"weights"``, or ``SSAOSettings.weights``) become a second constant array
+``weights[kernelSize]`` and the constant ``weightSum`` (their float32 sum); the loop accumulates
+``occlusion += weights[i] * (...) * rangeCheck`` and ``occlusion = 1.0 - occlusion / weightSum``,
+i.e. ``AO = (1 − Σ w_k occ_k / Σ w_k)^power`` as :func:`ssao_torch.ssao.ssao` computes it. Without
+weights the shader is exactly the unweighted one.
 * ``settings.json`` — the full settings (kernel and tile included, as exact float32 values) and
   the provenance (run, scenes, d, fitted MAE, package version).
 * ``README.md`` — how to wire it into a deferred renderer.
@@ -87,6 +96,8 @@ from .gl import GLUnavailableError  # noqa: E402  (re-exported: the one error fo
 EXPORT_BLURS = ("none", "box4x4", "4tap", "bilateral")
 EXPORT_RANGE_CHECKS = ("none", "hard", "smooth")
 EXPORT_KERNEL_SHAPES = ("hemisphere", "sphere", "explicit")
+#: ``ExportSettings.kernel_pattern`` (documentation): the generated patterns, a fitted kernel, a given one
+EXPORT_KERNEL_PATTERNS = ("random", "fibonacci", "fibonacci_cosine", "hammersley", "learned", "explicit")
 #: the cross-bilateral's settings (the defaults of :func:`ssao_torch.blur.bilateral_blur`, which is
 #: what the fitter's ``blur = "bilateral"`` runs)
 BILATERAL = {"kernel_size": 7, "sigma_space": 2.0, "sigma_depth": 0.05, "sigma_normal": 0.4}
@@ -148,6 +159,39 @@ def _f32(x: float) -> float:
     return float(np.float32(x))
 
 
+def _check_export_weights(w, samples: int, name: str = "weights") -> torch.Tensor:
+    """``(S,)`` per-sample weights → float32 CPU tensor: finite, ``>= 0``, not all zero, float32 sum
+    finite and ``> 0`` (what the shader divides by). ``ValueError`` naming ``name``."""
+    if not isinstance(w, torch.Tensor):
+        try:
+            w = torch.as_tensor(np.asarray(w, dtype=np.float64))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{name}: expected an array of shape ({samples},), got {type(w).__name__}") from e
+    if w.is_complex() or w.dtype == torch.bool:
+        raise ValueError(f"{name}: expected real numbers, got dtype {w.dtype}")
+    if tuple(w.shape) != (samples,):
+        raise ValueError(f"{name}: expected shape ({samples},) (one weight per kernel sample), got {tuple(w.shape)}")
+    w32 = w.detach().to("cpu", torch.float32).contiguous()
+    if not bool(torch.isfinite(w32).all()):
+        raise ValueError(f"{name}: expected finite float32 values")
+    if bool((w32 < 0).any()):
+        raise ValueError(f"{name}: expected weights >= 0, got min {float(w32.min()):.6g}")
+    if not bool((w32 > 0).any()):
+        raise ValueError(f"{name}: expected at least one weight > 0, got all zero")
+    if not math.isfinite(_weight_sum(w32)):
+        raise ValueError(f"{name}: their float32 sum overflows")
+    return w32
+
+
+def _weight_sum(w32: torch.Tensor) -> float:
+    """Σw in float32, accumulated in index order (as a GLSL loop would)."""
+    acc = np.float32(0.0)
+    with np.errstate(over="ignore"):
+        for v in w32.numpy():
+            acc = np.float32(acc + v)
+    return float(acc)
+
+
 @dataclass(frozen=True, eq=False)
 class ExportSettings:
     """Exactly what the exported shader needs (the classic estimator at ``tau = 0``, nearest lookup).
@@ -164,6 +208,10 @@ class ExportSettings:
         range_check: ``"none"``, ``"hard"`` (v1) or ``"smooth"`` (v2).
         blur: ``"none"``, ``"box4x4"`` (LearnOpenGL), ``"4tap"`` (the report's) or ``"bilateral"``.
         kernel_seed: the seed the kernel and tile were generated from, or None (recorded only).
+        weights: ``(S,)`` float32 CPU tensor of per-sample weights (finite, ``>= 0``, not all zero,
+            float32 sum finite and ``> 0``), or ``None`` (all equal: the unweighted shader).
+        kernel_pattern: how the kernel was made (documentation only): one of
+            :data:`ssao_torch.kernel.KERNEL_PATTERNS`, ``"learned"`` (fitted) or ``"explicit"``.
     """
 
     radius: float
@@ -176,6 +224,8 @@ class ExportSettings:
     range_check: str = "hard"
     blur: str = "none"
     kernel_seed: int | None = None
+    weights: torch.Tensor | None = None
+    kernel_pattern: str = "random"
 
     def __post_init__(self):
         r = _real(self.radius, "radius")
@@ -212,6 +262,10 @@ class ExportSettings:
                 raise ValueError(f"{name}: expected one of {list(choices)}, got {v!r}")
         if self.kernel_seed is not None and (isinstance(self.kernel_seed, bool) or not isinstance(self.kernel_seed, int)):
             raise ValueError(f"kernel_seed: expected an int or None, got {self.kernel_seed!r}")
+        if self.kernel_pattern not in EXPORT_KERNEL_PATTERNS:
+            raise ValueError(f"kernel_pattern: expected one of {list(EXPORT_KERNEL_PATTERNS)}, got {self.kernel_pattern!r}")
+        if self.weights is not None:
+            object.__setattr__(self, "weights", _check_export_weights(self.weights, self.samples))
 
     @property
     def samples(self) -> int:
@@ -225,7 +279,9 @@ class ExportSettings:
                 "kernel_seed": self.kernel_seed, "range_check": self.range_check, "blur": self.blur,
                 "lookup": "nearest", "tau": 0.0,
                 "bilateral": dict(BILATERAL) if self.blur == "bilateral" else None,
-                "kernel": self.kernel.double().tolist(), "noise": self.noise.double().tolist()}
+                "kernel": self.kernel.double().tolist(), "noise": self.noise.double().tolist(),
+                "kernel_pattern": self.kernel_pattern,
+                "weights": None if self.weights is None else self.weights.double().tolist()}
 
     @staticmethod
     def from_dict(d: dict) -> "ExportSettings":
@@ -237,7 +293,9 @@ class ExportSettings:
                                   kernel=torch.tensor(d["kernel"], dtype=torch.float64),
                                   noise=torch.tensor(d["noise"], dtype=torch.float64),
                                   kernel_shape=d["kernel_shape"], range_check=d["range_check"], blur=d["blur"],
-                                  kernel_seed=d.get("kernel_seed"))
+                                  kernel_seed=d.get("kernel_seed"), kernel_pattern=d.get("kernel_pattern", "random"),
+                                  weights=None if d.get("weights") is None else
+                                  torch.tensor(d["weights"], dtype=torch.float64))
         except KeyError as e:
             raise ValueError(f"settings: missing key {e.args[0]!r}") from None
 
@@ -255,7 +313,7 @@ def as_export_settings(obj, *, blur: str | None = None) -> ExportSettings:
         if blur is None or blur == obj.blur:
             return obj
         d = {f: getattr(obj, f) for f in ("radius", "bias", "power", "kernel", "noise", "strength",
-                                          "kernel_shape", "range_check", "kernel_seed")}
+                                          "kernel_shape", "range_check", "kernel_seed", "weights", "kernel_pattern")}
         return ExportSettings(**d, blur=blur)
     from .kernel import make_kernel, noise_tile
 
@@ -272,11 +330,15 @@ def as_export_settings(obj, *, blur: str | None = None) -> ExportSettings:
     seed = getattr(obj, "kernel_seed", getattr(obj, "seed", None))
     shape = getattr(obj, "kernel_shape", "hemisphere")
     kernel = getattr(obj, "kernel", None)
+    pattern = getattr(obj, "kernel_pattern", "random")
     if kernel is None:
         samples = getattr(obj, "samples", None)
-        if samples is None or seed is None:
+        if samples is None or (seed is None and pattern == "random"):
             raise ValueError("settings.kernel: expected a kernel tensor or samples and kernel_seed")
-        kernel = make_kernel(samples, seed, shape, dtype=torch.float64)
+        kernel = make_kernel(samples, 0 if seed is None else seed, shape, dtype=torch.float64, pattern=pattern)
+    elif pattern == "random":
+        pattern = "explicit"
+    weights = getattr(obj, "weights", None)
     noise = getattr(obj, "noise", None)
     if noise is None:
         if seed is None:
@@ -285,7 +347,8 @@ def as_export_settings(obj, *, blur: str | None = None) -> ExportSettings:
     return ExportSettings(radius=obj.radius, bias=obj.bias, power=obj.power, kernel=kernel, noise=noise,
                           strength=getattr(obj, "strength", 1.0), kernel_shape=shape,
                           range_check=getattr(obj, "range_check", "smooth"),
-                          blur=blur if blur is not None else getattr(obj, "blur", "none"), kernel_seed=seed)
+                          blur=blur if blur is not None else getattr(obj, "blur", "none"), kernel_seed=seed,
+                          weights=weights, kernel_pattern=pattern)
 
 
 # ------------------------------------------------------------------------------------- params.json
@@ -379,10 +442,15 @@ def settings_from_params(params: dict, *, distance=None, scene=None) -> ExportSe
     ones the fit evaluated. ``d`` is ``distance`` (world units) if given, else the named scene's d (a
     run scene: its recorded d; any other bundled scene or scene TOML: the run's
     ``distance_over_scale`` × that scene's ``scale``), else the run's first scene's d. Kernel and tile
-    are regenerated from ``ssao.samples`` / ``kernel_seed`` / ``kernel_shape`` exactly as the fit
-    built them (float64 generator, then float32), or taken from ``ssao.kernel`` when the run
-    recorded an explicit kernel.
+    are regenerated from ``ssao.samples`` / ``kernel_seed`` / ``kernel_shape`` / ``kernel_pattern``
+    (``ssao.kernel_pattern``, else ``config.ssao.kernel_pattern``, else ``"random"``) exactly as the
+    fit built them (float64 generator, then float32), or taken from ``ssao.kernel`` when the run
+    recorded an explicit kernel. A learned kernel (``fitted.kernel``: ``S`` × 3, inside the unit
+    ball, ``z >= 0`` for a hemisphere run) replaces it and learned weights (``fitted.weights``:
+    ``S`` values ``>= 0``, not all zero) are baked as the second array; a bad one raises
+    ``ValueError`` naming ``params: fitted.kernel`` / ``params: fitted.weights``.
     """
+    from .fit.params import values_from_block
     from .kernel import make_kernel, noise_tile
 
     params = _check_params(params)
@@ -392,20 +460,27 @@ def settings_from_params(params: dict, *, distance=None, scene=None) -> ExportSe
     r_over = np.float32(_real(fitted["radius_over_d"], "params: fitted.radius_over_d"))
     b_over = np.float32(_real(fitted["bias_over_d"], "params: fitted.bias_over_d"))
     seed, samples, shape = s["kernel_seed"], s["samples"], s["kernel_shape"]
+    cfg_ssao = params.get("config", {}).get("ssao", {}) if isinstance(params.get("config"), dict) else {}
+    pattern = s.get("kernel_pattern", cfg_ssao.get("kernel_pattern", "random") if isinstance(cfg_ssao, dict) else "random")
     try:
         if s.get("kernel") is not None:
-            kernel, shape = torch.tensor(s["kernel"], dtype=torch.float64), "explicit"
+            kernel, shape, pattern = torch.tensor(s["kernel"], dtype=torch.float64), "explicit", "explicit"
         else:
-            kernel = make_kernel(samples, seed, shape, dtype=torch.float64)
+            kernel = make_kernel(samples, seed, shape, dtype=torch.float64, pattern=pattern)
         noise = torch.tensor(s["noise"], dtype=torch.float64) if s.get("noise") is not None \
             else noise_tile(seed, dtype=torch.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"params: ssao: {e}") from None
+    learned = values_from_block(fitted, name="params: fitted", kernel_shape=shape if shape != "explicit" else "sphere",
+                                samples=int(kernel.shape[0]) if isinstance(samples, int) else None)
+    weights = learned.get("weights")
+    if "kernel" in learned:
+        kernel, pattern = learned["kernel"], "learned"
     return ExportSettings(radius=float(d32 * r_over), bias=float(d32 * b_over),
                           power=_real(fitted["power"], "params: fitted.power"),
                           strength=_real(fitted.get("strength", 1.0), "params: fitted.strength"),
                           kernel=kernel, noise=noise, kernel_shape=shape, range_check=s["range_check"],
-                          blur=s["blur"], kernel_seed=seed)
+                          blur=s["blur"], kernel_seed=seed, weights=weights, kernel_pattern=pattern)
 
 
 def _run_provenance(params: dict, run_dir, where: dict) -> dict:
@@ -461,6 +536,18 @@ def _ssao_frag(s: ExportSettings, header: list[str]) -> str:
     else:
         rc = "float rangeCheck = 1.0;                                                  // no range check"
     last = s.blur == "none"
+    if s.weights is None:
+        wdecl = ""
+        acc = "occlusion += (sampleDepth >= samplePos.z + bias ? 1.0 : 0.0) * rangeCheck;"
+        fin = "occlusion = 1.0 - (occlusion / float(kernelSize));"
+    else:
+        wl = s.weights.tolist()
+        rows = ",\n".join("    " + ", ".join(glsl_float(v) for v in wl[i:i + 8]) for i in range(0, len(wl), 8))
+        wdecl = (f"\n// per-sample weights (AO = 1 - sum w_i occ_i / sum w_i) and their float32 sum\n"
+                 f"const float weights[kernelSize] = float[kernelSize](\n{rows}\n);\n"
+                 f"const float weightSum = {glsl_float(_weight_sum(s.weights))};\n")
+        acc = "occlusion += weights[i] * ((sampleDepth >= samplePos.z + bias ? 1.0 : 0.0) * rangeCheck);"
+        fin = "occlusion = 1.0 - (occlusion / weightSum);"
     out = ("    FragColor = 1.0 - strength * (1.0 - ao);   // strength (no blur pass follows)\n" if last else
            "    FragColor = ao;                           // strength is applied by ssao_blur.frag\n")
     hdr = "\n".join(f"// {_comment(h)}" for h in header)
@@ -494,11 +581,11 @@ const float power = {glsl_float(s.power)};
 const float strength = {glsl_float(s.strength)};
 const float POW_EPS2 = {glsl_float(_POW_EPS2)};   // float32 eps^2: pow's base is kept above it
 
-// tangent-space kernel, in radii ({s.kernel_shape}, seed {s.kernel_seed})
+// tangent-space kernel, in radii ({s.kernel_shape}, {s.kernel_pattern}, seed {s.kernel_seed})
 const vec3 samples[kernelSize] = vec3[kernelSize](
 {_vec3_list(s.kernel.tolist())}
 );
-
+{wdecl}
 // 4x4 rotation tile in GL row order: noise[4 * (y % 4) + x % 4] for a framebuffer height H that is a
 // multiple of 4 (other heights: the row shift in main); torch row i = H - 1 - y uses tile[i % 4].
 const vec3 noise[16] = vec3[16](
@@ -585,9 +672,9 @@ void main()
 
         // range check & accumulate
         {rc}
-        occlusion += (sampleDepth >= samplePos.z + bias ? 1.0 : 0.0) * rangeCheck;
+        {acc}
     }}
-    occlusion = 1.0 - (occlusion / float(kernelSize));
+    {fin}
     float ao = {_pow_glsl("occlusion", s)};
 {out}}}
 """
@@ -740,6 +827,15 @@ def _c_array(t: torch.Tensor, indent: str = "    ") -> str:
     return rec(a, 0)
 
 
+def _c_weights(s: ExportSettings) -> str:
+    if s.weights is None:
+        return ""
+    return (f"\n/* per-sample weights: ao = 1 - sum(w_i occ_i) / ssao_weight_sum (before the power) */\n"
+            f"#define SSAO_HAS_WEIGHTS 1\n"
+            f"SSAO_TORCH_CONST float ssao_weights[SSAO_KERNEL_SIZE] = {_c_array(s.weights)};\n"
+            f"SSAO_TORCH_CONST float ssao_weight_sum = {_c_float(_weight_sum(s.weights))};\n")
+
+
 def _header(s: ExportSettings, header: list[str]) -> str:
     hdr = "\n".join(f" * {_comment(h)}" for h in header)
     rc = {"none": 0, "hard": 1, "smooth": 2}[s.range_check]
@@ -782,7 +878,7 @@ SSAO_TORCH_CONST int ssao_range_check = {rc};   /* SSAO_RANGE_CHECK_{s.range_che
 SSAO_TORCH_CONST int ssao_blur = {bl};          /* SSAO_BLUR_{s.blur.upper()} */
 
 SSAO_TORCH_CONST float ssao_kernel[SSAO_KERNEL_SIZE][3] = {_c_array(s.kernel)};
-
+{_c_weights(s)}
 SSAO_TORCH_CONST float ssao_noise[4][4][3] = {_c_array(s.noise)};
 
 SSAO_TORCH_CONST float ssao_noise_gl[4][4][3] = {_c_array(_noise_gl(s.noise))};
@@ -807,7 +903,7 @@ def _readme(s: ExportSettings, prov: dict, files: list[str]) -> str:
 
 Exported by ssao_torch {prov.get('package_version')} from {src}{f' (d = {d:.6g} world units)' if d else ''}.
 S = {s.samples}, radius = {s.radius:.6g}, bias = {s.bias:.6g}, power = {s.power:.6g},
-strength = {s.strength:.6g}, range check {s.range_check}, {s.kernel_shape} kernel{f', fitted MAE {mae_s}' if mae_s else ''}.
+strength = {s.strength:.6g}, range check {s.range_check}, {s.kernel_shape} kernel ({s.kernel_pattern}){', per-sample weights' if s.weights is not None else ''}{f', fitted MAE {mae_s}' if mae_s else ''}.
 Files: {', '.join(f'`{f}`' for f in files)}.
 
 ## Wiring it into a deferred renderer (LearnOpenGL's SSAO chapter)
@@ -896,7 +992,8 @@ def export_shader(settings, out_dir, *, provenance: dict | None = None, overwrit
     prov = dict(provenance or {})
     prov.setdefault("package_version", _package_version())
     header = [f"Generated by ssao_torch {prov['package_version']} (ssao_torch.export) - do not edit by hand.",
-              f"estimator ssao: S = {s.samples}, {s.kernel_shape} kernel (seed {s.kernel_seed}), range check "
+              f"estimator ssao: S = {s.samples}, {s.kernel_shape} kernel ({s.kernel_pattern}, seed {s.kernel_seed})"
+              f"{', per-sample weights' if s.weights is not None else ''}, range check "
               f"{s.range_check}, blur {s.blur}, radius {s.radius:.9g}, bias {s.bias:.9g}, power {s.power:.9g}, "
               f"strength {s.strength:.9g}"]
     if prov.get("run_name") is not None:
@@ -1068,18 +1165,20 @@ def torch_reference(settings: ExportSettings, gbuffer, *, depth_only: bool = Fal
     from .blur import bilateral_blur, blur_4tap, box_blur_4x4
     from .ssao import position_from_depth, ssao
 
+    from .settings import SSAOSettings
+
     s = as_export_settings(settings)
     g = gbuffer.to(dtype=torch.float32)
     proj = g.camera.proj
+    dev = g.position.device
+    st = SSAOSettings(radius=s.radius, bias=s.bias, power=s.power, kernel=s.kernel.to(dev), noise=s.noise.to(dev),
+                      range_check=s.range_check, lookup="nearest", tau=0.0,
+                      weights=None if s.weights is None else s.weights.to(dev))
     if depth_only:
         pos = position_from_depth(g.depth, proj, g.mask)
-        raw = ssao(pos, g.normal, proj, s.radius, s.bias, s.power, kernel=s.kernel.to(pos.device),
-                   noise=s.noise.to(pos.device), range_check=s.range_check, lookup="nearest", tau=0.0,
-                   mask=g.mask, depth=g.depth)
+        raw = ssao(pos, g.normal, proj, settings=st, mask=g.mask, depth=g.depth)
     else:
-        raw = ssao(g.position, g.normal, proj, s.radius, s.bias, s.power, kernel=s.kernel.to(g.position.device),
-                   noise=s.noise.to(g.position.device), range_check=s.range_check, lookup="nearest", tau=0.0,
-                   mask=g.mask)
+        raw = ssao(g.position, g.normal, proj, settings=st, mask=g.mask)
     if s.blur == "none":
         ao = raw
     elif s.blur == "box4x4":

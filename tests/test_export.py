@@ -544,3 +544,145 @@ def test_ssao_settings_export_and_verify(tmp_path, runner, gbuffers, record_prop
     _check(rep, record_property, "ssao-settings")
     with pytest.raises(ValueError, match="settings.lookup"):
         ex.as_export_settings(s.replace(lookup="bilinear"))
+
+
+# ------------------------------------------------------------------------------- learned kernel + weights (issue 12)
+def _learned(samples=32, seed=0, zero_some=True):
+    """A 'learned' kernel (anywhere in the upper unit ball) and non-negative weights (some zero)."""
+    g = torch.Generator().manual_seed(100 + seed)
+    d = torch.randn(samples, 3, generator=g, dtype=torch.float64)
+    d[:, 2] = d[:, 2].abs() + 0.05
+    k = d / d.norm(dim=1, keepdim=True) * (0.05 + 0.9 * torch.rand(samples, 1, generator=g, dtype=torch.float64))
+    w = 0.2 + 2.0 * torch.rand(samples, generator=g, dtype=torch.float64)
+    if zero_some:
+        w[::7] = 0.0
+    return k, w
+
+
+@pytest.mark.parametrize("samples,blur,range_check", [(16, "none", "hard"), (32, "box4x4", "smooth"),
+                                                      (32, "bilateral", "hard")])
+def test_weighted_learned_shader_equals_ssao(tmp_path, runner, gbuffers, record_property, samples, blur, range_check):
+    """A learned kernel and per-sample weights: the shader (weights[] array, occlusion / weightSum)
+    equals ssao(gbuffer, SSAOSettings(kernel=..., weights=...)) on the real driver."""
+    k, w = _learned(samples)
+    s = ex.ExportSettings(radius=0.25, bias=0.012, power=2.2, strength=0.9, kernel=k, noise=noise_tile(1, dtype=torch.float64),
+                          kernel_shape="hemisphere", range_check=range_check, blur=blur, kernel_seed=1, weights=w,
+                          kernel_pattern="learned")
+    files = ex.export_shader(s, tmp_path / "exp")
+    src = files["ssao.frag"].read_text()
+    assert "occlusion += weights[i] *" in src and "occlusion / weightSum" in src
+    for name, gb in gbuffers.items():
+        for depth_only in ((False, True) if blur == "none" else (False,)):
+            rep = ex.verify_export(tmp_path / "exp", gb, runner=runner, depth_only=depth_only)
+            _check(rep, record_property, f"weighted-{name}-S{samples}-{blur}-{range_check}-depth_only={depth_only}")
+    # the weights matter: the same shader without them differs from the weighted torch model
+    ref_w, _ = ex.torch_reference(s, gbuffers["cornell_box"])
+    ref_u, _ = ex.torch_reference(ex.ExportSettings(**{**{f: getattr(s, f) for f in (
+        "radius", "bias", "power", "strength", "kernel", "noise", "kernel_shape", "range_check", "blur")}}),
+        gbuffers["cornell_box"])
+    assert float((ref_w - ref_u).abs().max()) > 1.0 / samples
+
+
+def test_weights_literals_are_the_tensors(tmp_path):
+    k, w = _learned(16)
+    s = ex.ExportSettings(radius=0.3, bias=0.01, power=1.5, kernel=k, noise=noise_tile(0, dtype=torch.float64), weights=w,
+                          kernel_pattern="learned")
+    files = ex.export_shader(s, tmp_path / "e")
+    src = files["ssao.frag"].read_text()
+    body = re.search(r"const float weights\[kernelSize\] = float\[kernelSize\]\((.*?)\n\);", src, re.S).group(1)
+    lits = re.findall(_NUM, body)
+    assert [_parse_both(l) for l in lits] == [(_bits(v), _bits(v)) for v in s.weights.numpy()]
+    wsum = re.search(rf"const float weightSum = ({_NUM});", src).group(1)
+    acc = np.float32(0)
+    for v in s.weights.numpy():
+        acc = np.float32(acc + v)
+    assert _parse_both(wsum) == (_bits(acc),) * 2
+    arr = _c_arrays(files["ssao_constants.h"].read_text())
+    assert [_parse_both(l) for l in arr["ssao_weights"]] == [(_bits(v), _bits(v)) for v in s.weights.numpy()]
+    assert _parse_both(arr["ssao_weight_sum"][0])[0] == _bits(acc)
+    # learned kernel literals are the tensor's float32 values
+    body = re.search(r"const vec3 samples\[kernelSize\] = vec3\[kernelSize\]\((.*?)\n\);", src, re.S).group(1)
+    assert [_parse_both(l)[0] for l in re.findall(_NUM, body.replace("vec3", ""))] == \
+        [_bits(v) for v in k.float().reshape(-1).numpy()]
+    # settings.json keeps them; the unweighted shader has no weights at all
+    s2, doc = ex.load_export(tmp_path / "e")
+    assert torch.equal(s2.weights, s.weights) and torch.equal(s2.kernel, s.kernel) and s2.kernel_pattern == "learned"
+    plain = ex.export_shader(_settings(samples=16), tmp_path / "p")["ssao.frag"].read_text()
+    assert "weights" not in plain and "occlusion / float(kernelSize)" in plain
+
+
+def _learned_params(samples=32, **fitted):
+    k, w = _learned(samples, zero_some=False)
+    p = _params()
+    p["fitted"] = {**p["fitted"], "kernel": k.tolist(), "weights": w.tolist(),
+                   "fitted_parameters": ["radius", "bias", "power", "kernel", "weights"], **fitted}
+    return p, k, w
+
+
+def test_settings_from_params_learned_kernel_and_weights(tmp_path, runner, gbuffers, record_property):
+    p, k, w = _learned_params()
+    s = ex.settings_from_params(p)
+    assert torch.equal(s.kernel, k.float()) and torch.equal(s.weights, w.float())
+    assert s.kernel_pattern == "learned" and s.samples == 32
+    files = ex.export_run(_run_dir(tmp_path, p), tmp_path / "exp")
+    assert "weights[kernelSize]" in files["ssao.frag"].read_text()
+    rep = ex.verify_export(tmp_path / "exp", gbuffers["synthetic"], runner=runner)
+    _check(rep, record_property, "learned-from-params")
+    # a run with a deterministic pattern regenerates it (from config.ssao.kernel_pattern or ssao.kernel_pattern)
+    from ssao_torch.kernel import pattern_kernel
+
+    q = _params(config={"ssao": {"kernel_pattern": "fibonacci_cosine"}})
+    assert torch.equal(ex.settings_from_params(q).kernel, pattern_kernel(32, "fibonacci_cosine"))
+    q = _params()
+    q["ssao"] = {**q["ssao"], "kernel_pattern": "hammersley"}
+    e = ex.settings_from_params(q)
+    assert torch.equal(e.kernel, pattern_kernel(32, "hammersley")) and e.kernel_pattern == "hammersley"
+    assert e.weights is None
+
+
+@pytest.mark.parametrize("key,value,match", [
+    ("kernel", [[0.0, 0.0, 0.5]] * 31, r"params: fitted\.kernel: expected S = 32"),
+    ("kernel", [[0.0, 0.5]] * 32, r"params: fitted\.kernel: expected shape \(S, 3\)"),
+    ("kernel", [[0.0, 0.0, 0.5]] * 31 + [[0.8, 0.8, 0.2]], r"params: fitted\.kernel: expected offsets inside the unit ball"),
+    ("kernel", [[0.0, 0.0, 0.5]] * 31 + [[0.2, 0.0, -0.3]], r"params: fitted\.kernel: expected a hemisphere kernel"),
+    ("kernel", [[0.0, 0.0, "x"]] * 32, r"params: fitted\.kernel: expected an \(S, 3\) array"),
+    ("weights", [1.0] * 31 + [-0.5], r"params: fitted\.weights: expected weights >= 0"),
+    ("weights", [0.0] * 32, r"params: fitted\.weights: expected at least one weight > 0"),
+    ("weights", [1.0] * 16, r"params: fitted\.weights: expected one weight per sample"),
+    ("weights", [1.0] * 31 + [float("nan")], r"params: fitted\.weights: expected finite"),
+])
+def test_bad_learned_params_name_the_key(tmp_path, key, value, match):
+    p, _, _ = _learned_params(**{key: value})
+    with pytest.raises(ValueError, match=match):
+        ex.settings_from_params(p)
+    run = _run_dir(tmp_path, p)
+    with pytest.raises(ValueError, match=match):
+        ex.export_run(run, tmp_path / "exp")
+    assert not (tmp_path / "exp").exists()
+
+
+@pytest.mark.parametrize("weights,match", [
+    (torch.ones(15), r"weights: expected shape \(16,\)"),
+    (torch.tensor([-1.0] + [1.0] * 15), "weights: expected weights >= 0"),
+    (torch.zeros(16), "weights: expected at least one weight > 0"),
+    (torch.tensor([math.inf] + [1.0] * 15), "weights: expected finite"),
+    (torch.full((16,), 3e38), "weights: their float32 sum overflows"),
+])
+def test_bad_export_weights(weights, match):
+    with pytest.raises(ValueError, match=match):
+        _settings(samples=16).__class__(**{**{f: getattr(_settings(samples=16), f) for f in (
+            "radius", "bias", "power", "kernel", "noise")}, "weights": weights})
+
+
+def test_ssao_settings_with_pattern_and_weights_export(tmp_path, runner, gbuffers, record_property):
+    from ssao_torch.settings import SSAOSettings
+
+    w = torch.linspace(0.25, 2.0, 16, dtype=torch.float64)
+    s = SSAOSettings(radius=0.3, bias=0.015, power=1.7, samples=16, kernel_pattern="fibonacci_cosine", weights=w,
+                     range_check="hard", lookup="nearest")
+    e = ex.as_export_settings(s, blur="none")
+    assert torch.equal(e.kernel, s.kernel_tensor(dtype=torch.float32)) and e.kernel_pattern == "fibonacci_cosine"
+    assert torch.equal(e.weights, w.float())
+    ex.export_shader(e, tmp_path / "exp")
+    rep = ex.verify_export(tmp_path / "exp", gbuffers["cornell_box"], runner=runner)
+    _check(rep, record_property, "ssao-settings-pattern-weights")
