@@ -1,6 +1,7 @@
 """Benchmark of distributed fitting / reference generation (torchrun, gloo) and of streaming.
 
-1. **2 ranks × 1 thread vs 1 process × 2 threads** on this machine, on a 16-view set (Sponza 5,
+1. **2 ranks × 1 thread vs 1 process × 2 threads** (and, as the per-core control, 1 process ×
+   1 thread pinned to one core) on this machine, on a 16-view set (Sponza 5,
    bunny 5, Cornell box 3 and living room 3 training views; ``--width``×``--height``, ``--spp``):
    a reference-cache fill from an empty cache, then an Adam fit of ``--steps`` steps (data from
    the cache). Each rank is pinned to one core (``sched_setaffinity``) and runs 1 torch and 1
@@ -76,6 +77,8 @@ def worker(args) -> None:
         torch.set_num_threads(1)
     else:
         torch.set_num_threads(args.threads)
+        if args.threads == 1:
+            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # Embree's default: 1 thread
     cfg = load_config(args.cfg)
     cpu = lambda: (lambda r: r.ru_utime + r.ru_stime)(resource.getrusage(resource.RUSAGE_SELF))
     ctx.barrier()
@@ -106,7 +109,8 @@ def worker(args) -> None:
 
 
 def stream_worker(args) -> None:
-    """One fit (fresh process): its peak RSS."""
+    """One fit (fresh process): its peak RSS. ``--stream-eval-only``: the data set as the fit
+    builds it and one loss + gradient evaluation (the fit's largest step) instead of a whole run."""
     import torch
 
     from ssao_torch.fit import load_config, run_fit
@@ -114,9 +118,27 @@ def stream_worker(args) -> None:
     torch.set_num_threads(2)
     cfg = load_config(args.cfg)
     t0 = time.perf_counter()
-    res = run_fit(cfg, args.out, panels=False, progress=False, hard_trace_points=2, overwrite=True)
+    if args.stream_eval_only:
+        from ssao_torch.fit.dataset import InMemoryViews, StreamedViews, build_views, plan_views
+        from ssao_torch.fit.distributed import ShardedObjective
+        from ssao_torch.fit.params import ParamSpace
+
+        plan = plan_views(cfg)
+        if cfg.data.batch_views > 0:
+            _, recs = build_views(plan.train, cfg, scenes=plan.scenes, keep=False, record=True)
+            src = StreamedViews(recs, cfg.data.batch_views, cfg, scenes=plan.scenes)
+        else:
+            src = InMemoryViews(build_views(plan.train, cfg, scenes=plan.scenes)[0])
+        space = ParamSpace.from_config(cfg)
+        obj = ShardedObjective(cfg, space, src)
+        th = space.theta0().requires_grad_(True)
+        loss = obj(th, tau=cfg.fit.tau_start, grad=True)
+        theta = [float(loss)] + th.grad.tolist()
+    else:
+        res = run_fit(cfg, args.out, panels=False, progress=False, hard_trace_points=2, overwrite=True)
+        theta = res.outcome.theta
     out = {"maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "wall_s": time.perf_counter() - t0,
-           "theta": res.outcome.theta, "batch_views": cfg.data.batch_views}
+           "theta": theta, "batch_views": cfg.data.batch_views, "eval_only": bool(args.stream_eval_only)}
     Path(args.result).write_text(json.dumps(out))
 
 
@@ -136,9 +158,10 @@ def _one(mode: str, cfg_path: Path, out: Path, result: Path) -> dict:
         env["OMP_NUM_THREADS"] = "1"
         _run([sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
               "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), *me[1:]], env)
-    else:
-        env["OMP_NUM_THREADS"] = "2"
-        _run([*me, "--threads", "2"], env)
+    else:  # "1xT": one process, T torch + Embree threads (1x1 pinned to one core: the per-core control)
+        t = mode.split("x")[1]
+        env["OMP_NUM_THREADS"] = t
+        _run([*me, "--threads", t], env)
     return json.loads(result.read_text())
 
 
@@ -176,7 +199,10 @@ def main() -> None:
     ap.add_argument("--stream-batch", type=int, default=8)
     ap.add_argument("--stream-spp", type=int, default=4)
     ap.add_argument("--skip-stream", action="store_true")
+    ap.add_argument("--stream-eval-only", action="store_true",
+                    help="streaming: one loss+gradient evaluation per mode (the fit's peak) instead of whole fits")
     ap.add_argument("--skip-scaling", action="store_true")
+    ap.add_argument("--result-name", help="file name under benchmarks/results/ (default distributed.json)")
     args = ap.parse_args()
     if args.worker:
         return worker(args)
@@ -190,9 +216,9 @@ def main() -> None:
                                                                               "result")}}
     try:
         if not args.skip_scaling:
-            runs = {"2x1": [], "1x2": []}
+            runs = {"2x1": [], "1x2": [], "1x1": []}
             for rep in range(args.repeats):
-                order = ["2x1", "1x2"] if rep % 2 == 0 else ["1x2", "2x1"]
+                order = ["2x1", "1x2", "1x1"] if rep % 2 == 0 else ["1x1", "1x2", "2x1"]
                 for mode in order:
                     cache = tmp / f"cache_{rep}_{mode}"
                     cfg = tmp / f"cfg_{rep}_{mode}.toml"
@@ -202,7 +228,7 @@ def main() -> None:
                     print(f"rep {rep} {mode}: fill {r['fill_s']:.2f} s, fit command {r['fit_cmd_s']:.2f} s "
                           f"(optimisation {r['fit_opt_s']:.2f} s, {r['n_evals']} evaluations)", flush=True)
             med = lambda mode, k: statistics.median(r[k] for r in runs[mode])
-            ratio = lambda k: statistics.median(a[k] / b[k] for a, b in zip(runs["1x2"], runs["2x1"]))
+            ratio = lambda k, m="1x2": statistics.median(a[k] / b[k] for a, b in zip(runs[m], runs["2x1"]))
             r0 = runs["1x2"][0]
             P = r0["n_params"]
             scal = {
@@ -212,6 +238,8 @@ def main() -> None:
                 "fit_cmd_cpu_s": {m: med(m, "fit_cmd_cpu_s") for m in runs},
                 "ratio_single_over_2ranks": {k: ratio(k) for k in ("fill_s", "fit_cmd_s", "fit_opt_s", "fill_cpu_s",
                                                                     "fit_cmd_cpu_s")},
+                "ratio_1x1_over_2ranks": {k: ratio(k, "1x1") for k in ("fill_s", "fit_cmd_s", "fit_opt_s", "fill_cpu_s",
+                                                                      "fit_cmd_cpu_s")},
                 "rays": r0["rays"], "views": r0["views"], "steps": r0["steps"], "n_evals": r0["n_evals"],
                 "views_per_rank": runs["2x1"][0]["views_per_rank"],
                 "rays_per_s_per_core_wall": {m: r0["rays"] / (med(m, "fill_s") * 2) for m in runs},
@@ -226,12 +254,13 @@ def main() -> None:
             result["scaling"] = scal
             print(f"\n16 views {args.width}x{args.height}, spp {args.spp}, {args.steps} Adam steps; medians of "
                   f"{args.repeats}:")
-            print(f"{'':24} {'2 ranks x 1':>12} {'1 proc x 2':>12} {'single/2ranks':>14}")
+            print(f"{'':24} {'2 ranks x 1':>12} {'1 proc x 2':>12} {'1 proc x 1':>12} {'1x2/2ranks':>11} "
+                  f"{'1x1/2ranks':>11}")
             for k, lab in (("fill_s", "reference fill (s)"), ("fill_cpu_s", "  its CPU (s)"),
                            ("fit_opt_s", "fit optimisation (s)"), ("fit_cmd_s", "fit command (s)"),
                            ("fit_cmd_cpu_s", "  its CPU (s)")):
-                print(f"{lab:24} {scal[k]['2x1']:12.2f} {scal[k]['1x2']:12.2f} "
-                      f"{scal['ratio_single_over_2ranks'][k]:14.2f}")
+                print(f"{lab:24} {scal[k]['2x1']:12.2f} {scal[k]['1x2']:12.2f} {scal[k]['1x1']:12.2f} "
+                      f"{scal['ratio_single_over_2ranks'][k]:11.2f} {scal['ratio_1x1_over_2ranks'][k]:11.2f}")
             print(f"rays per CPU s: {scal['rays_per_cpu_s']}; fit s/step/view: {scal['fit_s_per_step_per_view']}; "
                   f"bytes/evaluation (2 ranks): {scal['bytes_per_evaluation']['bytes_2_ranks']}")
         if not args.skip_stream:
@@ -252,17 +281,19 @@ def main() -> None:
                                        batch=b))
                 res = tmp / f"stream_{b}.json"
                 _run([sys.executable, str(Path(__file__).resolve()), "--stream-worker", "--cfg", str(c), "--out",
-                      str(tmp / f"stream_run_{b}"), "--result", str(res)], env)
+                      str(tmp / f"stream_run_{b}"), "--result", str(res),
+                      *(["--stream-eval-only"] if args.stream_eval_only else [])], env)
                 st[f"batch_{b}"] = json.loads(res.read_text())
                 print(f"streaming: batch_views {b}: peak RSS {st[f'batch_{b}']['maxrss_mib']:.0f} MiB, "
                       f"{st[f'batch_{b}']['wall_s']:.1f} s", flush=True)
             st["rss_ratio"] = st[f"batch_{args.stream_batch}"]["maxrss_mib"] / st["batch_0"]["maxrss_mib"]
+            st["eval_only"] = bool(args.stream_eval_only)
             st["theta_max_abs_diff"] = max(abs(a - b) for a, b in zip(st["batch_0"]["theta"],
                                                                       st[f"batch_{args.stream_batch}"]["theta"]))
             result["streaming"] = st
             print(f"streaming {args.stream_views} views {args.stream_width}x{args.stream_height}: peak RSS ratio "
                   f"batch {args.stream_batch} / all = {st['rss_ratio']:.3f} (target <= 0.25)")
-        out = ROOT / "benchmarks" / "results" / "distributed.json"
+        out = ROOT / "benchmarks" / "results" / (args.result_name or "distributed.json")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))
         print(f"wrote {out}")

@@ -10,7 +10,6 @@ the same work done here in one process.
 from __future__ import annotations
 
 import json
-import math
 import os
 import socket
 import subprocess
@@ -130,6 +129,7 @@ def launched(tmp_path_factory):
         "one": _cfg_file(tmp / "one.toml", _cfg_dict(cache, views=(2,))),
         "other": _cfg_file(tmp / "other.toml", {**_cfg_dict(cache), "seed": 7}),
         "local": _cfg_file(tmp / "local.toml", _cfg_dict(tmp / "rank1_local_cache")),
+        "gn": _cfg_file(tmp / "gn.toml", _cfg_dict(cache, opt="gauss_newton", steps=2)),
     }
     both = lambda *a: [list(a), list(a)]
     commands = [
@@ -142,6 +142,7 @@ def launched(tmp_path_factory):
          ["fit", "--config", cfgs["other"], "--out", str(tmp / "run_mis")]],
         [["fit", "--config", cfgs["adam"], "--out", str(tmp / "run_local")],
          ["fit", "--config", cfgs["local"], "--out", str(tmp / "run_local")]],
+        both("fit", "--config", cfgs["gn"], "--out", str(tmp / "run_gn")),
     ]
     (tmp / "plan.json").write_text(json.dumps({"commands": commands, "out": str(tmp)}))
     (tmp / "worker.py").write_text(WORKER)
@@ -229,7 +230,8 @@ def test_distributed_reference_fill_is_bitwise_the_single_process_one(launched, 
 
 @pytest.mark.parametrize("i,words", [(4, ["2 ranks", "only 1 training views"]),
                                      (5, ["different configs"]),
-                                     (6, ["not shared", "ranks [1]"])])
+                                     (6, ["not shared", "ranks [1]"]),
+                                     (7, ["optimistix solvers run in one process only"])])
 def test_bad_distributed_input_is_one_error_on_rank_0_and_a_clean_exit(launched, i, words):
     codes, err = launched["codes"], launched["proc"].stderr
     assert codes[0] is not None and codes[1] is not None, "a rank hung or crashed"

@@ -658,3 +658,15 @@ def test_ctrl_c_inside_the_bridge_residual(tmp_path, cache, synthetic, monkeypat
     monkeypatch.setattr(O._Recorder, "add", real_add)
     resumed = F.fit(cfg, synthetic, checkpoint=ck, resume=True, progress=False)  # the bridge is still usable
     assert resumed.status == "completed" and len(resumed.messages) == 2
+
+
+def test_param_block_keeps_extra_and_tensor_values():
+    """params.json's "fitted" block: the four scalars renamed, any other value kept under its own
+    name, tensors (e.g. a learned kernel with dims) as nested lists, all JSON-serialisable."""
+    from ssao_torch.fit.run import _param_block
+
+    b = _param_block({"radius": 1.5, "bias": 0.05, "power": 2.0, "strength": 1.0,
+                      "kernel": torch.arange(6, dtype=torch.float64).reshape(2, 3)})
+    assert b["radius_over_d"] == 1.5 and b["power"] == 2.0
+    assert b["kernel"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
+    assert json.loads(json.dumps(b)) == b

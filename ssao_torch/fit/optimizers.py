@@ -72,7 +72,7 @@ import torch
 from .checkpoint import fit_fingerprint, load_checkpoint, save_checkpoint
 from .config import BRIDGE_OPTIMIZERS, ExperimentConfig
 from .dataset import ViewSet
-from .model import fixed_settings, objective, residual
+from .model import fixed_settings, residual
 from .params import INIT_GRID, ParamSpace, encode_params
 
 __all__ = ["tau_at", "tau_stages", "FitOutcome", "BridgeCache", "FitRun", "fit", "jac_mode"]
