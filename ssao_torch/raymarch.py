@@ -68,7 +68,8 @@ class RaymarchSettings:
         bias: start offset along the normal, world units, ``>= 0``. Default 0.005.
         rays: directions per pixel, 1–4096. Default 128.
         steps: points per ray, 1–256. Default 16.
-        lookup: ``"nearest"`` or ``"bilinear"``. Default ``"nearest"``.
+        lookup: ``"nearest"`` or ``"bilinear"``. Default ``"bilinear"`` (interpolated depth: far less
+            false self-occlusion on slanted surfaces at low resolution than the nearest texel).
         tau: relaxation temperature relative to ``radius``, ``>= 0`` (0 = exact). Default 0.
     """
 
@@ -77,7 +78,7 @@ class RaymarchSettings:
     bias: float | torch.Tensor = 0.005
     rays: int = 128
     steps: int = 16
-    lookup: str = "nearest"
+    lookup: str = "bilinear"
     tau: float = 0.0
 
     def __post_init__(self):
