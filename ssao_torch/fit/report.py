@@ -6,7 +6,12 @@
 * :func:`plot_loss_curve` — the relaxed training loss of every objective evaluation against the
   evaluation count (log scale), the tau schedule, and the hard (tau = 0) training loss of sampled
   iterates when given.
-* :func:`write_markdown` — a short ``report.md`` from the ``params.json`` contents.
+* :func:`plot_kernel` — a learned sample kernel next to its start pattern: the xy projection
+  (top view along the normal, arrows from each start sample to its learned position, colour =
+  ``z``, marker area ∝ the sample's weight) and the side view (``√(x² + y²)`` against ``z``, the unit
+  hemisphere drawn).
+* :func:`write_markdown` — a short ``report.md`` from the ``params.json`` contents; a run that
+  fitted the kernel also gets ``kernel.png`` (:func:`plot_kernel`) beside the report.
 
 Every file is written atomically (:func:`ssao_torch._io.atomic_write`: a temporary file beside
 it, then a rename), so an interrupted run never leaves a half-written PNG or report; panel names
@@ -22,7 +27,10 @@ import torch
 from .._io import atomic_write, atomic_write_text, check_stem, path_under
 from ..images import heatmap, hstack, save_png
 
-__all__ = ["save_panels", "plot_loss_curve", "write_markdown"]
+__all__ = ["save_panels", "plot_loss_curve", "plot_kernel", "start_kernel", "write_markdown", "KERNEL_PLOT"]
+
+#: file name of the kernel plot beside ``report.md`` (runs that fitted ``"kernel"``)
+KERNEL_PLOT = "kernel.png"
 
 
 def save_panels(reference: torch.Tensor, baseline: torch.Tensor, fitted: torch.Tensor, mask: torch.Tensor, *,
@@ -95,6 +103,91 @@ def plot_loss_curve(history: list[dict], path, *, hard_trace: list[dict] | None 
     return path
 
 
+def plot_kernel(kernel, path, *, start=None, weights=None, title: str = "") -> Path:
+    """Plot a tangent-space kernel (and its start) to ``path`` (PNG).
+
+    Args:
+        kernel: ``(S, 3)`` offsets in radii (tensor or nested lists), ``z`` along the normal.
+        start: optional ``(S, 3)`` start kernel (drawn hollow grey, with an arrow to each learned
+            sample of the same index).
+        weights: optional ``(S,)`` per-sample weights (marker area ∝ weight / mean weight).
+        title: figure title.
+
+    Raises:
+        ValueError: ``kernel``/``start`` not ``(S, 3)`` (the same S), ``weights`` not ``(S,)``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    k = torch.as_tensor(kernel, dtype=torch.float64)
+    if k.dim() != 2 or k.shape[1] != 3 or k.shape[0] < 1:
+        raise ValueError(f"kernel: expected shape (S, 3), got {tuple(k.shape)}")
+    S = k.shape[0]
+    st = None if start is None else torch.as_tensor(start, dtype=torch.float64)
+    if st is not None and tuple(st.shape) != (S, 3):
+        raise ValueError(f"start: expected shape ({S}, 3) as the kernel, got {tuple(st.shape)}")
+    w = torch.ones(S, dtype=torch.float64) if weights is None else torch.as_tensor(weights, dtype=torch.float64)
+    if tuple(w.shape) != (S,):
+        raise ValueError(f"weights: expected shape ({S},), got {tuple(w.shape)}")
+    area = 30.0 * (w / w.mean().clamp_min(1e-12)).clamp(0.0, 10.0)
+    path = Path(path)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.0, 4.2), dpi=110)
+    t = torch.linspace(0, 2 * torch.pi, 200)
+    ax.plot(torch.cos(t), torch.sin(t), color="0.7", lw=0.8)
+    ax.plot(torch.cos(t) * 0.1, torch.sin(t) * 0.1, color="0.85", lw=0.6)
+    bx.plot(torch.cos(t[:101] / 2 * 2), torch.sin(t[:101] / 2 * 2), color="0.7", lw=0.8)
+    rho = k[:, :2].norm(dim=1)
+    if st is not None:
+        ax.scatter(st[:, 0], st[:, 1], s=18, facecolors="none", edgecolors="0.5", lw=0.8, label="start")
+        bx.scatter(st[:, :2].norm(dim=1), st[:, 2], s=18, facecolors="none", edgecolors="0.5", lw=0.8, label="start")
+        for a0, a1 in zip(st.tolist(), k.tolist()):
+            ax.annotate("", xy=(a1[0], a1[1]), xytext=(a0[0], a0[1]),
+                        arrowprops={"arrowstyle": "-", "color": "0.75", "lw": 0.5})
+    sc = ax.scatter(k[:, 0], k[:, 1], s=area, c=k[:, 2], cmap="viridis", vmin=min(0.0, float(k[:, 2].min())),
+                    vmax=1.0, edgecolors="k", linewidths=0.3, label="learned" if st is not None else "kernel")
+    bx.scatter(rho, k[:, 2], s=area, c=k[:, 2], cmap="viridis", vmin=min(0.0, float(k[:, 2].min())), vmax=1.0,
+               edgecolors="k", linewidths=0.3, label="learned" if st is not None else "kernel")
+    fig.colorbar(sc, ax=ax, label="z (along the normal)", shrink=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlim(-1.05, 1.05)
+    ax.set_ylim(-1.05, 1.05)
+    ax.set_xlabel("x (radii)")
+    ax.set_ylabel("y (radii)")
+    ax.set_title("top view (xy projection)", fontsize=9)
+    bx.set_aspect("equal")
+    bx.set_xlim(0, 1.05)
+    bx.set_ylim(min(-0.05, float(k[:, 2].min()) - 0.05), 1.05)
+    bx.set_xlabel("sqrt(x² + y²) (radii)")
+    bx.set_ylabel("z (radii)")
+    bx.set_title("side view" + (" · marker area ∝ weight" if weights is not None else ""), fontsize=9)
+    bx.legend(loc="upper right", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, format="png"))
+    finally:
+        plt.close(fig)
+    return path
+
+
+def start_kernel(info: dict):
+    """The start kernel of a run (``params.json`` dict): the configured pattern regenerated from
+    ``ssao.samples``/``kernel_seed``/``kernel_shape`` and ``kernel_pattern`` (``ssao`` or
+    ``config.ssao``, default ``"random"``), ``(S, 3)`` float64; ``None`` if that cannot be read."""
+    from ..kernel import make_kernel
+
+    s = info.get("ssao", {})
+    cs = info.get("config", {}).get("ssao", {}) if isinstance(info.get("config"), dict) else {}
+    pattern = s.get("kernel_pattern", cs.get("kernel_pattern", "random") if isinstance(cs, dict) else "random")
+    try:
+        return make_kernel(s["samples"], s["kernel_seed"], s["kernel_shape"], pattern=pattern, dtype=torch.float64)
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def _fmt(x, nd=4):
     return "—" if x is None else f"{x:.{nd}f}"
 
@@ -135,6 +228,26 @@ def write_markdown(info: dict, path, *, images: list[str] = (), loss_plot: str |
         lines += ["", f"Reference noise (mean per-pixel standard error, train): {info['reference_noise_mae']:.4f}"]
     if loss_plot:
         lines += ["", "## Loss curve", "", f"![loss curve]({loss_plot})"]
+    if fitted.get("kernel") is not None:
+        start = start_kernel(info)
+        w = fitted.get("weights")
+        pattern = info.get("config", {}).get("ssao", {}).get("kernel_pattern", "random")
+        plot_kernel(fitted["kernel"], path_under(path.parent, KERNEL_PLOT), start=start, weights=w,
+                    title=f"{info['name']}: learned kernel (S = {len(fitted['kernel'])}) vs start ({pattern})")
+        kt = torch.as_tensor(fitted["kernel"], dtype=torch.float64)
+        lines += ["", "## Learned kernel", "",
+                  f"S = {kt.shape[0]} offsets, fitted from the {pattern} pattern (grey); mean length "
+                  f"{float(kt.norm(dim=1).mean()):.3f} radii" +
+                  (f" (start {float(start.norm(dim=1).mean()):.3f})" if start is not None else "") +
+                  f", mean z {float(kt[:, 2].mean()):.3f}" +
+                  (f" (start {float(start[:, 2].mean()):.3f})" if start is not None else "") + ".", "",
+                  f"![learned kernel]({KERNEL_PLOT})"]
+    if fitted.get("weights") is not None:
+        wt = torch.as_tensor(fitted["weights"], dtype=torch.float64)
+        wn = wt / wt.sum()
+        ess = float(1.0 / (wn * wn).sum())
+        lines += ["", f"Per-sample weights (S = {wt.shape[0]}): min {float(wt.min()):.3g}, max {float(wt.max()):.3g} "
+                  f"(relative to the mean); effective sample count (Σw)²/Σw² = {ess:.1f}."]
     if images:
         lines += ["", "## Views", "", "Each image: reference | SSAO baseline | SSAO fitted | |fitted − reference| "
                   "(heatmap, full scale = 0.5)", ""]
