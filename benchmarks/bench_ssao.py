@@ -7,7 +7,15 @@ three times, interleaved, and its median is used), plus the peak memory of forwa
 1024×1024, S = 64 in a fresh subprocess (peak RSS above the inputs). The scene is a synthetic
 wavy wall with a box in front (B = 1), radius 0.3 world units at depth ~3.
 
-    python benchmarks/bench_ssao.py [--size 512] [--samples 32] [--repeats 7] [--no-compile]
+Rows: the forward with and without the value checks (``validate=False``: no host sync), eager
+and compiled (``torch.compile``, and ``fullgraph=True`` with ``validate=False``); fwd+bwd with
+gradients to position, normal and radius (the G-buffer case: the backward recomputes each chunk)
+and to the radius only (the fitting case: the forward keeps per-pixel Jacobians, the backward is
+one product per pixel). ``--rounds R`` repeats the whole set R times and reports the median of
+each ratio over the rounds (each round's ratios are same-run), for a machine shared with other
+jobs (the load average is recorded; ``--clock cpu --threads 1`` is the most robust there).
+
+    python benchmarks/bench_ssao.py [--size 512] [--samples 32] [--repeats 7] [--rounds 1] [--no-compile]
 
 Writes ``benchmarks/results/ssao.json`` and prints a table.
 """
@@ -94,11 +102,69 @@ print(json.dumps({{"input_bytes": (pos.numel() + nrm.numel()) * 4, "rss_before":
     return d
 
 
+def _round(pos, nrm, P, S: int, repeats: int, compiled):
+    """One round: every row timed (median of ``repeats``), the ratios of this round."""
+    kw = dict(radius=0.3, samples=S)
+    rows = {}
+    base = baseline_lookup(pos, S)
+    rows["baseline_grid_sample"] = median_time(base, repeats)
+    with torch.no_grad():
+        rows["forward_eager"] = median_time(lambda: ssao(pos, nrm, P, **kw), repeats)
+        rows["forward_eager_no_validate"] = median_time(lambda: ssao(pos, nrm, P, **kw, validate=False), repeats)
+        rows["forward_eager_nearest"] = median_time(lambda: ssao(pos, nrm, P, lookup="nearest", **kw), repeats)
+    # interleave the baseline again to catch drift of a noisy machine
+    rows["baseline_grid_sample_2"] = median_time(base, repeats)
+
+    pg = pos.clone().requires_grad_(True)
+    ng = nrm.clone().requires_grad_(True)
+    r = torch.tensor(0.3, requires_grad=True)
+
+    def fwd_bwd():
+        ao = ssao(pg, ng, P, radius=r, samples=S, tau=0.05)
+        ao.mean().backward()
+    rows["forward_backward_eager"] = median_time(fwd_bwd, repeats)
+
+    rb = torch.tensor(0.3, requires_grad=True)
+
+    def fwd_bwd_params():  # the fitting case: gradients to the parameters only, not to the G-buffer
+        ao = ssao(pos, nrm, P, radius=rb, samples=S, tau=0.05)
+        ao.mean().backward()
+    rows["forward_backward_params_only"] = median_time(fwd_bwd_params, repeats)
+    with torch.no_grad():
+        rows["forward_eager_tau"] = median_time(lambda: ssao(pos, nrm, P, radius=0.3, samples=S, tau=0.05), repeats)
+
+    if compiled is not None:
+        cfn, cfg, t_compile, t_compile_fg = compiled
+        rows["compile_time_s"] = t_compile
+        rows["compile_time_fullgraph_s"] = t_compile_fg
+        with torch.no_grad():
+            rows["forward_compiled"] = median_time(lambda: cfn(pos, nrm, P, **kw), repeats)
+            rows["forward_compiled_fullgraph_no_validate"] = median_time(lambda: cfg(pos, nrm, P), repeats)
+        rows["baseline_grid_sample_3"] = median_time(base, repeats)
+
+    b = statistics.median([rows[k] for k in rows if k.startswith("baseline_grid_sample")])
+    ratios = {
+        "forward_eager / baseline": rows["forward_eager"] / b,
+        "forward_eager validate=False / baseline": rows["forward_eager_no_validate"] / b,
+        "forward_eager_nearest / baseline": rows["forward_eager_nearest"] / b,
+        "forward_backward / forward (tau=0.05)": rows["forward_backward_eager"] / rows["forward_eager_tau"],
+        "forward_backward params only / forward (tau=0.05)":
+            rows["forward_backward_params_only"] / rows["forward_eager_tau"],
+    }
+    if compiled is not None:
+        ratios["forward_compiled / baseline"] = rows["forward_compiled"] / b
+        ratios["forward_compiled fullgraph validate=False / baseline"] = \
+            rows["forward_compiled_fullgraph_no_validate"] / b
+    return rows, ratios, b
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--samples", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--rounds", type=int, default=1, help="repeat the whole set; report per-ratio medians")
+    ap.add_argument("--note", default="", help="free text stored with the result (e.g. 'machine shared')")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--memory-size", type=int, default=1024)
@@ -118,56 +184,21 @@ def main(argv=None):
     S = a.samples
     gb = synthetic_gbuffer(H, W)
     pos, nrm, P = gb.position, gb.normal, gb.camera.proj
-    kw = dict(radius=0.3, samples=S)
-    rows = {}
-
-    base = baseline_lookup(pos, S)
-    rows["baseline_grid_sample"] = median_time(base, a.repeats)
-
-    with torch.no_grad():
-        rows["forward_eager"] = median_time(lambda: ssao(pos, nrm, P, **kw), a.repeats)
-        rows["forward_eager_nearest"] = median_time(lambda: ssao(pos, nrm, P, lookup="nearest", **kw), a.repeats)
-    # interleave the baseline again to catch drift of a noisy machine
-    rows["baseline_grid_sample_2"] = median_time(base, a.repeats)
-
-    pg = pos.clone().requires_grad_(True)
-    ng = nrm.clone().requires_grad_(True)
-    r = torch.tensor(0.3, requires_grad=True)
-
-    def fwd_bwd():
-        ao = ssao(pg, ng, P, radius=r, samples=S, tau=0.05)
-        ao.mean().backward()
-    rows["forward_backward_eager"] = median_time(fwd_bwd, a.repeats)
-
-    rb = torch.tensor(0.3, requires_grad=True)
-
-    def fwd_bwd_params():  # the fitting case: gradients to the parameters only, not to the G-buffer
-        ao = ssao(pos, nrm, P, radius=rb, samples=S, tau=0.05)
-        ao.mean().backward()
-    rows["forward_backward_params_only"] = median_time(fwd_bwd_params, a.repeats)
-    with torch.no_grad():
-        rows["forward_eager_tau"] = median_time(lambda: ssao(pos, nrm, P, radius=0.3, samples=S, tau=0.05), a.repeats)
-
+    compiled = None
     if not a.no_compile:
         t0 = time.perf_counter()
         cfn = torch.compile(ssao)
         with torch.no_grad():
-            cfn(pos, nrm, P, **kw)
-        rows["compile_time_s"] = time.perf_counter() - t0
+            cfn(pos, nrm, P, radius=0.3, samples=S)
+        t1 = time.perf_counter()
+        cfg = torch.compile(lambda p, n, pr: ssao(p, n, pr, radius=0.3, samples=S, validate=False), fullgraph=True)
         with torch.no_grad():
-            rows["forward_compiled"] = median_time(lambda: cfn(pos, nrm, P, **kw), a.repeats)
-        rows["baseline_grid_sample_3"] = median_time(base, a.repeats)
-
-    b = statistics.median([rows[k] for k in rows if k.startswith("baseline_grid_sample")])
-    ratios = {
-        "forward_eager / baseline": rows["forward_eager"] / b,
-        "forward_eager_nearest / baseline": rows["forward_eager_nearest"] / b,
-        "forward_backward / forward (tau=0.05)": rows["forward_backward_eager"] / rows["forward_eager_tau"],
-        "forward_backward params only / forward (tau=0.05)":
-            rows["forward_backward_params_only"] / rows["forward_eager_tau"],
-    }
-    if "forward_compiled" in rows:
-        ratios["forward_compiled / baseline"] = rows["forward_compiled"] / b
+            cfg(pos, nrm, P)
+        compiled = (cfn, cfg, t1 - t0, time.perf_counter() - t1)
+    rounds = [_round(pos, nrm, P, S, a.repeats, compiled) for _ in range(a.rounds)]
+    rows = {k: statistics.median(r[0][k] for r in rounds) for k in rounds[0][0]}
+    ratios = {k: statistics.median(r[1][k] for r in rounds) for k in rounds[0][1]}
+    b = statistics.median(r[2] for r in rounds)
     mem = None
     if not a.no_memory:
         mem = peak_memory_child(a.memory_size, a.memory_samples)
@@ -176,22 +207,30 @@ def main(argv=None):
         "size": [H, W], "samples": S, "repeats": a.repeats, "threads": torch.get_num_threads(), "clock": a.clock,
         "load_average": os.getloadavg(),
         "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(), "times_s": rows, "baseline_s": b, "ratios": ratios,
-        "targets": {"forward_eager / baseline": 5.0, "forward_compiled / baseline": 3.0,
-                    "forward_backward / forward (tau=0.05)": 3.0, "peak_memory_gb_1024_S64": 1.5},
+        "platform": platform.platform(), "cpu_count": os.cpu_count(), "rounds": a.rounds, "note": a.note,
+        "times_s": rows, "baseline_s": b, "ratios": ratios,
+        "ratios_per_round": [r[1] for r in rounds],
+        # issue #14's targets (same-run ratios; memory in GiB above the inputs)
+        "targets": {"forward_eager / baseline": 3.0, "forward_compiled / baseline": 1.5,
+                    "forward_backward / forward (tau=0.05)": 2.5,
+                    "forward_backward params only / forward (tau=0.05)": 2.0, "peak_memory_gib_1024_S64": 0.56},
         "memory": mem,
     }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=2))
     print(f"ssao benchmark {H}x{W}, S={S}, {torch.get_num_threads()} threads, {a.clock} clock "
-          f"(medians of {a.repeats}; load average {os.getloadavg()[0]:.1f})")
+          f"(medians of {a.repeats}, {a.rounds} round(s); load average {os.getloadavg()[0]:.1f}; "
+          f"{result['machine']}, {os.cpu_count()} CPUs{'; ' + a.note if a.note else ''})")
     for k, v in rows.items():
         print(f"  {k:32s} {v * 1e3:10.2f} ms" if not k.endswith("_s") else f"  {k:32s} {v:10.2f} s")
     for k, v in ratios.items():
-        print(f"  {k:40s} {v:6.2f}x  (target <= {result['targets'].get(k, float('nan'))})")
+        spread = [rr[k] for rr in result["ratios_per_round"]]
+        t = result['targets'].get(k)
+        print(f"  {k:52s} {v:6.2f}x  [{min(spread):.2f}-{max(spread):.2f}]"
+              + (f"  (target <= {t})" if t else ""))
     if mem:
         print(f"  peak memory above inputs, fwd+bwd {a.memory_size}^2 S={a.memory_samples}: "
-              f"{mem['peak_above_inputs_bytes'] / 2**30:.2f} GiB")
+              f"{mem['peak_above_inputs_bytes'] / 2**30:.3f} GiB (target <= 0.56)")
     print(f"wrote {a.out}")
     return result
 

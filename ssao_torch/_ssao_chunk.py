@@ -188,7 +188,8 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
             x = radius / torch.maximum(d, radius)
             rng = x * x * (3.0 - 2.0 * x)
     if ip:
-        return _wsum(rng.mul_(occ), wk, zs.dtype)
+        # a bool occ (tau = 0) selects instead of multiplying: no float copy of the mask, same numbers
+        return _wsum(torch.where(occ, rng, 0.0) if occ.dtype == torch.bool else rng.mul_(occ), wk, zs.dtype)
     return _wsum(rng * occ, wk, zs.dtype)
 
 
@@ -433,7 +434,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
             t = q.mul_(occ) if G is None else q.mul_(occ).mul_(G)
             Jr.add_(t.sum(0))
             dzs = t.mul_(x).mul_(sgn).neg_()
-        out = _wsum(rng * occ, wk, zs.dtype)
+        out = _wsum(torch.where(occ, rng, 0.0) if occ.dtype == torch.bool else rng * occ, wk, zs.dtype)
         if Jpz is not None and dzs is not None:
             Jpz.sub_(dzs.sum(0))
     de = None

@@ -325,12 +325,15 @@ def _value_flags(p: _Prepared, explicit_kernel: bool, explicit_noise: bool) -> l
     finite, persp, nonsing, _ = _proj_status(p.proj)
     flags = [~(finite & persp & nonsing).all()]
     cov = p.covered
-    # NaN/inf on covered pixels and zero normals (a half normal whose squared length underflows is
-    # still fine in the float32 compute dtype)
+    # NaN/inf on covered pixels: x · 0 is 0 for a finite x and NaN otherwise, so the masked sum of
+    # those products is NaN exactly when a covered entry is not finite (two passes instead of
+    # isfinite's four). Normals: a non-finite one fails the length rule too (NaN/inf length), as
+    # does a zero one (a half normal whose squared length underflows is fine in float32).
+    for t in (p.position,) + (() if p.depth is None else (p.depth,)):
+        z = t.detach().mul(0.0).sum(1, keepdim=True)
+        flags.append(torch.isnan(torch.where(cov, z, 0.0).sum()))
     nd = p.normal.detach()
     nlen2 = _channel_dot(nd, nd)
-    for t in (p.position, p.normal) + (() if p.depth is None else (p.depth,)):
-        flags.append((~torch.isfinite(t.detach()) & cov).any())
     flags.append((cov & ~((nlen2 > 0) & (nlen2 < math.inf))).any())
     for t, allow_zero in ((p.radius, False), (p.bias, None), (p.power, True), (p.strength, True)):
         if t is None or _wrapped(t):
@@ -385,7 +388,6 @@ def _check_values(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) 
         _check_weight_values(p.weights)
     if explicit_noise and not _wrapped(p.noise):
         check_finite(p.noise, "noise")
-    raise ValueError("ssao: a value check failed without a checker naming the input (please report)")
 
 
 def _check_weights(weights, S: int, position) -> torch.Tensor | None:
