@@ -36,7 +36,10 @@ from .gtao import (_CENTER_Z_SCALE, _FAST_HALF_PI, _FAST_K, _FAST_PI, _MIN_VISIB
                    _PIXEL_TOO_CLOSE, _PROJ_NORMAL_FUDGE, _R1, _R2, _TERM_SCALE, GTAOSettings, _background_depth,
                    gtao)
 
-__all__ = ["gtao_fragment_shader", "verify_gtao_glsl", "GTAOCheck"]
+__all__ = ["gtao_fragment_shader", "verify_gtao_glsl", "GTAOCheck", "export_gtao_shader", "GTAO_FILES"]
+
+#: what :func:`export_gtao_shader` writes
+GTAO_FILES = {"shader": "gtao.frag", "settings": "settings.json"}
 
 
 def _scalar(v, name: str) -> float:
@@ -296,3 +299,31 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
         if own:
             runner.release()
     return checks, all(ch.within >= threshold and ch.background_ok for ch in checks)
+
+
+def export_gtao_shader(settings: GTAOSettings, out_dir, *, provenance: dict | None = None,
+                       overwrite: bool = False) -> dict:
+    """Write ``gtao.frag`` (:func:`gtao_fragment_shader`) and ``settings.json`` (the settings'
+    :meth:`~ssao_torch.gtao.GTAOSettings.to_dict` plus ``provenance``) into ``out_dir``.
+
+    ``out_dir`` is created; existing files are refused (``FileExistsError`` naming them) unless
+    ``overwrite``. Returns ``{"shader": path, "settings": path}``.
+    """
+    import json
+    from pathlib import Path
+
+    src = gtao_fragment_shader(settings)
+    out = Path(out_dir)
+    paths = {k: out / v for k, v in GTAO_FILES.items()}
+    if not overwrite:
+        there = [str(p) for p in paths.values() if p.exists()]
+        if there:
+            raise FileExistsError(f"out_dir: {there} exist (pass overwrite=True to replace them)")
+    out.mkdir(parents=True, exist_ok=True)
+    paths["shader"].write_text(src)
+    meta = {"estimator": "gtao", "settings": settings.to_dict(), "provenance": provenance or {},
+            "interface": {"gDepth": "R32F linear view depth (-z); background: a far depth",
+                          "gNormal": "RGB32F view-space normal (OpenGL); 0 = background",
+                          "projection": "mat4 OpenGL perspective", "FragColor": "float visibility, 1 = unoccluded"}}
+    paths["settings"].write_text(json.dumps(meta, indent=2))
+    return paths

@@ -408,3 +408,21 @@ def test_glsl_refuses_what_it_does_not_implement():
         gtao_fragment_shader(GTAOSettings(radius=torch.tensor([0.1, 0.2])))
     with pytest.raises(TypeError, match="settings"):
         gtao_fragment_shader({"radius": 1.0})
+
+
+def test_export_gtao_shader_writes_and_refuses_overwrite(tmp_path, gl_runner, gl_gbuffers):
+    import json
+
+    from ssao_torch.gtao_glsl import export_gtao_shader, verify_gtao_glsl
+
+    gb, d = gl_gbuffers
+    s = GTAOSettings.scaled(d, quality="low")
+    paths = export_gtao_shader(s, tmp_path / "ship", provenance={"run": "test"})
+    meta = json.loads(paths["settings"].read_text())
+    assert meta["settings"]["slice_count"] == 1 and meta["provenance"] == {"run": "test"}
+    assert GTAOSettings.from_dict(meta["settings"]).to_dict() == s.to_dict()
+    checks, ok = verify_gtao_glsl(gb, s, runner=gl_runner, source=paths["shader"].read_text())
+    assert ok
+    with pytest.raises(FileExistsError, match="out_dir"):
+        export_gtao_shader(s, tmp_path / "ship")
+    export_gtao_shader(s.replace(quality="high"), tmp_path / "ship", overwrite=True)

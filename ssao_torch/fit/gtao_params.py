@@ -37,7 +37,7 @@ from ..gtao import PARAM_NAMES as GTAO_PARAMS
 from ..gtao import GTAOSettings
 
 __all__ = ["GTAO_PARAMS", "GTAO_INIT_GRID", "GTAO_SEARCH", "gtao_baseline_params", "encode_gtao", "decode_gtao",
-           "GTAOParamSpace", "gtao_param_block", "gtao_values_from_block"]
+           "GTAOParamSpace", "gtao_param_block", "gtao_values_from_block", "space_from_config", "settings_from_values"]
 
 THETA_MAX = 12.0
 #: ``fit.init_grid`` candidates per GTAO setting (relative values)
@@ -182,3 +182,24 @@ def gtao_values_from_block(block: dict, *, name: str = "fitted") -> dict:
     except ValueError as e:
         raise ValueError(f"{name}: {e}") from None
     return out
+
+
+def space_from_config(cfg):
+    """The parameter space of ``cfg``'s estimator: :class:`GTAOParamSpace` for ``[ssao] method =
+    "gtao"``, else :class:`ssao_torch.fit.params.ParamSpace`."""
+    if getattr(cfg.ssao, "method", "ssao") == "gtao":
+        return GTAOParamSpace.from_config(cfg)
+    from .params import ParamSpace
+
+    return ParamSpace.from_config(cfg)
+
+
+def settings_from_values(values: dict, distance: torch.Tensor, fixed):
+    """Per-view settings of either estimator from relative ``values`` (dispatch on ``fixed``'s type:
+    :meth:`GTAOParamSpace.settings` for a :class:`GTAOSettings`, else
+    :meth:`ssao_torch.fit.params.ParamSpace.settings`)."""
+    if isinstance(fixed, GTAOSettings):
+        return GTAOParamSpace.settings(values, distance, fixed)
+    from .params import ParamSpace
+
+    return ParamSpace.settings(values, distance, fixed)
