@@ -146,3 +146,16 @@ def test_settings_weights_follow_the_kernel():
     d = s.to_dict()
     assert d["weights"] == w.tolist() and "weights" not in s.to_dict(include_tensors=False)
     torch.testing.assert_close(SSAOSettings.from_dict(d).weights, w)
+
+
+@pytest.mark.xfail(strict=True, reason="ssao._generated_kernel does not pass SSAOSettings.kernel_pattern to "
+                   "make_kernel yet (ssao.py, helper H1 / integrator); remove this marker with that change")
+def test_ssao_uses_the_settings_kernel_pattern():
+    from helpers import planes_gbuffer, view_camera
+    from ssao_torch.ssao import ssao
+
+    room = [((0, 0, 1), (0, 0, -4)), ((0, 1, 0), (0, -1, 0)), ((1, 0, 0), (-1.5, 0, 0))]
+    gb = planes_gbuffer(view_camera(12, 16), room, jitter=0.05, dtype=F64)
+    s = SSAOSettings(samples=8, radius=1.0, kernel_pattern="hammersley", lookup="nearest")
+    explicit = s.replace(kernel=s.kernel_tensor(dtype=F64))
+    assert torch.equal(ssao(gb, s), ssao(gb, explicit))
