@@ -64,9 +64,10 @@ already piecewise linear. Gradients reach every continuous setting (``radius``,
 so only with ``"bilinear"``; with ``"nearest"`` the rounded positions are piecewise constant —,
 ``thin_occluder_compensation``, ``final_value_power``) and the G-buffer (depth, normal).
 
-Cost and memory: the pass runs in chunks of slices × rows of pixels (about ``2^20`` sample
-points each on the CPU); with gradients each chunk is checkpointed (recomputed in backward), so
-memory is ``O(B·H·W)`` plus one chunk. :func:`gtao_loop` is the slow, literal per-pixel loop.
+Cost and memory: the pass runs in chunks of slices × rows of pixels (about ``2^16`` sample
+points each on the CPU: the chunk's tensors stay in cache); with gradients each chunk is
+checkpointed (recomputed in backward) once the whole graph would exceed 256 MiB, so memory is
+``O(B·H·W)`` plus one chunk (fwd+bwd at 1024², High: 0.35 GiB above the inputs). :func:`gtao_loop` is the slow, literal per-pixel loop.
 """
 from __future__ import annotations
 
@@ -116,6 +117,8 @@ _LEN_FLOOR = 1e-30           # projected-normal length floor (division)
 _SQRT_EPS = 1e-30            # below it a square root's gradient is 0 (finite at 0)
 _POINTS_CPU = 2 ** 16        # sample points per chunk (CPU: the chunk's tensors stay in cache)
 _POINTS_OTHER = 2 ** 24
+_GRAPH_BUDGET = 256 * 2 ** 20   # below this estimated autograd graph, chunks are not checkpointed
+_GRAPH_TENSORS = 45          # sample-sized tensors autograd keeps per sample point (estimate)
 
 #: the float settings and their rule: (rule, XeGTAO's default, XeGTAO's UI range)
 _RULES = {
@@ -636,7 +639,9 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     nrm = nrm * torch.tensor([1.0, 1.0, -1.0], dtype=depth.dtype, device=depth.device).view(1, 3, 1, 1)  # → +Z fwd
     fr, sdp, thin = (p.params[k] for k in ("falloff_range", "sample_distribution_power", "thin_occluder_compensation"))
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (tex, d_c, nrm, effr, fr, sdp, thin))
-    use_ckpt = grad and not _in_functorch()
+    # checkpoint the chunks (recompute in backward) unless the whole graph is small
+    graph_bytes = B * H * W * p.slices * p.steps * 2 * _GRAPH_TENSORS * depth.element_size()
+    use_ckpt = grad and not _in_functorch() and graph_bytes > _GRAPH_BUDGET
     hard_edge = None if _opaque(fr) else bool((fr.detach() <= 0).any())
     hard_edge = None if hard_edge else False
     blocks = []
@@ -678,7 +683,7 @@ def gtao(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mas
         normal: ``(B, 3, H, W)`` view-space normals (repo convention; normalised here).
         proj: ``(4, 4)``/``(1, 4, 4)``/``(B, 4, 4)`` OpenGL perspective (no skew).
         mask: ``(B, 1, H, W)`` bool coverage (default: the GBuffer's mask, else ``depth > 0``).
-        chunk: slices per chunk (``None``: automatic, about ``2^20`` sample points per chunk on
+        chunk: slices per chunk (``None``: automatic, about ``2^16`` sample points per chunk on
             the CPU, rows split as needed).
         return_visibility: also return the visibility before the power and the floor.
 

@@ -192,6 +192,10 @@ def test_row_blocks_equal_one_block(monkeypatch):
     b = run()
     torch.testing.assert_close(a[0], b[0], rtol=0, atol=1e-12)
     torch.testing.assert_close(a[1], b[1], rtol=1e-10, atol=1e-12)
+    monkeypatch.setattr(G, "_GRAPH_BUDGET", 0)              # every chunk checkpointed
+    c = run()
+    torch.testing.assert_close(a[0], c[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(a[1], c[1], rtol=1e-10, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------------------------
