@@ -10,11 +10,13 @@ part of the port). Metrics over covered pixels: MAE, RMSE, PSNR (peak 1), evalua
 shaders (SSAO: hard range check, nearest; GTAO: nearest, τ = 0).
 
 * ``ssao_baseline``: ``SSAOSettings.scaled(d)``, S = 32, hard, nearest (LearnOpenGL's defaults at d);
-* ``ssao_tuned``: radius/d, bias/d, power fitted with Adam (``--iters``, L1 loss, τ = 0.05, bilinear);
+* ``ssao_tuned``: radius/d, bias/d, power fitted as the repository's fitter does (48-point start
+  grid on the hard training L1, then ``--iters`` Adam steps, L1 loss, τ = 0.005, bilinear);
 * ``gtao_default``: ``GTAOSettings.scaled(d)`` (XeGTAO's defaults, Radius = d), High;
 * ``gtao_grid``: XeGTAO's AutoTuneTool: RadiusMultiplier ∈ [0.9, 2], FalloffRange ∈ [0, 0.95],
   ``--grid-steps`` per setting, ``--grid-passes`` narrowing passes, on training MSE;
-* ``gtao_tuned``: the six GTAO settings fitted with Adam (same budget as SSAO's);
+* ``gtao_tuned``: the six GTAO settings fitted with Adam from XeGTAO's defaults (``--iters`` steps,
+  L1, τ = 0.05 cosine units, bilinear lookup while fitting);
 * ``*_guard``: the same settings on a guard-band G-buffer (``--guard`` per side, fraction);
   ``gtao_tuned_guard`` is fitted on guard-band G-buffers;
 * ``raymarch``: the yardstick, ``RaymarchSettings.scaled(d)`` (thickness 0.2 d), not fitted.
@@ -83,11 +85,23 @@ def ssao_settings(v, d, **kw):
 
 
 def fit_ssao(data: Data, iters: int):
-    th = torch.tensor([0.0, math.log(math.expm1(0.05)), 0.0], requires_grad=True)
-    opt = torch.optim.Adam([th], lr=0.08)
+    """As the repository's fitter does it (``fit.init_grid`` + Adam): the best of the 48-point
+    start grid (radius/d × bias/d × power, hard training L1), then Adam (τ = 0.005, bilinear)."""
+    best = None
+    for r in (0.5, 1.0, 2.0):
+        for b in (0.02, 0.1, 0.25):
+            for pw in (0.5, 1.0, 2.0, 4.0):
+                s = ssao_settings({"radius": r, "bias": b, "power": pw}, data.d)
+                with torch.no_grad():
+                    e = float((data.run(lambda g: st.ssao(g, s)) - data.ref)[data.mask].abs().mean())
+                if best is None or e < best[0]:
+                    best = (e, r, b, pw)
+    _, r, b, pw = best
+    th = torch.tensor([math.log(r), math.log(math.expm1(b)), math.log(pw)], requires_grad=True)
+    opt = torch.optim.Adam([th], lr=0.1)
     for _ in range(iters):
         v = {"radius": th[0].exp(), "bias": torch.nn.functional.softplus(th[1]), "power": th[2].exp()}
-        s = ssao_settings(v, data.d, lookup="bilinear", tau=0.05)
+        s = ssao_settings(v, data.d, lookup="bilinear", tau=0.005)
         loss = (data.run(lambda g: st.ssao(g, s)) - data.ref)[data.mask].abs().mean()
         opt.zero_grad()
         loss.backward()
