@@ -419,9 +419,50 @@ class StreamedViews:
         return vs if dtype is None else vs.to(dtype=dtype)
 
     def batches(self, dtype=None):
-        """Yield the views as :class:`ViewSet` s of at most ``batch`` views (cast to ``dtype``)."""
+        """Yield the views as :class:`ViewSet` s of at most ``batch`` views (cast to ``dtype``).
+
+        Each view is loaded and copied into the batch's tensors (allocated once from the first
+        view) before the next is loaded, so a batch costs one batch of memory, not two; the
+        G-buffer's ``albedo`` (not used by SSAO, the blurs or the loss) is dropped."""
         for i in range(0, len(self.records), self.batch):
-            yield ViewSet.cat([self._load(r, dtype) for r in self.records[i:i + self.batch]])
+            recs = self.records[i:i + self.batch]
+            n = len(recs)
+            first = self._load(recs[0], dtype)
+            if n == 1:
+                yield _drop_albedo(first)
+                continue
+            g0 = first.gbuffer
+            gf = {fl.name: getattr(g0, fl.name) for fl in fields(g0)}
+            bufs = {k: torch.empty((n, *v.shape[1:]), dtype=v.dtype, device=v.device)
+                    for k, v in gf.items() if isinstance(v, torch.Tensor) and k != "albedo"}
+            ref = torch.empty((n, *first.reference.shape[1:]), dtype=first.reference.dtype, device=first.reference.device)
+            err, dist = torch.empty_like(ref), torch.empty((n,), dtype=first.distance.dtype, device=first.distance.device)
+            cams, fps, scenes, views = [], [], [], []
+            for j, rec in enumerate(recs):
+                vs = first if j == 0 else self._load(rec, dtype)
+                first = None
+                g = vs.gbuffer
+                for k, b in bufs.items():
+                    b[j:j + 1].copy_(getattr(g, k))
+                ref[j:j + 1].copy_(vs.reference)
+                err[j:j + 1].copy_(vs.stderr)
+                dist[j:j + 1].copy_(vs.distance)
+                cams.append(g.camera)
+                fps.append(g.mesh_fingerprint)
+                scenes += vs.scenes
+                views += vs.views
+                del vs, g
+            fp = fps[0] if all(f == fps[0] for f in fps) else None
+            gb = GBuffer(**{**{k: None for k in gf}, **bufs, "camera": Camera.cat(cams), "mesh_fingerprint": fp})
+            yield ViewSet(gb, ref, err, dist, tuple(scenes), tuple(views))
+
+
+def _drop_albedo(vs: ViewSet) -> ViewSet:
+    g = vs.gbuffer
+    if g.albedo is None:
+        return vs
+    g = GBuffer(**{**{fl.name: getattr(g, fl.name) for fl in fields(g)}, "albedo": None})
+    return ViewSet(g, vs.reference, vs.stderr, vs.distance, vs.scenes, vs.views)
 
 
 class InMemoryViews:
