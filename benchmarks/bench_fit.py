@@ -6,6 +6,8 @@ loss of every iterate (re-evaluated after the fit, not timed).
     python benchmarks/bench_fit.py                                  # demo config (Sponza 128x96)
     python benchmarks/bench_fit.py --config configs/cornell_box_long.toml --width 128 --height 96
     python benchmarks/bench_fit.py --repeats 3 --optimizers adam levenberg_marquardt
+    python benchmarks/bench_fit.py --repeats 3 --jac-mode double_vjp     # the bridge's Jacobian strategy
+    python benchmarks/bench_fit.py --check-jacobian                       # float32 vs float64 columns
 
 Writes ``benchmarks/results/fit.json`` and prints a table. Wall times are medians over
 ``--repeats`` runs of each optimiser in this same process (the data set is built once; the first
@@ -13,12 +15,20 @@ run of a bridge solver includes JAX tracing/compilation, reported separately as 
 All optimisers start from the baseline (``init_grid`` off) so that they are compared on one start.
 The machine may be shared: compare the ratios measured in one run (``lm_vs_adam_time_ratio``:
 LM's time to within 1 % ÷ Adam's), not absolute times across runs.
+
+``--jac-mode`` overrides, for this run only, how the bridge solvers get the residual's Jacobian
+(:func:`ssao_torch.fit.optimizers.jac_mode` picks ``jacfwd`` for the nearest lookup,
+``double_vjp`` for bilinear); ``auto`` keeps that choice. ``--check-jacobian`` prints, at the
+start (the baseline parameters, first tau stage), the Jacobian cost of each mode (CPU time of one evaluation, one
+thread) and how far float32 columns are from float64 ones (relative error per column and the
+angle between the Gauss–Newton steps they give), then exits.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import math
 import statistics
 import sys
 import time
@@ -39,6 +49,67 @@ SETTINGS = {  # per optimiser: fit overrides
 }
 
 
+def _lm_vs_others(results: dict) -> float | None:
+    """LM's median time to within 1 % over the smallest such time of the others (an optimiser that
+    never got there counts with its whole run); ``None`` without LM or if LM never got there."""
+    lm = results.get("levenberg_marquardt")
+    if lm is None or lm["time_to_1pct_s_median"] is None:
+        return None
+    others = [r["time_to_1pct_s_median"] if r["time_to_1pct_s_median"] is not None else r["wall_s_median"]
+              for k, r in results.items() if k != "levenberg_marquardt"]
+    return lm["time_to_1pct_s_median"] / min(others) if others else None
+
+
+def check_jacobian(cfg, train) -> int:
+    """Jacobian cost per mode and the accuracy of float32 columns (see the module docstring)."""
+    import torch
+
+    from ssao_torch.fit.bridge import jacobian_double_vjp
+    from ssao_torch.fit.model import fixed_settings, residual
+
+    torch.set_num_threads(1)
+    space = F.ParamSpace.from_config(cfg)
+    tau = F.tau_stages(cfg)[0] if hasattr(F, "tau_stages") else cfg.fit.tau_start
+    views = {dt: train.to(dtype=dt) for dt in (torch.float64, torch.float32)}
+    fixed = {dt: fixed_settings(cfg, dtype=dt) for dt in views}
+
+    def res(dt):
+        return lambda x: residual(x, space, views[dt], cfg, tau=tau, fixed=fixed[dt])
+
+    def cpu(fn, n=3):
+        fn()
+        ts = []
+        for _ in range(n):
+            t0 = time.process_time()
+            out = fn()
+            ts.append(time.process_time() - t0)
+        return min(ts), out
+
+    th64 = space.theta0(dtype=torch.float64)
+    modes = {"jacfwd": lambda f, x: torch.func.jacfwd(f)(x), "double_vjp": lambda f, x: jacobian_double_vjp(f, x)[1]}
+    print(f"{cfg.name}: tau {tau:g}, N = {train.n_covered} residuals, P = {space.size}; CPU seconds of one call, 1 thread")
+    with torch.no_grad():
+        t_primal = {dt: cpu(lambda dt=dt: res(dt)(th64.to(dt)))[0] for dt in views}
+    print(f"  primal: float64 {t_primal[torch.float64]:.3f} s, float32 {t_primal[torch.float32]:.3f} s")
+    J = {}
+    for name, fn in modes.items():
+        for dt in views:
+            t, J[name, dt] = cpu(lambda fn=fn, dt=dt: fn(res(dt), th64.to(dt)))
+            print(f"  {name:<11} {str(dt):<14} {t:.3f} s  ({t / t_primal[torch.float64]:.1f}x the float64 primal)")
+    r64 = res(torch.float64)(th64).detach()
+    ref = J["jacfwd", torch.float64]
+    for key, Jk in J.items():
+        Jk = Jk.double()
+        col = ((Jk - ref).norm(dim=0) / ref.norm(dim=0).clamp_min(1e-300)).tolist()
+        s_ref = torch.linalg.lstsq(ref, -r64[:, None]).solution[:, 0]
+        s_k = torch.linalg.lstsq(Jk, -r64[:, None]).solution[:, 0]
+        cos = float(s_ref @ s_k / (s_ref.norm() * s_k.norm()).clamp_min(1e-300))
+        print(f"  {key[0]:<11} {str(key[1]):<14} column rel. error vs jacfwd float64 "
+              f"{', '.join(f'{c:.1e}' for c in col)}; Gauss-Newton step angle {math.degrees(math.acos(min(1.0, cos))):.2e} deg, "
+              f"length ratio {float(s_k.norm() / s_ref.norm()):.6f}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="demo")
@@ -50,8 +121,15 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--trace-points", type=int, default=80, help="iterates re-evaluated per run (hard loss)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "fit.json"))
+    ap.add_argument("--jac-mode", default="auto", choices=("auto", "jacfwd", "double_vjp"),
+                    help="the bridge's Jacobian strategy for this run (auto: optimizers.jac_mode)")
+    ap.add_argument("--check-jacobian", action="store_true", help="compare Jacobian modes/dtypes and exit")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    if a.jac_mode != "auto":
+        from ssao_torch.fit import optimizers as _opt
+
+        _opt.jac_mode = lambda cfg, _m=a.jac_mode: _m  # FitRun.bridge looks it up at call time
     cfg = load_config(a.config)
     data_over = {k: v for k, v in (("width", a.width), ("height", a.height)) if v is not None}
     if data_over:
@@ -66,6 +144,8 @@ def main(argv=None) -> int:
     train = data.train
     base_loss = float(F.objective(F.ParamSpace.from_config(cfg).theta0(), F.ParamSpace.from_config(cfg), train, cfg,
                                   tau=0.0, lookup=cfg.ssao.eval_lookup))
+    if a.check_jacobian:
+        return check_jacobian(cfg, train)
     runs = {}
     bridges = F.BridgeCache()  # repeats of an optimistix solver reuse its compiled solver (as before)
     for opt in a.optimizers:
@@ -118,7 +198,8 @@ def main(argv=None) -> int:
               "covered_pixels": train.n_covered, "dataset_s": t_data, "baseline_hard_loss": base_loss,
               "best_hard_loss": best, "target_1pct": target, "repeats": a.repeats, "optimizers": results,
               "lm_vs_adam_time_ratio": ratio, "lm_vs_adam_time_ratio_5pct": ratio5,
-              "lm_vs_adam_note": "LM time to within 1 % / Adam's (Adam's full wall time if it never got there)"}
+              "lm_vs_adam_note": "LM time to within 1 % / Adam's (Adam's full wall time if it never got there)",
+              "jac_mode": a.jac_mode, "lm_vs_best_other_1pct": _lm_vs_others(results)}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(report, indent=2))
     print(f"\n{cfg.name}: {train.batch_size} views {cfg.data.width}x{cfg.data.height}, loss {cfg.fit.loss}; baseline hard "
@@ -132,6 +213,9 @@ def main(argv=None) -> int:
               f"{fmt(r['evals_to_5pct_median'], '.0f'):>13}{fmt(r['time_to_5pct_s_median'], '.1f'):>12}")
     if ratio is not None:
         print(f"LM / Adam time to within 1 %: {ratio:.2f}")
+    if report["lm_vs_best_other_1pct"] is not None:
+        print(f"LM time to within 1 % / the fastest other optimiser's (its whole run if it never got there): "
+              f"{report['lm_vs_best_other_1pct']:.2f} (jac_mode {a.jac_mode})")
     if ratio5 is not None:
         print(f"LM / Adam time to within 5 %: {ratio5:.2f}")
     print(f"wrote {a.out}")
