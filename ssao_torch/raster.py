@@ -314,8 +314,8 @@ def _tile_counts(S: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
     """Per triangle: bbox extent ``w, h``, tile columns ``nx``, and ``small`` (a single window)."""
     w = S["j1"] - S["j0"] + 1
     h = S["i1"] - S["i0"] + 1
-    nx = (w + _TILE - 1) // _TILE
-    ny = (h + _TILE - 1) // _TILE
+    nx = _div(w + (_TILE - 1), _TILE)
+    ny = _div(h + (_TILE - 1), _TILE)
     small = (w <= _WINDOW) & (h <= _WINDOW)
     return w, h, nx, ny, small
 
@@ -345,7 +345,8 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
         start = torch.cumsum(cnt, 0) - cnt
         local = torch.arange(t.shape[0], device=dev) - torch.repeat_interleave(start, cnt)
         nxt = nx[t]
-        tx, ty = local % nxt, local // nxt
+        ty = torch.div(local.double(), nxt.double()).floor_().long()  # exact (< 2**53), no int64 division
+        tx = local - ty * nxt
         x0 = S["j0"][t] + tx * _TILE
         y0 = S["i0"][t] + ty * _TILE
         tw = torch.minimum(torch.full_like(x0, _TILE), S["j1"][t] + 1 - x0)
@@ -409,7 +410,7 @@ def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     work-item tables stay bounded too (many huge triangles would otherwise need many tiles)."""
     _, _, nx, ny, small = _tile_counts(S)
     cost = torch.where(small, torch.ones_like(nx), nx * ny)
-    bid = (torch.cumsum(cost, 0) - 1) // max(1024, chunk_size // 16)
+    bid = _div(torch.cumsum(cost, 0) - 1, max(1024, chunk_size // 16))
     _, cnt = torch.unique_consecutive(bid, return_counts=True)
     start = 0
     for c in cnt.tolist():
