@@ -623,3 +623,47 @@ def test_real_sigint_during_a_solve(method, caplog, capsys):
             timer.join()
         assert signal.getsignal(signal.SIGINT) is handler
     _assert_nothing_logged(caplog, capsys)
+
+
+def _exp_jacobian(x: torch.Tensor, args: torch.Tensor):
+    """Analytic (r, J) of exp_residual: the caller-built Jacobian of ``jacobian=``."""
+    t = args[:N_T]
+    e = torch.exp(-x[1] * t)
+    return exp_residual(x, args), torch.stack([e, -x[0] * t * e, torch.ones_like(t)], 1)
+
+
+@pytest.mark.numerics
+def test_caller_built_jacobian_replaces_autodiff_and_solves():
+    calls = []
+
+    def jac(x, args):
+        calls.append(1)
+        return _exp_jacobian(x, args)
+
+    args = exp_args()
+    br = TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, n_args=args.shape[0], jacobian=jac)
+    r, J = br.check([1.0, 1.0, 0.0], args)
+    _, J_auto = TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, n_args=args.shape[0]).check(
+        [1.0, 1.0, 0.0], args)
+    np.testing.assert_allclose(J, J_auto, rtol=1e-12, atol=1e-14)  # the same Jacobian, built by the caller
+    calls.clear()
+    sol = solve(br, np.array([1.0, 1.0, 0.0]), args, method="levenberg_marquardt", rtol=1e-10, atol=1e-12)
+    assert sol.success, sol.message
+    np.testing.assert_allclose(sol.x, X_EXP, rtol=1e-6)
+    assert len(calls) == sol.n_jac_calls > 0 and sol.n_calls == 0  # once per step, no autodiff columns
+    assert "custom" in repr(br)
+
+
+@pytest.mark.parametrize("bad, exc, pattern", [
+    (lambda x, a: _exp_jacobian(x, a)[1], TypeError, "jacobian: expected jacobian\\(x, args\\) to return a tuple"),
+    (lambda x, a: (exp_residual(x, a), _exp_jacobian(x, a)[1][:, :2]), ValueError, "jacobian: expected a Jacobian of shape"),
+    (lambda x, a: (exp_residual(x, a), _exp_jacobian(x, a)[1].float()), TypeError, "jacobian: expected J of dtype float64"),
+    (lambda x, a: (exp_residual(x, a), _exp_jacobian(x, a)[1] * float("nan")), ValueError, "jacobian: expected a finite"),
+])
+def test_caller_built_jacobian_is_checked(bad, exc, pattern):
+    args = exp_args()
+    br = TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, n_args=args.shape[0], jacobian=bad)
+    with pytest.raises(exc, match=pattern):
+        br.check([1.0, 1.0, 0.0], args)
+    with pytest.raises(TypeError, match="jacobian: expected a callable"):
+        TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, jacobian=3)

@@ -275,6 +275,12 @@ class TorchResidualBridge:
         on_eval: optional hook ``on_eval(x, args, r, kind)`` called after every checked torch
             evaluation (``kind`` = ``"value"`` or ``"jacobian"``; ``x`` ``(P,)``, ``r`` ``(N,)``),
             e.g. to record a loss history. Also an attribute, so it can be swapped between solves.
+        jacobian: optional ``jacobian(x, args) -> (r, J)`` (``(N,)`` and ``(N, P)`` float64 torch
+            tensors) that replaces ``jac_mode``'s automatic differentiation: the caller builds the
+            Jacobian its own way (e.g. from a kernel's per-pixel derivatives, or columns computed in
+            float32 and cast), and the bridge hands it to optimistix once per solver step. It gets
+            the same checks (type, shape, finiteness) and counts as a Jacobian evaluation; ``r``
+            must be ``residual(x, args)``. Also an attribute (``None``: use ``jac_mode``).
 
     Attributes:
         fn: ``fn(x, args) -> r``: ``(P,)``, ``(A,)`` → ``(N,)`` float64 JAX function (a thin
@@ -302,6 +308,7 @@ class TorchResidualBridge:
         jac_mode: str = "jacfwd",
         on_nonfinite: str = "raise",
         on_eval: Callable[[torch.Tensor, torch.Tensor, torch.Tensor, str], None] | None = None,
+        jacobian: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]] | None = None,
     ):
         if not callable(residual):
             raise TypeError(f"residual: expected a callable residual(x, args) -> (N,) tensor, got {type(residual).__name__}")
@@ -318,6 +325,9 @@ class TorchResidualBridge:
         if on_eval is not None and not callable(on_eval):
             raise TypeError(f"on_eval: expected a callable on_eval(x, args, r, kind) or None, got {type(on_eval).__name__}")
         self.on_eval = on_eval
+        if jacobian is not None and not callable(jacobian):
+            raise TypeError(f"jacobian: expected a callable jacobian(x, args) -> (r, J) or None, got {type(jacobian).__name__}")
+        self.jacobian = jacobian
         jax.config.update("jax_enable_x64", True)
 
         self.n_calls = 0
@@ -424,6 +434,14 @@ class TorchResidualBridge:
             r = self.residual(x_, args)
             return r, r
 
+        if self.jacobian is not None:  # the caller's own Jacobian (checked below like the others)
+            out = self.jacobian(x, args)
+            if not (isinstance(out, tuple) and len(out) == 2):
+                raise TypeError(f"jacobian: expected jacobian(x, args) to return a tuple (r, J), got {type(out).__name__}")
+            r, jac = out
+            if isinstance(jac, torch.Tensor) and jac.dtype != torch.float64:
+                raise TypeError(f"jacobian: expected J of dtype float64, got {jac.dtype}")
+            return self._checked_jac(x, args, r, jac, strict)
         try:
             if self.jac_mode == "double_vjp":
                 r, jac = jacobian_double_vjp(lambda x_: self.residual(x_, args), x)
@@ -438,10 +456,14 @@ class TorchResidualBridge:
                 f"in-place writes into x, no .item()/.numpy() on x-dependent values); if an op "
                 f"lacks this AD mode, try jac_mode={other!r}"
             ) from exc
+        return self._checked_jac(x, args, r, jac, strict)
+
+    def _checked_jac(self, x, args, r, jac, strict):
+        who = "residual" if self.jacobian is None else "jacobian"
         r = self._check_output(r, x, strict=strict)
         if not isinstance(jac, torch.Tensor) or tuple(jac.shape) != (self.n_residuals, self.n_params):
             got = tuple(jac.shape) if isinstance(jac, torch.Tensor) else type(jac).__name__
-            raise ValueError(f"residual: expected a Jacobian of shape ({self.n_residuals}, {self.n_params}), got {got}")
+            raise ValueError(f"{who}: expected a Jacobian of shape ({self.n_residuals}, {self.n_params}), got {got}")
         if not bool(torch.isfinite(jac.detach()).all()):
             bad = ~torch.isfinite(jac.detach())
             if strict is False:
@@ -450,7 +472,7 @@ class TorchResidualBridge:
                     self.on_eval(x, args, r, "jacobian")
                 return r, jac
             raise ValueError(
-                f"residual: expected a finite Jacobian, got {int(bad.sum())} non-finite entries at "
+                f"{who}: expected a finite Jacobian, got {int(bad.sum())} non-finite entries at "
                 f"x = {_fmt(x)}{self._hint(strict)}"
             )
         if self.on_eval is not None:
@@ -543,7 +565,8 @@ class TorchResidualBridge:
     def __repr__(self) -> str:
         return (
             f"TorchResidualBridge(n_params={self.n_params}, n_residuals={self.n_residuals}, "
-            f"n_args={self.n_args}, device={self.device}, jac_mode={self.jac_mode!r}, "
+            f"n_args={self.n_args}, device={self.device}, "
+            f"jac_mode={'custom' if self.jacobian is not None else self.jac_mode!r}, "
             f"on_nonfinite={self.on_nonfinite!r})"
         )
 
