@@ -234,3 +234,120 @@ def test_tensor_params_refuse_init_grid_and_init():
         config_from_dict(_minimal(fit={"params": ["radius", "kernel"], "init_grid": True}))
     with pytest.raises(ValueError, match=r"\[fit\.init\]: unknown key\(s\) \['kernel'\]"):
         config_from_dict(_minimal(fit={"params": ["kernel"], "init": {"kernel": 1.0}}))
+
+
+# ---------------------------------------------------------------------------- GTAO ([ssao] method)
+def _gtao_cfg(**fit):
+    return config_from_dict({"data": {"width": 16, "height": 12, "scenes": [{"scene": "cornell_box"}]},
+                             "reference": {"distance": 0.1, "spp": 8},
+                             "ssao": {"method": "gtao"}, "gtao": {"quality": "medium", "noise": "tile4"},
+                             "fit": fit})
+
+
+def test_gtao_method_table_and_params():
+    from ssao_torch.gtao import PARAM_NAMES
+
+    cfg = _gtao_cfg()
+    assert cfg.ssao.method == "gtao" and cfg.gtao.settings.slice_count == 2 and cfg.gtao.noise == "tile4"
+    assert cfg.fit.params == PARAM_NAMES                       # default: all six, canonical order
+    cfg2 = _gtao_cfg(params=["final_value_power", "radius"], init={"falloff_range": 0.3, "radius": 2.0})
+    assert cfg2.fit.params == ("radius", "final_value_power") and cfg2.fit.init["falloff_range"] == 0.3
+    back = config_from_dict(cfg2.to_dict())
+    assert back.to_dict() == cfg2.to_dict() and back.gtao.quality == "medium"
+    assert cfg2.replace(fit={"steps": 3}).ssao.method == "gtao"
+    plain = config_from_dict({})
+    assert plain.ssao.method == "ssao" and "gtao" not in plain.to_dict()
+    assert config_from_dict(plain.to_dict()).to_dict() == plain.to_dict()
+
+
+@pytest.mark.parametrize("d,needle", [
+    ({"ssao": {"method": "hbao"}}, "ssao.method"),
+    ({"gtao": {"quality": "high"}}, r"\[gtao\]: the table is read with \[ssao\] method = 'gtao' only"),
+    ({"ssao": {"method": "gtao"}, "gtao": {"quality": "extreme"}}, "config: gtao.quality"),
+    ({"ssao": {"method": "gtao"}, "gtao": {"radius": 1.0}}, r"\[gtao\]: unknown key"),
+    ({"ssao": {"method": "gtao"}, "fit": {"params": ["bias"]}}, "fit.params\\[0\\]: 'bias' is a classic SSAO setting"),
+    ({"ssao": {"method": "gtao"}, "fit": {"params": ["kernel"]}}, "fit.params\\[0\\]"),
+    ({"ssao": {"method": "gtao"}, "fit": {"init": {"bias": 0.1}}}, r"\[fit.init\]: unknown key"),
+    ({"ssao": {"method": "gtao"}, "fit": {"init": {"falloff_range": 1.5}}}, "fit.init.falloff_range"),
+    ({"fit": {"params": ["falloff_range"]}}, "fit.params\\[0\\]"),
+    ({"data": {"guard_band": -1}}, "data.guard_band"),
+    ({"data": {"guard_band": 5.0}}, "data.guard_band"),
+    ({"data": {"guard_band": "wide"}}, "data.guard_band"),
+])
+def test_gtao_bad_values_name_the_key(d, needle):
+    with pytest.raises(ValueError, match=needle):
+        config_from_dict(d)
+
+
+def test_guard_band_key():
+    assert config_from_dict({"data": {"guard_band": 0.25}}).data.guard_band == 0.25
+    assert config_from_dict({"data": {"guard_band": 16}}).data.guard_band == 16
+    assert config_from_dict({}).data.guard_band == 0
+
+
+def test_gtao_model_renders_and_fits_downhill():
+    """``model.render`` dispatches to gtao(); the GTAO parameter space's gradients lower the loss."""
+    import torch
+
+    from ssao_torch.fit.dataset import build_views, plan_views
+    from ssao_torch.fit.gtao_params import GTAOParamSpace, space_from_config
+    from ssao_torch.fit.model import fixed_settings, objective, render
+    from ssao_torch.gtao import GTAOSettings, gtao
+
+    cfg = _gtao_cfg(params=["radius", "radius_multiplier", "falloff_range", "final_value_power"], loss="l1")
+    cfg = cfg.replace(reference={"cache_dir": ""}, ssao={"blur": "none"})
+    plan = plan_views(cfg)
+    views, _ = build_views(plan.train[:2], cfg, scenes=plan.scenes)
+    space = space_from_config(cfg)
+    assert isinstance(space, GTAOParamSpace) and isinstance(fixed_settings(cfg), GTAOSettings)
+    th = space.theta0(torch.float32)
+    ao = render(space.values(th), views, cfg, tau=0.0, lookup="nearest")
+    d = views.distance
+    direct = gtao(views.gbuffer, cfg.gtao.settings.replace(radius=d * 1.0))
+    assert torch.equal(ao, direct)
+    th = th.clone().requires_grad_(True)
+    opt = torch.optim.Adam([th], lr=0.1)
+    losses = []
+    for _ in range(8):
+        loss = objective(th, space, views, cfg, tau=0.01, lookup="bilinear")
+        opt.zero_grad()
+        loss.backward()
+        assert bool(torch.isfinite(th.grad).all()) and bool((th.grad != 0).any())
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert min(losses[1:]) < losses[0]
+
+
+def test_render_with_a_guard_band_crops_the_wide_estimate():
+    """Views carrying a guard-band G-buffer (what the dataset builds for ``data.guard_band``) are
+    rendered on the wide buffer and cropped before the blur, for both estimators."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import ssao_torch as st
+    from ssao_torch.fit.gtao_params import space_from_config
+    from ssao_torch.fit.model import render
+    from ssao_torch.gtao import gtao
+    from ssao_torch.guard import crop, crop_gbuffer, rasterize_guarded
+
+    sc = st.load_scene("cornell_box")
+    cam = sc.camera(16, 12, views=[0])
+    wide, band = rasterize_guarded(sc.mesh, cam, 4)
+    inner = crop_gbuffer(wide, band, cam)
+    d = torch.tensor([0.1 * float(sc.scale)])
+    views = SimpleNamespace(gbuffer=inner, distance=d, guard_gbuffer=wide, guard_band=band)
+    for method in ("gtao", "ssao"):
+        cfg = config_from_dict({"ssao": {"method": method, "blur": "none"}})
+        space = space_from_config(cfg)
+        ao = render(space.values(space.theta0(torch.float32)), views, cfg, tau=0.0, lookup="nearest")
+        plain = render(space.values(space.theta0(torch.float32)), SimpleNamespace(gbuffer=inner, distance=d), cfg,
+                       tau=0.0, lookup="nearest")
+        on_wide = render(space.values(space.theta0(torch.float32)), SimpleNamespace(gbuffer=wide, distance=d), cfg,
+                         tau=0.0, lookup="nearest")
+        assert ao.shape == (1, 1, 12, 16) and torch.equal(ao, crop(on_wide, band))
+        if method == "gtao":
+            assert not torch.equal(ao, plain)      # GTAO's samples reach the band
+            # the start values pass through exp/log in float32 (1.457 → 1.4569999...): close, not bitwise
+            torch.testing.assert_close(ao, crop(gtao(wide, cfg.gtao.settings.replace(radius=d)), band), rtol=0,
+                                       atol=1e-4)

@@ -25,6 +25,7 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     cache_dir = ".cache/reference" # relative to the working directory; "" disables the cache
 
     [ssao]                         # SSAOSettings fields (validated there; cfg.ssao.settings) + blur, eval_lookup
+    method = "ssao"                # the estimator: "ssao" (classic hemisphere SSAO) | "gtao" (XeGTAO's main pass)
     samples = 32                   # S
     kernel_seed = 0
     kernel_shape = "hemisphere"    # or "sphere"
@@ -32,6 +33,13 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     range_check = "hard"           # "none" | "hard" | "smooth"
     blur = "box4x4"                # "none" | "box4x4" | "4tap" | "bilateral"
     eval_lookup = "nearest"        # lookup of the reported (shipped, tau = 0) metrics
+
+    [gtao]                         # method = "gtao" only: GTAOSettings' fixed fields (validated there)
+    quality = "high"               # "low" 1x2 | "medium" 2x2 | "high" 3x3 | "ultra" 9x3 slices x steps
+    slice_count = 3                # optional: overrides the quality's counts
+    steps_per_slice = 3
+    noise = "hilbert"              # "hilbert" (XeGTAO's) | "tile4" | "none"
+    noise_index = 0
 
     [fit]
     optimizer = "adam"             # "adam" | "lbfgs" | "levenberg_marquardt" | "gauss_newton" | "bfgs"
@@ -53,6 +61,15 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     bias = 0.05
     power = 1.0
     strength = 1.0
+
+With ``[ssao] method = "gtao"`` the estimator is :func:`ssao_torch.gtao.gtao` (fixed settings from
+the ``[gtao]`` table, ``cfg.gtao``; ``samples``/``kernel_*``/``range_check`` are not read) and
+``fit.params`` / ``[fit.init]`` take the GTAO setting names (:data:`ssao_torch.gtao.PARAM_NAMES`:
+``radius`` — a multiple of d —, ``radius_multiplier``, ``falloff_range``,
+``sample_distribution_power``, ``thin_occluder_compensation``, ``final_value_power``; default all
+six); see :mod:`ssao_torch.fit.gtao_params`. ``[data] guard_band`` (pixels as an int, or a
+fraction of each side as a float; default 0 = none) asks for G-buffers rendered with a guard band
+(:mod:`ssao_torch.guard`), for every estimator.
 
 ``fit.params`` may also name ``"kernel"`` (the S tangent-space offsets, fitted from the configured
 kernel) and ``"weights"`` (one weight per sample, from all equal): see
@@ -82,6 +99,8 @@ from types import MappingProxyType
 
 from .._checks import check_choice, check_int
 from .._io import check_stem, read_toml
+from ..gtao import PARAM_NAMES as GTAO_PARAMS
+from ..gtao import GTAOSettings
 from ..settings import LOOKUPS, SSAOSettings
 
 __all__ = [
@@ -103,6 +122,9 @@ __all__ = [
     "TENSOR_PARAMS",
     "BLURS",
     "CONFIG_DIR",
+    "METHODS",
+    "GTAO_PARAMS",
+    "GTAO_KEYS",
 ]
 
 #: Bundled experiment configs (``configs/`` at the repository root).
@@ -118,6 +140,10 @@ SCALAR_PARAMS = ("radius", "bias", "power", "strength")
 TENSOR_PARAMS = ("kernel", "weights")
 PARAMS = SCALAR_PARAMS + TENSOR_PARAMS
 BLURS = ("none", "box4x4", "4tap", "bilateral")
+#: ``[ssao] method``: the estimator being fitted
+METHODS = ("ssao", "gtao")
+#: the ``[gtao]`` table's keys: :class:`~ssao_torch.gtao.GTAOSettings`' fixed (not fitted) fields
+GTAO_KEYS = ("quality", "slice_count", "steps_per_slice", "noise", "noise_index")
 TAU_SCHEDULES = ("geometric", "linear", "constant")
 
 
@@ -144,6 +170,9 @@ class DataConfig:
     height: int = 96
     #: views per batch when the fitter streams views from the reference cache (0: all views at once)
     batch_views: int = 0
+    #: guard band of the G-buffers (:func:`ssao_torch.guard.guard_band`): pixels per side (int) or a
+    #: fraction of each dimension per side (float); 0 = none
+    guard_band: int | float = 0
 
 
 @dataclass(frozen=True)
@@ -176,6 +205,8 @@ class SSAOTable:
     settings: SSAOSettings = field(default_factory=lambda: SSAOSettings(**SETTINGS_DEFAULTS, lookup="nearest"))
     blur: str = "box4x4"
     eval_lookup: str = "nearest"
+    #: the estimator: ``"ssao"`` (``settings``) or ``"gtao"`` (the config's ``gtao`` settings)
+    method: str = "ssao"
 
     def __getattr__(self, name: str):
         # only reached for names that are not fields (samples, kernel_seed, ...): the settings'
@@ -186,7 +217,24 @@ class SSAOTable:
     def to_dict(self) -> dict:
         """The table as plain data (the keys a config file may hold)."""
         return {**{k: getattr(self.settings, k) for k in SETTINGS_KEYS}, "blur": self.blur,
-                "eval_lookup": self.eval_lookup}
+                "eval_lookup": self.eval_lookup, "method": self.method}
+
+
+@dataclass(frozen=True)
+class GTAOTable:
+    """The ``[gtao]`` table: the fixed settings of GTAO as ``settings`` (a
+    :class:`~ssao_torch.gtao.GTAOSettings` with the continuous settings at XeGTAO's defaults — the
+    fitter sets them per view —, ``lookup = "nearest"``, ``tau = 0``: the shipped pass)."""
+
+    settings: GTAOSettings = field(default_factory=GTAOSettings)
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name == "settings":
+            raise AttributeError(name)
+        return getattr(self.settings, name)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self.settings, k) for k in GTAO_KEYS}
 
 
 @dataclass(frozen=True)
@@ -224,6 +272,7 @@ class ExperimentConfig:
     ssao: SSAOTable = field(default_factory=SSAOTable)
     fit: FitConfig = field(default_factory=FitConfig)
     source: str | None = None
+    gtao: GTAOTable = field(default_factory=GTAOTable)
 
     def to_dict(self) -> dict:
         """The validated config as plain data (TOML/JSON-serialisable; ``None`` entries dropped)."""
@@ -238,11 +287,13 @@ class ExperimentConfig:
         d = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, SSAOTable):  # holds an SSAOSettings: only the table's keys
+            if isinstance(v, (SSAOTable, GTAOTable)):  # holds a settings object: only the table's keys
                 d[f.name] = v.to_dict()
             else:
                 d[f.name] = clean(asdict(v)) if is_dataclass(v) else v
         d.pop("source", None)
+        if self.ssao.method != "gtao":
+            d.pop("gtao", None)  # read with method = "gtao" only
         return d
 
     def replace(self, **sections) -> "ExperimentConfig":
@@ -350,11 +401,12 @@ def _scene_ref(v, key: str, base_dir: Path | None) -> str:
     return s
 
 
-_TOP = frozenset({"name", "seed", "data", "reference", "ssao", "fit"})
-_DATA = frozenset({"scenes", "test_scenes", "width", "height", "batch_views"})
+_TOP = frozenset({"name", "seed", "data", "reference", "ssao", "fit", "gtao"})
+_DATA = frozenset({"scenes", "test_scenes", "width", "height", "batch_views", "guard_band"})
 _SCENE = frozenset({"scene", "train_views", "test_views"})
 _REF = frozenset({"distance", "spp", "seed", "cache_dir"})
-_SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup"})
+_SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup", "method"})
+_GTAO = frozenset(GTAO_KEYS)
 _FIT = frozenset({"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
         "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid"})
 
@@ -368,7 +420,27 @@ def _ssao_table(sd: dict) -> SSAOTable:
     except (TypeError, ValueError) as e:
         raise ValueError(f"config: ssao.{e}") from None
     _int(settings.samples, "ssao.samples", lo=1, below=SAMPLES_BELOW)  # the config's own, tighter cap
-    return SSAOTable(settings, _choice(sd.get("blur", "box4x4"), "ssao.blur", BLURS), settings.lookup)
+    return SSAOTable(settings, _choice(sd.get("blur", "box4x4"), "ssao.blur", BLURS), settings.lookup,
+                     _choice(sd.get("method", "ssao"), "ssao.method", METHODS))
+
+
+def _gtao_table(gd: dict) -> GTAOTable:
+    """``[gtao]`` → :class:`GTAOTable` (validated by :class:`~ssao_torch.gtao.GTAOSettings`, its
+    message prefixed ``config: gtao.``)."""
+    try:
+        return GTAOTable(GTAOSettings(**{k: gd[k] for k in GTAO_KEYS if k in gd}))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"config: gtao.{e}") from None
+
+
+def _guard_band(v):
+    """``data.guard_band``: pixels per side (int >= 0, < 2^15) or a fraction per side (float in [0, 4])."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"config: data.guard_band: expected pixels (an int >= 0) or a fraction per side (a float "
+                         f"in [0, 4]), got {v!r}")
+    if isinstance(v, int):
+        return _int(v, "data.guard_band", lo=0, below=SIZE_BELOW)
+    return _float(v, "data.guard_band", allow_zero=True, hi=4.0)
 
 
 def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name: str | None = None) -> ExperimentConfig:
@@ -416,7 +488,8 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
         raise ValueError(f"config: data: a scene is listed twice across scenes/test_scenes: {names}")
     data = DataConfig(tuple(scenes), test_scenes, _int(dd.get("width", 128), "data.width", lo=4, below=SIZE_BELOW),
                       _int(dd.get("height", 96), "data.height", lo=4, below=SIZE_BELOW),
-                      _int(dd.get("batch_views", 0), "data.batch_views", lo=0, below=1 << 20))
+                      _int(dd.get("batch_views", 0), "data.batch_views", lo=0, below=1 << 20),
+                      _guard_band(dd.get("guard_band", 0)))
 
     # [reference]
     rd = d.get("reference", {})
@@ -430,6 +503,14 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     sd = d.get("ssao", {})
     _check_keys(sd, "[ssao]", _SSAO)
     ssao = _ssao_table(sd)
+    gd = d.get("gtao", {})
+    _check_keys(gd, "[gtao]", _GTAO)
+    if gd and ssao.method != "gtao":
+        raise ValueError(f"config: [gtao]: the table is read with [ssao] method = 'gtao' only, got method = "
+                         f"{ssao.method!r}")
+    gtao = _gtao_table(gd)
+    is_gtao = ssao.method == "gtao"
+    names = GTAO_PARAMS if is_gtao else PARAMS
 
     # [fit]
     fd = d.get("fit", {})
@@ -439,14 +520,17 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
     if loss == "ssim" and opt in ("levenberg_marquardt", "gauss_newton", "bfgs"):
         raise ValueError(f"config: fit.loss: 'ssim' has no residual form for the optimistix solvers "
                          f"(fit.optimizer = {opt!r}); use 'l2' or 'l1', or optimizer 'adam'/'lbfgs'")
-    params = fd.get("params", ["radius", "bias", "power"])
+    params = fd.get("params", list(GTAO_PARAMS) if is_gtao else ["radius", "bias", "power"])
     if not isinstance(params, list) or not params:
-        raise ValueError(f"config: fit.params: expected a non-empty list from {list(PARAMS)}, got {params!r}")
+        raise ValueError(f"config: fit.params: expected a non-empty list from {list(names)}, got {params!r}")
     for i, p in enumerate(params):
-        _choice(p, f"fit.params[{i}]", PARAMS)
+        if is_gtao and p in PARAMS and p not in GTAO_PARAMS:
+            raise ValueError(f"config: fit.params[{i}]: {p!r} is a classic SSAO setting; with [ssao] method = 'gtao' "
+                             f"expected one of {list(GTAO_PARAMS)}")
+        _choice(p, f"fit.params[{i}]", names)
     if len(set(params)) != len(params):
         raise ValueError(f"config: fit.params: expected distinct names, got {params}")
-    params = tuple(p for p in PARAMS if p in params)  # canonical order
+    params = tuple(p for p in names if p in params)  # canonical order
     tensors = [p for p in params if p in TENSOR_PARAMS]
     if tensors and opt in BRIDGE_OPTIMIZERS:
         raise ValueError(f"config: fit.params: {tensors} (per-sample tensors) are fitted by 'adam' or 'lbfgs' only, "
@@ -455,9 +539,13 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
         raise ValueError(f"config: fit.init_grid: the start grid covers the scalars only; not available with "
                          f"{tensors} in fit.params (set init_grid = false)")
     init = fd.get("init", {})
-    _check_keys(init, "[fit.init]", SCALAR_PARAMS)
-    init = {k: _float(v, f"fit.init.{k}", allow_zero=(k == "bias"), lo=1.0 / MAX_INIT, hi=MAX_INIT)
-            for k, v in init.items()}
+    _check_keys(init, "[fit.init]", GTAO_PARAMS if is_gtao else SCALAR_PARAMS)
+    if is_gtao:
+        init = {k: _float(v, f"fit.init.{k}", allow_zero=k in ("falloff_range", "thin_occluder_compensation"),
+                          lo=1.0 / MAX_INIT, hi=1.0 if k == "falloff_range" else MAX_INIT) for k, v in init.items()}
+    else:
+        init = {k: _float(v, f"fit.init.{k}", allow_zero=(k == "bias"), lo=1.0 / MAX_INIT, hi=MAX_INIT)
+                for k, v in init.items()}
     tau_start = _float(fd.get("tau_start", 0.005), "fit.tau_start", allow_zero=True, hi=10.0)
     tau_end = _float(fd.get("tau_end", 0.0005), "fit.tau_end", allow_zero=True, hi=10.0)
     sched = _choice(fd.get("tau_schedule", "geometric"), "fit.tau_schedule", TAU_SCHEDULES)
@@ -477,7 +565,8 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
 
     nm = d.get("name", name if name is not None else "experiment")
     check_stem(_str(nm, "name"), "config: name")  # run names go into file names
-    return ExperimentConfig(nm, _int(d.get("seed", 0), "seed", lo=0, below=SEED_BELOW), data, ref, ssao, fit, source)
+    return ExperimentConfig(nm, _int(d.get("seed", 0), "seed", lo=0, below=SEED_BELOW), data, ref, ssao, fit, source,
+                            gtao)
 
 
 def load_config(path_or_name) -> ExperimentConfig:

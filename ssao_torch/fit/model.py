@@ -1,6 +1,12 @@
 r"""The fitter's forward model: SSAO of the training views with given relative settings, the
 configured blur, and the objective/residuals on the covered pixels.
 
+The estimator is ``cfg.ssao.method``: ``"ssao"`` (:func:`ssao_torch.ssao.ssao` with
+:class:`~ssao_torch.fit.params.ParamSpace` values) or ``"gtao"`` (:func:`ssao_torch.gtao.gtao`
+with :class:`~ssao_torch.fit.gtao_params.GTAOParamSpace` values; its ``tau`` relaxes the per-side
+horizon max, in cosine units). :func:`render` dispatches on it; everything after (blur, losses,
+residuals) is shared.
+
 **Objective.** For the training views (G-buffers + references, :mod:`ssao_torch.fit.dataset`) the
 loss is the mean over covered pixels (all views pooled, :mod:`ssao_torch.fit.metrics`) of a loss
 between SSAO — after the configured blur — and the reference: L2 (MSE, default), L1 (MAE) or SSIM
@@ -23,9 +29,11 @@ import math
 
 import torch
 
+from ..gtao import GTAOSettings
 from ..settings import SSAOSettings
 from .config import BLURS, ExperimentConfig
 from .dataset import ViewSet
+from .gtao_params import GTAOParamSpace
 from .metrics import image_loss
 from .params import ParamSpace
 
@@ -52,27 +60,36 @@ def apply_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
     raise ValueError(f"blur: expected one of {list(BLURS)}, got {name!r}")
 
 
-def fixed_settings(cfg: ExperimentConfig, *, dtype=torch.float32, device=None) -> SSAOSettings:
+def fixed_settings(cfg: ExperimentConfig, *, dtype=torch.float32, device=None) -> SSAOSettings | GTAOSettings:
     """``cfg.ssao.settings`` with its kernel and noise tile as explicit tensors of ``dtype`` on
-    ``device`` (generated in float64 as :func:`~ssao_torch.ssao.ssao` would, then cast)."""
+    ``device`` (generated in float64 as :func:`~ssao_torch.ssao.ssao` would, then cast); for
+    ``method = "gtao"`` the ``[gtao]`` table's :class:`~ssao_torch.gtao.GTAOSettings` (no tensors)."""
+    if getattr(cfg.ssao, "method", "ssao") == "gtao":
+        return cfg.gtao.settings
     s = cfg.ssao.settings
     return s.replace(kernel=s.kernel_tensor(dtype=dtype, device=device),
                      noise=s.noise_tensor(dtype=dtype, device=device))
 
 
 def render(values: dict[str, torch.Tensor], views: ViewSet, cfg: ExperimentConfig, *, tau: float,
-           lookup: str, fixed: SSAOSettings | None = None) -> torch.Tensor:
-    """SSAO of ``views`` with relative parameter ``values`` (see :class:`ParamSpace`; strength
-    applied by :func:`~ssao_torch.ssao.ssao`), then the configured blur.
+           lookup: str, fixed: SSAOSettings | GTAOSettings | None = None) -> torch.Tensor:
+    """SSAO (or GTAO, ``cfg.ssao.method``) of ``views`` with relative parameter ``values`` (see
+    :class:`ParamSpace` / :class:`GTAOParamSpace`; strength applied by
+    :func:`~ssao_torch.ssao.ssao`), then the configured blur.
 
     Args:
-        values: ``{radius, bias, power, strength}`` 0-d tensors (radius/bias as multiples of d).
+        values: ``{radius, bias, power, strength}`` 0-d tensors (radius/bias as multiples of d);
+            for GTAO the six :data:`ssao_torch.gtao.PARAM_NAMES` (radius as a multiple of d).
         views: the views; ``views.distance`` ``(B,)`` converts to world units per view.
         cfg: the experiment (``cfg.ssao``: settings and blur).
         tau: relaxation temperature (0 = the exact algorithm).
         lookup: ``"nearest"`` or ``"bilinear"``.
         fixed: the fixed settings with explicit kernel/noise (:func:`fixed_settings`; default
             built here from ``cfg``).
+
+    With a guard band (``views.guard_gbuffer``/``views.guard_band`` set by the dataset, see
+    :mod:`ssao_torch.guard`) the estimator runs on the wide G-buffer and is cropped to the view
+    before the blur.
 
     Returns:
         ``(B, 1, H, W)`` AO in the G-buffer's dtype (1 = unoccluded; background 1 before the blur).
@@ -83,8 +100,22 @@ def render(values: dict[str, torch.Tensor], views: ViewSet, cfg: ExperimentConfi
     dt = g.position.dtype
     if fixed is None:
         fixed = fixed_settings(cfg, dtype=dt, device=g.position.device)
-    settings = ParamSpace.settings(values, views.distance.to(dt), fixed.replace(lookup=lookup, tau=float(tau)))
-    return apply_blur(ssao(g, settings), cfg.ssao.blur, g)
+    # guard band (``[data] guard_band``): the estimator runs on the wide G-buffer, cropped before the blur
+    wide, band = getattr(views, "guard_gbuffer", None), getattr(views, "guard_band", None)
+    g_est = g if wide is None else wide
+    if isinstance(fixed, GTAOSettings):
+        from ..gtao import gtao
+
+        settings = GTAOParamSpace.settings(values, views.distance.to(dt), fixed.replace(lookup=lookup, tau=float(tau)))
+        ao = gtao(g_est, settings)
+    else:
+        settings = ParamSpace.settings(values, views.distance.to(dt), fixed.replace(lookup=lookup, tau=float(tau)))
+        ao = ssao(g_est, settings)
+    if wide is not None:
+        from ..guard import crop
+
+        ao = crop(ao, band)
+    return apply_blur(ao, cfg.ssao.blur, g)
 
 
 def objective(theta: torch.Tensor, space: ParamSpace, views: ViewSet, cfg: ExperimentConfig, *, tau: float,
