@@ -28,6 +28,8 @@ Writes ``benchmarks/results/raster.json`` and prints a table. Targets (from the 
 
 On a shared, oversubscribed machine, torch's intra-op threads stall each other (every one of the
 few thousand small ops ends in a barrier): compare ``--threads 1`` with the default there.
+``--threads N`` also sets ``LP_NUM_THREADS=N`` for the OpenGL comparison (llvmpipe's rasterizer
+threads), so that both sides use the same number of threads.
 """
 from __future__ import annotations
 
@@ -290,7 +292,10 @@ def main(argv=None) -> int:
         cmd = [sys.executable, __file__, "--child", case, "--repeats", str(args.repeats)]
         if args.threads:
             cmd += ["--threads", str(args.threads)]
-        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+        env = dict(os.environ)
+        if args.threads:  # the same number of threads for Mesa's rasterizer (llvmpipe) as for torch
+            env["LP_NUM_THREADS"] = str(args.threads)
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
         if r.returncode != 0:
             print(f"{case}: FAILED\n{r.stderr[-2000:]}", file=sys.stderr)
             rows.append({"case": case, "error": r.stderr[-2000:]})
