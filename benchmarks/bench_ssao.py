@@ -169,6 +169,8 @@ def main(argv=None):
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--memory-size", type=int, default=1024)
     ap.add_argument("--memory-samples", type=int, default=64)
+    ap.add_argument("--memory-runs", type=int, default=5,
+                    help="fresh processes for the peak memory (peak RSS varies by ~0.1 GiB run to run: median)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="wall: perf_counter; cpu: process CPU time (sums threads; use with --threads 1 on a "
@@ -201,7 +203,9 @@ def main(argv=None):
     b = statistics.median(r[2] for r in rounds)
     mem = None
     if not a.no_memory:
-        mem = peak_memory_child(a.memory_size, a.memory_samples)
+        runs = [peak_memory_child(a.memory_size, a.memory_samples) for _ in range(max(1, a.memory_runs))]
+        peaks = sorted(r["peak_above_inputs_bytes"] for r in runs)
+        mem = dict(runs[0], peak_above_inputs_bytes=statistics.median(peaks), runs=peaks)
 
     result = {
         "size": [H, W], "samples": S, "repeats": a.repeats, "threads": torch.get_num_threads(), "clock": a.clock,
@@ -230,7 +234,8 @@ def main(argv=None):
               + (f"  (target <= {t})" if t else ""))
     if mem:
         print(f"  peak memory above inputs, fwd+bwd {a.memory_size}^2 S={a.memory_samples}: "
-              f"{mem['peak_above_inputs_bytes'] / 2**30:.3f} GiB (target <= 0.56)")
+              f"{mem['peak_above_inputs_bytes'] / 2**30:.3f} GiB median of {len(mem['runs'])} processes "
+              f"[{mem['runs'][0] / 2**30:.3f}-{mem['runs'][-1] / 2**30:.3f}] (target <= 0.56)")
     print(f"wrote {a.out}")
     return result
 

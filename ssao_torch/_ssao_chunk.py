@@ -15,6 +15,10 @@ How gradients of a chunk are computed is the ``backward`` argument of :func:`occ
 ``"analytic"`` (:class:`_ChunkOcclusion`: recompute the chunk in backward with the hand-derived
 formulas; nothing of size ``chunk · N`` is kept) or ``"checkpoint"`` (``torch.utils.checkpoint``
 of the forward: autograd's own derivative of the same recomputation; the tests compare the two).
+With ``"analytic"`` and no gradient needed for the texture, the kernel or the weights,
+:class:`_ViewOcclusion` runs all chunks of a view in one Function whose forward also accumulates
+the per-pixel Jacobian (:func:`_chunk_forward_jacobian`), so the plain backward does not recompute.
+Optional per-sample weights ``wk`` weight each sample's ``occluded · range`` in the sum.
 """
 from __future__ import annotations
 

@@ -16,7 +16,11 @@ here, as the shader does) and the ``S`` kernel offsets ``k`` (tangent space, uni
 * occluded ``= [z_s ≥ s.z + bias]``; range ``"none"`` = 1, ``"hard"`` = ``[|p.z − z_s| < radius]``,
   ``"smooth"`` = ``smoothstep(0, 1, radius / |p.z − z_s|)`` (1 at ``|p.z − z_s| = 0``).
 * ``ao = (1 − Σ occluded · range / S) ^ power``, then ``1 − strength · (1 − ao)`` (strength 1:
-  unchanged); background pixels get 1. 1 = unoccluded.
+  unchanged); background pixels get 1. 1 = unoccluded. With per-sample weights
+  (``SSAOSettings.weights``, ``w ≥ 0``, not all zero): ``ao = (1 − Σ_k w_k occluded_k range_k /
+  Σ_k w_k) ^ power`` (uniform weights: the same estimator; ``weights=None`` is evaluated without
+  them, bit for bit the unweighted code). A shader applies them as a second constant array:
+  ``occlusion += w[i] * (...)`` and ``1 − occlusion / Σw``.
 
 Documented deviations from the literal GLSL (all are cases where GLSL yields NaN or garbage):
 
@@ -48,9 +52,17 @@ chunk of ``C`` samples is four small GEMMs (eager) or a broadcast expression tha
 (under ``torch.compile``). Samples are processed in chunks; with gradients each chunk is an
 ``autograd.Function`` whose hand-derived backward recomputes the chunk (no per-sample tensor is kept
 between forward and backward), so memory is ``O(B·H·W·chunk)`` in forward and backward. The backward
-is itself differentiable (double backward works). Inside ``torch.func`` transforms (``vmap``,
+is itself differentiable (double backward works). When only the coefficients, pixel z and radius
+need gradients (gradients to radius/bias/power or to the normals, not to the position/depth that
+is looked up, the kernel or the weights — the fitting case) the forward instead keeps each view's
+per-pixel Jacobian (``18·s`` bytes per pixel) and a plain backward is one product per pixel, no
+recomputation. Inside ``torch.func`` transforms (``vmap``,
 ``jacrev``, ...) the plain autograd graph is used instead (memory ``O(B·H·W·S)``).
 ``grid_sample`` receives the chunk as its batch (its CPU kernel parallelises over the batch).
+
+Host syncs: all value checks of a call are folded into one device→host read (``validate=True``,
+the default); ``validate=False`` skips them (no sync; ``torch.compile(fullgraph=True)`` then
+captures the whole call).
 
 Entry point: :func:`ssao` in two forms, both running the same implementation — ``ssao(gbuffer,
 settings)`` (a :class:`~ssao_torch.gbuffer.GBuffer` and an
