@@ -1030,7 +1030,11 @@ class SSAO(nn.Module):
         dev = position.device if isinstance(position, torch.Tensor) else None
         cast = (lambda t: t.to(dtype=dt)) if dt is not None else (lambda t: t)          # parameters: dtype only
         move = (lambda t: t.to(device=dev, dtype=dt)) if dt is not None else (lambda t: t)  # buffers: both
-        wts = None if self.weights is None else move(self.weights)
         s = self._fixed.replace(radius=cast(self.radius), bias=cast(self.bias), power=cast(self.power),
-                                kernel=move(self.kernel), noise=move(self.noise), **self._weights_setting(wts))
+                                kernel=move(self.kernel), noise=move(self.noise))
+        if self.weights is not None:
+            # the buffer was validated in __init__ and ssao() checks its values again (in its one
+            # host sync, or not at all with validate=False); SSAOSettings' own check would read the
+            # values (three more syncs) on every forward, so the field is set without it
+            object.__setattr__(s, "weights", move(self.weights))
         return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk, validate=self.validate)

@@ -74,20 +74,21 @@ def _inputs(dtype=F64):
     return pos, nrm, P, k, nz
 
 
-@pytest.mark.parametrize("form", ["keywords", "settings_tensors", "module", "weights", "depth_generated"])
+@pytest.mark.parametrize("form", ["keywords", "settings_tensors", "module", "weights", "module_weights",
+                                  "depth_generated"])
 def test_one_sync_with_checks_and_none_without(form):
     pos, nrm, P, k, nz = _inputs()
     r = torch.tensor([0.4], dtype=F64, requires_grad=True)
     s = SSAOSettings(radius=r, bias=torch.tensor(0.02, dtype=F64), power=torch.tensor(1.3, dtype=F64),
                      strength=torch.tensor(0.8, dtype=F64), kernel=k, noise=nz, tau=0.1)
-    if form == "weights":
+    if form in ("weights", "module_weights"):
         s = s.replace(weights=torch.linspace(0.5, 1.5, 8, dtype=F64))
-    m = SSAO.from_settings(s, dtype=F64) if form == "module" else None
+    m = SSAO.from_settings(s, dtype=F64) if form.startswith("module") else None
 
     def call(validate):
         if form == "keywords":
             return ssao(pos, nrm, P, r, samples=8, validate=validate)
-        if form == "module":
+        if form.startswith("module"):
             m.validate = validate
             return m(pos, nrm, P)
         if form == "depth_generated":
@@ -107,7 +108,7 @@ def test_one_sync_with_checks_and_none_without(form):
     with count_syncs() as seen:
         call(False).sum().backward()
     assert seen == []
-    assert (m.raw_radius.grad if form == "module" else r.grad) is not None
+    assert (m.raw_radius.grad if m is not None else r.grad) is not None
 
 
 @pytest.mark.parametrize("bad,msg", [
