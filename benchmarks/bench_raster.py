@@ -14,7 +14,9 @@ The OpenGL comparison (same process, same run, interleaved with the torch G-buff
 G-buffer (view-space position and depth, two-sided flat normal, face id, depth test) drawn by the
 system's OpenGL driver through headless EGL (Mesa llvmpipe on a CPU machine), timed as clear + draw
 + ``glFinish`` and with the read-back of the three targets; ``gbuffer_over_gl`` is the torch
-G-buffer's median over the driver's render median (the issue's target: <= 2.5 on Sponza 1024×768).
+G-buffer's median over the driver's render median (the issue's target: <= 2.5 on Sponza 1024×768);
+``gbuffer_over_gl_cpu`` the same ratio of process CPU seconds (llvmpipe's threads included), the
+robust one on a machine shared with other jobs (wall times there measure the queue).
 Skipped (``gl_error``) where no OpenGL context can be created.
 
 ``--profile CASE`` prints a torch.profiler summary of one warm ``rasterize`` call instead: time per
@@ -132,18 +134,19 @@ def gl_gbuffer(mesh, cam, repeats: int) -> dict:
 
         out = render(True)
         cover = float((out[1].reshape(H, W, 4)[..., 3] > 0).mean())
-        tr, trr = [], []
+        tr, trr, cr = [], [], []
         for _ in range(repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             render(False)
             tr.append(time.perf_counter() - t0)
+            cr.append(time.process_time() - c0)  # CPU seconds of the whole process (llvmpipe's threads too)
             t0 = time.perf_counter()
             render(True)
             trr.append(time.perf_counter() - t0)
         info = ctx.info
         return {"renderer": f"{info.get('GL_RENDERER', '?')} / {info.get('GL_VERSION', '?')}", "coverage": cover,
                 "render_median_s": statistics.median(tr), "render_read_median_s": statistics.median(trr),
-                "render_runs_s": tr, "render_read_runs_s": trr}
+                "render_runs_s": tr, "render_read_runs_s": trr, "render_cpu_median_s": statistics.median(cr)}
     finally:
         ctx.release()
 
@@ -193,18 +196,20 @@ def child(case: str, repeats: int, threads: int | None) -> dict:
         t0 = time.perf_counter()
         rasterize_fragments(mesh, cam)
         ts.append(time.perf_counter() - t0)
-    tg = []
+    tg, cg = [], []
     for _ in range(max(1, repeats // 2 + 1)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         g = rasterize(mesh, cam)
         tg.append(time.perf_counter() - t0)
+        cg.append(time.process_time() - c0)
     peak = _maxrss_mb()
     try:
         gl = gl_gbuffer(mesh, cam, repeats)
         for _ in range(repeats - len(tg)):  # as many torch G-buffer runs as GL runs, after them
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rasterize(mesh, cam)
             tg.append(time.perf_counter() - t0)
+            cg.append(time.process_time() - c0)
     except Exception as e:  # no GL driver/context here: the torch figures stand alone
         gl = {"gl_error": " ".join(str(e).split())[:300]}
     calib = _calibration()
@@ -219,7 +224,8 @@ def child(case: str, repeats: int, threads: int | None) -> dict:
         "peak_rss_delta_mb": peak - base, "calibration_s": calib,
         "fragments_over_calibration": med / calib,
         "finite": bool(torch.isfinite(g.position).all() and torch.isfinite(g.normal).all()),
-        "gl": gl,
+        "gl": gl, "gbuffer_cpu_median_s": statistics.median(cg),
+        "gbuffer_over_gl_cpu": (statistics.median(cg) / gl["render_cpu_median_s"]) if "render_cpu_median_s" in gl else None,
         "gbuffer_over_gl": (statistics.median(tg) / gl["render_median_s"]) if "render_median_s" in gl else None,
         "gbuffer_over_gl_read": (statistics.median(tg) / gl["render_read_median_s"]) if "render_median_s" in gl else None,
     }
@@ -311,7 +317,7 @@ def main(argv=None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
     hdr = (f"{'case':<20}{'faces':>8}{'first s':>9}{'vis med s':>11}{'vis min s':>11}{'gbuf med s':>12}"
-           f"{'peak MB':>9}{'/calib':>8}{'GL s':>8}{'GL+read':>9}{'/GL':>7}")
+           f"{'peak MB':>9}{'/calib':>8}{'GL s':>8}{'GL+read':>9}{'/GL':>7}{'/GL cpu':>9}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
@@ -322,6 +328,7 @@ def main(argv=None) -> int:
               f"{r['fragments_min_s']:>11.3f}{r['gbuffer_median_s']:>12.3f}{r['peak_rss_delta_mb']:>9.0f}"
               f"{r['fragments_over_calibration']:>8.2f}"
               + (f"{r['gl']['render_median_s']:>8.3f}{r['gl']['render_read_median_s']:>9.3f}{r['gbuffer_over_gl']:>7.2f}"
+                 f"{r['gbuffer_over_gl_cpu']:>9.2f}"
                  if r.get("gbuffer_over_gl") else "      (no GL)"))
     print(f"load average during the run: {out['load_average']}; wrote {args.out}")
     return 0
