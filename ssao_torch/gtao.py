@@ -66,7 +66,7 @@ so only with ``"bilinear"``; with ``"nearest"`` the rounded positions are piecew
 
 Cost and memory: the pass runs in chunks of slices × rows of pixels (about ``2^16`` sample
 points each on the CPU: the chunk's tensors stay in cache); with gradients each chunk is
-checkpointed (recomputed in backward) once the whole graph would exceed 256 MiB, so memory is
+checkpointed (recomputed in backward) once the whole graph would exceed 1 GiB, so memory is
 ``O(B·H·W)`` plus one chunk (fwd+bwd at 1024², High: 0.35 GiB above the inputs). :func:`gtao_loop` is the slow, literal per-pixel loop.
 """
 from __future__ import annotations
@@ -117,7 +117,7 @@ _LEN_FLOOR = 1e-30           # projected-normal length floor (division)
 _SQRT_EPS = 1e-30            # below it a square root's gradient is 0 (finite at 0)
 _POINTS_CPU = 2 ** 16        # sample points per chunk (CPU: the chunk's tensors stay in cache)
 _POINTS_OTHER = 2 ** 24
-_GRAPH_BUDGET = 256 * 2 ** 20   # below this estimated autograd graph, chunks are not checkpointed
+_GRAPH_BUDGET = 2 ** 30         # below this estimated autograd graph (1 GiB), chunks are not checkpointed
 _GRAPH_TENSORS = 45          # sample-sized tensors autograd keeps per sample point (estimate)
 
 #: the float settings and their rule: (rule, XeGTAO's default, XeGTAO's UI range)
