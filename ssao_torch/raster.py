@@ -66,7 +66,7 @@ _DEFAULT_CHUNK = 1 << 22
 # The hot loops work on at most this many candidates/pixels at a time, whatever ``chunk_size``:
 # temporaries of a few MB stay in the cache and are recycled by the allocator (larger ones are
 # fresh pages each time: page faults cost about as much as the arithmetic).
-_BLOCK = int(__import__("os").environ.get("SSAO_TORCH_RASTER_BLOCK", 1 << 18))
+_BLOCK = 1 << 18
 # The largest negative double: ``E > _NEG_TINY`` is exactly ``E >= 0`` for doubles.
 _NEG_TINY = -float(np.nextafter(0.0, 1.0))
 _KEY_BG = torch.iinfo(torch.int64).max
