@@ -63,9 +63,8 @@ _TILE = 16  # larger triangles are split into _TILE × _TILE screen tiles, each 
 # more, smaller ops, which costs more than it saves (and stalls badly on an oversubscribed CPU).
 _SIZES = (1, 2, 4, 8, 16, 32)
 _DEFAULT_CHUNK = 1 << 22
-# The hot loops work on at most this many candidates/pixels at a time, whatever ``chunk_size``:
-# temporaries of a few MB stay in the cache and are recycled by the allocator (larger ones are
-# fresh pages each time: page faults cost about as much as the arithmetic).
+# The barycentric set-up of the winners works on at most this many pixels at a time: its ~40
+# temporaries stay a few MB each (recycled by the allocator, not fresh pages per call).
 _BLOCK = 1 << 18
 # The largest negative double: ``E > _NEG_TINY`` is exactly ``E >= 0`` for doubles.
 _NEG_TINY = -float(np.nextafter(0.0, 1.0))
