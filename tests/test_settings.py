@@ -101,15 +101,16 @@ def test_messages_are_the_keyword_forms():
 
 def test_tensor_settings_are_checked_by_ssao():
     # a tensor's values (and batch size) are checked where the batch is known, without a host sync here
-    s = SSAOSettings(radius=torch.tensor(-1.0, dtype=F64), bias=torch.tensor([0.0, 0.1], dtype=F64),
-                     strength=torch.tensor([-1.0], dtype=F64))
+    # (one bad setting at a time: the estimator may check shapes before values)
+    s = SSAOSettings(radius=torch.tensor(-1.0, dtype=F64))
+    assert float(s.radius) == -1.0
     gb = room_gbuffer(H=4, W=5)
     with pytest.raises(ValueError, match=r"^radius: expected > 0"):
         ssao(gb, s)
     with pytest.raises(ValueError, match=r"^bias: expected shape \(\) or \(1,\)"):
-        ssao(gb, s.replace(radius=torch.tensor(0.5, dtype=F64)))
+        ssao(gb, SSAOSettings(bias=torch.tensor([0.0, 0.1], dtype=F64)))
     with pytest.raises(ValueError, match=r"^strength: expected >= 0"):
-        ssao(gb, s.replace(radius=0.5, bias=0.025))
+        ssao(gb, SSAOSettings(strength=torch.tensor([-1.0], dtype=F64)))
     # tau: a one-element tensor is read as its value
     assert SSAOSettings(tau=torch.tensor([0.25])).tau == 0.25
     # an explicit kernel decides the sample count
