@@ -10,7 +10,7 @@ from .config import ExperimentConfig
 from .dataset import ViewSet
 from .metrics import evaluate, image_loss
 from .model import objective, render
-from .params import PARAM_NAMES, ParamSpace
+from .params import ParamSpace, as_value_tensors
 
 __all__ = ["evaluate_params", "hard_loss_trace", "time_to_within"]
 
@@ -31,7 +31,7 @@ def evaluate_params(values: dict[str, float], views: ViewSet, cfg: ExperimentCon
         ``ao`` the ``(B, 1, H, W)`` rendered AO.
     """
     dt = views.reference.dtype
-    vals = {k: torch.tensor(float(values[k]), dtype=dt, device=views.reference.device) for k in PARAM_NAMES}
+    vals = as_value_tensors(values, dtype=dt, device=views.reference.device)  # + a learned kernel/weights
     ao = render(vals, views, cfg, tau=0.0, lookup=cfg.ssao.eval_lookup, fixed=fixed)
     ref, m = views.reference.to(ao.dtype), views.mask
     out = evaluate(ao, ref, m)
