@@ -1,7 +1,8 @@
 """ssao_torch: differentiable screen-space ambient occlusion in PyTorch.
 
 Pipeline (data flows one way): :mod:`~ssao_torch.scenes`/:mod:`~ssao_torch.mesh` +
-:mod:`~ssao_torch.camera` → :mod:`~ssao_torch.raster` (G-buffer) → :mod:`~ssao_torch.ssao` →
+:mod:`~ssao_torch.camera` (+ :mod:`~ssao_torch.guard`) → :mod:`~ssao_torch.raster` (G-buffer) →
+:mod:`~ssao_torch.ssao` or :mod:`~ssao_torch.gtao` (:mod:`~ssao_torch.raymarch`: the yardstick) →
 :mod:`~ssao_torch.blur` → :mod:`~ssao_torch.shading`; :mod:`~ssao_torch.reference` ray-traces the
 ground truth that the :mod:`~ssao_torch.fit` package tunes SSAO against. Conventions: :mod:`~ssao_torch.conventions`.
 
@@ -13,7 +14,9 @@ from .blur import (BilateralBlur, Blur4Tap, BoxBlur4x4, TemporalAccumulation, bi
 from .camera import Camera
 from .gbuffer import GBuffer
 from .fit import ExperimentConfig, FitResult, load_config, run_fit
-from .kernel import hemisphere_kernel, noise_tile, sphere_kernel
+from .gtao import GTAO, GTAOSettings, gtao
+from .guard import GuardBand, guard_band, with_guard_band
+from .kernel import KERNEL_PATTERNS, hemisphere_kernel, make_kernel, noise_tile, pattern_kernel, sphere_kernel
 from .mesh import Mesh, ground_plane, load_mesh, merge_meshes
 from .raster import Fragments, Rasterizer, interpolate, rasterize, rasterize_fragments
 from .images import write_reference_outputs
@@ -22,6 +25,7 @@ from .scenes import Scene, bundled_scenes, load_scene
 from .shading import BlinnPhongShading, PointLights, random_lights, render_shaded_frame, shade, tone_map
 from .settings import SSAOSettings
 from .ssao import SSAO, position_from_depth, ssao
+from .raymarch import RaymarchSettings, raymarch_ao
 from .cache import cached_reference_ao
 
 __all__ = [
@@ -30,7 +34,10 @@ __all__ = [
     # rasterization
     "GBuffer", "Fragments", "rasterize", "rasterize_fragments", "interpolate", "Rasterizer",
     # SSAO
-    "ssao", "SSAO", "SSAOSettings", "hemisphere_kernel", "sphere_kernel", "noise_tile", "position_from_depth",
+    "ssao", "SSAO", "SSAOSettings", "hemisphere_kernel", "sphere_kernel", "make_kernel", "pattern_kernel",
+    "KERNEL_PATTERNS", "noise_tile", "position_from_depth",
+    # GTAO (XeGTAO's main pass), the guard band, the ray-marched yardstick
+    "gtao", "GTAO", "GTAOSettings", "guard_band", "with_guard_band", "GuardBand", "raymarch_ao", "RaymarchSettings",
     # ray-traced reference
     "reference_ao", "ReferenceAO", "make_tracer", "cached_reference_ao", "write_reference_outputs",
     # fitting

@@ -23,7 +23,8 @@ PKG = "ssao_torch"
 ROOT = Path(__file__).resolve().parents[1] / PKG
 
 #: The pipeline's operators: pure functions of tensors (and of a mesh).
-CORE_OPS = ("raster", "ssao", "blur", "shading", "reference", "kernel", "conventions", "camera", "gbuffer")
+CORE_OPS = ("raster", "ssao", "gtao", "raymarch", "guard", "blur", "shading", "reference", "kernel", "conventions", "camera",
+            "gbuffer")
 #: Input: read files by design (mesh files); importable by core ops, not checked for I/O.
 INPUT = ("mesh",)
 #: The fitting side: today's modules and the ``ssao_torch.fit`` subpackage (module or package).
