@@ -167,15 +167,15 @@ def cmd_gbuffer(args) -> list[Path]:
 
 
 def _ssao_images(cfg, scene, gb, presets):
+    """Classic SSAO of ``gb`` at the range presets with the config's settings (S, kernel pattern /
+    seed / shape, range check; radius = preset × scale, bias = 0.05 radius, power 1, nearest)."""
     from .ssao import ssao
 
     imgs = {}
     for name in presets:
         r = RANGE_PRESETS[name] * scene.scale
         t0 = time.perf_counter()
-        imgs[name] = ssao(gb.position, gb.normal, gb.camera.proj, radius=r, bias=0.05 * r, power=1.0,
-                          samples=cfg.ssao.samples, seed=cfg.ssao.kernel_seed, kernel_shape=cfg.ssao.kernel_shape,
-                          range_check=cfg.ssao.range_check, lookup="nearest", mask=gb.mask)
+        imgs[name] = ssao(gb, cfg.ssao.settings.replace(radius=r, bias=0.05 * r, power=1.0, lookup="nearest"))
         log.info("ssao %s (radius %.3g) in %.2f s", name, r, time.perf_counter() - t0)
     return imgs
 
@@ -195,9 +195,7 @@ def _fitted_views(args, *, with_reference: bool):
     params = load_params(args.params)
     try:
         cfg = config_from_dict(params["config"])
-        f = params["fitted"]
-        values = {"radius": f["radius_over_d"], "bias": f["bias_over_d"], "power": f["power"],
-                  "strength": f["strength"]}
+        values = _fitted_values(params, cfg)
     except (KeyError, TypeError) as e:
         raise ValueError(f"--params: {args.params}: not a params.json of ssao-torch fit ({e})") from None
     cfg = cfg.replace(data={"scenes": [{"scene": args.scene or cfg.data.scenes[0].scene}], "test_scenes": []})
@@ -213,10 +211,37 @@ def _fitted_views(args, *, with_reference: bool):
     else:
         ref = torch.ones_like(gb.depth)
         err = torch.zeros_like(gb.depth)
+    wide, band = _guard(cfg, scene, gb)
     views = ViewSet(gbuffer=gb, reference=ref.to(gb.position.dtype), stderr=err.to(gb.position.dtype),
                     distance=torch.full((gb.batch_size,), d, dtype=gb.position.dtype),
-                    scenes=(scene.name,) * gb.batch_size, views=tuple(_view_ids(args, gb.batch_size)))
+                    scenes=(scene.name,) * gb.batch_size, views=tuple(_view_ids(args, gb.batch_size)),
+                    guard_gbuffer=wide, guard_band=band)
     return cfg, scene, views, values, d
+
+
+def _fitted_values(params: dict, cfg) -> dict:
+    """The relative values of a run's ``params.json`` ``"fitted"`` block, checked: the six GTAO
+    settings for a GTAO run (:func:`~ssao_torch.fit.gtao_params.gtao_values_from_block`), else the
+    four SSAO scalars with a learned ``kernel``/``weights`` when fitted
+    (:func:`~ssao_torch.fit.params.values_from_block`, S and the kernel shape from the run's config)."""
+    f = params["fitted"]
+    if params.get("estimator") == "gtao":
+        from .fit.gtao_params import gtao_values_from_block
+
+        return gtao_values_from_block(f, name="--params: fitted")
+    from .fit.params import values_from_block
+
+    return values_from_block(f, name="--params: fitted", kernel_shape=cfg.ssao.kernel_shape, samples=cfg.ssao.samples)
+
+
+def _guard(cfg, scene, gb):
+    """The guard band's wide G-buffer of ``gb``'s views and the band with ``[data] guard_band`` set
+    (as the fitter's data set renders it), else ``(None, None)``."""
+    if not getattr(cfg.data, "guard_band", 0):
+        return None, None
+    from .guard import rasterize_guarded
+
+    return rasterize_guarded(scene.mesh, gb.camera, cfg.data.guard_band)
 
 
 def cmd_ssao(args) -> list[Path]:
@@ -349,8 +374,9 @@ def cmd_evaluate(args) -> list[Path]:
           f"   (d = {d:.6g}, {cfg.data.width}x{cfg.data.height}, hard shader, {cfg.ssao.eval_lookup} lookup)")
     if args.out is None:
         return []
+    plain = {k: (v.tolist() if hasattr(v, "tolist") else v) for k, v in values.items()}  # a learned kernel/weights
     doc = {"params": str(args.params), "scene": scene.name, "d": d, "width": cfg.data.width,
-           "height": cfg.data.height, "values": values, "views": rows, "all": pooled}
+           "height": cfg.data.height, "values": plain, "views": rows, "all": pooled}
     path = path_under(Path(args.out), f"{_stem(scene, 'evaluate')}.json")
     return [atomic_write_text(path, json.dumps(doc, indent=2))]
 
@@ -449,17 +475,18 @@ def _demo_comparison(cfg, out: Path, fit_dir: Path) -> list[Path]:
     import torch
 
     from .fit import ViewSet, baseline_params, evaluate_params
+    from .fit.gtao_params import gtao_baseline_params
     from .images import heatmap, hstack, save_png
 
     scene, gb = _scene_and_gbuffer(cfg, views=[0])
     ref, err = _reference(cfg, scene, gb)
     d = cfg.reference.distance * scene.scale
+    wide, band = _guard(cfg, scene, gb)
     views = ViewSet(gbuffer=gb, reference=ref, stderr=err, distance=torch.tensor([d], dtype=ref.dtype),
-                    scenes=(scene.name,), views=(0,))
-    fitted = json.loads(path_under(fit_dir, "params.json").read_text())["fitted"]
-    values = {"radius": fitted["radius_over_d"], "bias": fitted["bias_over_d"], "power": fitted["power"],
-              "strength": fitted["strength"]}
-    m0, ao0 = evaluate_params(baseline_params(), views, cfg)
+                    scenes=(scene.name,), views=(0,), guard_gbuffer=wide, guard_band=band)
+    values = _fitted_values(json.loads(path_under(fit_dir, "params.json").read_text()), cfg)
+    base = gtao_baseline_params() if getattr(cfg.ssao, "method", "ssao") == "gtao" else baseline_params()
+    m0, ao0 = evaluate_params(base, views, cfg)
     m1, ao1 = evaluate_params(values, views, cfg)
     log.info("view 0 at %dx%d: MAE baseline %.4f -> fitted %.4f", gb.width, gb.height, m0["mae"], m1["mae"])
     panel = hstack([ref[0], ao0[0], ao1[0], heatmap((ao1[0] - ref[0]).abs() * gb.mask[0])])

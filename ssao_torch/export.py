@@ -104,6 +104,9 @@ BILATERAL = {"kernel_size": 7, "sigma_space": 2.0, "sigma_depth": 0.05, "sigma_n
 #: ``params.json`` files this exporter reads: the classic SSAO estimator, format version 1 (a file
 #: without these keys is the current run_fit format, i.e. "ssao", version 1)
 PARAMS_ESTIMATOR = "ssao"
+#: ``params.json`` of a GTAO run (``[ssao] method = "gtao"``): exported by
+#: :func:`ssao_torch.gtao_glsl.export_gtao_shader` (:func:`export_run` dispatches on ``"estimator"``)
+GTAO_ESTIMATOR = "gtao"
 PARAMS_FORMAT_VERSIONS = (1,)
 #: version of ``settings.json`` in an export folder
 EXPORT_FORMAT_VERSION = 1
@@ -365,11 +368,18 @@ def _check_params(params) -> dict:
     if not isinstance(params, dict):
         raise ValueError(f"params: expected the params.json object (a dict), got {type(params).__name__}")
     est = params.get("estimator", PARAMS_ESTIMATOR)
-    if est != PARAMS_ESTIMATOR:
-        raise ValueError(f"params: estimator {est!r} is not supported by this exporter (expected {PARAMS_ESTIMATOR!r})")
+    if est not in (PARAMS_ESTIMATOR, GTAO_ESTIMATOR):
+        raise ValueError(f"params: estimator {est!r} is not supported by this exporter (expected {PARAMS_ESTIMATOR!r} "
+                         f"or {GTAO_ESTIMATOR!r})")
     ver = params.get("format_version", 1)
     if isinstance(ver, bool) or ver not in PARAMS_FORMAT_VERSIONS:
         raise ValueError(f"params: format_version {ver!r} is not supported (expected one of {list(PARAMS_FORMAT_VERSIONS)})")
+    if est == GTAO_ESTIMATOR:
+        for k in ("fitted.radius_over_d", "fitted_absolute", "gtao", "distance_over_scale"):
+            _get(params, k)
+        if not isinstance(params["fitted_absolute"], dict) or not params["fitted_absolute"]:
+            raise ValueError("params: fitted_absolute: expected a non-empty object {scene: {d, ...}}")
+        return params
     for k in ("fitted.radius_over_d", "fitted.bias_over_d", "fitted.power", "fitted_absolute", "ssao.samples",
               "ssao.kernel_seed", "ssao.kernel_shape", "ssao.range_check", "ssao.blur"):
         _get(params, k)
@@ -1033,7 +1043,9 @@ def export_shader(settings, out_dir, *, provenance: dict | None = None, overwrit
 
 
 def export_run(run_dir, out_dir, *, distance=None, scene=None, overwrite: bool = False) -> dict[str, Path]:
-    """Export a run folder: :func:`load_params` → :func:`settings_from_params` → :func:`export_shader`.
+    """Export a run folder: :func:`load_params` → :func:`settings_from_params` → :func:`export_shader`;
+    a GTAO run (``"estimator": "gtao"``) → :func:`gtao_settings_from_params` →
+    :func:`ssao_torch.gtao_glsl.export_gtao_shader` (``gtao.frag`` + ``settings.json``).
 
     ``distance`` (world units) or ``scene`` (a run scene, a bundled scene or a scene TOML) picks d;
     default the run's first scene. Bad input raises a one-line ``ValueError`` naming the argument
@@ -1046,15 +1058,91 @@ def export_run(run_dir, out_dir, *, distance=None, scene=None, overwrite: bool =
             raise ValueError(f"out_dir: {str(out_dir)!r} is the run folder or contains it; give a folder of its own")
     _check_out_dir(out_dir, overwrite)
     where = _resolve_distance(params, distance, scene)
+    if params.get("estimator") == GTAO_ESTIMATOR:
+        return _export_gtao_run(params, run_dir, out_dir, where, overwrite)
     s = settings_from_params(params, distance=distance, scene=scene)
     prov = _run_provenance(params, run_dir, where)
     return export_shader(s, out_dir, provenance=prov, overwrite=overwrite)
+
+
+def gtao_settings_from_params(params: dict, *, distance=None, scene=None):
+    """The :class:`~ssao_torch.gtao.GTAOSettings` of a GTAO run's ``params.json`` dict: the fixed
+    fields of its ``"gtao"`` block, the fitted relative values (``fitted``, checked by
+    :func:`~ssao_torch.fit.gtao_params.gtao_values_from_block`) with ``radius = radius_over_d × d``
+    (world units; ``d`` as in :func:`settings_from_params`), ``lookup = "nearest"``, ``tau = 0``
+    (the shipped form)."""
+    from .fit.gtao_params import gtao_values_from_block
+    from .gtao import GTAOSettings
+
+    params = _check_params(params)
+    if params.get("estimator") != GTAO_ESTIMATOR:
+        raise ValueError(f"params: expected a GTAO run's params.json (estimator 'gtao'), got "
+                         f"{params.get('estimator', PARAMS_ESTIMATOR)!r}")
+    d = _resolve_distance(params, distance, scene)["d"]
+    vals = gtao_values_from_block(params["fitted"], name="params: fitted")
+    block = params["gtao"]
+    if not isinstance(block, dict):
+        raise ValueError(f"params: gtao: expected an object, got {type(block).__name__}")
+    try:
+        base = GTAOSettings.from_dict({k: v for k, v in block.items() if k != "estimator"})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"params: gtao: {' '.join(str(e).split())}") from None
+    return base.replace(**{k: (v * d if k == "radius" else v) for k, v in vals.items()}, lookup="nearest", tau=0.0)
+
+
+def _export_gtao_run(params: dict, run_dir, out_dir, where: dict, overwrite: bool) -> dict[str, Path]:
+    from .gtao_glsl import export_gtao_shader
+
+    s = gtao_settings_from_params(params, distance=where["d"])
+    metrics = params.get("metrics", {}).get("fitted", {})
+    prov = {"run_name": params.get("name"), "run_dir": str(Path(run_dir).resolve()), "status": params.get("status"),
+            "scenes": list(params["fitted_absolute"]), "views": params.get("views"),
+            "d": where["d"], "d_source": where["source"], "d_scene": where["scene"],
+            "fitted": params["fitted"], "distance_over_scale": params.get("distance_over_scale"),
+            "fitted_mae": {sp: m.get("mae") for sp, m in metrics.items() if isinstance(m, dict)},
+            "fit_blur": params.get("ssao", {}).get("blur"), "fit_versions": params.get("versions"),
+            "ssao_torch": _package_version()}
+    files = export_gtao_shader(s, out_dir, provenance=prov, overwrite=overwrite)
+    return {k: Path(v) for k, v in files.items()}
+
+
+def _load_gtao_export(export_dir):
+    """``(GTAOSettings, settings.json dict, shader source)`` of a GTAO export folder, or ``None``
+    when ``export_dir`` is not one."""
+    from .gtao_glsl import GTAO_FILES
+
+    p = Path(export_dir)
+    f, src = p / GTAO_FILES["settings"], p / GTAO_FILES["shader"]
+    if not f.is_file() or not src.is_file():
+        return None
+    try:
+        doc = json.loads(f.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"export_dir: {str(f)!r} is not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("estimator") != GTAO_ESTIMATOR or not isinstance(doc.get("settings"), dict):
+        raise ValueError(f"export_dir: {str(f)!r} is not a GTAO export of ssao_torch (estimator 'gtao' + settings)")
+    from .gtao import GTAOSettings
+
+    try:
+        s = GTAOSettings.from_dict(doc["settings"])
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"export_dir: {str(f)!r}: settings: {' '.join(str(e).split())}") from None
+    return s, doc, src.read_text(encoding="utf-8")
 
 
 def export_summary(files: dict) -> str:
     """One line describing what :func:`export_shader` / :func:`export_run` wrote (for the CLI)."""
     paths = list(files.values())
     folder = paths[0].parent if paths else Path(".")
+    if set(files) == {"shader", "settings"}:  # a GTAO export
+        g = _load_gtao_export(folder)
+        if g is not None:
+            s, doc, _ = g
+            prov = doc.get("provenance", {})
+            run = f" from run {prov['run_name']!r}" if prov.get("run_name") else ""
+            return (f"exported GTAO{run} to {folder}: {', '.join(p.name for p in paths)} (quality {s.quality}, "
+                    f"radius = {float(s.radius):.6g}, radius_multiplier = {float(s.radius_multiplier):.6g}, "
+                    f"falloff_range = {float(s.falloff_range):.6g}, final_value_power = {float(s.final_value_power):.6g})")
     s, doc = load_export(folder)
     prov = doc.get("provenance", {})
     run = f" from run {prov['run_name']!r}" if prov.get("run_name") else ""
@@ -1316,5 +1404,61 @@ def verify_scene(export_dir, scene, *, views=None, width: int = 256, height: int
     idx = list(range(len(sc.cameras))) if views is None else list(views)
     cam = sc.camera(width, height, views=idx)
     gb = rasterize(sc.mesh, cam)
+    g = _load_gtao_export(export_dir)
+    if g is not None:  # a GTAO export: gtao.frag against gtao() (tau = 0, nearest), within 1e-3
+        return _verify_gtao(export_dir, g, gb, threshold=threshold, runner=runner, depth_only=depth_only,
+                            names=[f"{sc.name}_view{i}" for i in idx])
     return verify_export(export_dir, gb, depth_only=depth_only, diff_dir=diff_dir, threshold=threshold,
                          runner=runner, names=[f"{sc.name}_view{i}" for i in idx])
+
+
+@dataclass
+class GTAOVerifyReport:
+    """:func:`verify_scene` on a GTAO export: per view :class:`ssao_torch.gtao_glsl.GTAOCheck`
+    (with its name), the same ``passed`` / ``lines()`` / ``summary()`` as :class:`VerifyReport`;
+    the tolerance is absolute (1e-3), the outputs are GTAO's working term (1 = unoccluded)."""
+
+    export_dir: str
+    threshold: float
+    renderer: str
+    names: list = field(default_factory=list)
+    checks: list = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.within >= self.threshold and c.background_ok for c in self.checks)
+
+    @property
+    def min_within(self) -> float:
+        return min((c.within for c in self.checks), default=1.0)
+
+    def lines(self) -> list[str]:
+        return [f"{n}: {c.within * 100:.3f} % of {c.covered} covered pixels within {c.tolerance:g}, "
+                f"{c.exact * 100:.3f} % exact, max |diff| {c.max_abs:.3g}, background "
+                f"{'ok' if c.background_ok else 'NOT 1'}" for n, c in zip(self.names, self.checks)]
+
+    def summary(self) -> str:
+        tol = self.checks[0].tolerance if self.checks else 1e-3
+        worst = min(range(len(self.checks)), key=lambda i: self.checks[i].within, default=None)
+        return (f"verify {'PASSED' if self.passed else 'FAILED'} (GTAO): {len(self.checks)} view(s), worst "
+                f"{self.min_within * 100:.3f} % within {tol:g} ({'-' if worst is None else self.names[worst]}; "
+                f"threshold {self.threshold * 100:.1f} %), on {self.renderer}")
+
+
+def _verify_gtao(export_dir, g, gbuffer, *, threshold: float, runner, depth_only: bool, names) -> GTAOVerifyReport:
+    from .gl import GLRunner
+    from .gtao_glsl import verify_gtao_glsl
+
+    if depth_only:
+        raise ValueError("depth_only: a GTAO export reads the depth only already (gDepth + gNormal); "
+                         "there is no SSAO_DEPTH_ONLY variant")
+    s, _, src = g
+    own = runner is None
+    runner = GLRunner() if own else runner
+    try:
+        checks, _ = verify_gtao_glsl(gbuffer, s, runner=runner, threshold=threshold, source=src)
+        renderer = runner.renderer
+    finally:
+        if own:
+            runner.release()
+    return GTAOVerifyReport(str(export_dir), threshold, renderer, list(names), list(checks))

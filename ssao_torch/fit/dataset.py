@@ -36,6 +36,7 @@ from .._io import atomic_write
 from ..camera import Camera
 from .config import ExperimentConfig
 from ..gbuffer import GBuffer, mesh_fingerprint
+from ..guard import GuardBand
 from ..scenes import load_scene
 
 __all__ = ["ViewSet", "Dataset", "build_dataset", "gbuffer_cached", "resolve_views", "ViewRef", "ViewPlan",
@@ -58,6 +59,12 @@ class ViewSet:
         distance: ``(B,)`` reference max distance ``d`` of each view, world units.
         scenes: per view, the scene name.
         views: per view, the index into its scene file's cameras.
+        guard_gbuffer: with ``[data] guard_band``: the B views rendered with the guard band
+            (:func:`ssao_torch.guard.guard_band`: ``H' × W'``, the inner pixel grid kept), which
+            the estimator runs on before :func:`ssao_torch.guard.crop` (:func:`ssao_torch.fit.model.render`);
+            ``None``: no guard band. References, masks and the blur stay on the inner view.
+        guard_band: where the inner view sits in ``guard_gbuffer`` (:class:`~ssao_torch.guard.GuardBand`,
+            the same for every view: one resolution); ``None`` with ``guard_gbuffer``.
     """
 
     gbuffer: GBuffer
@@ -66,6 +73,13 @@ class ViewSet:
     distance: torch.Tensor
     scenes: tuple[str, ...]
     views: tuple[int, ...]
+    guard_gbuffer: GBuffer | None = None
+    guard_band: GuardBand | None = None
+
+    def __post_init__(self):
+        if (self.guard_gbuffer is None) != (self.guard_band is None):
+            raise ValueError("guard_gbuffer, guard_band: expected both or neither, got "
+                             f"{type(self.guard_gbuffer).__name__}, {type(self.guard_band).__name__}")
 
     @property
     def batch_size(self) -> int:
@@ -83,8 +97,9 @@ class ViewSet:
     def to(self, device=None, dtype=None) -> "ViewSet":
         """A copy on ``device`` with float tensors (G-buffer and camera included) cast to ``dtype``."""
         f = lambda t: t.to(device=device, dtype=dtype)
+        wide = None if self.guard_gbuffer is None else self.guard_gbuffer.to(device, dtype)
         return ViewSet(self.gbuffer.to(device, dtype), f(self.reference), f(self.stderr), f(self.distance),
-                       self.scenes, self.views)
+                       self.scenes, self.views, wide, self.guard_band)
 
     def select(self, scene: str) -> "ViewSet":
         """The views of one scene."""
@@ -97,9 +112,14 @@ class ViewSet:
     def cat(sets: "list[ViewSet]") -> "ViewSet":
         if not sets:
             raise ValueError("sets: expected a non-empty list of ViewSets")
+        bands = {s.guard_band for s in sets}
+        if len(bands) != 1:
+            raise ValueError(f"sets: expected the same guard band in every ViewSet (or none), got {bands}")
+        band = sets[0].guard_band
+        wide = None if band is None else GBuffer.cat([s.guard_gbuffer for s in sets])
         return ViewSet(GBuffer.cat([s.gbuffer for s in sets]), torch.cat([s.reference for s in sets]),
                        torch.cat([s.stderr for s in sets]), torch.cat([s.distance for s in sets]),
-                       sum((s.scenes for s in sets), ()), sum((s.views for s in sets), ()))
+                       sum((s.scenes for s in sets), ()), sum((s.views for s in sets), ()), wide, band)
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,6 +316,18 @@ def _trace_threads() -> int | None:
     return max(1, cores // max(1, int(local)))
 
 
+def _guard_gbuffer(mesh, cam: Camera, cfg: ExperimentConfig, gdir) -> tuple[GBuffer | None, GuardBand | None]:
+    """With ``[data] guard_band`` set (non-zero): the G-buffer of :func:`ssao_torch.guard.guard_band`'s
+    wide camera (through the G-buffer cache, keyed by the wide camera) and the band; else ``(None, None)``."""
+    margin = getattr(cfg.data, "guard_band", 0)
+    if not margin:
+        return None, None
+    from ..guard import guard_band
+
+    wide_cam, band = guard_band(cam, margin)
+    return gbuffer_cached(mesh, wide_cam, gdir), band
+
+
 def _one_view(scene, ref: ViewRef, cfg: ExperimentConfig, device, tracer_box: list, *, record: bool = False):
     """G-buffer and reference of one view (each through its cache), as a 1-view :class:`ViewSet`
     (and its :class:`ViewRecord` when ``record``). One view per cache entry: the reference of a
@@ -323,8 +355,10 @@ def _one_view(scene, ref: ViewRef, cfg: ExperimentConfig, device, tracer_box: li
             tracer_box.append(make_tracer(scene.mesh))
         ref_ao, err = cached_reference_ao(scene.mesh, g, d, cache_dir=cache, return_stderr=True, tracer=tracer_box[0],
                                           num_threads=_trace_threads(), **kw)
+    wide, band = _guard_gbuffer(scene.mesh, cam, cfg, gdir)
     vs = ViewSet(g, ref_ao.to(g.position.dtype), err.to(g.position.dtype),
-                 torch.full((1,), d, dtype=g.position.dtype, device=g.position.device), (ref.scene,), (ref.view,))
+                 torch.full((1,), d, dtype=g.position.dtype, device=g.position.device), (ref.scene,), (ref.view,),
+                 wide, band)
     if not record:
         return vs, None
     gkey = _gbuffer_key(scene.mesh, cam)
@@ -414,8 +448,17 @@ class StreamedViews:
             log.warning("view %s: cache entry missing or invalid; rebuilding it", rec.ref.id)
             vs, _ = build_views([rec.ref], self.cfg, device=self.device, scenes=self._scenes)
         else:
+            mesh = None
+            if getattr(self.cfg.data, "guard_band", 0):
+                sref = rec.ref.scene_ref
+                if sref not in self._scenes:
+                    self._scenes[sref] = load_scene(sref, device=self.device)
+                mesh = self._scenes[sref].mesh
+            gdir = Path(self.cfg.reference.cache_dir) / "gbuffers"
+            wide, band = (None, None) if mesh is None else _guard_gbuffer(mesh, rec.camera, self.cfg, gdir)
             vs = ViewSet(g, hit[0], hit[1], torch.full((1,), rec.distance, dtype=g.position.dtype,
-                                                      device=g.position.device), (rec.ref.scene,), (rec.ref.view,))
+                                                      device=g.position.device), (rec.ref.scene,), (rec.ref.view,),
+                         wide, band)
         return vs if dtype is None else vs.to(dtype=dtype)
 
     def batches(self, dtype=None):
@@ -437,7 +480,7 @@ class StreamedViews:
                     for k, v in gf.items() if isinstance(v, torch.Tensor) and k != "albedo"}
             ref = torch.empty((n, *first.reference.shape[1:]), dtype=first.reference.dtype, device=first.reference.device)
             err, dist = torch.empty_like(ref), torch.empty((n,), dtype=first.distance.dtype, device=first.distance.device)
-            cams, fps, scenes, views = [], [], [], []
+            cams, fps, scenes, views, wides = [], [], [], [], []
             for j, rec in enumerate(recs):
                 vs = first if j == 0 else self._load(rec, dtype)
                 first = None
@@ -451,18 +494,28 @@ class StreamedViews:
                 fps.append(g.mesh_fingerprint)
                 scenes += vs.scenes
                 views += vs.views
+                band = vs.guard_band
+                if vs.guard_gbuffer is not None:  # the guard band's wide G-buffers (a second, wider copy)
+                    wides.append(_drop_albedo_g(vs.guard_gbuffer))
                 del vs, g
             fp = fps[0] if all(f == fps[0] for f in fps) else None
             gb = GBuffer(**{**{k: None for k in gf}, **bufs, "camera": Camera.cat(cams), "mesh_fingerprint": fp})
-            yield ViewSet(gb, ref, err, dist, tuple(scenes), tuple(views))
+            wide = GBuffer.cat(wides) if wides else None
+            yield ViewSet(gb, ref, err, dist, tuple(scenes), tuple(views), wide, band if wides else None)
+
+
+def _drop_albedo_g(g: GBuffer) -> GBuffer:
+    if g.albedo is None:
+        return g
+    return GBuffer(**{**{fl.name: getattr(g, fl.name) for fl in fields(g)}, "albedo": None})
 
 
 def _drop_albedo(vs: ViewSet) -> ViewSet:
-    g = vs.gbuffer
-    if g.albedo is None:
+    if vs.gbuffer.albedo is None and (vs.guard_gbuffer is None or vs.guard_gbuffer.albedo is None):
         return vs
-    g = GBuffer(**{**{fl.name: getattr(g, fl.name) for fl in fields(g)}, "albedo": None})
-    return ViewSet(g, vs.reference, vs.stderr, vs.distance, vs.scenes, vs.views)
+    wide = None if vs.guard_gbuffer is None else _drop_albedo_g(vs.guard_gbuffer)
+    return ViewSet(_drop_albedo_g(vs.gbuffer), vs.reference, vs.stderr, vs.distance, vs.scenes, vs.views, wide,
+                   vs.guard_band)
 
 
 class InMemoryViews:
@@ -506,8 +559,9 @@ class InMemoryViews:
 
 
 def _slice(vs: ViewSet, lo: int, hi: int) -> ViewSet:
+    wide = None if vs.guard_gbuffer is None else vs.guard_gbuffer[lo:hi]
     return ViewSet(vs.gbuffer[lo:hi], vs.reference[lo:hi], vs.stderr[lo:hi], vs.distance[lo:hi], vs.scenes[lo:hi],
-                   vs.views[lo:hi])
+                   vs.views[lo:hi], wide, vs.guard_band)
 
 
 def build_dataset(cfg: ExperimentConfig, *, device=None) -> Dataset:
@@ -531,5 +585,6 @@ def build_dataset(cfg: ExperimentConfig, *, device=None) -> Dataset:
 
 def _subset(vs: ViewSet, idx: list[int]) -> ViewSet:
     t = torch.tensor(idx, device=vs.reference.device)
+    wide = None if vs.guard_gbuffer is None else vs.guard_gbuffer[t]
     return ViewSet(vs.gbuffer[t], vs.reference[t], vs.stderr[t], vs.distance[t],
-                   tuple(vs.scenes[i] for i in idx), tuple(vs.views[i] for i in idx))
+                   tuple(vs.scenes[i] for i in idx), tuple(vs.views[i] for i in idx), wide, vs.guard_band)

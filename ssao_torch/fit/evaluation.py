@@ -10,6 +10,7 @@ from .config import ExperimentConfig
 from .dataset import ViewSet
 from .metrics import evaluate, image_loss
 from .model import objective, render
+from .gtao_params import GTAO_PARAMS, space_from_config
 from .params import ParamSpace, as_value_tensors
 
 __all__ = ["evaluate_params", "hard_loss_trace", "time_to_within"]
@@ -21,8 +22,10 @@ def evaluate_params(values: dict[str, float], views: ViewSet, cfg: ExperimentCon
     """Hard (tau = 0) metrics with the shipped lookup ``cfg.ssao.eval_lookup``.
 
     Args:
-        values: relative parameter values ``{radius, bias, power, strength}`` (floats).
-        views: the views to evaluate.
+        values: relative parameter values ``{radius, bias, power, strength}`` (floats; a learned
+            ``kernel`` ``(S, 3)`` / ``weights`` ``(S,)`` passed through); with ``[ssao] method =
+            "gtao"`` the six GTAO settings (:data:`ssao_torch.gtao.PARAM_NAMES`, radius ÷ d).
+        views: the views to evaluate (a guard band, ``views.guard_gbuffer``, is used when set).
         cfg: the experiment.
 
     Returns:
@@ -31,7 +34,15 @@ def evaluate_params(values: dict[str, float], views: ViewSet, cfg: ExperimentCon
         ``ao`` the ``(B, 1, H, W)`` rendered AO.
     """
     dt = views.reference.dtype
-    vals = as_value_tensors(values, dtype=dt, device=views.reference.device)  # + a learned kernel/weights
+    dev = views.reference.device
+    if getattr(cfg.ssao, "method", "ssao") == "gtao":
+        missing = [k for k in GTAO_PARAMS if k not in values]
+        if missing:
+            raise ValueError(f"values: expected the GTAO settings {list(GTAO_PARAMS)} ([ssao] method = 'gtao'), "
+                             f"missing {missing}")
+        vals = {k: torch.as_tensor(float(values[k]), dtype=dt, device=dev) for k in GTAO_PARAMS}
+    else:
+        vals = as_value_tensors(values, dtype=dt, device=dev)  # + a learned kernel/weights
     ao = render(vals, views, cfg, tau=0.0, lookup=cfg.ssao.eval_lookup, fixed=fixed)
     ref, m = views.reference.to(ao.dtype), views.mask
     out = evaluate(ao, ref, m)
@@ -58,7 +69,7 @@ def hard_loss_trace(outcome, views: ViewSet, cfg: ExperimentConfig, *, max_point
     Returns:
         One dict per evaluated iterate: ``eval``, ``time_s``, ``hard_loss``, ``theta``.
     """
-    space = space or ParamSpace.from_config(cfg)
+    space = space or space_from_config(cfg)
     hist = outcome.history
     if not hist:
         return []

@@ -22,7 +22,13 @@ own views. With ``batch_views > 0`` a rank never holds more than one batch of vi
 ``params.json`` records ``"estimator": "ssao"``, ``"format_version"`` (:data:`PARAMS_FORMAT_VERSION`)
 and ``"settings"``: the first scene's fitted :class:`~ssao_torch.settings.SSAOSettings` in world
 units (:meth:`~ssao_torch.settings.SSAOSettings.to_dict` without the kernel/noise tensors), next
-to the relative values, the per-scene absolute values and the fixed ``"ssao"`` table.
+to the relative values (:func:`~ssao_torch.fit.params.param_block`: a learned ``kernel``/``weights``
+included), the per-scene absolute values and the fixed ``"ssao"`` table (``kernel_pattern``,
+``guard_band`` included). A GTAO run (``[ssao] method = "gtao"``) records ``"estimator": "gtao"``,
+its blocks from :func:`~ssao_torch.fit.gtao_params.gtao_param_block` (``radius_over_d`` and the
+other five XeGTAO settings), ``fitted_absolute`` with ``radius = radius_over_d × d`` (the rest as
+is) and ``"gtao"`` (= ``"settings"``): the first scene's :class:`~ssao_torch.gtao.GTAOSettings`
+(:meth:`~ssao_torch.gtao.GTAOSettings.to_dict`, radius in world units).
 """
 from __future__ import annotations
 
@@ -42,7 +48,8 @@ from .dataset import Dataset, InMemoryViews, StreamedViews, ViewSet, build_datas
 from .distributed import SINGLE, DistContext, DistributedSetupError, ShardedObjective, preflight, shard
 from .evaluation import evaluate_params, hard_loss_trace
 from .optimizers import BridgeCache, FitOutcome, fit
-from .params import ParamSpace, baseline_params
+from .gtao_params import GTAO_PARAMS, GTAOParamSpace, gtao_baseline_params, gtao_param_block, space_from_config, settings_from_values
+from .params import ParamSpace, baseline_params, param_block
 
 __all__ = ["FitResult", "RunFolderError", "RUN_FILES", "PARAMS_FORMAT_VERSION", "run_fit"]
 
@@ -100,17 +107,31 @@ def _plain(v):
     return v
 
 
-def _param_block(values: dict, space: ParamSpace | None = None) -> dict:
-    out = {"radius_over_d": values["radius"], "bias_over_d": values["bias"], "power": values["power"],
-           "strength": values["strength"]}
-    # values beyond the four scalars (tensor-valued ones included) are kept under their own names
-    out.update({k: _plain(v) for k, v in values.items() if k not in ("radius", "bias", "power", "strength")})
-    if space is not None:
-        out["fitted_parameters"] = list(space.fitted)
-    return out
+def _is_gtao(cfg) -> bool:
+    return getattr(cfg.ssao, "method", "ssao") == "gtao"
+
+
+def _baseline(cfg) -> dict:
+    """The baseline's relative values of ``cfg``'s estimator."""
+    return gtao_baseline_params() if _is_gtao(cfg) else baseline_params()
+
+
+def _param_block(values: dict, space=None) -> dict:
+    """``params.json``'s block of relative values: :func:`~ssao_torch.fit.gtao_params.gtao_param_block`
+    for GTAO values (a :class:`GTAOParamSpace` or the six GTAO names), else
+    :func:`~ssao_torch.fit.params.param_block` (a learned kernel/weights included when present)."""
+    if isinstance(space, GTAOParamSpace) or (space is None and "falloff_range" in values):
+        return gtao_param_block(values, space)
+    return param_block(values, space)
 
 
 def _absolute(values: dict, distances: dict) -> dict:
+    """Per scene: ``d`` and the world-unit settings (radius, and for SSAO bias, × d; the rest as is;
+    a learned kernel/weights are not repeated here)."""
+    if "falloff_range" in values:  # GTAO
+        return {sc: {"d": d, **{k: (float(values[k]) * d if k == "radius" else float(values[k]))
+                                for k in GTAO_PARAMS}}
+                for sc, d in distances.items()}
     return {sc: {"d": d, "radius": values["radius"] * d, "bias": values["bias"] * d, "power": values["power"],
                  "strength": values["strength"]} for sc, d in distances.items()}
 
@@ -123,7 +144,7 @@ class RunFolderError(ValueError):
 
 #: Files a run writes into its folder (``views/`` holds the PNG panels); ``overwrite=True``
 #: removes exactly these (and the temporaries of an interrupted write), nothing else.
-RUN_FILES = ("params.json", "report.md", "loss_curve.png", "checkpoint.pt", "fit.log")
+RUN_FILES = ("params.json", "report.md", "loss_curve.png", "kernel.png", "checkpoint.pt", "fit.log")
 _RUN_MARKERS = ("params.json", "checkpoint.pt", "fit.log")
 
 
@@ -255,11 +276,11 @@ def run_fit(config, out_dir, *, resume: bool = False, overwrite: bool = False, p
         names = {sp: _panel_names(sp, vs) for sp, vs in splits} if panels else {}  # before any work
         log.info("data set: %d train views, %d test views (%.1f s)", data.train.batch_size,
                  0 if data.test is None else data.test.batch_size, t_data)
-        space = ParamSpace.from_config(cfg)
+        space = space_from_config(cfg)
         outcome = fit(cfg, data.train, checkpoint=path_under(out, "checkpoint.pt"), resume=resume, progress=progress,
                       callback=callback, bridges=bridges)
         status = outcome.status
-        base = baseline_params()
+        base = _baseline(cfg)
         metrics = {"baseline": {}, "fitted": {}}
         imgs = {}
         for split, vs in splits:
@@ -293,16 +314,24 @@ def run_fit(config, out_dir, *, resume: bool = False, overwrite: bool = False, p
 
 
 def _write_run(cfg, out: Path, outcome: FitOutcome, status: str, metrics: dict, trace: list, images: list,
-               distances: dict, ids: dict, dist_info: dict, noise: float, t_data: float, space: ParamSpace) -> FitResult:
+               distances: dict, ids: dict, dist_info: dict, noise: float, t_data: float, space) -> FitResult:
     """``params.json``, the loss curve and ``report.md`` (rank 0)."""
-    base = baseline_params()
+    gtao = _is_gtao(cfg)
+    base = _baseline(cfg)
     first = next(iter(distances))
-    fitted_settings = ParamSpace.settings(outcome.values, torch.tensor([float(distances[first])],
-                                                                       dtype=torch.float64), cfg.ssao.settings)
-    settings = fitted_settings.to_dict(include_tensors=False)
-    settings.update({k: settings[k][0] for k in ("radius", "bias")})  # one scene: floats, not lists
+    d1 = torch.tensor([float(distances[first])], dtype=torch.float64)
+    if gtao:
+        fitted_settings = settings_from_values(outcome.values, d1, cfg.gtao.settings)
+        settings = fitted_settings.to_dict()
+    else:
+        fitted_settings = settings_from_values(outcome.values, d1, cfg.ssao.settings)
+        settings = fitted_settings.to_dict(include_tensors=False)
+    settings = _plain(settings)
+    for k in ("radius", "bias"):  # one scene: floats, not lists
+        if isinstance(settings.get(k), list) and len(settings[k]) == 1:
+            settings[k] = settings[k][0]
     info = {
-        "estimator": "ssao",
+        "estimator": "gtao" if gtao else "ssao",
         "format_version": PARAMS_FORMAT_VERSION,
         "name": cfg.name,
         "status": status,
@@ -313,9 +342,10 @@ def _write_run(cfg, out: Path, outcome: FitOutcome, status: str, metrics: dict, 
         "baseline_absolute": _absolute(base, distances),
         "distance_over_scale": cfg.reference.distance,
         "ssao": {"samples": cfg.ssao.samples, "kernel_seed": cfg.ssao.kernel_seed,
-                 "kernel_shape": cfg.ssao.kernel_shape, "range_check": cfg.ssao.range_check,
+                 "kernel_shape": cfg.ssao.kernel_shape, "kernel_pattern": cfg.ssao.kernel_pattern,
+                 "range_check": cfg.ssao.range_check, "method": "gtao" if gtao else "ssao",
                  "blur": cfg.ssao.blur, "eval_lookup": cfg.ssao.eval_lookup, "eval_tau": 0.0,
-                 "fit_lookup": cfg.fit.lookup},
+                 "fit_lookup": cfg.fit.lookup, "guard_band": getattr(cfg.data, "guard_band", 0)},
         "fit": {"loss": cfg.fit.loss, "tau_start": cfg.fit.tau_start, "tau_end": cfg.fit.tau_end,
                 "tau_schedule": cfg.fit.tau_schedule},
         "metrics": metrics,
@@ -329,6 +359,7 @@ def _write_run(cfg, out: Path, outcome: FitOutcome, status: str, metrics: dict, 
         "views": ids,
         "distributed": dist_info,
         "settings": settings,
+        **({"gtao": settings} if gtao else {}),
         "settings_scene": first,
         "config": cfg.to_dict(),
         "config_source": cfg.source,
@@ -339,12 +370,58 @@ def _write_run(cfg, out: Path, outcome: FitOutcome, status: str, metrics: dict, 
 
     plot_loss_curve(outcome.history, path_under(out, "loss_curve.png"), hard_trace=trace,
                     title=f"{cfg.name}: {outcome.optimizer}, loss {cfg.fit.loss}")
-    report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
+    if gtao:  # report.write_markdown reads the SSAO blocks (radius/bias/power/strength)
+        report_path = _gtao_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
+    else:
+        report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
     ft, bt = metrics["fitted"].get("test") or metrics["fitted"]["train"], \
         metrics["baseline"].get("test") or metrics["baseline"]["train"]
     log.info("%s: MAE baseline %.4f -> fitted %.4f (%s views); report %s", cfg.name, bt["mae"], ft["mae"],
              "test" if "test" in metrics["fitted"] else "train", report_path)
     return FitResult(status, outcome.values, metrics, outcome, info, out, params_path, report_path)
+
+
+def _gtao_markdown(info: dict, path: Path, *, images: list, loss_plot: str | None) -> Path:
+    """``report.md`` of a GTAO run: the settings (relative and absolute), MAE/RMSE per split and scene,
+    the loss curve and the view panels (the same sections as :func:`ssao_torch.fit.report.write_markdown`)."""
+    def f(x, nd=4):
+        return "—" if x is None else f"{x:.{nd}f}"
+
+    m, fitted, base, g = info["metrics"], info["fitted"], info["baseline"], info["gtao"]
+    names = [k for k in GTAO_PARAMS]
+    keys = ["radius_over_d" if k == "radius" else k for k in names]
+    lines = [f"# GTAO fit: {info['name']}", "",
+             f"Status: **{info['status']}** · optimiser **{info['optimizer']['name']}** · "
+             f"{info['optimizer']['n_evals']} GTAO evaluations · {info['optimizer']['wall_time_s']:.1f} s", "",
+             f"Estimator: XeGTAO's main pass, quality {g.get('quality')} (slices × steps "
+             f"{g.get('slice_count') or '-'} × {g.get('steps_per_slice') or '-'}), noise {g.get('noise')}; blur "
+             f"{info['ssao']['blur']}, guard band {info['ssao'].get('guard_band', 0)}; fitted with tau "
+             f"{info['fit']['tau_start']} → {info['fit']['tau_end']} and {info['ssao']['fit_lookup']} lookup; "
+             f"**metrics below are the hard algorithm (tau = 0) with {info['ssao']['eval_lookup']} lookup**.", "",
+             "## Parameters (radius as a multiple of the reference distance d)", "",
+             "| | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys),
+             "| baseline | " + " | ".join(f"{base[k]:.3f}" for k in keys) + " |",
+             "| fitted | " + " | ".join(f"{fitted[k]:.3f}" for k in keys) + " |",
+             "", "| scene | d | radius |", "|---|---:|---:|"]
+    for sc, v in info["fitted_absolute"].items():
+        lines.append(f"| {sc} | {v['d']:.4g} | {v['radius']:.4g} |")
+    lines += ["", "## Error (MAE / RMSE over covered pixels)", "",
+              "| split | scene | baseline MAE | fitted MAE | baseline RMSE | fitted RMSE |", "|---|---|---:|---:|---:|---:|"]
+    for split in ("train", "test"):
+        b, ft = m["baseline"].get(split), m["fitted"].get(split)
+        if not b:
+            continue
+        lines.append(f"| {split} | all | {f(b['mae'])} | {f(ft['mae'])} | {f(b['rmse'])} | {f(ft['rmse'])} |")
+        for sc in b.get("per_scene", {}):
+            bs, fs = b["per_scene"][sc], ft["per_scene"][sc]
+            lines.append(f"| {split} | {sc} | {f(bs['mae'])} | {f(fs['mae'])} | {f(bs['rmse'])} | {f(fs['rmse'])} |")
+    if loss_plot:
+        lines += ["", "## Loss curve", "", f"![loss curve]({loss_plot})"]
+    if images:
+        lines += ["", "## Views", "", "Each image: reference | GTAO baseline | GTAO fitted | |fitted − reference| "
+                  "(heatmap, full scale = 0.5)", ""]
+        lines += [f"![{Path(p).stem}]({p})" for p in images]
+    return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------------------ sharded / streamed runs
@@ -489,7 +566,7 @@ def _run_sharded(cfg, out: Path, ctx: DistContext, *, resume, overwrite, progres
         t0 = time.perf_counter()
         batch = cfg.data.batch_views
         dt = dtype or torch.float32
-        space = ParamSpace.from_config(cfg)
+        space = space_from_config(cfg)
         if dataset is not None:  # one process, batch_views > 0 over a prebuilt data set: slices in memory
             tr = InMemoryViews(dataset.train if dtype is None else dataset.train.to(dtype=dtype), batch)
             te = None if dataset.test is None else InMemoryViews(
@@ -548,7 +625,7 @@ def _run_sharded(cfg, out: Path, ctx: DistContext, *, resume, overwrite, progres
         t_data = time.perf_counter() - t0
         if main:
             log.info("data set: %d train views, %d test views (%.1f s)", len(ids["train"]), len(ids["test"]), t_data)
-        base = baseline_params()
+        base = _baseline(cfg)
         panel_paths: list = []
         views_dir = path_under(out, "views") if (panels and main) else None
 
