@@ -181,14 +181,15 @@ def _check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
     return True
 
 
-def _generated_kernel(samples: int, seed: int, shape: str, dtype, device, validate: bool) -> torch.Tensor:
+def _generated_kernel(samples: int, seed: int, shape: str, dtype, device, validate: bool,
+                      pattern: str = "random") -> torch.Tensor:
     """:func:`~ssao_torch.kernel.make_kernel`; under ``torch.compile`` with ``validate=False``
     generated while tracing and kept as a constant of the graph (a ``torch.Generator`` cannot be
     traced). With ``validate=True`` the value checks break the graph anyway, and a graph constant
     live across that break trips a dynamo bug (torch 2.13: "not in co_names"), so it is not used."""
     if _compiling() and not validate:
-        return _constant_kernel(samples, seed, shape, dtype, str(device))
-    return make_kernel(samples, seed, shape, dtype=dtype, device=device)
+        return _constant_kernel(samples, seed, shape, dtype, str(device), pattern)
+    return make_kernel(samples, seed, shape, dtype=dtype, device=device, pattern=pattern)
 
 
 def _generated_noise(seed: int, dtype, device, validate: bool) -> torch.Tensor:
@@ -199,8 +200,8 @@ def _generated_noise(seed: int, dtype, device, validate: bool) -> torch.Tensor:
 
 
 @torch._dynamo.assume_constant_result
-def _constant_kernel(samples, seed, shape, dtype, device):
-    return make_kernel(samples, seed, shape, dtype=dtype, device=torch.device(device))
+def _constant_kernel(samples, seed, shape, dtype, device, pattern):
+    return make_kernel(samples, seed, shape, dtype=dtype, device=torch.device(device), pattern=pattern)
 
 
 @torch._dynamo.assume_constant_result
@@ -295,12 +296,13 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
     if isinstance(s.strength, torch.Tensor) or s.strength != 1.0:
         strength = as_batch_param(s.strength, "strength", B, like=position)
     if s.kernel is None:
-        kernel = _generated_kernel(s.samples, s.kernel_seed, s.kernel_shape, position.dtype, position.device, validate)
+        kernel = _generated_kernel(s.samples, s.kernel_seed, s.kernel_shape, position.dtype, position.device, validate,
+                                   s.kernel_pattern)
     else:
         if s.kernel.device != position.device:
             raise ValueError(f"kernel: expected device {position.device} (as position), got {s.kernel.device}")
         kernel = s.kernel.to(position.dtype)
-    weights = _check_weights(getattr(s, "weights", None), kernel.shape[0], position)
+    weights = _check_weights(s.weights, kernel.shape[0], position)
     if s.noise is None:
         noise = _generated_noise(s.kernel_seed, position.dtype, position.device, validate)
     else:
@@ -965,7 +967,7 @@ class SSAO(nn.Module):
             nz = s.noise
         self.register_buffer("kernel", kern.detach().clone())
         self.register_buffer("noise", nz.detach().clone())
-        wts = getattr(s, "weights", None)
+        wts = s.weights
         if wts is not None:
             _check_weights(wts, kern.shape[0], wts)
             _check_weight_values(wts)

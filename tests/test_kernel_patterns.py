@@ -148,8 +148,6 @@ def test_settings_weights_follow_the_kernel():
     torch.testing.assert_close(SSAOSettings.from_dict(d).weights, w)
 
 
-@pytest.mark.xfail(strict=True, reason="ssao._generated_kernel does not pass SSAOSettings.kernel_pattern to "
-                   "make_kernel yet (ssao.py, helper H1 / integrator); remove this marker with that change")
 def test_ssao_uses_the_settings_kernel_pattern():
     from helpers import planes_gbuffer, view_camera
     from ssao_torch.ssao import ssao
