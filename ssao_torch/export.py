@@ -375,10 +375,14 @@ def _check_params(params) -> dict:
     if isinstance(ver, bool) or ver not in PARAMS_FORMAT_VERSIONS:
         raise ValueError(f"params: format_version {ver!r} is not supported (expected one of {list(PARAMS_FORMAT_VERSIONS)})")
     if est == GTAO_ESTIMATOR:
-        for k in ("fitted.radius_over_d", "fitted_absolute", "gtao", "distance_over_scale"):
-            _get(params, k)
-        if not isinstance(params["fitted_absolute"], dict) or not params["fitted_absolute"]:
-            raise ValueError("params: fitted_absolute: expected a non-empty object {scene: {d, ...}}")
+        try:
+            for k in ("fitted.radius_over_d", "fitted_absolute", "gtao", "distance_over_scale"):
+                _get(params, k)
+            if not isinstance(params["fitted_absolute"], dict) or not params["fitted_absolute"]:
+                raise ValueError("params: fitted_absolute: expected a non-empty object {scene: {d, ...}}")
+        except ValueError as e:
+            raise ValueError(f"params: estimator 'gtao' (a GTAO run's params.json): {str(e).removeprefix('params: ')}") \
+                from None
         return params
     for k in ("fitted.radius_over_d", "fitted.bias_over_d", "fitted.power", "fitted_absolute", "ssao.samples",
               "ssao.kernel_seed", "ssao.kernel_shape", "ssao.range_check", "ssao.blur"):

@@ -670,3 +670,82 @@ def test_param_block_keeps_extra_and_tensor_values():
     assert b["radius_over_d"] == 1.5 and b["power"] == 2.0
     assert b["kernel"] == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]
     assert json.loads(json.dumps(b)) == b
+
+
+# ------------------------------------------------------------------------------ wiring: GTAO, guard band
+def _gtao_cfg(tmp_cache, **fit):
+    return config_from_dict({
+        "name": "tg",
+        "data": {"width": 32, "height": 24, "scenes": [{"scene": "cornell_box", "train_views": [0, 1], "test_views": [3]}]},
+        "reference": {"distance": 0.1, "spp": 16, "cache_dir": str(tmp_cache)},
+        "ssao": {"method": "gtao", "blur": "none"},
+        "gtao": {"quality": "low"},
+        "fit": {"params": ["radius", "falloff_range"], "lookup": "nearest", **fit},
+    })
+
+
+def test_gtao_init_grid_and_param_block(cache, data):
+    """fit.init_grid over GTAO_INIT_GRID (plus the start value) for a GTAO config; the run's params
+    block, absolute values and evaluate_params take the six GTAO settings."""
+    from ssao_torch.fit.gtao_params import GTAO_INIT_GRID, gtao_baseline_params
+    from ssao_torch.fit.run import _absolute, _param_block
+
+    cfg = _gtao_cfg(cache, optimizer="adam", steps=1, init_grid=True)
+    out = F.fit(cfg, data.train, progress=False)
+    grid = [h for h in out.history if h["kind"] == "grid"]
+    start = gtao_baseline_params()
+    assert len(grid) == math.prod(len(set(GTAO_INIT_GRID[k]) | {start[k]}) for k in ("radius", "falloff_range"))
+    assert set(out.values) == set(start) and out.values["radius_multiplier"] == pytest.approx(1.457)
+    b = _param_block(out.values)
+    assert b["estimator"] == "gtao" and b["radius_over_d"] == pytest.approx(out.values["radius"])
+    ab = _absolute(out.values, {"cornell_box": 0.2})["cornell_box"]
+    assert ab["radius"] == pytest.approx(0.2 * out.values["radius"]) and ab["falloff_range"] == out.values["falloff_range"]
+    m_fit, _ = F.evaluate_params(out.values, data.train, cfg)
+    m_base, _ = F.evaluate_params(start, data.train, cfg)
+    assert m_fit["loss"] <= m_base["loss"] + 1e-9  # selection by the hard training loss
+    with pytest.raises(ValueError, match="GTAO settings"):
+        F.evaluate_params(F.baseline_params(), data.train, cfg)
+
+
+def test_jac_mode_is_double_vjp_for_every_lookup(cache):
+    for lookup in ("nearest", "bilinear"):
+        for blur in ("none", "box4x4", "bilateral"):
+            cfg = _cfg(cache, lookup=lookup).replace(ssao={"blur": blur})
+            assert O.jac_mode(cfg) == "double_vjp"
+
+
+def test_guard_band_views_carried_and_streamed_equal_in_memory(tmp_path, cache):
+    """[data] guard_band: every view carries its wide G-buffer (H + 2m) × (W + 2m) and the band,
+    through select / cat / to / slices; the streamed batches equal the in-memory views; the
+    estimate differs from the no-guard one on the same inner pixels."""
+    from ssao_torch.fit.dataset import InMemoryViews, StreamedViews, build_views, plan_views
+
+    cfg = _cfg(cache).replace(data={"guard_band": 4})
+    ds = build_dataset(cfg)
+    tr = ds.train
+    assert tr.guard_gbuffer.position.shape == (2, 3, 32, 40) and tr.guard_band.top == 4 and tr.guard_band.left == 4
+    for vs in (tr.select("cornell_box"), ViewSet.cat([tr, ds.test]), tr.to(dtype=torch.float64),
+               next(iter(InMemoryViews(tr, 1).batches()))):
+        assert vs.guard_gbuffer is not None and vs.guard_gbuffer.batch_size == vs.batch_size
+        assert vs.guard_band == tr.guard_band
+    assert ViewSet.cat([tr, ds.test]).guard_gbuffer.position.dtype == torch.float32
+    # the inner pixels of the wide G-buffer are the view's own (same pixel grid)
+    from ssao_torch.guard import crop
+
+    torch.testing.assert_close(crop(tr.guard_gbuffer.depth, tr.guard_band), tr.gbuffer.depth, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="guard_gbuffer, guard_band"):
+        ViewSet(tr.gbuffer, tr.reference, tr.stderr, tr.distance, tr.scenes, tr.views, tr.guard_gbuffer, None)
+    plain = build_dataset(_cfg(cache)).train
+    with pytest.raises(ValueError, match="same guard band"):
+        ViewSet.cat([tr, plain])
+    m_guard, _ = F.evaluate_params(F.baseline_params(), tr, cfg)
+    m_plain, _ = F.evaluate_params(F.baseline_params(), plain, _cfg(cache))
+    assert m_guard["pixels"] == m_plain["pixels"] and m_guard["mae"] != m_plain["mae"]
+    plan = plan_views(cfg)
+    _, recs = build_views(plan.train, cfg, scenes=plan.scenes, keep=False, record=True)
+    for batch in (1, 2):
+        got = list(StreamedViews(recs, batch, cfg, scenes=plan.scenes).batches(torch.float32))
+        assert all(b.guard_gbuffer is not None and b.guard_band == tr.guard_band for b in got)
+        ms = [F.evaluate_params(F.baseline_params(), b, cfg)[0] for b in got]
+        mae = sum(m["mae"] * m["pixels"] for m in ms) / sum(m["pixels"] for m in ms)
+        assert mae == pytest.approx(m_guard["mae"], rel=1e-6)
