@@ -441,3 +441,19 @@ def test_demo_runs_end_to_end_and_exports_a_verified_shader(tmp_path, monkeypatc
     for sub in ("gbuffer", "ssao", "reference", "fit", "compare", "shade", "export"):
         assert (out / sub).is_dir(), sub
     assert (out / "export" / "ssao.frag").is_file() and (out / "fit" / "params.json").is_file()
+
+
+def test_ssao_presets_use_the_config_kernel_pattern(sandbox):
+    """``ssao`` renders the presets with the config's SSAOSettings (kernel_pattern included)."""
+    scene = _scene_file(sandbox.inp, "box")
+    imgs = {}
+    for pattern in ("random", "fibonacci"):
+        cfg = sandbox.inp / f"{pattern}.toml"
+        cfg.write_text(f'name = "p"\n[data]\nwidth = 16\nheight = 12\n[[data.scenes]]\nscene = {json.dumps(scene)}\n'
+                       f'[reference]\nspp = 2\ncache_dir = ""\n[ssao]\nsamples = 8\nkernel_pattern = "{pattern}"\n')
+        out = sandbox.out / pattern
+        assert main(["ssao", "--config", str(cfg), "--preset", "medium", "--views", "0", "--out", str(out)]) == 0
+        (png,) = out.glob("*.png")
+        imgs[pattern] = np.asarray(Image.open(png), dtype=np.float64)
+    assert imgs["random"].shape == imgs["fibonacci"].shape
+    assert np.abs(imgs["random"] - imgs["fibonacci"]).max() > 0

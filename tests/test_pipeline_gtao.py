@@ -113,3 +113,22 @@ def test_guard_band_changes_the_test_error(tmp_path):
         m0, m1 = p0["metrics"][kind]["test"], p1["metrics"][kind]["test"]
         assert m0["pixels"] == m1["pixels"]  # the same inner views and masks
         assert abs(m0["mae"] - m1["mae"]) > 1e-4
+
+
+def test_streamed_gtao_guard_fit_equals_in_memory(tmp_path):
+    """A GTAO fit with a guard band, streamed one view per batch (``data.batch_views = 1``), writes the
+    same metrics as the in-memory fit (the same views, same wide G-buffers, same optimiser steps)."""
+    runs = {}
+    for b in (0, 1):
+        folder = tmp_path / f"b{b}"
+        folder.mkdir()
+        cfg = _config(folder, name=f"g{b}", steps=2, guard=0.25)
+        text = open(cfg).read().replace("[data]\n", f"[data]\nbatch_views = {b}\n")
+        open(cfg, "w").write(text)
+        assert main(["fit", "--config", cfg, "--out", str(folder / "run")]) == 0
+        runs[b] = json.loads((folder / "run" / "params.json").read_text())
+    a, s = runs[0], runs[1]
+    assert a["estimator"] == s["estimator"] == "gtao" and s["distributed"]["batch_views"] == 1
+    for kind in ("baseline", "fitted"):
+        for split in ("train", "test"):
+            assert s["metrics"][kind][split]["mae"] == pytest.approx(a["metrics"][kind][split]["mae"], rel=1e-4)
