@@ -48,6 +48,13 @@ Documented deviations from the literal HLSL
 * **Background** texels (``mask`` False) read as a far depth ``z_bg = 2^ceil(log2(z_max + 100 R
   + 1))`` per view (``R`` the effective radius): a sample there is out of range (weight 0), as a
   far plane would be; background pixels return 1.
+* **Exact square root in FastACos**: XeGTAO's ``fast_acos`` multiplies by ``fast_sqrt(1 − |x|)``,
+  the bit trick ``asfloat(0x1fbd1df5 + (asint(x) >> 1))`` (a few % error, piecewise linear in the
+  float's bits); here and in the GLSL port it is ``sqrt`` (smooth, so its gradient is meaningful).
+  Everything else follows ``XeGTAO_MainPass`` of ``XeGTAO.hlsli`` (GameTechDev/XeGTAO), including
+  the ``lerp(projectedNormalVecLength, 1, 0.05)`` fudge, the thin-occluder falloff base, the R1
+  step noise and the ``max(0.03, ·)`` floor / ``XE_GTAO_OCCLUSION_TERM_SCALE = 1.5`` packing range
+  of the later XeGTAO versions.
 * **Finite everywhere** (the HLSL can make NaN where a GPU's ``saturate``/``max`` swallow it):
   ``sqrt`` of ``1 − |x|`` in ``FastACos`` is taken of ``max(·, 0)``, the projected-normal length
   is divided as ``max(len, 1e-30)`` (a normal orthogonal to the slice plane: cos n = 0), ``pow``
