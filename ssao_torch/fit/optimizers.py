@@ -74,7 +74,7 @@ from .config import BRIDGE_OPTIMIZERS, ExperimentConfig
 from .dataset import ViewSet
 from .model import fixed_settings, residual
 from .gtao_params import GTAO_INIT_GRID, GTAOParamSpace, encode_gtao, space_from_config
-from .params import INIT_GRID, ParamSpace, encode_params
+from .params import INIT_GRID, encode_params
 
 __all__ = ["tau_at", "tau_stages", "FitOutcome", "BridgeCache", "FitRun", "fit", "jac_mode"]
 

@@ -48,8 +48,9 @@ from .dataset import Dataset, InMemoryViews, StreamedViews, ViewSet, build_datas
 from .distributed import SINGLE, DistContext, DistributedSetupError, ShardedObjective, preflight, shard
 from .evaluation import evaluate_params, hard_loss_trace
 from .optimizers import BridgeCache, FitOutcome, fit
-from .gtao_params import GTAO_PARAMS, GTAOParamSpace, gtao_baseline_params, gtao_param_block, space_from_config, settings_from_values
-from .params import ParamSpace, baseline_params, param_block
+from .gtao_params import (GTAO_PARAMS, GTAOParamSpace, gtao_baseline_params, gtao_param_block, settings_from_values,
+                          space_from_config)
+from .params import baseline_params, param_block
 
 __all__ = ["FitResult", "RunFolderError", "RUN_FILES", "PARAMS_FORMAT_VERSION", "run_fit"]
 
