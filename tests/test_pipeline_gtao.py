@@ -113,6 +113,11 @@ def test_guard_band_changes_the_test_error(tmp_path):
         m0, m1 = p0["metrics"][kind]["test"], p1["metrics"][kind]["test"]
         assert m0["pixels"] == m1["pixels"]  # the same inner views and masks
         assert abs(m0["mae"] - m1["mae"]) > 1e-4
+    # evaluate --params renders the run's guard band too: the run's own test error, per view pooled
+    out = guard / "eval"
+    assert main(["evaluate", "--params", str(guard / "run"), "--views", "2", "3", "--out", str(out)]) == 0
+    doc = json.loads(next(out.glob("*_evaluate.json")).read_text())
+    assert doc["all"]["mae"] == pytest.approx(p1["metrics"]["fitted"]["test"]["mae"], rel=1e-5)
 
 
 def test_streamed_gtao_guard_fit_equals_in_memory(tmp_path):
