@@ -6,7 +6,8 @@ Pipeline (data flows one way): :mod:`~ssao_torch.scenes`/:mod:`~ssao_torch.mesh`
 :mod:`~ssao_torch.blur` → :mod:`~ssao_torch.shading`; :mod:`~ssao_torch.reference` ray-traces the
 ground truth that the :mod:`~ssao_torch.fit` package tunes SSAO against. Conventions: :mod:`~ssao_torch.conventions`.
 
-Note: ``ssao_torch.ssao`` is the function; the module is ``importlib.import_module("ssao_torch.ssao")``
+Note: ``ssao_torch.ssao`` and ``ssao_torch.gtao`` are the functions; the modules are
+``importlib.import_module("ssao_torch.ssao")`` (and ``…gtao``)
 (``from ssao_torch.ssao import ...`` works as usual).
 """
 from .blur import (BilateralBlur, Blur4Tap, BoxBlur4x4, TemporalAccumulation, bilateral_blur, blur_4tap,

@@ -6,6 +6,7 @@ The per-stage limits are raised here (``SSAO_GPU_LIMIT_<stage>``): CI machines a
 point is the flow, not the speed. The fault injection (``SSAO_GPU_FAULT``) checks that a failing or
 hanging stage is recorded and the next stage still runs.
 """
+import importlib
 import json
 import os
 import shutil
@@ -57,7 +58,7 @@ def test_dry_run_runs_every_stage_and_writes_json_and_markdown(tmp_path):
     assert [r["status"] for r in st["raster"]["rows"]] == ["ok", "ok"] and st["raster"]["info"]["faces"] > 60000
     assert len(st["shading"]["rows"]) == 2 and st["shading"]["info"]["lights"] == 128
     try:
-        import ssao_torch.gtao  # noqa: F401  (optional: written by another change)
+        importlib.import_module("ssao_torch.gtao")  # optional module
         assert [r["status"] for r in st["gtao"]["rows"]] == ["ok", "ok"]
     except ImportError:
         assert "skipped" in st["gtao"]["info"]

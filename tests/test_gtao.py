@@ -180,7 +180,8 @@ def test_chunks_equal_forward_and_backward(scene_gbuffers, chunk):
 
 def test_row_blocks_equal_one_block(monkeypatch):
     """Tiny chunks (every row its own block) give the same result and gradients as one block."""
-    import ssao_torch.gtao as G
+    import importlib
+    G = importlib.import_module("ssao_torch.gtao")  # ssao_torch.gtao is the function (package export)
     gb = corner_gbuffer(6, 9)
     def run():
         r = torch.tensor(0.4, dtype=F64, requires_grad=True)
