@@ -18,6 +18,10 @@ of the forward: autograd's own derivative of the same recomputation; the tests c
 With ``"analytic"`` and no gradient needed for the texture, the kernel or the weights,
 :class:`_ViewOcclusion` runs all chunks of a view in one Function whose forward also accumulates
 the per-pixel Jacobian (:func:`_chunk_forward_jacobian`), so the plain backward does not recompute.
+In forward mode (``torch.func.jacfwd`` / ``jvp``, ``forward_ad``) with tangents only on the
+coefficients, pixel z and radius, :class:`_ViewOcclusionJvp` runs the same forward and returns the
+tangent ``J · t`` from that per-pixel Jacobian (about one forward per Jacobian instead of a
+forward-mode pass through the whole graph per parameter).
 Optional per-sample weights ``wk`` weight each sample's ``occluded · range`` in the sum.
 """
 from __future__ import annotations
@@ -45,6 +49,30 @@ def _compiling() -> bool:
 def _in_functorch() -> bool:
     """True inside a ``torch.func`` transform (vmap, grad, jacrev, ...)."""
     return not _compiling() and torch._C._functorch.peek_interpreter_stack() is not None
+
+
+def _has_tangent(x: torch.Tensor | None) -> bool:
+    """True if ``x`` carries a forward-mode tangent at the current level (``torch.func.jvp`` /
+    ``jacfwd``, or a :mod:`torch.autograd.forward_ad` dual tensor)."""
+    return x is not None and torch.autograd.forward_ad.unpack_dual(x).tangent is not None
+
+
+def _no_reverse_transform() -> bool:
+    """True unless a reverse-mode ``torch.func`` transform (grad, vjp, jacrev) is active: the
+    forward-mode Function's generated vmap rule does not compose with one (torch 2.13)."""
+    stack = torch._C._functorch.get_interpreter_stack()
+    grad = torch._C._functorch.TransformType.Grad
+    return stack is None or all(i.key() != grad for i in stack)
+
+
+def _vmap_batched(x: torch.Tensor | None) -> bool:
+    """True if the primal of ``x`` is batched by a ``torch.func.vmap`` level (tangents excluded)."""
+    fc = torch._C._functorch
+    while x is not None and fc.is_functorch_wrapped_tensor(x):
+        if fc.is_batchedtensor(x):
+            return True
+        x = fc.get_unwrapped(x)
+    return False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -481,18 +509,8 @@ class _ViewOcclusion(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk):
-        N = A0.shape[-1]
-        needs = ctx.needs_input_grad
-        JA = A0.new_zeros(4, 4, N)
-        Jpz = A0.new_zeros(N) if needs[5] else None
-        Jr = A0.new_zeros(N)
-        acc = None
-        khs = kh.split(chunk)
-        wks = (None,) * len(khs) if wk is None else wk.split(chunk)
-        for khc, wkc in zip(khs, wks):
-            part = _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
-                                           tau, JA, Jpz, Jr)
-            acc = part if acc is None else acc + part
+        acc, JA, Jpz, Jr = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
+                                           tau, chunk, ctx.needs_input_grad[5])
         ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
         ctx.settings = (H, W, range_check, lookup, tau, chunk)
         return acc
@@ -500,23 +518,101 @@ class _ViewOcclusion(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr = ctx.saved_tensors
-        H, W, range_check, lookup, tau, chunk = ctx.settings
-        needs = ctx.needs_input_grad
-        none = (None,) * 6
-        if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, chunk by chunk
-            total = None
-            khs = kh.split(chunk)
-            wks = (None,) * len(khs) if wk is None else wk.split(chunk)
-            for khc, wkc in zip(khs, wks):
-                part = _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
-                                             tau, needs[:7] + (False, False))
-                total = list(part) if total is None else [
-                    b if a is None else a if b is None else a + b for a, b in zip(total, part)]
-            return tuple(total[:7]) + (None, None) + none
-        dA = [JA[r] * g[None, :] if needs[r] else None for r in range(4)]
-        dpz = Jpz * g if needs[5] else None
-        dr = torch.dot(Jr, g).reshape(radius.shape) if needs[6] else None
-        return (*dA, None, dpz, dr, None, None) + none
+        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr) + (None,) * 6
+
+
+def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, need_pz):
+    """All chunks of one view through :func:`_chunk_forward_jacobian`: ``(out (N,), JA (4, 4, N),
+    Jpz (N,) or None, Jr (N,))``."""
+    N = A0.shape[-1]
+    JA = A0.new_zeros(4, 4, N)
+    Jpz = A0.new_zeros(N) if need_pz else None
+    Jr = A0.new_zeros(N)
+    acc = None
+    khs = kh.split(chunk)
+    wks = (None,) * len(khs) if wk is None else wk.split(chunk)
+    for khc, wkc in zip(khs, wks):
+        part = _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
+                                       tau, JA, Jpz, Jr)
+        acc = part if acc is None else acc + part
+    return acc, JA, Jpz, Jr
+
+
+def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr):
+    """The backward of :class:`_ViewOcclusion` / :class:`_ViewOcclusionJvp`: the gradients of
+    ``(A0, A1, A2, A3, tex, pz, radius, kh, wk)``. A plain backward is ``g · J``; under
+    ``create_graph=True`` every chunk is recomputed with :func:`_chunk_backward_graph`."""
+    H, W, range_check, lookup, tau, chunk = ctx.settings
+    needs = tuple(ctx.needs_input_grad[:7])
+    if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, chunk by chunk
+        total = None
+        khs = kh.split(chunk)
+        wks = (None,) * len(khs) if wk is None else wk.split(chunk)
+        for khc, wkc in zip(khs, wks):
+            part = _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
+                                         tau, needs + (False, False))
+            total = list(part) if total is None else [
+                b if a is None else a if b is None else a + b for a, b in zip(total, part)]
+        return tuple(total[:7]) + (None, None)
+    dA = [JA[r] * g[None, :] if needs[r] else None for r in range(4)]
+    dpz = Jpz * g if needs[5] else None
+    dr = torch.dot(Jr, g).reshape(radius.shape) if needs[6] else None
+    return (*dA, None, dpz, dr, None, None)
+
+
+class _ViewOcclusionJvp(torch.autograd.Function):
+    """:class:`_ViewOcclusion` with a forward-mode rule, for ``torch.func.jacfwd`` / ``jvp`` and
+    :mod:`torch.autograd.forward_ad` (setup_context style, ``generate_vmap_rule``).
+
+    The forward returns the view's ``(N,)`` sums and its per-pixel Jacobian (``JA (4, 4, N)``,
+    ``Jpz (N,)``, ``Jr (N,)``; non-differentiable outputs, dropped by :func:`occlusion_sums`); the
+    tangent is ``Σ_r Σ_m JA[r, m] · tA_r[m] + Jpz · tpz + Jr · tr`` — one product per pixel and
+    parameter instead of a forward-mode pass through every chunk. Used only when ``tex``, ``kh``
+    and ``wk`` carry no tangent and no primal is batched by ``vmap`` (the forward writes in place
+    into buffers it allocates); ``backward`` is that of :class:`_ViewOcclusion` (double backward
+    included).
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk):
+        out, JA, Jpz, Jr = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
+                                           tau, chunk, True)
+        return out, JA, Jpz, Jr
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk = inputs
+        _, JA, Jpz, Jr = output
+        ctx.mark_non_differentiable(JA, Jpz, Jr)
+        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
+        ctx.save_for_forward(JA, Jpz, Jr)
+        ctx.settings = (H, W, range_check, lookup, tau, chunk)
+
+    @staticmethod
+    def jvp(ctx, tA0, tA1, tA2, tA3, ttex, tpz, tr, tkh, twk, *_):
+        # ttex, tkh, twk: zero here (occlusion_sums routes only tangent-free tex / kh / wk to this Function;
+        # torch.func passes zero tangents, forward_ad None, for inputs without one)
+        del ttex, tkh, twk
+        JA, Jpz, Jr = ctx.saved_tensors
+        t = None
+        for r, tAr in enumerate((tA0, tA1, tA2, tA3)):
+            if tAr is not None:
+                c = (JA[r] * tAr).sum(-2)
+                t = c if t is None else t + c
+        if tpz is not None:
+            t = Jpz * tpz if t is None else t + Jpz * tpz
+        if tr is not None:
+            t = Jr * tr if t is None else t + Jr * tr
+        if t is None:
+            t = torch.zeros_like(Jr)
+        return t, None, None, None
+
+    @staticmethod
+    def backward(ctx, g, *_):
+        A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr = ctx.saved_tensors
+        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr) + (None,) * 6
 
 
 # ----------------------------------------------------------------------------------------------
@@ -532,13 +628,25 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel, ``weights`` ``(S,)`` or ``None`` (the plain
     sum, evaluated as before: no multiply by ones). With a graph to record, each chunk's
     gradient comes from ``backward`` (:data:`BACKWARDS`); inside ``torch.func`` transforms the
-    plain autograd graph is kept whole instead (neither a custom Function nor checkpointing is
-    supported there; memory ``O(B·H·W·S)``).
+    plain autograd graph is kept whole instead (memory ``O(B·H·W·S)``), except in forward mode
+    (``torch.func.jvp`` / ``jacfwd``, :mod:`torch.autograd.forward_ad`): when only ``A``, ``pz`` and
+    ``radius`` carry tangents, no primal is batched by ``vmap``, no reverse-mode transform is active
+    and no graph is recorded, :class:`_ViewOcclusionJvp` gives the tangent ``J · t`` from the
+    per-pixel Jacobian of its forward (memory as with a graph: one chunk at a time). Any other
+    tangent takes the plain autograd graph.
     """
     check_choice(backward, "backward", BACKWARDS)
     B = A.shape[0]
-    need_grad = torch.is_grad_enabled() and not _in_functorch() and any(
-        x.requires_grad for x in (A, tex, pz, radius, kh, weights) if x is not None)
+    inputs = (A, tex, pz, radius, kh, weights)
+    recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
+    # forward mode (torch.func.jvp / jacfwd, forward_ad): with tangents only on the coefficients / pixel
+    # z / radius, unbatched primals and no graph to record (J is a non-differentiable output: a second
+    # order through it would miss dJ), the tangent is J · t from the forward's per-pixel Jacobian
+    tangent = not _compiling() and any(_has_tangent(x) for x in inputs)
+    forward_mode = tangent and backward == "analytic" and not recording and _no_reverse_transform() and not any(
+        _has_tangent(x) for x in (tex, kh, weights)) and not any(_vmap_batched(x) for x in inputs)
+    # other tangents: the plain autograd graph (the custom Functions below have no forward-mode rule)
+    need_grad = recording and not _in_functorch() and not tangent
     # split once (unbind), not per chunk: indexing inside the loop would make autograd zero-fill a
     # full-size gradient buffer for every chunk
     rows = [t.unbind(0) for t in A.unbind(1)]                                        # [r][b] (4, N)
@@ -550,6 +658,11 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
         weights is not None and weights.requires_grad)
     views = []
     for bi in range(B):
+        if forward_mode:
+            views.append(_ViewOcclusionJvp.apply(rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None],
+                                                 pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau,
+                                                 chunk)[0])
+            continue
         if jacobian:
             views.append(_ViewOcclusion.apply(rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None],
                                               pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau, chunk))
