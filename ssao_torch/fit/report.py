@@ -193,8 +193,10 @@ def _fmt(x, nd=4):
 
 
 def write_markdown(info: dict, path, *, images: list[str] = (), loss_plot: str | None = None) -> Path:
-    """Write a short markdown report from the ``params.json`` dict ``info``."""
+    """Write a short markdown report from the ``params.json`` dict ``info`` (SSAO or GTAO runs)."""
     path = Path(path)
+    if info.get("estimator") == "gtao":
+        return _write_gtao_markdown(info, path, images=list(images), loss_plot=loss_plot)
     m = info["metrics"]
     fitted, base = info["fitted"], info["baseline"]
     s = info["ssao"]
@@ -254,3 +256,45 @@ def write_markdown(info: dict, path, *, images: list[str] = (), loss_plot: str |
         lines += [f"![{Path(p).stem}]({p})" for p in images]
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
+
+
+def _write_gtao_markdown(info: dict, path: Path, *, images: list, loss_plot: str | None) -> Path:
+    """``report.md`` of a GTAO run: the settings (relative and absolute), MAE/RMSE per split and scene,
+    the loss curve and the view panels (the same sections as the SSAO report)."""
+    m, fitted, base, g = info["metrics"], info["fitted"], info["baseline"], info["gtao"]
+    from .gtao_params import GTAO_PARAMS
+
+    names = list(GTAO_PARAMS)
+    keys = ["radius_over_d" if k == "radius" else k for k in names]
+    lines = [f"# GTAO fit: {info['name']}", "",
+             f"Status: **{info['status']}** · optimiser **{info['optimizer']['name']}** · "
+             f"{info['optimizer']['n_evals']} GTAO evaluations · {info['optimizer']['wall_time_s']:.1f} s", "",
+             f"Estimator: XeGTAO's main pass, quality {g.get('quality')} (slices × steps "
+             f"{g.get('slice_count') or '-'} × {g.get('steps_per_slice') or '-'}), noise {g.get('noise')}; blur "
+             f"{info['ssao']['blur']}, guard band {info['ssao'].get('guard_band', 0)}; fitted with tau "
+             f"{info['fit']['tau_start']} → {info['fit']['tau_end']} and {info['ssao']['fit_lookup']} lookup; "
+             f"**metrics below are the hard algorithm (tau = 0) with {info['ssao']['eval_lookup']} lookup**.", "",
+             "## Parameters (radius as a multiple of the reference distance d)", "",
+             "| | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys),
+             "| baseline | " + " | ".join(f"{base[k]:.3f}" for k in keys) + " |",
+             "| fitted | " + " | ".join(f"{fitted[k]:.3f}" for k in keys) + " |",
+             "", "| scene | d | radius |", "|---|---:|---:|"]
+    for sc, v in info["fitted_absolute"].items():
+        lines.append(f"| {sc} | {v['d']:.4g} | {v['radius']:.4g} |")
+    lines += ["", "## Error (MAE / RMSE over covered pixels)", "",
+              "| split | scene | baseline MAE | fitted MAE | baseline RMSE | fitted RMSE |", "|---|---|---:|---:|---:|---:|"]
+    for split in ("train", "test"):
+        b, ft = m["baseline"].get(split), m["fitted"].get(split)
+        if not b:
+            continue
+        lines.append(f"| {split} | all | {_fmt(b['mae'])} | {_fmt(ft['mae'])} | {_fmt(b['rmse'])} | {_fmt(ft['rmse'])} |")
+        for sc in b.get("per_scene", {}):
+            bs, fs = b["per_scene"][sc], ft["per_scene"][sc]
+            lines.append(f"| {split} | {sc} | {_fmt(bs['mae'])} | {_fmt(fs['mae'])} | {_fmt(bs['rmse'])} | {_fmt(fs['rmse'])} |")
+    if loss_plot:
+        lines += ["", "## Loss curve", "", f"![loss curve]({loss_plot})"]
+    if images:
+        lines += ["", "## Views", "", "Each image: reference | GTAO baseline | GTAO fitted | |fitted − reference| "
+                  "(heatmap, full scale = 0.5)", ""]
+        lines += [f"![{Path(p).stem}]({p})" for p in images]
+    return atomic_write_text(path, "\n".join(lines) + "\n")

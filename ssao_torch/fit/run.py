@@ -371,58 +371,12 @@ def _write_run(cfg, out: Path, outcome: FitOutcome, status: str, metrics: dict, 
 
     plot_loss_curve(outcome.history, path_under(out, "loss_curve.png"), hard_trace=trace,
                     title=f"{cfg.name}: {outcome.optimizer}, loss {cfg.fit.loss}")
-    if gtao:  # report.write_markdown reads the SSAO blocks (radius/bias/power/strength)
-        report_path = _gtao_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
-    else:
-        report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
+    report_path = write_markdown(info, path_under(out, "report.md"), images=images, loss_plot="loss_curve.png")
     ft, bt = metrics["fitted"].get("test") or metrics["fitted"]["train"], \
         metrics["baseline"].get("test") or metrics["baseline"]["train"]
     log.info("%s: MAE baseline %.4f -> fitted %.4f (%s views); report %s", cfg.name, bt["mae"], ft["mae"],
              "test" if "test" in metrics["fitted"] else "train", report_path)
     return FitResult(status, outcome.values, metrics, outcome, info, out, params_path, report_path)
-
-
-def _gtao_markdown(info: dict, path: Path, *, images: list, loss_plot: str | None) -> Path:
-    """``report.md`` of a GTAO run: the settings (relative and absolute), MAE/RMSE per split and scene,
-    the loss curve and the view panels (the same sections as :func:`ssao_torch.fit.report.write_markdown`)."""
-    def f(x, nd=4):
-        return "—" if x is None else f"{x:.{nd}f}"
-
-    m, fitted, base, g = info["metrics"], info["fitted"], info["baseline"], info["gtao"]
-    names = [k for k in GTAO_PARAMS]
-    keys = ["radius_over_d" if k == "radius" else k for k in names]
-    lines = [f"# GTAO fit: {info['name']}", "",
-             f"Status: **{info['status']}** · optimiser **{info['optimizer']['name']}** · "
-             f"{info['optimizer']['n_evals']} GTAO evaluations · {info['optimizer']['wall_time_s']:.1f} s", "",
-             f"Estimator: XeGTAO's main pass, quality {g.get('quality')} (slices × steps "
-             f"{g.get('slice_count') or '-'} × {g.get('steps_per_slice') or '-'}), noise {g.get('noise')}; blur "
-             f"{info['ssao']['blur']}, guard band {info['ssao'].get('guard_band', 0)}; fitted with tau "
-             f"{info['fit']['tau_start']} → {info['fit']['tau_end']} and {info['ssao']['fit_lookup']} lookup; "
-             f"**metrics below are the hard algorithm (tau = 0) with {info['ssao']['eval_lookup']} lookup**.", "",
-             "## Parameters (radius as a multiple of the reference distance d)", "",
-             "| | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys),
-             "| baseline | " + " | ".join(f"{base[k]:.3f}" for k in keys) + " |",
-             "| fitted | " + " | ".join(f"{fitted[k]:.3f}" for k in keys) + " |",
-             "", "| scene | d | radius |", "|---|---:|---:|"]
-    for sc, v in info["fitted_absolute"].items():
-        lines.append(f"| {sc} | {v['d']:.4g} | {v['radius']:.4g} |")
-    lines += ["", "## Error (MAE / RMSE over covered pixels)", "",
-              "| split | scene | baseline MAE | fitted MAE | baseline RMSE | fitted RMSE |", "|---|---|---:|---:|---:|---:|"]
-    for split in ("train", "test"):
-        b, ft = m["baseline"].get(split), m["fitted"].get(split)
-        if not b:
-            continue
-        lines.append(f"| {split} | all | {f(b['mae'])} | {f(ft['mae'])} | {f(b['rmse'])} | {f(ft['rmse'])} |")
-        for sc in b.get("per_scene", {}):
-            bs, fs = b["per_scene"][sc], ft["per_scene"][sc]
-            lines.append(f"| {split} | {sc} | {f(bs['mae'])} | {f(fs['mae'])} | {f(bs['rmse'])} | {f(fs['rmse'])} |")
-    if loss_plot:
-        lines += ["", "## Loss curve", "", f"![loss curve]({loss_plot})"]
-    if images:
-        lines += ["", "## Views", "", "Each image: reference | GTAO baseline | GTAO fitted | |fitted − reference| "
-                  "(heatmap, full scale = 0.5)", ""]
-        lines += [f"![{Path(p).stem}]({p})" for p in images]
-    return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------------------ sharded / streamed runs
