@@ -182,3 +182,17 @@ class GBuffer:
 
 
 _NOT_BATCHED = ("mesh_fingerprint",)
+
+
+def unpack_gbuffer(gbuffer: GBuffer, normal, proj, mask):
+    """The estimators' ``f(gbuffer, ...)`` form → ``(position, normal, proj, mask)``: the G-buffer's
+    ``position (B, 3, H, W)`` and ``normal``, ``proj`` = the given one or the G-buffer camera's
+    ``(B, 4, 4)``, ``mask`` = the given one or the G-buffer's. ``normal`` must be ``None`` (the
+    G-buffer's is used); ValueError naming ``normal`` / ``proj`` otherwise."""
+    if normal is not None:
+        raise ValueError("normal: expected None when a GBuffer is given (its normal is used)")
+    if proj is None:
+        if gbuffer.camera is None:
+            raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
+        proj = gbuffer.camera.proj
+    return gbuffer.position, gbuffer.normal, proj, (gbuffer.mask if mask is None else mask)

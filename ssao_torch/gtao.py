@@ -368,16 +368,11 @@ def gtao_noise(height: int, width: int, kind: str = "hilbert", noise_index: int 
 
 def _split_input(x, normal, proj, mask):
     """Both forms → ``(depth (B,1,H,W), normal, proj, mask, name of the depth argument)``."""
-    from .gbuffer import GBuffer
+    from .gbuffer import GBuffer, unpack_gbuffer
 
     if isinstance(x, GBuffer):
-        if normal is not None:
-            raise ValueError("normal: expected None when a GBuffer is given (its normal is used)")
-        if proj is None:
-            if x.camera is None:
-                raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
-            proj = x.camera.proj
-        return -x.position[:, 2:3], x.normal, proj, (x.mask if mask is None else mask), "position"
+        position, normal, proj, mask = unpack_gbuffer(x, normal, proj, mask)
+        return -position[:, 2:3], normal, proj, mask, "position"
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"position: expected a GBuffer or a (B, 3, H, W) position / (B, 1, H, W) depth tensor, "
                         f"got {type(x).__name__}")

@@ -127,19 +127,12 @@ def _frame(n: torch.Tensor):
 
 
 def _prepare(position, normal, proj, settings, mask):
-    from .gbuffer import GBuffer
+    from .gbuffer import GBuffer, unpack_gbuffer
 
     if not isinstance(settings, RaymarchSettings):
         raise TypeError(f"settings: expected a RaymarchSettings, got {type(settings).__name__}")
     if isinstance(position, GBuffer):
-        gb = position
-        if normal is not None:
-            raise ValueError("normal: expected None when a GBuffer is given")
-        if proj is None:
-            if gb.camera is None:
-                raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
-            proj = gb.camera.proj
-        position, normal, mask = gb.position, gb.normal, (gb.mask if mask is None else mask)
+        position, normal, proj, mask = unpack_gbuffer(position, normal, proj, mask)
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
     check_shape(normal, "normal", (B, 3, H, W), floating=True)

@@ -143,7 +143,7 @@ def _resolve_settings(settings, keywords: dict) -> SSAOSettings:
 
 def _resolve_call(x, normal, proj, settings, keywords: dict, mask):
     """Both forms of :func:`ssao` → ``(settings, position, normal, proj, mask)``."""
-    from .gbuffer import GBuffer
+    from .gbuffer import GBuffer, unpack_gbuffer
 
     if isinstance(normal, SSAOSettings):
         if settings is not None:
@@ -154,13 +154,7 @@ def _resolve_call(x, normal, proj, settings, keywords: dict, mask):
         settings, normal = normal, None
     settings = _resolve_settings(settings, keywords)
     if isinstance(x, GBuffer):
-        if normal is not None:
-            raise ValueError("normal: expected None when a GBuffer is given (its normal is used)")
-        if proj is None:
-            if x.camera is None:
-                raise ValueError("proj: expected a projection matrix, got None and a GBuffer without a camera")
-            proj = x.camera.proj
-        return settings, x.position, x.normal, proj, (x.mask if mask is None else mask)
+        return (settings, *unpack_gbuffer(x, normal, proj, mask))
     return settings, x, normal, proj, mask
 
 

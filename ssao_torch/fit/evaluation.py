@@ -13,7 +13,7 @@ from .model import objective, render
 from .gtao_params import GTAO_PARAMS, space_from_config
 from .params import ParamSpace, as_value_tensors
 
-__all__ = ["evaluate_params", "hard_loss_trace", "time_to_within"]
+__all__ = ["evaluate_params", "hard_loss_trace", "loss_trace", "time_to_within"]
 
 
 @torch.no_grad()
@@ -70,6 +70,20 @@ def hard_loss_trace(outcome, views: ViewSet, cfg: ExperimentConfig, *, max_point
         One dict per evaluated iterate: ``eval``, ``time_s``, ``hard_loss``, ``theta``.
     """
     space = space or space_from_config(cfg)
+    dt = views.reference.dtype
+
+    def hard_loss(theta: list) -> float:
+        th = torch.tensor(theta, dtype=dt, device=views.reference.device)
+        return float(objective(th, space, views, cfg, tau=0.0, lookup=cfg.ssao.eval_lookup, fixed=fixed))
+
+    return loss_trace(outcome, hard_loss, max_points=max_points)
+
+
+@torch.no_grad()
+def loss_trace(outcome, hard_loss, *, max_points: int | None = None) -> list[dict]:
+    """``hard_loss(theta as a list) -> float`` of the iterates in ``outcome.history``: at most
+    ``max_points`` of them (evenly spaced, the last always included; ``None``: all), each distinct
+    θ evaluated once. One dict per iterate: ``eval``, ``time_s``, ``hard_loss``, ``theta``."""
     hist = outcome.history
     if not hist:
         return []
@@ -78,14 +92,11 @@ def hard_loss_trace(outcome, views: ViewSet, cfg: ExperimentConfig, *, max_point
         step = (len(idx) - 1) / max(max_points - 1, 1)
         idx = sorted({round(i * step) for i in range(max_points)} | {len(hist) - 1})
     out, seen = [], {}
-    dt = views.reference.dtype
     for i in idx:
         h = hist[i]
         key = tuple(h["theta"])
         if key not in seen:
-            th = torch.tensor(h["theta"], dtype=dt, device=views.reference.device)
-            seen[key] = float(objective(th, space, views, cfg, tau=0.0, lookup=cfg.ssao.eval_lookup,
-                                      fixed=fixed))
+            seen[key] = hard_loss(h["theta"])
         out.append({"eval": h["eval"], "time_s": h["time_s"], "hard_loss": seen[key], "theta": h["theta"]})
     return out
 

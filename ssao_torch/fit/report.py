@@ -95,12 +95,7 @@ def plot_loss_curve(history: list[dict], path, *, hard_trace: list[dict] | None 
     ax.legend(loc="upper right", fontsize=8)
     if title:
         ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda p: fig.savefig(p, format="png"))
-    finally:
-        plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def plot_kernel(kernel, path, *, start=None, weights=None, title: str = "") -> Path:
@@ -165,12 +160,7 @@ def plot_kernel(kernel, path, *, start=None, weights=None, title: str = "") -> P
     bx.legend(loc="upper right", fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda p: fig.savefig(p, format="png"))
-    finally:
-        plt.close(fig)
-    return path
+    return _save_figure(fig, path)
 
 
 def start_kernel(info: dict):
@@ -186,6 +176,18 @@ def start_kernel(info: dict):
         return make_kernel(s["samples"], s["kernel_seed"], s["kernel_shape"], pattern=pattern, dtype=torch.float64)
     except (KeyError, TypeError, ValueError):
         return None
+
+
+def _save_figure(fig, path) -> Path:
+    """``fig`` laid out and written atomically as a PNG at ``path``; the figure is closed."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, format="png"))
+    finally:
+        plt.close(fig)
+    return path
 
 
 def _fmt(x, nd=4):

@@ -46,7 +46,7 @@ from .._io import atomic_write_text, check_stem, path_under
 from .config import BRIDGE_OPTIMIZERS, load_config
 from .dataset import Dataset, InMemoryViews, StreamedViews, ViewSet, build_dataset, build_views, plan_views
 from .distributed import SINGLE, DistContext, DistributedSetupError, ShardedObjective, preflight, shard
-from .evaluation import evaluate_params, hard_loss_trace
+from .evaluation import evaluate_params, hard_loss_trace, loss_trace
 from .optimizers import BridgeCache, FitOutcome, fit
 from .gtao_params import (GTAO_PARAMS, GTAOParamSpace, gtao_baseline_params, gtao_param_block, settings_from_values,
                           space_from_config)
@@ -450,21 +450,8 @@ def _noise_sums(src) -> tuple[float, int]:
 @torch.no_grad()
 def _hard_trace(obj: ShardedObjective, outcome: FitOutcome, cfg, dtype, max_points: int | None) -> list[dict]:
     """:func:`~ssao_torch.fit.evaluation.hard_loss_trace` through the sharded objective."""
-    hist = outcome.history
-    if not hist:
-        return []
-    idx = list(range(len(hist)))
-    if max_points is not None and len(idx) > max_points:
-        step = (len(idx) - 1) / max(max_points - 1, 1)
-        idx = sorted({round(i * step) for i in range(max_points)} | {len(hist) - 1})
-    out, seen = [], {}
-    for i in idx:
-        h = hist[i]
-        key = tuple(h["theta"])
-        if key not in seen:
-            seen[key] = float(obj(torch.tensor(h["theta"], dtype=dtype), tau=0.0, lookup=cfg.ssao.eval_lookup))
-        out.append({"eval": h["eval"], "time_s": h["time_s"], "hard_loss": seen[key], "theta": h["theta"]})
-    return out
+    return loss_trace(outcome, lambda theta: float(obj(torch.tensor(theta, dtype=dtype), tau=0.0,
+                                                       lookup=cfg.ssao.eval_lookup)), max_points=max_points)
 
 
 class _QuietSigint:
