@@ -437,7 +437,8 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
 
     Measured (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk B/pixel bilinear and
     52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk with one. Inside
-    ``torch.func`` transforms the whole kernel is one chunk."""
+    ``torch.func`` transforms it assumes the whole kernel is one chunk (the plain-graph fallback;
+    conservative for the forward-mode path, which runs one chunk at a time)."""
     B, _, H, W = position.shape
     s = compute_dtype(position.dtype).itemsize
     grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad

@@ -707,11 +707,13 @@ def test_gtao_init_grid_and_param_block(cache, data):
         F.evaluate_params(F.baseline_params(), data.train, cfg)
 
 
-def test_jac_mode_is_double_vjp_for_every_lookup(cache):
+def test_jac_mode_forward_for_ssao_reverse_where_forward_ad_is_missing(cache):
     for lookup in ("nearest", "bilinear"):
         for blur in ("none", "box4x4", "bilateral"):
             cfg = _cfg(cache, lookup=lookup).replace(ssao={"blur": blur})
-            assert O.jac_mode(cfg) == "double_vjp"
+            assert O.jac_mode(cfg) == ("double_vjp" if blur == "bilateral" else "jacfwd")
+    gcfg = _cfg(cache).replace(ssao={"method": "gtao", "blur": "none"}, fit={"params": ["radius", "falloff_range"]})
+    assert O.jac_mode(gcfg) == "double_vjp"
 
 
 def test_guard_band_views_carried_and_streamed_equal_in_memory(tmp_path, cache):

@@ -101,12 +101,16 @@ def tau_stages(cfg: ExperimentConfig) -> list[float]:
 
 
 def jac_mode(cfg: ExperimentConfig) -> str:
-    """How the bridge gets the residual's Jacobian: ``"double_vjp"``
-    (:func:`ssao_torch.fit.bridge.jacobian_double_vjp`, the columns from batched reverse passes)
-    for every lookup and blur. ``grid_sample`` (bilinear) and the kornia bilateral blur have no
-    forward-mode AD, and for the nearest lookup ``double_vjp`` measured 1.6× cheaper than
-    ``torch.func.jacfwd`` for the same columns (SSAO's forward-Jacobian backward serves the reverse
-    passes), so ``"jacfwd"`` is never needed; the bridge still offers it (``jac_mode="jacfwd"``)."""
+    """How the bridge gets the residual's Jacobian. ``"jacfwd"`` (``torch.func.jacfwd``: P
+    forward-mode columns) for SSAO with either lookup and any blur but the bilateral one: the chunk
+    kernel's forward-mode rule (``_ssao_chunk._ViewOcclusionJvp``) reuses the per-pixel Jacobian its
+    forward computes, lookup derivative included, so a Jacobian costs ~2× a primal (measured on the
+    demo: 0.14 s vs 0.07 s in float64; ``double_vjp`` 0.30 s, and 4.4× more than jacfwd with the
+    bilinear lookup). ``"double_vjp"`` (:func:`ssao_torch.fit.bridge.jacobian_double_vjp`, the same
+    columns from reverse passes) for GTAO (``grid_sample`` has no forward-mode AD) and the kornia
+    bilateral blur (none either)."""
+    if cfg.ssao.method == "ssao" and cfg.ssao.blur != "bilateral":
+        return "jacfwd"
     return "double_vjp"
 
 
