@@ -96,8 +96,9 @@ def crop(image: torch.Tensor, band: GuardBand) -> torch.Tensor:
 
 
 def crop_gbuffer(gb: GBuffer, band: GuardBand, camera: Camera | None = None) -> GBuffer:
-    """The inner view of a wide G-buffer, every image field cropped; ``camera`` (the inner one)
-    replaces the wide camera (default: ``None``)."""
+    """The inner view of a wide G-buffer, every image field cropped: ``(B, C, H', W')`` →
+    ``(B, C, band.height, band.width)`` (rows ``band.top …``, columns ``band.left …``); ``camera``
+    (the inner one) replaces the wide camera (default: ``None``)."""
     def c(t):
         return None if t is None else crop(t, band)
     return GBuffer(position=c(gb.position), normal=c(gb.normal), depth=c(gb.depth), mask=c(gb.mask),
@@ -106,7 +107,9 @@ def crop_gbuffer(gb: GBuffer, band: GuardBand, camera: Camera | None = None) -> 
 
 
 def rasterize_guarded(mesh, camera: Camera, margin, **raster_kw) -> tuple[GBuffer, GuardBand]:
-    """:func:`~ssao_torch.raster.rasterize` of the guard band's wide camera: ``(wide G-buffer, band)``."""
+    """:func:`~ssao_torch.raster.rasterize` of the guard band's wide camera: ``(wide G-buffer, band)``;
+    the G-buffer's images are ``(B, C, band.full_height, band.full_width)``, the inner ``H × W`` view
+    at rows ``band.top …`` and columns ``band.left …`` (same pixel centres as ``camera``'s)."""
     from .raster import rasterize
 
     wide, band = guard_band(camera, margin)
