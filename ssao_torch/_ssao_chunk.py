@@ -554,9 +554,13 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
             total = list(part) if total is None else [
                 b if a is None else a if b is None else a + b for a, b in zip(total, part)]
         return tuple(total[:7]) + (None, None)
-    dA = [JA[r] * g[None, :] if needs[r] else None for r in range(4)]
-    dpz = Jpz * g if needs[5] else None
-    dr = torch.dot(Jr, g).reshape(radius.shape) if needs[6] else None
+    # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
+    # (e.g. kernel offsets ~1e20 around the dummy background point): 0 · inf must stay 0, not NaN
+    live = g != 0
+    zero = g.new_zeros(())
+    dA = [torch.where(live, JA[r] * g[None, :], zero) if needs[r] else None for r in range(4)]
+    dpz = torch.where(live, Jpz * g, zero) if needs[5] else None
+    dr = torch.dot(torch.where(live, Jr, zero), g).reshape(radius.shape) if needs[6] else None
     return (*dA, None, dpz, dr, None, None)
 
 

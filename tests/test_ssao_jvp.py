@@ -193,3 +193,26 @@ def test_timing_jacfwd_vs_primal():
     tf = best(lambda: torch.func.jacfwd(f)(X0))
     print(f"\nssao 48x64 S=16 float64: primal {tp * 1e3:.1f} ms, jacfwd (4 columns) {tf * 1e3:.1f} ms "
           f"({tf / tp:.1f}x; shared machine, min of 3)")
+
+
+def test_all_background_with_huge_kernel_keeps_parameter_gradients_finite():
+    """Fuzz finding: an all-background G-buffer with kernel offsets ~1e20 — the background pixels'
+    per-pixel Jacobian overflows, but they do not reach the result (g = 0): the radius / bias /
+    power gradients are 0, not NaN (parameter-only path, the fitting case)."""
+    from ssao_torch import ssao
+    pos = torch.zeros(1, 3, 4, 4)
+    pos[:, 2] = 1.0                                   # z > 0: every pixel is background
+    nrm = torch.zeros(1, 3, 4, 4)
+    nrm[:, 2] = 1.0
+    proj = torch.tensor([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, -1.002, -0.2002], [0, 0, -1, 0]])[None]
+    k = torch.rand(8, 3, generator=torch.Generator().manual_seed(0))
+    k[:, 2] = k[:, 2].abs()
+    for scale in (1e20, 1e30):
+        for tau in (0.0, 0.05):
+            r = torch.tensor(0.5, requires_grad=True)
+            b = torch.tensor(0.01, requires_grad=True)
+            ao = ssao(pos, nrm, proj, radius=r, bias=b, power=1.0, samples=8, kernel=k * scale, tau=tau,
+                      range_check="smooth")
+            ao.sum().backward()
+            assert torch.equal(ao, torch.ones_like(ao))
+            assert r.grad == 0 and b.grad == 0, (scale, tau, r.grad, b.grad)
