@@ -194,6 +194,23 @@ def _fmt(x, nd=4):
     return "—" if x is None else f"{x:.{nd}f}"
 
 
+def _error_table(m: dict) -> list[str]:
+    """The report's "Error" section: baseline vs fitted MAE / RMSE per split, all views and per
+    scene, from ``params.json``'s ``metrics`` block (the same for every estimator)."""
+    lines = ["", "## Error (MAE / RMSE over covered pixels)", "",
+             "| split | scene | baseline MAE | fitted MAE | baseline RMSE | fitted RMSE |",
+             "|---|---|---:|---:|---:|---:|"]
+    for split in ("train", "test"):
+        b, f = m["baseline"].get(split), m["fitted"].get(split)
+        if not b:
+            continue
+        lines.append(f"| {split} | all | {_fmt(b['mae'])} | {_fmt(f['mae'])} | {_fmt(b['rmse'])} | {_fmt(f['rmse'])} |")
+        for sc in b.get("per_scene", {}):
+            bs, fs = b["per_scene"][sc], f["per_scene"][sc]
+            lines.append(f"| {split} | {sc} | {_fmt(bs['mae'])} | {_fmt(fs['mae'])} | {_fmt(bs['rmse'])} | {_fmt(fs['rmse'])} |")
+    return lines
+
+
 def write_markdown(info: dict, path, *, images: list[str] = (), loss_plot: str | None = None) -> Path:
     """Write a short markdown report from the ``params.json`` dict ``info`` (SSAO or GTAO runs)."""
     path = Path(path)
@@ -217,17 +234,7 @@ def write_markdown(info: dict, path, *, images: list[str] = (), loss_plot: str |
              "", "Absolute values per scene:", "", "| scene | d | radius | bias |", "|---|---:|---:|---:|"]
     for sc, v in info["fitted_absolute"].items():
         lines.append(f"| {sc} | {v['d']:.4g} | {v['radius']:.4g} | {v['bias']:.4g} |")
-    lines += ["", "## Error (MAE / RMSE over covered pixels)", "",
-              "| split | scene | baseline MAE | fitted MAE | baseline RMSE | fitted RMSE |",
-              "|---|---|---:|---:|---:|---:|"]
-    for split in ("train", "test"):
-        b, f = m["baseline"].get(split), m["fitted"].get(split)
-        if not b:
-            continue
-        lines.append(f"| {split} | all | {_fmt(b['mae'])} | {_fmt(f['mae'])} | {_fmt(b['rmse'])} | {_fmt(f['rmse'])} |")
-        for sc in b.get("per_scene", {}):
-            bs, fs = b["per_scene"][sc], f["per_scene"][sc]
-            lines.append(f"| {split} | {sc} | {_fmt(bs['mae'])} | {_fmt(fs['mae'])} | {_fmt(bs['rmse'])} | {_fmt(fs['rmse'])} |")
+    lines += _error_table(m)
     if "reference_noise_mae" in info:
         lines += ["", f"Reference noise (mean per-pixel standard error, train): {info['reference_noise_mae']:.4f}"]
     if loss_plot:
@@ -283,16 +290,7 @@ def _write_gtao_markdown(info: dict, path: Path, *, images: list, loss_plot: str
              "", "| scene | d | radius |", "|---|---:|---:|"]
     for sc, v in info["fitted_absolute"].items():
         lines.append(f"| {sc} | {v['d']:.4g} | {v['radius']:.4g} |")
-    lines += ["", "## Error (MAE / RMSE over covered pixels)", "",
-              "| split | scene | baseline MAE | fitted MAE | baseline RMSE | fitted RMSE |", "|---|---|---:|---:|---:|---:|"]
-    for split in ("train", "test"):
-        b, ft = m["baseline"].get(split), m["fitted"].get(split)
-        if not b:
-            continue
-        lines.append(f"| {split} | all | {_fmt(b['mae'])} | {_fmt(ft['mae'])} | {_fmt(b['rmse'])} | {_fmt(ft['rmse'])} |")
-        for sc in b.get("per_scene", {}):
-            bs, fs = b["per_scene"][sc], ft["per_scene"][sc]
-            lines.append(f"| {split} | {sc} | {_fmt(bs['mae'])} | {_fmt(fs['mae'])} | {_fmt(bs['rmse'])} | {_fmt(fs['rmse'])} |")
+    lines += _error_table(m)
     if loss_plot:
         lines += ["", "## Loss curve", "", f"![loss curve]({loss_plot})"]
     if images:
