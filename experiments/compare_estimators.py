@@ -1,37 +1,65 @@
-"""Compare AO estimators against the ray-traced reference: classic SSAO (baseline, tuned), XeGTAO
-(defaults, XeGTAO-style grid search over 2 settings, tuned by gradient), each with and without a
-guard band, and the brute-force ray-marched yardstick.
+#!/usr/bin/env python
+"""Compare AO estimators against the ray-traced reference (issue 13's comparison): classic SSAO
+(baseline, tuned, learned kernel), XeGTAO (defaults, XeGTAO-style grid search over 2 settings,
+tuned by gradient), each with and without a guard band, and the brute-force ray-marched yardstick.
 
-Per scene and distance (``d = rel · scene.scale``): the scene's cameras, the last one held out
-(test), the others the training views; reference = Embree AO with ``max_distance = d``
-(:func:`ssao_torch.cache.cached_reference_ao`, cached in ``.cache/reference``). Every estimator's
-output goes through LearnOpenGL's 4×4 box blur (the SSAO pipeline's; XeGTAO's own denoiser is not
-part of the port). Metrics over covered pixels: MAE, RMSE, PSNR (peak 1), evaluated with the exact
-shaders (SSAO: hard range check, nearest; GTAO: nearest, τ = 0).
+**Data.** Per case the bundled config ``configs/<scene>_long.toml`` (``--rel 0.1``) or
+``configs/<scene>_short.toml`` (``--rel 0.02``; another ``--rel`` takes the long config with
+``reference.distance`` replaced): its train/test split of the scene's cameras, ``d = rel ·
+scene.scale``, S = 32, LearnOpenGL's kernel of seed 0, the 4×4 box blur after every estimator, at
+``--size`` with ``--spp`` reference rays (G-buffers and references built and cached per view by
+:func:`ssao_torch.fit.dataset.build_dataset`, under ``--cache-dir``). ``--joint``: the cases
+``joint_long`` / ``joint_short`` (configs/joint_*.toml): one parameter set fitted on the training
+views of the three interiors together, tested on every view of the held-out bunny (``test``) and
+on the interiors' held-out views (``test_interiors``).
 
-* ``ssao_baseline``: ``SSAOSettings.scaled(d)``, S = 32, hard, nearest (LearnOpenGL's defaults at d);
-* ``ssao_tuned``: radius/d, bias/d, power fitted as the repository's fitter does (48-point start
-  grid on the hard training L1, then ``--iters`` Adam steps, L1 loss, τ = 0.005, bilinear);
-* ``gtao_default``: ``GTAOSettings.scaled(d)`` (XeGTAO's defaults, Radius = d), High;
-* ``gtao_grid``: XeGTAO's AutoTuneTool: RadiusMultiplier ∈ [0.9, 2], FalloffRange ∈ [0, 0.95],
-  ``--grid-steps`` per setting, ``--grid-passes`` narrowing passes, on training MSE;
-* ``gtao_tuned``: the six GTAO settings fitted with Adam from XeGTAO's defaults (``--iters`` steps,
-  L1, τ = 0.05 cosine units, bilinear lookup while fitting);
-* ``*_guard``: the same settings on a guard-band G-buffer (``--guard`` per side, fraction);
-  ``gtao_tuned_guard`` is fitted on guard-band G-buffers;
-* ``raymarch``: the yardstick, ``RaymarchSettings.scaled(d)`` (thickness 0.2 d), not fitted.
+**Metrics** over covered pixels, all views of a split pooled: MAE, RMSE, PSNR (peak 1), mean error
+(positive: too bright), evaluated with the shipped shaders (τ = 0, the config's ``eval_lookup``,
+nearest). ``train`` = the training views (what the fits see), ``test`` = the held-out views (never
+seen by any fit, any start grid or any selection).
 
-    python experiments/compare_estimators.py --out runs/compare [--scenes sponza living_room cornell_box bunny]
-        [--rel 0.1 0.02] [--size 128 96] [--spp 128] [--iters 60]
+**Estimators** (every fit is :func:`ssao_torch.fit.optimizers.fit`, the repository's fitter, which
+selects its result by the hard training loss among candidates that include its start — so a tuned
+estimator is never worse than its own start on the training views):
 
-Writes ``results.json``, ``table.md`` and per scene/distance a side-by-side PNG of the test view
-(reference | SSAO tuned | GTAO default | GTAO tuned | GTAO tuned + guard | ray-marched).
+* ``ssao_baseline``: LearnOpenGL's settings scaled to d (radius d, bias 0.05 d, power 1);
+* ``ssao_tuned``: radius/d, bias/d, power fitted with the config's own recipe (48-point start grid
+  on the hard training L1, then ``--ssao-steps`` Adam steps, lr 0.1, L1, nearest, τ 0.005 → 0.0005);
+* ``ssao_tuned_guard``: those values evaluated on guard-band G-buffers; ``ssao_tuned_guard_fit``:
+  the recipe run on guard-band G-buffers;
+* ``ssao_learned``: the kernel and per-sample weights fitted with the three constants from the
+  ``ssao_tuned`` fit (issue 12's recipe: Adam ``--learn-steps``, lr 0.05, bilinear, τ 0.05 → 0.005);
+* ``gtao_default``: XeGTAO's defaults with Radius = d, High (3×3), and ``gtao_default_guard``;
+* ``gtao_grid``: XeGTAO's AutoTuneTool over RadiusMultiplier ∈ [0.9, 2] × FalloffRange ∈ [0, 0.95],
+  ``--grid-steps`` per setting, ``--grid-passes`` narrowing passes, on the training MSE;
+* ``gtao_tuned``: the six GTAO settings fitted from XeGTAO's defaults (``--gtao-steps`` Adam steps,
+  ``--gtao-lr``, L1, ``--gtao-lookup`` while fitting, τ ``--gtao-tau`` START END in cosine units,
+  geometric; ``--gtao-grid``: start from the best of the 729-point ``GTAO_INIT_GRID`` instead);
+* ``gtao_tuned_guard``: those values on guard-band G-buffers; ``gtao_tuned_guard_fit``: fitted on
+  guard-band G-buffers (``--guard`` per side, a fraction of each dimension);
+* ``raymarch`` / ``raymarch_guard``: the yardstick, ``RaymarchSettings.scaled(d)`` (thickness
+  0.2 d, ``--rays`` rays, 12 steps), not fitted.
+
+Each estimator's row is appended to ``--out``/results.json as soon as it is measured (and to
+``--result`` when given), so an interrupted run keeps its data; ``--resume`` skips the finished
+cases of an existing results.json. Wall and process-CPU times are recorded per fit (``fit_s``,
+``fit_cpu_s``, ``fit_evals``) and per test-view forward (``test_forward_s``)::
+
+    python experiments/compare_estimators.py --out runs/compare --threads 1 --size 128 96 --spp 512 \\
+        --scenes sponza living_room cornell_box bunny --rel 0.1 0.02 --joint \\
+        --result experiments/results/compare_estimators_128x96.json
+    python experiments/compare_estimators.py --table experiments/results/compare_estimators_128x96.json
+
+Writes ``results.json``, ``table.md`` and per case a side-by-side PNG of the first test view
+(reference | SSAO tuned | GTAO default | GTAO tuned | GTAO tuned on guard band | ray-marched + guard).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import platform
 import sys
 import time
 from pathlib import Path
@@ -41,207 +69,391 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import ssao_torch as st  # noqa: E402
-from ssao_torch.blur import box_blur_4x4  # noqa: E402
-from ssao_torch.cache import cached_reference_ao  # noqa: E402
-from ssao_torch.fit.gtao_params import GTAO_PARAMS, GTAO_SEARCH, GTAOParamSpace, gtao_baseline_params  # noqa: E402
-from ssao_torch.gtao import GTAOSettings, gtao  # noqa: E402
-from ssao_torch.guard import crop, guard_band  # noqa: E402
+from ssao_torch import images  # noqa: E402
+from ssao_torch.fit.config import CONFIG_DIR, load_config  # noqa: E402
+from ssao_torch.fit.dataset import ViewSet, build_dataset  # noqa: E402
+from ssao_torch.fit.gtao_params import GTAO_PARAMS, GTAO_SEARCH, gtao_baseline_params  # noqa: E402
+from ssao_torch.fit.metrics import evaluate  # noqa: E402
+from ssao_torch.fit.model import apply_blur, render  # noqa: E402
+from ssao_torch.fit.optimizers import fit  # noqa: E402
+from ssao_torch.fit.params import as_value_tensors, baseline_params  # noqa: E402
+from ssao_torch.guard import crop  # noqa: E402
 from ssao_torch.raymarch import RaymarchSettings, raymarch_ao  # noqa: E402
-from ssao_torch.settings import SSAOSettings  # noqa: E402
 
-COUNTS = {"evals": 0}
-
-
-def metrics(ao, ref, mask) -> dict:
-    e = (ao - ref)[mask].double()
-    mse = float((e * e).mean())
-    return {"mae": float(e.abs().mean()), "rmse": math.sqrt(mse), "psnr": 10 * math.log10(1.0 / max(mse, 1e-12))}
-
-
-class Data:
-    """G-buffers (plain and guard band), references and masks of a set of views."""
-
-    def __init__(self, scene, views, W, H, d, spp, guard):
-        self.cam = scene.camera(W, H, views=views)
-        self.gb = st.rasterize(scene.mesh, self.cam)
-        wide, self.band = guard_band(self.cam, guard)
-        self.gbw = st.rasterize(scene.mesh, wide)
-        self.ref = cached_reference_ao(scene.mesh, self.gb, d, spp=spp, cache_dir=ROOT / ".cache" / "reference")
-        self.mask = self.gb.mask
-        self.d = d
-
-    def run(self, fn, guard=False):
-        COUNTS["evals"] += 1
-        if guard:
-            return box_blur_4x4(crop(fn(self.gbw), self.band))
-        return box_blur_4x4(fn(self.gb))
+SCENES = ("sponza", "living_room", "cornell_box", "bunny")
+INTERIORS = ("sponza", "living_room", "cornell_box")
+NAMED_REL = {0.1: "long", 0.02: "short"}
+ESTIMATORS = ("ssao_baseline", "ssao_tuned", "ssao_tuned_guard", "ssao_tuned_guard_fit", "ssao_learned",
+              "gtao_default", "gtao_default_guard", "gtao_grid", "gtao_tuned", "gtao_tuned_guard",
+              "gtao_tuned_guard_fit", "raymarch", "raymarch_guard")
+PANEL = ("ssao_tuned", "gtao_default", "gtao_tuned", "gtao_tuned_guard_fit", "raymarch_guard")
 
 
-def ssao_settings(v, d, **kw):
-    base = dict(samples=32, range_check="hard", lookup="nearest")
-    base.update(kw)
-    return SSAOSettings(radius=d * v["radius"], bias=d * v["bias"], power=v["power"], **base)
+class UserError(Exception):
+    """A bad command line: printed as one line, exit status 2."""
 
 
-def fit_ssao(data: Data, iters: int):
-    """As the repository's fitter does it (``fit.init_grid`` + Adam): the best of the 48-point
-    start grid (radius/d × bias/d × power, hard training L1), then Adam (τ = 0.005, bilinear)."""
-    best = None
-    for r in (0.5, 1.0, 2.0):
-        for b in (0.02, 0.1, 0.25):
-            for pw in (0.5, 1.0, 2.0, 4.0):
-                s = ssao_settings({"radius": r, "bias": b, "power": pw}, data.d)
-                with torch.no_grad():
-                    e = float((data.run(lambda g: st.ssao(g, s)) - data.ref)[data.mask].abs().mean())
-                if best is None or e < best[0]:
-                    best = (e, r, b, pw)
-    _, r, b, pw = best
-    th = torch.tensor([math.log(r), math.log(math.expm1(b)), math.log(pw)], requires_grad=True)
-    opt = torch.optim.Adam([th], lr=0.1)
-    for _ in range(iters):
-        v = {"radius": th[0].exp(), "bias": torch.nn.functional.softplus(th[1]), "power": th[2].exp()}
-        s = ssao_settings(v, data.d, lookup="bilinear", tau=0.005)
-        loss = (data.run(lambda g: st.ssao(g, s)) - data.ref)[data.mask].abs().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    th = th.detach()
-    return {"radius": float(th[0].exp()), "bias": float(torch.nn.functional.softplus(th[1])), "power": float(th[2].exp())}
+# ------------------------------------------------------------------------------------------ data
+def plain(vs: ViewSet | None) -> ViewSet | None:
+    """The views without their guard-band G-buffer (the estimator runs on the view itself)."""
+    return None if vs is None else dataclasses.replace(vs, guard_gbuffer=None, guard_band=None)
 
 
-def fit_gtao(data: Data, iters: int, guard=False):
-    space = GTAOParamSpace(GTAO_PARAMS, gtao_baseline_params())
-    th = space.theta0(torch.float32).requires_grad_(True)
-    opt = torch.optim.Adam([th], lr=0.05)
-    dist = torch.tensor([data.d])
-    for _ in range(iters):
-        s = GTAOParamSpace.settings(space.values(th), dist, GTAOSettings(lookup="bilinear", tau=0.05))
-        s = s.replace(radius=s.radius[0])
-        loss = (data.run(lambda g: gtao(g, s), guard) - data.ref)[data.mask].abs().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return space.values_float(th.detach())
+def metrics(pred: torch.Tensor, vs: ViewSet) -> dict:
+    """MAE, RMSE, PSNR (peak 1), mean error and pixel count over the covered pixels of ``vs``
+    (``pred``: ``(B, 1, H, W)``, its views pooled)."""
+    m = evaluate(pred, vs.reference.to(pred.dtype), vs.mask)
+    m["psnr"] = 10.0 * math.log10(1.0 / max(m["rmse"] ** 2, 1e-12))
+    return m
 
 
-def grid_search_gtao(data: Data, steps: int, passes: int):
-    """XeGTAO's AutoTuneTool: a grid over RadiusMultiplier × FalloffRange on mean MSE, each pass
-    narrowed around the best point (to 2 grid cells in each setting)."""
+def case_configs(case: str, rel: float, a) -> tuple[object, object]:
+    """``(ssao_cfg, gtao_cfg)`` of a case (a scene name or ``"joint"``) at ``d = rel · scale``."""
+    kind = NAMED_REL.get(rel)
+    stem = f"{case}_{kind or 'long'}"
+    path = CONFIG_DIR / f"{stem}.toml"
+    if not path.is_file():
+        raise UserError(f"--scenes: no bundled config {path.name} for scene {case!r}")
+    cfg = load_config(path).replace(
+        name=f"cmp_{case}_{kind or rel}", data={"width": a.size[0], "height": a.size[1], "guard_band": a.guard},
+        reference={"distance": rel, "spp": a.spp, "cache_dir": a.cache_dir}, fit={"steps": a.ssao_steps})
+    t0, t1 = a.gtao_tau
+    gcfg = cfg.replace(ssao={"method": "gtao"},
+                       fit={"params": list(GTAO_PARAMS), "init": {}, "init_grid": bool(a.gtao_grid), "lr": a.gtao_lr,
+                            "steps": a.gtao_steps, "lookup": a.gtao_lookup, "tau_start": t0, "tau_end": t1,
+                            "tau_schedule": "constant" if t0 == t1 else "geometric"})
+    return cfg, gcfg
+
+
+# ------------------------------------------------------------------------------------- estimators
+def shaded(values: dict, vs: ViewSet, cfg) -> torch.Tensor:
+    """The shipped estimator (τ = 0, ``eval_lookup``) of ``cfg`` with relative ``values``, blurred;
+    on the guard-band G-buffer when ``vs`` carries one."""
+    if cfg.ssao.method == "gtao":
+        vals = {k: torch.tensor(float(values[k])) for k in GTAO_PARAMS}
+    else:
+        vals = as_value_tensors(values)
+    with torch.no_grad():
+        return render(vals, vs, cfg, tau=0.0, lookup=cfg.ssao.eval_lookup)
+
+
+def raymarched(vs: ViewSet, cfg, rays: int) -> torch.Tensor:
+    """The yardstick on ``vs`` (guard band when it carries one), per-view radius ``d``, blurred."""
+    d = vs.distance
+    s = RaymarchSettings(radius=d, thickness=0.2 * d, bias=0.01 * d, rays=rays, steps=12)  # = scaled(d), per view
+    g = vs.gbuffer if vs.guard_gbuffer is None else vs.guard_gbuffer
+    with torch.no_grad():
+        ao = raymarch_ao(g, s)
+        if vs.guard_gbuffer is not None:
+            ao = crop(ao, vs.guard_band)
+        return apply_blur(ao, cfg.ssao.blur, vs.gbuffer)
+
+
+def timed_fit(cfg, train: ViewSet) -> tuple[dict, dict]:
+    """The repository's fitter on ``train``: its values and ``{fit_s, fit_cpu_s, fit_evals, status}``."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    o = fit(cfg, train, progress=False)
+    return o.values, {"fit_s": time.perf_counter() - w0, "fit_cpu_s": time.process_time() - c0,
+                      "fit_evals": o.n_evals, "fit_status": o.status}
+
+
+def grid_search_gtao(gcfg, train: ViewSet, steps: int, passes: int) -> tuple[dict, dict]:
+    """XeGTAO's AutoTuneTool: a ``steps × steps`` grid over RadiusMultiplier × FalloffRange (the
+    other settings at XeGTAO's defaults, Radius = d) on the mean training MSE, each pass narrowed
+    to ±1 grid cell around the best point."""
+    w0, c0 = time.perf_counter(), time.process_time()
     lo = {k: v[0] for k, v in GTAO_SEARCH.items()}
     hi = {k: v[1] for k, v in GTAO_SEARCH.items()}
-    best, best_v = None, gtao_baseline_params()
+    best, best_v, n = math.inf, gtao_baseline_params(), 0
     for _ in range(passes):
-        axes = {k: [lo[k] + (hi[k] - lo[k]) * i / (steps - 1) for i in range(steps)] for k in GTAO_SEARCH}
+        axes = {k: [lo[k] + (hi[k] - lo[k]) * i / max(steps - 1, 1) for i in range(steps)] for k in GTAO_SEARCH}
         for m in axes["radius_multiplier"]:
             for f in axes["falloff_range"]:
-                s = GTAOSettings.scaled(data.d, radius_multiplier=m, falloff_range=f)
-                with torch.no_grad():
-                    e = float(((data.run(lambda g: gtao(g, s)) - data.ref)[data.mask] ** 2).mean())
-                if best is None or e < best:
-                    best, best_v = e, {**gtao_baseline_params(), "radius_multiplier": m, "falloff_range": f}
+                v = {**gtao_baseline_params(), "radius_multiplier": m, "falloff_range": f}
+                e = metrics(shaded(v, train, gcfg), train)["rmse"] ** 2
+                n += 1
+                if e < best:
+                    best, best_v = e, v
         for k in GTAO_SEARCH:
-            w = (hi[k] - lo[k]) / (steps - 1)
+            w = (hi[k] - lo[k]) / max(steps - 1, 1)
             c = best_v[k]
             lo[k], hi[k] = max(GTAO_SEARCH[k][0] * 0.5, c - w), c + w
             if k == "falloff_range":
                 lo[k], hi[k] = max(0.0, lo[k]), min(1.0, hi[k])
-    return best_v
+    return best_v, {"fit_s": time.perf_counter() - w0, "fit_cpu_s": time.process_time() - c0, "fit_evals": n}
 
 
-def gtao_from(v, d):
-    return GTAOSettings.scaled(d, **{k: v[k] for k in GTAO_PARAMS if k != "radius"}).replace(radius=d * v["radius"])
+# ------------------------------------------------------------------------------------------ runs
+def run_case(case: str, rel: float, a, row: dict, save) -> dict:
+    """Every estimator of one case into ``row["estimators"]`` (``save()`` after each); returns the
+    test-view images of the panel."""
+    cfg, gcfg = case_configs(case, rel, a)
+    w0 = time.perf_counter()
+    ds = build_dataset(cfg)
+    row["data_s"] = time.perf_counter() - w0
+    train_g, test_g = ds.train, ds.test
+    if case == "joint":
+        if test_g is None or "bunny" not in test_g.scenes:
+            raise UserError("--joint: the joint config holds no bunny test views")
+        others = [s for s in dict.fromkeys(test_g.scenes) if s != "bunny"]
+        tests = {"test": test_g.select("bunny")}
+        if others:
+            tests["test_interiors"] = ViewSet.cat([test_g.select(s) for s in others])
+    else:
+        tests = {"test": test_g}
+    splits_g = {"train": train_g, **tests}
+    splits = {k: plain(v) for k, v in splits_g.items()}
+    row.update({"train_views": list(zip(train_g.scenes, train_g.views)),
+                "test_views": {k: list(zip(v.scenes, v.views)) for k, v in tests.items()},
+                "d": {s: float(ds.distances[s]) for s in ds.distances},
+                "reference_stderr_test": float(tests["test"].stderr[tests["test"].mask].double().mean())})
+    imgs = {"reference": tests["test"].reference}
+
+    def record(key, image_fn, guard=False, extra=None):
+        src = splits_g if guard else splits
+        out = {}
+        for split, vs in src.items():
+            w = time.perf_counter()
+            pred = image_fn(vs)
+            if split == "test":
+                out["test_forward_s"] = time.perf_counter() - w
+                imgs[key] = pred
+            out[split] = metrics(pred, vs)
+        out.update(extra or {})
+        row["estimators"][key] = out
+        t = out["test"]
+        print(f"{case:12s} rel={rel:<5} {key:22s} MAE train {out['train']['mae']:.4f} test {t['mae']:.4f} "
+              f"RMSE {t['rmse']:.4f} PSNR {t['psnr']:.2f}"
+              + (f"  fit {out['fit_s']:.0f} s ({out['fit_evals']} evals)" if "fit_s" in out else ""), flush=True)
+        save()
+
+    sel = set(a.estimators)
+
+    def want(k):
+        return k in sel
+
+    base = baseline_params()
+    if want("ssao_baseline"):
+        record("ssao_baseline", lambda vs: shaded(base, vs, cfg), extra={"values": base})
+    sv = None
+    if sel & {"ssao_tuned", "ssao_tuned_guard", "ssao_learned"}:
+        sv, info = timed_fit(cfg, splits["train"])
+        if want("ssao_tuned"):
+            record("ssao_tuned", lambda vs: shaded(sv, vs, cfg), extra={"values": sv, **info})
+        if want("ssao_tuned_guard"):
+            record("ssao_tuned_guard", lambda vs: shaded(sv, vs, cfg), guard=True, extra={"values": sv})
+    if want("ssao_tuned_guard_fit"):
+        svg, info = timed_fit(cfg, splits_g["train"])
+        record("ssao_tuned_guard_fit", lambda vs: shaded(svg, vs, cfg), guard=True, extra={"values": svg, **info})
+    if want("ssao_learned"):
+        lcfg = cfg.replace(fit={"params": ["radius", "bias", "power", "kernel", "weights"],
+                                "init": {k: sv[k] for k in ("radius", "bias", "power")}, "init_grid": False,
+                                "lr": 0.05, "steps": a.learn_steps, "lookup": "bilinear", "tau_start": 0.05,
+                                "tau_end": 0.005, "tau_schedule": "geometric"})
+        lv, info = timed_fit(lcfg, splits["train"])
+        record("ssao_learned", lambda vs: shaded(lv, vs, lcfg),
+               extra={"values": {k: lv[k] for k in ("radius", "bias", "power")}, **info})
+    gd = gtao_baseline_params()
+    if want("gtao_default"):
+        record("gtao_default", lambda vs: shaded(gd, vs, gcfg), extra={"values": gd})
+    if want("gtao_default_guard"):
+        record("gtao_default_guard", lambda vs: shaded(gd, vs, gcfg), guard=True, extra={"values": gd})
+    if want("gtao_grid"):
+        gv_grid, info = grid_search_gtao(gcfg, splits["train"], a.grid_steps, a.grid_passes)
+        record("gtao_grid", lambda vs: shaded(gv_grid, vs, gcfg), extra={"values": gv_grid, **info})
+    if sel & {"gtao_tuned", "gtao_tuned_guard"}:
+        gv, info = timed_fit(gcfg, splits["train"])
+        if want("gtao_tuned"):
+            record("gtao_tuned", lambda vs: shaded(gv, vs, gcfg), extra={"values": gv, **info})
+        if want("gtao_tuned_guard"):
+            record("gtao_tuned_guard", lambda vs: shaded(gv, vs, gcfg), guard=True, extra={"values": gv})
+    if want("gtao_tuned_guard_fit"):
+        gvg, info = timed_fit(gcfg, splits_g["train"])
+        record("gtao_tuned_guard_fit", lambda vs: shaded(gvg, vs, gcfg), guard=True, extra={"values": gvg, **info})
+    if want("raymarch"):
+        record("raymarch", lambda vs: raymarched(vs, cfg, a.rays))
+    if want("raymarch_guard"):
+        record("raymarch_guard", lambda vs: raymarched(vs, cfg, a.rays), guard=True)
+    return imgs, tests["test"].mask
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--scenes", nargs="+", default=["sponza", "living_room", "cornell_box"])
-    ap.add_argument("--rel", nargs="+", type=float, default=[0.1, 0.02], help="d / scene.scale (long, short)")
+def save_panel(imgs: dict, mask: torch.Tensor, path: Path) -> None:
+    keys = ["reference"] + [k for k in PANEL if k in imgs]
+    panel = [torch.where(mask[:1], imgs[k][:1].clamp(0, 1), torch.ones_like(imgs[k][:1]))[0] for k in keys]
+    images.save_png(images.hstack(panel), path)
+
+
+# ------------------------------------------------------------------------------------------ table
+def _label(row) -> str:
+    return "joint → bunny" if row["case"] == "joint" else row["case"].replace("_", " ")
+
+
+def table(doc: dict) -> str:
+    """Markdown: per distance, test MAE (train in brackets) of every estimator × case; test RMSE /
+    PSNR; and the issue's targets with their ratios."""
+    rows = doc["results"]
+    out = []
+    for rel in dict.fromkeys(r["rel"] for r in rows):
+        rs = [r for r in rows if r["rel"] == rel]
+        keys = [k for k in ESTIMATORS if any(k in r["estimators"] for r in rs)]
+        name = NAMED_REL.get(rel, str(rel))
+        out.append(f"\n**d = {rel} × scale ({name})**: test MAE (train MAE)\n")
+        out.append("| estimator | " + " | ".join(_label(r) for r in rs) + " |")
+        out.append("|---|" + "---:|" * len(rs))
+        for k in keys:
+            cells = []
+            for r in rs:
+                e = r["estimators"].get(k)
+                cells.append("–" if e is None else f"{e['test']['mae']:.4f} ({e['train']['mae']:.4f})")
+            out.append(f"| {k} | " + " | ".join(cells) + " |")
+        out.append(f"\n**d = {rel} × scale ({name})**: test RMSE / PSNR (dB)\n")
+        out.append("| estimator | " + " | ".join(_label(r) for r in rs) + " |")
+        out.append("|---|" + "---:|" * len(rs))
+        for k in keys:
+            cells = []
+            for r in rs:
+                e = r["estimators"].get(k)
+                cells.append("–" if e is None else f"{e['test']['rmse']:.4f} / {e['test']['psnr']:.2f}")
+            out.append(f"| {k} | " + " | ".join(cells) + " |")
+        out.append(f"\n**d = {rel} × scale ({name})**: fit wall time s (process CPU s, evaluations)\n")
+        fk = [k for k in keys if any("fit_s" in r["estimators"].get(k, {}) for r in rs)]
+        out.append("| fit | " + " | ".join(_label(r) for r in rs) + " |")
+        out.append("|---|" + "---:|" * len(rs))
+        for k in fk:
+            cells = []
+            for r in rs:
+                e = r["estimators"].get(k, {})
+                cells.append("–" if "fit_s" not in e else f"{e['fit_s']:.1f} ({e['fit_cpu_s']:.1f}, {e['fit_evals']})")
+            out.append(f"| {k} | " + " | ".join(cells) + " |")
+    out.append("\n**Targets** (test MAE ratios)\n")
+    out.append("| case | d | GTAO tuned ÷ SSAO tuned (target) | guard-band gain: tuned on guard ÷ tuned − 1 "
+               "| GTAO tuned ÷ XeGTAO default | ÷ grid search | SSAO tuned train ÷ baseline train |")
+    out.append("|---|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        e = r["estimators"]
+        tgt = 0.8 if r["rel"] >= 0.05 else 1.0
+
+        def ratio(a, b, split="test"):
+            return e[a][split]["mae"] / e[b][split]["mae"] if a in e and b in e else None
+
+        def fmt(x, t=None):
+            if x is None:
+                return "–"
+            return f"{x:.3f}" + ("" if t is None else (" ✓" if x <= t else " ✗"))
+
+        g = ratio("gtao_tuned_guard_fit", "gtao_tuned")
+        gain = None if g is None else f"{(g - 1) * 100:+.1f} %" + (" ✓" if g <= 0.95 else " ✗")
+        out.append(f"| {_label(r)} | {r['rel']} | {fmt(ratio('gtao_tuned', 'ssao_tuned'), tgt)} (≤ {tgt}) | "
+                   f"{gain or '–'} | {fmt(ratio('gtao_tuned', 'gtao_default'), 1.0)} | "
+                   f"{fmt(ratio('gtao_tuned', 'gtao_grid'), 1.0)} | "
+                   f"{fmt(ratio('ssao_tuned', 'ssao_baseline', 'train'), 1.0)} |")
+    return "\n".join(out) + "\n"
+
+
+# ------------------------------------------------------------------------------------------ CLI
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        self.exit(2, f"compare_estimators: error: {message}\n")
+
+
+def parse(argv):
+    ap = _Parser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+                 epilog="\n".join(__doc__.splitlines()[1:]))
+    ap.add_argument("--out", help="run folder (results.json, table.md, PNGs)")
+    ap.add_argument("--table", metavar="RESULTS_JSON", help="print the markdown tables of a results file and exit")
+    ap.add_argument("--result", help="also write the results JSON here (after every estimator)")
+    ap.add_argument("--resume", action="store_true", help="skip the cases already complete in --out/results.json")
+    ap.add_argument("--scenes", nargs="*", default=list(SCENES), choices=SCENES)
+    ap.add_argument("--joint", action="store_true", help="also the joint fit on the interiors, tested on the bunny")
+    ap.add_argument("--rel", nargs="+", type=float, default=[0.1, 0.02], help="d / scene.scale (0.1 long, 0.02 short)")
     ap.add_argument("--size", nargs=2, type=int, default=[128, 96], metavar=("W", "H"))
-    ap.add_argument("--spp", type=int, default=128)
-    ap.add_argument("--iters", type=int, default=60)
+    ap.add_argument("--spp", type=int, default=512)
+    ap.add_argument("--cache-dir", default=".cache/reference")
+    ap.add_argument("--ssao-steps", type=int, default=60, help="Adam steps of the SSAO recipe (the configs': 60)")
+    ap.add_argument("--learn-steps", type=int, default=200)
+    ap.add_argument("--gtao-steps", type=int, default=60)
+    ap.add_argument("--gtao-lr", type=float, default=0.05)
+    ap.add_argument("--gtao-tau", nargs=2, type=float, default=[0.05, 0.05], metavar=("START", "END"))
+    ap.add_argument("--gtao-lookup", default="bilinear", choices=("bilinear", "nearest"))
+    ap.add_argument("--gtao-grid", action="store_true", help="GTAO fits start from the best of GTAO_INIT_GRID")
     ap.add_argument("--grid-steps", type=int, default=10)
-    ap.add_argument("--grid-passes", type=int, default=6)
-    ap.add_argument("--guard", type=float, default=0.25)
+    ap.add_argument("--grid-passes", type=int, default=2)
+    ap.add_argument("--guard", type=float, default=0.25, help="guard band per side, a fraction of each dimension")
     ap.add_argument("--rays", type=int, default=64)
+    ap.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), choices=ESTIMATORS)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     a = ap.parse_args(argv)
+    if a.table is None and a.out is None:
+        ap.error("one of --out or --table is required")
+    for k in ("spp", "ssao_steps", "learn_steps", "gtao_steps", "grid_steps", "grid_passes", "rays"):
+        if getattr(a, k) < 1:
+            ap.error(f"--{k.replace('_', '-')}: expected an integer >= 1, got {getattr(a, k)}")
+    if min(a.size) < 4:
+        ap.error(f"--size: expected W H >= 4, got {a.size}")
+    if not all(math.isfinite(r) and 0 < r <= 100 for r in a.rel):
+        ap.error(f"--rel: expected values in (0, 100], got {a.rel}")
+    if not (math.isfinite(a.guard) and 0 <= a.guard <= 4):
+        ap.error(f"--guard: expected a fraction in [0, 4], got {a.guard}")
+    if not a.scenes and not a.joint:
+        ap.error("--scenes: expected at least one scene (or --joint)")
+    return a
+
+
+def main(argv=None) -> int:
+    a = parse(argv)
+    if a.table:
+        p = Path(a.table)
+        try:
+            doc = json.loads(p.read_text())
+        except (OSError, ValueError) as e:
+            print(f"compare_estimators: error: --table: cannot read {p}: {e}", file=sys.stderr)
+            return 2
+        print(table(doc))
+        return 0
+    if a.threads:
+        torch.set_num_threads(a.threads)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    W, H = a.size
-    results = []
-    for name in a.scenes:
-        sc = st.load_scene(name)
-        n = len(sc.cameras)
-        for rel in a.rel:
-            d = rel * float(sc.scale)
-            train = Data(sc, list(range(n - 1)), W, H, d, a.spp, a.guard)
-            test = Data(sc, [n - 1], W, H, d, a.spp, a.guard)
-            row = {"scene": name, "rel": rel, "d": d, "estimators": {}}
-            imgs = {}
+    res_path = out / "results.json"
+    doc = {"args": vars(a), "torch": torch.__version__, "threads": torch.get_num_threads(),
+           "machine": platform.machine(), "results": []}
+    if a.resume and res_path.is_file():
+        old = json.loads(res_path.read_text())
+        doc["results"] = [r for r in old.get("results", []) if r.get("complete")]
 
-            def record(key, make, guard=False, t_fit=0.0, evals=0, extra=None):
-                fn = make()
-                t0 = time.perf_counter()
-                with torch.no_grad():
-                    tr = train.run(fn, guard)
-                    te = test.run(fn, guard)
-                t_eval = time.perf_counter() - t0
-                row["estimators"][key] = {"train": metrics(tr, train.ref, train.mask),
-                                          "test": metrics(te, test.ref, test.mask),
-                                          "fit_s": t_fit, "fit_evals": evals, "eval_s": t_eval, **(extra or {})}
-                imgs[key] = te
-                m = row["estimators"][key]
-                print(f"{name:12s} d/scale={rel:<5} {key:22s} MAE train {m['train']['mae']:.4f} test "
-                      f"{m['test']['mae']:.4f}  ({t_fit:.0f} s fit, {evals} evals)", flush=True)
+    def save():
+        text = json.dumps(doc, indent=1)
+        res_path.write_text(text)
+        if a.result:
+            Path(a.result).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.result).write_text(text)
 
-            b = SSAOSettings.scaled(d, samples=32, range_check="hard", lookup="nearest")
-            record("ssao_baseline", lambda: (lambda g: st.ssao(g, b)))
-            t0, c0 = time.perf_counter(), COUNTS["evals"]
-            sv = fit_ssao(train, a.iters)
-            t_s, e_s = time.perf_counter() - t0, COUNTS["evals"] - c0
-            s_t = ssao_settings(sv, d)
-            record("ssao_tuned", lambda: (lambda g: st.ssao(g, s_t)), t_fit=t_s, evals=e_s, extra={"values": sv})
-            record("ssao_tuned_guard", lambda: (lambda g: st.ssao(g, s_t)), guard=True, extra={"values": sv})
-            g_d = GTAOSettings.scaled(d)
-            record("gtao_default", lambda: (lambda g: gtao(g, g_d)))
-            record("gtao_default_guard", lambda: (lambda g: gtao(g, g_d)), guard=True)
-            t0, c0 = time.perf_counter(), COUNTS["evals"]
-            gv_grid = grid_search_gtao(train, a.grid_steps, a.grid_passes)
-            t_g, e_g = time.perf_counter() - t0, COUNTS["evals"] - c0
-            g_g = gtao_from(gv_grid, d)
-            record("gtao_grid", lambda: (lambda g: gtao(g, g_g)), t_fit=t_g, evals=e_g, extra={"values": gv_grid})
-            t0, c0 = time.perf_counter(), COUNTS["evals"]
-            gv = fit_gtao(train, a.iters)
-            t_t, e_t = time.perf_counter() - t0, COUNTS["evals"] - c0
-            g_t = gtao_from(gv, d)
-            record("gtao_tuned", lambda: (lambda g: gtao(g, g_t)), t_fit=t_t, evals=e_t, extra={"values": gv})
-            record("gtao_tuned_guard", lambda: (lambda g: gtao(g, g_t)), guard=True, extra={"values": gv})
-            t0, c0 = time.perf_counter(), COUNTS["evals"]
-            gvg = fit_gtao(train, a.iters, guard=True)
-            t_tg, e_tg = time.perf_counter() - t0, COUNTS["evals"] - c0
-            g_tg = gtao_from(gvg, d)
-            record("gtao_tuned_guard_fit", lambda: (lambda g: gtao(g, g_tg)), guard=True, t_fit=t_tg, evals=e_tg,
-                   extra={"values": gvg})
-            rm = RaymarchSettings.scaled(d, rays=a.rays, steps=12)
-            record("raymarch", lambda: (lambda g: raymarch_ao(g, rm)))
-            record("raymarch_guard", lambda: (lambda g: raymarch_ao(g, rm)), guard=True)
-            results.append(row)
-            panel = [test.ref] + [imgs[k] for k in ("ssao_tuned", "gtao_default", "gtao_tuned", "gtao_tuned_guard_fit",
-                                                    "raymarch_guard")]
-            pm = test.mask
-            panel = [torch.where(pm, p.clamp(0, 1), torch.ones_like(p))[0] for p in panel]
-            st.images.save_png(st.images.hstack(panel), out / f"{name}_{rel}.png")
-            (out / "results.json").write_text(json.dumps({"args": vars(a), "results": results}, indent=2))
-    keys = list(results[0]["estimators"]) if results else []
-    lines = ["| scene | d/scale | " + " | ".join(keys) + " |", "|---|---:|" + "---:|" * len(keys)]
-    for r in results:
-        lines.append(f"| {r['scene']} | {r['rel']} | " + " | ".join(
-            f"{r['estimators'][k]['test']['mae']:.4f}" for k in keys) + " |")
-    (out / "table.md").write_text("Test MAE (held-out view; 4×4 box blur after every estimator)\n\n"
-                                  + "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    cases = [(rel, s) for rel in a.rel for s in a.scenes]
+    # the order of the issue's priorities: interiors at every distance, then the bunny, then the joint
+    cases = sorted(cases, key=lambda c: (c[1] == "bunny", a.rel.index(c[0])))
+    if a.joint:
+        cases += [(rel, "joint") for rel in a.rel]
+    done = {(r["case"], r["rel"]) for r in doc["results"]}
+    try:
+        for rel, case in cases:
+            if (case, rel) in done:
+                continue
+            row = {"case": case, "rel": rel, "size": list(a.size), "spp": a.spp, "estimators": {}, "complete": False}
+            doc["results"].append(row)
+            w0 = time.perf_counter()
+            imgs, mask = run_case(case, rel, a, row, save)
+            row["case_s"] = time.perf_counter() - w0
+            row["complete"] = True
+            save()
+            save_panel(imgs, mask, out / f"{case}_{NAMED_REL.get(rel, rel)}.png")
+    except UserError as e:
+        print(f"compare_estimators: error: {e}", file=sys.stderr)
+        return 2
+    text = table(doc)
+    (out / "table.md").write_text(text)
+    print(text)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
