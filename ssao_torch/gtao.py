@@ -488,18 +488,22 @@ def _fast_acos(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x >= 0, res, _FAST_PI - res)
 
 
-def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float) -> torch.Tensor:
+def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, keep: dict | None = None) -> torch.Tensor:
     """``max(low, max_dim vals)`` (tau = 0) or the softmax-weighted mean ``Σ softmax(v/τ) v`` of
-    ``low`` and ``vals`` along ``dim`` (never above the max, so it stays in the values' range)."""
+    ``low`` and ``vals`` along ``dim`` (never above the max, so it stays in the values' range).
+    ``keep``: receives the candidates ``allv`` and weights ``w`` (tau > 0) for a hand backward."""
     if tau == 0.0:
         return torch.maximum(low.squeeze(dim), vals.amax(dim=dim))
     allv = torch.cat((low, vals), dim=dim)
     w = torch.softmax(allv / tau, dim=dim)
+    if keep is not None:
+        keep["allv"], keep["w"] = allv, w
     return (w * allv).sum(dim=dim)
 
 
 def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids, rows, H: int, W: int,
-               slices: int, steps: int, lookup: str, tau: float, hard_edge: bool | None) -> torch.Tensor:
+               slices: int, steps: int, lookup: str, tau: float, hard_edge: bool | None,
+               keep: dict | None = None) -> torch.Tensor:
     """Σ over the slices ``slice_ids`` of ``projectedNormalVecLength · (iarc0 + iarc1)`` for the
     pixel rows ``rows = (r0, r1)``: ``(B, r1 − r0, W)``.
 
@@ -507,6 +511,8 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     ``(B, 1, h, W)`` / ``(B, 3, h, W)`` (XeGTAO space, normalised); ``noise``: ``(h, W, 2)``;
     ``consts``: ``(B, 4)``; ``effr, fr, sdp, thin``: ``(B,)``. ``hard_edge``: ``False`` when every
     ``falloff_range > 0`` (known on the host), ``None`` when unknown (both branches, selected).
+    ``keep``: a dict that receives the chunk's intermediates (the hand-derived backward of
+    :mod:`ssao_torch._gtao_chunk` reads them; the values are the same with or without it).
 
     The sample position is reconstructed from the grid coordinate ``g = 2·screen − 1``:
     ``NDCToViewMul·screen + NDCToViewAdd = (Mul/2)·g + (Mul/2 + Add)`` (the same value).
@@ -521,7 +527,8 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     u = ((torch.arange(W, device=dev, dtype=dt) + 0.5) * (1.0 / W)).view(1, 1, 1, 1, W)
     v = ((torch.arange(r0, r1, device=dev, dtype=dt) + 0.5) * (1.0 / H)).view(1, 1, 1, h, 1)
     z = depth.reshape(B, 1, 1, h, W) * _CENTER_Z_SCALE
-    cx, cy, cz = (mx * u + ax) * z, (my * v + ay) * z, z
+    kx, ky = mx * u + ax, my * v + ay
+    cx, cy, cz = kx * z, ky * z, z
     inv_c = 1.0 / _safe_sqrt(cx * cx + cy * cy + cz * cz)
     vx, vy, vz = -cx * inv_c, -cy * inv_c, -cz * inv_c
     nx, ny, nz = (normal[:, k].reshape(B, 1, 1, h, W) for k in range(3))
@@ -543,15 +550,20 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     nda = nx * axx + ny * axy + nz * axz
     px, py, pz = nx - axx * nda, ny - axy * nda, nz - axz * nda    # projectedNormalVec
     sign_n = torch.sign(ox * px + oy * py + oz * pz)
-    plen = _safe_sqrt(px * px + py * py + pz * pz)
-    cos_n = ((px * vx + py * vy + pz * vz) / plen.clamp_min(_LEN_FLOOR)).clamp(0.0, 1.0)
+    plen2 = px * px + py * py + pz * pz
+    plen = _safe_sqrt(plen2)
+    pdv = px * vx + py * vy + pz * vz
+    cos_q = pdv / plen.clamp_min(_LEN_FLOOR)
+    cos_n = cos_q.clamp(0.0, 1.0)
     n_ang = sign_n * _fast_acos(cos_n)
     low = torch.stack((torch.cos(n_ang + _PI_HALF), torch.cos(n_ang - _PI_HALF)), dim=1)   # (B, 2, K, 1, h, W)
     # step-level (B, K, T, h, W): screen offsets in grid units (2 · offset / size)
     js = torch.arange(steps, device=dev, dtype=dt).view(1, 1, steps, 1, 1)
     sn = n_sample + (ks + js * steps) * _R1
     sn = sn - torch.floor(sn)
-    s = ((js + sn) / steps) ** pv(sdp) + min_s
+    base = (js + sn) / steps
+    bp = base ** pv(sdp)
+    s = bp + min_s
     s_ssr = s * ssr
     offx, offy = s_ssr * cphi, s_ssr * (-sphi)                        # s · omega (pixels)
     if lookup == "nearest":
@@ -564,32 +576,46 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
                        align_corners=False).reshape(B, 2, K, steps, h, W)
     e = lambda t: t.unsqueeze(1)                                      # against the side dim
     hx, hy = e(mx) * 0.5, e(my) * 0.5
-    dx = (hx * gx + (hx + e(ax))) * sz - e(cx)
-    dy = (hy * gy + (hy + e(ay))) * sz - e(cy)
+    qx, qy = hx * gx + (hx + e(ax)), hy * gy + (hy + e(ay))
+    dx = qx * sz - e(cx)
+    dy = qy * sz - e(cy)
     dz = sz - e(cz)
     dz2 = dz * dz
     dxy2 = dx * dx + dy * dy
     dist = _safe_sqrt(dxy2 + dz2)
-    shc = (dx * e(vx) + dy * e(vy) + dz * e(vz)) / dist
+    shc_raw = (dx * e(vx) + dy * e(vy) + dz * e(vz)) / dist
     tk = e(pv(thin)) + 1.0
     fbase = _safe_sqrt(dxy2 + dz2 * (tk * tk))
     Re, fr_abs = e(R), e(pv(fr)) * e(R)
     if hard_edge is False:
-        wgt = ((Re - fbase) * (1.0 / fr_abs)).clamp(0.0, 1.0)
+        inv_fr = 1.0 / fr_abs
+        q = (Re - fbase) * inv_fr
+        wgt = q.clamp(0.0, 1.0)
+        pos = None
     else:
         pos = fr_abs > 0
-        soft = ((Re - fbase) / torch.where(pos, fr_abs, torch.ones_like(fr_abs))).clamp(0.0, 1.0)
+        den = torch.where(pos, fr_abs, torch.ones_like(fr_abs))
+        q = (Re - fbase) / den
+        inv_fr = 1.0 / den
+        soft = q.clamp(0.0, 1.0)
         wgt = torch.where(pos, soft, (fbase < Re).to(dt))
-    shc = low + wgt * (shc - low)                                    # lerp(low, shc, weight)
-    hc = _smooth_max(low, shc, 3, tau)                               # (B, 2, K, h, W)
-    plen = plen + _PROJ_NORMAL_FUDGE * (1.0 - plen)
+    shc = low + wgt * (shc_raw - low)                                # lerp(low, shc, weight)
+    hc = _smooth_max(low, shc, 3, tau, keep)                         # (B, 2, K, h, W)
+    plen_f = plen + _PROJ_NORMAL_FUDGE * (1.0 - plen)
     h0 = -_fast_acos(hc[:, 1])
     h1 = _fast_acos(hc[:, 0])
-    n_ang, cos_n, plen = n_ang[:, :, 0], cos_n[:, :, 0], plen[:, :, 0]
-    sin_n = torch.sin(n_ang)
-    iarc0 = (cos_n + 2.0 * h0 * sin_n - torch.cos(2.0 * h0 - n_ang)) / 4.0
-    iarc1 = (cos_n + 2.0 * h1 * sin_n - torch.cos(2.0 * h1 - n_ang)) / 4.0
-    return (plen * (iarc0 + iarc1)).sum(dim=1)
+    n_ang_s, cos_n_s, plen_f = n_ang[:, :, 0], cos_n[:, :, 0], plen_f[:, :, 0]
+    sin_n = torch.sin(n_ang_s)
+    iarc0 = (cos_n_s + 2.0 * h0 * sin_n - torch.cos(2.0 * h0 - n_ang_s)) / 4.0
+    iarc1 = (cos_n_s + 2.0 * h1 * sin_n - torch.cos(2.0 * h1 - n_ang_s)) / 4.0
+    if keep is not None:
+        keep.update(z=z, kx=kx, ky=ky, vx=vx, vy=vy, vz=vz, R=R, ssr=ssr, min_s=min_s, cphi=cphi, sphi=sphi,
+                    axx=axx, axy=axy, axz=axz, px=px, py=py, pz=pz, sign_n=sign_n, plen2=plen2, plen=plen,
+                    cos_q=cos_q, cos_n=cos_n_s, n_ang=n_ang_s, sin_n=sin_n, low=low, base=base, bp=bp, s=s, sgn=sgn,
+                    grid=grid, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2, dxy2=dxy2, dist=dist,
+                    shc_raw=shc_raw, tk=tk, fbase=fbase, fr_b=e(pv(fr)), q=q, inv_fr=inv_fr, pos=pos, wgt=wgt,
+                    shc=shc, hc=hc, plen_f=plen_f, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
+    return (plen_f * (iarc0 + iarc1)).sum(dim=1)
 
 
 def _fade(depth, consts, effr, W: int) -> torch.Tensor:
@@ -625,8 +651,19 @@ def _in_functorch() -> bool:
     return not torch.compiler.is_compiling() and torch._C._functorch.peek_interpreter_stack() is not None
 
 
+#: how gradients of the pass are computed: "analytic" (:class:`ssao_torch._gtao_chunk._GTAOPass`: the
+#: forward keeps per-pixel Jacobians, hand-derived) or "autograd" (the reference: autograd's graph of
+#: each chunk, checkpointed above ``_GRAPH_BUDGET``)
+BACKWARDS = ("analytic", "autograd")
+
+
+def _has_tangent(x) -> bool:
+    """True if ``x`` carries a forward-mode tangent (``torch.func.jvp``, :mod:`torch.autograd.forward_ad`)."""
+    return isinstance(x, torch.Tensor) and torch.autograd.forward_ad.unpack_dual(x).tangent is not None
+
+
 def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk=None,
-          return_visibility: bool = False):
+          return_visibility: bool = False, backward: str = "analytic"):
     p = _prepare(settings, x, normal, proj, mask)
     depth, covered = p.depth, p.covered
     B, _, H, W = depth.shape
@@ -640,14 +677,26 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     nrm = nrm / torch.sqrt((nrm * nrm).sum(1, keepdim=True))
     nrm = nrm * torch.tensor([1.0, 1.0, -1.0], dtype=depth.dtype, device=depth.device).view(1, 3, 1, 1)  # → +Z fwd
     fr, sdp, thin = (p.params[k] for k in ("falloff_range", "sample_distribution_power", "thin_occluder_compensation"))
+    check_choice(backward, "backward", BACKWARDS)
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (tex, d_c, nrm, effr, fr, sdp, thin))
+    hard_edge = None if _opaque(fr) else bool((fr.detach() <= 0).any())
+    hard_edge = None if hard_edge else False
+    plan = _plan(p, chunk, B, H, W)
+    # the hand-derived backward (per-pixel Jacobians from the forward) unless a torch.func transform,
+    # torch.compile, a forward-mode tangent or a gradient to the projection needs autograd's graph
+    analytic = grad and backward == "analytic" and not _in_functorch() and not torch.compiler.is_compiling() and \
+        not p.consts.requires_grad and not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
+    if analytic:
+        from ._gtao_chunk import pass_sums
+
+        total = pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, p.noise, p.consts, plan, H, W, p.slices, p.steps,
+                          p.lookup, p.tau, hard_edge)[:, None]
+        return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     # checkpoint the chunks (recompute in backward) unless the whole graph is small
     graph_bytes = B * H * W * p.slices * p.steps * 2 * _GRAPH_TENSORS * depth.element_size()
     use_ckpt = grad and not _in_functorch() and graph_bytes > _GRAPH_BUDGET
-    hard_edge = None if _opaque(fr) else bool((fr.detach() <= 0).any())
-    hard_edge = None if hard_edge else False
     blocks = []
-    for ids, (r0, r1) in _plan(p, chunk, B, H, W):
+    for ids, (r0, r1) in plan:
         args = (tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], p.noise[r0:r1], p.consts, effr, fr, sdp, thin)
         fn = (lambda *a, _ids=ids, _r=(r0, r1): _chunk_sum(*a, _ids, _r, H, W, p.slices, p.steps, p.lookup, p.tau,
                                                             hard_edge))
@@ -657,6 +706,12 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     for rr, val in blocks:
         by_rows[rr] = val if rr not in by_rows else by_rows[rr] + val
     total = torch.cat([by_rows[k] for k in sorted(by_rows)], dim=1)[:, None]      # (B, 1, H, W)
+    return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
+
+
+def _finish(p: _Prepared, total, d_c, effr, covered, one, W: int, return_visibility: bool):
+    """The slice sums ``total (B, 1, H, W)`` → the visibility, its power, floor and packing range."""
+    B = total.shape[0]
     vis = (_fade(d_c, p.consts, effr, W) + total) / p.slices
     fvp = p.params["final_value_power"].view(B, 1, 1, 1)
     pos = vis > 0

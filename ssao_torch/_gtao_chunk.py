@@ -1,0 +1,278 @@
+"""The GTAO pass with a hand-derived backward (private; used by :func:`ssao_torch.gtao.gtao`).
+
+:class:`_GTAOPass` runs every chunk of the pass (:func:`ssao_torch.gtao._chunk_sum`, the one
+forward: the values are the same as without gradients) and, in the same forward, the chunk's
+reverse pass with a unit output gradient per pixel (:func:`_unit_reverse`). Every output pixel's
+slice sum depends on its own centre depth and normal, on the per-view settings and on the depths
+its samples read; so the reverse pass gives, per pixel, the derivatives to its own inputs
+
+* ``J``: ``(B, 8, H, W)``: centre depth, normal (3), effective radius, falloff range,
+  sample distribution power, thin-occluder compensation (only the channels that need gradients);
+
+and, per sample, the derivative to the depth it read (``coef``, kept with the chunk's grid only
+when the depth texture needs a gradient). A plain backward is then ``g · J`` (summed over the
+pixels for the settings) and one ``grid_sampler_2d_backward`` of ``g · coef`` per chunk for the
+texture: no recomputation, no autograd graph of sample size (memory ``O(B·H·W)`` plus, with a
+depth gradient, 3 numbers per sample point). Under ``create_graph=True`` (double backward) the
+backward recomputes every chunk with autograd ops (:func:`_backward_graph`), so second-order
+derivatives are exact, as without this Function.
+
+The derivatives replicate autograd's conventions of the reference ops exactly (``clamp`` passes
+the gradient at its bounds, ``abs``/``sign`` have gradient 0 at 0, ``maximum`` splits a tie in
+halves and ``amax`` evenly, ``sqrt`` of ``max(x, eps)`` has gradient 0 below ``eps``, ``pow``'s
+exponent gradient is 0 at base 0). The one difference: the view vector (a function of the pixel
+only, mathematically independent of the depth) is treated as a constant, where autograd of the
+reference would differentiate the rounding of ``−c/|c|``.
+
+The reference is the plain autograd graph of the same :func:`~ssao_torch.gtao._chunk_sum`
+(``backward="autograd"`` in :func:`ssao_torch.gtao._gtao`); the tests compare the two.
+"""
+from __future__ import annotations
+
+import torch
+
+from .gtao import (_CENTER_Z_SCALE, _FAST_HALF_PI, _FAST_K, _LEN_FLOOR, _PI_HALF, _PROJ_NORMAL_FUDGE, _SQRT_EPS,
+                   _chunk_sum)
+
+__all__ = ["pass_sums"]
+
+#: J channels
+_JZ, _JN, _JR, _JFR, _JSDP, _JTHIN = 0, 1, 4, 5, 6, 7
+
+
+def _dfacos(x: torch.Tensor) -> torch.Tensor:
+    """d/dx of :func:`ssao_torch.gtao._fast_acos` as autograd differentiates it (0 at x = 0, the
+    ``sqrt`` floor's gradient 0 below ``_SQRT_EPS``)."""
+    a = x.abs()
+    one_m = 1.0 - a
+    sq = torch.sqrt(one_m.clamp_min(_SQRT_EPS))
+    dsq = torch.where(one_m >= _SQRT_EPS, -0.5 / sq, torch.zeros((), dtype=x.dtype, device=x.device))
+    dres = _FAST_K * sq + (_FAST_K * a + _FAST_HALF_PI) * dsq
+    return dres * torch.sgn(x).abs()
+
+
+def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup: str, tau: float,
+                  hard_edge) -> dict:
+    """The reverse pass of one chunk from its intermediates ``k`` (:func:`~ssao_torch.gtao._chunk_sum`'s
+    ``keep``) with output gradient 1 at every pixel, not summed over pixels.
+
+    ``needs``: which derivatives (keys ``tex, z, n, R, fr, sdp, thin``). Returns per-pixel
+    ``(B, h, W)`` derivatives under the same keys (``n``: ``(B, 3, h, W)``; ``z`` to the scaled
+    centre z) and ``coef`` ``(B, 2, K, T, h, W)`` (derivative to each sample's read depth) when
+    ``needs["tex"]``.
+    """
+    out = {}
+    B, K, h, Wd = k["n_ang"].shape
+    zero = torch.zeros((), dtype=k["z"].dtype, device=k["z"].device)
+    bilinear = lookup == "bilinear"
+    need_pos = needs["tex"] or needs["z"] or (bilinear and (needs["R"] or needs["sdp"]))
+    need_samples = need_pos or needs["R"] or needs["fr"] or needs["thin"] or needs["sdp"] and bilinear
+    # ---- integral: Σ_K plen_f · (iarc0 + iarc1) --------------------------------------------------------
+    plen_f, n_ang, sin_n, h0, h1 = k["plen_f"], k["n_ang"], k["sin_n"], k["h0"], k["h1"]
+    t0 = torch.sin(2.0 * h0 - n_ang)
+    t1 = torch.sin(2.0 * h1 - n_ang)
+    g_h0 = plen_f * (sin_n + t0) * 0.5
+    g_h1 = plen_f * (sin_n + t1) * 0.5
+    hc = k["hc"]                                                     # (B, 2, K, h, W)
+    g_hc = torch.stack((g_h1 * _dfacos(hc[:, 0]), -g_h0 * _dfacos(hc[:, 1])), dim=1)
+    # ---- the per-side max (smooth or exact) over the low horizon and the samples ---------------------
+    low, shc = k["low"], k["shc"]                                     # (B, 2, K, 1, h, W), (B, 2, K, T, h, W)
+    g4 = g_hc.unsqueeze(3)
+    if tau == 0.0:
+        mv = shc.amax(dim=3, keepdim=True)
+        half = torch.full((), 0.5, dtype=low.dtype, device=low.device)
+        gl = torch.where(low > mv, torch.ones_like(half), torch.where(low == mv, half, zero))
+        g_low = g4 * gl
+        eq = shc == mv
+        g_c = (g4 * (1.0 - gl) / eq.sum(dim=3, keepdim=True)) * eq
+    else:
+        allv, w = k["allv"], k["w"]
+        g_all = g4 * w * (1.0 + (allv - hc.unsqueeze(3)) * (1.0 / tau))
+        g_low, g_c = g_all[:, :, :, :1], g_all[:, :, :, 1:]
+    # ---- sample level ----------------------------------------------------------------------------------
+    wgt, shc_raw = k["wgt"], k["shc_raw"]
+    if needs["n"]:                                                    # lerp(low, shc, wgt): the low horizon's share
+        g_low = g_low + (g_c - g_c * wgt).sum(dim=3, keepdim=True)
+    if need_samples:
+        g_w = g_c * (shc_raw - low)
+        q, inv_fr = k["q"], k["inv_fr"]
+        m = (q >= 0.0) & (q <= 1.0)
+        if k["pos"] is not None:
+            m = m & k["pos"]
+        g_q = torch.where(m, g_w, zero) * inv_fr                    # d/d(R - fbase) of q · [in range]
+        R, fr_b = k["R"].unsqueeze(1), k["fr_b"]
+        g_frabs = -(g_q * q)                                          # d/d fr_abs
+        red = lambda t: t.sum(dim=(1, 2, 3))                          # (B, 2, K, T, h, W) → (B, h, W)
+        if needs["R"]:
+            out["R"] = red(g_q + g_frabs * fr_b)
+        if needs["fr"]:
+            out["fr"] = red(g_frabs) * R.reshape(B, 1, 1)
+        # fbase = sqrt(dxy2 + dz2 · tk²)
+        fbase, dz2, dxy2, tk = k["fbase"], k["dz2"], k["dxy2"], k["tk"]
+        tk2 = tk * tk
+        g_fa = torch.where(dxy2 + dz2 * tk2 >= _SQRT_EPS, -g_q * 0.5 / fbase, zero)   # d/d(fbase's argument)
+        if needs["thin"]:
+            out["thin"] = red(g_fa * dz2) * (2.0 * tk.reshape(B, 1, 1))
+        if need_pos:
+            dist, dx, dy, dz = k["dist"], k["dx"], k["dy"], k["dz"]
+            vx, vy, vz = (k[c].unsqueeze(1) for c in ("vx", "vy", "vz"))
+            g_shc = g_c * wgt
+            g_nd = g_shc / dist
+            g_da = torch.where(dxy2 + dz2 >= _SQRT_EPS, -(g_shc * k["shc_raw"]) * 0.5 / (dist * dist), zero)
+            g_xy2 = g_fa + g_da
+            g_z2 = g_fa * tk2 + g_da
+            g_dx = g_nd * vx + 2.0 * dx * g_xy2
+            g_dy = g_nd * vy + 2.0 * dy * g_xy2
+            g_dz = g_nd * vz + 2.0 * dz * g_z2
+            qx, qy, sz = k["qx"], k["qy"], k["sz"]
+            coef = g_dx * qx + g_dy * qy + g_dz                        # d/d(sample depth)
+            if needs["tex"]:
+                out["coef"] = coef
+            g_z = -(k["kx"].reshape(-1, 1, Wd) * red(g_dx) + k["ky"].reshape(-1, h, 1) * red(g_dy) + red(g_dz))
+            if bilinear and (needs["z"] or needs["R"] or needs["sdp"]):
+                gg = torch.ops.aten.grid_sampler_2d_backward(
+                    coef.reshape(B, 1, -1, Wd), tex, k["grid"], 0, 1, False, [False, True])[1]
+                gg = gg.reshape(B, 2, K, steps, h, Wd, 2)
+                sgn = k["sgn"]
+                g_gx = g_dx * sz * k["hx"] + gg[..., 0]
+                g_gy = g_dy * sz * k["hy"] + gg[..., 1]
+                g_offx = (g_gx * sgn).sum(dim=1) * (2.0 / W)          # (B, K, T, h, W)
+                g_offy = (g_gy * sgn).sum(dim=1) * (2.0 / H)
+                g_sssr = g_offx * k["cphi"] - g_offy * k["sphi"]
+                ssr, s = k["ssr"], k["s"]                             # (B, 1, 1, h, W), (B, K, T, h, W)
+                g_s = g_sssr * ssr
+                rk = lambda t: t.sum(dim=(1, 2))                      # (B, K, T, h, W) → (B, h, W)
+                ssr3, mins3 = ssr.reshape(B, h, Wd), k["min_s"].reshape(B, h, Wd)
+                g_ssr = rk(g_sssr * s) - rk(g_s) * mins3 / ssr3
+                if needs["sdp"]:
+                    base, bp = k["base"], k["bp"]
+                    out["sdp"] = rk(torch.where(base > 0, g_s * bp * torch.log(torch.where(base > 0, base, 1.0)),
+                                                zero))
+                if needs["R"]:
+                    out["R"] = out["R"] + g_ssr * ssr3 / R.reshape(B, 1, 1)
+                g_z = g_z - g_ssr * ssr3 / k["z"].reshape(B, h, Wd)
+            out["z"] = g_z
+    # ---- the normal: low horizons, the projected normal's angle and length ---------------------------
+    if needs["n"]:
+        g_low = g_low.squeeze(3)                                      # (B, 2, K, h, W)
+        cos_n = k["cos_n"]
+        g_n = plen_f * (2.0 * (h0 + h1) * torch.cos(n_ang) - t0 - t1) * 0.25
+        g_n = g_n - torch.sin(n_ang + _PI_HALF) * g_low[:, 0] - torch.sin(n_ang - _PI_HALF) * g_low[:, 1]
+        g_cos = plen_f * 0.5 + g_n * k["sign_n"][:, :, 0] * _dfacos(cos_n)
+        plen, plen2, cos_q = k["plen"][:, :, 0], k["plen2"][:, :, 0], k["cos_q"][:, :, 0]
+        pc = plen.clamp_min(_LEN_FLOOR)
+        g_r = torch.where((cos_q >= 0.0) & (cos_q <= 1.0), g_cos, zero)
+        g_pdv = g_r / pc
+        g_plen = (1.0 - _PROJ_NORMAL_FUDGE) * (k["iarc0"] + k["iarc1"])
+        g_plen = g_plen - torch.where(plen >= _LEN_FLOOR, g_r * cos_q / pc, zero)
+        g_pl = torch.where(plen2 >= _SQRT_EPS, g_plen / plen, zero)
+        sq = lambda t: t.reshape(B, -1, h, Wd)
+        vx, vy, vz = (k[c].reshape(B, 1, h, Wd) for c in ("vx", "vy", "vz"))
+        gpx = g_pl * sq(k["px"]) + g_pdv * vx
+        gpy = g_pl * sq(k["py"]) + g_pdv * vy
+        gpz = g_pl * sq(k["pz"]) + g_pdv * vz
+        axx, axy, axz = sq(k["axx"]), sq(k["axy"]), sq(k["axz"])
+        dot = axx * gpx + axy * gpy + axz * gpz
+        out["n"] = torch.stack(((gpx - axx * dot).sum(1), (gpy - axy * dot).sum(1), (gpz - axz * dot).sum(1)), dim=1)
+    return out
+
+
+class _GTAOPass(torch.autograd.Function):
+    """All chunks of the pass, forward with the per-pixel Jacobian (see the module docstring).
+
+    Inputs: ``tex (B, 1, H, W)``, ``d_c (B, 1, H, W)``, ``nrm (B, 3, H, W)`` (XeGTAO space,
+    normalised), ``effr, fr, sdp, thin (B,)``, then the non-differentiable ``noise``, ``consts``
+    and the pass's configuration ``cfg``. Output: ``(B, H, W)`` Σ over the slices.
+    """
+
+    @staticmethod
+    def forward(ctx, tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg):
+        plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
+        ni = ctx.needs_input_grad
+        needs = {"tex": ni[0], "z": ni[1], "n": ni[2], "R": ni[3], "fr": ni[4], "sdp": ni[5] and lookup == "bilinear",
+                 "thin": ni[6]}
+        B = d_c.shape[0]
+        total = d_c.new_zeros(B, H, W)
+        J = d_c.new_zeros(B, 8, H, W)
+        coefs = []
+        for ids, (r0, r1) in plan:
+            keep = {}
+            total[:, r0:r1] += _chunk_sum(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr,
+                                            sdp, thin, ids, (r0, r1), H, W, slices, steps, lookup, tau, hard_edge,
+                                            keep=keep)
+            rev = _unit_reverse(keep, tex, needs, H, W, steps, lookup, tau, hard_edge)
+            if needs["z"]:
+                J[:, _JZ, r0:r1] += rev["z"]
+            if needs["n"]:
+                J[:, _JN:_JN + 3, r0:r1] += rev["n"]
+            for key, ch in (("R", _JR), ("fr", _JFR), ("sdp", _JSDP), ("thin", _JTHIN)):
+                if needs[key]:
+                    J[:, ch, r0:r1] += rev[key]
+            if needs["tex"]:
+                coefs.append((rev["coef"], keep["grid"]))
+            del keep, rev
+        ctx.save_for_backward(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J)
+        ctx.coefs = coefs
+        ctx.cfg = cfg
+        return total
+
+    @staticmethod
+    def backward(ctx, g):
+        tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J = ctx.saved_tensors
+        plan, H, W, slices, steps, lookup, tau, hard_edge = ctx.cfg
+        ni = ctx.needs_input_grad
+        if torch.is_grad_enabled():          # create_graph: autograd's recomputation (double backward exact)
+            grads = _backward_graph(g, (tex, d_c, nrm, effr, fr, sdp, thin), noise, consts, ctx.cfg, ni[:7])
+            return (*grads, None, None, None)
+        B = d_c.shape[0]
+        # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
+        live = g != 0
+        zero = g.new_zeros(())
+        gl = torch.where(live, g, zero)
+        pix = lambda ch: torch.where(live, J[:, ch] * gl, zero)
+        d_tex = None
+        if ni[0]:
+            d_tex = torch.zeros_like(tex)
+            for (ids, (r0, r1)), (coef, grid) in zip(plan, ctx.coefs):
+                h = r1 - r0
+                gc = torch.where(live[:, None, None, None, r0:r1], coef * gl[:, None, None, None, r0:r1], zero)
+                d_tex += torch.ops.aten.grid_sampler_2d_backward(
+                    gc.reshape(B, 1, -1, W), tex, grid, 0 if lookup == "bilinear" else 1, 1, False, [True, False])[0]
+        d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if ni[1] else None
+        d_n = torch.where(live[:, None], J[:, _JN:_JN + 3] * gl[:, None], zero) if ni[2] else None
+        red = lambda ch, ref: pix(ch).sum(dim=(1, 2)).reshape(ref.shape)
+        d_R = red(_JR, effr) if ni[3] else None
+        d_fr = red(_JFR, fr) if ni[4] else None
+        d_sdp = (red(_JSDP, sdp) if lookup == "bilinear" else torch.zeros_like(sdp)) if ni[5] else None
+        d_thin = red(_JTHIN, thin) if ni[6] else None
+        return d_tex, d_z, d_n, d_R, d_fr, d_sdp, d_thin, None, None, None
+
+
+def _backward_graph(g, inputs, noise, consts, cfg, needs):
+    """The gradients of :class:`_GTAOPass`'s inputs by autograd of a recomputation, chunk by chunk,
+    with ``create_graph=True`` (what ``create_graph`` backward runs: differentiable again)."""
+    plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
+    tex, d_c, nrm, effr, fr, sdp, thin = inputs
+    wrt = [x for x, n in zip(inputs, needs) if n]
+    acc = [None] * len(wrt)
+    for ids, (r0, r1) in plan:
+        part = _chunk_sum(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr, sdp, thin, ids,
+                            (r0, r1), H, W, slices, steps, lookup, tau, hard_edge)
+        gs = torch.autograd.grad(part, wrt, g[:, r0:r1], create_graph=True, allow_unused=True)
+        acc = [a if b is None else b if a is None else a + b for a, b in zip(acc, gs)]
+    it = iter(acc)
+    out = []
+    for x, n in zip(inputs, needs):
+        if not n:
+            out.append(None)
+            continue
+        a = next(it)
+        out.append(torch.zeros_like(x) if a is None else a)
+    return tuple(out)
+
+
+def pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, plan, H: int, W: int, slices: int, steps: int,
+              lookup: str, tau: float, hard_edge) -> torch.Tensor:
+    """Σ over the slices of every pixel, ``(B, H, W)``, through :class:`_GTAOPass` (shapes as there)."""
+    cfg = (plan, H, W, slices, steps, lookup, tau, hard_edge)
+    return _GTAOPass.apply(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg)
