@@ -8,6 +8,7 @@ loss of every iterate (re-evaluated after the fit, not timed).
     python benchmarks/bench_fit.py --repeats 3 --optimizers adam levenberg_marquardt
     python benchmarks/bench_fit.py --repeats 3 --jac-mode double_vjp     # the bridge's Jacobian strategy
     python benchmarks/bench_fit.py --check-jacobian                       # float32 vs float64 columns
+    python benchmarks/bench_fit.py --repeats 3 --optimizers levenberg_marquardt lbfgs adam --lm-float64-row
 
 Writes ``benchmarks/results/fit.json`` and prints a table. Wall times are medians over
 ``--repeats`` runs of each optimiser in this same process (the data set is built once; the first
@@ -18,7 +19,10 @@ LM's time to within 1 % ÷ Adam's), not absolute times across runs.
 
 ``--jac-mode`` overrides, for this run only, how the bridge solvers get the residual's Jacobian
 (:func:`ssao_torch.fit.optimizers.jac_mode` picks ``jacfwd`` for the nearest lookup,
-``double_vjp`` for bilinear); ``auto`` keeps that choice. ``--check-jacobian`` prints, at the
+``double_vjp`` for bilinear); ``auto`` keeps that choice. ``--residual-dtype`` sets
+``fit.residual_dtype`` for the bridge solvers (``auto``: the data's float32); ``--lm-float64-row``
+adds a ``levenberg_marquardt@float64`` row (the residual and Jacobian in float64, as before
+``fit.residual_dtype`` existed) in the same run, not counted among the "other optimisers". ``--check-jacobian`` prints, at the
 start (the baseline parameters, first tau stage), the Jacobian cost of each mode (CPU time of one evaluation, one
 thread) and how far float32 columns are from float64 ones (relative error per column and the
 angle between the Gauss–Newton steps they give), then exits.
@@ -56,7 +60,7 @@ def _lm_vs_others(results: dict) -> float | None:
     if lm is None or lm["time_to_1pct_s_median"] is None:
         return None
     others = [r["time_to_1pct_s_median"] if r["time_to_1pct_s_median"] is not None else r["wall_s_median"]
-              for k, r in results.items() if k != "levenberg_marquardt"]
+              for k, r in results.items() if not k.startswith("levenberg_marquardt")]
     return lm["time_to_1pct_s_median"] / min(others) if others else None
 
 
@@ -124,6 +128,10 @@ def main(argv=None) -> int:
     ap.add_argument("--jac-mode", default="auto", choices=("auto", "jacfwd", "double_vjp"),
                     help="the bridge's Jacobian strategy for this run (auto: optimizers.jac_mode)")
     ap.add_argument("--check-jacobian", action="store_true", help="compare Jacobian modes/dtypes and exit")
+    ap.add_argument("--residual-dtype", default="auto", choices=("auto", "float32", "float64"),
+                    help="fit.residual_dtype of the bridge solvers for this run")
+    ap.add_argument("--lm-float64-row", action="store_true",
+                    help="also run levenberg_marquardt with residual_dtype float64 (row levenberg_marquardt@float64)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if a.jac_mode != "auto":
@@ -148,16 +156,19 @@ def main(argv=None) -> int:
         return check_jacobian(cfg, train)
     runs = {}
     bridges = F.BridgeCache()  # repeats of an optimistix solver reuse its compiled solver (as before)
-    for opt in a.optimizers:
-        c = cfg.replace(fit={"optimizer": opt, "init_grid": False, **SETTINGS[opt]})
+    plan = [(opt, opt, a.residual_dtype) for opt in a.optimizers]
+    if a.lm_float64_row:
+        plan.append(("levenberg_marquardt@float64", "levenberg_marquardt", "float64"))
+    for label, opt, rdt in plan:
+        c = cfg.replace(fit={"optimizer": opt, "init_grid": False, "residual_dtype": rdt, **SETTINGS[opt]})
         reps = []
         for r in range(a.repeats):
             out = F.fit(c, train, progress=False, bridges=bridges)
             trace = F.hard_loss_trace(out, train, c, max_points=a.trace_points)
             reps.append({"outcome": out, "trace": trace})
-            print(f"  {opt} run {r}: {out.n_evals} evals, {out.wall_time_s:.1f} s, final hard loss "
+            print(f"  {label} run {r}: {out.n_evals} evals, {out.wall_time_s:.1f} s, final hard loss "
                   f"{trace[-1]['hard_loss']:.6g}", flush=True)
-        runs[opt] = (c, reps)
+        runs[label] = (c, reps)
     best = min(min(t["hard_loss"] for t in rep["trace"]) for _, reps in runs.values() for rep in reps)
     best = min(best, base_loss)
     target = 1.01 * best
@@ -169,7 +180,7 @@ def main(argv=None) -> int:
         walls = [rep["outcome"].wall_time_s for rep in reps]
         ok = [w for w in within if w is not None]
         results[opt] = {
-            "settings": SETTINGS[opt],
+            "settings": SETTINGS[c.fit.optimizer], "residual_dtype": c.fit.residual_dtype,
             "n_evals": [rep["outcome"].n_evals for rep in reps],
             "steps": [rep["outcome"].steps for rep in reps],
             "wall_s_median": statistics.median(walls),
@@ -199,16 +210,17 @@ def main(argv=None) -> int:
               "best_hard_loss": best, "target_1pct": target, "repeats": a.repeats, "optimizers": results,
               "lm_vs_adam_time_ratio": ratio, "lm_vs_adam_time_ratio_5pct": ratio5,
               "lm_vs_adam_note": "LM time to within 1 % / Adam's (Adam's full wall time if it never got there)",
-              "jac_mode": a.jac_mode, "lm_vs_best_other_1pct": _lm_vs_others(results)}
+              "jac_mode": a.jac_mode, "residual_dtype": a.residual_dtype,
+              "lm_vs_best_other_1pct": _lm_vs_others(results)}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(report, indent=2))
     print(f"\n{cfg.name}: {train.batch_size} views {cfg.data.width}x{cfg.data.height}, loss {cfg.fit.loss}; baseline hard "
           f"loss {base_loss:.6g}, best {best:.6g}")
-    print(f"{'optimizer':<22}{'evals':>7}{'wall s':>9}{'best loss':>12}{'evals to 1%':>13}{'time to 1%':>12}"
+    print(f"{'optimizer':<28}{'evals':>7}{'wall s':>9}{'best loss':>12}{'evals to 1%':>13}{'time to 1%':>12}"
           f"{'evals to 5%':>13}{'time to 5%':>12}")
     fmt = lambda v, f: "-" if v is None else format(v, f)
     for opt, r in results.items():
-        print(f"{opt:<22}{statistics.median(r['n_evals']):>7.0f}{r['wall_s_median']:>9.1f}{r['best_hard_loss']:>12.6g}"
+        print(f"{opt:<28}{statistics.median(r['n_evals']):>7.0f}{r['wall_s_median']:>9.1f}{r['best_hard_loss']:>12.6g}"
               f"{fmt(r['evals_to_1pct_median'], '.0f'):>13}{fmt(r['time_to_1pct_s_median'], '.1f'):>12}"
               f"{fmt(r['evals_to_5pct_median'], '.0f'):>13}{fmt(r['time_to_5pct_s_median'], '.1f'):>12}")
     if ratio is not None:

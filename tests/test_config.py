@@ -51,6 +51,8 @@ def test_params_canonical_order_and_replace():
     ("fit", {"optimizer": "levenberg_marquardt", "loss": "ssim"}, "fit.loss"),
     ("fit", {"tau_schedule": "cosine"}, "fit.tau_schedule"),
     ("fit", {"init_grid": 1}, "fit.init_grid"),
+    ("fit", {"residual_dtype": "float16"}, "fit.residual_dtype"),
+    ("fit", {"residual_dtype": "float32", "rtol": 1e-8}, "fit.rtol"),
     ("ssao", {"samples": 0}, "ssao.samples"),
     ("ssao", {"blur": "gauss"}, "ssao.blur"),
     ("ssao", {"range_check": "soft"}, "ssao.range_check"),

@@ -376,6 +376,45 @@ def test_second_fit_reuses_compiled_solver(cache, synthetic):
     assert br2 is br and br.n_traces == traces
 
 
+def test_residual_dtype_choice():
+    """fit.residual_dtype: "auto" follows the data's dtype, except float64 for a tolerance float32
+    cannot resolve; explicit dtypes are kept."""
+    cfg = lambda **f: config_from_dict({"fit": {"optimizer": "levenberg_marquardt", **f}})
+    assert O.residual_dtype(cfg(), torch.float32) is torch.float32
+    assert O.residual_dtype(cfg(), torch.float64) is torch.float64
+    assert O.residual_dtype(cfg(rtol=1e-8), torch.float32) is torch.float64
+    assert O.residual_dtype(cfg(residual_dtype="float64"), torch.float32) is torch.float64
+    assert O.residual_dtype(cfg(residual_dtype="float32"), torch.float64) is torch.float32
+
+
+@pytest.mark.numerics
+def test_float32_residual_lm_matches_float64(cache, synthetic, monkeypatch):
+    """Levenberg–Marquardt with the residual and Jacobian computed in float32 (the default for
+    float32 data) evaluates float32 views, hands float64 to the solver, converges and lands on the
+    float64 fit's parameters (and TRUE) to 1e-3."""
+    pytest.importorskip("optimistix")
+    seen = []
+    real = O.residual
+
+    def spy(theta, space, views, *a, **kw):
+        seen.append((theta.dtype, views.gbuffer.position.dtype))
+        return real(theta, space, views, *a, **kw)
+
+    monkeypatch.setattr(O, "residual", spy)
+    out = {}
+    for rd in ("float32", "float64"):
+        seen.clear()
+        cfg = _cfg(cache, optimizer="levenberg_marquardt", steps=40, residual_dtype=rd)
+        out[rd] = F.fit(cfg, synthetic.to(dtype=torch.float32), progress=False)
+        want = getattr(torch, rd)
+        assert seen and all(t == want and v == want for t, v in seen), (rd, set(seen))
+        assert [m["result"] for m in out[rd].messages] == ["successful"]
+    for k in ("radius", "bias", "power"):
+        assert out["float32"].values[k] == pytest.approx(out["float64"].values[k], rel=1e-3, abs=1e-4)
+        tol = {"bias": dict(abs=1e-3)}.get(k, dict(rel=1e-3))
+        assert out["float32"].values[k] == pytest.approx(TRUE[k], **tol)
+
+
 def test_init_grid_start(cache, data):
     cfg = _cfg(cache, optimizer="adam", steps=2, init_grid=True)
     out = F.fit(cfg, data.train, progress=False)

@@ -55,6 +55,9 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     checkpoint_every = 25          # steps between checkpoints (RUN_DIR/checkpoint.pt)
     rtol = 1e-5                    # optimistix solver tolerances
     atol = 1e-7
+    residual_dtype = "auto"        # optimistix solvers: dtype torch evaluates the residual and its Jacobian in
+                                   # ("auto" = the training data's, float32 unless `fit --dtype float64`,
+                                   # float64 if rtol < 1e-6; "float32" | "float64"); solver state: float64
     init_grid = false              # start from the best point of a small grid (hard loss, see fit/optimizers.py)
     [fit.init]                     # optional starting point as multiples of d (default: the baseline)
     radius = 1.0
@@ -145,6 +148,12 @@ METHODS = ("ssao", "gtao")
 #: the ``[gtao]`` table's keys: :class:`~ssao_torch.gtao.GTAOSettings`' fixed (not fitted) fields
 GTAO_KEYS = ("quality", "slice_count", "steps_per_slice", "noise", "noise_index")
 TAU_SCHEDULES = ("geometric", "linear", "constant")
+#: ``fit.residual_dtype``: the dtype torch evaluates the optimistix solvers' residual and Jacobian in
+#: ("auto": the training data's dtype). float32 columns agree with float64 ones to ~1e-5 and give
+#: Gauss–Newton steps within ~2e-4° (``benchmarks/bench_fit.py --check-jacobian``) at ~0.55× the time.
+RESIDUAL_DTYPES = ("auto", "float32", "float64")
+#: the smallest ``fit.rtol`` a float32 residual can meet (its sum of squares resolves ~1e-7).
+FLOAT32_MIN_RTOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -242,7 +251,11 @@ class FitConfig:
     """Optimiser and objective settings. ``init`` holds starting values as multiples of d
     (radius, bias) or absolute (power, strength); missing entries take the baseline's value.
     ``init_grid``: start instead from the best point (hard training loss) of
-    :data:`ssao_torch.fit.params.INIT_GRID` over the fitted parameters (the start included)."""
+    :data:`ssao_torch.fit.params.INIT_GRID` over the fitted parameters (the start included).
+    ``residual_dtype`` (optimistix solvers only): the dtype torch computes the residual and its
+    Jacobian in, ``"auto"`` = the training data's (float32 unless ``fit --dtype float64``); the
+    solver's iterate, linear algebra and tolerances stay float64 (JAX), the residual is promoted at
+    the bridge."""
 
     optimizer: str = "adam"
     steps: int = 150
@@ -259,6 +272,7 @@ class FitConfig:
     atol: float = 1e-7
     init: dict = field(default_factory=dict)
     init_grid: bool = False
+    residual_dtype: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -408,7 +422,7 @@ _REF = frozenset({"distance", "spp", "seed", "cache_dir"})
 _SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup", "method"})
 _GTAO = frozenset(GTAO_KEYS)
 _FIT = frozenset({"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
-        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid"})
+        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid", "residual_dtype"})
 
 
 def _ssao_table(sd: dict) -> SSAOTable:
@@ -561,7 +575,12 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
                     _choice(fd.get("lookup", "bilinear"), "fit.lookup", LOOKUPS),
                     _int(fd.get("checkpoint_every", 25), "fit.checkpoint_every", lo=1, below=STEPS_BELOW),
                     _float(fd.get("rtol", 1e-5), "fit.rtol", below=1.0), _float(fd.get("atol", 1e-7), "fit.atol", below=1.0),
-                    init, _bool(fd.get("init_grid", False), "fit.init_grid"))
+                    init, _bool(fd.get("init_grid", False), "fit.init_grid"),
+                    _choice(fd.get("residual_dtype", "auto"), "fit.residual_dtype", RESIDUAL_DTYPES))
+
+    if fit.residual_dtype == "float32" and fit.rtol < FLOAT32_MIN_RTOL:
+        raise ValueError(f"config: fit.rtol: {fit.rtol:g} is below what a float32 residual can resolve "
+                         f"({FLOAT32_MIN_RTOL:g}) with fit.residual_dtype = 'float32'; use 'float64' or 'auto'")
 
     nm = d.get("name", name if name is not None else "experiment")
     check_stem(_str(nm, "name"), "config: name")  # run names go into file names

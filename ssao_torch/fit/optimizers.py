@@ -70,13 +70,13 @@ import numpy as np
 import torch
 
 from .checkpoint import fit_fingerprint, load_checkpoint, save_checkpoint
-from .config import BRIDGE_OPTIMIZERS, ExperimentConfig
+from .config import BRIDGE_OPTIMIZERS, FLOAT32_MIN_RTOL, ExperimentConfig
 from .dataset import ViewSet
 from .model import fixed_settings, residual
 from .gtao_params import GTAO_INIT_GRID, GTAOParamSpace, encode_gtao, space_from_config
 from .params import INIT_GRID, encode_params
 
-__all__ = ["tau_at", "tau_stages", "FitOutcome", "BridgeCache", "FitRun", "fit", "jac_mode"]
+__all__ = ["tau_at", "tau_stages", "FitOutcome", "BridgeCache", "FitRun", "fit", "jac_mode", "residual_dtype"]
 
 log = logging.getLogger("ssao_torch.fit")
 
@@ -98,6 +98,17 @@ def tau_stages(cfg: ExperimentConfig) -> list[float]:
     if cfg.fit.tau_schedule == "constant":
         return [cfg.fit.tau_start] * n
     return [tau_at(i, n, cfg) for i in range(n)]
+
+
+def residual_dtype(cfg: ExperimentConfig, data_dtype: torch.dtype) -> torch.dtype:
+    """The dtype the optimistix solvers' residual and Jacobian are computed in by torch
+    (``fit.residual_dtype``; ``"auto"``: ``data_dtype``, the training views' dtype, except float64
+    when ``fit.rtol`` < :data:`~ssao_torch.fit.config.FLOAT32_MIN_RTOL`, a relative change of the
+    loss that float32 sums cannot resolve)."""
+    name = cfg.fit.residual_dtype
+    if name == "auto":
+        return torch.float64 if cfg.fit.rtol < FLOAT32_MIN_RTOL else data_dtype
+    return {"float32": torch.float32, "float64": torch.float64}[name]
 
 
 def jac_mode(cfg: ExperimentConfig) -> str:
@@ -291,10 +302,15 @@ class FitRun:
             if self.train is None or self.source.batch > 0:
                 raise ValueError(f"data.batch_views: the optimistix solvers (fit.optimizer = {self.optimizer!r}) need "
                                  f"every residual of every view at once; use batch_views = 0 or optimizer adam/lbfgs")
-            self.views = self.train.to(dtype=self.dtype)
+            # the residual (and its Jacobian) in fit.residual_dtype; the solver's state stays float64
+            self.residual_dtype = residual_dtype(cfg, self.train_dtype)
+            self.views = self.train.to(dtype=self.residual_dtype)
         else:
+            self.residual_dtype = self.dtype
             self.views = None
         self.fixed = fixed_settings(cfg, dtype=self.dtype, device=self.device)
+        self.residual_fixed = (self.fixed if self.residual_dtype == self.dtype
+                               else fixed_settings(cfg, dtype=self.residual_dtype, device=self.device))
         self.theta0 = self.space.theta0(dtype=self.dtype, device=self.device)
         self.theta = (self.theta0.clone() if state is None
                       else torch.as_tensor(state["theta"], dtype=self.dtype, device=self.device))
@@ -427,8 +443,10 @@ class FitRun:
         cfg, rec, views = self.cfg, self.rec, self.views
         taus = tau_stages(cfg)
 
-        def res(x, args):
-            return residual(x, self.space, views, cfg, tau=float(args[0]), fixed=self.fixed)
+        rdt, fixed = self.residual_dtype, self.residual_fixed
+
+        def res(x, args):  # x: (P,) float64 from the solver; r: (N,) float64 (computed in rdt)
+            return residual(x.to(rdt), self.space, views, cfg, tau=float(args[0]), fixed=fixed).to(torch.float64)
 
         with cache.use(res, rec, n_params=self.space.size, n_residuals=views.n_covered, jac_mode=jac_mode(cfg),
                        device=self.device) as bridge:
