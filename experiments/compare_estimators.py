@@ -119,10 +119,18 @@ def case_configs(case: str, rel: float, a) -> tuple[object, object]:
         reference={"distance": rel, "spp": a.spp, "cache_dir": a.cache_dir}, fit={"steps": a.ssao_steps})
     t0, t1 = a.gtao_tau
     gcfg = cfg.replace(ssao={"method": "gtao"},
-                       fit={"params": list(GTAO_PARAMS), "init": {}, "init_grid": bool(a.gtao_grid), "lr": a.gtao_lr,
+                       fit={"params": list(GTAO_PARAMS), "init": gtao_init(a), "init_grid": bool(a.gtao_grid),
+                            "lr": a.gtao_lr,
                             "steps": a.gtao_steps, "lookup": a.gtao_lookup, "tau_start": t0, "tau_end": t1,
                             "tau_schedule": "constant" if t0 == t1 else "geometric"})
     return cfg, gcfg
+
+
+def gtao_init(a) -> dict:
+    """The GTAO fits' start over XeGTAO's defaults: ``--gtao-toc0`` > 0 starts
+    thin_occluder_compensation there (at XeGTAO's 0 its θ = softplus⁻¹(0) lies beyond the
+    parametrisation's clamp, so its gradient is 0 and the fit never moves it)."""
+    return {"thin_occluder_compensation": a.gtao_toc0} if a.gtao_toc0 > 0 else {}
 
 
 # ------------------------------------------------------------------------------------- estimators
@@ -261,14 +269,18 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
     if want("gtao_grid"):
         gv_grid, info = grid_search_gtao(gcfg, splits["train"], a.grid_steps, a.grid_passes)
         record("gtao_grid", lambda vs: shaded(gv_grid, vs, gcfg), extra={"values": gv_grid, **info})
+    info_r = {"recipe": {"steps": a.gtao_steps, "lr": a.gtao_lr, "tau": list(a.gtao_tau), "lookup": a.gtao_lookup,
+                         "init_grid": bool(a.gtao_grid), "toc0": a.gtao_toc0}}
     if sel & {"gtao_tuned", "gtao_tuned_guard"}:
         gv, info = timed_fit(gcfg, splits["train"])
+        info.update(info_r)
         if want("gtao_tuned"):
             record("gtao_tuned", lambda vs: shaded(gv, vs, gcfg), extra={"values": gv, **info})
         if want("gtao_tuned_guard"):
             record("gtao_tuned_guard", lambda vs: shaded(gv, vs, gcfg), guard=True, extra={"values": gv})
     if want("gtao_tuned_guard_fit"):
         gvg, info = timed_fit(gcfg, splits_g["train"])
+        info.update(info_r)
         record("gtao_tuned_guard_fit", lambda vs: shaded(gvg, vs, gcfg), guard=True, extra={"values": gvg, **info})
     if want("raymarch"):
         record("raymarch", lambda vs: raymarched(vs, cfg, a.rays))
@@ -363,6 +375,8 @@ def parse(argv):
     ap.add_argument("--table", metavar="RESULTS_JSON", help="print the markdown tables of a results file and exit")
     ap.add_argument("--result", help="also write the results JSON here (after every estimator)")
     ap.add_argument("--resume", action="store_true", help="skip the cases already complete in --out/results.json")
+    ap.add_argument("--update", action="store_true",
+                    help="recompute --estimators in the complete cases of --out/results.json (the other rows kept)")
     ap.add_argument("--scenes", nargs="*", default=list(SCENES), choices=SCENES)
     ap.add_argument("--joint", action="store_true", help="also the joint fit on the interiors, tested on the bunny")
     ap.add_argument("--rel", nargs="+", type=float, default=[0.1, 0.02], help="d / scene.scale (0.1 long, 0.02 short)")
@@ -376,6 +390,8 @@ def parse(argv):
     ap.add_argument("--gtao-tau", nargs=2, type=float, default=[0.05, 0.05], metavar=("START", "END"))
     ap.add_argument("--gtao-lookup", default="bilinear", choices=("bilinear", "nearest"))
     ap.add_argument("--gtao-grid", action="store_true", help="GTAO fits start from the best of GTAO_INIT_GRID")
+    ap.add_argument("--gtao-toc0", type=float, default=0.0,
+                    help="start of thin_occluder_compensation in the GTAO fits (XeGTAO's 0: never moved by a fit)")
     ap.add_argument("--grid-steps", type=int, default=10)
     ap.add_argument("--grid-passes", type=int, default=2)
     ap.add_argument("--guard", type=float, default=0.25, help="guard band per side, a fraction of each dimension")
@@ -417,9 +433,12 @@ def main(argv=None) -> int:
     res_path = out / "results.json"
     doc = {"args": vars(a), "torch": torch.__version__, "threads": torch.get_num_threads(),
            "machine": platform.machine(), "results": []}
-    if a.resume and res_path.is_file():
+    if (a.resume or a.update) and res_path.is_file():
         old = json.loads(res_path.read_text())
         doc["results"] = [r for r in old.get("results", []) if r.get("complete")]
+        if a.update:
+            doc["updates"] = old.get("updates", []) + [vars(a)]
+            doc["args"] = old.get("args", doc["args"])
 
     def save():
         text = json.dumps(doc, indent=1)
@@ -433,13 +452,21 @@ def main(argv=None) -> int:
     cases = sorted(cases, key=lambda c: (c[1] == "bunny", a.rel.index(c[0])))
     if a.joint:
         cases += [(rel, "joint") for rel in a.rel]
-    done = {(r["case"], r["rel"]) for r in doc["results"]}
+    done = {(r["case"], r["rel"]): r for r in doc["results"]}
     try:
         for rel, case in cases:
-            if (case, rel) in done:
+            if (case, rel) in done and not a.update:
                 continue
-            row = {"case": case, "rel": rel, "size": list(a.size), "spp": a.spp, "estimators": {}, "complete": False}
-            doc["results"].append(row)
+            if (case, rel) in done:
+                row = done[(case, rel)]
+                if row["size"] != list(a.size) or row["spp"] != a.spp:
+                    raise UserError(f"--update: the case {case} rel={rel} in {res_path} is at {row['size']}, spp "
+                                    f"{row['spp']}, not {list(a.size)}, spp {a.spp}")
+                row["complete"] = False
+            else:
+                row = {"case": case, "rel": rel, "size": list(a.size), "spp": a.spp, "estimators": {},
+                       "complete": False}
+                doc["results"].append(row)
             w0 = time.perf_counter()
             imgs, mask = run_case(case, rel, a, row, save)
             row["case_s"] = time.perf_counter() - w0

@@ -77,6 +77,26 @@ def test_resume_skips_finished_cases(ce, cornell_run, monkeypatch, capsys):
     assert "| gtao_tuned |" in capsys.readouterr().out
 
 
+def test_update_recomputes_only_the_named_estimators(ce, cornell_run, tmp_path):
+    out = tmp_path / "u"
+    out.mkdir()
+    doc = cornell_run[2]
+    (out / "results.json").write_text(json.dumps(doc))
+    args = ["--out", str(out), "--scenes", "cornell_box", "--rel", "0.1", "--cache-dir",
+            str(Path(doc["args"]["cache_dir"])), "--update", "--estimators", "gtao_tuned", *TINY]
+    assert ce.main([*args, "--gtao-toc0", "0.05"]) == 0
+    new = json.loads((out / "results.json").read_text())
+    (old_row,), (row,) = doc["results"], new["results"]
+    assert row["complete"] and set(row["estimators"]) == set(old_row["estimators"])
+    for k in ce.ESTIMATORS:
+        if k != "gtao_tuned":
+            assert row["estimators"][k] == old_row["estimators"][k], k
+    assert row["estimators"]["gtao_tuned"]["recipe"]["toc0"] == 0.05
+    assert new["updates"][-1]["update"] is True
+    # an update at another size is refused, one line
+    assert ce.main([*args[:-len(TINY)], *TINY, "--size", "20", "16"]) == 2
+
+
 def test_joint_is_tested_on_the_bunny(ce, tmp_path):
     rc = ce.main(["--out", str(tmp_path / "j"), "--scenes", "--joint", "--rel", "0.1", "--cache-dir",
                   str(tmp_path / "cache"), "--estimators", "ssao_baseline", "gtao_default", *TINY[:-2], "--size",
