@@ -695,19 +695,38 @@ void main()
 
 
 def _blur_frag(s: ExportSettings, header: list[str]) -> str | None:
+    return blur_fragment_source(s.blur, header, strength=s.strength)
+
+
+def blur_fragment_source(blur: str, header: list[str], *, strength: float | None = None,
+                         gtao: bool = False) -> str | None:
+    """The GLSL 330 blur pass that follows the AO pass (``None`` for ``blur = "none"``).
+
+    ``blur``: one of :data:`EXPORT_BLURS`, exactly as :func:`ssao_torch.fit.model.apply_blur` computes it;
+    ``header``: comment lines; ``strength``: the SSAO export's ``1 − k·(1 − ao)`` after the blur
+    (``None``: written as the blurred value, as for GTAO). ``gtao``: the GTAO export's interface
+    (:mod:`ssao_torch.gtao_glsl`): the bilateral blur reads ``gDepth`` (linear depth) and takes
+    coverage from ``gNormal`` (a zero normal = background; ``gDepth`` holds a far depth there).
+    """
+    if blur not in EXPORT_BLURS:
+        raise ValueError(f"blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
     hdr = "\n".join(f"// {_comment(h)}" for h in header)
-    tail = "    FragColor = 1.0 - strength * (1.0 - result);   // strength, after the blur as fitted\n"
+    what = "GTAO" if gtao else "SSAO"
+    if strength is None:
+        tail = "    FragColor = result;\n"
+        strength_decl = ""
+    else:
+        tail = "    FragColor = 1.0 - strength * (1.0 - result);   // strength, after the blur as fitted\n"
+        strength_decl = f"\nconst float strength = {glsl_float(strength)};\n"
     common = f"""out float FragColor;
 
 in vec2 TexCoords;
 
-uniform sampler2D ssaoInput;   // the SSAO pass's output (R32F, GL_NEAREST, CLAMP_TO_EDGE)
-
-const float strength = {glsl_float(s.strength)};
-"""
-    if s.blur == "none":
+uniform sampler2D ssaoInput;   // the {what} pass's output (R32F, GL_NEAREST, CLAMP_TO_EDGE)
+{strength_decl}"""
+    if blur == "none":
         return None
-    if s.blur == "box4x4":
+    if blur == "box4x4":
         return f"""#version 330 core
 {hdr}
 //
@@ -728,7 +747,7 @@ void main()
     result = result / (4.0 * 4.0);
 {tail}}}
 """
-    if s.blur == "4tap":
+    if blur == "4tap":
         return f"""#version 330 core
 {hdr}
 //
@@ -758,22 +777,28 @@ void main()
     sp = float(BILATERAL["sigma_space"])
     space = get_gaussian_kernel2d((k, k), (sp, sp), dtype=torch.float32)[0].reshape(-1).tolist()
     weights = ",\n".join("    " + ", ".join(glsl_float(v) for v in space[r * k:(r + 1) * k]) for r in range(k))
+    if gtao:
+        depth_decl = "uniform sampler2D gDepth;      // linear view depth (-z); background: a far depth\n"
+        depth_fn = "    return texelFetch(gDepth, p, 0).r;\n"
+        cover_fn = ("    vec3 n = texelFetch(gNormal, p, 0).rgb;   // a zero normal marks the background\n"
+                    "    return dot(n, n) > 0.0;\n")
+        switch = ""
+    else:
+        depth_decl = "#ifdef SSAO_DEPTH_ONLY\nuniform sampler2D gDepth;\n#else\nuniform sampler2D gPosition;\n#endif\n"
+        depth_fn = ("#ifdef SSAO_DEPTH_ONLY\n    return texelFetch(gDepth, p, 0).r;\n#else\n"
+                    "    return -texelFetch(gPosition, p, 0).z;\n#endif\n")
+        cover_fn = "    return linearDepth(p) > 0.0;\n"
+        switch = "// #define SSAO_DEPTH_ONLY\n"
     return f"""#version 330 core
-// #define SSAO_DEPTH_ONLY
-{hdr}
+{switch}{hdr}
 //
 // Depth- and normal-aware cross-bilateral blur (ssao_torch.blur.bilateral_blur on kornia's
 // joint_bilateral_blur): a {k}x{k} window, CLAMP_TO_EDGE, weights
 //   w = spatial gaussian (sigma {sp} px) * exp(-0.5 * |g(tap) - g(centre)|^2),
 //   g = (log(depth) / sigma_depth, normal / sigma_normal); background pixels neither give nor
-// receive weight (they keep their value). It also reads the G-buffer (same textures as ssao.frag).
+// receive weight (they keep their value). It also reads the G-buffer (same textures as {what.lower()}.frag).
 {common}
-#ifdef SSAO_DEPTH_ONLY
-uniform sampler2D gDepth;
-#else
-uniform sampler2D gPosition;
-#endif
-uniform sampler2D gNormal;
+{depth_decl}uniform sampler2D gNormal;
 
 const int KERNEL_RADIUS = {k // 2};
 const float SIGMA_DEPTH = {glsl_float(BILATERAL['sigma_depth'])};
@@ -785,12 +810,11 @@ const float SPACE_WEIGHTS[{k * k}] = float[{k * k}](
 
 float linearDepth(ivec2 p)
 {{
-#ifdef SSAO_DEPTH_ONLY
-    return texelFetch(gDepth, p, 0).r;
-#else
-    return -texelFetch(gPosition, p, 0).z;
-#endif
-}}
+{depth_fn}}}
+
+bool covered(ivec2 p)
+{{
+{cover_fn}}}
 
 void main()
 {{
@@ -798,7 +822,7 @@ void main()
     ivec2 c = ivec2(gl_FragCoord.xy);
     float result = texelFetch(ssaoInput, c, 0).r;
     float depth = linearDepth(c);
-    if (depth > 0.0)
+    if (covered(c))
     {{
         float gd = log(depth) / SIGMA_DEPTH;
         vec3 gn = texelFetch(gNormal, c, 0).rgb / SIGMA_NORMAL;
@@ -809,8 +833,8 @@ void main()
             for (int dx = -KERNEL_RADIUS; dx <= KERNEL_RADIUS; ++dx)
             {{
                 ivec2 p = clamp(c + ivec2(dx, dy), ivec2(0), size - 1);
+                if (!covered(p)) continue;           // background: weight 0
                 float d = linearDepth(p);
-                if (!(d > 0.0)) continue;            // background: weight 0
                 float ed = log(d) / SIGMA_DEPTH - gd;
                 vec3 en = texelFetch(gNormal, p, 0).rgb / SIGMA_NORMAL - gn;
                 float w = SPACE_WEIGHTS[(dy + KERNEL_RADIUS) * {k} + dx + KERNEL_RADIUS]
@@ -1106,13 +1130,16 @@ def _export_gtao_run(params: dict, run_dir, out_dir, where: dict, overwrite: boo
             "fitted_mae": {sp: m.get("mae") for sp, m in metrics.items() if isinstance(m, dict)},
             "fit_blur": params.get("ssao", {}).get("blur"), "fit_versions": params.get("versions"),
             "ssao_torch": _package_version()}
-    files = export_gtao_shader(s, out_dir, provenance=prov, overwrite=overwrite)
+    blur = params.get("ssao", {}).get("blur", "none")
+    if blur not in EXPORT_BLURS:
+        raise ValueError(f"params: ssao.blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    files = export_gtao_shader(s, out_dir, blur=blur, provenance=prov, overwrite=overwrite)
     return {k: Path(v) for k, v in files.items()}
 
 
 def _load_gtao_export(export_dir):
-    """``(GTAOSettings, settings.json dict, shader source)`` of a GTAO export folder, or ``None``
-    when ``export_dir`` is not one."""
+    """``(GTAOSettings, settings.json dict, shader source, blur, blur shader source or None)`` of a
+    GTAO export folder, or ``None`` when ``export_dir`` is not one."""
     from .gtao_glsl import GTAO_FILES
 
     p = Path(export_dir)
@@ -1131,22 +1158,32 @@ def _load_gtao_export(export_dir):
         s = GTAOSettings.from_dict(doc["settings"])
     except (TypeError, ValueError) as e:
         raise ValueError(f"export_dir: {str(f)!r}: settings: {' '.join(str(e).split())}") from None
-    return s, doc, src.read_text(encoding="utf-8")
+    blur = doc.get("blur", "none")  # exports before the blur pass was written have none
+    if blur not in EXPORT_BLURS:
+        raise ValueError(f"export_dir: {str(f)!r}: blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    bsrc = None
+    if blur != "none":
+        bf = p / GTAO_FILES["blur"]
+        if not bf.is_file():
+            raise ValueError(f"export_dir: {str(f)!r} names blur {blur!r} but {str(bf)!r} is missing")
+        bsrc = bf.read_text(encoding="utf-8")
+    return s, doc, src.read_text(encoding="utf-8"), blur, bsrc
 
 
 def export_summary(files: dict) -> str:
     """One line describing what :func:`export_shader` / :func:`export_run` wrote (for the CLI)."""
     paths = list(files.values())
     folder = paths[0].parent if paths else Path(".")
-    if set(files) == {"shader", "settings"}:  # a GTAO export
+    if {"shader", "settings"} <= set(files) <= {"shader", "settings", "blur"}:  # a GTAO export
         g = _load_gtao_export(folder)
         if g is not None:
-            s, doc, _ = g
+            s, doc, _, blur, _ = g
             prov = doc.get("provenance", {})
             run = f" from run {prov['run_name']!r}" if prov.get("run_name") else ""
             return (f"exported GTAO{run} to {folder}: {', '.join(p.name for p in paths)} (quality {s.quality}, "
                     f"radius = {float(s.radius):.6g}, radius_multiplier = {float(s.radius_multiplier):.6g}, "
-                    f"falloff_range = {float(s.falloff_range):.6g}, final_value_power = {float(s.final_value_power):.6g})")
+                    f"falloff_range = {float(s.falloff_range):.6g}, final_value_power = {float(s.final_value_power):.6g}, "
+                    f"blur {blur})")
     s, doc = load_export(folder)
     prov = doc.get("provenance", {})
     run = f" from run {prov['run_name']!r}" if prov.get("run_name") else ""
@@ -1439,7 +1476,10 @@ class GTAOVerifyReport:
     def lines(self) -> list[str]:
         return [f"{n}: {c.within * 100:.3f} % of {c.covered} covered pixels within {c.tolerance:g}, "
                 f"{c.exact * 100:.3f} % exact, max |diff| {c.max_abs:.3g}, background "
-                f"{'ok' if c.background_ok else 'NOT 1'}" for n, c in zip(self.names, self.checks)]
+                f"{'ok' if c.background_ok else 'NOT ok'}"
+                + ("" if c.pass_within is None else
+                   f"; GTAO pass before the blur: {c.pass_within * 100:.3f} % within, max |diff| {c.pass_max_abs:.3g}")
+                for n, c in zip(self.names, self.checks)]
 
     def summary(self) -> str:
         tol = self.checks[0].tolerance if self.checks else 1e-3
@@ -1456,11 +1496,12 @@ def _verify_gtao(export_dir, g, gbuffer, *, threshold: float, runner, depth_only
     if depth_only:
         raise ValueError("depth_only: a GTAO export reads the depth only already (gDepth + gNormal); "
                          "there is no SSAO_DEPTH_ONLY variant")
-    s, _, src = g
+    s, _, src, blur, bsrc = g
     own = runner is None
     runner = GLRunner() if own else runner
     try:
-        checks, _ = verify_gtao_glsl(gbuffer, s, runner=runner, threshold=threshold, source=src)
+        checks, _ = verify_gtao_glsl(gbuffer, s, runner=runner, threshold=threshold, source=src, blur=blur,
+                                     blur_source=bsrc)
         renderer = runner.renderer
     finally:
         if own:

@@ -15,6 +15,12 @@ Shader interface (LearnOpenGL's screen quad, :data:`ssao_torch.gl.VERTEX_SHADER`
 * ``uniform mat4 projection``: the OpenGL perspective the G-buffer was rendered with;
 * ``out float FragColor``: XeGTAO's working term (1 = unoccluded), ``[0.03, 1.5]``.
 
+The fitted model blurs the GTAO term before comparing it with the reference (``[ssao] blur``, e.g.
+LearnOpenGL's 4×4 box): :func:`export_gtao_shader` then also writes that second pass,
+``gtao_blur.frag`` (:func:`ssao_torch.export.blur_fragment_source`: ``uniform sampler2D
+ssaoInput`` = the first pass's R32F output, and for the bilateral blur ``gDepth``/``gNormal``), and
+:func:`verify_gtao_glsl` checks both passes' outputs.
+
 The shader works in XeGTAO's +Z-forward space with top-down pixel coordinates exactly as the torch
 pass does (the normal's z is negated, rows are flipped once in ``fetch``); nearest sample offsets
 are rounded with ``roundEven`` (HLSL ``round`` = round-half-even, as ``torch.round``).
@@ -36,10 +42,11 @@ from .gtao import (_CENTER_Z_SCALE, _FAST_HALF_PI, _FAST_K, _FAST_PI, _MIN_VISIB
                    _PIXEL_TOO_CLOSE, _PROJ_NORMAL_FUDGE, _R1, _R2, _TERM_SCALE, GTAOSettings, _background_depth,
                    gtao)
 
-__all__ = ["gtao_fragment_shader", "verify_gtao_glsl", "GTAOCheck", "export_gtao_shader", "GTAO_FILES"]
+__all__ = ["gtao_fragment_shader", "gtao_blur_shader", "verify_gtao_glsl", "GTAOCheck", "export_gtao_shader",
+           "GTAO_FILES"]
 
-#: what :func:`export_gtao_shader` writes
-GTAO_FILES = {"shader": "gtao.frag", "settings": "settings.json"}
+#: what :func:`export_gtao_shader` writes (``blur`` only for a blur other than ``"none"``)
+GTAO_FILES = {"shader": "gtao.frag", "settings": "settings.json", "blur": "gtao_blur.frag"}
 
 
 def _scalar(v, name: str) -> float:
@@ -239,7 +246,10 @@ class GTAOCheck:
 
     Attributes: ``covered`` (pixels compared), ``within`` (fraction within the tolerance),
     ``exact`` (fraction bit-equal), ``max_abs`` (largest difference), ``tolerance``,
-    ``background_ok`` (every background pixel is exactly 1).
+    ``background_ok`` (every background pixel of the GTAO pass is exactly 1, and after a blur every
+    background pixel is within the tolerance of torch's). These describe the shipped (last) pass;
+    with a blur, ``pass_within``/``pass_max_abs`` describe the GTAO pass before it (``None``
+    without a blur).
     """
 
     covered: int
@@ -248,12 +258,47 @@ class GTAOCheck:
     max_abs: float
     tolerance: float
     background_ok: bool
+    pass_within: float | None = None
+    pass_max_abs: float | None = None
+
+
+def _torch_blur(ao: torch.Tensor, blur: str, gb) -> torch.Tensor:
+    # the fitted model's blur (ssao_torch.fit.model.apply_blur; the core may not import fit/)
+    from .blur import bilateral_blur, blur_4tap, box_blur_4x4
+    from .export import BILATERAL
+
+    if blur == "none":
+        return ao
+    if blur == "box4x4":
+        return box_blur_4x4(ao)
+    if blur == "4tap":
+        return blur_4tap(ao)
+    return bilateral_blur(ao, gb.depth, gb.normal, mask=gb.mask, **BILATERAL)
+
+
+def _check_blur(blur) -> str:
+    from .export import EXPORT_BLURS
+
+    if not isinstance(blur, str) or blur not in EXPORT_BLURS:
+        raise ValueError(f"blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    return blur
+
+
+def gtao_blur_shader(blur: str, header: list[str] | None = None) -> str | None:
+    """The blur pass after :func:`gtao_fragment_shader` for ``blur`` (``None`` for ``"none"``): the
+    fitted model's blur, written as GLSL by :func:`ssao_torch.export.blur_fragment_source` with the
+    GTAO interface (no strength; the bilateral reads ``gDepth``, coverage from ``gNormal``)."""
+    from .export import blur_fragment_source
+
+    return blur_fragment_source(_check_blur(blur), header or [f"GTAO blur pass ({blur}), ssao_torch"], gtao=True)
 
 
 def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None = None, tolerance: float = 1e-3,
-                     threshold: float = 0.999, source: str | None = None) -> tuple[list[GTAOCheck], bool]:
-    """Run :func:`gtao_fragment_shader` on the real driver for every view of ``gbuffer`` and compare
-    with ``gtao(gbuffer, settings)`` (float32, nearest, τ = 0).
+                     threshold: float = 0.999, source: str | None = None, blur: str = "none",
+                     blur_source: str | None = None) -> tuple[list[GTAOCheck], bool]:
+    """Run :func:`gtao_fragment_shader` (then the ``blur`` pass) on the real driver for every view of
+    ``gbuffer`` and compare with ``gtao(gbuffer, settings)`` (float32, nearest, τ = 0), blurred as
+    the fitted model blurs it.
 
     Args:
         gbuffer: a :class:`~ssao_torch.gbuffer.GBuffer` with a camera (its depth, normal, mask).
@@ -264,6 +309,8 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
         threshold: the fraction of covered pixels within ``tolerance`` each view must reach.
         source: the shader to check (default: ``gtao_fragment_shader(settings)``), e.g. one
             written by an exporter.
+        blur: the blur after the pass (``"none"``, ``"box4x4"``, ``"4tap"``, ``"bilateral"``).
+        blur_source: its shader (default: ``gtao_blur_shader(blur)``).
 
     Returns:
         ``(checks, ok)``: one :class:`GTAOCheck` per view and whether every view passed.
@@ -272,9 +319,13 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
 
     if not isinstance(gbuffer, GBuffer) or gbuffer.camera is None:
         raise TypeError("gbuffer: expected a GBuffer with a camera")
+    blur = _check_blur(blur)
     src = gtao_fragment_shader(settings) if source is None else source
+    bsrc = (gtao_blur_shader(blur) if blur_source is None else blur_source) if blur != "none" else None
     gb = gbuffer.to(dtype=torch.float32)
-    ref = gtao(gb, settings)
+    with torch.no_grad():
+        ref = gtao(gb, settings)
+        fin = _torch_blur(ref, blur, gb)
     eff = torch.as_tensor(_scalar(settings.radius, "radius") * _scalar(settings.radius_multiplier,
                                                                        "radius_multiplier")).expand(gb.batch_size)
     z_bg = _background_depth(gb.depth, gb.mask, eff.to(gb.depth.dtype))
@@ -286,44 +337,63 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
             cov = gb.mask[b, 0]
             depth = torch.where(cov, gb.depth[b, 0], z_bg[b, 0]).numpy()
             nrm = torch.where(cov[None], gb.normal[b], torch.zeros(())).permute(1, 2, 0).contiguous().numpy()
-            out = runner.run(src, {"gDepth": depth, "gNormal": nrm}, {"projection": gb.camera.proj[b].numpy()})
-            t = ref[b, 0].numpy()
+            tex = {"gDepth": depth, "gNormal": nrm}
+            raw = runner.run(src, tex, {"projection": gb.camera.proj[b].numpy()})
             c = cov.numpy()
-            diff = np.abs(out - t)[c]
             n = int(c.sum())
+            raw_diff = np.abs(raw.astype(np.float64) - ref[b, 0].numpy().astype(np.float64))
+            bg_ok = bool(np.all(raw[~c] == 1.0))
+            if bsrc is None:
+                out_diff, extra = raw_diff, {}
+            else:
+                out = runner.run(bsrc, {"ssaoInput": raw, **tex})
+                out_diff = np.abs(out.astype(np.float64) - fin[b, 0].numpy().astype(np.float64))
+                bg_ok = bg_ok and bool(np.all(out_diff[~c] <= tolerance))
+                rd = np.nan_to_num(raw_diff[c], nan=np.inf)
+                extra = {"pass_within": float((rd <= tolerance).mean()) if n else 1.0,
+                         "pass_max_abs": float(rd.max()) if n else 0.0}
+            diff = np.nan_to_num(out_diff[c], nan=np.inf)
             checks.append(GTAOCheck(covered=n, within=float((diff <= tolerance).mean()) if n else 1.0,
                                     exact=float((diff == 0).mean()) if n else 1.0,
                                     max_abs=float(diff.max()) if n else 0.0, tolerance=tolerance,
-                                    background_ok=bool(np.all(out[~c] == 1.0))))
+                                    background_ok=bg_ok, **extra))
     finally:
         if own:
             runner.release()
     return checks, all(ch.within >= threshold and ch.background_ok for ch in checks)
 
 
-def export_gtao_shader(settings: GTAOSettings, out_dir, *, provenance: dict | None = None,
+def export_gtao_shader(settings: GTAOSettings, out_dir, *, blur: str = "none", provenance: dict | None = None,
                        overwrite: bool = False) -> dict:
-    """Write ``gtao.frag`` (:func:`gtao_fragment_shader`) and ``settings.json`` (the settings'
-    :meth:`~ssao_torch.gtao.GTAOSettings.to_dict` plus ``provenance``) into ``out_dir``.
+    """Write ``gtao.frag`` (:func:`gtao_fragment_shader`), for a ``blur`` other than ``"none"`` the
+    second pass ``gtao_blur.frag`` (:func:`gtao_blur_shader`: the fitted model blurs the GTAO term
+    before it is compared with the reference, so the shipped pixels need it), and ``settings.json``
+    (the settings' :meth:`~ssao_torch.gtao.GTAOSettings.to_dict`, ``blur``, ``provenance``) into
+    ``out_dir``.
 
     ``out_dir`` is created; existing files are refused (``FileExistsError`` naming them) unless
-    ``overwrite``. Returns ``{"shader": path, "settings": path}``.
+    ``overwrite``. Returns ``{"shader": path, "settings": path[, "blur": path]}``.
     """
     import json
     from pathlib import Path
 
+    blur = _check_blur(blur)
     src = gtao_fragment_shader(settings)
+    bsrc = gtao_blur_shader(blur, [f"GTAO blur pass ({blur}) after gtao.frag, as fitted; ssao_torch"])
     out = Path(out_dir)
-    paths = {k: out / v for k, v in GTAO_FILES.items()}
+    paths = {k: out / v for k, v in GTAO_FILES.items() if k != "blur" or bsrc is not None}
     if not overwrite:
         there = [str(p) for p in paths.values() if p.exists()]
         if there:
             raise FileExistsError(f"out_dir: {there} exist (pass overwrite=True to replace them)")
     out.mkdir(parents=True, exist_ok=True)
     paths["shader"].write_text(src)
-    meta = {"estimator": "gtao", "settings": settings.to_dict(), "provenance": provenance or {},
+    if bsrc is not None:
+        paths["blur"].write_text(bsrc)
+    meta = {"estimator": "gtao", "settings": settings.to_dict(), "blur": blur, "provenance": provenance or {},
             "interface": {"gDepth": "R32F linear view depth (-z); background: a far depth",
                           "gNormal": "RGB32F view-space normal (OpenGL); 0 = background",
-                          "projection": "mat4 OpenGL perspective", "FragColor": "float visibility, 1 = unoccluded"}}
+                          "projection": "mat4 OpenGL perspective", "FragColor": "float visibility, 1 = unoccluded",
+                          **({} if bsrc is None else {"ssaoInput": f"{GTAO_FILES['blur']}: gtao.frag's R32F output"})}}
     paths["settings"].write_text(json.dumps(meta, indent=2))
     return paths
