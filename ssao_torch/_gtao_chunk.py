@@ -211,14 +211,15 @@ class _GTAOPass(torch.autograd.Function):
             if needs["tex"]:
                 coefs.append((rev["coef"], keep["grid"]))
             del keep, rev
-        ctx.save_for_backward(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J)
-        ctx.coefs = coefs
+        # saved through autograd (freed after backward unless retain_graph): per sample, only with a depth gradient
+        ctx.save_for_backward(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *(t for c in coefs for t in c))
         ctx.cfg = cfg
         return total
 
     @staticmethod
     def backward(ctx, g):
-        tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J = ctx.saved_tensors
+        tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *flat = ctx.saved_tensors
+        coefs = list(zip(flat[0::2], flat[1::2]))
         plan, H, W, slices, steps, lookup, tau, hard_edge = ctx.cfg
         ni = ctx.needs_input_grad
         if torch.is_grad_enabled():          # create_graph: autograd's recomputation (double backward exact)
@@ -233,7 +234,7 @@ class _GTAOPass(torch.autograd.Function):
         d_tex = None
         if ni[0]:
             d_tex = torch.zeros_like(tex)
-            for (ids, (r0, r1)), (coef, grid) in zip(plan, ctx.coefs):
+            for (ids, (r0, r1)), (coef, grid) in zip(plan, coefs):
                 h = r1 - r0
                 gc = torch.where(live[:, None, None, None, r0:r1], coef * gl[:, None, None, None, r0:r1], zero)
                 d_tex += torch.ops.aten.grid_sampler_2d_backward(

@@ -1,0 +1,261 @@
+"""Tests of GTAO's hand-derived backward (:mod:`ssao_torch._gtao_chunk`) against its reference.
+
+The reference is autograd's graph of the same chunk forward (``backward="autograd"`` of
+:func:`ssao_torch.gtao._gtao`, the path used before the hand-derived one); the fast path
+(``"analytic"``, the default) must give the same values exactly and the same gradients to depth,
+normal and the six settings, in every configuration (lookups, tau = 0 and > 0, the hard-edge
+falloff, several chunks, per-view settings, partial requirements), keep double backward exact,
+and actually be the path taken.
+"""
+from __future__ import annotations
+
+import importlib
+
+import pytest
+import torch
+
+import ssao_torch as st
+from ssao_torch.gtao import PARAM_NAMES, GTAOSettings
+
+from helpers import planes_gbuffer, view_camera
+
+G = importlib.import_module("ssao_torch.gtao")        # ssao_torch.gtao is the function (package export)
+C = importlib.import_module("ssao_torch._gtao_chunk")
+F64 = torch.float64
+VALUES = (0.0, 1.3, 0.5, 1.7, 0.2, 1.8)                 # radius (0 → the scene's d), then the other five
+
+
+@pytest.fixture(scope="module")
+def sponza():
+    """Two views of Sponza at 20×14 (float64, with background) and the scene's distance ``d``."""
+    sc = st.load_scene("sponza")
+    gb = st.rasterize(sc.mesh, sc.camera(20, 14, views=[0, 2])).to(dtype=F64)
+    return gb, 0.1 * float(sc.scale)
+
+
+def _graph_nodes(t: torch.Tensor):
+    """Every autograd node reachable from ``t.grad_fn``."""
+    seen, stack = [], [t.grad_fn]
+    while stack:
+        n = stack.pop()
+        if n is None or any(n is s for s in seen):
+            continue
+        seen.append(n)
+        stack.extend(f for f, _ in n.next_functions)
+    return seen
+
+
+def _pass_node(t: torch.Tensor):
+    nodes = [n for n in _graph_nodes(t) if type(n).__name__ == "_GTAOPassBackward"]
+    return nodes[0] if nodes else None
+
+
+def _run(gb, d, backward, *, lookup="nearest", tau=0.05, falloff=0.5, per_view=False, wants=("depth", "normal") +
+         PARAM_NAMES, chunk=None, create_graph=False):
+    """ao and the gradients of ``Σ w · ao`` to ``wants`` (None where not wanted)."""
+    vals = dict(zip(PARAM_NAMES, (d,) + VALUES[1:]))
+    vals["falloff_range"] = falloff
+    ts = {}
+    for k, v in vals.items():
+        t = torch.tensor([v, 1.1 * v] if per_view else v, dtype=F64)
+        if k == "falloff_range" and per_view:
+            t = torch.tensor([falloff, min(1.0, 0.7 + falloff)], dtype=F64)
+        ts[k] = t.requires_grad_(k in wants)
+    dep = gb.depth.clone().requires_grad_("depth" in wants)
+    nrm = gb.normal.clone().requires_grad_("normal" in wants)
+    s = GTAOSettings(**ts, lookup=lookup, tau=tau)
+    ao = G._gtao(s, dep, nrm, gb.camera.proj, mask=gb.mask, chunk=chunk, backward=backward)
+    w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64).view_as(ao)
+    inputs = {"depth": dep, "normal": nrm, **ts}
+    names = [k for k in ("depth", "normal") + PARAM_NAMES if k in wants]
+    grads = torch.autograd.grad((ao * w).sum(), [inputs[k] for k in names], create_graph=create_graph)
+    return ao, dict(zip(names, grads)), inputs
+
+
+def _assert_same(a, b):
+    ao_a, g_a, _ = a
+    ao_b, g_b, _ = b
+    assert torch.equal(ao_a.detach(), ao_b.detach())
+    assert g_a.keys() == g_b.keys()
+    for k in g_a:
+        scale = max(1.0, float(g_b[k].abs().max()))
+        torch.testing.assert_close(g_a[k], g_b[k], rtol=1e-9, atol=1e-11 * scale, msg=k)
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("tau", [0.0, 0.05])
+@pytest.mark.parametrize("falloff", [0.5, 0.0])
+def test_analytic_equals_autograd_reference(sponza, lookup, tau, falloff):
+    """Values (bit for bit) and gradients to depth, normal and all six per-view settings, including
+    the hard edge (falloff 0 in one view: both branches selected per view) and tau = 0's ties."""
+    gb, d = sponza
+    a = _run(gb, d, "analytic", lookup=lookup, tau=tau, falloff=falloff, per_view=True)
+    b = _run(gb, d, "autograd", lookup=lookup, tau=tau, falloff=falloff, per_view=True)
+    _assert_same(a, b)
+    assert _pass_node(a[0]) is not None and _pass_node(b[0]) is None
+    g = a[1]
+    assert float(g["depth"].abs().sum()) > 0 and float(g["normal"].abs().sum()) > 0
+    assert float(g["radius"].abs().sum()) > 0
+    assert (float(g["sample_distribution_power"].abs().sum()) > 0) == (lookup == "bilinear")
+
+
+@pytest.mark.parametrize("wants", [("depth",), ("normal",), ("radius", "falloff_range"), PARAM_NAMES,
+                                   ("sample_distribution_power",), ("thin_occluder_compensation", "normal")])
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_partial_requirements_equal_reference(sponza, wants, lookup):
+    """Only some inputs need gradients (the Jacobian's channels are computed as needed)."""
+    gb, d = sponza
+    _assert_same(_run(gb, d, "analytic", lookup=lookup, wants=wants),
+                 _run(gb, d, "autograd", lookup=lookup, wants=wants))
+
+
+def test_settings_only_keeps_no_sample_sized_tensors(sponza):
+    """Settings-only (the fitting case): the backward is ``g · J`` from the forward, nothing per
+    sample is kept; with a depth gradient, one derivative and one grid point per sample."""
+    gb, d = sponza
+    r = torch.tensor(d, dtype=F64, requires_grad=True)
+    node = _pass_node(G._gtao(GTAOSettings(radius=r, tau=0.05), gb))
+    saved = node.saved_tensors
+    assert len(saved) == 10 and all(t.numel() <= 8 * gb.depth.numel() for t in saved)
+    dep = gb.depth.clone().requires_grad_(True)
+    node = _pass_node(G._gtao(GTAOSettings.scaled(d, tau=0.05), dep, gb.normal, gb.camera.proj, mask=gb.mask))
+    extra = node.saved_tensors[10:]
+    samples = gb.depth.numel() * 3 * 3 * 2
+    assert sum(c.numel() for c in extra[0::2]) == samples and sum(g.numel() for g in extra[1::2]) == 2 * samples
+
+
+def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
+    """A plain backward calls no chunk forward (no recomputation) and autograd records no
+    per-chunk graph; the reference path records the chunks."""
+    gb, d = sponza
+    calls = {"n": 0}
+    real = G._chunk_sum
+
+    def spy(*a, **k):
+        calls["n"] += 1
+        return real(*a, **k)
+    monkeypatch.setattr(C, "_chunk_sum", spy)
+    ao, _, _ = _run(gb, d, "analytic")
+    n_fwd = calls["n"]
+    assert n_fwd == len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20))
+    ao2, _, _ = _run(gb, d, "analytic")          # forward + backward: still only the forward's chunks
+    assert calls["n"] == 2 * n_fwd
+    assert len(_graph_nodes(ao)) < 60
+    ref, _, _ = _run(gb, d, "autograd")
+    assert len(_graph_nodes(ref)) > 200
+
+
+def test_chunks_and_row_blocks_equal_reference(sponza, monkeypatch):
+    gb, d = sponza
+    monkeypatch.setattr(G, "_POINTS_CPU", 200)   # many row blocks, one slice per chunk
+    a = _run(gb, d, "analytic", lookup="bilinear")
+    assert len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20)) > 10
+    _assert_same(a, _run(gb, d, "autograd", lookup="bilinear"))
+    monkeypatch.undo()
+    _assert_same(_run(gb, d, "analytic", chunk=2), _run(gb, d, "autograd", chunk=2))
+
+
+def test_gradcheck_through_the_analytic_path():
+    """float64 gradcheck of the fast path to depth, normal and the six settings (both lookups)."""
+    gb = planes_gbuffer(view_camera(5, 6, 60.0), [((1.0, 0.0, 1.0), (0.0, 0.0, -3.0)),
+                                                  ((-1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], jitter=0.05, dtype=F64)
+    depth, normal = gb.depth.clone().requires_grad_(True), gb.normal.clone().requires_grad_(True)
+    vals = [torch.tensor(v, dtype=F64, requires_grad=True) for v in (0.6,) + VALUES[1:]]
+    for lookup in ("bilinear", "nearest"):
+        def f(dep, nrm, *p):
+            s = GTAOSettings(**dict(zip(PARAM_NAMES, p)), lookup=lookup, tau=0.05, quality="medium")
+            return G._gtao(s, dep, nrm, gb.camera.proj, mask=gb.mask, backward="analytic")
+        assert _pass_node(f(depth, normal, *vals)) is not None
+        assert torch.autograd.gradcheck(f, (depth, normal, *vals), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
+
+
+def test_double_backward_equals_reference(sponza):
+    """create_graph: the backward recomputes with autograd, so Hessian-vector products (to the
+    settings, depth and normal) equal the reference's, and the Jacobian from two reverse passes
+    (the fitter's ``double_vjp``) too."""
+    gb, d = sponza
+
+    def hvp(backward):
+        ao, g, x = _run(gb, d, backward, lookup="bilinear", create_graph=True)
+        v = sum((gi * torch.linspace(-1, 1, gi.numel(), dtype=F64).view_as(gi)).sum() for gi in g.values())
+        keys = list(g)
+        return torch.autograd.grad(v, [x[k] for k in keys])
+    for a, b in zip(hvp("analytic"), hvp("autograd")):       # same math, other summation order
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-8 * max(1.0, float(b.abs().max())))
+
+    def jac(backward):
+        r = torch.tensor(d, dtype=F64, requires_grad=True)
+        s = GTAOSettings(radius=r, lookup="bilinear", tau=0.05)
+        ao = G._gtao(s, gb, backward=backward).reshape(-1)
+        u = torch.zeros_like(ao, requires_grad=True)
+        (g,) = torch.autograd.grad(ao, r, u, create_graph=True)
+        (col,) = torch.autograd.grad(g, u, torch.ones_like(g))
+        return col
+    torch.testing.assert_close(jac("analytic"), jac("autograd"), rtol=1e-10, atol=1e-12)
+
+
+def test_torch_func_transforms_take_the_reference_path(sponza):
+    """Under torch.func (jacrev) the pass uses autograd's graph: the Jacobian equals the fast
+    path's gradients row by row (here the weighted sum's gradient)."""
+    gb, d = sponza
+    x0 = torch.tensor([d, 1.3, 0.5, 1.7, 0.2, 1.8], dtype=F64)
+    w = torch.linspace(0.5, 1.5, 2 * 14 * 20, dtype=F64)
+
+    def f(x):
+        s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05)
+        return G._gtao(s, gb).reshape(-1)
+    jr = torch.func.jacrev(f)(x0)
+    x = x0.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad((f(x) * w).sum(), x)
+    torch.testing.assert_close(w @ jr, g, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.numerics
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_float32_gradients_close_to_reference(sponza, lookup):
+    """float32: the same values as the reference (the one forward) and gradients within float32
+    rounding of the reference's (both branch on the same float32 values)."""
+    gb, d = sponza
+    gb = gb.to(dtype=torch.float32)
+    a = _run(gb, d, "analytic", lookup=lookup)
+    b = _run(gb, d, "autograd", lookup=lookup)
+    assert a[0].dtype == torch.float32 and torch.equal(a[0], b[0])
+    for k in a[1]:
+        ref = b[1][k].double()
+        err = float((a[1][k].double() - ref).abs().max())
+        assert err <= 1e-4 * max(1.0, float(ref.abs().max())), (k, err)
+
+
+def test_background_and_extremes_finite_and_equal_reference():
+    """Grazing normals, huge radius (samples off-screen, clamped), tiny radius, falloff 0 and
+    power 0, tau → 0: finite gradients, equal to the reference."""
+    H, W = 6, 8
+    cam = view_camera(H, W, 90.0)
+    gb = planes_gbuffer(cam, [((0.0, 0.0, 1.0), (0.0, 0.0, -2.0))], dtype=F64)
+    nrm = gb.normal.clone()
+    pos = gb.position
+    vv = -pos / pos.norm(dim=1, keepdim=True)
+    graze = torch.linalg.cross(vv, torch.tensor([0.0, 1.0, 0.0], dtype=F64).view(1, 3, 1, 1).expand_as(vv), dim=1)
+    nrm[:, :, :, :3] = graze[:, :, :, :3] / graze[:, :, :, :3].norm(dim=1, keepdim=True)
+    nrm[:, :, 0, 5] = torch.tensor([0.0, 1.0, 0.0], dtype=F64)
+    mask = gb.mask.clone()
+    mask[:, :, -1, :2] = False                                       # some background
+    for tau in (0.0, 1e-12, 1e-3):
+        for radius, fr, fvp in ((0.3, 0.615, 2.2), (50.0, 0.0, 0.0), (1e-3, 1.0, 5.0)):
+            outs = []
+            for backward in ("analytic", "autograd"):
+                ts = [torch.tensor(v, dtype=F64, requires_grad=True) for v in (radius, fr, fvp, 0.3)]
+                dep, n = gb.depth.clone().requires_grad_(True), nrm.clone().requires_grad_(True)
+                s = GTAOSettings(radius=ts[0], falloff_range=ts[1], final_value_power=ts[2],
+                                 thin_occluder_compensation=ts[3], lookup="bilinear", tau=tau)
+                ao = G._gtao(s, dep, n, cam.proj, mask=mask, backward=backward)
+                outs.append(torch.autograd.grad(ao.sum(), [dep, n, *ts]))
+            for x, y in zip(*outs):
+                assert bool(torch.isfinite(x).all())
+                torch.testing.assert_close(x, y, rtol=1e-8, atol=1e-9)
+
+
+def test_backward_argument_is_checked(sponza):
+    gb, d = sponza
+    with pytest.raises(ValueError, match="backward"):
+        G._gtao(GTAOSettings.scaled(d), gb, backward="fast")
