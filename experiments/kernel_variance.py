@@ -16,6 +16,16 @@ For each bundled scene (its ``configs/<scene>_long.toml`` split of train/test vi
   probe on the interiors at long d; the 3-constant recipe — 30 steps, nearest, tau 0.005 → 0.0005
   — barely moves a kernel).
 
+  Each learned row records its ``recipe`` (``<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>``,
+  ``+polish<N>`` with ``--learn-polish N``: N more steps of all five parameters with the shipped
+  nearest lookup and the 3-constant tau schedule 0.005 → 0.0005, started from the learned result),
+  so several recipes live in one results file; ``--table`` shows the recipe of the command line's
+  ``--learn-*`` options and ``--recipes`` lists every recipe's train and test MAE ÷ seed 0;
+* ``--joint``: the same jobs on ``configs/joint_long.toml``'s split instead of one scene — one
+  parameter set (and one kernel) fitted on the three interiors' training views together, tested on
+  their test views and on the held-out bunny (rows with ``scene = "joint"`` and ``mae_test_by_scene``;
+  the table shows "joint → bunny" and "joint (interiors' test views)").
+
 Every result is the hard (tau = 0), nearest-lookup MAE over covered pixels of the train and the
 test views, appended as one JSON line to ``--out`` (a re-run skips what is there). ``--table``
 prints the markdown summary of a results file::
@@ -23,6 +33,8 @@ prints the markdown summary of a results file::
     python experiments/kernel_variance.py --out runs/kernel_variance.jsonl             # all of it
     python experiments/kernel_variance.py --out r.jsonl --scenes cornell_box --samples 32 --seeds 8
     python experiments/kernel_variance.py --out r.jsonl --table
+    python experiments/kernel_variance.py --out r.jsonl --joint --samples 32 --seeds 1 --learn-from fibonacci_cosine
+    python experiments/kernel_variance.py --out r.jsonl --recipes
     python experiments/kernel_variance.py --out cost.json --cost sponza --width 256 --height 192 --steps 60
 
 Small images (default 96×72), 128-spp references (cached under ``--cache-dir``) and few steps keep
@@ -58,7 +70,37 @@ DISTANCES = {"short": 0.02, "long": 0.1}
 PATTERNS = tuple(p for p in KERNEL_PATTERNS if p != "random")
 
 
+#: the ``scene`` of the rows of a joint fit (``configs/joint_long.toml``'s split)
+JOINT = "joint"
+#: the scene the joint fit is tested on (``test_scenes`` of ``configs/joint_long.toml``)
+JOINT_HELD_OUT = "bunny"
+#: a learned row without a ``recipe`` field (written before it existed): the recipe then in use
+LEGACY_RECIPE = {"steps": 200, "lr": 0.05, "lookup": "bilinear", "tau": (0.05, 0.005), "polish": 0}
+
+
+def recipe_name(start: str, steps: int, lr: float, lookup: str, tau, polish: int = 0) -> str:
+    """``"<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>[+polish<N>]"``: the learned fit's recipe."""
+    name = f"{start}/{steps}/{lr:g}/{lookup}/{tau[0]:g}-{tau[1]:g}"
+    return name + (f"+polish{polish}" if polish else "")
+
+
+def row_recipe(r: dict) -> str | None:
+    """The recipe of a results row (``None`` for the 3-constant rows)."""
+    if r["kind"] != "learned":
+        return None
+    if "recipe" in r:
+        return r["recipe"]
+    return recipe_name(r.get("learned_from", "random"), **LEGACY_RECIPE)
+
+
+def arg_recipe(a) -> str:
+    return recipe_name(a.learn_from, a.learn_steps, a.learn_lr, a.learn_lookup, a.learn_tau, a.learn_polish)
+
+
 def base_config(scene: str, distance: float, a) -> "ExperimentConfig":  # noqa: F821
+    """``configs/<scene>_long.toml`` (``scene = "joint"``: ``configs/joint_long.toml``, its scenes
+    and splits kept) at ``--width`` × ``--height``, ``--spp``, ``--cache-dir``, ``--steps`` and the
+    reference distance ``distance`` (a multiple of each scene's scale)."""
     cfg = load_config(CONFIG_DIR / f"{scene}_long.toml")
     return cfg.replace(name=f"kv_{scene}", data={"width": a.width, "height": a.height},
                        reference={"distance": distance, "spp": a.spp, "cache_dir": a.cache_dir},
@@ -74,6 +116,16 @@ def mae(values: dict, data, cfg) -> dict:
                 continue
             ao = render(vals, vs, cfg, tau=0.0, lookup=cfg.ssao.eval_lookup)
             out[split] = evaluate(ao, vs.reference.to(ao.dtype), vs.mask)["mae"]
+            if len(set(vs.scenes)) > 1:
+                out[split + "_by_scene"] = {}
+                for sc in dict.fromkeys(vs.scenes):
+                    idx = [i for i, x in enumerate(vs.scenes) if x == sc]
+                    out[split + "_by_scene"][sc] = evaluate(ao[idx], vs.reference[idx].to(ao.dtype), vs.mask[idx])["mae"]
+                if split == "test":
+                    # pooled over the test views of the training scenes (the held-out scenes left out)
+                    idx = [i for i, x in enumerate(vs.scenes) if x in set(data.train.scenes)]
+                    if idx:
+                        out["test_seen"] = evaluate(ao[idx], vs.reference[idx].to(ao.dtype), vs.mask[idx])["mae"]
     return out
 
 
@@ -82,10 +134,29 @@ def run_one(cfg, data, kind: str, key: dict) -> dict:
     o = fit(cfg, data.train, progress=False)
     wall = time.perf_counter() - t0
     m = mae(o.values, data, cfg)
-    return {**key, "kind": kind, "mae_train": m["train"], "mae_test": m.get("test"), "wall_s": wall,
-            "fit_wall_s": o.wall_time_s, "n_evals": o.n_evals,
-            "values": {k: o.values[k] for k in ("radius", "bias", "power")},
-            "kernel": o.values.get("kernel"), "weights": o.values.get("weights")}
+    row = {**key, "kind": kind, "mae_train": m["train"], "mae_test": m.get("test"), "wall_s": wall,
+           "fit_wall_s": o.wall_time_s, "n_evals": o.n_evals,
+           "values": {k: o.values[k] for k in ("radius", "bias", "power")},
+           "kernel": o.values.get("kernel"), "weights": o.values.get("weights")}
+    for k in ("train_by_scene", "test_by_scene", "test_seen"):
+        if k in m:
+            row["mae_" + k] = m[k]
+    return row, o
+
+
+def polish(cfg, data, o, steps: int):
+    """``steps`` more Adam steps of the three constants, the kernel and the weights, started from
+    the learned fit ``o``, with the shipped nearest lookup and the 3-constant tau schedule
+    (0.005 → 0.0005). The learned kernel/weights become the start through explicit
+    ``SSAOSettings.kernel``/``weights`` (the config file cannot hold them)."""
+    import dataclasses
+
+    s = cfg.ssao.settings.replace(kernel=torch.tensor(o.values["kernel"], dtype=torch.float64),
+                                  weights=torch.tensor(o.values["weights"], dtype=torch.float64))
+    cfg2 = cfg.replace(fit={"init": {k: o.values[k] for k in ("radius", "bias", "power")}, "steps": steps,
+                            "lookup": "nearest", "tau_start": 0.005, "tau_end": 0.0005, "lr": cfg.fit.lr})
+    cfg2 = dataclasses.replace(cfg2, ssao=dataclasses.replace(cfg2.ssao, settings=s))
+    return cfg2
 
 
 def load_rows(path: Path) -> list[dict]:
@@ -98,9 +169,11 @@ def run(a) -> None:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = load_rows(out)
-    done = {(r["scene"], r["distance"], r["S"], r["kind"], r.get("seed")) for r in rows}
+    recipe = arg_recipe(a)
+    done = {(r["scene"], r["distance"], r["S"], r["kind"], r.get("seed"), row_recipe(r)) for r in rows}
+    scenes = [JOINT] if a.joint else a.scenes
     for S in a.samples:
-        for scene in a.scenes:
+        for scene in scenes:
             for dname in a.distances:
                 cfg0 = base_config(scene, DISTANCES[dname], a)
                 data = None
@@ -111,13 +184,16 @@ def run(a) -> None:
                     jobs.append(("learned", None, None))
                 jobs += [("random", {"kernel_pattern": "random", "kernel_seed": s}, s) for s in range(1, a.seeds)]
                 for kind, ssao, seed in jobs:
-                    if (scene, dname, S, kind, seed) in done:
+                    rec = recipe if kind == "learned" else None
+                    if (scene, dname, S, kind, seed, rec) in done:
                         continue
                     key = {"scene": scene, "distance": dname, "S": S, "seed": seed}
                     if kind == "learned":
                         src = [r for r in rows if (r["scene"], r["distance"], r["S"], r["kind"]) ==
                                (scene, dname, S, a.learn_from) and r.get("seed") in (0, None)]
                         if not src:
+                            log.warning("%s %s S=%d: no tuned %s row to start the learned fit from: skipped",
+                                        scene, dname, S, a.learn_from)
                             continue
                         cfg = cfg0.replace(ssao={"samples": S, "kernel_pattern": a.learn_from, "kernel_seed": 0},
                                            fit={"params": ["radius", "bias", "power", "kernel", "weights"],
@@ -127,15 +203,24 @@ def run(a) -> None:
                     else:
                         cfg = cfg0.replace(ssao={"samples": S, **ssao})
                     data = data or build_dataset(cfg0)
-                    row = run_one(cfg, data, kind, key)
+                    row, o = run_one(cfg, data, kind, key)
                     if kind == "learned":
                         row["learned_from"] = a.learn_from
-                    log.info("%s %s S=%d %s seed=%s: MAE train %.4f test %.4f (%.0f s)", scene, dname, S, kind, seed,
-                             row["mae_train"], row["mae_test"] or math.nan, row["wall_s"])
+                        row["recipe"] = recipe
+                        if a.learn_polish:
+                            first = {k: row[k] for k in ("mae_train", "mae_test", "wall_s", "fit_wall_s")}
+                            row2, _ = run_one(polish(cfg, data, o, a.learn_polish), data, kind, key)
+                            row = {**row2, "learned_from": a.learn_from, "recipe": recipe,
+                                   "before_polish": first, "wall_s": row["wall_s"] + row2["wall_s"],
+                                   "fit_wall_s": row["fit_wall_s"] + row2["fit_wall_s"],
+                                   "n_evals": row["n_evals"] + row2["n_evals"]}
+                    row["width"], row["height"] = a.width, a.height
+                    log.info("%s %s S=%d %s seed=%s%s: MAE train %.4f test %.4f (%.0f s)", scene, dname, S, kind, seed,
+                             f" [{rec}]" if rec else "", row["mae_train"], row["mae_test"] or math.nan, row["wall_s"])
                     with out.open("a") as f:
                         f.write(json.dumps(row) + "\n")
                     rows.append(row)
-                    done.add((scene, dname, S, kind, seed))
+                    done.add((scene, dname, S, kind, seed, rec))
 
 
 def cost(a) -> dict:
@@ -179,17 +264,34 @@ def cost(a) -> dict:
     return out
 
 
-def table(path: Path) -> str:
+def _expand_joint(rows: list[dict]) -> list[dict]:
+    """Joint-fit rows as two table rows each: ``"joint → bunny"`` (test MAE of the held-out scene)
+    and ``"joint (interiors' test views)"`` (test MAE pooled over the training scenes' test views)."""
+    out = []
+    for r in rows:
+        if r["scene"] != JOINT:
+            out.append(r)
+            continue
+        held = (r.get("mae_test_by_scene") or {}).get(JOINT_HELD_OUT)
+        if held is not None:
+            out.append({**r, "scene": f"{JOINT} → {JOINT_HELD_OUT}", "mae_test": held})
+        if r.get("mae_test_seen") is not None:
+            out.append({**r, "scene": f"{JOINT} (interiors' test views)", "mae_test": r["mae_test_seen"]})
+    return out
+
+
+def table(path: Path, recipe: str | None = None) -> str:
     """Markdown: per scene/distance/S, the random seeds' tuned test MAE (mean, min, max; train in
-    brackets), each deterministic pattern, the learned kernel, and the targets' ratios."""
-    rows = load_rows(path)
+    brackets), each deterministic pattern, the learned kernel of ``recipe`` (see
+    :func:`recipe_name`; ``None``: any, the lowest train MAE), and the targets' ratios."""
+    rows = _expand_joint(load_rows(path))
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["scene"], r["distance"], r["S"]), []).append(r)
     lines = ["| scene | d | S | random seeds: test MAE mean [min, max] (n) | train mean | "
              + " | ".join(PATTERNS) + " | learned (train) | best pattern ÷ seed mean | ÷ best seed | learned ÷ seed 0 | learned cost ÷ seed-0 fit |",
              "|" + "---|" * (10 + len(PATTERNS))]
-    for (scene, d, S), rs in sorted(groups.items(), key=lambda x: (x[0][2], x[0][0], x[0][1])):
+    for (scene, d, S), rs in sorted(groups.items(), key=lambda x: (x[0][2], x[0][1], x[0][0])):
         rnd = [r for r in rs if r["kind"] == "random"]
         te = [r["mae_test"] for r in rnd]
         tr = [r["mae_train"] for r in rnd]
@@ -202,7 +304,8 @@ def table(path: Path) -> str:
             if x:
                 pat[p] = x[0]
             cells.append(f"{x[0]['mae_test']:.4f} ({x[0]['mae_train']:.4f})" if x else "–")
-        ln = [r for r in rs if r["kind"] == "learned"]
+        ln = [r for r in rs if r["kind"] == "learned" and (recipe is None or row_recipe(r) == recipe)]
+        ln = sorted(ln, key=lambda r: r["mae_train"])
         cells.append(f"{ln[0]['mae_test']:.4f} ({ln[0]['mae_train']:.4f})" if ln else "–")
         if pat and te:
             # "best" deterministic pattern: the lowest TRAIN MAE (chosen without looking at test views)
@@ -218,6 +321,23 @@ def table(path: Path) -> str:
         else:
             cells += ["–", "–"]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def recipes(path: Path) -> str:
+    """Markdown: every learned-kernel recipe in ``path`` per scene/distance/S — train and test MAE
+    and their ratios to the tuned 3-constant seed-0 fit, and the fit's wall time (for choosing a
+    recipe on the TRAIN ratio; the test ratio is the held-out check)."""
+    rows = _expand_joint(load_rows(path))
+    lines = ["| scene | d | S | recipe | train MAE | test MAE | train ÷ seed 0 | test ÷ seed 0 | wall s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    key = lambda r: (r["S"], r["distance"], r["scene"])
+    for r in sorted((r for r in rows if r["kind"] == "learned"), key=lambda r: (*key(r), row_recipe(r))):
+        s0 = [x for x in rows if key(x) == key(r) and x["kind"] == "random" and x.get("seed") == 0]
+        rt = f"{r['mae_train'] / s0[0]['mae_train']:.3f}" if s0 else "–"
+        rv = f"{r['mae_test'] / s0[0]['mae_test']:.3f}" if s0 else "–"
+        lines.append(f"| {r['scene']} | {r['distance']} | {r['S']} | `{row_recipe(r)}` | {r['mae_train']:.4f} | "
+                     f"{r['mae_test']:.4f} | {rt} | {rv} | {r['wall_s']:.0f} |")
     return "\n".join(lines)
 
 
@@ -239,6 +359,13 @@ def main(argv=None) -> int:
                     help="lookup while fitting the kernel (bilinear: gradients through the sample positions)")
     ap.add_argument("--learn-tau", nargs=2, type=float, default=[0.05, 0.005], metavar=("START", "END"),
                     help="tau schedule of the learned fit (wider than the 3-constant fit's 0.005 -> 0.0005)")
+    ap.add_argument("--learn-polish", type=int, default=0, metavar="N",
+                    help="then N more steps of all five parameters with the nearest lookup, tau 0.005 -> 0.0005 (0: none)")
+    ap.add_argument("--joint", action="store_true",
+                    help="fit on configs/joint_long.toml's split (the three interiors) instead of --scenes; "
+                         "tested on their test views and the held-out bunny")
+    ap.add_argument("--recipes", action="store_true",
+                    help="print every learned-kernel recipe's train/test MAE ÷ seed 0 of --out and exit")
     ap.add_argument("--width", type=int, default=96)
     ap.add_argument("--height", type=int, default=72)
     ap.add_argument("--spp", type=int, default=128)
@@ -249,7 +376,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="--cost: interleaved repeats (medians reported)")
     a = ap.parse_args(argv)
     if a.table:
-        print(table(Path(a.out)))
+        print(table(Path(a.out), arg_recipe(a)))
+        return 0
+    if a.recipes:
+        print(recipes(Path(a.out)))
         return 0
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -260,7 +390,7 @@ def main(argv=None) -> int:
         Path(a.out).write_text(json.dumps(res, indent=2) + "\n")
         return 0
     run(a)
-    print(table(Path(a.out)))
+    print(table(Path(a.out), arg_recipe(a)))
     return 0
 
 
