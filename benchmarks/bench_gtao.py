@@ -7,6 +7,8 @@ interleaved with the GTAO rows (its median is used):
 * GTAO High (3×3) forward (nearest, τ = 0: XeGTAO's) and bilinear;
 * GTAO High fwd+bwd (τ = 0.05, gradients to the 6 settings and to depth + normal) against the
   forward of the same call without a graph; also gradients to the settings only (the fitting case);
+  both with the hand-derived backward (the default, :mod:`ssao_torch._gtao_chunk`) and with the
+  autograd reference (``backward="autograd"``: the path before it), nearest and bilinear;
 * peak resident memory of GTAO High fwd+bwd at ``--memory-size`` (1024²) in a fresh subprocess.
 
 The scene is the synthetic wavy wall with a box (:func:`benchmarks._common.synthetic_gbuffer`),
@@ -36,11 +38,13 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._common import median_time, synthetic_gbuffer  # noqa: E402
 from ssao_torch.gtao import PARAM_NAMES, GTAOSettings, gtao  # noqa: E402
+
+_G = sys.modules["ssao_torch.gtao"]      # the module (ssao_torch.gtao is the function, the package's export)
 from ssao_torch.settings import SSAOSettings  # noqa: E402
 from ssao_torch.ssao import ssao  # noqa: E402
 
 TARGETS = {"gtao_high_forward / ssao_s32_forward": 1.5, "gtao_fwd_bwd / gtao_forward (tau=0.05)": 3.0,
-           "peak_memory_gb_1024_high": 1.5}
+           "gtao_fwd_bwd settings only / gtao_forward (tau=0.05)": 2.0, "peak_memory_gb_1024_high": 1.5}
 
 
 def peak_memory_child(size: int) -> dict:
@@ -103,15 +107,22 @@ def main(argv=None):
         rows["ssao_s32_forward_2"] = t(lambda: ssao(gb, ss))
         rows["gtao_high_forward_bilinear"] = t(lambda: gtao(gb, gs.replace(lookup="bilinear")))
         rows["gtao_forward_tau"] = t(lambda: gtao(gb, gs.replace(tau=0.05)))
+        rows["gtao_forward_tau_bilinear"] = t(lambda: gtao(gb, gs.replace(tau=0.05, lookup="bilinear")))
     dg, ng = dep.clone().requires_grad_(True), nrm.clone().requires_grad_(True)
 
-    def fwd_bwd(full: bool):
+    def fwd_bwd(full: bool, backward: str = "analytic", lookup: str = "nearest"):
         ps = {k: torch.tensor(float(getattr(gs, k)), requires_grad=True) for k in PARAM_NAMES}
-        s = gs.replace(tau=0.05, **ps)
-        ao = gtao(dg if full else dep, s, ng if full else nrm, P, mask=mask)
+        s = gs.replace(tau=0.05, lookup=lookup, **ps)
+        ao = _G._gtao(s, dg if full else dep, ng if full else nrm, P, mask=mask, backward=backward)
         ao.mean().backward()
     rows["gtao_fwd_bwd"] = t(lambda: fwd_bwd(True))
     rows["gtao_fwd_bwd_settings_only"] = t(lambda: fwd_bwd(False))
+    rows["gtao_fwd_bwd_autograd"] = t(lambda: fwd_bwd(True, "autograd"))
+    rows["gtao_fwd_bwd_settings_only_autograd"] = t(lambda: fwd_bwd(False, "autograd"))
+    rows["gtao_fwd_bwd_bilinear"] = t(lambda: fwd_bwd(True, lookup="bilinear"))
+    rows["gtao_fwd_bwd_settings_only_bilinear"] = t(lambda: fwd_bwd(False, lookup="bilinear"))
+    rows["gtao_fwd_bwd_bilinear_autograd"] = t(lambda: fwd_bwd(True, "autograd", "bilinear"))
+    rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] = t(lambda: fwd_bwd(False, "autograd", "bilinear"))
     with torch.no_grad():
         rows["ssao_s32_forward_3"] = t(lambda: ssao(gb, ss))
     base = statistics.median([rows[k] for k in rows if k.startswith("ssao_s32_forward")])
@@ -121,6 +132,18 @@ def main(argv=None):
         "gtao_fwd_bwd / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd"] / rows["gtao_forward_tau"],
         "gtao_fwd_bwd settings only / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd_settings_only"]
         / rows["gtao_forward_tau"],
+        "autograd reference: gtao_fwd_bwd / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd_autograd"]
+        / rows["gtao_forward_tau"],
+        "autograd reference: gtao_fwd_bwd settings only / gtao_forward (tau=0.05)":
+            rows["gtao_fwd_bwd_settings_only_autograd"] / rows["gtao_forward_tau"],
+        "bilinear: gtao_fwd_bwd / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd_bilinear"]
+        / rows["gtao_forward_tau_bilinear"],
+        "bilinear: gtao_fwd_bwd settings only / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd_settings_only_bilinear"]
+        / rows["gtao_forward_tau_bilinear"],
+        "bilinear, autograd reference: gtao_fwd_bwd / gtao_forward (tau=0.05)": rows["gtao_fwd_bwd_bilinear_autograd"]
+        / rows["gtao_forward_tau_bilinear"],
+        "bilinear, autograd reference: gtao_fwd_bwd settings only / gtao_forward (tau=0.05)":
+            rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] / rows["gtao_forward_tau_bilinear"],
     }
     mem = None if a.no_memory else peak_memory_child(a.memory_size)
     result = {
@@ -134,9 +157,9 @@ def main(argv=None):
     print(f"gtao benchmark {a.size}x{a.size}, {torch.get_num_threads()} threads, {a.clock} clock "
           f"(medians of {a.repeats}; load average {os.getloadavg()[0]:.1f})")
     for k, v in rows.items():
-        print(f"  {k:34s} {v * 1e3:10.2f} ms")
+        print(f"  {k:46s} {v * 1e3:10.2f} ms")
     for k, v in ratios.items():
-        print(f"  {k:54s} {v:6.2f}x  (target <= {TARGETS.get(k, '-')})")
+        print(f"  {k:78s} {v:6.2f}x  (target <= {TARGETS.get(k, '-')})")
     if mem:
         print(f"  peak memory above inputs, GTAO High fwd+bwd {a.memory_size}^2: "
               f"{mem['peak_above_inputs_bytes'] / 2 ** 30:.3f} GiB (target <= 1.5)")

@@ -183,9 +183,9 @@ def test_row_blocks_equal_one_block(monkeypatch):
     import importlib
     G = importlib.import_module("ssao_torch.gtao")  # ssao_torch.gtao is the function (package export)
     gb = corner_gbuffer(6, 9)
-    def run():
+    def run(backward="analytic"):
         r = torch.tensor(0.4, dtype=F64, requires_grad=True)
-        ao = gtao(gb, GTAOSettings(radius=r, tau=0.02))
+        ao = G._gtao(GTAOSettings(radius=r, tau=0.02), gb, backward=backward)
         ao.sum().backward()
         return ao.detach(), r.grad
     a = run()
@@ -193,10 +193,11 @@ def test_row_blocks_equal_one_block(monkeypatch):
     b = run()
     torch.testing.assert_close(a[0], b[0], rtol=0, atol=1e-12)
     torch.testing.assert_close(a[1], b[1], rtol=1e-10, atol=1e-12)
-    monkeypatch.setattr(G, "_GRAPH_BUDGET", 0)              # every chunk checkpointed
-    c = run()
-    torch.testing.assert_close(a[0], c[0], rtol=0, atol=1e-12)
-    torch.testing.assert_close(a[1], c[1], rtol=1e-10, atol=1e-12)
+    for budget in (2 ** 40, 0):                             # the autograd reference: whole graph / every chunk checkpointed
+        monkeypatch.setattr(G, "_GRAPH_BUDGET", budget)
+        c = run("autograd")
+        torch.testing.assert_close(a[0], c[0], rtol=0, atol=1e-12)
+        torch.testing.assert_close(a[1], c[1], rtol=1e-10, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------------------------

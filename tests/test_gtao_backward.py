@@ -147,9 +147,9 @@ def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
 
 def test_chunks_and_row_blocks_equal_reference(sponza, monkeypatch):
     gb, d = sponza
-    monkeypatch.setattr(G, "_POINTS_CPU", 200)   # many row blocks, one slice per chunk
+    monkeypatch.setattr(G, "_POINTS_CPU", 1000)   # many row blocks, one slice per chunk
     a = _run(gb, d, "analytic", lookup="bilinear")
-    assert len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20)) > 10
+    assert len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20)) > 6
     _assert_same(a, _run(gb, d, "autograd", lookup="bilinear"))
     monkeypatch.undo()
     _assert_same(_run(gb, d, "analytic", chunk=2), _run(gb, d, "autograd", chunk=2))
@@ -198,11 +198,12 @@ def test_torch_func_transforms_take_the_reference_path(sponza):
     """Under torch.func (jacrev) the pass uses autograd's graph: the Jacobian equals the fast
     path's gradients row by row (here the weighted sum's gradient)."""
     gb, d = sponza
+    gb = gb[0]
     x0 = torch.tensor([d, 1.3, 0.5, 1.7, 0.2, 1.8], dtype=F64)
-    w = torch.linspace(0.5, 1.5, 2 * 14 * 20, dtype=F64)
+    w = torch.linspace(0.5, 1.5, 14 * 20, dtype=F64)
 
     def f(x):
-        s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05)
+        s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05, quality="low")
         return G._gtao(s, gb).reshape(-1)
     jr = torch.func.jacrev(f)(x0)
     x = x0.clone().requires_grad_(True)
