@@ -72,9 +72,21 @@ so only with ``"bilinear"``; with ``"nearest"`` the rounded positions are piecew
 ``thin_occluder_compensation``, ``final_value_power``) and the G-buffer (depth, normal).
 
 Cost and memory: the pass runs in chunks of slices × rows of pixels (about ``2^16`` sample
-points each on the CPU: the chunk's tensors stay in cache); with gradients each chunk is
-checkpointed (recomputed in backward) once the whole graph would exceed 1 GiB, so memory is
-``O(B·H·W)`` plus one chunk (fwd+bwd at 1024², High: 0.35 GiB above the inputs). :func:`gtao_loop` is the slow, literal per-pixel loop.
+points each on the CPU: the chunk's tensors stay in cache). With gradients, the forward also runs
+each chunk's reverse pass by hand (:mod:`ssao_torch._gtao_chunk`: every pixel's slice sum depends
+on its own depth and normal, the per-view settings and the depths its samples read), keeping per
+pixel the derivatives to its depth, normal and the four settings inside the chunk, and — only with
+a depth gradient — per sample the derivative to the depth it read and its lookup position; the
+backward is then ``g · J`` plus one ``grid_sampler_2d_backward`` per chunk (no recomputation).
+Memory is ``O(B·H·W)`` plus, with a depth gradient, 3 numbers per sample point (fwd+bwd at 1024²,
+High: 0.35 GiB above the inputs); 512², High, one thread: fwd+bwd ≈ 2.1× the forward with
+gradients to the settings, depth and normal, ≈ 1.4× to the settings only (autograd's graph:
+4.3× and 2.7×). The autograd graph of the same chunk forward is the reference
+(``_gtao(..., backward="autograd")``, chunks checkpointed once the whole graph would exceed 1 GiB);
+it is also the path inside ``torch.func`` transforms, under ``torch.compile``, with forward-mode
+tangents and with a gradient to ``proj``. Double backward (``create_graph=True``) recomputes the
+chunks with autograd, so second derivatives are exact. :func:`gtao_loop` is the slow, literal
+per-pixel loop.
 """
 from __future__ import annotations
 
