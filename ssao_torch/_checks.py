@@ -5,6 +5,7 @@ The messages always say which argument, what it got and what was expected, e.g.
 """
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 
@@ -30,7 +31,40 @@ __all__ = [
     "memory_limit",
     "check_alloc",
     "MEMORY_LIMIT_ENV",
+    "eager_when_compiled",
+    "constant_result",
 ]
+
+
+# ------------------------------------------------------------------ dynamo markers, lazily
+# ``torch.compiler.disable`` / ``torch._dynamo.assume_constant_result`` used as decorators import
+# torch._dynamo when ssao_torch is imported (about 45 % of ``import ssao_torch``); these two do the
+# same without importing it until something is actually compiled.
+_DISABLED: dict = {}
+
+
+def eager_when_compiled(fn):
+    """Decorator: ``fn`` runs eagerly, never traced, when called from code that ``torch.compile``
+    compiles (``torch.compiler.disable`` applied at the first compiled call; an ordinary call is a
+    plain call)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if torch.compiler.is_compiling():  # dynamo is imported by now
+            run = _DISABLED.get(fn)
+            if run is None:
+                run = _DISABLED[fn] = torch.compiler.disable(fn)
+            return run(*args, **kwargs)
+        return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def constant_result(fn):
+    """Decorator: ``torch._dynamo.assume_constant_result`` (its result is a trace-time constant)
+    without importing dynamo: that decorator only sets this attribute (torch 2.13)."""
+    fn._dynamo_marked_constant = True
+    return fn
 
 
 def check_tensor(x, name: str) -> torch.Tensor:
@@ -289,7 +323,7 @@ def _parse_bytes(text: str) -> int:
     return int(v)
 
 
-@torch.compiler.disable  # reads the environment and the OS: evaluated eagerly, not traced by dynamo
+@eager_when_compiled  # reads the environment and the OS: evaluated eagerly, not traced by dynamo
 def memory_limit(device=None) -> int:
     """The largest allocation (bytes) an entry point may estimate before refusing.
 
