@@ -219,57 +219,159 @@ class _GTAOPass(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *flat = ctx.saved_tensors
-        coefs = list(zip(flat[0::2], flat[1::2]))
-        plan, H, W, slices, steps, lookup, tau, hard_edge = ctx.cfg
-        ni = ctx.needs_input_grad
-        if torch.is_grad_enabled():          # create_graph: autograd's recomputation (double backward exact)
-            grads = _backward_graph(g, (tex, d_c, nrm, effr, fr, sdp, thin), noise, consts, ctx.cfg, ni[:7])
-            return (*grads, None, None, None)
-        B = d_c.shape[0]
-        # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
-        live = g != 0
-        zero = g.new_zeros(())
-        gl = torch.where(live, g, zero)
-        pix = lambda ch: torch.where(live, J[:, ch] * gl, zero)
-        d_tex = None
-        if ni[0]:
-            d_tex = torch.zeros_like(tex)
-            for (ids, (r0, r1)), (coef, grid) in zip(plan, coefs):
-                h = r1 - r0
-                gc = torch.where(live[:, None, None, None, r0:r1], coef * gl[:, None, None, None, r0:r1], zero)
-                d_tex += torch.ops.aten.grid_sampler_2d_backward(
-                    gc.reshape(B, 1, -1, W), tex, grid, 0 if lookup == "bilinear" else 1, 1, False, [True, False])[0]
-        d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if ni[1] else None
-        d_n = torch.where(live[:, None], J[:, _JN:_JN + 3] * gl[:, None], zero) if ni[2] else None
-        red = lambda ch, ref: pix(ch).sum(dim=(1, 2)).reshape(ref.shape)
-        d_R = red(_JR, effr) if ni[3] else None
-        d_fr = red(_JFR, fr) if ni[4] else None
-        d_sdp = (red(_JSDP, sdp) if lookup == "bilinear" else torch.zeros_like(sdp)) if ni[5] else None
-        d_thin = red(_JTHIN, thin) if ni[6] else None
-        return d_tex, d_z, d_n, d_R, d_fr, d_sdp, d_thin, None, None, None
+        needs = tuple(ctx.needs_input_grad[:7])
+        if torch.is_grad_enabled():
+            # create_graph: the same g · J as a Function of g and the inputs (_PassVJP) whose own backward
+            # is J again for g (the fitter's double_vjp Jacobian) and autograd's recomputation for the inputs
+            ins = tuple(x.view_as(x) for x in (tex, d_c, nrm, effr, fr, sdp, thin))   # non-leaf: see _will_run
+            outs = _PassVJP.apply(g, *ins, noise, consts, J, ctx.cfg, needs, *flat)
+            it = iter(outs)
+            return tuple(next(it) if n else None for n in needs) + (None, None, None)
+        return _vjp_from_jacobian(g, tex, d_c, J, flat, ctx.cfg, needs, (effr, fr, sdp, thin)) + (None, None, None)
 
 
-def _backward_graph(g, inputs, noise, consts, cfg, needs):
-    """The gradients of :class:`_GTAOPass`'s inputs by autograd of a recomputation, chunk by chunk,
-    with ``create_graph=True`` (what ``create_graph`` backward runs: differentiable again)."""
+def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
+    """The plain backward of :class:`_GTAOPass`: ``(d_tex, d_z, d_n, d_R, d_fr, d_sdp, d_thin)``
+    (``None`` where not needed) from the per-pixel Jacobian ``J`` and the per-sample ``flat``
+    (``coef, grid`` per chunk)."""
     plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
-    tex, d_c, nrm, effr, fr, sdp, thin = inputs
-    wrt = [x for x, n in zip(inputs, needs) if n]
-    acc = [None] * len(wrt)
-    for ids, (r0, r1) in plan:
-        part = _chunk_sum(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr, sdp, thin, ids,
-                            (r0, r1), H, W, slices, steps, lookup, tau, hard_edge)
-        gs = torch.autograd.grad(part, wrt, g[:, r0:r1], create_graph=True, allow_unused=True)
-        acc = [a if b is None else b if a is None else a + b for a, b in zip(acc, gs)]
+    effr, fr, sdp, thin = settings
+    B = d_c.shape[0]
+    # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
+    live = g != 0
+    zero = g.new_zeros(())
+    gl = torch.where(live, g, zero)
+    pix = lambda ch: torch.where(live, J[:, ch] * gl, zero)
+    d_tex = None
+    if needs[0]:
+        d_tex = torch.zeros_like(tex)
+        for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
+            gc = torch.where(live[:, None, None, None, r0:r1], coef * gl[:, None, None, None, r0:r1], zero)
+            d_tex += torch.ops.aten.grid_sampler_2d_backward(
+                gc.reshape(B, 1, -1, W), tex, grid, 0 if lookup == "bilinear" else 1, 1, False, [True, False])[0]
+    d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if needs[1] else None
+    d_n = torch.where(live[:, None], J[:, _JN:_JN + 3] * gl[:, None], zero) if needs[2] else None
+    red = lambda ch, ref: pix(ch).sum(dim=(1, 2)).reshape(ref.shape)
+    d_R = red(_JR, effr) if needs[3] else None
+    d_fr = red(_JFR, fr) if needs[4] else None
+    d_sdp = (red(_JSDP, sdp) if lookup == "bilinear" else torch.zeros_like(sdp)) if needs[5] else None
+    d_thin = red(_JTHIN, thin) if needs[6] else None
+    return d_tex, d_z, d_n, d_R, d_fr, d_sdp, d_thin
+
+
+def _will_run(x: torch.Tensor) -> bool:
+    """True if the autograd engine's current backward will run ``x``'s node (``x`` non-leaf); True
+    when unknown."""
+    try:
+        return bool(torch._C._will_engine_execute_node(x.grad_fn))
+    except (RuntimeError, AttributeError, TypeError):
+        return True
+
+
+class _PassVJP(torch.autograd.Function):
+    """:class:`_GTAOPass`'s backward as a Function (used under ``create_graph=True``).
+
+    Forward: the needed gradients ``g · J`` (:func:`_vjp_from_jacobian`). Backward, for the output
+    gradients ``G``: to ``g`` the adjoint of that linear map from the same ``J`` (``J · G`` per pixel,
+    and for the texture ``coef · grid_sample(G)`` per sample; non-finite derivatives count as 0, as
+    in the forward) — what ``jacobian_double_vjp``'s second pass needs, no recomputation; to the
+    inputs (second derivatives) autograd's recomputation of every chunk, only when the running
+    backward reaches an input (a Hessian-vector product) — exact. Under ``create_graph`` again
+    (third order) everything comes from the recomputation with a graph.
+    """
+
+    @staticmethod
+    def forward(ctx, g, tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, cfg, needs, *flat):
+        outs = _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, (effr, fr, sdp, thin))
+        ctx.save_for_backward(g, tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *flat)
+        ctx.cfg, ctx.needs = cfg, needs
+        return tuple(o for o in outs if o is not None)
+
+    @staticmethod
+    def backward(ctx, *gouts):
+        g, tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *flat = ctx.saved_tensors
+        cfg, needs = ctx.cfg, ctx.needs
+        plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
+        inputs = (tex, d_c, nrm, effr, fr, sdp, thin)
+        it = iter(gouts)
+        G_ = [next(it) if n else None for n in needs]
+        ni = ctx.needs_input_grad
+        want = [bool(ni[1 + i]) and needs_i is not None and _will_run(x) for i, (x, needs_i) in
+                enumerate(zip(inputs, G_))]
+        if torch.is_grad_enabled():          # third order: everything by autograd, with a graph
+            return _second_order_graph(g, inputs, noise, consts, cfg, needs, G_, True, ni[0], want) + (None,) * len(flat)
+        d_g = _adjoint(J, flat, G_, cfg, g) if ni[0] else None
+        d_in = (None,) * 7
+        if any(want):
+            d_in = _second_order_graph(g, inputs, noise, consts, cfg, needs, G_, False, False, want)[1:8]
+        return (d_g, *d_in) + (None,) * (5 + len(flat))
+
+
+def _adjoint(J, flat, G_, cfg, g):
+    """``∂⟨G, g · J⟩/∂g`` ``(B, H, W)``: the adjoint of :func:`_vjp_from_jacobian` (linear in ``g``)."""
+    plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
+    zero = J.new_zeros(())
+    fin = lambda t: torch.where(torch.isfinite(t), t, zero)
+    B = J.shape[0]
+    acc = torch.zeros_like(g)
+    Gt, Gz, Gn, GR, Gfr, Gsdp, Gthin = G_
+    if Gz is not None:
+        acc = acc + fin(J[:, _JZ]) * (Gz[:, 0] * _CENTER_Z_SCALE)
+    if Gn is not None:
+        acc = acc + (fin(J[:, _JN:_JN + 3]) * Gn).sum(1)
+    for ch, Gs in ((_JR, GR), (_JFR, Gfr), (_JSDP, Gsdp if lookup == "bilinear" else None), (_JTHIN, Gthin)):
+        if Gs is not None:
+            acc = acc + fin(J[:, ch]) * Gs.reshape(-1, 1, 1).expand(B, 1, 1)
+    if Gt is not None:
+        mode = "bilinear" if lookup == "bilinear" else "nearest"
+        parts = []
+        for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
+            smp = torch.nn.functional.grid_sample(Gt, grid, mode=mode, padding_mode="border", align_corners=False)
+            parts.append(((r0, r1), (fin(coef) * smp.reshape(coef.shape)).sum(dim=(1, 2, 3))))
+        for (r0, r1), v in parts:
+            acc = acc + torch.nn.functional.pad(v, (0, 0, r0, H - r1))
+    return acc
+
+
+def _second_order_graph(g, inputs, noise, consts, cfg, needs, G_, create_graph: bool, need_g: bool, want):
+    """``∂⟨G, ∂⟨g, sums⟩/∂inputs⟩`` to ``g`` (if ``need_g``) and to the inputs flagged in ``want``, by
+    autograd of a recomputation of every chunk. ``create_graph``: on the saved tensors themselves
+    (a graph for higher orders), else on detached copies. Returns ``(d_g, 7 input grads, None...)``."""
+    plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
+    with torch.enable_grad():
+        if create_graph:
+            ins = list(inputs)
+            gg = g
+        else:
+            ins = [x.detach().requires_grad_(n or w) for x, n, w in zip(inputs, needs, want)]
+            gg = g.detach().requires_grad_(need_g)
+        tex, d_c, nrm, effr, fr, sdp, thin = ins
+        first_wrt = [x for x, n in zip(ins, needs) if n]
+        Gs = [Gi for Gi, n in zip(G_, needs) if n]
+        second_wrt = ([gg] if need_g else []) + [x for x, w in zip(ins, want) if w]
+        acc = [None] * len(second_wrt)
+        for ids, (r0, r1) in plan:
+            part = _chunk_sum(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr, sdp, thin, ids,
+                              (r0, r1), H, W, slices, steps, lookup, tau, hard_edge)
+            first = torch.autograd.grad(part, first_wrt, gg[:, r0:r1], create_graph=True, allow_unused=True)
+            pairs = [(f, Gi) for f, Gi in zip(first, Gs) if f is not None and Gi is not None and f.requires_grad]
+            if not pairs or not second_wrt:
+                continue
+            sec = torch.autograd.grad([f for f, _ in pairs], second_wrt, [Gi for _, Gi in pairs],
+                                      create_graph=create_graph, allow_unused=True)
+            acc = [a if b is None else b if a is None else a + b for a, b in zip(acc, sec)]
     it = iter(acc)
-    out = []
-    for x, n in zip(inputs, needs):
-        if not n:
-            out.append(None)
+    d_g = (next(it) if need_g else None)
+    if need_g and d_g is None:
+        d_g = torch.zeros_like(g)
+    d_in = []
+    for x, w in zip(inputs, want):
+        if not w:
+            d_in.append(None)
             continue
         a = next(it)
-        out.append(torch.zeros_like(x) if a is None else a)
-    return tuple(out)
+        d_in.append(torch.zeros_like(x) if a is None else a)
+    return (d_g, *d_in) + (None,) * 5
 
 
 def pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, plan, H: int, W: int, slices: int, steps: int,

@@ -194,6 +194,58 @@ def test_double_backward_equals_reference(sponza):
     torch.testing.assert_close(jac("analytic"), jac("autograd"), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_second_pass_to_the_output_gradient_equals_reference(lookup):
+    """``∂⟨∂⟨u, ao⟩/∂x, v⟩/∂u = J v`` (x = depth, normal, radius): the create_graph backward's own
+    backward to ``u`` comes from the forward's Jacobian (texture adjoint included) and equals autograd's;
+    one order further (a graph again) is exact too."""
+    gb = planes_gbuffer(view_camera(6, 7, 60.0), [((1.0, 0.0, 1.0), (0.0, 0.0, -3.0)),
+                                                  ((-1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], jitter=0.05, dtype=F64)
+    res = {}
+    for backward in ("analytic", "autograd"):
+        dep, nrm = gb.depth.clone().requires_grad_(True), gb.normal.clone().requires_grad_(True)
+        r = torch.tensor(0.6, dtype=F64, requires_grad=True)
+        ao = G._gtao(GTAOSettings(radius=r, lookup=lookup, tau=0.05, quality="medium"), dep, nrm, gb.camera.proj,
+                     mask=gb.mask, backward=backward)
+        u = torch.zeros_like(ao, requires_grad=True)
+        gd, gn, gr = torch.autograd.grad(ao, (dep, nrm, r), u, create_graph=True)
+        v = (gd * torch.linspace(-1, 1, gd.numel(), dtype=F64).view_as(gd)).sum() + \
+            (gn * torch.linspace(0, 1, gn.numel(), dtype=F64).view_as(gn)).sum() + 0.7 * gr
+        (jv,) = torch.autograd.grad(v, u, retain_graph=True)
+        (jv_graph,) = torch.autograd.grad(v, u, create_graph=True)
+        (third,) = torch.autograd.grad((jv_graph * ao).sum(), r)
+        res[backward] = (jv, third)
+    torch.testing.assert_close(res["analytic"][0], res["autograd"][0], rtol=1e-10, atol=1e-12)
+    assert float(res["autograd"][0].abs().max()) > 0.1
+    torch.testing.assert_close(res["analytic"][1], res["autograd"][1], rtol=1e-9, atol=1e-12)
+
+
+def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponza, monkeypatch):
+    """The fitter's Jacobian (:func:`ssao_torch.fit.bridge.jacobian_double_vjp`: a create_graph
+    backward, then a batched second pass to ``u``) equals the reference's and recomputes no chunk."""
+    from ssao_torch.fit.bridge import jacobian_double_vjp
+
+    gb, d = sponza
+    x0 = torch.tensor([d, 1.3, 0.5, 1.7, 0.2, 1.8], dtype=F64)
+
+    def f(x, backward):
+        s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05)
+        return G._gtao(s, gb, backward=backward).reshape(-1)
+    calls = {"n": 0}
+    real = G._chunk_sum
+
+    def spy(*a, **k):
+        calls["n"] += 1
+        return real(*a, **k)
+    monkeypatch.setattr(C, "_chunk_sum", spy)
+    r1, J1 = jacobian_double_vjp(lambda x: f(x, "analytic"), x0)
+    assert calls["n"] == len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20))
+    r2, J2 = jacobian_double_vjp(lambda x: f(x, "autograd"), x0)
+    torch.testing.assert_close(r1, r2, rtol=0, atol=0)
+    torch.testing.assert_close(J1, J2, rtol=1e-9, atol=1e-11 * float(J2.abs().max()))
+    assert bool((J1.abs().sum(0) > 0).all())
+
+
 def test_torch_func_transforms_take_the_reference_path(sponza):
     """Under torch.func (jacrev) the pass uses autograd's graph: the Jacobian equals the fast
     path's gradients row by row (here the weighted sum's gradient)."""
