@@ -13,9 +13,13 @@ and, per sample, the derivative to the depth it read (``coef``, kept with the ch
 when the depth texture needs a gradient). A plain backward is then ``g · J`` (summed over the
 pixels for the settings) and one ``grid_sampler_2d_backward`` of ``g · coef`` per chunk for the
 texture: no recomputation, no autograd graph of sample size (memory ``O(B·H·W)`` plus, with a
-depth gradient, 3 numbers per sample point). Under ``create_graph=True`` (double backward) the
-backward recomputes every chunk with autograd ops (:func:`_backward_graph`), so second-order
-derivatives are exact, as without this Function.
+depth gradient, 3 numbers per sample point).
+
+Under ``create_graph=True`` the backward is the Function :class:`_PassVJP` (the same ``g · J``):
+its own backward to ``g`` — the second pass of the fitter's ``double_vjp`` Jacobian — is the
+adjoint from the same ``J`` (no recomputation), and to the inputs (second derivatives, e.g. a
+Hessian-vector product) autograd's recomputation of every chunk, run only when the engine's
+current backward reaches an input; a third order is autograd's throughout. Every order is exact.
 
 The derivatives replicate autograd's conventions of the reference ops exactly (``clamp`` passes
 the gradient at its bounds, ``abs``/``sign`` have gradient 0 at 0, ``maximum`` splits a tie in
