@@ -15,9 +15,11 @@ How gradients of a chunk are computed is the ``backward`` argument of :func:`occ
 ``"analytic"`` (:class:`_ChunkOcclusion`: recompute the chunk in backward with the hand-derived
 formulas; nothing of size ``chunk · N`` is kept) or ``"checkpoint"`` (``torch.utils.checkpoint``
 of the forward: autograd's own derivative of the same recomputation; the tests compare the two).
-With ``"analytic"`` and no gradient needed for the texture, the kernel or the weights,
-:class:`_ViewOcclusion` runs all chunks of a view in one Function whose forward also accumulates
-the per-pixel Jacobian (:func:`_chunk_forward_jacobian`), so the plain backward does not recompute.
+With ``"analytic"`` and no gradient needed for the texture, :class:`_ViewOcclusion` runs all chunks
+of a view in one Function whose forward also accumulates the per-pixel Jacobian
+(:func:`_chunk_forward_jacobian`) and, when the kernel or the weights need gradients, keeps the
+per-sample one (:class:`_SampleJacobian`, within :data:`_SAMPLE_JACOBIAN_MAX_BYTES`), so the plain
+backward does not recompute.
 In forward mode (``torch.func.jacfwd`` / ``jvp``, ``forward_ad``) with tangents only on the
 coefficients, pixel z and radius, :class:`_ViewOcclusionJvp` runs the same forward and returns the
 tangent ``J · t`` from that per-pixel Jacobian (about one forward per Jacobian instead of a
@@ -32,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import check_choice
+from ._checks import check_choice, memory_limit
 
 __all__ = ["BACKWARDS", "occlusion_sums"]
 
@@ -419,23 +421,73 @@ class _ChunkOcclusion(torch.autograd.Function):
 # forward with the per-pixel Jacobian (no recomputation in backward)
 # ----------------------------------------------------------------------------------------------
 
+#: the per-sample Jacobian of a view (:class:`_SampleJacobian`) is kept by the forward only while
+#: the batch's total stays at or below this many bytes (and a quarter of
+#: :func:`~ssao_torch._checks.memory_limit`); above it the kernel / weights gradients recompute
+#: every chunk in backward (:class:`_ChunkOcclusion`) as before
+_SAMPLE_JACOBIAN_MAX_BYTES = 2 ** 30
+
+
+class _SampleJacobian(NamedTuple):
+    """Per-sample, per-pixel derivatives of one view's ``(N,)`` output, kept by the forward of
+    :class:`_ViewOcclusion` for the kernel and weights gradients: each ``(S, N)``, or ``None`` where
+    not needed or identically zero (see :func:`_sample_rows`). The weights ``wk`` are folded in
+    (as in :func:`_chunk_backward_inplace`'s ``G``)."""
+
+    dX: torch.Tensor | None            # d out / d c.x (the grid x row before the divide)
+    dY: torch.Tensor | None            # d out / d c.y (grid y)
+    dWr: torch.Tensor | None           # minus d out / d c.w (clip w; 0 where w was clamped)
+    de: torch.Tensor | None            # minus d out / d (s.z + bias): the relaxed depth test
+    c: torch.Tensor | None             # occluded · range of each sample: d out / d wk
+
+    def rows(self, k0: int, k1: int) -> "_SampleJacobian":
+        """The rows of samples ``k0:k1`` (views: a chunk writes its part in place)."""
+        return _SampleJacobian(*(None if t is None else t[k0:k1] for t in self))
+
+
+def _sample_rows(lookup: str, range_check: str, tau: float, need_kernel: bool, need_weights: bool) -> tuple:
+    """The fields of :class:`_SampleJacobian` that are needed and not identically zero: the kernel
+    reaches the output through the looked-up depth (bilinear only: nearest is piecewise constant)
+    when a derivative of it exists (``tau > 0`` or the smooth range check), and through the sample's
+    z in the relaxed depth test (``tau > 0``); the weights through ``occluded · range``."""
+    rows = []
+    if need_kernel:
+        if lookup == "bilinear" and (tau > 0.0 or range_check == "smooth"):
+            rows += ["dX", "dY", "dWr"]
+        if tau > 0.0:
+            rows.append("de")
+    if need_weights:
+        rows.append("c")
+    return tuple(rows)
+
+
+@torch._dynamo.assume_constant_result
+def _sample_jacobian_budget(device: str) -> int:
+    """Bytes the per-sample Jacobians of a batch may take (a constant under ``torch.compile``)."""
+    return min(_SAMPLE_JACOBIAN_MAX_BYTES, memory_limit(torch.device(device)) // 4)
+
+
 def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
-                            JA, Jpz, Jr):
+                            JA, Jpz, Jr, sj: _SampleJacobian | None = None):
     """:func:`_chunk_occlusion` (the same operations in the same order, so the same numbers) that
     also adds the chunk's per-pixel derivatives of its ``(N,)`` output to ``JA (4, 4, N)``
     (d out / d A, rows × homogeneous kernel coordinate), ``Jpz (N,)`` (d out / d pz, or ``None``)
-    and ``Jr (N,)`` (d out / d radius through the relaxed steps and the range check).
+    and ``Jr (N,)`` (d out / d radius through the relaxed steps and the range check), and writes
+    the chunk's per-sample derivatives into ``sj`` (the chunk's rows of the view's
+    :class:`_SampleJacobian`; ``None``: none kept).
 
     Each output pixel depends only on its own coefficients, pixel z and the shared radius (the
-    texture is constant here: this path is taken only when ``tex``, ``kh`` and ``wk`` need no
-    gradient), so the backward is ``g · J``: one product per pixel instead of recomputing the chunk.
-    The formulas are those of :func:`_chunk_backward_inplace` with ``g = 1``."""
+    texture is constant here: this path is taken only when ``tex`` needs no gradient), so the
+    backward is ``g · J``: one product per pixel instead of recomputing the chunk; the kernel and
+    weights gradients are ``Σ_pixels g · (per-sample derivative)`` (:func:`_view_backward`). The
+    formulas are those of :func:`_chunk_backward_inplace` with ``g = 1``."""
     C, N = kh.shape[0], A0.shape[-1]
     bilinear = lookup == "bilinear"
     pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=bilinear)
     w, gx, gy, sz, zs, grid, idx, valid = pr
     del idx
     G = None if wk is None else wk[:, None]                        # d out / d (occ · rng) per sample
+    keep = (lambda name: None) if sj is None else (lambda name: getattr(sj, name))
     inv = 1.0 / (tau * radius) if tau > 0.0 else None
     if tau == 0.0:
         occ = zs >= sz
@@ -445,14 +497,17 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
     dzs = None
     rng = None
     if range_check == "none":
-        out = _wsum(occ, wk, zs.dtype)
+        c = occ
     else:
         d = zs - pz
         sgn = torch.sign(d)
         ad = d.abs_()
         if range_check == "hard":
             if tau == 0.0:
-                return _wsum(occ & (ad < radius), wk, zs.dtype)   # piecewise constant: J = 0
+                c = occ & (ad < radius)
+                if keep("c") is not None:
+                    sj.c.copy_(c)
+                return _wsum(c, wk, zs.dtype)                      # piecewise constant: J = 0
             rng = torch.sigmoid((radius - ad) / (tau * radius))
             t = torch.ops.aten.sigmoid_backward(occ if G is None else G * occ, rng)
             Jr.add_((t * ad).sum(0) * (inv / radius))
@@ -466,9 +521,15 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
             t = q.mul_(occ) if G is None else q.mul_(occ).mul_(G)
             Jr.add_(t.sum(0))
             dzs = t.mul_(x).mul_(sgn).neg_()
-        out = _wsum(torch.where(occ, rng, 0.0) if occ.dtype == torch.bool else rng * occ, wk, zs.dtype)
+        if occ.dtype == torch.bool:
+            c = torch.where(occ, rng, 0.0)
+        else:
+            c = rng * occ if keep("c") is None else torch.mul(rng, occ, out=sj.c)
         if Jpz is not None and dzs is not None:
             Jpz.sub_(dzs.sum(0))
+    if keep("c") is not None and c is not sj.c:
+        sj.c.copy_(c)
+    out = _wsum(c, wk, zs.dtype)
     de = None
     if tau > 0.0:
         if rng is None:
@@ -477,7 +538,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
             docc = rng if G is None else G * rng
         de = torch.ops.aten.sigmoid_backward(docc, occ)
         Jr.sub_((de * e).sum(0) * (inv / radius))
-        de.mul_(inv)
+        de = de.mul_(inv) if keep("de") is None else torch.mul(de, inv, out=sj.de)
         dzs = de if dzs is None else dzs.add_(de)
     if dzs is None:
         return out
@@ -486,10 +547,10 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         _, gg = torch.ops.aten.grid_sampler_2d_backward(
             dzs.view(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [False, True])
         gg = gg.view(C, N, 2)
-        dX = torch.div(gg[..., 0], w)
-        dY = torch.div(gg[..., 1], w)
-        dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
-        JA[0].addmm_(khT, dX)
+        dX = torch.div(gg[..., 0], w) if keep("dX") is None else torch.div(gg[..., 0], w, out=sj.dX)
+        dY = torch.div(gg[..., 1], w) if keep("dY") is None else torch.div(gg[..., 1], w, out=sj.dY)
+        dWr = (dX * gx if keep("dWr") is None else torch.mul(dX, gx, out=sj.dWr)).addcmul_(dY, gy).mul_(valid)
+        JA[0].addmm_(khT, dX)                                           # dWr: minus d / d w
         JA[1].addmm_(khT, dY)
         JA[2].addmm_(khT, dWr, alpha=-1.0)
     if de is not None:
@@ -500,60 +561,74 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
 class _ViewOcclusion(torch.autograd.Function):
     """All chunks of one view, forward with the per-pixel Jacobian (:func:`_chunk_forward_jacobian`).
 
-    Used when only the coefficients, the pixel z and the radius need gradients (the fitting case:
-    gradients to radius/bias/power, or to the normals): the forward keeps ``(4, 4, N)`` + 2 ``(N,)``
-    derivatives per view (instead of the inputs needed to recompute the chunks) and a plain
-    backward is ``g · J``. Under ``create_graph=True`` the backward recomputes every chunk with
+    Used when the looked-up texture needs no gradient (the fitting case: gradients to
+    radius/bias/power, to the normals, to the kernel and the weights): the forward keeps ``(4, 4,
+    N)`` + 2 ``(N,)`` derivatives per view (instead of the inputs needed to recompute the chunks)
+    and, when the kernel or the weights need gradients, the rows of the view's
+    :class:`_SampleJacobian` named by ``sample_rows`` (:func:`_sample_rows`; ``(S, N)`` each). A
+    plain backward is ``g · J`` per pixel and ``(S, N) @ (N, 4)`` products for the kernel and the
+    weights: no recomputation. Under ``create_graph=True`` the backward recomputes every chunk with
     :func:`_chunk_backward_graph`, so double backward works as before.
     """
 
     @staticmethod
-    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk):
-        acc, JA, Jpz, Jr = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
-                                           tau, chunk, ctx.needs_input_grad[5])
-        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
+    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, sample_rows):
+        acc, JA, Jpz, Jr, sj = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
+                                               tau, chunk, ctx.needs_input_grad[5], sample_rows)
+        ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, *sj)
         ctx.settings = (H, W, range_check, lookup, tau, chunk)
         return acc
 
     @staticmethod
     def backward(ctx, g):
-        A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr = ctx.saved_tensors
-        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr) + (None,) * 6
+        A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, *sj = ctx.saved_tensors
+        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
+                              _SampleJacobian(*sj)) + (None,) * 7
 
 
-def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, need_pz):
+def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, need_pz,
+                    sample_rows=()):
     """All chunks of one view through :func:`_chunk_forward_jacobian`: ``(out (N,), JA (4, 4, N),
-    Jpz (N,) or None, Jr (N,))``."""
-    N = A0.shape[-1]
+    Jpz (N,) or None, Jr (N,), the view's _SampleJacobian)`` (its ``sample_rows`` allocated
+    ``(S, N)``, the other fields ``None``)."""
+    S, N = kh.shape[0], A0.shape[-1]
     JA = A0.new_zeros(4, 4, N)
     Jpz = A0.new_zeros(N) if need_pz else None
     Jr = A0.new_zeros(N)
+    sj = _SampleJacobian(*(A0.new_empty(S, N) if f in sample_rows else None for f in _SampleJacobian._fields))
+    keep = any(t is not None for t in sj)
     acc = None
+    k0 = 0
     khs = kh.split(chunk)
     wks = (None,) * len(khs) if wk is None else wk.split(chunk)
     for khc, wkc in zip(khs, wks):
+        k1 = k0 + khc.shape[0]
         part = _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
-                                       tau, JA, Jpz, Jr)
+                                       tau, JA, Jpz, Jr, sj.rows(k0, k1) if keep else None)
         acc = part if acc is None else acc + part
-    return acc, JA, Jpz, Jr
+        k0 = k1
+    return acc, JA, Jpz, Jr, sj
 
 
-def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr):
+def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, sj=None):
     """The backward of :class:`_ViewOcclusion` / :class:`_ViewOcclusionJvp`: the gradients of
-    ``(A0, A1, A2, A3, tex, pz, radius, kh, wk)``. A plain backward is ``g · J``; under
+    ``(A0, A1, A2, A3, tex, pz, radius, kh, wk)``. A plain backward is ``g · J`` (and, for the
+    kernel / weights, ``Σ_pixels g ·`` the forward's :class:`_SampleJacobian`); under
     ``create_graph=True`` every chunk is recomputed with :func:`_chunk_backward_graph`."""
     H, W, range_check, lookup, tau, chunk = ctx.settings
-    needs = tuple(ctx.needs_input_grad[:7])
+    needs = tuple(ctx.needs_input_grad[:9])
+    khs = kh.split(chunk)
+    wks = (None,) * len(khs) if wk is None else wk.split(chunk)
     if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, chunk by chunk
-        total = None
-        khs = kh.split(chunk)
-        wks = (None,) * len(khs) if wk is None else wk.split(chunk)
+        total, dkh, dwk = [None] * 7, [], []
         for khc, wkc in zip(khs, wks):
             part = _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
-                                         tau, needs + (False, False))
-            total = list(part) if total is None else [
-                b if a is None else a if b is None else a + b for a, b in zip(total, part)]
-        return tuple(total[:7]) + (None, None)
+                                         tau, needs[:4] + (False,) + needs[5:])
+            total = [b if a is None else a if b is None else a + b for a, b in zip(total, part[:7])]
+            dkh.append(torch.zeros_like(khc) if part[7] is None else part[7])
+            dwk.append(part[8])
+        return (*total[:4], None, *total[5:7], torch.cat(dkh) if needs[7] else None,
+                torch.cat(dwk) if needs[8] else None)
     # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
     # (e.g. kernel offsets ~1e20 around the dummy background point): 0 · inf must stay 0, not NaN
     live = g != 0
@@ -561,7 +636,33 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
     dA = [torch.where(live, JA[r] * g[None, :], zero) if needs[r] else None for r in range(4)]
     dpz = torch.where(live, Jpz * g, zero) if needs[5] else None
     dr = torch.dot(torch.where(live, Jr, zero), g).reshape(radius.shape) if needs[6] else None
-    return (*dA, None, dpz, dr, None, None)
+    dkh = dwk = None
+    if needs[7] or needs[8]:
+        gl = torch.where(live, g, zero)
+        kept = () if sj is None else tuple(f for f, t in zip(_SampleJacobian._fields, sj) if t is not None)
+        if not set(_sample_rows(lookup, range_check, tau, needs[7], needs[8])) <= set(kept):
+            # the per-sample Jacobian was not kept (the forward-mode Function): recompute the chunks
+            dkh, dwk = [], []
+            off = (False,) * 7
+            for khc, wkc in zip(khs, wks):
+                part = _chunk_backward_inplace(gl, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check,
+                                               lookup, tau, off + needs[7:9])
+                dkh.append(torch.zeros_like(khc) if part[7] is None else part[7])
+                dwk.append(part[8])
+            dkh = torch.cat(dkh) if needs[7] else None
+            dwk = torch.cat(dwk) if needs[8] else None
+        else:
+            # Σ_pixels g · D: not masked by g != 0 (a pass over every (S, N) row): the rows are finite
+            # wherever the forward is, background pixels being projected to a dummy sample at w = 1
+            # (ssao._coefficients), so 0 · D stays 0
+            if needs[7]:
+                dkh = torch.zeros_like(kh)
+                for D, Ar, sign in ((sj.dX, A0, 1.0), (sj.dY, A1, 1.0), (sj.dWr, A2, -1.0), (sj.de, A3, -1.0)):
+                    if D is not None:
+                        dkh.addmm_(D, (Ar * gl).t(), alpha=sign)
+            if needs[8]:
+                dwk = sj.c @ gl
+    return (*dA, None, dpz, dr, dkh, dwk)
 
 
 class _ViewOcclusionJvp(torch.autograd.Function):
@@ -581,8 +682,8 @@ class _ViewOcclusionJvp(torch.autograd.Function):
 
     @staticmethod
     def forward(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk):
-        out, JA, Jpz, Jr = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
-                                           tau, chunk, True)
+        out, JA, Jpz, Jr, _ = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
+                                              tau, chunk, True)
         return out, JA, Jpz, Jr
 
     @staticmethod
@@ -657,9 +758,13 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
     khs = kh.split(chunk)
     wks = (None,) * len(khs) if weights is None else weights.split(chunk)
-    # only the coefficients / pixel z / radius need gradients: the forward keeps per-pixel Jacobians
-    jacobian = need_grad and backward == "analytic" and not tex.requires_grad and not kh.requires_grad and not (
-        weights is not None and weights.requires_grad)
+    # the looked-up texture needs no gradient: the forward keeps per-pixel Jacobians, and per-sample ones
+    # for the kernel / weights gradients (while they fit the budget; else the chunks are recomputed)
+    sample_rows = _sample_rows(lookup, range_check, tau, kh.requires_grad,
+                               weights is not None and weights.requires_grad)
+    sample_bytes = B * len(sample_rows) * kh.shape[0] * A.shape[-1] * A.element_size()
+    jacobian = need_grad and backward == "analytic" and not tex.requires_grad and (
+        not sample_rows or sample_bytes <= _sample_jacobian_budget(str(A.device)))
     views = []
     for bi in range(B):
         if forward_mode:
@@ -669,7 +774,8 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
             continue
         if jacobian:
             views.append(_ViewOcclusion.apply(rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None],
-                                              pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau, chunk))
+                                              pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau, chunk,
+                                              sample_rows))
             continue
         acc = None
         for khc, wkc in zip(khs, wks):

@@ -27,7 +27,9 @@ Documented deviations from the literal GLSL (all are cases where GLSL yields NaN
 * **Background texels** never occlude. They are read as a constant depth ``z_bg`` far behind the
   scene: ``z_bg = −2^ceil(log2(d_max + (|k|_max + 100)·radius + |bias| + 1))`` with ``d_max``
   the largest covered depth of *that view* (a power of two, so it is locally constant in the inputs;
-  per view, so a view's AO never depends on the other views in the batch).
+  per view, so a view's AO never depends on the other views in the batch; ``|k|_max`` is bounded
+  by ``√3 · max |k|`` where its square overflows, and ``z_bg`` by ``−2^124`` in float32, so it is
+  never ``−inf``).
   With ``"nearest"`` a background texel therefore fails both the depth test and the range check;
   with ``"bilinear"`` a sample whose footprint is partly on background reads a depth pulled toward
   ``z_bg``, so it occludes only while the background weight is below about 1 % (the same as a real
@@ -52,11 +54,16 @@ chunk of ``C`` samples is four small GEMMs (eager) or a broadcast expression tha
 (under ``torch.compile``). Samples are processed in chunks; with gradients each chunk is an
 ``autograd.Function`` whose hand-derived backward recomputes the chunk (no per-sample tensor is kept
 between forward and backward), so memory is ``O(B·H·W·chunk)`` in forward and backward. The backward
-is itself differentiable (double backward works). When only the coefficients, pixel z and radius
-need gradients (gradients to radius/bias/power or to the normals, not to the position/depth that
-is looked up, the kernel or the weights — the fitting case) the forward instead keeps each view's
-per-pixel Jacobian (``18·s`` bytes per pixel) and a plain backward is one product per pixel, no
-recomputation. Inside ``torch.func`` transforms (``vmap``,
+is itself differentiable (double backward works). When the position/depth that is looked up needs
+no gradient (gradients to radius/bias/power, to the normals, to the kernel and the weights — the
+fitting cases, the learned kernel included) the forward instead keeps each view's per-pixel
+Jacobian (``18·s`` bytes per pixel) and, for the kernel / weights, its per-sample Jacobian (up to
+``5·S·s`` bytes per pixel: d out / d the sample's clip x, y, w, biased z and its
+``occluded · range``, kept while the batch's total is at most 1 GiB and a quarter of the memory
+limit, else the chunks are recomputed as above); a plain backward is then one product per pixel
+and an ``(S, N) @ (N, 4)`` product per view, no recomputation. Background pixels (masked at the
+end) get a dummy coefficient (every sample at the screen centre, ``w = 1``), so no overflow of
+their frame around the eye can reach a gradient (``0 · inf``). Inside ``torch.func`` transforms (``vmap``,
 ``jacrev``, ...) the plain autograd graph is used instead (memory ``O(B·H·W·S)``).
 ``grid_sample`` receives the chunk as its batch (its CPU kernel parallelises over the batch).
 
@@ -461,10 +468,16 @@ def _background_z(position, tex_z, covered, radius, bias, kernel) -> torch.Tenso
     zero = position.new_zeros(())
     d_pos = torch.where(covered, -position[:, 2:3].detach(), zero).amax(dim=(1, 2, 3))
     d_tex = torch.where(covered, -tex_z.detach(), zero).amax(dim=(1, 2, 3))
-    kmax = kernel.detach().norm(dim=1).amax()
+    kd = kernel.detach()
+    kmax = kd.norm(dim=1).amax()
+    # a finite kernel whose squared norm overflows (offsets ~1e20 in float32): the bound √3 · max |k|
+    kmax = torch.where(torch.isfinite(kmax), kmax, kd.abs().amax() * math.sqrt(3.0))
     margin = (kmax + _BG_MARGIN) * radius.detach().reshape(-1).expand(B) + bias.detach().abs().reshape(-1).expand(B)
     v = torch.maximum(d_pos, d_tex).clamp_min(0) + margin + 1.0
-    return -torch.exp2(torch.ceil(torch.log2(v))).reshape(B, 1, 1, 1)
+    # never −inf (a background texel of −inf makes NaN in bilinear weights and in every derivative):
+    # at most 2^(max exponent − 4), 2^124 in float32
+    top = float(math.floor(math.log2(torch.finfo(v.dtype).max)) - 3)
+    return -torch.exp2(torch.ceil(torch.log2(v)).clamp_max(top)).reshape(B, 1, 1, 1)
 
 
 def _channel_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -520,7 +533,13 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch
     c0 = Q3 @ p + shift                                                              # (B, 4, N)
     r = radius.view(B, 1, 1)
     coef = torch.stack((c0, r * (Q3 @ t), r * (Q3 @ b), r * (Q3 @ n)), dim=2)       # (B, 4r, 4m, N)
-    return coef.contiguous()
+    # background pixels (masked at the end, so they never reach the result): every sample at the
+    # screen centre with clip w = 1, whatever the kernel — their dummy frame around the eye would
+    # otherwise project to w <= 0 and, with huge kernel offsets, overflow into inf · 0 = NaN
+    # derivatives that autograd sums into the radius / kernel gradients
+    dummy = coef.new_zeros(4, 4, 1)
+    dummy[2, 0] = 1.0
+    return torch.where(covered.reshape(B, 1, 1, -1), coef, dummy)
 
 
 def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
