@@ -38,3 +38,14 @@ def device(request):
     if name.startswith("cuda") and not torch.cuda.is_available():
         pytest.skip("--device cuda given but no CUDA device is available")
     return torch.device(name)
+
+
+@pytest.fixture(scope="module")
+def gl_runner():
+    """A headless OpenGL context on the real driver (Mesa llvmpipe through EGL here). Without one
+    it raises GLUnavailableError: a test error naming what to install, never a skip."""
+    from ssao_torch.gl import GLRunner
+
+    r = GLRunner()
+    yield r
+    r.release()

@@ -31,10 +31,8 @@ THRESHOLD = 0.999
 
 # ------------------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
-def runner():
-    r = GLRunner()  # real driver; raises GLUnavailableError (test error, not skip) when there is none
-    yield r
-    r.release()
+def runner(gl_runner):
+    return gl_runner  # conftest: the real driver; GLUnavailableError (test error, not skip) without one
 
 
 def _synthetic_gbuffer(H: int = 30, W: int = 37) -> GBuffer:

@@ -17,15 +17,6 @@ BLURS = ["box4x4", "4tap", "bilateral"]
 
 
 @pytest.fixture(scope="module")
-def gl_runner():
-    from ssao_torch.gl import GLRunner
-
-    r = GLRunner()
-    yield r
-    r.release()
-
-
-@pytest.fixture(scope="module")
 def gbuf():
     sc = st.load_scene("sponza")
     gb = st.rasterize(sc.mesh, sc.camera(48, 36, views=[0, 2]))
