@@ -23,7 +23,7 @@ from ssao_torch import export as ex
 from ssao_torch.camera import Camera
 from ssao_torch.conventions import perspective
 from ssao_torch.gbuffer import GBuffer
-from ssao_torch.gl import GLRunner, GLUnavailableError, create_context
+from ssao_torch.gl import GLUnavailableError, create_context
 from ssao_torch.kernel import make_kernel, noise_texture_for_gl, noise_tile
 
 THRESHOLD = 0.999
