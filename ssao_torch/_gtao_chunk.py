@@ -44,13 +44,30 @@ __all__ = ["pass_sums"]
 _JZ, _JN, _JR, _JFR, _JSDP, _JTHIN = 0, 1, 4, 5, 6, 7
 
 
+def _mask_ge(x: torch.Tensor, v: float, t: torch.Tensor) -> torch.Tensor:
+    """``where(x >= v, t, 0)``, skipping the (slow, on the CPU) elementwise select when every ``x >= v``."""
+    if bool(x.amin() >= v):
+        return t
+    return torch.where(x >= v, t, torch.zeros((), dtype=t.dtype, device=t.device))
+
+
+def _kept(x: torch.Tensor, clamped: torch.Tensor) -> torch.Tensor:
+    """``1.0`` where ``clamp`` left ``x`` as it was (``x == clamped``: autograd's clamp passes the
+    gradient there, bounds included), else ``0.0`` — float arithmetic, no select (finite ``x``)."""
+    return 1.0 - torch.sign((x - clamped).abs_())
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    return bool(t.abs().amax() < float("inf")) if t.numel() else True
+
+
 def _dfacos(x: torch.Tensor) -> torch.Tensor:
     """d/dx of :func:`ssao_torch.gtao._fast_acos` as autograd differentiates it (0 at x = 0, the
     ``sqrt`` floor's gradient 0 below ``_SQRT_EPS``)."""
     a = x.abs()
     one_m = 1.0 - a
     sq = torch.sqrt(one_m.clamp_min(_SQRT_EPS))
-    dsq = torch.where(one_m >= _SQRT_EPS, -0.5 / sq, torch.zeros((), dtype=x.dtype, device=x.device))
+    dsq = _mask_ge(one_m, _SQRT_EPS, -0.5 / sq)
     dres = _FAST_K * sq + (_FAST_K * a + _FAST_HALF_PI) * dsq
     return dres * torch.sgn(x).abs()
 
@@ -94,42 +111,42 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
         g_all = g4 * w * (1.0 + (allv - hc.unsqueeze(3)) * (1.0 / tau))
         g_low, g_c = g_all[:, :, :, :1], g_all[:, :, :, 1:]
     # ---- sample level ----------------------------------------------------------------------------------
-    wgt, shc_raw = k["wgt"], k["shc_raw"]
+    wgt = k["wgt"]
     if needs["n"]:                                                    # lerp(low, shc, wgt): the low horizon's share
         g_low = g_low + (g_c - g_c * wgt).sum(dim=3, keepdim=True)
     if need_samples:
-        g_w = g_c * (shc_raw - low)
         q, inv_fr = k["q"], k["inv_fr"]
-        m = (q >= 0.0) & (q <= 1.0)
-        if k["pos"] is not None:
-            m = m & k["pos"]
-        g_q = torch.where(m, g_w, zero) * inv_fr                    # d/d(R - fbase) of q · [in range]
+        # d/dq of clamp(q, 0, 1) passes where 0 <= q <= 1, i.e. where the clamp left q as it was
+        if k["pos"] is None:
+            g_q = (g_c * k["diff"]).mul_(_kept(q, wgt)).mul_(inv_fr)   # d/d(R − fbase)
+        else:
+            g_q = torch.where((q >= 0.0) & (q <= 1.0) & k["pos"], g_c * k["diff"], zero).mul_(inv_fr)
         R, fr_b = k["R"].unsqueeze(1), k["fr_b"]
-        g_frabs = -(g_q * q)                                          # d/d fr_abs
         red = lambda t: t.sum(dim=(1, 2, 3))                          # (B, 2, K, T, h, W) → (B, h, W)
-        if needs["R"]:
-            out["R"] = red(g_q + g_frabs * fr_b)
-        if needs["fr"]:
-            out["fr"] = red(g_frabs) * R.reshape(B, 1, 1)
-        # fbase = sqrt(dxy2 + dz2 · tk²)
-        fbase, dz2, dxy2, tk = k["fbase"], k["dz2"], k["dxy2"], k["tk"]
-        tk2 = tk * tk
-        g_fa = torch.where(dxy2 + dz2 * tk2 >= _SQRT_EPS, -g_q * 0.5 / fbase, zero)   # d/d(fbase's argument)
+        R3 = R.reshape(B, 1, 1)
+        if needs["R"] or needs["fr"]:                                 # d/d fr_abs = −g_q · q; fr_abs = fr · R
+            red_gqq = red(g_q * q)
+            if needs["R"]:
+                out["R"] = red(g_q) - fr_b.reshape(B, 1, 1) * red_gqq
+            if needs["fr"]:
+                out["fr"] = -red_gqq * R3
+        # fbase = sqrt(arg_f), arg_f = dxy2 + dz2 · tk²: d/d arg_f (0 below the floor)
+        fbase, dz2, tk = k["fbase"], k["dz2"], k["tk"]
+        g_fa = _mask_ge(k["arg_f"], _SQRT_EPS, g_q).div(fbase).mul_(-0.5)
         if needs["thin"]:
             out["thin"] = red(g_fa * dz2) * (2.0 * tk.reshape(B, 1, 1))
         if need_pos:
             dist, dx, dy, dz = k["dist"], k["dx"], k["dy"], k["dz"]
             vx, vy, vz = (k[c].unsqueeze(1) for c in ("vx", "vy", "vz"))
-            g_shc = g_c * wgt
-            g_nd = g_shc / dist
-            g_da = torch.where(dxy2 + dz2 >= _SQRT_EPS, -(g_shc * k["shc_raw"]) * 0.5 / (dist * dist), zero)
-            g_xy2 = g_fa + g_da
-            g_z2 = g_fa * tk2 + g_da
-            g_dx = g_nd * vx + 2.0 * dx * g_xy2
-            g_dy = g_nd * vy + 2.0 * dy * g_xy2
-            g_dz = g_nd * vz + 2.0 * dz * g_z2
+            g_nd = (g_c * wgt).div_(dist)                             # d/d(n · d) of shc = (n · d) / dist
+            g_da = _mask_ge(k["arg_d"], _SQRT_EPS, g_nd * k["shc_raw"]).div_(dist).mul_(-0.5)
+            g_z2 = torch.addcmul(g_da, g_fa, tk * tk).mul_(2.0)       # 2 · d/d dz2
+            g_xy2 = g_fa.add_(g_da).mul_(2.0)                         # 2 · d/d dxy2 (g_fa reused in place)
+            g_dx = torch.addcmul(dx * g_xy2, g_nd, vx)
+            g_dy = torch.addcmul(dy * g_xy2, g_nd, vy)
+            g_dz = torch.addcmul(dz * g_z2, g_nd, vz)
             qx, qy, sz = k["qx"], k["qy"], k["sz"]
-            coef = g_dx * qx + g_dy * qy + g_dz                        # d/d(sample depth)
+            coef = torch.addcmul(torch.addcmul(g_dz, g_dx, qx), g_dy, qy)   # d/d(sample depth)
             if needs["tex"]:
                 out["coef"] = coef
             g_z = -(k["kx"].reshape(-1, 1, Wd) * red(g_dx) + k["ky"].reshape(-1, h, 1) * red(g_dy) + red(g_dz))
@@ -137,12 +154,11 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
                 gg = torch.ops.aten.grid_sampler_2d_backward(
                     coef.reshape(B, 1, -1, Wd), tex, k["grid"], 0, 1, False, [False, True])[1]
                 gg = gg.reshape(B, 2, K, steps, h, Wd, 2)
-                sgn = k["sgn"]
-                g_gx = g_dx * sz * k["hx"] + gg[..., 0]
-                g_gy = g_dy * sz * k["hy"] + gg[..., 1]
-                g_offx = (g_gx * sgn).sum(dim=1) * (2.0 / W)          # (B, K, T, h, W)
-                g_offy = (g_gy * sgn).sum(dim=1) * (2.0 / H)
-                g_sssr = g_offx * k["cphi"] - g_offy * k["sphi"]
+                g_gx = torch.addcmul(gg[..., 0], g_dx.mul_(sz), k["hx"])    # g_dx, g_dy reused in place
+                g_gy = torch.addcmul(gg[..., 1], g_dy.mul_(sz), k["hy"])
+                g_offx = (g_gx[:, 0] - g_gx[:, 1]).mul_(2.0 / W)       # (B, K, T, h, W): sides ±
+                g_offy = (g_gy[:, 0] - g_gy[:, 1]).mul_(2.0 / H)
+                g_sssr = (g_offx * k["cphi"]).sub_(g_offy * k["sphi"])
                 ssr, s = k["ssr"], k["s"]                             # (B, 1, 1, h, W), (B, K, T, h, W)
                 g_s = g_sssr * ssr
                 rk = lambda t: t.sum(dim=(1, 2))                      # (B, K, T, h, W) → (B, h, W)
@@ -150,10 +166,13 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
                 g_ssr = rk(g_sssr * s) - rk(g_s) * mins3 / ssr3
                 if needs["sdp"]:
                     base, bp = k["base"], k["bp"]
-                    out["sdp"] = rk(torch.where(base > 0, g_s * bp * torch.log(torch.where(base > 0, base, 1.0)),
-                                                zero))
+                    if bool(base.amin() > 0):
+                        out["sdp"] = rk(g_s * bp * torch.log(base))
+                    else:                                             # pow's exponent gradient: 0 at base 0
+                        out["sdp"] = rk(torch.where(base > 0, g_s * bp * torch.log(torch.where(base > 0, base, 1.0)),
+                                                    zero))
                 if needs["R"]:
-                    out["R"] = out["R"] + g_ssr * ssr3 / R.reshape(B, 1, 1)
+                    out["R"] = out["R"] + g_ssr * ssr3 / R3
                 g_z = g_z - g_ssr * ssr3 / k["z"].reshape(B, h, Wd)
             out["z"] = g_z
     # ---- the normal: low horizons, the projected normal's angle and length ---------------------------
@@ -165,11 +184,11 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
         g_cos = plen_f * 0.5 + g_n * k["sign_n"][:, :, 0] * _dfacos(cos_n)
         plen, plen2, cos_q = k["plen"][:, :, 0], k["plen2"][:, :, 0], k["cos_q"][:, :, 0]
         pc = plen.clamp_min(_LEN_FLOOR)
-        g_r = torch.where((cos_q >= 0.0) & (cos_q <= 1.0), g_cos, zero)
+        g_r = g_cos * _kept(cos_q, cos_n)
         g_pdv = g_r / pc
         g_plen = (1.0 - _PROJ_NORMAL_FUDGE) * (k["iarc0"] + k["iarc1"])
-        g_plen = g_plen - torch.where(plen >= _LEN_FLOOR, g_r * cos_q / pc, zero)
-        g_pl = torch.where(plen2 >= _SQRT_EPS, g_plen / plen, zero)
+        g_plen = g_plen - _mask_ge(plen, _LEN_FLOOR, g_r * cos_q / pc)
+        g_pl = _mask_ge(plen2, _SQRT_EPS, g_plen / plen)
         sq = lambda t: t.reshape(B, -1, h, Wd)
         vx, vy, vz = (k[c].reshape(B, 1, h, Wd) for c in ("vx", "vy", "vz"))
         gpx = g_pl * sq(k["px"]) + g_pdv * vx
@@ -241,20 +260,28 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
     plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
     effr, fr, sdp, thin = settings
     B = d_c.shape[0]
-    # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
-    live = g != 0
+    # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives: 0 · inf must
+    # stay 0, not NaN (the elementwise select only when some derivative is not finite: it is slow on the CPU)
     zero = g.new_zeros(())
-    gl = torch.where(live, g, zero)
-    pix = lambda ch: torch.where(live, J[:, ch] * gl, zero)
+    j_ok = _all_finite(J)
+    live = None if j_ok else g != 0
+    gl = g
+    pix = (lambda ch: J[:, ch] * gl) if j_ok else (lambda ch: torch.where(live, J[:, ch] * gl, zero))
     d_tex = None
     if needs[0]:
         d_tex = torch.zeros_like(tex)
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
-            gc = torch.where(live[:, None, None, None, r0:r1], coef * gl[:, None, None, None, r0:r1], zero)
+            gc = coef * gl[:, None, None, None, r0:r1]
+            if not _all_finite(coef):
+                gc = torch.where((gl != 0)[:, None, None, None, r0:r1], gc, zero)
             d_tex += torch.ops.aten.grid_sampler_2d_backward(
                 gc.reshape(B, 1, -1, W), tex, grid, 0 if lookup == "bilinear" else 1, 1, False, [True, False])[0]
     d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if needs[1] else None
-    d_n = torch.where(live[:, None], J[:, _JN:_JN + 3] * gl[:, None], zero) if needs[2] else None
+    d_n = None
+    if needs[2]:
+        d_n = J[:, _JN:_JN + 3] * gl[:, None]
+        if not j_ok:
+            d_n = torch.where(live[:, None], d_n, zero)
     red = lambda ch, ref: pix(ch).sum(dim=(1, 2)).reshape(ref.shape)
     d_R = red(_JR, effr) if needs[3] else None
     d_fr = red(_JFR, fr) if needs[4] else None
@@ -315,7 +342,7 @@ def _adjoint(J, flat, G_, cfg, g):
     """``∂⟨G, g · J⟩/∂g`` ``(B, H, W)``: the adjoint of :func:`_vjp_from_jacobian` (linear in ``g``)."""
     plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
     zero = J.new_zeros(())
-    fin = lambda t: torch.where(torch.isfinite(t), t, zero)
+    fin = lambda t: t if _all_finite(t) else torch.where(torch.isfinite(t), t, zero)
     B = J.shape[0]
     acc = torch.zeros_like(g)
     Gt, Gz, Gn, GR, Gfr, Gsdp, Gthin = G_

@@ -594,10 +594,12 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     dz = sz - e(cz)
     dz2 = dz * dz
     dxy2 = dx * dx + dy * dy
-    dist = _safe_sqrt(dxy2 + dz2)
+    arg_d = dxy2 + dz2
+    dist = _safe_sqrt(arg_d)
     shc_raw = (dx * e(vx) + dy * e(vy) + dz * e(vz)) / dist
     tk = e(pv(thin)) + 1.0
-    fbase = _safe_sqrt(dxy2 + dz2 * (tk * tk))
+    arg_f = dxy2 + dz2 * (tk * tk)
+    fbase = _safe_sqrt(arg_f)
     Re, fr_abs = e(R), e(pv(fr)) * e(R)
     if hard_edge is False:
         inv_fr = 1.0 / fr_abs
@@ -611,7 +613,8 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
         inv_fr = 1.0 / den
         soft = q.clamp(0.0, 1.0)
         wgt = torch.where(pos, soft, (fbase < Re).to(dt))
-    shc = low + wgt * (shc_raw - low)                                # lerp(low, shc, weight)
+    diff = shc_raw - low
+    shc = low + wgt * diff                                           # lerp(low, shc, weight)
     hc = _smooth_max(low, shc, 3, tau, keep)                         # (B, 2, K, h, W)
     plen_f = plen + _PROJ_NORMAL_FUDGE * (1.0 - plen)
     h0 = -_fast_acos(hc[:, 1])
@@ -624,7 +627,7 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
         keep.update(z=z, kx=kx, ky=ky, vx=vx, vy=vy, vz=vz, R=R, ssr=ssr, min_s=min_s, cphi=cphi, sphi=sphi,
                     axx=axx, axy=axy, axz=axz, px=px, py=py, pz=pz, sign_n=sign_n, plen2=plen2, plen=plen,
                     cos_q=cos_q, cos_n=cos_n_s, n_ang=n_ang_s, sin_n=sin_n, low=low, base=base, bp=bp, s=s, sgn=sgn,
-                    grid=grid, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2, dxy2=dxy2, dist=dist,
+                    grid=grid, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2, dxy2=dxy2, dist=dist, arg_d=arg_d, arg_f=arg_f, diff=diff,
                     shc_raw=shc_raw, tk=tk, fbase=fbase, fr_b=e(pv(fr)), q=q, inv_fr=inv_fr, pos=pos, wgt=wgt,
                     shc=shc, hc=hc, plen_f=plen_f, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
     return (plen_f * (iarc0 + iarc1)).sum(dim=1)
