@@ -100,11 +100,12 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
     low, shc = k["low"], k["shc"]                                     # (B, 2, K, 1, h, W), (B, 2, K, T, h, W)
     g4 = g_hc.unsqueeze(3)
     if tau == 0.0:
+        # maximum(low, amax(shc)): a tie splits in halves, amax's ties evenly (autograd's rules), as
+        # float indicators (no select): sign(low − mv) ∈ {−1, 0, 1}, mv − shc >= 0
         mv = shc.amax(dim=3, keepdim=True)
-        half = torch.full((), 0.5, dtype=low.dtype, device=low.device)
-        gl = torch.where(low > mv, torch.ones_like(half), torch.where(low == mv, half, zero))
+        gl = torch.sign(low - mv).add_(1.0).mul_(0.5)                 # 1 above, ½ tied, 0 below
         g_low = g4 * gl
-        eq = shc == mv
+        eq = 1.0 - torch.sign(mv - shc)                               # 1 at the maxima
         g_c = (g4 * (1.0 - gl) / eq.sum(dim=3, keepdim=True)) * eq
     else:
         allv, w = k["allv"], k["w"]

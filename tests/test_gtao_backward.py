@@ -99,6 +99,41 @@ def test_analytic_equals_autograd_reference(sponza, lookup, tau, falloff):
     assert (float(g["sample_distribution_power"].abs().sum()) > 0) == (lookup == "bilinear")
 
 
+def test_exact_max_ties_are_exercised(sponza):
+    """At tau = 0 the per-side max has ties (samples out of range fall back to the low horizon
+    exactly): the case where autograd's split rules (maximum: halves, amax: evenly) matter, so the
+    reference comparison above covers them."""
+    gb, d = sponza
+    p = G._prepare(GTAOSettings.scaled(d), gb, None, None, None)
+    effr = p.params["radius"] * p.params["radius_multiplier"]
+    tex = torch.where(p.covered, p.depth, G._background_depth(p.depth, p.covered, effr))
+    nrm = p.normal / p.normal.norm(dim=1, keepdim=True) * torch.tensor([1.0, 1.0, -1.0], dtype=F64).view(1, 3, 1, 1)
+    keep = {}
+    G._chunk_sum(tex, torch.where(p.covered, p.depth, 1.0), nrm, p.noise, p.consts, effr,
+                 *(p.params[k] for k in ("falloff_range", "sample_distribution_power", "thin_occluder_compensation")),
+                 [0, 1, 2], (0, 14), 14, 20, 3, 3, "nearest", 0.0, False, keep=keep)
+    mv = keep["shc"].amax(dim=3, keepdim=True)
+    assert int((keep["low"] == mv).sum()) > 10 and int((keep["low"] < mv).sum()) > 10
+    assert int(((keep["shc"] == mv).sum(dim=3) > 1).sum()) > 10
+
+
+def test_non_finite_derivatives_where_the_gradient_is_zero_stay_zero():
+    """0 · inf = 0: a pixel whose output gradient is 0 (background) may hold an overflowing
+    derivative without making the backward NaN."""
+    B, H, W = 1, 2, 3
+    J = torch.ones(B, 8, H, W, dtype=F64)
+    J[0, :, 0, 0] = float("inf")
+    g = torch.ones(B, H, W, dtype=F64)
+    g[0, 0, 0] = 0.0
+    cfg = ([], H, W, 1, 1, "nearest", 0.0, False)
+    z = torch.ones(B, 1, H, W, dtype=F64)
+    s1 = torch.ones(B, dtype=F64)
+    out = C._vjp_from_jacobian(g, z, z, J, [], cfg, (False, True, True, True, True, False, True), (s1, s1, s1, s1))
+    for t in out:
+        assert t is None or bool(torch.isfinite(t).all())
+    assert float(out[3]) == 5.0 and float(out[1][0, 0, 0, 0]) == 0.0
+
+
 @pytest.mark.parametrize("wants", [("depth",), ("normal",), ("radius", "falloff_range"), PARAM_NAMES,
                                    ("sample_distribution_power",), ("thin_occluder_compensation", "normal")])
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
