@@ -331,7 +331,8 @@ class _PassVJP(torch.autograd.Function):
         want = [bool(ni[1 + i]) and needs_i is not None and _will_run(x) for i, (x, needs_i) in
                 enumerate(zip(inputs, G_))]
         if torch.is_grad_enabled():          # third order: everything by autograd, with a graph
-            return _second_order_graph(g, inputs, noise, consts, cfg, needs, G_, True, ni[0], want) + (None,) * len(flat)
+            return (_second_order_graph(g, inputs, noise, consts, cfg, needs, G_, True, ni[0], want)
+                    + (None,) * len(flat))
         d_g = _adjoint(J, flat, G_, cfg, g) if ni[0] else None
         d_in = (None,) * 7
         if any(want):

@@ -627,7 +627,8 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
         keep.update(z=z, kx=kx, ky=ky, vx=vx, vy=vy, vz=vz, R=R, ssr=ssr, min_s=min_s, cphi=cphi, sphi=sphi,
                     axx=axx, axy=axy, axz=axz, px=px, py=py, pz=pz, sign_n=sign_n, plen2=plen2, plen=plen,
                     cos_q=cos_q, cos_n=cos_n_s, n_ang=n_ang_s, sin_n=sin_n, low=low, base=base, bp=bp, s=s, sgn=sgn,
-                    grid=grid, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2, dxy2=dxy2, dist=dist, arg_d=arg_d, arg_f=arg_f, diff=diff,
+                    grid=grid, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2, dxy2=dxy2, dist=dist,
+                    arg_d=arg_d, arg_f=arg_f, diff=diff,
                     shc_raw=shc_raw, tk=tk, fbase=fbase, fr_b=e(pv(fr)), q=q, inv_fr=inv_fr, pos=pos, wgt=wgt,
                     shc=shc, hc=hc, plen_f=plen_f, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
     return (plen_f * (iarc0 + iarc1)).sum(dim=1)

@@ -193,7 +193,7 @@ def test_row_blocks_equal_one_block(monkeypatch):
     b = run()
     torch.testing.assert_close(a[0], b[0], rtol=0, atol=1e-12)
     torch.testing.assert_close(a[1], b[1], rtol=1e-10, atol=1e-12)
-    for budget in (2 ** 40, 0):                             # the autograd reference: whole graph / every chunk checkpointed
+    for budget in (2 ** 40, 0):         # the autograd reference: the whole graph / every chunk checkpointed
         monkeypatch.setattr(G, "_GRAPH_BUDGET", budget)
         c = run("autograd")
         torch.testing.assert_close(a[0], c[0], rtol=0, atol=1e-12)
