@@ -17,7 +17,18 @@ jobs (the load average is recorded; ``--clock cpu --threads 1`` is the most robu
 
     python benchmarks/bench_ssao.py [--size 512] [--samples 32] [--repeats 7] [--rounds 1] [--no-compile]
 
-Writes ``benchmarks/results/ssao.json`` and prints a table.
+``--mode kernel`` times the learned-kernel case instead (issue 12's cost): fwd+bwd with gradients
+to radius, bias, power, the kernel offsets and the per-sample weights vs to radius, bias, power
+only (the 3-constant fit), on ``--kernel-views`` views of ``--kernel-size`` (default 4 × 256×192,
+the cost measurement's shape), bilinear lookup, tau 0.05 (the learned fit's recipe), plus the same
+kernel fwd+bwd with the per-sample Jacobian disabled (``_SAMPLE_JACOBIAN_MAX_BYTES = 0``: every
+chunk recomputed in backward, the path before it) and the nearest / tau 0.005 3-constant step of
+the bundled recipe — all in the same run, so the ratios compare like with like::
+
+    python benchmarks/bench_ssao.py --mode kernel --repeats 5 --rounds 3 --threads 1 --clock cpu
+
+Writes ``benchmarks/results/ssao.json`` (``--mode kernel``: its ``kernel_grads`` entry only, the
+rest of the file kept) and prints a table.
 """
 from __future__ import annotations
 
@@ -158,6 +169,88 @@ def _round(pos, nrm, P, S: int, repeats: int, compiled):
     return rows, ratios, b
 
 
+def _kernel_round(pos, nrm, P, S: int, repeats: int) -> tuple[dict, dict]:
+    """One round of ``--mode kernel``: fwd+bwd times (median of ``repeats``) and their ratios."""
+    from ssao_torch import _ssao_chunk
+    from ssao_torch.settings import SSAOSettings
+
+    B = pos.shape[0]
+    base = SSAOSettings(samples=S, range_check="hard", lookup="bilinear", tau=0.05)
+    k0 = base.kernel_tensor(dtype=pos.dtype)
+    w0 = torch.linspace(0.5, 1.5, S, dtype=pos.dtype)
+
+    def step(kernel: bool, lookup="bilinear", tau=0.05):
+        def run():
+            r = torch.full((B,), 0.3, requires_grad=True)
+            b = torch.full((B,), 0.02, requires_grad=True)
+            pw = torch.tensor(1.5, requires_grad=True)
+            k = k0.clone().requires_grad_(kernel)
+            w = w0.clone().requires_grad_(kernel)
+            s = base.replace(radius=r, bias=b, power=pw, kernel=k, weights=w, lookup=lookup, tau=tau)
+            ssao(pos, nrm, P, settings=s).mean().backward()
+        return run
+
+    rows = {}
+    with torch.no_grad():
+        s0 = base.replace(radius=0.3, bias=0.02, power=1.5, kernel=k0, weights=w0)
+        rows["forward"] = median_time(lambda: ssao(pos, nrm, P, settings=s0), repeats)
+    rows["fwd_bwd_3_constants"] = median_time(step(False), repeats)
+    rows["fwd_bwd_kernel_weights"] = median_time(step(True), repeats)
+    # the recomputing backward (the path before the per-sample Jacobian; a tree without it: the same path)
+    budget = getattr(_ssao_chunk, "_SAMPLE_JACOBIAN_MAX_BYTES", None)
+    if budget is not None:
+        _ssao_chunk._SAMPLE_JACOBIAN_MAX_BYTES = 0
+    try:
+        rows["fwd_bwd_kernel_weights_recompute"] = median_time(step(True), repeats)
+    finally:
+        if budget is not None:
+            _ssao_chunk._SAMPLE_JACOBIAN_MAX_BYTES = budget
+    rows["fwd_bwd_3_constants_nearest_tau0.005"] = median_time(step(False, "nearest", 0.005), repeats)
+    ratios = {
+        "kernel+weights fwd+bwd / 3-constant fwd+bwd": rows["fwd_bwd_kernel_weights"] / rows["fwd_bwd_3_constants"],
+        "kernel+weights recompute / 3-constant fwd+bwd":
+            rows["fwd_bwd_kernel_weights_recompute"] / rows["fwd_bwd_3_constants"],
+        "kernel+weights recompute / kernel+weights": rows["fwd_bwd_kernel_weights_recompute"]
+        / rows["fwd_bwd_kernel_weights"],
+        "kernel+weights fwd+bwd / forward": rows["fwd_bwd_kernel_weights"] / rows["forward"],
+        "3-constant fwd+bwd / forward": rows["fwd_bwd_3_constants"] / rows["forward"],
+        "kernel+weights fwd+bwd / 3-constant nearest tau=0.005 fwd+bwd":
+            rows["fwd_bwd_kernel_weights"] / rows["fwd_bwd_3_constants_nearest_tau0.005"],
+    }
+    return rows, ratios
+
+
+def _kernel_main(a) -> dict:
+    """``--mode kernel``: the learned-kernel rows, merged into ``--out`` as ``kernel_grads``."""
+    W, H = a.kernel_size
+    gb = synthetic_gbuffer(H, W)
+    B = a.kernel_views
+    pos, nrm, P = (gb.position.expand(B, -1, -1, -1).contiguous(), gb.normal.expand(B, -1, -1, -1).contiguous(),
+                   gb.camera.proj.expand(B, 4, 4))
+    rounds = [_kernel_round(pos, nrm, P, a.samples, a.repeats) for _ in range(a.rounds)]
+    rows = {k: statistics.median(r[0][k] for r in rounds) for k in rounds[0][0]}
+    ratios = {k: statistics.median(r[1][k] for r in rounds) for k in rounds[0][1]}
+    entry = {"size": [H, W], "views": B, "samples": a.samples, "repeats": a.repeats, "rounds": a.rounds,
+             "threads": torch.get_num_threads(), "clock": a.clock, "load_average": os.getloadavg(), "note": a.note,
+             "settings": "range_check hard, bilinear, tau 0.05 (nearest/tau 0.005 row: the 3-constant recipe)",
+             "times_s": rows, "ratios": ratios, "ratios_per_round": [r[1] for r in rounds]}
+    out = Path(a.out)
+    result = json.loads(out.read_text()) if out.is_file() else {}
+    result["kernel_grads"] = entry
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"ssao kernel-gradient benchmark {B} x {W}x{H}, S={a.samples}, {torch.get_num_threads()} threads, "
+          f"{a.clock} clock (medians of {a.repeats}, {a.rounds} round(s); load average {os.getloadavg()[0]:.1f}"
+          f"{'; ' + a.note if a.note else ''})")
+    for k, v in rows.items():
+        print(f"  {k:40s} {v * 1e3:10.2f} ms")
+    for k, v in ratios.items():
+        spread = [rr[k] for rr in entry["ratios_per_round"]]
+        print(f"  {k:62s} {v:6.2f}x  [{min(spread):.2f}-{max(spread):.2f}]")
+    print(f"wrote {a.out} (kernel_grads)")
+    return entry
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
@@ -176,11 +269,18 @@ def main(argv=None):
                     help="wall: perf_counter; cpu: process CPU time (sums threads; use with --threads 1 on a "
                          "busy machine, where OpenMP barriers make wall-clock ratios of many small ops unfair)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ssao.json"))
+    ap.add_argument("--mode", choices=["all", "kernel"], default="all",
+                    help="kernel: only the learned-kernel rows (kernel + weights gradients vs the 3 constants)")
+    ap.add_argument("--kernel-size", type=int, nargs=2, default=[256, 192], metavar=("W", "H"),
+                    help="--mode kernel: image size")
+    ap.add_argument("--kernel-views", type=int, default=4, help="--mode kernel: views in the batch")
     a = ap.parse_args(argv)
     global CLOCK
     CLOCK = time.process_time if a.clock == "cpu" else time.perf_counter
     if a.threads:
         torch.set_num_threads(a.threads)
+    if a.mode == "kernel":
+        return _kernel_main(a)
 
     H = W = a.size
     S = a.samples

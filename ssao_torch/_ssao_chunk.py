@@ -479,23 +479,36 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
     Each output pixel depends only on its own coefficients, pixel z and the shared radius (the
     texture is constant here: this path is taken only when ``tex`` needs no gradient), so the
     backward is ``g · J``: one product per pixel instead of recomputing the chunk; the kernel and
-    weights gradients are ``Σ_pixels g · (per-sample derivative)`` (:func:`_view_backward`). The
-    formulas are those of :func:`_chunk_backward_inplace` with ``g = 1``."""
+    weights gradients are ``Σ_pixels g · (per-sample derivative)`` (:func:`_view_backward`).
+
+    The derivatives are those of :func:`_chunk_backward_inplace` with ``g = 1``, regrouped around
+    ``c = occ · rng`` (the forward's own product) to take fewer passes over the ``(C, N)``
+    temporaries: with ``u = (z_s − s.z) · inv``, ``v = (radius − |d|) · inv``, ``inv = 1 / (tau ·
+    radius)``, ``occ = σ(u)`` and the hard ``rng = σ(v)``: ``a = c (1 − occ)``, ``q = c (1 − rng)``,
+    d c / d z_s ``= inv (a − q sgn d)``, d c / d s.z ``= −inv a``, d c / d radius ``= (inv / radius)
+    (q |d| − a (z_s − s.z))``; smooth ``rng = x² (3 − 2x)``, ``x = radius / max(|d|, radius)``:
+    d rng / d radius ``= 6 x² (1 − x) / radius``, d rng / d z_s ``= −sgn d · x ·`` that."""
     C, N = kh.shape[0], A0.shape[-1]
     bilinear = lookup == "bilinear"
     pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=bilinear)
     w, gx, gy, sz, zs, grid, idx, valid = pr
     del idx
-    G = None if wk is None else wk[:, None]                        # d out / d (occ · rng) per sample
     keep = (lambda name: None) if sj is None else (lambda name: getattr(sj, name))
     inv = 1.0 / (tau * radius) if tau > 0.0 else None
+
+    def ksum(x):                                                   # Σ_k wk[k] x[k] (the weighted sum)
+        return x.sum(0) if wk is None else wk @ x
+
+    def kscale(x, s):                                              # x[k] · wk[k] · s, in place
+        return x.mul_(s) if wk is None else x.mul_(wk[:, None] * s)
+
     if tau == 0.0:
         occ = zs >= sz
     else:
         e = zs - sz
         occ = torch.sigmoid(e / (tau * radius))
     dzs = None
-    rng = None
+    rng = x = None
     if range_check == "none":
         c = occ
     else:
@@ -509,37 +522,39 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
                     sj.c.copy_(c)
                 return _wsum(c, wk, zs.dtype)                      # piecewise constant: J = 0
             rng = torch.sigmoid((radius - ad) / (tau * radius))
-            t = torch.ops.aten.sigmoid_backward(occ if G is None else G * occ, rng)
-            Jr.add_((t * ad).sum(0) * (inv / radius))
-            dzs = t.mul_(sgn).mul_(-inv)
         else:
             m = ad.clamp_min_(radius)
             x = torch.div(radius, m)
             s3 = torch.mul(x, -2.0).add_(3.0)
-            rng = (x * x).mul_(s3)
-            q = torch.rsub(x, 1.0).mul_(x).mul_(6.0).div_(m)          # d rng / d radius
-            t = q.mul_(occ) if G is None else q.mul_(occ).mul_(G)
-            Jr.add_(t.sum(0))
-            dzs = t.mul_(x).mul_(sgn).neg_()
+            x2 = x * x
+            rng = x2 * s3
         if occ.dtype == torch.bool:
             c = torch.where(occ, rng, 0.0)
         else:
             c = rng * occ if keep("c") is None else torch.mul(rng, occ, out=sj.c)
-        if Jpz is not None and dzs is not None:
-            Jpz.sub_(dzs.sum(0))
     if keep("c") is not None and c is not sj.c:
         sj.c.copy_(c)
     out = _wsum(c, wk, zs.dtype)
+    if range_check == "smooth":
+        # d rng / d radius = 6 x² (1 − x) / radius (0 where |d| <= radius: x = 1); d / d z_s = −sgn · x · that
+        t = torch.addcmul(x2, x2, x, value=-1.0)
+        t = torch.where(occ, t, 0.0) if occ.dtype == torch.bool else t.mul_(occ)
+        Jr.add_(ksum(t) * (6.0 / radius))
+        dzs = kscale(t.mul_(x).mul_(sgn), -6.0 / radius)
     de = None
     if tau > 0.0:
-        if rng is None:
-            docc = torch.ones_like(occ) if G is None else G.expand(C, N)
+        a = torch.addcmul(c, c, occ, value=-1.0)                    # c (1 − occ) = σ'(u) · rng
+        if range_check == "hard":
+            q = torch.addcmul(c, c, rng, value=-1.0)                # c (1 − rng) = occ · σ'(v)
+            r1 = (q * ad).addcmul_(a, e, value=-1.0)
+            Jr.add_(ksum(r1) * (inv / radius))
+            dzs = kscale(q.mul_(sgn), -inv)                         # the range check's part; + de below
         else:
-            docc = rng if G is None else G * rng
-        de = torch.ops.aten.sigmoid_backward(docc, occ)
-        Jr.sub_((de * e).sum(0) * (inv / radius))
-        de = de.mul_(inv) if keep("de") is None else torch.mul(de, inv, out=sj.de)
+            Jr.sub_(ksum(a * e) * (inv / radius))
+        de = torch.mul(a, inv if wk is None else wk[:, None] * inv, out=keep("de"))
         dzs = de if dzs is None else dzs.add_(de)
+    if Jpz is not None and dzs is not None:
+        Jpz.sub_(dzs.sum(0))
     if dzs is None:
         return out
     khT = kh.t().contiguous()
