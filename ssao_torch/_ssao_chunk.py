@@ -244,7 +244,6 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
     C, N = kh.shape[0], A0.shape[-1]
     pr = _project_and_lookup(A0, A1, A2, A3, tex, kh, H, W, lookup, "inplace", want_valid=lookup == "bilinear")
     w, gx, gy, sz, zs, grid, idx, valid = pr
-    G = g[None, :] if wk is None else torch.outer(wk, g)              # d out / d (occ · rng) per sample
     dr = torch.zeros_like(radius)
     inv = 1.0 / (tau * radius) if tau > 0.0 else None
     if tau > 0.0:
@@ -252,37 +251,50 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
         occ = torch.mul(e, inv).sigmoid_()
     else:
         occ = zs >= sz
+    # the regrouped derivatives of _chunk_forward_jacobian (see there), against the incoming g
+    def ksum(x):                                                   # Σ_k wk[k] x[k]
+        return x.sum(0) if wk is None else wk @ x
+
+    def gscale_(x, s):                                             # x[k, n] · wk[k] · g[n] · s, in place
+        x.mul_((g * s)[None, :])
+        return x if wk is None else x.mul_(wk[:, None])
+
     dzs = dpz = None
-    rng = None
+    rng = x = c = None
     if range_check != "none":
         d = zs - pz
         sgn = torch.sign(d)
         ad = d.abs_()
         if range_check == "hard":
-            if tau == 0.0:
-                rng = (ad < radius).to(zs.dtype)
-            else:
-                rng = torch.sub(radius, ad).mul_(inv).sigmoid_()
-                t = torch.ops.aten.sigmoid_backward(G * occ, rng)        # drng · rng (1 − rng)
-                dr = dr + (t * ad).sum() * inv / radius
-                dzs = t.mul_(sgn).mul_(-inv)
+            rng = (ad < radius).to(zs.dtype) if tau == 0.0 else torch.sub(radius, ad).mul_(inv).sigmoid_()
         else:
             m = ad.clamp_min_(radius)
             x = torch.div(radius, m)
-            rng = x.mul(-2.0).add_(3.0).mul_(x).mul_(x)                 # x² (3 − 2x)
-            q = torch.rsub(x, 1.0).mul_(x).mul_(6.0).div_(m)            # d rng / d radius
-            t = (G * occ).mul_(q)
-            dr = dr + t.sum()
-            dzs = t.mul_(x).mul_(sgn).neg_()
-        if dzs is not None:
-            dpz = -dzs.sum(0)
-    dwk = _weight_grad(g, occ, rng) if needs[8] else None
+            x2 = x * x
+            rng = torch.mul(x, -2.0).add_(3.0).mul_(x2)                   # x² (3 − 2x)
+            t = torch.addcmul(x2, x2, x, value=-1.0)                     # x² (1 − x): d rng / d radius · radius / 6
+            t = torch.where(occ, t, 0.0) if occ.dtype == torch.bool else t.mul_(occ)
+            gscale_(t, -6.0 / radius)
+            dr = dr - t.sum()
+            dzs = t.mul_(x).mul_(sgn)
+    if tau > 0.0 or needs[8]:
+        c = (occ if occ.dtype != torch.bool else occ.to(zs.dtype)) if rng is None else (
+            torch.where(occ, rng, 0.0) if occ.dtype == torch.bool else rng * occ)
+    dwk = c @ g if needs[8] else None
     de = None
     if tau > 0.0:
-        docc = G.expand(C, N) if rng is None else G * rng
-        de = torch.ops.aten.sigmoid_backward(docc, occ)
-        dr = dr - (de * e).sum() * inv / radius
-        de.mul_(inv)
+        a = torch.addcmul(c, c, occ, value=-1.0)                         # c (1 − occ)
+        if range_check == "hard":
+            q = torch.addcmul(c, c, rng, value=-1.0)                     # c (1 − rng)
+            r1 = (q * ad).addcmul_(a, e, value=-1.0)
+            dr = dr + torch.dot(ksum(r1), g) * (inv / radius)
+            dzs = gscale_(q.mul_(sgn), -inv)
+        else:
+            dr = dr - torch.dot(ksum(a * e), g) * (inv / radius)
+    if dzs is not None:                                                  # pz enters through the range check only
+        dpz = -dzs.sum(0)
+    if tau > 0.0:
+        de = gscale_(a, inv)
         dzs = de if dzs is None else dzs.add_(de)
     if dzs is None:
         return (None,) * 8 + (dwk,)
@@ -551,10 +563,11 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
             dzs = kscale(q.mul_(sgn), -inv)                         # the range check's part; + de below
         else:
             Jr.sub_(ksum(a * e) * (inv / radius))
+    if Jpz is not None and dzs is not None:                        # pz enters through the range check only
+        Jpz.sub_(dzs.sum(0))
+    if tau > 0.0:
         de = torch.mul(a, inv if wk is None else wk[:, None] * inv, out=keep("de"))
         dzs = de if dzs is None else dzs.add_(de)
-    if Jpz is not None and dzs is not None:
-        Jpz.sub_(dzs.sum(0))
     if dzs is None:
         return out
     khT = kh.t().contiguous()

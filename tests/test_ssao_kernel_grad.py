@@ -263,3 +263,26 @@ def test_huge_kernel_double_backward_and_torch_func_finite():
         x0 = x.detach()
         for J in (torch.func.jacrev(f)(x0), torch.func.jacfwd(f)(x0), torch.func.grad(f)(x0)):
             assert bool(torch.isfinite(J).all()), J                  # plain graph / forward-mode rule
+
+
+@pytest.mark.parametrize("lookup,range_check,tau", [c for c in COMBOS if c[2] > 0 or c[1] == "smooth"])
+def test_pixel_z_gradient_with_a_separate_depth_buffer(device, calls, lookup, range_check, tau):
+    """``depth=`` given (no gradient) and the position requiring one: the looked-up texture is
+    constant, so the per-pixel-Jacobian path runs with the pixel-z derivative (through the range
+    check only) — equal to the checkpoint backward."""
+    pos, nrm, mask, P, k, w, nz = _scene(device)
+    depth = (-pos[:, 2:3]).where(mask, torch.zeros((), dtype=F64, device=device)) * 1.01
+    gw = torch.rand(1, 1, 8, 10, generator=torch.Generator().manual_seed(4), dtype=F64).to(device)
+    out = []
+    for backward in ("analytic", "checkpoint"):
+        p = pos.clone().requires_grad_(True)
+        r = torch.tensor(0.7, dtype=F64, device=device, requires_grad=True)
+        s = SSAOSettings(radius=r, bias=0.02, power=1.7, kernel=k, weights=w, noise=nz, lookup=lookup,
+                         range_check=range_check, tau=tau)
+        ao = _ssao(s, p, nrm, P, mask=mask, depth=depth, chunk=3, backward=backward)
+        out.append(torch.autograd.grad((ao * gw).sum(), (p, r)))
+    assert calls["view"] == 1 and calls["chunk"] == 0
+    for a, b in zip(*out):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
+    if range_check != "none" and tau > 0:
+        assert out[0][0][:, 2].abs().sum() > 0
