@@ -22,6 +22,8 @@ seen by any fit, any start grid or any selection).
 selects its result by the hard training loss among candidates that include its start — so a tuned
 estimator is never worse than its own start on the training views):
 
+* ``no_ao``: AO = 1 everywhere (no occlusion): the score of an estimator switched off — an L1 fit
+  on views that are mostly unoccluded (short d) can get close to it;
 * ``ssao_baseline``: LearnOpenGL's settings scaled to d (radius d, bias 0.05 d, power 1);
 * ``ssao_tuned``: radius/d, bias/d, power fitted with the config's own recipe (48-point start grid
   on the hard training L1, then ``--ssao-steps`` Adam steps, lr 0.1, L1, nearest, τ 0.005 → 0.0005);
@@ -83,7 +85,7 @@ from ssao_torch.raymarch import RaymarchSettings, raymarch_ao  # noqa: E402
 SCENES = ("sponza", "living_room", "cornell_box", "bunny")
 INTERIORS = ("sponza", "living_room", "cornell_box")
 NAMED_REL = {0.1: "long", 0.02: "short"}
-ESTIMATORS = ("ssao_baseline", "ssao_tuned", "ssao_tuned_guard", "ssao_tuned_guard_fit", "ssao_learned",
+ESTIMATORS = ("no_ao", "ssao_baseline", "ssao_tuned", "ssao_tuned_guard", "ssao_tuned_guard_fit", "ssao_learned",
               "gtao_default", "gtao_default_guard", "gtao_grid", "gtao_tuned", "gtao_tuned_guard",
               "gtao_tuned_guard_fit", "raymarch", "raymarch_guard")
 PANEL = ("ssao_tuned", "gtao_default", "gtao_tuned", "gtao_tuned_guard_fit", "raymarch_guard")
@@ -118,7 +120,7 @@ def case_configs(case: str, rel: float, a) -> tuple[object, object]:
         name=f"cmp_{case}_{kind or rel}", data={"width": a.size[0], "height": a.size[1], "guard_band": a.guard},
         reference={"distance": rel, "spp": a.spp, "cache_dir": a.cache_dir}, fit={"steps": a.ssao_steps})
     t0, t1 = a.gtao_tau
-    gcfg = cfg.replace(ssao={"method": "gtao"},
+    gcfg = cfg.replace(ssao={"method": "gtao"}, gtao={"quality": a.gtao_quality, "noise": a.gtao_noise},
                        fit={"params": list(GTAO_PARAMS), "init": gtao_init(a), "init_grid": bool(a.gtao_grid),
                             "lr": a.gtao_lr,
                             "steps": a.gtao_steps, "lookup": a.gtao_lookup, "tau_start": t0, "tau_end": t1,
@@ -228,6 +230,8 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
                 imgs[key] = pred
             out[split] = metrics(pred, vs)
         out.update(extra or {})
+        if key.startswith("gtao"):
+            out["gtao_fixed"] = {"quality": a.gtao_quality, "noise": a.gtao_noise}
         row["estimators"][key] = out
         t = out["test"]
         print(f"{case:12s} rel={rel:<5} {key:22s} MAE train {out['train']['mae']:.4f} test {t['mae']:.4f} "
@@ -241,6 +245,8 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
         return k in sel
 
     base = baseline_params()
+    if want("no_ao"):  # the trivial estimator (AO = 1 everywhere): what an estimator switched off scores
+        record("no_ao", lambda vs: torch.ones_like(vs.reference))
     if want("ssao_baseline"):
         record("ssao_baseline", lambda vs: shaded(base, vs, cfg), extra={"values": base})
     sv = None
@@ -270,7 +276,8 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
         gv_grid, info = grid_search_gtao(gcfg, splits["train"], a.grid_steps, a.grid_passes)
         record("gtao_grid", lambda vs: shaded(gv_grid, vs, gcfg), extra={"values": gv_grid, **info})
     info_r = {"recipe": {"steps": a.gtao_steps, "lr": a.gtao_lr, "tau": list(a.gtao_tau), "lookup": a.gtao_lookup,
-                         "init_grid": bool(a.gtao_grid), "toc0": a.gtao_toc0}}
+                         "init_grid": bool(a.gtao_grid), "toc0": a.gtao_toc0, "quality": a.gtao_quality,
+                         "noise": a.gtao_noise}}
     if sel & {"gtao_tuned", "gtao_tuned_guard"}:
         gv, info = timed_fit(gcfg, splits["train"])
         info.update(info_r)
@@ -337,10 +344,11 @@ def table(doc: dict) -> str:
                 e = r["estimators"].get(k, {})
                 cells.append("–" if "fit_s" not in e else f"{e['fit_s']:.1f} ({e['fit_cpu_s']:.1f}, {e['fit_evals']})")
             out.append(f"| {k} | " + " | ".join(cells) + " |")
-    out.append("\n**Targets** (test MAE ratios)\n")
-    out.append("| case | d | GTAO tuned ÷ SSAO tuned (target) | guard-band gain: tuned on guard ÷ tuned − 1 "
-               "| GTAO tuned ÷ XeGTAO default | ÷ grid search | SSAO tuned train ÷ baseline train |")
-    out.append("|---|---|---:|---:|---:|---:|---:|")
+    out.append("\n**Targets** (test MAE ratios; ✓/✗ against the issue's target)\n")
+    out.append("| case | d | GTAO tuned ÷ SSAO tuned | GTAO tuned on guard band ÷ SSAO tuned | guard-band gain "
+               "(GTAO tuned on guard ÷ GTAO tuned − 1, ≤ −5 %) | GTAO tuned ÷ XeGTAO default | GTAO tuned ÷ grid search "
+               "| yardstick + guard ÷ SSAO tuned | SSAO tuned ÷ no AO | SSAO tuned ÷ baseline, train |")
+    out.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         e = r["estimators"]
         tgt = 0.8 if r["rel"] >= 0.05 else 1.0
@@ -354,10 +362,11 @@ def table(doc: dict) -> str:
             return f"{x:.3f}" + ("" if t is None else (" ✓" if x <= t else " ✗"))
 
         g = ratio("gtao_tuned_guard_fit", "gtao_tuned")
-        gain = None if g is None else f"{(g - 1) * 100:+.1f} %" + (" ✓" if g <= 0.95 else " ✗")
+        gain = "–" if g is None else f"{(g - 1) * 100:+.1f} %" + (" ✓" if g <= 0.95 else " ✗")
         out.append(f"| {_label(r)} | {r['rel']} | {fmt(ratio('gtao_tuned', 'ssao_tuned'), tgt)} (≤ {tgt}) | "
-                   f"{gain or '–'} | {fmt(ratio('gtao_tuned', 'gtao_default'), 1.0)} | "
-                   f"{fmt(ratio('gtao_tuned', 'gtao_grid'), 1.0)} | "
+                   f"{fmt(ratio('gtao_tuned_guard_fit', 'ssao_tuned'))} | {gain} | "
+                   f"{fmt(ratio('gtao_tuned', 'gtao_default'), 1.0)} | {fmt(ratio('gtao_tuned', 'gtao_grid'), 1.0)} | "
+                   f"{fmt(ratio('raymarch_guard', 'ssao_tuned'))} | {fmt(ratio('ssao_tuned', 'no_ao'))} | "
                    f"{fmt(ratio('ssao_tuned', 'ssao_baseline', 'train'), 1.0)} |")
     return "\n".join(out) + "\n"
 
@@ -390,6 +399,10 @@ def parse(argv):
     ap.add_argument("--gtao-tau", nargs=2, type=float, default=[0.05, 0.05], metavar=("START", "END"))
     ap.add_argument("--gtao-lookup", default="bilinear", choices=("bilinear", "nearest"))
     ap.add_argument("--gtao-grid", action="store_true", help="GTAO fits start from the best of GTAO_INIT_GRID")
+    ap.add_argument("--gtao-quality", default="high", choices=("low", "medium", "high", "ultra"),
+                    help="GTAO's quality preset (slices x steps: 1x2, 2x2, 3x3, 9x3) of every GTAO row")
+    ap.add_argument("--gtao-noise", default="hilbert", choices=("hilbert", "tile4", "none"),
+                    help="GTAO's noise: XeGTAO's hilbert, or a 4x4 tile (what the 4x4 box blur averages out)")
     ap.add_argument("--gtao-toc0", type=float, default=0.0,
                     help="start of thin_occluder_compensation in the GTAO fits (XeGTAO's 0: never moved by a fit)")
     ap.add_argument("--grid-steps", type=int, default=10)
