@@ -93,6 +93,9 @@ def test_analytic_equals_autograd_reference(sponza, lookup, tau, falloff):
     b = _run(gb, d, "autograd", lookup=lookup, tau=tau, falloff=falloff, per_view=True)
     _assert_same(a, b)
     assert _pass_node(a[0]) is not None and _pass_node(b[0]) is None
+    if falloff == 0.5 and tau == 0.0:                # the values with a graph are XeGTAO's main pass (the loop)
+        s = GTAOSettings(**{k: v.detach() for k, v in a[2].items() if k in PARAM_NAMES}, lookup=lookup, tau=tau)
+        torch.testing.assert_close(a[0].detach(), G.gtao_loop(gb, s), rtol=0, atol=1e-12)
     g = a[1]
     assert float(g["depth"].abs().sum()) > 0 and float(g["normal"].abs().sum()) > 0
     assert float(g["radius"].abs().sum()) > 0
@@ -261,10 +264,11 @@ def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponz
     from ssao_torch.fit.bridge import jacobian_double_vjp
 
     gb, d = sponza
+    gb = gb[0]
     x0 = torch.tensor([d, 1.3, 0.5, 1.7, 0.2, 1.8], dtype=F64)
 
     def f(x, backward):
-        s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05)
+        s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05, quality="medium")
         return G._gtao(s, gb, backward=backward).reshape(-1)
     calls = {"n": 0}
     real = G._chunk_sum
@@ -274,7 +278,7 @@ def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponz
         return real(*a, **k)
     monkeypatch.setattr(C, "_chunk_sum", spy)
     r1, J1 = jacobian_double_vjp(lambda x: f(x, "analytic"), x0)
-    assert calls["n"] == len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20))
+    assert calls["n"] == len(G._plan(G._prepare(GTAOSettings(quality="medium"), gb, None, None, None), None, 1, 14, 20))
     r2, J2 = jacobian_double_vjp(lambda x: f(x, "autograd"), x0)
     torch.testing.assert_close(r1, r2, rtol=0, atol=0)
     torch.testing.assert_close(J1, J2, rtol=1e-9, atol=1e-11 * float(J2.abs().max()))
