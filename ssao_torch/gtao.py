@@ -79,9 +79,9 @@ pixel the derivatives to its depth, normal and the four settings inside the chun
 a depth gradient — per sample the derivative to the depth it read and its lookup position; the
 backward is then ``g · J`` plus one ``grid_sampler_2d_backward`` per chunk (no recomputation).
 Memory is ``O(B·H·W)`` plus, with a depth gradient, 3 numbers per sample point (fwd+bwd at 1024²,
-High: 0.35 GiB above the inputs); 512², High, one thread: fwd+bwd ≈ 2.1× the forward with
-gradients to the settings, depth and normal, ≈ 1.4× to the settings only (autograd's graph:
-4.3× and 2.7×). The autograd graph of the same chunk forward is the reference
+High: 0.34–0.38 GiB above the inputs); 512², High, one thread: fwd+bwd 1.8–2.2× the forward
+with gradients to the settings, depth and normal, 1.3–1.5× to the settings only (autograd's
+graph, same runs: 3.7–4.8× and 2.4–3.1×; ``benchmarks/bench_gtao.py``). The autograd graph of the same chunk forward is the reference
 (``_gtao(..., backward="autograd")``, chunks checkpointed once the whole graph would exceed 1 GiB);
 it is also the path inside ``torch.func`` transforms, under ``torch.compile``, with forward-mode
 tangents and with a gradient to ``proj``. Double backward (``create_graph=True``) recomputes the
