@@ -49,3 +49,13 @@ def gl_runner():
     r = GLRunner()
     yield r
     r.release()
+
+
+@pytest.fixture(scope="module")
+def gl_gbuffers():
+    """``(gbuffer, d)``: Sponza views 0 and 2 at 48×36 and d = 0.1 × its scale (the GL checks' input)."""
+    import ssao_torch as st
+
+    sc = st.load_scene("sponza")
+    gb = st.rasterize(sc.mesh, sc.camera(48, 36, views=[0, 2]))
+    return gb, 0.1 * float(sc.scale)

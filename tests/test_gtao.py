@@ -364,22 +364,6 @@ def test_bad_input_raises_typed_errors(scene_gbuffers):
 # the GLSL port on the real driver (Mesa llvmpipe through EGL; no mock, no skip)
 # ----------------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def gl_runner():
-    from ssao_torch.gl import GLRunner
-
-    r = GLRunner()
-    yield r
-    r.release()
-
-
-@pytest.fixture(scope="module")
-def gl_gbuffers():
-    sc = st.load_scene("sponza")
-    gb = st.rasterize(sc.mesh, sc.camera(48, 36, views=[0, 2]))
-    return gb, 0.1 * float(sc.scale)
-
-
 @pytest.mark.parametrize("over", [{}, {"quality": "low", "noise": "tile4"},
                                   {"quality": "medium", "noise": "none", "falloff_range": 0.0,
                                    "thin_occluder_compensation": 0.5, "final_value_power": 1.0, "noise_index": 7}])

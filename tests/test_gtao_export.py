@@ -16,21 +16,14 @@ from ssao_torch.gtao import GTAOSettings
 BLURS = ["box4x4", "4tap", "bilateral"]
 
 
-@pytest.fixture(scope="module")
-def gbuf():
-    sc = st.load_scene("sponza")
-    gb = st.rasterize(sc.mesh, sc.camera(48, 36, views=[0, 2]))
-    return gb, 0.1 * float(sc.scale)
-
-
 @pytest.mark.parametrize("blur", BLURS)
-def test_blurred_gtao_export_equals_the_fitted_model_on_the_real_driver(tmp_path, gl_runner, gbuf, blur):
+def test_blurred_gtao_export_equals_the_fitted_model_on_the_real_driver(tmp_path, gl_runner, gl_gbuffers, blur):
     from ssao_torch.export import _load_gtao_export, _verify_gtao
     from ssao_torch.fit.config import config_from_dict
     from ssao_torch.fit.model import apply_blur
     from ssao_torch.gtao_glsl import export_gtao_shader, verify_gtao_glsl
 
-    gb, d = gbuf
+    gb, d = gl_gbuffers
     s = GTAOSettings.scaled(d, quality="medium")
     paths = export_gtao_shader(s, tmp_path / "ship", blur=blur)
     assert set(paths) == {"shader", "settings", "blur"} and paths["blur"].name == "gtao_blur.frag"
@@ -55,10 +48,10 @@ def test_blurred_gtao_export_equals_the_fitted_model_on_the_real_driver(tmp_path
     assert rep.passed and "before the blur" in rep.lines()[0]
 
 
-def test_a_wrong_blur_shader_fails_the_check(gl_runner, gbuf):
+def test_a_wrong_blur_shader_fails_the_check(gl_runner, gl_gbuffers):
     from ssao_torch.gtao_glsl import gtao_blur_shader, verify_gtao_glsl
 
-    gb, d = gbuf
+    gb, d = gl_gbuffers
     s = GTAOSettings.scaled(d, quality="low")
     src = gtao_blur_shader("box4x4")
     wrong = src.replace("result = result / (4.0 * 4.0);", "result = result / 15.0;")
