@@ -11,10 +11,11 @@ For each bundled scene (its ``configs/<scene>_long.toml`` split of train/test vi
 * each deterministic pattern (``fibonacci``, ``fibonacci_cosine``, ``hammersley``; noise tile of
   seed 0), tuned the same way;
 * ``learned`` (only for the S in ``--learn-samples``): the kernel and the per-sample weights fitted
-  jointly with the three constants, starting from the tuned seed-0 (or ``--learn-from``) fit: Adam,
-  200 steps, lr 0.05, bilinear lookup, tau 0.05 → 0.005 (the recipe that did best in a small
-  probe on the interiors at long d; the 3-constant recipe — 30 steps, nearest, tau 0.005 → 0.0005
-  — barely moves a kernel).
+  jointly with the three constants, starting from the tuned ``--learn-from`` fit (its kernel and
+  its constants). Default recipe (chosen on the TRAIN MAE of the three interiors at long d, S = 32,
+  among six tried, see the README): start from ``fibonacci_cosine``; Adam, 200 steps, lr 0.05,
+  bilinear lookup, tau 0.05 → 0.005; then ``--learn-polish 100`` steps with the nearest lookup.
+  (The 3-constant recipe alone — 30 steps, nearest, tau 0.005 → 0.0005 — barely moves a kernel.)
 
   Each learned row records its ``recipe`` (``<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>``,
   ``+polish<N>`` with ``--learn-polish N``: N more steps of all five parameters with the shipped
@@ -33,7 +34,8 @@ prints the markdown summary of a results file::
     python experiments/kernel_variance.py --out runs/kernel_variance.jsonl             # all of it
     python experiments/kernel_variance.py --out r.jsonl --scenes cornell_box --samples 32 --seeds 8
     python experiments/kernel_variance.py --out r.jsonl --table
-    python experiments/kernel_variance.py --out r.jsonl --joint --samples 32 --seeds 1 --learn-from fibonacci_cosine
+    python experiments/kernel_variance.py --out r.jsonl --joint --samples 32 --seeds 8
+    python experiments/kernel_variance.py --out r.jsonl --learn-from random --learn-polish 0 --table  # another recipe
     python experiments/kernel_variance.py --out r.jsonl --recipes
     python experiments/kernel_variance.py --out cost.json --cost sponza --width 256 --height 192 --steps 60
 
@@ -225,12 +227,14 @@ def run(a) -> None:
 
 def cost(a) -> dict:
     """Same-run wall time of the 3-constant fit (the bundled recipe: grid start + ``--steps`` Adam
-    steps) and of the learned-kernel fit started from it, interleaved ``--repeats`` times on
+    steps, kernel ``--learn-from``) and of the learned-kernel fit started from it (with its
+    ``--learn-polish`` stage), interleaved ``--repeats`` times on
     ``--cost`` (its long-d config, ``--width`` × ``--height``); plus the SSAO forward time with the
     seed kernel vs the learned kernel and weights (same S). Medians, and their ratios."""
     from ssao_torch.ssao import ssao
 
-    cfg0 = base_config(a.cost, DISTANCES["long"], a).replace(ssao={"samples": 32})
+    cfg0 = base_config(a.cost, DISTANCES["long"], a).replace(
+        ssao={"samples": 32, "kernel_pattern": a.learn_from, "kernel_seed": 0})
     data = build_dataset(cfg0)
     t3, tl, fwd0, fwdl = [], [], [], []
     for rep in range(a.repeats):
@@ -243,6 +247,8 @@ def cost(a) -> dict:
                                 "tau_start": a.learn_tau[0], "tau_end": a.learn_tau[1]})
         t0 = time.perf_counter()
         ol = fit(cfg, data.train, progress=False)
+        if a.learn_polish:
+            ol = fit(polish(cfg, data, ol, a.learn_polish), data.train, progress=False)
         tl.append(time.perf_counter() - t0)
         log.info("repeat %d: 3-constant fit %.1f s (%d evals), learned fit %.1f s (%d evals)", rep, t3[-1], o3.n_evals,
                  tl[-1], ol.n_evals)
@@ -351,7 +357,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--patterns", nargs="*", default=list(PATTERNS), choices=PATTERNS)
     ap.add_argument("--learn-samples", nargs="*", type=int, default=[32])
-    ap.add_argument("--learn-from", default="random", choices=KERNEL_PATTERNS,
+    ap.add_argument("--learn-from", default="fibonacci_cosine", choices=KERNEL_PATTERNS,
                     help="start kernel of the learned fit (its tuned constants are the start too; random = seed 0)")
     ap.add_argument("--learn-lr", type=float, default=0.05)
     ap.add_argument("--learn-steps", type=int, default=200)
@@ -359,7 +365,7 @@ def main(argv=None) -> int:
                     help="lookup while fitting the kernel (bilinear: gradients through the sample positions)")
     ap.add_argument("--learn-tau", nargs=2, type=float, default=[0.05, 0.005], metavar=("START", "END"),
                     help="tau schedule of the learned fit (wider than the 3-constant fit's 0.005 -> 0.0005)")
-    ap.add_argument("--learn-polish", type=int, default=0, metavar="N",
+    ap.add_argument("--learn-polish", type=int, default=100, metavar="N",
                     help="then N more steps of all five parameters with the nearest lookup, tau 0.005 -> 0.0005 (0: none)")
     ap.add_argument("--joint", action="store_true",
                     help="fit on configs/joint_long.toml's split (the three interiors) instead of --scenes; "
