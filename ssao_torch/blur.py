@@ -57,7 +57,34 @@ __all__ = [
     "reproject",
     "temporal_accumulate",
     "TemporalAccumulation",
+    "BLUR_NAMES",
+    "BILATERAL",
+    "apply_named_blur",
 ]
+
+#: the blurs a pipeline names (``[ssao] blur`` of a fit config, an export's second pass)
+BLUR_NAMES = ("none", "box4x4", "4tap", "bilateral")
+#: :func:`bilateral_blur`'s parameters where a pipeline names ``"bilateral"`` (its defaults; the
+#: export bakes exactly these into the GLSL pass)
+BILATERAL = {"kernel_size": 7, "sigma_space": 2.0, "sigma_depth": 0.05, "sigma_normal": 0.4}
+
+
+def apply_named_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
+    """The blur a pipeline names: ``"none"`` (``ao`` itself), ``"box4x4"`` (:func:`box_blur_4x4`,
+    exactly LearnOpenGL's, background included as the shader does), ``"4tap"`` (:func:`blur_4tap`)
+    or ``"bilateral"`` (:func:`bilateral_blur` with :data:`BILATERAL`, guided by ``gbuffer``'s
+    depth and normals, covered pixels only — ``gbuffer.mask``). ``ao``: ``(B, 1, H, W)`` → same;
+    ``gbuffer``: a :class:`~ssao_torch.gbuffer.GBuffer` of the same views (read for the bilateral
+    only). This is what the fitter renders and what an export's blur pass must reproduce."""
+    if not isinstance(name, str) or name not in BLUR_NAMES:
+        raise ValueError(f"blur: expected one of {list(BLUR_NAMES)}, got {name!r}")
+    if name == "none":
+        return ao
+    if name == "box4x4":
+        return box_blur_4x4(ao)
+    if name == "4tap":
+        return blur_4tap(ao)
+    return bilateral_blur(ao, gbuffer.depth.to(ao.dtype), gbuffer.normal.to(ao.dtype), mask=gbuffer.mask, **BILATERAL)
 
 
 # ----------------------------------------------------------------------------------------- helpers

@@ -91,16 +91,18 @@ __all__ = [
     "EXPORT_FORMAT_VERSION",
 ]
 
+from .blur import BILATERAL as _BLUR_BILATERAL  # noqa: E402
+from .blur import BLUR_NAMES  # noqa: E402
 from .gl import GLUnavailableError  # noqa: E402  (re-exported: the one error for "no GL context")
 
-EXPORT_BLURS = ("none", "box4x4", "4tap", "bilateral")
+EXPORT_BLURS = BLUR_NAMES
 EXPORT_RANGE_CHECKS = ("none", "hard", "smooth")
 EXPORT_KERNEL_SHAPES = ("hemisphere", "sphere", "explicit")
 #: ``ExportSettings.kernel_pattern`` (documentation): the generated patterns, a fitted kernel, a given one
 EXPORT_KERNEL_PATTERNS = ("random", "fibonacci", "fibonacci_cosine", "hammersley", "learned", "explicit")
 #: the cross-bilateral's settings (the defaults of :func:`ssao_torch.blur.bilateral_blur`, which is
 #: what the fitter's ``blur = "bilateral"`` runs)
-BILATERAL = {"kernel_size": 7, "sigma_space": 2.0, "sigma_depth": 0.05, "sigma_normal": 0.4}
+BILATERAL = _BLUR_BILATERAL  # ssao_torch.blur.BILATERAL: the parameters the bilateral pass bakes in
 #: ``params.json`` files this exporter reads: the classic SSAO estimator, format version 1 (a file
 #: without these keys is the current run_fit format, i.e. "ssao", version 1)
 PARAMS_ESTIMATOR = "ssao"
@@ -698,6 +700,12 @@ def _blur_frag(s: ExportSettings, header: list[str]) -> str | None:
     return blur_fragment_source(s.blur, header, strength=s.strength)
 
 
+def _check_blur_name(blur, name: str) -> str:
+    if not isinstance(blur, str) or blur not in EXPORT_BLURS:
+        raise ValueError(f"{name}: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    return blur
+
+
 def blur_fragment_source(blur: str, header: list[str], *, strength: float | None = None,
                          gtao: bool = False) -> str | None:
     """The GLSL 330 blur pass that follows the AO pass (``None`` for ``blur = "none"``).
@@ -708,8 +716,7 @@ def blur_fragment_source(blur: str, header: list[str], *, strength: float | None
     (:mod:`ssao_torch.gtao_glsl`): the bilateral blur reads ``gDepth`` (linear depth) and takes
     coverage from ``gNormal`` (a zero normal = background; ``gDepth`` holds a far depth there).
     """
-    if blur not in EXPORT_BLURS:
-        raise ValueError(f"blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    _check_blur_name(blur, "blur")
     hdr = "\n".join(f"// {_comment(h)}" for h in header)
     what = "GTAO" if gtao else "SSAO"
     if strength is None:
@@ -781,7 +788,7 @@ void main()
         depth_decl = "uniform sampler2D gDepth;      // linear view depth (-z); background: a far depth\n"
         depth_fn = "    return texelFetch(gDepth, p, 0).r;\n"
         cover_fn = ("    vec3 n = texelFetch(gNormal, p, 0).rgb;   // a zero normal marks the background\n"
-                    "    return dot(n, n) > 0.0;\n")
+                    "    return !(dot(n, n) == 0.0);               // (gtao.frag's rule, NaN included)\n")
         switch = ""
     else:
         depth_decl = "#ifdef SSAO_DEPTH_ONLY\nuniform sampler2D gDepth;\n#else\nuniform sampler2D gPosition;\n#endif\n"
@@ -1002,7 +1009,11 @@ def _is_export(p: Path) -> bool:
         doc = json.loads((p / FILES["settings"]).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False
-    return isinstance(doc, dict) and doc.get("format") == _EXPORT_FORMAT
+    if not isinstance(doc, dict):
+        return False
+    # GTAO exports written before they carried "format" are recognised by their estimator block
+    return doc.get("format") == _EXPORT_FORMAT or (doc.get("estimator") == GTAO_ESTIMATOR
+                                                   and isinstance(doc.get("settings"), dict))
 
 
 def _umask() -> int:
@@ -1051,6 +1062,14 @@ def export_shader(settings, out_dir, *, provenance: dict | None = None, overwrit
     texts[FILES["settings"]] = json.dumps(doc, indent=2) + "\n"
     texts[FILES["readme"]] = _readme(s, prov, names)
 
+    write_export_folder(out, texts)
+    return {name: out / name for name in names}
+
+
+def write_export_folder(out: Path, texts: dict[str, str]) -> None:
+    """Write ``{file name: text}`` as the folder ``out`` (checked by :func:`_check_out_dir`): into a
+    temporary folder beside it, renamed to ``out`` at the end, so that an error leaves no partial
+    folder and a replaced export leaves none of its old files behind."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.tmp-"))
     try:
@@ -1067,7 +1086,6 @@ def export_shader(settings, out_dir, *, provenance: dict | None = None, overwrit
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return {name: out / name for name in names}
 
 
 def export_run(run_dir, out_dir, *, distance=None, scene=None, overwrite: bool = False) -> dict[str, Path]:
@@ -1130,9 +1148,7 @@ def _export_gtao_run(params: dict, run_dir, out_dir, where: dict, overwrite: boo
             "fitted_mae": {sp: m.get("mae") for sp, m in metrics.items() if isinstance(m, dict)},
             "fit_blur": params.get("ssao", {}).get("blur"), "fit_versions": params.get("versions"),
             "ssao_torch": _package_version()}
-    blur = params.get("ssao", {}).get("blur", "none")
-    if blur not in EXPORT_BLURS:
-        raise ValueError(f"params: ssao.blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    blur = _check_blur_name(params.get("ssao", {}).get("blur", "none"), "params: ssao.blur")
     files = export_gtao_shader(s, out_dir, blur=blur, provenance=prov, overwrite=overwrite)
     return {k: Path(v) for k, v in files.items()}
 
@@ -1158,15 +1174,16 @@ def _load_gtao_export(export_dir):
         s = GTAOSettings.from_dict(doc["settings"])
     except (TypeError, ValueError) as e:
         raise ValueError(f"export_dir: {str(f)!r}: settings: {' '.join(str(e).split())}") from None
-    blur = doc.get("blur", "none")  # exports before the blur pass was written have none
-    if blur not in EXPORT_BLURS:
-        raise ValueError(f"export_dir: {str(f)!r}: blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
+    blur = _check_blur_name(doc.get("blur", "none"), f"export_dir: {str(f)!r}: blur")  # older exports: none
     bsrc = None
+    bf = p / GTAO_FILES["blur"]
     if blur != "none":
-        bf = p / GTAO_FILES["blur"]
         if not bf.is_file():
             raise ValueError(f"export_dir: {str(f)!r} names blur {blur!r} but {str(bf)!r} is missing")
         bsrc = bf.read_text(encoding="utf-8")
+    elif bf.exists():
+        raise ValueError(f"export_dir: {str(bf)!r} is there but {str(f)!r} names no blur: a mixed folder "
+                         f"(export it again with overwrite)")
     return s, doc, src.read_text(encoding="utf-8"), blur, bsrc
 
 

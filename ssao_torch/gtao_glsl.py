@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .blur import apply_named_blur
 from .export import glsl_float
 from .gl import GLRunner
 from .gtao import (_CENTER_Z_SCALE, _FAST_HALF_PI, _FAST_K, _FAST_PI, _MIN_VISIBILITY, _NOISE_TEMPORAL,
@@ -262,26 +263,10 @@ class GTAOCheck:
     pass_max_abs: float | None = None
 
 
-def _torch_blur(ao: torch.Tensor, blur: str, gb) -> torch.Tensor:
-    # the fitted model's blur (ssao_torch.fit.model.apply_blur; the core may not import fit/)
-    from .blur import bilateral_blur, blur_4tap, box_blur_4x4
-    from .export import BILATERAL
+def _check_blur(blur, name: str = "blur") -> str:
+    from .export import _check_blur_name
 
-    if blur == "none":
-        return ao
-    if blur == "box4x4":
-        return box_blur_4x4(ao)
-    if blur == "4tap":
-        return blur_4tap(ao)
-    return bilateral_blur(ao, gb.depth, gb.normal, mask=gb.mask, **BILATERAL)
-
-
-def _check_blur(blur) -> str:
-    from .export import EXPORT_BLURS
-
-    if not isinstance(blur, str) or blur not in EXPORT_BLURS:
-        raise ValueError(f"blur: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
-    return blur
+    return _check_blur_name(blur, name)
 
 
 def gtao_blur_shader(blur: str, header: list[str] | None = None) -> str | None:
@@ -317,15 +302,18 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
     """
     from .gbuffer import GBuffer
 
-    if not isinstance(gbuffer, GBuffer) or gbuffer.camera is None:
-        raise TypeError("gbuffer: expected a GBuffer with a camera")
     blur = _check_blur(blur)
+    if blur == "none" and blur_source is not None:
+        raise ValueError("blur_source: given with blur 'none' (name the blur it implements)")
+    if not isinstance(gbuffer, GBuffer) or gbuffer.camera is None:
+        raise TypeError(f"gbuffer: expected a GBuffer with a camera, got {type(gbuffer).__name__}"
+                        f"{' without a camera' if isinstance(gbuffer, GBuffer) else ''}")
     src = gtao_fragment_shader(settings) if source is None else source
     bsrc = (gtao_blur_shader(blur) if blur_source is None else blur_source) if blur != "none" else None
     gb = gbuffer.to(dtype=torch.float32)
     with torch.no_grad():
         ref = gtao(gb, settings)
-        fin = _torch_blur(ref, blur, gb)
+        fin = apply_named_blur(ref, blur, gb)
     eff = torch.as_tensor(_scalar(settings.radius, "radius") * _scalar(settings.radius_multiplier,
                                                                        "radius_multiplier")).expand(gb.batch_size)
     z_bg = _background_depth(gb.depth, gb.mask, eff.to(gb.depth.dtype))
@@ -365,35 +353,42 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
 
 def export_gtao_shader(settings: GTAOSettings, out_dir, *, blur: str = "none", provenance: dict | None = None,
                        overwrite: bool = False) -> dict:
-    """Write ``gtao.frag`` (:func:`gtao_fragment_shader`), for a ``blur`` other than ``"none"`` the
-    second pass ``gtao_blur.frag`` (:func:`gtao_blur_shader`: the fitted model blurs the GTAO term
-    before it is compared with the reference, so the shipped pixels need it), and ``settings.json``
-    (the settings' :meth:`~ssao_torch.gtao.GTAOSettings.to_dict`, ``blur``, ``provenance``) into
-    ``out_dir``.
+    """Write the GTAO export folder ``out_dir``: ``gtao.frag`` (:func:`gtao_fragment_shader`), for a
+    ``blur`` other than ``"none"`` the second pass ``gtao_blur.frag`` (:func:`gtao_blur_shader`: the
+    fitted model blurs the GTAO term before it is compared with the reference, so the shipped pixels
+    need it), and ``settings.json`` (the settings' :meth:`~ssao_torch.gtao.GTAOSettings.to_dict`,
+    ``blur``, ``provenance``, the export format).
 
-    ``out_dir`` is created; existing files are refused (``FileExistsError`` naming them) unless
-    ``overwrite``. Returns ``{"shader": path, "settings": path[, "blur": path]}``.
+    As :func:`ssao_torch.export.export_shader`: a non-empty ``out_dir`` is refused (``ValueError``
+    naming it) unless ``overwrite``, and then only if it is an ssao_torch export folder; the files
+    are written into a temporary folder renamed to ``out_dir`` at the end (no partial folder, no
+    file of the replaced export left behind). Returns ``{"shader": path, "settings": path[,
+    "blur": path]}``.
     """
     import json
-    from pathlib import Path
+
+    from .export import _EXPORT_FORMAT, EXPORT_FORMAT_VERSION, _check_out_dir, _package_version, write_export_folder
 
     blur = _check_blur(blur)
+    if not isinstance(settings, GTAOSettings):
+        raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
+    prov = dict(provenance or {})
+    prov.setdefault("package_version", _package_version())
     src = gtao_fragment_shader(settings)
-    bsrc = gtao_blur_shader(blur, [f"GTAO blur pass ({blur}) after gtao.frag, as fitted; ssao_torch"])
-    out = Path(out_dir)
-    paths = {k: out / v for k, v in GTAO_FILES.items() if k != "blur" or bsrc is not None}
-    if not overwrite:
-        there = [str(p) for p in paths.values() if p.exists()]
-        if there:
-            raise FileExistsError(f"out_dir: {there} exist (pass overwrite=True to replace them)")
-    out.mkdir(parents=True, exist_ok=True)
-    paths["shader"].write_text(src)
+    header = [f"Generated by ssao_torch {prov['package_version']} (ssao_torch.gtao_glsl) - do not edit by hand.",
+              f"GTAO blur pass ({blur}) after gtao.frag, as the run was fitted"]
+    bsrc = gtao_blur_shader(blur, header)
+    out = _check_out_dir(out_dir, overwrite)
+    texts = {GTAO_FILES["shader"]: src}
     if bsrc is not None:
-        paths["blur"].write_text(bsrc)
-    meta = {"estimator": "gtao", "settings": settings.to_dict(), "blur": blur, "provenance": provenance or {},
+        texts[GTAO_FILES["blur"]] = bsrc
+    names = list(texts) + [GTAO_FILES["settings"]]
+    meta = {"format": _EXPORT_FORMAT, "format_version": EXPORT_FORMAT_VERSION, "estimator": "gtao",
+            "settings": settings.to_dict(), "blur": blur, "provenance": prov, "files": names,
             "interface": {"gDepth": "R32F linear view depth (-z); background: a far depth",
                           "gNormal": "RGB32F view-space normal (OpenGL); 0 = background",
                           "projection": "mat4 OpenGL perspective", "FragColor": "float visibility, 1 = unoccluded",
                           **({} if bsrc is None else {"ssaoInput": f"{GTAO_FILES['blur']}: gtao.frag's R32F output"})}}
-    paths["settings"].write_text(json.dumps(meta, indent=2))
-    return paths
+    texts[GTAO_FILES["settings"]] = json.dumps(meta, indent=2) + "\n"
+    write_export_folder(out, texts)
+    return {k: out / v for k, v in GTAO_FILES.items() if v in texts}

@@ -409,10 +409,11 @@ def test_export_gtao_shader_writes_and_refuses_overwrite(tmp_path, gl_runner, gl
     s = GTAOSettings.scaled(d, quality="low")
     paths = export_gtao_shader(s, tmp_path / "ship", provenance={"run": "test"})
     meta = json.loads(paths["settings"].read_text())
-    assert meta["settings"]["slice_count"] == 1 and meta["provenance"] == {"run": "test"}
+    assert meta["settings"]["slice_count"] == 1 and meta["provenance"]["run"] == "test"
+    assert set(meta["provenance"]) == {"run", "package_version"} and meta["format"] == "ssao_torch.export"
     assert GTAOSettings.from_dict(meta["settings"]).to_dict() == s.to_dict()
     checks, ok = verify_gtao_glsl(gb, s, runner=gl_runner, source=paths["shader"].read_text())
     assert ok
-    with pytest.raises(FileExistsError, match="out_dir"):
+    with pytest.raises(ValueError, match="out_dir"):
         export_gtao_shader(s, tmp_path / "ship")
     export_gtao_shader(s.replace(quality="high"), tmp_path / "ship", overwrite=True)

@@ -20,6 +20,7 @@ BLURS = ["box4x4", "4tap", "bilateral"]
 def test_blurred_gtao_export_equals_the_fitted_model_on_the_real_driver(tmp_path, gl_runner, gl_gbuffers, blur):
     from ssao_torch.export import _load_gtao_export, _verify_gtao
     from ssao_torch.fit.config import config_from_dict
+    from ssao_torch.blur import apply_named_blur
     from ssao_torch.fit.model import apply_blur
     from ssao_torch.gtao_glsl import export_gtao_shader, verify_gtao_glsl
 
@@ -29,12 +30,9 @@ def test_blurred_gtao_export_equals_the_fitted_model_on_the_real_driver(tmp_path
     assert set(paths) == {"shader", "settings", "blur"} and paths["blur"].name == "gtao_blur.frag"
     meta = json.loads(paths["settings"].read_text())
     assert meta["blur"] == blur
-    # the torch side of the check is the fitter's own blur (apply_blur), not a copy of it
+    # the torch side of the check is the fitter's own blur: one dispatch (ssao_torch.blur)
     cfg = config_from_dict({"ssao": {"method": "gtao", "blur": blur}})
-    want = apply_blur(st.gtao(gb, s), cfg.ssao.blur, gb)
-    from ssao_torch.gtao_glsl import _torch_blur
-
-    assert torch.equal(_torch_blur(st.gtao(gb, s), blur, gb), want)
+    assert torch.equal(apply_blur(st.gtao(gb, s), cfg.ssao.blur, gb), apply_named_blur(st.gtao(gb, s), blur, gb))
     checks, ok = verify_gtao_glsl(gb, s, runner=gl_runner, blur=blur, blur_source=paths["blur"].read_text())
     assert ok, checks
     for c in checks:
@@ -95,6 +93,44 @@ def test_bad_blur_is_refused_naming_it(tmp_path):
     paths["settings"].write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="blur: expected one of"):
         _load_gtao_export(tmp_path / "y")
+    with pytest.raises(ValueError, match="blur_source: given with blur 'none'"):
+        from ssao_torch.gtao_glsl import verify_gtao_glsl
+
+        verify_gtao_glsl(None, s, blur="none", blur_source="void main() {}")
+
+
+def test_reexport_replaces_the_whole_folder(tmp_path):
+    """A GTAO export folder is replaced as a whole with overwrite (no stale blur pass left), is
+    refused without it, a user's folder is never overwritten, and a mixed folder is refused on load."""
+    from ssao_torch.export import _is_export, _load_gtao_export
+    from ssao_torch.gtao_glsl import export_gtao_shader
+
+    s = GTAOSettings.scaled(0.5)
+    ex = tmp_path / "ex"
+    export_gtao_shader(s, ex, blur="box4x4")
+    assert _is_export(ex) and (ex / "gtao_blur.frag").is_file()
+    with pytest.raises(ValueError, match="out_dir: .*not empty"):
+        export_gtao_shader(s, ex, blur="none")
+    export_gtao_shader(s, ex, blur="none", overwrite=True)
+    assert sorted(p.name for p in ex.iterdir()) == ["gtao.frag", "settings.json"]
+    assert not list(tmp_path.glob(".ex.*"))  # no temporary folder left beside it
+    (ex / "gtao_blur.frag").write_text("// a stray file\n")
+    with pytest.raises(ValueError, match="mixed folder"):
+        _load_gtao_export(ex)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="not an ssao_torch export folder"):
+        export_gtao_shader(s, mine, overwrite=True)
+    assert (mine / "notes.txt").read_text() == "keep me"
+    # an export written before GTAO exports carried "format" is still one
+    old = tmp_path / "old"
+    export_gtao_shader(s, old)
+    meta = json.loads((old / "settings.json").read_text())
+    del meta["format"], meta["format_version"]
+    (old / "settings.json").write_text(json.dumps(meta))
+    export_gtao_shader(s.replace(quality="low"), old, overwrite=True)
+    assert json.loads((old / "settings.json").read_text())["settings"]["slice_count"] == 1
 
 
 def test_gtao_run_with_a_blur_exports_and_verifies_through_the_cli(tmp_path, capsys):
@@ -111,6 +147,7 @@ def test_gtao_run_with_a_blur_exports_and_verifies_through_the_cli(tmp_path, cap
     run, exp = tmp_path / "run", tmp_path / "exp"
     assert main(["fit", "--config", str(cfg), "--out", str(run)]) == 0
     assert main(["export", str(run), "--out", str(exp)]) == 0
+    assert main(["export", str(run), "--out", str(exp), "--overwrite"]) == 0  # a re-export replaces it
     assert (exp / "gtao_blur.frag").is_file()
     assert json.loads((exp / "settings.json").read_text())["blur"] == "box4x4"
     capsys.readouterr()

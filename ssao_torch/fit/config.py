@@ -100,6 +100,7 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from types import MappingProxyType
 
+from ..blur import BLUR_NAMES
 from .._checks import check_choice, check_int
 from .._io import check_stem, read_toml
 from ..gtao import PARAM_NAMES as GTAO_PARAMS
@@ -142,7 +143,7 @@ LOSSES = ("l2", "l1", "ssim")
 SCALAR_PARAMS = ("radius", "bias", "power", "strength")
 TENSOR_PARAMS = ("kernel", "weights")
 PARAMS = SCALAR_PARAMS + TENSOR_PARAMS
-BLURS = ("none", "box4x4", "4tap", "bilateral")
+BLURS = BLUR_NAMES  # ssao_torch.blur.BLUR_NAMES
 #: ``[ssao] method``: the estimator being fitted
 METHODS = ("ssao", "gtao")
 #: the ``[gtao]`` table's keys: :class:`~ssao_torch.gtao.GTAOSettings`' fixed (not fitted) fields

@@ -31,7 +31,7 @@ import torch
 
 from ..gtao import GTAOSettings
 from ..settings import SSAOSettings
-from .config import BLURS, ExperimentConfig
+from .config import ExperimentConfig
 from .dataset import ViewSet
 from .gtao_params import GTAOParamSpace
 from .metrics import image_loss
@@ -43,21 +43,11 @@ L1_DELTA = 1e-3
 
 
 def apply_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
-    """The configured blur: ``"none"``, ``"box4x4"`` (:func:`ssao_torch.blur.box_blur_4x4`, exactly
-    LearnOpenGL's, background included as the shader does), ``"4tap"``
-    (:func:`ssao_torch.blur.blur_4tap`) or ``"bilateral"`` (:func:`ssao_torch.blur.bilateral_blur`
-    guided by the G-buffer's depth and normals, covered pixels only). ``(B, 1, H, W)`` → same."""
-    from .. import blur
+    """The configured blur (:func:`ssao_torch.blur.apply_named_blur`: ``"none"``, ``"box4x4"``,
+    ``"4tap"``, ``"bilateral"``). ``(B, 1, H, W)`` → same."""
+    from ..blur import apply_named_blur
 
-    if name == "none":
-        return ao
-    if name == "box4x4":
-        return blur.box_blur_4x4(ao)
-    if name == "4tap":
-        return blur.blur_4tap(ao)
-    if name == "bilateral":
-        return blur.bilateral_blur(ao, gbuffer.depth.to(ao.dtype), gbuffer.normal.to(ao.dtype), mask=gbuffer.mask)
-    raise ValueError(f"blur: expected one of {list(BLURS)}, got {name!r}")
+    return apply_named_blur(ao, name, gbuffer)
 
 
 def fixed_settings(cfg: ExperimentConfig, *, dtype=torch.float32, device=None) -> SSAOSettings | GTAOSettings:
