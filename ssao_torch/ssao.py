@@ -445,7 +445,10 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
     Measured (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk B/pixel bilinear and
     52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk with one. Inside
     ``torch.func`` transforms it assumes the whole kernel is one chunk (the plain-graph fallback;
-    conservative for the forward-mode path, which runs one chunk at a time)."""
+    conservative for the forward-mode path, which runs one chunk at a time). Not counted: the
+    per-sample Jacobian kept for kernel / weights gradients (``_ssao_chunk._SampleJacobian``, up to
+    ``5·S·s`` bytes per pixel), which is kept only within its own budget (1 GiB and a quarter of
+    the limit; else the chunks are recomputed in backward)."""
     B, _, H, W = position.shape
     s = compute_dtype(position.dtype).itemsize
     grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
@@ -664,8 +667,10 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
             given the sample depth ``z_s = −depth(uv)`` is looked up in it instead of ``position.z``
             (use :func:`position_from_depth` to rebuild positions from depth alone). Not taken
             from a GBuffer unless given.
-        chunk: samples per chunk (memory ``O(B·H·W·chunk)``); default ``max(threads, 2^20 / (H·W))``
-            on the CPU, ``2^24 / (H·W)`` on other devices.
+        chunk: samples per chunk (memory ``O(B·H·W·chunk)``; with gradients to the kernel or the
+            weights and none to the position/depth, plus the per-sample Jacobian, ``O(B·H·W·S)``
+            within a 1 GiB budget); default ``max(threads, 2^20 / (H·W))`` on the CPU,
+            ``2^24 / (H·W)`` on other devices.
         return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background;
             with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
         validate: ``True`` (default): check the input *values* (finite position/normal/depth on
