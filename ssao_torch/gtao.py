@@ -699,9 +699,14 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     hard_edge = None if hard_edge else False
     plan = _plan(p, chunk, B, H, W)
     # the hand-derived backward (per-pixel Jacobians from the forward) unless a torch.func transform,
-    # torch.compile, a forward-mode tangent or a gradient to the projection needs autograd's graph
+    # torch.compile, a forward-mode tangent or a gradient to the projection needs autograd's graph;
+    # with a depth gradient it keeps 3 numbers per sample point until the backward, so above
+    # _GRAPH_BUDGET of those the checkpointed autograd path (bounded memory) is taken instead
+    n_points = B * H * W * p.slices * p.steps * 2
+    kept_bytes = 3 * n_points * depth.element_size() if tex.requires_grad else 0
     analytic = grad and backward == "analytic" and not _in_functorch() and not torch.compiler.is_compiling() and \
-        not p.consts.requires_grad and not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
+        not p.consts.requires_grad and kept_bytes <= _GRAPH_BUDGET and \
+        not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
     if analytic:
         from ._gtao_chunk import pass_sums
 
@@ -709,7 +714,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
                           p.lookup, p.tau, hard_edge)[:, None]
         return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     # checkpoint the chunks (recompute in backward) unless the whole graph is small
-    graph_bytes = B * H * W * p.slices * p.steps * 2 * _GRAPH_TENSORS * depth.element_size()
+    graph_bytes = n_points * _GRAPH_TENSORS * depth.element_size()
     use_ckpt = grad and not _in_functorch() and graph_bytes > _GRAPH_BUDGET
     blocks = []
     for ids, (r0, r1) in plan:

@@ -183,6 +183,24 @@ def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
     assert len(_graph_nodes(ref)) > 200
 
 
+def test_depth_gradient_over_the_memory_budget_takes_the_checkpointed_path(sponza, monkeypatch):
+    """With a depth gradient the hand backward keeps 3 numbers per sample point; above the graph
+    budget the pass falls back to the checkpointed autograd path (bounded memory), same values and
+    gradients. Settings-only gradients keep nothing per sample and stay on the fast path."""
+    gb, d = sponza
+    budget = gb.depth.numel() * 3 * 3 * 2 * 3 * 8 - 1      # just below what depth would keep (float64)
+    monkeypatch.setattr(G, "_GRAPH_BUDGET", budget)
+    dep = gb.depth.clone().requires_grad_(True)
+    ao = G._gtao(GTAOSettings.scaled(d, tau=0.05), dep, gb.normal, gb.camera.proj, mask=gb.mask)
+    assert _pass_node(ao) is None                           # not the hand-derived Function
+    r = torch.tensor(d, dtype=F64, requires_grad=True)
+    assert _pass_node(G._gtao(GTAOSettings(radius=r, tau=0.05), gb)) is not None
+    _assert_same(_run(gb, d, "analytic"), _run(gb, d, "autograd"))
+    monkeypatch.setattr(G, "_GRAPH_BUDGET", budget + 1)    # exactly what it keeps: the fast path
+    ao = G._gtao(GTAOSettings.scaled(d, tau=0.05), dep, gb.normal, gb.camera.proj, mask=gb.mask)
+    assert _pass_node(ao) is not None
+
+
 def test_chunks_and_row_blocks_equal_reference(sponza, monkeypatch):
     gb, d = sponza
     monkeypatch.setattr(G, "_POINTS_CPU", 1000)   # many row blocks, one slice per chunk
