@@ -341,26 +341,33 @@ class _PassVJP(torch.autograd.Function):
 
 
 def _adjoint(J, flat, G_, cfg, g):
-    """``∂⟨G, g · J⟩/∂g`` ``(B, H, W)``: the adjoint of :func:`_vjp_from_jacobian` (linear in ``g``)."""
+    """``∂⟨G, g · J⟩/∂g`` ``(B, H, W)``: the adjoint of :func:`_vjp_from_jacobian` (linear in ``g``).
+
+    As there, a non-finite derivative meets a zero direction as 0 (the entry does not reach the
+    result: 0, not 0 · inf = NaN); against a non-zero direction it stays inf/NaN, so a fitter's
+    Jacobian shows it (the bridge refuses non-finite Jacobians) instead of a silent 0."""
     plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
     zero = J.new_zeros(())
-    fin = lambda t: t if _all_finite(t) else torch.where(torch.isfinite(t), t, zero)
+
+    def mul0(a, b):  # a · b, with 0 wherever b == 0 even if a is not finite
+        return a * b if _all_finite(a) else torch.where(b == 0, zero, a * b)
+
     B = J.shape[0]
     acc = torch.zeros_like(g)
     Gt, Gz, Gn, GR, Gfr, Gsdp, Gthin = G_
     if Gz is not None:
-        acc = acc + fin(J[:, _JZ]) * (Gz[:, 0] * _CENTER_Z_SCALE)
+        acc = acc + mul0(J[:, _JZ], Gz[:, 0] * _CENTER_Z_SCALE)
     if Gn is not None:
-        acc = acc + (fin(J[:, _JN:_JN + 3]) * Gn).sum(1)
+        acc = acc + mul0(J[:, _JN:_JN + 3], Gn).sum(1)
     for ch, Gs in ((_JR, GR), (_JFR, Gfr), (_JSDP, Gsdp if lookup == "bilinear" else None), (_JTHIN, Gthin)):
         if Gs is not None:
-            acc = acc + fin(J[:, ch]) * Gs.reshape(-1, 1, 1).expand(B, 1, 1)
+            acc = acc + mul0(J[:, ch], Gs.reshape(-1, 1, 1).expand(B, 1, 1))
     if Gt is not None:
         mode = "bilinear" if lookup == "bilinear" else "nearest"
         parts = []
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
             smp = torch.nn.functional.grid_sample(Gt, grid, mode=mode, padding_mode="border", align_corners=False)
-            parts.append(((r0, r1), (fin(coef) * smp.reshape(coef.shape)).sum(dim=(1, 2, 3))))
+            parts.append(((r0, r1), mul0(coef, smp.reshape(coef.shape)).sum(dim=(1, 2, 3))))
         for (r0, r1), v in parts:
             acc = acc + torch.nn.functional.pad(v, (0, 0, r0, H - r1))
     return acc

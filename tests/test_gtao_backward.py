@@ -369,3 +369,16 @@ def test_backward_argument_is_checked(sponza):
     gb, d = sponza
     with pytest.raises(ValueError, match="backward"):
         G._gtao(GTAOSettings.scaled(d), gb, backward="fast")
+
+
+def test_adjoint_keeps_a_live_non_finite_derivative():
+    """The second pass (the fitter's double_vjp Jacobian) zeroes a non-finite derivative only where
+    the direction is 0; against a live direction it stays non-finite, for the bridge to refuse."""
+    J = torch.zeros(1, 8, 2, 3, dtype=F64)
+    J[0, C._JR, 0, 1] = float("inf")
+    cfg = ([], 2, 3, 1, 1, "nearest", 0.0, None)
+    g = torch.zeros(1, 2, 3, dtype=F64)
+    live = C._adjoint(J, [], (None, None, None, torch.ones(1, dtype=F64), None, None, None), cfg, g)
+    assert torch.isinf(live[0, 0, 1]) and torch.isfinite(live).sum() == 5
+    dead = C._adjoint(J, [], (None, None, None, torch.zeros(1, dtype=F64), None, None, None), cfg, g)
+    assert torch.equal(dead, torch.zeros_like(dead))
