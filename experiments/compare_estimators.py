@@ -304,7 +304,8 @@ def save_panel(imgs: dict, mask: torch.Tensor, path: Path) -> None:
 
 # ------------------------------------------------------------------------------------------ table
 def _label(row) -> str:
-    return "joint → bunny" if row["case"] == "joint" else row["case"].replace("_", " ")
+    name = "joint → bunny" if row["case"] == "joint" else row["case"].replace("_", " ")
+    return name if row.get("complete", True) else name + " (partial)"
 
 
 def table(doc: dict) -> str:
@@ -448,7 +449,8 @@ def main(argv=None) -> int:
            "machine": platform.machine(), "results": []}
     if (a.resume or a.update) and res_path.is_file():
         old = json.loads(res_path.read_text())
-        doc["results"] = [r for r in old.get("results", []) if r.get("complete")]
+        # --resume reruns an unfinished case; --update keeps it as it is, adding the named rows
+        doc["results"] = [r for r in old.get("results", []) if r.get("complete") or a.update]
         if a.update:
             doc["updates"] = old.get("updates", []) + [vars(a)]
             doc["args"] = old.get("args", doc["args"])
@@ -475,17 +477,21 @@ def main(argv=None) -> int:
                 if row["size"] != list(a.size) or row["spp"] != a.spp:
                     raise UserError(f"--update: the case {case} rel={rel} in {res_path} is at {row['size']}, spp "
                                     f"{row['spp']}, not {list(a.size)}, spp {a.spp}")
-                row["complete"] = False
+                was_complete, row["complete"] = row["complete"], False
             else:
                 row = {"case": case, "rel": rel, "size": list(a.size), "spp": a.spp, "estimators": {},
                        "complete": False}
                 doc["results"].append(row)
             w0 = time.perf_counter()
             imgs, mask = run_case(case, rel, a, row, save)
-            row["case_s"] = time.perf_counter() - w0
-            row["complete"] = True
+            if (case, rel) in done:
+                row["complete"] = was_complete
+            else:
+                row["case_s"] = time.perf_counter() - w0
+                row["complete"] = True
             save()
-            save_panel(imgs, mask, out / f"{case}_{NAMED_REL.get(rel, rel)}.png")
+            if any(k in imgs for k in PANEL):  # an --update of other rows keeps the case's panel
+                save_panel(imgs, mask, out / f"{case}_{NAMED_REL.get(rel, rel)}.png")
     except UserError as e:
         print(f"compare_estimators: error: {e}", file=sys.stderr)
         return 2
