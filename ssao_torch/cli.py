@@ -561,7 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     g.add_argument("--overwrite", action="store_true", help="replace the run folder's previous results")
     sp.add_argument("--dtype", choices=["float32", "float64"],
-                    help="float type of the fit (default: float32; the optimistix solvers always use float64)")
+                    help="float type of the fit (default: float32; the optimistix solvers keep their state in "
+                         "float64 and evaluate the residual in fit.residual_dtype, 'auto' = this)")
     sp = add("evaluate", cmd_evaluate, "MAE/RMSE of a run's fitted constants against the reference, per view",
              scene=True)
     sp.add_argument("--params", required=True, help="RUN_DIR or RUN_DIR/params.json")

@@ -402,13 +402,14 @@ def test_float32_residual_lm_matches_float64(cache, synthetic, monkeypatch):
 
     monkeypatch.setattr(O, "residual", spy)
     out = {}
-    for rd in ("float32", "float64"):
+    for rd in ("auto", "float32", "float64"):
         seen.clear()
         cfg = _cfg(cache, optimizer="levenberg_marquardt", steps=40, residual_dtype=rd)
         out[rd] = F.fit(cfg, synthetic.to(dtype=torch.float32), progress=False)
-        want = getattr(torch, rd)
+        want = torch.float32 if rd == "auto" else getattr(torch, rd)  # auto: the data's float32
         assert seen and all(t == want and v == want for t, v in seen), (rd, set(seen))
         assert [m["result"] for m in out[rd].messages] == ["successful"]
+    assert out["auto"].values == out["float32"].values
     for k in ("radius", "bias", "power"):
         assert out["float32"].values[k] == pytest.approx(out["float64"].values[k], rel=1e-3, abs=1e-4)
         tol = {"bias": dict(abs=1e-3)}.get(k, dict(rel=1e-3))
@@ -744,6 +745,31 @@ def test_gtao_init_grid_and_param_block(cache, data):
     assert m_fit["loss"] <= m_base["loss"] + 1e-9  # selection by the hard training loss
     with pytest.raises(ValueError, match="GTAO settings"):
         F.evaluate_params(F.baseline_params(), data.train, cfg)
+
+
+@pytest.mark.numerics
+def test_gtao_lm_with_float32_residuals(cache, data):
+    """GTAO through Levenberg–Marquardt with the default residual dtype: float32 (double_vjp
+    Jacobian from the hand-derived backward), recorded per stage; the fit never ends above its start."""
+    pytest.importorskip("optimistix")
+    from ssao_torch.fit.gtao_params import gtao_baseline_params
+
+    cfg = _gtao_cfg(cache, optimizer="levenberg_marquardt", steps=4)
+    out = F.fit(cfg, data.train, progress=False)
+    assert out.messages and all(m["residual_dtype"] == "float32" for m in out.messages)
+    assert all(math.isfinite(v) for v in out.values.values())
+    m_fit, _ = F.evaluate_params(out.values, data.train, cfg)
+    m_base, _ = F.evaluate_params(gtao_baseline_params(), data.train, cfg)
+    assert m_fit["loss"] <= m_base["loss"] + 1e-9
+
+
+def test_fingerprint_leaves_out_the_default_residual_dtype(cache):
+    """Checkpoints written before fit.residual_dtype existed (the default, "auto") still resume;
+    an explicit choice is part of the fingerprint."""
+    from ssao_torch.fit.checkpoint import fit_fingerprint
+
+    assert "residual_dtype" not in fit_fingerprint(_cfg(cache))["fit"]
+    assert fit_fingerprint(_cfg(cache, residual_dtype="float64"))["fit"]["residual_dtype"] == "float64"
 
 
 def test_jac_mode_forward_for_ssao_reverse_where_forward_ad_is_missing(cache):

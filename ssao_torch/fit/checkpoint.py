@@ -49,6 +49,8 @@ def fit_fingerprint(cfg: ExperimentConfig) -> dict:
     d = cfg.to_dict()
     d.pop("name", None)
     d["fit"].pop("checkpoint_every", None)
+    if d["fit"].get("residual_dtype") == "auto":  # the default: checkpoints from before the key resume
+        d["fit"].pop("residual_dtype")
     return d
 
 

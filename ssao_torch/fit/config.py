@@ -151,7 +151,7 @@ GTAO_KEYS = ("quality", "slice_count", "steps_per_slice", "noise", "noise_index"
 TAU_SCHEDULES = ("geometric", "linear", "constant")
 #: ``fit.residual_dtype``: the dtype torch evaluates the optimistix solvers' residual and Jacobian in
 #: ("auto": the training data's dtype). float32 columns agree with float64 ones to ~1e-5 and give
-#: Gauss–Newton steps within ~2e-4° (``benchmarks/bench_fit.py --check-jacobian``) at ~0.55× the time.
+#: Gauss–Newton steps within 1.6e-4° (``benchmarks/bench_fit.py --check-jacobian``) at ~0.55× the time.
 RESIDUAL_DTYPES = ("auto", "float32", "float64")
 #: the smallest ``fit.rtol`` a float32 residual can meet (its sum of squares resolves ~1e-7).
 FLOAT32_MIN_RTOL = 1e-6
@@ -254,7 +254,9 @@ class FitConfig:
     ``init_grid``: start instead from the best point (hard training loss) of
     :data:`ssao_torch.fit.params.INIT_GRID` over the fitted parameters (the start included).
     ``residual_dtype`` (optimistix solvers only): the dtype torch computes the residual and its
-    Jacobian in, ``"auto"`` = the training data's (float32 unless ``fit --dtype float64``); the
+    Jacobian in, ``"auto"`` = the training data's (float32 unless ``fit --dtype float64``), or
+    float64 when ``rtol`` < 1e-6 (float32 sums cannot resolve that; ``"float32"`` with such an
+    ``rtol`` is refused); the
     solver's iterate, linear algebra and tolerances stay float64 (JAX), the residual is promoted at
     the bridge."""
 

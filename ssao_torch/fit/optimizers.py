@@ -19,7 +19,8 @@ at the baseline, the relaxed L2 loss on the Cornell box (96×72, d = 0.1·scale)
 
 **Optimisers.** torch Adam (learning rate ``fit.lr`` with a cosine decay to ``lr/10``) and
 LBFGS (one ``step`` of ``max_iter = fit.steps`` per tau stage, strong-Wolfe line search) in float32; optimistix
-Levenberg–Marquardt, Gauss–Newton and BFGS in float64 through :mod:`ssao_torch.fit.bridge` on the
+Levenberg–Marquardt, Gauss–Newton and BFGS (solver state in float64; the residual and its Jacobian
+in ``fit.residual_dtype``, by default the data's) through :mod:`ssao_torch.fit.bridge` on the
 residuals::
 
     l2: r_i = e_i / sqrt(N)                                  (0.5·|r|² = 0.5·MSE)
@@ -458,7 +459,8 @@ class FitRun:
                 rec.step = si
                 sol = solve(bridge, x, [tau], method=cfg.fit.optimizer, rtol=cfg.fit.rtol, atol=cfg.fit.atol,
                             max_steps=cfg.fit.steps, throw=False)
-                self.messages.append({"stage": si, "tau": tau, "result": sol.result, "message": sol.message,
+                self.messages.append({"stage": si, "tau": tau, "residual_dtype": str(rdt).removeprefix("torch."),
+                                      "result": sol.result, "message": sol.message,
                                       "steps": sol.steps, "n_calls": sol.n_calls, "n_jac_calls": sol.n_jac_calls,
                                       "wall_time_s": sol.wall_time_s})
                 log.info("stage %d (tau %.3g): %s after %d steps (%d + %d evaluations)", si, tau, sol.result,
@@ -495,7 +497,8 @@ def fit(cfg: ExperimentConfig, train, *, checkpoint: str | Path | None = None, r
 
     Args:
         cfg: the experiment config (optimiser, steps, lr, loss, tau schedule, SSAO settings).
-        train: training views (float32 G-buffers; the optimistix path converts to float64): a
+        train: training views (float32 G-buffers; the optimistix path evaluates them in
+            ``fit.residual_dtype``, see :func:`residual_dtype`): a
             :class:`ViewSet`, or a view source (:class:`~ssao_torch.fit.dataset.InMemoryViews`,
             :class:`~ssao_torch.fit.dataset.StreamedViews`: batches of ``data.batch_views`` views,
             the gradient accumulated over the batches of a step — the same step as one batch).
