@@ -46,7 +46,9 @@ _DISABLED: dict = {}
 def eager_when_compiled(fn):
     """Decorator: ``fn`` runs eagerly, never traced, when called from code that ``torch.compile``
     compiles (``torch.compiler.disable`` applied at the first compiled call; an ordinary call is a
-    plain call)."""
+    plain call). Cost against a plain ``@torch.compiler.disable``: one more graph break, and one
+    recompile of the caller at its second call (the cache entry added at the first fails a guard);
+    the steady state is the same graph."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):

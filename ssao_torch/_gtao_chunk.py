@@ -44,9 +44,16 @@ __all__ = ["pass_sums"]
 _JZ, _JN, _JR, _JFR, _JSDP, _JTHIN = 0, 1, 4, 5, 6, 7
 
 
+def _cpu_all(cond: torch.Tensor) -> bool:
+    """``bool(cond)`` of a 0-d test on the CPU (a shortcut worth taking there: an elementwise select
+    costs ~20× a multiply); ``False`` on other devices, where reading it would be a host sync per
+    chunk and the select is cheap."""
+    return cond.device.type == "cpu" and bool(cond)
+
+
 def _mask_ge(x: torch.Tensor, v: float, t: torch.Tensor) -> torch.Tensor:
     """``where(x >= v, t, 0)``, skipping the (slow, on the CPU) elementwise select when every ``x >= v``."""
-    if bool(x.amin() >= v):
+    if _cpu_all(x.amin() >= v):
         return t
     return torch.where(x >= v, t, torch.zeros((), dtype=t.dtype, device=t.device))
 
@@ -58,7 +65,8 @@ def _kept(x: torch.Tensor, clamped: torch.Tensor) -> torch.Tensor:
 
 
 def _all_finite(t: torch.Tensor) -> bool:
-    return bool(t.abs().amax() < float("inf")) if t.numel() else True
+    """Every entry finite (CPU: checked; elsewhere ``False`` without a sync: the guarded form runs)."""
+    return _cpu_all(t.abs().amax() < float("inf")) if t.numel() else True
 
 
 def _dfacos(x: torch.Tensor) -> torch.Tensor:
@@ -167,7 +175,7 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
                 g_ssr = rk(g_sssr * s) - rk(g_s) * mins3 / ssr3
                 if needs["sdp"]:
                     base, bp = k["base"], k["bp"]
-                    if bool(base.amin() > 0):
+                    if _cpu_all(base.amin() > 0):
                         out["sdp"] = rk(g_s * bp * torch.log(base))
                     else:                                             # pow's exponent gradient: 0 at base 0
                         out["sdp"] = rk(torch.where(base > 0, g_s * bp * torch.log(torch.where(base > 0, base, 1.0)),
