@@ -67,8 +67,8 @@ def test_encode_decode_roundtrip():
     dec = F.decode_params({k: torch.tensor(v, dtype=torch.float64) for k, v in enc.items()})
     for k in vals:
         assert float(dec[k]) == pytest.approx(vals[k], rel=1e-12)
-    # bias may be 0 (softplus: encoded to a large negative number, decoded to ~0)
-    assert float(F.decode_params({"bias": torch.tensor(F.encode_params({"bias": 0.0})["bias"])})["bias"]) < 1e-5
+    # bias may be 0 (softplus: encoded to −THETA_START, inside the clamp, decoded to softplus(−10) ≈ 4.5e-5)
+    assert float(F.decode_params({"bias": torch.tensor(F.encode_params({"bias": 0.0})["bias"])})["bias"]) < 1e-4
     with pytest.raises(ValueError, match="values\\['radius'\\]"):
         F.encode_params({"radius": 0.0})
     with pytest.raises(ValueError, match="values\\['power'\\]"):
@@ -761,6 +761,24 @@ def test_gtao_lm_with_float32_residuals(cache, data):
     m_fit, _ = F.evaluate_params(out.values, data.train, cfg)
     m_base, _ = F.evaluate_params(gtao_baseline_params(), data.train, cfg)
     assert m_fit["loss"] <= m_base["loss"] + 1e-9
+
+
+def test_a_start_at_a_range_edge_still_moves(cache):
+    """XeGTAO's thin_occluder_compensation = 0 (and bias = 0, falloff_range 0 or 1) encode inside
+    the θ clamp, so the fit gets a gradient there (softplus⁻¹(1e-6) ≈ −13.8 sat outside ±12)."""
+    from ssao_torch.fit.gtao_params import encode_gtao, space_from_config
+    from ssao_torch.fit.params import THETA_MAX, THETA_START, encode_params
+
+    for th in (*encode_gtao({"thin_occluder_compensation": 0.0, "falloff_range": 0.0}).values(),
+               encode_gtao({"falloff_range": 1.0})["falloff_range"], encode_params({"bias": 0.0})["bias"]):
+        assert abs(th) == THETA_START < THETA_MAX
+    cfg = _gtao_cfg(cache, params=["thin_occluder_compensation", "radius"], optimizer="adam")
+    sp = space_from_config(cfg)
+    theta = sp.theta0(dtype=torch.float64).requires_grad_(True)
+    v = sp.values(theta)
+    assert float(v["thin_occluder_compensation"]) < 1e-4  # still XeGTAO's "off", to 4.5e-5
+    v["thin_occluder_compensation"].sum().backward()
+    assert theta.grad.abs().max() > 0
 
 
 def test_fingerprint_leaves_out_the_default_residual_dtype(cache):

@@ -55,7 +55,15 @@ def gtao_baseline_params() -> dict[str, float]:
 
 
 def encode_gtao(values: dict) -> dict[str, float]:
-    """Relative values → unconstrained θ per name (``ValueError`` naming the value when out of range)."""
+    """Relative values → unconstrained θ per name (``ValueError`` naming the value when out of range),
+    clipped into the clamp's range (:func:`ssao_torch.fit.params.clip_start`: a start at XeGTAO's
+    ``thin_occluder_compensation = 0`` or ``falloff_range`` 0 / 1 must still get a gradient)."""
+    from .params import clip_start
+
+    return {k: clip_start(v) for k, v in _encode_gtao(values).items()}
+
+
+def _encode_gtao(values: dict) -> dict[str, float]:
     out = {}
     for k, v in values.items():
         if k not in GTAO_PARAMS:

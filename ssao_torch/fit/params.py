@@ -53,7 +53,7 @@ from .._math import inv_softplus
 from ..settings import SSAOSettings
 from .config import PARAMS, SCALAR_PARAMS, TENSOR_PARAMS, ExperimentConfig
 
-__all__ = ["PARAM_NAMES", "TENSOR_PARAMS", "ALL_PARAMS", "INIT_GRID", "THETA_MAX", "baseline_params", "encode_params",
+__all__ = ["PARAM_NAMES", "TENSOR_PARAMS", "ALL_PARAMS", "INIT_GRID", "THETA_MAX", "THETA_START", "clip_start", "baseline_params", "encode_params",
            "decode_params", "encode_kernel", "decode_kernel", "encode_weights", "decode_weights", "ParamSpace",
            "param_block", "values_from_block", "as_value_tensors", "check_kernel_values", "check_weight_values"]
 
@@ -68,6 +68,14 @@ INIT_GRID = MappingProxyType({"radius": (0.5, 1.0, 2.0), "bias": (0.02, 0.1, 0.2
              "strength": (0.5, 1.0)})
 #: θ is clamped to [−THETA_MAX, THETA_MAX] before decoding (e^12 ≈ 1.6·10⁵: never a real optimum)
 THETA_MAX = 12.0
+#: encoded starting points are clipped to ±THETA_START: inside the clamp, whose gradient is 0 outside
+#: (a start at bias = 0 would encode to softplus⁻¹(1e-6) ≈ −13.8 and never move)
+THETA_START = THETA_MAX - 2.0
+
+
+def clip_start(theta: float) -> float:
+    """An encoded starting value clipped to [−THETA_START, THETA_START] (see :data:`THETA_START`)."""
+    return min(max(theta, -THETA_START), THETA_START)
 #: the encoded kernel's lengths are clipped to [_LEN_EPS, 1 − _LEN_EPS], hemisphere z to >= _LEN_EPS
 _LEN_EPS = 1e-6
 
@@ -88,7 +96,7 @@ def encode_params(values: dict[str, float]) -> dict[str, float]:
         v = float(v)
         if not math.isfinite(v) or v < 0 or (v == 0 and k != "bias"):
             raise ValueError(f"values[{k!r}]: expected a finite value {'>= 0' if k == 'bias' else '> 0'}, got {v}")
-        out[k] = inv_softplus(v) if k == "bias" else math.log(v)
+        out[k] = clip_start(inv_softplus(v) if k == "bias" else math.log(v))
     return out
 
 
