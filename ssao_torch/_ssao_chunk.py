@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import check_choice, memory_limit
+from ._checks import check_choice, constant_result, memory_limit
 
 __all__ = ["BACKWARDS", "occlusion_sums"]
 
@@ -473,7 +473,7 @@ def _sample_rows(lookup: str, range_check: str, tau: float, need_kernel: bool, n
     return tuple(rows)
 
 
-@torch._dynamo.assume_constant_result
+@constant_result
 def _sample_jacobian_budget(device: str) -> int:
     """Bytes the per-sample Jacobians of a batch may take (a constant under ``torch.compile``)."""
     return min(_SAMPLE_JACOBIAN_MAX_BYTES, memory_limit(torch.device(device)) // 4)

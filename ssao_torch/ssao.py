@@ -89,7 +89,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ._checks import (_proj_status, as_batch_param, check_alloc, check_finite, check_mask, check_perspective,
-                      check_positive, check_proj, check_same_device_dtype, check_shape, compute_dtype)
+                      check_positive, check_proj, check_same_device_dtype, check_shape, compute_dtype,
+                      constant_result)
 from ._math import inv_softplus
 from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, occlusion_sums
 from .conventions import pixel_centers_ndc
@@ -174,7 +175,7 @@ def _wrapped(t: torch.Tensor) -> bool:
     return not _compiling() and bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
 
 
-@torch._dynamo.assume_constant_result
+@constant_result
 def _check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
     """:func:`~ssao_torch._checks.check_alloc` under ``torch.compile``: run once while tracing (the
     byte estimate depends only on shapes, which the compiled graph is specialised on)."""
@@ -200,17 +201,17 @@ def _generated_noise(seed: int, dtype, device, validate: bool) -> torch.Tensor:
     return noise_tile(seed, dtype=dtype, device=device)
 
 
-@torch._dynamo.assume_constant_result
+@constant_result
 def _constant_kernel(samples, seed, shape, dtype, device, pattern):
     return make_kernel(samples, seed, shape, dtype=dtype, device=torch.device(device), pattern=pattern)
 
 
-@torch._dynamo.assume_constant_result
+@constant_result
 def _constant_noise(seed, dtype, device):
     return noise_tile(seed, dtype=dtype, device=torch.device(device))
 
 
-@torch._dynamo.assume_constant_result
+@constant_result
 def _num_threads() -> int:
     """``torch.get_num_threads()``, read as a constant under ``torch.compile`` (it is not traceable)."""
     return torch.get_num_threads()
