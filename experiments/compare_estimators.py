@@ -249,16 +249,24 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
         record("no_ao", lambda vs: torch.ones_like(vs.reference))
     if want("ssao_baseline"):
         record("ssao_baseline", lambda vs: shaded(base, vs, cfg), extra={"values": base})
-    sv = None
-    if sel & {"ssao_tuned", "ssao_tuned_guard", "ssao_learned"}:
-        sv, info = timed_fit(cfg, splits["train"])
-        if want("ssao_tuned"):
-            record("ssao_tuned", lambda vs: shaded(sv, vs, cfg), extra={"values": sv, **info})
-        if want("ssao_tuned_guard"):
-            record("ssao_tuned_guard", lambda vs: shaded(sv, vs, cfg), guard=True, extra={"values": sv})
-    if want("ssao_tuned_guard_fit"):
-        svg, info = timed_fit(cfg, splits_g["train"])
-        record("ssao_tuned_guard_fit", lambda vs: shaded(svg, vs, cfg), guard=True, extra={"values": svg, **info})
+    def tuned_rows(prefix: str, c, extra: dict, also_needed: bool = False):
+        """``<prefix>_tuned`` (fitted on the train views), ``_tuned_guard`` (the same values on
+        guard-band G-buffers) and ``_tuned_guard_fit`` (fitted on those); the tuned values."""
+        vals = None
+        if also_needed or sel & {f"{prefix}_tuned", f"{prefix}_tuned_guard"}:
+            vals, info = timed_fit(c, splits["train"])
+            info.update(extra)
+            if want(f"{prefix}_tuned"):
+                record(f"{prefix}_tuned", lambda vs: shaded(vals, vs, c), extra={"values": vals, **info})
+            if want(f"{prefix}_tuned_guard"):
+                record(f"{prefix}_tuned_guard", lambda vs: shaded(vals, vs, c), guard=True, extra={"values": vals})
+        if want(f"{prefix}_tuned_guard_fit"):
+            vg, info = timed_fit(c, splits_g["train"])
+            info.update(extra)
+            record(f"{prefix}_tuned_guard_fit", lambda vs: shaded(vg, vs, c), guard=True, extra={"values": vg, **info})
+        return vals
+
+    sv = tuned_rows("ssao", cfg, {}, also_needed="ssao_learned" in sel)
     if want("ssao_learned"):
         lcfg = cfg.replace(fit={"params": ["radius", "bias", "power", "kernel", "weights"],
                                 "init": {k: sv[k] for k in ("radius", "bias", "power")}, "init_grid": False,
@@ -278,17 +286,7 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
     info_r = {"recipe": {"steps": a.gtao_steps, "lr": a.gtao_lr, "tau": list(a.gtao_tau), "lookup": a.gtao_lookup,
                          "init_grid": bool(a.gtao_grid), "toc0": a.gtao_toc0, "quality": a.gtao_quality,
                          "noise": a.gtao_noise}}
-    if sel & {"gtao_tuned", "gtao_tuned_guard"}:
-        gv, info = timed_fit(gcfg, splits["train"])
-        info.update(info_r)
-        if want("gtao_tuned"):
-            record("gtao_tuned", lambda vs: shaded(gv, vs, gcfg), extra={"values": gv, **info})
-        if want("gtao_tuned_guard"):
-            record("gtao_tuned_guard", lambda vs: shaded(gv, vs, gcfg), guard=True, extra={"values": gv})
-    if want("gtao_tuned_guard_fit"):
-        gvg, info = timed_fit(gcfg, splits_g["train"])
-        info.update(info_r)
-        record("gtao_tuned_guard_fit", lambda vs: shaded(gvg, vs, gcfg), guard=True, extra={"values": gvg, **info})
+    tuned_rows("gtao", gcfg, info_r)
     if want("raymarch"):
         record("raymarch", lambda vs: raymarched(vs, cfg, a.rays))
     if want("raymarch_guard"):
@@ -317,24 +315,16 @@ def table(doc: dict) -> str:
         rs = [r for r in rows if r["rel"] == rel]
         keys = [k for k in ESTIMATORS if any(k in r["estimators"] for r in rs)]
         name = NAMED_REL.get(rel, str(rel))
-        out.append(f"\n**d = {rel} × scale ({name})**: test MAE (train MAE)\n")
-        out.append("| estimator | " + " | ".join(_label(r) for r in rs) + " |")
-        out.append("|---|" + "---:|" * len(rs))
-        for k in keys:
-            cells = []
-            for r in rs:
-                e = r["estimators"].get(k)
-                cells.append("–" if e is None else f"{e['test']['mae']:.4f} ({e['train']['mae']:.4f})")
-            out.append(f"| {k} | " + " | ".join(cells) + " |")
-        out.append(f"\n**d = {rel} × scale ({name})**: test RMSE / PSNR (dB)\n")
-        out.append("| estimator | " + " | ".join(_label(r) for r in rs) + " |")
-        out.append("|---|" + "---:|" * len(rs))
-        for k in keys:
-            cells = []
-            for r in rs:
-                e = r["estimators"].get(k)
-                cells.append("–" if e is None else f"{e['test']['rmse']:.4f} / {e['test']['psnr']:.2f}")
-            out.append(f"| {k} | " + " | ".join(cells) + " |")
+        def block(title, cell):
+            out.append(f"\n**d = {rel} × scale ({name})**: {title}\n")
+            out.append("| estimator | " + " | ".join(_label(r) for r in rs) + " |")
+            out.append("|---|" + "---:|" * len(rs))
+            for k in keys:
+                es = [r["estimators"].get(k) for r in rs]
+                out.append(f"| {k} | " + " | ".join("–" if e is None else cell(e) for e in es) + " |")
+
+        block("test MAE (train MAE)", lambda e: f"{e['test']['mae']:.4f} ({e['train']['mae']:.4f})")
+        block("test RMSE / PSNR (dB)", lambda e: f"{e['test']['rmse']:.4f} / {e['test']['psnr']:.2f}")
         out.append(f"\n**d = {rel} × scale ({name})**: fit wall time s (process CPU s, evaluations)\n")
         fk = [k for k in keys if any("fit_s" in r["estimators"].get(k, {}) for r in rs)]
         out.append("| fit | " + " | ".join(_label(r) for r in rs) + " |")

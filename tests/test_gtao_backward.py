@@ -162,10 +162,8 @@ def test_settings_only_keeps_no_sample_sized_tensors(sponza):
     assert sum(c.numel() for c in extra[0::2]) == samples and sum(g.numel() for g in extra[1::2]) == 2 * samples
 
 
-def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
-    """A plain backward calls no chunk forward (no recomputation) and autograd records no
-    per-chunk graph; the reference path records the chunks."""
-    gb, d = sponza
+def _count_chunk_calls(monkeypatch) -> dict:
+    """Count the chunk forwards (``{"n": calls}``) run from here on."""
     calls = {"n": 0}
     real = G._chunk_sum
 
@@ -173,6 +171,14 @@ def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
         calls["n"] += 1
         return real(*a, **k)
     monkeypatch.setattr(C, "_chunk_sum", spy)
+    return calls
+
+
+def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
+    """A plain backward calls no chunk forward (no recomputation) and autograd records no
+    per-chunk graph; the reference path records the chunks."""
+    gb, d = sponza
+    calls = _count_chunk_calls(monkeypatch)
     ao, _, _ = _run(gb, d, "analytic")
     n_fwd = calls["n"]
     assert n_fwd == len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20))
@@ -288,13 +294,7 @@ def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponz
     def f(x, backward):
         s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05, quality="medium")
         return G._gtao(s, gb, backward=backward).reshape(-1)
-    calls = {"n": 0}
-    real = G._chunk_sum
-
-    def spy(*a, **k):
-        calls["n"] += 1
-        return real(*a, **k)
-    monkeypatch.setattr(C, "_chunk_sum", spy)
+    calls = _count_chunk_calls(monkeypatch)
     r1, J1 = jacobian_double_vjp(lambda x: f(x, "analytic"), x0)
     assert calls["n"] == len(G._plan(G._prepare(GTAOSettings(quality="medium"), gb, None, None, None), None, 1, 14, 20))
     r2, J2 = jacobian_double_vjp(lambda x: f(x, "autograd"), x0)
