@@ -76,8 +76,7 @@ def apply_named_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
     depth and normals, covered pixels only — ``gbuffer.mask``). ``ao``: ``(B, 1, H, W)`` → same;
     ``gbuffer``: a :class:`~ssao_torch.gbuffer.GBuffer` of the same views (read for the bilateral
     only). This is what the fitter renders and what an export's blur pass must reproduce."""
-    if not isinstance(name, str) or name not in BLUR_NAMES:
-        raise ValueError(f"blur: expected one of {list(BLUR_NAMES)}, got {name!r}")
+    check_choice(name, "blur", BLUR_NAMES)
     if name == "none":
         return ao
     if name == "box4x4":

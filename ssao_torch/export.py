@@ -91,6 +91,7 @@ __all__ = [
     "EXPORT_FORMAT_VERSION",
 ]
 
+from ._checks import check_choice  # noqa: E402
 from .blur import BILATERAL as _BLUR_BILATERAL  # noqa: E402
 from .blur import BLUR_NAMES  # noqa: E402
 from .gl import GLUnavailableError  # noqa: E402  (re-exported: the one error for "no GL context")
@@ -700,12 +701,6 @@ def _blur_frag(s: ExportSettings, header: list[str]) -> str | None:
     return blur_fragment_source(s.blur, header, strength=s.strength)
 
 
-def _check_blur_name(blur, name: str) -> str:
-    if not isinstance(blur, str) or blur not in EXPORT_BLURS:
-        raise ValueError(f"{name}: expected one of {list(EXPORT_BLURS)}, got {blur!r}")
-    return blur
-
-
 def blur_fragment_source(blur: str, header: list[str], *, strength: float | None = None,
                          gtao: bool = False) -> str | None:
     """The GLSL 330 blur pass that follows the AO pass (``None`` for ``blur = "none"``).
@@ -716,7 +711,7 @@ def blur_fragment_source(blur: str, header: list[str], *, strength: float | None
     (:mod:`ssao_torch.gtao_glsl`): the bilateral blur reads ``gDepth`` (linear depth) and takes
     coverage from ``gNormal`` (a zero normal = background; ``gDepth`` holds a far depth there).
     """
-    _check_blur_name(blur, "blur")
+    check_choice(blur, "blur", EXPORT_BLURS)
     hdr = "\n".join(f"// {_comment(h)}" for h in header)
     what = "GTAO" if gtao else "SSAO"
     if strength is None:
@@ -1148,7 +1143,7 @@ def _export_gtao_run(params: dict, run_dir, out_dir, where: dict, overwrite: boo
             "fitted_mae": {sp: m.get("mae") for sp, m in metrics.items() if isinstance(m, dict)},
             "fit_blur": params.get("ssao", {}).get("blur"), "fit_versions": params.get("versions"),
             "ssao_torch": _package_version()}
-    blur = _check_blur_name(params.get("ssao", {}).get("blur", "none"), "params: ssao.blur")
+    blur = check_choice(params.get("ssao", {}).get("blur", "none"), "params: ssao.blur", EXPORT_BLURS)
     files = export_gtao_shader(s, out_dir, blur=blur, provenance=prov, overwrite=overwrite)
     return {k: Path(v) for k, v in files.items()}
 
@@ -1174,7 +1169,7 @@ def _load_gtao_export(export_dir):
         s = GTAOSettings.from_dict(doc["settings"])
     except (TypeError, ValueError) as e:
         raise ValueError(f"export_dir: {str(f)!r}: settings: {' '.join(str(e).split())}") from None
-    blur = _check_blur_name(doc.get("blur", "none"), f"export_dir: {str(f)!r}: blur")  # older exports: none
+    blur = check_choice(doc.get("blur", "none"), f"export_dir: {str(f)!r}: blur", EXPORT_BLURS)  # older: none
     bsrc = None
     bf = p / GTAO_FILES["blur"]
     if blur != "none":

@@ -36,7 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .blur import apply_named_blur
+from ._checks import check_choice
+from .blur import BLUR_NAMES, apply_named_blur
 from .export import glsl_float
 from .gl import GLRunner
 from .gtao import (_CENTER_Z_SCALE, _FAST_HALF_PI, _FAST_K, _FAST_PI, _MIN_VISIBILITY, _NOISE_TEMPORAL,
@@ -263,19 +264,13 @@ class GTAOCheck:
     pass_max_abs: float | None = None
 
 
-def _check_blur(blur, name: str = "blur") -> str:
-    from .export import _check_blur_name
-
-    return _check_blur_name(blur, name)
-
-
 def gtao_blur_shader(blur: str, header: list[str] | None = None) -> str | None:
     """The blur pass after :func:`gtao_fragment_shader` for ``blur`` (``None`` for ``"none"``): the
     fitted model's blur, written as GLSL by :func:`ssao_torch.export.blur_fragment_source` with the
     GTAO interface (no strength; the bilateral reads ``gDepth``, coverage from ``gNormal``)."""
     from .export import blur_fragment_source
 
-    return blur_fragment_source(_check_blur(blur), header or [f"GTAO blur pass ({blur}), ssao_torch"], gtao=True)
+    return blur_fragment_source(blur, header or [f"GTAO blur pass ({blur}), ssao_torch"], gtao=True)  # checks blur
 
 
 def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None = None, tolerance: float = 1e-3,
@@ -302,7 +297,7 @@ def verify_gtao_glsl(gbuffer, settings: GTAOSettings, *, runner: GLRunner | None
     """
     from .gbuffer import GBuffer
 
-    blur = _check_blur(blur)
+    blur = check_choice(blur, "blur", BLUR_NAMES)
     if blur == "none" and blur_source is not None:
         raise ValueError("blur_source: given with blur 'none' (name the blur it implements)")
     if not isinstance(gbuffer, GBuffer) or gbuffer.camera is None:
@@ -369,7 +364,7 @@ def export_gtao_shader(settings: GTAOSettings, out_dir, *, blur: str = "none", p
 
     from .export import _EXPORT_FORMAT, EXPORT_FORMAT_VERSION, _check_out_dir, _package_version, write_export_folder
 
-    blur = _check_blur(blur)
+    blur = check_choice(blur, "blur", BLUR_NAMES)
     if not isinstance(settings, GTAOSettings):
         raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
     prov = dict(provenance or {})
