@@ -252,9 +252,6 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
     else:
         occ = zs >= sz
     # the regrouped derivatives of _chunk_forward_jacobian (see there), against the incoming g
-    def ksum(x):                                                   # Σ_k wk[k] x[k]
-        return x.sum(0) if wk is None else wk @ x
-
     def gscale_(x, s):                                             # x[k, n] · wk[k] · g[n] · s, in place
         x.mul_((g * s)[None, :])
         return x if wk is None else x.mul_(wk[:, None])
@@ -287,10 +284,10 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
         if range_check == "hard":
             q = torch.addcmul(c, c, rng, value=-1.0)                     # c (1 − rng)
             r1 = (q * ad).addcmul_(a, e, value=-1.0)
-            dr = dr + torch.dot(ksum(r1), g) * (inv / radius)
+            dr = dr + torch.dot(_wsum(r1, wk, zs.dtype), g) * (inv / radius)
             dzs = gscale_(q.mul_(sgn), -inv)
         else:
-            dr = dr - torch.dot(ksum(a * e), g) * (inv / radius)
+            dr = dr - torch.dot(_wsum(a * e, wk, zs.dtype), g) * (inv / radius)
     if dzs is not None:                                                  # pz enters through the range check only
         dpz = -dzs.sum(0)
     if tau > 0.0:
@@ -508,9 +505,6 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
     keep = (lambda name: None) if sj is None else (lambda name: getattr(sj, name))
     inv = 1.0 / (tau * radius) if tau > 0.0 else None
 
-    def ksum(x):                                                   # Σ_k wk[k] x[k] (the weighted sum)
-        return x.sum(0) if wk is None else wk @ x
-
     def kscale(x, s):                                              # x[k] · wk[k] · s, in place
         return x.mul_(s) if wk is None else x.mul_(wk[:, None] * s)
 
@@ -551,7 +545,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         # d rng / d radius = 6 x² (1 − x) / radius (0 where |d| <= radius: x = 1); d / d z_s = −sgn · x · that
         t = torch.addcmul(x2, x2, x, value=-1.0)
         t = torch.where(occ, t, 0.0) if occ.dtype == torch.bool else t.mul_(occ)
-        Jr.add_(ksum(t) * (6.0 / radius))
+        Jr.add_(_wsum(t, wk, zs.dtype) * (6.0 / radius))
         dzs = kscale(t.mul_(x).mul_(sgn), -6.0 / radius)
     de = None
     if tau > 0.0:
@@ -559,10 +553,10 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         if range_check == "hard":
             q = torch.addcmul(c, c, rng, value=-1.0)                # c (1 − rng) = occ · σ'(v)
             r1 = (q * ad).addcmul_(a, e, value=-1.0)
-            Jr.add_(ksum(r1) * (inv / radius))
+            Jr.add_(_wsum(r1, wk, zs.dtype) * (inv / radius))
             dzs = kscale(q.mul_(sgn), -inv)                         # the range check's part; + de below
         else:
-            Jr.sub_(ksum(a * e) * (inv / radius))
+            Jr.sub_(_wsum(a * e, wk, zs.dtype) * (inv / radius))
     if Jpz is not None and dzs is not None:                        # pz enters through the range check only
         Jpz.sub_(dzs.sum(0))
     if tau > 0.0:
