@@ -120,8 +120,8 @@ def jac_mode(cfg: ExperimentConfig) -> str:
     demo: 0.14 s vs 0.07 s in float64; ``double_vjp`` 0.30 s, and 4.4× more than jacfwd with the
     bilinear lookup). ``"double_vjp"`` (:func:`ssao_torch.fit.bridge.jacobian_double_vjp`, the same
     columns from reverse passes) for GTAO (``grid_sample`` has no forward-mode AD; the hand-derived
-    backward's per-pixel Jacobian is reused by the second pass, so a Jacobian costs ~1.4–2.3× a GTAO
-    forward) and the kornia bilateral blur (no forward-mode AD either)."""
+    backward's per-pixel Jacobian is reused by the second pass: no chunk is recomputed) and the
+    kornia bilateral blur (no forward-mode AD either)."""
     if cfg.ssao.method == "ssao" and cfg.ssao.blur != "bilateral":
         return "jacfwd"
     return "double_vjp"
