@@ -83,6 +83,9 @@ def apply_named_blur(ao: torch.Tensor, name: str, gbuffer) -> torch.Tensor:
         return box_blur_4x4(ao)
     if name == "4tap":
         return blur_4tap(ao)
+    if not all(isinstance(getattr(gbuffer, k, None), torch.Tensor) for k in ("depth", "normal", "mask")):
+        raise TypeError(f"gbuffer: expected a GBuffer (depth, normal, mask) to guide the bilateral blur, "
+                        f"got {type(gbuffer).__name__}")
     return bilateral_blur(ao, gbuffer.depth.to(ao.dtype), gbuffer.normal.to(ao.dtype), mask=gbuffer.mask, **BILATERAL)
 
 

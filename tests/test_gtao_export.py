@@ -99,6 +99,17 @@ def test_bad_blur_is_refused_naming_it(tmp_path):
         verify_gtao_glsl(None, s, blur="none", blur_source="void main() {}")
 
 
+def test_apply_named_blur_refuses_a_missing_guide():
+    from ssao_torch.blur import apply_named_blur
+
+    ao = torch.ones(1, 1, 4, 5)
+    with pytest.raises(TypeError, match="gbuffer: expected a GBuffer"):
+        apply_named_blur(ao, "bilateral", None)
+    with pytest.raises(ValueError, match="blur: expected one of"):
+        apply_named_blur(ao, "median", None)
+    assert apply_named_blur(ao, "none", None) is ao
+
+
 def test_reexport_replaces_the_whole_folder(tmp_path):
     """A GTAO export folder is replaced as a whole with overwrite (no stale blur pass left), is
     refused without it, a user's folder is never overwritten, and a mixed folder is refused on load."""
