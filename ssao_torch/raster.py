@@ -250,8 +250,9 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
         a dict of per-triangle tensors (``None`` if nothing is on screen): ``xa, ya, A, B, thr``
         each ``(T, 3)`` (edge e is ``E = A·(py − ya) − B·(px − xa)`` > ``thr`` inside), ``pa, pb,
         pc`` ``(T,)`` with ``1/w = pa·px + pb·py + pc``, int64 bbox ``j0, j1, i0, i1``, ``face``,
-        and the packed table ``etab (T, 3, 5)`` = (A, B, thr, xa, ya) per edge used by the hot loop
-        (one row gather per work item).
+        and the packed table ``etab (15, T)``: rows ``5·e + (A, B, thr, xa, ya)`` per edge, used by the
+        hot loop (one contiguous column gather per work item: broadcasts over contiguous rows are
+        several times faster than over strided views).
     """
     w = tri[..., 3]
     x = (tri[..., 0] / w + 1.0) * (0.5 * W)  # pixel coordinates (col), (T, 3)
@@ -305,7 +306,7 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
     out = {k: torch.stack(v, 1)[ok] for k, v in cols.items()}
     out.update(pa=pa[ok], pb=pb[ok], pc=pc[ok], face=face[ok],
                j0=j0[ok].long(), j1=j1[ok].long(), i0=i0[ok].long(), i1=i1[ok].long())
-    out["etab"] = torch.stack([out[k] for k in ("A", "B", "thr", "xa", "ya")], 2)  # (T, 3 edges, 5)
+    out["etab"] = torch.stack([out[k][:, e] for e in range(3) for k in ("A", "B", "thr", "xa", "ya")])  # (15, T)
     return out
 
 
@@ -355,9 +356,9 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
         cy = torch.stack([y0, y0 + th - 1], 1).double() + 0.5
         ok = torch.ones_like(t, dtype=torch.bool)
         full = torch.ones_like(t, dtype=torch.bool)  # every pixel centre of the tile strictly inside
-        et = S["etab"].index_select(0, t)
+        et = S["etab"].index_select(1, t)  # (15, N) contiguous rows
         for e in range(3):
-            A, B, _, xa, ya = et[:, e].unbind(1)
+            A, B, _, xa, ya = et[5 * e:5 * e + 5]
             ey = A[:, None] * (cy - ya[:, None])  # (N, 2)
             ex = B[:, None] * (cx - xa[:, None])
             ey0, ey1 = ey.unbind(1)
@@ -397,9 +398,12 @@ def _fragments(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
     chunk by chunk. A pixel may repeat for the same triangle (overlapping windows). (The z-buffer
     uses :func:`_fragment_groups` directly; this form is for the tests' coverage counts.)"""
     for g in _fragment_groups(S, H, W, chunk_size):
-        t, n, iy, dx = g["tri"], g["n"], g["iy"], g["dx"]
-        ky = g["KY"]
-        yield t[n], g["ox"][n] + dx, g["oy"][n] + (iy - n * ky)
+        t, lo, cnt, KY = g["tri"], g["lo"], g["cnt"], g["KY"]
+        rid = torch.repeat_interleave(cnt)  # (P,) the window row of each fragment
+        start = torch.cumsum(cnt, 0) - cnt
+        dx = torch.arange(rid.shape[0], device=rid.device) - start[rid] + lo[rid]
+        n = _div(rid, KY)
+        yield t[n], g["ox"][n] + dx, g["oy"][n] + (rid - n * KY)
 
 
 def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
@@ -420,15 +424,20 @@ def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
 
 def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int, sel: torch.Tensor):
     """Yield one dict per group of ``N`` equal-shape windows ``KY × KX`` (origins ``ox, oy (N,)``,
-    triangles ``tri (N,)`` into ``S``) with its covered candidates as ``n`` (window index), ``iy``
-    (``n·KY + dy``: the window's row) and ``dx`` (column in the window), each ``(P,)`` int64.
+    triangles ``tri (N,)`` into ``S``) with its covered pixel centres as one span per window row:
+    ``lo`` (first covered column in the window) and ``cnt`` (how many), each ``(N·KY,)`` int64 in
+    row-major order (row ``n·KY + dy``); ``cnt`` may be 0.
 
     Edge test: ``E = A·(py − ya) − B·(px − xa) > thr`` with ``thr`` 0 or the largest negative
     double is, for doubles, exactly ``ey > ex`` or ``ey >= ex`` (``ey = A·(py − ya)``, ``ex =
     B·(px − xa)``: a rounded difference is 0 only for equal operands and has the exact
-    difference's sign), and ``ey >= ex`` is ``ey > nextafter(ex, −inf)``: one comparison of two
-    small separable tables per edge instead of forming ``E``. (Equal for finite ``ey, ex``; they
-    are, unless a pixel coordinate exceeds ~1e150.)"""
+    difference's sign), and ``ey >= ex`` is ``ey > ex'`` with ``ex' = nextafter(ex, −inf)``. Along
+    a window row ``ex'`` is monotone in the column (rounding is monotone: non-decreasing for
+    ``B >= 0``, non-increasing for ``B < 0``), so the centres passing one edge are a prefix (or a
+    suffix) of the row, whose length is the number of ``ex'`` values below ``ey``: one
+    ``searchsorted`` per row and edge gives exactly the pixels the per-pixel comparison would
+    (no per-candidate mask). (Equal for finite ``ey, ex``; they are, unless a pixel coordinate
+    exceeds ~1e150.)"""
     tri, x0, y0, w, h, full = _work_items(S, H, W, sel)
     if tri.numel() == 0:
         return
@@ -457,27 +466,26 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
             ox, oy = x0[sel], y0[sel]
             N = t.shape[0]
             if is_full:
-                iy, dx = _divmod(torch.arange(N * KY * KX, device=dev), KX)
-                yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, n=_div(iy, KY), iy=iy, dx=dx)
+                lo = torch.zeros(N * KY, dtype=torch.int64, device=dev)
+                yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo, cnt=torch.full_like(lo, KX))
                 continue
             px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
             py = oy.double()[:, None] + fy  # (N, KY)
-            et = etab.index_select(0, t)  # (N, 3, 5)
-            m = torch.empty(N, KY, KX, dtype=torch.bool, device=dev)
-            tmp = torch.empty_like(m)
+            et = etab.index_select(1, t)  # (15, N): contiguous rows
+            lo = hi = None
             for e in range(3):
-                A, B, thr, xa, ya = et[:, e].unbind(1)
+                A, B, thr, xa, ya = et[5 * e:5 * e + 5]
                 ey = A[:, None] * (py - ya[:, None])  # (N, KY)
                 ex = B[:, None] * (px - xa[:, None])  # (N, KX)
                 ex = torch.where((thr < 0)[:, None], torch.nextafter(ex, neg_inf), ex)
-                torch.gt(ey[:, :, None], ex[:, None, :], out=m if e == 0 else tmp)
-                if e:
-                    m.logical_and_(tmp)
-            f = m.view(-1).nonzero().squeeze(1)  # (n·KY + dy)·KX + dx
-            if f.shape[0] == 0:
-                continue
-            iy, dx = _divmod(f, KX)
-            yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, n=_div(iy, KY), iy=iy, dx=dx)
+                desc = (B < 0)[:, None]  # ex' falls along the row: the passing centres are a suffix
+                k = torch.searchsorted(torch.where(desc, ex.flip(1), ex), ey)  # (N, KY) #{x: ex'[x] < ey}
+                le = torch.where(desc, KX - k, 0)
+                he = torch.where(desc, KX, k)
+                lo = le if lo is None else torch.maximum(lo, le)
+                hi = he if hi is None else torch.minimum(hi, he)
+            cnt = (hi - lo).clamp_min_(0).view(-1)
+            yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo.view(-1), cnt=cnt)
         start = end
 
 
@@ -485,28 +493,47 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
     """``(H*W,)`` int64 face ids (−1 background) of the nearest triangle per pixel centre.
 
     Per fragment ``1/w = pa·(col + ½) + (pb·(row + ½) + pc)`` (float64) from two per-window
-    tables (``(N, KX)`` and ``(N, KY)``), so each fragment costs two gathers and one add; the key
-    is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)`` and the largest key wins
-    (``scatter_reduce(amax)``): nearest first, ties to the lower face id."""
+    tables (``(N, KX)`` and ``(N, KY)``); the fragments of a window row are one span, so every
+    per-fragment index is a per-row base (expanded with ``repeat_interleave``) plus a running
+    count. The key is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)``, assembled in place as
+    the two int32 halves of an int64, and the largest key wins (``scatter_reduce(amax)``):
+    nearest first, ties to the lower face id."""
     key = torch.full((H * W,), -1, dtype=torch.int64, device=device)
-    pa, pb, pc, face = S["pa"], S["pb"], S["pc"], S["face"]
-    low = 0xFFFFFFFF - face  # ties: the lower face id has the larger low word
+    pa, pb, pc = S["pa"], S["pb"], S["pc"]
+    low = (-1 - S["face"]).to(torch.int32)  # bit pattern 2**32 - 1 - face: the lower face id is larger
+    q = torch.arange(0, device=device)
     for g in _fragment_groups(S, H, W, chunk_size):
-        t, n, iy, dx = g["tri"], g["n"], g["iy"], g["dx"]
+        t, lo, cnt = g["tri"], g["lo"], g["cnt"]
         KX, KY = g["KX"], g["KY"]
+        N = t.shape[0]
+        # int32 indices where exact (gathers with int32 indices move half the bytes)
+        it = torch.int32 if N * KY * KX < 2 ** 31 else torch.int64
+        end = torch.cumsum(cnt, 0)
+        P = int(end[-1])
+        if P == 0:
+            continue
+        shift = lo - (end - cnt)  # per row: window column of its first fragment − its fragment index
+        if q.shape[0] < P:
+            q = torch.arange(P, device=device)
+        qp = q[:P]
         ar_y = torch.arange(KY, device=device)
         ox, oy = g["ox"], g["oy"]
         ax = pa.index_select(0, t)[:, None] * (ox.double()[:, None] + (torch.arange(KX, device=device) + 0.5))
         by = pb.index_select(0, t)[:, None] * (oy.double()[:, None] + (ar_y + 0.5))  # (N, KY)
         by += pc.index_select(0, t)[:, None]
-        iw = ax.view(-1).index_select(0, n * KX + dx)
-        iw += by.view(-1).index_select(0, iy)
-        k = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32).long()  # positive: bits grow with 1/w
-        k <<= 32
-        k |= low.index_select(0, t).index_select(0, n)
-        pix = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1).index_select(0, iy)  # row starts (N*KY,)
-        pix += dx
-        key.scatter_reduce_(0, pix, k, reduce="amax", include_self=True)
+        rid = torch.repeat_interleave(cnt.to(it), output_size=P)  # (P,) the window row of each fragment
+        arow = ((torch.arange(N, device=device) * KX)[:, None].expand(N, KY).reshape(-1) + shift).to(it)
+        aidx = arow.index_select(0, rid)
+        aidx += qp if it == torch.int64 else qp.to(it)
+        iw = ax.view(-1).index_select(0, aidx)
+        iw += by.view(-1).index_select(0, rid)
+        kp = torch.empty(P, 2, dtype=torch.int32, device=device)  # (low, high) words of the int64 key
+        kp[:, 1] = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32)  # positive: bits grow with 1/w
+        kp[:, 0] = low.index_select(0, t)[:, None].expand(N, KY).reshape(-1).index_select(0, rid)
+        pix = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1) + shift  # (N*KY,)
+        pix = pix.index_select(0, rid)
+        pix += qp
+        key.scatter_reduce_(0, pix, kp.view(torch.int64).view(P), reduce="amax", include_self=True)
     return torch.where(key < 0, torch.full_like(key, -1), 0xFFFFFFFF - (key & 0xFFFFFFFF))
 
 
@@ -537,10 +564,10 @@ def _pixel_ndc(pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.T
 
 
 def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tensor, fid: torch.Tensor,
-                      pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Perspective-correct barycentrics ``(P, 3)`` of pixel centres ``pix`` (flat, in view ``bidx``)
-    w.r.t. faces ``fid``, from ``clip (B, V, 4)`` (differentiable through ``clip``), and a bool
-    ``(P,)``: the surface point lies beyond the far plane (clip ``z > w``; detached).
+                      pix: torch.Tensor, H: int, W: int) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Perspective-correct barycentrics, three ``(P,)`` columns, of pixel centres ``pix`` (flat, in
+    view ``bidx``) w.r.t. faces ``fid``, from ``clip (B, V, 4)`` (differentiable through ``clip``),
+    and a bool ``(P,)``: the surface point lies beyond the far plane (clip ``z > w``; detached).
 
     With ``v_k = (X, Y, W)`` of the face's clip-space vertices and ``p = (x_ndc, y_ndc, 1)``,
     ``b_k ∝ (v_{k+1} × v_{k+2}) · p`` (rows of the adjugate), normalised to sum 1; valid for
@@ -554,10 +581,12 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
     tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
     tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
     rows = fid if Bn == 1 else bidx * F + fid
+    if Bn * F < 2 ** 31:
+        rows = rows.to(torch.int32)  # gathers with int32 indices are faster (exact here)
     out = [_bary_block(tab, rows[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, rows.shape[0], _BLOCK)]
     if len(out) == 1:
         return out[0]
-    return torch.cat([o[0] for o in out]), torch.cat([o[1] for o in out])
+    return [torch.cat([o[0][k] for o in out]) for k in range(3)], torch.cat([o[1] for o in out])
 
 
 def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int, W: int):
@@ -571,9 +600,9 @@ def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int
     c = [qx[(k + 1) % 3] * qy[(k + 2) % 3] - qy[(k + 1) % 3] * qx[(k + 2) % 3] for k in range(3)]
     s = c[0] + c[1] + c[2]
     s = torch.where(s == 0, torch.ones_like(s), s)
-    b = torch.stack(c, 1) / s[:, None]
+    b = [ck / s for ck in c]
     with torch.no_grad():
-        zw = sum(b[:, k] * (g[k][3] - g[k][2]) for k in range(3))  # clip z − w of the point
+        zw = sum(b[k] * (g[k][3] - g[k][2]) for k in range(3))  # clip z − w of the point
     return b, zw > 0
 
 
@@ -615,8 +644,9 @@ def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAUL
 
 def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     """:func:`rasterize_fragments` without the checks; also returns the covered pixels compactly:
-    ``(fragments, pix, bw)`` with ``pix (P,)`` flat indices into ``B·H·W`` and ``bw (P, 3)`` their
-    barycentrics (camera dtype, with the graph), which :func:`rasterize` interpolates with directly."""
+    ``(fragments, pix, fidp, bw)`` with ``pix (P,)`` int64 flat indices into ``B·H·W``, ``fidp (P,)``
+    their face ids and ``bw`` their barycentrics as three ``(P,)`` columns (camera dtype, with the
+    graph), which :func:`rasterize` interpolates with directly."""
     H, W, Bn = camera.height, camera.width, camera.batch_size
     dev = camera.device
     clip = _clip_coords(mesh, camera)
@@ -629,21 +659,27 @@ def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     # barycentrics of the winners, differentiable w.r.t. vertices and camera (float64 inside)
     flat = face_id.reshape(-1)
     pix = (flat >= 0).nonzero().squeeze(1)
-    bary = torch.zeros(Bn * H * W, 3, dtype=camera.dtype, device=dev)
-    bw = bary[:0]
+    # channel-major (3, B·H·W): each channel is written with one 1D index_copy_ (much cheaper than
+    # scattering (P, 3) rows); for B = 1 the (B, 3, H, W) view is contiguous NCHW
+    bary = torch.zeros(3, Bn * H * W, dtype=camera.dtype, device=dev)
+    fidp = flat[:0]
+    bw = [bary[k, :0] for k in range(3)]
     if pix.numel():
         clip_d = _clip_coords(mesh, camera, detach=False)
         bidx, pl = _divmod(pix, H * W)
-        bw, far = _bary_homogeneous(clip_d, mesh.faces, bidx, flat[pix], pl, H, W)
+        fidp = flat.index_select(0, pix)
+        bw, far = _bary_homogeneous(clip_d, mesh.faces, bidx, fidp, pl, H, W)
         if bool(far.any()):  # the far plane: nearest surface beyond it → background (as GL's clip)
             flat[pix[far]] = -1
-            keep = ~far
-            pix, bw = pix[keep], bw[keep]
-        bw = bw.to(camera.dtype)
-        bary = bary.index_put((pix,), bw)
+            keep = (~far).nonzero().squeeze(1)
+            pix, fidp = pix[keep], fidp[keep]
+            bw = [bk[keep] for bk in bw]
+        bw = [bk.to(camera.dtype) for bk in bw]
+        for k in range(3):
+            bary[k].index_copy_(0, pix, bw[k])
     face_id = face_id.view(Bn, 1, H, W)
-    frag = Fragments(face_id=face_id, bary=bary.view(Bn, H, W, 3).permute(0, 3, 1, 2), mask=face_id >= 0)
-    return frag, pix, bw
+    frag = Fragments(face_id=face_id, bary=bary.view(3, Bn, H, W).transpose(0, 1), mask=face_id >= 0)
+    return frag, pix, fidp, bw
 
 
 def interpolate(attr: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -> torch.Tensor:
@@ -778,23 +814,31 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
         raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
     chunk_size = _check_chunk(chunk_size)
     _check_size(mesh, camera, chunk_size, gbuffer=True)
-    frag, pix, bw = _visibility(mesh, camera, chunk_size)
+    frag, pix, fidp, bk = _visibility(mesh, camera, chunk_size)
     Bn, H, W = camera.batch_size, camera.height, camera.width
     view = camera.view
     V, F = mesh.num_vertices, mesh.num_faces
+    n_px = Bn * H * W
     vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)  # (V, 4)
     pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)  # (B, V, 3) view space, differentiable
     mask = frag.mask
-    fidp = frag.face_id.reshape(-1).index_select(0, pix)  # (P,) the visible face of each covered pixel
     rows = fidp if Bn == 1 else _div(pix, H * W) * F + fidp  # (P,) into the (B·F) face tables
-    bk = bw.unbind(1)  # (P,) each
+    if Bn * F < 2 ** 31:
+        rows = rows.to(torch.int32)  # faster gathers, exact
     # the visible faces' vertices, per view, as 9 contiguous (B·F,) rows: one shared gather index
     tv = pv[:, mesh.faces.reshape(-1)].view(Bn * F, 3, 3)  # (B*F, vertex, xyz)
     tab = tv.permute(1, 2, 0).reshape(9, Bn * F)
     g = [[tab[3 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # vertex k, coord c (P,)
+
+    def image(cols):  # three (P,) columns of the covered pixels → (B, 3, H, W), 0 on background
+        out = cols[0].new_zeros(3, n_px)
+        for c in range(3):
+            out[c].index_copy_(0, pix, cols[c])
+        return out.view(3, Bn, H, W).transpose(0, 1)
+
     # position: Σ_k b_k · v_k (the order of interpolate)
-    pos_p = torch.stack([bk[0] * g[0][c] + bk[1] * g[1][c] + bk[2] * g[2][c] for c in range(3)], 1)  # (P, 3)
-    position = pv.new_zeros(Bn * H * W, 3).index_put((pix,), pos_p).view(Bn, H, W, 3).permute(0, 3, 1, 2)
+    pos_p = [bk[0] * g[0][c] + bk[1] * g[1][c] + bk[2] * g[2][c] for c in range(3)]  # (P,) each
+    position = image(pos_p)
     depth = -position[:, 2:3]
     # unit geometric normals per face and view (face level: cheaper than per pixel), then per pixel
     # each edge divided by its (detached) largest |component| first: the cross product of raw
@@ -807,22 +851,24 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     ngf = torch.linalg.cross(e1, e2)  # (B*F, 3)
     # (clamp before sqrt: degenerate faces get a zero normal and a zero, not NaN, gradient)
     ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
-    ng = ngf.index_select(0, rows)
+    ngt = ngf.t()
+    ng = [ngt[c].index_select(0, rows) for c in range(3)]
     if normals == "geometric":
         n = ng
     else:
         nv = torch.einsum("bij,vj->bvi", _normal_matrix(view), mesh.vertex_normals)
-        ni = interpolate(nv, mesh.faces, frag).permute(0, 2, 3, 1).reshape(Bn * H * W, 3).index_select(0, pix)
-        nn2 = _dot3(ni, ni)[:, None]
-        n = torch.where(nn2 > 1e-24, ni / nn2.clamp_min(1e-24).sqrt(), ng)
-    flip = _dot3(n, pos_p)[:, None] > 0
-    n = torch.where(flip, -n, n)
-    normal = position.new_zeros(Bn * H * W, 3).index_put((pix,), n)
-    normal = normal.view(Bn, H, W, 3).permute(0, 3, 1, 2)
+        ni = interpolate(nv, mesh.faces, frag).transpose(0, 1).reshape(3, n_px)
+        ni = [ni[c].index_select(0, pix) for c in range(3)]
+        nn2 = ni[0] * ni[0] + ni[1] * ni[1] + ni[2] * ni[2]
+        ok = nn2 > 1e-24
+        inv = nn2.clamp_min(1e-24).sqrt()
+        n = [torch.where(ok, ni[c] / inv, ng[c]) for c in range(3)]
+    flip = (n[0] * pos_p[0] + n[1] * pos_p[1] + n[2] * pos_p[2]) > 0
+    normal = image([torch.where(flip, -n[c], n[c]) for c in range(3)])
     albedo = None
     if mesh.face_colors is not None:
-        al = position.new_zeros(Bn * H * W, 3).index_put((pix,), mesh.face_colors[fidp].to(position.dtype))
-        albedo = al.view(Bn, H, W, 3).permute(0, 3, 1, 2)
+        fc = mesh.face_colors.t()
+        albedo = image([fc[c].index_select(0, fidp).to(position.dtype) for c in range(3)])
     elif mesh.vertex_colors is not None:
         albedo = interpolate(mesh.vertex_colors.to(position.dtype), mesh.faces, frag)
     fp = None if torch._C._functorch.is_functorch_wrapped_tensor(mesh.vertices) else mesh_fingerprint(mesh)
