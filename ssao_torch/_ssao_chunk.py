@@ -99,7 +99,7 @@ def _nearest_index(gx: torch.Tensor, gy: torch.Tensor, H: int, W: int) -> torch.
 @torch.library.custom_op("ssao_torch::border_grid_sample", mutates_args=())
 def _border_grid_sample(tex: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """``grid_sample`` (bilinear, border, align_corners=False) of one ``(1, 1, H, W)`` texture at a
-    ``(C, H, W, 2)`` grid. An opaque op for ``torch.compile``: inductor would otherwise decompose
+    ``(C, 1, N, 2)`` grid. An opaque op for ``torch.compile``: inductor would otherwise decompose
     grid_sample into scalar gathers, which on the CPU is slower than ATen's vectorised kernel. Used
     only without autograd (the chunk's gradient comes from :class:`_ChunkOcclusion`)."""
     return F.grid_sample(tex.expand(grid.shape[0], 1, tex.shape[2], tex.shape[3]), grid, mode="bilinear",
@@ -111,6 +111,30 @@ def _(tex, grid):
     return tex.new_empty(grid.shape[0], 1, grid.shape[1], grid.shape[2])
 
 
+def _fmask(op, a, b, out: torch.Tensor | None = None) -> torch.Tensor:
+    """``op(a, b)`` (``torch.ge`` / ``lt`` / ``gt``) as a float 0/1 mask in ``a``'s dtype, into ``out``
+    (which may be ``a`` itself) or a new tensor. The in-place paths multiply by it instead of a bool
+    mask + ``torch.where``: the same numbers for finite operands, and on the CPU a float compare
+    plus a multiply is several times faster than a bool compare plus a select."""
+    return op(a, b, out=torch.empty_like(a) if out is None else out)
+
+
+def _lookup_backward(dzs: torch.Tensor, tex: torch.Tensor, grid: torch.Tensor, need_tex: bool):
+    """The bilinear lookup's backward against ``dzs (C, N)``: ``(d tex (1, 1, H, W) or None,
+    d grid (C, N, 2))``. With the texture's gradient the chunk is one batch of ``C`` rows (the
+    gradient is one ``(1, 1, H, W)`` image, not ``C`` of them to sum: a chunk covers a tile of the
+    pixels, so ``C·H·W`` per tile would exceed the chunk itself); without it the chunk is the
+    batch (the CPU kernel parallelises over the batch)."""
+    C, N = dzs.shape
+    if need_tex:
+        gi, gg = torch.ops.aten.grid_sampler_2d_backward(
+            dzs.reshape(1, 1, C, N), tex, grid.transpose(0, 1), 0, 1, False, [True, True])
+        return gi, gg.view(C, N, 2)
+    _, gg = torch.ops.aten.grid_sampler_2d_backward(
+        dzs.reshape(C, 1, 1, N), tex.expand(C, 1, tex.shape[2], tex.shape[3]), grid, 0, 1, False, [False, True])
+    return None, gg.view(C, N, 2)
+
+
 class _Projected(NamedTuple):
     """One chunk projected and looked up; every tensor ``(C, N)`` unless noted."""
 
@@ -119,9 +143,9 @@ class _Projected(NamedTuple):
     gy: torch.Tensor                   # grid_sample y (= −ndc y)
     sz: torch.Tensor                   # the sample's view z + bias
     zs: torch.Tensor                   # the looked-up view z
-    grid: torch.Tensor | None          # (C, H, W, 2) grid (bilinear), else None
+    grid: torch.Tensor | None          # (C, 1, N, 2) grid (bilinear), else None
     idx: torch.Tensor | None           # (C, N) flat texel index (nearest), else None
-    valid: torch.Tensor | None         # bool: clip w > _W_EPS before the clamp (when asked for)
+    valid: torch.Tensor | None         # clip w > _W_EPS before the clamp (when asked for): bool, float 0/1 in place
 
 
 #: how :func:`_project_and_lookup` evaluates: "fused" (elementwise, for inductor), "inplace" (no
@@ -145,29 +169,33 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
         w = wr.clamp_min(_W_EPS)
         gx, gy = row(A0) / w, row(A1) / w
         sz = row(A3)
-        grid = torch.stack((gx, gy), dim=-1).view(C, H, W, 2) if bilinear else None
+        grid = torch.stack((gx, gy), dim=-1).view(C, 1, N, 2) if bilinear else None
     elif mode == "inplace":  # one (4, C, N) buffer, four small GEMMs (a broadcast bmm is several times slower on CPU)
         out = kh.new_empty(4, C, N)
         for r, Ar in enumerate((A0, A1, A2, A3)):
             torch.mm(kh, Ar, out=out[r])
         wr = out[2]
         if want_valid:
-            valid = wr > _W_EPS
+            valid = _fmask(torch.gt, wr, _W_EPS)
         w = wr.clamp_min_(_W_EPS)
         xy = out[:2].div_(w)                                     # (2, C, N) grid_sample coords
         gx, gy, sz = xy[0], xy[1], out[3]                        # sz = s.z + bias
-        grid = xy.view(2, C, H, W).permute(1, 2, 3, 0) if bilinear else None   # planar grid, strided view
+        grid = xy.view(2, C, 1, N).permute(1, 2, 3, 0) if bilinear else None   # planar grid, strided view
     else:
         wr = kh @ A2
         w = wr.clamp_min(_W_EPS)
         gx, gy = kh @ A0 / w, kh @ A1 / w
         sz = kh @ A3
-        grid = torch.stack((gx, gy), dim=-1).view(C, H, W, 2) if bilinear else None
+        grid = torch.stack((gx, gy), dim=-1).view(C, 1, N, 2) if bilinear else None
     if want_valid and valid is None:
         valid = wr > _W_EPS
     idx = None
     if bilinear and mode == "fused" and not torch.is_grad_enabled():
         zs = _border_grid_sample(tex, grid).view(C, N)
+    elif bilinear and mode == "graph" and (tex.requires_grad or _in_functorch()):
+        # the texture's gradient: one batch of C rows (a (1, 1, H, W) gradient per chunk, not (C, 1, H, W))
+        zs = F.grid_sample(tex, grid.transpose(0, 1), mode="bilinear", padding_mode="border",
+                           align_corners=False).view(C, N)
     elif bilinear:
         zs = F.grid_sample(tex.expand(C, 1, H, W), grid, mode="bilinear", padding_mode="border",
                            align_corners=False).view(C, N)
@@ -202,7 +230,7 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
     zs, sz = pr.zs, pr.sz
     del pr  # frees the (C, N) texel indices of the nearest lookup now: the range check reuses their memory
     if tau == 0.0:
-        occ = zs >= sz
+        occ = _fmask(torch.ge, zs, sz, out=sz) if ip else zs >= sz   # in place: float 0/1 (see _fmask)
     else:
         occ = torch.sigmoid((zs - sz) / (tau * radius))
     if range_check == "none":
@@ -211,7 +239,7 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
     d = d.abs_() if ip else d.abs()
     if range_check == "hard":
         if tau == 0.0:
-            return _wsum(occ & (d < radius), wk, zs.dtype)
+            return _wsum(_fmask(torch.lt, d, radius, out=d).mul_(occ) if ip else occ & (d < radius), wk, zs.dtype)
         rng = torch.sigmoid((radius - d) / (tau * radius))
     else:  # smoothstep(0, 1, radius / |p.z − z_s|), exactly 1 where |p.z − z_s| <= radius
         if ip:
@@ -222,8 +250,7 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
             x = radius / torch.maximum(d, radius)
             rng = x * x * (3.0 - 2.0 * x)
     if ip:
-        # a bool occ (tau = 0) selects instead of multiplying: no float copy of the mask, same numbers
-        return _wsum(torch.where(occ, rng, 0.0) if occ.dtype == torch.bool else rng.mul_(occ), wk, zs.dtype)
+        return _wsum(rng.mul_(occ), wk, zs.dtype)                 # occ: float 0/1 or the sigmoid
     return _wsum(rng * occ, wk, zs.dtype)
 
 
@@ -250,7 +277,7 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
         e = zs - sz
         occ = torch.mul(e, inv).sigmoid_()
     else:
-        occ = zs >= sz
+        occ = _fmask(torch.ge, zs, sz)
     # the regrouped derivatives of _chunk_forward_jacobian (see there), against the incoming g
     def gscale_(x, s):                                             # x[k, n] · wk[k] · g[n] · s, in place
         x.mul_((g * s)[None, :])
@@ -263,20 +290,19 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
         sgn = torch.sign(d)
         ad = d.abs_()
         if range_check == "hard":
-            rng = (ad < radius).to(zs.dtype) if tau == 0.0 else torch.sub(radius, ad).mul_(inv).sigmoid_()
+            rng = _fmask(torch.lt, ad, radius) if tau == 0.0 else torch.sub(radius, ad).mul_(inv).sigmoid_()
         else:
             m = ad.clamp_min_(radius)
             x = torch.div(radius, m)
             x2 = x * x
             rng = torch.mul(x, -2.0).add_(3.0).mul_(x2)                   # x² (3 − 2x)
             t = torch.addcmul(x2, x2, x, value=-1.0)                     # x² (1 − x): d rng / d radius · radius / 6
-            t = torch.where(occ, t, 0.0) if occ.dtype == torch.bool else t.mul_(occ)
+            t.mul_(occ)
             gscale_(t, -6.0 / radius)
             dr = dr - t.sum()
             dzs = t.mul_(x).mul_(sgn)
     if tau > 0.0 or needs[8]:
-        c = (occ if occ.dtype != torch.bool else occ.to(zs.dtype)) if rng is None else (
-            torch.where(occ, rng, 0.0) if occ.dtype == torch.bool else rng * occ)
+        c = occ if rng is None else rng * occ
     dwk = c @ g if needs[8] else None
     de = None
     if tau > 0.0:
@@ -298,10 +324,8 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
     need_tex = needs[4]
     dX = dY = dWr = None
     if lookup == "bilinear":
-        gi, gg = torch.ops.aten.grid_sampler_2d_backward(
-            dzs.view(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [need_tex, True])
-        dtex = gi.sum(0, keepdim=True) if need_tex else None
-        gg = gg.view(C, N, 2)
+        gi, gg = _lookup_backward(dzs, tex, grid, need_tex)
+        dtex = gi if need_tex else None
         dX = torch.div(gg[..., 0], w)
         dY = torch.div(gg[..., 1], w)
         dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
@@ -376,10 +400,8 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, rang
         return (None,) * 8 + (dwk,)
     need_tex = needs[4]
     if lookup == "bilinear":
-        gi, gg = torch.ops.aten.grid_sampler_2d_backward(
-            dzs.reshape(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [need_tex, True])
-        dtex = gi.sum(0, keepdim=True) if need_tex else None
-        gg = gg.view(C, -1, 2)
+        gi, gg = _lookup_backward(dzs, tex, grid, need_tex)
+        dtex = gi if need_tex else None
         dgx, dgy = gg[..., 0], gg[..., 1]
         dX, dY = dgx / w, dgy / w
         dWr = -(dX * gx + dY * gy) * valid.to(zs.dtype)
@@ -509,7 +531,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         return x.mul_(s) if wk is None else x.mul_(wk[:, None] * s)
 
     if tau == 0.0:
-        occ = zs >= sz
+        occ = _fmask(torch.ge, zs, sz)
     else:
         e = zs - sz
         occ = torch.sigmoid(e / (tau * radius))
@@ -523,7 +545,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         ad = d.abs_()
         if range_check == "hard":
             if tau == 0.0:
-                c = occ & (ad < radius)
+                c = _fmask(torch.lt, ad, radius, out=ad).mul_(occ)
                 if keep("c") is not None:
                     sj.c.copy_(c)
                 return _wsum(c, wk, zs.dtype)                      # piecewise constant: J = 0
@@ -534,17 +556,14 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
             s3 = torch.mul(x, -2.0).add_(3.0)
             x2 = x * x
             rng = x2 * s3
-        if occ.dtype == torch.bool:
-            c = torch.where(occ, rng, 0.0)
-        else:
-            c = rng * occ if keep("c") is None else torch.mul(rng, occ, out=sj.c)
+        c = rng * occ if keep("c") is None else torch.mul(rng, occ, out=sj.c)
     if keep("c") is not None and c is not sj.c:
         sj.c.copy_(c)
     out = _wsum(c, wk, zs.dtype)
     if range_check == "smooth":
         # d rng / d radius = 6 x² (1 − x) / radius (0 where |d| <= radius: x = 1); d / d z_s = −sgn · x · that
         t = torch.addcmul(x2, x2, x, value=-1.0)
-        t = torch.where(occ, t, 0.0) if occ.dtype == torch.bool else t.mul_(occ)
+        t.mul_(occ)
         Jr.add_(_wsum(t, wk, zs.dtype) * (6.0 / radius))
         dzs = kscale(t.mul_(x).mul_(sgn), -6.0 / radius)
     de = None
@@ -566,9 +585,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         return out
     khT = kh.t().contiguous()
     if bilinear:
-        _, gg = torch.ops.aten.grid_sampler_2d_backward(
-            dzs.view(C, 1, H, W), tex.expand(C, 1, H, W), grid, 0, 1, False, [False, True])
-        gg = gg.view(C, N, 2)
+        _, gg = _lookup_backward(dzs, tex, grid, False)
         dX = torch.div(gg[..., 0], w) if keep("dX") is None else torch.div(gg[..., 0], w, out=sj.dX)
         dY = torch.div(gg[..., 1], w) if keep("dY") is None else torch.div(gg[..., 1], w, out=sj.dY)
         dWr = (dX * gx if keep("dWr") is None else torch.mul(dX, gx, out=sj.dWr)).addcmul_(dY, gy).mul_(valid)
@@ -747,9 +764,13 @@ class _ViewOcclusionJvp(torch.autograd.Function):
 # ----------------------------------------------------------------------------------------------
 
 def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, lookup: str, tau: float,
-                   chunk: int, backward: str = "analytic", weights: torch.Tensor | None = None) -> torch.Tensor:
+                   chunk: int, tile: int | None = None, backward: str = "analytic",
+                   weights: torch.Tensor | None = None) -> torch.Tensor:
     """``(B, H, W)`` Σ_k occluded · range (``Σ_k weights[k] · occluded · range`` with ``weights``),
-    in chunks of ``chunk`` samples, one view at a time.
+    one view at a time, in tiles of ``tile`` pixels (row-major; ``None``: the whole view) and, in
+    each tile, chunks of ``chunk`` samples. Every pixel's sum depends only on its own columns, so a
+    tile is computed exactly as a view of fewer pixels would be; small tiles keep the chunk's
+    ``(chunk, tile)`` temporaries in the CPU's cache (see :func:`ssao_torch.ssao._tile_pixels`).
 
     ``A (B, 4, 4, N)`` coefficients, ``tex (B, 1, H, W)`` lookup z, ``pz (B, N)`` pixel z,
     ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel, ``weights`` ``(S,)`` or ``None`` (the plain
@@ -766,6 +787,11 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     B = A.shape[0]
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
+    if _compiling():
+        if not recording:  # one opaque op: the eager in-place loop over tiles (see _occlusion_sums_opaque)
+            return _occlusion_sums_opaque(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
+                                          A.shape[-1] if tile is None else tile)
+        tile = None  # with a graph: whole views (a traced loop over tiles would multiply the compile time)
     # forward mode (torch.func.jvp / jacfwd, forward_ad): with tangents only on the coefficients / pixel
     # z / radius, unbatched primals and no graph to record (J is a non-differentiable output: a second
     # order through it would miss dJ), the tangent is J · t from the forward's per-pixel Jacobian
@@ -787,28 +813,52 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     sample_bytes = B * len(sample_rows) * kh.shape[0] * A.shape[-1] * A.element_size()
     jacobian = need_grad and backward == "analytic" and not tex.requires_grad and (
         not sample_rows or sample_bytes <= _sample_jacobian_budget(str(A.device)))
+    N = A.shape[-1]
+    T = N if tile is None else max(1, min(int(tile), N))
+
+    def tiles(x):  # split once per view (as the rows above): slicing per tile would zero-fill per tile
+        return (x,) if T >= N else x.split(T, dim=-1)
+
     views = []
     for bi in range(B):
-        if forward_mode:
-            views.append(_ViewOcclusionJvp.apply(rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None],
-                                                 pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau,
-                                                 chunk)[0])
-            continue
-        if jacobian:
-            views.append(_ViewOcclusion.apply(rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None],
-                                              pzs[bi], radii[bi], kh, weights, H, W, range_check, lookup, tau, chunk,
-                                              sample_rows))
-            continue
-        acc = None
-        for khc, wkc in zip(khs, wks):
-            args = (rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None], pzs[bi], radii[bi], khc,
-                    wkc, H, W, range_check, lookup, tau)
-            if need_grad and backward == "analytic":
-                part = _ChunkOcclusion.apply(*args)
-            elif need_grad:
-                part = checkpoint(_chunk_occlusion, *args, use_reentrant=False)
-            else:
-                part = _chunk_occlusion(*args)
-            acc = part if acc is None else acc + part
-        views.append(acc)
+        t_bi = texs[bi][None]
+        parts = []
+        for a0, a1, a2, a3, pzt in zip(*(tiles(rows[r][bi]) for r in range(4)), tiles(pzs[bi])):
+            if forward_mode:
+                parts.append(_ViewOcclusionJvp.apply(a0, a1, a2, a3, t_bi, pzt, radii[bi], kh, weights, H, W,
+                                                     range_check, lookup, tau, chunk)[0])
+                continue
+            if jacobian:
+                parts.append(_ViewOcclusion.apply(a0, a1, a2, a3, t_bi, pzt, radii[bi], kh, weights, H, W,
+                                                  range_check, lookup, tau, chunk, sample_rows))
+                continue
+            acc = None
+            for khc, wkc in zip(khs, wks):
+                args = (a0, a1, a2, a3, t_bi, pzt, radii[bi], khc, wkc, H, W, range_check, lookup, tau)
+                if need_grad and backward == "analytic":
+                    part = _ChunkOcclusion.apply(*args)
+                elif need_grad:
+                    part = checkpoint(_chunk_occlusion, *args, use_reentrant=False)
+                else:
+                    part = _chunk_occlusion(*args)
+                acc = part if acc is None else acc + part
+            parts.append(acc)
+        views.append(parts[0] if len(parts) == 1 else torch.cat(parts))
     return torch.stack(views).view(B, H, W)
+
+
+@torch.library.custom_op("ssao_torch::occlusion_sums", mutates_args=())
+def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor, radius: torch.Tensor,
+                           kh: torch.Tensor, weights: torch.Tensor | None, H: int, W: int, range_check: str,
+                           lookup: str, tau: float, chunk: int, tile: int) -> torch.Tensor:
+    """:func:`occlusion_sums` without a graph, as one op that ``torch.compile`` does not trace into:
+    the eager loop over tiles and chunks runs in place (measured at 512², S = 32: faster than
+    inductor's fused whole-view chunks, and the compile time does not grow with the number of
+    tiles). Used only under ``torch.compile`` when nothing needs a gradient."""
+    return occlusion_sums(A, tex, pz, radius, kh, H, W, range_check=range_check, lookup=lookup, tau=tau,
+                          chunk=chunk, tile=tile, weights=weights)
+
+
+@_occlusion_sums_opaque.register_fake
+def _(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile):
+    return A.new_empty(A.shape[0], H, W)

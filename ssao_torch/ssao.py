@@ -111,10 +111,12 @@ __all__ = [
 
 _GS_EPS2 = 1e-10       # Gram–Schmidt: squared tangent length below which the fallback tangent is used
 _BG_MARGIN = 100.0     # background depth margin, in radii
-# auto chunk: about this many sample points (chunk · H · W) per chunk. On the CPU the chunk's buffers
-# stay below glibc's mmap threshold (32 MiB) so they are recycled instead of page-faulted each time,
-# and the chunk is at least the thread count (grid_sample parallelises over its batch).
-_DEFAULT_POINTS_CPU = 2 ** 20
+# sample points (chunk · tile pixels) per step of the chunk loop. On the CPU a step's ~6 live (chunk,
+# tile) buffers then stay in the core's L2/L3 cache instead of streaming through memory for each of the
+# ~20 elementwise passes (measured: the eager forward at 512², S = 32 is about 2.5× faster than with
+# whole-image chunks of the same point count, see README "Performance"); on other devices a step is
+# large enough to fill the device.
+_DEFAULT_POINTS_CPU = 2 ** 18
 _DEFAULT_POINTS_OTHER = 2 ** 24
 
 #: the keywords of :func:`ssao` that are settings (``seed`` is ``SSAOSettings.kernel_seed``)
@@ -217,16 +219,27 @@ def _num_threads() -> int:
     return torch.get_num_threads()
 
 
+def _points_per_step(device=None) -> int:
+    return _DEFAULT_POINTS_OTHER if device is not None and torch.device(device).type != "cpu" else _DEFAULT_POINTS_CPU
+
+
 def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
+    """The samples per chunk: ``chunk`` checked, or (``None``) all of them (the pixels are tiled,
+    :func:`_tile_pixels`) unless that exceeds a step's point budget."""
     if chunk is None:
-        if device is not None and torch.device(device).type != "cpu":
-            return max(1, min(samples, _DEFAULT_POINTS_OTHER // n_pixels))
-        return max(1, min(samples, max(_num_threads(), _DEFAULT_POINTS_CPU // n_pixels)))
+        return max(1, min(samples, _points_per_step(device)))
     if isinstance(chunk, bool) or not isinstance(chunk, int):
         raise TypeError(f"chunk: expected an int >= 1 or None, got {type(chunk).__name__}")
     if chunk < 1:
         raise ValueError(f"chunk: expected an int >= 1 or None, got {chunk}")
     return min(chunk, samples)
+
+
+def _tile_pixels(chunk: int, n_pixels: int, device=None) -> int:
+    """Pixels per tile of the chunk loop: a step (``chunk`` samples × this many pixels) takes about
+    :data:`_DEFAULT_POINTS_CPU` sample points on the CPU (:data:`_DEFAULT_POINTS_OTHER` elsewhere),
+    at least one pixel and at most the view."""
+    return max(1, min(n_pixels, _points_per_step(device) // chunk))
 
 
 class _Prepared(NamedTuple):
@@ -440,7 +453,8 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
 
     * per pixel of the ``B·H·W`` batch: ``20·s`` without a graph (frame, coefficients, lookup
       texture, outputs); with one ``115·s`` (bilinear) or ``40·s`` (nearest): what autograd keeps;
-    * per sample point of one chunk (``chunk·H·W``, one view at a time): ``14·s`` without a graph,
+    * per sample point of one step (``chunk`` samples × a tile of :func:`_tile_pixels` pixels, one
+      view at a time): ``14·s`` without a graph,
       ``22·s`` with one (the recomputation in backward), plus 8 bytes of texel indices (nearest).
 
     Measured (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk B/pixel bilinear and
@@ -458,7 +472,8 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
         chunk, grad = samples, True
     base = (115 if lookup == "bilinear" else 40) if grad else 20
     per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
-    return B * H * W * base * s + chunk * H * W * per_sample + samples * 64  # + the kernel and its (1, k) rows
+    tile = H * W if _in_functorch() else _tile_pixels(chunk, H * W, position.device)
+    return B * H * W * base * s + chunk * tile * per_sample + samples * 64  # + the kernel and its (1, k) rows
 
 
 # ----------------------------------------------------------------------------------------------
@@ -528,22 +543,29 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch
     folded into the row signs), the clip w and the sample's biased view-space z.
     """
     B, _, H, W = position.shape
+    cov = covered.flatten(2).to(position.dtype)                                      # (B, 1, N) 0/1
     p = torch.where(covered, position, position.new_zeros(())).flatten(2)            # (B, 3, N)
-    t, b, n = (v.flatten(2) for v in _tbn(normal, covered, noise))                   # (B, 3, N)
+    t, b, n = (v.flatten(2) * cov for v in _tbn(normal, covered, noise))             # (B, 3, N), 0 on background
     ez = proj.new_tensor([0.0, 0.0, 1.0, 0.0]).expand(B, 1, 4)
     Q = torch.cat((proj[:, 0:1], -proj[:, 1:2], proj[:, 3:4], ez), dim=1)            # (B, 4, 4)
     Q3 = Q[:, :, :3]
-    shift = torch.cat((Q[:, :3, 3:4], bias.view(B, 1, 1)), dim=1)                   # bias on the z row
-    c0 = Q3 @ p + shift                                                              # (B, 4, N)
-    r = radius.view(B, 1, 1)
-    coef = torch.stack((c0, r * (Q3 @ t), r * (Q3 @ b), r * (Q3 @ n)), dim=2)       # (B, 4r, 4m, N)
-    # background pixels (masked at the end, so they never reach the result): every sample at the
-    # screen centre with clip w = 1, whatever the kernel — their dummy frame around the eye would
-    # otherwise project to w <= 0 and, with huge kernel offsets, overflow into inf · 0 = NaN
-    # derivatives that autograd sums into the radius / kernel gradients
-    dummy = coef.new_zeros(4, 4, 1)
-    dummy[2, 0] = 1.0
-    return torch.where(covered.reshape(B, 1, 1, -1), coef, dummy)
+    shift = torch.cat((Q[:, :3, 3], bias.view(B, 1)), dim=1)                         # (B, 4): bias on the z row
+    rQ3 = radius.view(B, 1, 1) * Q3
+    # one product A = M · X, X = (p, t, b, n, covered, 1 − covered) (B, 14, N); M (B, 16, 14) holds
+    # Q3 (for p) and radius · Q3 (for t, b, n) on the block diagonal (row r · 4 + m), the shift in the
+    # covered column of the m = 0 rows and, in the background column, the dummy's w = 1: background
+    # pixels (masked at the end, so they never reach the result) get every sample at the screen
+    # centre with clip w = 1, whatever the kernel — their dummy frame around the eye would otherwise
+    # project to w <= 0 and, with huge kernel offsets, overflow into inf · 0 = NaN derivatives that
+    # autograd sums into the radius / kernel gradients
+    z3, z1 = Q.new_zeros(()).expand(B, 4, 3), Q.new_zeros(()).expand(B, 4, 1)
+    e_w = Q.new_tensor([0.0, 0.0, 1.0, 0.0]).view(1, 4, 1).expand(B, 4, 1)
+    M = torch.stack((torch.cat((Q3, z3, z3, z3, shift[:, :, None], e_w), dim=2),      # [b, r, m, column]
+                     torch.cat((z3, rQ3, z3, z3, z1, z1), dim=2),                     # (no in-place writes:
+                     torch.cat((z3, z3, rQ3, z3, z1, z1), dim=2),                     # vmap-safe)
+                     torch.cat((z3, z3, z3, rQ3, z1, z1), dim=2)), dim=2)
+    X = torch.cat((p, t, b, n, cov, 1.0 - cov), dim=1)                               # (B, 14, N)
+    return torch.bmm(M.view(B, 16, 14), X).view(B, 4, 4, -1)
 
 
 def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
@@ -599,7 +621,8 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
     return occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
-                          chunk=chunk, backward=backward, weights=p.weights)
+                          chunk=chunk, tile=_tile_pixels(chunk, H * W, position.device), backward=backward,
+                          weights=p.weights)
 
 
 def _check_validate(validate) -> bool:

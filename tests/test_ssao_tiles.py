@@ -1,0 +1,172 @@
+"""Pixel tiles of the SSAO chunk loop (:func:`ssao_torch._ssao_chunk.occlusion_sums` ``tile``).
+
+Each view's pixels are split into tiles of ``_tile_pixels(chunk, N)`` pixels; every pixel's sum
+depends only on its own columns, so a tiled call must give the same values and the same gradients
+(every backward path, double backward, forward mode) as the untiled one. The suite's images are
+small enough to be one tile at the default budget, so these tests shrink the budget
+(``_DEFAULT_POINTS_CPU``) until a view is many tiles, with a ragged last one.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import importlib
+
+from ssao_torch.kernel import sphere_kernel
+from ssao_torch.settings import SSAOSettings
+
+from test_ssao import step, wavy
+
+F64 = torch.float64
+ssao_mod = importlib.import_module("ssao_torch.ssao")
+
+
+@pytest.fixture
+def budget(monkeypatch):
+    """``budget(points)``: set the sample points per step (tiles of ``points // chunk`` pixels)."""
+    def set_(points):
+        monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_CPU", points)
+        monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_OTHER", points)
+    return set_
+
+
+def _inputs(device):
+    pos, nrm, mask, P = step(H=9, W=11, device=device)            # 99 pixels: ragged tiles
+    pos = torch.cat((pos, pos * 1.1))
+    nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
+    return pos, nrm, mask, P
+
+
+def test_tile_pixels_keeps_a_step_within_the_budget():
+    tp = ssao_mod._tile_pixels
+    P = ssao_mod._DEFAULT_POINTS_CPU
+    assert tp(32, 10 ** 7) * 32 <= P and tp(32, 10 ** 7) * 32 > P - 32
+    assert tp(32, 100) == 100                                    # never more than the view
+    assert tp(P * 4, 10 ** 6) == 1                               # at least one pixel
+    assert ssao_mod._check_chunk(None, 32, 10 ** 6) == 32        # all samples at once, pixels tiled
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("range_check", ["none", "hard", "smooth"])
+@pytest.mark.parametrize("tau", [0.0, 0.1])
+def test_tiled_forward_equals_untiled(device, budget, lookup, range_check, tau):
+    pos, nrm, mask, P = _inputs(device)
+    k = sphere_kernel(6, seed=2, dtype=F64, device=device)
+    s = SSAOSettings(radius=0.7, bias=0.02, kernel=k, lookup=lookup, range_check=range_check, tau=tau)
+    with torch.no_grad():
+        ref = ssao_mod._ssao(s, pos, nrm, P, mask=mask, chunk=4)
+        budget(4 * 7)                                            # tiles of 7 pixels: 15 per view (last one 1)
+        assert ssao_mod._tile_pixels(4, 99, device) == 7
+        out = ssao_mod._ssao(s, pos, nrm, P, mask=mask, chunk=4)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-13)
+    assert 0.0 < float((1 - ref).abs().max())                    # the case occludes something
+
+
+def _grads(pos, nrm, mask, P, lookup, range_check, tau, mode, wants, chunk=4, create_graph=False):
+    p = pos.clone().requires_grad_("position" in wants)
+    n = nrm.clone().requires_grad_("normal" in wants)
+    r = torch.tensor([0.6, 0.9], dtype=F64, device=pos.device, requires_grad=True)
+    b = torch.tensor(0.02, dtype=F64, device=pos.device, requires_grad=True)
+    k = sphere_kernel(6, seed=2, dtype=F64, device=pos.device).requires_grad_("kernel" in wants)
+    wts = torch.linspace(0.3, 2.0, 6, dtype=F64, device=pos.device).requires_grad_("weights" in wants)
+    s = SSAOSettings(radius=r, bias=b, kernel=k, weights=wts, lookup=lookup, range_check=range_check, tau=tau)
+    ao = ssao_mod._ssao(s, p, n, P, mask=mask, chunk=chunk, backward=mode)
+    w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64, device=pos.device).view_as(ao)
+    xs = [x for x in (p, n, r, b, k, wts) if x.requires_grad]
+    gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True, create_graph=create_graph)
+    gs = [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
+    if create_graph:  # a second-order term through every first-order gradient
+        gg = torch.autograd.grad(sum((g * g).sum() for g in gs), xs, allow_unused=True)
+        gs = gs + [torch.zeros_like(x) if g is None else g for g, x in zip(gg, xs)]
+    return ao.detach(), [g.detach() for g in gs]
+
+
+# (what needs a gradient) → the path taken: the texture needs one with "position" (_ChunkOcclusion,
+# recomputed per chunk in backward); else the per-pixel Jacobian (_ViewOcclusion), with the kernel /
+# weights the per-sample Jacobian as well
+WANTS = [("position", "normal"), ("normal",), ("kernel", "weights"), ("position", "kernel")]
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("range_check", ["hard", "smooth"])
+@pytest.mark.parametrize("wants", WANTS, ids=["+".join(w) for w in WANTS])
+@pytest.mark.parametrize("mode", ["analytic", "checkpoint"])
+def test_tiled_gradients_equal_untiled(device, budget, lookup, range_check, wants, mode):
+    pos, nrm, mask, P = _inputs(device)
+    ao0, g0 = _grads(pos, nrm, mask, P, lookup, range_check, 0.1, mode, wants)
+    budget(4 * 10)                                               # tiles of 10 pixels (last one 9)
+    ao1, g1 = _grads(pos, nrm, mask, P, lookup, range_check, 0.1, mode, wants)
+    torch.testing.assert_close(ao1, ao0, rtol=0, atol=1e-13)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11)
+    assert all(float(g.abs().sum()) > 0 for g in g0[:2])
+
+
+@pytest.mark.parametrize("wants", [("position",), ("normal", "kernel")], ids=["position", "normal+kernel"])
+def test_tiled_double_backward_equals_untiled(device, budget, wants):
+    pos, nrm, mask, P = _inputs(device)
+    _, g0 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", wants, create_graph=True)
+    budget(4 * 8)
+    _, g1 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", wants, create_graph=True)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11)
+    assert float(g0[-1].abs().sum()) > 0
+
+
+def test_tiled_forward_mode_equals_untiled(device, budget):
+    """torch.func.jvp through the tiled loop (the forward-mode Function per tile) = untiled."""
+    pos, nrm, mask, P = _inputs(device)
+    k = sphere_kernel(6, seed=2, dtype=F64, device=device)
+
+    def f(r, b):
+        s = SSAOSettings(radius=r, bias=b, kernel=k, tau=0.1)
+        return ssao_mod._ssao(s, pos, nrm, P, mask=mask, chunk=4)
+
+    prim = (torch.tensor(0.7, dtype=F64, device=device), torch.tensor(0.02, dtype=F64, device=device))
+    tang = (torch.tensor(1.0, dtype=F64, device=device), torch.tensor(-0.5, dtype=F64, device=device))
+    out0, t0 = torch.func.jvp(f, prim, tang)
+    budget(4 * 6)
+    out1, t1 = torch.func.jvp(f, prim, tang)
+    torch.testing.assert_close(out1, out0, rtol=0, atol=1e-13)
+    torch.testing.assert_close(t1, t0, rtol=1e-10, atol=1e-11)
+    assert float(t0.abs().sum()) > 0
+
+
+def test_tiled_gradcheck(device, budget):
+    """float64 gradcheck of the tiled path (tiles of 5 pixels) to position, normal and radius."""
+    pos, nrm, P = wavy(H=5, W=6, device=device)
+    k = sphere_kernel(4, seed=1, dtype=F64, device=device)
+    budget(4 * 5)
+
+    def f(p, n, r):
+        s = SSAOSettings(radius=r, kernel=k, tau=0.2)
+        return ssao_mod._ssao(s, p, n, P, chunk=4)
+
+    r = torch.tensor(0.5, dtype=F64, device=device, requires_grad=True)
+    assert torch.autograd.gradcheck(f, (pos.clone().requires_grad_(True), nrm.clone().requires_grad_(True), r),
+                                    atol=1e-6, rtol=1e-5)
+
+
+def test_texture_gradient_is_one_image_per_chunk(device, budget):
+    """With the looked-up depth needing a gradient, the lookup's backward takes the chunk as one
+    batch (a (1, 1, H, W) texture gradient per chunk and tile), never (chunk, 1, H, W)."""
+    from ssao_torch import _ssao_chunk as K
+
+    calls = []
+    orig = K._lookup_backward
+
+    def spy(dzs, tex, grid, need_tex):
+        gi, gg = orig(dzs, tex, grid, need_tex)
+        calls.append(None if gi is None else tuple(gi.shape))
+        return gi, gg
+
+    pos, nrm, mask, P = _inputs(device)
+    budget(4 * 10)
+    K._lookup_backward = spy
+    try:
+        _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", ("position",))
+    finally:
+        K._lookup_backward = orig
+    shapes = {c for c in calls if c is not None}
+    assert shapes == {(1, 1, 9, 11)} and len(calls) >= 2 * 10
