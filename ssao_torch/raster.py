@@ -247,12 +247,15 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
         face: ``(T,)`` original face ids.
 
     Returns:
-        a dict of per-triangle tensors (``None`` if nothing is on screen): ``xa, ya, A, B, thr``
-        each ``(T, 3)`` (edge e is ``E = A·(py − ya) − B·(px − xa)`` > ``thr`` inside), ``pa, pb,
-        pc`` ``(T,)`` with ``1/w = pa·px + pb·py + pc``, int64 bbox ``j0, j1, i0, i1``, ``face``,
-        and the packed table ``etab (15, T)``: rows ``5·e + (A, B, thr, xa, ya)`` per edge, used by the
-        hot loop (one contiguous column gather per work item: broadcasts over contiguous rows are
-        several times faster than over strided views).
+        a dict of per-triangle tensors (``None`` if nothing is on screen): ``pa, pb, pc`` ``(T,)``
+        with ``1/w = pa·px + pb·py + pc``, int64 bbox ``j0, j1, i0, i1``, ``face``, and the edges
+        (edge e is ``E = A·(py − ya) − B·(px − xa) > thr`` inside, ``thr`` the largest negative
+        double on a top-left edge, else 0) as two packed tables with one row per triangle (a row
+        gather per work item, then transposed to contiguous rows: broadcasts over contiguous rows
+        are several times faster than over strided views): ``ctab (T, 12)``, columns ``4·e + (A,
+        B, xa, ya)`` (tile culling), and ``etab (T, 18)``, columns ``6·e + (σA, |B|, nxt, desc,
+        xa, ya)`` with ``σ = −1`` where ``B < 0`` (``desc``, 1.0/0.0) and ``nxt = (thr < 0) xor
+        desc`` (the span search of :func:`_fragments_batch`).
     """
     w = tri[..., 3]
     x = (tri[..., 0] / w + 1.0) * (0.5 * W)  # pixel coordinates (col), (T, 3)
@@ -268,10 +271,10 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
         return None
     x, y, w, face = x[keep], y[keep], w[keep], face[keep]
     j0, j1, i0, i1 = j0[keep], j1[keep], i0[keep], i1[keep]
-    X = x.unbind(1)
-    Y = y.unbind(1)
+    X = x.t().contiguous().unbind(0)  # contiguous columns: element-wise ops on strided views are slow
+    Y = y.t().contiguous().unbind(0)
     # edge e joins vertices (e+1)%3 and (e+2)%3 and is opposite vertex e
-    cols = {k: [] for k in ("A", "B", "thr", "xa", "ya")}
+    ccols, ecols = [], []
     ok = torch.ones_like(j0, dtype=torch.bool)
     for e in range(3):
         i, j = (e + 1) % 3, (e + 2) % 3
@@ -285,28 +288,29 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
         ok &= sgn != 0
         A, B = sgn * dx, sgn * dy  # E = A (py - ya) - B (px - xa); its gradient (-B, A) points inside
         tl = (B < 0) | ((B == 0) & (A > 0))  # top-left: interior to the right, or below a horizontal edge
-        cols["A"].append(A)
-        cols["B"].append(B)
-        cols["thr"].append(torch.where(tl, torch.full_like(A, _NEG_TINY), torch.zeros_like(A)))
-        cols["xa"].append(xa)
-        cols["ya"].append(ya)
+        # (thr = the largest negative double on a top-left edge, else 0: E > thr inside)
+        ccols += [A, B, xa, ya]
+        # the span search (see _fragments_batch) works on sigma·E, sigma = -1 where B < 0 (exact:
+        # negation commutes with rounding), so that the row's x-term |B|·(px − xa) ascends
+        desc = B < 0
+        ecols += [torch.where(desc, -A, A), B.abs(), (tl ^ desc).double(), desc.double(), xa, ya]
     # 1/w plane over the screen
-    iw = 1.0 / w
+    iw = (1.0 / w).t().contiguous()  # (3, T)
     x10, x20, y10, y20 = X[1] - X[0], X[2] - X[0], Y[1] - Y[0], Y[2] - Y[0]
-    w10, w20 = iw[:, 1] - iw[:, 0], iw[:, 2] - iw[:, 0]
+    w10, w20 = iw[1] - iw[0], iw[2] - iw[0]
     area = x10 * y20 - x20 * y10
     ok &= area != 0
     area = torch.where(area == 0, torch.ones_like(area), area)
     pa = (w10 * y20 - w20 * y10) / area
     pb = (x10 * w20 - x20 * w10) / area
-    pc = iw[:, 0] - pa * X[0] - pb * Y[0]
+    pc = iw[0] - pa * X[0] - pb * Y[0]
     ok = ok.nonzero().squeeze(1)
     if ok.numel() == 0:
         return None
-    out = {k: torch.stack(v, 1)[ok] for k, v in cols.items()}
-    out.update(pa=pa[ok], pb=pb[ok], pc=pc[ok], face=face[ok],
+    out = dict(pa=pa[ok], pb=pb[ok], pc=pc[ok], face=face[ok],
                j0=j0[ok].long(), j1=j1[ok].long(), i0=i0[ok].long(), i1=i1[ok].long())
-    out["etab"] = torch.stack([out[k][:, e] for e in range(3) for k in ("A", "B", "thr", "xa", "ya")])  # (15, T)
+    out["ctab"] = torch.stack(ccols, 1)[ok]  # (T, 12)
+    out["etab"] = torch.stack(ecols, 1)[ok]  # (T, 18)
     return out
 
 
@@ -327,9 +331,8 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
     Args:
         sel: optional int64 indices of the triangles (into ``S``) to process; default all.
 
-    Returns ``(tri, x0, y0, w, h, full)``: int64 ``(N,)`` triangle index (into ``S``), window origin
-    and extent of each work item, and bool ``full``: a whole ``_TILE × _TILE`` tile inside the
-    triangle by a margin (its pixels need no edge test).
+    Returns ``(tri, x0, y0, w, h)``: int64 ``(N,)`` triangle index (into ``S``), window origin
+    and extent of each work item.
     """
     w, h, nx, ny, small = _tile_counts(S)
     n = nx * ny
@@ -337,7 +340,7 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
     if sel is None:
         sel = torch.arange(w.shape[0], device=dev)
     idx_s = sel[small[sel]]
-    items = [(idx_s, S["j0"][idx_s], S["i0"][idx_s], w[idx_s], h[idx_s], torch.zeros_like(idx_s, dtype=torch.bool))]
+    items = [(idx_s, S["j0"][idx_s], S["i0"][idx_s], w[idx_s], h[idx_s])]
     idx_l = sel[~small[sel]]
     if idx_l.numel():
         cnt = n[idx_l]
@@ -355,23 +358,20 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
         cx = torch.stack([x0, x0 + tw - 1], 1).double() + 0.5  # (N, 2)
         cy = torch.stack([y0, y0 + th - 1], 1).double() + 0.5
         ok = torch.ones_like(t, dtype=torch.bool)
-        full = torch.ones_like(t, dtype=torch.bool)  # every pixel centre of the tile strictly inside
-        et = S["etab"].index_select(1, t)  # (15, N) contiguous rows
+        et = S["ctab"].index_select(0, t).t().contiguous()  # (12, N) contiguous rows
         for e in range(3):
-            A, B, _, xa, ya = et[5 * e:5 * e + 5]
+            A, B, xa, ya = et[4 * e:4 * e + 4]
             ey = A[:, None] * (cy - ya[:, None])  # (N, 2)
             ex = B[:, None] * (cx - xa[:, None])
             ey0, ey1 = ey.unbind(1)
             ex0, ex1 = ex.unbind(1)
             # max/min over the 4 corners of ey - ex: rounded subtraction is monotone in each operand
             emax = torch.maximum(ey0, ey1) - torch.minimum(ex0, ex1)
-            emin = torch.minimum(ey0, ey1) - torch.maximum(ex0, ex1)
             tol = 1e-7 * (A.abs() + B.abs())
             ok &= emax > -tol
-            full &= emin > tol
-        full &= (tw == _TILE) & (th == _TILE)
-        items.append((t[ok], x0[ok], y0[ok], tw[ok], th[ok], full[ok]))
-    return tuple(torch.cat([it[k] for it in items]) for k in range(6))
+        ok = ok.nonzero().squeeze(1)
+        items.append((t[ok], x0[ok], y0[ok], tw[ok], th[ok]))
+    return tuple(torch.cat([it[k] for it in items]) for k in range(5))
 
 
 def _divmod(a: torch.Tensor, d: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -406,11 +406,13 @@ def _fragments(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
         yield t[n], g["ox"][n] + dx, g["oy"][n] + (rid - n * KY)
 
 
-def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
-    """The covered pixel centres, as groups of equal-shape windows (see :func:`_fragments_batch`).
+def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int, key: torch.Tensor | None = None):
+    """The covered pixel centres, as groups of windows of equal height (see :func:`_fragments_batch`).
 
     Triangles are taken in batches of at most ``chunk_size // 16`` candidate windows/tiles, so the
-    work-item tables stay bounded too (many huge triangles would otherwise need many tiles)."""
+    work-item tables stay bounded too (many huge triangles would otherwise need many tiles).
+    ``key``: the z-buffer being filled by the consumer (``(H*W,)`` int64, see :func:`_zbuffer`);
+    when given, windows entirely behind it are skipped (see :func:`_fragments_batch`)."""
     _, _, nx, ny, small = _tile_counts(S)
     cost = torch.where(small, torch.ones_like(nx), nx * ny)
     bid = _div(torch.cumsum(cost, 0) - 1, max(1024, chunk_size // 16))
@@ -419,26 +421,70 @@ def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     for c in cnt.tolist():
         sel = torch.arange(start, start + c, device=nx.device)
         start += c
-        yield from _fragments_batch(S, H, W, chunk_size, sel)
+        yield from _fragments_batch(S, H, W, chunk_size, sel, key)
 
 
-def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int, sel: torch.Tensor):
-    """Yield one dict per group of ``N`` equal-shape windows ``KY × KX`` (origins ``ox, oy (N,)``,
-    triangles ``tri (N,)`` into ``S``) with its covered pixel centres as one span per window row:
-    ``lo`` (first covered column in the window) and ``cnt`` (how many), each ``(N·KY,)`` int64 in
-    row-major order (row ``n·KY + dy``); ``cnt`` may be 0.
+# Hierarchical z: the work items of a batch are taken nearest first in rounds (cumulative fractions
+# of the items); before each round after the first, a window whose largest possible 1/w is below
+# the smallest 1/w the z-buffer already holds over the window is skipped (it cannot win a pixel).
+_HIZ_ROUNDS = (0.1, 0.3, 1.0)
 
-    Edge test: ``E = A·(py − ya) − B·(px − xa) > thr`` with ``thr`` 0 or the largest negative
-    double is, for doubles, exactly ``ey > ex`` or ``ey >= ex`` (``ey = A·(py − ya)``, ``ex =
-    B·(px − xa)``: a rounded difference is 0 only for equal operands and has the exact
-    difference's sign), and ``ey >= ex`` is ``ey > ex'`` with ``ex' = nextafter(ex, −inf)``. Along
-    a window row ``ex'`` is monotone in the column (rounding is monotone: non-decreasing for
-    ``B >= 0``, non-increasing for ``B < 0``), so the centres passing one edge are a prefix (or a
-    suffix) of the row, whose length is the number of ``ex'`` values below ``ey``: one
-    ``searchsorted`` per row and edge gives exactly the pixels the per-pixel comparison would
-    (no per-candidate mask). (Equal for finite ``ey, ex``; they are, unless a pixel coordinate
-    exceeds ~1e150.)"""
-    tri, x0, y0, w, h, full = _work_items(S, H, W, sel)
+
+def _hiz_levels(key: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, int, int]:
+    """Min of the z-buffer keys' high words (float32 bits of 1/w, −1 on background) over aligned
+    8, 16 and 32 pixel tiles: one flat int32 table (levels one after the other), and the padded
+    ``Hp, Wp`` (multiples of 32; padding counts as background)."""
+    Hp, Wp = -(-H // 32) * 32, -(-W // 32) * 32
+    z = torch.full((Hp, Wp), -1, dtype=torch.int32, device=key.device)
+    z[:H, :W] = (key >> 32).view(H, W)
+    l8 = z.view(Hp // 8, 8, Wp // 8, 8).amin((1, 3))
+    l16 = l8.view(Hp // 16, 2, Wp // 16, 2).amin((1, 3))
+    l32 = l16.view(Hp // 32, 2, Wp // 32, 2).amin((1, 3))
+    return torch.cat([l8.reshape(-1), l16.reshape(-1), l32.reshape(-1)]), Hp, Wp
+
+
+def _occluded(levels: torch.Tensor, Hp: int, Wp: int, x0, y0, kx, ky, ubits) -> torch.Tensor:
+    """Bool per window ``(x0, y0, kx, ky)`` (extents ≤ 32): ``ubits`` (an upper bound of the float32
+    bits of 1/w of every fragment it can produce) is below the z-buffer's high word at every pixel
+    of the window. The window lies within 2 × 2 aligned tiles of the smallest level ≥ its extent."""
+    ext = torch.maximum(kx, ky)
+    s = 3 + (ext > 8).long() + (ext > 16).long()  # log2 of the tile size
+    n8 = (Hp // 8) * (Wp // 8)
+    off = torch.where(s == 3, 0, torch.where(s == 4, n8, n8 + n8 // 4))
+    wl = (Wp // 8) >> (s - 3)  # tiles per row at that level
+    tx0, tx1 = x0 >> s, (x0 + kx - 1) >> s
+    r0, r1 = off + (y0 >> s) * wl, off + ((y0 + ky - 1) >> s) * wl
+    zmin = torch.minimum(torch.minimum(levels[r0 + tx0], levels[r0 + tx1]),
+                         torch.minimum(levels[r1 + tx0], levels[r1 + tx1]))
+    return ubits < zmin
+
+
+def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int, sel: torch.Tensor,
+                     key: torch.Tensor | None = None):
+    """Yield one dict per group of ``N`` windows of ``KY`` rows (origins ``ox, oy (N,)``, triangles
+    ``tri (N,)`` into ``S``; each window's own width ``kx ≤ KX``) with its covered pixel centres as
+    one span per window row: ``lo`` (first covered column in the window) and ``cnt`` (how many),
+    each ``(N·KY,)`` int64 in row-major order (row ``n·KY + dy``); ``cnt`` may be 0.
+
+    Windows: a triangle's bbox (or a tile, see :func:`_work_items`) rounded up to a power of two
+    per axis and kept on screen. Edge test: ``E = A·(py − ya) − B·(px − xa) > thr`` with ``thr``
+    0 or the largest negative double is, for doubles, exactly ``ey > ex`` or ``ey >= ex`` (``ey =
+    A·(py − ya)``, ``ex = B·(px − xa)``: a rounded difference is 0 only for equal operands and has
+    the exact difference's sign), and ``ey >= ex`` is ``ey > ex'`` with ``ex' = nextafter(ex,
+    −inf)``. Along a window row ``ex'`` is monotone in the column (rounding is monotone:
+    non-decreasing for ``B >= 0``, non-increasing for ``B < 0``), so the centres passing one edge
+    are a prefix (or a suffix) of the row, whose length is the number of ``ex'`` values below
+    ``ey``: one ``searchsorted`` per row and edge gives exactly the pixels the per-pixel
+    comparison would (no per-candidate mask). (Equal for finite ``ey, ex``; they are, unless a
+    pixel coordinate exceeds ~1e150.)
+
+    With ``key`` (the z-buffer the consumer fills between yields), the windows are taken nearest
+    first in the rounds of ``_HIZ_ROUNDS``, and from the second round on a window is skipped when
+    an upper bound of its fragments' float32 ``1/w`` (the plane's maximum over the window's corner
+    centres plus a 1e-12 relative margin, far above float64 rounding) is below the z-buffer's
+    smallest ``1/w`` over the window's tiles (:func:`_hiz_levels`): its fragments' keys are all
+    smaller than the keys already there, so the resolved buffer is unchanged."""
+    tri, x0, y0, w, h = _work_items(S, H, W, sel)
     if tri.numel() == 0:
         return
     dev = tri.device
@@ -447,46 +493,58 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     ky = torch.minimum(sizes[torch.bucketize(h, sizes)], torch.full_like(h, H))
     x0 = torch.minimum(x0, W - kx)  # keep the window on screen (overlap is harmless)
     y0 = torch.minimum(y0, H - ky)
-    # group by window shape; full tiles (no edge test) form their own groups
-    cls = (ky * (W + 1) + kx) * 2 + full.long()
-    order = torch.argsort(cls)
+    rounds = [tri.shape[0]]
+    if key is not None:
+        pa, pb, pc = (S[k].index_select(0, tri) for k in ("pa", "pb", "pc"))
+        cx0, cx1 = x0.double() + 0.5, (x0 + kx).double() - 0.5
+        cy0, cy1 = y0.double() + 0.5, (y0 + ky).double() - 0.5
+        ub = pc + torch.maximum(pa * cx0, pa * cx1) + torch.maximum(pb * cy0, pb * cy1)
+        ub += 1e-12 * (pc.abs() + pa.abs() * cx1 + pb.abs() * cy1)
+        ubits = ub.float().clamp_(min=1e-30, max=3e38).view(torch.int32)
+        near = torch.argsort(ubits, descending=True)  # nearest first
+        tri, x0, y0, kx, ky, ubits = (a[near] for a in (tri, x0, y0, kx, ky, ubits))
+        rounds = sorted({max(1, round(f * tri.shape[0])) for f in _HIZ_ROUNDS})
     etab = S["etab"]
-    uniq, counts = torch.unique_consecutive(cls[order], return_counts=True)
-    start = 0
-    neg_inf = torch.tensor(-float("inf"), dtype=torch.float64, device=dev)
-    for u, end in zip(uniq.tolist(), torch.cumsum(counts, 0).tolist()):
-        is_full = bool(u & 1)
-        KY, KX = divmod(u >> 1, W + 1)
-        per = max(1, chunk_size // (KX * KY))
-        fx = torch.arange(KX, device=dev, dtype=torch.float64) + 0.5
-        fy = torch.arange(KY, device=dev, dtype=torch.float64) + 0.5
-        for c0 in range(start, end, per):
-            sel = order[c0:min(end, c0 + per)]
-            t = tri[sel]
-            ox, oy = x0[sel], y0[sel]
-            N = t.shape[0]
-            if is_full:
-                lo = torch.zeros(N * KY, dtype=torch.int64, device=dev)
-                yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo, cnt=torch.full_like(lo, KX))
-                continue
-            px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
-            py = oy.double()[:, None] + fy  # (N, KY)
-            et = etab.index_select(1, t)  # (15, N): contiguous rows
-            lo = hi = None
-            for e in range(3):
-                A, B, thr, xa, ya = et[5 * e:5 * e + 5]
-                ey = A[:, None] * (py - ya[:, None])  # (N, KY)
-                ex = B[:, None] * (px - xa[:, None])  # (N, KX)
-                ex = torch.where((thr < 0)[:, None], torch.nextafter(ex, neg_inf), ex)
-                desc = (B < 0)[:, None]  # ex' falls along the row: the passing centres are a suffix
-                k = torch.searchsorted(torch.where(desc, ex.flip(1), ex), ey)  # (N, KY) #{x: ex'[x] < ey}
-                le = torch.where(desc, KX - k, 0)
-                he = torch.where(desc, KX, k)
-                lo = le if lo is None else torch.maximum(lo, le)
-                hi = he if hi is None else torch.minimum(hi, he)
-            cnt = (hi - lo).clamp_min_(0).view(-1)
-            yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo.view(-1), cnt=cnt)
-        start = end
+    pos_inf = torch.tensor(float("inf"), dtype=torch.float64, device=dev)
+    r0 = 0
+    for r1 in rounds:
+        idx = torch.arange(r0, r1, device=dev)
+        if r0 > 0:
+            levels, Hp, Wp = _hiz_levels(key, H, W)
+            idx = idx[~_occluded(levels, Hp, Wp, x0[idx], y0[idx], kx[idx], ky[idx], ubits[idx])]
+        r0 = r1
+        # group by window shape
+        cls = ky[idx] * (W + 1) + kx[idx]
+        o = torch.argsort(cls)
+        order = idx[o]
+        uniq, counts = torch.unique_consecutive(cls[o], return_counts=True)
+        start = 0
+        for u, end in zip(uniq.tolist(), torch.cumsum(counts, 0).tolist()):
+            grp = order[start:end]
+            KY, KX = divmod(u, W + 1)
+            per = max(1, chunk_size // (KX * KY))
+            fx = torch.arange(KX, device=dev, dtype=torch.float64) + 0.5
+            fy = torch.arange(KY, device=dev, dtype=torch.float64) + 0.5
+            for c0 in range(0, grp.shape[0], per):
+                sel = grp[c0:c0 + per]
+                t = tri[sel]
+                ox, oy = x0[sel], y0[sel]
+                px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
+                py = oy.double()[:, None] + fy  # (N, KY)
+                et = etab.index_select(0, t).t().contiguous()  # (18, N) contiguous rows
+                lo, hi = None, kx[sel][:, None]  # a window's own width bounds its rows
+                for e in range(3):
+                    sA, aB, nxt, desc, xa, ya = et[6 * e:6 * e + 6]
+                    u = sA[:, None] * (py - ya[:, None])  # (N, KY) sigma·ey
+                    u = torch.where((nxt > 0)[:, None], torch.nextafter(u, pos_inf), u)
+                    c = torch.searchsorted(aB[:, None] * (px - xa[:, None]), u)  # (N, KY) sigma·ex ascends
+                    desc = (desc > 0)[:, None]
+                    le = torch.where(desc, c, 0)
+                    lo = le if lo is None else torch.maximum(lo, le)
+                    hi = torch.minimum(hi, torch.where(desc, KX, c))
+                cnt = (hi - lo).clamp_min_(0).view(-1)
+                yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo.view(-1), cnt=cnt)
+            start = end
 
 
 def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
@@ -502,7 +560,7 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
     pa, pb, pc = S["pa"], S["pb"], S["pc"]
     low = (-1 - S["face"]).to(torch.int32)  # bit pattern 2**32 - 1 - face: the lower face id is larger
     q = torch.arange(0, device=device)
-    for g in _fragment_groups(S, H, W, chunk_size):
+    for g in _fragment_groups(S, H, W, chunk_size, key):
         t, lo, cnt = g["tri"], g["lo"], g["cnt"]
         KX, KY = g["KX"], g["KY"]
         N = t.shape[0]
@@ -580,6 +638,8 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
     # gathered with one shared index (cheaper than per-vertex gathers through faces[fid])
     tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
     tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
+    with torch.no_grad():  # the far test's Z − W per vertex, once per face instead of per pixel
+        tab = torch.cat([tab, (tab[3::4] - tab[2::4]).detach()])  # rows 12 + k: Z_k − W_k
     rows = fid if Bn == 1 else bidx * F + fid
     if Bn * F < 2 ** 31:
         rows = rows.to(torch.int32)  # gathers with int32 indices are faster (exact here)
@@ -591,8 +651,8 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
 
 def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int, W: int):
     """:func:`_bary_homogeneous` of one block of pixels (bounded temporaries) from the face table
-    ``tab (12, B·F)`` (X, Y, W, Z of the 3 vertices) and the pixels' rows into it."""
-    g = [[tab[4 * k + c].index_select(0, rows) for c in range(4)] for k in range(3)]  # X, Y, W, Z (P,)
+    ``tab (15, B·F)`` (X, Y, W, Z of the 3 vertices, then Z − W of each) and the pixels' rows into it."""
+    g = [[tab[4 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # X, Y, W (P,)
     xn, yn = _pixel_ndc(pix, H, W)
     # rows (x, y, 1), v_j, v_k: subtracting x·col2 and y·col2 leaves the 2D cross of q_j, q_k
     qx = [g[k][0] - xn * g[k][2] for k in range(3)]
@@ -601,8 +661,9 @@ def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int
     s = c[0] + c[1] + c[2]
     s = torch.where(s == 0, torch.ones_like(s), s)
     b = [ck / s for ck in c]
-    with torch.no_grad():
-        zw = sum(b[k] * (g[k][3] - g[k][2]) for k in range(3))  # clip z − w of the point
+    with torch.no_grad():  # clip z − w of the point
+        d = [tab[12 + k].index_select(0, rows) for k in range(3)]
+        zw = b[0] * d[0] + b[1] * d[1] + b[2] * d[2]
     return b, zw > 0
 
 
@@ -666,7 +727,7 @@ def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     bw = [bary[k, :0] for k in range(3)]
     if pix.numel():
         clip_d = _clip_coords(mesh, camera, detach=False)
-        bidx, pl = _divmod(pix, H * W)
+        bidx, pl = _divmod(pix, H * W) if Bn > 1 else (None, pix)
         fidp = flat.index_select(0, pix)
         bw, far = _bary_homogeneous(clip_d, mesh.faces, bidx, fidp, pl, H, W)
         if bool(far.any()):  # the far plane: nearest surface beyond it → background (as GL's clip)
