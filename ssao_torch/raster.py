@@ -639,7 +639,8 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
     tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
     tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
     with torch.no_grad():  # the far test's Z − W per vertex, once per face instead of per pixel
-        tab = torch.cat([tab, (tab[3::4] - tab[2::4]).detach()])  # rows 12 + k: Z_k − W_k
+        zw = tab[3::4] - tab[2::4]  # (3, B·F)
+    tab = torch.cat([tab, zw])  # rows 12 + k: Z_k − W_k (detached)
     rows = fid if Bn == 1 else bidx * F + fid
     if Bn * F < 2 ** 31:
         rows = rows.to(torch.int32)  # gathers with int32 indices are faster (exact here)
