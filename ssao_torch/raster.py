@@ -639,20 +639,20 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
     tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
     tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
     with torch.no_grad():  # the far test's Z − W per vertex, once per face instead of per pixel
-        zw = tab[3::4] - tab[2::4]  # (3, B·F)
-    tab = torch.cat([tab, zw])  # rows 12 + k: Z_k − W_k (detached)
+        zw = tab[3::4] - tab[2::4]  # (3, B·F): Z_k − W_k
     rows = fid if Bn == 1 else bidx * F + fid
     if Bn * F < 2 ** 31:
         rows = rows.to(torch.int32)  # gathers with int32 indices are faster (exact here)
-    out = [_bary_block(tab, rows[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, rows.shape[0], _BLOCK)]
+    out = [_bary_block(tab, zw, rows[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, rows.shape[0], _BLOCK)]
     if len(out) == 1:
         return out[0]
     return [torch.cat([o[0][k] for o in out]) for k in range(3)], torch.cat([o[1] for o in out])
 
 
-def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int, W: int):
+def _bary_block(tab: torch.Tensor, zw: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int, W: int):
     """:func:`_bary_homogeneous` of one block of pixels (bounded temporaries) from the face table
-    ``tab (15, B·F)`` (X, Y, W, Z of the 3 vertices, then Z − W of each) and the pixels' rows into it."""
+    ``tab (12, B·F)`` (X, Y, W, Z of the 3 vertices), ``zw (3, B·F)`` (their Z − W, detached) and the
+    pixels' rows into them."""
     g = [[tab[4 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # X, Y, W (P,)
     xn, yn = _pixel_ndc(pix, H, W)
     # rows (x, y, 1), v_j, v_k: subtracting x·col2 and y·col2 leaves the 2D cross of q_j, q_k
@@ -663,7 +663,7 @@ def _bary_block(tab: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int
     s = torch.where(s == 0, torch.ones_like(s), s)
     b = [ck / s for ck in c]
     with torch.no_grad():  # clip z − w of the point
-        d = [tab[12 + k].index_select(0, rows) for k in range(3)]
+        d = [zw[k].index_select(0, rows) for k in range(3)]
         zw = b[0] * d[0] + b[1] * d[1] + b[2] * d[2]
     return b, zw > 0
 
