@@ -241,7 +241,7 @@ class _GTAOPass(torch.autograd.Function):
                 if needs[key]:
                     J[:, ch, r0:r1] += rev[key]
             if needs["tex"]:
-                coefs.append((rev["coef"], keep["grid"]))
+                coefs.append((rev["coef"], keep["grid"] if lookup == "bilinear" else keep["idx"]))
             del keep, rev
         # saved through autograd (freed after backward unless retain_graph): per sample, only with a depth gradient
         ctx.save_for_backward(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *(t for c in coefs for t in c))
@@ -283,8 +283,11 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
             gc = coef * gl[:, None, None, None, r0:r1]
             if not _all_finite(coef):
                 gc = torch.where((gl != 0)[:, None, None, None, r0:r1], gc, zero)
-            d_tex += torch.ops.aten.grid_sampler_2d_backward(
-                gc.reshape(B, 1, -1, W), tex, grid, 0 if lookup == "bilinear" else 1, 1, False, [True, False])[0]
+            if lookup == "bilinear":
+                d_tex += torch.ops.aten.grid_sampler_2d_backward(
+                    gc.reshape(B, 1, -1, W), tex, grid, 0, 1, False, [True, False])[0]
+            else:                                           # grid: the texel indices (nearest)
+                d_tex.view(-1).index_add_(0, grid.reshape(-1), gc.reshape(-1))
     d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if needs[1] else None
     d_n = None
     if needs[2]:
@@ -371,10 +374,13 @@ def _adjoint(J, flat, G_, cfg, g):
         if Gs is not None:
             acc = acc + mul0(J[:, ch], Gs.reshape(-1, 1, 1).expand(B, 1, 1))
     if Gt is not None:
-        mode = "bilinear" if lookup == "bilinear" else "nearest"
         parts = []
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
-            smp = torch.nn.functional.grid_sample(Gt, grid, mode=mode, padding_mode="border", align_corners=False)
+            if lookup == "bilinear":
+                smp = torch.nn.functional.grid_sample(Gt, grid, mode="bilinear", padding_mode="border",
+                                                      align_corners=False)
+            else:                                           # grid: the texel indices (nearest)
+                smp = Gt.reshape(-1).index_select(0, grid.reshape(-1))
             parts.append(((r0, r1), mul0(coef, smp.reshape(coef.shape)).sum(dim=(1, 2, 3))))
         for (r0, r1), v in parts:
             acc = acc + torch.nn.functional.pad(v, (0, 0, r0, H - r1))

@@ -569,7 +569,7 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     cos_n = cos_q.clamp(0.0, 1.0)
     n_ang = sign_n * _fast_acos(cos_n)
     low = torch.stack((torch.cos(n_ang + _PI_HALF), torch.cos(n_ang - _PI_HALF)), dim=1)   # (B, 2, K, 1, h, W)
-    # step-level (B, K, T, h, W): screen offsets in grid units (2 · offset / size)
+    # step-level (B, K, T, h, W): screen offsets in pixels (s · omega)
     js = torch.arange(steps, device=dev, dtype=dt).view(1, 1, steps, 1, 1)
     sn = n_sample + (ks + js * steps) * _R1
     sn = sn - torch.floor(sn)
@@ -580,42 +580,16 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     offx, offy = s_ssr * cphi, s_ssr * (-sphi)                        # s · omega (pixels)
     if lookup == "nearest":
         offx, offy = torch.round(offx), torch.round(offy)
-    sgn = torch.tensor([1.0, -1.0], device=dev, dtype=dt).view(1, 2, 1, 1, 1, 1)
-    gx = (2.0 * u - 1.0).unsqueeze(1) + sgn * (offx * (2.0 / W)).unsqueeze(1)      # (B, 2, K, T, h, W)
-    gy = (2.0 * v - 1.0).unsqueeze(1) + sgn * (offy * (2.0 / H)).unsqueeze(1)
-    grid = torch.stack((gx, gy), dim=-1).reshape(B, 2 * K * steps * h, W, 2)
-    sz = F.grid_sample(tex, grid, mode="nearest" if lookup == "nearest" else "bilinear", padding_mode="border",
-                       align_corners=False).reshape(B, 2, K, steps, h, W)
-    e = lambda t: t.unsqueeze(1)                                      # against the side dim
-    hx, hy = e(mx) * 0.5, e(my) * 0.5
-    qx, qy = hx * gx + (hx + e(ax)), hy * gy + (hy + e(ay))
-    dx = qx * sz - e(cx)
-    dy = qy * sz - e(cy)
-    dz = sz - e(cz)
-    dz2 = dz * dz
-    dxy2 = dx * dx + dy * dy
-    arg_d = dxy2 + dz2
-    dist = _safe_sqrt(arg_d)
-    shc_raw = (dx * e(vx) + dy * e(vy) + dz * e(vz)) / dist
-    tk = e(pv(thin)) + 1.0
-    arg_f = dxy2 + dz2 * (tk * tk)
-    fbase = _safe_sqrt(arg_f)
-    Re, fr_abs = e(R), e(pv(fr)) * e(R)
-    if hard_edge is False:
-        inv_fr = 1.0 / fr_abs
-        q = (Re - fbase) * inv_fr
-        wgt = q.clamp(0.0, 1.0)
-        pos = None
+    # sample-level (B, 2, K, T, h, W) [dims: view, side (+ / − offset), slice, step, row, col]. In place
+    # (``ip``: nothing records a graph or keeps intermediates) one slice at a time, the same ops into
+    # reused buffers: the same values bit for bit, and a slice's few live buffers stay in the CPU's cache
+    ip = keep is None and _no_graph(tex, depth, normal, consts, effr, fr, sdp, thin)
+    pix = (u, v, kx, ky, cx, cy, cz, vx, vy, vz, R, mx, my)
+    if ip and K > 1:
+        hc = torch.cat([_horizons(tex, offx[:, k:k + 1], offy[:, k:k + 1], low[:, :, k:k + 1], pix, fr, thin, r0, H, W,
+                                  lookup, tau, hard_edge, True, None) for k in range(K)], dim=2)
     else:
-        pos = fr_abs > 0
-        den = torch.where(pos, fr_abs, torch.ones_like(fr_abs))
-        q = (Re - fbase) / den
-        inv_fr = 1.0 / den
-        soft = q.clamp(0.0, 1.0)
-        wgt = torch.where(pos, soft, (fbase < Re).to(dt))
-    diff = shc_raw - low
-    shc = low + wgt * diff                                           # lerp(low, shc, weight)
-    hc = _smooth_max(low, shc, 3, tau, keep)                         # (B, 2, K, h, W)
+        hc = _horizons(tex, offx, offy, low, pix, fr, thin, r0, H, W, lookup, tau, hard_edge, ip, keep)
     plen_f = plen + _PROJ_NORMAL_FUDGE * (1.0 - plen)
     h0 = -_fast_acos(hc[:, 1])
     h1 = _fast_acos(hc[:, 0])
@@ -626,12 +600,135 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     if keep is not None:
         keep.update(z=z, kx=kx, ky=ky, vx=vx, vy=vy, vz=vz, R=R, ssr=ssr, min_s=min_s, cphi=cphi, sphi=sphi,
                     axx=axx, axy=axy, axz=axz, px=px, py=py, pz=pz, sign_n=sign_n, plen2=plen2, plen=plen,
-                    cos_q=cos_q, cos_n=cos_n_s, n_ang=n_ang_s, sin_n=sin_n, low=low, base=base, bp=bp, s=s, sgn=sgn,
-                    grid=grid, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2, dxy2=dxy2, dist=dist,
-                    arg_d=arg_d, arg_f=arg_f, diff=diff,
-                    shc_raw=shc_raw, tk=tk, fbase=fbase, fr_b=e(pv(fr)), q=q, inv_fr=inv_fr, pos=pos, wgt=wgt,
-                    shc=shc, hc=hc, plen_f=plen_f, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
+                    cos_q=cos_q, cos_n=cos_n_s, n_ang=n_ang_s, sin_n=sin_n, low=low, base=base, bp=bp, s=s,
+                    hc=hc, plen_f=plen_f, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
     return (plen_f * (iarc0 + iarc1)).sum(dim=1)
+
+
+def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, lookup: str, tau: float,
+              hard_edge: bool | None, ip: bool, keep: dict | None) -> torch.Tensor:
+    """Each side's horizon cosine ``(B, 2, K, h, W)`` (the per-side max of :func:`_smooth_max` over
+    the low horizon ``low (B, 2, K, 1, h, W)`` and the ``T`` samples at whole- or fractional-pixel
+    offsets ``± (offx, offy)`` ``(B, K, T, h, W)`` of the pixel rows ``r0 ..``); ``pix``: the
+    chunk's pixel-level tensors (:func:`_chunk_sum`). ``ip``: the in-place form (no graph, no
+    ``keep``); ``keep`` receives the sample-level intermediates."""
+    u, v, kx, ky, cx, cy, cz, vx, vy, vz, R, mx, my = pix
+    B, K, steps, h = offx.shape[0], offx.shape[1], offx.shape[2], offx.shape[3]
+    dt, dev = offx.dtype, offx.device
+    pv = lambda t: t.reshape(B, 1, 1, 1, 1)
+    sgn = torch.tensor([1.0, -1.0], device=dev, dtype=dt).view(1, 2, 1, 1, 1, 1)
+    e = lambda t: t.unsqueeze(1)                                      # against the side dim
+    if lookup == "nearest":
+        idx = _texel_index(offx, offy, r0, B, H, W)                   # the exact texel (as the HLSL's point sampler)
+        sz = tex.reshape(-1).index_select(0, idx.reshape(-1)).view(B, 2, K, steps, h, W)
+        grid = None
+    else:
+        idx = None
+        gx = (2.0 * u - 1.0).unsqueeze(1) + sgn * (offx * (2.0 / W)).unsqueeze(1)
+        gy = (2.0 * v - 1.0).unsqueeze(1) + sgn * (offy * (2.0 / H)).unsqueeze(1)
+        grid = torch.stack((gx, gy), dim=-1).reshape(B, 2 * K * steps * h, W, 2)
+        sz = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
+                           align_corners=False).reshape(B, 2, K, steps, h, W)
+    hx, hy = e(mx) * 0.5, e(my) * 0.5
+    # the sample's NDCToViewMul · screen + NDCToViewAdd = k ± Mul · offset / size (kx, ky: the pixel's)
+    qx = _pm(kx, offx * (mx * (1.0 / W)), ip)
+    qy = _pm(ky, offy * (my * (1.0 / H)), ip)
+    if ip:
+        dx = qx.mul_(sz).sub_(e(cx))                                  # sample − centre (view space)
+        dy = qy.mul_(sz).sub_(e(cy))
+        dz = sz.sub_(e(cz))
+        dz2 = dz * dz
+        dxy2 = torch.mul(dx, dx).addcmul_(dy, dy)
+        dist = torch.add(dxy2, dz2).clamp_min_(_SQRT_EPS).sqrt_()
+        shc_raw = dx.mul_(e(vx)).addcmul_(dy, e(vy)).addcmul_(dz, e(vz)).div_(dist)
+        del dy, dz, dist
+        tk = e(pv(thin)) + 1.0
+        fbase = dxy2.addcmul_(dz2, tk * tk).clamp_min_(_SQRT_EPS).sqrt_()
+        del dz2
+    else:
+        dx = qx * sz - e(cx)
+        dy = qy * sz - e(cy)
+        dz = sz - e(cz)
+        dz2 = dz * dz
+        dxy2 = torch.addcmul(dx * dx, dy, dy)
+        arg_d = dxy2 + dz2
+        dist = _safe_sqrt(arg_d)
+        shc_raw = torch.addcmul(torch.addcmul(dx * e(vx), dy, e(vy)), dz, e(vz)) / dist
+        tk = e(pv(thin)) + 1.0
+        arg_f = torch.addcmul(dxy2, dz2, tk * tk)
+        fbase = _safe_sqrt(arg_f)
+    Re, fr_abs = e(R), e(pv(fr)) * e(R)
+    if hard_edge is False:
+        inv_fr = 1.0 / fr_abs
+        if ip:
+            wgt = torch.sub(Re, fbase, out=fbase).mul_(inv_fr).clamp_(0.0, 1.0)
+        else:
+            q = (Re - fbase) * inv_fr
+            wgt = q.clamp(0.0, 1.0)
+        pos = None
+    else:
+        pos = fr_abs > 0
+        den = torch.where(pos, fr_abs, torch.ones_like(fr_abs))
+        q = (Re - fbase) / den
+        inv_fr = 1.0 / den
+        soft = q.clamp(0.0, 1.0)
+        wgt = torch.where(pos, soft, (fbase < Re).to(dt))
+    if ip:
+        shc = shc_raw.sub_(low).mul_(wgt).add_(low)                   # lerp(low, shc, weight)
+        del wgt
+    else:
+        diff = shc_raw - low
+        shc = low + wgt * diff
+    hc = _smooth_max(low, shc, 3, tau, keep)                         # (B, 2, K, h, W)
+    if keep is not None:
+        keep.update(sgn=sgn, grid=grid, idx=idx, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2,
+                    dxy2=dxy2, dist=dist, arg_d=arg_d, arg_f=arg_f, diff=diff, shc_raw=shc_raw, tk=tk, fbase=fbase,
+                    fr_b=e(pv(fr)), q=q, inv_fr=inv_fr, pos=pos, wgt=wgt, shc=shc)
+    return hc
+
+
+def _no_graph(*ts) -> bool:
+    """Nothing records a graph or a tangent through ``ts`` in eager mode (the chunk may run in place)."""
+    if torch.compiler.is_compiling() or _in_functorch():
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
+        return False
+    return not any(_has_tangent(t) for t in ts)
+
+
+def _pm(k: torch.Tensor, off: torch.Tensor, ip: bool) -> torch.Tensor:
+    """``(B, 2, K, T, h, W)``: ``k + off`` (side 0) and ``k − off`` (side 1); ``k`` a pixel-level
+    ``(B, 1, 1, h or 1, W or 1)``, ``off`` ``(B, K, T, h, W)``. ``ip``: written into one new buffer
+    (the same values as the stack)."""
+    if not ip:
+        return torch.stack((k + off, k - off), dim=1)
+    out = off.new_empty((off.shape[0], 2) + tuple(off.shape[1:]))
+    torch.add(k, off, out=out[:, 0])
+    torch.sub(k, off, out=out[:, 1])
+    return out
+
+
+def _texel_index(offx: torch.Tensor, offy: torch.Tensor, r0: int, B: int, H: int, W: int) -> torch.Tensor:
+    """``(B, 2, K, T, h, W)`` int64 flat index into ``tex.reshape(-1)`` (``(B, 1, H, W)`` row-major)
+    of the texel at whole-pixel offset ``± (offx, offy)`` (``(B, K, T, h, W)``, rounded) from pixel
+    ``(r0 + i, j)``, clamped to the image (the clamp sampler's border): XeGTAO's point sample.
+
+    The exact texel (integer arithmetic in floating point: exact for index ranges below 2^24 in
+    float32, float64 above); ``grid_sample``'s nearest mode reaches the same texel through a
+    rounded grid coordinate. Piecewise constant: computed without a graph."""
+    with torch.no_grad():
+        ox, oy = offx.detach(), offy.detach()
+        if B * H * W >= 2 ** 24 and ox.dtype != torch.float64:
+            ox, oy = ox.double(), oy.double()
+        K, T, h = ox.shape[1], ox.shape[2], ox.shape[3]
+        j = torch.arange(W, device=ox.device, dtype=ox.dtype)
+        i = torch.arange(r0, r0 + h, device=ox.device, dtype=ox.dtype).view(h, 1)
+        col = _pm(j, ox, True).clamp_(0, W - 1)
+        row = _pm(i, oy, True).clamp_(0, H - 1)
+        flat = row.mul_(W).add_(col)
+        if B > 1:
+            flat.add_(torch.arange(B, device=ox.device, dtype=ox.dtype).view(B, 1, 1, 1, 1, 1) * (H * W))
+        return flat.long()
 
 
 def _fade(depth, consts, effr, W: int) -> torch.Tensor:
@@ -642,19 +739,24 @@ def _fade(depth, consts, effr, W: int) -> torch.Tensor:
     return ((10.0 - ssr) / 100.0).clamp(0.0, 1.0) * 0.5
 
 
-def _plan(p: _Prepared, chunk, B: int, H: int, W: int):
-    """Chunks: lists of slice ids × row ranges, about ``_POINTS_*`` sample points each."""
+def _plan(p: _Prepared, chunk, B: int, H: int, W: int, *, per_slice: bool = False):
+    """Chunks: lists of slice ids × row ranges. Automatic (``chunk=None``): every slice of a block
+    of rows (the pixel- and slice-level work runs once per pixel, on tensors of all the chunk's
+    slices), the rows chosen so that a chunk holds about ``_POINTS_*`` sample points —
+    ``per_slice``: one slice of it (the in-place forward, which runs the samples one slice at a
+    time); fewer slices per chunk only where one row of all of them would exceed that."""
     K, T = p.slices, p.steps
     target = _POINTS_CPU if p.depth.device.type == "cpu" else _POINTS_OTHER
+    row_pts = B * W * T * 2                                   # sample points of one row of one slice
     if chunk is None:
-        kc = max(1, min(K, target // max(1, B * H * W * T * 2)))
+        kc = K if per_slice else max(1, min(K, target // row_pts))
     else:
         if isinstance(chunk, bool) or not isinstance(chunk, int):
             raise TypeError(f"chunk: expected an int >= 1 (slices per chunk) or None, got {type(chunk).__name__}")
         if chunk < 1:
             raise ValueError(f"chunk: expected an int >= 1 (slices per chunk) or None, got {chunk}")
         kc = min(chunk, K)
-    rows = max(1, min(H, target // max(1, B * W * T * 2 * kc))) if chunk is None else H
+    rows = max(1, min(H, target // (row_pts * (1 if per_slice else kc)))) if chunk is None else H
     out = []
     for k0 in range(0, K, kc):
         ids = list(range(k0, min(K, k0 + kc)))
@@ -697,7 +799,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (tex, d_c, nrm, effr, fr, sdp, thin))
     hard_edge = None if _opaque(fr) else bool((fr.detach() <= 0).any())
     hard_edge = None if hard_edge else False
-    plan = _plan(p, chunk, B, H, W)
+    plan = _plan(p, chunk, B, H, W, per_slice=not grad and not _in_functorch() and not torch.compiler.is_compiling())
     # the hand-derived backward (per-pixel Jacobians from the forward) unless a torch.func transform,
     # torch.compile, a forward-mode tangent or a gradient to the projection needs autograd's graph;
     # with a depth gradient it keeps 3 numbers per sample point until the backward, so above

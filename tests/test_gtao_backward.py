@@ -149,7 +149,8 @@ def test_partial_requirements_equal_reference(sponza, wants, lookup):
 
 def test_settings_only_keeps_no_sample_sized_tensors(sponza):
     """Settings-only (the fitting case): the backward is ``g · J`` from the forward, nothing per
-    sample is kept; with a depth gradient, one derivative and one grid point per sample."""
+    sample is kept; with a depth gradient, one derivative and the lookup per sample (nearest: the
+    texel's int64 index; bilinear: the grid point) — 3 float64 numbers' worth per sample."""
     gb, d = sponza
     r = torch.tensor(d, dtype=F64, requires_grad=True)
     node = _pass_node(G._gtao(GTAOSettings(radius=r, tau=0.05), gb))
@@ -159,6 +160,11 @@ def test_settings_only_keeps_no_sample_sized_tensors(sponza):
     node = _pass_node(G._gtao(GTAOSettings.scaled(d, tau=0.05), dep, gb.normal, gb.camera.proj, mask=gb.mask))
     extra = node.saved_tensors[10:]
     samples = gb.depth.numel() * 3 * 3 * 2
+    assert sum(c.numel() for c in extra[0::2]) == samples and sum(g.numel() for g in extra[1::2]) == samples
+    assert all(g.dtype == torch.int64 for g in extra[1::2])                   # nearest: texel indices
+    node = _pass_node(G._gtao(GTAOSettings.scaled(d, tau=0.05, lookup="bilinear"), dep, gb.normal, gb.camera.proj,
+                              mask=gb.mask))
+    extra = node.saved_tensors[10:]
     assert sum(c.numel() for c in extra[0::2]) == samples and sum(g.numel() for g in extra[1::2]) == 2 * samples
 
 
