@@ -347,28 +347,27 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
         t = torch.repeat_interleave(idx_l, cnt)
         start = torch.cumsum(cnt, 0) - cnt
         local = torch.arange(t.shape[0], device=dev) - torch.repeat_interleave(start, cnt)
-        nxt = nx[t]
+        nxt = nx.index_select(0, t)
         ty = torch.div(local.double(), nxt.double()).floor_().long()  # exact (< 2**53), no int64 division
         tx = local - ty * nxt
-        x0 = S["j0"][t] + tx * _TILE
-        y0 = S["i0"][t] + ty * _TILE
-        tw = torch.minimum(torch.full_like(x0, _TILE), S["j1"][t] + 1 - x0)
-        th = torch.minimum(torch.full_like(y0, _TILE), S["i1"][t] + 1 - y0)
+        x0 = S["j0"].index_select(0, t) + tx * _TILE
+        y0 = S["i0"].index_select(0, t) + ty * _TILE
+        tw = (S["j1"].index_select(0, t) + 1 - x0).clamp_(max=_TILE)
+        th = (S["i1"].index_select(0, t) + 1 - y0).clamp_(max=_TILE)
         # cull: a tile survives if, for every edge, some corner pixel centre is (nearly) inside
-        cx = torch.stack([x0, x0 + tw - 1], 1).double() + 0.5  # (N, 2)
-        cy = torch.stack([y0, y0 + th - 1], 1).double() + 0.5
-        ok = torch.ones_like(t, dtype=torch.bool)
+        cx0, cx1 = x0.double() + 0.5, (x0 + tw - 1).double() + 0.5
+        cy0, cy1 = y0.double() + 0.5, (y0 + th - 1).double() + 0.5
+        ok = None
         et = S["ctab"].index_select(0, t).t().contiguous()  # (12, N) contiguous rows
         for e in range(3):
             A, B, xa, ya = et[4 * e:4 * e + 4]
-            ey = A[:, None] * (cy - ya[:, None])  # (N, 2)
-            ex = B[:, None] * (cx - xa[:, None])
-            ey0, ey1 = ey.unbind(1)
-            ex0, ex1 = ex.unbind(1)
-            # max/min over the 4 corners of ey - ex: rounded subtraction is monotone in each operand
+            ey0, ey1 = A * (cy0 - ya), A * (cy1 - ya)
+            ex0, ex1 = B * (cx0 - xa), B * (cx1 - xa)
+            # max over the 4 corners of ey - ex: rounded subtraction is monotone in each operand
             emax = torch.maximum(ey0, ey1) - torch.minimum(ex0, ex1)
             tol = 1e-7 * (A.abs() + B.abs())
-            ok &= emax > -tol
+            oke = emax > -tol
+            ok = oke if ok is None else ok & oke
         ok = ok.nonzero().squeeze(1)
         items.append((t[ok], x0[ok], y0[ok], tw[ok], th[ok]))
     return tuple(torch.cat([it[k] for it in items]) for k in range(5))
@@ -428,6 +427,7 @@ def _fragment_groups(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
 # of the items); before each round after the first, a window whose largest possible 1/w is below
 # the smallest 1/w the z-buffer already holds over the window is skipped (it cannot win a pixel).
 _HIZ_ROUNDS = (0.1, 0.3, 1.0)
+_MIN_KX = 8
 
 
 def _hiz_levels(key: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, int, int]:
@@ -514,7 +514,7 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
             idx = idx[~_occluded(levels, Hp, Wp, x0[idx], y0[idx], kx[idx], ky[idx], ubits[idx])]
         r0 = r1
         # group by window shape
-        cls = ky[idx] * (W + 1) + kx[idx]
+        cls = ky[idx] * (W + 1) + kx[idx].clamp(min=min(_MIN_KX, W))  # narrow windows padded (fewer groups)
         o = torch.argsort(cls)
         order = idx[o]
         uniq, counts = torch.unique_consecutive(cls[o], return_counts=True)
@@ -615,10 +615,13 @@ def _coverage_counts(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_C
 
 
 def _pixel_ndc(pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Flat pixel indices → float64 NDC of their centres (conventions.pixel_centers_ndc)."""
+    """Flat pixel indices → float64 NDC of their centres (conventions.pixel_centers_ndc), gathered
+    from per-column and per-row tables (the same arithmetic, done once per column/row)."""
     i, j = _divmod(pix, W)
-    i, j = i.double(), j.double()
-    return 2.0 * (j + 0.5) / W - 1.0, 1.0 - 2.0 * (i + 0.5) / H
+    dev = pix.device
+    xt = 2.0 * (torch.arange(W, device=dev, dtype=torch.float64) + 0.5) / W - 1.0
+    yt = 1.0 - 2.0 * (torch.arange(H, device=dev, dtype=torch.float64) + 0.5) / H
+    return xt.index_select(0, j), yt.index_select(0, i)
 
 
 def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tensor, fid: torch.Tensor,

@@ -711,3 +711,85 @@ def test_interpolate_of_zero_channels_is_an_empty_image(device):
     for attr in (torch.rand(3, 0, device=device), torch.rand(1, 3, 0, device=device, dtype=torch.float64)):
         out = interpolate(attr, tri.faces, frag)
         assert out.shape == (1, 0, 6, 8) and out.dtype == attr.dtype
+
+
+# ----------------------------------------------------------------------------------------------
+# the fast path's internals: row spans and hierarchical-z culling (issue 14)
+
+
+def _screen_setup(mesh, cam):
+    from ssao_torch import raster
+
+    clip = raster._clip_coords(mesh, cam)
+    tri, face = raster._near_clip(clip[0], mesh.faces)
+    return raster._setup(tri, face, cam.height, cam.width)
+
+
+def test_row_spans_cover_exactly_the_pixels_the_edge_functions_accept(device):
+    """The span search (one searchsorted per window row and edge) must accept exactly the pixel
+    centres of the documented per-pixel rule ``E = A·(py − ya) − B·(px − xa) > thr`` (thr the
+    largest negative double on top-left edges, else 0), evaluated here pixel by pixel in numpy,
+    on triangles whose vertices lie on pixel centres and corners (many exact ties), small ones
+    (one window) and large ones (tiles), with small chunks."""
+    from ssao_torch import raster
+
+    W, H = 80, 64
+    cam = _ident_camera(W, H, device=device)
+    g = np.random.default_rng(3)
+    pts = []
+    for _ in range(120):  # small triangles, vertices on the half-pixel grid
+        c = g.integers(0, 2 * W, 2) / 2.0
+        pts.append([c + g.integers(-12, 13, 2) / 2.0 for _ in range(3)])
+    for _ in range(12):  # large ones (bbox > 32: tiles), some off screen in part
+        pts.append([g.integers(-20, 2 * W + 40, 2) / 2.0 * np.array([1.0, H / W]) * 2 for _ in range(3)])
+    verts = [_pix_to_view(float(p[0]), float(p[1]), W, H) for tri in pts for p in tri]
+    mesh = Mesh(torch.tensor(verts, dtype=torch.float64, device=device),
+                torch.arange(3 * len(pts), device=device).reshape(-1, 3))
+    S = _screen_setup(mesh, cam)
+    got = torch.cat([(t * H + row) * W + col for t, col, row in raster._fragments(S, H, W, 1024)])
+    got = set(torch.unique(got).cpu().tolist())
+    ct = S["ctab"].cpu().numpy().reshape(-1, 3, 4)  # (T, edge, (A, B, xa, ya))
+    A, B, xa, ya = (ct[:, :, k][:, :, None, None] for k in range(4))
+    thr = np.where((B < 0) | ((B == 0) & (A > 0)), -np.nextafter(0.0, 1.0), 0.0)
+    py, px = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    inside = ((A * (py - ya) - B * (px - xa)) > thr).all(1)  # (T, H, W)
+    want = set(np.flatnonzero(inside.reshape(-1)).tolist())
+    assert got == want
+    on_edge = (np.abs(A * (py - ya) - B * (px - xa)) == 0).any(1) & inside
+    assert int(on_edge.sum()) > 50  # the ties are really exercised
+    assert int((S["j1"] - S["j0"]).max()) > 32  # and the tiles
+
+
+def test_hierarchical_z_culling_leaves_the_z_buffer_unchanged(monkeypatch, device):
+    """Windows skipped by the hierarchical z test must not change the resolved buffer: a
+    screen-filling quad slanted in depth (near on the left: drawn first, it hides what lies behind
+    it but not the triangles in front of its far side, which come later in the nearest-first
+    order), a flat back quad, a soup of small, nearly flat triangles at depths 2..5, and exact
+    duplicates (z-fighting: the lower face id must still win), resolved with and without culling."""
+    from ssao_torch import raster
+
+    W, H = 96, 72
+    cam = _ident_camera(W, H, device=device)
+    soup = _random_soup(300, seed=5, device=device)
+    v = soup.vertices.clone()
+    r = torch.rand(300, 4, generator=torch.Generator().manual_seed(1), dtype=v.dtype).to(device)
+    v[:, 2] = (-2.0 - 3.0 * r[:, :1] - 0.05 * r[:, 1:]).reshape(-1)  # each triangle near one depth
+    corners = [(-3, -3), (W + 3, -3), (W + 3, H + 3), (-3, H + 3)]
+    slanted = [_pix_to_view(c, rr, W, H, -2.0 - 3.0 * (c > 0)) for c, rr in corners]  # depth 2 → 5
+    back = [_pix_to_view(c, rr, W, H, -5.5) for c, rr in corners]
+    quads = torch.tensor(slanted + back, dtype=v.dtype, device=device)
+    q = torch.tensor([[0, 1, 2], [0, 2, 3]], device=device)
+    faces = torch.cat([q, q + 4, soup.faces + 8, soup.faces[:40] + 8])  # 0..3 quads, 4..303 soup, 304.. dups
+    mesh = Mesh(torch.cat([quads, v]), faces)
+    S = _screen_setup(mesh, cam)
+    culled = []
+    occluded = raster._occluded
+    monkeypatch.setattr(raster, "_occluded", lambda *a: culled.append(int(occluded(*a).sum())) or occluded(*a))
+    with_hiz = raster._zbuffer(S, H, W, 1024, device)
+    monkeypatch.setattr(raster, "_HIZ_ROUNDS", (1.0,))
+    without = raster._zbuffer(S, H, W, 1024, device)
+    assert torch.equal(with_hiz, without)
+    assert sum(culled) > 100  # the culling really skipped windows
+    ids = with_hiz[with_hiz >= 0]
+    assert int((ids < 2).sum()) > 0 and int((ids >= 4).sum()) > 0  # the slanted quad and soup in front of it
+    assert int((ids >= 304).sum()) == 0  # duplicates never beat their lower-id originals
