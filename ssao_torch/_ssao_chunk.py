@@ -12,7 +12,7 @@ under ``create_graph``) — projects the chunk and looks its depths up through t
 under ``torch.compile``, in place without a graph, or with autograd ops).
 
 How gradients of a chunk are computed is the ``backward`` argument of :func:`occlusion_sums`:
-``"analytic"`` (:class:`_ChunkOcclusion`: recompute the chunk in backward with the hand-derived
+``"analytic"`` (:class:`_ViewRecompute`: recompute the chunks in backward with the hand-derived
 formulas; nothing of size ``chunk · N`` is kept) or ``"checkpoint"`` (``torch.utils.checkpoint``
 of the forward: autograd's own derivative of the same recomputation; the tests compare the two).
 With ``"analytic"`` and no gradient needed for the texture, :class:`_ViewOcclusion` runs all chunks
@@ -101,7 +101,7 @@ def _border_grid_sample(tex: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     """``grid_sample`` (bilinear, border, align_corners=False) of one ``(1, 1, H, W)`` texture at a
     ``(C, 1, N, 2)`` grid. An opaque op for ``torch.compile``: inductor would otherwise decompose
     grid_sample into scalar gathers, which on the CPU is slower than ATen's vectorised kernel. Used
-    only without autograd (the chunk's gradient comes from :class:`_ChunkOcclusion`)."""
+    only without autograd (the chunk's gradient comes from :class:`_ViewRecompute`)."""
     return F.grid_sample(tex.expand(grid.shape[0], 1, tex.shape[2], tex.shape[3]), grid, mode="bilinear",
                          padding_mode="border", align_corners=False)
 
@@ -265,7 +265,7 @@ def _weight_grad(g, occ, rng):
 
 
 def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, needs):
-    """The backward of :class:`_ChunkOcclusion` without autograd: the same formulas as
+    """The backward of one chunk of :class:`_ViewRecompute` without autograd: the same formulas as
     :func:`_chunk_backward_graph`, evaluated in place in fewer passes. Returns the gradients of
     ``(A0, A1, A2, A3, tex, pz, radius, kh, wk)`` (``None`` where not needed)."""
     C, N = kh.shape[0], A0.shape[-1]
@@ -347,7 +347,7 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
 
 
 def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, needs):
-    """The backward of :class:`_ChunkOcclusion` written with differentiable torch ops (the lookup's
+    """The backward of one chunk of :class:`_ViewRecompute` written with differentiable torch ops (the lookup's
     gradient through ``grid_sampler_2d_backward``, which has its own derivative), so that double
     backward (``create_graph=True``) works. Same returns as :func:`_chunk_backward_inplace`."""
     C = kh.shape[0]
@@ -422,30 +422,134 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, rang
     return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh, dwk)
 
 
-class _ChunkOcclusion(torch.autograd.Function):
-    """:func:`_chunk_occlusion` with a hand-derived backward that recomputes the chunk.
+def _tile_ranges(N: int, T: int) -> list[tuple[int, int]]:
+    """The ``[n0, n1)`` pixel ranges of a view of ``N`` pixels in tiles of ``T`` (the last one ragged)."""
+    return [(n0, min(N, n0 + T)) for n0 in range(0, N, T)]
 
-    Nothing of size ``chunk · N`` is kept between forward and backward (memory ``O(B·H·W·chunk)``).
-    A plain backward runs :func:`_chunk_backward_inplace`; under ``create_graph=True`` the
-    differentiable :func:`_chunk_backward_graph`, so double backward works as well.
+
+def _chunks(kh, wk, chunk: int):
+    """``[(k0, k1, kh[k0:k1], wk[k0:k1] or None)]``: the sample chunks of a kernel."""
+    S = kh.shape[0]
+    return [(k0, min(S, k0 + chunk), kh[k0:k0 + chunk], None if wk is None else wk[k0:k0 + chunk])
+            for k0 in range(0, S, chunk)]
+
+
+def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T):
+    """``(N,)`` sums of one view without a graph: tile by tile, chunk by chunk, each tile's sum
+    written into the view's output (no per-tile tensor outlives its tile)."""
+    N = A0.shape[-1]
+    out = A0.new_empty(N)
+    chunks = _chunks(kh, wk, chunk)
+    for n0, n1 in _tile_ranges(N, T):
+        cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+        acc = None
+        for _, _, khc, wkc in chunks:
+            part = _chunk_occlusion(*cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check, lookup, tau)
+            acc = part if acc is None else acc.add_(part)
+        out[n0:n1] = acc
+    return out
+
+
+def _add_into(acc, part):
+    """``acc += part`` where both may be ``None`` (returns the accumulator)."""
+    if part is None:
+        return acc
+    return part if acc is None else acc.add_(part)
+
+
+class _ViewRecompute(torch.autograd.Function):
+    """All tiles and chunks of one view with a hand-derived backward that recomputes each chunk.
+
+    Used when the looked-up texture needs a gradient (gradients to the positions / depth): nothing
+    of size ``chunk · tile`` is kept between forward and backward (memory ``O(B·H·W)`` + one step).
+    A plain backward runs :func:`_chunk_backward_inplace` tile by tile, accumulating into one
+    ``(4, N)`` gradient per coefficient row and one texture gradient; under ``create_graph=True``
+    the differentiable :func:`_chunk_backward_graph`, so double backward works as well.
     """
 
     @staticmethod
-    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau):
+    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T):
         ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk)
-        ctx.settings = (H, W, range_check, lookup, tau)
-        return _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau)
+        ctx.settings = (H, W, range_check, lookup, tau, chunk, T)
+        return _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T)
 
     @staticmethod
     def backward(ctx, g):
-        H, W, range_check, lookup, tau = ctx.settings
-        none = (None,) * 5
-        needs = ctx.needs_input_grad[:9]
+        H, W, range_check, lookup, tau, chunk, T = ctx.settings
+        none = (None,) * 7
+        needs = tuple(ctx.needs_input_grad[:9])
         if tau == 0.0 and range_check != "smooth" and not needs[8]:
             return (None,) * 9 + none                          # piecewise constant: zero gradient
-        # plain backward: the in-place version; create_graph: the differentiable one
-        fn = _chunk_backward_graph if torch.is_grad_enabled() else _chunk_backward_inplace
-        return fn(g, *ctx.saved_tensors, H, W, range_check, lookup, tau, needs) + none
+        A0, A1, A2, A3, tex, pz, radius, kh, wk = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph: the differentiable recomputation
+            return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
+                                        chunk, T, needs) + none
+        N = A0.shape[-1]
+        dA = [A0.new_zeros(4, N) if needs[r] else None for r in range(4)]
+        dpz = pz.new_zeros(N) if needs[5] else None
+        dtex = dr = None
+        dkh = torch.zeros_like(kh) if needs[7] else None
+        dwk = torch.zeros_like(wk) if needs[8] else None
+        chunks = _chunks(kh, wk, chunk)
+        for n0, n1 in _tile_ranges(N, T):
+            cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+            for k0, k1, khc, wkc in chunks:
+                part = _chunk_backward_inplace(g[n0:n1], *cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check,
+                                               lookup, tau, needs)
+                for r in range(4):
+                    if dA[r] is not None and part[r] is not None:
+                        dA[r][:, n0:n1] += part[r]
+                dtex = _add_into(dtex, part[4])
+                if dpz is not None and part[5] is not None:
+                    dpz[n0:n1] += part[5]
+                dr = _add_into(dr, part[6])
+                if dkh is not None and part[7] is not None:
+                    dkh[k0:k1] += part[7]
+                if dwk is not None and part[8] is not None:
+                    dwk[k0:k1] += part[8]
+        return (*dA, dtex if needs[4] else None, dpz, dr if needs[6] else None, dkh, dwk) + none
+
+
+def _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T,
+                         needs):
+    """The differentiable recomputation of a view's gradients (``create_graph=True``), tile by
+    tile and chunk by chunk (:func:`_chunk_backward_graph`): the gradients of ``(A0, A1, A2, A3,
+    tex, pz, radius, kh, wk)`` (``None`` where not needed). The tiles' columns are split once (a
+    slice per tile would zero-fill a full-size gradient per tile in the double backward)."""
+    N = A0.shape[-1]
+    ranges = _tile_ranges(N, T)
+    split = (lambda x: (x,)) if len(ranges) == 1 else (lambda x: x.split(T, dim=-1))
+    chunks = _chunks(kh, wk, chunk)
+    tile_rows = [[] for _ in range(5)]                     # per tile: dA0..dA3, dpz
+    rest = [None] * 2                                       # dtex, dr summed over tiles and chunks
+    dkh = [[] for _ in chunks]
+    dwk = [[] for _ in chunks]
+    for a0, a1, a2, a3, pzt, gt in zip(*(split(x) for x in (A0, A1, A2, A3, pz, g))):
+        tot = [None] * 5
+        for ci, (_, _, khc, wkc) in enumerate(chunks):
+            part = _chunk_backward_graph(gt, a0, a1, a2, a3, tex, pzt, radius, khc, wkc, H, W, range_check, lookup,
+                                         tau, needs)
+            for i, j in enumerate((0, 1, 2, 3, 5)):
+                tot[i] = part[j] if tot[i] is None else tot[i] if part[j] is None else tot[i] + part[j]
+            for i, j in enumerate((4, 6)):
+                rest[i] = part[j] if rest[i] is None else rest[i] if part[j] is None else rest[i] + part[j]
+            dkh[ci].append(torch.zeros_like(khc) if part[7] is None else part[7])
+            if part[8] is not None:
+                dwk[ci].append(part[8])
+        for i in range(5):
+            tile_rows[i].append(tot[i])
+
+    def cat_tiles(parts, like, i):
+        if not needs[i]:
+            return None
+        parts = [torch.zeros_like(x) if p is None else p for p, x in zip(parts, split(like))]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
+
+    dA = [cat_tiles(tile_rows[r], (A0, A1, A2, A3)[r], r) for r in range(4)]
+    dpz = cat_tiles(tile_rows[4], pz, 5)
+    dkh_ = torch.cat([sum(d[1:], d[0]) for d in dkh]) if needs[7] else None
+    dwk_ = torch.cat([sum(d[1:], d[0]) for d in dwk]) if needs[8] else None
+    return (*dA, rest[0] if needs[4] else None, dpz, rest[1] if needs[6] else None, dkh_, dwk_)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -455,7 +559,7 @@ class _ChunkOcclusion(torch.autograd.Function):
 #: the per-sample Jacobian of a view (:class:`_SampleJacobian`) is kept by the forward only while
 #: the batch's total stays at or below this many bytes (and a quarter of
 #: :func:`~ssao_torch._checks.memory_limit`); above it the kernel / weights gradients recompute
-#: every chunk in backward (:class:`_ChunkOcclusion`) as before
+#: every chunk in backward (:class:`_ViewRecompute`) as before
 _SAMPLE_JACOBIAN_MAX_BYTES = 2 ** 30
 
 
@@ -611,42 +715,46 @@ class _ViewOcclusion(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, sample_rows):
+    def forward(ctx, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T, sample_rows):
         acc, JA, Jpz, Jr, sj = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
-                                               tau, chunk, ctx.needs_input_grad[5], sample_rows)
+                                               tau, chunk, T, ctx.needs_input_grad[5], sample_rows)
         ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, *sj)
-        ctx.settings = (H, W, range_check, lookup, tau, chunk)
+        ctx.settings = (H, W, range_check, lookup, tau, chunk, T)
         return acc
 
     @staticmethod
     def backward(ctx, g):
         A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, *sj = ctx.saved_tensors
         return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
-                              _SampleJacobian(*sj)) + (None,) * 7
+                              _SampleJacobian(*sj)) + (None,) * 8
 
 
-def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, need_pz,
+def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T, need_pz,
                     sample_rows=()):
-    """All chunks of one view through :func:`_chunk_forward_jacobian`: ``(out (N,), JA (4, 4, N),
-    Jpz (N,) or None, Jr (N,), the view's _SampleJacobian)`` (its ``sample_rows`` allocated
-    ``(S, N)``, the other fields ``None``)."""
+    """All tiles and chunks of one view through :func:`_chunk_forward_jacobian`: ``(out (N,), JA
+    (4, 4, N), Jpz (N,) or None, Jr (N,), the view's _SampleJacobian)`` (its ``sample_rows``
+    allocated ``(S, N)``, the other fields ``None``). Each tile writes its columns of the view's
+    buffers in place."""
     S, N = kh.shape[0], A0.shape[-1]
     JA = A0.new_zeros(4, 4, N)
     Jpz = A0.new_zeros(N) if need_pz else None
     Jr = A0.new_zeros(N)
     sj = _SampleJacobian(*(A0.new_empty(S, N) if f in sample_rows else None for f in _SampleJacobian._fields))
     keep = any(t is not None for t in sj)
-    acc = None
-    k0 = 0
-    khs = kh.split(chunk)
-    wks = (None,) * len(khs) if wk is None else wk.split(chunk)
-    for khc, wkc in zip(khs, wks):
-        k1 = k0 + khc.shape[0]
-        part = _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
-                                       tau, JA, Jpz, Jr, sj.rows(k0, k1) if keep else None)
-        acc = part if acc is None else acc + part
-        k0 = k1
-    return acc, JA, Jpz, Jr, sj
+    out = A0.new_empty(N)
+    chunks = _chunks(kh, wk, chunk)
+    for n0, n1 in _tile_ranges(N, T):
+        cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+        JAt, Jrt = JA[:, :, n0:n1], Jr[n0:n1]
+        Jpzt = None if Jpz is None else Jpz[n0:n1]
+        acc = None
+        for k0, k1, khc, wkc in chunks:
+            sjt = _SampleJacobian(*(None if t is None else t[k0:k1, n0:n1] for t in sj)) if keep else None
+            part = _chunk_forward_jacobian(*cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check, lookup,
+                                           tau, JAt, Jpzt, Jrt, sjt)
+            acc = part if acc is None else acc.add_(part)
+        out[n0:n1] = acc
+    return out, JA, Jpz, Jr, sj
 
 
 def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, sj=None):
@@ -654,20 +762,11 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
     ``(A0, A1, A2, A3, tex, pz, radius, kh, wk)``. A plain backward is ``g · J`` (and, for the
     kernel / weights, ``Σ_pixels g ·`` the forward's :class:`_SampleJacobian`); under
     ``create_graph=True`` every chunk is recomputed with :func:`_chunk_backward_graph`."""
-    H, W, range_check, lookup, tau, chunk = ctx.settings
+    H, W, range_check, lookup, tau, chunk, T = ctx.settings
     needs = tuple(ctx.needs_input_grad[:9])
-    khs = kh.split(chunk)
-    wks = (None,) * len(khs) if wk is None else wk.split(chunk)
-    if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, chunk by chunk
-        total, dkh, dwk = [None] * 7, [], []
-        for khc, wkc in zip(khs, wks):
-            part = _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check, lookup,
-                                         tau, needs[:4] + (False,) + needs[5:])
-            total = [b if a is None else a if b is None else a + b for a, b in zip(total, part[:7])]
-            dkh.append(torch.zeros_like(khc) if part[7] is None else part[7])
-            dwk.append(part[8])
-        return (*total[:4], None, *total[5:7], torch.cat(dkh) if needs[7] else None,
-                torch.cat(dwk) if needs[8] else None)
+    if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, tile by tile, chunk by chunk
+        return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
+                                    chunk, T, needs[:4] + (False,) + needs[5:])
     # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives
     # (e.g. kernel offsets ~1e20 around the dummy background point): 0 · inf must stay 0, not NaN
     live = g != 0
@@ -681,15 +780,19 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
         kept = () if sj is None else tuple(f for f, t in zip(_SampleJacobian._fields, sj) if t is not None)
         if not set(_sample_rows(lookup, range_check, tau, needs[7], needs[8])) <= set(kept):
             # the per-sample Jacobian was not kept (the forward-mode Function): recompute the chunks
-            dkh, dwk = [], []
+            dkh = torch.zeros_like(kh) if needs[7] else None
+            dwk = torch.zeros_like(wk) if needs[8] else None
             off = (False,) * 7
-            for khc, wkc in zip(khs, wks):
-                part = _chunk_backward_inplace(gl, A0, A1, A2, A3, tex, pz, radius, khc, wkc, H, W, range_check,
-                                               lookup, tau, off + needs[7:9])
-                dkh.append(torch.zeros_like(khc) if part[7] is None else part[7])
-                dwk.append(part[8])
-            dkh = torch.cat(dkh) if needs[7] else None
-            dwk = torch.cat(dwk) if needs[8] else None
+            N = A0.shape[-1]
+            for n0, n1 in _tile_ranges(N, T):
+                cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+                for k0, k1, khc, wkc in _chunks(kh, wk, chunk):
+                    part = _chunk_backward_inplace(gl[n0:n1], *cols, tex, pz[n0:n1], radius, khc, wkc, H, W,
+                                                   range_check, lookup, tau, off + needs[7:9])
+                    if dkh is not None and part[7] is not None:
+                        dkh[k0:k1] += part[7]
+                    if dwk is not None and part[8] is not None:
+                        dwk[k0:k1] += part[8]
         else:
             # Σ_pixels g · D: not masked by g != 0 (a pass over every (S, N) row): the rows are finite
             # wherever the forward is, background pixels being projected to a dummy sample at w = 1
@@ -720,19 +823,19 @@ class _ViewOcclusionJvp(torch.autograd.Function):
     generate_vmap_rule = True
 
     @staticmethod
-    def forward(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk):
+    def forward(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T):
         out, JA, Jpz, Jr, _ = _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
-                                              tau, chunk, True)
+                                              tau, chunk, T, True)
         return out, JA, Jpz, Jr
 
     @staticmethod
     def setup_context(ctx, inputs, output):
-        A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk = inputs
+        A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T = inputs
         _, JA, Jpz, Jr = output
         ctx.mark_non_differentiable(JA, Jpz, Jr)
         ctx.save_for_backward(A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr)
         ctx.save_for_forward(JA, Jpz, Jr)
-        ctx.settings = (H, W, range_check, lookup, tau, chunk)
+        ctx.settings = (H, W, range_check, lookup, tau, chunk, T)
 
     @staticmethod
     def jvp(ctx, tA0, tA1, tA2, tA3, ttex, tpz, tr, tkh, twk, *_):
@@ -756,7 +859,7 @@ class _ViewOcclusionJvp(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g, *_):
         A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr = ctx.saved_tensors
-        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr) + (None,) * 6
+        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr) + (None,) * 7
 
 
 # ----------------------------------------------------------------------------------------------
@@ -815,35 +918,35 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
         not sample_rows or sample_bytes <= _sample_jacobian_budget(str(A.device)))
     N = A.shape[-1]
     T = N if tile is None else max(1, min(int(tile), N))
+    plain = not (need_grad or forward_mode or tangent or recording or _in_functorch())
 
-    def tiles(x):  # split once per view (as the rows above): slicing per tile would zero-fill per tile
+    def tiles(x):  # split once per view (slicing per tile would zero-fill a full-size gradient per tile)
         return (x,) if T >= N else x.split(T, dim=-1)
 
     views = []
     for bi in range(B):
-        t_bi = texs[bi][None]
-        parts = []
-        for a0, a1, a2, a3, pzt in zip(*(tiles(rows[r][bi]) for r in range(4)), tiles(pzs[bi])):
-            if forward_mode:
-                parts.append(_ViewOcclusionJvp.apply(a0, a1, a2, a3, t_bi, pzt, radii[bi], kh, weights, H, W,
-                                                     range_check, lookup, tau, chunk)[0])
-                continue
-            if jacobian:
-                parts.append(_ViewOcclusion.apply(a0, a1, a2, a3, t_bi, pzt, radii[bi], kh, weights, H, W,
-                                                  range_check, lookup, tau, chunk, sample_rows))
-                continue
-            acc = None
-            for khc, wkc in zip(khs, wks):
-                args = (a0, a1, a2, a3, t_bi, pzt, radii[bi], khc, wkc, H, W, range_check, lookup, tau)
-                if need_grad and backward == "analytic":
-                    part = _ChunkOcclusion.apply(*args)
-                elif need_grad:
-                    part = checkpoint(_chunk_occlusion, *args, use_reentrant=False)
-                else:
-                    part = _chunk_occlusion(*args)
-                acc = part if acc is None else acc + part
-            parts.append(acc)
-        views.append(parts[0] if len(parts) == 1 else torch.cat(parts))
+        view = (rows[0][bi], rows[1][bi], rows[2][bi], rows[3][bi], texs[bi][None], pzs[bi], radii[bi], kh, weights,
+                H, W, range_check, lookup, tau, chunk, T)
+        if forward_mode:
+            views.append(_ViewOcclusionJvp.apply(*view)[0])
+        elif jacobian:
+            views.append(_ViewOcclusion.apply(*view, sample_rows))
+        elif need_grad and backward == "analytic":
+            views.append(_ViewRecompute.apply(*view))
+        elif plain:  # nothing to record: in place, without a graph
+            with torch.no_grad():
+                views.append(_view_sums(*view))
+        else:  # the checkpoint backward, or inside torch.func transforms: autograd's own graph, tile by tile
+            parts = []
+            for a0, a1, a2, a3, pzt in zip(*(tiles(rows[r][bi]) for r in range(4)), tiles(pzs[bi])):
+                acc = None
+                for khc, wkc in zip(khs, wks):
+                    args = (a0, a1, a2, a3, texs[bi][None], pzt, radii[bi], khc, wkc, H, W, range_check, lookup, tau)
+                    part = checkpoint(_chunk_occlusion, *args, use_reentrant=False) if need_grad else \
+                        _chunk_occlusion(*args)
+                    acc = part if acc is None else acc + part
+                parts.append(acc)
+            views.append(parts[0] if len(parts) == 1 else torch.cat(parts))
     return torch.stack(views).view(B, H, W)
 
 

@@ -37,9 +37,9 @@ COMBOS = list(itertools.product(["nearest", "bilinear"], ["none", "hard", "smoot
 
 @pytest.fixture
 def calls(monkeypatch):
-    """Counts the applications of the per-pixel-Jacobian Function and of the recomputing chunk."""
+    """Counts the applications of the per-pixel-Jacobian Function and of the recomputing one (per view)."""
     seen = {"view": 0, "chunk": 0}
-    for name, cls in (("view", chunk_mod._ViewOcclusion), ("chunk", chunk_mod._ChunkOcclusion)):
+    for name, cls in (("view", chunk_mod._ViewOcclusion), ("chunk", chunk_mod._ViewRecompute)):
         orig = cls.apply
 
         def counting(*args, _orig=orig, _name=name):
@@ -80,7 +80,7 @@ def test_sample_jacobian_matches_checkpoint_and_recompute(device, monkeypatch, c
     ao_c, g_c = _grads(lookup, range_check, tau, "checkpoint", device=device)
     monkeypatch.setattr(chunk_mod, "_SAMPLE_JACOBIAN_MAX_BYTES", 0)     # over budget: the recomputing backward
     ao_r, g_r = _grads(lookup, range_check, tau, device=device)
-    assert calls["view"] == 1 and calls["chunk"] == 3    # 7 samples in chunks of 3
+    assert calls["view"] == 1 and calls["chunk"] == 1    # the one view, recomputed chunk by chunk in backward
     pos, nrm, mask, P, k, w, nz = _scene(device)
     s = SSAOSettings(radius=0.7, bias=0.02, power=1.7, kernel=k, weights=w, noise=nz, lookup=lookup,
                      range_check=range_check, tau=tau)

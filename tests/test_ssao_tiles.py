@@ -82,7 +82,7 @@ def _grads(pos, nrm, mask, P, lookup, range_check, tau, mode, wants, chunk=4, cr
     return ao.detach(), [g.detach() for g in gs]
 
 
-# (what needs a gradient) → the path taken: the texture needs one with "position" (_ChunkOcclusion,
+# (what needs a gradient) → the path taken: the texture needs one with "position" (_ViewRecompute,
 # recomputed per chunk in backward); else the per-pixel Jacobian (_ViewOcclusion), with the kernel /
 # weights the per-sample Jacobian as well
 WANTS = [("position", "normal"), ("normal",), ("kernel", "weights"), ("position", "kernel")]
