@@ -23,7 +23,14 @@ Skipped (``gl_error``) where no OpenGL context can be created.
 raster.py function (inclusive) and per (innermost raster.py function, op) (self), one thread.
 
     python benchmarks/bench_raster.py [--repeats 5] [--cases sponza_1024x768,...] [--threads N]
+                                      [--baseline-rev REV] [--out PATH]
     python benchmarks/bench_raster.py --profile sponza_1024x768
+
+``--baseline-rev REV`` also measures the rasterizer of an older revision (``git show
+REV:ssao_torch/raster.py``, imported under a private name): once as the product is measured (its
+own process per case, reported under ``baseline``), and alternately with the product in the
+product's process (``interleaved_with_baseline``: medians of both, their ratio, and whether the
+G-buffers are bit-identical), which is the comparison that survives a busy machine.
 
 Writes ``benchmarks/results/raster.json`` and prints a table. Targets (from the issue): Sponza
 1024×768 ≤ 0.5 s warm, staircase 1024×768 ≤ 2 s, peak memory ≤ 3 GB.
@@ -43,6 +50,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -176,12 +184,48 @@ def _calibration() -> float:
     return statistics.median(ts)
 
 
-def child(case: str, repeats: int, threads: int | None) -> dict:
+def _load_raster(path: str):
+    """The rasterizer module of another revision: a copy of ``ssao_torch/raster.py`` (written by the
+    parent from ``git show REV:ssao_torch/raster.py``, i.e. this repository's own history),
+    imported inside the ``ssao_torch`` package under a private name so that its relative imports
+    resolve against the current package."""
+    import importlib.util
+
+    import ssao_torch  # noqa: F401  (the package its relative imports resolve in)
+
+    spec = importlib.util.spec_from_file_location("ssao_torch._raster_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _same_gbuffer(a, b) -> bool:
+    """Bit-identical G-buffers: every tensor field equal (values, dtype, shape)."""
+    import torch
+
+    for k in ("position", "normal", "depth", "mask", "face_id", "bary", "albedo"):
+        x, y = getattr(a, k), getattr(b, k)
+        if (x is None) != (y is None) or (x is not None and not torch.equal(x, y)):
+            return False
+    return True
+
+
+def child(case: str, repeats: int, threads: int | None, impl: str | None = None,
+          compare: str | None = None) -> dict:
+    """One case. ``impl``: measure the rasterizer module at that path instead of the product's
+    (``--baseline-rev``: the old revision measured as the product is); ``compare``: afterwards
+    time the product and that module alternately in this process (the same window on a busy
+    machine) and check that their G-buffers are bit-identical."""
     import torch
 
     if threads:
         torch.set_num_threads(threads)
-    from ssao_torch.raster import rasterize, rasterize_fragments
+    if impl:
+        mod = _load_raster(impl)
+        rasterize, rasterize_fragments = mod.rasterize, mod.rasterize_fragments
+    else:
+        from ssao_torch.raster import rasterize, rasterize_fragments
 
     scene, size = case.split("_")
     W, H = SIZES[size]
@@ -212,9 +256,24 @@ def child(case: str, repeats: int, threads: int | None) -> dict:
             cg.append(time.process_time() - c0)
     except Exception as e:  # no GL driver/context here: the torch figures stand alone
         gl = {"gl_error": " ".join(str(e).split())[:300]}
+    cmp = None
+    if compare:
+        old = _load_raster(compare)
+        same = _same_gbuffer(g, old.rasterize(mesh, cam))
+        runs = {"new": [], "old": []}
+        for _ in range(repeats):
+            for name, fn in (("old", old.rasterize), ("new", rasterize)):
+                t0, c0 = time.perf_counter(), time.process_time()
+                fn(mesh, cam)
+                runs[name].append((time.perf_counter() - t0, time.process_time() - c0))
+        med2 = {k: (statistics.median(r[0] for r in v), statistics.median(r[1] for r in v)) for k, v in runs.items()}
+        cmp = {"identical": same, "old_gbuffer_median_s": med2["old"][0], "old_gbuffer_cpu_median_s": med2["old"][1],
+               "new_gbuffer_median_s": med2["new"][0], "new_gbuffer_cpu_median_s": med2["new"][1],
+               "new_over_old": med2["new"][0] / med2["old"][0], "new_over_old_cpu": med2["new"][1] / med2["old"][1],
+               "runs_s": runs}
     calib = _calibration()
     med = statistics.median(ts)
-    return {
+    return {"interleaved_with_baseline": cmp,
         "case": case, "scene": scene, "width": W, "height": H, "faces": mesh.num_faces,
         "threads": torch.get_num_threads(), "coverage": float(frag.mask.float().mean()),
         "first_call_s": first, "fragments_median_s": med, "fragments_min_s": min(ts),
@@ -283,35 +342,63 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads in each case")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "raster.json"))
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--impl", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--compare", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--baseline-rev", default=None, metavar="REV",
+                    help="also measure ssao_torch/raster.py of git revision REV: as the product (its own "
+                         "process per case: times, peak RSS, OpenGL ratio) and alternately with the "
+                         "product in the product's process (same window), with a bit-identity check")
     ap.add_argument("--profile", default=None, metavar="CASE", help="print a torch.profiler summary of one case")
     args = ap.parse_args(argv)
     if args.profile:
         profile_case(args.profile)
         return 0
     if args.child:
-        print(json.dumps(child(args.child, args.repeats, args.threads)))
+        print(json.dumps(child(args.child, args.repeats, args.threads, args.impl, args.compare)))
         return 0
     if args.repeats < 5:
         ap.error(f"--repeats: expected >= 5, got {args.repeats}")
-    rows = []
-    for case in args.cases.split(","):
-        cmd = [sys.executable, __file__, "--child", case, "--repeats", str(args.repeats)]
-        if args.threads:
-            cmd += ["--threads", str(args.threads)]
-        env = dict(os.environ)
-        if args.threads:  # the same number of threads for Mesa's rasterizer (llvmpipe) as for torch
-            env["LP_NUM_THREADS"] = str(args.threads)
-        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
-        if r.returncode != 0:
-            print(f"{case}: FAILED\n{r.stderr[-2000:]}", file=sys.stderr)
-            rows.append({"case": case, "error": r.stderr[-2000:]})
-            continue
-        rows.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    with tempfile.TemporaryDirectory() as tmp:
+        base = None
+        if args.baseline_rev is not None:
+            src = subprocess.run(["git", "show", f"{args.baseline_rev}:ssao_torch/raster.py"], cwd=ROOT,
+                                 capture_output=True, text=True)
+            if src.returncode != 0:
+                ap.error(f"--baseline-rev: expected a git revision with ssao_torch/raster.py, got "
+                         f"{args.baseline_rev!r} ({' '.join(src.stderr.split())[:200]})")
+            base = str(Path(tmp) / "raster_baseline.py")
+            Path(base).write_text(src.stdout)
+        rows = []
+        for case in args.cases.split(","):
+            runs = [("product", [] if base is None else ["--compare", base])]
+            if base is not None:
+                runs.insert(0, ("baseline", ["--impl", base]))
+            row = {}
+            for kind, extra in runs:
+                cmd = [sys.executable, __file__, "--child", case, "--repeats", str(args.repeats)] + extra
+                if args.threads:
+                    cmd += ["--threads", str(args.threads)]
+                env = dict(os.environ)
+                if args.threads:  # the same number of threads for Mesa's rasterizer (llvmpipe) as for torch
+                    env["LP_NUM_THREADS"] = str(args.threads)
+                r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env)
+                if r.returncode != 0:
+                    print(f"{case} ({kind}): FAILED\n{r.stderr[-2000:]}", file=sys.stderr)
+                    res = {"case": case, "error": r.stderr[-2000:]}
+                else:
+                    res = json.loads(r.stdout.strip().splitlines()[-1])
+                if kind == "baseline":
+                    row["baseline"] = res
+                else:
+                    res.update(row)
+                    row = res
+            rows.append(row)
     import torch
 
     out = {"benchmark": "raster", "torch": torch.__version__, "python": platform.python_version(),
            "machine": platform.machine(), "cpu_count": os.cpu_count(),
-           "load_average": os.getloadavg(), "repeats": args.repeats,
+           "load_average": os.getloadavg(), "repeats": args.repeats, "threads": args.threads,
+           "baseline_rev": args.baseline_rev,
            "targets": {"sponza_1024x768_s": 0.5, "staircase_1024x768_s": 2.0, "peak_rss_gb": 3.0},
            "results": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
@@ -330,6 +417,19 @@ def main(argv=None) -> int:
               + (f"{r['gl']['render_median_s']:>8.3f}{r['gl']['render_read_median_s']:>9.3f}{r['gbuffer_over_gl']:>7.2f}"
                  f"{r['gbuffer_over_gl_cpu']:>9.2f}"
                  if r.get("gbuffer_over_gl") else "      (no GL)"))
+    for r in rows:
+        b, c = r.get("baseline"), r.get("interleaved_with_baseline")
+        if b is None or "error" in r:
+            continue
+        if "error" in b:
+            print(f"{r['case']:<20} baseline {args.baseline_rev}: FAILED")
+            continue
+        print(f"{r['case']:<20} baseline {args.baseline_rev}: gbuf med {b['gbuffer_median_s']:.3f} s, peak "
+              f"{b['peak_rss_delta_mb']:.0f} MB" + (f", /GL {b['gbuffer_over_gl']:.2f} (cpu {b['gbuffer_over_gl_cpu']:.2f})"
+                                                     if b.get("gbuffer_over_gl") else "")
+              + f"; alternating in one process: new/old {c['new_over_old']:.3f} wall, {c['new_over_old_cpu']:.3f} "
+                f"CPU ({c['new_gbuffer_cpu_median_s']:.3f} vs {c['old_gbuffer_cpu_median_s']:.3f} CPU-s), "
+                f"G-buffers {'bit-identical' if c['identical'] else 'DIFFERENT'}")
     print(f"load average during the run: {out['load_average']}; wrote {args.out}")
     return 0
 

@@ -624,29 +624,51 @@ def _pixel_ndc(pix: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.T
     return xt.index_select(0, j), yt.index_select(0, i)
 
 
-def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tensor, fid: torch.Tensor,
+def _visible_faces(rows: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The distinct faces (per view: rows ``b·F + f`` into ``[0, n)``) the covered pixels ``rows (P,)``
+    show, and each pixel's index into them: ``(used (U,) int64 ascending, crow (P,) int32)``; per-face
+    tables are then built for the visible faces only (a few thousand of Sponza's 66k faces)."""
+    mark = torch.zeros(n, dtype=torch.bool, device=rows.device)
+    mark[rows] = True
+    used = mark.nonzero().squeeze(1)
+    it = torch.int32 if n < 2 ** 31 else torch.int64
+    remap = torch.zeros(n, dtype=it, device=rows.device)
+    remap[used] = torch.arange(used.shape[0], dtype=it, device=rows.device)
+    return used, remap.index_select(0, rows)
+
+
+def _face_rows(table: torch.Tensor, faces: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
+    """``(U, 3, C)``: the rows of per-view vertex data ``table (B, V, C)`` at the three vertices of
+    the faces ``used`` (rows ``b·F + f``), differentiable through ``table``."""
+    Bn, V, C = table.shape
+    F = faces.shape[0]
+    if Bn == 1:
+        idx = faces.index_select(0, used)
+    else:
+        b = _div(used, F)
+        idx = faces.index_select(0, used - b * F) + (b * V)[:, None]
+    return table.reshape(Bn * V, C).index_select(0, idx.reshape(-1)).view(-1, 3, C)
+
+
+def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, used: torch.Tensor, crow: torch.Tensor,
                       pix: torch.Tensor, H: int, W: int) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """Perspective-correct barycentrics, three ``(P,)`` columns, of pixel centres ``pix`` (flat, in
-    view ``bidx``) w.r.t. faces ``fid``, from ``clip (B, V, 4)`` (differentiable through ``clip``),
-    and a bool ``(P,)``: the surface point lies beyond the far plane (clip ``z > w``; detached).
+    """Perspective-correct barycentrics, three ``(P,)`` columns, of pixel centres ``pix`` (flat
+    within their view) w.r.t. the faces ``used[crow]`` (rows ``b·F + f``, see :func:`_visible_faces`),
+    from ``clip (B, V, 4)`` (differentiable through ``clip``), and a bool ``(P,)``: the surface
+    point lies beyond the far plane (clip ``z > w``; detached).
 
     With ``v_k = (X, Y, W)`` of the face's clip-space vertices and ``p = (x_ndc, y_ndc, 1)``,
     ``b_k ∝ (v_{k+1} × v_{k+2}) · p`` (rows of the adjugate), normalised to sum 1; valid for
     triangles crossing the near plane too (the ray hits the plane in front). Computed as the 2D
     cross product of ``q = (X − x·W, Y − y·W)`` of vertices ``k+1`` and ``k+2``.
     """
-    Bn, V = clip.shape[0], clip.shape[1]
-    F = faces.shape[0]
-    # per face and view, the 12 clip coordinates (X, Y, W, Z of its 3 vertices) as contiguous rows,
+    # per visible face, the 12 clip coordinates (X, Y, W, Z of its 3 vertices) as contiguous rows,
     # gathered with one shared index (cheaper than per-vertex gathers through faces[fid])
-    tab = clip[:, faces.reshape(-1)].view(Bn, F, 3, 4)[..., [0, 1, 3, 2]]  # (B, F, 3, 4)
-    tab = tab.permute(2, 3, 0, 1).reshape(12, Bn * F)
+    tab = _face_rows(clip, faces, used)[..., [0, 1, 3, 2]]  # (U, 3, 4)
+    tab = tab.permute(1, 2, 0).reshape(12, used.shape[0])
     with torch.no_grad():  # the far test's Z − W per vertex, once per face instead of per pixel
-        zw = tab[3::4] - tab[2::4]  # (3, B·F): Z_k − W_k
-    rows = fid if Bn == 1 else bidx * F + fid
-    if Bn * F < 2 ** 31:
-        rows = rows.to(torch.int32)  # gathers with int32 indices are faster (exact here)
-    out = [_bary_block(tab, zw, rows[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, rows.shape[0], _BLOCK)]
+        zw = tab[3::4] - tab[2::4]  # (3, U): Z_k − W_k
+    out = [_bary_block(tab, zw, crow[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, crow.shape[0], _BLOCK)]
     if len(out) == 1:
         return out[0]
     return [torch.cat([o[0][k] for o in out]) for k in range(3)], torch.cat([o[1] for o in out])
@@ -654,7 +676,7 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, bidx: torch.Tenso
 
 def _bary_block(tab: torch.Tensor, zw: torch.Tensor, rows: torch.Tensor, pix: torch.Tensor, H: int, W: int):
     """:func:`_bary_homogeneous` of one block of pixels (bounded temporaries) from the face table
-    ``tab (12, B·F)`` (X, Y, W, Z of the 3 vertices), ``zw (3, B·F)`` (their Z − W, detached) and the
+    ``tab (12, U)`` (X, Y, W, Z of the 3 vertices), ``zw (3, U)`` (their Z − W, detached) and the
     pixels' rows into them."""
     g = [[tab[4 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # X, Y, W (P,)
     xn, yn = _pixel_ndc(pix, H, W)
@@ -709,9 +731,10 @@ def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAUL
 
 def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     """:func:`rasterize_fragments` without the checks; also returns the covered pixels compactly:
-    ``(fragments, pix, fidp, bw)`` with ``pix (P,)`` int64 flat indices into ``B·H·W``, ``fidp (P,)``
-    their face ids and ``bw`` their barycentrics as three ``(P,)`` columns (camera dtype, with the
-    graph), which :func:`rasterize` interpolates with directly."""
+    ``(fragments, pix, fidp, bw, used, crow)`` with ``pix (P,)`` int64 flat indices into ``B·H·W``,
+    ``fidp (P,)`` their face ids, ``bw`` their barycentrics as three ``(P,)`` columns (camera dtype,
+    with the graph), which :func:`rasterize` interpolates with directly, and the visible faces
+    ``used`` / each pixel's index ``crow`` into them (:func:`_visible_faces`)."""
     H, W, Bn = camera.height, camera.width, camera.batch_size
     dev = camera.device
     clip = _clip_coords(mesh, camera)
@@ -729,22 +752,25 @@ def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     bary = torch.zeros(3, Bn * H * W, dtype=camera.dtype, device=dev)
     fidp = flat[:0]
     bw = [bary[k, :0] for k in range(3)]
+    used, crow = pix, pix.to(torch.int32)  # (empty)
     if pix.numel():
         clip_d = _clip_coords(mesh, camera, detach=False)
         bidx, pl = _divmod(pix, H * W) if Bn > 1 else (None, pix)
         fidp = flat.index_select(0, pix)
-        bw, far = _bary_homogeneous(clip_d, mesh.faces, bidx, fidp, pl, H, W)
+        F = mesh.num_faces
+        used, crow = _visible_faces(fidp if Bn == 1 else bidx * F + fidp, Bn * F)
+        bw, far = _bary_homogeneous(clip_d, mesh.faces, used, crow, pl, H, W)
         if bool(far.any()):  # the far plane: nearest surface beyond it → background (as GL's clip)
             flat[pix[far]] = -1
             keep = (~far).nonzero().squeeze(1)
-            pix, fidp = pix[keep], fidp[keep]
+            pix, fidp, crow = pix[keep], fidp[keep], crow[keep]
             bw = [bk[keep] for bk in bw]
         bw = [bk.to(camera.dtype) for bk in bw]
         for k in range(3):
             bary[k].index_copy_(0, pix, bw[k])
     face_id = face_id.view(Bn, 1, H, W)
     frag = Fragments(face_id=face_id, bary=bary.view(3, Bn, H, W).transpose(0, 1), mask=face_id >= 0)
-    return frag, pix, fidp, bw
+    return frag, pix, fidp, bw, used, crow
 
 
 def interpolate(attr: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -> torch.Tensor:
@@ -879,20 +905,17 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
         raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
     chunk_size = _check_chunk(chunk_size)
     _check_size(mesh, camera, chunk_size, gbuffer=True)
-    frag, pix, fidp, bk = _visibility(mesh, camera, chunk_size)
+    frag, pix, fidp, bk, used, crow = _visibility(mesh, camera, chunk_size)
     Bn, H, W = camera.batch_size, camera.height, camera.width
     view = camera.view
-    V, F = mesh.num_vertices, mesh.num_faces
     n_px = Bn * H * W
     vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)  # (V, 4)
     pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)  # (B, V, 3) view space, differentiable
     mask = frag.mask
-    rows = fidp if Bn == 1 else _div(pix, H * W) * F + fidp  # (P,) into the (B·F) face tables
-    if Bn * F < 2 ** 31:
-        rows = rows.to(torch.int32)  # faster gathers, exact
-    # the visible faces' vertices, per view, as 9 contiguous (B·F,) rows: one shared gather index
-    tv = pv[:, mesh.faces.reshape(-1)].view(Bn * F, 3, 3)  # (B*F, vertex, xyz)
-    tab = tv.permute(1, 2, 0).reshape(9, Bn * F)
+    rows = crow  # (P,) into the tables of the visible faces (per view)
+    # the visible faces' vertices, per view, as 9 contiguous (U,) rows: one shared gather index
+    tv = _face_rows(pv, mesh.faces, used)  # (U, vertex, xyz)
+    tab = tv.permute(1, 2, 0).reshape(9, used.shape[0])
     g = [[tab[3 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # vertex k, coord c (P,)
 
     def image(cols):  # three (P,) columns of the covered pixels → (B, 3, H, W), 0 on background
@@ -913,7 +936,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     tiny = torch.finfo(e1.dtype).tiny
     e1 = e1 / e1.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
     e2 = e2 / e2.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
-    ngf = torch.linalg.cross(e1, e2)  # (B*F, 3)
+    ngf = torch.linalg.cross(e1, e2)  # (U, 3)
     # (clamp before sqrt: degenerate faces get a zero normal and a zero, not NaN, gradient)
     ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
     ngt = ngf.t()
