@@ -186,7 +186,8 @@ def _near_clip(clip: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, t
         faces: ``(F, 3)`` int64.
 
     Returns:
-        ``tri (T, 3, 4)`` clip coordinates of the triangles in front (clipped ones replaced by 1 or
+        ``tri (4, 3, T)`` clip coordinates (component, vertex, triangle: contiguous rows for the
+        set-up's element-wise ops) of the triangles in front (clipped ones replaced by 1 or
         2 sub-triangles) and ``face (T,)`` int64 their original face index.
     """
     X, Y, Wc = clip[:, 0], clip[:, 1], clip[:, 3]
@@ -200,7 +201,7 @@ def _near_clip(clip: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, t
     inside = (d >= 0)[faces]  # (F', 3)
     n_in = inside.sum(1)
     full = n_in == 3
-    tris = [clip.index_select(0, faces[full].reshape(-1)).view(-1, 3, 4)]
+    tris = [clip.t().contiguous().index_select(1, faces[full].t().reshape(-1)).view(4, 3, -1)]
     ids = [fid[full]]
     part = (n_in == 1) | (n_in == 2)
     if bool(part.any()):
@@ -223,7 +224,7 @@ def _near_clip(clip: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, t
             r = torch.stack([k, (k + 1) % 3, (k + 2) % 3], 1)
             v = f.gather(1, r)
             a = clip[v[:, 0]]
-            tris.append(torch.stack([a, cut(v[:, 0], v[:, 1]), cut(v[:, 0], v[:, 2])], 1))
+            tris.append(torch.stack([a, cut(v[:, 0], v[:, 1]), cut(v[:, 0], v[:, 2])], 1).permute(2, 1, 0))
             ids.append(pid[one])
         two = pn == 2
         if bool(two.any()):
@@ -233,46 +234,46 @@ def _near_clip(clip: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, t
             v = f.gather(1, r)
             a, b = clip[v[:, 0]], clip[v[:, 1]]
             pbc, pac = cut(v[:, 1], v[:, 2]), cut(v[:, 0], v[:, 2])
-            tris.append(torch.stack([a, b, pbc], 1))
-            tris.append(torch.stack([a, pbc, pac], 1))
+            tris.append(torch.stack([a, b, pbc], 1).permute(2, 1, 0))
+            tris.append(torch.stack([a, pbc, pac], 1).permute(2, 1, 0))
             ids += [pid[two], pid[two]]
-    return torch.cat(tris), torch.cat(ids)
+    return torch.cat(tris, 2), torch.cat(ids)
 
 
 def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, torch.Tensor] | None:
     """Screen-space setup of front triangles: edges, tie thresholds, 1/w plane, pixel bbox.
 
     Args:
-        tri: ``(T, 3, 4)`` float64 clip coordinates with ``w > 0``.
+        tri: ``(4, 3, T)`` float64 clip coordinates (component, vertex, triangle) with ``w > 0``.
         face: ``(T,)`` original face ids.
 
     Returns:
         a dict of per-triangle tensors (``None`` if nothing is on screen): ``pa, pb, pc`` ``(T,)``
         with ``1/w = pa·px + pb·py + pc``, int64 bbox ``j0, j1, i0, i1``, ``face``, and the edges
         (edge e is ``E = A·(py − ya) − B·(px − xa) > thr`` inside, ``thr`` the largest negative
-        double on a top-left edge, else 0) as two packed tables with one row per triangle (a row
-        gather per work item, then transposed to contiguous rows: broadcasts over contiguous rows
-        are several times faster than over strided views): ``ctab (T, 12)``, columns ``4·e + (A,
-        B, xa, ya)`` (tile culling), and ``etab (T, 18)``, columns ``6·e + (σA, |B|, nxt, desc,
-        xa, ya)`` with ``σ = −1`` where ``B < 0`` (``desc``, 1.0/0.0) and ``nxt = (thr < 0) xor
-        desc`` (the span search of :func:`_fragments_batch`).
+        double on a top-left edge, else 0) as two tables with one contiguous row per quantity,
+        gathered row by row per work item (broadcasts over contiguous rows are several times
+        faster than over strided views): ``ctab (12, T)``, rows ``4·e + (A, B, xa, ya)`` (tile
+        culling), and ``etab (18, T)``, rows ``6·e + (σA, |B|, nxt, desc, xa, ya)`` with ``σ = −1``
+        where ``B < 0`` (``desc``, 1.0/0.0) and ``nxt = (thr < 0) xor desc`` (the span search of
+        :func:`_fragments_batch`).
     """
-    w = tri[..., 3]
-    x = (tri[..., 0] / w + 1.0) * (0.5 * W)  # pixel coordinates (col), (T, 3)
-    y = (1.0 - tri[..., 1] / w) * (0.5 * H)  # (row), row 0 at the top
+    tt = tri  # (4, 3, T): contiguous rows (element-wise ops on strided views are slow)
+    w = tt[3]
+    x = (tt[0] / w + 1.0) * (0.5 * W)  # pixel coordinates (col), (3, T)
+    y = (1.0 - tt[1] / w) * (0.5 * H)  # (row), row 0 at the top
     # pixel-centre bbox: centres c = k + 0.5 inside [min, max]
-    fin = torch.isfinite(x).all(1) & torch.isfinite(y).all(1)
-    j0 = torch.ceil(x.amin(1) - 0.5).clamp(0, W - 1)
-    j1 = torch.floor(x.amax(1) - 0.5).clamp(-1, W - 1)
-    i0 = torch.ceil(y.amin(1) - 0.5).clamp(0, H - 1)
-    i1 = torch.floor(y.amax(1) - 0.5).clamp(-1, H - 1)
+    fin = torch.isfinite(x).all(0) & torch.isfinite(y).all(0)
+    j0 = torch.ceil(torch.minimum(torch.minimum(x[0], x[1]), x[2]) - 0.5).clamp_(0, W - 1)
+    j1 = torch.floor(torch.maximum(torch.maximum(x[0], x[1]), x[2]) - 0.5).clamp_(-1, W - 1)
+    i0 = torch.ceil(torch.minimum(torch.minimum(y[0], y[1]), y[2]) - 0.5).clamp_(0, H - 1)
+    i1 = torch.floor(torch.maximum(torch.maximum(y[0], y[1]), y[2]) - 0.5).clamp_(-1, H - 1)
     keep = (fin & (j0 <= j1) & (i0 <= i1)).nonzero().squeeze(1)  # misses no pixel centre
     if keep.numel() == 0:
         return None
-    x, y, w, face = x[keep], y[keep], w[keep], face[keep]
+    x, y, w, face = x.index_select(1, keep), y.index_select(1, keep), w.index_select(1, keep), face[keep]
     j0, j1, i0, i1 = j0[keep], j1[keep], i0[keep], i1[keep]
-    X = x.t().contiguous().unbind(0)  # contiguous columns: element-wise ops on strided views are slow
-    Y = y.t().contiguous().unbind(0)
+    X, Y = x.unbind(0), y.unbind(0)  # (T,) each, contiguous
     # edge e joins vertices (e+1)%3 and (e+2)%3 and is opposite vertex e
     ccols, ecols = [], []
     ok = torch.ones_like(j0, dtype=torch.bool)
@@ -295,7 +296,7 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
         desc = B < 0
         ecols += [torch.where(desc, -A, A), B.abs(), (tl ^ desc).double(), desc.double(), xa, ya]
     # 1/w plane over the screen
-    iw = (1.0 / w).t().contiguous()  # (3, T)
+    iw = 1.0 / w  # (3, T)
     x10, x20, y10, y20 = X[1] - X[0], X[2] - X[0], Y[1] - Y[0], Y[2] - Y[0]
     w10, w20 = iw[1] - iw[0], iw[2] - iw[0]
     area = x10 * y20 - x20 * y10
@@ -309,8 +310,8 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
         return None
     out = dict(pa=pa[ok], pb=pb[ok], pc=pc[ok], face=face[ok],
                j0=j0[ok].long(), j1=j1[ok].long(), i0=i0[ok].long(), i1=i1[ok].long())
-    out["ctab"] = torch.stack(ccols, 1)[ok]  # (T, 12)
-    out["etab"] = torch.stack(ecols, 1)[ok]  # (T, 18)
+    out["ctab"] = torch.stack([c.index_select(0, ok) for c in ccols])  # (12, T)
+    out["etab"] = torch.stack([c.index_select(0, ok) for c in ecols])  # (18, T)
     return out
 
 
@@ -358,7 +359,7 @@ def _work_items(S: dict[str, torch.Tensor], H: int, W: int, sel: torch.Tensor | 
         cx0, cx1 = x0.double() + 0.5, (x0 + tw - 1).double() + 0.5
         cy0, cy1 = y0.double() + 0.5, (y0 + th - 1).double() + 0.5
         ok = None
-        et = S["ctab"].index_select(0, t).t().contiguous()  # (12, N) contiguous rows
+        et = [r.index_select(0, t) for r in S["ctab"]]  # 12 contiguous (N,) rows
         for e in range(3):
             A, B, xa, ya = et[4 * e:4 * e + 4]
             ey0, ey1 = A * (cy0 - ya), A * (cy1 - ya)
@@ -531,7 +532,7 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
                 ox, oy = x0[sel], y0[sel]
                 px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
                 py = oy.double()[:, None] + fy  # (N, KY)
-                et = etab.index_select(0, t).t().contiguous()  # (18, N) contiguous rows
+                et = [r.index_select(0, t) for r in etab]  # 18 contiguous (N,) rows
                 lo, hi = None, kx[sel][:, None]  # a window's own width bounds its rows
                 for e in range(3):
                     sA, aB, nxt, desc, xa, ya = et[6 * e:6 * e + 6]
@@ -604,7 +605,7 @@ def _coverage_counts(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_C
     out = torch.zeros(camera.batch_size, H * W, dtype=torch.int64, device=camera.device)
     for b in range(camera.batch_size):
         tri, face = _near_clip(clip[b], mesh.faces)
-        S = _setup(tri, face, H, W) if tri.shape[0] else None
+        S = _setup(tri, face, H, W) if tri.shape[2] else None
         if S is None:
             continue
         pairs = [(row * W + col) * mesh.num_faces + S["face"][t] for t, col, row in _fragments(S, H, W, chunk_size)]
@@ -741,7 +742,7 @@ def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     face_id = torch.full((Bn, H * W), -1, dtype=torch.int64, device=dev)
     for b in range(Bn):
         tri, face = _near_clip(clip[b], mesh.faces)
-        S = _setup(tri, face, H, W) if tri.shape[0] else None
+        S = _setup(tri, face, H, W) if tri.shape[2] else None
         if S is not None:
             face_id[b] = _zbuffer(S, H, W, chunk_size, dev)
     # barycentrics of the winners, differentiable w.r.t. vertices and camera (float64 inside)

@@ -748,7 +748,7 @@ def test_row_spans_cover_exactly_the_pixels_the_edge_functions_accept(device):
     S = _screen_setup(mesh, cam)
     got = torch.cat([(t * H + row) * W + col for t, col, row in raster._fragments(S, H, W, 1024)])
     got = set(torch.unique(got).cpu().tolist())
-    ct = S["ctab"].cpu().numpy().reshape(-1, 3, 4)  # (T, edge, (A, B, xa, ya))
+    ct = S["ctab"].cpu().numpy().T.reshape(-1, 3, 4)  # (T, edge, (A, B, xa, ya))
     A, B, xa, ya = (ct[:, :, k][:, :, None, None] for k in range(4))
     thr = np.where((B < 0) | ((B == 0) & (A > 0)), -np.nextafter(0.0, 1.0), 0.0)
     py, px = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
