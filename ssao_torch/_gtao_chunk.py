@@ -80,17 +80,34 @@ def _dfacos(x: torch.Tensor) -> torch.Tensor:
     return dres * torch.sgn(x).abs()
 
 
-def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup: str, tau: float,
-                  hard_edge) -> dict:
-    """The reverse pass of one chunk from its intermediates ``k`` (:func:`~ssao_torch.gtao._chunk_sum`'s
-    ``keep``) with output gradient 1 at every pixel, not summed over pixels.
+#: the slice-level intermediates of :func:`~ssao_torch.gtao._chunk_sum`'s ``keep`` (slice dim 1)
+_SLICE_KEYS = ("cphi", "sphi", "s", "base", "bp", "plen_f", "n_ang", "sin_n")
 
-    ``needs``: which derivatives (keys ``tex, z, n, R, fr, sdp, thin``). Returns per-pixel
-    ``(B, h, W)`` derivatives under the same keys (``n``: ``(B, 3, h, W)``; ``z`` to the scaled
-    centre z) and ``coef`` ``(B, 2, K, T, h, W)`` (derivative to each sample's read depth) when
-    ``needs["tex"]``.
+
+def _slice_reverse(c: dict, kk: dict, kidx: int, hc, h0, h1, tex, needs: dict, H: int, W: int, steps: int,
+                   lookup: str, tau: float, acc: dict) -> None:
+    """The reverse pass of slice ``kidx`` of one chunk with output gradient 1 at every pixel, not
+    summed over pixels, run as soon as the slice's samples are computed (their intermediates ``kk``
+    are still in cache): the integral's derivative to the slice's horizons, the per-side max and
+    everything at sample level.
+
+    ``c``: the chunk's pixel- and slice-level intermediates (:func:`~ssao_torch.gtao._chunk_sum`'s
+    ``keep``), ``kk``: the slice's sample-level ones (:func:`~ssao_torch.gtao._horizons`'),
+    ``hc (B, 2, 1, h, W)``, ``h0, h1 (B, 1, h, W)``: its horizons. ``needs``: which derivatives
+    (keys ``tex, z, n, R, fr, sdp, thin``). Accumulates into ``acc``: per-pixel ``(B, h, W)``
+    derivatives under the keys ``z`` (to the scaled centre z), ``R, fr, sdp, thin`` (summed over
+    the slices), and appends per slice to ``t0, t1`` (``(B, 1, h, W)``, for
+    :func:`_normal_reverse`), ``g_low`` (``(B, 2, 1, 1, h, W)``, with ``needs["n"]``) and, with
+    ``needs["tex"]``, ``coef`` ``(B, 2, 1, T, h, W)`` (the derivative to each sample's read depth)
+    with ``look``, its lookup (bilinear grid or texel indices).
     """
-    out = {}
+    k = dict(c)
+    for name in _SLICE_KEYS:
+        k[name] = c[name][:, kidx:kidx + 1]
+    k["low"] = c["low"][:, :, kidx:kidx + 1]
+    k.update(kk)
+    k["hc"], k["h0"], k["h1"] = hc, h0, h1
+    out = acc
     B, K, h, Wd = k["n_ang"].shape
     zero = torch.zeros((), dtype=k["z"].dtype, device=k["z"].device)
     bilinear = lookup == "bilinear"
@@ -136,14 +153,14 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
         if needs["R"] or needs["fr"]:                                 # d/d fr_abs = −g_q · q; fr_abs = fr · R
             red_gqq = red(g_q * q)
             if needs["R"]:
-                out["R"] = red(g_q) - fr_b.reshape(B, 1, 1) * red_gqq
+                _acc(out, "R", red(g_q) - fr_b.reshape(B, 1, 1) * red_gqq)
             if needs["fr"]:
-                out["fr"] = -red_gqq * R3
+                _acc(out, "fr", -red_gqq * R3)
         # fbase = sqrt(arg_f), arg_f = dxy2 + dz2 · tk²: d/d arg_f (0 below the floor)
         fbase, dz2, tk = k["fbase"], k["dz2"], k["tk"]
         g_fa = _mask_ge(k["arg_f"], _SQRT_EPS, g_q).div(fbase).mul_(-0.5)
         if needs["thin"]:
-            out["thin"] = red(g_fa * dz2) * (2.0 * tk.reshape(B, 1, 1))
+            _acc(out, "thin", red(g_fa * dz2) * (2.0 * tk.reshape(B, 1, 1)))
         if need_pos:
             dist, dx, dy, dz = k["dist"], k["dx"], k["dy"], k["dz"]
             vx, vy, vz = (k[c].unsqueeze(1) for c in ("vx", "vy", "vz"))
@@ -157,7 +174,8 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
             qx, qy, sz = k["qx"], k["qy"], k["sz"]
             coef = torch.addcmul(torch.addcmul(g_dz, g_dx, qx), g_dy, qy)   # d/d(sample depth)
             if needs["tex"]:
-                out["coef"] = coef
+                out["coef"].append(coef)
+                out["look"].append(k["grid"] if bilinear else k["idx"])
             g_z = -(k["kx"].reshape(-1, 1, Wd) * red(g_dx) + k["ky"].reshape(-1, h, 1) * red(g_dy) + red(g_dz))
             if bilinear and (needs["z"] or needs["R"] or needs["sdp"]):
                 gg = torch.ops.aten.grid_sampler_2d_backward(
@@ -176,17 +194,48 @@ def _unit_reverse(k: dict, tex, needs: dict, H: int, W: int, steps: int, lookup:
                 if needs["sdp"]:
                     base, bp = k["base"], k["bp"]
                     if _cpu_all(base.amin() > 0):
-                        out["sdp"] = rk(g_s * bp * torch.log(base))
+                        _acc(out, "sdp", rk(g_s * bp * torch.log(base)))
                     else:                                             # pow's exponent gradient: 0 at base 0
-                        out["sdp"] = rk(torch.where(base > 0, g_s * bp * torch.log(torch.where(base > 0, base, 1.0)),
-                                                    zero))
+                        _acc(out, "sdp", rk(torch.where(base > 0, g_s * bp * torch.log(torch.where(base > 0, base, 1.0)),
+                                                        zero)))
                 if needs["R"]:
-                    out["R"] = out["R"] + g_ssr * ssr3 / R3
+                    _acc(out, "R", g_ssr * ssr3 / R3)
                 g_z = g_z - g_ssr * ssr3 / k["z"].reshape(B, h, Wd)
-            out["z"] = g_z
+            _acc(out, "z", g_z)
+    out["t0"].append(t0)
+    out["t1"].append(t1)
+    if needs["n"]:
+        out["g_low"].append(g_low)
+
+
+def _acc(acc: dict, key: str, v: torch.Tensor) -> None:
+    acc[key] = v if key not in acc else acc[key] + v
+
+
+def _new_acc() -> dict:
+    """The accumulator of :func:`_slice_reverse` for one chunk."""
+    return {"t0": [], "t1": [], "g_low": [], "coef": [], "look": []}
+
+
+def _normal_reverse(k: dict, acc: dict, needs: dict) -> dict:
+    """The rest of one chunk's reverse pass once every slice ran :func:`_slice_reverse`: with
+    ``needs["n"]``, the derivative to the normal ``acc["n"] (B, 3, h, W)`` (through the low
+    horizons, the projected normal's angle and length). ``k``: the chunk's ``keep``. Returns
+    ``acc`` (per-pixel derivatives under ``needs``' keys; ``coef`` ``(B, 2·K·T, h, W)`` and
+    ``look`` (grid ``(B, 2·K·T·h, W, 2)`` or indices ``(B, 2·K·T, h, W)``) in the same order,
+    slice-major, when ``needs["tex"]``)."""
+    out = acc
+    B, K, h, Wd = k["n_ang"].shape
+    if needs["tex"]:
+        out["coef"] = torch.cat([t.reshape(B, -1, h, Wd) for t in out["coef"]], dim=1)
+        look = out["look"]                                            # grids (B, 2·T·h, W, 2) or indices (int64)
+        out["look"] = torch.cat([t.reshape(B, -1, h, Wd) for t in look] if look[0].dtype == torch.int64 else look,
+                                dim=1)
+    plen_f, n_ang, h0, h1 = k["plen_f"], k["n_ang"], k["h0"], k["h1"]
+    t0, t1 = torch.cat(out["t0"], dim=1), torch.cat(out["t1"], dim=1)
     # ---- the normal: low horizons, the projected normal's angle and length ---------------------------
     if needs["n"]:
-        g_low = g_low.squeeze(3)                                      # (B, 2, K, h, W)
+        g_low = torch.cat(out["g_low"], dim=2).squeeze(3)             # (B, 2, K, h, W)
         cos_n = k["cos_n"]
         g_n = plen_f * (2.0 * (h0 + h1) * torch.cos(n_ang) - t0 - t1) * 0.25
         g_n = g_n - torch.sin(n_ang + _PI_HALF) * g_low[:, 0] - torch.sin(n_ang - _PI_HALF) * g_low[:, 1]
@@ -228,11 +277,14 @@ class _GTAOPass(torch.autograd.Function):
         J = d_c.new_zeros(B, 8, H, W)
         coefs = []
         for ids, (r0, r1) in plan:
-            keep = {}
+            keep, acc = {}, _new_acc()
+
+            def on_slice(kidx, hc, h0, h1, kk, keep=keep, acc=acc):
+                _slice_reverse(keep, kk, kidx, hc, h0, h1, tex, needs, H, W, steps, lookup, tau, acc)
             total[:, r0:r1] += _chunk_sum(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr,
                                             sdp, thin, ids, (r0, r1), H, W, slices, steps, lookup, tau, hard_edge,
-                                            keep=keep)
-            rev = _unit_reverse(keep, tex, needs, H, W, steps, lookup, tau, hard_edge)
+                                            keep=keep, on_slice=on_slice)
+            rev = _normal_reverse(keep, acc, needs)
             if needs["z"]:
                 J[:, _JZ, r0:r1] += rev["z"]
             if needs["n"]:
@@ -241,7 +293,7 @@ class _GTAOPass(torch.autograd.Function):
                 if needs[key]:
                     J[:, ch, r0:r1] += rev[key]
             if needs["tex"]:
-                coefs.append((rev["coef"], keep["grid"] if lookup == "bilinear" else keep["idx"]))
+                coefs.append((rev["coef"], rev["look"]))
             del keep, rev
         # saved through autograd (freed after backward unless retain_graph): per sample, only with a depth gradient
         ctx.save_for_backward(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *(t for c in coefs for t in c))
@@ -280,9 +332,9 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
     if needs[0]:
         d_tex = torch.zeros_like(tex)
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
-            gc = coef * gl[:, None, None, None, r0:r1]
+            gc = coef * gl[:, None, r0:r1]
             if not _all_finite(coef):
-                gc = torch.where((gl != 0)[:, None, None, None, r0:r1], gc, zero)
+                gc = torch.where((gl != 0)[:, None, r0:r1], gc, zero)
             if lookup == "bilinear":
                 d_tex += torch.ops.aten.grid_sampler_2d_backward(
                     gc.reshape(B, 1, -1, W), tex, grid, 0, 1, False, [True, False])[0]
@@ -381,7 +433,7 @@ def _adjoint(J, flat, G_, cfg, g):
                                                       align_corners=False)
             else:                                           # grid: the texel indices (nearest)
                 smp = Gt.reshape(-1).index_select(0, grid.reshape(-1))
-            parts.append(((r0, r1), mul0(coef, smp.reshape(coef.shape)).sum(dim=(1, 2, 3))))
+            parts.append(((r0, r1), mul0(coef, smp.reshape(coef.shape)).sum(dim=1)))
         for (r0, r1), v in parts:
             acc = acc + torch.nn.functional.pad(v, (0, 0, r0, H - r1))
     return acc

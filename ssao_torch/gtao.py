@@ -515,7 +515,7 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
 
 def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids, rows, H: int, W: int,
                slices: int, steps: int, lookup: str, tau: float, hard_edge: bool | None,
-               keep: dict | None = None) -> torch.Tensor:
+               keep: dict | None = None, on_slice=None) -> torch.Tensor:
     """Σ over the slices ``slice_ids`` of ``projectedNormalVecLength · (iarc0 + iarc1)`` for the
     pixel rows ``rows = (r0, r1)``: ``(B, r1 − r0, W)``.
 
@@ -585,23 +585,38 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     # reused buffers: the same values bit for bit, and a slice's few live buffers stay in the CPU's cache
     ip = keep is None and _no_graph(tex, depth, normal, consts, effr, fr, sdp, thin)
     pix = (u, v, kx, ky, cx, cy, cz, vx, vy, vz, R, mx, my)
-    if ip and K > 1:
-        hc = torch.cat([_horizons(tex, offx[:, k:k + 1], offy[:, k:k + 1], low[:, :, k:k + 1], pix, fr, thin, r0, H, W,
-                                  lookup, tau, hard_edge, True, None) for k in range(K)], dim=2)
-    else:
-        hc = _horizons(tex, offx, offy, low, pix, fr, thin, r0, H, W, lookup, tau, hard_edge, ip, keep)
     plen_f = plen + _PROJ_NORMAL_FUDGE * (1.0 - plen)
-    h0 = -_fast_acos(hc[:, 1])
-    h1 = _fast_acos(hc[:, 0])
     n_ang_s, cos_n_s, plen_f = n_ang[:, :, 0], cos_n[:, :, 0], plen_f[:, :, 0]
     sin_n = torch.sin(n_ang_s)
-    iarc0 = (cos_n_s + 2.0 * h0 * sin_n - torch.cos(2.0 * h0 - n_ang_s)) / 4.0
-    iarc1 = (cos_n_s + 2.0 * h1 * sin_n - torch.cos(2.0 * h1 - n_ang_s)) / 4.0
     if keep is not None:
         keep.update(z=z, kx=kx, ky=ky, vx=vx, vy=vy, vz=vz, R=R, ssr=ssr, min_s=min_s, cphi=cphi, sphi=sphi,
                     axx=axx, axy=axy, axz=axz, px=px, py=py, pz=pz, sign_n=sign_n, plen2=plen2, plen=plen,
                     cos_q=cos_q, cos_n=cos_n_s, n_ang=n_ang_s, sin_n=sin_n, low=low, base=base, bp=bp, s=s,
-                    hc=hc, plen_f=plen_f, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
+                    plen_f=plen_f)
+    if (ip or on_slice is not None) and K > 1:
+        # one slice at a time (the same elementwise ops: the same values); on_slice(k, hc_k, h0_k, h1_k, keep_k)
+        # sees each slice's horizons and, with keep, its sample-level intermediates while they are in cache
+        hcs, h0s, h1s = [], [], []
+        for k in range(K):
+            kk = None if on_slice is None else {}
+            hc_k = _horizons(tex, offx[:, k:k + 1], offy[:, k:k + 1], low[:, :, k:k + 1], pix, fr, thin, r0, H, W,
+                             lookup, tau, hard_edge, ip, kk)
+            h0_k, h1_k = -_fast_acos(hc_k[:, 1]), _fast_acos(hc_k[:, 0])
+            if on_slice is not None:
+                on_slice(k, hc_k, h0_k, h1_k, kk)
+            hcs.append(hc_k), h0s.append(h0_k), h1s.append(h1_k)
+        hc, h0, h1 = torch.cat(hcs, dim=2), torch.cat(h0s, dim=1), torch.cat(h1s, dim=1)
+    else:
+        kk = keep if on_slice is None else {}
+        hc = _horizons(tex, offx, offy, low, pix, fr, thin, r0, H, W, lookup, tau, hard_edge, ip, kk)
+        h0 = -_fast_acos(hc[:, 1])
+        h1 = _fast_acos(hc[:, 0])
+        if on_slice is not None:
+            on_slice(0, hc, h0, h1, kk)
+    iarc0 = (cos_n_s + 2.0 * h0 * sin_n - torch.cos(2.0 * h0 - n_ang_s)) / 4.0
+    iarc1 = (cos_n_s + 2.0 * h1 * sin_n - torch.cos(2.0 * h1 - n_ang_s)) / 4.0
+    if keep is not None:
+        keep.update(hc=hc, h0=h0, h1=h1, iarc0=iarc0, iarc1=iarc1)
     return (plen_f * (iarc0 + iarc1)).sum(dim=1)
 
 
@@ -810,6 +825,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
         not p.consts.requires_grad and kept_bytes <= _GRAPH_BUDGET and \
         not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
     if analytic:
+        plan = _plan(p, chunk, B, H, W, per_slice=True)         # the hand reverse runs one slice at a time too
         from ._gtao_chunk import pass_sums
 
         total = pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, p.noise, p.consts, plan, H, W, p.slices, p.steps,
