@@ -449,12 +449,15 @@ def _occluded(levels: torch.Tensor, Hp: int, Wp: int, x0, y0, kx, ky, ubits) -> 
     bits of 1/w of every fragment it can produce) is below the z-buffer's high word at every pixel
     of the window. The window lies within 2 × 2 aligned tiles of the smallest level ≥ its extent."""
     ext = torch.maximum(kx, ky)
-    s = 3 + (ext > 8).long() + (ext > 16).long()  # log2 of the tile size
+    l16, l32 = ext > 8, ext > 16  # the level: tiles of 8, 16 or 32 pixels
     n8 = (Hp // 8) * (Wp // 8)
-    off = torch.where(s == 3, 0, torch.where(s == 4, n8, n8 + n8 // 4))
-    wl = (Wp // 8) >> (s - 3)  # tiles per row at that level
-    tx0, tx1 = x0 >> s, (x0 + kx - 1) >> s
-    r0, r1 = off + (y0 >> s) * wl, off + ((y0 + ky - 1) >> s) * wl
+    off = torch.where(l32, n8 + n8 // 4, torch.where(l16, n8, 0))
+    wl = torch.where(l32, Wp // 32, torch.where(l16, Wp // 16, Wp // 8))  # tiles per row
+    inv = torch.where(l32, 1 / 32, torch.where(l16, 1 / 16, 1 / 8)).double()
+    # tile coordinates: floor(pixel · 2^-s), exact in float64 (tensor shifts by tensors are slow)
+    tile = lambda p: torch.floor(p * inv).long()  # noqa: E731
+    tx0, tx1 = tile(x0), tile(x0 + kx - 1)
+    r0, r1 = off + tile(y0) * wl, off + tile(y0 + ky - 1) * wl
     zmin = torch.minimum(torch.minimum(levels[r0 + tx0], levels[r0 + tx1]),
                          torch.minimum(levels[r1 + tx0], levels[r1 + tx1]))
     return ubits < zmin
