@@ -563,7 +563,7 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
     key = torch.full((H * W,), -1, dtype=torch.int64, device=device)
     pa, pb, pc = S["pa"], S["pb"], S["pc"]
     low = (-1 - S["face"]).to(torch.int32)  # bit pattern 2**32 - 1 - face: the lower face id is larger
-    q = torch.arange(0, device=device)
+    q, q32 = torch.arange(0, device=device), torch.arange(0, device=device, dtype=torch.int32)  # reused
     for g in _fragment_groups(S, H, W, chunk_size, key):
         t, lo, cnt = g["tri"], g["lo"], g["cnt"]
         KX, KY = g["KX"], g["KY"]
@@ -577,6 +577,7 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
         shift = lo - (end - cnt)  # per row: window column of its first fragment − its fragment index
         if q.shape[0] < P:
             q = torch.arange(P, device=device)
+            q32 = q.to(torch.int32) if P < 2 ** 31 else q
         qp = q[:P]
         ar_y = torch.arange(KY, device=device)
         ox, oy = g["ox"], g["oy"]
@@ -586,7 +587,7 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
         rid = torch.repeat_interleave(cnt.to(it), output_size=P)  # (P,) the window row of each fragment
         arow = ((torch.arange(N, device=device) * KX)[:, None].expand(N, KY).reshape(-1) + shift).to(it)
         aidx = arow.index_select(0, rid)
-        aidx += qp if it == torch.int64 else qp.to(it)
+        aidx += qp if it == torch.int64 else q32[:P]
         iw = ax.view(-1).index_select(0, aidx)
         iw += by.view(-1).index_select(0, rid)
         kp = torch.empty(P, 2, dtype=torch.int32, device=device)  # (low, high) words of the int64 key
@@ -689,7 +690,7 @@ def _bary_block(tab: torch.Tensor, zw: torch.Tensor, rows: torch.Tensor, pix: to
     qy = [g[k][1] - yn * g[k][2] for k in range(3)]
     c = [qx[(k + 1) % 3] * qy[(k + 2) % 3] - qy[(k + 1) % 3] * qx[(k + 2) % 3] for k in range(3)]
     s = c[0] + c[1] + c[2]
-    s = torch.where(s == 0, torch.ones_like(s), s)
+    s = torch.where(s == 0, 1.0, s)
     b = [ck / s for ck in c]
     with torch.no_grad():  # clip z − w of the point
         d = [zw[k].index_select(0, rows) for k in range(3)]
@@ -956,7 +957,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
         inv = nn2.clamp_min(1e-24).sqrt()
         n = [torch.where(ok, ni[c] / inv, ng[c]) for c in range(3)]
     flip = (n[0] * pos_p[0] + n[1] * pos_p[1] + n[2] * pos_p[2]) > 0
-    normal = image([torch.where(flip, -n[c], n[c]) for c in range(3)])
+    sgn = torch.where(flip, -1.0, 1.0).to(n[0].dtype)  # exact: n·(±1) is n or −n
+    normal = image([n[c] * sgn for c in range(3)])
     albedo = None
     if mesh.face_colors is not None:
         fc = mesh.face_colors.t()
