@@ -24,9 +24,11 @@ Rules (conventions: :mod:`ssao_torch.conventions`):
   the coordinates). The one residual case is float64 rounding for centres within ~1e-16 relative
   of two different edges at once; the tests find none.
 * **Depth**: nearest wins (largest ``1/w``); depth and face id are resolved together as one
-  packed int64 key (``float32`` bits of ``1/w`` | face id) with ``scatter_reduce(amin)``, so two
-  surfaces closer than ~1e-7 relative depth at a pixel (z-fighting) count as a tie, and ties go to
-  the lower face id.
+  packed int64 key (``float32`` bits of ``1/w`` | ``2³² − 1 −`` face id) with
+  ``scatter_reduce(amax)``, so two surfaces closer than ~1e-7 relative depth at a pixel
+  (z-fighting) count as a tie, and ties go to the lower face id. Work is skipped only where it
+  cannot change that result: a window whose largest possible ``1/w`` lies below what the
+  z-buffer already holds over it is not rasterized (hierarchical z, nearest windows first).
 * **Near plane**: triangles crossing the near plane are clipped (in clip space, in float64) and
   only their visible part is rasterized; triangles entirely behind it are skipped. **Far plane**:
   a pixel whose nearest surface lies beyond ``far`` is background, which is what per-fragment
@@ -35,10 +37,11 @@ Rules (conventions: :mod:`ssao_torch.conventions`):
   original (unclipped) triangle, from its homogeneous clip coordinates.
 * **Memory** is bounded: a triangle whose pixel bounding box fits 32×32 is tested over that box
   (rounded up to a power-of-two window per axis); a larger one is split into 16×16 screen tiles that
-  are culled against its edges (tiles entirely inside skip the edge test). Candidates are tested
-  in chunks of at most ``chunk_size`` pixels and triangles are taken in bounded batches, so no
-  ``F×H×W`` tensor is ever formed (the 262k-triangle staircase at 1024×768 peaks at about
-  0.45 GB above the loaded mesh).
+  are culled against its edges. Each window row's covered centres are one span (found by a
+  search per row and edge, not a per-pixel mask). Windows are taken in chunks of at most
+  ``chunk_size`` candidate pixels and triangles in bounded batches, so no ``F×H×W`` tensor is
+  ever formed (the 262k-triangle staircase at 1024×768 peaks at about 0.3 GB above the loaded
+  mesh).
 """
 from __future__ import annotations
 
@@ -474,13 +477,16 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     per axis and kept on screen. Edge test: ``E = A·(py − ya) − B·(px − xa) > thr`` with ``thr``
     0 or the largest negative double is, for doubles, exactly ``ey > ex`` or ``ey >= ex`` (``ey =
     A·(py − ya)``, ``ex = B·(px − xa)``: a rounded difference is 0 only for equal operands and has
-    the exact difference's sign), and ``ey >= ex`` is ``ey > ex'`` with ``ex' = nextafter(ex,
-    −inf)``. Along a window row ``ex'`` is monotone in the column (rounding is monotone:
-    non-decreasing for ``B >= 0``, non-increasing for ``B < 0``), so the centres passing one edge
-    are a prefix (or a suffix) of the row, whose length is the number of ``ex'`` values below
-    ``ey``: one ``searchsorted`` per row and edge gives exactly the pixels the per-pixel
-    comparison would (no per-candidate mask). (Equal for finite ``ey, ex``; they are, unless a
-    pixel coordinate exceeds ~1e150.)
+    the exact difference's sign). Along a window row ``ex`` is monotone in the column (rounding is
+    monotone: non-decreasing for ``B >= 0``, non-increasing for ``B < 0``), so the centres passing
+    one edge are a prefix (or a suffix) of the row. With ``σ = −1`` where ``B < 0`` (negation
+    commutes with rounding: ``σ·ex = |B|·(px − xa)`` ascends, ``σ·ey = (σA)·(py − ya)``) the
+    boundary is ``c = #{x: σ·ex < v}``, one ``searchsorted`` per row and edge, with ``v = σ·ey``
+    or ``nextafter(σ·ey, +inf)`` (a "<=" count; there is no double in between) as the tie rule
+    and the orientation ask (``nxt``): the prefix ``[0, c)`` for ``B >= 0``, the suffix
+    ``[c, KX)`` for ``B < 0``. This accepts exactly the pixels the per-pixel comparison would (no
+    per-candidate mask; the tests compare the two). (Equal for finite ``ey, ex``; they are,
+    unless a pixel coordinate exceeds ~1e150.)
 
     With ``key`` (the z-buffer the consumer fills between yields), the windows are taken nearest
     first in the rounds of ``_HIZ_ROUNDS``, and from the second round on a window is skipped when
