@@ -7,6 +7,11 @@ three times, interleaved, and its median is used), plus the peak memory of forwa
 1024×1024, S = 64 in a fresh subprocess (peak RSS above the inputs). The scene is a synthetic
 wavy wall with a box in front (B = 1), radius 0.3 world units at depth ~3.
 
+The SSAO loop works in tiles of pixels (all samples of a tile per step, ``ssao._tile_pixels``);
+the same points looked up in those tiles (``lookups_tiled``) are faster than the one-call
+baseline (cache locality), so that ratio is reported too, for information: the targets refer to
+the one-call baseline.
+
 Rows: the forward with and without the value checks (``validate=False``: no host sync), eager
 and compiled (``torch.compile``, and ``fullgraph=True`` with ``validate=False``); fwd+bwd with
 gradients to position, normal and radius (the G-buffer case: the backward recomputes each chunk)
@@ -74,6 +79,27 @@ def baseline_lookup(pos, S: int, radius_ndc: float = 0.05, seed: int = 0):
     return run
 
 
+def tiled_lookup(pos, S: int, radius_ndc: float = 0.05, seed: int = 0):
+    """The baseline's points looked up as the SSAO loop does (``ssao._tile_pixels``: all samples of
+    a tile of pixels per ``grid_sample``): informational, to show how much of the speed-up is the
+    lookups' own cache locality (no target refers to it)."""
+    import importlib
+
+    _, _, H, W = pos.shape
+    T = importlib.import_module("ssao_torch.ssao")._tile_pixels(S, H * W, pos.device)
+    g = torch.Generator().manual_seed(seed)
+    grid = pixel_centers_ndc(H, W, dtype=pos.dtype)
+    grid = torch.stack((grid[..., 0], -grid[..., 1]), dim=-1).reshape(1, H * W, 2)
+    grid = grid + radius_ndc * (2 * torch.rand(S, H * W, 2, generator=g, dtype=pos.dtype) - 1)
+    tiles = [grid[:, n0:n0 + T].contiguous().view(S, 1, -1, 2) for n0 in range(0, H * W, T)]
+    tex = pos[:, 2:3]
+
+    def run():
+        return [F.grid_sample(tex.expand(S, 1, H, W), t, mode="bilinear", padding_mode="border",
+                              align_corners=False) for t in tiles]
+    return run
+
+
 def peak_memory_child(size: int, samples: int) -> dict:
     """Forward+backward in a fresh process; peak resident memory above the inputs (bytes).
 
@@ -125,6 +151,7 @@ def _round(pos, nrm, P, S: int, repeats: int, compiled):
         rows["forward_eager_nearest"] = median_time(lambda: ssao(pos, nrm, P, lookup="nearest", **kw), repeats)
     # interleave the baseline again to catch drift of a noisy machine
     rows["baseline_grid_sample_2"] = median_time(base, repeats)
+    rows["lookups_tiled"] = median_time(tiled_lookup(pos, S), repeats)
 
     pg = pos.clone().requires_grad_(True)
     ng = nrm.clone().requires_grad_(True)
@@ -158,6 +185,8 @@ def _round(pos, nrm, P, S: int, repeats: int, compiled):
         "forward_eager / baseline": rows["forward_eager"] / b,
         "forward_eager validate=False / baseline": rows["forward_eager_no_validate"] / b,
         "forward_eager_nearest / baseline": rows["forward_eager_nearest"] / b,
+        "lookups in the loop's tiles / baseline (informational)": rows["lookups_tiled"] / b,
+        "forward_eager / lookups in the loop's tiles (informational)": rows["forward_eager"] / rows["lookups_tiled"],
         "forward_backward / forward (tau=0.05)": rows["forward_backward_eager"] / rows["forward_eager_tau"],
         "forward_backward params only / forward (tau=0.05)":
             rows["forward_backward_params_only"] / rows["forward_eager_tau"],
