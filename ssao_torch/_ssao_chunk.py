@@ -1,10 +1,14 @@
 """The chunk kernel of :func:`ssao_torch.ssao.ssao` (private): Σ over a chunk of samples of
-``occluded · range`` for one view, its two hand-derived backwards, and the loop over chunks.
+``occluded · range`` for the pixels of one tile, its two hand-derived backwards, and the loop over
+views, tiles and chunks.
 
 Inputs of a chunk (see :func:`ssao_torch.ssao._coefficients`): the four ``(4, N)`` coefficient
-rows ``A0..A3`` of one view (rows: grid x, grid y, clip w, biased view z; columns: the homogeneous
-kernel coordinate), the ``(1, 1, H, W)`` lookup texture ``tex`` (background = ``z_bg``), the
-``(N,)`` pixel z ``pz``, the 0-d ``radius`` and the ``(C, 4)`` homogeneous kernel rows ``kh``.
+rows ``A0..A3`` of a tile of ``N`` pixels of one view (rows: grid x, grid y, clip w, biased view z;
+columns: the homogeneous kernel coordinate), the view's ``(1, 1, H, W)`` lookup texture ``tex``
+(background = ``z_bg``), the ``(N,)`` pixel z ``pz``, the 0-d ``radius`` and the ``(C, 4)``
+homogeneous kernel rows ``kh``. A view is split into tiles of ``tile`` pixels (every pixel's sum
+depends only on its own columns); the view-level Functions below loop over the tiles and write
+each tile's columns of the view's outputs, Jacobians and gradients in place.
 
 Every path — the forward, the in-place backward and the differentiable backward (the one used
 under ``create_graph``) — projects the chunk and looks its depths up through the one helper
@@ -13,7 +17,7 @@ under ``torch.compile``, in place without a graph, or with autograd ops).
 
 How gradients of a chunk are computed is the ``backward`` argument of :func:`occlusion_sums`:
 ``"analytic"`` (:class:`_ViewRecompute`: recompute the chunks in backward with the hand-derived
-formulas; nothing of size ``chunk · N`` is kept) or ``"checkpoint"`` (``torch.utils.checkpoint``
+formulas; nothing of size ``chunk · tile`` is kept) or ``"checkpoint"`` (``torch.utils.checkpoint``
 of the forward: autograd's own derivative of the same recomputation; the tests compare the two).
 With ``"analytic"`` and no gradient needed for the texture, :class:`_ViewOcclusion` runs all chunks
 of a view in one Function whose forward also accumulates the per-pixel Jacobian
@@ -25,6 +29,9 @@ coefficients, pixel z and radius, :class:`_ViewOcclusionJvp` runs the same forwa
 tangent ``J · t`` from that per-pixel Jacobian (about one forward per Jacobian instead of a
 forward-mode pass through the whole graph per parameter).
 Optional per-sample weights ``wk`` weight each sample's ``occluded · range`` in the sum.
+Under ``torch.compile`` without a graph the whole loop is one opaque op
+(:func:`_occlusion_sums_opaque`: the eager in-place loop); with a graph, whole views (``fused``
+elementwise form of :func:`_project_and_lookup`, which inductor fuses).
 """
 from __future__ import annotations
 

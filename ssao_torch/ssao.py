@@ -51,9 +51,11 @@ relaxed values converge to them as ``tau → 0`` (except exactly on a tie, where
 Cost: the projection is folded into the frame (``c = P(p,1) + radius·(P·TBN)·k`` is linear in ``k``),
 so each pixel keeps one ``4×4`` coefficient matrix (rows: grid x, grid y, w, biased view z) and a
 chunk of ``C`` samples is four small GEMMs (eager) or a broadcast expression that inductor fuses
-(under ``torch.compile``). Samples are processed in chunks; with gradients each chunk is an
-``autograd.Function`` whose hand-derived backward recomputes the chunk (no per-sample tensor is kept
-between forward and backward), so memory is ``O(B·H·W·chunk)`` in forward and backward. The backward
+(under ``torch.compile``). Each view's pixels are processed in tiles and each tile's samples in
+chunks (a step: about 2^18 sample points on the CPU, so its ~6 temporaries stay in cache; see
+``_tile_pixels``); with gradients each view is an ``autograd.Function`` whose hand-derived backward
+recomputes the steps (no per-sample tensor is kept between forward and backward), so memory is
+``O(B·H·W)`` + one step in forward and backward. The backward
 is itself differentiable (double backward works). When the position/depth that is looked up needs
 no gradient (gradients to radius/bias/power, to the normals, to the kernel and the weights — the
 fitting cases, the learned kernel included) the forward instead keeps each view's per-pixel
@@ -65,7 +67,10 @@ and an ``(S, N) @ (N, 4)`` product per view, no recomputation. Background pixels
 end) get a dummy coefficient (every sample at the screen centre, ``w = 1``), so no overflow of
 their frame around the eye can reach a gradient (``0 · inf``). Inside ``torch.func`` transforms (``vmap``,
 ``jacrev``, ...) the plain autograd graph is used instead (memory ``O(B·H·W·S)``).
-``grid_sample`` receives the chunk as its batch (its CPU kernel parallelises over the batch).
+``grid_sample`` receives a step's samples as its batch (its CPU kernel parallelises over the batch);
+with a gradient to the looked-up depth the lookup's backward takes them as one batch of rows (one
+``(1, 1, H, W)`` texture gradient per step). The in-place paths compute their masks as float 0/1
+and multiply (on the CPU a bool mask and ``torch.where`` cost several times a float op).
 
 Host syncs: all value checks of a call are folded into one device→host read (``validate=True``,
 the default); ``validate=False`` skips them (no sync; ``torch.compile(fullgraph=True)`` then
@@ -691,10 +696,12 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
             given the sample depth ``z_s = −depth(uv)`` is looked up in it instead of ``position.z``
             (use :func:`position_from_depth` to rebuild positions from depth alone). Not taken
             from a GBuffer unless given.
-        chunk: samples per chunk (memory ``O(B·H·W·chunk)``; with gradients to the kernel or the
+        chunk: samples per step of the loop (default: all ``S``). Each view's pixels are split
+            into tiles of ``2^18 / chunk`` pixels on the CPU (``2^24 / chunk`` on other devices,
+            at most the view), so a step holds about that many sample points whatever the
+            image size: memory ``O(B·H·W)`` + one step (with gradients to the kernel or the
             weights and none to the position/depth, plus the per-sample Jacobian, ``O(B·H·W·S)``
-            within a 1 GiB budget); default ``max(threads, 2^20 / (H·W))`` on the CPU,
-            ``2^24 / (H·W)`` on other devices.
+            within a 1 GiB budget). The result does not depend on it beyond float rounding.
         return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background;
             with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
         validate: ``True`` (default): check the input *values* (finite position/normal/depth on
@@ -722,7 +729,7 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
         a ``proj`` that is not a finite, non-singular OpenGL perspective (last row
         ``(0, 0, −1, 0)``; orthographic, identity and zero matrices are refused, as by the
         rasterizer), or an estimated peak memory (:func:`_ssao_bytes`, about ``B·H·W·20·s +
-        chunk·H·W·14·s`` bytes without a graph) above :func:`ssao_torch._checks.memory_limit`
+        chunk·tile·14·s`` bytes without a graph) above :func:`ssao_torch._checks.memory_limit`
         (``$SSAO_TORCH_MAX_BYTES``).
 
     >>> import torch
