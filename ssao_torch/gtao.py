@@ -738,11 +738,15 @@ def _texel_index(offx: torch.Tensor, offy: torch.Tensor, r0: int, B: int, H: int
         K, T, h = ox.shape[1], ox.shape[2], ox.shape[3]
         j = torch.arange(W, device=ox.device, dtype=ox.dtype)
         i = torch.arange(r0, r0 + h, device=ox.device, dtype=ox.dtype).view(h, 1)
-        col = _pm(j, ox, True).clamp_(0, W - 1)
-        row = _pm(i, oy, True).clamp_(0, H - 1)
-        flat = row.mul_(W).add_(col)
+        ip = not (_in_functorch() or torch.compiler.is_compiling())     # in place / out= have no vmap rules
+        col = _pm(j, ox, ip)
+        row = _pm(i, oy, ip)
+        if ip:
+            flat = row.clamp_(0, H - 1).mul_(W).add_(col.clamp_(0, W - 1))
+        else:
+            flat = row.clamp(0, H - 1) * W + col.clamp(0, W - 1)
         if B > 1:
-            flat.add_(torch.arange(B, device=ox.device, dtype=ox.dtype).view(B, 1, 1, 1, 1, 1) * (H * W))
+            flat = flat + torch.arange(B, device=ox.device, dtype=ox.dtype).view(B, 1, 1, 1, 1, 1) * (H * W)
         return flat.long()
 
 
