@@ -517,27 +517,33 @@ def _noise_image(noise: torch.Tensor, H: int, W: int) -> torch.Tensor:
 
 
 def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
-    """Per-pixel frame ``(t, b, n)``, each ``(B, 3, H, W)``; background pixels get a dummy frame."""
+    """Per-pixel frame ``(t, b, n)``: three tuples of three ``(B, H, W)`` components (x, y, z);
+    background pixels get a dummy frame. Written per component (no channel slices: their
+    backward would zero-fill a full ``(B, 3, H, W)`` gradient per slice); the noise vectors are
+    normalised on their ``4 × 4`` tile before it is repeated over the image."""
     _, _, H, W = normal.shape
     ez = normal.new_tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
-    n = torch.where(covered, normal, ez)
-    n = n / torch.sqrt(_channel_dot(n, n))
-    r = _noise_image(noise, H, W)
-    r2 = _channel_dot(r, r)
-    rh = r / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))
-    t = rh - n * _channel_dot(rh, n)
-    t2 = _channel_dot(t, t)
-    ok = t2 > _GS_EPS2
-    ex = normal.new_tensor([1.0, 0.0, 0.0]).view(1, 3, 1, 1)
-    ey = normal.new_tensor([0.0, 1.0, 0.0]).view(1, 3, 1, 1)
-    a = torch.where(n[:, 0:1].abs() < 0.9, ex, ey)
-    f = a - n * _channel_dot(a, n)
-    f = f / torch.sqrt(_channel_dot(f, f))
-    t = torch.where(ok, t / torch.sqrt(torch.where(ok, t2, torch.ones_like(t2))), f)
-    n0, n1, n2 = n[:, 0:1], n[:, 1:2], n[:, 2:3]
-    t0, t1, t2 = t[:, 0:1], t[:, 1:2], t[:, 2:3]
-    b = torch.cat((n1 * t2 - n2 * t1, n2 * t0 - n0 * t2, n0 * t1 - n1 * t0), dim=1)   # n × t
-    return t, b, n
+    n0, n1, n2 = torch.where(covered, normal, ez).unbind(1)
+    ln = torch.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    n0, n1, n2 = n0 / ln, n1 / ln, n2 / ln
+    q0, q1, q2 = noise.unbind(-1)                                                    # (4, 4) each
+    r2 = q0 * q0 + q1 * q1 + q2 * q2
+    rh = noise / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))[..., None]
+    r0, r1, r2_ = _noise_image(rh, H, W)[0].unbind(0)                               # (H, W) each
+    d = r0 * n0 + r1 * n1 + r2_ * n2
+    t0, t1, t2 = r0 - n0 * d, r1 - n1 * d, r2_ - n2 * d
+    tl2 = t0 * t0 + t1 * t1 + t2 * t2
+    ok = tl2 > _GS_EPS2
+    # fallback tangent normalize(a − n (a·n)), a = e_x if |n_x| < 0.9 else e_y
+    sel = n0.abs() < 0.9
+    an = torch.where(sel, n0, n1)                                                    # a · n
+    self_ = sel.to(n0.dtype)
+    f0, f1, f2 = self_ - n0 * an, (1.0 - self_) - n1 * an, -(n2 * an)
+    fl = torch.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    st = torch.sqrt(torch.where(ok, tl2, torch.ones_like(tl2)))
+    t0, t1, t2 = (torch.where(ok, tc / st, fc / fl) for tc, fc in ((t0, f0), (t1, f1), (t2, f2)))
+    b = (n1 * t2 - n2 * t1, n2 * t0 - n0 * t2, n0 * t1 - n1 * t0)                   # n × t
+    return (t0, t1, t2), b, (n0, n1, n2)
 
 
 def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch.Tensor:
@@ -548,9 +554,9 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch
     folded into the row signs), the clip w and the sample's biased view-space z.
     """
     B, _, H, W = position.shape
-    cov = covered.flatten(2).to(position.dtype)                                      # (B, 1, N) 0/1
+    cov = covered.flatten(1).to(position.dtype)                                      # (B, N) 0/1
     p = torch.where(covered, position, position.new_zeros(())).flatten(2)            # (B, 3, N)
-    t, b, n = (v.flatten(2) * cov for v in _tbn(normal, covered, noise))             # (B, 3, N), 0 on background
+    frame = [c.flatten(1) * cov for v in _tbn(normal, covered, noise) for c in v]   # 9 × (B, N), 0 on background
     ez = proj.new_tensor([0.0, 0.0, 1.0, 0.0]).expand(B, 1, 4)
     Q = torch.cat((proj[:, 0:1], -proj[:, 1:2], proj[:, 3:4], ez), dim=1)            # (B, 4, 4)
     Q3 = Q[:, :, :3]
@@ -569,7 +575,7 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch
                      torch.cat((z3, rQ3, z3, z3, z1, z1), dim=2),                     # (no in-place writes:
                      torch.cat((z3, z3, rQ3, z3, z1, z1), dim=2),                     # vmap-safe)
                      torch.cat((z3, z3, z3, rQ3, z1, z1), dim=2)), dim=2)
-    X = torch.cat((p, t, b, n, cov, 1.0 - cov), dim=1)                               # (B, 14, N)
+    X = torch.stack((*p.unbind(1), *frame, cov, 1.0 - cov), dim=1)                   # (B, 14, N)
     return torch.bmm(M.view(B, 16, 14), X).view(B, 4, 4, -1)
 
 
