@@ -2,18 +2,21 @@
 
 :class:`_GTAOPass` runs every chunk of the pass (:func:`ssao_torch.gtao._chunk_sum`, the one
 forward: the values are the same as without gradients) and, in the same forward, the chunk's
-reverse pass with a unit output gradient per pixel (:func:`_unit_reverse`). Every output pixel's
-slice sum depends on its own centre depth and normal, on the per-view settings and on the depths
-its samples read; so the reverse pass gives, per pixel, the derivatives to its own inputs
+reverse pass with a unit output gradient per pixel: each slice's part (:func:`_slice_reverse`,
+sample level) right after that slice's samples, while they are still in cache, then the
+normal's (:func:`_normal_reverse`). Every output pixel's slice sum depends on its own centre
+depth and normal, on the per-view settings and on the depths its samples read; so the reverse
+pass gives, per pixel, the derivatives to its own inputs
 
 * ``J``: ``(B, 8, H, W)``: centre depth, normal (3), effective radius, falloff range,
   sample distribution power, thin-occluder compensation (only the channels that need gradients);
 
-and, per sample, the derivative to the depth it read (``coef``, kept with the chunk's grid only
-when the depth texture needs a gradient). A plain backward is then ``g · J`` (summed over the
-pixels for the settings) and one ``grid_sampler_2d_backward`` of ``g · coef`` per chunk for the
-texture: no recomputation, no autograd graph of sample size (memory ``O(B·H·W)`` plus, with a
-depth gradient, 3 numbers per sample point).
+and, per sample, the derivative to the depth it read (``coef``, kept with the sample's lookup —
+the bilinear grid point, or the nearest texel's int64 index — only when the depth texture needs
+a gradient). A plain backward is then ``g · J`` (summed over the pixels for the settings) and,
+per chunk for the texture, one ``grid_sampler_2d_backward`` (bilinear) or ``index_add_``
+(nearest) of ``g · coef``: no recomputation, no autograd graph of sample size (memory
+``O(B·H·W)`` plus, with a depth gradient, 3 numbers per sample point).
 
 Under ``create_graph=True`` the backward is the Function :class:`_PassVJP` (the same ``g · J``):
 its own backward to ``g`` — the second pass of the fitter's ``double_vjp`` Jacobian — is the
@@ -60,8 +63,14 @@ def _mask_ge(x: torch.Tensor, v: float, t: torch.Tensor) -> torch.Tensor:
 
 def _kept(x: torch.Tensor, clamped: torch.Tensor) -> torch.Tensor:
     """``1.0`` where ``clamp`` left ``x`` as it was (``x == clamped``: autograd's clamp passes the
-    gradient there, bounds included), else ``0.0`` — float arithmetic, no select (finite ``x``)."""
-    return 1.0 - torch.sign((x - clamped).abs_())
+    gradient there, bounds included), else ``0.0`` — a float compare (no bool mask, no select:
+    on the CPU those cost several times a float op)."""
+    return _feq(x, clamped)
+
+
+def _feq(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a == b`` as a float 0/1 tensor of the broadcast shape, in ``a``'s dtype."""
+    return torch.eq(a, b, out=a.new_empty(torch.broadcast_shapes(a.shape, b.shape)))
 
 
 def _all_finite(t: torch.Tensor) -> bool:
@@ -130,7 +139,7 @@ def _slice_reverse(c: dict, kk: dict, kidx: int, hc, h0, h1, tex, needs: dict, H
         mv = shc.amax(dim=3, keepdim=True)
         gl = torch.sign(low - mv).add_(1.0).mul_(0.5)                 # 1 above, ½ tied, 0 below
         g_low = g4 * gl
-        eq = 1.0 - torch.sign(mv - shc)                               # 1 at the maxima
+        eq = _feq(shc, mv)                                            # 1 at the maxima
         g_c = (g4 * (1.0 - gl) / eq.sum(dim=3, keepdim=True)) * eq
     else:
         allv, w = k["allv"], k["w"]
@@ -317,7 +326,8 @@ class _GTAOPass(torch.autograd.Function):
 def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
     """The plain backward of :class:`_GTAOPass`: ``(d_tex, d_z, d_n, d_R, d_fr, d_sdp, d_thin)``
     (``None`` where not needed) from the per-pixel Jacobian ``J`` and the per-sample ``flat``
-    (``coef, grid`` per chunk)."""
+    (per chunk ``coef (B, 2·K·T, h, W)`` and its lookup: the grid ``(B, 2·K·T·h, W, 2)`` (bilinear)
+    or the texel indices ``(B, 2·K·T, h, W)`` (nearest), slice-major)."""
     plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
     effr, fr, sdp, thin = settings
     B = d_c.shape[0]
@@ -368,7 +378,7 @@ class _PassVJP(torch.autograd.Function):
 
     Forward: the needed gradients ``g · J`` (:func:`_vjp_from_jacobian`). Backward, for the output
     gradients ``G``: to ``g`` the adjoint of that linear map from the same ``J`` (``J · G`` per pixel,
-    and for the texture ``coef · grid_sample(G)`` per sample; non-finite derivatives count as 0, as
+    and for the texture ``coef · G`` at each sample's lookup (bilinear or the texel); non-finite derivatives count as 0, as
     in the forward) — what ``jacobian_double_vjp``'s second pass needs, no recomputation; to the
     inputs (second derivatives) autograd's recomputation of every chunk, only when the running
     backward reaches an input (a Hessian-vector product) — exact. Under ``create_graph`` again

@@ -34,10 +34,11 @@ Documented deviations from the literal HLSL
 --------------------------------------------
 * **No depth MIPs**: every sample reads the full-resolution depth (XeGTAO's MIP chain and
   ``DepthMIPSamplingOffset`` are a bandwidth optimisation; on full resolution the result is the
-  exact main pass without it). Lookups go through ``grid_sample`` (border padding = the HLSL's
-  clamp sampler): ``lookup="nearest"`` is XeGTAO's (offsets rounded to whole pixels with
-  round-half-even, point sampler), ``"bilinear"`` skips the rounding and reads bilinear depth
-  (gradients through the sample positions, e.g. to ``sample_distribution_power``).
+  exact main pass without it). ``lookup="nearest"`` is XeGTAO's (offsets rounded to whole
+  pixels with round-half-even, point sampler): the texel at the rounded offset, clamped to the
+  image (the HLSL's clamp sampler), read by index; ``"bilinear"`` skips the rounding and reads
+  bilinear depth through ``grid_sample`` (border padding: the clamp sampler; gradients through
+  the sample positions, e.g. to ``sample_distribution_power``).
 * **No denoiser and no bent normals** (``DenoisePasses``: use :mod:`ssao_torch.blur`; the edges
   output exists only for XeGTAO's denoiser). Normals come from the G-buffer (not generated
   in place). Depths are FP32: the centre is pulled by ``viewspaceZ *= 0.99999``
@@ -526,8 +527,15 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     ``keep``: a dict that receives the chunk's intermediates (the hand-derived backward of
     :mod:`ssao_torch._gtao_chunk` reads them; the values are the same with or without it).
 
-    The sample position is reconstructed from the grid coordinate ``g = 2·screen − 1``:
-    ``NDCToViewMul·screen + NDCToViewAdd = (Mul/2)·g + (Mul/2 + Add)`` (the same value).
+    ``on_slice``: with ``keep``, a callable ``on_slice(k, hc_k, h0_k, h1_k, keep_k)`` run right
+    after the samples of the chunk's ``k``-th slice (its horizons ``(B, 2, 1, h, W)``, ``h0, h1``
+    ``(B, 1, h, W)`` and its sample-level intermediates, while they are in cache): the hand
+    backward's per-slice reverse; ``keep`` then holds the pixel- and slice-level ones only.
+
+    Without a graph or ``keep`` (eager) the samples run one slice at a time in place (reused
+    buffers, :func:`_horizons`): the same elementwise ops, so the same values bit for bit.
+    The sample's view position uses ``NDCToViewMul·screen + NDCToViewAdd = k ± Mul·offset/size``
+    (``k`` the pixel's, the offset in pixels).
     """
     r0, r1 = rows
     h = r1 - r0
@@ -648,6 +656,12 @@ def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, look
     # the sample's NDCToViewMul · screen + NDCToViewAdd = k ± Mul · offset / size (kx, ky: the pixel's)
     qx = _pm(kx, offx * (mx * (1.0 / W)), ip)
     qy = _pm(ky, offy * (my * (1.0 / H)), ip)
+    # ThinOccluderCompensation 0 (XeGTAO's default; known on the host): the falloff distance is the
+    # sample distance, dxy2 + dz2 · 1 = dxy2 + dz2 bit for bit — reused without a graph (with one,
+    # autograd needs the separate node for the gradient to thin_occluder_compensation)
+    no_thin = (ip or keep is not None) and thin.device.type == "cpu" and not _opaque(thin) and \
+        bool((thin == 0).all())
+    tk = e(pv(thin)) + 1.0
     if ip:
         dx = qx.mul_(sz).sub_(e(cx))                                  # sample − centre (view space)
         dy = qy.mul_(sz).sub_(e(cy))
@@ -656,10 +670,8 @@ def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, look
         dxy2 = torch.mul(dx, dx).addcmul_(dy, dy)
         dist = torch.add(dxy2, dz2).clamp_min_(_SQRT_EPS).sqrt_()
         shc_raw = dx.mul_(e(vx)).addcmul_(dy, e(vy)).addcmul_(dz, e(vz)).div_(dist)
-        del dy, dz, dist
-        tk = e(pv(thin)) + 1.0
-        fbase = dxy2.addcmul_(dz2, tk * tk).clamp_min_(_SQRT_EPS).sqrt_()
-        del dz2
+        fbase = dist if no_thin else dxy2.addcmul_(dz2, tk * tk).clamp_min_(_SQRT_EPS).sqrt_()
+        del dy, dz, dist, dz2
     else:
         dx = qx * sz - e(cx)
         dy = qy * sz - e(cy)
@@ -669,9 +681,8 @@ def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, look
         arg_d = dxy2 + dz2
         dist = _safe_sqrt(arg_d)
         shc_raw = torch.addcmul(torch.addcmul(dx * e(vx), dy, e(vy)), dz, e(vz)) / dist
-        tk = e(pv(thin)) + 1.0
-        arg_f = torch.addcmul(dxy2, dz2, tk * tk)
-        fbase = _safe_sqrt(arg_f)
+        arg_f = arg_d if no_thin else torch.addcmul(dxy2, dz2, tk * tk)
+        fbase = dist if no_thin else _safe_sqrt(arg_f)
     Re, fr_abs = e(R), e(pv(fr)) * e(R)
     if hard_edge is False:
         inv_fr = 1.0 / fr_abs
@@ -883,8 +894,9 @@ def gtao(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mas
         normal: ``(B, 3, H, W)`` view-space normals (repo convention; normalised here).
         proj: ``(4, 4)``/``(1, 4, 4)``/``(B, 4, 4)`` OpenGL perspective (no skew).
         mask: ``(B, 1, H, W)`` bool coverage (default: the GBuffer's mask, else ``depth > 0``).
-        chunk: slices per chunk (``None``: automatic, about ``2^16`` sample points per chunk on
-            the CPU, rows split as needed).
+        chunk: slices per chunk (``None``: automatic: blocks of rows with every slice, about
+            ``2^16`` sample points per slice of a block on the CPU, the samples one slice at a
+            time).
         return_visibility: also return the visibility before the power and the floor.
 
     Returns:

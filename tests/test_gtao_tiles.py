@@ -168,3 +168,28 @@ def test_tiled_forward_mode_equals_one_block(sponza, budget):
     torch.testing.assert_close(out[0], ref[0], rtol=0, atol=1e-13)
     torch.testing.assert_close(out[1], ref[1], rtol=1e-10, atol=1e-12 * float(ref[1].abs().max()))
     assert float(ref[1].abs().max()) > 0
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+def test_thin_zero_shortcut_equals_reference(sponza, lookup):
+    """thin_occluder_compensation = 0 in every view: the forward without a graph and the hand
+    backward reuse the sample distance as the falloff distance; values bit for bit and every
+    gradient (thin's included) equal the autograd reference, which keeps the separate node."""
+    gb, d = sponza
+    wants = ("depth", "normal") + PARAM_NAMES
+    outs = []
+    for backward in ("analytic", "autograd"):
+        s, ts = _settings(d, lookup, 0.05, 0.5)
+        ts = {k: (torch.zeros(2, dtype=F64) if k == "thin_occluder_compensation" else v).requires_grad_(True)
+              for k, v in ts.items()}
+        dep = gb.depth.clone().requires_grad_(True)
+        nrm = gb.normal.clone().requires_grad_(True)
+        ao = G._gtao(s.replace(**ts), dep, nrm, gb.camera.proj, mask=gb.mask, backward=backward)
+        w = torch.linspace(0.5, 1.5, ao.numel(), dtype=F64).view_as(ao)
+        outs.append((ao.detach(), torch.autograd.grad((ao * w).sum(), [dep, nrm] + [ts[k] for k in PARAM_NAMES])))
+    with torch.no_grad():
+        plain = G.gtao(gb, s.replace(**{k: v.detach() for k, v in ts.items()}))
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(plain, outs[0][0])
+    for a, b, k in zip(outs[0][1], outs[1][1], wants):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11 * max(1.0, float(b.abs().max())), msg=k)
+    assert float(outs[1][1][wants.index("thin_occluder_compensation")].abs().sum()) > 0
