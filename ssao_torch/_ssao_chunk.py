@@ -249,13 +249,16 @@ def _chunk_occlusion(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
             return _wsum(_fmask(torch.lt, d, radius, out=d).mul_(occ) if ip else occ & (d < radius), wk, zs.dtype)
         rng = torch.sigmoid((radius - d) / (tau * radius))
     else:  # smoothstep(0, 1, radius / |p.z − z_s|), exactly 1 where |p.z − z_s| <= radius
+        # rng = x² (3 − 2x) evaluated as x² + 2 · x² (1 − x) (the Jacobian forward's t = x² (1 − x)
+        # is then shared; the same ops on every path, so the same numbers)
         if ip:
             x = torch.div(radius, d.clamp_min_(radius), out=d)
-            s3 = torch.mul(x, -2.0).add_(3.0)
-            rng = x.mul_(x).mul_(s3)
+            x2 = torch.mul(x, x)
+            rng = torch.add(x2, torch.addcmul(x2, x2, x, value=-1.0, out=x), alpha=2.0, out=x)
         else:
             x = radius / torch.maximum(d, radius)
-            rng = x * x * (3.0 - 2.0 * x)
+            x2 = x * x
+            rng = torch.add(x2, torch.addcmul(x2, x2, x, value=-1.0), alpha=2.0)
     if ip:
         return _wsum(rng.mul_(occ), wk, zs.dtype)                 # occ: float 0/1 or the sigmoid
     return _wsum(rng * occ, wk, zs.dtype)
@@ -302,8 +305,8 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
             m = ad.clamp_min_(radius)
             x = torch.div(radius, m)
             x2 = x * x
-            rng = torch.mul(x, -2.0).add_(3.0).mul_(x2)                   # x² (3 − 2x)
             t = torch.addcmul(x2, x2, x, value=-1.0)                     # x² (1 − x): d rng / d radius · radius / 6
+            rng = torch.add(x2, t, alpha=2.0)                            # x² (3 − 2x), as the forward
             t.mul_(occ)
             gscale_(t, -6.0 / radius)
             dr = dr - t.sum()
@@ -386,7 +389,8 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, rang
         else:
             m = torch.maximum(ad, radius)
             x = radius / m
-            rng = x * x * (3.0 - 2.0 * x)
+            x2 = x * x
+            rng = torch.add(x2, torch.addcmul(x2, x2, x, value=-1.0), alpha=2.0)     # x² (3 − 2x), as the forward
             dx = 6.0 * x * (1.0 - x) / m                     # 0 where |d| <= radius (x = 1)
             drng_dad, drng_dr = -dx * x, dx
         if drng_dad is not None:
@@ -664,16 +668,15 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         else:
             m = ad.clamp_min_(radius)
             x = torch.div(radius, m)
-            s3 = torch.mul(x, -2.0).add_(3.0)
             x2 = x * x
-            rng = x2 * s3
+            t = torch.addcmul(x2, x2, x, value=-1.0)                # x² (1 − x)
+            rng = torch.add(x2, t, alpha=2.0)                       # x² (3 − 2x), as the forward
         c = rng * occ if keep("c") is None else torch.mul(rng, occ, out=sj.c)
     if keep("c") is not None and c is not sj.c:
         sj.c.copy_(c)
     out = _wsum(c, wk, zs.dtype)
     if range_check == "smooth":
         # d rng / d radius = 6 x² (1 − x) / radius (0 where |d| <= radius: x = 1); d / d z_s = −sgn · x · that
-        t = torch.addcmul(x2, x2, x, value=-1.0)
         t.mul_(occ)
         Jr.add_(_wsum(t, wk, zs.dtype) * (6.0 / radius))
         dzs = kscale(t.mul_(x).mul_(sgn), -6.0 / radius)
