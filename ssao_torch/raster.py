@@ -67,8 +67,11 @@ _TILE = 16  # larger triangles are split into _TILE × _TILE screen tiles, each 
 _SIZES = (1, 2, 4, 8, 16, 32)
 _DEFAULT_CHUNK = 1 << 22
 # The barycentric set-up of the winners works on at most this many pixels at a time: its ~40
-# temporaries stay a few MB each (recycled by the allocator, not fresh pages per call).
-_BLOCK = 1 << 18
+# temporaries stay ~0.5 MB each (cache-resident, recycled by the allocator, not fresh pages).
+_BLOCK = 1 << 16
+# The z-buffer's per-fragment passes work on about this many fragments at a time (whole window
+# rows), for the same reason (CPU only: on a GPU one pass over a group is better).
+_FBLOCK = 1 << 15
 # The largest negative double: ``E > _NEG_TINY`` is exactly ``E >= 0`` for doubles.
 _NEG_TINY = -float(np.nextafter(0.0, 1.0))
 _KEY_BG = torch.iinfo(torch.int64).max
@@ -584,25 +587,37 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
         if q.shape[0] < P:
             q = torch.arange(P, device=device)
             q32 = q.to(torch.int32) if P < 2 ** 31 else q
-        qp = q[:P]
         ar_y = torch.arange(KY, device=device)
         ox, oy = g["ox"], g["oy"]
         ax = pa.index_select(0, t)[:, None] * (ox.double()[:, None] + (torch.arange(KX, device=device) + 0.5))
         by = pb.index_select(0, t)[:, None] * (oy.double()[:, None] + (ar_y + 0.5))  # (N, KY)
         by += pc.index_select(0, t)[:, None]
-        rid = torch.repeat_interleave(cnt.to(it), output_size=P)  # (P,) the window row of each fragment
         arow = ((torch.arange(N, device=device) * KX)[:, None].expand(N, KY).reshape(-1) + shift).to(it)
-        aidx = arow.index_select(0, rid)
-        aidx += qp if it == torch.int64 else q32[:P]
-        iw = ax.view(-1).index_select(0, aidx)
-        iw += by.view(-1).index_select(0, rid)
-        kp = torch.empty(P, 2, dtype=torch.int32, device=device)  # (low, high) words of the int64 key
-        kp[:, 1] = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32)  # positive: bits grow with 1/w
-        kp[:, 0] = low.index_select(0, t)[:, None].expand(N, KY).reshape(-1).index_select(0, rid)
-        pix = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1) + shift  # (N*KY,)
-        pix = pix.index_select(0, rid)
-        pix += qp
-        key.scatter_reduce_(0, pix, kp.view(torch.int64).view(P), reduce="amax", include_self=True)
+        lrow = low.index_select(0, t)[:, None].expand(N, KY).reshape(-1)
+        prow = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1) + shift  # (N*KY,)
+        byf, axf, cnt_it = by.view(-1), ax.view(-1), cnt.to(it)
+        cuts = [0, cnt.shape[0]]
+        if key.device.type == "cpu" and P > _FBLOCK:  # blocks of whole rows, ~_FBLOCK fragments each
+            c = torch.searchsorted(end, torch.arange(_FBLOCK, P, _FBLOCK, device=device)) + 1
+            cuts = [0] + torch.unique(c.clamp_(max=cnt.shape[0])).tolist()
+            if cuts[-1] != cnt.shape[0]:
+                cuts.append(cnt.shape[0])
+        starts = [0] + end[torch.tensor(cuts[1:], device=device) - 1].tolist()
+        for ra, rb, fa, fb in zip(cuts[:-1], cuts[1:], starts[:-1], starts[1:]):
+            n = fb - fa
+            if n == 0:
+                continue
+            rid = torch.repeat_interleave(cnt_it[ra:rb], output_size=n)  # (n,) the row of each fragment
+            aidx = (arow[ra:rb] + fa).index_select(0, rid)
+            aidx += q[:n] if it == torch.int64 else q32[:n]
+            iw = axf.index_select(0, aidx)
+            iw += byf[ra:rb].index_select(0, rid)
+            kp = torch.empty(n, 2, dtype=torch.int32, device=device)  # (low, high) words of the int64 key
+            kp[:, 1] = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32)  # positive: bits grow with 1/w
+            kp[:, 0] = lrow[ra:rb].index_select(0, rid)
+            pix = (prow[ra:rb] + fa).index_select(0, rid)
+            pix += q[:n]
+            key.scatter_reduce_(0, pix, kp.view(torch.int64).view(n), reduce="amax", include_self=True)
     return torch.where(key < 0, torch.full_like(key, -1), 0xFFFFFFFF - (key & 0xFFFFFFFF))
 
 

@@ -786,6 +786,8 @@ def test_hierarchical_z_culling_leaves_the_z_buffer_unchanged(monkeypatch, devic
     occluded = raster._occluded
     monkeypatch.setattr(raster, "_occluded", lambda *a: culled.append(int(occluded(*a).sum())) or occluded(*a))
     with_hiz = raster._zbuffer(S, H, W, 1024, device)
+    monkeypatch.setattr(raster, "_FBLOCK", 100)  # the per-fragment passes in many small row blocks (CPU)
+    assert torch.equal(raster._zbuffer(S, H, W, 1024, device), with_hiz)
     monkeypatch.setattr(raster, "_HIZ_ROUNDS", (1.0,))
     without = raster._zbuffer(S, H, W, 1024, device)
     assert torch.equal(with_hiz, without)
