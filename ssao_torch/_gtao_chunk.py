@@ -12,7 +12,7 @@ pass gives, per pixel, the derivatives to its own inputs
   sample distribution power, thin-occluder compensation (only the channels that need gradients);
 
 and, per sample, the derivative to the depth it read (``coef``, kept with the sample's lookup —
-the bilinear grid point, or the nearest texel's int64 index — only when the depth texture needs
+the bilinear grid point, or the nearest texel's int32 index — only when the depth texture needs
 a gradient). A plain backward is then ``g · J`` (summed over the pixels for the settings) and,
 per chunk for the texture, one ``grid_sampler_2d_backward`` (bilinear) or ``index_add_``
 (nearest) of ``g · coef``: no recomputation, no autograd graph of sample size (memory
@@ -237,8 +237,8 @@ def _normal_reverse(k: dict, acc: dict, needs: dict) -> dict:
     B, K, h, Wd = k["n_ang"].shape
     if needs["tex"]:
         out["coef"] = torch.cat([t.reshape(B, -1, h, Wd) for t in out["coef"]], dim=1)
-        look = out["look"]                                            # grids (B, 2·T·h, W, 2) or indices (int64)
-        out["look"] = torch.cat([t.reshape(B, -1, h, Wd) for t in look] if look[0].dtype == torch.int64 else look,
+        look = out["look"]                                            # grids (B, 2·T·h, W, 2) or texel indices
+        out["look"] = torch.cat(look if look[0].is_floating_point() else [t.reshape(B, -1, h, Wd) for t in look],
                                 dim=1)
     plen_f, n_ang, h0, h1 = k["plen_f"], k["n_ang"], k["h0"], k["h1"]
     t0, t1 = torch.cat(out["t0"], dim=1), torch.cat(out["t1"], dim=1)

@@ -735,7 +735,7 @@ def _pm(k: torch.Tensor, off: torch.Tensor, ip: bool) -> torch.Tensor:
 
 
 def _texel_index(offx: torch.Tensor, offy: torch.Tensor, r0: int, B: int, H: int, W: int) -> torch.Tensor:
-    """``(B, 2, K, T, h, W)`` int64 flat index into ``tex.reshape(-1)`` (``(B, 1, H, W)`` row-major)
+    """``(B, 2, K, T, h, W)`` flat index (int32; int64 from 2^31 texels) into ``tex.reshape(-1)`` (``(B, 1, H, W)`` row-major)
     of the texel at whole-pixel offset ``± (offx, offy)`` (``(B, K, T, h, W)``, rounded) from pixel
     ``(r0 + i, j)``, clamped to the image (the clamp sampler's border): XeGTAO's point sample.
 
@@ -758,7 +758,7 @@ def _texel_index(offx: torch.Tensor, offy: torch.Tensor, r0: int, B: int, H: int
             flat = row.clamp(0, H - 1) * W + col.clamp(0, W - 1)
         if B > 1:
             flat = flat + torch.arange(B, device=ox.device, dtype=ox.dtype).view(B, 1, 1, 1, 1, 1) * (H * W)
-        return flat.long()
+        return flat.int() if B * H * W < 2 ** 31 else flat.long()     # int32: a cheaper conversion, half the memory
 
 
 def _fade(depth, consts, effr, W: int) -> torch.Tensor:

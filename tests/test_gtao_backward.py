@@ -150,7 +150,7 @@ def test_partial_requirements_equal_reference(sponza, wants, lookup):
 def test_settings_only_keeps_no_sample_sized_tensors(sponza):
     """Settings-only (the fitting case): the backward is ``g · J`` from the forward, nothing per
     sample is kept; with a depth gradient, one derivative and the lookup per sample (nearest: the
-    texel's int64 index; bilinear: the grid point) — 3 float64 numbers' worth per sample."""
+    texel's int32 index; bilinear: the grid point) — at most 3 numbers' worth per sample."""
     gb, d = sponza
     r = torch.tensor(d, dtype=F64, requires_grad=True)
     node = _pass_node(G._gtao(GTAOSettings(radius=r, tau=0.05), gb))
@@ -161,7 +161,7 @@ def test_settings_only_keeps_no_sample_sized_tensors(sponza):
     extra = node.saved_tensors[10:]
     samples = gb.depth.numel() * 3 * 3 * 2
     assert sum(c.numel() for c in extra[0::2]) == samples and sum(g.numel() for g in extra[1::2]) == samples
-    assert all(g.dtype == torch.int64 for g in extra[1::2])                   # nearest: texel indices
+    assert all(g.dtype == torch.int32 for g in extra[1::2])                   # nearest: texel indices
     node = _pass_node(G._gtao(GTAOSettings.scaled(d, tau=0.05, lookup="bilinear"), dep, gb.normal, gb.camera.proj,
                               mask=gb.mask))
     extra = node.saved_tensors[10:]
