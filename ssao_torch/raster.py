@@ -66,11 +66,11 @@ _TILE = 16  # larger triangles are split into _TILE × _TILE screen tiles, each 
 # more, smaller ops, which costs more than it saves (and stalls badly on an oversubscribed CPU).
 _SIZES = (1, 2, 4, 8, 16, 32)
 _DEFAULT_CHUNK = 1 << 22
-# The barycentric set-up of the winners works on at most this many pixels at a time: its ~40
-# temporaries stay ~0.5 MB each (cache-resident, recycled by the allocator, not fresh pages).
+# The barycentric set-up of the winners works on at most this many pixels per intra-op thread at a
+# time: its ~40 temporaries stay ~0.5 MB per thread (cache-resident, recycled by the allocator).
 _BLOCK = 1 << 16
-# The z-buffer's per-fragment passes work on about this many fragments at a time (whole window
-# rows), for the same reason (CPU only: on a GPU one pass over a group is better).
+# The z-buffer's per-fragment passes work on about this many fragments per intra-op thread at a
+# time (whole window rows), for the same reason (CPU only: on a GPU one pass over a group is better).
 _FBLOCK = 1 << 15
 # The largest negative double: ``E > _NEG_TINY`` is exactly ``E >= 0`` for doubles.
 _NEG_TINY = -float(np.nextafter(0.0, 1.0))
@@ -597,8 +597,9 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
         prow = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1) + shift  # (N*KY,)
         byf, axf, cnt_it = by.view(-1), ax.view(-1), cnt.to(it)
         cuts = [0, cnt.shape[0]]
-        if key.device.type == "cpu" and P > _FBLOCK:  # blocks of whole rows, ~_FBLOCK fragments each
-            c = torch.searchsorted(end, torch.arange(_FBLOCK, P, _FBLOCK, device=device)) + 1
+        fblock = _FBLOCK * torch.get_num_threads()
+        if key.device.type == "cpu" and P > fblock:  # blocks of whole rows, ~fblock fragments each
+            c = torch.searchsorted(end, torch.arange(fblock, P, fblock, device=device)) + 1
             cuts = [0] + torch.unique(c.clamp_(max=cnt.shape[0])).tolist()
             if cuts[-1] != cnt.shape[0]:
                 cuts.append(cnt.shape[0])
@@ -694,7 +695,8 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, used: torch.Tenso
     tab = tab.permute(1, 2, 0).reshape(12, used.shape[0])
     with torch.no_grad():  # the far test's Z − W per vertex, once per face instead of per pixel
         zw = tab[3::4] - tab[2::4]  # (3, U): Z_k − W_k
-    out = [_bary_block(tab, zw, crow[i:i + _BLOCK], pix[i:i + _BLOCK], H, W) for i in range(0, crow.shape[0], _BLOCK)]
+    blk = _BLOCK * (torch.get_num_threads() if clip.device.type == "cpu" else 4)  # GPU: 2**18, as before
+    out = [_bary_block(tab, zw, crow[i:i + blk], pix[i:i + blk], H, W) for i in range(0, crow.shape[0], blk)]
     if len(out) == 1:
         return out[0]
     return [torch.cat([o[0][k] for o in out]) for k in range(3)], torch.cat([o[1] for o in out])
