@@ -375,6 +375,13 @@ def gtao_noise(height: int, width: int, kind: str = "hilbert", noise_index: int 
     return (v - torch.floor(v)).to(dtype=dtype, device=device)
 
 
+@functools.lru_cache(maxsize=8)
+def _noise(height: int, width: int, kind: str, noise_index: int, dtype, device: str) -> torch.Tensor:
+    """:func:`gtao_noise` of the pass, cached (built in a few ms per 512² call; the pass only reads
+    it, never in place, and it depends on nothing but these arguments)."""
+    return gtao_noise(height, width, kind, noise_index, dtype=dtype, device=device)
+
+
 # ----------------------------------------------------------------------------------------------
 # validation
 # ----------------------------------------------------------------------------------------------
@@ -466,7 +473,7 @@ def _prepare(settings, x, normal, proj, mask) -> _Prepared:
     p = _Prepared()
     p.depth, p.normal, p.consts, p.covered, p.params = like, normal.to(cdt), consts, covered, params
     p.slices, p.steps, p.lookup, p.tau = settings.slice_count, settings.steps_per_slice, settings.lookup, settings.tau
-    p.noise = gtao_noise(H, W, settings.noise, settings.noise_index, dtype=cdt, device=depth.device)
+    p.noise = _noise(H, W, settings.noise, settings.noise_index, cdt, str(depth.device))
     p.out_dtype = out_dtype
     return p
 
