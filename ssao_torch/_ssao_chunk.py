@@ -128,18 +128,37 @@ def _fmask(op, a, b, out: torch.Tensor | None = None) -> torch.Tensor:
 
 def _lookup_backward(dzs: torch.Tensor, tex: torch.Tensor, grid: torch.Tensor, need_tex: bool):
     """The bilinear lookup's backward against ``dzs (C, N)``: ``(d tex (1, 1, H, W) or None,
-    d grid (C, N, 2))``. With the texture's gradient the chunk is one batch of ``C`` rows (the
-    gradient is one ``(1, 1, H, W)`` image, not ``C`` of them to sum: a chunk covers a tile of the
-    pixels, so ``C·H·W`` per tile would exceed the chunk itself); without it the chunk is the
-    batch (the CPU kernel parallelises over the batch)."""
+    d grid (C, N, 2))``. With the texture's gradient the chunk's rows are split into ``G`` batches
+    (``G`` = the threads dividing ``C``: the CPU kernel parallelises over the batch only), so the
+    gradient is ``G`` images summed, not ``C`` of them (a chunk covers a tile of the pixels);
+    without it the chunk is the batch."""
     C, N = dzs.shape
     if need_tex:
+        G = _lookup_groups(C, str(dzs.device))
         gi, gg = torch.ops.aten.grid_sampler_2d_backward(
-            dzs.reshape(1, 1, C, N), tex, grid.transpose(0, 1), 0, 1, False, [True, True])
-        return gi, gg.view(C, N, 2)
+            dzs.reshape(G, 1, C // G, N), tex.expand(G, 1, tex.shape[2], tex.shape[3]),
+            grid.transpose(0, 1).reshape(G, C // G, N, 2), 0, 1, False, [True, True])
+        return (gi if G == 1 else gi.sum(0, keepdim=True)), gg.view(C, N, 2)
     _, gg = torch.ops.aten.grid_sampler_2d_backward(
         dzs.reshape(C, 1, 1, N), tex.expand(C, 1, tex.shape[2], tex.shape[3]), grid, 0, 1, False, [False, True])
     return None, gg.view(C, N, 2)
+
+
+@constant_result
+def _threads() -> int:
+    """``torch.get_num_threads()`` (a constant under ``torch.compile``)."""
+    return torch.get_num_threads()
+
+
+def _lookup_groups(C: int, device: str) -> int:
+    """Batches of the texture-gradient lookup backward: the largest divisor of ``C`` up to the
+    thread count on the CPU, 1 elsewhere (a GPU kernel parallelises over every point)."""
+    if not device.startswith("cpu"):
+        return 1
+    G = max(1, min(C, _threads()))
+    while C % G:
+        G -= 1
+    return G
 
 
 class _Projected(NamedTuple):
@@ -445,9 +464,13 @@ def _chunks(kh, wk, chunk: int):
             for k0 in range(0, S, chunk)]
 
 
-def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T):
+def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T,
+               chunk_fn=None):
     """``(N,)`` sums of one view without a graph: tile by tile, chunk by chunk, each tile's sum
-    written into the view's output (no per-tile tensor outlives its tile)."""
+    written into the view's output (no per-tile tensor outlives its tile). ``chunk_fn``: the
+    chunk's evaluation (default :func:`_chunk_occlusion`; :func:`_compiled_chunk` under
+    ``torch.compile``)."""
+    chunk_fn = _chunk_occlusion if chunk_fn is None else chunk_fn
     N = A0.shape[-1]
     out = A0.new_empty(N)
     chunks = _chunks(kh, wk, chunk)
@@ -455,7 +478,7 @@ def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, looku
         cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
         acc = None
         for _, _, khc, wkc in chunks:
-            part = _chunk_occlusion(*cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check, lookup, tau)
+            part = chunk_fn(*cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check, lookup, tau)
             acc = part if acc is None else acc.add_(part)
         out[n0:n1] = acc
     return out
@@ -497,6 +520,7 @@ class _ViewRecompute(torch.autograd.Function):
                                         chunk, T, needs) + none
         N = A0.shape[-1]
         dA = [A0.new_zeros(4, N) if needs[r] else None for r in range(4)]
+        seen = [False] * 4                                 # rows that got a contribution (nearest: x, y, w never)
         dpz = pz.new_zeros(N) if needs[5] else None
         dtex = dr = None
         dkh = torch.zeros_like(kh) if needs[7] else None
@@ -510,6 +534,7 @@ class _ViewRecompute(torch.autograd.Function):
                 for r in range(4):
                     if dA[r] is not None and part[r] is not None:
                         dA[r][:, n0:n1] += part[r]
+                        seen[r] = True
                 dtex = _add_into(dtex, part[4])
                 if dpz is not None and part[5] is not None:
                     dpz[n0:n1] += part[5]
@@ -518,6 +543,7 @@ class _ViewRecompute(torch.autograd.Function):
                     dkh[k0:k1] += part[7]
                 if dwk is not None and part[8] is not None:
                     dwk[k0:k1] += part[8]
+        dA = [d if ok else None for d, ok in zip(dA, seen)]
         return (*dA, dtex if needs[4] else None, dpz, dr if needs[6] else None, dkh, dwk) + none
 
 
@@ -585,10 +611,6 @@ class _SampleJacobian(NamedTuple):
     dWr: torch.Tensor | None           # minus d out / d c.w (clip w; 0 where w was clamped)
     de: torch.Tensor | None            # minus d out / d (s.z + bias): the relaxed depth test
     c: torch.Tensor | None             # occluded · range of each sample: d out / d wk
-
-    def rows(self, k0: int, k1: int) -> "_SampleJacobian":
-        """The rows of samples ``k0:k1`` (views: a chunk writes its part in place)."""
-        return _SampleJacobian(*(None if t is None else t[k0:k1] for t in self))
 
 
 def _sample_rows(lookup: str, range_check: str, tau: float, need_kernel: bool, need_weights: bool) -> tuple:
@@ -901,10 +923,13 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
     if _compiling():
-        if not recording:  # one opaque op: the eager in-place loop over tiles (see _occlusion_sums_opaque)
+        if not recording and tile is not None and tile < A.shape[-1]:
+            # several tiles: one opaque op, the eager loop over tiles of a compiled chunk (see
+            # _occlusion_sums_opaque); one tile: traced whole (inductor fuses it, no second compile)
             return _occlusion_sums_opaque(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
-                                          A.shape[-1] if tile is None else tile)
-        tile = None  # with a graph: whole views (a traced loop over tiles would multiply the compile time)
+                                          tile)
+        tile = None  # whole views (with a graph: a traced loop over tiles would multiply the compile time;
+        # the caller then picks whole-view chunks, ssao._check_chunk)
     # forward mode (torch.func.jvp / jacfwd, forward_ad): with tangents only on the coefficients / pixel
     # z / radius, unbatched primals and no graph to record (J is a non-differentiable output: a second
     # order through it would miss dJ), the tangent is J · t from the forward's per-pixel Jacobian
@@ -931,7 +956,7 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     plain = not (need_grad or forward_mode or tangent or recording or _in_functorch())
 
     def tiles(x):  # split once per view (slicing per tile would zero-fill a full-size gradient per tile)
-        return (x,) if T >= N else x.split(T, dim=-1)
+        return (x,) if len(_tile_ranges(N, T)) == 1 else x.split(T, dim=-1)
 
     views = []
     for bi in range(B):
@@ -968,8 +993,24 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
     the eager loop over tiles and chunks runs in place (measured at 512², S = 32: faster than
     inductor's fused whole-view chunks, and the compile time does not grow with the number of
     tiles). Used only under ``torch.compile`` when nothing needs a gradient."""
-    return occlusion_sums(A, tex, pz, radius, kh, H, W, range_check=range_check, lookup=lookup, tau=tau,
-                          chunk=chunk, tile=tile, weights=weights)
+    fn = _compiled_chunk()
+    N = A.shape[-1]
+    with torch.no_grad():
+        return torch.stack([_view_sums(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi], kh,
+                                       weights, H, W, range_check, lookup, tau, chunk, min(tile, N), fn)
+                            for bi in range(A.shape[0])]).view(A.shape[0], H, W)
+
+
+_COMPILED_CHUNK = None
+
+
+def _compiled_chunk():
+    """:func:`_chunk_occlusion` compiled on its own (one tile: its elementwise work fused around the
+    opaque lookup), for the loop of :func:`_occlusion_sums_opaque`."""
+    global _COMPILED_CHUNK
+    if _COMPILED_CHUNK is None:
+        _COMPILED_CHUNK = torch.compile(_chunk_occlusion, fullgraph=True, dynamic=True)
+    return _COMPILED_CHUNK
 
 
 @_occlusion_sums_opaque.register_fake

@@ -123,6 +123,10 @@ _BG_MARGIN = 100.0     # background depth margin, in radii
 # large enough to fill the device.
 _DEFAULT_POINTS_CPU = 2 ** 18
 _DEFAULT_POINTS_OTHER = 2 ** 24
+# whole-view chunks (under torch.compile with a graph, where tiles are not used): about this many
+# sample points per chunk on the CPU (below glibc's mmap threshold, recycled buffers), and at least
+# the thread count of samples (grid_sample parallelises over its batch)
+_WHOLE_VIEW_POINTS_CPU = 2 ** 20
 
 #: the keywords of :func:`ssao` that are settings (``seed`` is ``SSAOSettings.kernel_seed``)
 _SETTING_KEYWORDS = ("radius", "bias", "power", "strength", "samples", "kernel", "noise", "seed", "kernel_shape",
@@ -228,11 +232,24 @@ def _points_per_step(device=None) -> int:
     return _DEFAULT_POINTS_OTHER if device is not None and torch.device(device).type != "cpu" else _DEFAULT_POINTS_CPU
 
 
-def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
+def _whole_views(*tensors) -> bool:
+    """True under ``torch.compile`` with a graph to record: the chunk loop then runs over whole
+    views (a traced loop over tiles would multiply the compile time), in chunks of samples."""
+    return _compiling() and torch.is_grad_enabled() and any(
+        isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
+
+
+def _check_chunk(chunk, samples: int, n_pixels: int, device=None, whole: bool = False) -> int:
     """The samples per chunk: ``chunk`` checked, or (``None``) all of them (the pixels are tiled,
-    :func:`_tile_pixels`) unless that exceeds a step's point budget."""
+    :func:`_tile_pixels`) unless that exceeds a step's point budget; for whole views (``whole``,
+    :func:`_whole_views`) about :data:`_WHOLE_VIEW_POINTS_CPU` / ``H·W`` on the CPU (at least the
+    thread count), :data:`_DEFAULT_POINTS_OTHER` / ``H·W`` elsewhere."""
     if chunk is None:
-        return max(1, min(samples, _points_per_step(device)))
+        if not whole:
+            return max(1, min(samples, _points_per_step(device)))
+        if device is not None and torch.device(device).type != "cpu":
+            return max(1, min(samples, _DEFAULT_POINTS_OTHER // n_pixels))
+        return max(1, min(samples, max(_num_threads(), _WHOLE_VIEW_POINTS_CPU // n_pixels)))
     if isinstance(chunk, bool) or not isinstance(chunk, int):
         raise TypeError(f"chunk: expected an int >= 1 or None, got {type(chunk).__name__}")
     if chunk < 1:
@@ -240,11 +257,20 @@ def _check_chunk(chunk, samples: int, n_pixels: int, device=None) -> int:
     return min(chunk, samples)
 
 
-def _tile_pixels(chunk: int, n_pixels: int, device=None) -> int:
+def _tile_pixels(chunk: int, n_pixels: int, device=None, tex_grad: bool = False, whole: bool = False) -> int:
     """Pixels per tile of the chunk loop: a step (``chunk`` samples × this many pixels) takes about
     :data:`_DEFAULT_POINTS_CPU` sample points on the CPU (:data:`_DEFAULT_POINTS_OTHER` elsewhere),
-    at least one pixel and at most the view."""
-    return max(1, min(n_pixels, _points_per_step(device) // chunk))
+    at least one pixel and at most the view (``whole``: the view). With a gradient to the looked-up
+    depth (``tex_grad``: positions or depth) a step covers at least ``n_pixels`` sample points:
+    each step's texture gradient is a whole ``(1, 1, H, W)`` image, so it then costs at most as
+    much as the step itself (a fixed small step would make the backward quadratic in the image
+    size)."""
+    if whole:
+        return n_pixels
+    t = _points_per_step(device) // chunk
+    if tex_grad:
+        t = max(t, -(-n_pixels // chunk))
+    return max(1, min(n_pixels, t))
 
 
 class _Prepared(NamedTuple):
@@ -295,8 +321,9 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
         check_same_device_dtype(position, "position", depth=depth)
     if chunk is not False:
         S = s.samples
-        C = _check_chunk(chunk, S, H * W, position.device)
         tens = [t for t in (s.radius, s.bias, s.power, s.strength) if isinstance(t, torch.Tensor)]
+        C = _check_chunk(chunk, S, H * W, position.device,
+                         _whole_views(position, normal, proj, s.kernel, s.weights, depth, *tens))
         nbytes = _ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S)
         what = f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})"
         if _compiling():
@@ -477,7 +504,9 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
         chunk, grad = samples, True
     base = (115 if lookup == "bilinear" else 40) if grad else 20
     per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
-    tile = H * W if _in_functorch() else _tile_pixels(chunk, H * W, position.device)
+    tex_grad = grad and any(isinstance(t, torch.Tensor) and t.requires_grad for t in (position, depth))
+    tile = H * W if _in_functorch() else _tile_pixels(chunk, H * W, position.device, tex_grad,
+                                                      _compiling() and grad)
     return B * H * W * base * s + chunk * tile * per_sample + samples * 64  # + the kernel and its (1, k) rows
 
 
@@ -622,7 +651,6 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     position, covered = p.position, p.covered
     B, _, H, W = position.shape
     S = p.kernel.shape[0]
-    chunk = _check_chunk(chunk, S, H * W, position.device)
     A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias)     # (B, 4, 4, N)
     tex_z = position[:, 2:3] if p.depth is None else -p.depth
     z_bg = _background_z(position, tex_z, covered, p.radius, p.bias, p.kernel)
@@ -631,9 +659,11 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     # unused background entry can reach a gradient (0 · NaN)
     pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
+    whole = _whole_views(A, tex, pz, kh, p.radius, p.weights)
+    chunk = _check_chunk(chunk, S, H * W, position.device, whole)
+    tile = _tile_pixels(chunk, H * W, position.device, tex.requires_grad or _in_functorch(), whole)
     return occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
-                          chunk=chunk, tile=_tile_pixels(chunk, H * W, position.device), backward=backward,
-                          weights=p.weights)
+                          chunk=chunk, tile=tile, backward=backward, weights=p.weights)
 
 
 def _check_validate(validate) -> bool:

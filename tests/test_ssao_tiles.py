@@ -24,11 +24,29 @@ ssao_mod = importlib.import_module("ssao_torch.ssao")
 
 @pytest.fixture
 def budget(monkeypatch):
-    """``budget(points)``: set the sample points per step (tiles of ``points // chunk`` pixels)."""
+    """``budget(points)``: set the sample points per step (tiles of ``points // chunk`` pixels).
+    Every loop over tiles that runs afterwards must see more than one tile (checked at teardown:
+    a test of the tiled path that silently ran untiled would prove nothing)."""
+    from ssao_torch import _ssao_chunk as K
+
+    counts = []
+    orig = K._tile_ranges
+
+    def spy(N, T):
+        r = orig(N, T)
+        counts.append(len(r))
+        return r
+
+    armed = []
+
     def set_(points):
         monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_CPU", points)
         monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_OTHER", points)
-    return set_
+        monkeypatch.setattr(K, "_tile_ranges", spy)
+        armed.append(True)
+    yield set_
+    if armed:
+        assert counts and min(counts) > 1, f"a tiled test ran untiled: tiles per loop {counts}"
 
 
 def _inputs(device):
@@ -40,11 +58,17 @@ def _inputs(device):
 
 def test_tile_pixels_keeps_a_step_within_the_budget():
     tp = ssao_mod._tile_pixels
-    P = ssao_mod._DEFAULT_POINTS_CPU
+    P, PO = ssao_mod._DEFAULT_POINTS_CPU, ssao_mod._DEFAULT_POINTS_OTHER
     assert tp(32, 10 ** 7) * 32 <= P and tp(32, 10 ** 7) * 32 > P - 32
+    assert tp(32, 10 ** 9, "cuda") * 32 <= PO and tp(32, 10 ** 9, "cuda") * 32 > PO - 32   # (no GPU needed)
     assert tp(32, 100) == 100                                    # never more than the view
     assert tp(P * 4, 10 ** 6) == 1                               # at least one pixel
+    assert tp(32, 10 ** 7, whole=True) == 10 ** 7                # whole views (compile with a graph)
+    # a texture gradient: a step covers at least the view's pixel count of points
+    assert tp(32, 10 ** 7, tex_grad=True) * 32 >= 10 ** 7 and tp(32, 10 ** 7, tex_grad=True) < 10 ** 7
     assert ssao_mod._check_chunk(None, 32, 10 ** 6) == 32        # all samples at once, pixels tiled
+    assert ssao_mod._check_chunk(None, 32, 2 ** 20, whole=True) == max(1, torch.get_num_threads())
+    assert ssao_mod._check_chunk(None, 32, 2 ** 20, "cuda", whole=True) == 16
 
 
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
@@ -169,4 +193,61 @@ def test_texture_gradient_is_one_image_per_chunk(device, budget):
     finally:
         K._lookup_backward = orig
     shapes = {c for c in calls if c is not None}
-    assert shapes == {(1, 1, 9, 11)} and len(calls) >= 2 * 10
+    T = ssao_mod._tile_pixels(4, 99, device, tex_grad=True)      # >= 99 / 4 points per step: 25 pixels
+    assert T == 25
+    assert shapes == {(1, 1, 9, 11)} and len(calls) == 2 * 4 * 2   # views × tiles × chunks (6 samples by 4)
+
+
+def test_compiled_with_a_graph_runs_whole_views_and_matches_eager(device):
+    """torch.compile with gradients: whole views in whole-view chunks (a traced tile loop would
+    multiply the compile time; the default chunk is then the old one, so a step stays ~2^20
+    points, not S·H·W), values and gradients equal to eager (aot_eager: no inductor rounding)."""
+    from ssao_torch.kernel import noise_tile
+
+    pos, nrm, P = wavy(H=6, W=7, device=device)
+    k = sphere_kernel(5, seed=1, dtype=F64, device=device)
+    nz = noise_tile(0, dtype=F64, device=device)
+    chunks = []
+    orig = ssao_mod._check_chunk
+
+    def spy(*a, **kw):
+        c = orig(*a, **kw)
+        chunks.append((kw.get("whole", a[4] if len(a) > 4 else False), c))
+        return c
+
+    def f(p, r):
+        return ssao_mod.ssao(p, nrm, P, radius=r, kernel=k, noise=nz, tau=0.2, validate=False).sum()
+
+    r0 = torch.tensor(0.5, dtype=F64, device=device)
+    p = pos.clone().requires_grad_(True)
+    r = r0.clone().requires_grad_(True)
+    ge = torch.autograd.grad(f(p, r), (p, r))
+    ssao_mod._check_chunk = spy
+    try:
+        cf = torch.compile(f, backend="aot_eager", fullgraph=True)
+        p2 = pos.clone().requires_grad_(True)
+        r2 = r0.clone().requires_grad_(True)
+        gc = torch.autograd.grad(cf(p2, r2), (p2, r2))
+    finally:
+        ssao_mod._check_chunk = orig
+    assert chunks and all(whole for whole, _ in chunks)          # traced as whole views
+    for a, b in zip(gc, ge):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+    assert float(ge[0].abs().sum()) > 0
+
+
+@pytest.mark.slow
+def test_compiled_without_a_graph_over_several_tiles(device, budget):
+    """torch.compile without gradients over several tiles: one opaque op looping over tiles of
+    a separately compiled chunk (inductor); equal to eager within float32 rounding of the fused
+    form (compared with the float64 result, as test_ssao.test_compiled_matches_eager does)."""
+    pos, nrm, P = wavy(H=8, W=9, dtype=torch.float32, device=device)
+    kw = dict(radius=0.4, samples=8, tau=0.05)
+    with torch.no_grad():
+        ref = ssao_mod.ssao(pos.double(), nrm.double(), P.double(), **kw)
+        budget(8 * 20)                                           # tiles of 20 pixels: 4, the last 12
+        eager = ssao_mod.ssao(pos, nrm, P, **kw)
+        got = torch.compile(ssao_mod.ssao)(pos, nrm, P, **kw)
+    assert float(ref.min()) < 0.95
+    torch.testing.assert_close(eager.double(), ref, rtol=0, atol=1e-5)
+    torch.testing.assert_close(got.double(), ref, rtol=0, atol=1e-5)
