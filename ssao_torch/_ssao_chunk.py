@@ -734,7 +734,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
 
 
 class _ViewOcclusion(torch.autograd.Function):
-    """All chunks of one view, forward with the per-pixel Jacobian (:func:`_chunk_forward_jacobian`).
+    """All tiles and chunks of one view, forward with the per-pixel Jacobian (:func:`_chunk_forward_jacobian`).
 
     Used when the looked-up texture needs no gradient (the fitting case: gradients to
     radius/bias/power, to the normals, to the kernel and the weights): the forward keeps ``(4, 4,

@@ -489,8 +489,10 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
       view at a time): ``14·s`` without a graph,
       ``22·s`` with one (the recomputation in backward), plus 8 bytes of texel indices (nearest).
 
-    Measured (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk B/pixel bilinear and
-    52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk with one. Inside
+    Measured with whole-view chunks (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk
+    B/pixel bilinear and 52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk
+    with one (the tiled loop: 1024², S = 64, fwd+bwd with position gradients peaked at 0.44–0.49
+    GiB above the inputs against an estimate of 0.47). Inside
     ``torch.func`` transforms it assumes the whole kernel is one chunk (the plain-graph fallback;
     conservative for the forward-mode path, which runs one chunk at a time). Not counted: the
     per-sample Jacobian kept for kernel / weights gradients (``_ssao_chunk._SampleJacobian``, up to
@@ -737,7 +739,11 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
             at most the view), so a step holds about that many sample points whatever the
             image size: memory ``O(B·H·W)`` + one step (with gradients to the kernel or the
             weights and none to the position/depth, plus the per-sample Jacobian, ``O(B·H·W·S)``
-            within a 1 GiB budget). The result does not depend on it beyond float rounding.
+            within a 1 GiB budget). With a gradient to the position/depth a step covers at least
+            ``H·W`` points (its texture gradient is a whole image). Under ``torch.compile`` with
+            gradients the views are not tiled (default chunk ``max(threads, 2^20 / (H·W))`` on
+            the CPU, ``2^24 / (H·W)`` elsewhere); inside ``torch.func`` transforms the whole
+            graph is kept (``O(B·H·W·S)``). The result does not depend on it beyond float rounding.
         return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background;
             with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
         validate: ``True`` (default): check the input *values* (finite position/normal/depth on
