@@ -282,6 +282,8 @@ class _GTAOPass(torch.autograd.Function):
         needs = {"tex": ni[0], "z": ni[1], "n": ni[2], "R": ni[3], "fr": ni[4], "sdp": ni[5] and lookup == "bilinear",
                  "thin": ni[6]}
         B = d_c.shape[0]
+        # the samples' positions only matter with a depth gradient or (bilinear) through the positions
+        need_pos = needs["tex"] or needs["z"] or (lookup == "bilinear" and (needs["R"] or needs["sdp"]))
         total = d_c.new_zeros(B, H, W)
         J = d_c.new_zeros(B, 8, H, W)
         coefs = []
@@ -292,7 +294,7 @@ class _GTAOPass(torch.autograd.Function):
                 _slice_reverse(keep, kk, kidx, hc, h0, h1, tex, needs, H, W, steps, lookup, tau, acc)
             total[:, r0:r1] += _chunk_sum(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr,
                                             sdp, thin, ids, (r0, r1), H, W, slices, steps, lookup, tau, hard_edge,
-                                            keep=keep, on_slice=on_slice)
+                                            keep=keep, on_slice=on_slice, lean=not need_pos)
             rev = _normal_reverse(keep, acc, needs)
             if needs["z"]:
                 J[:, _JZ, r0:r1] += rev["z"]

@@ -72,22 +72,32 @@ already piecewise linear. Gradients reach every continuous setting (``radius``,
 so only with ``"bilinear"``; with ``"nearest"`` the rounded positions are piecewise constant —,
 ``thin_occluder_compensation``, ``final_value_power``) and the G-buffer (depth, normal).
 
-Cost and memory: the pass runs in chunks of slices × rows of pixels (about ``2^16`` sample
-points each on the CPU: the chunk's tensors stay in cache). With gradients, the forward also runs
-each chunk's reverse pass by hand (:mod:`ssao_torch._gtao_chunk`: every pixel's slice sum depends
-on its own depth and normal, the per-view settings and the depths its samples read), keeping per
-pixel the derivatives to its depth, normal and the four settings inside the chunk, and — only with
-a depth gradient — per sample the derivative to the depth it read and its lookup position; the
-backward is then ``g · J`` plus one ``grid_sampler_2d_backward`` per chunk (no recomputation).
-Memory is ``O(B·H·W)`` plus, with a depth gradient, 3 numbers per sample point (fwd+bwd at 1024²,
-High: 0.34–0.38 GiB above the inputs); 512², High, one thread: fwd+bwd 1.8–2.2× the forward
-with gradients to the settings, depth and normal, 1.3–1.5× to the settings only (autograd's
-graph, same runs: 3.7–4.8× and 2.4–3.1×; ``benchmarks/bench_gtao.py``). The autograd graph of the same chunk forward is the reference
-(``_gtao(..., backward="autograd")``, chunks checkpointed once the whole graph would exceed 1 GiB);
-it is also the path inside ``torch.func`` transforms, under ``torch.compile``, with forward-mode
-tangents and with a gradient to ``proj``. Double backward (``create_graph=True``) recomputes the
-chunks with autograd, so second derivatives are exact. :func:`gtao_loop` is the slow, literal
-per-pixel loop.
+Cost and memory: the pass runs in chunks of pixel rows with every slice (about ``2^16`` sample
+points per slice of a chunk on the CPU): the pixel- and slice-level work runs once per pixel on
+the chunk's tensors, the samples one slice at a time — without a graph in place, into a few
+reused buffers that stay in the CPU's cache (the same elementwise ops as with a graph: the same
+values bit for bit). Nearest lookups read the texel of the rounded offset by index. With
+gradients, the forward also runs each chunk's reverse pass by hand (:mod:`ssao_torch._gtao_chunk`:
+every pixel's slice sum depends on its own depth and normal, the per-view settings and the depths
+its samples read), each slice's part right after its samples, keeping per pixel the derivatives
+to its depth, normal and the four settings inside the chunk, and — only with a depth gradient —
+per sample the derivative to the depth it read and its lookup (texel index or grid point); the
+backward is then ``g · J`` plus one ``index_add_`` (nearest) or ``grid_sampler_2d_backward``
+(bilinear) per chunk (no recomputation). Memory is ``O(B·H·W)`` plus, with a depth gradient, at
+most 3 numbers per sample point (fwd+bwd at 1024², High: 0.31–0.37 GiB above the inputs).
+512², High, one thread, process CPU time on a shared 2-core machine (medians of 5,
+``benchmarks/bench_gtao.py --threads 1 --clock cpu``): forward 1.2–1.4× classic SSAO S = 32 of
+the same run; fwd+bwd 2.5–3.0× the forward (τ = 0.05) with gradients to the settings, depth and
+normal, 1.5–1.9× to the settings only (autograd's graph, same runs: 5.1–6.1× and 3.1–3.6×);
+under heavier load single runs reached 1.7×, 3.9× and 2.4× (the machine was shared: compare
+same-run ratios of quiet runs).
+
+The autograd graph of the same chunk forward is the reference (``_gtao(..., backward="autograd")``,
+chunks checkpointed once the whole graph would exceed 1 GiB); it is also the path inside
+``torch.func`` transforms, under ``torch.compile``, with forward-mode tangents
+(``lookup="nearest"`` only: ``grid_sample`` has no forward-mode derivative) and with a gradient to
+``proj``. Double backward (``create_graph=True``) recomputes the chunks with autograd, so second
+derivatives are exact. :func:`gtao_loop` is the slow, literal per-pixel loop.
 """
 from __future__ import annotations
 
@@ -523,7 +533,7 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
 
 def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids, rows, H: int, W: int,
                slices: int, steps: int, lookup: str, tau: float, hard_edge: bool | None,
-               keep: dict | None = None, on_slice=None) -> torch.Tensor:
+               keep: dict | None = None, on_slice=None, lean: bool = False) -> torch.Tensor:
     """Σ over the slices ``slice_ids`` of ``projectedNormalVecLength · (iarc0 + iarc1)`` for the
     pixel rows ``rows = (r0, r1)``: ``(B, r1 − r0, W)``.
 
@@ -534,6 +544,8 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
     ``keep``: a dict that receives the chunk's intermediates (the hand-derived backward of
     :mod:`ssao_torch._gtao_chunk` reads them; the values are the same with or without it).
 
+    ``lean``: with ``keep`` (no graph), the sample positions' chain runs in place and is not kept
+    (:func:`_horizons`; for a hand reverse that needs no derivative through the positions).
     ``on_slice``: with ``keep``, a callable ``on_slice(k, hc_k, h0_k, h1_k, keep_k)`` run right
     after the samples of the chunk's ``k``-th slice (its horizons ``(B, 2, 1, h, W)``, ``h0, h1``
     ``(B, 1, h, W)`` and its sample-level intermediates, while they are in cache): the hand
@@ -615,7 +627,7 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
         for k in range(K):
             kk = None if on_slice is None else {}
             hc_k = _horizons(tex, offx[:, k:k + 1], offy[:, k:k + 1], low[:, :, k:k + 1], pix, fr, thin, r0, H, W,
-                             lookup, tau, hard_edge, ip, kk)
+                             lookup, tau, hard_edge, ip, kk, lean)
             h0_k, h1_k = -_fast_acos(hc_k[:, 1]), _fast_acos(hc_k[:, 0])
             if on_slice is not None:
                 on_slice(k, hc_k, h0_k, h1_k, kk)
@@ -623,7 +635,7 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
         hc, h0, h1 = torch.cat(hcs, dim=2), torch.cat(h0s, dim=1), torch.cat(h1s, dim=1)
     else:
         kk = keep if on_slice is None else {}
-        hc = _horizons(tex, offx, offy, low, pix, fr, thin, r0, H, W, lookup, tau, hard_edge, ip, kk)
+        hc = _horizons(tex, offx, offy, low, pix, fr, thin, r0, H, W, lookup, tau, hard_edge, ip, kk, lean)
         h0 = -_fast_acos(hc[:, 1])
         h1 = _fast_acos(hc[:, 0])
         if on_slice is not None:
@@ -636,12 +648,15 @@ def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids
 
 
 def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, lookup: str, tau: float,
-              hard_edge: bool | None, ip: bool, keep: dict | None) -> torch.Tensor:
+              hard_edge: bool | None, ip: bool, keep: dict | None, lean: bool = False) -> torch.Tensor:
     """Each side's horizon cosine ``(B, 2, K, h, W)`` (the per-side max of :func:`_smooth_max` over
     the low horizon ``low (B, 2, K, 1, h, W)`` and the ``T`` samples at whole- or fractional-pixel
     offsets ``± (offx, offy)`` ``(B, K, T, h, W)`` of the pixel rows ``r0 ..``); ``pix``: the
     chunk's pixel-level tensors (:func:`_chunk_sum`). ``ip``: the in-place form (no graph, no
-    ``keep``); ``keep`` receives the sample-level intermediates."""
+    ``keep``); ``keep`` receives the sample-level intermediates; ``lean`` (with ``keep``, no
+    graph): the sample positions' chain in place, its tensors (``sz, qx, qy, dx, dy, dz, dist,
+    arg_d``) kept as ``None`` — for a reverse that needs no derivative through the positions.
+    The values are the same in every form."""
     u, v, kx, ky, cx, cy, cz, vx, vy, vz, R, mx, my = pix
     B, K, steps, h = offx.shape[0], offx.shape[1], offx.shape[2], offx.shape[3]
     dt, dev = offx.dtype, offx.device
@@ -669,16 +684,27 @@ def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, look
     no_thin = (ip or keep is not None) and thin.device.type == "cpu" and not _opaque(thin) and \
         bool((thin == 0).all())
     tk = e(pv(thin)) + 1.0
-    if ip:
+    lean = lean and keep is not None and not torch.is_grad_enabled()
+    if ip or lean:
+        # in place (lean: with keep, for a hand reverse that needs no sample positions — what it reads,
+        # arg_f, fbase, dz2 and the rest below, is kept; the position chain is not): the same ops
         dx = qx.mul_(sz).sub_(e(cx))                                  # sample − centre (view space)
         dy = qy.mul_(sz).sub_(e(cy))
         dz = sz.sub_(e(cz))
         dz2 = dz * dz
         dxy2 = torch.mul(dx, dx).addcmul_(dy, dy)
-        dist = torch.add(dxy2, dz2).clamp_min_(_SQRT_EPS).sqrt_()
-        shc_raw = dx.mul_(e(vx)).addcmul_(dy, e(vy)).addcmul_(dz, e(vz)).div_(dist)
-        fbase = dist if no_thin else dxy2.addcmul_(dz2, tk * tk).clamp_min_(_SQRT_EPS).sqrt_()
-        del dy, dz, dist, dz2
+        if lean:
+            arg_d = dxy2 + dz2
+            dist = _safe_sqrt(arg_d)
+            shc_raw = dx.mul_(e(vx)).addcmul_(dy, e(vy)).addcmul_(dz, e(vz)).div_(dist)
+            arg_f = arg_d if no_thin else torch.addcmul(dxy2, dz2, tk * tk)
+            fbase = dist if no_thin else _safe_sqrt(arg_f)
+            sz = qx = qy = dx = dy = dz = dist = arg_d = None           # overwritten / not read by the reverse
+        else:
+            dist = torch.add(dxy2, dz2).clamp_min_(_SQRT_EPS).sqrt_()
+            shc_raw = dx.mul_(e(vx)).addcmul_(dy, e(vy)).addcmul_(dz, e(vz)).div_(dist)
+            fbase = dist if no_thin else dxy2.addcmul_(dz2, tk * tk).clamp_min_(_SQRT_EPS).sqrt_()
+            del dy, dz, dist, dz2
     else:
         dx = qx * sz - e(cx)
         dy = qy * sz - e(cy)
