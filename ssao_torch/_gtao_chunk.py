@@ -167,19 +167,19 @@ def _slice_reverse(c: dict, kk: dict, kidx: int, hc, h0, h1, tex, needs: dict, H
                 _acc(out, "fr", -red_gqq * R3)
         # fbase = sqrt(arg_f), arg_f = dxy2 + dz2 · tk²: d/d arg_f (0 below the floor)
         fbase, dz2, tk = k["fbase"], k["dz2"], k["tk"]
-        g_fa = _mask_ge(k["arg_f"], _SQRT_EPS, g_q).div(fbase).mul_(-0.5)
+        g_fa = _mask_ge(k["arg_f"], _SQRT_EPS, g_q).div(fbase)       # −2 · d/d arg_f (the factor folded below)
         if needs["thin"]:
-            _acc(out, "thin", red(g_fa * dz2) * (2.0 * tk.reshape(B, 1, 1)))
+            _acc(out, "thin", red(g_fa * dz2) * (-tk.reshape(B, 1, 1)))
         if need_pos:
             dist, dx, dy, dz = k["dist"], k["dx"], k["dy"], k["dz"]
             vx, vy, vz = (k[c].unsqueeze(1) for c in ("vx", "vy", "vz"))
             g_nd = (g_c * wgt).div_(dist)                             # d/d(n · d) of shc = (n · d) / dist
-            g_da = _mask_ge(k["arg_d"], _SQRT_EPS, g_nd * k["shc_raw"]).div_(dist).mul_(-0.5)
-            g_z2 = torch.addcmul(g_da, g_fa, tk * tk).mul_(2.0)       # 2 · d/d dz2
-            g_xy2 = g_fa.add_(g_da).mul_(2.0)                         # 2 · d/d dxy2 (g_fa reused in place)
-            g_dx = torch.addcmul(dx * g_xy2, g_nd, vx)
-            g_dy = torch.addcmul(dy * g_xy2, g_nd, vy)
-            g_dz = torch.addcmul(dz * g_z2, g_nd, vz)
+            g_da = _mask_ge(k["arg_d"], _SQRT_EPS, g_nd * k["shc_raw"]).div_(dist)   # −2 · d/d arg_d
+            g_z2 = torch.addcmul(g_da, g_fa, tk * tk)                # −2 · d/d dz2
+            g_xy2 = g_fa.add_(g_da)                                   # −2 · d/d dxy2 (g_fa reused in place)
+            g_dx = torch.addcmul(g_nd * vx, dx, g_xy2, value=-1.0)
+            g_dy = torch.addcmul(g_nd * vy, dy, g_xy2, value=-1.0)
+            g_dz = torch.addcmul(g_nd * vz, dz, g_z2, value=-1.0)
             qx, qy, sz = k["qx"], k["qy"], k["sz"]
             coef = torch.addcmul(torch.addcmul(g_dz, g_dx, qx), g_dy, qy)   # d/d(sample depth)
             if needs["tex"]:
