@@ -68,8 +68,8 @@ end) get a dummy coefficient (every sample at the screen centre, ``w = 1``), so 
 their frame around the eye can reach a gradient (``0 · inf``). Inside ``torch.func`` transforms (``vmap``,
 ``jacrev``, ...) the plain autograd graph is used instead (memory ``O(B·H·W·S)``).
 ``grid_sample`` receives a step's samples as its batch (its CPU kernel parallelises over the batch);
-with a gradient to the looked-up depth the lookup's backward takes them as one batch of rows (one
-``(1, 1, H, W)`` texture gradient per step). The in-place paths compute their masks as float 0/1
+with a gradient to the looked-up depth the lookup's backward takes them in thread-count batches of
+rows (that many ``(1, 1, H, W)`` texture gradients per step, summed). The in-place paths compute their masks as float 0/1
 and multiply (on the CPU a bool mask and ``torch.where`` cost several times a float op).
 
 Host syncs: all value checks of a call are folded into one device→host read (``validate=True``,
@@ -118,9 +118,9 @@ _GS_EPS2 = 1e-10       # Gram–Schmidt: squared tangent length below which the 
 _BG_MARGIN = 100.0     # background depth margin, in radii
 # sample points (chunk · tile pixels) per step of the chunk loop. On the CPU a step's ~6 live (chunk,
 # tile) buffers then stay in the core's L2/L3 cache instead of streaming through memory for each of the
-# ~20 elementwise passes (measured: the eager forward at 512², S = 32 is about 2.5× faster than with
-# whole-image chunks of the same point count, see README "Performance"); on other devices a step is
-# large enough to fill the device.
+# ~20 elementwise passes (measured: the eager forward at 512², S = 32 takes 0.60× the time of the
+# previous whole-image chunks, README "Benchmarks"); on other devices a step is large enough to fill
+# the device.
 _DEFAULT_POINTS_CPU = 2 ** 18
 _DEFAULT_POINTS_OTHER = 2 ** 24
 # whole-view chunks (under torch.compile with a graph, where tiles are not used): about this many
@@ -491,8 +491,8 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
 
     Measured with whole-view chunks (float32, 1 thread, 1024², ``chunk`` 1 and 16): 66 + 49·chunk
     B/pixel bilinear and 52 + 39·chunk nearest without a graph; 448 + 66·chunk and 147 + 66·chunk
-    with one (the tiled loop: 1024², S = 64, fwd+bwd with position gradients peaked at 0.44–0.49
-    GiB above the inputs against an estimate of 0.47). Inside
+    with one (the tiled loop: 1024², S = 64, fwd+bwd with position gradients peaked at a median
+    0.43 GiB above the inputs over 5 processes, range 0.38–0.63, against an estimate of 0.54). Inside
     ``torch.func`` transforms it assumes the whole kernel is one chunk (the plain-graph fallback;
     conservative for the forward-mode path, which runs one chunk at a time). Not counted: the
     per-sample Jacobian kept for kernel / weights gradients (``_ssao_chunk._SampleJacobian``, up to
