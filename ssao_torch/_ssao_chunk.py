@@ -29,9 +29,10 @@ coefficients, pixel z and radius, :class:`_ViewOcclusionJvp` runs the same forwa
 tangent ``J · t`` from that per-pixel Jacobian (about one forward per Jacobian instead of a
 forward-mode pass through the whole graph per parameter).
 Optional per-sample weights ``wk`` weight each sample's ``occluded · range`` in the sum.
-Under ``torch.compile`` without a graph the whole loop is one opaque op
-(:func:`_occlusion_sums_opaque`: the eager in-place loop); with a graph, whole views (``fused``
-elementwise form of :func:`_project_and_lookup`, which inductor fuses).
+Under ``torch.compile`` without a graph a view of several tiles is one opaque op
+(:func:`_occlusion_sums_opaque`: an eager loop over tiles of a separately compiled chunk), a view
+of one tile is traced whole; with a graph, whole views (the ``fused`` elementwise form of
+:func:`_project_and_lookup`, which inductor fuses).
 """
 from __future__ import annotations
 
@@ -990,9 +991,11 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
                            kh: torch.Tensor, weights: torch.Tensor | None, H: int, W: int, range_check: str,
                            lookup: str, tau: float, chunk: int, tile: int) -> torch.Tensor:
     """:func:`occlusion_sums` without a graph, as one op that ``torch.compile`` does not trace into:
-    the eager loop over tiles and chunks runs in place (measured at 512², S = 32: faster than
-    inductor's fused whole-view chunks, and the compile time does not grow with the number of
-    tiles). Used only under ``torch.compile`` when nothing needs a gradient."""
+    an eager loop over the tiles, each tile's chunks through :func:`_compiled_chunk` (inductor's
+    fused elementwise form of one tile: its buffers stay in cache, unlike fused whole-view chunks,
+    and the compile time does not grow with the number of tiles). Used only under
+    ``torch.compile``, when nothing needs a gradient and a view has more than one tile (README
+    "Benchmarks": compiled 512², S = 32, 1.55× the bare lookups, was 2.83× with whole views)."""
     fn = _compiled_chunk()
     N = A.shape[-1]
     with torch.no_grad():
