@@ -16,7 +16,7 @@ import importlib
 from ssao_torch.kernel import sphere_kernel
 from ssao_torch.settings import SSAOSettings
 
-from test_ssao import step, wavy
+from test_ssao import wavy
 
 F64 = torch.float64
 ssao_mod = importlib.import_module("ssao_torch.ssao")
@@ -50,7 +50,13 @@ def budget(monkeypatch):
 
 
 def _inputs(device):
-    pos, nrm, mask, P = step(H=9, W=11, device=device)            # 99 pixels: ragged tiles
+    """Two views of a bumpy surface with jittered normals (no exact depth ties: a tie's comparison
+    could flip with the last bit of a differently blocked product) and a background corner;
+    99 pixels, so tiles are ragged."""
+    pos, nrm, P = wavy(H=9, W=11, seed=3, device=device)
+    mask = torch.ones(1, 1, 9, 11, dtype=torch.bool, device=device)
+    mask[:, :, :3, :4] = False
+    pos, nrm = pos * mask, nrm * mask
     pos = torch.cat((pos, pos * 1.1))
     nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
     return pos, nrm, mask, P
