@@ -65,12 +65,18 @@ def median_time(fn, repeats: int) -> float:
     return _median_time(fn, repeats, clock=CLOCK)
 
 
-def baseline_lookup(pos, S: int, radius_ndc: float = 0.05, seed: int = 0):
+def _baseline_grid(pos, S: int, radius_ndc: float, seed: int) -> torch.Tensor:
+    """``(S, H, W, 2)``: every pixel centre (grid_sample coordinates) plus a sample-sized random offset."""
     _, _, H, W = pos.shape
     g = torch.Generator().manual_seed(seed)
     grid = pixel_centers_ndc(H, W, dtype=pos.dtype)
     grid = torch.stack((grid[..., 0], -grid[..., 1]), dim=-1)[None]
-    grid = (grid + radius_ndc * (2 * torch.rand(S, H, W, 2, generator=g, dtype=pos.dtype) - 1)).contiguous()
+    return (grid + radius_ndc * (2 * torch.rand(S, H, W, 2, generator=g, dtype=pos.dtype) - 1)).contiguous()
+
+
+def baseline_lookup(pos, S: int, radius_ndc: float = 0.05, seed: int = 0):
+    _, _, H, W = pos.shape
+    grid = _baseline_grid(pos, S, radius_ndc, seed)
     tex = pos[:, 2:3]
 
     def run():
@@ -87,10 +93,7 @@ def tiled_lookup(pos, S: int, radius_ndc: float = 0.05, seed: int = 0):
 
     _, _, H, W = pos.shape
     T = importlib.import_module("ssao_torch.ssao")._tile_pixels(S, H * W, pos.device)
-    g = torch.Generator().manual_seed(seed)
-    grid = pixel_centers_ndc(H, W, dtype=pos.dtype)
-    grid = torch.stack((grid[..., 0], -grid[..., 1]), dim=-1).reshape(1, H * W, 2)
-    grid = grid + radius_ndc * (2 * torch.rand(S, H * W, 2, generator=g, dtype=pos.dtype) - 1)
+    grid = _baseline_grid(pos, S, radius_ndc, seed).view(S, H * W, 2)
     tiles = [grid[:, n0:n0 + T].contiguous().view(S, 1, -1, 2) for n0 in range(0, H * W, T)]
     tex = pos[:, 2:3]
 

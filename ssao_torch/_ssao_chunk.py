@@ -36,6 +36,7 @@ of one tile is traced whole; with a graph, whole views (the ``fused`` elementwis
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import torch
@@ -146,8 +147,8 @@ def _lookup_backward(dzs: torch.Tensor, tex: torch.Tensor, grid: torch.Tensor, n
 
 
 @constant_result
-def _threads() -> int:
-    """``torch.get_num_threads()`` (a constant under ``torch.compile``)."""
+def _num_threads() -> int:
+    """``torch.get_num_threads()``, read as a constant under ``torch.compile`` (it is not traceable)."""
     return torch.get_num_threads()
 
 
@@ -156,7 +157,7 @@ def _lookup_groups(C: int, device: str) -> int:
     thread count on the CPU, 1 elsewhere (a GPU kernel parallelises over every point)."""
     if not device.startswith("cpu"):
         return 1
-    G = max(1, min(C, _threads()))
+    G = max(1, min(C, _num_threads()))
     while C % G:
         G -= 1
     return G
@@ -458,6 +459,12 @@ def _tile_ranges(N: int, T: int) -> list[tuple[int, int]]:
     return [(n0, min(N, n0 + T)) for n0 in range(0, N, T)]
 
 
+def _tiles(A0, A1, A2, A3, T: int):
+    """``[(n0, n1, (A0, A1, A2, A3) columns n0:n1)]``: a view's coefficient rows by tile (views)."""
+    return [(n0, n1, (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1]))
+            for n0, n1 in _tile_ranges(A0.shape[-1], T)]
+
+
 def _chunks(kh, wk, chunk: int):
     """``[(k0, k1, kh[k0:k1], wk[k0:k1] or None)]``: the sample chunks of a kernel."""
     S = kh.shape[0]
@@ -475,8 +482,7 @@ def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, looku
     N = A0.shape[-1]
     out = A0.new_empty(N)
     chunks = _chunks(kh, wk, chunk)
-    for n0, n1 in _tile_ranges(N, T):
-        cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+    for n0, n1, cols in _tiles(A0, A1, A2, A3, T):
         acc = None
         for _, _, khc, wkc in chunks:
             part = chunk_fn(*cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check, lookup, tau)
@@ -527,8 +533,7 @@ class _ViewRecompute(torch.autograd.Function):
         dkh = torch.zeros_like(kh) if needs[7] else None
         dwk = torch.zeros_like(wk) if needs[8] else None
         chunks = _chunks(kh, wk, chunk)
-        for n0, n1 in _tile_ranges(N, T):
-            cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+        for n0, n1, cols in _tiles(A0, A1, A2, A3, T):
             for k0, k1, khc, wkc in chunks:
                 part = _chunk_backward_inplace(g[n0:n1], *cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check,
                                                lookup, tau, needs)
@@ -776,8 +781,7 @@ def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, 
     keep = any(t is not None for t in sj)
     out = A0.new_empty(N)
     chunks = _chunks(kh, wk, chunk)
-    for n0, n1 in _tile_ranges(N, T):
-        cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+    for n0, n1, cols in _tiles(A0, A1, A2, A3, T):
         JAt, Jrt = JA[:, :, n0:n1], Jr[n0:n1]
         Jpzt = None if Jpz is None else Jpz[n0:n1]
         acc = None
@@ -816,9 +820,7 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
             dkh = torch.zeros_like(kh) if needs[7] else None
             dwk = torch.zeros_like(wk) if needs[8] else None
             off = (False,) * 7
-            N = A0.shape[-1]
-            for n0, n1 in _tile_ranges(N, T):
-                cols = (A0[:, n0:n1], A1[:, n0:n1], A2[:, n0:n1], A3[:, n0:n1])
+            for n0, n1, cols in _tiles(A0, A1, A2, A3, T):
                 for k0, k1, khc, wkc in _chunks(kh, wk, chunk):
                     part = _chunk_backward_inplace(gl[n0:n1], *cols, tex, pz[n0:n1], radius, khc, wkc, H, W,
                                                    range_check, lookup, tau, off + needs[7:9])
@@ -943,8 +945,6 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     # full-size gradient buffer for every chunk
     rows = [t.unbind(0) for t in A.unbind(1)]                                        # [r][b] (4, N)
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
-    khs = kh.split(chunk)
-    wks = (None,) * len(khs) if weights is None else weights.split(chunk)
     # the looked-up texture needs no gradient: the forward keeps per-pixel Jacobians, and per-sample ones
     # for the kernel / weights gradients (while they fit the budget; else the chunks are recomputed)
     sample_rows = _sample_rows(lookup, range_check, tau, kh.requires_grad,
@@ -956,8 +956,10 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     T = N if tile is None else max(1, min(int(tile), N))
     plain = not (need_grad or forward_mode or tangent or recording or _in_functorch())
 
+    one_tile = len(_tile_ranges(N, T)) == 1
+
     def tiles(x):  # split once per view (slicing per tile would zero-fill a full-size gradient per tile)
-        return (x,) if len(_tile_ranges(N, T)) == 1 else x.split(T, dim=-1)
+        return (x,) if one_tile else x.split(T, dim=-1)
 
     views = []
     for bi in range(B):
@@ -976,7 +978,7 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
             parts = []
             for a0, a1, a2, a3, pzt in zip(*(tiles(rows[r][bi]) for r in range(4)), tiles(pzs[bi])):
                 acc = None
-                for khc, wkc in zip(khs, wks):
+                for _, _, khc, wkc in _chunks(kh, weights, chunk):
                     args = (a0, a1, a2, a3, texs[bi][None], pzt, radii[bi], khc, wkc, H, W, range_check, lookup, tau)
                     part = checkpoint(_chunk_occlusion, *args, use_reentrant=False) if need_grad else \
                         _chunk_occlusion(*args)
@@ -1004,16 +1006,11 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
                             for bi in range(A.shape[0])]).view(A.shape[0], H, W)
 
 
-_COMPILED_CHUNK = None
-
-
+@functools.cache
 def _compiled_chunk():
     """:func:`_chunk_occlusion` compiled on its own (one tile: its elementwise work fused around the
-    opaque lookup), for the loop of :func:`_occlusion_sums_opaque`."""
-    global _COMPILED_CHUNK
-    if _COMPILED_CHUNK is None:
-        _COMPILED_CHUNK = torch.compile(_chunk_occlusion, fullgraph=True, dynamic=True)
-    return _COMPILED_CHUNK
+    opaque lookup), for the loop of :func:`_occlusion_sums_opaque`; built on first use."""
+    return torch.compile(_chunk_occlusion, fullgraph=True, dynamic=True)
 
 
 @_occlusion_sums_opaque.register_fake

@@ -97,7 +97,7 @@ from ._checks import (_proj_status, as_batch_param, check_alloc, check_finite, c
                       check_positive, check_proj, check_same_device_dtype, check_shape, compute_dtype,
                       constant_result)
 from ._math import inv_softplus
-from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, occlusion_sums
+from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, _num_threads, occlusion_sums
 from .conventions import pixel_centers_ndc
 from .kernel import _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 from .settings import LOOKUPS, RANGE_CHECKS, SSAOSettings
@@ -222,14 +222,12 @@ def _constant_noise(seed, dtype, device):
     return noise_tile(seed, dtype=dtype, device=torch.device(device))
 
 
-@constant_result
-def _num_threads() -> int:
-    """``torch.get_num_threads()``, read as a constant under ``torch.compile`` (it is not traceable)."""
-    return torch.get_num_threads()
+def _on_cpu(device=None) -> bool:
+    return device is None or torch.device(device).type == "cpu"
 
 
 def _points_per_step(device=None) -> int:
-    return _DEFAULT_POINTS_OTHER if device is not None and torch.device(device).type != "cpu" else _DEFAULT_POINTS_CPU
+    return _DEFAULT_POINTS_CPU if _on_cpu(device) else _DEFAULT_POINTS_OTHER
 
 
 def _whole_views(*tensors) -> bool:
@@ -247,7 +245,7 @@ def _check_chunk(chunk, samples: int, n_pixels: int, device=None, whole: bool = 
     if chunk is None:
         if not whole:
             return max(1, min(samples, _points_per_step(device)))
-        if device is not None and torch.device(device).type != "cpu":
+        if not _on_cpu(device):
             return max(1, min(samples, _DEFAULT_POINTS_OTHER // n_pixels))
         return max(1, min(samples, max(_num_threads(), _WHOLE_VIEW_POINTS_CPU // n_pixels)))
     if isinstance(chunk, bool) or not isinstance(chunk, int):
