@@ -904,10 +904,11 @@ class _ViewOcclusionJvp(torch.autograd.Function):
 def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, lookup: str, tau: float,
                    chunk: int, tile: int | None = None, backward: str = "analytic",
                    weights: torch.Tensor | None = None) -> torch.Tensor:
-    """``(B, H, W)`` Σ_k occluded · range (``Σ_k weights[k] · occluded · range`` with ``weights``),
-    one view at a time, in tiles of ``tile`` pixels (row-major; ``None``: the whole view) and, in
-    each tile, chunks of ``chunk`` samples. Every pixel's sum depends only on its own columns, so a
-    tile is computed exactly as a view of fewer pixels would be; small tiles keep the chunk's
+    """``(B, N)`` Σ_k occluded · range (``Σ_k weights[k] · occluded · range`` with ``weights``) of
+    the ``N`` pixels whose columns ``A`` and ``pz`` hold (all ``H·W`` of a view, row-major, or any
+    subset), one view at a time, in tiles of ``tile`` pixels (``None``: the whole view) and, in each
+    tile, chunks of ``chunk`` samples. Every pixel's sum depends only on its own columns and the
+    texture, so a tile is computed exactly as a view of fewer pixels would be; small tiles keep the chunk's
     ``(chunk, tile)`` temporaries in the CPU's cache (see :func:`ssao_torch.ssao._tile_pixels`).
 
     ``A (B, 4, 4, N)`` coefficients, ``tex (B, 1, H, W)`` lookup z, ``pz (B, N)`` pixel z,
@@ -985,7 +986,7 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
                     acc = part if acc is None else acc + part
                 parts.append(acc)
             views.append(parts[0] if len(parts) == 1 else torch.cat(parts))
-    return torch.stack(views).view(B, H, W)
+    return torch.stack(views)
 
 
 @torch.library.custom_op("ssao_torch::occlusion_sums", mutates_args=())
@@ -1003,7 +1004,7 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
     with torch.no_grad():
         return torch.stack([_view_sums(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi], kh,
                                        weights, H, W, range_check, lookup, tau, chunk, min(tile, N), fn)
-                            for bi in range(A.shape[0])]).view(A.shape[0], H, W)
+                            for bi in range(A.shape[0])])
 
 
 @functools.cache
@@ -1015,4 +1016,4 @@ def _compiled_chunk():
 
 @_occlusion_sums_opaque.register_fake
 def _(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile):
-    return A.new_empty(A.shape[0], H, W)
+    return A.new_empty(A.shape[0], A.shape[-1])

@@ -663,7 +663,7 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     chunk = _check_chunk(chunk, S, H * W, position.device, whole)
     tile = _tile_pixels(chunk, H * W, position.device, tex.requires_grad or _in_functorch(), whole)
     return occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
-                          chunk=chunk, tile=tile, backward=backward, weights=p.weights)
+                          chunk=chunk, tile=tile, backward=backward, weights=p.weights).view(B, H, W)
 
 
 def _check_validate(validate) -> bool:
