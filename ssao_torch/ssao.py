@@ -289,10 +289,28 @@ class _Prepared(NamedTuple):
     range_check: str
     lookup: str
     tau: float
+    pixels: torch.Tensor | None = None  # (B, M) int64 row-major pixel indices, or None (every pixel)
+
+
+def _check_pixels(pixels, B: int, H: int, W: int, like: torch.Tensor) -> torch.Tensor | None:
+    """``pixels`` of :func:`ssao`: ``None``, or a ``(B, M)`` integer tensor on ``like``'s device →
+    int64 (metadata only: the index range is a value check, :func:`_value_flags`)."""
+    if pixels is None:
+        return None
+    if not isinstance(pixels, torch.Tensor):
+        raise TypeError(f"pixels: expected a (B, M) integer tensor of row-major pixel indices or None, got "
+                        f"{type(pixels).__name__}")
+    if pixels.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8, torch.int8):
+        raise TypeError(f"pixels: expected an integer dtype (row-major pixel indices y * W + x), got {pixels.dtype}")
+    if pixels.dim() != 2 or pixels.shape[0] != B or pixels.shape[1] < 1:
+        raise ValueError(f"pixels: expected shape (B, M) = ({B}, M >= 1), got {tuple(pixels.shape)}")
+    if pixels.device != like.device:
+        raise ValueError(f"pixels: expected device {like.device} (as position), got {pixels.device}")
+    return pixels.long()
 
 
 def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=None, chunk=False,
-             validate: bool = True) -> _Prepared:
+             validate: bool = True, pixels=None) -> _Prepared:
     """Validate the tensors (the settings object validated its own fields; tensor-valued
     radius/bias/power/strength get their value checks here) and normalise them (see :func:`ssao`).
 
@@ -313,6 +331,7 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
         raise ValueError(f"position: expected B, H, W >= 1, got shape {tuple(position.shape)}")
     check_shape(normal, "normal", (B, 3, H, W), floating=True)
     check_same_device_dtype(position, "position", normal=normal)
+    pixels = _check_pixels(pixels, B, H, W, position)
 
     if depth is not None:
         check_shape(depth, "depth", (B, 1, H, W), floating=True)
@@ -320,9 +339,10 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
     if chunk is not False:
         S = s.samples
         tens = [t for t in (s.radius, s.bias, s.power, s.strength) if isinstance(t, torch.Tensor)]
-        C = _check_chunk(chunk, S, H * W, position.device,
+        n_points = H * W if pixels is None else pixels.shape[1]
+        C = _check_chunk(chunk, S, n_points, position.device,
                          _whole_views(position, normal, proj, s.kernel, s.weights, depth, *tens))
-        nbytes = _ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S)
+        nbytes = _ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S, n_points)
         what = f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})"
         if _compiling():
             _check_alloc_traced(nbytes, what, str(position.device))
@@ -355,7 +375,7 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
             raise ValueError(f"noise: expected device {position.device} (as position), got {s.noise.device}")
         noise = s.noise.to(position.dtype)
     prep = _Prepared(position, normal, proj, radius, bias, power, strength, kernel, weights, noise, covered, depth,
-                     s.range_check, s.lookup, s.tau)
+                     s.range_check, s.lookup, s.tau, pixels)
     if validate:
         _check_values(prep, explicit_kernel=s.kernel is not None, explicit_noise=s.noise is not None)
     return prep
@@ -409,7 +429,15 @@ def _value_flags(p: _Prepared, explicit_kernel: bool, explicit_noise: bool) -> l
         flags.append((~torch.isfinite(w) | (w < 0)).any() | ~(w > 0).any())
     if explicit_noise and not _wrapped(p.noise):
         flags.append((~torch.isfinite(p.noise.detach())).any())
+    if p.pixels is not None:
+        flags.append(_bad_pixels(p.pixels, p.position).any())
     return flags
+
+
+def _bad_pixels(pixels: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+    """``(B, M)`` bool: entries of ``pixels`` outside ``[0, H·W)``."""
+    n = position.shape[2] * position.shape[3]
+    return (pixels < 0) | (pixels >= n)
 
 
 def _check_values(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) -> None:
@@ -417,7 +445,7 @@ def _check_values(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) 
     device (:func:`_value_flags`) and read back together; only when one is violated do the
     individual checks run again (more syncs, on the error path only) to raise the first error in
     the documented order (proj, position, normal, depth, zero normals, radius, bias, power,
-    strength, kernel, weights, noise)."""
+    strength, kernel, weights, noise, pixels)."""
     flags = _value_flags(p, explicit_kernel, explicit_noise)
     if not bool(torch.stack(flags).any()):       # the one host sync of a valid call
         return
@@ -447,6 +475,12 @@ def _check_values(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) 
         _check_weight_values(p.weights)
     if explicit_noise and not _wrapped(p.noise):
         check_finite(p.noise, "noise")
+    if p.pixels is not None:
+        bad = _bad_pixels(p.pixels, p.position)
+        if bool(bad.any()):
+            H, W = p.position.shape[2:]
+            raise ValueError(f"pixels: expected row-major pixel indices in [0, H * W) = [0, {H * W}) "
+                             f"({W} x {H} pixels), got {int(bad.sum())} outside, e.g. {int(p.pixels[bad][0])}")
 
 
 def _check_weights(weights, S: int, position) -> torch.Tensor | None:
@@ -478,7 +512,8 @@ def _check_weight_values(weights: torch.Tensor) -> None:
         raise ValueError("weights: expected at least one weight > 0, got all zero")
 
 
-def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chunk: int, samples: int) -> int:
+def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chunk: int, samples: int,
+                n_points: int | None = None) -> int:
     """Estimated peak bytes of :func:`ssao` (inputs excluded), ``s`` = bytes of the compute dtype:
 
     * per pixel of the ``B·H·W`` batch: ``20·s`` without a graph (frame, coefficients, lookup
@@ -495,8 +530,11 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
     conservative for the forward-mode path, which runs one chunk at a time). Not counted: the
     per-sample Jacobian kept for kernel / weights gradients (``_ssao_chunk._SampleJacobian``, up to
     ``5·S·s`` bytes per pixel), which is kept only within its own budget (1 GiB and a quarter of
-    the limit; else the chunks are recomputed in backward)."""
+    the limit; else the chunks are recomputed in backward). ``n_points``: the pixels evaluated per
+    view (default ``H·W``; ``pixels=`` of :func:`ssao`: its ``M``, the per-pixel terms still whole
+    images)."""
     B, _, H, W = position.shape
+    n_points = H * W if n_points is None else n_points
     s = compute_dtype(position.dtype).itemsize
     grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad
                                            for t in (position, normal, proj, kernel, depth, *params))
@@ -505,8 +543,8 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
     base = (115 if lookup == "bilinear" else 40) if grad else 20
     per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
     tex_grad = grad and any(isinstance(t, torch.Tensor) and t.requires_grad for t in (position, depth))
-    tile = H * W if _in_functorch() else _tile_pixels(chunk, H * W, position.device, tex_grad,
-                                                      _compiling() and grad)
+    tile = n_points if _in_functorch() else _tile_pixels(chunk, n_points, position.device, tex_grad,
+                                                         _compiling() and grad)
     return B * H * W * base * s + chunk * tile * per_sample + samples * 64  # + the kernel and its (1, k) rows
 
 
@@ -575,8 +613,9 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     return (t0, t1, t2), b, (n0, n1, n2)
 
 
-def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch.Tensor:
-    """Per-pixel folded projection: ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel].
+def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None) -> torch.Tensor:
+    """Per-pixel folded projection: ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel]
+    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns).
 
     For a kernel offset ``k`` (with ``k_h = (1, k)``), ``Σ_m k_h[m] A[b, :, m, pix]`` gives the rows
     ``(c.x, −c.y, c.w, s.z + bias)``: the grid_sample coordinates before the divide (``ndc_to_grid``
@@ -605,6 +644,8 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias) -> torch
                      torch.cat((z3, z3, rQ3, z3, z1, z1), dim=2),                     # vmap-safe)
                      torch.cat((z3, z3, z3, rQ3, z1, z1), dim=2)), dim=2)
     X = torch.stack((*p.unbind(1), *frame, cov, 1.0 - cov), dim=1)                   # (B, 14, N)
+    if pixels is not None:
+        X = X.gather(2, pixels[:, None].expand(B, 14, pixels.shape[1]))                # (B, 14, M)
     return torch.bmm(M.view(B, 16, 14), X).view(B, 4, 4, -1)
 
 
@@ -619,7 +660,8 @@ def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
 
 def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
     """``(B, H, W)`` occlusion sums → the ``(B, 1, H, W)`` result of :func:`ssao`: the power, the
-    strength (``1 − strength · (1 − ao)``, after the power), 1 on background pixels."""
+    strength (``1 − strength · (1 − ao)``, after the power), 1 on background pixels. With
+    ``p.pixels (B, M)``: ``(B, 1, M)`` sums → ``(B, 1, M)``."""
     S = p.kernel.shape[0]
     if p.weights is None:
         ao = _safe_pow(1.0 - occ / S, p.power.view(-1, 1, 1))
@@ -629,11 +671,12 @@ def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
         occ = occ * (S / wsum)
     if p.strength is not None:
         ao = 1.0 - p.strength.view(-1, 1, 1) * (1.0 - ao)
-    cov = p.covered[:, 0]
+    cov = p.covered[:, 0] if p.pixels is None else p.covered.flatten(1).gather(1, p.pixels)[:, None]
     ao = torch.where(cov, ao, torch.ones_like(ao))[:, None].to(out_dtype)
-    if return_occlusion:
-        return ao, torch.where(cov, occ, torch.zeros_like(occ))[:, None].to(out_dtype)
-    return ao
+    occ = torch.where(cov, occ, torch.zeros_like(occ))[:, None].to(out_dtype) if return_occlusion else None
+    if p.pixels is not None:  # (B, 1, 1, M) → (B, 1, M)
+        ao, occ = ao[:, :, 0], None if occ is None else occ[:, :, 0]
+    return (ao, occ) if return_occlusion else ao
 
 
 def _check_return_occlusion(return_occlusion) -> bool:
@@ -647,23 +690,28 @@ def _check_return_occlusion(return_occlusion) -> bool:
 # ----------------------------------------------------------------------------------------------
 
 def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Tensor:
-    """``(B, H, W)`` Σ_k occluded · range (background pixels: whatever, masked by the caller)."""
-    position, covered = p.position, p.covered
+    """``(B, H, W)`` Σ_k occluded · range (background pixels: whatever, masked by the caller);
+    with ``p.pixels (B, M)`` the ``(B, 1, M)`` sums of those pixels."""
+    position, covered, px = p.position, p.covered, p.pixels
     B, _, H, W = position.shape
     S = p.kernel.shape[0]
-    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias)     # (B, 4, 4, N)
+    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, px)  # (B, 4, 4, N or M)
     tex_z = position[:, 2:3] if p.depth is None else -p.depth
     z_bg = _background_z(position, tex_z, covered, p.radius, p.bias, p.kernel)
     tex = torch.where(covered, tex_z, z_bg)
     # background pixels are masked at the end; keep their values finite so that no NaN/inf of an
     # unused background entry can reach a gradient (0 · NaN)
     pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
+    if px is not None:
+        pz = pz.gather(1, px)                                                            # (B, M)
+    n = pz.shape[1]
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
     whole = _whole_views(A, tex, pz, kh, p.radius, p.weights)
-    chunk = _check_chunk(chunk, S, H * W, position.device, whole)
-    tile = _tile_pixels(chunk, H * W, position.device, tex.requires_grad or _in_functorch(), whole)
-    return occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
-                          chunk=chunk, tile=tile, backward=backward, weights=p.weights).view(B, H, W)
+    chunk = _check_chunk(chunk, S, n, position.device, whole)
+    tile = _tile_pixels(chunk, n, position.device, tex.requires_grad or _in_functorch(), whole)
+    occ = occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
+                         chunk=chunk, tile=tile, backward=backward, weights=p.weights)
+    return occ.view(B, H, W) if px is None else occ.view(B, 1, n)
 
 
 def _check_validate(validate) -> bool:
@@ -673,11 +721,12 @@ def _check_validate(validate) -> bool:
 
 
 def _ssao(settings: SSAOSettings, position, normal, proj, *, mask=None, depth=None, chunk=None,
-          return_occlusion: bool = False, backward: str = "analytic", validate: bool = True):
+          return_occlusion: bool = False, backward: str = "analytic", validate: bool = True, pixels=None):
     """The implementation behind every form of :func:`ssao` (``backward``: how a chunk's gradient
     is computed, see :data:`ssao_torch._ssao_chunk.BACKWARDS`; the tests compare the two)."""
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk, validate=_check_validate(validate))
+    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk, validate=_check_validate(validate),
+                 pixels=pixels)
     return_occlusion = _check_return_occlusion(return_occlusion)
     return _finish(_occlusion_sum(p, chunk, backward), p, out_dtype, return_occlusion)
 
@@ -687,7 +736,8 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
          kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int | None = None,
          kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
          tau: float | None = None, mask: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-         chunk: int | None = None, return_occlusion: bool = False, validate: bool = True):
+         chunk: int | None = None, return_occlusion: bool = False, validate: bool = True,
+         pixels: torch.Tensor | None = None):
     """Screen-space ambient occlusion of a view-space G-buffer (see the module docstring).
 
     Two forms, one implementation:
@@ -744,6 +794,12 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
             graph is kept (``O(B·H·W·S)``). The result does not depend on it beyond float rounding.
         return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background;
             with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
+        pixels: optional ``(B, M)`` integer tensor of row-major pixel indices ``y · W + x`` (row 0 =
+            top) in ``[0, H·W)``, repeats allowed: evaluate only those pixels of each view (the
+            G-buffer is still read whole: each sample looks up the full depth image) and return
+            ``(B, 1, M)`` — exactly ``ssao(...)`` gathered at them, gradients included; the cost
+            of the sample loop scales with ``M`` (e.g. stochastic fits on a random fraction of the
+            pixels: ``[fit] pixel_fraction``). Default ``None``: every pixel.
         validate: ``True`` (default): check the input *values* (finite position/normal/depth on
             covered pixels, non-zero normals, a finite non-singular perspective ``proj``, radius
             ``> 0``, finite bias, power/strength ``>= 0``, finite kernel/noise, weights ``>= 0``
@@ -755,8 +811,8 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
 
     Returns:
         ``(B, 1, H, W)`` ambient-occlusion factor in ``[0, 1]`` (1 = unoccluded, background 1;
-        below 0 only for ``strength > 1``), in ``position``'s dtype and device; with
-        ``return_occlusion`` the pair ``(ao, occlusion)``.
+        below 0 only for ``strength > 1``), in ``position``'s dtype and device (``(B, 1, M)`` with
+        ``pixels``); with ``return_occlusion`` the pair ``(ao, occlusion)``.
 
     Dtypes: ``float16``/``bfloat16`` inputs are computed in **float32** (kernel, noise and the
     relaxed steps included) and the result is cast back to the input dtype; gradients w.r.t. the
@@ -789,7 +845,7 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
                     tau=tau)
     settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
     return _ssao(settings, position, normal, proj, mask=mask, depth=depth, chunk=chunk,
-                 return_occlusion=return_occlusion, validate=validate)
+                 return_occlusion=return_occlusion, validate=validate, pixels=pixels)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1114,7 +1170,8 @@ class SSAO(nn.Module):
         return (f"samples={self.samples}, kernel_shape={self.kernel_shape!r}, range_check={self.range_check!r}, "
                 f"lookup={self.lookup!r}, tau={self.tau}, seed={self.seed}")
 
-    def forward(self, x, normal=None, proj=None, *, mask=None, depth=None):
+    def forward(self, x, normal=None, proj=None, *, mask=None, depth=None, pixels=None):
+        """:func:`ssao` with this module's settings (``pixels``: ``(B, M)`` row-major indices, see there)."""
         from .gbuffer import GBuffer
 
         position = x.position if isinstance(x, GBuffer) else x
@@ -1129,4 +1186,5 @@ class SSAO(nn.Module):
             # host sync, or not at all with validate=False); SSAOSettings' own check would read the
             # values (three more syncs) on every forward, so the field is set without it
             object.__setattr__(s, "weights", move(self.weights))
-        return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk, validate=self.validate)
+        return ssao(x, normal, proj, settings=s, mask=mask, depth=depth, chunk=self.chunk, validate=self.validate,
+                    pixels=pixels)
