@@ -32,6 +32,13 @@ the bundled recipe — all in the same run, so the ratios compare like with like
 
     python benchmarks/bench_ssao.py --mode kernel --repeats 5 --rounds 3 --threads 1 --clock cpu
 
+``--baseline-rev REV`` also times the SSAO of an older git revision (its ``ssao_torch/ssao.py``
+and ``ssao_torch/_ssao_chunk.py``, loaded beside the working tree's; every other module is the
+tree's) in the same rounds, interleaved with the current rows, and reports ``current / REV`` per
+row (a same-run comparison on a shared machine)::
+
+    python benchmarks/bench_ssao.py --repeats 5 --rounds 3 --threads 1 --clock cpu --baseline-rev HEAD~3
+
 Writes ``benchmarks/results/ssao.json`` (``--mode kernel``: its ``kernel_grads`` entry only, the
 rest of the file kept) and prints a table.
 """
@@ -142,44 +149,64 @@ print(json.dumps({{"input_bytes": (pos.numel() + nrm.numel()) * 4, "rss_before":
     return d
 
 
-def _round(pos, nrm, P, S: int, repeats: int, compiled):
-    """One round: every row timed (median of ``repeats``), the ratios of this round."""
-    kw = dict(radius=0.3, samples=S)
+def load_baseline_ssao(rev: str):
+    """:func:`ssao_torch.ssao.ssao` of git revision ``rev``: its ``ssao.py`` and ``_ssao_chunk.py``
+    loaded as ``ssao_torch._ssao_baseline`` / ``ssao_torch._ssao_chunk_baseline`` (the project's
+    own source at that revision; its custom ops renamed to the ``ssao_torch_baseline::`` namespace
+    so that they do not clash with the current ones). Raises ``ValueError`` naming ``--baseline-rev``."""
+    import types
+
+    for name, path in (("_ssao_chunk_baseline", "ssao_torch/_ssao_chunk.py"), ("_ssao_baseline", "ssao_torch/ssao.py")):
+        src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=ROOT, capture_output=True, text=True)
+        if src.returncode:
+            raise ValueError(f"--baseline-rev: expected a git revision with {path}, got {rev!r} "
+                             f"({' '.join(src.stderr.split())[:200]})")
+        text = src.stdout.replace("from ._ssao_chunk import", "from ._ssao_chunk_baseline import")
+        text = text.replace('"ssao_torch::', '"ssao_torch_baseline::')
+        mod = types.ModuleType(f"ssao_torch.{name}")
+        mod.__package__ = "ssao_torch"
+        mod.__file__ = str(ROOT / path)
+        sys.modules[mod.__name__] = mod
+        exec(compile(text, f"{rev}:{path}", "exec"), mod.__dict__)
+    return sys.modules["ssao_torch._ssao_baseline"].ssao
+
+
+#: the rows also timed for ``--baseline-rev`` (name → the ratio key "<row> / baseline rev")
+BASELINE_ROWS = ("forward_eager", "forward_eager_tau", "forward_backward_eager", "forward_backward_params_only",
+                 "forward_compiled")
+
+
+def _round(pos, nrm, P, S: int, repeats: int, compiled, old=None):
+    """One round: every row timed (median of ``repeats``), the ratios of this round. ``old``:
+    ``(ssao, compiled ssao or None)`` of ``--baseline-rev``, timed right after each row of
+    :data:`BASELINE_ROWS` (same round)."""
     rows = {}
+    run = _rows_with(pos, nrm, P, S, ssao, compiled[0] if compiled is not None else None)
+    run_old = None if old is None else _rows_with(pos, nrm, P, S, old[0], old[1])
+
+    def timed(name, *, grad=False):
+        with torch.set_grad_enabled(grad):
+            rows[name] = median_time(run[name], repeats)
+            if run_old is not None and name in BASELINE_ROWS and name in run_old:
+                rows["baseline_rev:" + name] = median_time(run_old[name], repeats)
     base = baseline_lookup(pos, S)
     rows["baseline_grid_sample"] = median_time(base, repeats)
-    with torch.no_grad():
-        rows["forward_eager"] = median_time(lambda: ssao(pos, nrm, P, **kw), repeats)
-        rows["forward_eager_no_validate"] = median_time(lambda: ssao(pos, nrm, P, **kw, validate=False), repeats)
-        rows["forward_eager_nearest"] = median_time(lambda: ssao(pos, nrm, P, lookup="nearest", **kw), repeats)
+    timed("forward_eager")
+    timed("forward_eager_no_validate")
+    timed("forward_eager_nearest")
     # interleave the baseline again to catch drift of a noisy machine
     rows["baseline_grid_sample_2"] = median_time(base, repeats)
     rows["lookups_tiled"] = median_time(tiled_lookup(pos, S), repeats)
-
-    pg = pos.clone().requires_grad_(True)
-    ng = nrm.clone().requires_grad_(True)
-    r = torch.tensor(0.3, requires_grad=True)
-
-    def fwd_bwd():
-        ao = ssao(pg, ng, P, radius=r, samples=S, tau=0.05)
-        ao.mean().backward()
-    rows["forward_backward_eager"] = median_time(fwd_bwd, repeats)
-
-    rb = torch.tensor(0.3, requires_grad=True)
-
-    def fwd_bwd_params():  # the fitting case: gradients to the parameters only, not to the G-buffer
-        ao = ssao(pos, nrm, P, radius=rb, samples=S, tau=0.05)
-        ao.mean().backward()
-    rows["forward_backward_params_only"] = median_time(fwd_bwd_params, repeats)
-    with torch.no_grad():
-        rows["forward_eager_tau"] = median_time(lambda: ssao(pos, nrm, P, radius=0.3, samples=S, tau=0.05), repeats)
+    timed("forward_backward_eager", grad=True)
+    timed("forward_backward_params_only", grad=True)
+    timed("forward_eager_tau")
 
     if compiled is not None:
-        cfn, cfg, t_compile, t_compile_fg = compiled
+        _, cfg, t_compile, t_compile_fg = compiled
         rows["compile_time_s"] = t_compile
         rows["compile_time_fullgraph_s"] = t_compile_fg
+        timed("forward_compiled")
         with torch.no_grad():
-            rows["forward_compiled"] = median_time(lambda: cfn(pos, nrm, P, **kw), repeats)
             rows["forward_compiled_fullgraph_no_validate"] = median_time(lambda: cfg(pos, nrm, P), repeats)
         rows["baseline_grid_sample_3"] = median_time(base, repeats)
 
@@ -198,7 +225,47 @@ def _round(pos, nrm, P, S: int, repeats: int, compiled):
         ratios["forward_compiled / baseline"] = rows["forward_compiled"] / b
         ratios["forward_compiled fullgraph validate=False / baseline"] = \
             rows["forward_compiled_fullgraph_no_validate"] / b
+    if old is not None:
+        for name in BASELINE_ROWS:
+            if "baseline_rev:" + name in rows:
+                ratios[f"{name} / baseline rev"] = rows[name] / rows["baseline_rev:" + name]
+        bo = rows["baseline_rev:forward_eager_tau"]
+        ratios["baseline rev: forward_eager / baseline"] = rows["baseline_rev:forward_eager"] / b
+        ratios["baseline rev: forward_backward / forward (tau=0.05)"] = \
+            rows["baseline_rev:forward_backward_eager"] / bo
+        ratios["baseline rev: forward_backward params only / forward (tau=0.05)"] = \
+            rows["baseline_rev:forward_backward_params_only"] / bo
+        if "baseline_rev:forward_compiled" in rows:
+            ratios["baseline rev: forward_compiled / baseline"] = rows["baseline_rev:forward_compiled"] / b
     return rows, ratios, b
+
+
+def _rows_with(pos, nrm, P, S: int, fn, compiled_fn) -> dict:
+    """The timed callables of one SSAO implementation ``fn`` (``compiled_fn``: its
+    ``torch.compile``, or ``None``), by row name."""
+    kw = dict(radius=0.3, samples=S)
+    pg = pos.clone().requires_grad_(True)
+    ng = nrm.clone().requires_grad_(True)
+    r = torch.tensor(0.3, requires_grad=True)
+    rb = torch.tensor(0.3, requires_grad=True)
+
+    def fwd_bwd():  # the G-buffer case: gradients to position, normal and radius
+        fn(pg, ng, P, radius=r, samples=S, tau=0.05).mean().backward()
+
+    def fwd_bwd_params():  # the fitting case: gradients to the parameters only, not to the G-buffer
+        fn(pos, nrm, P, radius=rb, samples=S, tau=0.05).mean().backward()
+
+    rows = {
+        "forward_eager": lambda: fn(pos, nrm, P, **kw),
+        "forward_eager_no_validate": lambda: fn(pos, nrm, P, **kw, validate=False),
+        "forward_eager_nearest": lambda: fn(pos, nrm, P, lookup="nearest", **kw),
+        "forward_backward_eager": fwd_bwd,
+        "forward_backward_params_only": fwd_bwd_params,
+        "forward_eager_tau": lambda: fn(pos, nrm, P, radius=0.3, samples=S, tau=0.05),
+    }
+    if compiled_fn is not None:
+        rows["forward_compiled"] = lambda: compiled_fn(pos, nrm, P, **kw)
+    return rows
 
 
 def _kernel_round(pos, nrm, P, S: int, repeats: int) -> tuple[dict, dict]:
@@ -301,6 +368,8 @@ def main(argv=None):
                     help="wall: perf_counter; cpu: process CPU time (sums threads; use with --threads 1 on a "
                          "busy machine, where OpenMP barriers make wall-clock ratios of many small ops unfair)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "ssao.json"))
+    ap.add_argument("--baseline-rev", default=None, metavar="REV",
+                    help="also time the SSAO (ssao.py + _ssao_chunk.py) of this git revision, same rounds")
     ap.add_argument("--mode", choices=["all", "kernel"], default="all",
                     help="kernel: only the learned-kernel rows (kernel + weights gradients vs the 3 constants)")
     ap.add_argument("--kernel-size", type=int, nargs=2, default=[256, 192], metavar=("W", "H"),
@@ -329,7 +398,20 @@ def main(argv=None):
         with torch.no_grad():
             cfg(pos, nrm, P)
         compiled = (cfn, cfg, t1 - t0, time.perf_counter() - t1)
-    rounds = [_round(pos, nrm, P, S, a.repeats, compiled) for _ in range(a.rounds)]
+    old = None
+    if a.baseline_rev is not None:
+        try:
+            old_fn = load_baseline_ssao(a.baseline_rev)
+        except ValueError as e:
+            print(f"bench_ssao: {e}", file=sys.stderr)
+            raise SystemExit(2)
+        old_c = None
+        if not a.no_compile:
+            old_c = torch.compile(old_fn)
+            with torch.no_grad():
+                old_c(pos, nrm, P, radius=0.3, samples=S)
+        old = (old_fn, old_c)
+    rounds = [_round(pos, nrm, P, S, a.repeats, compiled, old) for _ in range(a.rounds)]
     rows = {k: statistics.median(r[0][k] for r in rounds) for k in rounds[0][0]}
     ratios = {k: statistics.median(r[1][k] for r in rounds) for k in rounds[0][1]}
     b = statistics.median(r[2] for r in rounds)
@@ -344,6 +426,7 @@ def main(argv=None):
         "load_average": os.getloadavg(),
         "torch": torch.__version__, "machine": platform.processor() or platform.machine(),
         "platform": platform.platform(), "cpu_count": os.cpu_count(), "rounds": a.rounds, "note": a.note,
+        "baseline_rev": a.baseline_rev,
         "times_s": rows, "baseline_s": b, "ratios": ratios,
         "ratios_per_round": [r[1] for r in rounds],
         # issue #14's targets (same-run ratios; memory in GiB above the inputs)
