@@ -51,6 +51,8 @@ def fit_fingerprint(cfg: ExperimentConfig) -> dict:
     d["fit"].pop("checkpoint_every", None)
     if d["fit"].get("residual_dtype") == "auto":  # the default: checkpoints from before the key resume
         d["fit"].pop("residual_dtype")
+    if d["fit"].get("pixel_fraction") == 1.0:  # likewise
+        d["fit"].pop("pixel_fraction")
     return d
 
 

@@ -59,6 +59,8 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
                                    # ("auto" = the training data's, float32 unless `fit --dtype float64`,
                                    # float64 if rtol < 1e-6; "float32" | "float64"); solver state: float64
     init_grid = false              # start from the best point of a small grid (hard loss, see fit/optimizers.py)
+    pixel_fraction = 1.0           # (0, 1]: each Adam step's loss over this fraction of each view's rows,
+                                   # drawn afresh per step in bands of 16 rows (fit/bands.py); 1 = whole images
     [fit.init]                     # optional starting point as multiples of d (default: the baseline)
     radius = 1.0
     bias = 0.05
@@ -258,7 +260,8 @@ class FitConfig:
     float64 when ``rtol`` < 1e-6 (float32 sums cannot resolve that; ``"float32"`` with such an
     ``rtol`` is refused); the
     solver's iterate, linear algebra and tolerances stay float64 (JAX), the residual is promoted at
-    the bridge."""
+    the bridge. ``pixel_fraction`` (Adam only; 1 = whole images): each step's loss over that
+    fraction of each view's rows, in random bands (:mod:`ssao_torch.fit.bands`)."""
 
     optimizer: str = "adam"
     steps: int = 150
@@ -276,6 +279,7 @@ class FitConfig:
     init: dict = field(default_factory=dict)
     init_grid: bool = False
     residual_dtype: str = "auto"
+    pixel_fraction: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -425,7 +429,7 @@ _REF = frozenset({"distance", "spp", "seed", "cache_dir"})
 _SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup", "method"})
 _GTAO = frozenset(GTAO_KEYS)
 _FIT = frozenset({"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
-        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid", "residual_dtype"})
+        "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid", "residual_dtype", "pixel_fraction"})
 
 
 def _ssao_table(sd: dict) -> SSAOTable:
@@ -579,7 +583,16 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
                     _int(fd.get("checkpoint_every", 25), "fit.checkpoint_every", lo=1, below=STEPS_BELOW),
                     _float(fd.get("rtol", 1e-5), "fit.rtol", below=1.0), _float(fd.get("atol", 1e-7), "fit.atol", below=1.0),
                     init, _bool(fd.get("init_grid", False), "fit.init_grid"),
-                    _choice(fd.get("residual_dtype", "auto"), "fit.residual_dtype", RESIDUAL_DTYPES))
+                    _choice(fd.get("residual_dtype", "auto"), "fit.residual_dtype", RESIDUAL_DTYPES),
+                    _float(fd.get("pixel_fraction", 1.0), "fit.pixel_fraction", hi=1.0))
+    if fit.pixel_fraction < 1.0:
+        why = ("fit.optimizer = {!r}: LBFGS's line search and the optimistix solvers need a deterministic "
+               "objective; use 'adam'".format(opt) if opt != "adam" else
+               "fit.loss = 'ssim': its window needs whole images; use 'l1' or 'l2'" if loss == "ssim" else
+               "ssao.method = 'gtao': row bands need the classic estimator" if is_gtao else None)
+        if why:
+            raise ValueError(f"config: fit.pixel_fraction: {fit.pixel_fraction:g} < 1 (row bands) is not available "
+                             f"with {why}, or set pixel_fraction = 1")
 
     if fit.residual_dtype == "float32" and fit.rtol < FLOAT32_MIN_RTOL:
         raise ValueError(f"config: fit.rtol: {fit.rtol:g} is below what a float32 residual can resolve "

@@ -23,7 +23,7 @@ reduction algorithm. **Rank 0 drives**: it runs the optimiser (Adam, LBFGS: unch
 asks the other ranks for each evaluation (:class:`ShardedObjective` broadcasts ``θ``, tau and
 the lookup); they serve (:meth:`ShardedObjective.serve`) until rank 0 says stop. Only rank 0's
 decisions exist, so the ranks cannot diverge (no LBFGS line search that ends differently on
-another CPU). Per evaluation on the wire: one broadcast of ``5 + P`` float64 and an all-gather of
+another CPU). Per evaluation on the wire: one broadcast of ``6 + P`` float64 and an all-gather of
 ``P + 2`` float64 per rank — tens of bytes.
 
 **The optimistix solvers** (Levenberg–Marquardt, Gauss–Newton, BFGS) are refused with
@@ -313,6 +313,7 @@ def check_shared_cache(ctx: DistContext, cache: Path) -> None:
 
 # ------------------------------------------------------------------------------ the sharded objective
 _OP_STOP, _OP_LOSS, _OP_CALL = 0.0, 1.0, 2.0
+_CMD = 6  # a command's header: op, tau, lookup, grad, dtype, draw (-1: none); then theta
 _LOOKUPS = ("nearest", "bilinear")
 _DTYPES = (torch.float32, torch.float64)
 
@@ -380,17 +381,35 @@ class ShardedObjective:
             self._fixed[k] = fixed_settings(self.cfg, dtype=dtype, device=device)
         return self._fixed[k]
 
-    def local(self, theta: torch.Tensor, *, tau: float, lookup: str | None, grad: bool) -> torch.Tensor:
-        """This rank's share ``Σ_b objective_b · n_b / N`` (0-d, ``theta``'s dtype; detached)."""
-        from .model import objective
+    def _bands(self, vs, draw: int | None):
+        """The row bands of step ``draw`` (``[fit] pixel_fraction`` < 1, :mod:`ssao_torch.fit.bands`;
+        the same on every rank and batch), or ``None``: whole images."""
+        f = self.cfg.fit.pixel_fraction
+        if draw is None or f >= 1.0:
+            return None
+        from .bands import band_windows, draw_bands
+
+        allb = band_windows(vs.reference.shape[2], self.cfg.ssao.blur)
+        return [allb[i] for i in draw_bands(len(allb), f, self.cfg.seed, draw)]
+
+    def local(self, theta: torch.Tensor, *, tau: float, lookup: str | None, grad: bool,
+              draw: int | None = None) -> torch.Tensor:
+        """This rank's share ``Σ_b objective_b · n_b / N`` (0-d, ``theta``'s dtype; detached). With
+        ``draw`` (a step number) and ``[fit] pixel_fraction`` < 1 each batch's objective is over the
+        row bands of that draw (:mod:`ssao_torch.fit.bands`), still weighted by its whole-image
+        ``n_b / N``; a batch with no covered pixel in them adds 0."""
+        from .model import band_rows_of, objective
 
         total = None
         for vs in self.source.batches(theta.dtype):
             n = vs.n_covered
             if n == 0:
                 continue
+            bands = self._bands(vs, draw)
+            if bands is not None and not bool(band_rows_of(vs.mask, bands).any()):
+                continue
             fixed = self._fixed_for(theta.dtype, vs.reference.device)
-            loss = objective(theta, self.space, vs, self.cfg, tau=tau, lookup=lookup, fixed=fixed)
+            loss = objective(theta, self.space, vs, self.cfg, tau=tau, lookup=lookup, fixed=fixed, bands=bands)
             if n != self.n_total:
                 loss = loss * (n / self.n_total)
             if grad:
@@ -402,24 +421,26 @@ class ShardedObjective:
             total = torch.zeros((), dtype=theta.dtype, device=theta.device)
         return total
 
-    def __call__(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None, grad: bool = False) -> torch.Tensor:
+    def __call__(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None, grad: bool = False,
+                 draw: int | None = None) -> torch.Tensor:
         lookup = lookup or self.cfg.fit.lookup
         self.n_evals += 1
         if not self.ctx.enabled:
-            return self.local(theta, tau=tau, lookup=lookup, grad=grad)
+            return self.local(theta, tau=tau, lookup=lookup, grad=grad, draw=draw)
         if not self.ctx.is_main:
             raise RuntimeError("ShardedObjective: only rank 0 drives the evaluations; the other ranks serve()")
         P = theta.shape[0]
-        cmd = torch.zeros(5 + P, dtype=torch.float64)
+        cmd = torch.zeros(_CMD + P, dtype=torch.float64)
         cmd[0], cmd[1], cmd[2] = _OP_LOSS, float(tau), float(_LOOKUPS.index(lookup))
         cmd[3], cmd[4] = float(grad), float(_DTYPES.index(theta.dtype))
-        cmd[5:] = theta.detach().double().cpu()
+        cmd[5] = -1.0 if draw is None else float(draw)
+        cmd[_CMD:] = theta.detach().double().cpu()
         self.ctx.broadcast(cmd)
-        return self._answer(theta, tau, lookup, grad)
+        return self._answer(theta, tau, lookup, grad, draw)
 
-    def _answer(self, theta, tau, lookup, grad) -> torch.Tensor:
+    def _answer(self, theta, tau, lookup, grad, draw=None) -> torch.Tensor:
         P = theta.shape[0]
-        loss = self.local(theta, tau=tau, lookup=lookup, grad=grad)
+        loss = self.local(theta, tau=tau, lookup=lookup, grad=grad, draw=draw)
         vec = torch.zeros(P + 2, dtype=torch.float64)
         vec[0] = loss.double()
         if grad and theta.grad is not None:
@@ -443,7 +464,7 @@ class ShardedObjective:
             return [fn(self.source, *args)]
         if not self.ctx.is_main:
             raise RuntimeError("ShardedObjective.call: only rank 0 drives")
-        cmd = torch.zeros(5 + self.space.size, dtype=torch.float64)
+        cmd = torch.zeros(_CMD + self.space.size, dtype=torch.float64)
         cmd[0] = _OP_CALL
         self.ctx.broadcast(cmd)
         self.ctx.broadcast_object((name, args))
@@ -453,7 +474,7 @@ class ShardedObjective:
         """Rank 0: release the serving ranks (idempotent)."""
         if self.ctx.enabled and self.ctx.is_main and not getattr(self, "_stopped", False):
             self._stopped = True
-            cmd = torch.zeros(5 + self.space.size, dtype=torch.float64)
+            cmd = torch.zeros(_CMD + self.space.size, dtype=torch.float64)
             cmd[0] = _OP_STOP
             self.ctx.broadcast(cmd)
 
@@ -464,7 +485,7 @@ class ShardedObjective:
         P = self.space.size
         with self.flag:
             while True:
-                cmd = torch.zeros(5 + P, dtype=torch.float64)
+                cmd = torch.zeros(_CMD + P, dtype=torch.float64)
                 self.ctx.broadcast(cmd)
                 op = float(cmd[0])
                 if op == _OP_STOP:
@@ -475,9 +496,10 @@ class ShardedObjective:
                     continue
                 tau, lookup = float(cmd[1]), _LOOKUPS[int(cmd[2])]
                 grad, dtype = bool(cmd[3]), _DTYPES[int(cmd[4])]
-                theta = cmd[5:].to(dtype).clone().requires_grad_(grad)
+                draw = None if float(cmd[5]) < 0 else int(cmd[5])
+                theta = cmd[_CMD:].to(dtype).clone().requires_grad_(grad)
                 self.n_evals += 1
-                self._answer(theta, tau, lookup, grad)
+                self._answer(theta, tau, lookup, grad, draw)
 
 
 # ------------------------------------------------------------------------------ reference fill

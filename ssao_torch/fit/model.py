@@ -37,7 +37,8 @@ from .gtao_params import GTAOParamSpace
 from .metrics import image_loss
 from .params import ParamSpace
 
-__all__ = ["L1_DELTA", "apply_blur", "fixed_settings", "render", "objective", "residual"]
+__all__ = ["L1_DELTA", "apply_blur", "fixed_settings", "render", "render_bands", "band_rows_of", "objective",
+           "residual"]
 
 L1_DELTA = 1e-3
 
@@ -108,9 +109,62 @@ def render(values: dict[str, torch.Tensor], views: ViewSet, cfg: ExperimentConfi
     return apply_blur(ao, cfg.ssao.blur, g)
 
 
+def render_bands(values: dict[str, torch.Tensor], views: ViewSet, cfg: ExperimentConfig, bands, *, tau: float,
+                 lookup: str, fixed: SSAOSettings | None = None) -> torch.Tensor:
+    """:func:`render` restricted to row bands (:mod:`ssao_torch.fit.bands`; classic SSAO only):
+    the estimator runs on the bands' windows only (``ssao(..., pixels=)``), each window is blurred
+    on its own, and the bands' output rows are returned stacked top to bottom: ``(B, 1, R, W)``,
+    ``R`` = the bands' rows — equal to ``render(...)`` on those rows (values and gradients)."""
+    from ..ssao import ssao
+    from .bands import band_pixels
+
+    g = views.gbuffer
+    dt = g.position.dtype
+    B, _, H, W = g.position.shape
+    if fixed is None:
+        fixed = fixed_settings(cfg, dtype=dt, device=g.position.device)
+    if isinstance(fixed, GTAOSettings):
+        raise ValueError("fit.pixel_fraction: row bands need the classic estimator (ssao.method = 'ssao')")
+    wide, band = getattr(views, "guard_gbuffer", None), getattr(views, "guard_band", None)
+    g_est = g if wide is None else wide
+    off = {} if band is None else dict(row_offset=band.top, col_offset=band.left, full_width=band.full_width)
+    px = band_pixels(bands, W, device=g.position.device, **off)
+    settings = ParamSpace.settings(values, views.distance.to(dt), fixed.replace(lookup=lookup, tau=float(tau)))
+    ao = ssao(g_est, settings, pixels=px.expand(B, px.shape[0]))                        # (B, 1, M)
+    out, start = [], 0
+    for b in bands:
+        (a, e), (w0, w1) = b.rows, b.window
+        win = ao[:, :, start:start + (w1 - w0) * W].reshape(B, 1, w1 - w0, W)
+        start += (w1 - w0) * W
+        gwin = None if cfg.ssao.blur != "bilateral" else _rows_gbuffer(g, w0, w1)
+        out.append(apply_blur(win, cfg.ssao.blur, gwin)[:, :, a - w0:e - w0])
+    return out[0] if len(out) == 1 else torch.cat(out, dim=2)
+
+
+def _rows_gbuffer(g, w0: int, w1: int):
+    """The rows ``w0 … w1−1`` of what the bilateral blur reads from a G-buffer (depth, normal, mask)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(depth=g.depth[:, :, w0:w1], normal=g.normal[:, :, w0:w1], mask=g.mask[:, :, w0:w1])
+
+
+def band_rows_of(image: torch.Tensor, bands) -> torch.Tensor:
+    """``(B, C, H, W)`` → its bands' output rows stacked: ``(B, C, R, W)``."""
+    parts = [image[:, :, b.rows[0]:b.rows[1]] for b in bands]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, dim=2)
+
+
 def objective(theta: torch.Tensor, space: ParamSpace, views: ViewSet, cfg: ExperimentConfig, *, tau: float,
-              lookup: str | None = None, loss: str | None = None, fixed: SSAOSettings | None = None) -> torch.Tensor:
-    """The fit loss (0-d tensor, differentiable in ``theta (P,)``) over covered pixels."""
+              lookup: str | None = None, loss: str | None = None, fixed: SSAOSettings | None = None,
+              bands=None) -> torch.Tensor:
+    """The fit loss (0-d tensor, differentiable in ``theta (P,)``) over covered pixels (with
+    ``bands``, a list of :class:`~ssao_torch.fit.bands.Band`: over the covered pixels of those
+    row bands, :func:`render_bands`)."""
+    if bands is not None:
+        ao = render_bands(space.values(theta), views, cfg, bands, tau=tau, lookup=lookup or cfg.fit.lookup,
+                          fixed=fixed)
+        return image_loss(loss or cfg.fit.loss, ao, band_rows_of(views.reference, bands).to(ao.dtype),
+                          band_rows_of(views.mask, bands))
     ao = render(space.values(theta), views, cfg, tau=tau, lookup=lookup or cfg.fit.lookup, fixed=fixed)
     return image_loss(loss or cfg.fit.loss, ao, views.reference.to(ao.dtype), views.mask)
 

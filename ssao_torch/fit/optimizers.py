@@ -326,10 +326,13 @@ class FitRun:
 
     # ------------------------------------------------------------------------------ helpers
     def _objective(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None,
-                   grad: bool = False) -> torch.Tensor:
+                   grad: bool = False, draw: int | None = None) -> torch.Tensor:
         """The loss over all views (every batch, every rank: :class:`~ssao_torch.fit.distributed.ShardedObjective`);
-        ``grad``: ``∂loss/∂θ`` into ``theta.grad``. A Ctrl-C on another rank arms the interrupt."""
-        loss = self.loss_fn(theta, tau=tau, lookup=lookup, grad=grad)
+        ``grad``: ``∂loss/∂θ`` into ``theta.grad``; ``draw`` (a step number, with
+        ``fit.pixel_fraction`` < 1): over that step's row bands only. A Ctrl-C on another rank arms
+        the interrupt."""
+        kw = {} if draw is None else {"draw": draw}
+        loss = self.loss_fn(theta, tau=tau, lookup=lookup, grad=grad, **kw)
         if getattr(self.loss_fn, "interrupted", False):
             self.rec.interrupt_pending = True  # raised by rec.add below, as on this rank
         return loss
@@ -348,10 +351,11 @@ class FitRun:
         if check:
             self.rec.check_interrupt()  # after each step / stage: a safe point for Ctrl-C
 
-    def _loss_and_grad(self, p: torch.Tensor, tau: float) -> torch.Tensor:
-        """One objective evaluation with its gradient into ``p.grad``; recorded and shown on the
-        bar. A non-finite loss raises (never silently optimised on)."""
-        loss = self._objective(p, tau=tau, grad=True)
+    def _loss_and_grad(self, p: torch.Tensor, tau: float, draw: int | None = None) -> torch.Tensor:
+        """One objective evaluation with its gradient into ``p.grad`` (``draw``: see
+        :meth:`_objective`); recorded and shown on the bar. A non-finite loss raises (never
+        silently optimised on)."""
+        loss = self._objective(p, tau=tau, grad=True, draw=draw)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {p.detach().tolist()}")
         self.rec.add(p, float(loss.detach()), tau)
@@ -389,7 +393,9 @@ class FitRun:
 
     # ------------------------------------------------------------------------------ optimisers
     def adam(self) -> int:
-        """torch Adam, ``fit.steps`` steps, tau annealed every step, cosine lr decay to lr/10."""
+        """torch Adam, ``fit.steps`` steps, tau annealed every step, cosine lr decay to lr/10; with
+        ``fit.pixel_fraction`` < 1 step ``i``'s loss is over the row bands of draw ``i``
+        (:mod:`ssao_torch.fit.bands`: the recorded loss is that estimate)."""
         cfg, rec = self.cfg, self.rec
         p = torch.nn.Parameter(self.theta.clone())
         optim = torch.optim.Adam([p], lr=cfg.fit.lr)
@@ -402,7 +408,7 @@ class FitRun:
             for gr in optim.param_groups:  # cosine decay lr -> lr/10 (stills the noise of late steps)
                 gr["lr"] = cfg.fit.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * step / max(steps - 1, 1))))
             optim.zero_grad(set_to_none=True)
-            self._loss_and_grad(p, tau)
+            self._loss_and_grad(p, tau, step if cfg.fit.pixel_fraction < 1.0 else None)
             optim.step()
             self.bar.update(1)
             self.step_done(step + 1, p, {"adam_state": optim.state_dict()},
