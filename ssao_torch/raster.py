@@ -757,6 +757,19 @@ def rasterize_fragments(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAUL
     return _visibility(mesh, camera, chunk_size)[0]
 
 
+def _winners(mesh: Mesh, camera: Camera, chunk_size: int) -> torch.Tensor:
+    """``(B, H·W)`` int64: the nearest face per pixel centre (−1 background), before the far plane."""
+    H, W, Bn = camera.height, camera.width, camera.batch_size
+    clip = _clip_coords(mesh, camera)
+    face_id = torch.full((Bn, H * W), -1, dtype=torch.int64, device=camera.device)
+    for b in range(Bn):
+        tri, face = _near_clip(clip[b], mesh.faces)
+        S = _setup(tri, face, H, W) if tri.shape[2] else None
+        if S is not None:
+            face_id[b] = _zbuffer(S, H, W, chunk_size, camera.device)
+    return face_id
+
+
 def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     """:func:`rasterize_fragments` without the checks; also returns the covered pixels compactly:
     ``(fragments, pix, fidp, bw, used, crow)`` with ``pix (P,)`` int64 flat indices into ``B·H·W``,
@@ -765,13 +778,7 @@ def _visibility(mesh: Mesh, camera: Camera, chunk_size: int):
     ``used`` / each pixel's index ``crow`` into them (:func:`_visible_faces`)."""
     H, W, Bn = camera.height, camera.width, camera.batch_size
     dev = camera.device
-    clip = _clip_coords(mesh, camera)
-    face_id = torch.full((Bn, H * W), -1, dtype=torch.int64, device=dev)
-    for b in range(Bn):
-        tri, face = _near_clip(clip[b], mesh.faces)
-        S = _setup(tri, face, H, W) if tri.shape[2] else None
-        if S is not None:
-            face_id[b] = _zbuffer(S, H, W, chunk_size, dev)
+    face_id = _winners(mesh, camera, chunk_size)
     # barycentrics of the winners, differentiable w.r.t. vertices and camera (float64 inside)
     flat = face_id.reshape(-1)
     pix = (flat >= 0).nonzero().squeeze(1)
@@ -880,6 +887,116 @@ def _normal_matrix(view: torch.Tensor) -> torch.Tensor:
     return torch.linalg.inv(view[:, :3, :3]).transpose(1, 2)
 
 
+def _graph_needed(mesh: Mesh, camera: Camera) -> bool:
+    """Whether :func:`rasterize` must record an autograd graph (or runs under a ``torch.func``
+    transform): then it takes the whole-image path, whose backward (and its summation order) is
+    the reference; otherwise :func:`_gbuffer_blocked` computes the same values block by block."""
+    ts = [t for t in (mesh.vertices, mesh.vertex_normals, mesh.vertex_colors, mesh.face_colors, camera.view,
+                      camera.proj) if t is not None]
+    if any(torch._C._functorch.is_functorch_wrapped_tensor(t) for t in ts):
+        return True
+    return torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+
+
+def _gbuffer_blocked(mesh: Mesh, camera: Camera, normals: str, chunk_size: int) -> GBuffer:
+    """:func:`rasterize` without an autograd graph: the same values (the same float operations per
+    pixel as the graph path below), but every per-pixel field is computed and written block by
+    block (``_BLOCK`` pixels per intra-op thread): the temporaries stay small, cache-resident and
+    recycled by the allocator instead of fresh pages for each of ~100 whole-image temporaries."""
+    Bn, H, W = camera.batch_size, camera.height, camera.width
+    dev, dt = camera.device, camera.dtype
+    n_px = Bn * H * W
+    flat = _winners(mesh, camera, chunk_size).reshape(-1)
+    pix = (flat >= 0).nonzero().squeeze(1)
+    bary = torch.zeros(3, n_px, dtype=dt, device=dev)
+    position = torch.zeros(3, n_px, dtype=dt, device=dev)
+    normal = torch.zeros(3, n_px, dtype=dt, device=dev)
+    albedo = None
+    if mesh.face_colors is not None:
+        albedo = torch.zeros(3, n_px, dtype=dt, device=dev)
+    elif mesh.vertex_colors is not None:
+        albedo = torch.zeros(n_px, 3, dtype=dt, device=dev)  # the layout of interpolate()
+    if pix.numel():
+        faces, F, V = mesh.faces, mesh.num_faces, mesh.num_vertices
+        bidx, pl = _divmod(pix, H * W) if Bn > 1 else (None, pix)
+        fidp = flat.index_select(0, pix)
+        used, crow = _visible_faces(fidp if Bn == 1 else bidx * F + fidp, Bn * F)
+        U = used.shape[0]
+        # the tables of _bary_homogeneous and rasterize, per visible face
+        ctab = _face_rows(_clip_coords(mesh, camera, detach=False), faces, used)[..., [0, 1, 3, 2]]
+        ctab = ctab.permute(1, 2, 0).reshape(12, U)
+        zw = ctab[3::4] - ctab[2::4]
+        view = camera.view
+        vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)
+        pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)
+        tv = _face_rows(pv, faces, used)
+        vtab = tv.permute(1, 2, 0).reshape(9, U)
+        e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
+        tiny = torch.finfo(e1.dtype).tiny
+        e1 = e1 / e1.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
+        e2 = e2 / e2.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
+        ngf = torch.linalg.cross(e1, e2)
+        ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
+        ngt = ngf.t()
+        if normals == "vertex":  # interpolate()'s operands: per-view normals as contiguous columns
+            nv = torch.einsum("bij,vj->bvi", _normal_matrix(view), mesh.vertex_normals)
+            ncol = nv.reshape(Bn * V, 3).t().contiguous()
+        if mesh.face_colors is not None:
+            fc = mesh.face_colors.t()
+        elif mesh.vertex_colors is not None:
+            vcol = mesh.vertex_colors.to(dt).t().contiguous()
+        blk = _BLOCK * (torch.get_num_threads() if dev.type == "cpu" else 4)
+        for i in range(0, pix.shape[0], blk):
+            rows, p, fb = crow[i:i + blk], pix[i:i + blk], fidp[i:i + blk]
+            bw, far = _bary_block(ctab, zw, rows, pl[i:i + blk], H, W)
+            if bool(far.any()):  # the far plane: nearest surface beyond it → background
+                flat[p[far]] = -1
+                keep = (~far).nonzero().squeeze(1)
+                rows, p, fb = rows[keep], p[keep], fb[keep]
+                bw = [bk[keep] for bk in bw]
+                if p.numel() == 0:
+                    continue
+            bk = [b.to(dt) for b in bw]
+            for k in range(3):
+                bary[k].index_copy_(0, p, bk[k])
+            g = [[vtab[3 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]
+            pos_p = [bk[0] * g[0][c] + bk[1] * g[1][c] + bk[2] * g[2][c] for c in range(3)]
+            for c in range(3):
+                position[c].index_copy_(0, p, pos_p[c])
+            ng = [ngt[c].index_select(0, rows) for c in range(3)]
+            if normals == "vertex" or mesh.vertex_colors is not None:
+                vi = faces.index_select(0, fb)  # (n, 3) vertex indices
+            if normals == "geometric":
+                n = ng
+            else:  # interpolate()'s arithmetic (sum() from 0), then rasterize's renormalisation
+                vn = vi + (_div(p, H * W) * V)[:, None] if Bn > 1 else vi  # per-view rows
+                bn = [b.to(nv.dtype) for b in bk]
+                ni = [sum(bn[k] * ncol[c].index_select(0, vn[:, k]) for k in range(3)) for c in range(3)]
+                nn2 = ni[0] * ni[0] + ni[1] * ni[1] + ni[2] * ni[2]
+                ok = nn2 > 1e-24
+                inv = nn2.clamp_min(1e-24).sqrt()
+                n = [torch.where(ok, ni[c] / inv, ng[c]) for c in range(3)]
+            flip = (n[0] * pos_p[0] + n[1] * pos_p[1] + n[2] * pos_p[2]) > 0
+            sgn = torch.where(flip, -1.0, 1.0).to(n[0].dtype)
+            for c in range(3):
+                normal[c].index_copy_(0, p, n[c] * sgn)
+            if mesh.face_colors is not None:
+                for c in range(3):
+                    albedo[c].index_copy_(0, p, fc[c].index_select(0, fb).to(dt))
+            elif mesh.vertex_colors is not None:
+                vals = torch.stack([sum(bk[k] * vcol[c].index_select(0, vi[:, k]) for k in range(3))
+                                    for c in range(3)], 1)
+                albedo.index_put_((p,), vals)
+    image = lambda t: t.view(3, Bn, H, W).transpose(0, 1)  # noqa: E731
+    position = image(position)
+    if albedo is not None:
+        albedo = image(albedo) if mesh.face_colors is not None else albedo.view(Bn, H, W, 3).permute(0, 3, 1, 2)
+    face_id = flat.view(Bn, 1, H, W)
+    fp = mesh_fingerprint(mesh)
+    return GBuffer(position=position, normal=image(normal), depth=-position[:, 2:3], mask=face_id >= 0,
+                   face_id=face_id, bary=image(bary), albedo=albedo, camera=camera, mesh_fingerprint=fp)
+
+
 def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
               chunk_size: int = _DEFAULT_CHUNK) -> GBuffer:
     """Render a G-buffer: view-space positions, normals, depth, ids, barycentrics, albedo.
@@ -933,6 +1050,8 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
         raise ValueError("normals: 'vertex' needs mesh.vertex_normals, got a mesh without them")
     chunk_size = _check_chunk(chunk_size)
     _check_size(mesh, camera, chunk_size, gbuffer=True)
+    if not _graph_needed(mesh, camera):
+        return _gbuffer_blocked(mesh, camera, normals, chunk_size)
     frag, pix, fidp, bk, used, crow = _visibility(mesh, camera, chunk_size)
     Bn, H, W = camera.batch_size, camera.height, camera.width
     view = camera.view
