@@ -80,10 +80,11 @@ JOINT_HELD_OUT = "bunny"
 LEGACY_RECIPE = {"steps": 200, "lr": 0.05, "lookup": "bilinear", "tau": (0.05, 0.005), "polish": 0}
 
 
-def recipe_name(start: str, steps: int, lr: float, lookup: str, tau, polish: int = 0) -> str:
-    """``"<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>[+polish<N>]"``: the learned fit's recipe."""
+def recipe_name(start: str, steps: int, lr: float, lookup: str, tau, polish: int = 0, fraction: float = 1.0) -> str:
+    """``"<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>[+polish<N>][@rows<f>]"``: the learned
+    fit's recipe (``@rows<f>``: both stages on ``fit.pixel_fraction = f`` row bands)."""
     name = f"{start}/{steps}/{lr:g}/{lookup}/{tau[0]:g}-{tau[1]:g}"
-    return name + (f"+polish{polish}" if polish else "")
+    return name + (f"+polish{polish}" if polish else "") + (f"@rows{fraction:g}" if fraction < 1 else "")
 
 
 def row_recipe(r: dict) -> str | None:
@@ -96,7 +97,8 @@ def row_recipe(r: dict) -> str | None:
 
 
 def arg_recipe(a) -> str:
-    return recipe_name(a.learn_from, a.learn_steps, a.learn_lr, a.learn_lookup, a.learn_tau, a.learn_polish)
+    return recipe_name(a.learn_from, a.learn_steps, a.learn_lr, a.learn_lookup, a.learn_tau, a.learn_polish,
+                       a.learn_fraction)
 
 
 def base_config(scene: str, distance: float, a) -> "ExperimentConfig":  # noqa: F821
@@ -201,7 +203,8 @@ def run(a) -> None:
                                            fit={"params": ["radius", "bias", "power", "kernel", "weights"],
                                                 "init": src[0]["values"], "init_grid": False, "lr": a.learn_lr,
                                                 "steps": a.learn_steps, "lookup": a.learn_lookup,
-                                                "tau_start": a.learn_tau[0], "tau_end": a.learn_tau[1]})
+                                                "tau_start": a.learn_tau[0], "tau_end": a.learn_tau[1],
+                                                "pixel_fraction": a.learn_fraction})
                     else:
                         cfg = cfg0.replace(ssao={"samples": S, **ssao})
                     data = data or build_dataset(cfg0)
@@ -230,13 +233,15 @@ def cost(a) -> dict:
     steps, kernel ``--learn-from``) and of the learned-kernel fit started from it (with its
     ``--learn-polish`` stage), interleaved ``--repeats`` times on
     ``--cost`` (its long-d config, ``--width`` × ``--height``); plus the SSAO forward time with the
-    seed kernel vs the learned kernel and weights (same S). Medians, and their ratios."""
+    seed kernel vs the learned kernel and weights (same S). Medians, and their ratios; each fit's
+    evaluations (the learned fit's: both stages) and its train/test MAE (shipped lookup, τ = 0).
+    ``--learn-fraction`` < 1: both learned stages on row bands."""
     from ssao_torch.ssao import ssao
 
     cfg0 = base_config(a.cost, DISTANCES["long"], a).replace(
         ssao={"samples": 32, "kernel_pattern": a.learn_from, "kernel_seed": 0})
     data = build_dataset(cfg0)
-    t3, tl, fwd0, fwdl = [], [], [], []
+    t3, tl, fwd0, fwdl, n3, nl, m3, ml = [], [], [], [], [], [], [], []
     for rep in range(a.repeats):
         t0 = time.perf_counter()
         o3 = fit(cfg0, data.train, progress=False)
@@ -244,14 +249,21 @@ def cost(a) -> dict:
         cfg = cfg0.replace(fit={"params": ["radius", "bias", "power", "kernel", "weights"],
                                 "init": {k: o3.values[k] for k in ("radius", "bias", "power")}, "init_grid": False,
                                 "lr": a.learn_lr, "steps": a.learn_steps, "lookup": a.learn_lookup,
-                                "tau_start": a.learn_tau[0], "tau_end": a.learn_tau[1]})
+                                "tau_start": a.learn_tau[0], "tau_end": a.learn_tau[1],
+                                "pixel_fraction": a.learn_fraction})
         t0 = time.perf_counter()
         ol = fit(cfg, data.train, progress=False)
+        n = ol.n_evals
         if a.learn_polish:
             ol = fit(polish(cfg, data, ol, a.learn_polish), data.train, progress=False)
+            n += ol.n_evals
         tl.append(time.perf_counter() - t0)
-        log.info("repeat %d: 3-constant fit %.1f s (%d evals), learned fit %.1f s (%d evals)", rep, t3[-1], o3.n_evals,
-                 tl[-1], ol.n_evals)
+        n3.append(o3.n_evals)
+        nl.append(n)
+        m3.append(mae(o3.values, data, cfg0))
+        ml.append(mae(ol.values, data, cfg0))
+        log.info("repeat %d: 3-constant fit %.1f s (%d evals, test MAE %.4f), learned fit %.1f s (%d evals, "
+                 "test MAE %.4f)", rep, t3[-1], o3.n_evals, m3[-1]["test"], tl[-1], n, ml[-1]["test"])
         g = data.train.gbuffer
         s0 = cfg0.ssao.settings.replace(radius=1.0, bias=0.05)
         sl = s0.replace(kernel=torch.tensor(ol.values["kernel"], dtype=torch.float32),
@@ -264,7 +276,11 @@ def cost(a) -> dict:
                     acc.append(time.perf_counter() - t0)
     med = statistics.median
     out = {"scene": a.cost, "width": a.width, "height": a.height, "views": data.train.batch_size,
+           "recipe": arg_recipe(a), "three_constant_steps": a.steps,
            "three_constant_s": t3, "learned_s": tl, "ratio_of_medians": med(tl) / med(t3),
+           "three_constant_evals": n3, "learned_evals": nl,
+           "three_constant_mae": [{k: m[k] for k in ("train", "test")} for m in m3],
+           "learned_mae": [{k: m[k] for k in ("train", "test")} for m in ml],
            "forward_seed_kernel_s": med(fwd0), "forward_learned_s": med(fwdl), "forward_ratio": med(fwdl) / med(fwd0)}
     print(json.dumps(out, indent=2))
     return out
@@ -367,6 +383,9 @@ def main(argv=None) -> int:
                     help="tau schedule of the learned fit (wider than the 3-constant fit's 0.005 -> 0.0005)")
     ap.add_argument("--learn-polish", type=int, default=100, metavar="N",
                     help="then N more steps of all five parameters with the nearest lookup, tau 0.005 -> 0.0005 (0: none)")
+    ap.add_argument("--learn-fraction", type=float, default=1.0, metavar="F",
+                    help="fit.pixel_fraction of both learned stages: each Adam step on random row bands "
+                         "covering ~F of each view (1: whole images)")
     ap.add_argument("--joint", action="store_true",
                     help="fit on configs/joint_long.toml's split (the three interiors) instead of --scenes; "
                          "tested on their test views and the held-out bunny")

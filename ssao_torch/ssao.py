@@ -866,7 +866,8 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
               kernel: torch.Tensor | None = None, noise: torch.Tensor | None = None, seed: int | None = None,
               kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
               tau: float | None = None, mask: torch.Tensor | None = None, depth: torch.Tensor | None = None,
-              chunk: int | None = None, return_occlusion: bool = False, validate: bool = True):
+              chunk: int | None = None, return_occlusion: bool = False, validate: bool = True,
+              pixels: torch.Tensor | None = None):
     """The semantics of :func:`ssao` as a plain Python loop over pixels and samples (slow; for tests).
 
     Same signature, forms and return type as :func:`ssao` (``chunk`` is accepted and ignored);
@@ -878,8 +879,9 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
                     tau=tau)
     settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    prep = _prepare(settings, position, normal, proj, mask, depth, validate=_check_validate(validate))
+    prep = _prepare(settings, position, normal, proj, mask, depth, validate=_check_validate(validate), pixels=pixels)
     return_occlusion = _check_return_occlusion(return_occlusion)
+    want = None if prep.pixels is None else [set(v) for v in prep.pixels.cpu().tolist()]
     position, normal, proj = prep.position, prep.normal, prep.proj
     radius, bias, power = prep.radius, prep.bias, prep.power
     kernel, noise, covered, depth = prep.kernel, prep.noise, prep.covered, prep.depth
@@ -908,7 +910,7 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
 
         for i in range(H):
             for j in range(W):
-                if not cov[b][0][i][j]:
+                if not cov[b][0][i][j] or (want is not None and i * W + j not in want[b]):
                     continue
                 p = [pos[b][c][i][j] for c in range(3)]
                 n = [nrm[b][c][i][j] for c in range(3)]
@@ -976,6 +978,9 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
     if prep.strength is not None:
         k = prep.strength.detach().to("cpu", torch.float64).view(B, 1, 1, 1)
         ao = torch.where(covered.cpu(), 1.0 - k * (1.0 - ao), ao)
+    if prep.pixels is not None:  # the requested pixels, (B, 1, M)
+        idx = prep.pixels.cpu()[:, None]
+        ao, occ_out = ao.flatten(2).gather(2, idx), occ_out.flatten(2).gather(2, idx)
     ao, occ_out = ao.to(device, out_dtype), occ_out.to(device, out_dtype)
     return (ao, occ_out) if return_occlusion else ao
 

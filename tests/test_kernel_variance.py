@@ -23,6 +23,10 @@ def test_recipe_names_and_legacy_rows(kv):
     a = kv.recipe_name("fibonacci_cosine", 400, 0.02, "bilinear", (0.05, 0.005), 50)
     b = kv.recipe_name("fibonacci_cosine", 400, 0.02, "bilinear", (0.05, 0.005), 0)
     assert a != b and a.startswith(b) and a.endswith("+polish50")
+    # row bands (fit.pixel_fraction) are part of the recipe; whole images keep the old names
+    c = kv.recipe_name("fibonacci_cosine", 400, 0.02, "bilinear", (0.05, 0.005), 50, 0.25)
+    assert c == a + "@rows0.25"
+    assert kv.recipe_name("fibonacci_cosine", 400, 0.02, "bilinear", (0.05, 0.005), 50, 1.0) == a
     # a learned row written before rows carried their recipe reads as the recipe then in use
     legacy = {"kind": "learned", "learned_from": "random"}
     assert kv.row_recipe(legacy) == kv.recipe_name("random", 200, 0.05, "bilinear", (0.05, 0.005))

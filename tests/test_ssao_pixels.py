@@ -199,3 +199,18 @@ def test_module_forward_takes_pixels():
     idx = _indices()
     torch.testing.assert_close(m(pos, nrm, P, mask=mask, pixels=idx), _gather(m(pos, nrm, P, mask=mask), idx),
                                rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kw", SETTINGS[:2])
+def test_fast_subset_matches_the_loop_reference(kw):
+    """The per-pixel loop oracle (:func:`ssao_torch.ssao.ssao_loop`, the same ``pixels`` argument)."""
+    from ssao_torch.ssao import ssao_loop
+
+    pos, nrm, mask, P = _inputs()
+    s = SSAOSettings(radius=0.35, bias=0.01, samples=6, **kw)
+    idx = _indices(M=15)
+    got = ssao(pos, nrm, P, settings=s, mask=mask, pixels=idx, return_occlusion=True)
+    ref = ssao_loop(pos, nrm, P, settings=s, mask=mask, pixels=idx, return_occlusion=True)
+    assert ref[0].shape == (2, 1, 15)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
