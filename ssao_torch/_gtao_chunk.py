@@ -142,9 +142,12 @@ def _slice_reverse(c: dict, kk: dict, kidx: int, hc, h0, h1, tex, needs: dict, H
         eq = _feq(shc, mv)                                            # 1 at the maxima
         g_c = (g4 * (1.0 - gl) / eq.sum(dim=3, keepdim=True)) * eq
     else:
-        allv, w = k["allv"], k["w"]
-        g_all = g4 * w * (1.0 + (allv - hc.unsqueeze(3)) * (1.0 / tau))
-        g_low, g_c = g_all[:, :, :, :1], g_all[:, :, :, 1:]
+        # m + Σ e·(v − m) / Σ e (m the max, a constant): d/dv_i = w_i · (1 + ((v_i − m) − corr)/τ), w_i = e_i / Σ e,
+        # corr = result − m (the low horizon and the samples; exact 0 in the bracket's difference for ties with m)
+        g4w = g4 * k["inv_den"]
+        m, corr = k["m"], k["corr"]
+        g_low = (g4w * k["e_low"]) * torch.sub(low, m).sub_(corr).mul_(1.0 / tau).add_(1.0)
+        g_c = (g4w * k["e_smp"]) * torch.sub(shc, m).sub_(corr).mul_(1.0 / tau).add_(1.0)
     # ---- sample level ----------------------------------------------------------------------------------
     wgt = k["wgt"]
     if needs["n"]:                                                    # lerp(low, shc, wgt): the low horizon's share

@@ -145,6 +145,7 @@ _TERM_SCALE = 1.5            # XE_GTAO_OCCLUSION_TERM_SCALE: the working term is
 _BG_MARGIN = 100.0           # background depth margin, in effective radii
 _LEN_FLOOR = 1e-30           # projected-normal length floor (division)
 _SQRT_EPS = 1e-30            # below it a square root's gradient is 0 (finite at 0)
+_EXP_FLOOR = 60.0            # the relaxed max's exponents are floored at −60 (no subnormal exp; _smooth_max)
 _POINTS_CPU = 2 ** 16        # sample points per chunk (CPU: the chunk's tensors stay in cache)
 _POINTS_OTHER = 2 ** 24
 _GRAPH_BUDGET = 2 ** 30         # below this estimated autograd graph (1 GiB), chunks are not checkpointed
@@ -518,17 +519,54 @@ def _fast_acos(x: torch.Tensor) -> torch.Tensor:
     return torch.where(x >= 0, res, _FAST_PI - res)
 
 
-def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, keep: dict | None = None) -> torch.Tensor:
+def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, keep: dict | None = None,
+                ip: bool = False) -> torch.Tensor:
     """``max(low, max_dim vals)`` (tau = 0) or the softmax-weighted mean ``Σ softmax(v/τ) v`` of
     ``low`` and ``vals`` along ``dim`` (never above the max, so it stays in the values' range).
-    ``keep``: receives the candidates ``allv`` and weights ``w`` (tau > 0) for a hand backward."""
+
+    ``tau > 0`` is evaluated as ``m + Σ e·(v − m) / Σ e`` with ``e = exp((v − m)/τ)``, ``m`` the
+    exact max (a detached constant: the result does not depend on the shift, so no gradient flows
+    through it): the low horizon's term is kept apart from the samples' (no concatenation), one
+    ``exp`` per candidate, ``e = 1`` at the max (the denominator is ``>= 1``), and candidates tied
+    with the max contribute exactly 0 to the correction (so a tie, e.g. a sample out of range at
+    the low horizon, gives the max exactly and well-conditioned gradients at tiny ``τ``). The
+    exponent is floored at ``−_EXP_FLOOR`` (a weight below ``e^−60`` of the max's counts as
+    ``e^−60``: at most ``~1e−26`` on the result; below ``−87`` float32's ``exp`` turns subnormal,
+    which costs the CPU 20–80× a normal ``exp``, as at small ``τ``; the candidates are cosines, so
+    the floor is only applied below ``τ = 2.5/60``). ``ip``: the same ops, in place
+    where they can be (no graph): the same values bit for bit. ``keep``: receives ``e`` of the
+    samples (``e_smp``, the shape of ``vals``), of the low horizon (``e_low``), ``1 / Σ e``
+    (``inv_den``), ``m`` (``m``) and the correction ``Σ e·(v − m) / Σ e`` (``corr``) (those three
+    of the result's shape with ``dim`` kept) for a hand backward."""
     if tau == 0.0:
         return torch.maximum(low.squeeze(dim), vals.amax(dim=dim))
-    allv = torch.cat((low, vals), dim=dim)
-    w = torch.softmax(allv / tau, dim=dim)
+    inv_tau = 1.0 / tau
+    m = torch.maximum(low.detach(), vals.detach().amax(dim=dim, keepdim=True))   # no gradient or tangent
+    # the candidates are cosines (|v − m| <= 2 up to rounding): the floor can only act below τ = 2.5/60
+    floor = _EXP_FLOOR * tau < 2.5
+    if ip:
+        d = torch.sub(vals, m)
+        e = torch.mul(d, inv_tau)
+        d_low = torch.sub(low, m)
+        e_low = torch.mul(d_low, inv_tau)
+        if floor:
+            e.clamp_min_(-_EXP_FLOOR), e_low.clamp_min_(-_EXP_FLOOR)
+        e.exp_(), e_low.exp_()
+        den = e.sum(dim=dim, keepdim=True).add_(e_low)
+        num = d.mul_(e).sum(dim=dim, keepdim=True).addcmul_(e_low, d_low)
+        return num.div_(den).add_(m).squeeze(dim)
+    d = vals - m
+    d_low = low - m
+    e, e_low = torch.mul(d, inv_tau), torch.mul(d_low, inv_tau)
+    if floor:
+        e, e_low = e.clamp_min(-_EXP_FLOOR), e_low.clamp_min(-_EXP_FLOOR)
+    e, e_low = torch.exp(e), torch.exp(e_low)
+    den = e.sum(dim=dim, keepdim=True) + e_low
+    num = torch.addcmul(torch.mul(d, e).sum(dim=dim, keepdim=True), e_low, d_low)
+    corr = num / den
     if keep is not None:
-        keep["allv"], keep["w"] = allv, w
-    return (w * allv).sum(dim=dim)
+        keep.update(e_smp=e, e_low=e_low, inv_den=1.0 / den, m=m, corr=corr.detach())
+    return (corr + m).squeeze(dim)
 
 
 def _chunk_sum(tex, depth, normal, noise, consts, effr, fr, sdp, thin, slice_ids, rows, H: int, W: int,
@@ -738,7 +776,7 @@ def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, look
     else:
         diff = shc_raw - low
         shc = low + wgt * diff
-    hc = _smooth_max(low, shc, 3, tau, keep)                         # (B, 2, K, h, W)
+    hc = _smooth_max(low, shc, 3, tau, keep, ip)                     # (B, 2, K, h, W)
     if keep is not None:
         keep.update(sgn=sgn, grid=grid, idx=idx, sz=sz, hx=hx, hy=hy, qx=qx, qy=qy, dx=dx, dy=dy, dz=dz, dz2=dz2,
                     dxy2=dxy2, dist=dist, arg_d=arg_d, arg_f=arg_f, diff=diff, shc_raw=shc_raw, tk=tk, fbase=fbase,

@@ -193,3 +193,38 @@ def test_thin_zero_shortcut_equals_reference(sponza, lookup):
     for a, b, k in zip(outs[0][1], outs[1][1], wants):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11 * max(1.0, float(b.abs().max())), msg=k)
     assert float(outs[1][1][wants.index("thin_occluder_compensation")].abs().sum()) > 0
+
+
+@pytest.mark.parametrize("tau", [0.5, 0.05, 1e-3, 1e-12])
+def test_relaxed_max_equals_softmax_mean(tau):
+    """tau > 0: the per-side relaxed max (the shifted form, the low horizon apart, floored exponents)
+    equals the literal softmax-weighted mean of the concatenated candidates in value and gradient
+    (float64), ties with the max included (samples at the low horizon, as out-of-range samples are);
+    the in-place form gives the same values bit for bit; never above the max."""
+    g = torch.Generator().manual_seed(3)
+    shape = (2, 2, 3, 1, 4, 5)
+    low = (torch.rand(shape, generator=g, dtype=F64) * 2 - 1)
+    vals = torch.rand((2, 2, 3, 4, 4, 5), generator=g, dtype=F64) * 2 - 1
+    vals[:, :, 0, :2] = low[:, :, 0]                                  # ties with the low horizon
+    vals[:, :, 1, 1] = vals[:, :, 1, 0]                               # ties between samples
+    vals[..., 0, 0] = -1.0
+    low[..., 0, 0] = 1.0                                              # the low horizon far above every sample
+    lo, va = low.clone().requires_grad_(True), vals.clone().requires_grad_(True)
+    out = G._smooth_max(lo, va, 3, tau)
+    allv = torch.cat((low, vals), dim=3).requires_grad_(True)
+    ref = (torch.softmax(allv / tau, dim=3) * allv).sum(dim=3)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-14)
+    assert bool((out <= torch.maximum(low.squeeze(3), vals.amax(3)) + 0.0).all())
+    with torch.no_grad():
+        assert torch.equal(G._smooth_max(low, vals, 3, tau, None, True), out.detach())
+    w = torch.linspace(0.5, 1.5, out.numel(), dtype=F64).view_as(out)
+    g_lo, g_va = torch.autograd.grad((out * w).sum(), (lo, va))
+    (g_all,) = torch.autograd.grad((ref * w).sum(), (allv,))
+    if tau < 1e-6:       # the literal softmax is ill-conditioned at ties here (1/τ · rounding): its limit, the
+        mx = allv.detach().amax(dim=3, keepdim=True)                 # max split evenly between tied maxima
+        ties = (allv.detach() == mx).to(F64)
+        g_all = w.unsqueeze(3) * ties / ties.sum(dim=3, keepdim=True)
+    atol = max(1.0, 1.0 / tau) * 1e-12 if tau > 1e-6 else 1e-9
+    torch.testing.assert_close(g_lo, g_all[:, :, :, :1], rtol=0, atol=atol)
+    torch.testing.assert_close(g_va, g_all[:, :, :, 1:], rtol=0, atol=atol)
+    assert float(g_va.abs().sum()) > 0
