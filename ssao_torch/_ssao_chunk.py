@@ -767,6 +767,20 @@ class _ViewOcclusion(torch.autograd.Function):
                               _SampleJacobian(*sj)) + (None,) * 8
 
 
+#: sample points per step of the Jacobian forward on the CPU (:func:`_jacobian_tile`): it keeps about
+#: twice the live (chunk, tile) buffers of the plain forward, so half its step stays in cache (512²,
+#: S = 32, 1 thread: the params-only fwd+bwd 0.85× the time with the plain forward's 2^18)
+_JACOBIAN_POINTS_CPU = 2 ** 17
+
+
+def _jacobian_tile(T: int, C: int, device: str) -> int:
+    """The tile of :func:`_view_jacobians`: ``T`` (the caller's, see :func:`occlusion_sums`), on the
+    CPU at most :data:`_JACOBIAN_POINTS_CPU` ``// C`` pixels (at least one)."""
+    if not device.startswith("cpu"):
+        return T
+    return max(1, min(T, _JACOBIAN_POINTS_CPU // C))
+
+
 def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T, need_pz,
                     sample_rows=()):
     """All tiles and chunks of one view through :func:`_chunk_forward_jacobian`: ``(out (N,), JA
@@ -774,6 +788,7 @@ def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, 
     allocated ``(S, N)``, the other fields ``None``). Each tile writes its columns of the view's
     buffers in place."""
     S, N = kh.shape[0], A0.shape[-1]
+    T = _jacobian_tile(T, min(chunk, S), str(A0.device))
     JA = A0.new_zeros(4, 4, N)
     Jpz = A0.new_zeros(N) if need_pz else None
     Jr = A0.new_zeros(N)
