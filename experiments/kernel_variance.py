@@ -235,29 +235,32 @@ def cost(a) -> dict:
     ``--cost`` (its long-d config, ``--width`` × ``--height``); plus the SSAO forward time with the
     seed kernel vs the learned kernel and weights (same S). Medians, and their ratios; each fit's
     evaluations (the learned fit's: both stages) and its train/test MAE (shipped lookup, τ = 0).
-    ``--learn-fraction`` < 1: both learned stages on row bands."""
+    ``--learn-fraction`` < 1: both learned stages on row bands. ``--clock cpu``: process CPU time
+    (with ``--threads 1`` robust to other jobs on the machine) instead of wall time."""
     from ssao_torch.ssao import ssao
+
+    clock = time.process_time if a.clock == "cpu" else time.perf_counter
 
     cfg0 = base_config(a.cost, DISTANCES["long"], a).replace(
         ssao={"samples": 32, "kernel_pattern": a.learn_from, "kernel_seed": 0})
     data = build_dataset(cfg0)
     t3, tl, fwd0, fwdl, n3, nl, m3, ml = [], [], [], [], [], [], [], []
     for rep in range(a.repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         o3 = fit(cfg0, data.train, progress=False)
-        t3.append(time.perf_counter() - t0)
+        t3.append(clock() - t0)
         cfg = cfg0.replace(fit={"params": ["radius", "bias", "power", "kernel", "weights"],
                                 "init": {k: o3.values[k] for k in ("radius", "bias", "power")}, "init_grid": False,
                                 "lr": a.learn_lr, "steps": a.learn_steps, "lookup": a.learn_lookup,
                                 "tau_start": a.learn_tau[0], "tau_end": a.learn_tau[1],
                                 "pixel_fraction": a.learn_fraction})
-        t0 = time.perf_counter()
+        t0 = clock()
         ol = fit(cfg, data.train, progress=False)
         n = ol.n_evals
         if a.learn_polish:
             ol = fit(polish(cfg, data, ol, a.learn_polish), data.train, progress=False)
             n += ol.n_evals
-        tl.append(time.perf_counter() - t0)
+        tl.append(clock() - t0)
         n3.append(o3.n_evals)
         nl.append(n)
         m3.append(mae(o3.values, data, cfg0))
@@ -271,12 +274,12 @@ def cost(a) -> dict:
         with torch.no_grad():
             for _ in range(3):
                 for st, acc in ((s0, fwd0), (sl, fwdl)):
-                    t0 = time.perf_counter()
+                    t0 = clock()
                     ssao(g, st)
-                    acc.append(time.perf_counter() - t0)
+                    acc.append(clock() - t0)
     med = statistics.median
     out = {"scene": a.cost, "width": a.width, "height": a.height, "views": data.train.batch_size,
-           "recipe": arg_recipe(a), "three_constant_steps": a.steps,
+           "clock": a.clock, "recipe": arg_recipe(a), "three_constant_steps": a.steps,
            "three_constant_s": t3, "learned_s": tl, "ratio_of_medians": med(tl) / med(t3),
            "three_constant_evals": n3, "learned_evals": nl,
            "three_constant_mae": [{k: m[k] for k in ("train", "test")} for m in m3],
@@ -399,6 +402,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--cost", choices=SCENES, help="time the 3-constant vs the learned fit on this scene instead")
     ap.add_argument("--repeats", type=int, default=3, help="--cost: interleaved repeats (medians reported)")
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="--cost: wall time, or process CPU time (use with --threads 1 on a shared machine)")
     a = ap.parse_args(argv)
     if a.table:
         print(table(Path(a.out), arg_recipe(a)))
