@@ -496,7 +496,9 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     an upper bound of its fragments' float32 ``1/w`` (the plane's maximum over the window's corner
     centres plus a 1e-12 relative margin, far above float64 rounding) is below the z-buffer's
     smallest ``1/w`` over the window's tiles (:func:`_hiz_levels`): its fragments' keys are all
-    smaller than the keys already there, so the resolved buffer is unchanged."""
+    smaller than the keys already there, so the resolved buffer is unchanged. With ``key``, a
+    ``None`` marks the end of each round: the consumer brings ``key`` up to date before it asks for
+    the next group (the next round's culling reads it)."""
     tri, x0, y0, w, h = _work_items(S, H, W, sel)
     if tri.numel() == 0:
         return
@@ -523,6 +525,7 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     for r1 in rounds:
         idx = torch.arange(r0, r1, device=dev)
         if r0 > 0:
+            yield None  # the end of a round: the consumer resolves what it has into ``key`` now
             levels, Hp, Wp = _hiz_levels(key, H, W)
             idx = idx[~_occluded(levels, Hp, Wp, x0[idx], y0[idx], kx[idx], ky[idx], ubits[idx])]
         r0 = r1
@@ -558,68 +561,82 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
                 cnt = (hi - lo).clamp_min_(0).view(-1)
                 yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo.view(-1), cnt=cnt)
             start = end
+    if key is not None:
+        yield None
 
 
 def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
     """``(H*W,)`` int64 face ids (−1 background) of the nearest triangle per pixel centre.
 
-    Per fragment ``1/w = pa·(col + ½) + (pb·(row + ½) + pc)`` (float64) from two per-window
-    tables (``(N, KX)`` and ``(N, KY)``); the fragments of a window row are one span, so every
-    per-fragment index is a per-row base (expanded with ``repeat_interleave``) plus a running
-    count. The key is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)``, assembled in place as
-    the two int32 halves of an int64, and the largest key wins (``scatter_reduce(amax)``):
-    nearest first, ties to the lower face id."""
-    key = torch.full((H * W,), -1, dtype=torch.int64, device=device)
+    The key is ``(float32 bits of 1/w) << 32 | (2³² − 1 − face)``, assembled in place as the two
+    int32 halves of an int64, and the largest key wins (``scatter_reduce(amax)``): nearest first,
+    ties to the lower face id; the background key has the high word −1 and the low word 0 (so that
+    the face id is ``−1 − low word`` everywhere). The fragments of a window row are one span: the
+    non-empty spans of a hierarchical-z round are collected (start column, length, pixel row) and
+    rasterized as dense ``(rows, L)`` blocks, ``L`` the power of two at or above the span length,
+    lanes past a span's end masked to the background key (they land on pixels of the same or the
+    next row, or on the buffer's 32 padding slots, and change nothing). Per fragment
+    ``1/w = pa·(col + ½) + (pb·(row + ½) + pc)`` in float64, the arithmetic of the per-pixel rule."""
+    n_px = H * W
+    bg = -(1 << 32)  # high word -1 (below every fragment: their high words are positive), low word 0
+    buf = torch.full((n_px + 32,), bg, dtype=torch.int64, device=device)
+    key = buf[:n_px]  # what the hierarchical z reads; lanes past a span may land in the padding
     pa, pb, pc = S["pa"], S["pb"], S["pc"]
     low = (-1 - S["face"]).to(torch.int32)  # bit pattern 2**32 - 1 - face: the lower face id is larger
-    q, q32 = torch.arange(0, device=device), torch.arange(0, device=device, dtype=torch.int32)  # reused
+    spans = []
     for g in _fragment_groups(S, H, W, chunk_size, key):
-        t, lo, cnt = g["tri"], g["lo"], g["cnt"]
-        KX, KY = g["KX"], g["KY"]
-        N = t.shape[0]
-        # int32 indices where exact (gathers with int32 indices move half the bytes)
-        it = torch.int32 if N * KY * KX < 2 ** 31 else torch.int64
-        end = torch.cumsum(cnt, 0)
-        P = int(end[-1])
-        if P == 0:
+        if g is None:  # the end of a hierarchical-z round: resolve its spans before the next one
+            if spans:
+                _scatter_spans(buf, spans, pa, pb, pc, low, W)
+                spans = []
             continue
-        shift = lo - (end - cnt)  # per row: window column of its first fragment − its fragment index
-        if q.shape[0] < P:
-            q = torch.arange(P, device=device)
-            q32 = q.to(torch.int32) if P < 2 ** 31 else q
-        ar_y = torch.arange(KY, device=device)
-        ox, oy = g["ox"], g["oy"]
-        ax = pa.index_select(0, t)[:, None] * (ox.double()[:, None] + (torch.arange(KX, device=device) + 0.5))
-        by = pb.index_select(0, t)[:, None] * (oy.double()[:, None] + (ar_y + 0.5))  # (N, KY)
-        by += pc.index_select(0, t)[:, None]
-        arow = ((torch.arange(N, device=device) * KX)[:, None].expand(N, KY).reshape(-1) + shift).to(it)
-        lrow = low.index_select(0, t)[:, None].expand(N, KY).reshape(-1)
-        prow = ((oy[:, None] + ar_y) * W + ox[:, None]).view(-1) + shift  # (N*KY,)
-        byf, axf, cnt_it = by.view(-1), ax.view(-1), cnt.to(it)
-        cuts = [0, cnt.shape[0]]
-        fblock = _FBLOCK * torch.get_num_threads()
-        if key.device.type == "cpu" and P > fblock:  # blocks of whole rows, ~fblock fragments each
-            c = torch.searchsorted(end, torch.arange(fblock, P, fblock, device=device)) + 1
-            cuts = [0] + torch.unique(c.clamp_(max=cnt.shape[0])).tolist()
-            if cuts[-1] != cnt.shape[0]:
-                cuts.append(cnt.shape[0])
-        starts = [0] + end[torch.tensor(cuts[1:], device=device) - 1].tolist()
-        for ra, rb, fa, fb in zip(cuts[:-1], cuts[1:], starts[:-1], starts[1:]):
-            n = fb - fa
-            if n == 0:
-                continue
-            rid = torch.repeat_interleave(cnt_it[ra:rb], output_size=n)  # (n,) the row of each fragment
-            aidx = (arow[ra:rb] + fa).index_select(0, rid)
-            aidx += q[:n] if it == torch.int64 else q32[:n]
-            iw = axf.index_select(0, aidx)
-            iw += byf[ra:rb].index_select(0, rid)
-            kp = torch.empty(n, 2, dtype=torch.int32, device=device)  # (low, high) words of the int64 key
-            kp[:, 1] = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32)  # positive: bits grow with 1/w
-            kp[:, 0] = lrow[ra:rb].index_select(0, rid)
-            pix = (prow[ra:rb] + fa).index_select(0, rid)
-            pix += q[:n]
-            key.scatter_reduce_(0, pix, kp.view(torch.int64).view(n), reduce="amax", include_self=True)
-    return torch.where(key < 0, torch.full_like(key, -1), 0xFFFFFFFF - (key & 0xFFFFFFFF))
+        cnt = g["cnt"]
+        nz = (cnt > 0).nonzero().squeeze(1)  # the non-empty window rows
+        if nz.numel() == 0:
+            continue
+        n, y = _divmod(nz, g["KY"])
+        t = g["tri"].index_select(0, n)
+        row = g["oy"].index_select(0, n) + y
+        col = g["ox"].index_select(0, n) + g["lo"].index_select(0, nz)
+        spans.append((t, row, col, cnt.index_select(0, nz)))
+    if spans:
+        _scatter_spans(buf, spans, pa, pb, pc, low, W)
+    return (-1 - key.view(torch.int32)[0::2]).long()  # little-endian: the low word first
+
+
+def _scatter_spans(buf: torch.Tensor, spans: list, pa, pb, pc, low, W: int) -> None:
+    """Resolve row spans ``(tri, row, col, cnt)`` (lists of int64 ``(R,)`` tensors: triangle, pixel
+    row, first column, length ``1..32``) into the key buffer ``buf`` (see :func:`_zbuffer`)."""
+    t, row, col, cnt = (torch.cat([sp[k] for sp in spans]) if len(spans) > 1 else spans[0][k] for k in range(4))
+    dev = buf.device
+    sizes = torch.tensor(_SIZES, device=dev)
+    cls = torch.bucketize(cnt, sizes)  # index of the smallest power of two >= cnt
+    fblock = _FBLOCK * torch.get_num_threads() if dev.type == "cpu" else 1 << 62
+    for k, L in enumerate(_SIZES):
+        sel = (cls == k).nonzero().squeeze(1)
+        if sel.numel() == 0:
+            continue
+        tk, rk, ck, nk = t.index_select(0, sel), row.index_select(0, sel), col.index_select(0, sel), cnt.index_select(0, sel)
+        by = pb.index_select(0, tk) * (rk.double() + 0.5) + pc.index_select(0, tk)  # per row: pb·py + pc
+        pa_r = pa.index_select(0, tk)
+        low_r = low.index_select(0, tk)
+        base = rk * W + ck
+        colf = ck.double()
+        lane = torch.arange(L, device=dev)
+        half = lane.double() + 0.5
+        step = max(1, fblock // L)
+        for a in range(0, sel.shape[0], step):
+            b = min(a + step, sel.shape[0])
+            r = b - a
+            iw = colf[a:b, None] + half  # (r, L) pixel-centre x: exact (integers + 0.5)
+            iw.mul_(pa_r[a:b, None]).add_(by[a:b, None])  # pa·px + (pb·py + pc)
+            kp = torch.empty(r, L, 2, dtype=torch.int32, device=dev)  # (low, high) words of the key
+            kp[..., 1] = iw.float().clamp_(min=1e-30, max=3e38).view(torch.int32)  # positive: bits grow with 1/w
+            kp[..., 0] = low_r[a:b, None]
+            kv = kp.view(torch.int64).view(r, L)
+            kv.masked_fill_(lane >= nk[a:b, None], -(1 << 32))
+            pix = base[a:b, None] + lane
+            buf.scatter_reduce_(0, pix.view(-1), kv.view(-1), reduce="amax", include_self=True)
 
 
 def _coverage_counts(mesh: Mesh, camera: Camera, *, chunk_size: int = _DEFAULT_CHUNK) -> torch.Tensor:
