@@ -311,13 +311,13 @@ def _setup(tri: torch.Tensor, face: torch.Tensor, H: int, W: int) -> dict[str, t
     pa = (w10 * y20 - w20 * y10) / area
     pb = (x10 * w20 - x20 * w10) / area
     pc = iw[0] - pa * X[0] - pb * Y[0]
-    ok = ok.nonzero().squeeze(1)
-    if ok.numel() == 0:
+    okn = ok.nonzero().squeeze(1)
+    if okn.numel() == 0:
         return None
-    out = dict(pa=pa[ok], pb=pb[ok], pc=pc[ok], face=face[ok],
-               j0=j0[ok].long(), j1=j1[ok].long(), i0=i0[ok].long(), i1=i1[ok].long())
-    out["ctab"] = torch.stack([c.index_select(0, ok) for c in ccols])  # (12, T)
-    out["etab"] = torch.stack([c.index_select(0, ok) for c in ecols])  # (18, T)
+    out = dict(pa=pa, pb=pb, pc=pc, face=face, j0=j0.long(), j1=j1.long(), i0=i0.long(), i1=i1.long(),
+               ctab=torch.stack(ccols), etab=torch.stack(ecols))  # ctab (12, T), etab (18, T)
+    if okn.numel() < ok.numel():  # drop degenerate triangles (usually none)
+        out = {k: v.index_select(-1, okn) for k, v in out.items()}
     return out
 
 
@@ -958,8 +958,8 @@ def _gbuffer_blocked(mesh: Mesh, camera: Camera, normals: str, chunk_size: int) 
         if normals == "vertex":  # interpolate()'s operands: per-view normals as contiguous columns
             nv = torch.einsum("bij,vj->bvi", _normal_matrix(view), mesh.vertex_normals)
             ncol = nv.reshape(Bn * V, 3).t().contiguous()
-        if mesh.face_colors is not None:
-            fc = mesh.face_colors.t()
+        if mesh.face_colors is not None:  # per visible face, contiguous rows (gathered with ``rows``)
+            fc = mesh.face_colors.index_select(0, used if Bn == 1 else used - _div(used, F) * F).t().contiguous()
         elif mesh.vertex_colors is not None:
             vcol = mesh.vertex_colors.to(dt).t().contiguous()
         blk = _BLOCK * (torch.get_num_threads() if dev.type == "cpu" else 4)
@@ -999,7 +999,7 @@ def _gbuffer_blocked(mesh: Mesh, camera: Camera, normals: str, chunk_size: int) 
                 normal[c].index_copy_(0, p, n[c] * sgn)
             if mesh.face_colors is not None:
                 for c in range(3):
-                    albedo[c].index_copy_(0, p, fc[c].index_select(0, fb).to(dt))
+                    albedo[c].index_copy_(0, p, fc[c].index_select(0, rows).to(dt))
             elif mesh.vertex_colors is not None:
                 vals = torch.stack([sum(bk[k] * vcol[c].index_select(0, vi[:, k]) for k in range(3))
                                     for c in range(3)], 1)
