@@ -112,7 +112,7 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_mask, check_perspective,
-                      check_positive, check_same_device_dtype, check_shape, compute_dtype)
+                      check_positive, check_same_device_dtype, check_shape, compute_dtype, constant_result)
 
 __all__ = ["GTAOSettings", "GTAO", "gtao", "QUALITY_PRESETS", "LOOKUPS", "NOISES", "PARAM_NAMES",
            "hilbert_index", "gtao_noise"]
@@ -413,8 +413,9 @@ def _split_input(x, normal, proj, mask):
     return -x[:, 2:3], normal, proj, mask, "position"
 
 
-def _proj_consts(proj: torch.Tensor, B: int, like: torch.Tensor):
-    """``(B, 4, 4)`` OpenGL perspective → ``(B, 4)``: NDCToViewMul.xy, NDCToViewAdd.xy (XeGTAO)."""
+def _proj_consts(proj: torch.Tensor, B: int, like: torch.Tensor, validate: bool = True):
+    """``(B, 4, 4)`` OpenGL perspective → ``(B, 4)``: NDCToViewMul.xy, NDCToViewAdd.xy (XeGTAO).
+    ``validate=False``: the value checks (perspective, no skew) are skipped (shapes still checked)."""
     if not isinstance(proj, torch.Tensor):
         raise TypeError(f"proj: expected a torch.Tensor of shape (4, 4) or ({B}, 4, 4), got {type(proj).__name__}")
     if proj.dim() == 2:
@@ -423,11 +424,12 @@ def _proj_consts(proj: torch.Tensor, B: int, like: torch.Tensor):
     elif not (proj.dim() == 3 and proj.shape[0] in (1, B) and proj.shape[1:] == (4, 4)):
         raise ValueError(f"proj: expected shape (4, 4), (1, 4, 4) or ({B}, 4, 4), got {tuple(proj.shape)}")
     check_same_device_dtype(like, "the image tensors", proj=proj)
-    check_perspective(proj, "proj")
-    skew = proj[:, [0, 1, 0, 1], [1, 0, 3, 3]].detach()
-    if bool((skew != 0).any()):
-        raise ValueError(f"proj: expected P01 = P10 = P03 = P13 = 0 (no skew or shift, as XeGTAO assumes), got "
-                         f"{skew[0].tolist()}")
+    if validate:
+        check_perspective(proj, "proj")
+        skew = proj[:, [0, 1, 0, 1], [1, 0, 3, 3]].detach()
+        if bool((skew != 0).any()):
+            raise ValueError(f"proj: expected P01 = P10 = P03 = P13 = 0 (no skew or shift, as XeGTAO assumes), got "
+                             f"{skew[0].tolist()}")
     proj = proj.expand(B, 4, 4)
     p00, p11, p02, p12 = proj[:, 0, 0], proj[:, 1, 1], proj[:, 0, 2], proj[:, 1, 2]
     return torch.stack((2.0 / p00, -2.0 / p11, (p02 - 1.0) / p00, (1.0 + p12) / p11), dim=1)
@@ -440,7 +442,14 @@ class _Prepared:
                  "out_dtype")
 
 
-def _prepare(settings, x, normal, proj, mask) -> _Prepared:
+def _prepare(settings, x, normal, proj, mask, validate: bool = True) -> _Prepared:
+    """Validate and convert the inputs of :func:`gtao`. ``validate=False`` skips the value checks
+    (finite and positive depth, non-zero normals, a perspective projection without skew, the
+    settings' tensor values: each a device→host read); types, shapes, devices and dtypes are
+    always checked. Under ``torch.compile`` the noise table and the memory estimate are then
+    trace-time constants, so ``fullgraph=True`` traces the call."""
+    if isinstance(validate, torch.Tensor) or not isinstance(validate, bool):
+        raise TypeError(f"validate: expected a bool, got {type(validate).__name__}")
     if not isinstance(settings, GTAOSettings):
         raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
     depth, normal, proj, mask, dname = _split_input(x, normal, proj, mask)
@@ -454,24 +463,59 @@ def _prepare(settings, x, normal, proj, mask) -> _Prepared:
     cdt = compute_dtype(depth.dtype)
     covered = depth > 0 if mask is None else check_mask(mask, (B, H, W), depth)
     pts = B * H * W * settings.slice_count * settings.steps_per_slice * 2
-    check_alloc(B * H * W * 200 * cdt.itemsize + min(pts, _POINTS_OTHER) * 60 * cdt.itemsize,
-                f"{dname}/quality ({B} view(s) of {W} x {H} pixels, {settings.slice_count} x "
-                f"{settings.steps_per_slice} slices x steps)", device=depth.device)
-    consts = _proj_consts(proj, B, depth).to(cdt)
+    nbytes = B * H * W * 200 * cdt.itemsize + min(pts, _POINTS_OTHER) * 60 * cdt.itemsize
+    what = (f"{dname}/quality ({B} view(s) of {W} x {H} pixels, {settings.slice_count} x "
+            f"{settings.steps_per_slice} slices x steps)")
+    if torch.compiler.is_compiling():
+        _check_alloc_traced(nbytes, what, str(depth.device))
+    else:
+        check_alloc(nbytes, what, device=depth.device)
+    consts = _proj_consts(proj, B, depth, validate).to(cdt)
+    like = depth.to(cdt)
+    if validate:
+        _check_values(settings, depth, normal, covered, like, dname, B)
+    params = {name: as_batch_param(getattr(settings, name), name, B, like=like) for name in _RULES}
+    p = _Prepared()
+    p.depth, p.normal, p.consts, p.covered, p.params = like, normal.to(cdt), consts, covered, params
+    p.slices, p.steps, p.lookup, p.tau = settings.slice_count, settings.steps_per_slice, settings.lookup, settings.tau
+    if torch.compiler.is_compiling() and not validate:
+        p.noise = _constant_noise(H, W, settings.noise, settings.noise_index, cdt, str(depth.device))
+    else:
+        p.noise = _noise(H, W, settings.noise, settings.noise_index, cdt, str(depth.device))
+    p.out_dtype = out_dtype
+    return p
+
+
+@constant_result
+def _check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
+    """:func:`~ssao_torch._checks.check_alloc` under ``torch.compile``: run once while tracing (the
+    estimate depends only on shapes, which the compiled graph is specialised on)."""
+    check_alloc(nbytes, what, device=torch.device(device))
+    return True
+
+
+@constant_result
+def _constant_noise(height: int, width: int, kind: str, noise_index: int, dtype, device: str) -> torch.Tensor:
+    """:func:`gtao_noise`, a graph constant under ``torch.compile`` (built while tracing; only
+    with ``validate=False``, as :func:`ssao_torch.ssao.ssao` keeps its kernel: a graph constant
+    live across the value checks' graph breaks trips a dynamo bug in torch 2.13)."""
+    return gtao_noise(height, width, kind, noise_index, dtype=dtype, device=torch.device(device))
+
+
+def _check_values(settings, depth, normal, covered, like, dname: str, B: int) -> None:
+    """The value checks of :func:`_prepare` (``validate=True``)."""
     check_finite(depth, dname, where=covered)
     check_finite(normal, "normal", where=covered)
     dd = depth.detach()
     if bool(((dd <= 0) & covered).any()):
         raise ValueError(f"{dname}: expected a positive linear depth (view z < 0) on covered pixels, got "
                          f"{int(((dd <= 0) & covered).sum())} pixel(s) at or behind the eye")
-    nd = normal.detach().to(cdt)
+    nd = normal.detach().to(like.dtype)
     n2 = (nd * nd).sum(1, keepdim=True)
     bad = covered & ~((n2 > 0) & (n2 < math.inf))
     if bool(bad.any()):
         raise ValueError(f"normal: expected non-zero normals of finite length on covered pixels, got "
                          f"{int(bad.sum())} zero-length (or overflowing)")
-    like = depth.to(cdt)
-    params = {}
     for name, rule in _RULES.items():
         t = as_batch_param(getattr(settings, name), name, B, like=like)
         if not _opaque(t):
@@ -480,13 +524,6 @@ def _prepare(settings, x, normal, proj, mask) -> _Prepared:
                 raise ValueError(f"{name}: expected finite values, got {td.tolist()}")
             if not bool(_rule_ok(td, rule).all()):
                 raise ValueError(f"{name}: expected {rule}, got {td.tolist()}")
-        params[name] = t
-    p = _Prepared()
-    p.depth, p.normal, p.consts, p.covered, p.params = like, normal.to(cdt), consts, covered, params
-    p.slices, p.steps, p.lookup, p.tau = settings.slice_count, settings.steps_per_slice, settings.lookup, settings.tau
-    p.noise = _noise(H, W, settings.noise, settings.noise_index, cdt, str(depth.device))
-    p.out_dtype = out_dtype
-    return p
 
 
 def _opaque(t: torch.Tensor) -> bool:
@@ -840,13 +877,18 @@ def _fade(depth, consts, effr, W: int) -> torch.Tensor:
     return ((10.0 - ssr) / 100.0).clamp(0.0, 1.0) * 0.5
 
 
-def _plan(p: _Prepared, chunk, B: int, H: int, W: int, *, per_slice: bool = False):
+def _plan(p: _Prepared, chunk, B: int, H: int, W: int, *, per_slice: bool = False, whole: bool = False):
     """Chunks: lists of slice ids × row ranges. Automatic (``chunk=None``): every slice of a block
     of rows (the pixel- and slice-level work runs once per pixel, on tensors of all the chunk's
     slices), the rows chosen so that a chunk holds about ``_POINTS_*`` sample points —
     ``per_slice``: one slice of it (the in-place forward, which runs the samples one slice at a
-    time); fewer slices per chunk only where one row of all of them would exceed that."""
+    time); fewer slices per chunk only where one row of all of them would exceed that. ``whole``:
+    every row in one chunk, the slices split only above ``_POINTS_OTHER`` points (under
+    ``torch.compile`` with a graph)."""
     K, T = p.slices, p.steps
+    if whole and chunk is None:
+        kc = max(1, min(K, _POINTS_OTHER // (B * H * W * T * 2)))
+        return [(list(range(k0, min(K, k0 + kc))), (0, H)) for k0 in range(0, K, kc)]
     target = _POINTS_CPU if p.depth.device.type == "cpu" else _POINTS_OTHER
     row_pts = B * W * T * 2                                   # sample points of one row of one slice
     if chunk is None:
@@ -882,8 +924,8 @@ def _has_tangent(x) -> bool:
 
 
 def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk=None,
-          return_visibility: bool = False, backward: str = "analytic"):
-    p = _prepare(settings, x, normal, proj, mask)
+          return_visibility: bool = False, backward: str = "analytic", validate: bool = True):
+    p = _prepare(settings, x, normal, proj, mask, validate)
     depth, covered = p.depth, p.covered
     B, _, H, W = depth.shape
     one = torch.ones((), dtype=depth.dtype, device=depth.device)
@@ -910,6 +952,17 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     analytic = grad and backward == "analytic" and not _in_functorch() and not torch.compiler.is_compiling() and \
         not p.consts.requires_grad and kept_bytes <= _GRAPH_BUDGET and \
         not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
+    if torch.compiler.is_compiling():
+        if not grad:
+            # nothing to record: one opaque op, an eager loop over the chunks (see _gtao_sums_opaque;
+            # a traced chunk costs inductor ~2 minutes on a 2-core CPU, a traced loop its multiple)
+            inner = _plan(p, chunk, B, H, W, per_slice=not _COMPILED_CHUNK)
+            kc, rows = len(inner[0][0]), inner[0][1][1] - inner[0][1][0]
+            total = _gtao_sums_opaque(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices, p.steps,
+                                      p.lookup, p.tau, rows, kc)[:, None]
+            return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
+        if grad:        # with a graph: whole views (a traced loop over row blocks multiplies the compile time)
+            plan = _plan(p, chunk, B, H, W, whole=True)
     if analytic:
         plan = _plan(p, chunk, B, H, W, per_slice=True)         # the hand reverse runs one slice at a time too
         from ._gtao_chunk import pass_sums
@@ -934,6 +987,55 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
 
 
+#: inside :func:`_gtao_sums_opaque` (``torch.compile``, no graph, several chunks): ``True`` runs each
+#: chunk through :func:`_compiled_chunk` (inductor's fused chunk), ``False`` through the eager,
+#: in-place :func:`_chunk_sum` (the default: on a 2-core CPU inductor takes ~2 minutes to compile
+#: the chunk, for ~20 % less time per call at 512²; see :func:`_gtao_sums_opaque`)
+_COMPILED_CHUNK = False
+#: the backend of :func:`_compiled_chunk`
+_CHUNK_BACKEND = "inductor"
+
+
+@torch.library.custom_op("ssao_torch::gtao_slice_sums", mutates_args=())
+def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, noise: torch.Tensor,
+                      consts: torch.Tensor, effr: torch.Tensor, fr: torch.Tensor, sdp: torch.Tensor,
+                      thin: torch.Tensor, H: int, W: int, slices: int, steps: int, lookup: str, tau: float,
+                      rows: int, kc: int) -> torch.Tensor:
+    """The pass's slice sums ``(B, H, W)`` without a graph, as one op that ``torch.compile`` does
+    not trace into: an eager loop over the chunks (blocks of ``rows`` pixel rows × ``kc`` slices;
+    inputs as :func:`_chunk_sum`'s, whole images), each through the eager in-place
+    :func:`_chunk_sum` (one slice's samples at a time in reused buffers: the values of an eager
+    call bit for bit) or, with ``_COMPILED_CHUNK``, :func:`_compiled_chunk`. Used under
+    ``torch.compile`` whenever nothing needs a gradient: tracing the chunk costs inductor about
+    2 minutes on a 2-core CPU (one chunk, 20×14 or 512², ``dynamic=True``; a traced loop over the
+    chunks multiplies that), while the compiled chunk saves ~20 % of a call's time at 512²; the
+    surrounding graph (inputs, background, visibility, power) is traced and compiled."""
+    fn = _compiled_chunk() if _COMPILED_CHUNK else _chunk_sum
+    hard_edge = None if bool((fr <= 0).any()) else False
+    B = d_c.shape[0]
+    total = d_c.new_zeros(B, H, W)
+    with torch.no_grad():
+        for k0 in range(0, slices, kc):
+            ids = list(range(k0, min(slices, k0 + kc)))
+            for r0 in range(0, H, rows):
+                r1 = min(H, r0 + rows)
+                total[:, r0:r1] += fn(tex, d_c[:, :, r0:r1], nrm[:, :, r0:r1], noise[r0:r1], consts, effr, fr, sdp,
+                                      thin, ids, (r0, r1), H, W, slices, steps, lookup, tau, hard_edge)
+    return total
+
+
+@_gtao_sums_opaque.register_fake
+def _(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau, rows, kc):
+    return d_c.new_empty(d_c.shape[0], H, W)
+
+
+@functools.cache
+def _compiled_chunk():
+    """:func:`_chunk_sum` compiled on its own (``dynamic=True``: one graph for every block of rows),
+    for :func:`_gtao_sums_opaque` with ``_COMPILED_CHUNK``; built on first use."""
+    return torch.compile(_chunk_sum, fullgraph=True, dynamic=True, backend=_CHUNK_BACKEND)
+
+
 def _finish(p: _Prepared, total, d_c, effr, covered, one, W: int, return_visibility: bool):
     """The slice sums ``total (B, 1, H, W)`` → the visibility, its power, floor and packing range."""
     B = total.shape[0]
@@ -949,7 +1051,7 @@ def _finish(p: _Prepared, total, d_c, effr, covered, one, W: int, return_visibil
 
 
 def gtao(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mask=None, chunk=None,
-         return_visibility: bool = False):
+         return_visibility: bool = False, validate: bool = True):
     """XeGTAO's main pass on a G-buffer (see the module docstring): ``(B, 1, H, W)`` visibility.
 
     Forms: ``gtao(gbuffer, settings)`` (a :class:`~ssao_torch.gbuffer.GBuffer`: its
@@ -969,6 +1071,14 @@ def gtao(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mas
             ``2^16`` sample points per slice of a block on the CPU, the samples one slice at a
             time).
         return_visibility: also return the visibility before the power and the floor.
+        validate: ``True`` (default): check the input *values* (finite, positive depth and
+            finite, non-zero normals on covered pixels, a perspective ``proj`` without skew, the
+            tensor settings' ranges): device→host reads. ``False`` skips them (types and shapes
+            are still checked; invalid values then give undefined results): under
+            ``torch.compile`` the call then traces as one graph (``fullgraph=True``). Under
+            ``torch.compile`` without a graph to record, the chunks run in one opaque op (an
+            eager loop over them, :func:`_gtao_sums_opaque`); with a graph (gradients), whole
+            views in one chunk, traced (the autograd path).
 
     Returns:
         ``(B, 1, H, W)`` XeGTAO's working term in ``[0.03, 1.5]`` (1 = unoccluded; background 1),
@@ -992,7 +1102,8 @@ def gtao(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mas
     settings = GTAOSettings() if settings is None else settings
     if isinstance(return_visibility, torch.Tensor) or not isinstance(return_visibility, bool):
         raise TypeError(f"return_visibility: expected a bool, got {type(return_visibility).__name__}")
-    return _gtao(settings, x, normal, proj, mask=mask, chunk=chunk, return_visibility=return_visibility)
+    return _gtao(settings, x, normal, proj, mask=mask, chunk=chunk, return_visibility=return_visibility,
+                 validate=validate)
 
 
 # ----------------------------------------------------------------------------------------------
