@@ -174,6 +174,7 @@ class _Projected(NamedTuple):
     grid: torch.Tensor | None          # (C, 1, N, 2) grid (bilinear), else None
     idx: torch.Tensor | None           # (C, N) flat texel index (nearest), else None
     valid: torch.Tensor | None         # clip w > _W_EPS before the clamp (when asked for): bool, float 0/1 in place
+    #                                    (in place without torch.compile: None when no sample was clamped)
 
 
 #: how :func:`_project_and_lookup` evaluates: "fused" (elementwise, for inductor), "inplace" (no
@@ -204,7 +205,7 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
             torch.mm(kh, Ar, out=out[r])
         wr = out[2]
         if want_valid:
-            valid = _fmask(torch.gt, wr, _W_EPS)
+            valid = _valid_or_none(wr)
         w = wr.clamp_min_(_W_EPS)
         xy = out[:2].div_(w)                                     # (2, C, N) grid_sample coords
         gx, gy, sz = xy[0], xy[1], out[3]                        # sz = s.z + bias
@@ -215,7 +216,7 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
         gx, gy = kh @ A0 / w, kh @ A1 / w
         sz = kh @ A3
         grid = torch.stack((gx, gy), dim=-1).view(C, 1, N, 2) if bilinear else None
-    if want_valid and valid is None:
+    if want_valid and mode != "inplace":
         valid = wr > _W_EPS
     idx = None
     if bilinear and mode == "fused" and not torch.is_grad_enabled():
@@ -231,6 +232,15 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
         idx = _nearest_index(gx, gy, H, W)
         zs = tex.reshape(-1).index_select(0, idx.reshape(-1)).view(C, N)
     return _Projected(w, gx, gy, sz, zs, grid, idx, valid)
+
+
+def _valid_or_none(wr: torch.Tensor) -> torch.Tensor | None:
+    """The in-place projection's validity mask of clip ``w`` (float 0/1: ``wr > _W_EPS``), or
+    ``None`` when no sample is at or behind the eye plane (one read-only pass instead of writing
+    a mask and multiplying by it; under ``torch.compile`` always the mask: no data-dependent branch)."""
+    if not _compiling() and bool(wr.amin() > _W_EPS):
+        return None
+    return _fmask(torch.gt, wr, _W_EPS)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -359,7 +369,9 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
         dtex = gi if need_tex else None
         dX = torch.div(gg[..., 0], w)
         dY = torch.div(gg[..., 1], w)
-        dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
+        dWr = (dX * gx).addcmul_(dY, gy)                                 # minus d / d w
+        if valid is not None:
+            dWr.mul_(valid)
     else:
         dtex = tex.new_zeros(tex.numel()).index_add_(0, idx.reshape(-1), dzs.reshape(-1)).view_as(tex) \
             if need_tex else None
@@ -720,9 +732,15 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
             Jr.sub_(_wsum(a * e, wk, zs.dtype) * (inv / radius))
     if Jpz is not None and dzs is not None:                        # pz enters through the range check only
         Jpz.sub_(dzs.sum(0))
+    a_scale = None                                                  # de = a · a_scale, not materialised
     if tau > 0.0:
-        de = torch.mul(a, inv if wk is None else wk[:, None] * inv, out=keep("de"))
-        dzs = de if dzs is None else dzs.add_(de)
+        s_ = inv if wk is None else wk[:, None] * inv
+        if dzs is not None and keep("de") is None:
+            dzs.addcmul_(a, s_)                                     # + de, in one pass
+            a_scale = s_.reshape(-1)                                # () or (C,): JA[3] below from a itself
+        else:
+            de = torch.mul(a, s_, out=keep("de"))
+            dzs = de if dzs is None else dzs.add_(de)
     if dzs is None:
         return out
     khT = kh.t().contiguous()
@@ -730,12 +748,16 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         _, gg = _lookup_backward(dzs, tex, grid, False)
         dX = torch.div(gg[..., 0], w) if keep("dX") is None else torch.div(gg[..., 0], w, out=sj.dX)
         dY = torch.div(gg[..., 1], w) if keep("dY") is None else torch.div(gg[..., 1], w, out=sj.dY)
-        dWr = (dX * gx if keep("dWr") is None else torch.mul(dX, gx, out=sj.dWr)).addcmul_(dY, gy).mul_(valid)
+        dWr = (dX * gx if keep("dWr") is None else torch.mul(dX, gx, out=sj.dWr)).addcmul_(dY, gy)
+        if valid is not None:
+            dWr.mul_(valid)
         JA[0].addmm_(khT, dX)                                           # dWr: minus d / d w
         JA[1].addmm_(khT, dY)
         JA[2].addmm_(khT, dWr, alpha=-1.0)
     if de is not None:
         JA[3].addmm_(khT, de, alpha=-1.0)
+    elif a_scale is not None:
+        JA[3].addmm_(khT * a_scale, a, alpha=-1.0)                    # khT · de = (khT · scale) @ a
     return out
 
 

@@ -257,3 +257,48 @@ def test_compiled_without_a_graph_over_several_tiles(device, budget):
     assert float(ref.min()) < 0.95
     torch.testing.assert_close(eager.double(), ref, rtol=0, atol=1e-5)
     torch.testing.assert_close(got.double(), ref, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("wants", [("normal",), ("normal", "kernel", "weights")], ids=["normal", "normal+kernel"])
+def test_jacobian_forward_in_smaller_steps_equals_one_step(device, monkeypatch, wants):
+    """The Jacobian forward (_ViewOcclusion: no texture gradient) runs in steps of at most
+    ``_JACOBIAN_POINTS_CPU`` sample points on the CPU, fewer pixels than the caller's tile: the
+    values and every gradient are those of one step per view (each pixel's Jacobian is its own)."""
+    from ssao_torch import _ssao_chunk as K
+
+    pos, nrm, mask, P = _inputs(device)
+    ao0, g0 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", wants, chunk=6)
+    counts = []
+    orig = K._tile_ranges
+    monkeypatch.setattr(K, "_tile_ranges", lambda N, T: counts.append(len(orig(N, T))) or orig(N, T))
+    monkeypatch.setattr(K, "_JACOBIAN_POINTS_CPU", 6 * 8)          # steps of 8 pixels: 13 per view (last 3)
+    ao1, g1 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", wants, chunk=6)
+    if torch.device(device).type == "cpu":
+        assert counts and max(counts) == 13, counts                 # both views in 13 steps
+    torch.testing.assert_close(ao1, ao0, rtol=0, atol=1e-13)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11)
+    assert all(float(g.abs().sum()) > 0 for g in g0)
+
+
+@pytest.mark.parametrize("wants", [("position", "normal"), ("normal",), ("normal", "kernel")],
+                         ids=["position+normal", "normal", "normal+kernel"])
+def test_samples_behind_the_eye_plane_analytic_equals_checkpoint(device, monkeypatch, wants):
+    """Samples at or behind the eye plane (clip w clamped to 1e-6): their w derivative is masked
+    out. The in-place paths skip the mask when no sample is clamped (``_valid_or_none``); here
+    some are (checked), and the analytic gradients (texture recomputation, per-pixel and
+    per-sample Jacobians) equal autograd's own through the checkpointed forward."""
+    from ssao_torch import _ssao_chunk as K
+
+    pos, nrm, mask, P = _inputs(device)
+    pos = pos * 0.2                                              # depth ~0.4, radius 0.6-0.9: samples behind the eye
+    masks = []
+    orig = K._valid_or_none
+    monkeypatch.setattr(K, "_valid_or_none", lambda wr: masks.append(orig(wr)) or masks[-1])
+    ao0, g0 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", wants)
+    assert masks and any(m is not None and float(m.min()) == 0.0 for m in masks)   # some clamped: the mask ran
+    ao1, g1 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "checkpoint", wants)
+    torch.testing.assert_close(ao0, ao1, rtol=0, atol=1e-13)
+    for a, b in zip(g0, g1):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+    assert all(float(g.abs().sum()) > 0 for g in g0[:2])
