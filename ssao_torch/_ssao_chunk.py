@@ -174,7 +174,6 @@ class _Projected(NamedTuple):
     grid: torch.Tensor | None          # (C, 1, N, 2) grid (bilinear), else None
     idx: torch.Tensor | None           # (C, N) flat texel index (nearest), else None
     valid: torch.Tensor | None         # clip w > _W_EPS before the clamp (when asked for): bool, float 0/1 in place
-    #                                    (in place without torch.compile: None when no sample was clamped)
 
 
 #: how :func:`_project_and_lookup` evaluates: "fused" (elementwise, for inductor), "inplace" (no
@@ -205,7 +204,7 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
             torch.mm(kh, Ar, out=out[r])
         wr = out[2]
         if want_valid:
-            valid = _valid_or_none(wr)
+            valid = _fmask(torch.gt, wr, _W_EPS)
         w = wr.clamp_min_(_W_EPS)
         xy = out[:2].div_(w)                                     # (2, C, N) grid_sample coords
         gx, gy, sz = xy[0], xy[1], out[3]                        # sz = s.z + bias
@@ -216,7 +215,7 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
         gx, gy = kh @ A0 / w, kh @ A1 / w
         sz = kh @ A3
         grid = torch.stack((gx, gy), dim=-1).view(C, 1, N, 2) if bilinear else None
-    if want_valid and mode != "inplace":
+    if want_valid and valid is None:
         valid = wr > _W_EPS
     idx = None
     if bilinear and mode == "fused" and not torch.is_grad_enabled():
@@ -232,15 +231,6 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
         idx = _nearest_index(gx, gy, H, W)
         zs = tex.reshape(-1).index_select(0, idx.reshape(-1)).view(C, N)
     return _Projected(w, gx, gy, sz, zs, grid, idx, valid)
-
-
-def _valid_or_none(wr: torch.Tensor) -> torch.Tensor | None:
-    """The in-place projection's validity mask of clip ``w`` (float 0/1: ``wr > _W_EPS``), or
-    ``None`` when no sample is at or behind the eye plane (one read-only pass instead of writing
-    a mask and multiplying by it; under ``torch.compile`` always the mask: no data-dependent branch)."""
-    if not _compiling() and bool(wr.amin() > _W_EPS):
-        return None
-    return _fmask(torch.gt, wr, _W_EPS)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -369,9 +359,7 @@ def _chunk_backward_inplace(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, ra
         dtex = gi if need_tex else None
         dX = torch.div(gg[..., 0], w)
         dY = torch.div(gg[..., 1], w)
-        dWr = (dX * gx).addcmul_(dY, gy)                                 # minus d / d w
-        if valid is not None:
-            dWr.mul_(valid)
+        dWr = (dX * gx).addcmul_(dY, gy).mul_(valid)                    # minus d / d w
     else:
         dtex = tex.new_zeros(tex.numel()).index_add_(0, idx.reshape(-1), dzs.reshape(-1)).view_as(tex) \
             if need_tex else None
@@ -748,9 +736,7 @@ def _chunk_forward_jacobian(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range
         _, gg = _lookup_backward(dzs, tex, grid, False)
         dX = torch.div(gg[..., 0], w) if keep("dX") is None else torch.div(gg[..., 0], w, out=sj.dX)
         dY = torch.div(gg[..., 1], w) if keep("dY") is None else torch.div(gg[..., 1], w, out=sj.dY)
-        dWr = (dX * gx if keep("dWr") is None else torch.mul(dX, gx, out=sj.dWr)).addcmul_(dY, gy)
-        if valid is not None:
-            dWr.mul_(valid)
+        dWr = (dX * gx if keep("dWr") is None else torch.mul(dX, gx, out=sj.dWr)).addcmul_(dY, gy).mul_(valid)
         JA[0].addmm_(khT, dX)                                           # dWr: minus d / d w
         JA[1].addmm_(khT, dY)
         JA[2].addmm_(khT, dWr, alpha=-1.0)

@@ -285,18 +285,23 @@ def test_jacobian_forward_in_smaller_steps_equals_one_step(device, monkeypatch, 
                          ids=["position+normal", "normal", "normal+kernel"])
 def test_samples_behind_the_eye_plane_analytic_equals_checkpoint(device, monkeypatch, wants):
     """Samples at or behind the eye plane (clip w clamped to 1e-6): their w derivative is masked
-    out. The in-place paths skip the mask when no sample is clamped (``_valid_or_none``); here
-    some are (checked), and the analytic gradients (texture recomputation, per-pixel and
+    out. Here some are (checked), and the analytic gradients (texture recomputation, per-pixel and
     per-sample Jacobians) equal autograd's own through the checkpointed forward."""
     from ssao_torch import _ssao_chunk as K
 
     pos, nrm, mask, P = _inputs(device)
     pos = pos * 0.2                                              # depth ~0.4, radius 0.6-0.9: samples behind the eye
-    masks = []
-    orig = K._valid_or_none
-    monkeypatch.setattr(K, "_valid_or_none", lambda wr: masks.append(orig(wr)) or masks[-1])
+    clamped = []
+    orig = K._project_and_lookup
+
+    def spy(*args, **kw):
+        pr = orig(*args, **kw)
+        if pr.valid is not None:
+            clamped.append(float(pr.valid.to(torch.float64).min()) == 0.0)
+        return pr
+    monkeypatch.setattr(K, "_project_and_lookup", spy)
     ao0, g0 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "analytic", wants)
-    assert masks and any(m is not None and float(m.min()) == 0.0 for m in masks)   # some clamped: the mask ran
+    assert clamped and any(clamped)                              # the mask masked something
     ao1, g1 = _grads(pos, nrm, mask, P, "bilinear", "smooth", 0.1, "checkpoint", wants)
     torch.testing.assert_close(ao0, ao1, rtol=0, atol=1e-13)
     for a, b in zip(g0, g1):
