@@ -404,7 +404,7 @@ def _fragments(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int):
     chunk by chunk. A pixel may repeat for the same triangle (overlapping windows). (The z-buffer
     uses :func:`_fragment_groups` directly; this form is for the tests' coverage counts.)"""
     for g in _fragment_groups(S, H, W, chunk_size):
-        t, lo, cnt, KY = g["tri"], g["lo"], g["cnt"], g["KY"]
+        t, lo, cnt, KY = g["tri"], g["lo"].long(), g["cnt"].long(), g["KY"]
         rid = torch.repeat_interleave(cnt)  # (P,) the window row of each fragment
         start = torch.cumsum(cnt, 0) - cnt
         dx = torch.arange(rid.shape[0], device=rid.device) - start[rid] + lo[rid]
@@ -474,7 +474,7 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
     """Yield one dict per group of ``N`` windows of ``KY`` rows (origins ``ox, oy (N,)``, triangles
     ``tri (N,)`` into ``S``; each window's own width ``kx ≤ KX``) with its covered pixel centres as
     one span per window row: ``lo`` (first covered column in the window) and ``cnt`` (how many),
-    each ``(N·KY,)`` int64 in row-major order (row ``n·KY + dy``); ``cnt`` may be 0.
+    each ``(N·KY,)`` int32 in row-major order (row ``n·KY + dy``); ``cnt`` may be 0.
 
     Windows: a triangle's bbox (or a tile, see :func:`_work_items`) rounded up to a power of two
     per axis and kept on screen. Edge test: ``E = A·(py − ya) − B·(px − xa) > thr`` with ``thr``
@@ -548,15 +548,19 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
                 px = ox.double()[:, None] + fx  # (N, KX) pixel-centre coordinates
                 py = oy.double()[:, None] + fy  # (N, KY)
                 et = [r.index_select(0, t) for r in etab]  # 18 contiguous (N,) rows
-                lo, hi = None, kx[sel][:, None]  # a window's own width bounds its rows
-                for e in range(3):
+                lo, hi = None, kx[sel].to(torch.int32)[:, None]  # a window's own width bounds its rows
+                for e in range(3):  # (int32 counts: half the bytes of the per-row passes)
                     sA, aB, nxt, desc, xa, ya = et[6 * e:6 * e + 6]
-                    u = sA[:, None] * (py - ya[:, None])  # (N, KY) sigma·ey
+                    u = torch.sub(py, ya[:, None]).mul_(sA[:, None])  # (N, KY) sigma·ey
                     u = torch.where((nxt > 0)[:, None], torch.nextafter(u, pos_inf), u)
-                    c = torch.searchsorted(aB[:, None] * (px - xa[:, None]), u)  # (N, KY) sigma·ex ascends
+                    ex = torch.sub(px, xa[:, None]).mul_(aB[:, None])  # (N, KX) sigma·ex, ascending
+                    c = torch.searchsorted(ex, u, out_int32=True)  # (N, KY)
                     desc = (desc > 0)[:, None]
                     le = torch.where(desc, c, 0)
-                    lo = le if lo is None else torch.maximum(lo, le)
+                    if lo is None:
+                        lo = le
+                    else:
+                        torch.maximum(lo, le, out=lo)
                     hi = torch.minimum(hi, torch.where(desc, KX, c))
                 cnt = (hi - lo).clamp_min_(0).view(-1)
                 yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo.view(-1), cnt=cnt)
