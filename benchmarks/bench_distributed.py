@@ -9,7 +9,7 @@
    which goes first); reported: medians, and the per-repeat wall-time ratio single / 2-ranks.
 2. **Per-view costs for a scaling model**: rays/s per core of the fill, fit seconds per step
    per view, bytes on the wire per evaluation (:mod:`ssao_torch.fit.distributed`: one broadcast
-   of ``5 + P`` float64, an all-gather of ``P + 2`` float64 per rank).
+   of ``6 + P`` float64, an all-gather of ``P + 2`` float64 per rank).
 3. **Streaming**: peak RSS (``ru_maxrss``) of a fit of ``--stream-views`` views at
    ``--stream-width``×``--stream-height`` with ``batch_views = --stream-batch`` vs all views at
    once (each in a fresh process, cache filled beforehand; target ≤ 1/4).
@@ -246,8 +246,8 @@ def main() -> None:
                 "rays_per_cpu_s": {m: r0["rays"] / med(m, "fill_cpu_s") for m in runs},
                 "fit_cpu_s_per_eval_per_view": {m: med(m, "fit_cmd_cpu_s") / r0["n_evals"] / r0["views"] for m in runs},
                 "fit_s_per_step_per_view": {m: med(m, "fit_opt_s") / r0["n_evals"] / r0["views"] for m in runs},
-                "bytes_per_evaluation": {"broadcast_float64": 5 + P, "allgather_float64_per_rank": P + 2,
-                                         "bytes_2_ranks": 8 * (5 + P) + 8 * (P + 2) * 2},
+                "bytes_per_evaluation": {"broadcast_float64": 6 + P, "allgather_float64_per_rank": P + 2,
+                                         "bytes_2_ranks": 8 * (6 + P) + 8 * (P + 2) * 2},
                 "theta_max_abs_diff_2ranks_vs_1": max(abs(a - b) for a, b in zip(runs["2x1"][0]["theta"], r0["theta"])),
                 "runs": runs,
             }

@@ -255,19 +255,20 @@ def _check_chunk(chunk, samples: int, n_pixels: int, device=None, whole: bool = 
     return min(chunk, samples)
 
 
-def _tile_pixels(chunk: int, n_pixels: int, device=None, tex_grad: bool = False, whole: bool = False) -> int:
+def _tile_pixels(chunk: int, n_pixels: int, device=None, tex_grad: bool = False, whole: bool = False,
+                 tex_pixels: int | None = None) -> int:
     """Pixels per tile of the chunk loop: a step (``chunk`` samples × this many pixels) takes about
     :data:`_DEFAULT_POINTS_CPU` sample points on the CPU (:data:`_DEFAULT_POINTS_OTHER` elsewhere),
     at least one pixel and at most the view (``whole``: the view). With a gradient to the looked-up
-    depth (``tex_grad``: positions or depth) a step covers at least ``n_pixels`` sample points:
-    each step's texture gradient is a whole ``(1, 1, H, W)`` image, so it then costs at most as
-    much as the step itself (a fixed small step would make the backward quadratic in the image
-    size)."""
+    depth (``tex_grad``: positions or depth) a step covers at least ``tex_pixels`` (the texture's
+    ``H·W``; default ``n_pixels``) sample points: each step's texture gradient is a whole
+    ``(1, 1, H, W)`` image, so it then costs at most as much as the step itself (a fixed small step
+    would make the backward quadratic in the image size)."""
     if whole:
         return n_pixels
     t = _points_per_step(device) // chunk
     if tex_grad:
-        t = max(t, -(-n_pixels // chunk))
+        t = max(t, -(-(n_pixels if tex_pixels is None else tex_pixels) // chunk))
     return max(1, min(n_pixels, t))
 
 
@@ -300,7 +301,7 @@ def _check_pixels(pixels, B: int, H: int, W: int, like: torch.Tensor) -> torch.T
     if not isinstance(pixels, torch.Tensor):
         raise TypeError(f"pixels: expected a (B, M) integer tensor of row-major pixel indices or None, got "
                         f"{type(pixels).__name__}")
-    if pixels.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8, torch.int8):
+    if pixels.dtype.is_floating_point or pixels.dtype.is_complex or pixels.dtype == torch.bool:
         raise TypeError(f"pixels: expected an integer dtype (row-major pixel indices y * W + x), got {pixels.dtype}")
     if pixels.dim() != 2 or pixels.shape[0] != B or pixels.shape[1] < 1:
         raise ValueError(f"pixels: expected shape (B, M) = ({B}, M >= 1), got {tuple(pixels.shape)}")
@@ -544,7 +545,7 @@ def _ssao_bytes(position, normal, proj, params, kernel, depth, lookup: str, chun
     per_sample = (22 if grad else 14) * s + (8 if lookup == "nearest" else 0)
     tex_grad = grad and any(isinstance(t, torch.Tensor) and t.requires_grad for t in (position, depth))
     tile = n_points if _in_functorch() else _tile_pixels(chunk, n_points, position.device, tex_grad,
-                                                         _compiling() and grad)
+                                                         _compiling() and grad, H * W)
     return B * H * W * base * s + chunk * tile * per_sample + samples * 64  # + the kernel and its (1, k) rows
 
 
@@ -708,7 +709,7 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
     whole = _whole_views(A, tex, pz, kh, p.radius, p.weights)
     chunk = _check_chunk(chunk, S, n, position.device, whole)
-    tile = _tile_pixels(chunk, n, position.device, tex.requires_grad or _in_functorch(), whole)
+    tile = _tile_pixels(chunk, n, position.device, tex.requires_grad or _in_functorch(), whole, H * W)
     occ = occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,
                          chunk=chunk, tile=tile, backward=backward, weights=p.weights)
     return occ.view(B, H, W) if px is None else occ.view(B, 1, n)
@@ -792,8 +793,8 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
             gradients the views are not tiled (default chunk ``max(threads, 2^20 / (H·W))`` on
             the CPU, ``2^24 / (H·W)`` elsewhere); inside ``torch.func`` transforms the whole
             graph is kept (``O(B·H·W·S)``). The result does not depend on it beyond float rounding.
-        return_occlusion: also return ``(B, 1, H, W)`` ``Σ occluded · range`` (0 on background;
-            with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
+        return_occlusion: also return ``(B, 1, H, W)`` (``(B, 1, M)`` with ``pixels``) ``Σ occluded ·
+            range`` (0 on background; with ``SSAOSettings.weights``: ``S · Σ w occluded · range / Σ w``).
         pixels: optional ``(B, M)`` integer tensor of row-major pixel indices ``y · W + x`` (row 0 =
             top) in ``[0, H·W)``, repeats allowed: evaluate only those pixels of each view (the
             G-buffer is still read whole: each sample looks up the full depth image) and return

@@ -117,15 +117,51 @@ def test_objective_over_bands_is_the_restricted_loss(cache, datasets):
     want = image_loss("l1", band_rows_of(ao, bands), band_rows_of(tr.reference, bands).to(ao.dtype),
                       band_rows_of(tr.mask, bands))
     torch.testing.assert_close(got, want, rtol=1e-12, atol=0)
-    # and the sharded objective (one process) with a draw is the objective over that draw's bands
+    # and the sharded objective (one process) with a draw is that draw's band loss, Horvitz–Thompson
+    # weighted: the band mean · (covered band pixels m) · n_bands / (k · all covered pixels N)
     cfg = _cfg(cache, loss="l1", pixel_fraction=0.4)
     obj = ShardedObjective(cfg, space, InMemoryViews(tr))
     for draw in (0, 1, 7):
         bands = [band_windows(40, "box4x4")[i] for i in draw_bands(3, 0.4, cfg.seed, draw)]
+        m, N = int(band_rows_of(tr.mask, bands).sum()), tr.n_covered
         torch.testing.assert_close(obj(th.detach(), tau=0.05, draw=draw),
-                                   objective(th.detach(), space, tr, cfg, tau=0.05, bands=bands), rtol=1e-12, atol=0)
+                                   objective(th.detach(), space, tr, cfg, tau=0.05, bands=bands) * m * 3 / (1 * N),
+                                   rtol=1e-12, atol=0)
     torch.testing.assert_close(obj(th.detach(), tau=0.05), objective(th.detach(), space, tr, cfg, tau=0.05),
                                rtol=1e-12, atol=0)
+
+
+def _grad_of(obj, th, **kw):
+    t = th.detach().clone().requires_grad_(True)
+    loss = obj(t, tau=0.05, grad=True, **kw)
+    return loss, t.grad
+
+
+def test_band_loss_is_unbiased_and_independent_of_the_batching(cache, datasets, monkeypatch):
+    """The mean over every single-band draw of the band loss (and gradient) is the whole-image
+    loss (gradient) exactly — also when a view's band is all background — and a draw gives the
+    same loss with one batch or one view per batch (Horvitz–Thompson weights, not band means)."""
+    import ssao_torch.fit.bands as FB
+
+    cfg = _cfg(cache, loss="l1", pixel_fraction=0.34)           # k = 1 of 3 bands
+    tr = datasets[0].train.to(dtype=torch.float64)
+    mask = tr.gbuffer.mask.clone()
+    mask[1, :, 16:32] = False                                    # view 1: band 1 uncovered
+    from dataclasses import replace as dc_replace
+
+    tr = dc_replace(tr, gbuffer=dc_replace(tr.gbuffer, mask=mask))
+    th, space = _theta(cfg)
+    whole = ShardedObjective(cfg, space, InMemoryViews(tr))
+    full, gfull = _grad_of(whole, th)
+    monkeypatch.setattr(FB, "draw_bands", lambda n, f, seed, draw: [draw % n])
+    parts = [_grad_of(whole, th, draw=i) for i in range(3)]
+    torch.testing.assert_close(sum(p[0] for p in parts) / 3, full, rtol=1e-12, atol=0)
+    torch.testing.assert_close(sum(p[1] for p in parts) / 3, gfull, rtol=1e-10, atol=1e-15)
+    one = ShardedObjective(cfg, space, InMemoryViews(tr, batch=1))
+    for i in range(3):
+        got = _grad_of(one, th, draw=i)
+        torch.testing.assert_close(got[0], parts[i][0], rtol=1e-12, atol=0)
+        torch.testing.assert_close(got[1], parts[i][1], rtol=1e-10, atol=1e-15)
 
 
 @pytest.mark.parametrize("fit,msg", [
@@ -185,5 +221,6 @@ def test_adam_on_bands_evaluates_fewer_pixels_and_still_fits(cache, datasets, mo
             # 40 training steps on one window each; the rest: the hard-loss selection on whole images
             sub = [m for m in calls if m is not None]
             assert len(sub) == 40 and all(m <= 19 * 24 for m in sub) and len(set(sub)) > 1, calls
+            assert [h["kind"] for h in o.history] == ["band"] * 40
         else:
             assert calls and all(m is None for m in calls)

@@ -214,3 +214,78 @@ def test_fast_subset_matches_the_loop_reference(kw):
     assert ref[0].shape == (2, 1, 15)
     for a, b in zip(got, ref):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-10)
+
+
+def test_kernel_and_weights_gradients_without_a_gbuffer_gradient():
+    """Only the parameters and the kernel/weights require grad: the per-sample Jacobian path
+    (``_ViewOcclusion`` with sample rows) on a subset equals the full image gathered."""
+    from ssao_torch import _ssao_chunk as K
+
+    pos, nrm, mask, P = _inputs()
+    idx = _indices()
+    wts = torch.rand(2, 1, idx.shape[1], generator=torch.Generator().manual_seed(2), dtype=F64)
+    seen = []
+    real = K._ViewOcclusion.apply
+
+    def run(sub):
+        k = (sphere_kernel(8, seed=4).double() * 0.9 + 0.05).requires_grad_(True)
+        w = torch.linspace(0.5, 1.5, 8, dtype=F64).requires_grad_(True)
+        r = torch.tensor(0.35, dtype=F64, requires_grad=True)
+        s = SSAOSettings(radius=r, kernel=k, weights=w, lookup="bilinear", tau=0.05, range_check="smooth")
+        out = ssao(pos, nrm, P, settings=s, mask=mask, pixels=idx if sub else None)
+        (out if sub else _gather(out, idx)).mul(wts).sum().backward()
+        return k.grad, w.grad, r.grad
+
+    K._ViewOcclusion.apply = lambda *a: seen.append(1) or real(*a)
+    try:
+        got, ref = run(True), run(False)
+    finally:
+        K._ViewOcclusion.apply = real
+    assert seen
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-13)
+
+
+def test_forward_mode_through_a_subset():
+    """``torch.func.jvp`` in the radius and bias (the forward-mode Function) on a subset."""
+    pos, nrm, mask, P = _inputs()
+    idx = _indices()
+    s = SSAOSettings(samples=8, lookup="bilinear", tau=0.05, range_check="smooth")
+
+    def f(r, b, sub):
+        out = ssao(pos, nrm, P, settings=s.replace(radius=r, bias=b), mask=mask, pixels=idx if sub else None)
+        return out if sub else _gather(out, idx)
+
+    r, b = torch.tensor(0.35, dtype=F64), torch.tensor(0.01, dtype=F64)
+    t = (torch.tensor(1.0, dtype=F64), torch.tensor(-0.5, dtype=F64))
+    got = torch.func.jvp(lambda r, b: f(r, b, True), (r, b), t)
+    ref = torch.func.jvp(lambda r, b: f(r, b, False), (r, b), t)
+    assert float(ref[1].abs().max()) > 0
+    for a, c in zip(got, ref):
+        torch.testing.assert_close(a, c, rtol=1e-10, atol=1e-12)
+
+
+def test_tiled_subset_with_a_position_gradient(monkeypatch):
+    """A position gradient (texture scatter) through a tiled subset: the tile rule uses the
+    texture's H·W (not M) as its lower bound, and the gradient equals the untiled one."""
+    from ssao_torch import _ssao_chunk as K
+
+    pos, nrm, mask, P = _inputs()
+    idx = _indices(M=41)
+    s = SSAOSettings(radius=0.35, samples=8, lookup="bilinear", tau=0.04)
+
+    def run():
+        p = pos.clone().requires_grad_(True)
+        ssao(p, nrm, P, settings=s, mask=mask, pixels=idx).square().sum().backward()
+        return p.grad
+
+    ref = run()
+    tiles = []
+    orig = K._tile_ranges
+    monkeypatch.setattr(K, "_tile_ranges", lambda N, T: tiles.append(len(orig(N, T))) or orig(N, T))
+    monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_CPU", 8)     # 1 pixel per tile without the rule
+    monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_OTHER", 8)
+    assert ssao_mod._tile_pixels(8, 41, tex_grad=True, tex_pixels=99) == 13   # ceil(99 / 8) pixels
+    got = run()
+    assert tiles and min(tiles) == 4, tiles                      # 41 pixels in tiles of 13
+    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-13)

@@ -11,16 +11,22 @@ the full image's blur on the band's rows exactly (the blurs are row-local within
 pad the same way at the image's own borders): the subset loss is the full loss restricted to the
 band's pixels, with the same values and gradients there (tests/test_fit_bands.py).
 
-The loss of a step is the mean over the covered pixels of the drawn bands (pooled over the
-batch): an estimate of the full-image loss with a fresh draw per step, so Adam sees a stochastic
-gradient (as with minibatches) at ``≈ pixel_fraction · (1 + halo / BAND_ROWS)`` of the cost of a
-full step. Only Adam takes it (LBFGS's line search and the optimistix solvers need a
-deterministic objective); the start grid, the reported metrics and every evaluation use whole
-images.
+The loss of a step is ``Σ ℓ`` over the covered pixels of the drawn bands ÷ ``(k / n_bands) · N``
+(``N`` = all covered pixels; :meth:`~ssao_torch.fit.distributed.ShardedObjective.local`): each band
+is drawn with probability ``k / n_bands``, so over the draws its expectation is the whole-image
+loss and gradient exactly (unbiased, whatever the batching or the number of ranks). A fresh draw
+per step gives Adam a stochastic gradient (as minibatches do) at ``≈ pixel_fraction · (1 + halo /
+BAND_ROWS)`` of the cost of a full step (rounding: ``k`` of ``n_bands`` whole bands; an image of at
+most :data:`BAND_ROWS` rows is one band, i.e. whole images). Only Adam takes it (LBFGS's line search and the optimistix solvers need a
+deterministic objective); the start grid, the final selection among candidates (the recorded
+band losses, ``kind="band"`` in the history, are not compared across steps: they depend on the
+draw), the reported metrics and every evaluation use whole images.
 """
 from __future__ import annotations
 
 import torch
+
+from ..blur import BILATERAL
 
 __all__ = ["BAND_ROWS", "BLUR_HALO", "Band", "band_windows", "draw_bands", "band_pixels"]
 
@@ -30,8 +36,9 @@ BAND_ROWS = 16
 
 #: rows (above, below) that a blur reads around an output row (see :mod:`ssao_torch.blur`):
 #: ``box4x4`` reads rows i−1 … i+2 (LearnOpenGL's offsets −2 … 1, y up); ``4tap`` i … i+1; the
-#: bilateral blur's 7 × 7 window i−3 … i+3.
-BLUR_HALO = {"none": (0, 0), "box4x4": (1, 2), "4tap": (0, 1), "bilateral": (3, 3)}
+#: bilateral blur's 7 × 7 window i−3 … i+3 (``blur.BILATERAL["kernel_size"] // 2``).
+BLUR_HALO = {"none": (0, 0), "box4x4": (1, 2), "4tap": (0, 1),
+             "bilateral": (BILATERAL["kernel_size"] // 2, BILATERAL["kernel_size"] // 2)}
 
 
 class Band(tuple):

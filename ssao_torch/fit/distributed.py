@@ -390,14 +390,16 @@ class ShardedObjective:
         from .bands import band_windows, draw_bands
 
         allb = band_windows(vs.reference.shape[2], self.cfg.ssao.blur)
-        return [allb[i] for i in draw_bands(len(allb), f, self.cfg.seed, draw)]
+        return [allb[i] for i in draw_bands(len(allb), f, self.cfg.seed, draw)], len(allb)
 
     def local(self, theta: torch.Tensor, *, tau: float, lookup: str | None, grad: bool,
               draw: int | None = None) -> torch.Tensor:
         """This rank's share ``Σ_b objective_b · n_b / N`` (0-d, ``theta``'s dtype; detached). With
         ``draw`` (a step number) and ``[fit] pixel_fraction`` < 1 each batch's objective is over the
-        row bands of that draw (:mod:`ssao_torch.fit.bands`), still weighted by its whole-image
-        ``n_b / N``; a batch with no covered pixel in them adds 0."""
+        ``k`` of ``n`` row bands of that draw (:mod:`ssao_torch.fit.bands`), the Horvitz–Thompson
+        form ``Σ_{covered band pixels} ℓ · n / (k · N)``: every band is drawn with probability
+        ``k / n``, so its expectation over draws is the whole-image loss (and gradient) exactly,
+        whatever the batching or the number of ranks; a batch with no covered pixel in them adds 0."""
         from .model import band_rows_of, objective
 
         total = None
@@ -405,9 +407,13 @@ class ShardedObjective:
             n = vs.n_covered
             if n == 0:
                 continue
-            bands = self._bands(vs, draw)
-            if bands is not None and not bool(band_rows_of(vs.mask, bands).any()):
-                continue
+            drawn = self._bands(vs, draw)
+            bands = None if drawn is None else drawn[0]
+            if bands is not None:
+                n = int(band_rows_of(vs.mask, bands).sum())       # the batch's covered band pixels
+                if n == 0:
+                    continue
+                n = n * drawn[1] / len(bands)                      # ÷ the inclusion probability k / n_bands
             fixed = self._fixed_for(theta.dtype, vs.reference.device)
             loss = objective(theta, self.space, vs, self.cfg, tau=tau, lookup=lookup, fixed=fixed, bands=bands)
             if n != self.n_total:
@@ -419,6 +425,8 @@ class ShardedObjective:
             del vs
         if total is None:
             total = torch.zeros((), dtype=theta.dtype, device=theta.device)
+            if grad and theta.grad is None:  # nothing covered in this draw: a zero gradient, as a rank would sum
+                theta.grad = torch.zeros_like(theta)
         return total
 
     def __call__(self, theta: torch.Tensor, *, tau: float, lookup: str | None = None, grad: bool = False,

@@ -358,7 +358,7 @@ class FitRun:
         loss = self._objective(p, tau=tau, grad=True, draw=draw)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"objective: non-finite loss {float(loss)} at theta = {p.detach().tolist()}")
-        self.rec.add(p, float(loss.detach()), tau)
+        self.rec.add(p, float(loss.detach()), tau, "value" if draw is None else "band")
         self.bar.set_postfix(loss=f"{float(loss.detach()):.4g}", tau=f"{tau:.3g}")
         return loss
 
@@ -482,11 +482,20 @@ class FitRun:
     # ------------------------------------------------------------------------------ selection
     def candidates(self) -> list[torch.Tensor]:
         """The start, the current and last completed iterates, the last evaluation, the lowest
-        relaxed loss at the last tau and anywhere."""
+        relaxed loss at the last tau and anywhere. Row-band evaluations (``kind="band"``,
+        ``fit.pixel_fraction`` < 1) are left out of the loss comparisons (a band loss depends on the
+        draw); instead five iterates evenly spaced over the second half of those steps are candidates."""
         dtype, dev, history = self.dtype, self.device, self.history
         cands = [self.theta0, self.theta, self.last_theta.to(dtype)]
         if history:
             cands.append(torch.tensor(history[-1]["theta"], dtype=dtype, device=dev))
+            band = [h for h in history if h["kind"] == "band"]
+            if band:
+                half = band[len(band) // 2:]
+                for i in sorted({round(j * (len(half) - 1) / 4) for j in range(5)}):
+                    cands.append(torch.tensor(half[i]["theta"], dtype=dtype, device=dev))
+            history = [h for h in history if h["kind"] != "band"]
+        if history:
             last_tau = history[-1]["tau"]
             same = [h for h in history if h["tau"] == last_tau and math.isfinite(h["loss"])]
             if same:
