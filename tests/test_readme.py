@@ -15,3 +15,7 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     exec(compile(blocks[0], "README.md", "exec"), ns)
     assert ns["ao"].shape == (2, 1, 96, 128) and ns["ref"].shape == (2, 1, 96, 128)
     assert torch.isfinite(ns["radius"].grad) and float(ns["radius"].grad) != 0.0
+    # the pixel-subset line: those pixels of the shipped estimator
+    sh, idx, some = ns["shipped"], ns["idx"], ns["some"]
+    assert some.shape == (2, 1, 4096)
+    torch.testing.assert_close(some, sh.flatten(2).gather(2, idx[:, None]), rtol=0, atol=1e-6)
