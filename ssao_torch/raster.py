@@ -443,7 +443,7 @@ def _hiz_levels(key: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, int, i
     ``Hp, Wp`` (multiples of 32; padding counts as background)."""
     Hp, Wp = -(-H // 32) * 32, -(-W // 32) * 32
     z = torch.full((Hp, Wp), -1, dtype=torch.int32, device=key.device)
-    z[:H, :W] = (key >> 32).view(H, W)
+    z[:H, :W] = key.view(torch.int32)[1::2].view(H, W)  # the high words (little-endian)
     l8 = z.view(Hp // 8, 8, Wp // 8, 8).amin((1, 3))
     l16 = l8.view(Hp // 16, 2, Wp // 16, 2).amin((1, 3))
     l32 = l16.view(Hp // 32, 2, Wp // 32, 2).amin((1, 3))
@@ -561,7 +561,11 @@ def _fragments_batch(S: dict[str, torch.Tensor], H: int, W: int, chunk_size: int
                         lo = le
                     else:
                         torch.maximum(lo, le, out=lo)
-                    hi = torch.minimum(hi, torch.where(desc, KX, c))
+                    he = torch.where(desc, KX, c)
+                    if e == 0:
+                        hi = torch.minimum(hi, he)
+                    else:
+                        torch.minimum(hi, he, out=hi)
                 cnt = (hi - lo).clamp_min_(0).view(-1)
                 yield dict(tri=t, ox=ox, oy=oy, KY=KY, KX=KX, lo=lo.view(-1), cnt=cnt)
             start = end
