@@ -146,8 +146,8 @@ def _slice_reverse(c: dict, kk: dict, kidx: int, hc, h0, h1, tex, needs: dict, H
         # corr = result − m (the low horizon and the samples; exact 0 in the bracket's difference for ties with m)
         g4w = g4 * k["inv_den"]
         m, corr = k["m"], k["corr"]
-        g_low = (g4w * k["e_low"]) * torch.sub(low, m).sub_(corr).mul_(1.0 / tau).add_(1.0)
-        g_c = (g4w * k["e_smp"]) * torch.sub(shc, m).sub_(corr).mul_(1.0 / tau).add_(1.0)
+        g_low = torch.sub(low, m).sub_(corr).mul_(1.0 / tau).add_(1.0).mul_(k["e_low"]).mul_(g4w)
+        g_c = torch.sub(shc, m).sub_(corr).mul_(1.0 / tau).add_(1.0).mul_(k["e_smp"]).mul_(g4w)
     # ---- sample level ----------------------------------------------------------------------------------
     wgt = k["wgt"]
     if needs["n"]:                                                    # lerp(low, shc, wgt): the low horizon's share

@@ -94,10 +94,18 @@ same-run ratios of quiet runs).
 
 The autograd graph of the same chunk forward is the reference (``_gtao(..., backward="autograd")``,
 chunks checkpointed once the whole graph would exceed 1 GiB); it is also the path inside
-``torch.func`` transforms, under ``torch.compile``, with forward-mode tangents
-(``lookup="nearest"`` only: ``grid_sample`` has no forward-mode derivative) and with a gradient to
-``proj``. Double backward (``create_graph=True``) recomputes the chunks with autograd, so second
-derivatives are exact. :func:`gtao_loop` is the slow, literal per-pixel loop.
+``torch.func`` transforms, under ``torch.compile`` with a graph to record (whole views, traced),
+with forward-mode tangents (``lookup="nearest"`` only: ``grid_sample`` has no forward-mode
+derivative) and with a gradient to ``proj``. Double backward (``create_graph=True``) recomputes
+the chunks with autograd, so second derivatives are exact. :func:`gtao_loop` is the slow, literal
+per-pixel loop.
+
+``torch.compile``: ``gtao(..., validate=False)`` traces as one graph (``fullgraph=True``).
+Without a graph to record, the chunks run in one opaque op (``ssao_torch::gtao_slice_sums``: the
+eager in-place loop, the values of an eager call) and the rest of the call is compiled; inductor
+compiling the chunk itself takes about 2 minutes on a 2-core CPU (``dynamic=True``; a traced loop
+over the chunks multiplies that) for ~20 % less time per call at 512², so it is opt-in
+(``_COMPILED_CHUNK``).
 """
 from __future__ import annotations
 
@@ -571,7 +579,7 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
     ``e^−60``: at most ``~1e−26`` on the result; below ``−87`` float32's ``exp`` turns subnormal,
     which costs the CPU 20–80× a normal ``exp``, as at small ``τ``; the candidates are cosines, so
     the floor is only applied below ``τ = 2.5/60``). ``ip``: the same ops, in place
-    where they can be (no graph): the same values bit for bit. ``keep``: receives ``e`` of the
+    where they can be (no graph, also with ``keep``): the same values bit for bit. ``keep``: receives ``e`` of the
     samples (``e_smp``, the shape of ``vals``), of the low horizon (``e_low``), ``1 / Σ e``
     (``inv_den``), ``m`` (``m``) and the correction ``Σ e·(v − m) / Σ e`` (``corr``) (those three
     of the result's shape with ``dim`` kept) for a hand backward."""
@@ -581,7 +589,7 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
     m = torch.maximum(low.detach(), vals.detach().amax(dim=dim, keepdim=True))   # no gradient or tangent
     # the candidates are cosines (|v − m| <= 2 up to rounding): the floor can only act below τ = 2.5/60
     floor = _EXP_FLOOR * tau < 2.5
-    if ip:
+    if ip or (keep is not None and not torch.is_grad_enabled()):      # no graph: in place
         d = torch.sub(vals, m)
         e = torch.mul(d, inv_tau)
         d_low = torch.sub(low, m)
@@ -590,8 +598,11 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
             e.clamp_min_(-_EXP_FLOOR), e_low.clamp_min_(-_EXP_FLOOR)
         e.exp_(), e_low.exp_()
         den = e.sum(dim=dim, keepdim=True).add_(e_low)
-        num = d.mul_(e).sum(dim=dim, keepdim=True).addcmul_(e_low, d_low)
-        return num.div_(den).add_(m).squeeze(dim)
+        corr = d.mul_(e).sum(dim=dim, keepdim=True).addcmul_(e_low, d_low).div_(den)
+        if keep is None:
+            return corr.add_(m).squeeze(dim)
+        keep.update(e_smp=e, e_low=e_low, inv_den=den.reciprocal_(), m=m, corr=corr)
+        return (corr + m).squeeze(dim)
     d = vals - m
     d_low = low - m
     e, e_low = torch.mul(d, inv_tau), torch.mul(d_low, inv_tau)
@@ -599,8 +610,7 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
         e, e_low = e.clamp_min(-_EXP_FLOOR), e_low.clamp_min(-_EXP_FLOOR)
     e, e_low = torch.exp(e), torch.exp(e_low)
     den = e.sum(dim=dim, keepdim=True) + e_low
-    num = torch.addcmul(torch.mul(d, e).sum(dim=dim, keepdim=True), e_low, d_low)
-    corr = num / den
+    corr = torch.addcmul(torch.mul(d, e).sum(dim=dim, keepdim=True), e_low, d_low) / den
     if keep is not None:
         keep.update(e_smp=e, e_low=e_low, inv_den=1.0 / den, m=m, corr=corr.detach())
     return (corr + m).squeeze(dim)
