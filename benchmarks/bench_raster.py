@@ -30,7 +30,10 @@ raster.py function (inclusive) and per (innermost raster.py function, op) (self)
 REV:ssao_torch/raster.py``, imported under a private name): once as the product is measured (its
 own process per case, reported under ``baseline``), and alternately with the product in the
 product's process (``interleaved_with_baseline``: medians of both, their ratio, and whether the
-G-buffers are bit-identical), which is the comparison that survives a busy machine.
+G-buffers are bit-identical), which is the comparison that survives a busy machine; the OpenGL draw
+joins that rotation (old, new, GL, old, ...), so ``new_over_gl``/``new_over_gl_cpu`` there are the
+llvmpipe ratios measured in the same window (the per-process ``gbuffer_over_gl`` pairs medians
+taken seconds apart, which on a shared machine can differ by 1.5x from the GL side alone).
 
 Writes ``benchmarks/results/raster.json`` and prints a table. Targets (from the issue): Sponza
 1024×768 ≤ 0.5 s warm, staircase 1024×768 ≤ 2 s, peak memory ≤ 3 GB.
@@ -107,56 +110,72 @@ void main()
 """
 
 
-def gl_gbuffer(mesh, cam, repeats: int) -> dict:
+class _GLGBuffer:
     """The same G-buffer (view-space position + depth, two-sided flat normal, face id, depth test)
-    drawn by the OpenGL driver (headless EGL; Mesa llvmpipe on a CPU machine), timed as
-    clear + draw + glFinish (``render``) and with the read-back of the three targets into numpy
-    (``render_read``: what the torch rasterizer's result, in memory, compares with)."""
-    import numpy as np
+    drawn by the OpenGL driver (headless EGL; Mesa llvmpipe on a CPU machine): ``render(read)``
+    is clear + draw + glFinish, with ``read`` the read-back of the three targets into numpy."""
 
-    from ssao_torch.gl import create_context
+    def __init__(self, mesh, cam):
+        import numpy as np
 
-    ctx = create_context()
+        from ssao_torch.gl import create_context
+
+        self.np = np
+        self.ctx = ctx = create_context()
+        try:
+            self.H, self.W = H, W = cam.height, cam.width
+            prog = ctx.program(vertex_shader=_GL_VS, fragment_shader=_GL_FS)
+            prog["view"].write(np.ascontiguousarray(cam.view[0].detach().cpu().numpy().astype("f4").T).tobytes())
+            prog["proj"].write(np.ascontiguousarray(cam.proj[0].detach().cpu().numpy().astype("f4").T).tobytes())
+            vbo = ctx.buffer(mesh.vertices.detach().cpu().numpy().astype("f4").tobytes())
+            ibo = ctx.buffer(mesh.faces.cpu().numpy().astype("u4").tobytes())
+            self.vao = ctx.vertex_array(prog, [(vbo, "3f", "aPos")], index_buffer=ibo, index_element_size=4)
+            cols = [ctx.texture((W, H), 4, dtype="f4"), ctx.texture((W, H), 4, dtype="f4"),
+                    ctx.texture((W, H), 1, dtype="i4")]
+            self.fbo = ctx.framebuffer(color_attachments=cols, depth_attachment=ctx.depth_texture((W, H)))
+            self.fbo.use()
+            ctx.viewport = (0, 0, W, H)
+            ctx.enable(ctx.DEPTH_TEST)
+            ctx.disable(ctx.CULL_FACE)
+        except Exception:
+            ctx.release()
+            raise
+
+    def render(self, read: bool):
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self.vao.render()
+        self.ctx.finish()
+        if read:
+            return [self.np.frombuffer(self.fbo.read(components=c, attachment=i, dtype=d, alignment=1), dtype=d)
+                    for i, (c, d) in enumerate(((4, "f4"), (4, "f4"), (1, "i4")))]
+
+    def release(self):
+        self.ctx.release()
+
+
+def gl_gbuffer(mesh, cam, repeats: int) -> dict:
+    """Times of :class:`_GLGBuffer`: clear + draw + glFinish (``render``) and with the read-back of
+    the three targets into numpy (``render_read``: what the torch rasterizer's result, in memory,
+    compares with)."""
+    gl = _GLGBuffer(mesh, cam)
     try:
-        H, W = cam.height, cam.width
-        prog = ctx.program(vertex_shader=_GL_VS, fragment_shader=_GL_FS)
-        prog["view"].write(np.ascontiguousarray(cam.view[0].detach().cpu().numpy().astype("f4").T).tobytes())
-        prog["proj"].write(np.ascontiguousarray(cam.proj[0].detach().cpu().numpy().astype("f4").T).tobytes())
-        vbo = ctx.buffer(mesh.vertices.detach().cpu().numpy().astype("f4").tobytes())
-        ibo = ctx.buffer(mesh.faces.cpu().numpy().astype("u4").tobytes())
-        vao = ctx.vertex_array(prog, [(vbo, "3f", "aPos")], index_buffer=ibo, index_element_size=4)
-        cols = [ctx.texture((W, H), 4, dtype="f4"), ctx.texture((W, H), 4, dtype="f4"), ctx.texture((W, H), 1, dtype="i4")]
-        fbo = ctx.framebuffer(color_attachments=cols, depth_attachment=ctx.depth_texture((W, H)))
-        fbo.use()
-        ctx.viewport = (0, 0, W, H)
-        ctx.enable(ctx.DEPTH_TEST)
-        ctx.disable(ctx.CULL_FACE)
-
-        def render(read: bool):
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-            vao.render()
-            ctx.finish()
-            if read:
-                return [np.frombuffer(fbo.read(components=c, attachment=i, dtype=d, alignment=1), dtype=d)
-                        for i, (c, d) in enumerate(((4, "f4"), (4, "f4"), (1, "i4")))]
-
-        out = render(True)
-        cover = float((out[1].reshape(H, W, 4)[..., 3] > 0).mean())
+        out = gl.render(True)
+        cover = float((out[1].reshape(gl.H, gl.W, 4)[..., 3] > 0).mean())
         tr, trr, cr = [], [], []
         for _ in range(repeats):
             t0, c0 = time.perf_counter(), time.process_time()
-            render(False)
+            gl.render(False)
             tr.append(time.perf_counter() - t0)
             cr.append(time.process_time() - c0)  # CPU seconds of the whole process (llvmpipe's threads too)
             t0 = time.perf_counter()
-            render(True)
+            gl.render(True)
             trr.append(time.perf_counter() - t0)
-        info = ctx.info
+        info = gl.ctx.info
         return {"renderer": f"{info.get('GL_RENDERER', '?')} / {info.get('GL_VERSION', '?')}", "coverage": cover,
                 "render_median_s": statistics.median(tr), "render_read_median_s": statistics.median(trr),
                 "render_runs_s": tr, "render_read_runs_s": trr, "render_cpu_median_s": statistics.median(cr)}
     finally:
-        ctx.release()
+        gl.release()
 
 
 def _maxrss_mb() -> float:
@@ -261,16 +280,31 @@ def child(case: str, repeats: int, threads: int | None, impl: str | None = None,
         old = _load_raster(compare)
         same = _same_gbuffer(g, old.rasterize(mesh, cam))
         runs = {"new": [], "old": []}
-        for _ in range(repeats):
-            for name, fn in (("old", old.rasterize), ("new", rasterize)):
-                t0, c0 = time.perf_counter(), time.process_time()
-                fn(mesh, cam)
-                runs[name].append((time.perf_counter() - t0, time.process_time() - c0))
+        fns = [("old", old.rasterize), ("new", rasterize)]
+        glr = None
+        if "gl_error" not in gl:  # the OpenGL draw in the same rotation: the same window for all three
+            glr = _GLGBuffer(mesh, cam)
+            glr.render(False)
+            runs["gl"] = []
+            fns.append(("gl", lambda m, c: glr.render(False)))
+        try:
+            for _ in range(repeats):
+                for name, fn in fns:
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    fn(mesh, cam)
+                    runs[name].append((time.perf_counter() - t0, time.process_time() - c0))
+        finally:
+            if glr is not None:
+                glr.release()
         med2 = {k: (statistics.median(r[0] for r in v), statistics.median(r[1] for r in v)) for k, v in runs.items()}
         cmp = {"identical": same, "old_gbuffer_median_s": med2["old"][0], "old_gbuffer_cpu_median_s": med2["old"][1],
                "new_gbuffer_median_s": med2["new"][0], "new_gbuffer_cpu_median_s": med2["new"][1],
                "new_over_old": med2["new"][0] / med2["old"][0], "new_over_old_cpu": med2["new"][1] / med2["old"][1],
                "runs_s": runs}
+        if "gl" in med2:  # per-rotation pairs would be tighter, but medians of each match the rest
+            cmp.update(gl_render_median_s=med2["gl"][0], gl_render_cpu_median_s=med2["gl"][1],
+                       new_over_gl=med2["new"][0] / med2["gl"][0], new_over_gl_cpu=med2["new"][1] / med2["gl"][1],
+                       old_over_gl=med2["old"][0] / med2["gl"][0], old_over_gl_cpu=med2["old"][1] / med2["gl"][1])
     calib = _calibration()
     med = statistics.median(ts)
     return {"interleaved_with_baseline": cmp,
@@ -429,7 +463,10 @@ def main(argv=None) -> int:
                                                      if b.get("gbuffer_over_gl") else "")
               + f"; alternating in one process: new/old {c['new_over_old']:.3f} wall, {c['new_over_old_cpu']:.3f} "
                 f"CPU ({c['new_gbuffer_cpu_median_s']:.3f} vs {c['old_gbuffer_cpu_median_s']:.3f} CPU-s), "
-                f"G-buffers {'bit-identical' if c['identical'] else 'DIFFERENT'}")
+                + (f"/GL in the same rotation: new {c['new_over_gl']:.2f} wall, {c['new_over_gl_cpu']:.2f} CPU, "
+                   f"old {c['old_over_gl']:.2f} wall, {c['old_over_gl_cpu']:.2f} CPU (GL {c['gl_render_cpu_median_s']:.3f} "
+                   f"CPU-s), " if "new_over_gl" in c else "")
+                + f"G-buffers {'bit-identical' if c['identical'] else 'DIFFERENT'}")
     print(f"load average during the run: {out['load_average']}; wrote {args.out}")
     return 0
 
