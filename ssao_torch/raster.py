@@ -38,10 +38,16 @@ Rules (conventions: :mod:`ssao_torch.conventions`):
 * **Memory** is bounded: a triangle whose pixel bounding box fits 32×32 is tested over that box
   (rounded up to a power-of-two window per axis); a larger one is split into 16×16 screen tiles that
   are culled against its edges. Each window row's covered centres are one span (found by a
-  search per row and edge, not a per-pixel mask). Windows are taken in chunks of at most
-  ``chunk_size`` candidate pixels and triangles in bounded batches, so no ``F×H×W`` tensor is
-  ever formed (the 262k-triangle staircase at 1024×768 peaks at about 0.3 GB above the loaded
-  mesh).
+  search per row and edge, not a per-pixel mask), and the z-buffer takes the non-empty spans as
+  dense power-of-two lane blocks. Windows are taken in chunks of at most ``chunk_size``
+  candidate pixels and triangles in bounded batches, so no ``F×H×W`` tensor is ever formed (the
+  262k-triangle staircase at 1024×768 peaks at about 0.2 GB above the loaded mesh, Sponza at
+  0.18 GB: ``benchmarks/bench_raster.py``).
+* **Two paths, one result**: when nothing needs a gradient (no input requires grad, or grad
+  mode is off, and no ``torch.func`` transform), :func:`rasterize` computes the barycentrics
+  and every G-buffer field block by block into preallocated images (small recycled temporaries);
+  otherwise it takes the whole-image path whose autograd graph (and backward summation order) is
+  the reference. Both give bit-identical values (tests/test_raster_paths.py).
 """
 from __future__ import annotations
 
