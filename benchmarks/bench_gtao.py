@@ -9,7 +9,12 @@ interleaved with the GTAO rows (its median is used):
   forward of the same call without a graph; also gradients to the settings only (the fitting case);
   both with the hand-derived backward (the default, :mod:`ssao_torch._gtao_chunk`) and with the
   autograd reference (``backward="autograd"``: the path before it), nearest and bilinear;
-* peak resident memory of GTAO High fwd+bwd at ``--memory-size`` (1024²) in a fresh subprocess.
+* peak resident memory of GTAO High fwd+bwd at ``--memory-size`` (1024²) in a fresh subprocess;
+* with ``--compile``: GTAO High forward under ``torch.compile`` (inductor, ``fullgraph=True``,
+  ``validate=False``: the chunks in one opaque op, eager) against the eager forward of the same
+  run, and the first call's wall time (tracing + compiling; shorter with a warm inductor cache:
+  set ``TORCHINDUCTOR_CACHE_DIR`` to a new folder to measure it cold); ``--compiled-chunk`` also the opaque
+  op through the separately compiled chunk (``_COMPILED_CHUNK``; its compile takes minutes).
 
 The scene is the synthetic wavy wall with a box (:func:`benchmarks._common.synthetic_gbuffer`),
 radius 0.3 world units at depth ~3. The machine may be shared: prefer ``--threads 1 --clock cpu``
@@ -89,6 +94,8 @@ def main(argv=None):
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--memory-size", type=int, default=1024)
+    ap.add_argument("--compile", action="store_true", help="also time the forward under torch.compile (inductor)")
+    ap.add_argument("--compiled-chunk", action="store_true", help="with --compile: also the compiled chunk")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "gtao.json"))
     a = ap.parse_args(argv)
     clock = time.process_time if a.clock == "cpu" else time.perf_counter
@@ -125,6 +132,22 @@ def main(argv=None):
     rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] = t(lambda: fwd_bwd(False, "autograd", "bilinear"))
     with torch.no_grad():
         rows["ssao_s32_forward_3"] = t(lambda: ssao(gb, ss))
+    compile_s = {}
+    if a.compile:
+        variants = [("gtao_high_forward_compiled", False)] + ([("gtao_high_forward_compiled_chunk", True)]
+                                                              if a.compiled_chunk else [])
+        with torch.no_grad():
+            for name, chunked in variants:
+                _G._COMPILED_CHUNK = chunked
+                _G._compiled_chunk.cache_clear()
+                torch._dynamo.reset()
+                cf = torch.compile(lambda d, n: gtao(d, gs, n, P, mask=mask, validate=False), fullgraph=True)
+                w0 = time.perf_counter()
+                cf(dep, nrm)
+                compile_s[name] = time.perf_counter() - w0
+                rows[name] = t(lambda: cf(dep, nrm))
+                rows[name + "_eager"] = t(lambda: gtao(dep, gs, nrm, P, mask=mask))
+            _G._COMPILED_CHUNK = False
     base = statistics.median([rows[k] for k in rows if k.startswith("ssao_s32_forward")])
     ratios = {
         "gtao_high_forward / ssao_s32_forward": rows["gtao_high_forward"] / base,
@@ -144,13 +167,17 @@ def main(argv=None):
         / rows["gtao_forward_tau_bilinear"],
         "bilinear, autograd reference: gtao_fwd_bwd settings only / gtao_forward (tau=0.05)":
             rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] / rows["gtao_forward_tau_bilinear"],
+        "gtao_forward (tau=0.05) / gtao_high_forward (tau=0)": rows["gtao_forward_tau"] / rows["gtao_high_forward"],
     }
+    for name in compile_s:
+        ratios[f"{name} / eager (same run)"] = rows[name] / rows[name + "_eager"]
     mem = None if a.no_memory else peak_memory_child(a.memory_size)
     result = {
         "size": [a.size, a.size], "repeats": a.repeats, "threads": torch.get_num_threads(), "clock": a.clock,
         "load_average": os.getloadavg(), "torch": torch.__version__,
         "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-        "times_s": rows, "ssao_baseline_s": base, "ratios": ratios, "targets": TARGETS, "memory": mem,
+        "times_s": rows, "ssao_baseline_s": base, "ratios": ratios,
+        "first_compiled_call_wall_s": compile_s, "targets": TARGETS, "memory": mem,
     }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(result, indent=2))
@@ -160,6 +187,8 @@ def main(argv=None):
         print(f"  {k:46s} {v * 1e3:10.2f} ms")
     for k, v in ratios.items():
         print(f"  {k:78s} {v:6.2f}x  (target <= {TARGETS.get(k, '-')})")
+    for k, v in compile_s.items():
+        print(f"  {k}: first call (trace + compile) {v:.1f} s wall")
     if mem:
         print(f"  peak memory above inputs, GTAO High fwd+bwd {a.memory_size}^2: "
               f"{mem['peak_above_inputs_bytes'] / 2 ** 30:.3f} GiB (target <= 1.5)")

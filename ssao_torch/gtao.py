@@ -103,9 +103,10 @@ per-pixel loop.
 ``torch.compile``: ``gtao(..., validate=False)`` traces as one graph (``fullgraph=True``).
 Without a graph to record, the chunks run in one opaque op (``ssao_torch::gtao_slice_sums``: the
 eager in-place loop, the values of an eager call) and the rest of the call is compiled; inductor
-compiling the chunk itself takes about 2 minutes on a 2-core CPU (``dynamic=True``; a traced loop
-over the chunks multiplies that) for ~20 % less time per call at 512², so it is opt-in
-(``_COMPILED_CHUNK``).
+compiling the chunk itself takes 1–2 minutes on a shared 2-core CPU (69–149 s, ``dynamic=True``;
+a traced loop over the chunks multiplies that) for ~10 % less time per call at 512² (compiled
+0.79× the eager call with the compiled chunk, 0.88× with the eager one, same run), so it is
+opt-in (``_COMPILED_CHUNK``).
 """
 from __future__ import annotations
 
@@ -963,16 +964,16 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
         not p.consts.requires_grad and kept_bytes <= _GRAPH_BUDGET and \
         not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
     if torch.compiler.is_compiling():
-        if not grad:
+        if not (grad or torch.is_grad_enabled() and p.consts.requires_grad):
             # nothing to record: one opaque op, an eager loop over the chunks (see _gtao_sums_opaque;
-            # a traced chunk costs inductor ~2 minutes on a 2-core CPU, a traced loop its multiple)
+            # a traced chunk costs inductor 1-2 minutes on a 2-core CPU, a traced loop its multiple)
             inner = _plan(p, chunk, B, H, W, per_slice=not _COMPILED_CHUNK)
             kc, rows = len(inner[0][0]), inner[0][1][1] - inner[0][1][0]
             total = _gtao_sums_opaque(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices, p.steps,
                                       p.lookup, p.tau, rows, kc)[:, None]
             return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
-        if grad:        # with a graph: whole views (a traced loop over row blocks multiplies the compile time)
-            plan = _plan(p, chunk, B, H, W, whole=True)
+        # with a graph: whole views (a traced loop over row blocks multiplies the compile time)
+        plan = _plan(p, chunk, B, H, W, whole=True)
     if analytic:
         plan = _plan(p, chunk, B, H, W, per_slice=True)         # the hand reverse runs one slice at a time too
         from ._gtao_chunk import pass_sums
@@ -999,8 +1000,8 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
 
 #: inside :func:`_gtao_sums_opaque` (``torch.compile``, no graph, several chunks): ``True`` runs each
 #: chunk through :func:`_compiled_chunk` (inductor's fused chunk), ``False`` through the eager,
-#: in-place :func:`_chunk_sum` (the default: on a 2-core CPU inductor takes ~2 minutes to compile
-#: the chunk, for ~20 % less time per call at 512²; see :func:`_gtao_sums_opaque`)
+#: in-place :func:`_chunk_sum` (the default: on a shared 2-core CPU inductor takes 1–2 minutes to
+#: compile the chunk, for ~10 % less time per call at 512²; see :func:`_gtao_sums_opaque`)
 _COMPILED_CHUNK = False
 #: the backend of :func:`_compiled_chunk`
 _CHUNK_BACKEND = "inductor"
@@ -1016,10 +1017,11 @@ def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, n
     inputs as :func:`_chunk_sum`'s, whole images), each through the eager in-place
     :func:`_chunk_sum` (one slice's samples at a time in reused buffers: the values of an eager
     call bit for bit) or, with ``_COMPILED_CHUNK``, :func:`_compiled_chunk`. Used under
-    ``torch.compile`` whenever nothing needs a gradient: tracing the chunk costs inductor about
-    2 minutes on a 2-core CPU (one chunk, 20×14 or 512², ``dynamic=True``; a traced loop over the
-    chunks multiplies that), while the compiled chunk saves ~20 % of a call's time at 512²; the
-    surrounding graph (inputs, background, visibility, power) is traced and compiled."""
+    ``torch.compile`` whenever nothing needs a gradient: compiling the chunk costs inductor 1–2
+    minutes on a shared 2-core CPU (69–149 s, 20×14 or 512², ``dynamic=True``; a traced loop over
+    the chunks multiplies that), while it saves ~10 % of a call's time at 512²
+    (``benchmarks/bench_gtao.py --compile --compiled-chunk``); the surrounding graph (inputs,
+    background, visibility, power) is traced and compiled."""
     fn = _compiled_chunk() if _COMPILED_CHUNK else _chunk_sum
     hard_edge = None if bool((fr <= 0).any()) else False
     B = d_c.shape[0]

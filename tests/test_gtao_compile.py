@@ -161,3 +161,19 @@ def test_compiled_chunk_switch_equals_eager(sponza, small_chunks, monkeypatch):
         assert G._compiled_chunk.cache_info().currsize == 1           # the compiled chunk ran
     finally:
         G._compiled_chunk.cache_clear()
+
+
+def test_compiled_with_a_gradient_to_proj_only_traces_the_graph(sponza, small_chunks):
+    """A gradient to the projection alone is a graph to record too: the traced whole-view path
+    (no opaque op, which has no autograd formula), the eager gradient (recording backend: no
+    compile)."""
+    gb, d = sponza
+    s, _ = _settings(d, torch.float32)
+    P = gb.camera.proj.clone().requires_grad_(True)
+    f = lambda P: G.gtao(gb.depth, s, gb.normal, P, mask=gb.mask, validate=False)
+    out, graphs = _graphs(f, P)
+    assert out.requires_grad and _op_calls(graphs) == 0
+    (g,) = torch.autograd.grad(out.sum(), P)
+    (ref,) = torch.autograd.grad(f(P).sum(), P)
+    torch.testing.assert_close(g, ref, rtol=1e-4, atol=1e-6)
+    assert float(g.abs().sum()) > 0
