@@ -967,7 +967,9 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     need_grad = recording and not _in_functorch() and not tangent
     # split once (unbind), not per chunk: indexing inside the loop would make autograd zero-fill a
     # full-size gradient buffer for every chunk
-    rows = [t.unbind(0) for t in A.unbind(1)]                                        # [r][b] (4, N)
+    # (one view: the rows of A[0], whose backward is one stack — squeeze's is a view — instead of a
+    # stack per row and a second one over the rows, two copies of the full (1, 4, 4, N) gradient)
+    rows = [(t,) for t in A.squeeze(0).unbind(0)] if B == 1 else [t.unbind(0) for t in A.unbind(1)]  # [r][b] (4, N)
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
     # the looked-up texture needs no gradient: the forward keeps per-pixel Jacobians, and per-sample ones
     # for the kernel / weights gradients (while they fit the budget; else the chunks are recomputed)
