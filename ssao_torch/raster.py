@@ -36,7 +36,7 @@ Rules (conventions: :mod:`ssao_torch.conventions`):
 * **Barycentrics** are recomputed in float64 only for each pixel's winning face, against the
   original (unclipped) triangle, from its homogeneous clip coordinates.
 * **Memory** is bounded: a triangle whose pixel bounding box fits 32×32 is tested over that box
-  (rounded up to a power-of-two window per axis); a larger one is split into 16×16 screen tiles that
+  (rounded up to a power-of-two window per axis); a larger one is split into 32×32 screen tiles that
   are culled against its edges. Each window row's covered centres are one span (found by a
   search per row and edge, not a per-pixel mask), and the z-buffer takes the non-empty spans as
   dense power-of-two lane blocks. Windows are taken in chunks of at most ``chunk_size``
@@ -66,7 +66,7 @@ from .mesh import Mesh, check_mesh
 __all__ = ["Fragments", "rasterize_fragments", "interpolate", "rasterize", "Rasterizer"]
 
 _WINDOW = 32  # a triangle whose pixel bbox fits in _WINDOW × _WINDOW is one work item
-_TILE = 16  # larger triangles are split into _TILE × _TILE screen tiles, each culled
+_TILE = 32  # larger triangles are split into _TILE × _TILE screen tiles, each culled (16: ~10% slower on Sponza)
 # Window sizes (per axis) a bbox/tile extent is rounded up to. Powers of two: <= 36 window shapes,
 # so few (and large) tensor ops; finer steps (1, 2, 3, 4, 6, ...) test fewer pixels but run ~3x
 # more, smaller ops, which costs more than it saves (and stalls badly on an oversubscribed CPU).
