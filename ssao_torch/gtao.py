@@ -92,7 +92,7 @@ normal, 1.5–1.9× to the settings only (autograd's graph, same runs: 5.1–6.1
 under heavier load single runs reached 1.7×, 3.9× and 2.4× (the machine was shared: compare
 same-run ratios of quiet runs). After the relaxed max's rewrite, four runs at load 4–7 on 2
 cores: forward 1.41–1.88×, fwd+bwd 2.14–2.91×, settings only 1.53–2.58×, the τ = 0.05 forward
-1.17–1.27× the τ = 0 one; 1024² fwd+bwd 0.325–0.353 GiB above the inputs.
+1.02–1.27× the τ = 0 one; 1024² fwd+bwd 0.325–0.353 GiB above the inputs.
 
 The autograd graph of the same chunk forward is the reference (``_gtao(..., backward="autograd")``,
 chunks checkpointed once the whole graph would exceed 1 GiB); it is also the path inside
