@@ -578,22 +578,24 @@ def _channel_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _noise_image(noise: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """``(4, 4, 3)`` tile → ``(1, 3, H, W)`` with pixel (i, j) = ``noise[i % 4, j % 4]``."""
-    ii = torch.arange(H, device=noise.device) % 4
-    jj = torch.arange(W, device=noise.device) % 4
-    return noise[ii][:, jj].permute(2, 0, 1)[None]
+    """``(4, 4, 3)`` tile → ``(1, 3, H, W)`` with pixel (i, j) = ``noise[i % 4, j % 4]`` (the tile
+    repeated and cropped: a copy, no gather)."""
+    return noise.permute(2, 0, 1).repeat(1, -(-H // 4), -(-W // 4))[:, :H, :W][None]
 
 
 def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     """Per-pixel frame ``(t, b, n)``: three tuples of three ``(B, H, W)`` components (x, y, z);
     background pixels get a dummy frame. Written per component (no channel slices: their
     backward would zero-fill a full ``(B, 3, H, W)`` gradient per slice); the noise vectors are
-    normalised on their ``4 × 4`` tile before it is repeated over the image."""
+    normalised on their ``4 × 4`` tile before it is repeated over the image. The two branch
+    selections (``|n_x| < 0.9``, Gram–Schmidt or fallback tangent) are exact blends with a 0/1
+    weight (``torch.lerp`` returns either end exactly; both ends are finite), the normalisations
+    multiply by ``rsqrt`` (on the CPU a bool ``torch.where`` or a divide costs several multiplies)."""
     _, _, H, W = normal.shape
     ez = normal.new_tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
     n0, n1, n2 = torch.where(covered, normal, ez).unbind(1)
-    ln = torch.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    n0, n1, n2 = n0 / ln, n1 / ln, n2 / ln
+    il = torch.rsqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    n0, n1, n2 = n0 * il, n1 * il, n2 * il
     q0, q1, q2 = noise.unbind(-1)                                                    # (4, 4) each
     r2 = q0 * q0 + q1 * q1 + q2 * q2
     rh = noise / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))[..., None]
@@ -601,15 +603,15 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     d = r0 * n0 + r1 * n1 + r2_ * n2
     t0, t1, t2 = r0 - n0 * d, r1 - n1 * d, r2_ - n2 * d
     tl2 = t0 * t0 + t1 * t1 + t2 * t2
-    ok = tl2 > _GS_EPS2
-    # fallback tangent normalize(a − n (a·n)), a = e_x if |n_x| < 0.9 else e_y
-    sel = n0.abs() < 0.9
-    an = torch.where(sel, n0, n1)                                                    # a · n
-    self_ = sel.to(n0.dtype)
-    f0, f1, f2 = self_ - n0 * an, (1.0 - self_) - n1 * an, -(n2 * an)
-    fl = torch.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
-    st = torch.sqrt(torch.where(ok, tl2, torch.ones_like(tl2)))
-    t0, t1, t2 = (torch.where(ok, tc / st, fc / fl) for tc, fc in ((t0, f0), (t1, f1), (t2, f2)))
+    ok = (tl2 > _GS_EPS2).to(n0.dtype)                                               # 0/1
+    # fallback tangent normalize(a − n (a·n)), a = e_x if |n_x| < 0.9 else e_y (|a − n (a·n)|² =
+    # 1 − (a·n)² >= 0.19: finite)
+    sel = (n0.abs() < 0.9).to(n0.dtype)                                              # 0/1
+    an = torch.lerp(n1, n0, sel)                                                     # a · n
+    f0, f1, f2 = sel - n0 * an, (1.0 - sel) - n1 * an, -(n2 * an)
+    fl = torch.rsqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    st = torch.rsqrt(tl2.clamp_min(_GS_EPS2))      # finite where the fallback is taken (weight 0 there)
+    t0, t1, t2 = (torch.lerp(fc * fl, tc * st, ok) for tc, fc in ((t0, f0), (t1, f1), (t2, f2)))
     b = (n1 * t2 - n2 * t1, n2 * t0 - n0 * t2, n0 * t1 - n1 * t0)                   # n × t
     return (t0, t1, t2), b, (n0, n1, n2)
 
@@ -647,7 +649,10 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=N
     X = torch.stack((*p.unbind(1), *frame, cov, 1.0 - cov), dim=1)                   # (B, 14, N)
     if pixels is not None:
         X = X.gather(2, pixels[:, None].expand(B, 14, pixels.shape[1]))                # (B, 14, M)
-    return torch.bmm(M.view(B, 16, 14), X).view(B, 4, 4, -1)
+    # one (16, 14) @ (14, N) product per view (on the CPU several times faster than the same bmm)
+    M = M.view(B, 16, 14)
+    A = torch.mm(M[0], X[0])[None] if B == 1 else torch.stack([torch.mm(M[b], X[b]) for b in range(B)])
+    return A.view(B, 4, 4, -1)
 
 
 def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
