@@ -8,8 +8,8 @@ plus the configured blur's footprint (:data:`BLUR_HALO` rows above and below, cl
 image) — through :func:`ssao_torch.ssao.ssao`'s ``pixels``; each window is blurred on its own and
 only its band's rows enter the loss. Columns are always whole rows, so the blur of a window equals
 the full image's blur on the band's rows exactly (the blurs are row-local within their halo and
-pad the same way at the image's own borders): the subset loss is the full loss restricted to the
-band's pixels, with the same values and gradients there (tests/test_fit_bands.py).
+pad the same way at the image's own borders): on the band rows the AO and its gradients are the
+whole image's exactly (tests/test_fit_bands.py).
 
 The loss of a step is ``Σ ℓ`` over the covered pixels of the drawn bands ÷ ``(k / n_bands) · N``
 (``N`` = all covered pixels; :meth:`~ssao_torch.fit.distributed.ShardedObjective.local`): each band
@@ -17,8 +17,8 @@ is drawn with probability ``k / n_bands``, so over the draws its expectation is 
 loss and gradient exactly (unbiased, whatever the batching or the number of ranks). A fresh draw
 per step gives Adam a stochastic gradient (as minibatches do) at ``≈ pixel_fraction · (1 + halo /
 BAND_ROWS)`` of the cost of a full step (rounding: ``k`` of ``n_bands`` whole bands; an image of at
-most :data:`BAND_ROWS` rows is one band, i.e. whole images). Only Adam takes it (LBFGS's line search and the optimistix solvers need a
-deterministic objective); the start grid, the final selection among candidates (the recorded
+most :data:`BAND_ROWS` rows is one band, i.e. whole images). Only Adam takes it (LBFGS's line
+search and the optimistix solvers need a deterministic objective); the start grid, the final selection among candidates (the recorded
 band losses, ``kind="band"`` in the history, are not compared across steps: they depend on the
 draw), the reported metrics and every evaluation use whole images.
 """

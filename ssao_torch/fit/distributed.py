@@ -382,8 +382,9 @@ class ShardedObjective:
         return self._fixed[k]
 
     def _bands(self, vs, draw: int | None):
-        """The row bands of step ``draw`` (``[fit] pixel_fraction`` < 1, :mod:`ssao_torch.fit.bands`;
-        the same on every rank and batch), or ``None``: whole images."""
+        """``(bands, n_bands)``: the row bands of step ``draw`` (``[fit] pixel_fraction`` < 1,
+        :mod:`ssao_torch.fit.bands`; the same on every rank and batch) and how many the image has;
+        or ``None``: whole images."""
         f = self.cfg.fit.pixel_fraction
         if draw is None or f >= 1.0:
             return None
