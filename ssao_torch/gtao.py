@@ -1129,26 +1129,30 @@ class GTAO(nn.Module):
     settings by passing tensors in the settings, as :mod:`ssao_torch.fit` does).
 
     ``forward(x, normal=None, proj=None, *, mask=None)`` = ``gtao(x, self.settings, normal, proj,
-    mask=mask, chunk=self.chunk)``.
+    mask=mask, chunk=self.chunk, validate=self.validate)`` (``validate=False``: no value checks, no
+    host sync — for training loops and ``torch.compile(fullgraph=True)``; see :func:`gtao`).
 
     >>> GTAO(GTAOSettings(quality="low")).settings.slice_count
     1
     """
 
-    def __init__(self, settings: GTAOSettings | None = None, *, chunk: int | None = None):
+    def __init__(self, settings: GTAOSettings | None = None, *, chunk: int | None = None, validate: bool = True):
         super().__init__()
         settings = GTAOSettings() if settings is None else settings
         if not isinstance(settings, GTAOSettings):
             raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
+        if isinstance(validate, torch.Tensor) or not isinstance(validate, bool):
+            raise TypeError(f"validate: expected a bool, got {type(validate).__name__}")
         self.settings = settings
         self.chunk = chunk
+        self.validate = validate
 
     def extra_repr(self) -> str:
         s = self.settings
         return f"slices={s.slice_count}, steps={s.steps_per_slice}, lookup={s.lookup!r}, tau={s.tau}"
 
     def forward(self, x, normal=None, proj=None, *, mask=None):
-        return gtao(x, self.settings, normal, proj, mask=mask, chunk=self.chunk)
+        return gtao(x, self.settings, normal, proj, mask=mask, chunk=self.chunk, validate=self.validate)
 
 
 # ----------------------------------------------------------------------------------------------

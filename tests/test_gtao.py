@@ -161,6 +161,13 @@ def test_depth_and_position_forms_agree(scene_gbuffers):
     torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     assert torch.equal(a, c)
     assert torch.equal(GTAO(s)(gb), a)
+    assert torch.equal(GTAO(s, validate=False)(gb), a)          # the module's switch: same values
+    bad = gb.depth.clone()
+    bad[:, :, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="depth"):
+        GTAO(s)(bad, gb.normal, gb.camera.proj, mask=gb.mask)
+    with pytest.raises(TypeError, match="validate: expected a bool"):
+        GTAO(s, validate=1)
 
 
 @pytest.mark.parametrize("chunk", [1, 2])
