@@ -578,10 +578,12 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
     ``exp`` per candidate, ``e = 1`` at the max (the denominator is ``>= 1``), and candidates tied
     with the max contribute exactly 0 to the correction (so a tie, e.g. a sample out of range at
     the low horizon, gives the max exactly and well-conditioned gradients at tiny ``τ``). The
-    exponent is floored at ``−_EXP_FLOOR`` (a weight below ``e^−60`` of the max's counts as
-    ``e^−60``: at most ``~1e−26`` on the result; below ``−87`` float32's ``exp`` turns subnormal,
-    which costs the CPU 20–80× a normal ``exp``, as at small ``τ``; the candidates are cosines, so
-    the floor is only applied below ``τ = 2.5/60``). ``ip``: the same ops, in place
+    exponent is floored at ``−_EXP_FLOOR`` and a weight below ``e^−60`` of the max's is then set to
+    exactly 0 (below ``−87`` float32's ``exp`` turns subnormal, which costs the CPU 20–80× a normal
+    ``exp``, as at small ``τ``; a weight *kept* at ``e^−60`` instead would make the result depend on
+    the detached shift, and its gradient would grow like ``e^−60/τ`` as ``τ → 0``; at most
+    ``~1e−26`` on the result; the candidates are cosines, so the floor is only applied below
+    ``τ = 2.5/60``). ``ip``: the same ops, in place
     where they can be (no graph, also with ``keep``): the same values bit for bit. ``keep``: receives ``e`` of the
     samples (``e_smp``, the shape of ``vals``), of the low horizon (``e_low``), ``1 / Σ e``
     (``inv_den``), ``m`` (``m``) and the correction ``Σ e·(v − m) / Σ e`` (``corr``) (those three
@@ -597,9 +599,12 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
         e = torch.mul(d, inv_tau)
         d_low = torch.sub(low, m)
         e_low = torch.mul(d_low, inv_tau)
-        if floor:
+        if floor:  # weights below e^-60 are exactly 0 (see the docstring)
+            f, f_low = (e > -_EXP_FLOOR).to(e.dtype), (e_low > -_EXP_FLOOR).to(e.dtype)
             e.clamp_min_(-_EXP_FLOOR), e_low.clamp_min_(-_EXP_FLOOR)
         e.exp_(), e_low.exp_()
+        if floor:
+            e.mul_(f), e_low.mul_(f_low)
         den = e.sum(dim=dim, keepdim=True).add_(e_low)
         corr = d.mul_(e).sum(dim=dim, keepdim=True).addcmul_(e_low, d_low).div_(den)
         if keep is None:
@@ -609,9 +614,11 @@ def _smooth_max(low: torch.Tensor, vals: torch.Tensor, dim: int, tau: float, kee
     d = vals - m
     d_low = low - m
     e, e_low = torch.mul(d, inv_tau), torch.mul(d_low, inv_tau)
-    if floor:
-        e, e_low = e.clamp_min(-_EXP_FLOOR), e_low.clamp_min(-_EXP_FLOOR)
-    e, e_low = torch.exp(e), torch.exp(e_low)
+    if floor:  # weights below e^-60 are exactly 0 (see the docstring)
+        f, f_low = (e > -_EXP_FLOOR).to(e.dtype).detach(), (e_low > -_EXP_FLOOR).to(e.dtype).detach()
+        e, e_low = torch.exp(e.clamp_min(-_EXP_FLOOR)) * f, torch.exp(e_low.clamp_min(-_EXP_FLOOR)) * f_low
+    else:
+        e, e_low = torch.exp(e), torch.exp(e_low)
     den = e.sum(dim=dim, keepdim=True) + e_low
     corr = torch.addcmul(torch.mul(d, e).sum(dim=dim, keepdim=True), e_low, d_low) / den
     if keep is not None:

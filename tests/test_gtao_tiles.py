@@ -195,7 +195,7 @@ def test_thin_zero_shortcut_equals_reference(sponza, lookup):
     assert float(outs[1][1][wants.index("thin_occluder_compensation")].abs().sum()) > 0
 
 
-@pytest.mark.parametrize("tau", [0.5, 0.05, 1e-3, 1e-12])
+@pytest.mark.parametrize("tau", [0.5, 0.05, 1e-3, 1e-12, 1e-30])
 def test_relaxed_max_equals_softmax_mean(tau):
     """tau > 0: the per-side relaxed max (the shifted form, the low horizon apart, floored exponents)
     equals the literal softmax-weighted mean of the concatenated candidates in value and gradient
@@ -228,3 +228,27 @@ def test_relaxed_max_equals_softmax_mean(tau):
     torch.testing.assert_close(g_lo, g_all[:, :, :, :1], rtol=0, atol=atol)
     torch.testing.assert_close(g_va, g_all[:, :, :, 1:], rtol=0, atol=atol)
     assert float(g_va.abs().sum()) > 0
+
+
+@pytest.mark.parametrize("tau", [1e-20, 1e-30])
+def test_tiny_tau_gradients_are_the_hard_max_ones(tau):
+    """Below the exponent floor's reach (τ → 0) the relaxed GTAO's values and gradients (hand
+    backward and autograd alike) are those of τ = 0: a floored weight counts as exactly 0, so
+    nothing grows like e^−60/τ (a weight kept at e^−60 made d/dradius 1e4 times too large at 1e-30)."""
+    import ssao_torch as st
+
+    sc = st.load_scene("sponza")
+    gb = st.rasterize(sc.mesh, sc.camera(20, 14, views=[0])).to(dtype=F64)
+    d = 0.1 * float(sc.scale)
+    out = {}
+    for t, backward in ((0.0, "analytic"), (tau, "analytic"), (tau, "autograd")):
+        r = torch.tensor(d, dtype=F64, requires_grad=True)
+        dep = gb.depth.clone().requires_grad_(True)
+        ao = G._gtao(GTAOSettings(radius=r, tau=t, lookup="bilinear"), dep, gb.normal, gb.camera.proj,
+                     mask=gb.mask, backward=backward)
+        out[(t, backward)] = (ao.detach(), *torch.autograd.grad(ao.sum(), (r, dep)))
+    ref = out[(0.0, "analytic")]
+    assert float(ref[1].abs()) > 0
+    for k in ((tau, "analytic"), (tau, "autograd")):
+        for a, b in zip(out[k], ref):
+            torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
