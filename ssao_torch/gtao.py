@@ -943,6 +943,19 @@ def _has_tangent(x) -> bool:
     return isinstance(x, torch.Tensor) and torch.autograd.forward_ad.unpack_dual(x).tangent is not None
 
 
+def _hard_edge(setting, fr: torch.Tensor, validate: bool) -> bool | None:
+    """The falloff branch for :func:`_chunk_sum`: ``False`` when every ``falloff_range`` is known to
+    be ``> 0`` (the cheaper soft-edge form only), ``None`` when one may be ``<= 0`` or is unknown
+    (both branches, selected per view). A Python-number setting is decided on the host for free; a
+    tensor one is read (one host read, part of the checks) only with ``validate`` outside
+    ``torch.compile`` and ``torch.func`` — ``validate=False`` makes no host sync."""
+    if not isinstance(setting, torch.Tensor):
+        return None if float(setting) <= 0 else False
+    if not validate or _opaque(fr) or torch.compiler.is_compiling():
+        return None
+    return None if bool((fr.detach() <= 0).any()) else False
+
+
 def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk=None,
           return_visibility: bool = False, backward: str = "analytic", validate: bool = True):
     p = _prepare(settings, x, normal, proj, mask, validate)
@@ -960,8 +973,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     fr, sdp, thin = (p.params[k] for k in ("falloff_range", "sample_distribution_power", "thin_occluder_compensation"))
     check_choice(backward, "backward", BACKWARDS)
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (tex, d_c, nrm, effr, fr, sdp, thin))
-    hard_edge = None if _opaque(fr) else bool((fr.detach() <= 0).any())
-    hard_edge = None if hard_edge else False
+    hard_edge = _hard_edge(settings.falloff_range, fr, validate)
     plan = _plan(p, chunk, B, H, W, per_slice=not grad and not _in_functorch() and not torch.compiler.is_compiling())
     # the hand-derived backward (per-pixel Jacobians from the forward) unless a torch.func transform,
     # torch.compile, a forward-mode tangent or a gradient to the projection needs autograd's graph;
@@ -979,7 +991,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
             inner = _plan(p, chunk, B, H, W, per_slice=not _COMPILED_CHUNK)
             kc, rows = len(inner[0][0]), inner[0][1][1] - inner[0][1][0]
             total = _gtao_sums_opaque(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices, p.steps,
-                                      p.lookup, p.tau, rows, kc)[:, None]
+                                      p.lookup, p.tau, rows, kc, hard_edge is False)[:, None]
             return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
         # with a graph: whole views (a traced loop over row blocks multiplies the compile time)
         plan = _plan(p, chunk, B, H, W, whole=True)
@@ -1020,7 +1032,7 @@ _CHUNK_BACKEND = "inductor"
 def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, noise: torch.Tensor,
                       consts: torch.Tensor, effr: torch.Tensor, fr: torch.Tensor, sdp: torch.Tensor,
                       thin: torch.Tensor, H: int, W: int, slices: int, steps: int, lookup: str, tau: float,
-                      rows: int, kc: int) -> torch.Tensor:
+                      rows: int, kc: int, soft_edge: bool) -> torch.Tensor:
     """The pass's slice sums ``(B, H, W)`` without a graph, as one op that ``torch.compile`` does
     not trace into: an eager loop over the chunks (blocks of ``rows`` pixel rows × ``kc`` slices;
     inputs as :func:`_chunk_sum`'s, whole images), each through the eager in-place
@@ -1030,9 +1042,11 @@ def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, n
     minutes on a shared 2-core CPU (69–149 s, 20×14 or 512², ``dynamic=True``; a traced loop over
     the chunks multiplies that), while it saves ~10 % of a call's time at 512²
     (``benchmarks/bench_gtao.py --compile --compiled-chunk``); the surrounding graph (inputs,
-    background, visibility, power) is traced and compiled."""
+    background, visibility, power) is traced and compiled. ``soft_edge``: every ``falloff_range``
+    is known to be ``> 0`` (:func:`_hard_edge`; else both branches are computed — no value is read
+    on the host here)."""
     fn = _compiled_chunk() if _COMPILED_CHUNK else _chunk_sum
-    hard_edge = None if bool((fr <= 0).any()) else False
+    hard_edge = False if soft_edge else None
     B = d_c.shape[0]
     total = d_c.new_zeros(B, H, W)
     with torch.no_grad():
@@ -1046,7 +1060,7 @@ def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, n
 
 
 @_gtao_sums_opaque.register_fake
-def _(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau, rows, kc):
+def _(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau, rows, kc, soft_edge):
     return d_c.new_empty(d_c.shape[0], H, W)
 
 

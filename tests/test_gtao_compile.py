@@ -69,7 +69,12 @@ def test_validate_false_equals_validate_true_eager(sponza):
     s, _ = _settings(d, torch.float32)
     a = st.gtao(gb.depth, s, gb.normal, gb.camera.proj, mask=gb.mask)
     b = st.gtao(gb.depth, s, gb.normal, gb.camera.proj, mask=gb.mask, validate=False)
-    assert torch.equal(a, b)
+    # tensor settings: without validation falloff_range > 0 is not read on the host (no sync), so both
+    # falloff branches are computed and selected — the same values up to rounding
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    fl = s.replace(**{k: float(getattr(s, k)[0]) for k in PARAM_NAMES})   # Python numbers: decided for free
+    assert torch.equal(st.gtao(gb.depth, fl, gb.normal, gb.camera.proj, mask=gb.mask, validate=False),
+                       st.gtao(gb.depth, fl, gb.normal, gb.camera.proj, mask=gb.mask))
     with pytest.raises(TypeError, match="validate"):
         st.gtao(gb.depth, s, gb.normal, gb.camera.proj, mask=gb.mask, validate=1)
     bad = gb.depth.clone()
