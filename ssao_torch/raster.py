@@ -597,13 +597,17 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
     key = buf[:n_px]  # what the hierarchical z reads; lanes past a span may land in the padding
     pa, pb, pc = S["pa"], S["pb"], S["pc"]
     low = (-1 - S["face"]).to(torch.int32)  # bit pattern 2**32 - 1 - face: the lower face id is larger
-    spans = []
+    spans, pending = [], 0
     for g in _fragment_groups(S, H, W, chunk_size, key):
-        if g is None:  # the end of a hierarchical-z round: resolve its spans before the next one
+        if g is None or pending > chunk_size // 4:
+            # the end of a hierarchical-z round (resolve its spans before the next one reads the z-buffer),
+            # or a round's spans past a quarter of the chunk (bounded memory under heavy overdraw;
+            # amax is order-independent and keys only grow, so the result is the same)
             if spans:
                 _scatter_spans(buf, spans, pa, pb, pc, low, W)
-                spans = []
-            continue
+                spans, pending = [], 0
+            if g is None:
+                continue
         cnt = g["cnt"]
         nz = (cnt > 0).nonzero().squeeze(1)  # the non-empty window rows
         if nz.numel() == 0:
@@ -613,6 +617,7 @@ def _zbuffer(S, H: int, W: int, chunk_size: int, device) -> torch.Tensor:
         row = g["oy"].index_select(0, n) + y
         col = g["ox"].index_select(0, n) + g["lo"].index_select(0, nz)
         spans.append((t, row, col, cnt.index_select(0, nz)))
+        pending += nz.numel()
     if spans:
         _scatter_spans(buf, spans, pa, pb, pc, low, W)
     return (-1 - key.view(torch.int32)[0::2]).long()  # little-endian: the low word first

@@ -137,3 +137,24 @@ def test_span_zbuffer_equals_the_per_fragment_rule(fblock, monkeypatch, device):
     assert int((ids >= 2 + n).sum()) == 0  # duplicates never beat their lower-id originals
     lens = torch.cat([g_["cnt"] for g_ in raster._fragment_groups(S, H, W, 1 << 22)])
     assert set(torch.bucketize(lens[lens > 0], torch.tensor(raster._SIZES, device=device)).tolist()) == set(range(6))
+
+
+def test_span_flushes_bound_a_round_and_change_nothing(monkeypatch):
+    """Under heavy overdraw a hierarchical-z round's spans are resolved once they pass a quarter of
+    ``chunk_size`` rows (bounded memory); the z-buffer (face ids, depths, every field) is the same
+    as with one flush per round."""
+    sc = load_scene("sponza")
+    cam = sc.camera(160, 120, views=[0])
+    ref = rasterize(sc.mesh, cam)
+    sizes = []
+    real = raster._scatter_spans
+
+    def spy(buf, spans, *a):
+        sizes.append(sum(int(sp[0].numel()) for sp in spans))
+        return real(buf, spans, *a)
+
+    monkeypatch.setattr(raster, "_scatter_spans", spy)
+    got = rasterize(sc.mesh, cam, chunk_size=2048)
+    assert len(sizes) > 3 and max(sizes) <= 2048 // 4 + 2048, sizes       # flushed within a round
+    for k in ("position", "normal", "depth", "face_id", "mask", "bary"):
+        assert torch.equal(getattr(got, k), getattr(ref, k)), k
