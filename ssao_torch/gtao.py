@@ -1216,16 +1216,16 @@ def _l_max_relaxed(vals, tau: float) -> float:
 
 
 def gtao_loop(x, settings: GTAOSettings | None = None, normal=None, proj=None, *, mask=None, chunk=None,
-              return_visibility: bool = False):
+              return_visibility: bool = False, validate: bool = True):
     """:func:`gtao` as XeGTAO's ``XeGTAO_MainPass`` written out per pixel (slow; for tests).
 
-    Same forms and result as :func:`gtao` (``chunk`` ignored); float64 Python on the CPU, the
+    Same signature, forms and result as :func:`gtao` (``chunk`` ignored); float64 Python on the CPU, the
     result in the input's dtype and device. The body follows the HLSL line by line (names kept)
     with the deviations documented in the module docstring; meant for images of a few hundred
     pixels.
     """
     settings = GTAOSettings() if settings is None else settings
-    p = _prepare(settings, x, normal, proj, mask)
+    p = _prepare(settings, x, normal, proj, mask, validate)
     B, _, H, W = p.depth.shape
     dev = p.depth.device
     dbl = lambda t: t.detach().to("cpu", torch.float64)

@@ -589,7 +589,7 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     backward would zero-fill a full ``(B, 3, H, W)`` gradient per slice); the noise vectors are
     normalised on their ``4 × 4`` tile before it is repeated over the image. The two branch
     selections (``|n_x| < 0.9``, Gram–Schmidt or fallback tangent) are exact blends with a 0/1
-    weight (``torch.lerp`` returns either end exactly; both ends are finite), the normalisations
+    weight (``torch.lerp`` returns either end exactly, up to the sign of a zero; both ends are finite), the normalisations
     multiply by ``rsqrt`` (on the CPU a bool ``torch.where`` or a divide costs several multiplies)."""
     _, _, H, W = normal.shape
     ez = normal.new_tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
