@@ -250,7 +250,9 @@ def test_killed_rank_leaves_a_valid_cache_and_a_resumable_run(launched, tmp_path
     assert proc.returncode != 0  # torchrun reports the dead worker (and stopped the other: no hang)
     entries = sorted(cache.glob("*.json"))
     halves = [p for p in cache.glob("*.npz") if not p.with_suffix(".json").exists()]
-    assert len(halves) == 1  # rank 1 died between the npz and its json
+    # rank 1 died between the npz and its json; torchrun's stop of rank 0 may also land between one of
+    # its own npz and json (seen once on a loaded machine): every such half is refused and rebuilt below
+    assert len(halves) >= 1
     assert not [p for p in cache.iterdir() if ".tmp" in p.name]  # no temporaries left visible as entries
     for p in entries:  # every vouched-for entry verifies
         meta = json.loads(p.read_text())
