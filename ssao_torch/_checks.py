@@ -30,6 +30,8 @@ __all__ = [
     "check_int",
     "memory_limit",
     "check_alloc",
+    "check_alloc_traced",
+    "check_bool",
     "MEMORY_LIMIT_ENV",
     "eager_when_compiled",
     "constant_result",
@@ -356,3 +358,19 @@ def check_alloc(nbytes: float, what: str, *, device=None) -> None:
     if not nbytes <= limit:
         raise ValueError(f"{what}: would need about {nbytes / 2 ** 30:.3g} GiB, more than the limit of "
                          f"{limit / 2 ** 30:.3g} GiB (set {MEMORY_LIMIT_ENV} to raise it)")
+
+
+def check_bool(value, name: str) -> bool:
+    """A Python ``bool`` switch (e.g. ``validate``); a tensor or any other type is a ``TypeError``."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name}: expected a bool, got {type(value).__name__}")
+    return value
+
+
+@constant_result
+def check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
+    """:func:`check_alloc` under ``torch.compile``: run once while tracing (the byte estimate
+    depends only on shapes, which the compiled graph is specialised on)."""
+    check_alloc(nbytes, what, device=torch.device(device))
+    return True
+

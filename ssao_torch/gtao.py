@@ -122,8 +122,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from ._checks import (as_batch_param, check_alloc, check_choice, check_finite, check_mask, check_perspective,
-                      check_positive, check_same_device_dtype, check_shape, compute_dtype, constant_result)
+from ._checks import (as_batch_param, check_alloc, check_alloc_traced, check_bool, check_choice, check_finite,
+                      check_mask, check_perspective, check_positive, check_same_device_dtype, check_shape,
+                      compute_dtype, constant_result)
 
 __all__ = ["GTAOSettings", "GTAO", "gtao", "QUALITY_PRESETS", "LOOKUPS", "NOISES", "PARAM_NAMES",
            "hilbert_index", "gtao_noise"]
@@ -459,8 +460,7 @@ def _prepare(settings, x, normal, proj, mask, validate: bool = True) -> _Prepare
     settings' tensor values: each a device→host read); types, shapes, devices and dtypes are
     always checked. Under ``torch.compile`` the noise table and the memory estimate are then
     trace-time constants, so ``fullgraph=True`` traces the call."""
-    if isinstance(validate, torch.Tensor) or not isinstance(validate, bool):
-        raise TypeError(f"validate: expected a bool, got {type(validate).__name__}")
+    check_bool(validate, "validate")
     if not isinstance(settings, GTAOSettings):
         raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
     depth, normal, proj, mask, dname = _split_input(x, normal, proj, mask)
@@ -478,7 +478,7 @@ def _prepare(settings, x, normal, proj, mask, validate: bool = True) -> _Prepare
     what = (f"{dname}/quality ({B} view(s) of {W} x {H} pixels, {settings.slice_count} x "
             f"{settings.steps_per_slice} slices x steps)")
     if torch.compiler.is_compiling():
-        _check_alloc_traced(nbytes, what, str(depth.device))
+        check_alloc_traced(nbytes, what, str(depth.device))
     else:
         check_alloc(nbytes, what, device=depth.device)
     consts = _proj_consts(proj, B, depth, validate).to(cdt)
@@ -495,14 +495,6 @@ def _prepare(settings, x, normal, proj, mask, validate: bool = True) -> _Prepare
         p.noise = _noise(H, W, settings.noise, settings.noise_index, cdt, str(depth.device))
     p.out_dtype = out_dtype
     return p
-
-
-@constant_result
-def _check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
-    """:func:`~ssao_torch._checks.check_alloc` under ``torch.compile``: run once while tracing (the
-    estimate depends only on shapes, which the compiled graph is specialised on)."""
-    check_alloc(nbytes, what, device=torch.device(device))
-    return True
 
 
 @constant_result
@@ -951,7 +943,7 @@ def _hard_edge(setting, fr: torch.Tensor, validate: bool) -> bool | None:
     ``torch.compile`` and ``torch.func`` — ``validate=False`` makes no host sync."""
     if not isinstance(setting, torch.Tensor):
         return None if float(setting) <= 0 else False
-    if not validate or _opaque(fr) or torch.compiler.is_compiling():
+    if not validate or _opaque(fr):  # (_opaque: also under torch.compile)
         return None
     return None if bool((fr.detach() <= 0).any()) else False
 
@@ -1162,11 +1154,9 @@ class GTAO(nn.Module):
         settings = GTAOSettings() if settings is None else settings
         if not isinstance(settings, GTAOSettings):
             raise TypeError(f"settings: expected a GTAOSettings, got {type(settings).__name__}")
-        if isinstance(validate, torch.Tensor) or not isinstance(validate, bool):
-            raise TypeError(f"validate: expected a bool, got {type(validate).__name__}")
         self.settings = settings
         self.chunk = chunk
-        self.validate = validate
+        self.validate = check_bool(validate, "validate")
 
     def extra_repr(self) -> str:
         s = self.settings

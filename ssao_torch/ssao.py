@@ -93,9 +93,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._checks import (_proj_status, as_batch_param, check_alloc, check_finite, check_mask, check_perspective,
-                      check_positive, check_proj, check_same_device_dtype, check_shape, compute_dtype,
-                      constant_result)
+from ._checks import (_proj_status, as_batch_param, check_alloc, check_alloc_traced, check_bool, check_finite,
+                      check_mask, check_perspective, check_positive, check_proj, check_same_device_dtype,
+                      check_shape, compute_dtype, constant_result)
 from ._math import inv_softplus
 from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, _num_threads, occlusion_sums
 from .conventions import pixel_centers_ndc
@@ -184,14 +184,6 @@ def _resolve_call(x, normal, proj, settings, keywords: dict, mask):
 def _wrapped(t: torch.Tensor) -> bool:
     """True for a tensor wrapped by a ``torch.func`` transform (its values cannot be inspected)."""
     return not _compiling() and bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
-
-
-@constant_result
-def _check_alloc_traced(nbytes: int, what: str, device: str) -> bool:
-    """:func:`~ssao_torch._checks.check_alloc` under ``torch.compile``: run once while tracing (the
-    byte estimate depends only on shapes, which the compiled graph is specialised on)."""
-    check_alloc(nbytes, what, device=torch.device(device))
-    return True
 
 
 def _generated_kernel(samples: int, seed: int, shape: str, dtype, device, validate: bool,
@@ -346,7 +338,7 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
         nbytes = _ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S, n_points)
         what = f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})"
         if _compiling():
-            _check_alloc_traced(nbytes, what, str(position.device))
+            check_alloc_traced(nbytes, what, str(position.device))
         else:
             check_alloc(nbytes, what, device=position.device)
     proj = _check_proj_shape(proj, B, position)
@@ -720,18 +712,12 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     return occ.view(B, H, W) if px is None else occ.view(B, 1, n)
 
 
-def _check_validate(validate) -> bool:
-    if not isinstance(validate, bool):
-        raise TypeError(f"validate: expected a bool, got {type(validate).__name__}")
-    return validate
-
-
 def _ssao(settings: SSAOSettings, position, normal, proj, *, mask=None, depth=None, chunk=None,
           return_occlusion: bool = False, backward: str = "analytic", validate: bool = True, pixels=None):
     """The implementation behind every form of :func:`ssao` (``backward``: how a chunk's gradient
     is computed, see :data:`ssao_torch._ssao_chunk.BACKWARDS`; the tests compare the two)."""
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk, validate=_check_validate(validate),
+    p = _prepare(settings, position, normal, proj, mask, depth, chunk=chunk, validate=check_bool(validate, "validate"),
                  pixels=pixels)
     return_occlusion = _check_return_occlusion(return_occlusion)
     return _finish(_occlusion_sum(p, chunk, backward), p, out_dtype, return_occlusion)
@@ -885,7 +871,7 @@ def ssao_loop(position, normal=None, proj: torch.Tensor | None = None, radius=No
                     tau=tau)
     settings, position, normal, proj, mask = _resolve_call(position, normal, proj, settings, keywords, mask)
     out_dtype = position.dtype if isinstance(position, torch.Tensor) else None
-    prep = _prepare(settings, position, normal, proj, mask, depth, validate=_check_validate(validate), pixels=pixels)
+    prep = _prepare(settings, position, normal, proj, mask, depth, validate=check_bool(validate, "validate"), pixels=pixels)
     return_occlusion = _check_return_occlusion(return_occlusion)
     want = None if prep.pixels is None else [set(v) for v in prep.pixels.cpu().tolist()]
     position, normal, proj = prep.position, prep.normal, prep.proj
@@ -1096,7 +1082,7 @@ class SSAO(nn.Module):
                  kernel_shape: str | None = None, range_check: str | None = None, lookup: str | None = None,
                  tau: float | None = None, chunk: int | None = None, dtype=torch.float32, validate: bool = True):
         super().__init__()
-        self.validate = _check_validate(validate)
+        self.validate = check_bool(validate, "validate")
         keywords = dict(radius=radius, bias=bias, power=power, strength=strength, samples=samples, kernel=kernel,
                         noise=noise, seed=seed, kernel_shape=kernel_shape, range_check=range_check, lookup=lookup,
                         tau=tau)
