@@ -713,6 +713,45 @@ def _face_rows(table: torch.Tensor, faces: torch.Tensor, used: torch.Tensor) -> 
     return table.reshape(Bn * V, C).index_select(0, idx.reshape(-1)).view(-1, 3, C)
 
 
+def _clip_table(clip: torch.Tensor, faces: torch.Tensor, used: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per visible face ``used`` (``(U,)``, rows ``b·F + f``), the 12 clip coordinates ``(X, Y, W,
+    Z)`` of its 3 vertices as contiguous ``(12, U)`` rows (gathered with one shared index: cheaper
+    than per-vertex gathers through ``faces[fid]``) and the far test's ``Z − W`` per vertex,
+    ``(3, U)`` (detached; once per face instead of per pixel)."""
+    tab = _face_rows(clip, faces, used)[..., [0, 1, 3, 2]]  # (U, 3, 4)
+    tab = tab.permute(1, 2, 0).reshape(12, used.shape[0])
+    with torch.no_grad():
+        zw = tab[3::4] - tab[2::4]  # (3, U): Z_k − W_k
+    return tab, zw
+
+
+def _view_vertices(mesh: Mesh, view: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
+    """The visible faces' view-space vertices, ``(U, vertex, xyz)`` (differentiable)."""
+    vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)  # (V, 4)
+    pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)  # (B, V, 3) view space
+    return _face_rows(pv, mesh.faces, used)
+
+
+def _face_normals(tv: torch.Tensor) -> torch.Tensor:
+    """Unit geometric normals ``(U, 3)`` of faces with view-space vertices ``tv (U, 3, 3)``. Each
+    edge is divided by its (detached) largest |component| first: the cross product of raw edges
+    overflows (edges ~1e20 in float32) or underflows (~1e-20); the unit normal, and its gradient,
+    are unchanged by a positive per-edge scale. Degenerate faces get a zero normal and a zero, not
+    NaN, gradient (clamp before sqrt)."""
+    e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
+    tiny = torch.finfo(e1.dtype).tiny
+    e1 = e1 / e1.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
+    e2 = e2 / e2.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
+    ngf = torch.linalg.cross(e1, e2)  # (U, 3)
+    return ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
+
+
+def _pixel_block(device) -> int:
+    """Pixels per block of the per-pixel passes: ``_BLOCK`` per intra-op thread on the CPU, ``4 ·
+    _BLOCK`` (2^18) elsewhere."""
+    return _BLOCK * (torch.get_num_threads() if torch.device(device).type == "cpu" else 4)
+
+
 def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, used: torch.Tensor, crow: torch.Tensor,
                       pix: torch.Tensor, H: int, W: int) -> tuple[list[torch.Tensor], torch.Tensor]:
     """Perspective-correct barycentrics, three ``(P,)`` columns, of pixel centres ``pix`` (flat
@@ -725,13 +764,8 @@ def _bary_homogeneous(clip: torch.Tensor, faces: torch.Tensor, used: torch.Tenso
     triangles crossing the near plane too (the ray hits the plane in front). Computed as the 2D
     cross product of ``q = (X − x·W, Y − y·W)`` of vertices ``k+1`` and ``k+2``.
     """
-    # per visible face, the 12 clip coordinates (X, Y, W, Z of its 3 vertices) as contiguous rows,
-    # gathered with one shared index (cheaper than per-vertex gathers through faces[fid])
-    tab = _face_rows(clip, faces, used)[..., [0, 1, 3, 2]]  # (U, 3, 4)
-    tab = tab.permute(1, 2, 0).reshape(12, used.shape[0])
-    with torch.no_grad():  # the far test's Z − W per vertex, once per face instead of per pixel
-        zw = tab[3::4] - tab[2::4]  # (3, U): Z_k − W_k
-    blk = _BLOCK * (torch.get_num_threads() if clip.device.type == "cpu" else 4)  # GPU: 2**18, as before
+    tab, zw = _clip_table(clip, faces, used)
+    blk = _pixel_block(clip.device)
     out = [_bary_block(tab, zw, crow[i:i + blk], pix[i:i + blk], H, W) for i in range(0, crow.shape[0], blk)]
     if len(out) == 1:
         return out[0]
@@ -959,21 +993,11 @@ def _gbuffer_blocked(mesh: Mesh, camera: Camera, normals: str, chunk_size: int) 
         used, crow = _visible_faces(fidp if Bn == 1 else bidx * F + fidp, Bn * F)
         U = used.shape[0]
         # the tables of _bary_homogeneous and rasterize, per visible face
-        ctab = _face_rows(_clip_coords(mesh, camera, detach=False), faces, used)[..., [0, 1, 3, 2]]
-        ctab = ctab.permute(1, 2, 0).reshape(12, U)
-        zw = ctab[3::4] - ctab[2::4]
+        ctab, zw = _clip_table(_clip_coords(mesh, camera, detach=False), faces, used)
         view = camera.view
-        vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)
-        pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)
-        tv = _face_rows(pv, faces, used)
+        tv = _view_vertices(mesh, view, used)
         vtab = tv.permute(1, 2, 0).reshape(9, U)
-        e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
-        tiny = torch.finfo(e1.dtype).tiny
-        e1 = e1 / e1.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
-        e2 = e2 / e2.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
-        ngf = torch.linalg.cross(e1, e2)
-        ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
-        ngt = ngf.t()
+        ngt = _face_normals(tv).t()
         if normals == "vertex":  # interpolate()'s operands: per-view normals as contiguous columns
             nv = torch.einsum("bij,vj->bvi", _normal_matrix(view), mesh.vertex_normals)
             ncol = nv.reshape(Bn * V, 3).t().contiguous()
@@ -981,7 +1005,7 @@ def _gbuffer_blocked(mesh: Mesh, camera: Camera, normals: str, chunk_size: int) 
             fc = mesh.face_colors.index_select(0, used if Bn == 1 else used - _div(used, F) * F).t().contiguous()
         elif mesh.vertex_colors is not None:
             vcol = mesh.vertex_colors.to(dt).t().contiguous()
-        blk = _BLOCK * (torch.get_num_threads() if dev.type == "cpu" else 4)
+        blk = _pixel_block(dev)
         for i in range(0, pix.shape[0], blk):
             rows, p, fb = crow[i:i + blk], pix[i:i + blk], fidp[i:i + blk]
             bw, far = _bary_block(ctab, zw, rows, pl[i:i + blk], H, W)
@@ -1092,12 +1116,10 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     Bn, H, W = camera.batch_size, camera.height, camera.width
     view = camera.view
     n_px = Bn * H * W
-    vh = torch.cat([mesh.vertices, torch.ones_like(mesh.vertices[:, :1])], 1)  # (V, 4)
-    pv = torch.einsum("bij,vj->bvi", view[:, :3, :], vh)  # (B, V, 3) view space, differentiable
     mask = frag.mask
     rows = crow  # (P,) into the tables of the visible faces (per view)
     # the visible faces' vertices, per view, as 9 contiguous (U,) rows: one shared gather index
-    tv = _face_rows(pv, mesh.faces, used)  # (U, vertex, xyz)
+    tv = _view_vertices(mesh, view, used)  # (U, vertex, xyz)
     tab = tv.permute(1, 2, 0).reshape(9, used.shape[0])
     g = [[tab[3 * k + c].index_select(0, rows) for c in range(3)] for k in range(3)]  # vertex k, coord c (P,)
 
@@ -1112,17 +1134,7 @@ def rasterize(mesh: Mesh, camera: Camera, *, normals: str = "geometric",
     position = image(pos_p)
     depth = -position[:, 2:3]
     # unit geometric normals per face and view (face level: cheaper than per pixel), then per pixel
-    # each edge divided by its (detached) largest |component| first: the cross product of raw
-    # edges overflows (edges ~1e20 in float32) or underflows (~1e-20); the unit normal, and its
-    # gradient, are unchanged by a positive per-edge scale
-    e1, e2 = tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0]
-    tiny = torch.finfo(e1.dtype).tiny
-    e1 = e1 / e1.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
-    e2 = e2 / e2.detach().abs().amax(1, keepdim=True).clamp_min(tiny)
-    ngf = torch.linalg.cross(e1, e2)  # (U, 3)
-    # (clamp before sqrt: degenerate faces get a zero normal and a zero, not NaN, gradient)
-    ngf = ngf / _dot3(ngf, ngf).clamp_min(torch.finfo(ngf.dtype).tiny).sqrt()[:, None]
-    ngt = ngf.t()
+    ngt = _face_normals(tv).t()
     ng = [ngt[c].index_select(0, rows) for c in range(3)]
     if normals == "geometric":
         n = ng
