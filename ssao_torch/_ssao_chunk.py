@@ -31,9 +31,12 @@ forward-mode pass through the whole graph per parameter).
 On the CPU with :func:`ssao_torch._numba.enabled` and no graph of the backward to record (no
 ``create_graph``, outside ``torch.func`` and ``torch.compile``), the plain backward of
 :class:`_ViewRecompute` and the Jacobians of :class:`_ViewOcclusion`'s forward come from one
-fused Numba kernel per view (:mod:`ssao_torch._ssao_numba`; the forward's values stay this
-module's torch loop, bit for bit); the torch paths here are the reference (``SSAO_TORCH_NUMBA=0``,
-CUDA, double backward, ``torch.func``, ``torch.compile``).
+fused Numba kernel per view (:mod:`ssao_torch._ssao_numba`). :class:`_ViewRecompute`'s forward
+values stay this module's torch loop, bit for bit; :class:`_ViewOcclusion` takes its values from
+the same kernel pass as its Jacobians (no second pass over the samples; equal to the no-grad
+forward's to rounding — bit for bit at τ = 0 with a hard or no range check and no weights, where
+every term is 0 or 1). The torch paths here are the reference (``SSAO_TORCH_NUMBA=0``, CUDA,
+double backward, ``torch.func``, ``torch.compile``).
 Optional per-sample weights ``wk`` weight each sample's ``occluded · range`` in the sum.
 Under ``torch.compile`` without a graph a view of several tiles is one opaque op
 (:func:`_occlusion_sums_opaque`: an eager loop over tiles of a separately compiled chunk), a view
@@ -833,11 +836,11 @@ def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, 
     buffers in place."""
     S, N = kh.shape[0], A0.shape[-1]
     if _ssao_numba.usable(A0, A1, A2, A3, tex, pz, radius, kh, wk):
-        # the fused CPU kernel for the derivatives; the values from the plain loop (the no-grad forward's numbers)
-        with torch.no_grad():
-            out = _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T)
-        JA, Jpz, Jr, rows = _ssao_numba.view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check,
-                                                       lookup, tau, need_pz, sample_rows)
+        # the fused CPU kernel: the values and the derivatives in one pass (the values equal the no-grad
+        # forward's to rounding, not bit for bit: the kernel sums in another order)
+        out, JA, Jpz, Jr, rows = _ssao_numba.view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W,
+                                                            range_check, lookup, tau, need_pz, sample_rows,
+                                                            values=True)
         return out, JA, Jpz, Jr, _SampleJacobian(*(rows.get(f) for f in _SampleJacobian._fields))
     T = _jacobian_tile(T, min(chunk, S), str(A0.device))
     JA = A0.new_zeros(4, 4, N)

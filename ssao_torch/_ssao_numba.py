@@ -13,10 +13,11 @@ on the CPU when :func:`ssao_torch._numba.enabled` and no graph of the backward i
   with grid_sample's weights, border padding, ``align_corners=False``; nearest: the one texel) —
   one kernel call per view (and block of pixels), nothing of size ``S·N`` kept (the torch path: ~40 elementwise passes per chunk,
   the lookup's backward and the scatter as separate kernels).
-* :func:`view_jacobians` — the derivatives that the forward of ``_ViewOcclusion`` keeps (the
-  per-pixel Jacobian ``JA (4, 4, N)``, ``Jpz (N,)``, ``Jr (N,)`` and the per-sample rows of
-  ``_SampleJacobian``): the same kernel with ``g ≡ 1`` and no texture gradient. The forward's
-  values themselves stay the torch loop's (bit for bit the no-grad forward's).
+* :func:`view_jacobians` — the forward of ``_ViewOcclusion``: the view's sums and the derivatives
+  it keeps (the per-pixel Jacobian ``JA (4, 4, N)``, ``Jpz (N,)``, ``Jr (N,)`` and the per-sample
+  rows of ``_SampleJacobian``): the same kernel with ``g ≡ 1`` and no texture gradient, the sums
+  ``Σ_k w_k · c_k`` accumulated in the same pass (equal to the torch loop's to rounding: the sums
+  in another order and the sigmoid's exponential below; bit for bit where every term is 0 or 1).
 
 The formulas are those of ``_ssao_chunk._chunk_backward_inplace`` (its regrouping around
 ``c = occ · rng``), computed in the tensors' dtype (float32 or float64: the kernel is compiled
@@ -39,9 +40,9 @@ coordinates (vectorised), (2) the texel reads (scalar gathers), (3) the steps, t
 and every derivative, summed per pixel (vectorised), (4) the scatters (scalar). Measured at
 512², S = 32, 1 thread, CPU time on a shared machine: the kernel about 0.11 s for the G-buffer
 backward (the torch path's backward about 0.37 s; fwd+bwd 0.63-0.67× the time of the torch path
-in the same runs of ``benchmarks/bench_ssao.py``), 0.09 s for the Jacobians of the parameter-only
-case — about what the torch Jacobian forward adds to the plain forward, so that case is not
-faster (0.97-1.01× the time).
+in the same runs of ``benchmarks/bench_ssao.py``), 0.09 s for the values and Jacobians of the
+parameter-only case (the torch loop's values alone take about 0.06 s: taking them from the
+kernel's pass instead cut that fwd+bwd to ~0.68× its time).
 
 Parallelism: ``nb`` contiguous blocks of pixels (``nb`` = torch's intra-op thread count), one
 call of the serial kernel per block on a Python thread pool (the kernel releases the GIL). Not
@@ -289,7 +290,8 @@ _AT = 0
 _W, _GX, _GY, _SZ, _VAL, _FX, _FY, _GMX, _GMY, _PZ, _G, _V00, _V01, _V10, _V11 = range(16, 31)
 _C, _DX, _DY, _DWR, _DE, _T00, _T01, _T10, _T11 = range(31, 40)
 _ACC = 40                                       # 18 rows: dA (16), dpz, dr
-_NROWS = 58
+_OUT = 58                                       # the pixel's value Σ_k w_k · c_k (with flg[16])
+_NROWS = 59
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -335,6 +337,7 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
         buf[(_ACC + 15) * T + j] -= k3 * de
         buf[(_ACC + 16) * T + j] -= dzr
         buf[(_ACC + 17) * T + j] += dsr
+        buf[_OUT * T + j] += c * wkk
         buf[_T00 * T + j] = (sy * ex) * dzs
         buf[_T01 * T + j] = (sy * fx) * dzs
         buf[_T10 * T + j] = (fy * ex) * dzs
@@ -348,7 +351,7 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
 
 @_numba.njit(error_model="numpy")
 def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
-                 dA, dpz, dr, dtex, dkh, dwk, sjx, sjy, sjw, sje, sjc):  # pragma: no cover - compiled
+                 dA, dpz, dr, dtex, dkh, dwk, sjx, sjy, sjw, sje, sjc, vout):  # pragma: no cover - compiled
     """The pixels ``[n0, n1)`` of a view (columns of the coefficient rows ``A0..A3 (4, N)``:
     ``A_r[m]`` = row ``r``, kernel coordinate ``m``), every sample ``k`` of ``kh (S, 4)``: see the module
     docstring. ``g (N,)`` (ignored with ``flg[14]``: ``g ≡ 1``), ``tex (H·W,)``, ``pz (N,)``, ``wk
@@ -379,6 +382,7 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     idx64 = flg[12] == 1
     ones = flg[14] == 1
     need_A = flg[15] == 1
+    need_val = flg[16] == 1
     eps = cst[0]
     half = cst[1]
     Wf = cst[2]
@@ -532,6 +536,9 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
         for j in range(L):
             dpz[t0 + j] = buf[(_ACC + 16) * T + j]
             dr[t0 + j] = buf[(_ACC + 17) * T + j]
+        if need_val:
+            for j in range(L):
+                vout[t0 + j] = buf[_OUT * T + j]
 
 
 @functools.cache
@@ -562,20 +569,22 @@ def _constants(dtype, radius: torch.Tensor, tau: float, H: int, W: int) -> np.nd
 
 
 def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, *, need_A, need_tex,
-         need_kh, need_wk, keep=(), ones=False):
+         need_kh, need_wk, keep=(), ones=False, need_val=False):
     """Allocate the outputs, run :func:`_grad_kernel`, return ``(dA (4, 4, N), dpz (N,), dr (N,),
     dtex (nb, H·W + W + 1) in the tensors' dtype or None, dkh (nb, S, 4) f64 or None, dwk (nb, S)
-    f64 or None, rows)``
-    (``rows``: the kept per-sample rows by name)."""
+    f64 or None, rows, val (N,) or None)``
+    (``rows``: the kept per-sample rows by name; ``val``: the pixels' sums ``Σ_k w_k · c_k`` with
+    ``need_val``). The per-pixel outputs are written whole by the blocks (no zero fill)."""
     dtype = A0.dtype
     N, S = A0.shape[-1], kh.shape[0]
     nb = max(1, min(torch.get_num_threads(), N))
     f64 = torch.float64
     empty1, empty2 = (torch.empty((0,) * d, dtype=dtype) for d in (1, 2))
     e2_64, e3_64 = torch.empty(0, 0, dtype=f64), torch.empty(0, 0, 0, dtype=f64)
-    dA = torch.zeros(4, 4, N, dtype=dtype) if need_A else torch.empty(4, 4, 0, dtype=dtype)
-    dpz = torch.zeros(N, dtype=dtype)
-    dr = torch.zeros(N, dtype=dtype)
+    dA = torch.empty(4, 4, N if need_A else 0, dtype=dtype)
+    dpz = torch.empty(N, dtype=dtype)
+    dr = torch.empty(N, dtype=dtype)
+    val = torch.empty(N if need_val else 0, dtype=dtype)
     dtex = torch.zeros(nb, H * W + W + 1, dtype=dtype) if need_tex else empty2   # + the padding of tex
     dkh = torch.zeros(nb, S, 4, dtype=f64) if need_kh else e3_64
     dwk = torch.zeros(nb, S, dtype=f64) if need_wk else e2_64
@@ -584,17 +593,20 @@ def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, 
     bilinear = lookup == "bilinear"
     flg = np.array([H, W, int(bilinear), _RANGE[range_check], int(tau > 0.0), int(wk is not None), int(need_tex),
                     int(need_kh), int(need_wk), int("dX" in rows), int("de" in rows), int("c" in rows),
-                    int(H * W >= 2 ** 24 or dtype == torch.float64), 0, int(ones), int(need_A)], dtype=np.int64)
+                    int(H * W >= 2 ** 24 or dtype == torch.float64), 0, int(ones), int(need_A),
+                    int(need_val)], dtype=np.int64)
     gg = empty1 if ones else g
     texp = torch.cat((tex.detach().reshape(-1), tex.new_zeros(W + 1)))        # + W + 1 texels of padding
     args = (_np(gg), _np(A0), _np(A1), _np(A2), _np(A3), _np(texp), _np(pz), _np(kh),
             _np(wk) if wk is not None else _np(empty1), _constants(dtype, radius, tau, H, W), flg,
-            _np(dA.view(16, -1)), _np(dpz), _np(dr), _np(dtex), _np(dkh), _np(dwk), *(_np(t) for t in sj))
+            _np(dA.view(16, -1)), _np(dpz), _np(dr), _np(dtex), _np(dkh), _np(dwk), *(_np(t) for t in sj),
+            _np(val))
     if nb == 1:
         _grad_kernel(0, N, 0, *args)
     else:  # one block of pixels per thread (the kernel releases the GIL); each block its own buffers
         list(_pool(nb).map(lambda b: _grad_kernel(b * N // nb, (b + 1) * N // nb, b, *args), range(nb)))
-    return (dA, dpz, dr, dtex if need_tex else None, dkh if need_kh else None, dwk if need_wk else None, rows)
+    return (dA, dpz, dr, dtex if need_tex else None, dkh if need_kh else None, dwk if need_wk else None, rows,
+            val if need_val else None)
 
 
 def view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str, lookup: str,
@@ -612,7 +624,7 @@ def view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
     need_tex = bool(needs[4]) and has_dzs
     need_kh = bool(needs[7]) and ((bilinear and has_dzs) or relaxed)
     need_wk = bool(needs[8]) and wk is not None
-    dA, dpz, dr, dtex, dkh, dwk, _ = _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
+    dA, dpz, dr, dtex, dkh, dwk, _, _ = _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
                                           need_A=need_A, need_tex=need_tex, need_kh=need_kh, need_wk=need_wk)
     rows_live = (bilinear and has_dzs,) * 3 + (relaxed,)
     gA = [dA[r] if (need_A and needs[r] and rows_live[r]) else None for r in range(4)]
@@ -625,13 +637,18 @@ def view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
 
 
 def view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str, lookup: str,
-                   tau: float, need_pz: bool, sample_rows=()):
+                   tau: float, need_pz: bool, sample_rows=(), values: bool = False):
     """The derivatives kept by the forward of ``_ViewOcclusion`` for one view (the texture needs no
     gradient): ``(JA (4, 4, N), Jpz (N,) or None, Jr (N,), rows)`` — d out / d the coefficients,
     pixel z and radius per pixel, and ``rows`` the per-sample ``(S, N)`` rows named by
     ``sample_rows`` (``dX, dY, dWr, de`` with the weights folded in, ``c`` without), as
-    ``_ssao_chunk._chunk_forward_jacobian`` computes them."""
-    dA, dpz, dr, _, _, _, rows = _run(None, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
-                                      need_A=True, need_tex=False, need_kh=False, need_wk=False,
-                                      keep=tuple(sample_rows), ones=True)
+    ``_ssao_chunk._chunk_forward_jacobian`` computes them. With ``values``: ``(out (N,), JA, Jpz,
+    Jr, rows)``, ``out`` the view's sums ``Σ_k w_k · occluded · range`` from the same pass (equal to
+    the torch loop's to rounding: the sums in another order, the sigmoid's exponential
+    :func:`_exp_neg_abs`; the steps' ties fall the same way, the lookups being bit-identical)."""
+    dA, dpz, dr, _, _, _, rows, val = _run(None, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
+                                           tau, need_A=True, need_tex=False, need_kh=False, need_wk=False,
+                                           keep=tuple(sample_rows), ones=True, need_val=values)
+    if values:
+        return val, dA, (dpz if need_pz else None), dr, rows
     return dA, (dpz if need_pz else None), dr, rows

@@ -93,3 +93,15 @@ def planes_gbuffer(camera: Camera, planes, *, jitter: float = 0.0, seed: int = 0
 def tol(dtype) -> dict:
     """``assert_close`` tolerances for comparing a fast path with its float64 loop in ``dtype``."""
     return dict(rtol=0, atol=1e-12) if dtype == F64 else dict(rtol=0, atol=2e-5)
+
+
+def jacobian_forward_atol(x: torch.Tensor) -> float:
+    """Absolute tolerance between the AO of the parameter-gradient forward (``_ViewOcclusion``) and
+    the no-grad forward for inputs like ``x``: 0 where the torch loop computes both (CUDA,
+    ``SSAO_TORCH_NUMBA=0``, ATen's scalar CPU kernels); where the fused Numba kernel runs, its
+    own sums, equal to rounding (AO in [0, 1]: a few ulps)."""
+    from ssao_torch import _ssao_numba
+
+    if not _ssao_numba.usable(x):
+        return 0.0
+    return 1e-13 if x.dtype == F64 else 1e-6

@@ -15,7 +15,7 @@ from ssao_torch.conventions import pixel_centers_ndc
 from ssao_torch.kernel import hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 from ssao_torch.ssao import SSAO, position_from_depth, ssao, ssao_loop
 
-from helpers import DTYPES, planes_gbuffer, tol, view_camera
+from helpers import DTYPES, jacobian_forward_atol, planes_gbuffer, tol, view_camera
 
 F64 = torch.float64
 
@@ -616,7 +616,8 @@ def test_forward_jacobian_backward_matches_autograd(device, lookup, range_check,
     """Gradients to the parameters and normals only (the texture, kernel and weights need none):
     the forward keeps per-pixel Jacobians (``_ViewOcclusion``) and the backward is ``g · J``;
     against the checkpoint backward (autograd's own derivative of the recomputed chunks), and the
-    forward value is bit-identical to the no-grad forward."""
+    forward value is the no-grad forward's (bit for bit, or to rounding where the fused Numba
+    kernel computes it: :func:`helpers.jacobian_forward_atol`)."""
     from ssao_torch.settings import SSAOSettings
     from ssao_torch.ssao import _ssao
 
@@ -639,12 +640,13 @@ def test_forward_jacobian_backward_matches_autograd(device, lookup, range_check,
         gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True)
         with torch.no_grad():
             ao0 = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
-        torch.testing.assert_close(ao.detach(), ao0, rtol=0, atol=0)
+        atol = jacobian_forward_atol(pos) if mode == "analytic" else 0.0
+        torch.testing.assert_close(ao.detach(), ao0, rtol=0, atol=atol)
         return ao.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
 
     ao_a, g_a = grads("analytic")
     ao_c, g_c = grads("checkpoint")
-    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=0)
+    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=jacobian_forward_atol(pos))
     for ga, gc in zip(g_a, g_c):
         torch.testing.assert_close(ga, gc, rtol=1e-9, atol=1e-10)
     if tau > 0:

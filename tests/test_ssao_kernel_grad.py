@@ -86,8 +86,10 @@ def test_sample_jacobian_matches_checkpoint_and_recompute(device, monkeypatch, c
                      range_check=range_check, tau=tau)
     with torch.no_grad():
         ao0 = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
-    for a in (ao, ao_c, ao_r):
-        torch.testing.assert_close(a, ao0, rtol=0, atol=0)   # the same forward numbers on every path
+    for a in (ao_c, ao_r):
+        torch.testing.assert_close(a, ao0, rtol=0, atol=0)   # the same forward numbers on these paths
+    # the Jacobian path's values: the torch loop's, or on the CPU the fused kernel's own sums (equal to rounding)
+    torch.testing.assert_close(ao, ao0, rtol=0, atol=1e-13)
     for x, xc, xr in zip(g, g_c, g_r):
         torch.testing.assert_close(x, xc, rtol=1e-9, atol=1e-11)
         torch.testing.assert_close(x, xr, rtol=1e-9, atol=1e-11)

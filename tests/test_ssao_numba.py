@@ -85,6 +85,16 @@ def _grads(monkeypatch, numba: bool, lookup, range_check, tau, *, tex_grad=True,
     return ao.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
 
 
+def _values_close(ao, ao_t, tex_grad: bool):
+    """The forward values: with a texture gradient the torch loop's (``_ViewRecompute``), bit for
+    bit; without, the kernel's own sums (``_ViewOcclusion``), equal to rounding (another order of
+    the sums, the kernel's exponential): AO in [0, 1], so an absolute bound of a few ulps."""
+    if tex_grad:
+        torch.testing.assert_close(ao, ao_t, rtol=0, atol=0)
+    else:
+        torch.testing.assert_close(ao, ao_t, rtol=0, atol=1e-13 if ao.dtype == F64 else 1e-6)
+
+
 def _close(got, want, rtol):
     for i, (a, b) in enumerate(zip(got, want)):
         scale = float(b.abs().max())
@@ -102,7 +112,7 @@ def test_backward_matches_torch_path_f64(monkeypatch, runs, lookup, range_check,
         assert all(o == (not tex_grad) for o in runs)           # Jacobian (g ≡ 1) iff no texture gradient
         ao_t, g_t = _grads(monkeypatch, False, lookup, range_check, tau, tex_grad=tex_grad)
         assert len(runs) == 2                                   # the torch path: no kernel
-        torch.testing.assert_close(ao, ao_t, rtol=0, atol=0)    # the forward values are the torch loop's
+        _values_close(ao, ao_t, tex_grad)
         _close(g, g_t, 1e-10)
         if tau > 0:
             assert all(x.abs().sum() > 0 for x in g[:3])        # position/normal, normal/radius reach it
@@ -115,7 +125,7 @@ def test_backward_matches_torch_path_f32(monkeypatch, runs, lookup, range_check,
     for tex_grad in (True, False):
         ao, g = _grads(monkeypatch, True, lookup, range_check, tau, tex_grad=tex_grad, dtype=torch.float32)
         ao_t, g_t = _grads(monkeypatch, False, lookup, range_check, tau, tex_grad=tex_grad, dtype=torch.float32)
-        torch.testing.assert_close(ao, ao_t, rtol=0, atol=0)
+        _values_close(ao, ao_t, tex_grad)
         _close(g, g_t, 1e-5)
     assert len(runs) == 4
 
@@ -130,7 +140,7 @@ def test_pixels_subset_and_no_weights(monkeypatch, runs, lookup, range_check, ta
         for tex_grad in (True, False):
             ao, gr = _grads(monkeypatch, True, lookup, range_check, tau, tex_grad=tex_grad, **kw)
             ao_t, gr_t = _grads(monkeypatch, False, lookup, range_check, tau, tex_grad=tex_grad, **kw)
-            torch.testing.assert_close(ao, ao_t, rtol=0, atol=0)
+            _values_close(ao, ao_t, tex_grad)
             _close(gr, gr_t, 1e-10)
     assert len(runs) == 8
 
@@ -243,6 +253,30 @@ def test_vanishing_tau_gives_the_torch_paths_zeros(monkeypatch, runs, tau):
     got = _grads(monkeypatch, True, "bilinear", "hard", tau)
     assert runs and all(torch.isfinite(g).all() for g in got[1])
     _close(got[1], want[1], 1e-10)
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
+@pytest.mark.parametrize("range_check", ["none", "hard"])
+def test_jacobian_forward_values_exact_for_hard_steps(monkeypatch, runs, lookup, range_check):
+    """The parameter-gradient forward takes its values from the kernel's own sums. At τ = 0 with
+    a hard (or no) range check and no weights every term is exactly 0 or 1, so the sums are
+    small integers whatever their order: the values equal the no-grad forward's bit for bit
+    (the kernel's lookups and steps are the torch path's), in float32 and float64; a
+    ``pixels=`` subset too."""
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "1")
+    for dtype in (torch.float32, F64):
+        pos, nrm, mask, P, k, _ = _scene(dtype)
+        for pixels in (None, torch.tensor([[5, 17, 40, 98], [0, 3, 3, 60]])):
+            kw = dict(kernel=k, lookup=lookup, range_check=range_check, tau=0.0)
+            with torch.no_grad():
+                want = _ssao(SSAOSettings(radius=torch.tensor([0.6, 0.9], dtype=dtype), **kw), pos, nrm, P,
+                             mask=mask, pixels=pixels)
+            r = torch.tensor([0.6, 0.9], dtype=dtype, requires_grad=True)
+            runs.clear()
+            got = _ssao(SSAOSettings(radius=r, **kw), pos, nrm, P, mask=mask, pixels=pixels)
+            assert runs == [True, True]                          # the kernel's forward (g ≡ 1), per view
+            torch.testing.assert_close(got.detach(), want, rtol=0, atol=0)
+            assert float(got.detach().min()) < 1.0                 # some pixel is occluded
 
 
 def test_scalar_aten_kernels_take_the_torch_path(monkeypatch, runs):
