@@ -25,9 +25,10 @@ once per dtype, its constants passed in an array of that dtype, so no float64 li
 the arithmetic). The projection and the bilinear lookup round as the torch path's MKL GEMM and
 ``grid_sample`` kernel do (their fused multiply-adds, :func:`_fma`), so the looked-up depths are
 the torch path's bit for bit and ties (``z_s = p.z`` on flat surfaces: the kink of ``|d|``, the
-hard steps) fall on the same side; the sigmoid's exponential is :func:`_exp_neg_abs` (arithmetic
-only, relative error < 5e-13 in float64, < 3e-9 before the rounding to float32: libm's ``exp``
-would keep the loop scalar). Sums: per pixel in the
+hard steps) fall on the same side; the sigmoid's exponential is arithmetic only (libm's ``exp``
+would keep the loop scalar): in float64 :func:`_exp_neg_abs` (relative error < 5e-13), in float32
+:func:`_exp_neg_abs_f32` (Cephes' ``expf`` in float32 lanes, within one ulp; it replaced a float64
+polynomial rounded to float32, which made the float32 kernel ~1.3× slower). Sums: per pixel in the
 dtype (as the torch path's GEMMs), the radius per pixel then in float64, the kernel and weights
 gradients in float64, the texture gradient in the dtype (one ``H·W`` buffer per block of pixels,
 summed after: no two threads write the same memory). The results agree with the torch path to
@@ -135,33 +136,38 @@ def _exp_neg_abs(x):  # pragma: no cover - compiled
     return p
 
 
+def _bits_f32(i):
+    """The float32 whose bits are the int32 ``i`` (compiled: an LLVM bitcast, see
+    :func:`_register_fma`)."""
+    return np.array([i], dtype=np.int32).view(np.float32)[0]
+
+
 @_numba.njit(inline="always", error_model="numpy")
 def _exp_neg_abs_f32(x):  # pragma: no cover - compiled
-    """``exp(−|x|)`` for a float32 result, in float64 with arithmetic only: ``|x|`` clamped to 104
-    (below, the float32 result is 0), Taylor degree 12 of ``exp(−|x|/128)``, squared 7 times
-    (relative error below 3e-9, a twentieth of a float32 ulp, before the rounding)."""
-    u = -min(abs(np.float64(x)), 104.0) * (1.0 / 128.0)
-    p = 1.0 / 479001600.0
-    p = p * u + 1.0 / 39916800.0
-    p = p * u + 1.0 / 3628800.0
-    p = p * u + 1.0 / 362880.0
-    p = p * u + 1.0 / 40320.0
-    p = p * u + 1.0 / 5040.0
-    p = p * u + 1.0 / 720.0
-    p = p * u + 1.0 / 120.0
-    p = p * u + 1.0 / 24.0
-    p = p * u + 1.0 / 6.0
-    p = p * u + 0.5
-    p = p * u + 1.0
-    p = p * u + 1.0
-    p = p * p
-    p = p * p
-    p = p * p
-    p = p * p
-    p = p * p
-    p = p * p
-    p = p * p
-    return p
+    """``exp(−|x|)`` of a float32 in float32 arithmetic only (so that the loops around it vectorise
+    at the full float32 width; libm's ``expf`` is a scalar call): Cephes' ``expf`` — ``n =
+    round(−|x| / ln 2)``, the remainder in two parts (Cody–Waite), a degree-7 minimax polynomial,
+    the scale ``2^n`` from its bits — accurate to about one float32 ulp. Past ``|x| = 87.33``
+    (results below 2^-126, subnormal) it returns exactly 0, as for NaN-free ``|x|`` beyond any
+    representable exponent: no floor (a floor turns into false gradients through ``1/(τ·r)`` at
+    τ → 0, see :func:`_exp_neg_abs`); the subnormal results it flushes differ from ``exp`` by
+    less than 1.2e-38."""
+    ax = abs(np.float32(x))
+    keep = np.float32(ax <= np.float32(87.33))                          # 1, or 0 past the cut (no branch)
+    y = -min(ax, np.float32(87.33))
+    n = np.floor(y * np.float32(1.44269504088896341) + np.float32(0.5))
+    r = y - n * np.float32(0.693359375)
+    r = r - n * np.float32(-2.12194440e-4)
+    z = r * r
+    p = np.float32(1.9875691500e-4)
+    p = p * r + np.float32(1.3981999507e-3)
+    p = p * r + np.float32(8.3334519073e-3)
+    p = p * r + np.float32(4.1665795894e-2)
+    p = p * r + np.float32(1.6666665459e-1)
+    p = p * r + np.float32(5.0000001201e-1)
+    p = p * z + r + np.float32(1.0)
+    scale = _bits_f32((np.int32(n) + np.int32(127)) << np.int32(23))
+    return (p * scale) * keep
 
 
 def _exp_like(x, like):
@@ -235,6 +241,23 @@ def _register_fma():
     def _fma_impl(a, b, c):
         def impl(a, b, c):
             return _fma_llvm(a, b, c)
+        return impl
+
+    from llvmlite import ir
+    from numba.core import types
+
+    @intrinsic
+    def _bitcast_f32(typingctx, i):
+        sig = types.float32(types.int32)
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], ir.FloatType())
+        return sig, codegen
+
+    @overload(_bits_f32, inline="always")
+    def _bits_f32_impl(i):
+        def impl(i):
+            return _bitcast_f32(i)
         return impl
 
 

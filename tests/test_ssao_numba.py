@@ -285,3 +285,28 @@ def test_scalar_aten_kernels_take_the_torch_path(monkeypatch, runs):
     monkeypatch.setattr(SN.torch.backends.cpu, "get_cpu_capability", lambda: "DEFAULT")
     _grads(monkeypatch, True, "bilinear", "hard", 0.1)
     assert runs == []
+
+
+def test_float32_exponential_within_one_ulp():
+    """The float32 kernels' ``exp(−|x|)`` (float32 arithmetic, Cephes' ``expf``): below one ulp of
+    the exact value wherever the result is a normal float32 short of the cut at |x| = 87.33, exactly
+    0 past it (no floor: see the τ → 0 test), 1 at 0."""
+    import numba
+    import numpy as np
+
+    @numba.njit
+    def ev(xs, out):
+        for i in range(xs.shape[0]):
+            out[i] = SN._exp_neg_abs_f32(xs[i])
+
+    xs = np.concatenate([np.linspace(-120.0, 120.0, 400_001),
+                         np.random.default_rng(0).standard_normal(200_000) * 3.0]).astype(np.float32)
+    out = np.empty_like(xs)
+    ev(xs, out)
+    exact = np.exp(-np.abs(xs.astype(np.float64)))
+    m = (np.abs(xs) <= 87.33) & (exact > np.finfo(np.float32).tiny)
+    ulp = np.spacing(exact[m].astype(np.float32)).astype(np.float64)
+    assert float((np.abs(out[m] - exact[m]) / ulp).max()) < 1.0
+    assert np.all(out[np.abs(xs) > 87.33] == 0.0)
+    assert np.all(np.abs(out[~m] - exact[~m]) < 1.2e-38)
+    assert out[np.abs(xs) == 0].tolist() == [1.0] * int((np.abs(xs) == 0).sum())
