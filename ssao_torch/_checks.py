@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -35,6 +35,8 @@ __all__ = [
     "MEMORY_LIMIT_ENV",
     "eager_when_compiled",
     "constant_result",
+    "value_checks_traced",
+    "traced_error_path",
 ]
 
 
@@ -387,3 +389,54 @@ def check_alloc_traced(nbytes, what: str, device: str) -> bool:
     torch._check_value(nbytes <= limit, lambda: msg)
     return True
 
+
+
+# ------------------------------------------------------------------ value checks inside a compiled graph
+#: name → the error path of an entry point's folded value checks, run by :func:`value_checks_traced`
+#: (registered with :func:`traced_error_path`): ``fn(tensors)`` raises the entry point's first
+#: ``ValueError`` / ``TypeError`` for those tensors (the same as its eager checks).
+_TRACED_ERROR_PATHS: dict[str, Callable] = {}
+
+
+def traced_error_path(name: str):
+    """Decorator: register ``fn(tensors: list[Tensor | None])`` as the error path ``name`` of
+    :func:`value_checks_traced`."""
+
+    def register(fn):
+        _TRACED_ERROR_PATHS[name] = fn
+        return fn
+
+    return register
+
+
+@torch.library.custom_op("ssao_torch::value_checks", mutates_args=())
+def _value_checks_op(bad: torch.Tensor, tensors: list[torch.Tensor | None], error_path: str,
+                     dtype: torch.dtype) -> torch.Tensor:
+    """The one host read of an entry point's folded value checks, as one op of a compiled graph:
+    ``bad`` (0-d bool, computed on the device) is read; when set, the registered error path raises
+    the named error. Returns a 0-d one of ``dtype`` (the caller multiplies its outputs by it: the
+    data dependency that keeps the op in the graph)."""
+    if bool(bad):                    # the one host read of a valid call
+        _TRACED_ERROR_PATHS[error_path](list(tensors))
+    return torch.ones((), dtype=dtype, device=bad.device)
+
+
+@_value_checks_op.register_fake
+def _(bad, tensors, error_path, dtype):
+    return torch.empty((), dtype=dtype, device=bad.device)
+
+
+def value_checks_traced(bad: torch.Tensor, tensors: Sequence[torch.Tensor | None], error_path: str, *,
+                        dtype: torch.dtype) -> torch.Tensor:
+    """Folded value checks under ``torch.compile`` without a graph break (``fullgraph``-safe):
+    ``bad`` is a 0-d bool tensor (any rule violated, computed in the graph), read once at run time
+    by an opaque op (:func:`_value_checks_op`, the same single host read as the eager checks'),
+    which on a violation runs the error path registered as ``error_path``
+    (:func:`traced_error_path`) on ``tensors`` (detached here), so the same
+    ``ValueError`` / ``TypeError`` naming the argument is raised as without the compiler.
+
+    Returns a 0-d one of ``dtype``: multiply the entry point's outputs by it (exact: ``x · 1 = x``,
+    NaN and −0 included). That dependency keeps the op in the graph (an unused result would be
+    dead code) and orders it before the outputs are returned."""
+    ts = [None if t is None else t.detach() for t in tensors]
+    return _value_checks_op(bad, ts, error_path, dtype)

@@ -73,8 +73,10 @@ rows (that many ``(1, 1, H, W)`` texture gradients per step, summed). The in-pla
 and multiply (on the CPU a bool mask and ``torch.where`` cost several times a float op).
 
 Host syncs: all value checks of a call are folded into one device→host read (``validate=True``,
-the default); ``validate=False`` skips them (no sync; ``torch.compile(fullgraph=True)`` then
-captures the whole call).
+the default); ``validate=False`` skips them (no sync). Under ``torch.compile`` the checks are
+evaluated in the graph and that one read is an opaque op of it (``ssao_torch::value_checks``),
+which raises the same errors: the call is one graph either way (``fullgraph=True`` captures it
+with the checks on too; the generated kernel and noise are graph constants).
 
 Entry point: :func:`ssao` in two forms, both running the same implementation — ``ssao(gbuffer,
 settings)`` (a :class:`~ssao_torch.gbuffer.GBuffer` and an
@@ -86,6 +88,7 @@ backwards) lives in :mod:`ssao_torch._ssao_chunk`.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -95,7 +98,7 @@ from torch import nn
 
 from ._checks import (_proj_status, as_batch_param, check_alloc, check_alloc_traced, check_bool, check_finite,
                       check_mask, check_perspective, check_positive, check_proj, check_same_device_dtype,
-                      check_shape, compute_dtype, constant_result)
+                      check_shape, compute_dtype, traced_error_path, value_checks_traced)
 from ._math import inv_softplus
 from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, _num_threads, occlusion_sums
 from .conventions import pixel_centers_ndc
@@ -186,32 +189,59 @@ def _wrapped(t: torch.Tensor) -> bool:
     return not _compiling() and bool(torch._C._functorch.is_functorch_wrapped_tensor(t))
 
 
-def _generated_kernel(samples: int, seed: int, shape: str, dtype, device, validate: bool,
-                      pattern: str = "random") -> torch.Tensor:
-    """:func:`~ssao_torch.kernel.make_kernel`; under ``torch.compile`` with ``validate=False``
-    generated while tracing and kept as a constant of the graph (a ``torch.Generator`` cannot be
-    traced). With ``validate=True`` the value checks break the graph anyway, and a graph constant
-    live across that break trips a dynamo bug (torch 2.13: "not in co_names"), so it is not used."""
-    if _compiling() and not validate:
-        return _constant_kernel(samples, seed, shape, dtype, str(device), pattern)
+def _generated_kernel(samples: int, seed: int, shape: str, dtype, device, pattern: str = "random") -> torch.Tensor:
+    """:func:`~ssao_torch.kernel.make_kernel`; under ``torch.compile`` one opaque op of the graph
+    (:func:`_kernel_op`: a ``torch.Generator`` cannot be traced, and drawing it eagerly would be a
+    graph break). Drawn at run time (cached: a copy per call), so a change of
+    ``samples`` / ``seed`` that dynamo makes symbolic (automatic dynamic) needs no recompile and
+    works under ``fullgraph=True`` (a graph constant made while tracing cannot take a symbolic
+    seed, and one live across a graph break trips a dynamo bug, torch 2.13: "not in co_names")."""
+    if _compiling():
+        return _kernel_op(samples, seed, shape, pattern, dtype, device)
     return make_kernel(samples, seed, shape, dtype=dtype, device=device, pattern=pattern)
 
 
-def _generated_noise(seed: int, dtype, device, validate: bool) -> torch.Tensor:
-    """:func:`~ssao_torch.kernel.noise_tile`, a graph constant under ``torch.compile`` (as above)."""
-    if _compiling() and not validate:
-        return _constant_noise(seed, dtype, str(device))
+def _generated_noise(seed: int, dtype, device) -> torch.Tensor:
+    """:func:`~ssao_torch.kernel.noise_tile`; under ``torch.compile`` one opaque op
+    (:func:`_noise_op`), as :func:`_generated_kernel`."""
+    if _compiling():
+        return _noise_op(seed, dtype, device)
     return noise_tile(seed, dtype=dtype, device=device)
 
 
-@constant_result
-def _constant_kernel(samples, seed, shape, dtype, device, pattern):
-    return make_kernel(samples, seed, shape, dtype=dtype, device=torch.device(device), pattern=pattern)
+@torch.library.custom_op("ssao_torch::generated_kernel", mutates_args=())
+def _kernel_op(samples: int, seed: int, shape: str, pattern: str, dtype: torch.dtype,
+               device: torch.device) -> torch.Tensor:
+    """:func:`~ssao_torch.kernel.make_kernel` as an op of a compiled graph (``(samples, 3)``; a
+    copy of the cached draw: the compiled code may reuse an output's buffer)."""
+    return _cached_kernel(samples, seed, shape, pattern, dtype, device).clone()
 
 
-@constant_result
-def _constant_noise(seed, dtype, device):
-    return noise_tile(seed, dtype=dtype, device=torch.device(device))
+@_kernel_op.register_fake
+def _(samples, seed, shape, pattern, dtype, device):
+    return torch.empty(samples, 3, dtype=dtype, device=device)
+
+
+@torch.library.custom_op("ssao_torch::generated_noise", mutates_args=())
+def _noise_op(seed: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """:func:`~ssao_torch.kernel.noise_tile` as an op of a compiled graph (``(4, 4, 3)``, a copy)."""
+    return _cached_noise(seed, dtype, device).clone()
+
+
+@_noise_op.register_fake
+def _(seed, dtype, device):
+    return torch.empty(4, 4, 3, dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_kernel(samples, seed, shape, pattern, dtype, device) -> torch.Tensor:
+    """The last few kernels of the ops above (a draw costs ~0.1 ms per call, a copy ~5 µs)."""
+    return make_kernel(samples, seed, shape, dtype=dtype, device=device, pattern=pattern)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_noise(seed, dtype, device) -> torch.Tensor:
+    return noise_tile(seed, dtype=dtype, device=device)
 
 
 def _on_cpu(device=None) -> bool:
@@ -283,6 +313,9 @@ class _Prepared(NamedTuple):
     lookup: str
     tau: float
     pixels: torch.Tensor | None = None  # (B, M) int64 row-major pixel indices, or None (every pixel)
+    # under torch.compile with validate=True: the 0-d one of the traced value checks
+    # (_check_values_traced), multiplied into the outputs by _finish; else None
+    checked: torch.Tensor | None = None
 
 
 def _check_pixels(pixels, B: int, H: int, W: int, like: torch.Tensor) -> torch.Tensor | None:
@@ -316,7 +349,8 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
     Types, shapes, devices and dtypes are always checked (host-side metadata, no sync). The value
     checks (finite inputs on covered pixels, non-zero normals, a non-singular perspective, radius
     > 0, power/strength >= 0, finite kernel/noise/weights) cost **one** host sync together
-    (:func:`_check_values`); ``validate=False`` skips them (no device→host sync at all)."""
+    (:func:`_check_values`; under ``torch.compile`` :func:`_check_values_traced`, the same read as
+    one op of the graph, no graph break); ``validate=False`` skips them (no device→host sync at all)."""
     s = settings
     dims = check_shape(position, "position", ("B", 3, "H", "W"), floating=True)
     B, H, W = dims["B"], dims["H"], dims["W"]
@@ -336,11 +370,11 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
         C = _check_chunk(chunk, S, n_points, position.device,
                          _whole_views(position, normal, proj, s.kernel, s.weights, depth, *tens))
         nbytes = _ssao_bytes(position, normal, proj, tens, s.kernel, depth, s.lookup, C, S, n_points)
-        what = f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})"
-        if _compiling():
-            check_alloc_traced(nbytes, what, str(position.device))
+        if _compiling():  # the sizes may be symbolic (dynamo's automatic dynamic): not formatted
+            check_alloc_traced(nbytes, "position/samples/chunk (views, pixels, samples, chunk)", str(position.device))
         else:
-            check_alloc(nbytes, what, device=position.device)
+            check_alloc(nbytes, f"position/samples/chunk ({B} view(s) of {W} x {H} pixels, {S} samples, chunk {C})",
+                        device=position.device)
     proj = _check_proj_shape(proj, B, position)
     covered = position[:, 2:3] < 0 if mask is None else check_mask(mask, (B, H, W), position)
     cdt = compute_dtype(position.dtype)
@@ -354,7 +388,7 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
     if isinstance(s.strength, torch.Tensor) or s.strength != 1.0:
         strength = as_batch_param(s.strength, "strength", B, like=position)
     if s.kernel is None:
-        kernel = _generated_kernel(s.samples, s.kernel_seed, s.kernel_shape, position.dtype, position.device, validate,
+        kernel = _generated_kernel(s.samples, s.kernel_seed, s.kernel_shape, position.dtype, position.device,
                                    s.kernel_pattern)
     else:
         if s.kernel.device != position.device:
@@ -362,14 +396,17 @@ def _prepare(settings: SSAOSettings, position, normal, proj, mask=None, depth=No
         kernel = s.kernel.to(position.dtype)
     weights = _check_weights(s.weights, kernel.shape[0], position)
     if s.noise is None:
-        noise = _generated_noise(s.kernel_seed, position.dtype, position.device, validate)
+        noise = _generated_noise(s.kernel_seed, position.dtype, position.device)
     else:
         if s.noise.device != position.device:
             raise ValueError(f"noise: expected device {position.device} (as position), got {s.noise.device}")
         noise = s.noise.to(position.dtype)
     prep = _Prepared(position, normal, proj, radius, bias, power, strength, kernel, weights, noise, covered, depth,
                      s.range_check, s.lookup, s.tau, pixels)
-    if validate:
+    if validate and _compiling():
+        prep = prep._replace(checked=_check_values_traced(prep, mask, explicit_kernel=s.kernel is not None,
+                                                          explicit_noise=s.noise is not None))
+    elif validate:
         _check_values(prep, explicit_kernel=s.kernel is not None, explicit_noise=s.noise is not None)
     return prep
 
@@ -442,6 +479,41 @@ def _check_values(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) 
     flags = _value_flags(p, explicit_kernel, explicit_noise)
     if not bool(torch.stack(flags).any()):       # the one host sync of a valid call
         return
+    _raise_value_error(p, explicit_kernel=explicit_kernel, explicit_noise=explicit_noise)
+
+
+def _check_values_traced(p: _Prepared, mask, *, explicit_kernel: bool, explicit_noise: bool) -> torch.Tensor:
+    """:func:`_check_values` under ``torch.compile``: the rules are evaluated in the graph
+    (:func:`_value_flags`) and read by one opaque op (:func:`~ssao_torch._checks.value_checks_traced`,
+    the same single host read), so the call stays one graph (``fullgraph=True`` works with the
+    checks on). On a violation that op raises the same error as the eager checks
+    (:func:`_raise_value_error`, registered under this module's name). Returns the op's 0-d one, which
+    :func:`_finish` multiplies into the outputs. ``mask``: the caller's mask or ``None`` (the
+    coverage is rebuilt on the error path only, so the graph need not materialise it for the op)."""
+    bad = torch.stack(_value_flags(p, explicit_kernel, explicit_noise)).any()
+    tensors = [p.position, p.normal, p.proj, p.radius, p.bias, p.power, p.strength,
+               p.kernel if explicit_kernel else None, p.weights, p.noise if explicit_noise else None, mask, p.depth,
+               p.pixels]
+    return value_checks_traced(bad, tensors, __name__, dtype=p.position.dtype)
+
+
+@traced_error_path(__name__)
+def _raise_value_error_traced(tensors: list) -> None:
+    """The error path of :func:`_check_values_traced` (run eagerly by its op, on the detached
+    tensors of the call): the :class:`_Prepared` rebuilt (the kernel / noise only when explicit;
+    the range check, lookup and tau, which no check reads, as placeholders), then
+    :func:`_raise_value_error`."""
+    position, normal, proj, radius, bias, power, strength, kernel, weights, noise, mask, depth, pixels = tensors
+    covered = position[:, 2:3] < 0 if mask is None else mask
+    p = _Prepared(position, normal, proj, radius, bias, power, strength, kernel, weights, noise, covered, depth,
+                  "smooth", "bilinear", 0.0, pixels)
+    _raise_value_error(p, explicit_kernel=kernel is not None, explicit_noise=noise is not None)
+
+
+def _raise_value_error(p: _Prepared, *, explicit_kernel: bool, explicit_noise: bool) -> None:
+    """The error path of the folded value checks (one of the rules was violated): the individual
+    checks in the documented order, the first failing one raises (more host syncs, on the error
+    path only; returns if none fails)."""
     check_perspective(p.proj, "proj")
     cov = p.covered
     check_finite(p.position, "position", where=cov)
@@ -670,8 +742,14 @@ def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
     if p.strength is not None:
         ao = 1.0 - p.strength.view(-1, 1, 1) * (1.0 - ao)
     cov = p.covered[:, 0] if p.pixels is None else p.covered.flatten(1).gather(1, p.pixels)[:, None]
-    ao = torch.where(cov, ao, torch.ones_like(ao))[:, None].to(out_dtype)
-    occ = torch.where(cov, occ, torch.zeros_like(occ))[:, None].to(out_dtype) if return_occlusion else None
+    ao = torch.where(cov, ao, torch.ones_like(ao))
+    if return_occlusion:
+        occ = torch.where(cov, occ, torch.zeros_like(occ))
+    if p.checked is not None:  # the traced value checks (a 0-d one): x · 1 = x, and the op stays in the graph
+        ao = ao * p.checked
+        occ = occ * p.checked if return_occlusion else occ
+    ao = ao[:, None].to(out_dtype)
+    occ = occ[:, None].to(out_dtype) if return_occlusion else None
     if p.pixels is not None:  # (B, 1, 1, M) → (B, 1, M)
         ao, occ = ao[:, :, 0], None if occ is None else occ[:, :, 0]
     return (ao, occ) if return_occlusion else ao
@@ -795,9 +873,10 @@ def ssao(position, normal=None, proj: torch.Tensor | None = None, radius=None, b
         validate: ``True`` (default): check the input *values* (finite position/normal/depth on
             covered pixels, non-zero normals, a finite non-singular perspective ``proj``, radius
             ``> 0``, finite bias, power/strength ``>= 0``, finite kernel/noise, weights ``>= 0``
-            and not all zero) — **one** device→host sync per call for all of them. ``False``:
-            skip them — **no** device→host sync on the whole call (for training loops and
-            ``torch.compile(fullgraph=True)``; kornia's ``disable_checks`` pattern); types,
+            and not all zero) — **one** device→host sync per call for all of them (under
+            ``torch.compile`` one op of the graph: no graph break). ``False``:
+            skip them — **no** device→host sync on the whole call (for training loops, CUDA
+            graphs; kornia's ``disable_checks`` pattern); types,
             shapes, devices and dtypes are still checked (host metadata), and invalid values then
             give undefined results (NaN, garbage) instead of an error.
 
