@@ -533,6 +533,27 @@ def _add_into(acc, part):
     return part if acc is None else acc.add_(part)
 
 
+class _Rows(torch.autograd.Function):
+    """``A (4, 4, N)`` → its four rows ``(4, N)`` (views, as ``A.unbind(0)``), with a backward that
+    returns the rows' gradients as one ``(4, 4, N)`` tensor without a copy when they already are
+    the four consecutive rows of one (the fused CPU kernel's ``dA``), else stacked (``None``: zeros)."""
+
+    @staticmethod
+    def forward(ctx, A):
+        ctx.shape, ctx.dtype, ctx.device = A.shape, A.dtype, A.device
+        return A.unbind(0)
+
+    @staticmethod
+    def backward(ctx, *g):
+        base = g[0]._base if g[0] is not None else None
+        if base is not None and base.shape == ctx.shape and base.is_contiguous() and all(
+                gi is not None and gi._base is base and gi.data_ptr() == base[r].data_ptr()
+                and gi.shape == base[r].shape and gi.stride() == base[r].stride() for r, gi in enumerate(g)):
+            return base
+        return torch.stack([torch.zeros(ctx.shape[1:], dtype=ctx.dtype, device=ctx.device) if gi is None else gi
+                            for gi in g])
+
+
 class _ViewRecompute(torch.autograd.Function):
     """All tiles and chunks of one view with a hand-derived backward that recomputes each chunk.
 
@@ -1019,7 +1040,12 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     # full-size gradient buffer for every chunk
     # (one view: the rows of A[0], whose backward is one stack — squeeze's is a view — instead of a
     # stack per row and a second one over the rows, two copies of the full (1, 4, 4, N) gradient)
-    rows = [(t,) for t in A.squeeze(0).unbind(0)] if B == 1 else [t.unbind(0) for t in A.unbind(1)]  # [r][b] (4, N)
+    if B == 1:
+        # with a graph on the CPU's fused kernel: _Rows, whose backward hands the kernel's (4, 4, N)
+        # gradient back whole instead of stacking its four row views into a copy
+        rows = [(t,) for t in (_Rows.apply(A.squeeze(0)) if need_grad else A.squeeze(0).unbind(0))]
+    else:
+        rows = [t.unbind(0) for t in A.unbind(1)]                                      # [r][b] (4, N)
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
     # the looked-up texture needs no gradient: the forward keeps per-pixel Jacobians, and per-sample ones
     # for the kernel / weights gradients (while they fit the budget; else the chunks are recomputed)

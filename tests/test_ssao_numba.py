@@ -310,3 +310,29 @@ def test_float32_exponential_within_one_ulp():
     assert np.all(out[np.abs(xs) > 87.33] == 0.0)
     assert np.all(np.abs(out[~m] - exact[~m]) < 1.2e-38)
     assert out[np.abs(xs) == 0].tolist() == [1.0] * int((np.abs(xs) == 0).sum())
+
+
+def test_coefficient_gradient_handed_back_whole(monkeypatch, runs):
+    """One view with G-buffer gradients: the kernel's ``(4, 4, N)`` coefficient gradient reaches
+    the coefficients as it is (``_ssao_chunk._Rows``: no stack of its four row views); the torch
+    path's separate row gradients are stacked; both give the same gradients."""
+    import ssao_torch._ssao_chunk as K
+
+    whole = []
+    orig = K._Rows.backward
+
+    def spy(ctx, *g):
+        out = orig(ctx, *g)
+        whole.append(g[0] is not None and out.data_ptr() == g[0].data_ptr())
+        return out
+
+    monkeypatch.setattr(K._Rows, "backward", staticmethod(spy))
+    got = []
+    for numba in ("1", "0"):
+        monkeypatch.setenv("SSAO_TORCH_NUMBA", numba)
+        pos, nrm, mask, P, _, _ = _scene()
+        p, n = pos[:1].clone().requires_grad_(True), nrm[:1].clone().requires_grad_(True)
+        ao = ssao(p, n, P[:1], radius=0.6, samples=5, tau=0.1, mask=mask[:1])
+        got.append(torch.autograd.grad((ao * ao).sum(), (p, n)))
+    assert whole == [True, False]
+    _close(got[0], got[1], 1e-10)
