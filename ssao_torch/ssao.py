@@ -680,6 +680,17 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     return (t0, t1, t2), b, (n0, n1, n2)
 
 
+def _frame(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
+    """:func:`_tbn`; with a graph to record for the normal on the CPU, through the fused backward
+    of :mod:`ssao_torch._frame_numba` (the same values; imported only then, so that ``import
+    ssao_torch`` does not import Numba)."""
+    if normal.requires_grad and torch.is_grad_enabled() and not _compiling() and normal.device.type == "cpu":
+        from . import _frame_numba
+
+        return _frame_numba.tbn(_tbn, normal, covered, noise, _GS_EPS2)
+    return _tbn(normal, covered, noise)
+
+
 def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None) -> torch.Tensor:
     """Per-pixel folded projection: ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel]
     (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns).
@@ -691,7 +702,7 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=N
     B, _, H, W = position.shape
     cov = covered.flatten(1).to(position.dtype)                                      # (B, N) 0/1
     p = torch.where(covered, position, position.new_zeros(())).flatten(2)            # (B, 3, N)
-    frame = [c.flatten(1) * cov for v in _tbn(normal, covered, noise) for c in v]   # 9 × (B, N), 0 on background
+    frame = [c.flatten(1) * cov for v in _frame(normal, covered, noise) for c in v]  # 9 × (B, N), 0 on background
     ez = proj.new_tensor([0.0, 0.0, 1.0, 0.0]).expand(B, 1, 4)
     Q = torch.cat((proj[:, 0:1], -proj[:, 1:2], proj[:, 3:4], ez), dim=1)            # (B, 4, 4)
     Q3 = Q[:, :, :3]
@@ -715,7 +726,9 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=N
         X = X.gather(2, pixels[:, None].expand(B, 14, pixels.shape[1]))                # (B, 14, M)
     # one (16, 14) @ (14, N) product per view (on the CPU several times faster than the same bmm)
     M = M.view(B, 16, 14)
-    A = torch.mm(M[0], X[0])[None] if B == 1 else torch.stack([torch.mm(M[b], X[b]) for b in range(B)])
+    # (one view: squeeze, whose backward is a view; X[0]'s would zero-fill a (1, 14, N) gradient and copy)
+    A = torch.mm(M.squeeze(0), X.squeeze(0))[None] if B == 1 else \
+        torch.stack([torch.mm(M[b], X[b]) for b in range(B)])
     return A.view(B, 4, 4, -1)
 
 

@@ -175,8 +175,9 @@ def test_cuda_sync_debug_mode(device):
 @pytest.mark.parametrize("form", ["settings", "keywords_generated_kernel", "module"])
 def test_fullgraph_capture_without_validation(form):
     """``torch.compile(fullgraph=True)`` captures the whole call (no graph break: no data-dependent
-    Python control flow) with ``validate=False``. The ``aot_eager`` backend traces the forward and
-    backward graphs without generating code (fast); inductor's numerics are the next test's."""
+    Python control flow) with ``validate=False``, and with the checks on. The ``aot_eager``
+    backend traces the forward and backward graphs without generating code (fast); inductor's
+    numerics are the next test's."""
     pos, nrm, P, k, nz = _inputs(torch.float32)
     s = SSAOSettings(radius=0.4, kernel=k, noise=nz, tau=0.1)
     m = SSAO.from_settings(s, validate=False)
@@ -192,12 +193,18 @@ def test_fullgraph_capture_without_validation(form):
     cf = torch.compile(f, fullgraph=True, backend="aot_eager")
     with torch.no_grad():
         torch.testing.assert_close(cf(pos, nrm, P), f(pos, nrm, P), rtol=0, atol=1e-6)
-    # with checks on, capture must break (the one host sync): the switch is what makes it possible
+    # with checks on, capture works too: the one host read is an op of the graph
+    # (tests/test_ssao_compile_checks.py), and bad input still raises the named error
     if form == "settings":
         def g(p, n, proj):
             return ssao(p, n, proj, settings=s)
-        with pytest.raises(Exception, match="(?i)graph break|data-dependent|Unsupported"):
-            torch.compile(g, fullgraph=True, backend="aot_eager")(pos, nrm, P)
+        cg = torch.compile(g, fullgraph=True, backend="aot_eager")
+        with torch.no_grad():
+            torch.testing.assert_close(cg(pos, nrm, P), f(pos, nrm, P), rtol=0, atol=1e-6)
+            bad = pos.clone()
+            bad[0, 0, 2, 3] = float("nan")
+            with pytest.raises(ValueError, match="^position: expected finite values"):
+                cg(bad, nrm, P)
 
 
 @pytest.mark.slow
