@@ -69,10 +69,10 @@ class _LazyKernels:
     importing anything."""
 
     @staticmethod
-    def usable(*tensors) -> bool:
+    def usable(*tensors, in_transforms: bool = False) -> bool:
         if _numba.in_compiled_region() or not _numba.enabled():
             return False
-        return _LazyKernels._module().usable(*tensors)
+        return _LazyKernels._module().usable(*tensors, in_transforms=in_transforms)
 
     @staticmethod
     @functools.cache
@@ -856,7 +856,8 @@ def _view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, 
     allocated ``(S, N)``, the other fields ``None``). Each tile writes its columns of the view's
     buffers in place."""
     S, N = kh.shape[0], A0.shape[-1]
-    if _ssao_numba.usable(A0, A1, A2, A3, tex, pz, radius, kh, wk):
+    # (a Function's forward: plain tensors even under torch.func, e.g. jacfwd's _ViewOcclusionJvp)
+    if _ssao_numba.usable(A0, A1, A2, A3, tex, pz, radius, kh, wk, in_transforms=True):
         # the fused CPU kernel: the values and the derivatives in one pass (the values equal the no-grad
         # forward's to rounding, not bit for bit: the kernel sums in another order)
         out, JA, Jpz, Jr, rows = _ssao_numba.view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W,

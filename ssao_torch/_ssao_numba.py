@@ -74,17 +74,21 @@ _RANGE = {"none": 0, "hard": 1, "smooth": 2}
 _FMA_CAPABILITIES = frozenset({"AVX2", "AVX512"})
 
 
-def usable(*tensors) -> bool:
+def usable(*tensors, in_transforms: bool = False) -> bool:
     """True if the Numba kernel may run on these tensors: Numba enabled, ATen's vectorised CPU
     kernels in use (:data:`_FMA_CAPABILITIES`: the kernel reproduces their FMA rounding), not under
     ``torch.compile`` (traced, or in a compiled function's eager frames:
-    :func:`ssao_torch._numba.in_compiled_region`), outside ``torch.func`` transforms, plain CPU float32/float64 tensors (no
-    subclass: fake / functional tensors of a trace have no data)."""
+    :func:`ssao_torch._numba.in_compiled_region`), outside ``torch.func`` transforms, plain CPU
+    float32/float64 tensors (no subclass: fake / functional tensors of a trace have no data; no
+    functorch wrapper: batched or dual tensors). ``in_transforms``: also inside ``torch.func``
+    transforms when every tensor is plain — for a custom Function's forward, which functorch
+    calls with unwrapped tensors and whose outputs it wraps (``torch.func.jacfwd`` of the
+    parameter-gradient forward: the Levenberg–Marquardt Jacobians)."""
     if _numba.in_compiled_region() or not _numba.enabled():
         return False
     if torch.backends.cpu.get_cpu_capability() not in _FMA_CAPABILITIES:
         return False  # ATen's scalar kernels round without FMA: the kernel's ties would differ
-    if torch._C._functorch.peek_interpreter_stack() is not None:
+    if not in_transforms and torch._C._functorch.peek_interpreter_stack() is not None:
         return False
     for t in tensors:
         if t is None:
