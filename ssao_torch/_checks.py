@@ -426,6 +426,11 @@ def _(bad, tensors, error_path, dtype):
     return torch.empty((), dtype=dtype, device=bad.device)
 
 
+# a side effect for the compiler (it may raise): never removed as dead code, also where the caller
+# discards the result (e.g. only its shape is used)
+torch.fx.node.has_side_effect(torch.ops.ssao_torch.value_checks.default)
+
+
 def value_checks_traced(bad: torch.Tensor, tensors: Sequence[torch.Tensor | None], error_path: str, *,
                         dtype: torch.dtype) -> torch.Tensor:
     """Folded value checks under ``torch.compile`` without a graph break (``fullgraph``-safe):
@@ -436,7 +441,8 @@ def value_checks_traced(bad: torch.Tensor, tensors: Sequence[torch.Tensor | None
     ``ValueError`` / ``TypeError`` naming the argument is raised as without the compiler.
 
     Returns a 0-d one of ``dtype``: multiply the entry point's outputs by it (exact: ``x · 1 = x``,
-    NaN and −0 included). That dependency keeps the op in the graph (an unused result would be
-    dead code) and orders it before the outputs are returned."""
+    NaN and −0 included). That dependency orders it before the outputs are returned; the op is
+    registered as having a side effect (``torch.fx.node.has_side_effect``), so it stays in the graph
+    even where the caller discards the outputs."""
     ts = [None if t is None else t.detach() for t in tensors]
     return _value_checks_op(bad, ts, error_path, dtype)

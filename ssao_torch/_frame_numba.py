@@ -14,11 +14,16 @@ bit for bit, no graph) and a hand-derived backward in one pass per pixel:
   ``u = a − n̂ (a · n̂)`` alike with ``a`` for ``r`` (the branch as the forward took it);
 * ``n̂ = n / |n|``: ``g_n = (ḡ_n̂ − n̂ (n̂ · ḡ_n̂)) / |n|``; 0 on background pixels.
 
-The kernel computes in float64 (gradients to rounding of the autograd path's, not bit for bit)
-from the normal, the normalised noise tile and the forward's ``t`` and ``n̂`` (saved outputs). It
-runs where the SSAO kernels do (CPU, Numba enabled, outside ``torch.compile`` and ``torch.func``,
-noise without gradient); under ``create_graph`` the backward is autograd's own of the torch
-forward (recomputed), so double backward stays exact. Elsewhere :func:`tbn` is ``_tbn`` itself.
+The kernel computes in float64 from the normal, the normalised noise tile and the forward's
+``t`` and ``n̂`` (saved outputs); the branch (Gram–Schmidt or fallback, and which fallback axis)
+and ``1/|u|`` are taken from the forward's own quantities in its dtype, so the gradients agree
+with autograd's of the same float32/float64 forward to rounding — except where the frame itself
+is ill-conditioned (a normal within ~0.3° of its pixel's noise vector, float32: both then differ
+from the float64 truth alike, measured up to ~2e-5 apart). It runs on the CPU with Numba enabled,
+outside ``torch.compile`` and ``torch.func``, for a noise tile without gradient (plain IEEE
+arithmetic: no ATen rounding to reproduce, so no CPU-capability gate); under ``create_graph``
+the backward is autograd's own of the torch forward (recomputed), so double backward stays
+exact. Elsewhere :func:`tbn` is ``_tbn`` itself.
 """
 from __future__ import annotations
 
@@ -41,6 +46,8 @@ def _frame_backward_kernel(nrm, cov, rh, t0a, t1a, t2a, n0a, n1a, n2a, gt0, gt1,
     B, _, H, W = nrm.shape
     eps2 = cst[0]
     thr = cst[1]
+    one = cst[2]
+    zero = cst[3]
     for bi in range(B):
         for i in range(H):
             for j in range(W):
@@ -64,12 +71,23 @@ def _frame_backward_kernel(nrm, cov, rh, t0a, t1a, t2a, n0a, n1a, n2a, gt0, gt1,
                 u0f = q0 - f0 * rdn
                 u1f = q1 - f1 * rdn
                 u2f = q2 - f2 * rdn
-                if (u0f * u0f + u1f * u1f + u2f * u2f) > eps2:
+                ul2 = u0f * u0f + u1f * u1f + u2f * u2f
+                if ul2 > eps2:
                     a0, a1, a2 = np.float64(q0), np.float64(q1), np.float64(q2)
-                elif abs(f0) < thr:
-                    a0, a1, a2 = 1.0, 0.0, 0.0
-                else:
-                    a0, a1, a2 = 0.0, 1.0, 0.0
+                else:  # the fallback a − n̂ (a · n̂); its squared length formed as the forward did
+                    if abs(f0) < thr:
+                        a0, a1, a2 = 1.0, 0.0, 0.0
+                        v0 = one - f0 * f0
+                        v1 = zero - f1 * f0
+                        v2 = -(f2 * f0)
+                    else:
+                        a0, a1, a2 = 0.0, 1.0, 0.0
+                        v0 = zero - f0 * f1
+                        v1 = one - f1 * f1
+                        v2 = -(f2 * f1)
+                    ul2 = v0 * v0 + v1 * v1 + v2 * v2
+                # 1/|u| from the forward's own squared length, in its dtype (as its rsqrt saw it)
+                iu = np.float64(one / np.sqrt(ul2))
                 n0 = np.float64(f0)
                 n1 = np.float64(f1)
                 n2 = np.float64(f2)
@@ -77,10 +95,6 @@ def _frame_backward_kernel(nrm, cov, rh, t0a, t1a, t2a, n0a, n1a, n2a, gt0, gt1,
                 t1 = np.float64(t1a[bi, i, j])
                 t2 = np.float64(t2a[bi, i, j])
                 d = a0 * n0 + a1 * n1 + a2 * n2
-                u0 = a0 - n0 * d
-                u1 = a1 - n1 * d
-                u2 = a2 - n2 * d
-                iu = 1.0 / np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
                 gb0 = np.float64(gb0a[bi, i, j])
                 gb1 = np.float64(gb1a[bi, i, j])
                 gb2 = np.float64(gb2a[bi, i, j])
@@ -145,7 +159,7 @@ class _Frame(torch.autograd.Function):
         rh = noise / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))[..., None]   # as _tbn
         out = torch.empty_like(normal, memory_format=torch.contiguous_format)
         cov = covered[:, 0].to(torch.uint8)
-        cst = np.array([ctx.eps2, 0.9], dtype=_np(like).dtype)
+        cst = np.array([ctx.eps2, 0.9, 1.0, 0.0], dtype=_np(like).dtype)
         _frame_backward_kernel(_np(normal), _np(cov), _np(rh), *(_np(t) for t in tn), *gs, cst, _np(out))
         return out, None, None, None, None
 

@@ -35,7 +35,8 @@ fused Numba kernel per view (:mod:`ssao_torch._ssao_numba`). :class:`_ViewRecomp
 values stay this module's torch loop, bit for bit; :class:`_ViewOcclusion` takes its values from
 the same kernel pass as its Jacobians (no second pass over the samples; equal to the no-grad
 forward's to rounding — bit for bit at τ = 0 with a hard or no range check and no weights, where
-every term is 0 or 1). The torch paths here are the reference (``SSAO_TORCH_NUMBA=0``, CUDA,
+every term is 0 or 1; for finite inputs: with ``validate=False`` a non-finite pixel's value may
+differ). The torch paths here are the reference (``SSAO_TORCH_NUMBA=0``, CUDA,
 double backward, ``torch.func``, ``torch.compile``).
 Optional per-sample weights ``wk`` weight each sample's ``occluded · range`` in the sum.
 Under ``torch.compile`` without a graph a view of several tiles is one opaque op
@@ -135,8 +136,9 @@ def _nearest_index(gx: torch.Tensor, gy: torch.Tensor, H: int, W: int) -> torch.
     with torch.no_grad():  # piecewise constant: no gradient
         if H * W >= 2 ** 24 and gx.dtype != torch.float64:
             gx, gy = gx.double(), gy.double()
-        tx = torch.mul(gx, 0.5).add_(0.5).mul_(W).floor_().clamp_(0, W - 1)
-        ty = torch.mul(gy, -0.5).add_(0.5).mul_(H).floor_().clamp_(0, H - 1)
+        # nan_to_num_: a NaN coordinate (non-finite input with validate=False) reads texel 0, not out of range
+        tx = torch.mul(gx, 0.5).add_(0.5).mul_(W).floor_().nan_to_num_(0.0).clamp_(0, W - 1)
+        ty = torch.mul(gy, -0.5).add_(0.5).mul_(H).floor_().nan_to_num_(0.0).clamp_(0, H - 1)
         return ty.mul_(-W).add_(tx).add_((H - 1) * W).long()
 
 
@@ -170,6 +172,9 @@ def _lookup_backward(dzs: torch.Tensor, tex: torch.Tensor, grid: torch.Tensor, n
     gradient is ``G`` images summed, not ``C`` of them (a chunk covers a tile of the pixels);
     without it the chunk is the batch."""
     C, N = dzs.shape
+    # ATen's grid_sampler_2d_backward reads out of bounds at a NaN coordinate (border padding; torch 2.13
+    # crashes): NaN (non-finite input with validate=False) goes to 0 first
+    grid = torch.nan_to_num(grid, nan=0.0)
     if need_tex:
         G = _lookup_groups(C, str(dzs.device))
         gi, gg = torch.ops.aten.grid_sampler_2d_backward(

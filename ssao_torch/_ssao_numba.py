@@ -17,7 +17,8 @@ on the CPU when :func:`ssao_torch._numba.enabled` and no graph of the backward i
   it keeps (the per-pixel Jacobian ``JA (4, 4, N)``, ``Jpz (N,)``, ``Jr (N,)`` and the per-sample
   rows of ``_SampleJacobian``): the same kernel with ``g ≡ 1`` and no texture gradient, the sums
   ``Σ_k w_k · c_k`` accumulated in the same pass (equal to the torch loop's to rounding: the sums
-  in another order and the sigmoid's exponential below; bit for bit where every term is 0 or 1).
+  in another order and the sigmoid's exponential below; bit for bit where every term is 0 or 1;
+  for finite inputs — a non-finite pixel, possible with ``validate=False``, may differ).
 
 The formulas are those of ``_ssao_chunk._chunk_backward_inplace`` (its regrouping around
 ``c = occ · rng``), computed in the tensors' dtype (float32 or float64: the kernel is compiled
@@ -151,11 +152,11 @@ def _exp_neg_abs_f32(x):  # pragma: no cover - compiled
     """``exp(−|x|)`` of a float32 in float32 arithmetic only (so that the loops around it vectorise
     at the full float32 width; libm's ``expf`` is a scalar call): Cephes' ``expf`` — ``n =
     round(−|x| / ln 2)``, the remainder in two parts (Cody–Waite), a degree-7 minimax polynomial,
-    the scale ``2^n`` from its bits — accurate to about one float32 ulp. Past ``|x| = 87.33``
-    (results below 2^-126, subnormal) it returns exactly 0, as for NaN-free ``|x|`` beyond any
-    representable exponent: no floor (a floor turns into false gradients through ``1/(τ·r)`` at
-    τ → 0, see :func:`_exp_neg_abs`); the subnormal results it flushes differ from ``exp`` by
-    less than 1.2e-38."""
+    the scale ``2^n`` from its bits — within one float32 ulp (measured 0.97) up to ``|x| = 87.33``.
+    Past that it returns exactly 0 (the true values are below 1.19e-38: from 87.3365 on subnormal,
+    in between the smallest normals), so it flushes less than 1.2e-38 and has no floor (a floor
+    turns into false gradients through ``1/(τ·r)`` at τ → 0, see :func:`_exp_neg_abs`); NaN stays
+    NaN."""
     ax = abs(np.float32(x))
     keep = np.float32(ax <= np.float32(87.33))                          # 1, or 0 past the cut (no branch)
     y = -min(ax, np.float32(87.33))
@@ -466,8 +467,12 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
                     iy = _fma(gy + one, Hh, -half)
                     buf[_GMX * T + j] = Wh if ((ix > zero) & (ix < Wm1)) else zero
                     buf[_GMY * T + j] = Hh if ((iy > zero) & (iy < Hm1)) else zero
-                    ixc = min(max(ix, zero), Wm1)
-                    iyc = min(max(iy, zero), Hm1)
+                    # clamp_min / clamp_max written so that NaN goes to 0 (a NaN index would read and write out
+                    # of bounds; non-finite input only reaches here with validate=False)
+                    ixc = ix if ix > zero else zero
+                    ixc = ixc if ixc < Wm1 else Wm1
+                    iyc = iy if iy > zero else zero
+                    iyc = iyc if iyc < Hm1 else Hm1
                     x0 = np.floor(ixc)
                     y0 = np.floor(iyc)
                     buf[_FX * T + j] = ixc - x0
@@ -484,10 +489,18 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
                     gy = cy / w
                     buf[_W * T + j] = w
                     buf[_SZ * T + j] = sz
-                    tx = min(max(np.floor((gx * half + half) * Wf), zero), Wm1)
-                    ty = min(max(np.floor((gy * -half + half) * Hf), zero), Hm1)
-                    tx64 = min(max(np.floor((np.float64(gx) * 0.5 + 0.5) * W), 0.0), W - 1.0)
-                    ty64 = min(max(np.floor((np.float64(gy) * -0.5 + 0.5) * H), 0.0), H - 1.0)
+                    tx = np.floor((gx * half + half) * Wf)
+                    ty = np.floor((gy * -half + half) * Hf)
+                    tx = tx if tx > zero else zero                          # NaN → 0 (see above)
+                    tx = tx if tx < Wm1 else Wm1
+                    ty = ty if ty > zero else zero
+                    ty = ty if ty < Hm1 else Hm1
+                    tx64 = np.floor((np.float64(gx) * 0.5 + 0.5) * W)
+                    ty64 = np.floor((np.float64(gy) * -0.5 + 0.5) * H)
+                    tx64 = tx64 if tx64 > 0.0 else 0.0
+                    tx64 = tx64 if tx64 < W - 1.0 else W - 1.0
+                    ty64 = ty64 if ty64 > 0.0 else 0.0
+                    ty64 = ty64 if ty64 < H - 1.0 else H - 1.0
                     ix_ = np.int64(tx64) if idx64 else np.int64(tx)
                     iy_ = np.int64(ty64) if idx64 else np.int64(ty)
                     idx[j] = (H - 1 - iy_) * W + ix_
@@ -671,8 +684,8 @@ def view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, rang
     ``sample_rows`` (``dX, dY, dWr, de`` with the weights folded in, ``c`` without), as
     ``_ssao_chunk._chunk_forward_jacobian`` computes them. With ``values``: ``(out (N,), JA, Jpz,
     Jr, rows)``, ``out`` the view's sums ``Σ_k w_k · occluded · range`` from the same pass (equal to
-    the torch loop's to rounding: the sums in another order, the sigmoid's exponential
-    :func:`_exp_neg_abs`; the steps' ties fall the same way, the lookups being bit-identical)."""
+    the torch loop's to rounding for finite inputs: the sums in another order, the sigmoid's
+    exponential; the steps' ties fall the same way, the lookups being bit-identical)."""
     dA, dpz, dr, _, _, _, rows, val = _run(None, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
                                            tau, need_A=True, need_tex=False, need_kh=False, need_wk=False,
                                            keep=tuple(sample_rows), ones=True, need_val=values)

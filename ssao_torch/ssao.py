@@ -76,7 +76,8 @@ Host syncs: all value checks of a call are folded into one device→host read (`
 the default); ``validate=False`` skips them (no sync). Under ``torch.compile`` the checks are
 evaluated in the graph and that one read is an opaque op of it (``ssao_torch::value_checks``),
 which raises the same errors: the call is one graph either way (``fullgraph=True`` captures it
-with the checks on too; the generated kernel and noise are graph constants).
+with the checks on too; the generated kernel and noise are opaque ops drawn at run time and
+cached, so changes of ``seed`` / ``samples`` need no new trace-time constant).
 
 Entry point: :func:`ssao` in two forms, both running the same implementation — ``ssao(gbuffer,
 settings)`` (a :class:`~ssao_torch.gbuffer.GBuffer` and an
@@ -117,6 +118,8 @@ __all__ = [
     "LOOKUPS",
 ]
 
+#: the largest power-of-two exponent of _tbn's normal scaling (finite in the dtype)
+_EXP2_MAX = {torch.float16: 15.0, torch.bfloat16: 127.0, torch.float32: 127.0, torch.float64: 1023.0}
 _GS_EPS2 = 1e-10       # Gram–Schmidt: squared tangent length below which the fallback tangent is used
 _BG_MARGIN = 100.0     # background depth margin, in radii
 # sample points (chunk · tile pixels) per step of the chunk loop. On the CPU a step's ~6 live (chunk,
@@ -658,6 +661,13 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     _, _, H, W = normal.shape
     ez = normal.new_tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
     n0, n1, n2 = torch.where(covered, normal, ez).unbind(1)
+    # scaled by a power of two (detached) to a largest component in [1, 2) before the normalisation:
+    # the unit normal is the same bit for bit, but |n|² no longer overflows or underflows (float32
+    # normals longer than ~1e19 or shorter than ~1e-19; the backward of rsqrt overflowed from ~1e-13)
+    with torch.no_grad():
+        m = torch.maximum(torch.maximum(n0.abs(), n1.abs()), n2.abs())
+        k = torch.exp2(torch.floor(torch.log2(m)).neg_().clamp_(max=_EXP2_MAX.get(n0.dtype, 127.0)))
+    n0, n1, n2 = n0 * k, n1 * k, n2 * k
     il = torch.rsqrt(n0 * n0 + n1 * n1 + n2 * n2)
     n0, n1, n2 = n0 * il, n1 * il, n2 * il
     q0, q1, q2 = noise.unbind(-1)                                                    # (4, 4) each

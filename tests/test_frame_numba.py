@@ -119,3 +119,39 @@ def test_runs_only_where_it_may(monkeypatch):
     with torch.no_grad():
         t, _, _ = _fused(nrm.clone().requires_grad_(True), cov, noise)
     assert t[0].grad_fn is None
+
+
+@pytest.mark.parametrize("scale", [1e-20, 1e-14, 1e15, 1e20])
+def test_normals_of_extreme_length(scale):
+    """float32 normals far from unit length: ``_tbn`` scales each by a power of two before the
+    normalisation (the unit normal is the same bit for bit), so neither |n|² nor the backward of
+    ``rsqrt`` over- or underflows — autograd's gradient (the torch path) and the fused one stay
+    finite and agree with the float64 result (before, autograd gave inf below ~1e-13 and lost
+    the radial term above ~1e15)."""
+    nrm, cov, noise = _inputs(torch.float32)
+    g = torch.Generator().manual_seed(3)
+    ws = [torch.randn(nrm.shape[0], *nrm.shape[2:], generator=g) for _ in range(9)]
+    x = (nrm.double() * scale).float()
+    ca, ga = _frame_and_grad(sm._tbn, x, cov, noise, ws)
+    cb, gb = _frame_and_grad(_fused, x, cov, noise, ws)
+    cr, gr = _frame_and_grad(sm._tbn, x.double(), cov, noise.double(), [w.double() for w in ws])
+    for a, b, c in zip(ca, cb, cr):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a.double(), c, rtol=0, atol=1e-4)    # the frame itself is right
+    assert torch.isfinite(ga).all() and torch.isfinite(gb).all()
+    sc = float(gr.abs().max())
+    for got in (ga, gb):
+        torch.testing.assert_close(got.double(), gr, rtol=1e-4, atol=1e-4 * sc)
+
+
+def test_scaling_keeps_the_unit_normal_bit_for_bit():
+    """The power-of-two scaling of ``_tbn`` leaves ``n / |n|`` unchanged, bit for bit, on normals of
+    ordinary lengths (exact scalings of |n|², its sqrt and the quotient)."""
+    g = torch.Generator().manual_seed(4)
+    for dtype in (torch.float32, F64):
+        n = (torch.randn(1, 3, 64, 64, generator=g, dtype=F64) * torch.exp(torch.randn(1, 1, 64, 64, generator=g,
+                                                                                      dtype=F64))).to(dtype)
+        cov = torch.ones(1, 1, 64, 64, dtype=torch.bool)
+        _, _, (n0, n1, n2) = sm._tbn(n, cov, torch.zeros(4, 4, 3, dtype=dtype))
+        il = torch.rsqrt(n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2])
+        assert torch.equal(torch.stack((n0, n1, n2), 1), n * il[:, None])

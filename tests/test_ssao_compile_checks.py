@@ -3,7 +3,7 @@
 Under the compiler the checks are evaluated in the graph and read by one opaque op
 (``ssao_torch::value_checks``, :func:`ssao_torch._checks.value_checks_traced`): the call is one
 graph with no break (``fullgraph=True`` works with the checks on), the generated kernel and
-noise are graph constants, a valid call makes one host read, and bad input raises the same
+noise are opaque ops drawn at run time, a valid call makes one host read, and bad input raises the same
 ``ValueError`` as eager, naming the argument. Most tests use the ``aot_eager`` backend (the
 capture and the runtime behaviour without inductor's C++ compile); one runs inductor.
 """
@@ -252,3 +252,28 @@ def test_inductor_compiled_checks():
         with pytest.raises(ValueError, match=r"^radius: expected > 0, got \[0.0\]"):
             cf(pos, nrm, P, **dict(kw, radius=torch.tensor(0.0)))
     assert counter["graphs"] == 1
+
+
+@pytest.mark.parametrize("fullgraph", [False, True])
+def test_compiled_checks_survive_a_discarded_result(fullgraph):
+    """A compiled function that discards ``ssao``'s result (or uses only its shape) still raises
+    on bad input: the checks' op is registered as having a side effect, so the compiler does not
+    remove it as dead code (it did before)."""
+    pos, nrm, P, k, nz = _inputs()
+    bad = pos.clone()
+    bad[0, 0, 1, 2] = float("nan")
+
+    def discard(p, n, proj):
+        ssao(p, n, proj, radius=0.4, kernel=k, noise=nz)
+        return p * 2.0
+
+    def shape_only(p, n, proj):
+        return p.new_zeros(ssao(p, n, proj, radius=0.4, kernel=k, noise=nz).shape)
+
+    for fn in (discard, shape_only):
+        torch._dynamo.reset()
+        cf = torch.compile(fn, backend="aot_eager", fullgraph=fullgraph)
+        with torch.no_grad():
+            cf(pos, nrm, P)
+            with pytest.raises(ValueError, match="^position: expected finite values"):
+                cf(bad, nrm, P)

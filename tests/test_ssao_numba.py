@@ -336,3 +336,29 @@ def test_coefficient_gradient_handed_back_whole(monkeypatch, runs):
         got.append(torch.autograd.grad((ao * ao).sum(), (p, n)))
     assert whole == [True, False]
     _close(got[0], got[1], 1e-10)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_positions_without_checks_do_not_crash(monkeypatch, bad):
+    """``validate=False`` with a non-finite covered position (the caller's promise broken): the
+    forward and both backwards complete on both paths and both lookups — a NaN coordinate once
+    became an index of INT64_MIN in the kernel (reads and writes out of bounds, heap corruption)
+    and crashed ATen's ``grid_sampler_2d_backward`` on the torch path — and pixels whose samples
+    cannot reach the bad texel keep finite values."""
+    pos, nrm, mask, P, _, _ = _scene(torch.float32)
+    pos, nrm, mask, P = pos[:1], nrm[:1], mask[:1], P[:1]
+    mask = torch.ones_like(mask)
+    pos = pos.clone()
+    pos[0, 2, 0, 10] = bad
+    far = (slice(None), slice(None), slice(5, None), slice(0, 4))    # rows 5+, columns 0-3
+    for numba in ("1", "0"):
+        monkeypatch.setenv("SSAO_TORCH_NUMBA", numba)
+        for lookup in ("bilinear", "nearest"):
+            for tex_grad in (True, False):
+                for _ in range(3):                                  # memory errors did not fail every time
+                    p = pos.clone().requires_grad_(tex_grad)
+                    r = torch.tensor(0.05, requires_grad=True)
+                    ao = ssao(p, nrm, P, radius=r, samples=6, tau=0.1, lookup=lookup, mask=mask, validate=False)
+                    ao.sum().backward()
+                    assert ao.shape == (1, 1, 9, 11) and r.grad is not None
+                    assert torch.isfinite(ao[far]).all()
