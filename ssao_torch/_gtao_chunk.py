@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import torch
 
+from ._math import finite_grid
 from .gtao import (_CENTER_Z_SCALE, _FAST_HALF_PI, _FAST_K, _LEN_FLOOR, _PI_HALF, _PROJ_NORMAL_FUDGE, _SQRT_EPS,
                    _chunk_sum)
 
@@ -190,8 +191,8 @@ def _slice_reverse(c: dict, kk: dict, kidx: int, hc, h0, h1, tex, needs: dict, H
                 out["look"].append(k["grid"] if bilinear else k["idx"])
             g_z = -(k["kx"].reshape(-1, 1, Wd) * red(g_dx) + k["ky"].reshape(-1, h, 1) * red(g_dy) + red(g_dz))
             if bilinear and (needs["z"] or needs["R"] or needs["sdp"]):
-                gg = torch.ops.aten.grid_sampler_2d_backward(
-                    coef.reshape(B, 1, -1, Wd), tex, k["grid"], 0, 1, False, [False, True])[1]
+                gg = torch.ops.aten.grid_sampler_2d_backward(      # (finite_grid: ATen crashes at NaN)
+                    coef.reshape(B, 1, -1, Wd), tex, finite_grid(k["grid"]), 0, 1, False, [False, True])[1]
                 gg = gg.reshape(B, 2, K, steps, h, Wd, 2)
                 g_gx = torch.addcmul(gg[..., 0], g_dx.mul_(sz), k["hx"])    # g_dx, g_dy reused in place
                 g_gy = torch.addcmul(gg[..., 1], g_dy.mul_(sz), k["hy"])
@@ -352,7 +353,7 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
                 gc = torch.where((gl != 0)[:, None, r0:r1], gc, zero)
             if lookup == "bilinear":
                 d_tex += torch.ops.aten.grid_sampler_2d_backward(
-                    gc.reshape(B, 1, -1, W), tex, grid, 0, 1, False, [True, False])[0]
+                    gc.reshape(B, 1, -1, W), tex, finite_grid(grid), 0, 1, False, [True, False])[0]
             else:                                           # grid: the texel indices (nearest)
                 d_tex.view(-1).index_add_(0, grid.reshape(-1), gc.reshape(-1))
     d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if needs[1] else None
@@ -444,8 +445,8 @@ def _adjoint(J, flat, G_, cfg, g):
         parts = []
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
             if lookup == "bilinear":
-                smp = torch.nn.functional.grid_sample(Gt, grid, mode="bilinear", padding_mode="border",
-                                                      align_corners=False)
+                smp = torch.nn.functional.grid_sample(Gt, finite_grid(grid), mode="bilinear",
+                                                      padding_mode="border", align_corners=False)
             else:                                           # grid: the texel indices (nearest)
                 smp = Gt.reshape(-1).index_select(0, grid.reshape(-1))
             parts.append(((r0, r1), mul0(coef, smp.reshape(coef.shape)).sum(dim=1)))

@@ -5,7 +5,7 @@ import math
 
 import torch
 
-__all__ = ["inv_softplus", "SOFTPLUS_MIN", "to_compute"]
+__all__ = ["finite_grid", "inv_softplus", "SOFTPLUS_MIN", "to_compute"]
 
 #: the smallest value :func:`inv_softplus` inverts (smaller inputs are raised to it: softplus⁻¹
 #: of 0 is −∞)
@@ -55,3 +55,16 @@ def to_compute(t, dtype: torch.dtype):
             torch.finfo(t.dtype).max < torch.finfo(dtype).max:
         return _SaturatingCast.apply(t, dtype)
     return t.to(dtype)
+
+
+def finite_grid(grid: torch.Tensor) -> torch.Tensor:
+    """``grid`` (``grid_sample`` coordinates, any shape) with NaN coordinates replaced by 0 (the
+    texture's centre) and ±inf by the largest finite values (clamped to the border as before).
+
+    ATen's bilinear ``grid_sampler_2d_backward`` (border padding, torch 2.13, CPU) reads and
+    writes out of bounds at a NaN coordinate and crashes the process; NaN coordinates arise only
+    from non-finite G-buffers, which the value checks refuse (``validate=False`` lets them
+    through). Applied where a lookup's backward runs (the hand-written backwards and the
+    autograd-recorded lookups); the no-grad forwards, which do not crash, skip it. Differentiable
+    (gradient 1 at finite coordinates, 0 at NaN)."""
+    return torch.nan_to_num(grid, nan=0.0)

@@ -55,6 +55,7 @@ from torch.utils.checkpoint import checkpoint
 
 from . import _numba
 from ._checks import check_choice, constant_result, memory_limit
+from ._math import finite_grid
 
 __all__ = ["BACKWARDS", "occlusion_sums"]
 
@@ -172,9 +173,7 @@ def _lookup_backward(dzs: torch.Tensor, tex: torch.Tensor, grid: torch.Tensor, n
     gradient is ``G`` images summed, not ``C`` of them (a chunk covers a tile of the pixels);
     without it the chunk is the batch."""
     C, N = dzs.shape
-    # ATen's grid_sampler_2d_backward reads out of bounds at a NaN coordinate (border padding; torch 2.13
-    # crashes): NaN (non-finite input with validate=False) goes to 0 first
-    grid = torch.nan_to_num(grid, nan=0.0)
+    grid = finite_grid(grid)           # ATen's backward crashes at a NaN coordinate (validate=False input)
     if need_tex:
         G = _lookup_groups(C, str(dzs.device))
         gi, gg = torch.ops.aten.grid_sampler_2d_backward(
@@ -262,11 +261,11 @@ def _project_and_lookup(A0, A1, A2, A3, tex, kh, H: int, W: int, lookup: str, mo
         zs = _border_grid_sample(tex, grid).view(C, N)
     elif bilinear and mode == "graph" and (tex.requires_grad or _in_functorch()):
         # the texture's gradient: one batch of C rows (a (1, 1, H, W) gradient per chunk, not (C, 1, H, W))
-        zs = F.grid_sample(tex, grid.transpose(0, 1), mode="bilinear", padding_mode="border",
+        zs = F.grid_sample(tex, finite_grid(grid).transpose(0, 1), mode="bilinear", padding_mode="border",
                            align_corners=False).view(C, N)
-    elif bilinear:
-        zs = F.grid_sample(tex.expand(C, 1, H, W), grid, mode="bilinear", padding_mode="border",
-                           align_corners=False).view(C, N)
+    elif bilinear:  # (recorded by autograd when a graph is built: finite_grid, as its backward crashes at NaN)
+        zs = F.grid_sample(tex.expand(C, 1, H, W), finite_grid(grid) if torch.is_grad_enabled() else grid,
+                           mode="bilinear", padding_mode="border", align_corners=False).view(C, N)
     else:
         idx = _nearest_index(gx, gy, H, W)
         zs = tex.reshape(-1).index_select(0, idx.reshape(-1)).view(C, N)

@@ -122,6 +122,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from ._math import finite_grid
 from ._checks import (as_batch_param, check_alloc, check_alloc_traced, check_bool, check_choice, check_finite,
                       check_mask, check_perspective, check_positive, check_same_device_dtype, check_shape,
                       compute_dtype, constant_result)
@@ -779,8 +780,8 @@ def _horizons(tex, offx, offy, low, pix, fr, thin, r0: int, H: int, W: int, look
         gx = (2.0 * u - 1.0).unsqueeze(1) + sgn * (offx * (2.0 / W)).unsqueeze(1)
         gy = (2.0 * v - 1.0).unsqueeze(1) + sgn * (offy * (2.0 / H)).unsqueeze(1)
         grid = torch.stack((gx, gy), dim=-1).reshape(B, 2 * K * steps * h, W, 2)
-        sz = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
-                           align_corners=False).reshape(B, 2, K, steps, h, W)
+        sz = F.grid_sample(tex, finite_grid(grid) if torch.is_grad_enabled() else grid, mode="bilinear",
+                           padding_mode="border", align_corners=False).reshape(B, 2, K, steps, h, W)
     hx, hy = e(mx) * 0.5, e(my) * 0.5
     # the sample's NDCToViewMul · screen + NDCToViewAdd = k ± Mul · offset / size (kx, ky: the pixel's)
     qx = _pm(kx, offx * (mx * (1.0 / W)), ip)
@@ -892,10 +893,11 @@ def _texel_index(offx: torch.Tensor, offy: torch.Tensor, r0: int, B: int, H: int
         ip = not (_in_functorch() or torch.compiler.is_compiling())     # in place / out= have no vmap rules
         col = _pm(j, ox, ip)
         row = _pm(i, oy, ip)
+        # (nan_to_num: a NaN offset, from a non-finite G-buffer with validate=False, reads texel 0, not out of range)
         if ip:
-            flat = row.clamp_(0, H - 1).mul_(W).add_(col.clamp_(0, W - 1))
+            flat = row.nan_to_num_(0.0).clamp_(0, H - 1).mul_(W).add_(col.nan_to_num_(0.0).clamp_(0, W - 1))
         else:
-            flat = row.clamp(0, H - 1) * W + col.clamp(0, W - 1)
+            flat = row.nan_to_num(0.0).clamp(0, H - 1) * W + col.nan_to_num(0.0).clamp(0, W - 1)
         if B > 1:
             flat = flat + torch.arange(B, device=ox.device, dtype=ox.dtype).view(B, 1, 1, 1, 1, 1) * (H * W)
         return flat.int() if B * H * W < 2 ** 31 else flat.long()     # int32: a cheaper conversion, half the memory

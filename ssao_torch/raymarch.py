@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ._math import finite_grid
 from ._checks import (as_batch_param, check_choice, check_finite, check_mask, check_proj, check_same_device_dtype,
                       check_shape, compute_dtype)
 from .gtao import gtao_noise
@@ -227,8 +228,8 @@ def raymarch_ao(position, settings: RaymarchSettings | None = None, normal=None,
                 idx = (ty * W + tx).long().reshape(B, -1)
             ds = torch.gather(tex.reshape(B, -1), 1, idx).reshape(B, C, M, H, W)
         else:
-            ds = F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
-                               align_corners=False).reshape(B, C, M, H, W)
+            ds = F.grid_sample(tex, finite_grid(grid) if torch.is_grad_enabled() else grid, mode="bilinear",
+                               padding_mode="border", align_corners=False).reshape(B, C, M, H, W)
         dq = w
         if tau == 0.0:
             o = ((dq > ds) & (dq < ds + thick) & inside).to(pos.dtype)

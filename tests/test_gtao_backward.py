@@ -388,3 +388,24 @@ def test_adjoint_keeps_a_live_non_finite_derivative():
     assert torch.isinf(live[0, 0, 1]) and torch.isfinite(live).sum() == 5
     dead = C._adjoint(J, [], (None, None, None, torch.zeros(1, dtype=F64), None, None, None), cfg, g)
     assert torch.equal(dead, torch.zeros_like(dead))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_depth_without_checks_does_not_crash(bad):
+    """``validate=False`` with a non-finite covered position: forward and backward complete for
+    both lookups (a NaN lookup coordinate crashed ATen's ``grid_sampler_2d_backward`` and made an
+    out-of-range texel index; now ``_math.finite_grid`` / ``nan_to_num`` send it to texel 0), and
+    pixels far from the bad one keep finite values and gradients."""
+    from test_ssao import wavy
+
+    pos, nrm, P = wavy(H=12, W=14, dtype=torch.float32)
+    pos = pos.clone()
+    pos[0, 2, 1, 12] = bad
+    for lookup in ("bilinear", "nearest"):
+        for _ in range(3):                                              # memory errors did not fail every time
+            x = pos.clone().requires_grad_(True)
+            r = torch.tensor(0.05, requires_grad=True)
+            ao = st.gtao(x, GTAOSettings(radius=r, lookup=lookup, tau=0.05), nrm, P, validate=False)
+            ao.sum().backward()
+            assert ao.shape == (1, 1, 12, 14) and r.grad is not None
+            assert torch.isfinite(ao[..., 7:, :4]).all() and torch.isfinite(x.grad[..., 7:, :4]).all()
