@@ -893,11 +893,10 @@ def _texel_index(offx: torch.Tensor, offy: torch.Tensor, r0: int, B: int, H: int
         ip = not (_in_functorch() or torch.compiler.is_compiling())     # in place / out= have no vmap rules
         col = _pm(j, ox, ip)
         row = _pm(i, oy, ip)
-        # (nan_to_num: a NaN offset, from a non-finite G-buffer with validate=False, reads texel 0, not out of range)
         if ip:
-            flat = row.nan_to_num_(0.0).clamp_(0, H - 1).mul_(W).add_(col.nan_to_num_(0.0).clamp_(0, W - 1))
+            flat = row.clamp_(0, H - 1).mul_(W).add_(col.clamp_(0, W - 1))
         else:
-            flat = row.nan_to_num(0.0).clamp(0, H - 1) * W + col.nan_to_num(0.0).clamp(0, W - 1)
+            flat = row.clamp(0, H - 1) * W + col.clamp(0, W - 1)
         if B > 1:
             flat = flat + torch.arange(B, device=ox.device, dtype=ox.dtype).view(B, 1, 1, 1, 1, 1) * (H * W)
         return flat.int() if B * H * W < 2 ** 31 else flat.long()     # int32: a cheaper conversion, half the memory

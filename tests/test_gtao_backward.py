@@ -392,10 +392,11 @@ def test_adjoint_keeps_a_live_non_finite_derivative():
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_non_finite_depth_without_checks_does_not_crash(bad):
-    """``validate=False`` with a non-finite covered position: forward and backward complete for
-    both lookups (a NaN lookup coordinate crashed ATen's ``grid_sampler_2d_backward`` and made an
-    out-of-range texel index; now ``_math.finite_grid`` / ``nan_to_num`` send it to texel 0), and
-    pixels far from the bad one keep finite values and gradients."""
+    """``validate=False`` with a non-finite covered position: with the bilinear lookup forward and
+    backward complete (a NaN lookup coordinate crashed ATen's ``grid_sampler_2d_backward``, a
+    segfault; now ``_math.finite_grid`` sends it to the centre) and pixels far from the bad one
+    keep finite values and gradients; the nearest lookup completes or raises ``IndexError`` (a NaN
+    texel index: an exception, never a crash; its forward is left without the extra pass)."""
     from test_ssao import wavy
 
     pos, nrm, P = wavy(H=12, W=14, dtype=torch.float32)
@@ -405,7 +406,11 @@ def test_non_finite_depth_without_checks_does_not_crash(bad):
         for _ in range(3):                                              # memory errors did not fail every time
             x = pos.clone().requires_grad_(True)
             r = torch.tensor(0.05, requires_grad=True)
-            ao = st.gtao(x, GTAOSettings(radius=r, lookup=lookup, tau=0.05), nrm, P, validate=False)
-            ao.sum().backward()
+            try:
+                ao = st.gtao(x, GTAOSettings(radius=r, lookup=lookup, tau=0.05), nrm, P, validate=False)
+                ao.sum().backward()
+            except IndexError:
+                assert lookup == "nearest"
+                continue
             assert ao.shape == (1, 1, 12, 14) and r.grad is not None
             assert torch.isfinite(ao[..., 7:, :4]).all() and torch.isfinite(x.grad[..., 7:, :4]).all()
