@@ -390,7 +390,6 @@ def check_alloc_traced(nbytes, what: str, device: str) -> bool:
     return True
 
 
-
 # ------------------------------------------------------------------ value checks inside a compiled graph
 #: name → the error path of an entry point's folded value checks, run by :func:`value_checks_traced`
 #: (registered with :func:`traced_error_path`): ``fn(tensors)`` raises the entry point's first
@@ -414,8 +413,9 @@ def _value_checks_op(bad: torch.Tensor, tensors: list[torch.Tensor | None], erro
                      dtype: torch.dtype) -> torch.Tensor:
     """The one host read of an entry point's folded value checks, as one op of a compiled graph:
     ``bad`` (0-d bool, computed on the device) is read; when set, the registered error path raises
-    the named error. Returns a 0-d one of ``dtype`` (the caller multiplies its outputs by it: the
-    data dependency that keeps the op in the graph)."""
+    the named error. Returns a 0-d one of ``dtype`` (the caller multiplies its outputs by it, which
+    orders the read before they are returned; registered as side-effectful below, so the compiler
+    never drops it)."""
     if bool(bad):                    # the one host read of a valid call
         _TRACED_ERROR_PATHS[error_path](list(tensors))
     return torch.ones((), dtype=dtype, device=bad.device)
