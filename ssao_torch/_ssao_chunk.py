@@ -1048,7 +1048,8 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     if B == 1:
         # with a graph on the CPU's fused kernel: _Rows, whose backward hands the kernel's (4, 4, N)
         # gradient back whole instead of stacking its four row views into a copy
-        rows = [(t,) for t in (_Rows.apply(A.squeeze(0)) if need_grad else A.squeeze(0).unbind(0))]
+        rows = [(t,) for t in (_Rows.apply(A.squeeze(0)) if need_grad and not _compiling() else
+                               A.squeeze(0).unbind(0))]
     else:
         rows = [t.unbind(0) for t in A.unbind(1)]                                      # [r][b] (4, N)
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)

@@ -122,10 +122,10 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from ._math import finite_grid
 from ._checks import (as_batch_param, check_alloc, check_alloc_traced, check_bool, check_choice, check_finite,
                       check_mask, check_perspective, check_positive, check_same_device_dtype, check_shape,
                       compute_dtype, constant_result)
+from ._math import finite_grid
 
 __all__ = ["GTAOSettings", "GTAO", "gtao", "QUALITY_PRESETS", "LOOKUPS", "NOISES", "PARAM_NAMES",
            "hilbert_index", "gtao_noise"]

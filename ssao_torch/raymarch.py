@@ -31,9 +31,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from ._math import finite_grid
 from ._checks import (as_batch_param, check_choice, check_finite, check_mask, check_proj, check_same_device_dtype,
                       check_shape, compute_dtype)
+from ._math import finite_grid
 from .gtao import gtao_noise
 
 __all__ = ["RaymarchSettings", "raymarch_ao", "LOOKUPS"]
