@@ -118,8 +118,10 @@ __all__ = [
     "LOOKUPS",
 ]
 
-#: the largest power-of-two exponent of _tbn's normal scaling (finite in the dtype)
-_EXP2_MAX = {torch.float16: 15.0, torch.bfloat16: 127.0, torch.float32: 127.0, torch.float64: 1023.0}
+#: the range of _tbn's power-of-two scaling exponent per compute dtype (float32 / float64; half
+#: inputs are computed in float32): 2^e stays a normal number (a subnormal scale would flush to 0
+#: with flush-denormal on), so the largest component lands in [1, 4)
+_EXP2_RANGE = {torch.float32: (-126.0, 127.0), torch.float64: (-1022.0, 1023.0)}
 _GS_EPS2 = 1e-10       # Gram–Schmidt: squared tangent length below which the fallback tangent is used
 _BG_MARGIN = 100.0     # background depth margin, in radii
 # sample points (chunk · tile pixels) per step of the chunk loop. On the CPU a step's ~6 live (chunk,
@@ -661,12 +663,14 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     _, _, H, W = normal.shape
     ez = normal.new_tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
     n0, n1, n2 = torch.where(covered, normal, ez).unbind(1)
-    # scaled by a power of two (detached) to a largest component in [1, 2) before the normalisation:
+    # scaled by a power of two (detached) to a largest component in [1, 2) (at the dtype's extremes [1, 4))
+    # before the normalisation:
     # the unit normal is the same bit for bit, but |n|² no longer overflows or underflows (float32
     # normals longer than ~1e19 or shorter than ~1e-19; the backward of rsqrt overflowed from ~1e-13)
     with torch.no_grad():
         m = torch.maximum(torch.maximum(n0.abs(), n1.abs()), n2.abs())
-        k = torch.exp2(torch.floor(torch.log2(m)).neg_().clamp_(max=_EXP2_MAX.get(n0.dtype, 127.0)))
+        lo, hi = _EXP2_RANGE.get(n0.dtype, _EXP2_RANGE[torch.float32])
+        k = torch.exp2(torch.floor(torch.log2(m)).neg_().clamp_(lo, hi))
     n0, n1, n2 = n0 * k, n1 * k, n2 * k
     il = torch.rsqrt(n0 * n0 + n1 * n1 + n2 * n2)
     n0, n1, n2 = n0 * il, n1 * il, n2 * il

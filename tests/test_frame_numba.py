@@ -155,3 +155,22 @@ def test_scaling_keeps_the_unit_normal_bit_for_bit():
         _, _, (n0, n1, n2) = sm._tbn(n, cov, torch.zeros(4, 4, 3, dtype=dtype))
         il = torch.rsqrt(n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2])
         assert torch.equal(torch.stack((n0, n1, n2), 1), n * il[:, None])
+
+
+def test_scaling_of_the_longest_float32_normals_stays_normal():
+    """A float32 normal with a component ≥ 2^127 is scaled by 2^-126 (a normal number), not 2^-127
+    (subnormal: flushed to 0 under ``torch.set_flush_denormal(True)``, which made the unit normal NaN)."""
+    n = torch.zeros(1, 3, 1, 2)
+    n[0, :, 0, 0] = torch.tensor([2e38, 1e38, 0.0])
+    n[0, :, 0, 1] = torch.tensor([0.0, -3e38, 1e38])
+    cov = torch.ones(1, 1, 1, 2, dtype=torch.bool)
+    want = n.double() / n.double().norm(dim=1, keepdim=True)
+    if not torch.set_flush_denormal(True):
+        pytest.skip("this CPU has no flush-denormal mode")
+    try:
+        for flush in (True, False):
+            torch.set_flush_denormal(flush)
+            _, _, nh = sm._tbn(n, cov, torch.zeros(4, 4, 3))
+            torch.testing.assert_close(torch.stack(nh, 1).double(), want, rtol=0, atol=1e-6)
+    finally:
+        torch.set_flush_denormal(False)                             # torch's default
