@@ -40,11 +40,11 @@ sample four loops over the tile's pixels on one flat scratch buffer with constan
 (so that LLVM vectorises them without runtime alias checks): (1) projection and lookup
 coordinates (vectorised), (2) the texel reads (scalar gathers), (3) the steps, the range check
 and every derivative, summed per pixel (vectorised), (4) the scatters (scalar). Measured at
-512², S = 32, 1 thread, CPU time on a shared machine: the kernel about 0.11 s for the G-buffer
-backward (the torch path's backward about 0.37 s; fwd+bwd 0.63-0.67× the time of the torch path
-in the same runs of ``benchmarks/bench_ssao.py``), 0.09 s for the values and Jacobians of the
-parameter-only case (the torch loop's values alone take about 0.06 s: taking them from the
-kernel's pass instead cut that fwd+bwd to ~0.68× its time).
+512², S = 32, 1 thread, CPU time: the kernel about 0.086 s for the float32 G-buffer backward
+(0.11 s with the earlier float64 exponential; the torch path's backward about 0.37 s) and 0.064 s
+for the values and Jacobians of the parameter-only case (0.088 s before; the torch loop's values
+alone take about 0.06 s, so taking them from the kernel's pass cut that fwd+bwd to 0.66× its
+time, ``benchmarks/bench_ssao.py --baseline-rev``, README "SSAO, stop 22").
 
 Parallelism: ``nb`` contiguous blocks of pixels (``nb`` = torch's intra-op thread count), one
 call of the serial kernel per block on a Python thread pool (the kernel releases the GIL). Not
