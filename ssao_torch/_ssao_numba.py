@@ -109,7 +109,9 @@ def _exp_neg_abs(x):  # pragma: no cover - compiled
     ``exp`` is a scalar call): Taylor degree 16 of ``exp(−|x|/1024)``, squared 10 times (``|x|``
     clamped to 746, where the result underflows to exactly 0 as ``exp`` does: a clamp at 708 left
     a floor of 3e-308 that ``1/(τ·r)`` turned into a false gradient at τ ≤ 1e-290; relative error
-    below 5e-13 where the result is normal)."""
+    below 5e-13 where the result is normal). Written out on purpose: the same Horner steps and
+    squarings as loops over a coefficient tuple gave the same bits but kept the pass around them
+    from vectorising (float64 G-buffer fwd+bwd at 256², S = 32: 1.6–1.9× slower)."""
     u = -min(abs(np.float64(x)), 746.0) * (1.0 / 1024.0)
     p = 1.0 / 20922789888000.0
     p = p * u + 1.0 / 1307674368000.0
