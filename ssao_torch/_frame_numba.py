@@ -122,8 +122,7 @@ def _frame_backward_kernel(nrm, cov, rh, t0a, t1a, t2a, n0a, n1a, n2a, gt0, gt1,
                 out[bi, 2, i, j] = (gn2 - n2 * s) * il
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    return np.from_dlpack(t.detach().contiguous())
+_np = _numba.as_array
 
 
 def _zeros_or(g, like):

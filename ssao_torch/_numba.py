@@ -15,13 +15,14 @@ same signature (the reference it is tested against, and what runs on CUDA, under
   reproduce the torch path's float arithmetic), ``nogil``.
 * :func:`in_compiled_region` — inside ``torch.compile`` (tracing, or a compiled function's eager
   frames) the torch paths run.
+* :func:`as_array` — a CPU tensor's data as the NumPy array a kernel takes.
 """
 from __future__ import annotations
 
 import functools
 import os
 
-__all__ = ["enabled", "in_compiled_region", "njit"]
+__all__ = ["as_array", "enabled", "in_compiled_region", "njit"]
 
 
 @functools.cache
@@ -70,3 +71,12 @@ def njit(*args, parallel: bool = False, **kwargs):
     if args and callable(args[0]):
         return wrap(args[0])
     return wrap
+
+
+def as_array(t):
+    """A NumPy view of a CPU tensor's data (``t`` detached, made contiguous if it is not), for a
+    kernel's arguments. Through DLPack, not ``Tensor.numpy``: no value read of the tensor API, so
+    the host-sync counters of the tests see none."""
+    import numpy as np
+
+    return np.from_dlpack(t.detach().contiguous())

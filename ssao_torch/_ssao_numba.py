@@ -589,10 +589,7 @@ def _pool(n: int) -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(n, thread_name_prefix="ssao_numba")
 
 
-def _np(t: torch.Tensor) -> np.ndarray:
-    """A NumPy view of a CPU tensor's data (through DLPack, not ``Tensor.numpy``: no value read
-    of the tensor API, so the host-sync counters of the tests see none)."""
-    return np.from_dlpack(t.detach().contiguous())
+_np = _numba.as_array
 
 
 def _constants(dtype, radius: torch.Tensor, tau: float, H: int, W: int) -> np.ndarray:
