@@ -166,15 +166,8 @@ class _Frame(torch.autograd.Function):
 def _usable(normal, covered, noise) -> bool:
     if not (torch.is_grad_enabled() and normal.requires_grad) or noise.requires_grad:
         return False
-    if _numba.in_compiled_region() or not _numba.enabled():
+    if not _numba.plain_cpu(normal, covered, noise):
         return False
-    if torch._C._functorch.peek_interpreter_stack() is not None:
-        return False
-    for t in (normal, covered, noise):
-        if type(t) is not torch.Tensor and type(t) is not torch.nn.Parameter:
-            return False
-        if t.device.type != "cpu" or torch._C._functorch.is_functorch_wrapped_tensor(t):
-            return False
     return normal.dtype in (torch.float32, torch.float64) and noise.dtype == normal.dtype \
         and normal.dim() == 4 and normal.shape[1] == 3 and covered.shape == (normal.shape[0], 1, *normal.shape[2:])
 

@@ -15,6 +15,9 @@ same signature (the reference it is tested against, and what runs on CUDA, under
   reproduce the torch path's float arithmetic), ``nogil``.
 * :func:`in_compiled_region` — inside ``torch.compile`` (tracing, or a compiled function's eager
   frames) the torch paths run.
+* :func:`plain_cpu` — whether a kernel may take these tensors at all (enabled, not in a compiled
+  region or a ``torch.func`` transform, plain CPU tensors with data); each kernel adds its own
+  dtype / shape rules.
 * :func:`as_array` — a CPU tensor's data as the NumPy array a kernel takes.
 """
 from __future__ import annotations
@@ -22,7 +25,7 @@ from __future__ import annotations
 import functools
 import os
 
-__all__ = ["as_array", "enabled", "in_compiled_region", "njit"]
+__all__ = ["as_array", "enabled", "in_compiled_region", "njit", "plain_cpu"]
 
 
 @functools.cache
@@ -71,6 +74,28 @@ def njit(*args, parallel: bool = False, **kwargs):
     if args and callable(args[0]):
         return wrap(args[0])
     return wrap
+
+
+def plain_cpu(*tensors, in_transforms: bool = False) -> bool:
+    """True if a Numba kernel may read these tensors (``None`` entries skipped): :func:`enabled`,
+    not :func:`in_compiled_region`, outside ``torch.func`` transforms (``in_transforms``: also
+    inside them — for a custom Function's forward, which functorch calls with unwrapped tensors),
+    and every tensor a plain CPU ``torch.Tensor`` / ``Parameter`` (no subclass: fake / functional
+    tensors of a trace have no data) without a functorch wrapper (batched or dual tensors)."""
+    import torch
+
+    if in_compiled_region() or not enabled():
+        return False
+    if not in_transforms and torch._C._functorch.peek_interpreter_stack() is not None:
+        return False
+    for t in tensors:
+        if t is None:
+            continue
+        if type(t) is not torch.Tensor and type(t) is not torch.nn.Parameter:
+            return False
+        if t.device.type != "cpu" or torch._C._functorch.is_functorch_wrapped_tensor(t):
+            return False
+    return True
 
 
 def as_array(t):

@@ -85,22 +85,11 @@ def usable(*tensors, in_transforms: bool = False) -> bool:
     transforms when every tensor is plain — for a custom Function's forward, which functorch
     calls with unwrapped tensors and whose outputs it wraps (``torch.func.jacfwd`` of the
     parameter-gradient forward: the Levenberg–Marquardt Jacobians)."""
-    if _numba.in_compiled_region() or not _numba.enabled():
+    if not _numba.plain_cpu(*tensors, in_transforms=in_transforms):
         return False
     if torch.backends.cpu.get_cpu_capability() not in _FMA_CAPABILITIES:
         return False  # ATen's scalar kernels round without FMA: the kernel's ties would differ
-    if not in_transforms and torch._C._functorch.peek_interpreter_stack() is not None:
-        return False
-    for t in tensors:
-        if t is None:
-            continue
-        if type(t) is not torch.Tensor and type(t) is not torch.nn.Parameter:
-            return False
-        if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
-            return False
-        if torch._C._functorch.is_functorch_wrapped_tensor(t):
-            return False
-    return True
+    return all(t is None or t.dtype in (torch.float32, torch.float64) for t in tensors)
 
 
 @_numba.njit(inline="always", error_model="numpy")
