@@ -133,12 +133,12 @@ class _Frame(torch.autograd.Function):
     """``_tbn``'s nine components with the fused backward (see the module docstring)."""
 
     @staticmethod
-    def forward(ctx, normal, covered, noise, tbn_fn, eps2):
+    def forward(ctx, normal, covered, noise, tbn_fn, unit_noise, eps2):
         with torch.no_grad():
             t, b, n = tbn_fn(normal, covered, noise)
         outs = (*t, *b, *n)
         ctx.save_for_backward(normal, covered, noise, *t, *n)
-        ctx.tbn_fn, ctx.eps2 = tbn_fn, eps2
+        ctx.tbn_fn, ctx.unit_noise, ctx.eps2 = tbn_fn, unit_noise, eps2
         return outs
 
     @staticmethod
@@ -150,17 +150,15 @@ class _Frame(torch.autograd.Function):
                 outs = [o for o, gi in zip((*t, *b, *n), g) if gi is not None]
                 gs = [gi for gi in g if gi is not None]
                 gx, = torch.autograd.grad(outs, normal, gs, create_graph=True, allow_unused=True)
-            return (torch.zeros_like(normal) if gx is None else gx), None, None, None, None
+            return (torch.zeros_like(normal) if gx is None else gx), None, None, None, None, None
         like = tn[0]
         gs = [_np(_zeros_or(gi, like)) for gi in g]
-        q0, q1, q2 = noise.unbind(-1)
-        r2 = q0 * q0 + q1 * q1 + q2 * q2
-        rh = noise / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))[..., None]   # as _tbn
+        rh = ctx.unit_noise(noise)                                                      # as _tbn
         out = torch.empty_like(normal, memory_format=torch.contiguous_format)
         cov = covered[:, 0].to(torch.uint8)
         cst = np.array([ctx.eps2, 0.9, 1.0, 0.0], dtype=_np(like).dtype)
         _frame_backward_kernel(_np(normal), _np(cov), _np(rh), *(_np(t) for t in tn), *gs, cst, _np(out))
-        return out, None, None, None, None
+        return out, None, None, None, None, None
 
 
 def _usable(normal, covered, noise) -> bool:
@@ -172,12 +170,13 @@ def _usable(normal, covered, noise) -> bool:
         and normal.dim() == 4 and normal.shape[1] == 3 and covered.shape == (normal.shape[0], 1, *normal.shape[2:])
 
 
-def tbn(tbn_fn, normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor, eps2: float):
+def tbn(tbn_fn, unit_noise, normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor, eps2: float):
     """``tbn_fn(normal, covered, noise)`` (:func:`ssao_torch.ssao._tbn`: ``normal (B, 3, H, W)``,
     ``covered (B, 1, H, W)`` bool, ``noise (4, 4, 3)``; returns ``(t, b, n)``, three tuples of
     three ``(B, H, W)`` components), with the fused CPU backward where it can run (a normal that
-    needs a gradient, see the module docstring); ``eps2``: ``_tbn``'s Gram–Schmidt threshold."""
+    needs a gradient, see the module docstring); ``unit_noise``: ``_tbn``'s normalisation of the
+    noise tile (:func:`ssao_torch.ssao._unit_noise`), ``eps2``: its Gram–Schmidt threshold."""
     if not _usable(normal, covered, noise):
         return tbn_fn(normal, covered, noise)
-    o = _Frame.apply(normal, covered, noise, tbn_fn, eps2)
+    o = _Frame.apply(normal, covered, noise, tbn_fn, unit_noise, eps2)
     return o[0:3], o[3:6], o[6:9]

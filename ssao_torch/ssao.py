@@ -652,6 +652,14 @@ def _noise_image(noise: torch.Tensor, H: int, W: int) -> torch.Tensor:
     return noise.permute(2, 0, 1).repeat(1, -(-H // 4), -(-W // 4))[:, :H, :W][None]
 
 
+def _unit_noise(noise: torch.Tensor) -> torch.Tensor:
+    """The ``(4, 4, 3)`` noise tile with each vector normalised (a zero vector stays zero): the
+    pixels' Gram–Schmidt seeds of :func:`_tbn`."""
+    q0, q1, q2 = noise.unbind(-1)                                                    # (4, 4) each
+    r2 = q0 * q0 + q1 * q1 + q2 * q2
+    return noise / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))[..., None]
+
+
 def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     """Per-pixel frame ``(t, b, n)``: three tuples of three ``(B, H, W)`` components (x, y, z);
     background pixels get a dummy frame. Written per component (no channel slices: their
@@ -674,9 +682,7 @@ def _tbn(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     n0, n1, n2 = n0 * k, n1 * k, n2 * k
     il = torch.rsqrt(n0 * n0 + n1 * n1 + n2 * n2)
     n0, n1, n2 = n0 * il, n1 * il, n2 * il
-    q0, q1, q2 = noise.unbind(-1)                                                    # (4, 4) each
-    r2 = q0 * q0 + q1 * q1 + q2 * q2
-    rh = noise / torch.sqrt(torch.where(r2 > 0, r2, torch.ones_like(r2)))[..., None]
+    rh = _unit_noise(noise)
     r0, r1, r2_ = _noise_image(rh, H, W)[0].unbind(0)                               # (H, W) each
     d = r0 * n0 + r1 * n1 + r2_ * n2
     t0, t1, t2 = r0 - n0 * d, r1 - n1 * d, r2_ - n2 * d
@@ -701,7 +707,7 @@ def _frame(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     if normal.requires_grad and torch.is_grad_enabled() and not _compiling() and normal.device.type == "cpu":
         from . import _frame_numba
 
-        return _frame_numba.tbn(_tbn, normal, covered, noise, _GS_EPS2)
+        return _frame_numba.tbn(_tbn, _unit_noise, normal, covered, noise, _GS_EPS2)
     return _tbn(normal, covered, noise)
 
 

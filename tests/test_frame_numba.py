@@ -52,7 +52,7 @@ def _frame_and_grad(fn, nrm, cov, noise, weights):
 
 
 def _fused(x, cov, noise):
-    return FN.tbn(sm._tbn, x, cov, noise, sm._GS_EPS2)
+    return FN.tbn(sm._tbn, sm._unit_noise, x, cov, noise, sm._GS_EPS2)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, F64])
