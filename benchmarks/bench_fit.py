@@ -9,6 +9,7 @@ loss of every iterate (re-evaluated after the fit, not timed).
     python benchmarks/bench_fit.py --repeats 3 --jac-mode double_vjp     # the bridge's Jacobian strategy
     python benchmarks/bench_fit.py --check-jacobian                       # float32 vs float64 columns
     python benchmarks/bench_fit.py --repeats 3 --optimizers levenberg_marquardt lbfgs adam --lm-float64-row
+    python benchmarks/bench_fit.py --repeats 3 --optimizers levenberg_marquardt lbfgs adam --lm-dampings scaled unit
 
 Writes ``benchmarks/results/fit.json`` and prints a table. Wall times are medians over
 ``--repeats`` runs of each optimiser in this same process (the data set is built once; the first
@@ -22,7 +23,9 @@ LM's time to within 1 % ÷ Adam's), not absolute times across runs.
 ``double_vjp`` for bilinear); ``auto`` keeps that choice. ``--residual-dtype`` sets
 ``fit.residual_dtype`` for the bridge solvers (``auto``: the data's float32); ``--lm-float64-row``
 adds a ``levenberg_marquardt@float64`` row (the residual and Jacobian in float64, as before
-``fit.residual_dtype`` existed) in the same run, not counted among the "other optimisers". ``--check-jacobian`` prints, at the
+``fit.residual_dtype`` existed) in the same run, not counted among the "other optimisers";
+``--lm-dampings`` likewise adds a ``levenberg_marquardt@<damping>`` row per other ``fit.lm_damping``
+(the default row uses the config's, ``trust_region``). ``--check-jacobian`` prints, at the
 start (the baseline parameters, first tau stage), the Jacobian cost of each mode (CPU time of one evaluation, one
 thread) and how far float32 columns are from float64 ones (relative error per column and the
 angle between the Gauss–Newton steps they give), then exits.
@@ -132,6 +135,8 @@ def main(argv=None) -> int:
                     help="fit.residual_dtype of the bridge solvers for this run")
     ap.add_argument("--lm-float64-row", action="store_true",
                     help="also run levenberg_marquardt with residual_dtype float64 (row levenberg_marquardt@float64)")
+    ap.add_argument("--lm-dampings", nargs="*", default=[], choices=("trust_region", "scaled", "unit"),
+                    help="also run levenberg_marquardt with these fit.lm_damping values (rows levenberg_marquardt@<damping>)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if a.jac_mode != "auto":
@@ -156,11 +161,14 @@ def main(argv=None) -> int:
         return check_jacobian(cfg, train)
     runs = {}
     bridges = F.BridgeCache()  # repeats of an optimistix solver reuse its compiled solver (as before)
-    plan = [(opt, opt, a.residual_dtype) for opt in a.optimizers]
+    plan = [(opt, opt, {"residual_dtype": a.residual_dtype}) for opt in a.optimizers]
     if a.lm_float64_row:
-        plan.append(("levenberg_marquardt@float64", "levenberg_marquardt", "float64"))
-    for label, opt, rdt in plan:
-        c = cfg.replace(fit={"optimizer": opt, "init_grid": False, "residual_dtype": rdt, **SETTINGS[opt]})
+        plan.append(("levenberg_marquardt@float64", "levenberg_marquardt", {"residual_dtype": "float64"}))
+    for damping in a.lm_dampings:
+        plan.append((f"levenberg_marquardt@{damping}", "levenberg_marquardt",
+                     {"residual_dtype": a.residual_dtype, "lm_damping": damping}))
+    for label, opt, over in plan:
+        c = cfg.replace(fit={"optimizer": opt, "init_grid": False, **over, **SETTINGS[opt]})
         reps = []
         for r in range(a.repeats):
             out = F.fit(c, train, progress=False, bridges=bridges)
@@ -181,6 +189,7 @@ def main(argv=None) -> int:
         ok = [w for w in within if w is not None]
         results[opt] = {
             "settings": SETTINGS[c.fit.optimizer], "residual_dtype": c.fit.residual_dtype,
+            "lm_damping": c.fit.lm_damping if c.fit.optimizer == "levenberg_marquardt" else None,
             "n_evals": [rep["outcome"].n_evals for rep in reps],
             "steps": [rep["outcome"].steps for rep in reps],
             "wall_s_median": statistics.median(walls),

@@ -23,12 +23,16 @@ optx = pytest.importorskip("optimistix")
 import jax.numpy as jnp  # noqa: E402
 
 from ssao_torch.fit.bridge import (  # noqa: E402
+    LM_DAMPINGS,
     HESSIAN_INITS,
+    LM_DAMPING_TAU,
     METHODS,
     BridgeSolution,
     BridgeSolveError,
     TorchResidualBridge,
+    _LevenbergMarquardt,
     gauss_newton_inverse_hessian,
+    lm_step_size0,
     solve,
 )
 
@@ -211,15 +215,69 @@ def test_solvers_converge_to_known_optimum(bridges, name, method):
 
 
 @pytest.mark.numerics
-@pytest.mark.parametrize("method", ["levenberg_marquardt", "gauss_newton"])
-def test_bridge_follows_pure_jax_reference(bridges, method):
-    """Same residual written natively in JAX, same optimistix solver: identical iterates."""
+@pytest.mark.parametrize("method,damping", [("levenberg_marquardt", "trust_region"), ("levenberg_marquardt", "unit"),
+                                            ("levenberg_marquardt", "scaled"), ("gauss_newton", "scaled")])
+def test_bridge_follows_pure_jax_reference(bridges, method, damping):
+    """Same residual written natively in JAX, same optimistix solver: identical iterates (LM with
+    ``damping="trust_region"`` is optimistix's ``IndirectLevenbergMarquardt``, ``"unit"`` its
+    ``LevenbergMarquardt``; ``"scaled"`` the latter started from ``λ₀ = τ·max diag(J₀ᵀJ₀)``, J₀
+    here from JAX itself)."""
     _, res_jnp, P, N, args, x0, _ = PROBLEMS["rosenbrock"]
-    solver = optx.LevenbergMarquardt(1e-8, 1e-10) if method == "levenberg_marquardt" else optx.GaussNewton(1e-8, 1e-10)
+    if method == "gauss_newton":
+        solver = optx.GaussNewton(1e-8, 1e-10)
+    elif damping == "trust_region":
+        solver = optx.IndirectLevenbergMarquardt(1e-8, 1e-10)
+    elif damping == "unit":
+        solver = optx.LevenbergMarquardt(1e-8, 1e-10)
+    else:
+        J0 = jax.jacfwd(res_jnp)(jnp.asarray(x0), jnp.asarray(args))
+        solver = _LevenbergMarquardt(1e-8, 1e-10, step_size0=lm_step_size0(np.asarray(J0)))
     ref = optx.least_squares(res_jnp, solver, jnp.asarray(x0), jnp.asarray(args), max_steps=200, throw=False)
-    sol = solve(bridges["rosenbrock"], x0, args, method=method, rtol=1e-8, atol=1e-10, max_steps=200)
+    sol = solve(bridges["rosenbrock"], x0, args, method=method, rtol=1e-8, atol=1e-10, max_steps=200,
+                damping=damping)
     assert sol.steps == int(ref.stats["num_steps"])
     np.testing.assert_allclose(sol.x, np.asarray(ref.value), rtol=1e-12, atol=1e-12)
+
+
+def test_lm_step_size0():
+    J = np.array([[2.0, 0.0], [0.0, 0.1], [0.0, 0.0]])
+    assert lm_step_size0(J, tau=1e-3) == pytest.approx(1.0 / (1e-3 * 4.0), rel=1e-15)
+    assert lm_step_size0(J) == pytest.approx(1.0 / (LM_DAMPING_TAU * 4.0), rel=1e-15)
+    assert lm_step_size0(np.zeros((4, 3))) == 1.0  # no information: optimistix's own start
+    assert lm_step_size0(np.full((4, 3), np.nan)) == 1.0
+    assert lm_step_size0(np.full((2, 1), 1e-200)) == 1.0  # 1/λ₀ would overflow
+    with pytest.raises(ValueError, match="jac: expected shape"):
+        lm_step_size0(np.zeros(3))
+    assert LM_DAMPINGS == ("trust_region", "scaled", "unit")
+    b = TorchResidualBridge(exp_residual, 3, N_T, 2 * N_T)
+    with pytest.raises(ValueError, match="damping: expected one of"):
+        solve(b, [1.0, 1.0, 0.0], exp_args(), damping="marquardt")
+    with pytest.raises(ValueError, match="damping: expected one of"):
+        solve(b, [1.0, 1.0, 0.0], exp_args(), damping=1e-3)
+
+
+@pytest.mark.numerics
+def test_lm_does_not_depend_on_the_scale_of_the_residual():
+    """LM with the trust region or the scaled damping: c·r gives the same solution for c = 1e-6 … 1e3 in about the same
+    number of steps (the paths agree in exact arithmetic, not in rounding). From
+    ``λ₀ = 1`` (optimistix's) the small-c solves start with gradient steps far too short and need
+    many more steps to grow the trust region (measured 34 at c = 1e-6; the SSAO fit's ``r = e/√N``
+    has ``JᵀJ`` ≈ 1e-2 … 1e-4)."""
+    args = exp_args(noise=0.05, seed=3)
+    ref = None
+    steps = {}
+    for init in ("trust_region", "scaled", "unit"):
+        for c in (1.0, 1e-6, 1e-3, 1e3):
+            b = TorchResidualBridge(lambda x, a, c=c: c * exp_residual(x, a), 3, N_T, 2 * N_T)
+            sol = solve(b, [1.0, 1.0, 0.0], args, rtol=1e-6, atol=0.0, max_steps=200, damping=init)
+            assert sol.success, sol.message
+            steps[init, c] = sol.steps
+            ref = sol.x if ref is None else ref
+            np.testing.assert_allclose(sol.x, ref, rtol=1e-6)
+    for init in ("trust_region", "scaled"):  # measured 16-21 and 10-15 steps; "unit" 34 at c = 1e-6
+        n = [steps[init, c] for c in (1.0, 1e-6, 1e-3, 1e3)]
+        assert max(n) <= 1.6 * min(n), steps
+        assert steps["unit", 1e-6] >= 1.5 * steps[init, 1e-6], steps
 
 
 @pytest.mark.numerics
@@ -473,11 +531,14 @@ def test_on_eval_hook_sees_every_checked_evaluation():
     args = exp_args()
     br = TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, n_args=args.shape[0],
                              on_eval=lambda x, a, r, kind: seen.append((kind, tuple(r.shape))))
-    sol = solve(br, np.array([1.0, 1.0, 0.0]), args, method="levenberg_marquardt", max_steps=50)
-    assert sol.success
-    kinds = [k for k, _ in seen]
-    assert kinds.count("jacobian") == sol.n_jac_calls and kinds.count("value") == sol.n_calls + 1  # + eager x0 check
-    assert all(shape == (N_T,) for _, shape in seen)
+    for damping, eager_values in (("trust_region", 1), ("scaled", 0), ("unit", 1)):  # the eager x0 check: J (counted) or r
+        seen.clear()
+        sol = solve(br, np.array([1.0, 1.0, 0.0]), args, method="levenberg_marquardt", max_steps=50,
+                    damping=damping)
+        assert sol.success
+        kinds = [k for k, _ in seen]
+        assert kinds.count("jacobian") == sol.n_jac_calls and kinds.count("value") == sol.n_calls + eager_values
+        assert all(shape == (N_T,) for _, shape in seen)
     with pytest.raises(TypeError, match="on_eval"):
         TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, on_eval=3)
 

@@ -52,6 +52,8 @@ def test_params_canonical_order_and_replace():
     ("fit", {"tau_schedule": "cosine"}, "fit.tau_schedule"),
     ("fit", {"init_grid": 1}, "fit.init_grid"),
     ("fit", {"residual_dtype": "float16"}, "fit.residual_dtype"),
+    ("fit", {"lm_damping": "marquardt"}, "fit.lm_damping"),
+    ("fit", {"lm_damping": 1e-3}, "fit.lm_damping"),
     ("fit", {"residual_dtype": "float32", "rtol": 1e-8}, "fit.rtol"),
     ("ssao", {"samples": 0}, "ssao.samples"),
     ("ssao", {"blur": "gauss"}, "ssao.blur"),

@@ -196,6 +196,8 @@ def test_bridge_jacobian_equals_torch(cache, data):
 # to ~1e-5, so its tolerances were tightened from (0.1, 0.03).
 RECOVERY = [
     ("levenberg_marquardt", 40, 1e-3, 1e-3),
+    ("levenberg_marquardt@scaled", 40, 1e-3, 1e-3),
+    ("levenberg_marquardt@unit", 40, 1e-3, 1e-3),
     ("gauss_newton", 40, 1e-3, 1e-3),
     ("lbfgs", 40, 1e-2, 2e-3),
     ("bfgs", 30, 1e-2, 2e-3),
@@ -206,9 +208,12 @@ RECOVERY = [
 @pytest.mark.numerics
 @pytest.mark.parametrize("opt,steps,rtol,btol", RECOVERY, ids=[r[0] for r in RECOVERY])
 def test_parameter_recovery(cache, synthetic, opt, steps, rtol, btol):
+    opt, _, damping = opt.partition("@")  # levenberg_marquardt@<fit.lm_damping>
     if opt in ("levenberg_marquardt", "gauss_newton", "bfgs"):
         pytest.importorskip("optimistix")
     extra = {"lr": 0.1, "params": ["radius", "power"], "init": {"bias": TRUE["bias"]}} if opt == "adam" else {}
+    if damping:
+        extra["lm_damping"] = damping
     cfg = _cfg(cache, optimizer=opt, steps=steps, rtol=1e-8, atol=1e-10, **extra)
     out = F.fit(cfg, synthetic, progress=False)
     v = out.values
@@ -792,6 +797,9 @@ def test_fingerprint_leaves_out_the_default_residual_dtype(cache):
     assert "kernel_reg" not in fit_fingerprint(_cfg(cache))["fit"]
     cfg = _cfg(cache).replace(fit={"params": ["radius", "bias", "power", "kernel"], "kernel_reg": 0.3})
     assert fit_fingerprint(cfg)["fit"]["kernel_reg"] == 0.3
+    # fit.lm_damping only where it acts (LM): LM checkpoints from before it (λ₀ = 1) do not resume
+    assert "lm_damping" not in fit_fingerprint(_cfg(cache))["fit"]
+    assert fit_fingerprint(_cfg(cache, optimizer="levenberg_marquardt"))["fit"]["lm_damping"] == "trust_region"
 
 
 def test_jac_mode_forward_for_ssao_reverse_where_forward_ad_is_missing(cache):

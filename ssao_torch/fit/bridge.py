@@ -63,6 +63,7 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import lineax as lx  # noqa: E402
 import numpy as np  # noqa: E402
@@ -71,6 +72,7 @@ import torch  # noqa: E402
 from jax.custom_derivatives import SymbolicZero  # noqa: E402
 
 from .._checks import check_choice, check_int, check_positive  # noqa: E402
+from .config import LM_DAMPINGS  # noqa: E402  (how LM sets its damping: solve()'s ``damping``; config is JAX-free)
 
 __all__ = [
     "TorchResidualBridge",
@@ -79,9 +81,12 @@ __all__ = [
     "solve",
     "jacobian_double_vjp",
     "gauss_newton_inverse_hessian",
+    "lm_step_size0",
     "METHODS",
     "JAC_MODES",
     "HESSIAN_INITS",
+    "LM_DAMPINGS",
+    "LM_DAMPING_TAU",
 ]
 
 #: Solver names accepted by :func:`solve`.
@@ -90,6 +95,10 @@ METHODS = ("levenberg_marquardt", "gauss_newton", "bfgs")
 JAC_MODES = ("jacfwd", "double_vjp", "jacrev")
 #: Initial inverse Hessians of ``method="bfgs"`` accepted by :func:`solve` (``hessian_init``).
 HESSIAN_INITS = ("gauss_newton", "identity")
+#: ``damping="scaled"``: ``λ₀ = LM_DAMPING_TAU · max diag(J₀ᵀJ₀)`` (Madsen, Nielsen & Tingleff,
+#: "Methods for non-linear least squares problems", 2004, §3.2: τ = 1e-6 … 1 by how good ``x0`` is;
+#: 1e-3 is their default for a start of unknown quality).
+LM_DAMPING_TAU = 1e-3
 #: BFGS updates the inverse Hessian only when ``s·y > BFGS_MIN_COS·|s|·|y|`` (scale-invariant).
 BFGS_MIN_COS = 1e-8
 
@@ -245,6 +254,63 @@ class _BFGS(optx.AbstractBFGS):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, keep), state
 
 
+class _ScaledTrustRegion(optx.ClassicalTrustRegion):
+    """``optimistix.ClassicalTrustRegion`` whose first step size (the inverse damping ``1/λ₀`` of
+    :class:`_LevenbergMarquardt`) is a field instead of the constant 1 (a traced array: one
+    compiled solver serves every ``λ₀``)."""
+
+    step_size0: jax.Array = 1.0
+
+    def init(self, y, f_info_struct):
+        state = super().init(y, f_info_struct)
+        return eqx.tree_at(lambda s: s.step_size, state, jnp.asarray(self.step_size0, dtype=state.step_size.dtype))
+
+
+class _LevenbergMarquardt(optx.AbstractGaussNewton):
+    """``optimistix.LevenbergMarquardt`` (damped Newton descent with QR, classical trust region)
+    started from the damping ``λ₀ = 1 / step_size0`` instead of optimistix's ``λ₀ = 1``.
+
+    Why (the SSAO fit): ``λ₀ = 1`` is an absolute damping, but ``JᵀJ`` of ``r = e/√N`` is ~1e-2 …
+    1e-4 on the demo, so the first steps were gradient steps 10²–10⁴ too short, and the trust region
+    grew only 3.5× per accepted step: 5 of the 9 Jacobian evaluations to within 1 % of the best loss
+    went into growing it. :func:`solve` passes ``λ₀ = τ · max diag(J₀ᵀJ₀)`` (:data:`LM_DAMPING_TAU`,
+    the classical scale-invariant start), from the Jacobian at ``x0`` it evaluates anyway.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: optx.DampedNewtonDescent
+    search: _ScaledTrustRegion
+    verbose: Callable
+
+    def __init__(self, rtol: float, atol: float, step_size0):
+        self.rtol = rtol
+        self.atol = atol
+        self.norm = optx.max_norm
+        self.descent = optx.DampedNewtonDescent(linear_solver=lx.QR())
+        self.search = _ScaledTrustRegion(step_size0=step_size0)
+        self.verbose = lambda **kwargs: None
+
+
+def lm_step_size0(jac, *, tau: float = LM_DAMPING_TAU) -> float:
+    """``1/λ₀`` with ``λ₀ = tau · max diag(JᵀJ)`` from ``J (N, P)`` (1.0, optimistix's own start,
+    if ``J`` is non-finite or all zero).
+
+    Example:
+        >>> lm_step_size0(np.array([[2.0, 0.0], [0.0, 0.1]]), tau=1e-3)
+        250.0
+    """
+    J = np.asarray(jac, dtype=np.float64)
+    if J.ndim != 2:
+        raise ValueError(f"jac: expected shape (N, P), got {J.shape}")
+    d = float(np.max(np.einsum("np,np->p", J, J))) if J.size else 0.0
+    if not (math.isfinite(d) and d > 0):
+        return 1.0
+    s = 1.0 / (tau * d)
+    return s if math.isfinite(s) else 1.0
+
+
 class TorchResidualBridge:
     r"""Wraps a torch residual ``r(x, args) -> (N,)`` float64 as a JAX function, built ONCE.
 
@@ -340,6 +406,9 @@ class TorchResidualBridge:
         self._sigint_calls = 0  # SIGINT handler calls during solve()
         self._wakeup_fd: int | None = None  # read end of the signal wake-up pipe during solve()
         self._solvers: dict[tuple, Callable] = {}
+        # (x0 bytes, args bytes, r, J) from solve()'s eager evaluation at x0, consumed by the first
+        # Jacobian callback (a hit when the solver asks at x0 itself); cleared when solve() ends
+        self._x0_jacobian: tuple | None = None
 
         P, N = self.n_params, self.n_residuals
         r_struct = jax.ShapeDtypeStruct((N,), jnp.float64)
@@ -511,6 +580,11 @@ class TorchResidualBridge:
             raise
 
     def _jac_callback(self, x, args):
+        cached, self._x0_jacobian = self._x0_jacobian, None
+        if cached is not None:  # solve()'s eager Jacobian at x0: the solver's first one reuses it
+            xb, ab, r, jac = cached
+            if np.asarray(x, dtype=np.float64).tobytes() == xb and np.asarray(args, dtype=np.float64).tobytes() == ab:
+                return r, jac
         try:
             self.n_jac_calls += 1
             self._nonfinite_seen = False
@@ -542,19 +616,26 @@ class TorchResidualBridge:
         r, jac = self._jac_torch(xt, at)
         return self._to_numpy(r).copy(), self._to_numpy(jac).copy()
 
-    def _solver_fn(self, method: str, rtol: float, atol: float, max_steps: int) -> Callable:
-        key = (method, rtol, atol, max_steps)
+    def _solver_fn(self, method: str, rtol: float, atol: float, max_steps: int,
+                   damping: str = "trust_region") -> Callable:
+        key = (method, rtol, atol, max_steps, damping if method == "levenberg_marquardt" else None)
         cached = self._solvers.get(key)
         if cached is not None:
             return cached
-        def run(x0, args, hessian_inv0):
+        def run(x0, args, hessian_inv0, step_size0):
             self.n_traces += 1  # Python side effect: runs only while tracing
             if method == "bfgs":
                 solver = _BFGS(rtol=rtol, atol=atol, hessian_inv0=hessian_inv0)
                 sol = optx.minimise(self._loss, solver, x0, args, max_steps=max_steps, throw=False)
             else:
-                solver = (optx.LevenbergMarquardt(rtol=rtol, atol=atol) if method == "levenberg_marquardt"
-                          else optx.GaussNewton(rtol=rtol, atol=atol))
+                if method == "gauss_newton":
+                    solver = optx.GaussNewton(rtol=rtol, atol=atol)
+                elif damping == "trust_region":
+                    solver = optx.IndirectLevenbergMarquardt(rtol=rtol, atol=atol)
+                elif damping == "scaled":
+                    solver = _LevenbergMarquardt(rtol=rtol, atol=atol, step_size0=step_size0)
+                else:
+                    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
                 sol = optx.least_squares(self.fn, solver, x0, args, max_steps=max_steps, throw=False)
             return sol.value, sol.result._value, sol.stats["num_steps"]
 
@@ -732,6 +813,7 @@ def solve(
     max_steps: int = 100,
     throw: bool = False,
     hessian_init: str = "gauss_newton",
+    damping: str = "trust_region",
 ) -> BridgeSolution:
     """Minimise ``0.5 * sum(r(x, args)**2)`` over ``x`` with an optimistix solver.
 
@@ -752,6 +834,18 @@ def solve(
             ``x0`` (one eager Jacobian evaluation, counted in ``n_jac_calls``), so the first step
             is a Gauss–Newton step and the result does not depend on the scale of ``r``;
             ``"identity"``: optimistix's default (a gradient step of length ``|∇f|`` first).
+        damping: how Levenberg–Marquardt sets its damping ``λ`` (ignored by the other methods);
+            the first two do not depend on the scale of ``r``.
+            ``"trust_region"`` (default): ``optimistix.IndirectLevenbergMarquardt``: a trust region
+            in ``x`` (two-norm radius, 1 at the start, grown/shrunk by the classical ratio test) and
+            each step's ``λ`` found by a scalar root-find so that the step fills it — right where
+            ``x``'s units mean something, as the fitter's ``θ`` (log radius, log power, …) do.
+            ``"scaled"``: :class:`_LevenbergMarquardt`, ``λ₀ = τ · max diag(J₀ᵀJ₀)``
+            (:data:`LM_DAMPING_TAU`, :func:`lm_step_size0`) from the Jacobian at ``x0``
+            (evaluated eagerly, counted in ``n_jac_calls``; the solver's first step reuses it).
+            ``"unit"``: ``optimistix.LevenbergMarquardt`` as it is, ``λ₀ = 1`` (an absolute
+            damping: for a small ``r``, as the SSAO fit's ``e/√N``, the first steps are far too
+            short). Measured on the SSAO fits (:mod:`ssao_torch.fit.optimizers`).
 
     Returns:
         :class:`BridgeSolution`.
@@ -781,6 +875,7 @@ def solve(
     if not isinstance(throw, bool):
         raise TypeError(f"throw: expected a bool, got {type(throw).__name__}")
     check_choice(hessian_init, "hessian_init", HESSIAN_INITS)
+    check_choice(damping, "damping", LM_DAMPINGS)
     x0_np = _as_vector(x0, "x0", bridge.n_params)
     args_np = _as_vector(args, "args", bridge.n_args)
     x0_t, args_t = torch.from_numpy(x0_np).to(bridge.device), torch.from_numpy(args_np).to(bridge.device)
@@ -788,21 +883,35 @@ def solve(
     bridge._sigint_pending = False
     with _interrupt_guard(bridge):  # a Ctrl-C from here on ends the solve as a plain KeyboardInterrupt
         try:
-            # typed errors for a bad residual output at x0 before anything is traced (primal only:
-            # the solver's first step computes J at x0 anyway; Jacobian errors are re-raised).
-            bridge._run_torch(bridge._eval_torch, x0_t, args_t)
-            run = bridge._solver_fn(method, float(rtol), float(atol), max_steps)
+            # typed errors for a bad residual output at x0 before anything is traced. Where the
+            # start needs J at x0 (BFGS's Gauss-Newton inverse Hessian, LM's scaled damping), that
+            # evaluation is the check (it checks r too) and the solver's first Jacobian at x0
+            # reuses it; otherwise the primal only (Jacobian errors are re-raised from the solve).
+            run = bridge._solver_fn(method, float(rtol), float(atol), max_steps, damping)
             calls0, jac0, nonfinite0 = bridge.n_calls, bridge.n_jac_calls, bridge.n_nonfinite
-            h0 = np.eye(bridge.n_params)
-            if method == "bfgs" and hessian_init == "gauss_newton":
+            h0, step0 = np.eye(bridge.n_params), 1.0
+            needs_jac = ((method == "bfgs" and hessian_init == "gauss_newton")
+                         or (method == "levenberg_marquardt" and damping == "scaled"))
+            if needs_jac:
+                try:
+                    r0, jac = bridge._run_torch(bridge._jac_torch, x0_t, args_t)
+                except Exception:
+                    bridge._run_torch(bridge._eval_torch, x0_t, args_t)  # a bad output: its own typed error
+                    raise
                 bridge.n_jac_calls += 1
-                _, jac = bridge._run_torch(bridge._jac_torch, x0_t, args_t)
-                h0 = gauss_newton_inverse_hessian(bridge._to_numpy(jac))
+                r0, jac = bridge._to_numpy(r0), bridge._to_numpy(jac)
+                bridge._x0_jacobian = (x0_np.tobytes(), args_np.tobytes(), r0, jac)
+                if method == "bfgs":
+                    h0 = gauss_newton_inverse_hessian(jac)
+                else:
+                    step0 = lm_step_size0(jac)
+            else:
+                bridge._run_torch(bridge._eval_torch, x0_t, args_t)
             t0 = time.perf_counter()
             try:
                 cpu = jax.devices("cpu")[0]  # committed inputs: the jitted solve runs on the CPU backend
-                x0_j, args_j, h0_j = (jax.device_put(a, cpu) for a in (x0_np, args_np, h0))
-                value, result_idx, steps = jax.block_until_ready(run(x0_j, args_j, h0_j))
+                x0_j, args_j, h0_j, s0_j = (jax.device_put(a, cpu) for a in (x0_np, args_np, h0, np.float64(step0)))
+                value, result_idx, steps = jax.block_until_ready(run(x0_j, args_j, h0_j, s0_j))
             except Exception as exc:
                 err, bridge.last_error = bridge.last_error, None
                 if err is not None:
@@ -825,6 +934,7 @@ def solve(
                 loss = 0.5 * float((r.detach().to(torch.float64) ** 2).sum())
         finally:
             bridge._sigint_pending = False
+            bridge._x0_jacobian = None
     if not math.isfinite(loss) and result == "successful":
         # optimistix only checks the iterate; a non-finite final loss is a failure, never silent.
         result = "nonfinite"

@@ -55,6 +55,8 @@ def fit_fingerprint(cfg: ExperimentConfig) -> dict:
         d["fit"].pop("pixel_fraction")
     if d["fit"].get("kernel_reg") == 0.0:  # likewise
         d["fit"].pop("kernel_reg")
+    if d["fit"].get("optimizer") != "levenberg_marquardt":  # no effect on the other optimisers
+        d["fit"].pop("lm_damping", None)
     return d
 
 

@@ -62,6 +62,8 @@ steps, learning rate, loss, parameters to fit, tau schedule). Layout::
     pixel_fraction = 1.0           # (0, 1]: each Adam step's loss over this fraction of each view's rows,
                                    # drawn afresh per step in bands of 16 rows (fit/bands.py); 1 = whole images
     kernel_reg = 0.0               # >= 0: pull a fitted kernel/weights towards their start (see below); 0 = off
+    lm_damping = "trust_region"    # levenberg_marquardt's damping: "trust_region" (a trust region in θ, radius 1
+                                   # at the start) | "scaled" (λ0 = 1e-3·max diag JᵀJ) | "unit" (λ0 = 1, optimistix's)
     [fit.init]                     # optional starting point as multiples of d (default: the baseline)
     radius = 1.0
     bias = 0.05
@@ -168,6 +170,9 @@ TAU_SCHEDULES = ("geometric", "linear", "constant")
 #: ("auto": the training data's dtype). float32 columns agree with float64 ones to ~1e-5 and give
 #: Gauss–Newton steps within 1.6e-4° (``benchmarks/bench_fit.py --check-jacobian``) at ~0.55× the time.
 RESIDUAL_DTYPES = ("auto", "float32", "float64")
+#: ``fit.lm_damping``: how Levenberg–Marquardt damps its steps (:func:`ssao_torch.fit.bridge.solve`,
+#: ``damping``; measured in ``benchmarks/bench_fit.py --lm-dampings``)
+LM_DAMPINGS = ("trust_region", "scaled", "unit")
 #: the smallest ``fit.rtol`` a float32 residual can meet (its sum of squares resolves ~1e-7).
 FLOAT32_MIN_RTOL = 1e-6
 
@@ -274,7 +279,11 @@ class FitConfig:
     ``rtol`` is refused); the
     solver's iterate, linear algebra and tolerances stay float64 (JAX), the residual is promoted at
     the bridge. ``pixel_fraction`` (Adam only; 1 = whole images): each step's loss over that
-    fraction of each view's rows, in random bands (:mod:`ssao_torch.fit.bands`)."""
+    fraction of each view's rows, in random bands (:mod:`ssao_torch.fit.bands`). ``lm_damping``
+    (``levenberg_marquardt`` only): ``"trust_region"`` (default; a trust region in ``θ``, radius 1
+    at the start, each step's damping fitted to it), ``"scaled"`` (``λ₀ = 10⁻³ · max diag(JᵀJ)``)
+    or ``"unit"`` (``λ₀ = 1``, optimistix's default and this project's before stop 23; far too
+    strong for ``r = e/√N``: its first steps barely move) — see :func:`ssao_torch.fit.bridge.solve`."""
 
     optimizer: str = "adam"
     steps: int = 150
@@ -295,6 +304,7 @@ class FitConfig:
     pixel_fraction: float = 1.0
     #: λ of the kernel/weights penalty (see the module docstring; 0 = none)
     kernel_reg: float = 0.0
+    lm_damping: str = "trust_region"
 
 
 @dataclass(frozen=True)
@@ -446,7 +456,7 @@ _SSAO = frozenset({*SETTINGS_KEYS, "blur", "eval_lookup", "method"})
 _GTAO = frozenset(GTAO_KEYS)
 _FIT = frozenset({"optimizer", "steps", "lr", "loss", "params", "tau_start", "tau_end", "tau_schedule", "tau_stages",
         "lookup", "checkpoint_every", "rtol", "atol", "init", "init_grid", "residual_dtype", "pixel_fraction",
-        "kernel_reg"})
+        "kernel_reg", "lm_damping"})
 
 
 def _ssao_table(sd: dict) -> SSAOTable:
@@ -602,7 +612,8 @@ def config_from_dict(d: dict, *, base_dir=None, source: str | None = None, name:
                     init, _bool(fd.get("init_grid", False), "fit.init_grid"),
                     _choice(fd.get("residual_dtype", "auto"), "fit.residual_dtype", RESIDUAL_DTYPES),
                     _float(fd.get("pixel_fraction", 1.0), "fit.pixel_fraction", hi=1.0),
-                    _float(fd.get("kernel_reg", 0.0), "fit.kernel_reg", allow_zero=True, hi=MAX_KERNEL_REG))
+                    _float(fd.get("kernel_reg", 0.0), "fit.kernel_reg", allow_zero=True, hi=MAX_KERNEL_REG),
+                    _choice(fd.get("lm_damping", "trust_region"), "fit.lm_damping", LM_DAMPINGS))
     if fit.kernel_reg > 0 and not tensors:
         raise ValueError(f"config: fit.kernel_reg: {fit.kernel_reg:g} > 0 penalises a fitted kernel or weights, but "
                          f"fit.params = {list(params)} has neither; add 'kernel'/'weights' or set kernel_reg = 0")

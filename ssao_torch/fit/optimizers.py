@@ -529,7 +529,7 @@ class FitRun:
                     continue
                 rec.step = si
                 sol = solve(bridge, x, [tau], method=cfg.fit.optimizer, rtol=cfg.fit.rtol, atol=cfg.fit.atol,
-                            max_steps=cfg.fit.steps, throw=False)
+                            max_steps=cfg.fit.steps, throw=False, damping=cfg.fit.lm_damping)
                 self.messages.append({"stage": si, "tau": tau, "residual_dtype": str(rdt).removeprefix("torch."),
                                       "result": sol.result, "message": sol.message,
                                       "steps": sol.steps, "n_calls": sol.n_calls, "n_jac_calls": sol.n_jac_calls,
