@@ -90,6 +90,18 @@ class _LazyKernels:
 _ssao_numba = _LazyKernels()
 
 
+@torch.compiler.assume_constant_result
+def _kernels_may_run(device_type: str, dtype: torch.dtype) -> bool:
+    """True if the Numba kernels could run at run time on tensors of this device type and dtype
+    (CPU, float32/float64, Numba on, ATen's FMA kernels), asked while ``torch.compile`` traces
+    (where :meth:`_LazyKernels.usable` is ``False``): the opaque no-grad op
+    (:func:`_occlusion_sums_opaque`) then calls them. Evaluated once per trace (a constant of the
+    graph, no break); the op checks :meth:`_LazyKernels.usable` again when it runs."""
+    if not _numba.enabled() or device_type != "cpu" or dtype not in (torch.float32, torch.float64):
+        return False
+    return torch.backends.cpu.get_cpu_capability() in _LazyKernels._module()._FMA_CAPABILITIES
+
+
 def _compiling() -> bool:
     return torch.compiler.is_compiling()
 
@@ -513,10 +525,15 @@ def _chunks(kh, wk, chunk: int):
 
 def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T,
                chunk_fn=None):
-    """``(N,)`` sums of one view without a graph: tile by tile, chunk by chunk, each tile's sum
+    """``(N,)`` sums of one view without a graph: on the CPU where the Numba kernels may run
+    (:func:`ssao_torch._ssao_numba.usable`), one call of the fused values kernel
+    (:func:`ssao_torch._ssao_numba.view_values`: every tile and sample in one pass, the values of
+    the parameter-gradient forward bit for bit); else tile by tile, chunk by chunk, each tile's sum
     written into the view's output (no per-tile tensor outlives its tile). ``chunk_fn``: the
     chunk's evaluation (default :func:`_chunk_occlusion`; :func:`_compiled_chunk` under
     ``torch.compile``)."""
+    if _ssao_numba.usable(A0, A1, A2, A3, tex, pz, radius, kh, wk):  # the CPU's fused values kernel
+        return _ssao_numba.view_values(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau)
     chunk_fn = _chunk_occlusion if chunk_fn is None else chunk_fn
     N = A0.shape[-1]
     out = A0.new_empty(N)
@@ -1026,9 +1043,10 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
     if _compiling():
-        if not recording and tile is not None and tile < A.shape[-1]:
-            # several tiles: one opaque op, the eager loop over tiles of a compiled chunk (see
-            # _occlusion_sums_opaque); one tile: traced whole (inductor fuses it, no second compile)
+        if not recording and ((tile is not None and tile < A.shape[-1]) or _kernels_may_run(A.device.type, A.dtype)):
+            # one opaque op (see _occlusion_sums_opaque): on the CPU the fused Numba values kernel,
+            # else the eager loop over tiles of a compiled chunk; one tile without the kernel: traced
+            # whole (inductor fuses it, no second compile)
             return _occlusion_sums_opaque(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
                                           tile)
         tile = None  # whole views (with a graph: a traced loop over tiles would multiply the compile time;
@@ -1101,17 +1119,33 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
                            kh: torch.Tensor, weights: torch.Tensor | None, H: int, W: int, range_check: str,
                            lookup: str, tau: float, chunk: int, tile: int) -> torch.Tensor:
     """:func:`occlusion_sums` without a graph, as one op that ``torch.compile`` does not trace into:
-    an eager loop over the tiles, each tile's chunks through :func:`_compiled_chunk` (inductor's
-    fused elementwise form of one tile: its buffers stay in cache, unlike fused whole-view chunks,
-    and the compile time does not grow with the number of tiles). Used only under
-    ``torch.compile``, when nothing needs a gradient and a view has more than one tile (README
-    "Benchmarks": compiled 512², S = 32, 1.55× the bare lookups, was 2.83× with whole views)."""
-    fn = _compiled_chunk()
+    on the CPU the fused Numba values kernel where it may run (:func:`_numba_sums`), else an eager
+    loop over the tiles, each tile's chunks through :func:`_compiled_chunk` (inductor's fused
+    elementwise form of one tile: its buffers stay in cache, unlike fused whole-view chunks, and
+    the compile time does not grow with the number of tiles). Used only under ``torch.compile``,
+    when nothing needs a gradient and the kernel may run or a view has more than one tile (README
+    "Benchmarks")."""
     N = A.shape[-1]
     with torch.no_grad():
+        out = _numba_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau)
+        if out is not None:
+            return out
+        fn = _compiled_chunk()
         return torch.stack([_view_sums(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi], kh,
                                        weights, H, W, range_check, lookup, tau, chunk, min(tile, N), fn)
                             for bi in range(A.shape[0])])
+
+
+@torch.compiler.disable
+def _numba_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau):
+    """``(B, N)`` sums from the Numba values kernel, or ``None`` where it may not run. Outside
+    dynamo's frame hook (``torch.compiler.disable``): the opaque op runs inside a compiled
+    function's frames, where :func:`ssao_torch._numba.in_compiled_region` keeps Numba off."""
+    if not _ssao_numba.usable(A, tex, pz, radius, kh, weights):
+        return None
+    return torch.stack([_ssao_numba.view_values(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi],
+                                                kh, weights, H, W, range_check, lookup, tau)
+                        for bi in range(A.shape[0])])
 
 
 @functools.cache

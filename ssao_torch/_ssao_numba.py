@@ -65,7 +65,7 @@ import torch
 
 from . import _numba
 
-__all__ = ["usable", "view_backward", "view_jacobians"]
+__all__ = ["usable", "view_backward", "view_jacobians", "view_values"]
 
 _RANGE = {"none": 0, "hard": 1, "smooth": 2}
 
@@ -368,6 +368,99 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
         buf[_DE * T + j] = de
 
 
+@_numba.njit(inline="always", error_model="numpy")
+def _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero):  # pragma: no cover - compiled
+    """The scratch buffer zeroed and the tile's 16 coefficient rows and pixel z loaded (pixels
+    ``[t0, t0 + L)``); shared by :func:`_grad_kernel` and :func:`_value_kernel`."""
+    buf[:] = zero
+    for m in range(4):
+        for j in range(L):
+            buf[(_AT + m) * T + j] = A0[m, t0 + j]
+            buf[(_AT + 4 + m) * T + j] = A1[m, t0 + j]
+            buf[(_AT + 8 + m) * T + j] = A2[m, t0 + j]
+            buf[(_AT + 12 + m) * T + j] = A3[m, t0 + j]
+    for j in range(L):
+        buf[_PZ * T + j] = pz[t0 + j]
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, eps, half, Wf, Hf, Wh, Hh, one, zero,
+                 Wm1, Hm1):  # pragma: no cover - compiled
+    """Passes (1) and (2) of :func:`_grad_kernel` (and :func:`_value_kernel`) for one sample
+    ``k`` (offsets ``k0..k3``) over the ``L`` pixels of a tile: the projection, the lookup
+    coordinates and weights, and the texel reads, into the tile's rows of ``buf`` (texel
+    indices in ``idx``)."""
+    # (1) projection and lookup coordinates (one loop per lookup, straight-line bodies)
+    if bil:
+        for j in range(L):
+            cx = _fma(k3, buf[3 * T + j], _fma(k2, buf[2 * T + j], _fma(k1, buf[1 * T + j], k0 * buf[0 * T + j])))
+            cy = _fma(k3, buf[7 * T + j], _fma(k2, buf[6 * T + j], _fma(k1, buf[5 * T + j], k0 * buf[4 * T + j])))
+            wr = _fma(k3, buf[11 * T + j], _fma(k2, buf[10 * T + j], _fma(k1, buf[9 * T + j], k0 * buf[8 * T + j])))
+            sz = _fma(k3, buf[15 * T + j], _fma(k2, buf[14 * T + j], _fma(k1, buf[13 * T + j], k0 * buf[12 * T + j])))
+            valid = wr > eps
+            w = wr if (valid | (wr != wr)) else eps           # clamp_min (NaN stays NaN)
+            gx = cx / w
+            gy = cy / w
+            buf[_W * T + j] = w
+            buf[_GX * T + j] = gx
+            buf[_GY * T + j] = gy
+            buf[_SZ * T + j] = sz
+            buf[_VAL * T + j] = one if valid else zero
+            ix = _fma(gx + one, Wh, -half)                     # grid_sample's unnormalize
+            iy = _fma(gy + one, Hh, -half)
+            buf[_GMX * T + j] = Wh if ((ix > zero) & (ix < Wm1)) else zero
+            buf[_GMY * T + j] = Hh if ((iy > zero) & (iy < Hm1)) else zero
+            # clamp_min / clamp_max written so that NaN goes to 0 (a NaN index would read and write out
+            # of bounds; non-finite input only reaches here with validate=False)
+            ixc = ix if ix > zero else zero
+            ixc = ixc if ixc < Wm1 else Wm1
+            iyc = iy if iy > zero else zero
+            iyc = iyc if iyc < Hm1 else Hm1
+            x0 = np.floor(ixc)
+            y0 = np.floor(iyc)
+            buf[_FX * T + j] = ixc - x0
+            buf[_FY * T + j] = iyc - y0
+            idx[j] = np.int64(y0) * W + np.int64(x0)
+    else:
+        for j in range(L):
+            cx = _fma(k3, buf[3 * T + j], _fma(k2, buf[2 * T + j], _fma(k1, buf[1 * T + j], k0 * buf[0 * T + j])))
+            cy = _fma(k3, buf[7 * T + j], _fma(k2, buf[6 * T + j], _fma(k1, buf[5 * T + j], k0 * buf[4 * T + j])))
+            wr = _fma(k3, buf[11 * T + j], _fma(k2, buf[10 * T + j], _fma(k1, buf[9 * T + j], k0 * buf[8 * T + j])))
+            sz = _fma(k3, buf[15 * T + j], _fma(k2, buf[14 * T + j], _fma(k1, buf[13 * T + j], k0 * buf[12 * T + j])))
+            w = wr if ((wr > eps) | (wr != wr)) else eps
+            gx = cx / w
+            gy = cy / w
+            buf[_W * T + j] = w
+            buf[_SZ * T + j] = sz
+            tx = np.floor((gx * half + half) * Wf)
+            ty = np.floor((gy * -half + half) * Hf)
+            tx = tx if tx > zero else zero                          # NaN → 0 (see above)
+            tx = tx if tx < Wm1 else Wm1
+            ty = ty if ty > zero else zero
+            ty = ty if ty < Hm1 else Hm1
+            tx64 = np.floor((np.float64(gx) * 0.5 + 0.5) * W)
+            ty64 = np.floor((np.float64(gy) * -0.5 + 0.5) * H)
+            tx64 = tx64 if tx64 > 0.0 else 0.0
+            tx64 = tx64 if tx64 < W - 1.0 else W - 1.0
+            ty64 = ty64 if ty64 > 0.0 else 0.0
+            ty64 = ty64 if ty64 < H - 1.0 else H - 1.0
+            ix_ = np.int64(tx64) if idx64 else np.int64(tx)
+            iy_ = np.int64(ty64) if idx64 else np.int64(ty)
+            idx[j] = (H - 1 - iy_) * W + ix_
+    # (2) texel reads (the four corners; past the right or bottom edge a corner's weight is 0 and
+    # its gradient mask too, so it may read the padding or the next row: tex has W + 1 texels more)
+    if bil:
+        for j in range(L):
+            i = idx[j]
+            buf[_V00 * T + j] = tex[i]
+            buf[_V01 * T + j] = tex[i + 1]
+            buf[_V10 * T + j] = tex[i + W]
+            buf[_V11 * T + j] = tex[i + W + 1]
+    else:
+        for j in range(L):
+            buf[_V00 * T + j] = tex[idx[j]]
+
+
 @_numba.njit(error_model="numpy")
 def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
                  dA, dpz, dr, dtex, dkh, dwk, sjx, sjy, sjw, sje, sjc, vout):  # pragma: no cover - compiled
@@ -422,15 +515,8 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     idx = np.zeros(T, dtype=np.int64)
     for t0 in range(n0, n1, T):
         L = min(T, n1 - t0)
-        buf[:] = zero
-        for m in range(4):
-            for j in range(L):
-                buf[(_AT + m) * T + j] = A0[m, t0 + j]
-                buf[(_AT + 4 + m) * T + j] = A1[m, t0 + j]
-                buf[(_AT + 8 + m) * T + j] = A2[m, t0 + j]
-                buf[(_AT + 12 + m) * T + j] = A3[m, t0 + j]
+        _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero)
         for j in range(L):
-            buf[_PZ * T + j] = pz[t0 + j]
             buf[_G * T + j] = one if ones else g[t0 + j]
         for k in range(S):
             k0 = kh[k, 0]
@@ -438,75 +524,8 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
             k2 = kh[k, 2]
             k3 = kh[k, 3]
             wkk = wk[k] if has_wk else one
-            # (1) projection and lookup coordinates (one loop per lookup, straight-line bodies)
-            if bil:
-                for j in range(L):
-                    cx = _fma(k3, buf[3 * T + j], _fma(k2, buf[2 * T + j], _fma(k1, buf[1 * T + j], k0 * buf[0 * T + j])))
-                    cy = _fma(k3, buf[7 * T + j], _fma(k2, buf[6 * T + j], _fma(k1, buf[5 * T + j], k0 * buf[4 * T + j])))
-                    wr = _fma(k3, buf[11 * T + j], _fma(k2, buf[10 * T + j], _fma(k1, buf[9 * T + j], k0 * buf[8 * T + j])))
-                    sz = _fma(k3, buf[15 * T + j], _fma(k2, buf[14 * T + j], _fma(k1, buf[13 * T + j], k0 * buf[12 * T + j])))
-                    valid = wr > eps
-                    w = wr if (valid | (wr != wr)) else eps           # clamp_min (NaN stays NaN)
-                    gx = cx / w
-                    gy = cy / w
-                    buf[_W * T + j] = w
-                    buf[_GX * T + j] = gx
-                    buf[_GY * T + j] = gy
-                    buf[_SZ * T + j] = sz
-                    buf[_VAL * T + j] = one if valid else zero
-                    ix = _fma(gx + one, Wh, -half)                     # grid_sample's unnormalize
-                    iy = _fma(gy + one, Hh, -half)
-                    buf[_GMX * T + j] = Wh if ((ix > zero) & (ix < Wm1)) else zero
-                    buf[_GMY * T + j] = Hh if ((iy > zero) & (iy < Hm1)) else zero
-                    # clamp_min / clamp_max written so that NaN goes to 0 (a NaN index would read and write out
-                    # of bounds; non-finite input only reaches here with validate=False)
-                    ixc = ix if ix > zero else zero
-                    ixc = ixc if ixc < Wm1 else Wm1
-                    iyc = iy if iy > zero else zero
-                    iyc = iyc if iyc < Hm1 else Hm1
-                    x0 = np.floor(ixc)
-                    y0 = np.floor(iyc)
-                    buf[_FX * T + j] = ixc - x0
-                    buf[_FY * T + j] = iyc - y0
-                    idx[j] = np.int64(y0) * W + np.int64(x0)
-            else:
-                for j in range(L):
-                    cx = _fma(k3, buf[3 * T + j], _fma(k2, buf[2 * T + j], _fma(k1, buf[1 * T + j], k0 * buf[0 * T + j])))
-                    cy = _fma(k3, buf[7 * T + j], _fma(k2, buf[6 * T + j], _fma(k1, buf[5 * T + j], k0 * buf[4 * T + j])))
-                    wr = _fma(k3, buf[11 * T + j], _fma(k2, buf[10 * T + j], _fma(k1, buf[9 * T + j], k0 * buf[8 * T + j])))
-                    sz = _fma(k3, buf[15 * T + j], _fma(k2, buf[14 * T + j], _fma(k1, buf[13 * T + j], k0 * buf[12 * T + j])))
-                    w = wr if ((wr > eps) | (wr != wr)) else eps
-                    gx = cx / w
-                    gy = cy / w
-                    buf[_W * T + j] = w
-                    buf[_SZ * T + j] = sz
-                    tx = np.floor((gx * half + half) * Wf)
-                    ty = np.floor((gy * -half + half) * Hf)
-                    tx = tx if tx > zero else zero                          # NaN → 0 (see above)
-                    tx = tx if tx < Wm1 else Wm1
-                    ty = ty if ty > zero else zero
-                    ty = ty if ty < Hm1 else Hm1
-                    tx64 = np.floor((np.float64(gx) * 0.5 + 0.5) * W)
-                    ty64 = np.floor((np.float64(gy) * -0.5 + 0.5) * H)
-                    tx64 = tx64 if tx64 > 0.0 else 0.0
-                    tx64 = tx64 if tx64 < W - 1.0 else W - 1.0
-                    ty64 = ty64 if ty64 > 0.0 else 0.0
-                    ty64 = ty64 if ty64 < H - 1.0 else H - 1.0
-                    ix_ = np.int64(tx64) if idx64 else np.int64(tx)
-                    iy_ = np.int64(ty64) if idx64 else np.int64(ty)
-                    idx[j] = (H - 1 - iy_) * W + ix_
-            # (2) texel reads (the four corners; past the right or bottom edge a corner's weight is 0 and
-            # its gradient mask too, so it may read the padding or the next row: tex has W + 1 texels more)
-            if bil:
-                for j in range(L):
-                    i = idx[j]
-                    buf[_V00 * T + j] = tex[i]
-                    buf[_V01 * T + j] = tex[i + 1]
-                    buf[_V10 * T + j] = tex[i + W]
-                    buf[_V11 * T + j] = tex[i + W + 1]
-            else:
-                for j in range(L):
-                    buf[_V00 * T + j] = tex[idx[j]]
+            _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, eps, half, Wf, Hf, Wh, Hh, one,
+                         zero, Wm1, Hm1)
             # (3) steps, range check, derivatives (one inlined pass, specialised on whether the
             # relaxed hard range's second exponential is needed: straight-line bodies that vectorise)
             if relaxed and rmode == 1:
@@ -572,6 +591,78 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
                 vout[t0 + j] = buf[_OUT * T + j]
 
 
+@_numba.njit(inline="always", error_model="numpy")
+def _value_pass(buf, T, L, wkk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r,
+                hard_relaxed):  # pragma: no cover - compiled
+    """Pass (3) of :func:`_value_kernel`: the value half of :func:`_derivative_pass` (the same
+    lookup sum and :func:`_step`, whose derivative outputs LLVM drops), ``Σ_k w_k · c_k``
+    accumulated in the same order, so the values are those of the Jacobian pass bit for bit."""
+    for j in range(L):
+        fx = buf[_FX * T + j]
+        fy = buf[_FY * T + j]
+        ex = one - fx
+        sy = one - fy
+        v00 = buf[_V00 * T + j]
+        v01 = buf[_V01 * T + j]
+        v10 = buf[_V10 * T + j]
+        v11 = buf[_V11 * T + j]
+        zs = _fma(v11, fy * fx, _fma(v10, fy * ex, _fma(v01, sy * fx, v00 * (sy * ex))))   # grid_sample's sum
+        c, _dzr, _dsr, _de = _step(zs, buf[_SZ * T + j], buf[_PZ * T + j], one, rmode, relaxed, inv, radius, one,
+                                   zero, six_r, inv_r, hard_relaxed)
+        buf[_OUT * T + j] += c * wkk
+
+
+@_numba.njit(error_model="numpy")
+def _value_kernel(n0, n1, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg, vout):  # pragma: no cover - compiled
+    """The values only: ``vout[n] = Σ_k w_k · occluded · range`` for the pixels ``[n0, n1)`` of a
+    view, arguments as :func:`_grad_kernel`'s (``flg[0..5]``, ``flg[12]``; no gradient outputs).
+    Passes (1) and (2) of that kernel (:func:`_lookup_pass`) and the value half of its pass (3)
+    (:func:`_value_pass`); a separate kernel, so the forward does not carry the derivative
+    passes' registers and compiles on its own (about a third of :func:`_grad_kernel`'s time)."""
+    H = flg[0]
+    W = flg[1]
+    bil = flg[2] == 1
+    rmode = flg[3]
+    relaxed = flg[4] == 1
+    has_wk = flg[5] == 1
+    idx64 = flg[12] == 1
+    eps = cst[0]
+    half = cst[1]
+    Wf = cst[2]
+    Hf = cst[3]
+    Wh = cst[4]
+    Hh = cst[5]
+    inv = cst[6]
+    radius = cst[7]
+    one = cst[8]
+    zero = cst[9]
+    Wm1 = cst[10]
+    Hm1 = cst[11]
+    six_r = cst[12]
+    inv_r = cst[13]
+    S = kh.shape[0]
+    T = _TILE
+    buf = np.zeros(_NROWS * T, dtype=A0.dtype)
+    idx = np.zeros(T, dtype=np.int64)
+    for t0 in range(n0, n1, T):
+        L = min(T, n1 - t0)
+        _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero)
+        for k in range(S):
+            k0 = kh[k, 0]
+            k1 = kh[k, 1]
+            k2 = kh[k, 2]
+            k3 = kh[k, 3]
+            wkk = wk[k] if has_wk else one
+            _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, eps, half, Wf, Hf, Wh, Hh, one,
+                         zero, Wm1, Hm1)
+            if relaxed and rmode == 1:
+                _value_pass(buf, T, L, wkk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r, True)
+            else:
+                _value_pass(buf, T, L, wkk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r, False)
+        for j in range(L):
+            vout[t0 + j] = buf[_OUT * T + j]
+
+
 @functools.cache
 def _pool(n: int) -> concurrent.futures.ThreadPoolExecutor:
     """A pool of ``n`` threads for the blocks of :func:`_run` (kept for the process)."""
@@ -596,6 +687,35 @@ def _constants(dtype, radius: torch.Tensor, tau: float, H: int, W: int) -> np.nd
     return _np(torch.stack([v.to(dtype).reshape(()) for v in vals]))
 
 
+def _flags(H: int, W: int, lookup: str, range_check: str, tau: float, wk, dtype) -> np.ndarray:
+    """The kernels' int64 switches (``flg``) with every output switch off: ``[H, W, bilinear, range
+    mode, relaxed, weights, need_tex, need_kh, need_wk, keep dX/dY/dWr, keep de, keep c, float64
+    nearest index, 0, g ≡ 1, need_A, need_val]``."""
+    return np.array([H, W, int(lookup == "bilinear"), _RANGE[range_check], int(tau > 0.0), int(wk is not None),
+                     0, 0, 0, 0, 0, 0, int(H * W >= 2 ** 24 or dtype == torch.float64), 0, 0, 0, 0], dtype=np.int64)
+
+
+def _padded(tex: torch.Tensor, W: int) -> torch.Tensor:
+    """The view's ``(H·W + W + 1,)`` texture: ``W + 1`` texels of padding that the bilinear reads
+    past the right or bottom edge may touch (their weight is 0)."""
+    return torch.cat((tex.detach().reshape(-1), tex.new_zeros(W + 1)))
+
+
+def _n_blocks(N: int) -> int:
+    """The blocks of pixels of a kernel call: torch's intra-op thread count (at most ``N``)."""
+    return max(1, min(torch.get_num_threads(), N))
+
+
+def _blocks(kernel, N: int, args) -> None:
+    """``kernel(n0, n1, b, *args)`` over ``nb`` contiguous blocks of the ``N`` pixels (``nb`` =
+    torch's intra-op thread count), on :func:`_pool` (the kernels release the GIL)."""
+    nb = _n_blocks(N)
+    if nb == 1:
+        kernel(0, N, 0, *args)
+    else:
+        list(_pool(nb).map(lambda b: kernel(b * N // nb, (b + 1) * N // nb, b, *args), range(nb)))
+
+
 def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, *, need_A, need_tex,
          need_kh, need_wk, keep=(), ones=False, need_val=False):
     """Allocate the outputs, run :func:`_grad_kernel`, return ``(dA (4, 4, N), dpz (N,), dr (N,),
@@ -605,7 +725,7 @@ def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, 
     ``need_val``). The per-pixel outputs are written whole by the blocks (no zero fill)."""
     dtype = A0.dtype
     N, S = A0.shape[-1], kh.shape[0]
-    nb = max(1, min(torch.get_num_threads(), N))
+    nb = _n_blocks(N)
     f64 = torch.float64
     empty1, empty2 = (torch.empty((0,) * d, dtype=dtype) for d in (1, 2))
     e2_64, e3_64 = torch.empty(0, 0, dtype=f64), torch.empty(0, 0, 0, dtype=f64)
@@ -618,21 +738,16 @@ def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, 
     dwk = torch.zeros(nb, S, dtype=f64) if need_wk else e2_64
     rows = {f: torch.empty(S, N, dtype=dtype) for f in keep}
     sj = [rows.get(f, empty2) for f in ("dX", "dY", "dWr", "de", "c")]
-    bilinear = lookup == "bilinear"
-    flg = np.array([H, W, int(bilinear), _RANGE[range_check], int(tau > 0.0), int(wk is not None), int(need_tex),
-                    int(need_kh), int(need_wk), int("dX" in rows), int("de" in rows), int("c" in rows),
-                    int(H * W >= 2 ** 24 or dtype == torch.float64), 0, int(ones), int(need_A),
-                    int(need_val)], dtype=np.int64)
+    flg = _flags(H, W, lookup, range_check, tau, wk, dtype)
+    flg[6:12] = (int(need_tex), int(need_kh), int(need_wk), int("dX" in rows), int("de" in rows), int("c" in rows))
+    flg[14:17] = (int(ones), int(need_A), int(need_val))
     gg = empty1 if ones else g
-    texp = torch.cat((tex.detach().reshape(-1), tex.new_zeros(W + 1)))        # + W + 1 texels of padding
+    texp = _padded(tex, W)
     args = (_np(gg), _np(A0), _np(A1), _np(A2), _np(A3), _np(texp), _np(pz), _np(kh),
             _np(wk) if wk is not None else _np(empty1), _constants(dtype, radius, tau, H, W), flg,
             _np(dA.view(16, -1)), _np(dpz), _np(dr), _np(dtex), _np(dkh), _np(dwk), *(_np(t) for t in sj),
             _np(val))
-    if nb == 1:
-        _grad_kernel(0, N, 0, *args)
-    else:  # one block of pixels per thread (the kernel releases the GIL); each block its own buffers
-        list(_pool(nb).map(lambda b: _grad_kernel(b * N // nb, (b + 1) * N // nb, b, *args), range(nb)))
+    _blocks(_grad_kernel, N, args)  # one block of pixels per thread, each block its own buffers
     return (dA, dpz, dr, dtex if need_tex else None, dkh if need_kh else None, dwk if need_wk else None, rows,
             val if need_val else None)
 
@@ -680,3 +795,24 @@ def view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, rang
     if values:
         return val, dA, (dpz if need_pz else None), dr, rows
     return dA, (dpz if need_pz else None), dr, rows
+
+
+def _value_block(n0, n1, b, *args):
+    _value_kernel(n0, n1, *args)
+
+
+def view_values(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str, lookup: str,
+                tau: float) -> torch.Tensor:
+    """``(N,)`` the view's sums ``Σ_k w_k · occluded · range`` without a graph (shapes as
+    :func:`view_backward`'s), from :func:`_value_kernel`: equal to :func:`view_jacobians`'
+    ``values`` bit for bit, and to the torch loop's to rounding (the sums in sample order, the
+    sigmoid's exponential; bit for bit where every term is 0 or 1)."""
+    dtype = A0.dtype
+    N = A0.shape[-1]
+    out = torch.empty(N, dtype=dtype)
+    empty1 = torch.empty(0, dtype=dtype)
+    args = (_np(A0), _np(A1), _np(A2), _np(A3), _np(_padded(tex, W)), _np(pz), _np(kh),
+            _np(wk) if wk is not None else _np(empty1), _constants(dtype, radius, tau, H, W),
+            _flags(H, W, lookup, range_check, tau, wk, dtype), _np(out))
+    _blocks(_value_block, N, args)
+    return out

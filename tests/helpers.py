@@ -95,11 +95,13 @@ def tol(dtype) -> dict:
     return dict(rtol=0, atol=1e-12) if dtype == F64 else dict(rtol=0, atol=2e-5)
 
 
-def jacobian_forward_atol(x: torch.Tensor) -> float:
-    """Absolute tolerance between the AO of the parameter-gradient forward (``_ViewOcclusion``) and
-    the no-grad forward for inputs like ``x``: 0 where the torch loop computes both (CUDA,
-    ``SSAO_TORCH_NUMBA=0``, ATen's scalar CPU kernels); where the fused Numba kernel runs, its
-    own sums, equal to rounding (AO in [0, 1]: a few ulps)."""
+def numba_values_atol(x: torch.Tensor) -> float:
+    """Absolute tolerance between the AO of a forward whose sums come from the fused Numba kernels
+    where they may run (the no-grad forward, ``_ViewOcclusion``'s and ``_ViewRecompute``'s: one
+    kernel, the same bits) and a forward of the torch loop (the checkpoint backward, ``torch.func``'s
+    graph) for inputs like ``x``: 0 where the torch loop computes both (CUDA,
+    ``SSAO_TORCH_NUMBA=0``, ATen's scalar CPU kernels); else equal to rounding (the sums in another
+    order, the kernel's exponential; AO in [0, 1]: a few ulps)."""
     from ssao_torch import _ssao_numba
 
     if not _ssao_numba.usable(x):

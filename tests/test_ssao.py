@@ -15,7 +15,7 @@ from ssao_torch.conventions import pixel_centers_ndc
 from ssao_torch.kernel import hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 from ssao_torch.ssao import SSAO, position_from_depth, ssao, ssao_loop
 
-from helpers import DTYPES, jacobian_forward_atol, planes_gbuffer, tol, view_camera
+from helpers import DTYPES, numba_values_atol, planes_gbuffer, tol, view_camera
 
 F64 = torch.float64
 
@@ -601,7 +601,7 @@ def test_analytic_backward_matches_autograd(device, lookup, range_check, tau):
 
     ao_a, g_a = grads("analytic")
     ao_c, g_c = grads("checkpoint")
-    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=0)
+    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=numba_values_atol(pos))  # the kernel's sums vs the torch loop's
     for ga, gc in zip(g_a, g_c):
         torch.testing.assert_close(ga, gc, rtol=1e-9, atol=1e-10)
     if tau > 0:
@@ -616,8 +616,9 @@ def test_forward_jacobian_backward_matches_autograd(device, lookup, range_check,
     """Gradients to the parameters and normals only (the texture, kernel and weights need none):
     the forward keeps per-pixel Jacobians (``_ViewOcclusion``) and the backward is ``g · J``;
     against the checkpoint backward (autograd's own derivative of the recomputed chunks), and the
-    forward value is the no-grad forward's (bit for bit, or to rounding where the fused Numba
-    kernel computes it: :func:`helpers.jacobian_forward_atol`)."""
+    forward value is the no-grad forward's bit for bit (both the torch loop's, or both the fused
+    Numba kernel's); the checkpoint backward's forward is the torch loop's, equal to the kernel's to
+    rounding (:func:`helpers.numba_values_atol`)."""
     from ssao_torch.settings import SSAOSettings
     from ssao_torch.ssao import _ssao
 
@@ -640,13 +641,13 @@ def test_forward_jacobian_backward_matches_autograd(device, lookup, range_check,
         gs = torch.autograd.grad((ao * w).sum(), xs, allow_unused=True)
         with torch.no_grad():
             ao0 = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
-        atol = jacobian_forward_atol(pos) if mode == "analytic" else 0.0
+        atol = 0.0 if mode == "analytic" else numba_values_atol(pos)
         torch.testing.assert_close(ao.detach(), ao0, rtol=0, atol=atol)
         return ao.detach(), [torch.zeros_like(x) if g is None else g for g, x in zip(gs, xs)]
 
     ao_a, g_a = grads("analytic")
     ao_c, g_c = grads("checkpoint")
-    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=jacobian_forward_atol(pos))
+    torch.testing.assert_close(ao_a, ao_c, rtol=0, atol=numba_values_atol(pos))
     for ga, gc in zip(g_a, g_c):
         torch.testing.assert_close(ga, gc, rtol=1e-9, atol=1e-10)
     if tau > 0:

@@ -23,7 +23,7 @@ from ssao_torch.kernel import noise_tile, sphere_kernel
 from ssao_torch.settings import SSAOSettings
 from ssao_torch.ssao import _ssao
 
-from helpers import jacobian_forward_atol
+from helpers import numba_values_atol
 from test_ssao import step, wavy
 
 F64 = torch.float64
@@ -82,7 +82,7 @@ def test_jacfwd_params_matches_jacrev(jvp_calls, lookup, range_check, tau, weigh
     torch.testing.assert_close(Jf, Jr, rtol=1e-10, atol=1e-12)
     # the primal under jacfwd is the plain forward's (to rounding where the fused Numba kernel computes it)
     torch.testing.assert_close(torch.func.jvp(f, (X0,), (torch.ones_like(X0),))[0], f(X0), rtol=0,
-                               atol=jacobian_forward_atol(X0))
+                               atol=numba_values_atol(X0))
 
 
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
@@ -103,7 +103,7 @@ def test_forward_ad_dual_matches_jacfwd(jvp_calls, range_check, tau, weighted):
     with fwAD.dual_level():
         out = fwAD.unpack_dual(f(fwAD.make_dual(X0, t)))
     assert len(jvp_calls) == 1
-    torch.testing.assert_close(out.primal, f(X0), rtol=0, atol=jacobian_forward_atol(X0))
+    torch.testing.assert_close(out.primal, f(X0), rtol=0, atol=numba_values_atol(X0))
     torch.testing.assert_close(out.tangent, torch.func.jacfwd(f)(X0) @ t, rtol=1e-10, atol=1e-12)
 
 

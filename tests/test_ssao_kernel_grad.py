@@ -29,6 +29,7 @@ from ssao_torch.kernel import noise_tile, sphere_kernel
 from ssao_torch.settings import SSAOSettings
 from ssao_torch.ssao import _ssao, ssao, ssao_loop
 
+from helpers import numba_values_atol
 from test_ssao import step
 
 F64 = torch.float64
@@ -86,10 +87,11 @@ def test_sample_jacobian_matches_checkpoint_and_recompute(device, monkeypatch, c
                      range_check=range_check, tau=tau)
     with torch.no_grad():
         ao0 = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
-    for a in (ao_c, ao_r):
-        torch.testing.assert_close(a, ao0, rtol=0, atol=0)   # the same forward numbers on these paths
-    # the Jacobian path's values: the torch loop's, or on the CPU the fused kernel's own sums (equal to rounding)
-    torch.testing.assert_close(ao, ao0, rtol=0, atol=1e-13)
+    # the Jacobian and recomputing paths' values: the no-grad forward's bit for bit (both the torch
+    # loop's, or both the fused Numba kernels'); the checkpoint's: the torch loop's (to rounding)
+    for a in (ao, ao_r):
+        torch.testing.assert_close(a, ao0, rtol=0, atol=0)
+    torch.testing.assert_close(ao_c, ao0, rtol=0, atol=numba_values_atol(pos))
     for x, xc, xr in zip(g, g_c, g_r):
         torch.testing.assert_close(x, xc, rtol=1e-9, atol=1e-11)
         torch.testing.assert_close(x, xr, rtol=1e-9, atol=1e-11)

@@ -86,13 +86,11 @@ def _grads(monkeypatch, numba: bool, lookup, range_check, tau, *, tex_grad=True,
 
 
 def _values_close(ao, ao_t, tex_grad: bool):
-    """The forward values: with a texture gradient the torch loop's (``_ViewRecompute``), bit for
-    bit; without, the kernel's own sums (``_ViewOcclusion``), equal to rounding (another order of
-    the sums, the kernel's exponential): AO in [0, 1], so an absolute bound of a few ulps."""
-    if tex_grad:
-        torch.testing.assert_close(ao, ao_t, rtol=0, atol=0)
-    else:
-        torch.testing.assert_close(ao, ao_t, rtol=0, atol=1e-13 if ao.dtype == F64 else 1e-6)
+    """The forward values (``_ViewRecompute`` with a texture gradient, ``_ViewOcclusion`` without):
+    the kernels' sums against the torch loop's, equal to rounding (another order of the sums, the
+    kernel's exponential): AO in [0, 1], so an absolute bound of a few ulps (``tex_grad``: which
+    Function, the bound is the same)."""
+    torch.testing.assert_close(ao, ao_t, rtol=0, atol=1e-13 if ao.dtype == F64 else 1e-6)
 
 
 def _close(got, want, rtol):
