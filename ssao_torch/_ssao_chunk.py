@@ -90,17 +90,6 @@ class _LazyKernels:
 _ssao_numba = _LazyKernels()
 
 
-@torch.compiler.assume_constant_result
-def _kernels_may_run(device_type: str, dtype: torch.dtype) -> bool:
-    """True if the Numba kernels could run at run time on tensors of this device type and dtype
-    (CPU, float32/float64, Numba on, ATen's FMA kernels), asked while ``torch.compile`` traces
-    (where :meth:`_LazyKernels.usable` is ``False``): the opaque no-grad op
-    (:func:`_occlusion_sums_opaque`) then calls them. Evaluated once per trace (a constant of the
-    graph, no break); the op checks :meth:`_LazyKernels.usable` again when it runs."""
-    if not _numba.enabled() or device_type != "cpu" or dtype not in (torch.float32, torch.float64):
-        return False
-    return torch.backends.cpu.get_cpu_capability() in _LazyKernels._module()._FMA_CAPABILITIES
-
 
 def _compiling() -> bool:
     return torch.compiler.is_compiling()
@@ -1043,10 +1032,11 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
     if _compiling():
-        if not recording and ((tile is not None and tile < A.shape[-1]) or _kernels_may_run(A.device.type, A.dtype)):
-            # one opaque op (see _occlusion_sums_opaque): on the CPU the fused Numba values kernel,
-            # else the eager loop over tiles of a compiled chunk; one tile without the kernel: traced
-            # whole (inductor fuses it, no second compile)
+        if not recording and ((tile is not None and tile < A.shape[-1]) or A.device.type == "cpu"):
+            # one opaque op (see _occlusion_sums_opaque): on the CPU the fused Numba values kernel
+            # where it may run (decided when the op runs: nothing of Numba is traced), else the eager
+            # loop over tiles of a compiled chunk; one tile off the CPU: traced whole (inductor fuses
+            # it, no second compile)
             return _occlusion_sums_opaque(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
                                           tile)
         tile = None  # whole views (with a graph: a traced loop over tiles would multiply the compile time;
