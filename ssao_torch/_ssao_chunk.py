@@ -1117,7 +1117,7 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
     "Benchmarks")."""
     N = A.shape[-1]
     with torch.no_grad():
-        out = _numba_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau)
+        out = _numba_sums_outside_dynamo()(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau)
         if out is not None:
             return out
         fn = _compiled_chunk()
@@ -1126,11 +1126,17 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
                             for bi in range(A.shape[0])])
 
 
-@torch.compiler.disable
+@functools.cache
+def _numba_sums_outside_dynamo():
+    """:func:`_numba_sums` outside dynamo's frame hook (``torch.compiler.disable``; wrapped on first
+    use: the decorator imports ``torch._dynamo``, which ``import ssao_torch`` does not)."""
+    return torch.compiler.disable(_numba_sums)
+
+
 def _numba_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau):
-    """``(B, N)`` sums from the Numba values kernel, or ``None`` where it may not run. Outside
-    dynamo's frame hook (``torch.compiler.disable``): the opaque op runs inside a compiled
-    function's frames, where :func:`ssao_torch._numba.in_compiled_region` keeps Numba off."""
+    """``(B, N)`` sums from the Numba values kernel, or ``None`` where it may not run. Called by the
+    opaque op through :func:`_numba_sums_outside_dynamo`: the op runs inside a compiled function's
+    frames, where :func:`ssao_torch._numba.in_compiled_region` would keep Numba off."""
     if not _ssao_numba.usable(A, tex, pz, radius, kh, weights):
         return None
     return torch.stack([_ssao_numba.view_values(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi],
