@@ -360,3 +360,77 @@ def test_non_finite_positions_without_checks_do_not_crash(monkeypatch, bad):
                     ao.sum().backward()
                     assert ao.shape == (1, 1, 9, 11) and r.grad is not None
                     assert torch.isfinite(ao[far]).all()
+
+
+# ------------------------------------------------------------------------------ the values kernel
+@pytest.fixture
+def value_runs(monkeypatch):
+    """Counts the values kernel's calls (``_ssao_numba.view_values``)."""
+    seen = []
+    orig = SN.view_values
+
+    def counting(*a, **kw):
+        seen.append(a[0].shape[-1])
+        return orig(*a, **kw)
+
+    monkeypatch.setattr(SN, "view_values", counting)
+    return seen
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+@pytest.mark.parametrize("lookup,range_check,tau", COMBOS)
+def test_forward_values_kernel_matches_torch_path(monkeypatch, value_runs, dtype, lookup, range_check, tau):
+    """The no-grad forward from the fused values kernel (one call per view) against the torch
+    loop (several tiles and chunks): equal to a few ulps, bit for bit where every term is 0 or 1
+    (tau = 0, hard or no range check, no weights); and equal bit for bit to the
+    parameter-gradient forward (the Jacobian pass accumulates the same sums)."""
+    pos, nrm, mask, P, k, w = _scene(dtype)
+    monkeypatch.setattr(ssao_mod, "_DEFAULT_POINTS_CPU", 36)            # the torch path: tiles of 12 pixels
+    for weights in (None, w):
+        s = SSAOSettings(radius=0.7, bias=0.02, power=1.5, kernel=k, weights=weights, lookup=lookup,
+                         range_check=range_check, tau=tau)
+        value_runs.clear()
+        monkeypatch.setenv("SSAO_TORCH_NUMBA", "1")
+        with torch.no_grad():
+            ao = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
+        assert value_runs == [99, 99]                                   # one kernel call per view, every pixel
+        r = torch.tensor(0.7, dtype=dtype, requires_grad=True)
+        ao_j = _ssao(s.replace(radius=r), pos, nrm, P, mask=mask, chunk=3)
+        torch.testing.assert_close(ao_j.detach(), ao, rtol=0, atol=0)
+        monkeypatch.setenv("SSAO_TORCH_NUMBA", "0")
+        with torch.no_grad():
+            ao_t = _ssao(s, pos, nrm, P, mask=mask, chunk=3)
+        exact = tau == 0 and range_check != "smooth" and weights is None
+        torch.testing.assert_close(ao, ao_t, rtol=0, atol=0 if exact else (1e-13 if dtype == F64 else 1e-6))
+        assert ao.shape == ao_t.shape and bool(torch.isfinite(ao).all())
+
+
+def test_forward_values_kernel_pixels_subset(monkeypatch, value_runs):
+    """``pixels=``: the kernel evaluates only those columns (repeats and a background pixel
+    included), equal to the same pixels of the whole image bit for bit."""
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "1")
+    pos, nrm, mask, P, k, w = _scene()
+    idx = torch.stack([torch.randperm(99, generator=torch.Generator().manual_seed(b))[:37] for b in range(2)])
+    idx[:, -3:] = idx[:, :3]
+    idx[1, 0] = 0
+    s = SSAOSettings(radius=0.7, kernel=k, weights=w, lookup="bilinear", range_check="smooth", tau=0.05)
+    with torch.no_grad():
+        full = _ssao(s, pos, nrm, P, mask=mask)
+        sub = _ssao(s, pos, nrm, P, mask=mask, pixels=idx)
+    assert value_runs == [99, 99, 37, 37]
+    torch.testing.assert_close(sub, full.flatten(2).gather(2, idx[:, None]), rtol=0, atol=0)
+
+
+def test_compiled_forward_calls_the_values_kernel(value_runs):
+    """Under ``torch.compile`` without a graph to record, the forward is one graph whose opaque
+    no-grad op calls the values kernel (outside dynamo's frame hook) — small images included —
+    and equals the eager forward to rounding (the coefficients come from inductor's code)."""
+    pos, nrm, mask, P, k, w = _scene(torch.float32)
+    s = SSAOSettings(radius=0.7, kernel=k, weights=w, lookup="bilinear", range_check="hard", tau=0.05)
+    torch._dynamo.reset()
+    f = torch.compile(lambda p, n: ssao(p, n, P, settings=s, mask=mask), fullgraph=True)
+    with torch.no_grad():
+        got = f(pos, nrm)
+        assert value_runs == [99, 99]
+        want = ssao(pos, nrm, P, settings=s, mask=mask)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
