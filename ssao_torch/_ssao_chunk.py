@@ -1032,13 +1032,14 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
     if _compiling():
-        if not recording and ((tile is not None and tile < A.shape[-1]) or A.device.type == "cpu"):
+        if not recording and ((tile is not None and tile < A.shape[-1]) or (A.device.type == "cpu"
+                                                                             and not _in_functorch())):
             # one opaque op (see _occlusion_sums_opaque): on the CPU the fused Numba values kernel
             # where it may run (decided when the op runs: nothing of Numba is traced), else the eager
             # loop over tiles of a compiled chunk; one tile off the CPU: traced whole (inductor fuses
             # it, no second compile)
             return _occlusion_sums_opaque(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
-                                          tile)
+                                          A.shape[-1] if tile is None else tile)
         tile = None  # whole views (with a graph: a traced loop over tiles would multiply the compile time;
         # the caller then picks whole-view chunks, ssao._check_chunk)
     # forward mode (torch.func.jvp / jacfwd, forward_ad): with tangents only on the coefficients / pixel

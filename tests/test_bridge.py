@@ -728,3 +728,53 @@ def test_caller_built_jacobian_is_checked(bad, exc, pattern):
         br.check([1.0, 1.0, 0.0], args)
     with pytest.raises(TypeError, match="jacobian: expected a callable"):
         TorchResidualBridge(exp_residual, n_params=3, n_residuals=N_T, jacobian=3)
+
+
+@pytest.mark.parametrize("method,damping", [("levenberg_marquardt", "scaled"), ("bfgs", "trust_region")])
+def test_eager_x0_jacobian_is_reused_once_and_cleared(method, damping):
+    """The eager Jacobian at ``x0`` (LM's scaled damping, BFGS's Gauss–Newton start) serves the
+    solver's first Jacobian at ``x0``: every counted Jacobian is a real torch evaluation and ``x0``
+    is evaluated once; a second solve from another ``x0`` on the same bridge gives what a fresh
+    bridge gives; the cache is empty after a solve, also after one that raised."""
+    args = exp_args(noise=0.05, seed=3)
+    b = TorchResidualBridge(exp_residual, 3, N_T, 2 * N_T)
+    at = []
+    real = b._jac_torch
+
+    def counting(x, a, **kw):
+        at.append(x.detach().clone())
+        return real(x, a, **kw)
+
+    b._jac_torch = counting
+    x0 = np.array([1.0, 1.0, 0.0])
+    sol = solve(b, x0, args, method=method, rtol=1e-8, atol=0.0, max_steps=100, damping=damping)
+    assert sol.success, sol.message
+    assert len(at) == sol.n_jac_calls
+    assert sum(bool((x == torch.from_numpy(x0)).all()) for x in at) == 1
+    assert b._x0_jacobian is None
+    x1 = np.array([1.5, 0.8, 0.1])
+    again = solve(b, x1, args, method=method, rtol=1e-8, atol=0.0, max_steps=100, damping=damping)
+    fresh = solve(TorchResidualBridge(exp_residual, 3, N_T, 2 * N_T), x1, args, method=method, rtol=1e-8, atol=0.0,
+                  max_steps=100, damping=damping)
+    assert again.steps == fresh.steps
+    np.testing.assert_array_equal(again.x, fresh.x)
+
+    def bad(x, a):  # finite at x0, NaN once the solver moves
+        r = exp_residual(x, a)
+        return r if bool((x == torch.tensor([1.0, 1.0, 0.0], dtype=x.dtype)).all()) else r * float("nan")
+
+    nb = TorchResidualBridge(bad, 3, N_T, 2 * N_T)
+    with pytest.raises(ValueError, match="non-finite"):
+        solve(nb, x0, args, method=method, rtol=1e-8, atol=0.0, max_steps=100, damping=damping)
+    assert nb._x0_jacobian is None
+
+
+def test_a_failing_eager_jacobian_records_no_value_evaluation():
+    """Where the eager Jacobian at x0 fails, the typed error comes from the residual's own check,
+    which is not recorded as an evaluation (the hook sees none)."""
+    seen = []
+    b = TorchResidualBridge(lambda x, a: exp_residual(x, a).float(), 3, N_T, 2 * N_T,
+                            on_eval=lambda x, a, r, kind: seen.append(kind))
+    with pytest.raises(TypeError, match="float64"):
+        solve(b, [1.0, 1.0, 0.0], exp_args(), damping="scaled")
+    assert seen == []

@@ -797,9 +797,10 @@ def test_fingerprint_leaves_out_the_default_residual_dtype(cache):
     assert "kernel_reg" not in fit_fingerprint(_cfg(cache))["fit"]
     cfg = _cfg(cache).replace(fit={"params": ["radius", "bias", "power", "kernel"], "kernel_reg": 0.3})
     assert fit_fingerprint(cfg)["fit"]["kernel_reg"] == 0.3
-    # fit.lm_damping only where it acts (LM): LM checkpoints from before it (λ₀ = 1) do not resume
+    # fit.lm_damping only where it acts (LM), and not for "unit" (LM before the key: those resume)
     assert "lm_damping" not in fit_fingerprint(_cfg(cache))["fit"]
     assert fit_fingerprint(_cfg(cache, optimizer="levenberg_marquardt"))["fit"]["lm_damping"] == "trust_region"
+    assert "lm_damping" not in fit_fingerprint(_cfg(cache, optimizer="levenberg_marquardt", lm_damping="unit"))["fit"]
 
 
 def test_jac_mode_forward_for_ssao_reverse_where_forward_ad_is_missing(cache):

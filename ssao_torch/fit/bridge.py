@@ -896,7 +896,12 @@ def solve(
                 try:
                     r0, jac = bridge._run_torch(bridge._jac_torch, x0_t, args_t)
                 except Exception:
-                    bridge._run_torch(bridge._eval_torch, x0_t, args_t)  # a bad output: its own typed error
+                    # a bad output: its own typed error first (not recorded: the hook saw no evaluation)
+                    hook, bridge.on_eval = bridge.on_eval, None
+                    try:
+                        bridge._run_torch(bridge._eval_torch, x0_t, args_t)
+                    finally:
+                        bridge.on_eval = hook
                     raise
                 bridge.n_jac_calls += 1
                 r0, jac = bridge._to_numpy(r0), bridge._to_numpy(jac)

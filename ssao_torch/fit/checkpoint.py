@@ -55,7 +55,8 @@ def fit_fingerprint(cfg: ExperimentConfig) -> dict:
         d["fit"].pop("pixel_fraction")
     if d["fit"].get("kernel_reg") == 0.0:  # likewise
         d["fit"].pop("kernel_reg")
-    if d["fit"].get("optimizer") != "levenberg_marquardt":  # no effect on the other optimisers
+    # no effect on the other optimisers; "unit" is LM as before the key existed (those checkpoints resume)
+    if d["fit"].get("optimizer") != "levenberg_marquardt" or d["fit"].get("lm_damping") == "unit":
         d["fit"].pop("lm_damping", None)
     return d
 
