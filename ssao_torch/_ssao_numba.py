@@ -369,6 +369,13 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
 
 
 @_numba.njit(inline="always", error_model="numpy")
+def _step_constants(cst):  # pragma: no cover - compiled
+    """The constants of the step passes from :func:`_constants`' array: ``(inv, radius, 1, 0,
+    6/radius, inv/radius)`` in the compute dtype."""
+    return cst[6], cst[7], cst[8], cst[9], cst[12], cst[13]
+
+
+@_numba.njit(inline="always", error_model="numpy")
 def _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero):  # pragma: no cover - compiled
     """The scratch buffer zeroed and the tile's 16 coefficient rows and pixel z loaded (pixels
     ``[t0, t0 + L)``); shared by :func:`_grad_kernel` and :func:`_value_kernel`."""
@@ -384,12 +391,21 @@ def _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero):  # pragma: no cover - c
 
 
 @_numba.njit(inline="always", error_model="numpy")
-def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, eps, half, Wf, Hf, Wh, Hh, one, zero,
-                 Wm1, Hm1):  # pragma: no cover - compiled
+def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst):  # pragma: no cover - compiled
     """Passes (1) and (2) of :func:`_grad_kernel` (and :func:`_value_kernel`) for one sample
     ``k`` (offsets ``k0..k3``) over the ``L`` pixels of a tile: the projection, the lookup
     coordinates and weights, and the texel reads, into the tile's rows of ``buf`` (texel
-    indices in ``idx``)."""
+    indices in ``idx``; ``cst``: :func:`_constants`)."""
+    eps = cst[0]
+    half = cst[1]
+    Wf = cst[2]
+    Hf = cst[3]
+    Wh = cst[4]
+    Hh = cst[5]
+    one = cst[8]
+    zero = cst[9]
+    Wm1 = cst[10]
+    Hm1 = cst[11]
     # (1) projection and lookup coordinates (one loop per lookup, straight-line bodies)
     if bil:
         for j in range(L):
@@ -495,20 +511,7 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     ones = flg[14] == 1
     need_A = flg[15] == 1
     need_val = flg[16] == 1
-    eps = cst[0]
-    half = cst[1]
-    Wf = cst[2]
-    Hf = cst[3]
-    Wh = cst[4]
-    Hh = cst[5]
-    inv = cst[6]
-    radius = cst[7]
-    one = cst[8]
-    zero = cst[9]
-    Wm1 = cst[10]
-    Hm1 = cst[11]
-    six_r = cst[12]
-    inv_r = cst[13]
+    inv, radius, one, zero, six_r, inv_r = _step_constants(cst)
     S = kh.shape[0]
     T = _TILE
     buf = np.zeros(_NROWS * T, dtype=A0.dtype)
@@ -524,8 +527,7 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
             k2 = kh[k, 2]
             k3 = kh[k, 3]
             wkk = wk[k] if has_wk else one
-            _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, eps, half, Wf, Hf, Wh, Hh, one,
-                         zero, Wm1, Hm1)
+            _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst)
             # (3) steps, range check, derivatives (one inlined pass, specialised on whether the
             # relaxed hard range's second exponential is needed: straight-line bodies that vectorise)
             if relaxed and rmode == 1:
@@ -626,20 +628,7 @@ def _value_kernel(n0, n1, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg, vout):  # p
     relaxed = flg[4] == 1
     has_wk = flg[5] == 1
     idx64 = flg[12] == 1
-    eps = cst[0]
-    half = cst[1]
-    Wf = cst[2]
-    Hf = cst[3]
-    Wh = cst[4]
-    Hh = cst[5]
-    inv = cst[6]
-    radius = cst[7]
-    one = cst[8]
-    zero = cst[9]
-    Wm1 = cst[10]
-    Hm1 = cst[11]
-    six_r = cst[12]
-    inv_r = cst[13]
+    inv, radius, one, zero, six_r, inv_r = _step_constants(cst)
     S = kh.shape[0]
     T = _TILE
     buf = np.zeros(_NROWS * T, dtype=A0.dtype)
@@ -653,8 +642,7 @@ def _value_kernel(n0, n1, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg, vout):  # p
             k2 = kh[k, 2]
             k3 = kh[k, 3]
             wkk = wk[k] if has_wk else one
-            _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, eps, half, Wf, Hf, Wh, Hh, one,
-                         zero, Wm1, Hm1)
+            _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst)
             if relaxed and rmode == 1:
                 _value_pass(buf, T, L, wkk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r, True)
             else:
