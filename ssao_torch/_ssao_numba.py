@@ -314,6 +314,18 @@ _NROWS = 59
 
 
 @_numba.njit(inline="always", error_model="numpy")
+def _texel_sum(buf, T, j, one):  # pragma: no cover - compiled
+    """Pixel ``j``'s looked-up depth: ``grid_sample``'s bilinear sum of the four texels (its fused
+    multiply-adds; nearest: the weights are 0 and 1, ``v00`` exactly)."""
+    fx = buf[_FX * T + j]
+    fy = buf[_FY * T + j]
+    ex = one - fx
+    sy = one - fy
+    return _fma(buf[_V11 * T + j], fy * fx, _fma(buf[_V10 * T + j], fy * ex,
+                _fma(buf[_V01 * T + j], sy * fx, buf[_V00 * T + j] * (sy * ex))))
+
+
+@_numba.njit(inline="always", error_model="numpy")
 def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r,
                      hard_relaxed):  # pragma: no cover - compiled
     """Pass (3) of :func:`_grad_kernel` over the ``L`` pixels of a tile for one sample ``k``
@@ -330,7 +342,7 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
         v01 = buf[_V01 * T + j]
         v10 = buf[_V10 * T + j]
         v11 = buf[_V11 * T + j]
-        zs = _fma(v11, fy * fx, _fma(v10, fy * ex, _fma(v01, sy * fx, v00 * (sy * ex))))   # grid_sample's sum
+        zs = _texel_sum(buf, T, j, one)               # the same loads: LLVM keeps one copy
         c, dzr, dsr, de = _step(zs, buf[_SZ * T + j], buf[_PZ * T + j], buf[_G * T + j] * wkk,
                                 rmode, relaxed, inv, radius, one, zero, six_r, inv_r, hard_relaxed)
         dzs = dzr + de
@@ -366,6 +378,26 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
         buf[_DY * T + j] = dY
         buf[_DWR * T + j] = dWr
         buf[_DE * T + j] = de
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _view_flags(flg):  # pragma: no cover - compiled
+    """The switches both kernels read from :func:`_flags`' array: ``(H, W, bilinear, range mode,
+    relaxed, weights, float64 nearest index)``."""
+    return flg[0], flg[1], flg[2] == 1, flg[3], flg[4] == 1, flg[5] == 1, flg[12] == 1
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _scratch(A0):  # pragma: no cover - compiled
+    """A kernel call's scratch: the flat ``(_NROWS · _TILE,)`` buffer in the dtype and the tile's
+    ``(_TILE,)`` texel indices."""
+    return np.zeros(_NROWS * _TILE, dtype=A0.dtype), np.zeros(_TILE, dtype=np.int64)
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _sample(kh, wk, k, has_wk, one):  # pragma: no cover - compiled
+    """Sample ``k``'s homogeneous offsets ``kh[k] (4,)`` and weight (1 without weights)."""
+    return kh[k, 0], kh[k, 1], kh[k, 2], kh[k, 3], (wk[k] if has_wk else one)
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -495,38 +527,27 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     gathers), (3) the relaxed steps, the range check and every derivative, summed per pixel
     (vectorised; the sigmoid's exponential by :func:`_exp_neg_abs`), (4) the scatters (scalar:
     the texture gradient, the kernel and weights gradients, the kept rows)."""
-    H = flg[0]
-    W = flg[1]
-    bil = flg[2] == 1
-    rmode = flg[3]
-    relaxed = flg[4] == 1
-    has_wk = flg[5] == 1
+    H, W, bil, rmode, relaxed, has_wk, idx64 = _view_flags(flg)
     need_tex = flg[6] == 1
     need_kh = flg[7] == 1
     need_wk = flg[8] == 1
     keep_xyw = flg[9] == 1
     keep_e = flg[10] == 1
     keep_c = flg[11] == 1
-    idx64 = flg[12] == 1
     ones = flg[14] == 1
     need_A = flg[15] == 1
     need_val = flg[16] == 1
     inv, radius, one, zero, six_r, inv_r = _step_constants(cst)
     S = kh.shape[0]
     T = _TILE
-    buf = np.zeros(_NROWS * T, dtype=A0.dtype)
-    idx = np.zeros(T, dtype=np.int64)
+    buf, idx = _scratch(A0)
     for t0 in range(n0, n1, T):
         L = min(T, n1 - t0)
         _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero)
         for j in range(L):
             buf[_G * T + j] = one if ones else g[t0 + j]
         for k in range(S):
-            k0 = kh[k, 0]
-            k1 = kh[k, 1]
-            k2 = kh[k, 2]
-            k3 = kh[k, 3]
-            wkk = wk[k] if has_wk else one
+            k0, k1, k2, k3, wkk = _sample(kh, wk, k, has_wk, one)
             _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst)
             # (3) steps, range check, derivatives (one inlined pass, specialised on whether the
             # relaxed hard range's second exponential is needed: straight-line bodies that vectorise)
@@ -600,15 +621,7 @@ def _value_pass(buf, T, L, wkk, rmode, relaxed, inv, radius, one, zero, six_r, i
     lookup sum and :func:`_step`, whose derivative outputs LLVM drops), ``Σ_k w_k · c_k``
     accumulated in the same order, so the values are those of the Jacobian pass bit for bit."""
     for j in range(L):
-        fx = buf[_FX * T + j]
-        fy = buf[_FY * T + j]
-        ex = one - fx
-        sy = one - fy
-        v00 = buf[_V00 * T + j]
-        v01 = buf[_V01 * T + j]
-        v10 = buf[_V10 * T + j]
-        v11 = buf[_V11 * T + j]
-        zs = _fma(v11, fy * fx, _fma(v10, fy * ex, _fma(v01, sy * fx, v00 * (sy * ex))))   # grid_sample's sum
+        zs = _texel_sum(buf, T, j, one)
         c, _dzr, _dsr, _de = _step(zs, buf[_SZ * T + j], buf[_PZ * T + j], one, rmode, relaxed, inv, radius, one,
                                    zero, six_r, inv_r, hard_relaxed)
         buf[_OUT * T + j] += c * wkk
@@ -620,28 +633,18 @@ def _value_kernel(n0, n1, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg, vout):  # p
     view, arguments as :func:`_grad_kernel`'s (``flg[0..5]``, ``flg[12]``; no gradient outputs).
     Passes (1) and (2) of that kernel (:func:`_lookup_pass`) and the value half of its pass (3)
     (:func:`_value_pass`); a separate kernel, so the forward does not carry the derivative
-    passes' registers and compiles on its own (about a third of :func:`_grad_kernel`'s time)."""
-    H = flg[0]
-    W = flg[1]
-    bil = flg[2] == 1
-    rmode = flg[3]
-    relaxed = flg[4] == 1
-    has_wk = flg[5] == 1
-    idx64 = flg[12] == 1
+    passes' registers and compiles on its own (6.7–7.4 s per dtype here, :func:`_grad_kernel`
+    10.6–11.4 s)."""
+    H, W, bil, rmode, relaxed, has_wk, idx64 = _view_flags(flg)
     inv, radius, one, zero, six_r, inv_r = _step_constants(cst)
     S = kh.shape[0]
     T = _TILE
-    buf = np.zeros(_NROWS * T, dtype=A0.dtype)
-    idx = np.zeros(T, dtype=np.int64)
+    buf, idx = _scratch(A0)
     for t0 in range(n0, n1, T):
         L = min(T, n1 - t0)
         _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero)
         for k in range(S):
-            k0 = kh[k, 0]
-            k1 = kh[k, 1]
-            k2 = kh[k, 2]
-            k3 = kh[k, 3]
-            wkk = wk[k] if has_wk else one
+            k0, k1, k2, k3, wkk = _sample(kh, wk, k, has_wk, one)
             _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst)
             if relaxed and rmode == 1:
                 _value_pass(buf, T, L, wkk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r, True)
