@@ -90,7 +90,6 @@ class _LazyKernels:
 _ssao_numba = _LazyKernels()
 
 
-
 def _compiling() -> bool:
     return torch.compiler.is_compiling()
 

@@ -1,7 +1,11 @@
-"""The fused CPU kernel of the SSAO chunk loop's derivatives (private; Numba).
+"""The fused CPU kernels of the SSAO chunk loop: its values and its derivatives (private; Numba).
 
-One kernel, :func:`_grad_kernel`, serves both analytic backwards of :mod:`ssao_torch._ssao_chunk`
-on the CPU when :func:`ssao_torch._numba.enabled` and no graph of the backward is needed:
+:func:`_value_kernel` (:func:`view_values`) computes the sums of every graph-free forward on the CPU
+(the no-grad forward, ``_ViewRecompute``'s forward, the compiled no-grad forward's opaque op):
+passes (1)–(2) below and the value half of pass (3), the same bits as :func:`view_jacobians`'
+``values``. One kernel, :func:`_grad_kernel`, serves both analytic backwards of
+:mod:`ssao_torch._ssao_chunk` on the CPU when :func:`ssao_torch._numba.enabled` and no graph of the
+backward is needed:
 
 * :func:`view_backward` — the backward of ``_ViewRecompute`` (gradients to the G-buffer: the
   looked-up texture needs one). For every pixel and every one of the ``S`` samples it recomputes
