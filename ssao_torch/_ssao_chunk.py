@@ -1115,15 +1115,21 @@ def _occlusion_sums_opaque(A: torch.Tensor, tex: torch.Tensor, pz: torch.Tensor,
     the compile time does not grow with the number of tiles). Used only under ``torch.compile``,
     when nothing needs a gradient and the kernel may run or a view has more than one tile (README
     "Benchmarks")."""
-    N = A.shape[-1]
     with torch.no_grad():
-        out = _numba_sums_outside_dynamo()(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau)
+        out = _numba_sums_outside_dynamo()(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
+                                           tile)
         if out is not None:
             return out
-        fn = _compiled_chunk()
-        return torch.stack([_view_sums(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi], kh,
-                                       weights, H, W, range_check, lookup, tau, chunk, min(tile, N), fn)
-                            for bi in range(A.shape[0])])
+        return _views_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile,
+                           _compiled_chunk())
+
+
+def _views_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile, chunk_fn):
+    """``(B, N)``: :func:`_view_sums` of each view of the opaque op's inputs (``chunk_fn``: see there)."""
+    N = A.shape[-1]
+    return torch.stack([_view_sums(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi], kh, weights,
+                                   H, W, range_check, lookup, tau, chunk, min(tile, N), chunk_fn)
+                        for bi in range(A.shape[0])])
 
 
 @functools.cache
@@ -1133,15 +1139,14 @@ def _numba_sums_outside_dynamo():
     return torch.compiler.disable(_numba_sums)
 
 
-def _numba_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau):
-    """``(B, N)`` sums from the Numba values kernel, or ``None`` where it may not run. Called by the
-    opaque op through :func:`_numba_sums_outside_dynamo`: the op runs inside a compiled function's
-    frames, where :func:`ssao_torch._numba.in_compiled_region` would keep Numba off."""
+def _numba_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile):
+    """``(B, N)`` sums from the Numba values kernel (:func:`_views_sums`, whose :func:`_view_sums`
+    calls it here), or ``None`` where it may not run. Called by the opaque op through
+    :func:`_numba_sums_outside_dynamo`: the op runs inside a compiled function's frames, where
+    :func:`ssao_torch._numba.in_compiled_region` would keep Numba off."""
     if not _ssao_numba.usable(A, tex, pz, radius, kh, weights):
         return None
-    return torch.stack([_ssao_numba.view_values(*(A[bi, r] for r in range(4)), tex[bi:bi + 1], pz[bi], radius[bi],
-                                                kh, weights, H, W, range_check, lookup, tau)
-                        for bi in range(A.shape[0])])
+    return _views_sums(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile, None)
 
 
 @functools.cache
