@@ -637,8 +637,8 @@ def _value_kernel(n0, n1, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg, vout):  # p
     view, arguments as :func:`_grad_kernel`'s (``flg[0..5]``, ``flg[12]``; no gradient outputs).
     Passes (1) and (2) of that kernel (:func:`_lookup_pass`) and the value half of its pass (3)
     (:func:`_value_pass`); a separate kernel, so the forward does not carry the derivative
-    passes' registers and compiles on its own (6.7–7.4 s per dtype here, :func:`_grad_kernel`
-    10.6–11.4 s)."""
+    passes' registers and compiles on its own (a forward-only process does not compile
+    :func:`_grad_kernel`)."""
     H, W, bil, rmode, relaxed, has_wk, idx64 = _view_flags(flg)
     inv, radius, one, zero, six_r, inv_r = _step_constants(cst)
     S = kh.shape[0]

@@ -248,6 +248,9 @@ def test_lm_step_size0():
     assert lm_step_size0(np.full((2, 1), 1e-200)) == 1.0  # 1/λ₀ would overflow
     with pytest.raises(ValueError, match="jac: expected shape"):
         lm_step_size0(np.zeros(3))
+    for fn in (lm_step_size0, gauss_newton_inverse_hessian):
+        with pytest.raises(TypeError, match="jac: expected a real"):
+            fn("not a matrix")
     assert LM_DAMPINGS == ("trust_region", "scaled", "unit")
     b = TorchResidualBridge(exp_residual, 3, N_T, 2 * N_T)
     with pytest.raises(ValueError, match="damping: expected one of"):

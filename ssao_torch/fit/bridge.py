@@ -174,6 +174,17 @@ def jacobian_double_vjp(f: Callable[[torch.Tensor], torch.Tensor], x: torch.Tens
     return r.detach(), torch.stack(cols, dim=1).detach()
 
 
+def _as_jacobian(jac) -> np.ndarray:
+    """``jac`` as a float64 ``(N, P)`` array; ``TypeError``/``ValueError`` naming ``jac`` otherwise."""
+    try:
+        J = np.asarray(jac, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"jac: expected a real (N, P) array, got {type(jac).__name__}") from exc
+    if J.ndim != 2:
+        raise ValueError(f"jac: expected shape (N, P), got {J.shape}")
+    return J
+
+
 def gauss_newton_inverse_hessian(jac, *, damping: float = 1e-8) -> np.ndarray:
     """``(JᵀJ + λI)⁻¹`` ``(P, P)``: the Gauss–Newton inverse Hessian of ``0.5·|r|²`` from ``J (N, P)``.
 
@@ -186,9 +197,7 @@ def gauss_newton_inverse_hessian(jac, *, damping: float = 1e-8) -> np.ndarray:
         array([[  0.25,   0.  ],
                [  0.  , 100.  ]])
     """
-    J = np.asarray(jac, dtype=np.float64)
-    if J.ndim != 2:
-        raise ValueError(f"jac: expected shape (N, P), got {J.shape}")
+    J = _as_jacobian(jac)
     P = J.shape[1]
     A = J.T @ J
     tr = float(np.trace(A))
@@ -301,9 +310,7 @@ def lm_step_size0(jac, *, tau: float = LM_DAMPING_TAU) -> float:
         >>> lm_step_size0(np.array([[2.0, 0.0], [0.0, 0.1]]), tau=1e-3)
         250.0
     """
-    J = np.asarray(jac, dtype=np.float64)
-    if J.ndim != 2:
-        raise ValueError(f"jac: expected shape (N, P), got {J.shape}")
+    J = _as_jacobian(jac)
     d = float(np.max(np.einsum("np,np->p", J, J))) if J.size else 0.0
     if not (math.isfinite(d) and d > 0):
         return 1.0
