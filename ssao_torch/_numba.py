@@ -37,9 +37,14 @@ def _numba():
     return numba
 
 
+def switched_on() -> bool:
+    """True if ``SSAO_TORCH_NUMBA`` is not ``"0"`` (no import: ``torch.compile`` can trace it)."""
+    return os.environ.get("SSAO_TORCH_NUMBA", "1") != "0"
+
+
 def enabled() -> bool:
     """True if Numba imports and ``SSAO_TORCH_NUMBA`` is not ``"0"``."""
-    return os.environ.get("SSAO_TORCH_NUMBA", "1") != "0" and _numba() is not None
+    return switched_on() and _numba() is not None
 
 
 def in_compiled_region() -> bool:

@@ -64,6 +64,13 @@ BACKWARDS = ("analytic", "checkpoint")
 
 _W_EPS = 1e-6          # minimum clip w of a sample (eye-plane guard)
 
+#: ATen CPU capabilities whose vectorised ``grid_sample`` rounds as the Numba kernels do (with FMA);
+#: under others (``ATEN_CPU_CAPABILITY=default``, CPUs without AVX2) the torch path runs
+_FMA_CAPABILITIES = frozenset({"AVX2", "AVX512"})
+#: whether this process's ATen kernels are those (fixed at start-up), read once for the decision
+#: :func:`_kernels_may_run` makes while ``torch.compile`` traces
+_ATEN_FMA = torch.backends.cpu.get_cpu_capability() in _FMA_CAPABILITIES
+
 
 class _LazyKernels:
     """:mod:`ssao_torch._ssao_numba`, imported on first use (``import ssao_torch`` does not import
@@ -88,6 +95,14 @@ class _LazyKernels:
 
 
 _ssao_numba = _LazyKernels()
+
+
+def _kernels_may_run(x: torch.Tensor) -> bool:
+    """True if the Numba kernels could run at run time on tensors like ``x`` (CPU, float32/float64,
+    ``SSAO_TORCH_NUMBA`` not ``0``, ATen's FMA kernels): asked while ``torch.compile`` traces, where
+    :meth:`_LazyKernels.usable` is ``False``; nothing here imports Numba or breaks the graph. The
+    opaque op that acts on it checks :meth:`_LazyKernels.usable` again when it runs."""
+    return x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64) and _ATEN_FMA and _numba.switched_on()
 
 
 def _compiling() -> bool:
@@ -1031,12 +1046,11 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
     if _compiling():
-        if not recording and ((tile is not None and tile < A.shape[-1]) or (A.device.type == "cpu"
+        if not recording and ((tile is not None and tile < A.shape[-1]) or (_kernels_may_run(A)
                                                                              and not _in_functorch())):
-            # one opaque op (see _occlusion_sums_opaque): on the CPU the fused Numba values kernel
-            # where it may run (decided when the op runs: nothing of Numba is traced), else the eager
-            # loop over tiles of a compiled chunk; one tile off the CPU: traced whole (inductor fuses
-            # it, no second compile)
+            # one opaque op (see _occlusion_sums_opaque): the fused Numba values kernel where it may run
+            # (checked again when the op runs), else the eager loop over tiles of a compiled chunk; one
+            # tile where the kernel cannot run: traced whole (inductor fuses it, no second compile)
             return _occlusion_sums_opaque(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk,
                                           A.shape[-1] if tile is None else tile)
         tile = None  # whole views (with a graph: a traced loop over tiles would multiply the compile time;

@@ -68,15 +68,13 @@ import numpy as np
 import torch
 
 from . import _numba
+from ._ssao_chunk import _FMA_CAPABILITIES
 
 __all__ = ["usable", "view_backward", "view_jacobians", "view_values"]
 
 _RANGE = {"none": 0, "hard": 1, "smooth": 2}
 
 
-#: ATen CPU capabilities whose vectorised ``grid_sample`` rounds as this kernel does (with FMA);
-#: under others (``ATEN_CPU_CAPABILITY=default``, CPUs without AVX2) the torch path runs
-_FMA_CAPABILITIES = frozenset({"AVX2", "AVX512"})
 
 
 def usable(*tensors, in_transforms: bool = False) -> bool:
