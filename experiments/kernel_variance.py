@@ -27,6 +27,9 @@ For each bundled scene (its ``configs/<scene>_long.toml`` split of train/test vi
   the polish; :func:`ssao_torch.fit.optimizers.kernel_penalty`), recipe suffix ``~reg<λ>``;
   ``--learn-no-weights`` fits the kernel without the per-sample weights (suffix ``-weights``);
   ``--learn-seed N`` another draw of the row bands (suffix ``#s<N>``: the recipe's own noise);
+  ``--learn-noise`` also fits the ``(4, 4, 3)`` rotation-noise tile in both stages (16 angles, noise
+  = ``(cos φ, sin φ, 0)``, from the configured tile's angles; the prototype of
+  ``experiments/noise_fit.py``, no ``[fit] params`` entry), suffix ``+noise``, rows with ``"noise"``;
 * ``--validate``: the same jobs with each training scene's LAST training view held out as the
   "test" view (train = the other training views; the joint fit drops its held-out scene), i.e. a
   split of the TRAIN views only, for choosing a recipe (``--learn-reg``) without the test views:
@@ -79,6 +82,9 @@ from ssao_torch.fit.optimizers import fit  # noqa: E402
 from ssao_torch.fit.params import as_value_tensors  # noqa: E402
 from ssao_torch.kernel import KERNEL_PATTERNS  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # experiments/noise_fit.py (also when loaded by path)
+from noise_fit import fitting_noise, with_noise  # noqa: E402
+
 log = logging.getLogger("kernel_variance")
 
 SCENES = ("cornell_box", "living_room", "sponza", "bunny")
@@ -95,14 +101,16 @@ LEGACY_RECIPE = {"steps": 200, "lr": 0.05, "lookup": "bilinear", "tau": (0.05, 0
 
 
 def recipe_name(start: str, steps: int, lr: float, lookup: str, tau, polish: int = 0, fraction: float = 1.0,
-                reg: float = 0.0, weights: bool = True, seed: int = 0) -> str:
-    """``"<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>[+polish<N>][@rows<f>][~reg<λ>][-weights][#s<n>]"``:
+                reg: float = 0.0, weights: bool = True, seed: int = 0, noise: bool = False) -> str:
+    """``"<start>/<steps>/<lr>/<lookup>/<tau start>-<tau end>[+polish<N>][@rows<f>][~reg<λ>][-weights][+noise][#s<n>]"``:
     the learned fit's recipe (``@rows<f>``: both stages on ``fit.pixel_fraction = f`` row bands;
     ``~reg<λ>``: both with ``fit.kernel_reg = λ``; ``-weights``: the kernel without weights;
+    ``+noise``: the noise tile fitted too (``--learn-noise``);
     ``#s<n>``: the config ``seed = n``, i.e. another draw of the row bands — the recipe's own noise)."""
     name = f"{start}/{steps}/{lr:g}/{lookup}/{tau[0]:g}-{tau[1]:g}"
     return (name + (f"+polish{polish}" if polish else "") + (f"@rows{fraction:g}" if fraction < 1 else "")
-            + (f"~reg{reg:g}" if reg > 0 else "") + ("" if weights else "-weights") + (f"#s{seed}" if seed else ""))
+            + (f"~reg{reg:g}" if reg > 0 else "") + ("" if weights else "-weights") + ("+noise" if noise else "")
+            + (f"#s{seed}" if seed else ""))
 
 
 def learn_params(a) -> list[str]:
@@ -123,7 +131,7 @@ def row_recipe(r: dict) -> str | None:
 def arg_recipe(a) -> str:
     return recipe_name(a.learn_from, a.learn_steps, a.learn_lr, a.learn_lookup, a.learn_tau, a.learn_polish,
                        a.learn_fraction, getattr(a, "learn_reg", 0.0), not getattr(a, "learn_no_weights", False),
-                       getattr(a, "learn_seed", 0))
+                       getattr(a, "learn_seed", 0), getattr(a, "learn_noise", False))
 
 
 def validation_split(cfg):
@@ -151,6 +159,9 @@ def base_config(scene: str, distance: float, a) -> "ExperimentConfig":  # noqa: 
 
 
 def mae(values: dict, data, cfg) -> dict:
+    """Hard, shipped-lookup MAE of ``values`` (a fitted ``"noise"`` tile: rendered with it) on the
+    train and test views."""
+    cfg = with_noise(cfg, values.get("noise"))
     vals = as_value_tensors(values)
     out = {}
     with torch.no_grad():
@@ -181,6 +192,8 @@ def run_one(cfg, data, kind: str, key: dict) -> dict:
            "fit_wall_s": o.wall_time_s, "n_evals": o.n_evals,
            "values": {k: o.values[k] for k in ("radius", "bias", "power")},
            "kernel": o.values.get("kernel"), "weights": o.values.get("weights")}
+    if o.values.get("noise") is not None:
+        row["noise"] = o.values["noise"]
     for k in ("train_by_scene", "test_by_scene", "test_seen"):
         if k in m:
             row["mae_" + k] = m[k]
@@ -190,8 +203,8 @@ def run_one(cfg, data, kind: str, key: dict) -> dict:
 def polish(cfg, data, o, steps: int):
     """``steps`` more Adam steps of the three constants, the kernel and the weights, started from
     the learned fit ``o``, with the shipped nearest lookup and the 3-constant tau schedule
-    (0.005 → 0.0005). The learned kernel/weights become the start through explicit
-    ``SSAOSettings.kernel``/``weights`` (the config file cannot hold them)."""
+    (0.005 → 0.0005). The learned kernel/weights (and a fitted noise tile) become the start through
+    explicit ``SSAOSettings.kernel``/``weights``/``noise`` (the config file cannot hold them)."""
     import dataclasses
 
     s = cfg.ssao.settings.replace(kernel=torch.tensor(o.values["kernel"], dtype=torch.float64),
@@ -200,7 +213,7 @@ def polish(cfg, data, o, steps: int):
     cfg2 = cfg.replace(fit={"init": {k: o.values[k] for k in ("radius", "bias", "power")}, "steps": steps,
                             "lookup": "nearest", "tau_start": 0.005, "tau_end": 0.0005, "lr": cfg.fit.lr})
     cfg2 = dataclasses.replace(cfg2, ssao=dataclasses.replace(cfg2.ssao, settings=s))
-    return cfg2
+    return with_noise(cfg2, o.values.get("noise"))
 
 
 def load_rows(path: Path) -> list[dict]:
@@ -260,13 +273,15 @@ def run(a) -> None:
                     else:
                         cfg = cfg0.replace(ssao={"samples": S, **ssao})
                     data = data or build_dataset(cfg0)
-                    row, o = run_one(cfg, data, kind, key)
+                    with fitting_noise(kind == "learned" and a.learn_noise):
+                        row, o = run_one(cfg, data, kind, key)
                     if kind == "learned":
                         row["learned_from"] = a.learn_from
                         row["recipe"] = recipe
                         if a.learn_polish:
                             first = {k: row[k] for k in ("mae_train", "mae_test", "wall_s", "fit_wall_s")}
-                            row2, _ = run_one(polish(cfg, data, o, a.learn_polish), data, kind, key)
+                            with fitting_noise(a.learn_noise):
+                                row2, _ = run_one(polish(cfg, data, o, a.learn_polish), data, kind, key)
                             row = {**row2, "learned_from": a.learn_from, "recipe": recipe,
                                    "before_polish": first, "wall_s": row["wall_s"] + row2["wall_s"],
                                    "fit_wall_s": row["fit_wall_s"] + row2["fit_wall_s"],
@@ -502,6 +517,9 @@ def main(argv=None) -> int:
                          "weights; 0: none); part of the recipe name (~reg<LAMBDA>)")
     ap.add_argument("--learn-no-weights", action="store_true",
                     help="fit the kernel without the per-sample weights (fewer free parameters; recipe suffix -weights)")
+    ap.add_argument("--learn-noise", action="store_true",
+                    help="also fit the 4x4 rotation-noise tile (16 angles, from the configured tile) in both learned "
+                         "stages (experiments/noise_fit.py; recipe suffix +noise)")
     ap.add_argument("--learn-seed", type=int, default=0, metavar="N",
                     help="config seed of the learned stages (the row-band draws; recipe suffix #s<N>): the "
                          "recipe's run-to-run noise")
