@@ -151,3 +151,73 @@ def with_noise(cfg, noise):
         return cfg
     s = cfg.ssao.settings.replace(noise=torch.as_tensor(noise, dtype=torch.float64))
     return dataclasses.replace(cfg, ssao=dataclasses.replace(cfg.ssao, settings=s))
+
+
+# ------------------------------------------------------------------------------------- analysis
+def paired(path, recipe: str | None = None) -> str:
+    """Markdown: the ``--validate`` rows of ``path`` (a ``kernel_variance.py`` results file), per
+    row-band draw ``#s<n>``: each case's validation MAE ÷ the seed-0 3-constant fit, without and
+    with ``+noise`` (the same recipe and draw otherwise), the mean over the cases and its paired
+    difference; then the mean, standard deviation and standard error of those differences over the
+    draws, the per-case mean differences and the mean ``|Δφ|`` the fitted tiles moved from the
+    start (``recipe``: the recipe without ``+noise`` and ``#s<n>``; default: the only one)."""
+    import json
+    import math
+    import statistics as st
+    from pathlib import Path
+
+    from ssao_torch.kernel import noise_tile
+
+    rows = [json.loads(x) for x in Path(path).read_text().splitlines() if x.strip()]
+    rows = [r for r in rows if r.get("split") == "validate"]
+    base = {(r["scene"], r["distance"]): r for r in rows if r["kind"] == "random" and r.get("seed") == 0}
+    per: dict = {}
+    for r in rows:
+        if r["kind"] != "learned":
+            continue
+        rec, _, draw = r["recipe"].partition("#s")
+        noise = rec.endswith("+noise")
+        rec = rec.removesuffix("+noise")
+        if recipe is not None and rec != recipe:
+            continue
+        per.setdefault(rec, {}).setdefault((noise, int(draw or 0)), {})[(r["scene"], r["distance"])] = r
+    if len(per) != 1:
+        raise ValueError(f"{path}: expected one recipe (pass recipe=), got {sorted(per)}")
+    (rec, per), = per.items()
+    cases = sorted(base)
+    draws = sorted({d for nz, d in per if (not nz, d) in per and all(c in per[(nz, d)] for c in cases)})
+    ratio = lambda r: r["mae_test"] / base[(r["scene"], r["distance"])]["mae_test"]
+    head = " | ".join(f"{s} {d}" for s, d in cases)
+    lines = [f"recipe `{rec}` (± `+noise`), validation MAE ÷ seed-0 3-constant fit", "",
+             f"| draw | {head} | mean | +noise: {head} | mean | difference |", "|---|" + "---|" * (2 * len(cases) + 3)]
+    diffs, byc, moved = [], {c: [] for c in cases}, []
+    t0 = torch.atan2(*noise_tile(0, dtype=torch.float64)[..., [1, 0]].unbind(-1))
+    for d in draws:
+        a, b = per[(False, d)], per[(True, d)]
+        ra, rb = [ratio(a[c]) for c in cases], [ratio(b[c]) for c in cases]
+        diffs.append(st.mean(rb) - st.mean(ra))
+        for c, x, y in zip(cases, ra, rb):
+            byc[c].append(y - x)
+        for c in cases:
+            t = torch.tensor(b[c]["noise"], dtype=torch.float64)
+            dphi = torch.remainder(torch.atan2(t[..., 1], t[..., 0]) - t0 + math.pi, 2 * math.pi) - math.pi
+            moved.append(float(dphi.abs().mean()))
+        lines.append(f"| {d} | " + " | ".join(f"{x:.3f}" for x in ra) + f" | {st.mean(ra):.3f} | "
+                     + " | ".join(f"{x:.3f}" for x in rb) + f" | {st.mean(rb):.3f} | {diffs[-1]:+.3f} |")
+    n = len(diffs)
+    sd = st.stdev(diffs) if n > 1 else float("nan")
+    lines += ["", f"mean over {n} draws: without {st.mean(st.mean(ratio(per[(False, d)][c]) for c in cases) for d in draws):.3f}, "
+              f"with +noise {st.mean(st.mean(ratio(per[(True, d)][c]) for c in cases) for d in draws):.3f}; paired difference "
+              f"{st.mean(diffs):+.4f} (sd {sd:.4f}, s.e. {sd / math.sqrt(n):.4f}); per case: "
+              + ", ".join(f"{c[0]} {st.mean(v):+.4f}" for c, v in byc.items())
+              + f"; mean |Δφ| of the fitted tiles {st.mean(moved):.3f} rad ({min(moved):.3f} … {max(moved):.3f})"]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent.parent))
+    for p in sys.argv[1:]:
+        print(paired(p))
+        print()

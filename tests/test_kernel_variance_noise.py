@@ -80,3 +80,8 @@ def test_learn_noise_run_records_a_fitted_tile(kv, tmp_path):
     assert n.shape == (4, 4, 3) and torch.allclose(n.norm(dim=-1), torch.ones(4, 4), atol=1e-6)
     assert bool((n[..., 2] == 0).all())
     assert "+noise" in kv.select(out)
+    # the same recipe without the tile: the paired table of experiments/noise_fit.py
+    assert kv.main([x for x in args if x != "--learn-noise"]) == 0
+    nf = sys.modules["noise_fit"]
+    t = nf.paired(out)
+    assert "| 0 | " in t and "paired difference" in t and "+polish1`" in t
