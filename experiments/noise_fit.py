@@ -206,8 +206,8 @@ def paired(path, recipe: str | None = None) -> str:
                      + " | ".join(f"{x:.3f}" for x in rb) + f" | {st.mean(rb):.3f} | {diffs[-1]:+.3f} |")
     n = len(diffs)
     sd = st.stdev(diffs) if n > 1 else float("nan")
-    lines += ["", f"mean over {n} draws: without {st.mean(st.mean(ratio(per[(False, d)][c]) for c in cases) for d in draws):.3f}, "
-              f"with +noise {st.mean(st.mean(ratio(per[(True, d)][c]) for c in cases) for d in draws):.3f}; paired difference "
+    mean = {nz: st.mean(st.mean(ratio(per[(nz, d)][c]) for c in cases) for d in draws) for nz in (False, True)}
+    lines += ["", f"mean over {n} draws: without {mean[False]:.3f}, with +noise {mean[True]:.3f}; paired difference "
               f"{st.mean(diffs):+.4f} (sd {sd:.4f}, s.e. {sd / math.sqrt(n):.4f}); per case: "
               + ", ".join(f"{c[0]} {st.mean(v):+.4f}" for c, v in byc.items())
               + f"; mean |Δφ| of the fitted tiles {st.mean(moved):.3f} rad ({min(moved):.3f} … {max(moved):.3f})"]
