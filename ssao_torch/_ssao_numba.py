@@ -332,9 +332,10 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
                      hard_relaxed):  # pragma: no cover - compiled
     """Pass (3) of :func:`_grad_kernel` over the ``L`` pixels of a tile for one sample ``k``
     (offsets ``k0..k3``, weight ``wkk``): steps, range check and every derivative into the
-    tile's rows of ``buf``. Inlined at its two calls with a constant ``hard_relaxed`` (the relaxed
+    tile's rows of ``buf``. Inlined at its three calls with a constant ``hard_relaxed`` (the relaxed
     hard range's second exponential or not), so each copy is a straight-line loop body that
-    vectorises."""
+    vectorises; two of them also with constant ``rmode`` / ``relaxed`` (relaxed hard and relaxed
+    smooth: the other modes' selects folded away, ~3 % of the kernel's time at 512², S = 32)."""
     for j in range(L):
         fx = buf[_FX * T + j]
         fy = buf[_FY * T + j]
@@ -551,11 +552,16 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
         for k in range(S):
             k0, k1, k2, k3, wkk = _sample(kh, wk, k, has_wk, one)
             _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst)
-            # (3) steps, range check, derivatives (one inlined pass, specialised on whether the
-            # relaxed hard range's second exponential is needed: straight-line bodies that vectorise)
+            # (3) steps, range check, derivatives (one inlined pass: straight-line bodies that vectorise),
+            # specialised on the relaxed hard range (its second exponential) and, with the range mode and
+            # tau > 0 as constants, the relaxed smooth range (the default with gradients: the other
+            # modes' selects folded away)
             if relaxed and rmode == 1:
-                _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius, one, zero, six_r,
+                _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, 1, True, inv, radius, one, zero, six_r,
                                  inv_r, True)
+            elif relaxed and rmode == 2:
+                _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, 2, True, inv, radius, one, zero, six_r,
+                                 inv_r, False)
             else:
                 _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius, one, zero, six_r,
                                  inv_r, False)
