@@ -335,7 +335,7 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
     tile's rows of ``buf``. Inlined at its three calls with a constant ``hard_relaxed`` (the relaxed
     hard range's second exponential or not), so each copy is a straight-line loop body that
     vectorises; two of them also with constant ``rmode`` / ``relaxed`` (relaxed hard and relaxed
-    smooth: the other modes' selects folded away, ~3 % of the kernel's time at 512², S = 32)."""
+    smooth: the other modes' selects folded away)."""
     for j in range(L):
         fx = buf[_FX * T + j]
         fy = buf[_FY * T + j]
