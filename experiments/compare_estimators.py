@@ -40,6 +40,14 @@ estimator is never worse than its own start on the training views):
   geometric; ``--gtao-grid``: start from the best of the 729-point ``GTAO_INIT_GRID`` instead);
 * ``gtao_tuned_guard``: those values on guard-band G-buffers; ``gtao_tuned_guard_fit``: fitted on
   guard-band G-buffers (``--guard`` per side, a fraction of each dimension);
+* ``--guard-fit-from``: where the two ``*_tuned_guard_fit`` fits start. ``defaults`` (the default;
+  how the committed results were made) runs the same recipe as ``*_tuned``: GTAO from XeGTAO's
+  defaults (or ``--gtao-grid``), SSAO from its 48-point start grid. ``tuned`` starts them at the
+  plain ``*_tuned`` fit's values (``fit.init`` = those values, no start grid; the same steps, lr and
+  τ otherwise). The fitter keeps its start among its candidates (by its hard training loss), so
+  the refit is then never worse on the guard-band training views than ``*_tuned_guard``, up to
+  float rounding (the start's encode/decode; the fitter's pseudo-Huber L1 vs the MAE). The
+  guard-fit rows record it (``guard_fit_from``);
 * ``raymarch`` / ``raymarch_guard``: the yardstick, ``RaymarchSettings.scaled(d)`` (thickness
   0.2 d, ``--rays`` rays, 12 steps), not fitted.
 
@@ -254,7 +262,8 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
         """``<prefix>_tuned`` (fitted on the train views), ``_tuned_guard`` (the same values on
         guard-band G-buffers) and ``_tuned_guard_fit`` (fitted on those); the tuned values."""
         vals = None
-        if also_needed or sel & {f"{prefix}_tuned", f"{prefix}_tuned_guard"}:
+        warm = a.guard_fit_from == "tuned" and want(f"{prefix}_tuned_guard_fit")
+        if also_needed or warm or sel & {f"{prefix}_tuned", f"{prefix}_tuned_guard"}:
             vals, info = timed_fit(c, splits["train"])
             info.update(extra)
             if want(f"{prefix}_tuned"):
@@ -262,8 +271,11 @@ def run_case(case: str, rel: float, a, row: dict, save) -> dict:
             if want(f"{prefix}_tuned_guard"):
                 record(f"{prefix}_tuned_guard", lambda vs: shaded(vals, vs, c), guard=True, extra={"values": vals})
         if want(f"{prefix}_tuned_guard_fit"):
-            vg, info = timed_fit(c, splits_g["train"])
+            # --guard-fit-from tuned: the refit starts at the plain fit's values (no start grid)
+            cg = c.replace(fit={"init": {k: float(vals[k]) for k in c.fit.params}, "init_grid": False}) if warm else c
+            vg, info = timed_fit(cg, splits_g["train"])
             info.update(extra)
+            info["guard_fit_from"] = a.guard_fit_from
             record(f"{prefix}_tuned_guard_fit", lambda vs: shaded(vg, vs, c), guard=True, extra={"values": vg, **info})
         return vals
 
@@ -400,6 +412,9 @@ def parse(argv):
     ap.add_argument("--grid-steps", type=int, default=10)
     ap.add_argument("--grid-passes", type=int, default=2)
     ap.add_argument("--guard", type=float, default=0.25, help="guard band per side, a fraction of each dimension")
+    ap.add_argument("--guard-fit-from", default="defaults", choices=("defaults", "tuned"),
+                    help="start of the *_tuned_guard_fit fits: the recipe's own start (defaults) or the plain "
+                         "*_tuned fit's values (tuned)")
     ap.add_argument("--rays", type=int, default=64)
     ap.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), choices=ESTIMATORS)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")

@@ -130,3 +130,25 @@ def test_table_of_a_missing_file_is_one_line_exit_2(ce, tmp_path, capsys):
     assert ce.main(["--table", str(tmp_path / "none.json")]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "--table" in err
+
+
+def test_guard_fit_from_tuned_starts_at_the_plain_fit(ce, cornell_run, tmp_path):
+    """--guard-fit-from tuned: the guard-band refits start at the plain fits' values (so they end no
+    worse on the guard-band training views than those values), and the rows say how they were made."""
+    doc = cornell_run[2]
+    out = tmp_path / "warm"
+    rc = ce.main(["--out", str(out), "--scenes", "cornell_box", "--rel", "0.1", "--cache-dir",
+                  str(Path(doc["args"]["cache_dir"])), "--guard-fit-from", "tuned", "--estimators",
+                  "gtao_tuned_guard", "gtao_tuned_guard_fit", "ssao_tuned_guard", "ssao_tuned_guard_fit", *TINY])
+    assert rc == 0
+    (row,) = json.loads((out / "results.json").read_text())["results"]
+    e, old = row["estimators"], doc["results"][0]["estimators"]
+    for p in ("gtao", "ssao"):
+        g, gf = e[f"{p}_tuned_guard"], e[f"{p}_tuned_guard_fit"]
+        assert gf["guard_fit_from"] == "tuned" and old[f"{p}_tuned_guard_fit"]["guard_fit_from"] == "defaults"
+        assert gf["train"]["mae"] <= g["train"]["mae"] + 1e-6, p
+        # the plain fit is the same as in the default run (only the guard refit's start changed)
+        assert g["values"] == old[f"{p}_tuned_guard"]["values"], p
+    # no start grid: the SSAO refit spends its evaluations on Adam steps only
+    assert e["ssao_tuned_guard_fit"]["fit_evals"] < old["ssao_tuned_guard_fit"]["fit_evals"]
+    assert json.loads((out / "results.json").read_text())["args"]["guard_fit_from"] == "tuned"
