@@ -1,5 +1,5 @@
-"""The backward of SSAO's folded projection (the per-pixel coefficients) as one fused CPU kernel
-(private; Numba).
+"""The backward of SSAO's view inputs — the folded projection (the per-pixel coefficients), the
+lookup texture and the pixels' z — as one fused CPU kernel (private; Numba).
 
 :func:`ssao_torch.ssao._coefficients` forms ``A (B, 4, 4, N) = M · X`` per view: ``X (14, N)`` =
 the pixel's masked position ``p``, its masked frame ``t, b, n`` (each ``· cov``), ``cov`` and
@@ -11,17 +11,20 @@ two dense GEMMs (``Mᵀ·dA`` and ``dA·Xᵀ``, 2 · 16 · 14 multiply-adds per 
 whole-image passes (the masks, the stack, the slices); the block structure needs far less. With
 ``G = dA`` and ``u_{m,j} = Σ_r Q3[r, j] · G[r, m]`` per pixel (48 multiply-adds):
 
-* ``d position_j = u_{0,j}`` on covered pixels (0 elsewhere: ``p`` is masked);
+* ``d position_j = u_{0,j}`` on covered pixels (0 elsewhere: ``p`` is masked), plus, for ``z``, the
+  gradients of the lookup texture and of the pixel z (both the position's z on covered pixels);
 * ``d frame_{m,j} = cov · radius · u_{m,j}`` for ``m = 1, 2, 3`` (``t``, ``b``, ``n``);
 * ``d radius = Σ_pixels cov · Σ_{m ≥ 1, j} frame_{m,j} · u_{m,j}`` (summed in float64);
 * ``d bias = Σ_pixels cov · G[3, 0]`` (the bias sits on the ``s.z`` row's ``cov`` column).
 
-:func:`coefficients` runs the torch forward unchanged (``A`` bit for bit, no graph) and this
-backward in one pass per pixel; the gradients agree with autograd's to rounding (the sums in
-another order). It runs on the CPU with Numba enabled, outside ``torch.compile`` and
-``torch.func``, for whole views (no ``pixels`` subset) and a projection without gradient; under
-``create_graph`` the backward is autograd's own of the recomputed torch forward, so double
-backward stays exact. Elsewhere :func:`coefficients` is the torch function itself.
+:func:`view_inputs` runs the torch forward (:func:`ssao_torch.ssao._view_inputs_torch`: ``A``, the
+lookup texture and the pixel z, bit for bit, no graph) and this backward in one tiled pass; the
+gradients agree with autograd's to rounding (the sums in another order). It runs on the CPU with
+Numba enabled, outside ``torch.compile`` and ``torch.func``, without forward-mode tangents, for
+whole views (no ``pixels`` subset, no ``depth`` image) and a projection without gradient; under
+``create_graph``, and for a batched backward (``jacobian(..., vectorize=True)``), the backward is
+autograd's own of the recomputed torch forward, so double backward stays exact. Elsewhere
+:func:`ssao_torch.ssao._view_inputs` takes the torch function itself.
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ import torch
 
 from . import _numba
 
-__all__ = ["coefficients", "usable"]
+__all__ = ["usable", "view_inputs"]
 
 
 #: pixels per tile of :func:`_coeff_backward_view` (its scratch rows stay in the L1 cache)
@@ -74,17 +77,19 @@ def _radius_add(buf, f, row, t0, L):  # pragma: no cover - compiled
 
 
 @_numba.njit(error_model="numpy")
-def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, dpos, dfr, rterm):  # pragma: no cover - compiled
+def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, cst, dpos, dfr, rterm):  # pragma: no cover - compiled
     """One view: ``G (16, N)``, ``cov (N,)``, ``fr`` nine ``(N,)`` arrays, ``q3 (4, 3)``, ``r`` the
-    radius, ``gz (N,)`` (read with ``has_z``); writes ``dpos (3, N)``, ``dfr`` (nine ``(N,)``) and
+    radius, ``gz (N,)`` (read with ``has_z``), ``cst = [0, 1]`` in the dtype (not formed from the
+    radius: a non-finite one, possible with ``validate=False``, must not turn the selects' zero into
+    NaN); writes ``dpos (3, N)``, ``dfr`` (nine ``(N,)``) and
     ``rterm (N,)`` (see :func:`_coeff_backward_kernel`). Tiles of :data:`_TILE` pixels on one flat
     scratch buffer, every loop over the tile touching one or two arrays besides it (the input rows
     are ``N`` elements apart, at 512² multiples of 4 KiB — one cache set —, so no loop reads many
     of them at once)."""
     N = G.shape[1]
     T = _TILE
-    zero = r - r
-    one = zero + 1
+    zero = cst[0]
+    one = cst[1]
     buf = np.zeros(_NROWS * T, dtype=G.dtype)
     for t0 in range(0, N, T):
         L = min(T, N - t0)
@@ -128,7 +133,7 @@ def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, dpos, dfr, rterm):  # pra
             rterm[t0 + i] = buf[_RT * T + i] if buf[_COV * T + i] != zero else zero
 
 
-def _coeff_backward_kernel(G, cov, fr, q3, rad, gz, has_z, dpos, dfr, rterm):
+def _coeff_backward_kernel(G, cov, fr, q3, rad, gz, has_z, cst, dpos, dfr, rterm):
     """``G (B, 16, N)`` = d loss / d A (row ``r·4 + m``), ``cov (B, N)`` 0/1 in the dtype, ``fr`` the
     nine ``(B, N)`` frame components as the forward took them (``t0 t1 t2 b0 b1 b2 n0 n1 n2``, before
     the ``cov`` mask), ``q3 (B, 4, 3)``, ``rad (B,)`` (NumPy arrays); writes ``dpos (B, 3, N)``,
@@ -138,7 +143,7 @@ def _coeff_backward_kernel(G, cov, fr, q3, rad, gz, has_z, dpos, dfr, rterm):
     arrays, not stacked ones: no copy in, and nine ``H·W`` buffers instead of one nine times as
     large (which the allocator may map fresh, page by page, on every call)."""
     for bi in range(G.shape[0]):
-        _coeff_backward_view(G[bi], cov[bi], tuple(f[bi] for f in fr), q3[bi], rad[bi], gz[bi], has_z,
+        _coeff_backward_view(G[bi], cov[bi], tuple(f[bi] for f in fr), q3[bi], rad[bi], gz[bi], has_z, cst,
                              dpos[bi], tuple(d[bi] for d in dfr), rterm[bi])
 
 
@@ -164,39 +169,30 @@ class _ViewInputs(torch.autograd.Function):
         position, covered, proj, radius, bias, z_bg, *frame = ctx.saved_tensors
         needs = ctx.needs_input_grad
         wanted = (needs[1],) + needs[3:6] + needs[7:]         # position, proj, radius, bias, the frame
-        if torch.is_grad_enabled():  # create_graph: autograd's own backward of the recomputed torch forward
-            inputs = (position, proj, radius, bias, *frame)
-            live = [x for x, nd in zip(inputs, wanted) if nd]
-            with torch.enable_grad():
-                outs = ctx.inputs_fn(position, _triples(frame), covered, proj, radius, bias, z_bg)
-                pairs = [(o, g) for o, g in zip(outs, (gA, gtex, gpz)) if g is not None and o.requires_grad]
-                gs = torch.autograd.grad([o for o, _ in pairs], live, [g for _, g in pairs], create_graph=True,
-                                         allow_unused=True)
-            it = iter(gs)
-            out = [next(it) if nd else None for nd in wanted]
-            out = [torch.zeros_like(x) if (nd and o is None) else o for o, x, nd in zip(out, inputs, wanted)]
-            gpos, gproj, grad_r, gbias, *gfr = out
-            return (None, gpos, None, gproj, grad_r, gbias, None, *gfr)
+        if torch.is_grad_enabled() or not _numba.plain_cpu(gA, gtex, gpz):
+            # create_graph, or a batched backward (jacobian(vectorize=True), is_grads_batched): autograd's
+            # own backward of the recomputed torch forward
+            return (None,) + _recomputed(ctx, (gA, gtex, gpz), position, proj, radius, bias, z_bg, covered, frame,
+                                         wanted)
         B, _, H, W = position.shape
         N = H * W
         dtype = position.dtype
-        G = gA.reshape(B, 16, N).contiguous() if gA is not None else position.new_zeros(B, 16, N)
+        G = gA.reshape(B, 16, N).contiguous()       # (autograd materialises unused outputs' gradients as zeros)
         cov = covered.reshape(B, N).to(dtype)
         fr = [_np(f.reshape(B, N)) for f in frame]
         Q = torch.cat((proj[:, 0:1], -proj[:, 1:2], proj[:, 3:4],
                        proj.new_tensor([0.0, 0.0, 1.0, 0.0]).expand(B, 1, 4)), dim=1)
         q3 = Q[:, :, :3].detach().contiguous()
         rad = radius.detach().reshape(B).contiguous()
-        # the lookup texture's and the pixel z's gradients, both of position z on covered pixels
-        gz = None if gtex is None else gtex.reshape(B, N)
-        if gpz is not None:
-            gz = gpz.reshape(B, N) if gz is None else gz + gpz.reshape(B, N)
-        has_z = gz is not None
-        gz = _np(gz.contiguous() if has_z else cov)
+        # the lookup texture's and the pixel z's gradients, both of position z on covered pixels (tex and
+        # pz are non-differentiable without a position gradient)
+        has_z = bool(needs[1])
+        gz = _np((gtex.reshape(B, N) + gpz.reshape(B, N)).contiguous() if has_z else cov)
+        cst = np.array([0.0, 1.0], dtype=_np(G).dtype)
         dpos = torch.empty(B, 3, H, W, dtype=dtype)
         dfr = [torch.empty(B, H, W, dtype=dtype) for _ in range(9)]
         rterm = torch.empty(B, N, dtype=dtype)
-        _coeff_backward_kernel(_np(G), _np(cov), fr, _np(q3), _np(rad), gz, has_z, _np(dpos.view(B, 3, N)),
+        _coeff_backward_kernel(_np(G), _np(cov), fr, _np(q3), _np(rad), gz, has_z, cst, _np(dpos.view(B, 3, N)),
                                [_np(d.view(B, N)) for d in dfr], _np(rterm))
         gpos = dpos if needs[1] else None
         grad_r = rterm.sum(1, dtype=torch.float64).to(radius.dtype).reshape(radius.shape) if needs[4] else None
@@ -205,6 +201,30 @@ class _ViewInputs(torch.autograd.Function):
             gbias = torch.where(cov != 0, G[:, 12], 0.0).sum(1, dtype=torch.float64).to(bias.dtype).reshape(bias.shape)
         gfr = [dfr[k] if needs[7 + k] else None for k in range(9)]
         return (None, gpos, None, None, grad_r, gbias, None, *gfr)
+
+
+def _recomputed(ctx, grads, position, proj, radius, bias, z_bg, covered, frame, wanted):
+    """The gradients of ``(position, covered, proj, radius, bias, z_bg, *frame)`` by autograd through the
+    recomputed torch forward (``create_graph`` when grad mode is on). The forward is recomputed from
+    aliases of the saved inputs: differentiated with respect to those, autograd stops at each input
+    (the saved tensors themselves may be one another's ancestors in the caller's graph — the frame's
+    ``b = n × t`` when the noise has a gradient, a bias tied to the radius —, and the gradient with
+    respect to an ancestor would also collect its descendants' share, which the caller's backward
+    then adds a second time)."""
+    create_graph = torch.is_grad_enabled()
+    with torch.enable_grad():
+        inputs = [x.view_as(x) for x in (position, proj, radius, bias, *frame)]
+        live = [x for x, nd in zip(inputs, wanted) if nd]
+        p, q, r, b, *fr = inputs
+        outs = ctx.inputs_fn(p, _triples(tuple(fr)), covered, q, r, b, z_bg)
+        pairs = [(o, g) for o, g in zip(outs, grads) if g is not None and o.requires_grad]
+        gs = torch.autograd.grad([o for o, _ in pairs], live, [g for _, g in pairs], create_graph=create_graph,
+                                 allow_unused=True)
+    it = iter(gs)
+    out = [next(it) if nd else None for nd in wanted]
+    out = [torch.zeros_like(x) if (nd and o is None) else o for o, x, nd in zip(out, inputs, wanted)]
+    gpos, gproj, grad_r, gbias, *gfr = out
+    return (gpos, None, gproj, grad_r, gbias, None, *gfr)
 
 
 def _triples(frame):

@@ -86,7 +86,8 @@ def plain_cpu(*tensors, in_transforms: bool = False) -> bool:
     not :func:`in_compiled_region`, outside ``torch.func`` transforms (``in_transforms``: also
     inside them — for a custom Function's forward, which functorch calls with unwrapped tensors),
     and every tensor a plain CPU ``torch.Tensor`` / ``Parameter`` (no subclass: fake / functional
-    tensors of a trace have no data) without a functorch wrapper (batched or dual tensors)."""
+    tensors of a trace have no data) without a functorch wrapper (batched or dual tensors) and not
+    legacy-batched (the incoming gradients of ``jacobian(..., vectorize=True)``)."""
     import torch
 
     if in_compiled_region() or not enabled():
@@ -99,6 +100,8 @@ def plain_cpu(*tensors, in_transforms: bool = False) -> bool:
         if type(t) is not torch.Tensor and type(t) is not torch.nn.Parameter:
             return False
         if t.device.type != "cpu" or torch._C._functorch.is_functorch_wrapped_tensor(t):
+            return False
+        if torch._C._functorch.is_legacy_batchedtensor(t):  # a batched backward's gradients (vectorize=True)
             return False
     return True
 

@@ -603,7 +603,9 @@ class _ViewRecompute(torch.autograd.Function):
         if tau == 0.0 and range_check != "smooth" and not needs[8]:
             return (None,) * 9 + none                          # piecewise constant: zero gradient
         A0, A1, A2, A3, tex, pz, radius, kh, wk = ctx.saved_tensors
-        if torch.is_grad_enabled():  # create_graph: the differentiable recomputation
+        # create_graph, or a batched backward (jacobian(vectorize=True): legacy-batched g, which the in-place
+        # loop cannot take): the differentiable, out-of-place recomputation
+        if torch.is_grad_enabled() or torch._C._functorch.is_legacy_batchedtensor(g):
             return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
                                         chunk, T, needs) + none
         if ctx.numba and _ssao_numba.usable(g):  # the fused CPU kernel: every tile and chunk in one pass

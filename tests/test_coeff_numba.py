@@ -208,3 +208,91 @@ def test_parameter_gradients_keep_the_jacobian_forward(monkeypatch):
     r = torch.tensor([0.3, 0.4], requires_grad=True)
     ssao(pos, n, P, radius=r, samples=6, tau=0.05, mask=mask).sum().backward()
     assert taken and r.grad is not None and n.grad is not None
+
+
+def _toggle(fused):
+    return CN.usable if fused else (lambda *a: False)
+
+
+@pytest.mark.parametrize("case", ["noise", "tied_bias"])
+def test_create_graph_with_dependent_inputs_matches_torch_path(case, monkeypatch):
+    # inputs that are one another's ancestors in the caller's graph (the torch frame's b = n × t when the
+    # noise has a gradient; a bias tied to the radius): the create_graph backward must count each path once
+    pos, nrm, P, mask = _gbuffer(F64, H=7, W=8)
+    orig = CN.usable
+
+    def grads(fused):
+        monkeypatch.setattr(CN, "usable", orig if fused else (lambda *a: False))
+        r = torch.tensor([0.35, 0.5], dtype=F64, requires_grad=True)
+        nz = (torch.rand(4, 4, 3, dtype=F64, generator=torch.Generator().manual_seed(1)) - 0.5).requires_grad_(
+            case == "noise")
+        b = 0.1 * r if case == "tied_bias" else torch.tensor([0.02, 0.01], dtype=F64)
+        p = pos.clone().requires_grad_(True)
+        ao = ssao(p, nrm, P, radius=r, bias=b, noise=nz, samples=6, tau=0.2, mask=mask)
+        leaf = nz if case == "noise" else r
+        g1, = torch.autograd.grad(ao.square().sum(), leaf, create_graph=True)
+        g2, = torch.autograd.grad(g1.sum(), p)
+        g1p, = torch.autograd.grad(ssao(p, nrm, P, radius=r, bias=b, noise=nz, samples=6, tau=0.2,
+                                        mask=mask).square().sum(), leaf)
+        return g1.detach(), g2, g1p
+    a, b_ = grads(True), grads(False)
+    for x, y in zip(a, b_):
+        assert torch.allclose(x, y, rtol=1e-9, atol=1e-11)
+    assert torch.allclose(a[0], a[2], rtol=1e-10, atol=1e-12)     # create_graph's first order = the plain one
+
+
+def test_batched_backward_matches_torch_path(monkeypatch):
+    # torch.autograd.functional.jacobian(vectorize=True): legacy-batched incoming gradients (no data for the
+    # kernel) take autograd's backward of the recomputed forward
+    pos, nrm, P, mask = _gbuffer(F64, H=5, W=6)
+    orig = CN.usable
+
+    def jac(fused, p):
+        monkeypatch.setattr(CN, "usable", orig if fused else (lambda *a: False))
+
+        def f(r):
+            return ssao(p, nrm, P, radius=r, samples=4, tau=0.2, mask=mask).flatten()
+        return torch.autograd.functional.jacobian(f, torch.tensor([0.35, 0.5], dtype=F64), vectorize=True)
+    assert torch.allclose(jac(True, pos), jac(False, pos), rtol=1e-10, atol=1e-12)
+    # with a position gradient too (the chunk loop's recomputing backward also sees batched gradients)
+    pg = pos.clone().requires_grad_(True)
+    assert torch.allclose(jac(True, pg), jac(False, pos), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, F64])
+def test_several_tiles_and_views(dtype, monkeypatch):
+    # H·W over the kernel's tile (256 pixels) with a partial last tile, three views
+    pos, nrm, P, mask = _gbuffer(dtype, B=3, H=21, W=29)
+    orig = CN.usable
+
+    def run(fused):
+        monkeypatch.setattr(CN, "usable", orig if fused else (lambda *a: False))
+        p, n = pos.clone().requires_grad_(True), nrm.clone().requires_grad_(True)
+        r = torch.tensor([0.3, 0.45, 0.6], dtype=dtype, requires_grad=True)
+        b = torch.tensor([0.02, 0.0, 0.05], dtype=dtype, requires_grad=True)
+        ao = ssao(p, n, P, radius=r, bias=b, samples=8, tau=0.05, mask=mask)
+        return (ao.detach(),) + torch.autograd.grad((ao * ao).sum(), (p, n, r, b))
+    a, b_ = run(True), run(False)
+    assert torch.equal(a[0], b_[0])
+    tol = 1e-11 if dtype == F64 else 2e-5
+    for x, y in zip(a[1:], b_[1:]):
+        assert (x - y).abs().max() <= tol * y.abs().max().clamp_min(1e-30)
+
+
+def test_non_finite_radius_without_checks_stays_where_the_torch_path_has_it(monkeypatch):
+    # validate=False with radius = inf: the kernel's selects must not turn NaN (a zero formed from the
+    # radius did): the same non-finite entries of the position gradient as the torch path
+    pos, nrm, P, mask = _gbuffer(torch.float32, B=1)
+    P, mask = P[:1], mask[:1]
+    orig = CN.usable
+
+    def run(fused):
+        monkeypatch.setattr(CN, "usable", orig if fused else (lambda *a: False))
+        p = pos.clone().requires_grad_(True)
+        ao = ssao(p, nrm, P, radius=torch.tensor([float("inf")]), samples=4, tau=0.05, mask=mask, validate=False)
+        g, = torch.autograd.grad(ao.sum(), p)
+        return g
+    a, b = run(True), run(False)
+    assert torch.equal(~torch.isfinite(a), ~torch.isfinite(b))
+    bg = ~mask.expand_as(a)
+    assert (a[bg] == 0).all()
