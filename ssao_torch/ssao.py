@@ -796,11 +796,25 @@ def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
 
 
 
+def _ao_from_sums(occ: torch.Tensor, power: torch.Tensor, cov: torch.Tensor, S: int) -> torch.Tensor:
+    """``(B, H, W)`` AO of the plain case of :func:`_finish` (no weights, no strength): ``(1 −
+    occ / S) ^ power`` (:func:`_safe_pow`; ``power (B,)``), 1 where ``cov (B, H, W)`` is False — the
+    same ops as :func:`_finish`'s, so the same bits."""
+    ao = _safe_pow(1.0 - occ / S, power.view(-1, 1, 1))
+    return torch.where(cov, ao, torch.ones_like(ao))
+
+
 def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
     """``(B, H, W)`` occlusion sums → the ``(B, 1, H, W)`` result of :func:`ssao`: the power, the
     strength (``1 − strength · (1 − ao)``, after the power), 1 on background pixels. With
     ``p.pixels (B, M)``: ``(B, 1, M)`` sums → ``(B, 1, M)``."""
     S = p.kernel.shape[0]
+    if p.weights is None and p.strength is None and not return_occlusion and p.checked is None \
+            and p.pixels is None and torch.is_grad_enabled() and not _compiling() and occ.device.type == "cpu":
+        from . import _ao_numba  # the fused CPU backward of the plain case (imported only then: no Numba import)
+
+        if _ao_numba.usable(occ, p.power, p.covered):
+            return _ao_numba.ao(_ao_from_sums, occ, p.power, p.covered[:, 0], S)[:, None].to(out_dtype)
     if p.weights is None:
         ao = _safe_pow(1.0 - occ / S, p.power.view(-1, 1, 1))
     else:  # occ = Σ w_k occ_k range_k: normalised by Σ w; reported as S · occ / Σ w (uniform w: unchanged)
