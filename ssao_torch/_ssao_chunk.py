@@ -605,7 +605,7 @@ class _ViewRecompute(torch.autograd.Function):
         A0, A1, A2, A3, tex, pz, radius, kh, wk = ctx.saved_tensors
         # create_graph, or a batched backward (jacobian(vectorize=True): legacy-batched g, which the in-place
         # loop cannot take): the differentiable, out-of-place recomputation
-        if torch.is_grad_enabled() or torch._C._functorch.is_legacy_batchedtensor(g):
+        if torch.is_grad_enabled() or (not _compiling() and torch._C._functorch.is_legacy_batchedtensor(g)):
             return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
                                         chunk, T, needs) + none
         if ctx.numba and _ssao_numba.usable(g):  # the fused CPU kernel: every tile and chunk in one pass
