@@ -77,9 +77,10 @@ def _radius_add(buf, f, row, t0, L):  # pragma: no cover - compiled
 
 
 @_numba.njit(error_model="numpy")
-def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, cst, dpos, dfr, rterm):  # pragma: no cover - compiled
+def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, need_x, cst, dpos, dfr, rterm):  # pragma: no cover - compiled
     """One view: ``G (16, N)``, ``cov (N,)``, ``fr`` nine ``(N,)`` arrays, ``q3 (4, 3)``, ``r`` the
-    radius, ``gz (N,)`` (read with ``has_z``), ``cst = [0, 1]`` in the dtype (not formed from the
+    radius, ``gz (N,)`` (read with ``has_z``), ``need_x``: write ``dpos`` and ``dfr`` (else only the
+    radius terms: the parameter-gradient case), ``cst = [0, 1]`` in the dtype (not formed from the
     radius: a non-finite one, possible with ``validate=False``, must not turn the selects' zero into
     NaN); writes ``dpos (3, N)``, ``dfr`` (nine ``(N,)``) and
     ``rterm (N,)`` (see :func:`_coeff_backward_kernel`). Tiles of :data:`_TILE` pixels on one flat
@@ -101,23 +102,24 @@ def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, cst, dpos, dfr, rterm):  
         for m in range(4):
             for j in range(3):
                 _u_row(buf, q3, m, j, L)
-        _out_row(dpos[0], buf, 0, one, t0, L, zero)
-        _out_row(dpos[1], buf, 1, one, t0, L, zero)
-        if has_z:  # z also reaches the lookup texture and the pixel z (their gradients summed in gz)
-            for i in range(L):
-                dpos[2, t0 + i] = (buf[(_U + 2) * T + i] + gz[t0 + i]) if buf[_COV * T + i] != zero else zero
-        else:
-            _out_row(dpos[2], buf, 2, one, t0, L, zero)
-        # the nine frame rows (the tuples indexed by constants: one loop each)
-        _out_row(dfr[0], buf, 3, r, t0, L, zero)
-        _out_row(dfr[1], buf, 4, r, t0, L, zero)
-        _out_row(dfr[2], buf, 5, r, t0, L, zero)
-        _out_row(dfr[3], buf, 6, r, t0, L, zero)
-        _out_row(dfr[4], buf, 7, r, t0, L, zero)
-        _out_row(dfr[5], buf, 8, r, t0, L, zero)
-        _out_row(dfr[6], buf, 9, r, t0, L, zero)
-        _out_row(dfr[7], buf, 10, r, t0, L, zero)
-        _out_row(dfr[8], buf, 11, r, t0, L, zero)
+        if need_x:
+            _out_row(dpos[0], buf, 0, one, t0, L, zero)
+            _out_row(dpos[1], buf, 1, one, t0, L, zero)
+            if has_z:  # z also reaches the lookup texture and the pixel z (their gradients summed in gz)
+                for i in range(L):
+                    dpos[2, t0 + i] = (buf[(_U + 2) * T + i] + gz[t0 + i]) if buf[_COV * T + i] != zero else zero
+            else:
+                _out_row(dpos[2], buf, 2, one, t0, L, zero)
+            # the nine frame rows (the tuples indexed by constants: one loop each)
+            _out_row(dfr[0], buf, 3, r, t0, L, zero)
+            _out_row(dfr[1], buf, 4, r, t0, L, zero)
+            _out_row(dfr[2], buf, 5, r, t0, L, zero)
+            _out_row(dfr[3], buf, 6, r, t0, L, zero)
+            _out_row(dfr[4], buf, 7, r, t0, L, zero)
+            _out_row(dfr[5], buf, 8, r, t0, L, zero)
+            _out_row(dfr[6], buf, 9, r, t0, L, zero)
+            _out_row(dfr[7], buf, 10, r, t0, L, zero)
+            _out_row(dfr[8], buf, 11, r, t0, L, zero)
         for i in range(L):
             buf[_RT * T + i] = zero
         _radius_add(buf, fr[0], 3, t0, L)
@@ -133,7 +135,7 @@ def _coeff_backward_view(G, cov, fr, q3, r, gz, has_z, cst, dpos, dfr, rterm):  
             rterm[t0 + i] = buf[_RT * T + i] if buf[_COV * T + i] != zero else zero
 
 
-def _coeff_backward_kernel(G, cov, fr, q3, rad, gz, has_z, cst, dpos, dfr, rterm):
+def _coeff_backward_kernel(G, cov, fr, q3, rad, gz, has_z, need_x, cst, dpos, dfr, rterm):
     """``G (B, 16, N)`` = d loss / d A (row ``r·4 + m``), ``cov (B, N)`` 0/1 in the dtype, ``fr`` the
     nine ``(B, N)`` frame components as the forward took them (``t0 t1 t2 b0 b1 b2 n0 n1 n2``, before
     the ``cov`` mask), ``q3 (B, 4, 3)``, ``rad (B,)`` (NumPy arrays); writes ``dpos (B, 3, N)``,
@@ -143,7 +145,7 @@ def _coeff_backward_kernel(G, cov, fr, q3, rad, gz, has_z, cst, dpos, dfr, rterm
     arrays, not stacked ones: no copy in, and nine ``H·W`` buffers instead of one nine times as
     large (which the allocator may map fresh, page by page, on every call)."""
     for bi in range(G.shape[0]):
-        _coeff_backward_view(G[bi], cov[bi], tuple(f[bi] for f in fr), q3[bi], rad[bi], gz[bi], has_z, cst,
+        _coeff_backward_view(G[bi], cov[bi], tuple(f[bi] for f in fr), q3[bi], rad[bi], gz[bi], has_z, need_x, cst,
                              dpos[bi], tuple(d[bi] for d in dfr), rterm[bi])
 
 
@@ -189,11 +191,13 @@ class _ViewInputs(torch.autograd.Function):
         has_z = bool(needs[1])
         gz = _np((gtex.reshape(B, N) + gpz.reshape(B, N)).contiguous() if has_z else cov)
         cst = np.array([0.0, 1.0], dtype=_np(G).dtype)
-        dpos = torch.empty(B, 3, H, W, dtype=dtype)
-        dfr = [torch.empty(B, H, W, dtype=dtype) for _ in range(9)]
+        need_x = bool(needs[1]) or any(needs[7:])          # the position or the frame: else radius / bias only
+        nx = (H, W) if need_x else (0, 0)
+        dpos = torch.empty(B, 3, *nx, dtype=dtype)
+        dfr = [torch.empty(B, *nx, dtype=dtype) for _ in range(9)]
         rterm = torch.empty(B, N, dtype=dtype)
-        _coeff_backward_kernel(_np(G), _np(cov), fr, _np(q3), _np(rad), gz, has_z, cst, _np(dpos.view(B, 3, N)),
-                               [_np(d.view(B, N)) for d in dfr], _np(rterm))
+        _coeff_backward_kernel(_np(G), _np(cov), fr, _np(q3), _np(rad), gz, has_z, need_x, cst, _np(dpos.view(B, 3, -1)),
+                               [_np(d.view(B, -1)) for d in dfr], _np(rterm))
         gpos = dpos if needs[1] else None
         grad_r = rterm.sum(1, dtype=torch.float64).to(radius.dtype).reshape(radius.shape) if needs[4] else None
         gbias = None
