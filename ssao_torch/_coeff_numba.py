@@ -236,11 +236,14 @@ def _triples(frame):
 
 
 def usable(position, frame, covered, proj, radius, bias) -> bool:
-    """True if :func:`view_inputs` takes the fused backward: a graph to record, a projection
-    without gradient, plain CPU float32/float64 tensors of one dtype (see the module docstring;
+    """True if :func:`view_inputs` takes the fused backward: a graph to record through the position
+    or the frame (the G-buffer gradients), a projection without gradient, plain CPU float32/float64
+    tensors of one dtype (see the module docstring;
     the caller routes only whole views without a ``depth`` image here)."""
     ts = (position, proj, radius, bias, *frame)
-    if not torch.is_grad_enabled() or proj.requires_grad or not any(t.requires_grad for t in ts):
+    # gradients to the parameters only: autograd's one GEMM (dA · Xᵀ) for radius / bias is as fast as the
+    # kernel's radius terms, and its graph is that of the no-grad path
+    if not torch.is_grad_enabled() or proj.requires_grad or not any(t.requires_grad for t in (position, *frame)):
         return False
     if not _numba.plain_cpu(*ts, covered):
         return False

@@ -925,7 +925,11 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
     # (e.g. kernel offsets ~1e20 around the dummy background point): 0 · inf must stay 0, not NaN
     live = g != 0
     zero = g.new_zeros(())
-    dA = [torch.where(live, JA[r] * g[None, :], zero) if needs[r] else None for r in range(4)]
+    dead = ~live
+    if all(needs[:4]):  # one (4, 4, N) product: its row views go back through _Rows without a stack (a copy)
+        dA = list((JA * g).masked_fill_(dead, 0.0).unbind(0))
+    else:
+        dA = [(JA[r] * g[None, :]).masked_fill_(dead, 0.0) if needs[r] else None for r in range(4)]
     dpz = torch.where(live, Jpz * g, zero) if needs[5] else None
     dr = torch.dot(torch.where(live, Jr, zero), g).reshape(radius.shape) if needs[6] else None
     dkh = dwk = None

@@ -88,7 +88,10 @@ def _grads(fused: bool, dtype, wants=("position", "normal", "radius", "bias"), *
 def test_matches_autograd_through_ssao(dtype, wants):
     ao_f, g_f, calls_f = _grads(True, dtype, wants)
     ao_t, g_t, calls_t = _grads(False, dtype, wants)
-    assert calls_f and all(calls_f) and not any(calls_t)        # the fused path ran, then the torch one
+    gbuffer = any(k in ("position", "normal") for k in wants)
+    # the fused path ran (G-buffer gradients; with the parameters' alone autograd's one GEMM is as fast), then the
+    # torch one
+    assert calls_f and all(calls_f) == gbuffer and not any(calls_t)
     assert torch.equal(ao_f, ao_t)                              # same forward, bit for bit
     tol = 1e-11 if dtype == F64 else 2e-5
     for k in wants:
