@@ -711,10 +711,9 @@ def _frame(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     return _tbn(normal, covered, noise)
 
 
-def _coefficients(position, frame, covered, proj, radius, bias, pixels=None) -> torch.Tensor:
+def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None) -> torch.Tensor:
     """Per-pixel folded projection: ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel]
-    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns), from the pixels' frame
-    (``frame``: :func:`_frame`'s ``(t, b, n)`` triples of ``(B, H, W)`` components).
+    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns).
 
     For a kernel offset ``k`` (with ``k_h = (1, k)``), ``Σ_m k_h[m] A[b, :, m, pix]`` gives the rows
     ``(c.x, −c.y, c.w, s.z + bias)``: the grid_sample coordinates before the divide (``ndc_to_grid``
@@ -723,7 +722,7 @@ def _coefficients(position, frame, covered, proj, radius, bias, pixels=None) -> 
     B, _, H, W = position.shape
     cov = covered.flatten(1).to(position.dtype)                                      # (B, N) 0/1
     p = torch.where(covered, position, position.new_zeros(())).flatten(2)            # (B, 3, N)
-    frame = [c.flatten(1) * cov for v in frame for c in v]                           # 9 × (B, N), 0 on background
+    frame = [c.flatten(1) * cov for v in _frame(normal, covered, noise) for c in v]  # 9 × (B, N), 0 on background
     ez = proj.new_tensor([0.0, 0.0, 1.0, 0.0]).expand(B, 1, 4)
     Q = torch.cat((proj[:, 0:1], -proj[:, 1:2], proj[:, 3:4], ez), dim=1)            # (B, 4, 4)
     Q3 = Q[:, :, :3]
@@ -753,40 +752,6 @@ def _coefficients(position, frame, covered, proj, radius, bias, pixels=None) -> 
     return A.view(B, 4, 4, -1)
 
 
-def _view_inputs(position, normal, covered, noise, proj, radius, bias, kernel, depth, pixels):
-    """What the chunk loop reads of the G-buffer: ``(A, tex, pz)`` — the coefficients
-    (:func:`_coefficients`, ``(B, 4, 4, N)``), the lookup texture ``(B, 1, H, W)`` (view z, or
-    ``−depth``; background texels at :func:`_background_z`) and the pixels' own z ``(B, N)`` (0 on
-    background; with ``pixels (B, M)``: those ``M`` pixels' columns and z). With a graph to record
-    on the CPU, for whole views without a ``depth`` image, through the fused backward of
-    :mod:`ssao_torch._coeff_numba` (the same values; imported only then, so that ``import
-    ssao_torch`` does not import Numba)."""
-    tex_z = position[:, 2:3] if depth is None else -depth
-    z_bg = _background_z(position, tex_z, covered, radius, bias, kernel)
-    frame = _frame(normal, covered, noise)
-    if pixels is None and depth is None and torch.is_grad_enabled() and not _compiling() \
-            and position.device.type == "cpu":
-        from . import _coeff_numba
-
-        if _coeff_numba.usable(position, frame[0] + frame[1] + frame[2], covered, proj, radius, bias):
-            return _coeff_numba.view_inputs(_view_inputs_torch, position, frame, covered, proj, radius, bias, z_bg)
-    return _view_inputs_torch(position, frame, covered, proj, radius, bias, z_bg, depth, pixels)
-
-
-def _view_inputs_torch(position, frame, covered, proj, radius, bias, z_bg, depth=None, pixels=None):
-    """:func:`_view_inputs` from the pixels' frame (``frame``: :func:`_tbn`'s triples) and the
-    background z, in torch ops (autograd's backward)."""
-    A = _coefficients(position, frame, covered, proj, radius, bias, pixels)           # (B, 4, 4, N or M)
-    tex_z = position[:, 2:3] if depth is None else -depth
-    tex = torch.where(covered, tex_z, z_bg)
-    # background pixels are masked at the end; keep their values finite so that no NaN/inf of an
-    # unused background entry can reach a gradient (0 · NaN)
-    pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
-    if pixels is not None:
-        pz = pz.gather(1, pixels)                                                        # (B, M)
-    return A, tex, pz
-
-
 def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
     pos = base > 0
     eps2 = torch.finfo(base.dtype).eps ** 2
@@ -796,25 +761,11 @@ def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
 
 
 
-def _ao_from_sums(occ: torch.Tensor, power: torch.Tensor, cov: torch.Tensor, S: int) -> torch.Tensor:
-    """``(B, H, W)`` AO of the plain case of :func:`_finish` (no weights, no strength): ``(1 −
-    occ / S) ^ power`` (:func:`_safe_pow`; ``power (B,)``), 1 where ``cov (B, H, W)`` is False — the
-    same ops as :func:`_finish`'s, so the same bits."""
-    ao = _safe_pow(1.0 - occ / S, power.view(-1, 1, 1))
-    return torch.where(cov, ao, torch.ones_like(ao))
-
-
 def _finish(occ: torch.Tensor, p: _Prepared, out_dtype, return_occlusion: bool):
     """``(B, H, W)`` occlusion sums → the ``(B, 1, H, W)`` result of :func:`ssao`: the power, the
     strength (``1 − strength · (1 − ao)``, after the power), 1 on background pixels. With
     ``p.pixels (B, M)``: ``(B, 1, M)`` sums → ``(B, 1, M)``."""
     S = p.kernel.shape[0]
-    if p.weights is None and p.strength is None and not return_occlusion and p.checked is None \
-            and p.pixels is None and torch.is_grad_enabled() and not _compiling() and occ.device.type == "cpu":
-        from . import _ao_numba  # the fused CPU backward of the plain case (imported only then: no Numba import)
-
-        if _ao_numba.usable(occ, p.power, p.covered):
-            return _ao_numba.ao(_ao_from_sums, occ, p.power, p.covered[:, 0], S)[:, None].to(out_dtype)
     if p.weights is None:
         ao = _safe_pow(1.0 - occ / S, p.power.view(-1, 1, 1))
     else:  # occ = Σ w_k occ_k range_k: normalised by Σ w; reported as S · occ / Σ w (uniform w: unchanged)
@@ -853,7 +804,15 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     position, covered, px = p.position, p.covered, p.pixels
     B, _, H, W = position.shape
     S = p.kernel.shape[0]
-    A, tex, pz = _view_inputs(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, p.kernel, p.depth, px)
+    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, px)  # (B, 4, 4, N or M)
+    tex_z = position[:, 2:3] if p.depth is None else -p.depth
+    z_bg = _background_z(position, tex_z, covered, p.radius, p.bias, p.kernel)
+    tex = torch.where(covered, tex_z, z_bg)
+    # background pixels are masked at the end; keep their values finite so that no NaN/inf of an
+    # unused background entry can reach a gradient (0 · NaN)
+    pz = torch.where(covered[:, 0], position[:, 2], position.new_zeros(())).flatten(1)
+    if px is not None:
+        pz = pz.gather(1, px)                                                            # (B, M)
     n = pz.shape[1]
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
     whole = _whole_views(A, tex, pz, kh, p.radius, p.weights)

@@ -676,6 +676,21 @@ def test_forward_jacobian_path_is_taken_only_without_texture_gradients():
         _ssao_chunk._ViewOcclusion.apply = orig
 
 
+@pytest.mark.parametrize("position_grad", [False, True])
+def test_batched_jacobian_matches_the_loop(position_grad):
+    # torch.autograd.functional.jacobian(vectorize=True) hands the backward legacy-batched gradients: the
+    # fused CPU kernels (no data to read) and the in-place loop (no batching rule) step aside for the
+    # out-of-place recomputation; the Jacobian equals the row-by-row one
+    pos, nrm, P = _grad_inputs(seed=3, device="cpu")
+    p = pos.clone().requires_grad_(position_grad)
+
+    def f(r):
+        return ssao(p, nrm, P, r, 0.02, 1.0, samples=4, tau=0.2).flatten()
+    r0 = torch.tensor(0.4, dtype=F64)
+    J = torch.autograd.functional.jacobian(f, r0, vectorize=True)
+    torch.testing.assert_close(J, torch.autograd.functional.jacobian(f, r0), rtol=1e-10, atol=1e-12)
+
+
 def test_double_backward(device):
     # the fitter builds Jacobians from two reverse passes (create_graph=True)
     pos, nrm, P = _grad_inputs(seed=5, device=device)
