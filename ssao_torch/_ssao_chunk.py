@@ -550,6 +550,15 @@ def _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, looku
     return out
 
 
+def _out_of_place_backward(g: torch.Tensor) -> bool:
+    """True if a chunk Function's backward must take the differentiable, out-of-place recomputation
+    (:func:`_view_backward_graph`): under ``create_graph``, or for a batched backward
+    (``torch.autograd.functional.jacobian(..., vectorize=True)``: legacy-batched ``g``, which neither
+    the fused kernels nor the in-place accumulations — ``+=``, ``addmm_`` into unbatched buffers —
+    can take). Outside ``torch.compile`` only (dynamo skips the functorch query)."""
+    return torch.is_grad_enabled() or (not _compiling() and torch._C._functorch.is_legacy_batchedtensor(g))
+
+
 def _add_into(acc, part):
     """``acc += part`` where both may be ``None`` (returns the accumulator)."""
     if part is None:
@@ -603,9 +612,7 @@ class _ViewRecompute(torch.autograd.Function):
         if tau == 0.0 and range_check != "smooth" and not needs[8]:
             return (None,) * 9 + none                          # piecewise constant: zero gradient
         A0, A1, A2, A3, tex, pz, radius, kh, wk = ctx.saved_tensors
-        # create_graph, or a batched backward (jacobian(vectorize=True): legacy-batched g, which the in-place
-        # loop cannot take): the differentiable, out-of-place recomputation
-        if torch.is_grad_enabled() or (not _compiling() and torch._C._functorch.is_legacy_batchedtensor(g)):
+        if _out_of_place_backward(g):  # the differentiable, out-of-place recomputation
             return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
                                         chunk, T, needs) + none
         if ctx.numba and _ssao_numba.usable(g):  # the fused CPU kernel: every tile and chunk in one pass
@@ -918,7 +925,7 @@ def _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
     ``create_graph=True`` every chunk is recomputed with :func:`_chunk_backward_graph`."""
     H, W, range_check, lookup, tau, chunk, T = ctx.settings
     needs = tuple(ctx.needs_input_grad[:9])
-    if torch.is_grad_enabled():  # create_graph: the differentiable recomputation, tile by tile, chunk by chunk
+    if _out_of_place_backward(g):  # the differentiable recomputation, tile by tile, chunk by chunk
         return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
                                     chunk, T, needs[:4] + (False,) + needs[5:])
     # pixels that do not reach the result (background: g = 0) may hold overflowing derivatives

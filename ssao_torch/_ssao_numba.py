@@ -75,8 +75,6 @@ __all__ = ["usable", "view_backward", "view_jacobians", "view_values"]
 _RANGE = {"none": 0, "hard": 1, "smooth": 2}
 
 
-
-
 def usable(*tensors, in_transforms: bool = False) -> bool:
     """True if the Numba kernel may run on these tensors: Numba enabled, ATen's vectorised CPU
     kernels in use (:data:`_FMA_CAPABILITIES`: the kernel reproduces their FMA rounding), not under

@@ -676,19 +676,24 @@ def test_forward_jacobian_path_is_taken_only_without_texture_gradients():
         _ssao_chunk._ViewOcclusion.apply = orig
 
 
+@pytest.mark.parametrize("wrt", ["radius", "kernel"])
 @pytest.mark.parametrize("position_grad", [False, True])
-def test_batched_jacobian_matches_the_loop(position_grad):
+def test_batched_jacobian_matches_the_loop(position_grad, wrt):
     # torch.autograd.functional.jacobian(vectorize=True) hands the backward legacy-batched gradients: the
-    # fused CPU kernels (no data to read) and the in-place loop (no batching rule) step aside for the
-    # out-of-place recomputation; the Jacobian equals the row-by-row one
+    # fused CPU kernels (no data to read) and the in-place accumulations (no batching rule: the loop's +=,
+    # the kept per-sample Jacobian's addmm_) step aside for the out-of-place recomputation; the Jacobian
+    # equals the row-by-row one
     pos, nrm, P = _grad_inputs(seed=3, device="cpu")
     p = pos.clone().requires_grad_(position_grad)
+    k = hemisphere_kernel(4, seed=1, dtype=F64)
 
-    def f(r):
-        return ssao(p, nrm, P, r, 0.02, 1.0, samples=4, tau=0.2).flatten()
-    r0 = torch.tensor(0.4, dtype=F64)
-    J = torch.autograd.functional.jacobian(f, r0, vectorize=True)
-    torch.testing.assert_close(J, torch.autograd.functional.jacobian(f, r0), rtol=1e-10, atol=1e-12)
+    def f(x):
+        if wrt == "radius":
+            return ssao(p, nrm, P, x, 0.02, 1.0, kernel=k, tau=0.2).flatten()
+        return ssao(p, nrm, P, 0.4, 0.02, 1.0, kernel=x, tau=0.2).flatten()
+    x0 = torch.tensor(0.4, dtype=F64) if wrt == "radius" else k
+    J = torch.autograd.functional.jacobian(f, x0, vectorize=True)
+    torch.testing.assert_close(J, torch.autograd.functional.jacobian(f, x0), rtol=1e-10, atol=1e-12)
 
 
 def test_double_backward(device):
