@@ -57,7 +57,7 @@ from . import _numba
 from ._checks import check_choice, constant_result, memory_limit
 from ._math import finite_grid
 
-__all__ = ["BACKWARDS", "occlusion_sums"]
+__all__ = ["BACKWARDS", "Product", "occlusion_sums"]
 
 #: the ways gradients of the chunked loop are computed (see the module docstring)
 BACKWARDS = ("analytic", "checkpoint")
@@ -606,44 +606,123 @@ class _ViewRecompute(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g):
+        return _recompute_backward(g, *ctx.saved_tensors, ctx.settings, tuple(ctx.needs_input_grad[:9]),
+                                   ctx.numba) + (None,) * 7
+
+
+def _recompute_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, settings, needs, numba: bool):
+    """The backward of :class:`_ViewRecompute`: the gradients of ``(A0, A1, A2, A3, tex, pz, radius,
+    kh, wk)`` against ``g (N,)`` (``needs``: which; ``settings``: ``(H, W, range_check, lookup, tau,
+    chunk, T)``; ``numba``: whether the forward's inputs suited the fused kernel)."""
+    H, W, range_check, lookup, tau, chunk, T = settings
+    if tau == 0.0 and range_check != "smooth" and not needs[8]:
+        return (None,) * 9                                 # piecewise constant: zero gradient
+    if _out_of_place_backward(g):  # the differentiable, out-of-place recomputation
+        return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
+                                    chunk, T, needs)
+    if numba and _ssao_numba.usable(g):  # the fused CPU kernel: every tile and chunk in one pass
+        return _ssao_numba.view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
+                                         tau, needs)
+    N = A0.shape[-1]
+    dA = [A0.new_zeros(4, N) if needs[r] else None for r in range(4)]
+    seen = [False] * 4                                 # rows that got a contribution (nearest: x, y, w never)
+    dpz = pz.new_zeros(N) if needs[5] else None
+    dtex = dr = None
+    dkh = torch.zeros_like(kh) if needs[7] else None
+    dwk = torch.zeros_like(wk) if needs[8] else None
+    chunks = _chunks(kh, wk, chunk)
+    for n0, n1, cols in _tiles(A0, A1, A2, A3, T):
+        for k0, k1, khc, wkc in chunks:
+            part = _chunk_backward_inplace(g[n0:n1], *cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check,
+                                           lookup, tau, needs)
+            for r in range(4):
+                if dA[r] is not None and part[r] is not None:
+                    dA[r][:, n0:n1] += part[r]
+                    seen[r] = True
+            dtex = _add_into(dtex, part[4])
+            if dpz is not None and part[5] is not None:
+                dpz[n0:n1] += part[5]
+            dr = _add_into(dr, part[6])
+            if dkh is not None and part[7] is not None:
+                dkh[k0:k1] += part[7]
+            if dwk is not None and part[8] is not None:
+                dwk[k0:k1] += part[8]
+    dA = [d if ok else None for d, ok in zip(dA, seen)]
+    return (*dA, dtex if needs[4] else None, dpz, dr if needs[6] else None, dkh, dwk)
+
+
+#: the entries ``(4 r + m, column)`` of :class:`Product`'s ``M`` that are not constant zeros (the
+#: layout of :func:`ssao_torch.ssao._coefficients`): for ``m = 0`` the position's ``Q3`` (columns 0–2),
+#: the shift and the background's w (12, 13); for ``m >= 1`` ``radius · Q3`` on the tangent / bitangent /
+#: normal columns ``3 m … 3 m + 2``; 14 per coefficient row ``r``, in this order (the fused kernel's)
+M_SUPPORT = tuple((4 * r + m, c) for r in range(4) for m in range(4)
+                  for c in ((0, 1, 2, 12, 13) if m == 0 else (3 * m, 3 * m + 1, 3 * m + 2)))
+
+
+class Product(NamedTuple):
+    """The coefficients ``A (B, 4, 4, N)`` of :func:`occlusion_sums` as the per-view product ``A[b] =
+    (M[b] · X[b]).view(4, 4, N)`` (:func:`ssao_torch.ssao._coefficients`): ``M (B, 16, 14)`` (row ``4 r +
+    m``), ``X (B, 14, N)``, ``support`` the ``(row, column)`` entries of ``M`` that are not constant
+    zeros (a tuple of pairs: the others carry no gradient; :data:`M_SUPPORT` where the fused kernel
+    may take the factors). Passing the factors lets the G-buffer
+    backward on the CPU's fused kernel (:class:`_ViewRecomputeProduct`) contract the coefficient
+    gradient with them per tile; every other path takes the product (:meth:`coefficients`)."""
+    M: torch.Tensor
+    X: torch.Tensor
+    support: tuple
+
+    def coefficients(self) -> torch.Tensor:
+        """``A (B, 4, 4, N)``: one ``(16, 14) @ (14, N)`` product per view (on the CPU several times
+        faster than the same ``bmm``; one view: ``squeeze``, whose backward is a view)."""
+        M, X = self.M, self.X
+        B = M.shape[0]
+        A = torch.mm(M.squeeze(0), X.squeeze(0))[None] if B == 1 else \
+            torch.stack([torch.mm(M[b], X[b]) for b in range(B)])
+        return A.view(B, 4, 4, -1)
+
+
+class _ViewRecomputeProduct(torch.autograd.Function):
+    """:class:`_ViewRecompute` for one view whose coefficients are the product ``A = M · X`` (``M
+    (16, 14)``, ``X (14, N)``, :class:`Product`), used where the fused CPU kernel runs: the forward
+    takes the product (the op of :meth:`Product.coefficients`: the same bits) and keeps it; the
+    plain backward's kernel contracts the coefficient gradient with ``M`` and ``X`` per tile
+    (:func:`ssao_torch._ssao_numba.view_backward_product`), so neither the ``(16, N)`` gradient nor
+    the product's two backward GEMMs are formed. Any other backward (``create_graph``, a batched
+    one, a gradient the kernel cannot take): :func:`_recompute_backward` on the product — taken
+    again with a graph under ``create_graph`` — and then the product's gradients."""
+
+    @staticmethod
+    def forward(ctx, M, X, tex, pz, radius, kh, wk, support, H, W, range_check, lookup, tau, chunk, T):
+        A = torch.mm(M, X)
+        ctx.save_for_backward(M, X, A, tex, pz, radius, kh, wk)
+        ctx.settings = (H, W, range_check, lookup, tau, chunk, T)
+        A0, A1, A2, A3 = A.view(4, 4, -1).unbind(0)
+        # the kernel's contraction unrolls M_SUPPORT's layout: other factors take the torch product's backward
+        ctx.numba = support == M_SUPPORT and _ssao_numba.usable(M, X, A, tex, pz, radius, kh, wk)
+        return _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T)
+
+    @staticmethod
+    def backward(ctx, g):
+        M, X, A, tex, pz, radius, kh, wk = ctx.saved_tensors
         H, W, range_check, lookup, tau, chunk, T = ctx.settings
-        none = (None,) * 7
-        needs = tuple(ctx.needs_input_grad[:9])
-        if tau == 0.0 and range_check != "smooth" and not needs[8]:
-            return (None,) * 9 + none                          # piecewise constant: zero gradient
-        A0, A1, A2, A3, tex, pz, radius, kh, wk = ctx.saved_tensors
-        if _out_of_place_backward(g):  # the differentiable, out-of-place recomputation
-            return _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
-                                        chunk, T, needs) + none
-        if ctx.numba and _ssao_numba.usable(g):  # the fused CPU kernel: every tile and chunk in one pass
-            return _ssao_numba.view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
-                                             tau, needs) + none
-        N = A0.shape[-1]
-        dA = [A0.new_zeros(4, N) if needs[r] else None for r in range(4)]
-        seen = [False] * 4                                 # rows that got a contribution (nearest: x, y, w never)
-        dpz = pz.new_zeros(N) if needs[5] else None
-        dtex = dr = None
-        dkh = torch.zeros_like(kh) if needs[7] else None
-        dwk = torch.zeros_like(wk) if needs[8] else None
-        chunks = _chunks(kh, wk, chunk)
-        for n0, n1, cols in _tiles(A0, A1, A2, A3, T):
-            for k0, k1, khc, wkc in chunks:
-                part = _chunk_backward_inplace(g[n0:n1], *cols, tex, pz[n0:n1], radius, khc, wkc, H, W, range_check,
-                                               lookup, tau, needs)
-                for r in range(4):
-                    if dA[r] is not None and part[r] is not None:
-                        dA[r][:, n0:n1] += part[r]
-                        seen[r] = True
-                dtex = _add_into(dtex, part[4])
-                if dpz is not None and part[5] is not None:
-                    dpz[n0:n1] += part[5]
-                dr = _add_into(dr, part[6])
-                if dkh is not None and part[7] is not None:
-                    dkh[k0:k1] += part[7]
-                if dwk is not None and part[8] is not None:
-                    dwk[k0:k1] += part[8]
-        dA = [d if ok else None for d, ok in zip(dA, seen)]
-        return (*dA, dtex if needs[4] else None, dpz, dr if needs[6] else None, dkh, dwk) + none
+        needs = tuple(ctx.needs_input_grad[:7])             # M, X, tex, pz, radius, kh, wk
+        none = (None,) * 8
+        if tau == 0.0 and range_check != "smooth" and not needs[6]:
+            return (None,) * 7 + none                       # piecewise constant: zero gradient
+        if ctx.numba and not _out_of_place_backward(g) and _ssao_numba.usable(g):
+            return _ssao_numba.view_backward_product(g, M, X, *A.view(4, 4, -1).unbind(0), tex, pz, radius, kh, wk,
+                                                     H, W, range_check, lookup, tau, needs) + none
+        if torch.is_grad_enabled():                         # create_graph: the product as a function of M, X
+            A = torch.mm(M, X)
+        need_A = needs[0] or needs[1]
+        grads = _recompute_backward(g, *A.view(4, 4, -1).unbind(0), tex, pz, radius, kh, wk, ctx.settings,
+                                    (need_A,) * 4 + needs[2:], ctx.numba)
+        gM = gX = None
+        if need_A and any(d is not None for d in grads[:4]):
+            dA = torch.cat([X.new_zeros(4, X.shape[-1]) if d is None else d for d in grads[:4]])  # (16, N)
+            gM = dA.mm(X.t()) if needs[0] else None
+            gX = M.t().mm(dA) if needs[1] else None
+        return (gM, gX, *grads[4:]) + none
 
 
 def _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T,
@@ -1043,10 +1122,12 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     texture, so a tile is computed exactly as a view of fewer pixels would be; small tiles keep the chunk's
     ``(chunk, tile)`` temporaries in the CPU's cache (see :func:`ssao_torch.ssao._tile_pixels`).
 
-    ``A (B, 4, 4, N)`` coefficients, ``tex (B, 1, H, W)`` lookup z, ``pz (B, N)`` pixel z,
-    ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel, ``weights`` ``(S,)`` or ``None`` (the plain
-    sum, evaluated as before: no multiply by ones). With a graph to record, each chunk's
-    gradient comes from ``backward`` (:data:`BACKWARDS`); inside ``torch.func`` transforms the
+    ``A (B, 4, 4, N)`` coefficients (or their factors, a :class:`Product`: the G-buffer backward on
+    the fused CPU kernel contracts with them, every other path takes the product), ``tex (B, 1, H,
+    W)`` lookup z, ``pz (B, N)`` pixel z, ``radius (B,)``, ``kh (S, 4)`` homogeneous kernel,
+    ``weights`` ``(S,)`` or ``None`` (the plain sum, evaluated as before: no multiply by ones).
+    With a graph to record, each chunk's gradient comes from ``backward`` (:data:`BACKWARDS`);
+    inside ``torch.func`` transforms the
     plain autograd graph is kept whole instead (memory ``O(B·H·W·S)``), except in forward mode
     (``torch.func.jvp`` / ``jacfwd``, :mod:`torch.autograd.forward_ad`): when only ``A``, ``pz`` and
     ``radius`` carry tangents, no primal is batched by ``vmap``, no reverse-mode transform is active
@@ -1055,6 +1136,12 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     tangent takes the plain autograd graph.
     """
     check_choice(backward, "backward", BACKWARDS)
+    if isinstance(A, Product):  # the G-buffer backward on the fused CPU kernel keeps the factors, else A
+        if (backward == "analytic" and tex.requires_grad and torch.is_grad_enabled() and not _compiling()
+                and not _in_functorch() and not any(_has_tangent(x) for x in (*A[:2], tex, pz, radius, kh, weights))
+                and A.support == M_SUPPORT and _ssao_numba.usable(A.M, A.X, tex, pz, radius, kh, weights)):
+            return _product_views(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile)
+        A = A.coefficients()
     B = A.shape[0]
     inputs = (A, tex, pz, radius, kh, weights)
     recording = torch.is_grad_enabled() and any(x.requires_grad for x in inputs if x is not None)
@@ -1129,6 +1216,20 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
                 parts.append(acc)
             views.append(parts[0] if len(parts) == 1 else torch.cat(parts))
     return torch.stack(views)
+
+
+def _product_views(product: Product, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile):
+    """:func:`occlusion_sums`' ``(B, N)`` of coefficients given as a :class:`Product`, one
+    :class:`_ViewRecomputeProduct` per view (the G-buffer gradients on the fused CPU kernel)."""
+    B, N = product.X.shape[0], product.X.shape[-1]
+    T = N if tile is None else max(1, min(int(tile), N))
+    # one view: squeeze, whose backward is a view (unbind's would stack a copy)
+    Ms, Xs = ((product.M.squeeze(0),), (product.X.squeeze(0),)) if B == 1 else (product.M.unbind(0),
+                                                                                 product.X.unbind(0))
+    texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
+    return torch.stack([_ViewRecomputeProduct.apply(Ms[b], Xs[b], texs[b][None], pzs[b], radii[b], kh, weights,
+                                                    product.support, H, W, range_check, lookup, tau, chunk, T)
+                        for b in range(B)])
 
 
 @torch.library.custom_op("ssao_torch::occlusion_sums", mutates_args=())

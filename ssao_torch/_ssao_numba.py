@@ -30,9 +30,14 @@ once per dtype, its constants passed in an array of that dtype, so no float64 li
 the arithmetic). The projection and the bilinear lookup round as the torch path's MKL GEMM and
 ``grid_sample`` kernel do (their fused multiply-adds, :func:`_fma`), so the looked-up depths are
 the torch path's bit for bit and ties (``z_s = p.z`` on flat surfaces: the kink of ``|d|``, the
-hard steps) fall on the same side; the sigmoid's exponential is arithmetic only (libm's ``exp``
-would keep the loop scalar): in float64 :func:`_exp_neg_abs` (relative error < 5e-13), in float32
-:func:`_exp_neg_abs_f32` (Cephes' ``expf`` in float32 lanes, within one ulp; it replaced a float64
+hard steps) fall on the same side — where MKL's small GEMMs contract to FMA in that order (the
+AVX-512 Intel development machine). On an AMD EPYC with AVX2 (measured) MKL rounds some shapes
+without FMA, so the torch path's own bits depend on its chunk shape and the kernel's lookups agree
+with it to the last bit only mostly: at an exact tie the two may take different subgradients (the
+tests compare them off ties, ``tests/test_ssao.py::untied``). The sigmoid's exponential is
+arithmetic only (libm's ``exp`` would keep the loop scalar): in float64 :func:`_exp_neg_abs`
+(relative error < 5e-13), in float32 :func:`_exp_neg_abs_f32` (Cephes' ``expf`` in float32
+lanes, within one ulp; it replaced a float64
 polynomial rounded to float32, which made the float32 kernel ~1.3× slower). Sums: per pixel in the
 dtype (as the torch path's GEMMs), the radius per pixel then in float64, the kernel and weights
 gradients in float64, the texture gradient in the dtype (one ``H·W`` buffer per block of pixels,
@@ -68,9 +73,9 @@ import numpy as np
 import torch
 
 from . import _numba
-from ._ssao_chunk import _FMA_CAPABILITIES
+from ._ssao_chunk import _FMA_CAPABILITIES, M_SUPPORT
 
-__all__ = ["usable", "view_backward", "view_jacobians", "view_values"]
+__all__ = ["usable", "view_backward", "view_backward_product", "view_jacobians", "view_values"]
 
 _RANGE = {"none": 0, "hard": 1, "smooth": 2}
 
@@ -310,7 +315,10 @@ _W, _GX, _GY, _SZ, _VAL, _FX, _FY, _GMX, _GMY, _PZ, _G, _V00, _V01, _V10, _V11 =
 _C, _DX, _DY, _DWR, _DE, _T00, _T01, _T10, _T11 = range(31, 40)
 _ACC = 40                                       # 18 rows: dA (16), dpz, dr
 _OUT = 58                                       # the pixel's value Σ_k w_k · c_k (with flg[16])
-_NROWS = 59
+_NROWS = 59                                     # the tile's rows (zeroed per tile)
+_MACC = 59                                      # then the product's gM per-lane sums (M_SUPPORT's entries)
+_NSUPPORT = len(M_SUPPORT)
+_SUPPORT = np.array(M_SUPPORT, dtype=np.int64)  # (_NSUPPORT, 2): the (row, column) of each sum
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -390,9 +398,9 @@ def _view_flags(flg):  # pragma: no cover - compiled
 
 @_numba.njit(inline="always", error_model="numpy")
 def _scratch(A0):  # pragma: no cover - compiled
-    """A kernel call's scratch: the flat ``(_NROWS · _TILE,)`` buffer in the dtype and the tile's
-    ``(_TILE,)`` texel indices."""
-    return np.zeros(_NROWS * _TILE, dtype=A0.dtype), np.zeros(_TILE, dtype=np.int64)
+    """A kernel call's scratch: the flat ``((_NROWS + _NSUPPORT) · _TILE,)`` buffer in the dtype (the
+    tile's rows, then the block's ``gM`` sums) and the tile's ``(_TILE,)`` texel indices."""
+    return np.zeros((_NROWS + _NSUPPORT) * _TILE, dtype=A0.dtype), np.zeros(_TILE, dtype=np.int64)
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -412,7 +420,7 @@ def _step_constants(cst):  # pragma: no cover - compiled
 def _load_tile(buf, A0, A1, A2, A3, pz, t0, T, L, zero):  # pragma: no cover - compiled
     """The scratch buffer zeroed and the tile's 16 coefficient rows and pixel z loaded (pixels
     ``[t0, t0 + L)``); shared by :func:`_grad_kernel` and :func:`_value_kernel`."""
-    buf[:] = zero
+    buf[:_NROWS * T] = zero
     for m in range(4):
         for j in range(L):
             buf[(_AT + m) * T + j] = A0[m, t0 + j]
@@ -510,9 +518,53 @@ def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst):  #
             buf[_V00 * T + j] = tex[idx[j]]
 
 
+@_numba.njit(inline="always", error_model="numpy")
+def _dx_col(buf, T, L, M, gX, t0, c, m):  # pragma: no cover - compiled
+    """Column ``c`` of ``gX = Mᵀ · dA`` on the tile: the four coefficient rows ``4 r + m`` of its block
+    ``m`` (inlined with constant ``c`` / ``m``: constant row offsets, so the loop vectorises; a loop
+    over a table of entries with offsets read at run time did not, ~30× slower)."""
+    a0 = M[m, c]
+    a1 = M[4 + m, c]
+    a2 = M[8 + m, c]
+    a3 = M[12 + m, c]
+    for j in range(L):
+        gX[c, t0 + j] = ((a0 * buf[(_ACC + m) * T + j] + a1 * buf[(_ACC + 4 + m) * T + j])
+                         + a2 * buf[(_ACC + 8 + m) * T + j]) + a3 * buf[(_ACC + 12 + m) * T + j]
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _dm3(buf, T, L, X, t0, p, i, c):  # pragma: no cover - compiled
+    """``gM``'s per-lane sums ``p … p + 2`` (rows ``_MACC + p …`` of ``buf``): row ``i`` of ``dA``
+    times ``X``'s rows ``c … c + 2`` (three sums per loop: one sum per loop did not vectorise)."""
+    for j in range(L):
+        a = buf[(_ACC + i) * T + j]
+        buf[(_MACC + p) * T + j] += a * X[c, t0 + j]
+        buf[(_MACC + p + 1) * T + j] += a * X[c + 1, t0 + j]
+        buf[(_MACC + p + 2) * T + j] += a * X[c + 2, t0 + j]
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _dm_rows(buf, T, L, X, t0, r):  # pragma: no cover - compiled
+    """``gM``'s per-lane sums of coefficient row ``r``: its 14 entries of ``M_SUPPORT``, in that
+    order (inlined with a constant ``r``)."""
+    p = 14 * r
+    i = 4 * r
+    for j in range(L):                                                # m = 0: position, shift, background w
+        a = buf[(_ACC + i) * T + j]
+        buf[(_MACC + p) * T + j] += a * X[0, t0 + j]
+        buf[(_MACC + p + 1) * T + j] += a * X[1, t0 + j]
+        buf[(_MACC + p + 2) * T + j] += a * X[2, t0 + j]
+        buf[(_MACC + p + 3) * T + j] += a * X[12, t0 + j]
+        buf[(_MACC + p + 4) * T + j] += a * X[13, t0 + j]
+    _dm3(buf, T, L, X, t0, p + 5, i + 1, 3)                             # m = 1..3: t, b, n
+    _dm3(buf, T, L, X, t0, p + 8, i + 2, 6)
+    _dm3(buf, T, L, X, t0, p + 11, i + 3, 9)
+
+
 @_numba.njit(error_model="numpy")
 def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
-                 dA, dpz, dr, dtex, dkh, dwk, sjx, sjy, sjw, sje, sjc, vout):  # pragma: no cover - compiled
+                 dA, dpz, dr, dtex, dkh, dwk, sjx, sjy, sjw, sje, sjc, vout,
+                 M, X, pairs, gX, gM):  # pragma: no cover - compiled
     """The pixels ``[n0, n1)`` of a view (columns of the coefficient rows ``A0..A3 (4, N)``:
     ``A_r[m]`` = row ``r``, kernel coordinate ``m``), every sample ``k`` of ``kh (S, 4)``: see the module
     docstring. ``g (N,)`` (ignored with ``flg[14]``: ``g ≡ 1``), ``tex (H·W,)``, ``pz (N,)``, ``wk
@@ -521,7 +573,13 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     switch is on): ``dA (16, N)``, ``dpz (N,)``, ``dr (N,)``, and per block ``b``: ``dtex (nb,
     H·W + W + 1)`` in the tensors' dtype (the texture's padding included), ``dkh (nb, S, 4)`` and
     ``dwk (nb, S)`` in float64; the per-sample rows ``sjx, sjy, sjw,
-    sje, sjc (S, N)``.
+    sje, sjc (S, N)``. With the coefficients given as a product ``A = M · X`` (``M (16, 14)``,
+    ``X (14, N)``, ``A.view(16, N)``'s row ``4 r + m`` = ``A_r[m]``, ``M`` zero off
+    ``_ssao_chunk.M_SUPPORT``; ``pairs`` = :data:`_SUPPORT`): ``gX (14, N) = Mᵀ · dA`` (``flg[17]``)
+    and ``gM (nb, 16, 14)`` float64, ``dA · Xᵀ`` on the support and 0 elsewhere (``flg[18]``),
+    contracted per tile while the tile's ``dA`` is in cache (the support's layout unrolled:
+    :func:`_dx_col`, :func:`_dm_rows`), so ``dA`` itself is never written (neither its ``(16, N)``
+    buffer nor the two products of its backward).
 
     Tiles of :data:`_TILE` pixels; per tile and sample four passes over the tile's pixels: (1)
     the projection and the lookup coordinates (vectorised), (2) the texel reads (scalar:
@@ -538,6 +596,8 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     ones = flg[14] == 1
     need_A = flg[15] == 1
     need_val = flg[16] == 1
+    need_X = flg[17] == 1
+    need_M = flg[18] == 1
     inv, radius, one, zero, six_r, inv_r = _step_constants(cst)
     S = kh.shape[0]
     T = _TILE
@@ -612,12 +672,38 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
             for r in range(16):
                 for j in range(L):
                     dA[r, t0 + j] = buf[(_ACC + r) * T + j]
+        if need_X:  # gX = Mᵀ · dA on the tile (per column the four rows 4 r + m of its block m)
+            _dx_col(buf, T, L, M, gX, t0, 0, 0)
+            _dx_col(buf, T, L, M, gX, t0, 1, 0)
+            _dx_col(buf, T, L, M, gX, t0, 2, 0)
+            _dx_col(buf, T, L, M, gX, t0, 3, 1)
+            _dx_col(buf, T, L, M, gX, t0, 4, 1)
+            _dx_col(buf, T, L, M, gX, t0, 5, 1)
+            _dx_col(buf, T, L, M, gX, t0, 6, 2)
+            _dx_col(buf, T, L, M, gX, t0, 7, 2)
+            _dx_col(buf, T, L, M, gX, t0, 8, 2)
+            _dx_col(buf, T, L, M, gX, t0, 9, 3)
+            _dx_col(buf, T, L, M, gX, t0, 10, 3)
+            _dx_col(buf, T, L, M, gX, t0, 11, 3)
+            _dx_col(buf, T, L, M, gX, t0, 12, 0)
+            _dx_col(buf, T, L, M, gX, t0, 13, 0)
+        if need_M:  # gM = dA · Xᵀ on the support (the order of M_SUPPORT): per-lane sums over the tiles
+            _dm_rows(buf, T, L, X, t0, 0)
+            _dm_rows(buf, T, L, X, t0, 1)
+            _dm_rows(buf, T, L, X, t0, 2)
+            _dm_rows(buf, T, L, X, t0, 3)
         for j in range(L):
             dpz[t0 + j] = buf[(_ACC + 16) * T + j]
             dr[t0 + j] = buf[(_ACC + 17) * T + j]
         if need_val:
             for j in range(L):
                 vout[t0 + j] = buf[_OUT * T + j]
+    if need_M:
+        for p in range(_NSUPPORT):
+            s = 0.0
+            for j in range(T):
+                s += buf[(_MACC + p) * T + j]
+            gM[b, pairs[p, 0], pairs[p, 1]] = s
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -687,9 +773,10 @@ def _constants(dtype, radius: torch.Tensor, tau: float, H: int, W: int) -> np.nd
 def _flags(H: int, W: int, lookup: str, range_check: str, tau: float, wk, dtype) -> np.ndarray:
     """The kernels' int64 switches (``flg``) with every output switch off: ``[H, W, bilinear, range
     mode, relaxed, weights, need_tex, need_kh, need_wk, keep dX/dY/dWr, keep de, keep c, float64
-    nearest index, 0, g ≡ 1, need_A, need_val]``."""
+    nearest index, 0, g ≡ 1, need_A, need_val, need_X, need_M]``."""
     return np.array([H, W, int(lookup == "bilinear"), _RANGE[range_check], int(tau > 0.0), int(wk is not None),
-                     0, 0, 0, 0, 0, 0, int(H * W >= 2 ** 24 or dtype == torch.float64), 0, 0, 0, 0], dtype=np.int64)
+                     0, 0, 0, 0, 0, 0, int(H * W >= 2 ** 24 or dtype == torch.float64), 0, 0, 0, 0, 0, 0],
+                    dtype=np.int64)
 
 
 def _padded(tex: torch.Tensor, W: int) -> torch.Tensor:
@@ -714,12 +801,14 @@ def _blocks(kernel, N: int, args) -> None:
 
 
 def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, *, need_A, need_tex,
-         need_kh, need_wk, keep=(), ones=False, need_val=False):
+         need_kh, need_wk, keep=(), ones=False, need_val=False, factors=None, need_X=False, need_M=False):
     """Allocate the outputs, run :func:`_grad_kernel`, return ``(dA (4, 4, N), dpz (N,), dr (N,),
     dtex (nb, H·W + W + 1) in the tensors' dtype or None, dkh (nb, S, 4) f64 or None, dwk (nb, S)
-    f64 or None, rows, val (N,) or None)``
+    f64 or None, rows, val (N,) or None, dX (14, N) or None, dM (nb, 16, 14) f64 or None)``
     (``rows``: the kept per-sample rows by name; ``val``: the pixels' sums ``Σ_k w_k · c_k`` with
-    ``need_val``). The per-pixel outputs are written whole by the blocks (no zero fill)."""
+    ``need_val``; ``factors``: ``(M (16, 14), X (14, N))`` of ``A = M · X``, for ``need_X`` /
+    ``need_M``, see :func:`_grad_kernel`). The per-pixel outputs are written whole by
+    the blocks (no zero fill)."""
     dtype = A0.dtype
     N, S = A0.shape[-1], kh.shape[0]
     nb = _n_blocks(N)
@@ -738,15 +827,19 @@ def _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, 
     flg = _flags(H, W, lookup, range_check, tau, wk, dtype)
     flg[6:12] = (int(need_tex), int(need_kh), int(need_wk), int("dX" in rows), int("de" in rows), int("c" in rows))
     flg[14:17] = (int(ones), int(need_A), int(need_val))
+    M, X = (empty2, empty2) if factors is None else factors
+    dX = torch.empty(14 if need_X else 0, N if need_X else 0, dtype=dtype)
+    dM = torch.zeros(nb if need_M else 0, 16, 14, dtype=f64)
+    flg[17:19] = (int(need_X), int(need_M))
     gg = empty1 if ones else g
     texp = _padded(tex, W)
     args = (_np(gg), _np(A0), _np(A1), _np(A2), _np(A3), _np(texp), _np(pz), _np(kh),
             _np(wk) if wk is not None else _np(empty1), _constants(dtype, radius, tau, H, W), flg,
             _np(dA.view(16, -1)), _np(dpz), _np(dr), _np(dtex), _np(dkh), _np(dwk), *(_np(t) for t in sj),
-            _np(val))
+            _np(val), _np(M), _np(X), _SUPPORT, _np(dX), _np(dM))
     _blocks(_grad_kernel, N, args)  # one block of pixels per thread, each block its own buffers
     return (dA, dpz, dr, dtex if need_tex else None, dkh if need_kh else None, dwk if need_wk else None, rows,
-            val if need_val else None)
+            val if need_val else None, dX if need_X else None, dM if need_M else None)
 
 
 def view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str, lookup: str,
@@ -764,16 +857,43 @@ def view_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, ra
     need_tex = bool(needs[4]) and has_dzs
     need_kh = bool(needs[7]) and ((bilinear and has_dzs) or relaxed)
     need_wk = bool(needs[8]) and wk is not None
-    dA, dpz, dr, dtex, dkh, dwk, _, _ = _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau,
-                                          need_A=need_A, need_tex=need_tex, need_kh=need_kh, need_wk=need_wk)
+    dA, dpz, dr, dtex, dkh, dwk, _, _, _, _ = _run(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check,
+                                                lookup, tau, need_A=need_A, need_tex=need_tex, need_kh=need_kh,
+                                                need_wk=need_wk)
     rows_live = (bilinear and has_dzs,) * 3 + (relaxed,)
     gA = [dA[r] if (need_A and needs[r] and rows_live[r]) else None for r in range(4)]
+    return (*gA, *_rest(tex, dtex, dpz, dr, dkh, dwk, radius, kh, wk, H, W, range_check, needs[4:]))
+
+
+def _rest(tex, dtex, dpz, dr, dkh, dwk, radius, kh, wk, H, W, range_check, needs):
+    """The gradients of ``(tex, pz, radius, kh, wk)`` from the kernel's outputs (``needs``: which)."""
     gtex = None if dtex is None else (dtex[0] if dtex.shape[0] == 1 else dtex.sum(0))[:H * W].view_as(tex)
-    gpz = dpz if (needs[5] and range_check != "none") else None
-    gr = dr.sum(dtype=torch.float64).to(radius.dtype).reshape(radius.shape) if needs[6] else None
-    gkh = (dkh.sum(0).to(kh.dtype) if dkh is not None else torch.zeros_like(kh)) if needs[7] else None
+    gpz = dpz if (needs[1] and range_check != "none") else None
+    gr = dr.sum(dtype=torch.float64).to(radius.dtype).reshape(radius.shape) if needs[2] else None
+    gkh = (dkh.sum(0).to(kh.dtype) if dkh is not None else torch.zeros_like(kh)) if needs[3] else None
     gwk = dwk.sum(0).to(wk.dtype) if dwk is not None else None
-    return (*gA, gtex, gpz, gr, gkh, gwk)
+    return gtex, gpz, gr, gkh, gwk
+
+
+def view_backward_product(g, M, X, A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str,
+                          lookup: str, tau: float, needs):
+    """:func:`view_backward` for coefficients given as the product ``A = M · X`` (the rows
+    ``A_r = A.view(4, 4, N)[r]``; ``M (16, 14)`` zero off ``_ssao_chunk.M_SUPPORT``, ``X (14,
+    N)``): the gradients of ``(M, X, tex, pz, radius, kh, wk)`` (``needs``: which), ``M``'s and
+    ``X``'s contracted in the kernel per tile (``dX = Mᵀ · dA``, ``dM = dA · Xᵀ`` on the support,
+    0 elsewhere), so the ``(16, N)`` coefficient gradient is never formed. ``None`` where not
+    needed or identically zero."""
+    has_dzs = tau > 0.0 or range_check == "smooth"
+    need_M = bool(needs[0]) and has_dzs
+    need_X = bool(needs[1]) and has_dzs
+    need_tex = bool(needs[2]) and has_dzs
+    need_kh = bool(needs[5]) and ((lookup == "bilinear" and has_dzs) or tau > 0.0)
+    need_wk = bool(needs[6]) and wk is not None
+    _, dpz, dr, dtex, dkh, dwk, _, _, dX, dM = _run(
+        g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, need_A=False, need_tex=need_tex,
+        need_kh=need_kh, need_wk=need_wk, factors=(M, X), need_X=need_X, need_M=need_M)
+    gM = None if dM is None else dM.sum(0).to(M.dtype)
+    return (gM, dX, *_rest(tex, dtex, dpz, dr, dkh, dwk, radius, kh, wk, H, W, range_check, needs[2:]))
 
 
 def view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, range_check: str, lookup: str,
@@ -786,9 +906,9 @@ def view_jacobians(A0, A1, A2, A3, tex, pz, radius, kh, wk, H: int, W: int, rang
     Jr, rows)``, ``out`` the view's sums ``Σ_k w_k · occluded · range`` from the same pass (equal to
     the torch loop's to rounding for finite inputs: the sums in another order, the sigmoid's
     exponential; the steps' ties fall the same way, the lookups being bit-identical)."""
-    dA, dpz, dr, _, _, _, rows, val = _run(None, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup,
-                                           tau, need_A=True, need_tex=False, need_kh=False, need_wk=False,
-                                           keep=tuple(sample_rows), ones=True, need_val=values)
+    dA, dpz, dr, _, _, _, rows, val, _, _ = _run(None, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check,
+                                                 lookup, tau, need_A=True, need_tex=False, need_kh=False,
+                                                 need_wk=False, keep=tuple(sample_rows), ones=True, need_val=values)
     if values:
         return val, dA, (dpz if need_pz else None), dr, rows
     return dA, (dpz if need_pz else None), dr, rows

@@ -101,7 +101,7 @@ from ._checks import (_proj_status, as_batch_param, check_alloc, check_alloc_tra
                       check_mask, check_perspective, check_positive, check_proj, check_same_device_dtype,
                       check_shape, compute_dtype, traced_error_path, value_checks_traced)
 from ._math import inv_softplus
-from ._ssao_chunk import _W_EPS, _compiling, _in_functorch, _num_threads, occlusion_sums
+from ._ssao_chunk import _W_EPS, M_SUPPORT, Product, _compiling, _in_functorch, _num_threads, occlusion_sums
 from .conventions import pixel_centers_ndc
 from .kernel import _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 from .settings import LOOKUPS, RANGE_CHECKS, SSAOSettings
@@ -711,9 +711,11 @@ def _frame(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     return _tbn(normal, covered, noise)
 
 
-def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None) -> torch.Tensor:
+def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None, product: bool = False):
     """Per-pixel folded projection: ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel]
-    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns).
+    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns). With ``product``: its
+    factors instead, a :class:`ssao_torch._ssao_chunk.Product` ``(M (B, 16, 14), X (B, 14, N),
+    support)`` whose :meth:`~ssao_torch._ssao_chunk.Product.coefficients` is that tensor.
 
     For a kernel offset ``k`` (with ``k_h = (1, k)``), ``Σ_m k_h[m] A[b, :, m, pix]`` gives the rows
     ``(c.x, −c.y, c.w, s.z + bias)``: the grid_sample coordinates before the divide (``ndc_to_grid``
@@ -744,12 +746,9 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=N
     X = torch.stack((*p.unbind(1), *frame, cov, 1.0 - cov), dim=1)                   # (B, 14, N)
     if pixels is not None:
         X = X.gather(2, pixels[:, None].expand(B, 14, pixels.shape[1]))                # (B, 14, M)
-    # one (16, 14) @ (14, N) product per view (on the CPU several times faster than the same bmm)
-    M = M.view(B, 16, 14)
-    # (one view: squeeze, whose backward is a view; X[0]'s would zero-fill a (1, 14, N) gradient and copy)
-    A = torch.mm(M.squeeze(0), X.squeeze(0))[None] if B == 1 else \
-        torch.stack([torch.mm(M[b], X[b]) for b in range(B)])
-    return A.view(B, 4, 4, -1)
+    # one (16, 14) @ (14, N) product per view (Product.coefficients)
+    factors = Product(M.view(B, 16, 14), X, M_SUPPORT)          # the layout M_SUPPORT describes
+    return factors if product else factors.coefficients()
 
 
 def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
@@ -804,7 +803,7 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     position, covered, px = p.position, p.covered, p.pixels
     B, _, H, W = position.shape
     S = p.kernel.shape[0]
-    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, px)  # (B, 4, 4, N or M)
+    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, px, product=True)  # M · X
     tex_z = position[:, 2:3] if p.depth is None else -p.depth
     z_bg = _background_z(position, tex_z, covered, p.radius, p.bias, p.kernel)
     tex = torch.where(covered, tex_z, z_bg)
@@ -815,7 +814,7 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
         pz = pz.gather(1, px)                                                            # (B, M)
     n = pz.shape[1]
     kh = torch.cat((p.kernel.new_ones(S, 1), p.kernel), dim=1)
-    whole = _whole_views(A, tex, pz, kh, p.radius, p.weights)
+    whole = _whole_views(A.M, A.X, tex, pz, kh, p.radius, p.weights)
     chunk = _check_chunk(chunk, S, n, position.device, whole)
     tile = _tile_pixels(chunk, n, position.device, tex.requires_grad or _in_functorch(), whole, H * W)
     occ = occlusion_sums(A, tex, pz, p.radius, kh, H, W, range_check=p.range_check, lookup=p.lookup, tau=p.tau,

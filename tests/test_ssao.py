@@ -66,6 +66,21 @@ def step(H=12, W=16, device=None, **kw):
     return pos.to(device), nrm.to(device), mask.to(device), P.to(device)
 
 
+def untied(pos, mask, scale=1e-4, seed=0):
+    """``pos`` with each covered pixel's depth moved by up to ``scale`` (relative, uniform noise), so
+    that no sample lands exactly on its own pixel's plane. On :func:`step`'s fronto-parallel planes
+    a sample's looked-up z equals the pixel's z up to the last bit of the lookup, which sits on the
+    kink of ``|z_s − p.z|`` in the relaxed hard range: the subgradient taken there depends on that
+    bit, and the bits of the projection GEMM differ between CPUs and between MKL's kernels for
+    different shapes (measured: an AMD EPYC with AVX2, where the Numba kernel's lookups and the
+    torch path's are not bit-identical as they are on the AVX-512 development machine). Tests that
+    compare two backwards at 1e-9 use this; the analytic cases keep the exact planes."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(pos.shape[0], 1, *pos.shape[2:], generator=g, dtype=F64).to(pos.device, pos.dtype)
+    z = pos[:, 2:3] * (1.0 + scale * (2.0 * u - 1.0) * mask)
+    return torch.cat((pos[:, :2], z), dim=1)
+
+
 def wavy(H=10, W=12, dtype=F64, seed=0, device=None):
     """A smooth bumpy height field seen from the front, with jittered normals (no ties)."""
     P = proj_for(H, W)
@@ -584,6 +599,7 @@ def test_analytic_backward_matches_autograd(device, lookup, range_check, tau):
     pos, nrm, mask, P = step(H=8, W=10, device=device)
     pos = torch.cat((pos, pos * 1.1))
     nrm, mask, P = torch.cat((nrm, nrm)), torch.cat((mask, mask)), torch.cat((P, P))
+    pos = untied(pos, mask)         # no sample on its pixel's plane: the kink's subgradient is CPU-dependent
 
     def grads(mode):
         p = pos.clone().requires_grad_(True)

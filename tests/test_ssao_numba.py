@@ -310,21 +310,29 @@ def test_float32_exponential_within_one_ulp():
     assert out[np.abs(xs) == 0].tolist() == [1.0] * int((np.abs(xs) == 0).sum())
 
 
-def test_coefficient_gradient_handed_back_whole(monkeypatch, runs):
-    """One view with G-buffer gradients: the kernel's ``(4, 4, N)`` coefficient gradient reaches
-    the coefficients as it is (``_ssao_chunk._Rows``: no stack of its four row views); the torch
-    path's separate row gradients are stacked; both give the same gradients."""
+def test_coefficient_gradient_never_formed_on_the_kernel(monkeypatch, runs):
+    """One view with G-buffer gradients: on the kernel the coefficients reach the backward as their
+    factors (``_ssao_chunk.Product``, ``_ViewRecomputeProduct``): the kernel contracts the
+    coefficient gradient with them per tile (``view_backward_product``), no ``(4, 4, N)`` gradient
+    and no ``_Rows`` backward; the torch path's separate row gradients are stacked (``_Rows``);
+    both give the same gradients."""
     import ssao_torch._ssao_chunk as K
 
-    whole = []
-    orig = K._Rows.backward
+    whole, product = [], []
+    orig, orig_p = K._Rows.backward, SN.view_backward_product
 
     def spy(ctx, *g):
         out = orig(ctx, *g)
         whole.append(g[0] is not None and out.data_ptr() == g[0].data_ptr())
         return out
 
+    def spy_p(*a, **kw):
+        out = orig_p(*a, **kw)
+        product.append(out[1] is not None and out[1].shape == (14, 99))   # dX (14, N)
+        return out
+
     monkeypatch.setattr(K._Rows, "backward", staticmethod(spy))
+    monkeypatch.setattr(SN, "view_backward_product", spy_p)
     got = []
     for numba in ("1", "0"):
         monkeypatch.setenv("SSAO_TORCH_NUMBA", numba)
@@ -332,8 +340,49 @@ def test_coefficient_gradient_handed_back_whole(monkeypatch, runs):
         p, n = pos[:1].clone().requires_grad_(True), nrm[:1].clone().requires_grad_(True)
         ao = ssao(p, n, P[:1], radius=0.6, samples=5, tau=0.1, mask=mask[:1])
         got.append(torch.autograd.grad((ao * ao).sum(), (p, n)))
-    assert whole == [True, False]
+        assert len(product) == 1 and product[0]                  # the kernel only, with its dX
+        assert whole == ([] if numba == "1" else [False])        # the torch path: rows stacked
     _close(got[0], got[1], 1e-10)
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_product_backward_is_the_coefficient_gradient_contracted(dtype):
+    """``view_backward_product``'s ``dX``, ``dM`` against ``view_backward``'s coefficient gradient
+    ``dA`` contracted with the factors (``Mᵀ · dA``, ``dA · Xᵀ`` on ``M_SUPPORT``, 0 elsewhere) and
+    every other gradient equal: the kernel's unrolled layout is ``M_SUPPORT``'s. The factors
+    from ``ssao._coefficients`` of one view (``M`` zero off its support)."""
+    from ssao_torch._ssao_chunk import M_SUPPORT
+    from ssao_torch.kernel import noise_tile
+
+    g = torch.Generator().manual_seed(3)
+    sup = torch.zeros(16, 14, dtype=torch.bool)
+    sup[tuple(zip(*M_SUPPORT))] = True
+    pos, nrm, mask, P, k, wk = _scene(dtype)
+    pos, nrm, mask, P = pos[:1], nrm[:1], mask[:1], P[:1]
+    H, W = pos.shape[-2:]
+    N = H * W
+    radius = torch.tensor(0.7, dtype=dtype)
+    fac = ssao_mod._coefficients(pos, nrm, mask, noise_tile(0, dtype=dtype), P, radius.view(1),
+                                 torch.tensor([0.02], dtype=dtype), product=True)
+    assert fac.support == M_SUPPORT
+    M, X = fac.M[0], fac.X[0]
+    assert bool((M[~sup] == 0).all())                           # M is zero off its support
+    A = M @ X
+    tex = torch.where(mask, pos[:, 2:3], torch.full_like(pos[:, 2:3], -64.0))
+    pz = pos[0, 2].flatten()
+    kh = torch.cat((torch.ones(7, 1, dtype=dtype), k), 1)
+    gout = torch.rand(N, generator=g, dtype=F64).to(dtype)
+    rows = A.view(4, 4, N).unbind(0)
+    args = (tex, pz, radius, kh, wk, H, W, "hard", "bilinear", 0.1)
+    ref = SN.view_backward(gout, *rows, *args, (True,) * 9)
+    got = SN.view_backward_product(gout, M, X, *rows, *args, (True,) * 7)
+    dA = torch.cat(ref[:4])                                     # (16, N), row 4 r + m
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == F64 else dict(rtol=1e-5, atol=1e-5)
+    assert float(dA.abs().max()) > 1e-2 and float(got[0].abs().max()) > 1e-2
+    torch.testing.assert_close(got[1], M.t() @ dA, **tol)
+    torch.testing.assert_close(got[0], (dA @ X.t()) * sup, **tol)
+    for a, b in zip(got[2:], ref[4:]):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)      # the same kernel pass: the same bits
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])

@@ -122,6 +122,7 @@ def test_tiled_subset_equals_untiled(monkeypatch):
         out.square().sum().backward()
         return out.detach(), r.grad
 
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "0")                 # the torch path's tiles (the kernel tiles on its own)
     ref = run()
     tiles = []
     orig = K._tile_ranges
@@ -279,6 +280,7 @@ def test_tiled_subset_with_a_position_gradient(monkeypatch):
         ssao(p, nrm, P, settings=s, mask=mask, pixels=idx).square().sum().backward()
         return p.grad
 
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "0")                 # the torch path's tiles (the kernel tiles on its own)
     ref = run()
     tiles = []
     orig = K._tile_ranges

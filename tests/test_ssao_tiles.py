@@ -24,11 +24,15 @@ ssao_mod = importlib.import_module("ssao_torch.ssao")
 
 @pytest.fixture
 def budget(monkeypatch):
-    """``budget(points)``: set the sample points per step (tiles of ``points // chunk`` pixels).
-    Every loop over tiles that runs afterwards must see more than one tile (checked at teardown:
-    a test of the tiled path that silently ran untiled would prove nothing)."""
+    """``budget(points)``: set the sample points per step (tiles of ``points // chunk`` pixels) on
+    the torch path (``SSAO_TORCH_NUMBA=0``: the Numba kernels tile a view on their own, the G-buffer
+    backward's never calls the loop over tiles; they are compared with the torch path in
+    ``tests/test_ssao_numba.py``). Every loop over tiles that runs afterwards must see more than
+    one tile (checked at teardown: a test of the tiled path that silently ran untiled would prove
+    nothing)."""
     from ssao_torch import _ssao_chunk as K
 
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "0")                 # the test's untiled reference too
     counts = []
     orig = K._tile_ranges
 

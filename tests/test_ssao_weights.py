@@ -19,7 +19,7 @@ from ssao_torch.kernel import hemisphere_kernel, noise_tile, sphere_kernel
 from ssao_torch.settings import SSAOSettings
 from ssao_torch.ssao import SSAO, _ssao, ssao_loop
 
-from test_ssao import step, wavy
+from test_ssao import step, untied, wavy
 
 F64 = torch.float64
 
@@ -89,6 +89,7 @@ def test_zero_weight_drops_a_sample(device):
 
 def _grads(mode, lookup, range_check, tau, device, create_graph=False):
     pos, nrm, mask, P = _inputs(device)
+    pos = untied(pos, mask)         # no sample on its pixel's plane: the kink's subgradient is CPU-dependent
     p = pos.clone().requires_grad_(True)
     r = torch.tensor(0.65, dtype=F64, device=device, requires_grad=True)
     k = sphere_kernel(7, seed=5, dtype=F64, device=device).requires_grad_(True)
