@@ -193,7 +193,11 @@ def test_bridge_jacobian_equals_torch(cache, data):
 # with the bias fixed at its true value (the second-order methods get all three from the baseline).
 # BFGS starts from the Gauss–Newton inverse Hessian (see ssao_torch.fit.bridge._BFGS; from the
 # identity it stalled, CPU-dependently, at radius 2.9 on AVX2/AVX-512): it converges in ~25 steps
-# to ~1e-5, so its tolerances were tightened from (0.1, 0.03).
+# to ~1e-5, so its tolerances were tightened from (0.1, 0.03). LBFGS runs on float64 data: in
+# float32 it stalled CPU-dependently in the same valley (an AMD EPYC under ATEN_CPU_CAPABILITY=default:
+# radius 1.650 at loss 1.2e-6, where the float32 AO's rounding, ~1e-10 in the loss, exceeds the
+# valley's slope; its avx2 level and every level of the AVX-512 machine went through); in float64 it
+# reached radius 1.59997 there under both levels.
 RECOVERY = [
     ("levenberg_marquardt", 40, 1e-3, 1e-3),
     ("levenberg_marquardt@scaled", 40, 1e-3, 1e-3),
@@ -215,7 +219,8 @@ def test_parameter_recovery(cache, synthetic, opt, steps, rtol, btol):
     if damping:
         extra["lm_damping"] = damping
     cfg = _cfg(cache, optimizer=opt, steps=steps, rtol=1e-8, atol=1e-10, **extra)
-    out = F.fit(cfg, synthetic, progress=False)
+    views = synthetic.to(dtype=torch.float64) if opt == "lbfgs" else synthetic
+    out = F.fit(cfg, views, progress=False)
     v = out.values
     assert out.status == "completed"
     assert v["radius"] == pytest.approx(TRUE["radius"], rel=rtol)
