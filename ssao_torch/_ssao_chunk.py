@@ -31,8 +31,11 @@ forward-mode pass through the whole graph per parameter).
 On the CPU with :func:`ssao_torch._numba.enabled` and no graph of the backward to record (no
 ``create_graph``, outside ``torch.func`` and ``torch.compile``), the plain backward of
 :class:`_ViewRecompute` and the Jacobians of :class:`_ViewOcclusion`'s forward come from one
-fused Numba kernel per view (:mod:`ssao_torch._ssao_numba`). :class:`_ViewRecompute`'s forward
-values stay this module's torch loop, bit for bit; :class:`_ViewOcclusion` takes its values from
+fused Numba kernel per view (:mod:`ssao_torch._ssao_numba`). ``ssao()`` hands its coefficients
+over as their factors (a :class:`Product`, ``A = M · X``): where that kernel takes the G-buffer
+backward, :class:`_ViewRecomputeProduct` lets it contract the coefficient gradient with the
+factors per tile; every other path takes the product. :class:`_ViewRecompute`'s forward
+values come from the kernels' values pass (:func:`_view_sums`); :class:`_ViewOcclusion` takes its values from
 the same kernel pass as its Jacobians (no second pass over the samples; equal to the no-grad
 forward's to rounding — bit for bit at τ = 0 with a hard or no range check and no weights, where
 every term is 0 or 1; for finite inputs: with ``validate=False`` a non-finite pixel's value may
@@ -566,6 +569,13 @@ def _add_into(acc, part):
     return part if acc is None else acc.add_(part)
 
 
+def _defined(grads, inputs, needs) -> tuple:
+    """``grads`` with zeros for every input that needs a gradient and got ``None`` (an identically
+    zero gradient: τ = 0 with a hard or no range check, the nearest lookup's coordinate rows), so
+    autograd hands the caller zeros, not an unused-tensor error or a ``None`` ``.grad``."""
+    return tuple(torch.zeros_like(x) if (n and gr is None) else gr for gr, x, n in zip(grads, inputs, needs))
+
+
 class _Rows(torch.autograd.Function):
     """``A (4, 4, N)`` → its four rows ``(4, N)`` (views, as ``A.unbind(0)``), with a backward that
     returns the rows' gradients as one ``(4, 4, N)`` tensor without a copy when they already are
@@ -606,8 +616,9 @@ class _ViewRecompute(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g):
-        return _recompute_backward(g, *ctx.saved_tensors, ctx.settings, tuple(ctx.needs_input_grad[:9]),
-                                   ctx.numba) + (None,) * 7
+        needs = tuple(ctx.needs_input_grad[:9])
+        return _defined(_recompute_backward(g, *ctx.saved_tensors, ctx.settings, needs, ctx.numba),
+                        ctx.saved_tensors, needs) + (None,) * 7
 
 
 def _recompute_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, settings, needs, numba: bool):
@@ -684,17 +695,23 @@ class Product(NamedTuple):
 class _ViewRecomputeProduct(torch.autograd.Function):
     """:class:`_ViewRecompute` for one view whose coefficients are the product ``A = M · X`` (``M
     (16, 14)``, ``X (14, N)``, :class:`Product`), used where the fused CPU kernel runs: the forward
-    takes the product (the op of :meth:`Product.coefficients`: the same bits) and keeps it; the
+    takes the product (the op of :meth:`Product.coefficients`: the same bits); the
     plain backward's kernel contracts the coefficient gradient with ``M`` and ``X`` per tile
     (:func:`ssao_torch._ssao_numba.view_backward_product`), so neither the ``(16, N)`` gradient nor
     the product's two backward GEMMs are formed. Any other backward (``create_graph``, a batched
     one, a gradient the kernel cannot take): :func:`_recompute_backward` on the product — taken
-    again with a graph under ``create_graph`` — and then the product's gradients."""
+    again with a graph under ``create_graph`` — and then the product's gradients. Saved: what the
+    product's own backward keeps (``X``, and ``M``) and the product ``A`` only where that backward
+    also kept ``X`` for ``M``'s gradient (``M`` needs one: a radius, bias or projection gradient);
+    else ``A`` is taken again in backward (the same op: the same bits), so the memory kept is never
+    above the unfactored path's (``A`` and, for ``M``'s gradient, ``X``). Every input that needs
+    a gradient gets a tensor (zeros where the gradient is identically zero, as the unfactored
+    path's coefficient rows gave), never ``None``."""
 
     @staticmethod
     def forward(ctx, M, X, tex, pz, radius, kh, wk, support, H, W, range_check, lookup, tau, chunk, T):
         A = torch.mm(M, X)
-        ctx.save_for_backward(M, X, A, tex, pz, radius, kh, wk)
+        ctx.save_for_backward(M, X, A if ctx.needs_input_grad[0] else None, tex, pz, radius, kh, wk)
         ctx.settings = (H, W, range_check, lookup, tau, chunk, T)
         A0, A1, A2, A3 = A.view(4, 4, -1).unbind(0)
         # the kernel's contraction unrolls M_SUPPORT's layout: other factors take the torch product's backward
@@ -706,14 +723,18 @@ class _ViewRecomputeProduct(torch.autograd.Function):
         M, X, A, tex, pz, radius, kh, wk = ctx.saved_tensors
         H, W, range_check, lookup, tau, chunk, T = ctx.settings
         needs = tuple(ctx.needs_input_grad[:7])             # M, X, tex, pz, radius, kh, wk
-        none = (None,) * 8
+        inputs = (M, X, tex, pz, radius, kh, wk)
+
+        def defined(grads):  # zeros, not None, for every input that needs a gradient
+            return _defined(grads, inputs, needs) + (None,) * 8
+
         if tau == 0.0 and range_check != "smooth" and not needs[6]:
-            return (None,) * 7 + none                       # piecewise constant: zero gradient
-        if ctx.numba and not _out_of_place_backward(g) and _ssao_numba.usable(g):
-            return _ssao_numba.view_backward_product(g, M, X, *A.view(4, 4, -1).unbind(0), tex, pz, radius, kh, wk,
-                                                     H, W, range_check, lookup, tau, needs) + none
-        if torch.is_grad_enabled():                         # create_graph: the product as a function of M, X
+            return defined((None,) * 7)                     # piecewise constant: zero gradient
+        if A is None or torch.is_grad_enabled():            # not kept / create_graph: a function of M, X
             A = torch.mm(M, X)
+        if ctx.numba and not _out_of_place_backward(g) and _ssao_numba.usable(g):
+            return defined(_ssao_numba.view_backward_product(g, M, X, *A.view(4, 4, -1).unbind(0), tex, pz, radius,
+                                                             kh, wk, H, W, range_check, lookup, tau, needs))
         need_A = needs[0] or needs[1]
         grads = _recompute_backward(g, *A.view(4, 4, -1).unbind(0), tex, pz, radius, kh, wk, ctx.settings,
                                     (need_A,) * 4 + needs[2:], ctx.numba)
@@ -722,7 +743,7 @@ class _ViewRecomputeProduct(torch.autograd.Function):
             dA = torch.cat([X.new_zeros(4, X.shape[-1]) if d is None else d for d in grads[:4]])  # (16, N)
             gM = dA.mm(X.t()) if needs[0] else None
             gX = M.t().mm(dA) if needs[1] else None
-        return (gM, gX, *grads[4:]) + none
+        return defined((gM, gX, *grads[4:]))
 
 
 def _view_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T,
@@ -943,8 +964,9 @@ class _ViewOcclusion(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr, *sj = ctx.saved_tensors
-        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
-                              _SampleJacobian(*sj)) + (None,) * 8
+        return _defined(_view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr,
+                                       _SampleJacobian(*sj)),
+                        (A0, A1, A2, A3, tex, pz, radius, kh, wk), ctx.needs_input_grad[:9]) + (None,) * 8
 
 
 #: sample points per step of the Jacobian forward on the CPU (:func:`_jacobian_tile`): it keeps about
@@ -1105,7 +1127,8 @@ class _ViewOcclusionJvp(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g, *_):
         A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr = ctx.saved_tensors
-        return _view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr) + (None,) * 7
+        return _defined(_view_backward(ctx, g, A0, A1, A2, A3, tex, pz, radius, kh, wk, JA, Jpz, Jr),
+                        (A0, A1, A2, A3, tex, pz, radius, kh, wk), ctx.needs_input_grad[:9]) + (None,) * 7
 
 
 # ----------------------------------------------------------------------------------------------

@@ -15,8 +15,11 @@ backward is needed:
   check, and accumulates the gradients to the pixel's ``(4, 4)`` coefficients, its z, the radius,
   the kernel rows and the weights, and scatters the texture's gradient (bilinear: the four corners
   with grid_sample's weights, border padding, ``align_corners=False``; nearest: the one texel) —
-  one kernel call per view (and block of pixels), nothing of size ``S·N`` kept (the torch path: ~40 elementwise passes per chunk,
-  the lookup's backward and the scatter as separate kernels).
+  one kernel call per view (and block of pixels), nothing of size ``S·N`` kept (the torch path:
+  ~40 elementwise passes per chunk, the lookup's backward and the scatter as separate kernels).
+  :func:`view_backward_product` — the same for ``_ViewRecomputeProduct`` (``ssao()``'s G-buffer
+  gradients: the coefficients as the product ``M · X``): the pixel's coefficient gradient is
+  contracted with the factors at the end of each tile instead of written out.
 * :func:`view_jacobians` — the forward of ``_ViewOcclusion``: the view's sums and the derivatives
   it keeps (the per-pixel Jacobian ``JA (4, 4, N)``, ``Jpz (N,)``, ``Jr (N,)`` and the per-sample
   rows of ``_SampleJacobian``): the same kernel with ``g ≡ 1`` and no texture gradient, the sums
@@ -576,7 +579,9 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     sje, sjc (S, N)``. With the coefficients given as a product ``A = M · X`` (``M (16, 14)``,
     ``X (14, N)``, ``A.view(16, N)``'s row ``4 r + m`` = ``A_r[m]``, ``M`` zero off
     ``_ssao_chunk.M_SUPPORT``; ``pairs`` = :data:`_SUPPORT`): ``gX (14, N) = Mᵀ · dA`` (``flg[17]``)
-    and ``gM (nb, 16, 14)`` float64, ``dA · Xᵀ`` on the support and 0 elsewhere (``flg[18]``),
+    and ``gM (nb, 16, 14)`` float64, ``dA · Xᵀ`` on the support and 0 elsewhere (``flg[18]``;
+    summed per lane over the block's tiles in the dtype, as the torch path's GEMM sums, the lanes
+    then in float64),
     contracted per tile while the tile's ``dA`` is in cache (the support's layout unrolled:
     :func:`_dx_col`, :func:`_dm_rows`), so ``dA`` itself is never written (neither its ``(16, N)``
     buffer nor the two products of its backward).

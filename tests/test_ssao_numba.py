@@ -345,6 +345,28 @@ def test_coefficient_gradient_never_formed_on_the_kernel(monkeypatch, runs):
     _close(got[0], got[1], 1e-10)
 
 
+@pytest.mark.parametrize("numba", ["1", "0"])
+@pytest.mark.parametrize("range_check", ["hard", "none"])
+def test_piecewise_constant_gradients_are_zeros_not_none(monkeypatch, numba, range_check):
+    """τ = 0 with a hard or no range check: AO is piecewise constant, so the G-buffer and
+    parameter gradients are zero — as tensors (``torch.autograd.grad`` without ``allow_unused``,
+    ``.grad`` after ``backward``), on every backward's route (two views: no ``_Rows`` to fill in
+    zeros), with the kernel and on the torch path."""
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", numba)
+    pos, nrm, mask, P, _, _ = _scene()
+    p, n = pos.clone().requires_grad_(True), nrm.clone().requires_grad_(True)
+    r = torch.tensor([0.6, 0.9], dtype=F64, requires_grad=True)
+    for lookup in ("bilinear", "nearest"):
+        for wants in ("pnr", "nr", "r"):                        # G-buffer / normal and parameter / parameter only
+            xs = [x for c, x in zip("pnr", (p, n, r)) if c in wants]
+            ao = ssao(p if "p" in wants else pos, n if "n" in wants else nrm, P, radius=r, samples=5, tau=0.0,
+                      range_check=range_check, lookup=lookup, mask=mask)
+            gs = torch.autograd.grad(ao.sum(), xs)
+            assert all(g is not None and float(g.abs().max()) == 0.0 for g in gs)
+    ssao(p, n, P, radius=r, samples=5, tau=0.0, range_check=range_check, mask=mask).sum().backward()
+    assert p.grad is not None and float(p.grad.abs().max()) == 0.0
+
+
 @pytest.mark.parametrize("dtype", [F64, torch.float32])
 def test_product_backward_is_the_coefficient_gradient_contracted(dtype):
     """``view_backward_product``'s ``dX``, ``dM`` against ``view_backward``'s coefficient gradient
