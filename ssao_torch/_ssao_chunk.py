@@ -700,11 +700,11 @@ class _ViewRecomputeProduct(torch.autograd.Function):
     (:func:`ssao_torch._ssao_numba.view_backward_product`), so neither the ``(16, N)`` gradient nor
     the product's two backward GEMMs are formed. Any other backward (``create_graph``, a batched
     one, a gradient the kernel cannot take): :func:`_recompute_backward` on the product — taken
-    again with a graph under ``create_graph`` — and then the product's gradients. Saved: what the
-    product's own backward keeps (``X``, and ``M``) and the product ``A`` only where that backward
-    also kept ``X`` for ``M``'s gradient (``M`` needs one: a radius, bias or projection gradient);
-    else ``A`` is taken again in backward (the same op: the same bits), so the memory kept is never
-    above the unfactored path's (``A`` and, for ``M``'s gradient, ``X``). Every input that needs
+    again with a graph under ``create_graph`` — and then the product's gradients. Saved: ``M``,
+    ``X`` and the product ``A`` only where ``M`` needs a gradient (a radius, bias or projection
+    gradient: the unfactored path then kept ``A`` and, for ``M``'s gradient, ``X`` too); else ``A``
+    is taken again in backward (the same op: the same bits). So the memory kept is never above the
+    unfactored path's, which kept ``A`` (16 rows) where this keeps ``X`` (14). Every input that needs
     a gradient gets a tensor (zeros where the gradient is identically zero, as the unfactored
     path's coefficient rows gave), never ``None``."""
 
