@@ -196,8 +196,8 @@ def test_bridge_jacobian_equals_torch(cache, data):
 # to ~1e-5, so its tolerances were tightened from (0.1, 0.03). LBFGS runs on float64 data: in
 # float32 it stalled CPU-dependently in the same valley (an AMD EPYC under ATEN_CPU_CAPABILITY=default:
 # radius 1.650 at loss 1.2e-6 — by all appearances the float32 AO's rounding, ~1e-10 in the loss
-# by an estimate, against the valley's slope; restarts did not move it; its avx2 level and every level of the AVX-512 machine went through); in float64 it
-# reached radius 1.59997 there under both levels.
+# by an estimate, against the valley's slope; restarts did not move it; its avx2 level and every
+# level of the AVX-512 machine went through); in float64 it reached radius 1.59997 there under both.
 RECOVERY = [
     ("levenberg_marquardt", 40, 1e-3, 1e-3),
     ("levenberg_marquardt@scaled", 40, 1e-3, 1e-3),
