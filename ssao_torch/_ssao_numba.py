@@ -538,7 +538,8 @@ def _dx_col(buf, T, L, M, gX, t0, c, m):  # pragma: no cover - compiled
 @_numba.njit(inline="always", error_model="numpy")
 def _dm3(buf, T, L, X, t0, p, i, c):  # pragma: no cover - compiled
     """``gM``'s per-lane sums ``p … p + 2`` (rows ``_MACC + p …`` of ``buf``): row ``i`` of ``dA``
-    times ``X``'s rows ``c … c + 2`` (three sums per loop: one sum per loop did not vectorise)."""
+    times ``X``'s rows ``c … c + 2`` (three sums per loop: one sum per loop was ~5× slower in a
+    micro-benchmark)."""
     for j in range(L):
         a = buf[(_ACC + i) * T + j]
         buf[(_MACC + p) * T + j] += a * X[c, t0 + j]
