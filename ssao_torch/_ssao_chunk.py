@@ -511,6 +511,12 @@ def _chunk_backward_graph(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, rang
     return (*dA, dtex, dpz if needs[5] else None, dr if needs[6] else None, dkh, dwk)
 
 
+def _tile_size(N: int, tile: int | None) -> int:
+    """The pixels per tile of a view of ``N`` (``tile``: :func:`occlusion_sums`' argument, ``None``:
+    the whole view)."""
+    return N if tile is None else max(1, min(int(tile), N))
+
+
 def _tile_ranges(N: int, T: int) -> list[tuple[int, int]]:
     """The ``[n0, n1)`` pixel ranges of a view of ``N`` pixels in tiles of ``T`` (the last one ragged)."""
     return [(n0, min(N, n0 + T)) for n0 in range(0, N, T)]
@@ -663,9 +669,10 @@ def _recompute_backward(g, A0, A1, A2, A3, tex, pz, radius, kh, wk, settings, ne
 
 
 #: the entries ``(4 r + m, column)`` of :class:`Product`'s ``M`` that are not constant zeros (the
-#: layout of :func:`ssao_torch.ssao._coefficients`): for ``m = 0`` the position's ``Q3`` (columns 0–2),
-#: the shift and the background's w (12, 13); for ``m >= 1`` ``radius · Q3`` on the tangent / bitangent /
-#: normal columns ``3 m … 3 m + 2``; 14 per coefficient row ``r``, in this order (the fused kernel's)
+#: layout of :func:`ssao_torch.ssao._coefficients`, the only producer): for ``m = 0`` the position's
+#: ``Q3`` (columns 0–2), the shift and the background's w (12, 13); for ``m >= 1`` ``radius · Q3`` on
+#: the tangent / bitangent / normal columns ``3 m … 3 m + 2``; 14 per coefficient row ``r``, in this
+#: order (the fused kernel's, which unrolls it)
 M_SUPPORT = tuple((4 * r + m, c) for r in range(4) for m in range(4)
                   for c in ((0, 1, 2, 12, 13) if m == 0 else (3 * m, 3 * m + 1, 3 * m + 2)))
 
@@ -673,14 +680,12 @@ M_SUPPORT = tuple((4 * r + m, c) for r in range(4) for m in range(4)
 class Product(NamedTuple):
     """The coefficients ``A (B, 4, 4, N)`` of :func:`occlusion_sums` as the per-view product ``A[b] =
     (M[b] · X[b]).view(4, 4, N)`` (:func:`ssao_torch.ssao._coefficients`): ``M (B, 16, 14)`` (row ``4 r +
-    m``), ``X (B, 14, N)``, ``support`` the ``(row, column)`` entries of ``M`` that are not constant
-    zeros (a tuple of pairs: the others carry no gradient; :data:`M_SUPPORT` where the fused kernel
-    may take the factors). Passing the factors lets the G-buffer
+    m``, zero off :data:`M_SUPPORT`: those zeros are constants and carry no gradient), ``X (B, 14,
+    N)``. Passing the factors lets the G-buffer
     backward on the CPU's fused kernel (:class:`_ViewRecomputeProduct`) contract the coefficient
     gradient with them per tile; every other path takes the product (:meth:`coefficients`)."""
     M: torch.Tensor
     X: torch.Tensor
-    support: tuple
 
     def coefficients(self) -> torch.Tensor:
         """``A (B, 4, 4, N)``: one ``(16, 14) @ (14, N)`` product per view (on the CPU several times
@@ -709,13 +714,12 @@ class _ViewRecomputeProduct(torch.autograd.Function):
     path's coefficient rows gave), never ``None``."""
 
     @staticmethod
-    def forward(ctx, M, X, tex, pz, radius, kh, wk, support, H, W, range_check, lookup, tau, chunk, T):
+    def forward(ctx, M, X, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T):
         A = torch.mm(M, X)
         ctx.save_for_backward(M, X, A if ctx.needs_input_grad[0] else None, tex, pz, radius, kh, wk)
         ctx.settings = (H, W, range_check, lookup, tau, chunk, T)
         A0, A1, A2, A3 = A.view(4, 4, -1).unbind(0)
-        # the kernel's contraction unrolls M_SUPPORT's layout: other factors take the torch product's backward
-        ctx.numba = support == M_SUPPORT and _ssao_numba.usable(M, X, A, tex, pz, radius, kh, wk)
+        ctx.numba = _ssao_numba.usable(M, X, A, tex, pz, radius, kh, wk)
         return _view_sums(A0, A1, A2, A3, tex, pz, radius, kh, wk, H, W, range_check, lookup, tau, chunk, T)
 
     @staticmethod
@@ -726,7 +730,7 @@ class _ViewRecomputeProduct(torch.autograd.Function):
         inputs = (M, X, tex, pz, radius, kh, wk)
 
         def defined(grads):  # zeros, not None, for every input that needs a gradient
-            return _defined(grads, inputs, needs) + (None,) * 8
+            return _defined(grads, inputs, needs) + (None,) * 7
 
         if tau == 0.0 and range_check != "smooth" and not needs[6]:
             return defined((None,) * 7)                     # piecewise constant: zero gradient
@@ -1162,7 +1166,7 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     if isinstance(A, Product):  # the G-buffer backward on the fused CPU kernel keeps the factors, else A
         if (backward == "analytic" and tex.requires_grad and torch.is_grad_enabled() and not _compiling()
                 and not _in_functorch() and not any(_has_tangent(x) for x in (*A[:2], tex, pz, radius, kh, weights))
-                and A.support == M_SUPPORT and _ssao_numba.usable(A.M, A.X, tex, pz, radius, kh, weights)):
+                and _ssao_numba.usable(A.M, A.X, tex, pz, radius, kh, weights)):
             return _product_views(A, tex, pz, radius, kh, weights, H, W, range_check, lookup, tau, chunk, tile)
         A = A.coefficients()
     B = A.shape[0]
@@ -1206,7 +1210,7 @@ def occlusion_sums(A, tex, pz, radius, kh, H: int, W: int, *, range_check: str, 
     jacobian = need_grad and backward == "analytic" and not tex.requires_grad and (
         not sample_rows or sample_bytes <= _sample_jacobian_budget(str(A.device)))
     N = A.shape[-1]
-    T = N if tile is None else max(1, min(int(tile), N))
+    T = _tile_size(N, tile)
     plain = not (need_grad or forward_mode or tangent or recording or _in_functorch())
 
     one_tile = len(_tile_ranges(N, T)) == 1
@@ -1245,13 +1249,13 @@ def _product_views(product: Product, tex, pz, radius, kh, weights, H, W, range_c
     """:func:`occlusion_sums`' ``(B, N)`` of coefficients given as a :class:`Product`, one
     :class:`_ViewRecomputeProduct` per view (the G-buffer gradients on the fused CPU kernel)."""
     B, N = product.X.shape[0], product.X.shape[-1]
-    T = N if tile is None else max(1, min(int(tile), N))
+    T = _tile_size(N, tile)
     # one view: squeeze, whose backward is a view (unbind's would stack a copy)
     Ms, Xs = ((product.M.squeeze(0),), (product.X.squeeze(0),)) if B == 1 else (product.M.unbind(0),
                                                                                  product.X.unbind(0))
     texs, pzs, radii = tex.unbind(0), pz.unbind(0), radius.unbind(0)
     return torch.stack([_ViewRecomputeProduct.apply(Ms[b], Xs[b], texs[b][None], pzs[b], radii[b], kh, weights,
-                                                    product.support, H, W, range_check, lookup, tau, chunk, T)
+                                                    H, W, range_check, lookup, tau, chunk, T)
                         for b in range(B)])
 
 

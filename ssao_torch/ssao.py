@@ -101,7 +101,7 @@ from ._checks import (_proj_status, as_batch_param, check_alloc, check_alloc_tra
                       check_mask, check_perspective, check_positive, check_proj, check_same_device_dtype,
                       check_shape, compute_dtype, traced_error_path, value_checks_traced)
 from ._math import inv_softplus
-from ._ssao_chunk import _W_EPS, M_SUPPORT, Product, _compiling, _in_functorch, _num_threads, occlusion_sums
+from ._ssao_chunk import _W_EPS, Product, _compiling, _in_functorch, _num_threads, occlusion_sums
 from .conventions import pixel_centers_ndc
 from .kernel import _check_seed, hemisphere_kernel, make_kernel, noise_tile, sphere_kernel
 from .settings import LOOKUPS, RANGE_CHECKS, SSAOSettings
@@ -711,11 +711,11 @@ def _frame(normal: torch.Tensor, covered: torch.Tensor, noise: torch.Tensor):
     return _tbn(normal, covered, noise)
 
 
-def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None, product: bool = False):
-    """Per-pixel folded projection: ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel]
-    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns). With ``product``: its
-    factors instead, a :class:`ssao_torch._ssao_chunk.Product` ``(M (B, 16, 14), X (B, 14, N),
-    support)`` whose :meth:`~ssao_torch._ssao_chunk.Product.coefficients` is that tensor.
+def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=None) -> Product:
+    """Per-pixel folded projection ``(B, 4, 4, N)`` = [row, homogeneous kernel coord, pixel]
+    (``N = H·W``, or with ``pixels (B, M)`` those ``M`` pixels' columns), as its factors: a
+    :class:`ssao_torch._ssao_chunk.Product` ``(M (B, 16, 14), X (B, 14, N))`` whose
+    :meth:`~ssao_torch._ssao_chunk.Product.coefficients` is that tensor.
 
     For a kernel offset ``k`` (with ``k_h = (1, k)``), ``Σ_m k_h[m] A[b, :, m, pix]`` gives the rows
     ``(c.x, −c.y, c.w, s.z + bias)``: the grid_sample coordinates before the divide (``ndc_to_grid``
@@ -746,9 +746,7 @@ def _coefficients(position, normal, covered, noise, proj, radius, bias, pixels=N
     X = torch.stack((*p.unbind(1), *frame, cov, 1.0 - cov), dim=1)                   # (B, 14, N)
     if pixels is not None:
         X = X.gather(2, pixels[:, None].expand(B, 14, pixels.shape[1]))                # (B, 14, M)
-    # one (16, 14) @ (14, N) product per view (Product.coefficients)
-    factors = Product(M.view(B, 16, 14), X, M_SUPPORT)          # the layout M_SUPPORT describes
-    return factors if product else factors.coefficients()
+    return Product(M.view(B, 16, 14), X)            # M's layout: _ssao_chunk.M_SUPPORT
 
 
 def _safe_pow(base: torch.Tensor, power: torch.Tensor) -> torch.Tensor:
@@ -803,7 +801,7 @@ def _occlusion_sum(p: _Prepared, chunk, backward: str = "analytic") -> torch.Ten
     position, covered, px = p.position, p.covered, p.pixels
     B, _, H, W = position.shape
     S = p.kernel.shape[0]
-    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, px, product=True)  # M · X
+    A = _coefficients(position, p.normal, covered, p.noise, p.proj, p.radius, p.bias, px)  # M · X
     tex_z = position[:, 2:3] if p.depth is None else -p.depth
     z_bg = _background_z(position, tex_z, covered, p.radius, p.bias, p.kernel)
     tex = torch.where(covered, tex_z, z_bg)

@@ -385,8 +385,7 @@ def test_product_backward_is_the_coefficient_gradient_contracted(dtype):
     N = H * W
     radius = torch.tensor(0.7, dtype=dtype)
     fac = ssao_mod._coefficients(pos, nrm, mask, noise_tile(0, dtype=dtype), P, radius.view(1),
-                                 torch.tensor([0.02], dtype=dtype), product=True)
-    assert fac.support == M_SUPPORT
+                                 torch.tensor([0.02], dtype=dtype))
     M, X = fac.M[0], fac.X[0]
     assert bool((M[~sup] == 0).all())                           # M is zero off its support
     A = M @ X
