@@ -81,6 +81,8 @@ from ._ssao_chunk import _FMA_CAPABILITIES, M_SUPPORT
 __all__ = ["usable", "view_backward", "view_backward_product", "view_jacobians", "view_values"]
 
 _RANGE = {"none": 0, "hard": 1, "smooth": 2}
+#: the largest tensor (elements) the kernels take: the texture's int32 texel indices stay exact
+_MAX_ELEMENTS = 2 ** 30
 
 
 def usable(*tensors, in_transforms: bool = False) -> bool:
@@ -97,7 +99,11 @@ def usable(*tensors, in_transforms: bool = False) -> bool:
         return False
     if torch.backends.cpu.get_cpu_capability() not in _FMA_CAPABILITIES:
         return False  # ATen's scalar kernels round without FMA: the kernel's ties would differ
-    return all(t is None or t.dtype in (torch.float32, torch.float64) for t in tensors)
+    # texel indices are int32 in the kernels (so that their float → index conversions vectorise on
+    # AVX2, which has no packed float → int64 conversion): a texture of at most 2^30 texels keeps
+    # every index (at most H·W + W) below 2^31; larger tensors take the torch path
+    return all(t is None or (t.dtype in (torch.float32, torch.float64) and t.numel() <= _MAX_ELEMENTS)
+               for t in tensors)
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -403,7 +409,7 @@ def _view_flags(flg):  # pragma: no cover - compiled
 def _scratch(A0):  # pragma: no cover - compiled
     """A kernel call's scratch: the flat ``((_NROWS + _NSUPPORT) · _TILE,)`` buffer in the dtype (the
     tile's rows, then the block's ``gM`` sums) and the tile's ``(_TILE,)`` texel indices."""
-    return np.zeros((_NROWS + _NSUPPORT) * _TILE, dtype=A0.dtype), np.zeros(_TILE, dtype=np.int64)
+    return np.zeros((_NROWS + _NSUPPORT) * _TILE, dtype=A0.dtype), np.zeros(_TILE, dtype=np.int32)
 
 
 @_numba.njit(inline="always", error_model="numpy")
@@ -450,6 +456,10 @@ def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst):  #
     zero = cst[9]
     Wm1 = cst[10]
     Hm1 = cst[11]
+    W32 = np.int32(W)                       # texel indices in int32 (usable(): at most 2^30 texels), so that
+    H32 = np.int32(H - 1)                   # the float → index conversions vectorise on AVX2 (measured: no
+    # packed float → int64 conversion there, the bilinear loop ran 4 lanes wide with 8 scalar
+    # conversions per 4 pixels; int32 made the values kernel ~1.5× faster on an AMD EPYC)
     # (1) projection and lookup coordinates (one loop per lookup, straight-line bodies)
     if bil:
         for j in range(L):
@@ -480,7 +490,7 @@ def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst):  #
             y0 = np.floor(iyc)
             buf[_FX * T + j] = ixc - x0
             buf[_FY * T + j] = iyc - y0
-            idx[j] = np.int64(y0) * W + np.int64(x0)
+            idx[j] = np.int32(y0) * W32 + np.int32(x0)
     else:
         for j in range(L):
             cx = _fma(k3, buf[3 * T + j], _fma(k2, buf[2 * T + j], _fma(k1, buf[1 * T + j], k0 * buf[0 * T + j])))
@@ -504,9 +514,9 @@ def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst):  #
             tx64 = tx64 if tx64 < W - 1.0 else W - 1.0
             ty64 = ty64 if ty64 > 0.0 else 0.0
             ty64 = ty64 if ty64 < H - 1.0 else H - 1.0
-            ix_ = np.int64(tx64) if idx64 else np.int64(tx)
-            iy_ = np.int64(ty64) if idx64 else np.int64(ty)
-            idx[j] = (H - 1 - iy_) * W + ix_
+            ix_ = np.int32(tx64) if idx64 else np.int32(tx)
+            iy_ = np.int32(ty64) if idx64 else np.int32(ty)
+            idx[j] = (H32 - iy_) * W32 + ix_
     # (2) texel reads (the four corners; past the right or bottom edge a corner's weight is 0 and
     # its gradient mask too, so it may read the padding or the next row: tex has W + 1 texels more)
     if bil:

@@ -285,6 +285,22 @@ def test_scalar_aten_kernels_take_the_torch_path(monkeypatch, runs):
     assert runs == []
 
 
+def test_tensors_beyond_int32_texel_indices_take_the_torch_path(monkeypatch, runs):
+    """The kernels index the texture with int32 (so that the index conversions vectorise on
+    AVX2): a tensor over :data:`_MAX_ELEMENTS` elements sends the call to the torch path, which
+    gives the kernel's gradients (to rounding) — here the limit lowered below this scene's
+    sizes."""
+    ref = _grads(monkeypatch, True, "bilinear", "smooth", 0.1)
+    assert runs                                                        # the kernel ran
+    runs.clear()
+    monkeypatch.setattr(SN, "_MAX_ELEMENTS", 9 * 11 - 1)              # a 9 × 11 texture is one too many
+    assert not SN.usable(torch.zeros(9 * 11)) and SN.usable(torch.zeros(9 * 11 - 1))
+    got = _grads(monkeypatch, True, "bilinear", "smooth", 0.1)
+    assert runs == []
+    _values_close(got[0], ref[0], True)
+    _close(got[1], ref[1], 1e-10)
+
+
 def test_float32_exponential_within_one_ulp():
     """The float32 kernels' ``exp(−|x|)`` (float32 arithmetic, Cephes' ``expf``): below one ulp of
     the exact value wherever the result is a normal float32 short of the cut at |x| = 87.33, exactly
