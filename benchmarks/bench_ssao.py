@@ -189,11 +189,40 @@ print(json.dumps({{"input_bytes": (pos.numel() + nrm.numel()) * 4, "rss_before":
     return d
 
 
+def _has_kernels(rev: str) -> bool:
+    return subprocess.run(["git", "cat-file", "-e", f"{rev}:ssao_torch/_ssao_numba.py"], cwd=ROOT,
+                          capture_output=True).returncode == 0
+
+
+def _load_baseline_kernels(rev: str) -> None:
+    """The revision's Numba kernels (``ssao_torch/_ssao_numba.py``, which it has:
+    :func:`_has_kernels`) as ``ssao_torch._ssao_numba_baseline``, from a copy of its source under
+    ``.cache/baseline/<commit>/`` (a real file, so that Numba caches its compiled kernels there
+    between runs)."""
+    import importlib.util
+
+    src = subprocess.run(["git", "show", f"{rev}:ssao_torch/_ssao_numba.py"], cwd=ROOT, capture_output=True,
+                         text=True, check=True)
+    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    folder = ROOT / ".cache" / "baseline" / sha
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "_ssao_numba_baseline.py"
+    text = src.stdout.replace("from ._ssao_chunk import", "from ._ssao_chunk_baseline import")
+    if not path.exists() or path.read_text() != text:
+        path.write_text(text)
+    spec = importlib.util.spec_from_file_location("ssao_torch._ssao_numba_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+
+
 def load_baseline_ssao(rev: str):
-    """:func:`ssao_torch.ssao.ssao` of git revision ``rev``: its ``ssao.py`` and ``_ssao_chunk.py``
-    loaded as ``ssao_torch._ssao_baseline`` / ``ssao_torch._ssao_chunk_baseline`` (the project's
-    own source at that revision; its custom ops renamed to the ``ssao_torch_baseline::`` namespace
-    so that they do not clash with the current ones). Raises ``ValueError`` naming ``--baseline-rev``."""
+    """:func:`ssao_torch.ssao.ssao` of git revision ``rev``: its ``ssao.py``, ``_ssao_chunk.py``
+    and ``_ssao_numba.py`` loaded as ``ssao_torch._ssao_baseline`` /
+    ``ssao_torch._ssao_chunk_baseline`` / ``ssao_torch._ssao_numba_baseline`` (the project's own
+    source at that revision, its fused kernels included; its custom ops renamed to the
+    ``ssao_torch_baseline::`` namespace so that they do not clash with the current ones). Raises
+    ``ValueError`` naming ``--baseline-rev``."""
     import types
 
     for name, path in (("_ssao_chunk_baseline", "ssao_torch/_ssao_chunk.py"), ("_ssao_baseline", "ssao_torch/ssao.py")):
@@ -203,11 +232,16 @@ def load_baseline_ssao(rev: str):
                              f"({' '.join(src.stderr.split())[:200]})")
         text = src.stdout.replace("from ._ssao_chunk import", "from ._ssao_chunk_baseline import")
         text = text.replace('"ssao_torch::', '"ssao_torch_baseline::')
+        kernels = name == "_ssao_chunk_baseline" and _has_kernels(rev)
+        if kernels:  # its lazy import of the kernels (run at the first call) gets the revision's
+            text = text.replace("from . import _ssao_numba as mod", "from . import _ssao_numba_baseline as mod")
         mod = types.ModuleType(f"ssao_torch.{name}")
         mod.__package__ = "ssao_torch"
         mod.__file__ = str(ROOT / path)
         sys.modules[mod.__name__] = mod
         exec(compile(text, f"{rev}:{path}", "exec"), mod.__dict__)
+        if kernels:
+            _load_baseline_kernels(rev)   # after the chunk module: the kernels import from it
     return sys.modules["ssao_torch._ssao_baseline"].ssao
 
 

@@ -350,7 +350,10 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
     tile's rows of ``buf``. Inlined at its three calls with a constant ``hard_relaxed`` (the relaxed
     hard range's second exponential or not), so each copy is a straight-line loop body that
     vectorises; two of them also with constant ``rmode`` / ``relaxed`` (relaxed hard and relaxed
-    smooth: the other modes' selects folded away)."""
+    smooth: the other modes' selects folded away). Two loops: the steps and derivatives per
+    pixel, then the 16 coefficient-gradient sums from the rows the first wrote (one loop held too
+    many values for AVX2's 16 vector registers and spilled: the split made the G-buffer backward
+    kernel ~10 % faster on the AMD machine, the same bits)."""
     for j in range(L):
         fx = buf[_FX * T + j]
         fy = buf[_FY * T + j]
@@ -368,6 +371,23 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
         dX = ((v01 - v00) * sy + (v11 - v10) * fy) * dzs * buf[_GMX * T + j] * iw
         dY = ((v10 - v00) * ex + (v11 - v01) * fx) * dzs * buf[_GMY * T + j] * iw
         dWr = (dX * buf[_GX * T + j] + dY * buf[_GY * T + j]) * buf[_VAL * T + j]    # minus d / d w
+        buf[(_ACC + 16) * T + j] -= dzr
+        buf[(_ACC + 17) * T + j] += dsr
+        buf[_OUT * T + j] += c * wkk
+        buf[_T00 * T + j] = (sy * ex) * dzs
+        buf[_T01 * T + j] = (sy * fx) * dzs
+        buf[_T10 * T + j] = (fy * ex) * dzs
+        buf[_T11 * T + j] = (fy * fx) * dzs
+        buf[_C * T + j] = c
+        buf[_DX * T + j] = dX
+        buf[_DY * T + j] = dY
+        buf[_DWR * T + j] = dWr
+        buf[_DE * T + j] = de
+    for j in range(L):
+        dX = buf[_DX * T + j]
+        dY = buf[_DY * T + j]
+        dWr = buf[_DWR * T + j]
+        de = buf[_DE * T + j]
         buf[(_ACC + 0) * T + j] += k0 * dX
         buf[(_ACC + 1) * T + j] += k1 * dX
         buf[(_ACC + 2) * T + j] += k2 * dX
@@ -384,18 +404,6 @@ def _derivative_pass(buf, T, L, k0, k1, k2, k3, wkk, rmode, relaxed, inv, radius
         buf[(_ACC + 13) * T + j] -= k1 * de
         buf[(_ACC + 14) * T + j] -= k2 * de
         buf[(_ACC + 15) * T + j] -= k3 * de
-        buf[(_ACC + 16) * T + j] -= dzr
-        buf[(_ACC + 17) * T + j] += dsr
-        buf[_OUT * T + j] += c * wkk
-        buf[_T00 * T + j] = (sy * ex) * dzs
-        buf[_T01 * T + j] = (sy * fx) * dzs
-        buf[_T10 * T + j] = (fy * ex) * dzs
-        buf[_T11 * T + j] = (fy * fx) * dzs
-        buf[_C * T + j] = c
-        buf[_DX * T + j] = dX
-        buf[_DY * T + j] = dY
-        buf[_DWR * T + j] = dWr
-        buf[_DE * T + j] = de
 
 
 @_numba.njit(inline="always", error_model="numpy")
