@@ -274,6 +274,54 @@ def _register_fma():
 _register_fma()
 
 
+def _add2(row, i, a, b):
+    """``row[i] += a; row[i + 1] += b`` (compiled: one two-lane load, add and store, see
+    :func:`_register_add2`: the same two IEEE additions, half the memory operations of the
+    texture-gradient scatter's four corners)."""
+    row[i] += a
+    row[i + 1] += b
+
+
+def _register_add2():
+    nb = _numba._numba()
+    if nb is None:  # pragma: no cover - numba is a dependency
+        return
+    from llvmlite import ir
+    from numba.core import types
+    from numba.extending import intrinsic, overload
+
+    @intrinsic
+    def _add2_llvm(typingctx, row, i, a, b):
+        sig = types.void(row, i, a, b)
+
+        def codegen(context, builder, signature, args):
+            aryty = signature.args[0]
+            ary = context.make_array(aryty)(context, builder, args[0])
+            idx = args[1]
+            if idx.type.width < 64:
+                idx = builder.sext(idx, ir.IntType(64))
+            el = context.get_data_type(aryty.dtype)
+            vt = ir.VectorType(el, 2)
+            ptr = builder.bitcast(builder.gep(ary.data, [idx]), vt.as_pointer())
+            size = context.get_abi_sizeof(el)
+            old = builder.load(ptr, align=size)
+            add = builder.insert_element(builder.insert_element(ir.Constant(vt, ir.Undefined), args[2],
+                                                                 ir.Constant(ir.IntType(32), 0)),
+                                         args[3], ir.Constant(ir.IntType(32), 1))
+            builder.store(builder.fadd(old, add), ptr, align=size)
+            return context.get_dummy_value()
+        return sig, codegen
+
+    @overload(_add2, inline="always")
+    def _add2_impl(row, i, a, b):
+        def impl(row, i, a, b):
+            _add2_llvm(row, i, a, b)
+        return impl
+
+
+_register_add2()
+
+
 @_numba.njit(inline="always", error_model="numpy")
 def _step(zs, sz, pzv, gk, rmode, relaxed, inv, radius, one, zero, six_r, inv_r,
           hard_relaxed):  # pragma: no cover - compiled
@@ -649,12 +697,11 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
                                  inv_r, False)
             # (4) scatters
             if need_tex and bil:
-                for j in range(L):
+                row = dtex[b]
+                for j in range(L):  # the corners in pairs (i, i + 1), (i + W, i + W + 1)
                     i = idx[j]
-                    dtex[b, i] += buf[_T00 * T + j]
-                    dtex[b, i + 1] += buf[_T01 * T + j]
-                    dtex[b, i + W] += buf[_T10 * T + j]
-                    dtex[b, i + W + 1] += buf[_T11 * T + j]
+                    _add2(row, i, buf[_T00 * T + j], buf[_T01 * T + j])
+                    _add2(row, i + W, buf[_T10 * T + j], buf[_T11 * T + j])
             elif need_tex:
                 for j in range(L):
                     dtex[b, idx[j]] += buf[_T00 * T + j]
