@@ -52,6 +52,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import statistics
 import subprocess
 import sys
@@ -203,7 +204,8 @@ def _load_baseline_kernels(rev: str) -> None:
 
     src = subprocess.run(["git", "show", f"{rev}:ssao_torch/_ssao_numba.py"], cwd=ROOT, capture_output=True,
                          text=True, check=True)
-    sha = subprocess.run(["git", "rev-parse", rev], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    sha = subprocess.run(["git", "rev-parse", f"{rev}^{{commit}}"], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.strip()
     folder = ROOT / ".cache" / "baseline" / sha
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "_ssao_numba_baseline.py"
@@ -233,8 +235,13 @@ def load_baseline_ssao(rev: str):
         text = src.stdout.replace("from ._ssao_chunk import", "from ._ssao_chunk_baseline import")
         text = text.replace('"ssao_torch::', '"ssao_torch_baseline::')
         kernels = name == "_ssao_chunk_baseline" and _has_kernels(rev)
-        if kernels:  # its lazy import of the kernels (run at the first call) gets the revision's
-            text = text.replace("from . import _ssao_numba as mod", "from . import _ssao_numba_baseline as mod")
+        if kernels:  # its import of the kernels (lazy or at the top, by revision) gets the revision's
+            text, n = re.subn(r"from \. import _ssao_numba\b(?! *as mod)", "from . import _ssao_numba_baseline as _ssao_numba",
+                              text)
+            text, m = re.subn(r"from \. import _ssao_numba as mod\b", "from . import _ssao_numba_baseline as mod", text)
+            if n + m == 0:
+                raise ValueError(f"--baseline-rev: {rev!r} has ssao_torch/_ssao_numba.py but its _ssao_chunk.py "
+                                 "imports it in a way this script does not recognise")
         mod = types.ModuleType(f"ssao_torch.{name}")
         mod.__package__ = "ssao_torch"
         mod.__file__ = str(ROOT / path)

@@ -48,15 +48,21 @@ summed after: no two threads write the same memory). The results agree with the 
 rounding (sums reordered), not bit for bit.
 
 Layout: tiles of :data:`_TILE` pixels, all ``S`` samples of a tile before the next; per tile and
-sample four loops over the tile's pixels on one flat scratch buffer with constant row offsets
-(so that LLVM vectorises them without runtime alias checks): (1) projection and lookup
-coordinates (vectorised), (2) the texel reads (scalar gathers), (3) the steps, the range check
-and every derivative, summed per pixel (vectorised), (4) the scatters (scalar). Measured at
-512², S = 32, 1 thread, CPU time: the kernel about 0.086 s for the float32 G-buffer backward
-(0.11 s with the earlier float64 exponential; the torch path's backward about 0.37 s) and 0.064 s
-for the values and Jacobians of the parameter-only case (0.088 s before; the torch loop's values
-alone take about 0.06 s, so taking them from the kernel's pass cut that fwd+bwd to 0.66× its
-time, ``benchmarks/bench_ssao.py --baseline-rev``, README "SSAO, stop 22").
+sample loops over the tile's pixels on one flat scratch buffer with constant row offsets (so that
+LLVM vectorises them without runtime alias checks): (1) projection and lookup coordinates
+(vectorised; int32 texel indices, whose conversions vectorise on AVX2 too), (2) the texel reads
+(scalar gathers), (3) the steps, the range check and every derivative (vectorised; two loops:
+the derivatives, then the 16 coefficient-gradient sums, so that neither spills AVX2's 16 vector
+registers), (4) the scatters (scalar; the bilinear texture gradient's corners in pairs, one
+two-lane add each: :func:`_add2`). Measured at 512², S = 32, 1 thread, CPU time, on the AVX-512
+machine (stop 22): the kernel about 0.086 s for the float32 G-buffer backward (0.11 s with the
+earlier float64 exponential; the torch path's backward about 0.37 s) and 0.064 s for the values
+and Jacobians of the parameter-only case (0.088 s before; the torch loop's values alone take
+about 0.06 s, so taking them from the kernel's pass cut that fwd+bwd to 0.66× its time,
+``benchmarks/bench_ssao.py --baseline-rev``, README "SSAO, stop 22"). On the AMD machine (AVX2,
+stop 26) int32 indices made the values kernel ~1.5× and the G-buffer backward kernel ~1.2×
+faster, the split pass (3) another ~10 % of the latter, the paired scatter ~3 % (interleaved A/B
+runs of the kernels, the same outputs bit for bit; README "SSAO, stop 26").
 
 Parallelism: ``nb`` contiguous blocks of pixels (``nb`` = torch's intra-op thread count), one
 call of the serial kernel per block on a Python thread pool (the kernel releases the GIL). Not
@@ -81,8 +87,9 @@ from ._ssao_chunk import _FMA_CAPABILITIES, M_SUPPORT
 __all__ = ["usable", "view_backward", "view_backward_product", "view_jacobians", "view_values"]
 
 _RANGE = {"none": 0, "hard": 1, "smooth": 2}
-#: the largest tensor (elements) the kernels take: the texture's int32 texel indices stay exact
-_MAX_ELEMENTS = 2 ** 30
+#: the largest texel index + 1 of the kernels' int32 indices: a 4-D tensor (the texture) takes the
+#: kernels only while its ``numel + W + 1`` (its padded size) stays within it
+_MAX_INDEX = 2 ** 31 - 1
 
 
 def usable(*tensors, in_transforms: bool = False) -> bool:
@@ -94,15 +101,16 @@ def usable(*tensors, in_transforms: bool = False) -> bool:
     functorch wrapper: batched or dual tensors). ``in_transforms``: also inside ``torch.func``
     transforms when every tensor is plain — for a custom Function's forward, which functorch
     calls with unwrapped tensors and whose outputs it wraps (``torch.func.jacfwd`` of the
-    parameter-gradient forward: the Levenberg–Marquardt Jacobians)."""
+    parameter-gradient forward: the Levenberg–Marquardt Jacobians). A texture (any 4-D tensor)
+    whose padded size ``numel + W + 1`` exceeds :data:`_MAX_INDEX` takes the torch path: the
+    kernels' texel indices are int32 (so that their float → index conversions vectorise on AVX2,
+    which has no packed float → int64 conversion)."""
     if not _numba.plain_cpu(*tensors, in_transforms=in_transforms):
         return False
     if torch.backends.cpu.get_cpu_capability() not in _FMA_CAPABILITIES:
         return False  # ATen's scalar kernels round without FMA: the kernel's ties would differ
-    # texel indices are int32 in the kernels (so that their float → index conversions vectorise on
-    # AVX2, which has no packed float → int64 conversion): a texture of at most 2^30 texels keeps
-    # every index (at most H·W + W) below 2^31; larger tensors take the torch path
-    return all(t is None or (t.dtype in (torch.float32, torch.float64) and t.numel() <= _MAX_ELEMENTS)
+    return all(t is None or (t.dtype in (torch.float32, torch.float64)
+                             and (t.dim() != 4 or t.numel() + t.shape[-1] + 1 <= _MAX_INDEX))
                for t in tensors)
 
 
@@ -292,7 +300,12 @@ def _register_add2():
 
     @intrinsic
     def _add2_llvm(typingctx, row, i, a, b):
-        sig = types.void(row, i, a, b)
+        # the raw pointer arithmetic below assumes a C-contiguous 1-D row and a non-negative index
+        if not (isinstance(row, types.Array) and row.ndim == 1 and row.layout == "C"):
+            raise TypeError(f"_add2: expected a C-contiguous 1-D array, got {row}")
+        if not isinstance(i, types.Integer):
+            raise TypeError(f"_add2: expected an integer index, got {i}")
+        sig = types.void(row, i, row.dtype, row.dtype)
 
         def codegen(context, builder, signature, args):
             aryty = signature.args[0]
@@ -305,9 +318,10 @@ def _register_add2():
             ptr = builder.bitcast(builder.gep(ary.data, [idx]), vt.as_pointer())
             size = context.get_abi_sizeof(el)
             old = builder.load(ptr, align=size)
-            add = builder.insert_element(builder.insert_element(ir.Constant(vt, ir.Undefined), args[2],
+            two = [context.cast(builder, v, t, aryty.dtype) for v, t in zip(args[2:], signature.args[2:])]
+            add = builder.insert_element(builder.insert_element(ir.Constant(vt, ir.Undefined), two[0],
                                                                  ir.Constant(ir.IntType(32), 0)),
-                                         args[3], ir.Constant(ir.IntType(32), 1))
+                                         two[1], ir.Constant(ir.IntType(32), 1))
             builder.store(builder.fadd(old, add), ptr, align=size)
             return context.get_dummy_value()
         return sig, codegen
@@ -512,7 +526,7 @@ def _lookup_pass(buf, idx, tex, T, L, k0, k1, k2, k3, bil, idx64, H, W, cst):  #
     zero = cst[9]
     Wm1 = cst[10]
     Hm1 = cst[11]
-    W32 = np.int32(W)                       # texel indices in int32 (usable(): at most 2^30 texels), so that
+    W32 = np.int32(W)                       # texel indices in int32 (usable(): _MAX_INDEX), so that
     H32 = np.int32(H - 1)                   # the float → index conversions vectorise on AVX2 (measured: no
     # packed float → int64 conversion there, the bilinear loop ran 4 lanes wide with 8 scalar
     # conversions per 4 pixels; int32 made the values kernel ~1.5× faster on an AMD EPYC)
@@ -656,7 +670,8 @@ def _grad_kernel(n0, n1, b, g, A0, A1, A2, A3, tex, pz, kh, wk, cst, flg,
     Tiles of :data:`_TILE` pixels; per tile and sample four passes over the tile's pixels: (1)
     the projection and the lookup coordinates (vectorised), (2) the texel reads (scalar:
     gathers), (3) the relaxed steps, the range check and every derivative, summed per pixel
-    (vectorised; the sigmoid's exponential by :func:`_exp_neg_abs`), (4) the scatters (scalar:
+    (vectorised, in two loops; the sigmoid's exponential by :func:`_exp_neg_abs`), (4) the scatters (scalar,
+    the bilinear corners in pairs by :func:`_add2`:
     the texture gradient, the kernel and weights gradients, the kept rows)."""
     H, W, bil, rmode, relaxed, has_wk, idx64 = _view_flags(flg)
     need_tex = flg[6] == 1

@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib
 import itertools
 
+import numpy as np
 import pytest
 import torch
 
@@ -285,20 +286,45 @@ def test_scalar_aten_kernels_take_the_torch_path(monkeypatch, runs):
     assert runs == []
 
 
-def test_tensors_beyond_int32_texel_indices_take_the_torch_path(monkeypatch, runs):
+def test_textures_beyond_int32_texel_indices_take_the_torch_path(monkeypatch, runs):
     """The kernels index the texture with int32 (so that the index conversions vectorise on
-    AVX2): a tensor over :data:`_MAX_ELEMENTS` elements sends the call to the torch path, which
-    gives the kernel's gradients (to rounding) — here the limit lowered below this scene's
-    sizes."""
+    AVX2): a texture (4-D tensor) whose padded size ``numel + W + 1`` exceeds :data:`_MAX_INDEX`
+    sends the call to the torch path, which gives the kernel's gradients (to rounding) — here the
+    limit lowered to this scene's 9 × 11 views; other tensors are not bounded (int64 indices)."""
     ref = _grads(monkeypatch, True, "bilinear", "smooth", 0.1)
     assert runs                                                        # the kernel ran
     runs.clear()
-    monkeypatch.setattr(SN, "_MAX_ELEMENTS", 9 * 11 - 1)              # a 9 × 11 texture is one too many
-    assert not SN.usable(torch.zeros(9 * 11)) and SN.usable(torch.zeros(9 * 11 - 1))
+    monkeypatch.setattr(SN, "_MAX_INDEX", 9 * 11 + 11)                 # one short of 9 · 11 + 11 + 1
+    assert not SN.usable(torch.zeros(1, 1, 9, 11)) and SN.usable(torch.zeros(1, 1, 9, 10))
+    assert SN.usable(torch.zeros(16, 10 ** 3))                          # not a texture: no bound
     got = _grads(monkeypatch, True, "bilinear", "smooth", 0.1)
     assert runs == []
     _values_close(got[0], ref[0], True)
     _close(got[1], ref[1], 1e-10)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_paired_add_is_two_additions(dtype):
+    """``_add2`` (the scatter's two-lane add) is ``row[i] += a; row[i + 1] += b``, bit for bit,
+    also where two pairs overlap (a width-1 image: ``i + 1 == i + W``)."""
+    import numba
+
+    @numba.njit
+    def pairs(row, i, w, a, b, c, d):
+        SN._add2(row, i, a, b)
+        SN._add2(row, i + w, c, d)
+
+    rng = np.random.default_rng(0)
+    for w in (1, 3):
+        row = rng.standard_normal(8).astype(dtype)
+        want = row.copy()
+        a, b, c, d = (dtype(x) for x in rng.standard_normal(4))
+        want[2] += a
+        want[3] += b
+        want[2 + w] += c
+        want[3 + w] += d
+        pairs(row, np.int32(2), w, a, b, c, d)
+        assert row.tobytes() == want.tobytes()
 
 
 def test_float32_exponential_within_one_ulp():
