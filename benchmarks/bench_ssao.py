@@ -32,9 +32,10 @@ the bundled recipe — all in the same run, so the ratios compare like with like
 
     python benchmarks/bench_ssao.py --mode kernel --repeats 5 --rounds 3 --threads 1 --clock cpu
 
-``--baseline-rev REV`` also times the SSAO of an older git revision (its ``ssao_torch/ssao.py``
-and ``ssao_torch/_ssao_chunk.py``, loaded beside the working tree's; every other module is the
-tree's) in the same rounds, interleaved with the current rows, and reports ``current / REV`` per
+``--baseline-rev REV`` also times the SSAO of an older git revision (its ``ssao_torch/ssao.py``,
+``ssao_torch/_ssao_chunk.py`` and, where it has them, its Numba kernels ``_ssao_numba.py``,
+loaded beside the working tree's; every other module is the tree's; before stop 26 the kernels
+were the tree's too) in the same rounds, interleaved with the current rows, and reports ``current / REV`` per
 row (a same-run comparison on a shared machine)::
 
     python benchmarks/bench_ssao.py --repeats 5 --rounds 3 --threads 1 --clock cpu --baseline-rev HEAD~3
