@@ -1,11 +1,15 @@
-"""Shared pieces of the benchmarks: the synthetic G-buffer and the timing loop.
+"""Shared pieces of the benchmarks: the synthetic G-buffer, the timing loop, and loading a module's
+source from another git revision beside the current one.
 
 Imported as ``benchmarks._common`` (each benchmark puts the repository root on ``sys.path``).
 """
 from __future__ import annotations
 
+import importlib.util
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -61,3 +65,17 @@ def median_time(fn, repeats: int, *, device=None, clock=time.perf_counter) -> fl
         sync(device)
         ts.append(clock() - t0)
     return statistics.median(ts)
+
+
+def load_module_copy(text: str, name: str, path: Path):
+    """Module source ``text`` (another revision's) as ``sys.modules[name]`` (``name`` inside the
+    ``ssao_torch`` package, so that its relative imports resolve), from a copy written to ``path``
+    (rewritten only when it differs: a real file, so that Numba caches its kernels between runs)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.exists() or path.read_text() != text:
+        path.write_text(text)
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod

@@ -25,7 +25,6 @@ its kernels (about a minute per revision here; cached after).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import platform
 import statistics
@@ -39,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 
-from benchmarks._common import synthetic_gbuffer  # noqa: E402
+from benchmarks._common import load_module_copy, synthetic_gbuffer  # noqa: E402
 
 KERNELS = "ssao_torch/_ssao_numba.py"
 
@@ -61,16 +60,8 @@ def load_kernels(rev: str, i: int):
     """The kernel module of ``rev`` as ``ssao_torch._ssao_numba_ab<i>`` (from a real file, so that
     Numba can cache it)."""
     label, text = _source(rev)
-    folder = ROOT / ".cache" / "kernel_ab" / label
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"_ssao_numba_ab{i}.py"
-    if not path.exists() or path.read_text() != text:
-        path.write_text(text)
-    spec = importlib.util.spec_from_file_location(f"ssao_torch._ssao_numba_ab{i}", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_module_copy(text, f"ssao_torch._ssao_numba_ab{i}",
+                            ROOT / ".cache" / "kernel_ab" / label / f"_ssao_numba_ab{i}.py")
 
 
 def capture(size: int, samples: int) -> tuple:

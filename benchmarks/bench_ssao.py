@@ -201,22 +201,14 @@ def _load_baseline_kernels(rev: str) -> None:
     :func:`_has_kernels`) as ``ssao_torch._ssao_numba_baseline``, from a copy of its source under
     ``.cache/baseline/<commit>/`` (a real file, so that Numba caches its compiled kernels there
     between runs)."""
-    import importlib.util
+    from benchmarks._common import load_module_copy
 
     src = subprocess.run(["git", "show", f"{rev}:ssao_torch/_ssao_numba.py"], cwd=ROOT, capture_output=True,
                          text=True, check=True)
     sha = subprocess.run(["git", "rev-parse", f"{rev}^{{commit}}"], cwd=ROOT, capture_output=True, text=True,
                          check=True).stdout.strip()
-    folder = ROOT / ".cache" / "baseline" / sha
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "_ssao_numba_baseline.py"
     text = src.stdout.replace("from ._ssao_chunk import", "from ._ssao_chunk_baseline import")
-    if not path.exists() or path.read_text() != text:
-        path.write_text(text)
-    spec = importlib.util.spec_from_file_location("ssao_torch._ssao_numba_baseline", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
+    load_module_copy(text, "ssao_torch._ssao_numba_baseline", ROOT / ".cache" / "baseline" / sha / "_ssao_numba_baseline.py")
 
 
 def load_baseline_ssao(rev: str):
