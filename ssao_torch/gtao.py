@@ -997,6 +997,15 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
     analytic = grad and backward == "analytic" and not _in_functorch() and not torch.compiler.is_compiling() and \
         not p.consts.requires_grad and kept_bytes <= _GRAPH_BUDGET and \
         not any(_has_tangent(t) for t in (tex, d_c, nrm, effr, fr, sdp, thin, p.consts))
+    if not grad and _kernel_usable(tex, d_c, nrm, p.consts, effr, fr, sdp, thin, p.noise):
+        # no graph, eager, on the CPU: the fused Numba kernel (every slice, step and side of a pixel in
+        # one pass; the values of the chunks below to rounding, ssao_torch._gtao_numba)
+        from . import _gtao_numba
+
+        total = _gtao_numba.slice_sums(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices,
+                                       p.steps, p.lookup, p.tau, hard_edge is False,
+                                       _NOISE_PERIODS[settings.noise])[:, None]
+        return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     if torch.compiler.is_compiling():
         if not (grad or torch.is_grad_enabled() and p.consts.requires_grad):
             # nothing to record: one opaque op, an eager loop over the chunks (see _gtao_sums_opaque;
@@ -1004,7 +1013,8 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
             inner = _plan(p, chunk, B, H, W, per_slice=not _COMPILED_CHUNK)
             kc, rows = len(inner[0][0]), inner[0][1][1] - inner[0][1][0]
             total = _gtao_sums_opaque(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices, p.steps,
-                                      p.lookup, p.tau, rows, kc, hard_edge is False)[:, None]
+                                      p.lookup, p.tau, rows, kc, hard_edge is False,
+                                      _NOISE_PERIODS[settings.noise])[:, None]
             return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
         # with a graph: whole views (a traced loop over row blocks multiplies the compile time)
         plan = _plan(p, chunk, B, H, W, whole=True)
@@ -1045,7 +1055,7 @@ _CHUNK_BACKEND = "inductor"
 def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, noise: torch.Tensor,
                       consts: torch.Tensor, effr: torch.Tensor, fr: torch.Tensor, sdp: torch.Tensor,
                       thin: torch.Tensor, H: int, W: int, slices: int, steps: int, lookup: str, tau: float,
-                      rows: int, kc: int, soft_edge: bool) -> torch.Tensor:
+                      rows: int, kc: int, soft_edge: bool, period: int) -> torch.Tensor:
     """The pass's slice sums ``(B, H, W)`` without a graph, as one op that ``torch.compile`` does
     not trace into: an eager loop over the chunks (blocks of ``rows`` pixel rows × ``kc`` slices;
     inputs as :func:`_chunk_sum`'s, whole images), each through the eager in-place
@@ -1057,7 +1067,13 @@ def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, n
     (``benchmarks/bench_gtao.py --compile --compiled-chunk``); the surrounding graph (inputs,
     background, visibility, power) is traced and compiled. ``soft_edge``: every ``falloff_range``
     is known to be ``> 0`` (:func:`_hard_edge`; else both branches are computed — no value is read
-    on the host here)."""
+    on the host here). On the CPU, where :func:`ssao_torch._gtao_numba.usable`, the fused Numba
+    kernel computes the sums instead (called outside dynamo's frame hook, as the eager no-grad
+    forward does; ``period``: the noise's period in rows, :data:`ssao_torch._gtao_numba.PERIODS`)."""
+    out = _numba_sums_outside_dynamo()(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup,
+                                       tau, soft_edge, period)
+    if out is not None:
+        return out
     fn = _compiled_chunk() if _COMPILED_CHUNK else _chunk_sum
     hard_edge = False if soft_edge else None
     B = d_c.shape[0]
@@ -1073,8 +1089,52 @@ def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, n
 
 
 @_gtao_sums_opaque.register_fake
-def _(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau, rows, kc, soft_edge):
+def _(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau, rows, kc, soft_edge,
+      period):
     return d_c.new_empty(d_c.shape[0], H, W)
+
+
+#: the noise's period in rows, by kind (:func:`gtao_noise` repeats every 64 / 4 / 1 rows)
+_NOISE_PERIODS = {"hilbert": 64, "tile4": 4, "none": 1}
+
+
+def _kernel_usable(*tensors) -> bool:
+    """True if the fused Numba kernel (:mod:`ssao_torch._gtao_numba`) may compute a graph-free
+    forward of these tensors: nothing records a graph or a tangent (:func:`_no_graph`) and
+    :func:`ssao_torch._gtao_numba.usable` (checked without importing Numba when it is switched
+    off)."""
+    from . import _numba
+
+    if not _numba.switched_on() or not _no_graph(*tensors):
+        return False
+    if any(t.device.type != "cpu" for t in tensors):
+        return False
+    from . import _gtao_numba
+
+    return _gtao_numba.usable(*tensors)
+
+
+def _numba_sums(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau, soft_edge,
+                period):
+    """The opaque op's sums from the Numba kernel, or ``None`` where it may not run (called through
+    :func:`_numba_sums_outside_dynamo`: inside a compiled function's frames
+    :func:`ssao_torch._numba.in_compiled_region` would keep Numba off)."""
+    from . import _numba
+
+    if not _numba.switched_on() or any(t.device.type != "cpu" for t in (tex, d_c, nrm)):
+        return None
+    from . import _gtao_numba
+
+    if not _gtao_numba.usable(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin):
+        return None
+    return _gtao_numba.slice_sums(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup, tau,
+                                  soft_edge, period)
+
+
+@functools.cache
+def _numba_sums_outside_dynamo():
+    """:func:`_numba_sums` outside dynamo's frame hook (``torch.compiler.disable``, wrapped on first use)."""
+    return torch.compiler.disable(_numba_sums)
 
 
 @functools.cache
