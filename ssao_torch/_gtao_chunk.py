@@ -280,7 +280,7 @@ class _GTAOPass(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg):
+    def forward(ctx, tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg, period):
         plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
         ni = ctx.needs_input_grad
         needs = {"tex": ni[0], "z": ni[1], "n": ni[2], "R": ni[3], "fr": ni[4], "sdp": ni[5] and lookup == "bilinear",
@@ -288,6 +288,12 @@ class _GTAOPass(torch.autograd.Function):
         B = d_c.shape[0]
         # the samples' positions only matter with a depth gradient or (bilinear) through the positions
         need_pos = needs["tex"] or needs["z"] or (lookup == "bilinear" and (needs["R"] or needs["sdp"]))
+        kern = _kernel_jacobians(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg, needs, period)
+        if kern is not None:
+            total, J, coefs = kern
+            ctx.save_for_backward(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, J, *(t for c in coefs for t in c))
+            ctx.cfg = cfg
+            return total
         total = d_c.new_zeros(B, H, W)
         J = d_c.new_zeros(B, 8, H, W)
         coefs = []
@@ -325,8 +331,41 @@ class _GTAOPass(torch.autograd.Function):
             ins = tuple(x.view_as(x) for x in (tex, d_c, nrm, effr, fr, sdp, thin))   # non-leaf: see _will_run
             outs = _PassVJP.apply(g, *ins, noise, consts, J, ctx.cfg, needs, *flat)
             it = iter(outs)
-            return tuple(next(it) if n else None for n in needs) + (None, None, None)
-        return _vjp_from_jacobian(g, tex, d_c, J, flat, ctx.cfg, needs, (effr, fr, sdp, thin)) + (None, None, None)
+            return tuple(next(it) if n else None for n in needs) + (None, None, None, None)
+        return _vjp_from_jacobian(g, tex, d_c, J, flat, ctx.cfg, needs, (effr, fr, sdp, thin)) + (None,) * 4
+
+
+def _kernel_jacobians(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg, needs, period: int):
+    """The forward of :class:`_GTAOPass` from the fused Numba kernel
+    (:func:`ssao_torch._gtao_numba.pass_jacobians`: the values, ``J`` and the per-sample
+    derivatives in one pass, no torch ops of sample size) where it may run — the CPU,
+    :func:`ssao_torch.gtao._kernel_usable`, every chunk of the plan holding all slices — else
+    ``None``. Returns ``(total (B, H, W), J (B, 8, H, W), coefs)``, ``coefs`` per chunk of the
+    plan ``(coef (B, 2·K·T, h, W), lookup)`` in the torch path's layout (slice-major; the texel
+    indices ``(B, 2·K·T, h, W)`` or the grid ``(B, 2·K·T·h, W, 2)``), empty without a texture
+    gradient."""
+    from .gtao import _kernel_usable
+
+    plan, H, W, slices, steps, lookup, tau, hard_edge = cfg
+    if not all(list(ids) == list(range(slices)) for ids, _ in plan):
+        return None
+    if not _kernel_usable(tex, d_c, nrm, effr, fr, sdp, thin, consts, noise):
+        return None
+    from . import _gtao_numba
+
+    total, J, coef, look = _gtao_numba.pass_jacobians(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices,
+                                                      steps, lookup, tau, hard_edge is False, period, needs)
+    coefs = []
+    if needs["tex"]:
+        B, K, T = d_c.shape[0], slices, steps
+        coef = coef.view(B, 2 * K * T, H, W)
+        for ids, (r0, r1) in plan:
+            if lookup == "bilinear":
+                lk = look.view(B, 2 * K * T, H, W, 2)[:, :, r0:r1].reshape(B, -1, W, 2)
+            else:
+                lk = look.view(B, 2 * K * T, H, W)[:, :, r0:r1]
+            coefs.append((coef[:, :, r0:r1], lk))
+    return total, J, coefs
 
 
 def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
@@ -497,7 +536,8 @@ def _second_order_graph(g, inputs, noise, consts, cfg, needs, G_, create_graph: 
 
 
 def pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, plan, H: int, W: int, slices: int, steps: int,
-              lookup: str, tau: float, hard_edge) -> torch.Tensor:
-    """Σ over the slices of every pixel, ``(B, H, W)``, through :class:`_GTAOPass` (shapes as there)."""
+              lookup: str, tau: float, hard_edge, period: int) -> torch.Tensor:
+    """Σ over the slices of every pixel, ``(B, H, W)``, through :class:`_GTAOPass` (shapes as there;
+    ``period``: the noise's period in rows, for the CPU kernel's tables)."""
     cfg = (plan, H, W, slices, steps, lookup, tau, hard_edge)
-    return _GTAOPass.apply(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg)
+    return _GTAOPass.apply(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg, period)

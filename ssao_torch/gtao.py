@@ -1023,7 +1023,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
         from ._gtao_chunk import pass_sums
 
         total = pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, p.noise, p.consts, plan, H, W, p.slices, p.steps,
-                          p.lookup, p.tau, hard_edge)[:, None]
+                          p.lookup, p.tau, hard_edge, _NOISE_PERIODS[settings.noise])[:, None]
         return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     # checkpoint the chunks (recompute in backward) unless the whole graph is small
     graph_bytes = n_points * _GRAPH_TENSORS * depth.element_size()
