@@ -112,12 +112,12 @@ def _sincos(x):  # pragma: no cover - compiled
     c = c * z - 1.0 / 24.0
     c = c * z + 0.5
     c = 1.0 - z * c
-    n = np.int64(q) & 3 if q == q and abs(q) < 4.0e18 else 0
-    sw = (n & 1) == 1
+    n = q - 4.0 * np.floor(q * 0.25)            # the quadrant 0..3, in floating point (no int64 conversion:
+    sw = (n == 1.0) | (n == 3.0)                 # AVX2 has no packed one, the loop would not vectorise)
     sn = c if sw else s
     cs = s if sw else c
-    sin_v = -sn if n >= 2 else sn
-    cos_v = -cs if (n == 1) | (n == 2) else cs
+    sin_v = -sn if n >= 2.0 else sn
+    cos_v = -cs if (n == 1.0) | (n == 2.0) else cs
     return sin_v, cos_v
 
 
@@ -132,320 +132,78 @@ def _facos(x, one, zero, fk, fhp, fpi, eps):  # pragma: no cover - compiled
     return res if x >= zero else fpi - res
 
 
-# scratch rows of one image row (each W long)
-_Z, _KX, _KY, _CX, _CY, _CZ, _VX, _VY, _VZ, _SSR, _MINS, _TOT = range(12)
-_PLF, _COSN, _NANG, _SINN, _LOW0, _LOW1, _HC0, _HC1 = range(12, 20)
-_OX, _OY, _Q0X, _Q0Y, _Q1X, _Q1Y, _S0, _S1, _F0X, _F0Y, _F1X, _F1Y = range(20, 32)
-_NROWS = 32                                     # + 2·T rows of the samples' horizon cosines (τ > 0)
-
-# the constants array (dtype): indices
-(_C_CZS, _C_PI, _C_PIH, _C_FPI, _C_FHP, _C_FK, _C_CLOSE, _C_FUDGE, _C_EPS, _C_LEN, _C_IW, _C_IH, _C_2W, _C_2H,
- _C_WH, _C_HH, _C_HALF, _C_ONE, _C_ZERO, _C_WM1, _C_HM1, _C_TWO, _C_FOUR, _C_ITAU, _C_FLOOR) = range(25)
-
-
-@_numba.njit(error_model="numpy")
-def _values_kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, flg, out):  # pragma: no cover - compiled
-    """Rows ``q0 .. q1`` of the ``B·H`` image rows: ``out[b, i, :]`` = Σ over the slices.
-
-    ``tex (B·(H·W + W + 1),)`` the views' sample depths, flat (background far; ``W + 1`` texels of padding that the
-    bilinear reads past the right or bottom edge touch with weight 0); ``dc (B, H, W)`` centre
-    depths; ``nrm (B, 3, H, W)`` (XeGTAO space, unit); ``cst``: :func:`_constants`; ``prm (B, 7)``:
-    ``NDCToViewMul.xy, NDCToViewAdd.xy``, effective radius, falloff range, thin-occluder
-    compensation; ``cph, sph (K, P, W)``: the slices' ``cos φ, sin φ`` for the rows ``i mod P``;
-    ``bpt (B, K, T, P, W)``: ``base^SampleDistributionPower``; ``flg``: ``[H, W, K, T, bilinear,
-    relaxed, floor, soft_edge, P]``."""
-    H, W, K, T = flg[0], flg[1], flg[2], flg[3]
-    bil, relaxed, floor, soft, P = flg[4] != 0, flg[5] != 0, flg[6] != 0, flg[7] != 0, flg[8]
-    czs, pih, fpi, fhp, fk, close, fudge, eps, lenf = (cst[_C_CZS], cst[_C_PIH], cst[_C_FPI], cst[_C_FHP],
-                                                       cst[_C_FK], cst[_C_CLOSE], cst[_C_FUDGE], cst[_C_EPS],
-                                                       cst[_C_LEN])
-    iw, ih, w2, h2, wh, hh, half, one, zero = (cst[_C_IW], cst[_C_IH], cst[_C_2W], cst[_C_2H], cst[_C_WH],
-                                               cst[_C_HH], cst[_C_HALF], cst[_C_ONE], cst[_C_ZERO])
-    wm1, hm1, two, four, itau, efl = cst[_C_WM1], cst[_C_HM1], cst[_C_TWO], cst[_C_FOUR], cst[_C_ITAU], cst[_C_FLOOR]
-    buf = np.empty((_NROWS + 2 * T) * W, dtype=dc.dtype)
-    idx = np.empty(8 * W, dtype=np.int32)
-    W32 = np.int32(W)
-    HW = H * W
-    for q in range(q0, q1):
-        b = q // H
-        i = q - b * H
-        mx, my, ax, ay, R, fr, thin = prm[b, 0], prm[b, 1], prm[b, 2], prm[b, 3], prm[b, 4], prm[b, 5], prm[b, 6]
-        fr_abs = fr * R
-        inv_fr = one / fr_abs
-        pos = fr_abs > zero
-        den_fr = fr_abs if pos else one
-        tk = thin + one
-        tk2 = tk * tk
-        v = (_cast_like(i, one) + half) * ih
-        ky = my * v + ay
-        mxw = mx * iw
-        myh = my * ih
-        gy_c = two * v - one
-        tb = b * (HW + W + 1)
-        ir = i % P
-        # (1) pixel terms
-        for j in range(W):
-            u = (_cast_like(j, one) + half) * iw
-            z = dc[b, i, j] * czs
-            kx = mx * u + ax
-            cx = kx * z
-            cy = ky * z
-            n2 = cx * cx + cy * cy + z * z
-            n2 = n2 if n2 > eps else eps
-            inv_c = one / np.sqrt(n2)
-            ssr = R / (z * mxw)
-            buf[_Z * W + j] = z
-            buf[_KX * W + j] = kx
-            buf[_KY * W + j] = ky
-            buf[_CX * W + j] = cx
-            buf[_CY * W + j] = cy
-            buf[_CZ * W + j] = z
-            buf[_VX * W + j] = -cx * inv_c
-            buf[_VY * W + j] = -cy * inv_c
-            buf[_VZ * W + j] = -z * inv_c
-            buf[_SSR * W + j] = ssr
-            buf[_MINS * W + j] = close / ssr
-            buf[_TOT * W + j] = zero
-        for k in range(K):
-            # (2) slice terms
-            for j in range(W):
-                cphi = cph[k, ir, j]
-                sphi = sph[k, ir, j]
-                vx = buf[_VX * W + j]
-                vy = buf[_VY * W + j]
-                vz = buf[_VZ * W + j]
-                nx = nrm[b, 0, i, j]
-                ny = nrm[b, 1, i, j]
-                nz = nrm[b, 2, i, j]
-                dv = cphi * vx + sphi * vy
-                ox = cphi - dv * vx
-                oy = sphi - dv * vy
-                oz = -dv * vz
-                axx = oy * vz - oz * vy
-                axy = oz * vx - ox * vz
-                axz = ox * vy - oy * vx
-                a2 = axx * axx + axy * axy + axz * axz
-                a2 = a2 if a2 > eps else eps
-                ainv = one / np.sqrt(a2)
-                axx = axx * ainv
-                axy = axy * ainv
-                axz = axz * ainv
-                nda = nx * axx + ny * axy + nz * axz
-                px = nx - axx * nda
-                py = ny - axy * nda
-                pz = nz - axz * nda
-                so = ox * px + oy * py + oz * pz
-                sign_n = one if so > zero else (-one if so < zero else zero)
-                plen2 = px * px + py * py + pz * pz
-                plen = np.sqrt(plen2 if plen2 > eps else eps)
-                pdv = px * vx + py * vy + pz * vz
-                cos_q = pdv / (plen if plen > lenf else lenf)
-                cos_n = cos_q if cos_q > zero else zero
-                cos_n = cos_n if cos_n < one else one
-                n_ang = sign_n * _facos(cos_n, one, zero, fk, fhp, fpi, eps)
-                s_a, c_a = _sincos(n_ang + pih)
-                s_b, c_b = _sincos(n_ang - pih)
-                s_n, c_n = _sincos(n_ang)
-                low0 = _cast_like(c_a, one)
-                low1 = _cast_like(c_b, one)
-                buf[_PLF * W + j] = plen + fudge * (one - plen)
-                buf[_COSN * W + j] = cos_n
-                buf[_NANG * W + j] = n_ang
-                buf[_SINN * W + j] = _cast_like(s_n, one)
-                buf[_LOW0 * W + j] = low0
-                buf[_LOW1 * W + j] = low1
-                buf[_HC0 * W + j] = low0
-                buf[_HC1 * W + j] = low1
-            for t in range(T):
-                # (3a) offsets (pixels) and lookup coordinates of both sides
-                for j in range(W):
-                    s = bpt[b, k, t, ir, j] + buf[_MINS * W + j]
-                    s_ssr = s * buf[_SSR * W + j]
-                    offx = s_ssr * cph[k, ir, j]
-                    offy = s_ssr * (-sph[k, ir, j])
-                    if not bil:
-                        offx = np.rint(offx)
-                        offy = np.rint(offy)
-                    buf[_OX * W + j] = offx
-                    buf[_OY * W + j] = offy
-                    kx = buf[_KX * W + j]
-                    dqx = offx * mxw
-                    dqy = offy * myh
-                    buf[_Q0X * W + j] = kx + dqx
-                    buf[_Q0Y * W + j] = ky + dqy
-                    buf[_Q1X * W + j] = kx - dqx
-                    buf[_Q1Y * W + j] = ky - dqy
-                if bil:
-                    for j in range(W):
-                        u = (_cast_like(j, one) + half) * iw
-                        gx_c = two * u - one
-                        ox2 = buf[_OX * W + j] * w2
-                        oy2 = buf[_OY * W + j] * h2
-                        for side in range(2):
-                            gx = gx_c + ox2 if side == 0 else gx_c - ox2
-                            gy = gy_c + oy2 if side == 0 else gy_c - oy2
-                            ix = _fma(gx + one, wh, -half)      # grid_sample's unnormalize, border
-                            iy = _fma(gy + one, hh, -half)
-                            ix = ix if ix > zero else zero      # (NaN → 0)
-                            ix = ix if ix < wm1 else wm1
-                            iy = iy if iy > zero else zero
-                            iy = iy if iy < hm1 else hm1
-                            x0 = np.floor(ix)
-                            y0 = np.floor(iy)
-                            buf[(_F0X + 2 * side) * W + j] = ix - x0
-                            buf[(_F0Y + 2 * side) * W + j] = iy - y0
-                            idx[side * W + j] = np.int32(y0) * W32 + np.int32(x0)
-                    for j in range(W):                          # the texel reads (scalar gathers)
-                        for side in range(2):
-                            p0 = tb + idx[side * W + j]
-                            fx = buf[(_F0X + 2 * side) * W + j]
-                            fy = buf[(_F0Y + 2 * side) * W + j]
-                            ex = one - fx
-                            sy = one - fy
-                            buf[(_S0 + side) * W + j] = _fma(tex[p0 + W + 1], fy * fx, _fma(
-                                tex[p0 + W], fy * ex, _fma(tex[p0 + 1], sy * fx, tex[p0] * (sy * ex))))
-                else:
-                    fi = _cast_like(i, one)
-                    for j in range(W):
-                        fj = _cast_like(j, one)
-                        offx = buf[_OX * W + j]
-                        offy = buf[_OY * W + j]
-                        for side in range(2):
-                            c = fj + offx if side == 0 else fj - offx
-                            r = fi + offy if side == 0 else fi - offy
-                            c = c if c > zero else zero         # clamp to the image (NaN → 0)
-                            c = c if c < wm1 else wm1
-                            r = r if r > zero else zero
-                            r = r if r < hm1 else hm1
-                            idx[side * W + j] = np.int32(r) * W32 + np.int32(c)
-                    for j in range(W):
-                        buf[_S0 * W + j] = tex[tb + idx[j]]
-                        buf[_S1 * W + j] = tex[tb + idx[W + j]]
-                # (3b) horizon cosines, the running max (τ = 0) or kept (τ > 0)
-                for j in range(W):
-                    cx = buf[_CX * W + j]
-                    cy = buf[_CY * W + j]
-                    cz = buf[_CZ * W + j]
-                    vx = buf[_VX * W + j]
-                    vy = buf[_VY * W + j]
-                    vz = buf[_VZ * W + j]
-                    for side in range(2):
-                        sz = buf[(_S0 + side) * W + j]
-                        dx = buf[(_Q0X + 2 * side) * W + j] * sz - cx
-                        dy = buf[(_Q0Y + 2 * side) * W + j] * sz - cy
-                        dz = sz - cz
-                        dz2 = dz * dz
-                        dxy2 = dx * dx + dy * dy
-                        ad = dxy2 + dz2
-                        dist = np.sqrt(ad if ad > eps else eps)
-                        shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                        af = dxy2 + dz2 * tk2
-                        fbase = np.sqrt(af if af > eps else eps)
-                        if soft:
-                            wq = (R - fbase) * inv_fr
-                            wgt = wq if wq > zero else zero
-                            wgt = wgt if wgt < one else one
-                        else:
-                            wq = (R - fbase) / den_fr
-                            wq = wq if wq > zero else zero
-                            wq = wq if wq < one else one
-                            wgt = wq if pos else (one if fbase < R else zero)
-                        low = buf[(_LOW0 + side) * W + j]
-                        shc = (shc_raw - low) * wgt + low
-                        if relaxed:
-                            buf[(_NROWS + side * T + t) * W + j] = shc
-                        else:
-                            hc = buf[(_HC0 + side) * W + j]
-                            buf[(_HC0 + side) * W + j] = shc if shc > hc else hc
-            # (4) the relaxed max; the integral
-            if relaxed:
-                for j in range(W):
-                    for side in range(2):
-                        low = buf[(_LOW0 + side) * W + j]
-                        m = low
-                        for t in range(T):
-                            sv = buf[(_NROWS + side * T + t) * W + j]
-                            m = sv if sv > m else m
-                        den = zero
-                        num = zero
-                        for t in range(T):
-                            d = buf[(_NROWS + side * T + t) * W + j] - m
-                            e = d * itau
-                            if floor:
-                                f = one if e > -efl else zero
-                                e = e if e > -efl else -efl
-                                e = _exp_like(e, one) * f
-                            else:
-                                e = _exp_like(e, one)
-                            den = den + e
-                            num = num + d * e
-                        d_low = low - m
-                        e_low = d_low * itau
-                        if floor:
-                            f = one if e_low > -efl else zero
-                            e_low = e_low if e_low > -efl else -efl
-                            e_low = _exp_like(e_low, one) * f
-                        else:
-                            e_low = _exp_like(e_low, one)
-                        den = den + e_low
-                        num = num + e_low * d_low
-                        buf[(_HC0 + side) * W + j] = num / den + m
-            for j in range(W):
-                h0 = -_facos(buf[_HC1 * W + j], one, zero, fk, fhp, fpi, eps)
-                h1 = _facos(buf[_HC0 * W + j], one, zero, fk, fhp, fpi, eps)
-                n_ang = buf[_NANG * W + j]
-                cos_n = buf[_COSN * W + j]
-                sin_n = buf[_SINN * W + j]
-                s0, c0 = _sincos(two * h0 - n_ang)
-                s1, c1 = _sincos(two * h1 - n_ang)
-                iarc0 = (cos_n + two * h0 * sin_n - _cast_like(c0, one)) / four
-                iarc1 = (cos_n + two * h1 * sin_n - _cast_like(c1, one)) / four
-                buf[_TOT * W + j] = buf[_TOT * W + j] + buf[_PLF * W + j] * (iarc0 + iarc1)
-        for j in range(W):
-            out[b, i, j] = buf[_TOT * W + j]
-
-
 @_numba.njit(inline="always", error_model="numpy")
 def _dfacos(x, one, zero, fk, fhp, eps, mhalf):  # pragma: no cover - compiled
     """d/dx of :func:`_facos` as autograd differentiates it (:func:`ssao_torch._gtao_chunk._dfacos`:
-    0 at ``x = 0``, the ``sqrt`` floor's gradient 0 below ``eps``)."""
+    0 at ``x = 0``, the ``sqrt`` floor's gradient 0 below ``eps``; the ``x < 0`` branch ``π − res``
+    has the same slope)."""
     a = abs(x)
     one_m = one - a
     sq = np.sqrt(one_m if one_m > eps else eps)
     dsq = mhalf / sq if one_m >= eps else zero
     dres = fk * sq + (fk * a + fhp) * dsq
-    return dres if x != zero else zero          # (× |sgn x|: the x < 0 branch π − res has the same slope)
+    return dres if x != zero else zero
 
 
-# extra scratch rows of the gradient kernel: per-pixel accumulators, slice terms kept for the reverse
-(_AZ, _AN0, _AN1, _AN2, _AR, _AFR, _ASDP, _ATHIN, _AXX, _AXY, _AXZ, _PX, _PY, _PZ, _PLEN, _PLEN2, _COSQ, _SGN,
- _SA, _SB, _CN, _GH0, _GH1, _GL0, _GL1, _MV0, _MV1, _CNT0, _CNT1, _GLS0, _GLS1, _SDX, _SDY, _SDZ, _SS1, _SS2,
- _CR0, _CR1) = range(32, 70)
-_NROWS_G = 70                                   # + 2·T rows of horizon cosines, 2·T of depths (+ 4·T bilinear)
+#: pixels per tile: every scratch row below is this long, so that the rows sit at constant offsets
+_TL = 64
 
-#: the gradient kernel's switches (``flg[9:]``)
-_F_TEX, _F_Z, _F_N, _F_R, _F_FR, _F_SDP, _F_THIN = range(9, 16)
+# scratch rows (each _TL long) of one tile: pixel terms, slice terms, per-step terms, accumulators
+(_Z, _KX, _CX, _CY, _CZ, _VX, _VY, _VZ, _SSR, _MINS, _TOT,
+ _PLF, _COSN, _NANG, _SINN, _LOW0, _LOW1, _HC0, _HC1, _MV0, _MV1,
+ _AXX, _AXY, _AXZ, _PX, _PY, _PZ, _PLEN, _PLEN2, _COSQ, _SGN, _SA, _SB, _CN,
+ _DEN0, _DEN1, _NUM0, _NUM1, _CR0, _CR1, _G40, _G41, _GL0, _GL1, _SH0, _SH1, _GN, _GP,
+ _OX, _OY, _GC0, _GC1, _CF0, _CF1, _GX0, _GX1, _GY0, _GY1,
+ _SDX, _SDY, _SDZ, _AZ, _AN0, _AN1, _AN2, _AR, _AFR, _ASDP, _ATHIN) = range(69)
+_NROWS = 69
+
+# the constants array (dtype): indices
+(_C_CZS, _C_PI, _C_PIH, _C_FPI, _C_FHP, _C_FK, _C_CLOSE, _C_FUDGE, _C_EPS, _C_LEN, _C_IW, _C_IH, _C_2W, _C_2H,
+ _C_WH, _C_HH, _C_HALF, _C_ONE, _C_ZERO, _C_WM1, _C_HM1, _C_TWO, _C_FOUR, _C_ITAU, _C_FLOOR) = range(25)
+
+#: the kernel's switches: ``flg[0:9]`` the pass, ``flg[9:17]`` the derivatives
+_F_TEX, _F_Z, _F_N, _F_R, _F_FR, _F_SDP, _F_THIN, _F_GRAD = range(9, 17)
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _relax(v, m, itau, floor, efl, one, zero):  # pragma: no cover - compiled
+    """``exp((v − m)/τ)`` as :func:`ssao_torch.gtao._smooth_max` (exponent floored at ``−efl``,
+    and then the weight exactly 0, where ``floor``)."""
+    e = (v - m) * itau
+    if floor:
+        f = one if e > -efl else zero
+        e = e if e > -efl else -efl
+        return _exp_like(e, one) * f
+    return _exp_like(e, one)
 
 
 @_numba.njit(error_model="numpy")
-def _grad_kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coef, look_i,
-                 look_g):  # pragma: no cover - compiled
-    """Rows ``q0 .. q1``: the values (as :func:`_values_kernel`) and the per-pixel reverse pass
-    of :func:`ssao_torch._gtao_chunk._slice_reverse` / ``_normal_reverse`` with output gradient 1:
-    ``J (B, 8, H, W)`` (the channels of ``flg``'s switches; the others are left as they are), and
-    with ``need_tex`` per sample ``coef (B, K, 2, T, H, W)`` (the derivative to the depth read) and
-    its lookup: ``look_i`` the flat texel index (nearest, ``b·H·W`` included) or ``look_g (B, K, 2,
-    T, H, W, 2)`` the ``grid_sample`` point (bilinear). ``lgb (K, T, P, W)``: ``log(base)`` (0 at
-    base 0). Other inputs as :func:`_values_kernel`; ``flg[9:16]``: need tex, z, n, R, fr, sdp,
-    thin."""
+def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coef, look_i,
+            look_g):  # pragma: no cover - compiled
+    """Image rows ``q0 .. q1`` of the ``B·H`` rows: ``out[b, i, :]`` = Σ over the slices and, with
+    ``flg[_F_GRAD]``, the per-pixel reverse pass of :func:`ssao_torch._gtao_chunk._slice_reverse` /
+    ``_normal_reverse`` with output gradient 1.
+
+    ``tex (B·(H·W + W + 1),)`` the views' sample depths, flat (background far; ``W + 1`` texels of
+    padding per view that the bilinear reads past the right or bottom edge touch with weight 0);
+    ``dc (B, H, W)`` centre depths; ``nrm (B, 3, H, W)`` (XeGTAO space, unit); ``cst``:
+    :func:`_constants`; ``prm (B, 7)``: ``NDCToViewMul.xy, NDCToViewAdd.xy``, effective radius,
+    falloff range, thin-occluder compensation; ``cph, sph (K, P, W)``: the slices' ``cos φ, sin φ``
+    for the rows ``i mod P``; ``bpt (B, K, T, P, W)``: ``base^SampleDistributionPower``; ``lgb (K, T,
+    P, W)``: ``log(base)`` (0 at base 0); ``flg``: ``[H, W, K, T, bilinear, relaxed, floor, soft
+    edge, P, need tex, z, n, R, fr, sdp, thin, grad]``.
+
+    Outputs (gradients): ``J (B, 8, H, W)`` (the needed channels written, the others left as they
+    are) and with ``need tex`` per sample ``coef (B, K, 2, T, H, W)`` (the derivative to the depth
+    read) and its lookup: ``look_i`` the flat texel index (nearest, ``b·H·W`` included) or ``look_g
+    (B, K, 2, T, H, W, 2)`` the ``grid_sample`` point (bilinear)."""
     H, W, K, T = flg[0], flg[1], flg[2], flg[3]
     bil, relaxed, floor, soft, P = flg[4] != 0, flg[5] != 0, flg[6] != 0, flg[7] != 0, flg[8]
+    grad = flg[_F_GRAD] != 0
     n_tex, n_z, n_n, n_R, n_fr, n_sdp, n_thin = (flg[_F_TEX] != 0, flg[_F_Z] != 0, flg[_F_N] != 0, flg[_F_R] != 0,
                                                  flg[_F_FR] != 0, flg[_F_SDP] != 0, flg[_F_THIN] != 0)
     n_sdp = n_sdp and bil
-    need_pos = n_tex or n_z or (bil and (n_R or n_sdp))
-    need_smp = need_pos or n_R or n_fr or n_thin or n_sdp
-    need_gg = bil and (n_z or n_R or n_sdp)
+    need_gg = grad and bil and (n_z or n_R or n_sdp)
     czs, pih, fpi, fhp, fk, close, fudge, eps, lenf = (cst[_C_CZS], cst[_C_PIH], cst[_C_FPI], cst[_C_FHP],
                                                        cst[_C_FK], cst[_C_CLOSE], cst[_C_FUDGE], cst[_C_EPS],
                                                        cst[_C_LEN])
@@ -455,11 +213,14 @@ def _grad_kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J
     mhalf = -half
     quarter = one / four
     one_m_fudge = one - fudge
-    SH = _NROWS_G                        # rows of the samples' horizon cosines (side, t)
-    SD = _NROWS_G + 2 * T                # their read depths
-    SF = _NROWS_G + 4 * T                # bilinear: fx, fy (side, t)
-    buf = np.zeros((_NROWS_G + 8 * T) * W, dtype=dc.dtype)
-    idx = np.zeros(2 * T * W, dtype=np.int32)
+    ninf = -one / zero
+    buf = np.zeros(_NROWS * _TL, dtype=dc.dtype)
+    s_sz = np.zeros((2 * T, _TL), dtype=dc.dtype)          # per side and step: the depth read,
+    s_shc = np.zeros((2 * T, _TL), dtype=dc.dtype)         # the horizon cosine,
+    s_fx = np.zeros((2 * T, _TL), dtype=dc.dtype)          # the bilinear fractions,
+    s_fy = np.zeros((2 * T, _TL), dtype=dc.dtype)
+    s_ix = np.zeros((2 * T, _TL), dtype=np.int32)          # the texel index (bilinear: the top-left corner)
+    s_v = np.zeros((4, _TL), dtype=dc.dtype)               # bilinear corners (the grid gradient)
     W32 = np.int32(W)
     HW = H * W
     for q in range(q0, q1):
@@ -471,9 +232,11 @@ def _grad_kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J
         pos = fr_abs > zero
         den_fr = fr_abs if pos else one
         inv_den_fr = one / den_fr
+        ifr = inv_fr if soft else inv_den_fr
         tk = thin + one
         tk2 = tk * tk
-        v = (_cast_like(i, one) + half) * ih
+        fi = _cast_like(i, one)
+        v = (fi + half) * ih
         ky = my * v + ay
         mxw = mx * iw
         myh = my * ih
@@ -482,481 +245,482 @@ def _grad_kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J
         gy_c = two * v - one
         tb = b * (HW + W + 1)
         ir = i % P
-        fi = _cast_like(i, one)
-        for j in range(W):
-            u = (_cast_like(j, one) + half) * iw
-            z = dc[b, i, j] * czs
-            kx = mx * u + ax
-            cx = kx * z
-            cy = ky * z
-            n2 = cx * cx + cy * cy + z * z
-            n2 = n2 if n2 > eps else eps
-            inv_c = one / np.sqrt(n2)
-            ssr = R / (z * mxw)
-            buf[_Z * W + j] = z
-            buf[_KX * W + j] = kx
-            buf[_CX * W + j] = cx
-            buf[_CY * W + j] = cy
-            buf[_CZ * W + j] = z
-            buf[_VX * W + j] = -cx * inv_c
-            buf[_VY * W + j] = -cy * inv_c
-            buf[_VZ * W + j] = -z * inv_c
-            buf[_SSR * W + j] = ssr
-            buf[_MINS * W + j] = close / ssr
-            buf[_TOT * W + j] = zero
-            for a in range(_AZ, _ATHIN + 1):
-                buf[a * W + j] = zero
-        for k in range(K):
-            for j in range(W):
-                cphi = cph[k, ir, j]
-                sphi = sph[k, ir, j]
-                vx = buf[_VX * W + j]
-                vy = buf[_VY * W + j]
-                vz = buf[_VZ * W + j]
-                nx = nrm[b, 0, i, j]
-                ny = nrm[b, 1, i, j]
-                nz = nrm[b, 2, i, j]
-                dv = cphi * vx + sphi * vy
-                ox = cphi - dv * vx
-                oy = sphi - dv * vy
-                oz = -dv * vz
-                axx = oy * vz - oz * vy
-                axy = oz * vx - ox * vz
-                axz = ox * vy - oy * vx
-                a2 = axx * axx + axy * axy + axz * axz
-                a2 = a2 if a2 > eps else eps
-                ainv = one / np.sqrt(a2)
-                axx = axx * ainv
-                axy = axy * ainv
-                axz = axz * ainv
-                nda = nx * axx + ny * axy + nz * axz
-                px = nx - axx * nda
-                py = ny - axy * nda
-                pz = nz - axz * nda
-                so = ox * px + oy * py + oz * pz
-                sign_n = one if so > zero else (-one if so < zero else zero)
-                plen2 = px * px + py * py + pz * pz
-                plen = np.sqrt(plen2 if plen2 > eps else eps)
-                pdv = px * vx + py * vy + pz * vz
-                cos_q = pdv / (plen if plen > lenf else lenf)
-                cos_n = cos_q if cos_q > zero else zero
-                cos_n = cos_n if cos_n < one else one
-                n_ang = sign_n * _facos(cos_n, one, zero, fk, fhp, fpi, eps)
-                s_a, c_a = _sincos(n_ang + pih)
-                s_b, c_b = _sincos(n_ang - pih)
-                s_n, c_n = _sincos(n_ang)
-                low0 = _cast_like(c_a, one)
-                low1 = _cast_like(c_b, one)
-                buf[_PLF * W + j] = plen + fudge * (one - plen)
-                buf[_COSN * W + j] = cos_n
-                buf[_NANG * W + j] = n_ang
-                buf[_SINN * W + j] = _cast_like(s_n, one)
-                buf[_LOW0 * W + j] = low0
-                buf[_LOW1 * W + j] = low1
-                buf[_HC0 * W + j] = low0
-                buf[_HC1 * W + j] = low1
-                buf[_AXX * W + j] = axx
-                buf[_AXY * W + j] = axy
-                buf[_AXZ * W + j] = axz
-                buf[_PX * W + j] = px
-                buf[_PY * W + j] = py
-                buf[_PZ * W + j] = pz
-                buf[_PLEN * W + j] = plen
-                buf[_PLEN2 * W + j] = plen2
-                buf[_COSQ * W + j] = cos_q
-                buf[_SGN * W + j] = sign_n
-                buf[_SA * W + j] = _cast_like(s_a, one)
-                buf[_SB * W + j] = _cast_like(s_b, one)
-                buf[_CN * W + j] = _cast_like(c_n, one)
-            # ---- forward: the samples' depths and horizon cosines (kept per side and step) ----------------
-            for t in range(T):
-                for j in range(W):
-                    s = bpt[b, k, t, ir, j] + buf[_MINS * W + j]
-                    s_ssr = s * buf[_SSR * W + j]
-                    offx = s_ssr * cph[k, ir, j]
-                    offy = s_ssr * (-sph[k, ir, j])
-                    if not bil:
-                        offx = np.rint(offx)
-                        offy = np.rint(offy)
-                    buf[_OX * W + j] = offx
-                    buf[_OY * W + j] = offy
-                if bil:
-                    for j in range(W):
-                        u = (_cast_like(j, one) + half) * iw
-                        gx_c = two * u - one
-                        ox2 = buf[_OX * W + j] * w2
-                        oy2 = buf[_OY * W + j] * h2
+        for j0 in range(0, W, _TL):
+            L = min(_TL, W - j0)
+            # ---- (1) pixel terms -----------------------------------------------------------------------
+            for j in range(L):
+                u = (_cast_like(j0 + j, one) + half) * iw
+                z = dc[b, i, j0 + j] * czs
+                kx = mx * u + ax
+                cx = kx * z
+                cy = ky * z
+                n2 = cx * cx + cy * cy + z * z
+                n2 = n2 if n2 > eps else eps
+                inv_c = one / np.sqrt(n2)
+                ssr = R / (z * mxw)
+                buf[_Z * _TL + j] = z
+                buf[_KX * _TL + j] = kx
+                buf[_CX * _TL + j] = cx
+                buf[_CY * _TL + j] = cy
+                buf[_CZ * _TL + j] = z
+                buf[_VX * _TL + j] = -cx * inv_c
+                buf[_VY * _TL + j] = -cy * inv_c
+                buf[_VZ * _TL + j] = -z * inv_c
+                buf[_SSR * _TL + j] = ssr
+                buf[_MINS * _TL + j] = close / ssr
+                buf[_TOT * _TL + j] = zero
+                buf[_AZ * _TL + j] = zero
+                buf[_AN0 * _TL + j] = zero
+                buf[_AN1 * _TL + j] = zero
+                buf[_AN2 * _TL + j] = zero
+                buf[_AR * _TL + j] = zero
+                buf[_AFR * _TL + j] = zero
+                buf[_ASDP * _TL + j] = zero
+                buf[_ATHIN * _TL + j] = zero
+            for k in range(K):
+                # ---- (2) slice terms -------------------------------------------------------------------
+                for j in range(L):
+                    cphi = cph[k, ir, j0 + j]
+                    sphi = sph[k, ir, j0 + j]
+                    vx = buf[_VX * _TL + j]
+                    vy = buf[_VY * _TL + j]
+                    vz = buf[_VZ * _TL + j]
+                    nx = nrm[b, 0, i, j0 + j]
+                    ny = nrm[b, 1, i, j0 + j]
+                    nz = nrm[b, 2, i, j0 + j]
+                    dv = cphi * vx + sphi * vy
+                    ox = cphi - dv * vx
+                    oy = sphi - dv * vy
+                    oz = -dv * vz
+                    axx = oy * vz - oz * vy
+                    axy = oz * vx - ox * vz
+                    axz = ox * vy - oy * vx
+                    a2 = axx * axx + axy * axy + axz * axz
+                    a2 = a2 if a2 > eps else eps
+                    ainv = one / np.sqrt(a2)
+                    axx = axx * ainv
+                    axy = axy * ainv
+                    axz = axz * ainv
+                    nda = nx * axx + ny * axy + nz * axz
+                    px = nx - axx * nda
+                    py = ny - axy * nda
+                    pz = nz - axz * nda
+                    so = ox * px + oy * py + oz * pz
+                    sign_n = one if so > zero else (-one if so < zero else zero)
+                    plen2 = px * px + py * py + pz * pz
+                    plen = np.sqrt(plen2 if plen2 > eps else eps)
+                    pdv = px * vx + py * vy + pz * vz
+                    cos_q = pdv / (plen if plen > lenf else lenf)
+                    cos_n = cos_q if cos_q > zero else zero
+                    cos_n = cos_n if cos_n < one else one
+                    n_ang = sign_n * _facos(cos_n, one, zero, fk, fhp, fpi, eps)
+                    s_a, c_a = _sincos(n_ang + pih)
+                    s_b, c_b = _sincos(n_ang - pih)
+                    s_n, c_n = _sincos(n_ang)
+                    low0 = _cast_like(c_a, one)
+                    low1 = _cast_like(c_b, one)
+                    buf[_PLF * _TL + j] = plen + fudge * (one - plen)
+                    buf[_COSN * _TL + j] = cos_n
+                    buf[_NANG * _TL + j] = n_ang
+                    buf[_SINN * _TL + j] = _cast_like(s_n, one)
+                    buf[_LOW0 * _TL + j] = low0
+                    buf[_LOW1 * _TL + j] = low1
+                    buf[_MV0 * _TL + j] = ninf
+                    buf[_MV1 * _TL + j] = ninf
+                    buf[_AXX * _TL + j] = axx
+                    buf[_AXY * _TL + j] = axy
+                    buf[_AXZ * _TL + j] = axz
+                    buf[_PX * _TL + j] = px
+                    buf[_PY * _TL + j] = py
+                    buf[_PZ * _TL + j] = pz
+                    buf[_PLEN * _TL + j] = plen
+                    buf[_PLEN2 * _TL + j] = plen2
+                    buf[_COSQ * _TL + j] = cos_q
+                    buf[_SGN * _TL + j] = sign_n
+                    buf[_SA * _TL + j] = _cast_like(s_a, one)
+                    buf[_SB * _TL + j] = _cast_like(s_b, one)
+                    buf[_CN * _TL + j] = _cast_like(c_n, one)
+                # ---- (3) per step: offsets, lookups, horizon cosines; the samples' max ----------------------
+                for t in range(T):
+                    r0 = t
+                    r1 = T + t
+                    for j in range(L):
+                        s = bpt[b, k, t, ir, j0 + j] + buf[_MINS * _TL + j]
+                        s_ssr = s * buf[_SSR * _TL + j]
+                        offx = s_ssr * cph[k, ir, j0 + j]
+                        offy = s_ssr * (-sph[k, ir, j0 + j])
+                        if not bil:
+                            offx = np.rint(offx)
+                            offy = np.rint(offy)
+                        buf[_OX * _TL + j] = offx
+                        buf[_OY * _TL + j] = offy
+                    if bil:
                         for side in range(2):
-                            gx = gx_c + ox2 if side == 0 else gx_c - ox2
-                            gy = gy_c + oy2 if side == 0 else gy_c - oy2
-                            if n_tex:
-                                look_g[b, k, side, t, i, j, 0] = gx
-                                look_g[b, k, side, t, i, j, 1] = gy
-                            ix = _fma(gx + one, wh, -half)
-                            iy = _fma(gy + one, hh, -half)
-                            ix = ix if ix > zero else zero
-                            ix = ix if ix < wm1 else wm1
-                            iy = iy if iy > zero else zero
-                            iy = iy if iy < hm1 else hm1
-                            x0 = np.floor(ix)
-                            y0 = np.floor(iy)
-                            buf[(SF + 2 * (side * T + t)) * W + j] = ix - x0
-                            buf[(SF + 2 * (side * T + t) + 1) * W + j] = iy - y0
-                            idx[(side * T + t) * W + j] = np.int32(y0) * W32 + np.int32(x0)
-                    for j in range(W):
+                            for j in range(L):
+                                u = (_cast_like(j0 + j, one) + half) * iw
+                                gx_c = two * u - one
+                                ox2 = buf[_OX * _TL + j] * w2
+                                oy2 = buf[_OY * _TL + j] * h2
+                                gx = gx_c + ox2 if side == 0 else gx_c - ox2
+                                gy = gy_c + oy2 if side == 0 else gy_c - oy2
+                                ix = _fma(gx + one, wh, -half)      # grid_sample's unnormalize, border
+                                iy = _fma(gy + one, hh, -half)
+                                ix = ix if ix > zero else zero      # (NaN → 0)
+                                ix = ix if ix < wm1 else wm1
+                                iy = iy if iy > zero else zero
+                                iy = iy if iy < hm1 else hm1
+                                x0 = np.floor(ix)
+                                y0 = np.floor(iy)
+                                rr = r0 if side == 0 else r1
+                                s_fx[rr, j] = ix - x0
+                                s_fy[rr, j] = iy - y0
+                                s_ix[rr, j] = np.int32(y0) * W32 + np.int32(x0)
                         for side in range(2):
-                            p0 = tb + idx[(side * T + t) * W + j]
-                            fx = buf[(SF + 2 * (side * T + t)) * W + j]
-                            fy = buf[(SF + 2 * (side * T + t) + 1) * W + j]
-                            ex = one - fx
-                            sy = one - fy
-                            buf[(SD + side * T + t) * W + j] = _fma(tex[p0 + W + 1], fy * fx, _fma(
-                                tex[p0 + W], fy * ex, _fma(tex[p0 + 1], sy * fx, tex[p0] * (sy * ex))))
+                            for j in range(L):                          # the texel reads (scalar gathers)
+                                rr = r0 if side == 0 else r1
+                                p0 = tb + s_ix[rr, j]
+                                fx = s_fx[rr, j]
+                                fy = s_fy[rr, j]
+                                ex = one - fx
+                                sy = one - fy
+                                s_sz[rr, j] = _fma(tex[p0 + W + 1], fy * fx, _fma(
+                                    tex[p0 + W], fy * ex, _fma(tex[p0 + 1], sy * fx, tex[p0] * (sy * ex))))
+                    else:
+                        for side in range(2):
+                            for j in range(L):
+                                fj = _cast_like(j0 + j, one)
+                                offx = buf[_OX * _TL + j]
+                                offy = buf[_OY * _TL + j]
+                                c = fj + offx if side == 0 else fj - offx
+                                r = fi + offy if side == 0 else fi - offy
+                                c = c if c > zero else zero         # clamp to the image (NaN → 0)
+                                c = c if c < wm1 else wm1
+                                r = r if r > zero else zero
+                                r = r if r < hm1 else hm1
+                                s_ix[r0 if side == 0 else r1, j] = np.int32(r) * W32 + np.int32(c)
+                        for j in range(L):
+                            s_sz[r0, j] = tex[tb + s_ix[r0, j]]
+                            s_sz[r1, j] = tex[tb + s_ix[r1, j]]
+                    for side in range(2):
+                        for j in range(L):
+                            offx = buf[_OX * _TL + j]
+                            offy = buf[_OY * _TL + j]
+                            kx = buf[_KX * _TL + j]
+                            cx = buf[_CX * _TL + j]
+                            cy = buf[_CY * _TL + j]
+                            cz = buf[_CZ * _TL + j]
+                            vx = buf[_VX * _TL + j]
+                            vy = buf[_VY * _TL + j]
+                            vz = buf[_VZ * _TL + j]
+                            dqx = offx * mxw
+                            dqy = offy * myh
+                            rr = r0 if side == 0 else r1
+                            sz = s_sz[rr, j]
+                            qx = kx + dqx if side == 0 else kx - dqx
+                            qy = ky + dqy if side == 0 else ky - dqy
+                            dx = qx * sz - cx
+                            dy = qy * sz - cy
+                            dz = sz - cz
+                            dz2 = dz * dz
+                            dxy2 = dx * dx + dy * dy
+                            ad = dxy2 + dz2
+                            dist = np.sqrt(ad if ad > eps else eps)
+                            shc_raw = (dx * vx + dy * vy + dz * vz) / dist
+                            af = dxy2 + dz2 * tk2
+                            fbase = np.sqrt(af if af > eps else eps)
+                            num = R - fbase
+                            wq = num * inv_fr if soft else num / den_fr
+                            wgt = wq if wq > zero else zero
+                            wgt = wgt if wgt < one else one
+                            wgt = wgt if (soft | pos) else (one if fbase < R else zero)
+                            low = buf[(_LOW0 + side) * _TL + j]
+                            shc = (shc_raw - low) * wgt + low
+                            s_shc[rr, j] = shc
+                            mv = buf[(_MV0 + side) * _TL + j]
+                            buf[(_MV0 + side) * _TL + j] = shc if shc > mv else mv
+                # ---- (4) the per-side max (exact or relaxed) ------------------------------------------------
+                for side in range(2):
+                    for j in range(L):
+                        low = buf[(_LOW0 + side) * _TL + j]
+                        mv = buf[(_MV0 + side) * _TL + j]
+                        buf[(_HC0 + side) * _TL + j] = mv if mv > low else low   # m (XeGTAO's max)
+                        buf[(_DEN0 + side) * _TL + j] = zero
+                        buf[(_NUM0 + side) * _TL + j] = zero
+                if relaxed:
+                    for t in range(T):
+                        for side in range(2):
+                            for j in range(L):
+                                m = buf[(_HC0 + side) * _TL + j]
+                                sv = s_shc[t if side == 0 else T + t, j]
+                                e = _relax(sv, m, itau, floor, efl, one, zero)
+                                buf[(_DEN0 + side) * _TL + j] = buf[(_DEN0 + side) * _TL + j] + e
+                                buf[(_NUM0 + side) * _TL + j] = buf[(_NUM0 + side) * _TL + j] + (sv - m) * e
+                    for side in range(2):
+                        for j in range(L):
+                            low = buf[(_LOW0 + side) * _TL + j]
+                            m = buf[(_HC0 + side) * _TL + j]
+                            e_low = _relax(low, m, itau, floor, efl, one, zero)
+                            den = buf[(_DEN0 + side) * _TL + j] + e_low
+                            corr = (buf[(_NUM0 + side) * _TL + j] + e_low * (low - m)) / den
+                            buf[(_DEN0 + side) * _TL + j] = one / den       # 1 / Σ e
+                            buf[(_CR0 + side) * _TL + j] = corr
+                            buf[(_SH0 + side) * _TL + j] = m                 # the shift m
+                            buf[(_HC0 + side) * _TL + j] = corr + m
+                elif grad:
+                    for t in range(T):                               # ties with the samples' max (amax's rule)
+                        for side in range(2):
+                            for j in range(L):
+                                sv = s_shc[t if side == 0 else T + t, j]
+                                hit = one if sv == buf[(_MV0 + side) * _TL + j] else zero
+                                buf[(_DEN0 + side) * _TL + j] = buf[(_DEN0 + side) * _TL + j] + hit
+                # ---- (5) the integral; its reverse to the horizons -------------------------------------------
+                for j in range(L):
+                    hc0 = buf[_HC0 * _TL + j]
+                    hc1 = buf[_HC1 * _TL + j]
+                    h0 = -_facos(hc1, one, zero, fk, fhp, fpi, eps)
+                    h1 = _facos(hc0, one, zero, fk, fhp, fpi, eps)
+                    n_ang = buf[_NANG * _TL + j]
+                    cos_n = buf[_COSN * _TL + j]
+                    sin_n = buf[_SINN * _TL + j]
+                    plen_f = buf[_PLF * _TL + j]
+                    s0, c0 = _sincos(two * h0 - n_ang)
+                    s1, c1 = _sincos(two * h1 - n_ang)
+                    iarc0 = (cos_n + two * h0 * sin_n - _cast_like(c0, one)) / four
+                    iarc1 = (cos_n + two * h1 * sin_n - _cast_like(c1, one)) / four
+                    buf[_TOT * _TL + j] = buf[_TOT * _TL + j] + plen_f * (iarc0 + iarc1)
+                    t0 = _cast_like(s0, one)
+                    t1 = _cast_like(s1, one)
+                    g_h0 = plen_f * (sin_n + t0) * half
+                    g_h1 = plen_f * (sin_n + t1) * half
+                    buf[_G40 * _TL + j] = g_h1 * _dfacos(hc0, one, zero, fk, fhp, eps, mhalf)
+                    buf[_G41 * _TL + j] = -g_h0 * _dfacos(hc1, one, zero, fk, fhp, eps, mhalf)
+                    buf[_GN * _TL + j] = plen_f * (two * (h0 + h1) * buf[_CN * _TL + j] - t0 - t1) * quarter
+                    buf[_GP * _TL + j] = one_m_fudge * (iarc0 + iarc1)
+                if not grad:
+                    continue
+                # ---- (6) the max's reverse: the low horizon's share and the samples' factor ------------------
+                if relaxed:
+                    for side in range(2):
+                        for j in range(L):
+                            low = buf[(_LOW0 + side) * _TL + j]
+                            m = buf[(_SH0 + side) * _TL + j]
+                            corr = buf[(_CR0 + side) * _TL + j]
+                            g4w = buf[(_G40 + side) * _TL + j] * buf[(_DEN0 + side) * _TL + j]
+                            e_low = _relax(low, m, itau, floor, efl, one, zero)
+                            buf[(_GL0 + side) * _TL + j] = (((low - m) - corr) * itau + one) * e_low * g4w
+                            buf[(_G40 + side) * _TL + j] = g4w
                 else:
-                    for j in range(W):
-                        fj = _cast_like(j, one)
-                        offx = buf[_OX * W + j]
-                        offy = buf[_OY * W + j]
-                        for side in range(2):
-                            c = fj + offx if side == 0 else fj - offx
-                            r = fi + offy if side == 0 else fi - offy
-                            c = c if c > zero else zero
-                            c = c if c < wm1 else wm1
-                            r = r if r > zero else zero
-                            r = r if r < hm1 else hm1
-                            idx[(side * T + t) * W + j] = np.int32(r) * W32 + np.int32(c)
-                    for j in range(W):
-                        for side in range(2):
-                            ii = idx[(side * T + t) * W + j]
-                            buf[(SD + side * T + t) * W + j] = tex[tb + ii]
-                            if n_tex:
-                                look_i[b, k, side, t, i, j] = np.int32(b * HW) + ii
-                for j in range(W):
-                    offx = buf[_OX * W + j]
-                    offy = buf[_OY * W + j]
-                    kx = buf[_KX * W + j]
-                    cx = buf[_CX * W + j]
-                    cy = buf[_CY * W + j]
-                    cz = buf[_CZ * W + j]
-                    vx = buf[_VX * W + j]
-                    vy = buf[_VY * W + j]
-                    vz = buf[_VZ * W + j]
-                    dqx = offx * mxw
-                    dqy = offy * myh
                     for side in range(2):
-                        sz = buf[(SD + side * T + t) * W + j]
-                        qx = kx + dqx if side == 0 else kx - dqx
-                        qy = ky + dqy if side == 0 else ky - dqy
-                        dx = qx * sz - cx
-                        dy = qy * sz - cy
-                        dz = sz - cz
-                        dz2 = dz * dz
-                        dxy2 = dx * dx + dy * dy
-                        ad = dxy2 + dz2
-                        dist = np.sqrt(ad if ad > eps else eps)
-                        shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                        af = dxy2 + dz2 * tk2
-                        fbase = np.sqrt(af if af > eps else eps)
-                        if soft:
-                            wq = (R - fbase) * inv_fr
+                        for j in range(L):
+                            low = buf[(_LOW0 + side) * _TL + j]
+                            dl = low - buf[(_MV0 + side) * _TL + j]
+                            gl = ((one if dl > zero else (-one if dl < zero else zero)) + one) * half
+                            g4 = buf[(_G40 + side) * _TL + j]
+                            buf[(_GL0 + side) * _TL + j] = g4 * gl
+                            buf[(_G40 + side) * _TL + j] = g4 * (one - gl) / buf[(_DEN0 + side) * _TL + j]
+                for j in range(L):
+                    buf[_SDX * _TL + j] = zero
+                    buf[_SDY * _TL + j] = zero
+                    buf[_SDZ * _TL + j] = zero
+                # ---- (7) sample level, per step ----------------------------------------------------------------
+                for t in range(T):
+                    r0 = t
+                    r1 = T + t
+                    if relaxed:
+                        for side in range(2):
+                            for j in range(L):
+                                m = buf[(_SH0 + side) * _TL + j]
+                                sv = s_shc[r0 if side == 0 else r1, j]
+                                e = _relax(sv, m, itau, floor, efl, one, zero)
+                                corr = buf[(_CR0 + side) * _TL + j]
+                                buf[(_GC0 + side) * _TL + j] = (((sv - m) - corr) * itau + one) * e * \
+                                    buf[(_G40 + side) * _TL + j]
+                    else:
+                        for side in range(2):
+                            for j in range(L):
+                                sv = s_shc[r0 if side == 0 else r1, j]
+                                hit = sv == buf[(_MV0 + side) * _TL + j]
+                                buf[(_GC0 + side) * _TL + j] = buf[(_G40 + side) * _TL + j] if hit else zero
+                    for side in range(2):
+                        for j in range(L):
+                            s = bpt[b, k, t, ir, j0 + j] + buf[_MINS * _TL + j]
+                            s_ssr = s * buf[_SSR * _TL + j]
+                            offx = s_ssr * cph[k, ir, j0 + j]
+                            offy = s_ssr * (-sph[k, ir, j0 + j])
+                            if not bil:
+                                offx = np.rint(offx)
+                                offy = np.rint(offy)
+                            kx = buf[_KX * _TL + j]
+                            cx = buf[_CX * _TL + j]
+                            cy = buf[_CY * _TL + j]
+                            cz = buf[_CZ * _TL + j]
+                            vx = buf[_VX * _TL + j]
+                            vy = buf[_VY * _TL + j]
+                            vz = buf[_VZ * _TL + j]
+                            dqx = offx * mxw
+                            dqy = offy * myh
+                            rr = r0 if side == 0 else r1
+                            g_c = buf[(_GC0 + side) * _TL + j]
+                            low = buf[(_LOW0 + side) * _TL + j]
+                            sz = s_sz[rr, j]
+                            qx = kx + dqx if side == 0 else kx - dqx
+                            qy = ky + dqy if side == 0 else ky - dqy
+                            dx = qx * sz - cx
+                            dy = qy * sz - cy
+                            dz = sz - cz
+                            dz2 = dz * dz
+                            dxy2 = dx * dx + dy * dy
+                            ad = dxy2 + dz2
+                            dist = np.sqrt(ad if ad > eps else eps)
+                            shc_raw = (dx * vx + dy * vy + dz * vz) / dist
+                            af = dxy2 + dz2 * tk2
+                            fbase = np.sqrt(af if af > eps else eps)
+                            num = R - fbase
+                            wq = num * inv_fr if soft else num / den_fr
                             wgt = wq if wq > zero else zero
                             wgt = wgt if wgt < one else one
-                        else:
-                            wq = (R - fbase) / den_fr
-                            wq = wq if wq > zero else zero
-                            wq = wq if wq < one else one
-                            wgt = wq if pos else (one if fbase < R else zero)
-                        low = buf[(_LOW0 + side) * W + j]
-                        shc = (shc_raw - low) * wgt + low
-                        buf[(SH + side * T + t) * W + j] = shc
-                        hc = buf[(_HC0 + side) * W + j]
-                        buf[(_HC0 + side) * W + j] = shc if shc > hc else hc     # the exact max (m)
-            # ---- the max (exact, or relaxed) and its reverse coefficients per side -----------------------
-            for j in range(W):
-                for side in range(2):
-                    low = buf[(_LOW0 + side) * W + j]
-                    m = buf[(_HC0 + side) * W + j]
-                    mv = buf[(SH + side * T) * W + j]            # the samples' max (τ = 0)
-                    for t in range(1, T):
-                        sv = buf[(SH + side * T + t) * W + j]
-                        mv = sv if sv > mv else mv
-                    if relaxed:
-                        den = zero
-                        num = zero
-                        for t in range(T):
-                            d = buf[(SH + side * T + t) * W + j] - m
-                            e = d * itau
-                            if floor:
-                                f = one if e > -efl else zero
-                                e = e if e > -efl else -efl
-                                e = _exp_like(e, one) * f
-                            else:
-                                e = _exp_like(e, one)
-                            den = den + e
-                            num = num + d * e
-                        d_low = low - m
-                        e_low = d_low * itau
-                        if floor:
-                            f = one if e_low > -efl else zero
-                            e_low = e_low if e_low > -efl else -efl
-                            e_low = _exp_like(e_low, one) * f
-                        else:
-                            e_low = _exp_like(e_low, one)
-                        den = den + e_low
-                        num = num + e_low * d_low
-                        corr = num / den
-                        buf[(_HC0 + side) * W + j] = corr + m
-                        buf[(_MV0 + side) * W + j] = m
-                        buf[(_CNT0 + side) * W + j] = one / den      # inv_den
-                        buf[(_CR0 + side) * W + j] = corr
-                    else:
-                        buf[(_MV0 + side) * W + j] = mv
-                        cnt = zero
-                        for t in range(T):
-                            cnt = cnt + (one if buf[(SH + side * T + t) * W + j] == mv else zero)
-                        buf[(_CNT0 + side) * W + j] = cnt
-            # ---- the integral and its reverse to the horizons ------------------------------------------
-            for j in range(W):
-                hc0 = buf[_HC0 * W + j]
-                hc1 = buf[_HC1 * W + j]
-                h0 = -_facos(hc1, one, zero, fk, fhp, fpi, eps)
-                h1 = _facos(hc0, one, zero, fk, fhp, fpi, eps)
-                n_ang = buf[_NANG * W + j]
-                cos_n = buf[_COSN * W + j]
-                sin_n = buf[_SINN * W + j]
-                plen_f = buf[_PLF * W + j]
-                s0, c0 = _sincos(two * h0 - n_ang)
-                s1, c1 = _sincos(two * h1 - n_ang)
-                iarc0 = (cos_n + two * h0 * sin_n - _cast_like(c0, one)) / four
-                iarc1 = (cos_n + two * h1 * sin_n - _cast_like(c1, one)) / four
-                buf[_TOT * W + j] = buf[_TOT * W + j] + plen_f * (iarc0 + iarc1)
-                t0 = _cast_like(s0, one)
-                t1 = _cast_like(s1, one)
-                g_h0 = plen_f * (sin_n + t0) * half
-                g_h1 = plen_f * (sin_n + t1) * half
-                g4_0 = g_h1 * _dfacos(hc0, one, zero, fk, fhp, eps, mhalf)
-                g4_1 = -g_h0 * _dfacos(hc1, one, zero, fk, fhp, eps, mhalf)
-                buf[_GH0 * W + j] = g4_0
-                buf[_GH1 * W + j] = g4_1
-                if n_n:
-                    # the normal's part that does not go through the low horizons (_normal_reverse)
-                    g_n = plen_f * (two * (h0 + h1) * buf[_CN * W + j] - t0 - t1) * quarter
-                    buf[_SS1 * W + j] = g_n
-                    buf[_SS2 * W + j] = one_m_fudge * (iarc0 + iarc1)
-                for side in range(2):
-                    g4 = g4_0 if side == 0 else g4_1
-                    low = buf[(_LOW0 + side) * W + j]
-                    if relaxed:
-                        m = buf[(_MV0 + side) * W + j]
-                        corr = buf[(_CR0 + side) * W + j]
-                        g4w = g4 * buf[(_CNT0 + side) * W + j]
-                        d_low = low - m
-                        e_low = d_low * itau
-                        if floor:
-                            f = one if e_low > -efl else zero
-                            e_low = e_low if e_low > -efl else -efl
-                            e_low = _exp_like(e_low, one) * f
-                        else:
-                            e_low = _exp_like(e_low, one)
-                        buf[(_GL0 + side) * W + j] = ((d_low - corr) * itau + one) * e_low * g4w
-                        buf[(_GLS0 + side) * W + j] = g4w
-                    else:
-                        mv = buf[(_MV0 + side) * W + j]
-                        dl = low - mv
-                        gl = ((one if dl > zero else (-one if dl < zero else zero)) + one) * half
-                        buf[(_GL0 + side) * W + j] = g4 * gl
-                        buf[(_GLS0 + side) * W + j] = g4 * (one - gl) / buf[(_CNT0 + side) * W + j]
-                buf[_SDX * W + j] = zero
-                buf[_SDY * W + j] = zero
-                buf[_SDZ * W + j] = zero
-            # ---- sample level: the reverse of each side and step -----------------------------------------
-            for t in range(T):
-                for j in range(W):
-                    bp = bpt[b, k, t, ir, j]
-                    mins = buf[_MINS * W + j]
-                    ssr = buf[_SSR * W + j]
-                    s = bp + mins
-                    s_ssr = s * ssr
-                    cphi = cph[k, ir, j]
-                    sphi = sph[k, ir, j]
-                    offx = s_ssr * cphi
-                    offy = s_ssr * (-sphi)
-                    if not bil:
-                        offx = np.rint(offx)
-                        offy = np.rint(offy)
-                    kx = buf[_KX * W + j]
-                    cx = buf[_CX * W + j]
-                    cy = buf[_CY * W + j]
-                    cz = buf[_CZ * W + j]
-                    vx = buf[_VX * W + j]
-                    vy = buf[_VY * W + j]
-                    vz = buf[_VZ * W + j]
-                    dqx = offx * mxw
-                    dqy = offy * myh
-                    g_gx0 = zero
-                    g_gy0 = zero
-                    g_gx1 = zero
-                    g_gy1 = zero
-                    for side in range(2):
-                        low = buf[(_LOW0 + side) * W + j]
-                        shc = buf[(SH + side * T + t) * W + j]
-                        if relaxed:
-                            m = buf[(_MV0 + side) * W + j]
-                            d = shc - m
-                            e = d * itau
-                            if floor:
-                                f = one if e > -efl else zero
-                                e = e if e > -efl else -efl
-                                e = _exp_like(e, one) * f
-                            else:
-                                e = _exp_like(e, one)
-                            corr = buf[(_CR0 + side) * W + j]
-                            g_c = ((d - corr) * itau + one) * e * buf[(_GLS0 + side) * W + j]
-                        else:
-                            g_c = buf[(_GLS0 + side) * W + j] if shc == buf[(_MV0 + side) * W + j] else zero
-                        sz = buf[(SD + side * T + t) * W + j]
-                        qx = kx + dqx if side == 0 else kx - dqx
-                        qy = ky + dqy if side == 0 else ky - dqy
-                        dx = qx * sz - cx
-                        dy = qy * sz - cy
-                        dz = sz - cz
-                        dz2 = dz * dz
-                        dxy2 = dx * dx + dy * dy
-                        ad = dxy2 + dz2
-                        dist = np.sqrt(ad if ad > eps else eps)
-                        shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                        af = dxy2 + dz2 * tk2
-                        fbase = np.sqrt(af if af > eps else eps)
-                        if soft:
-                            wq = (R - fbase) * inv_fr
-                            wgt = wq if wq > zero else zero
-                            wgt = wgt if wgt < one else one
-                            gate = one if wq == wgt else zero
-                            ifr = inv_fr
-                        else:
-                            wq = (R - fbase) / den_fr
-                            sw = wq if wq > zero else zero
-                            sw = sw if sw < one else one
-                            wgt = sw if pos else (one if fbase < R else zero)
-                            gate = one if ((wq >= zero) & (wq <= one) & pos) else zero
-                            ifr = inv_den_fr
-                        if n_n:
-                            buf[(_GL0 + side) * W + j] = buf[(_GL0 + side) * W + j] + (g_c - g_c * wgt)
-                        if need_smp:
+                            # d/dq of clamp passes where the clamp left q as it was (soft), 0 <= q <= 1 and
+                            # fr > 0 (both branches)
+                            gate = (one if wq == wgt else zero) if soft else \
+                                (one if ((wq >= zero) & (wq <= one) & pos) else zero)
+                            wgt = wgt if (soft | pos) else (one if fbase < R else zero)
+                            buf[(_GL0 + side) * _TL + j] = buf[(_GL0 + side) * _TL + j] + (g_c - g_c * wgt)
                             g_q = g_c * (shc_raw - low) * gate * ifr
-                            if n_R or n_fr:
-                                gqq = g_q * wq
-                                if n_R:
-                                    buf[_AR * W + j] = buf[_AR * W + j] + (g_q - fr * gqq)
-                                if n_fr:
-                                    buf[_AFR * W + j] = buf[_AFR * W + j] - gqq * R
+                            gqq = g_q * wq
+                            buf[_AR * _TL + j] = buf[_AR * _TL + j] + (g_q - fr * gqq)
+                            buf[_AFR * _TL + j] = buf[_AFR * _TL + j] - gqq * R
                             g_fa = (g_q if af >= eps else zero) / fbase
-                            if n_thin:
-                                buf[_ATHIN * W + j] = buf[_ATHIN * W + j] + g_fa * dz2 * (-tk)
-                            if need_pos:
-                                g_nd = g_c * wgt / dist
-                                g_da = (g_nd * shc_raw if ad >= eps else zero) / dist
-                                g_z2 = g_da + g_fa * tk2
-                                g_xy2 = g_fa + g_da
-                                g_dx = g_nd * vx - dx * g_xy2
-                                g_dy = g_nd * vy - dy * g_xy2
-                                g_dz = g_nd * vz - dz * g_z2
-                                cf = g_dz + g_dx * qx + g_dy * qy
-                                if n_tex:
-                                    coef[b, k, side, t, i, j] = cf
-                                buf[_SDX * W + j] = buf[_SDX * W + j] + g_dx
-                                buf[_SDY * W + j] = buf[_SDY * W + j] + g_dy
-                                buf[_SDZ * W + j] = buf[_SDZ * W + j] + g_dz
-                                if need_gg:
-                                    u = (_cast_like(j, one) + half) * iw
+                            buf[_ATHIN * _TL + j] = buf[_ATHIN * _TL + j] + g_fa * dz2 * (-tk)
+                            g_nd = g_c * wgt / dist
+                            g_da = (g_nd * shc_raw if ad >= eps else zero) / dist
+                            g_z2 = g_da + g_fa * tk2
+                            g_xy2 = g_fa + g_da
+                            g_dx = g_nd * vx - dx * g_xy2
+                            g_dy = g_nd * vy - dy * g_xy2
+                            g_dz = g_nd * vz - dz * g_z2
+                            buf[(_CF0 + side) * _TL + j] = g_dz + g_dx * qx + g_dy * qy
+                            buf[_SDX * _TL + j] = buf[_SDX * _TL + j] + g_dx
+                            buf[_SDY * _TL + j] = buf[_SDY * _TL + j] + g_dy
+                            buf[_SDZ * _TL + j] = buf[_SDZ * _TL + j] + g_dz
+                            buf[(_GX0 + side) * _TL + j] = g_dx * sz * hx           # the positions' part of the
+                            buf[(_GY0 + side) * _TL + j] = g_dy * sz * hy           # grid gradient
+                    if n_tex:
+                        for side in range(2):
+                            rr = r0 if side == 0 else r1
+                            for j in range(L):
+                                coef[b, k, side, t, i, j0 + j] = buf[(_CF0 + side) * _TL + j]
+                            if bil:
+                                for j in range(L):
+                                    u = (_cast_like(j0 + j, one) + half) * iw
                                     gx_c = two * u - one
-                                    gx = gx_c + offx * w2 if side == 0 else gx_c - offx * w2
-                                    gy = gy_c + offy * h2 if side == 0 else gy_c - offy * h2
-                                    ix = _fma(gx + one, wh, -half)
-                                    iy = _fma(gy + one, hh, -half)
-                                    gmx = wh if ((ix > zero) & (ix < wm1)) else zero
-                                    gmy = hh if ((iy > zero) & (iy < hm1)) else zero
-                                    p0 = tb + idx[(side * T + t) * W + j]
-                                    fx = buf[(SF + 2 * (side * T + t)) * W + j]
-                                    fy = buf[(SF + 2 * (side * T + t) + 1) * W + j]
-                                    v00 = tex[p0]
-                                    v01 = tex[p0 + 1]
-                                    v10 = tex[p0 + W]
-                                    v11 = tex[p0 + W + 1]
-                                    gix = ((one - fy) * (v01 - v00) + fy * (v11 - v10)) * gmx * cf
-                                    giy = ((one - fx) * (v10 - v00) + fx * (v11 - v01)) * gmy * cf
-                                    ggx = gix + g_dx * sz * hx
-                                    ggy = giy + g_dy * sz * hy
-                                    if side == 0:
-                                        g_gx0 = ggx
-                                        g_gy0 = ggy
-                                    else:
-                                        g_gx1 = ggx
-                                        g_gy1 = ggy
+                                    s = bpt[b, k, t, ir, j0 + j] + buf[_MINS * _TL + j]
+                                    s_ssr = s * buf[_SSR * _TL + j]
+                                    o2x = s_ssr * cph[k, ir, j0 + j] * w2
+                                    o2y = s_ssr * (-sph[k, ir, j0 + j]) * h2
+                                    look_g[b, k, side, t, i, j0 + j, 0] = gx_c + o2x if side == 0 else gx_c - o2x
+                                    look_g[b, k, side, t, i, j0 + j, 1] = gy_c + o2y if side == 0 else gy_c - o2y
+                            else:
+                                base = np.int32(b * HW)
+                                for j in range(L):
+                                    look_i[b, k, side, t, i, j0 + j] = base + s_ix[rr, j]
                     if need_gg:
-                        g_offx = (g_gx0 - g_gx1) * w2
-                        g_offy = (g_gy0 - g_gy1) * h2
-                        g_sssr = g_offx * cphi - g_offy * sphi
-                        g_s = g_sssr * ssr
-                        if n_sdp:
-                            buf[_ASDP * W + j] = buf[_ASDP * W + j] + g_s * bp * lgb[k, t, ir, j]
-                        gssr = g_sssr * s - g_s * mins / ssr
-                        if n_R:
-                            buf[_AR * W + j] = buf[_AR * W + j] + gssr * ssr / R
-                        if n_z:
-                            buf[_AZ * W + j] = buf[_AZ * W + j] - gssr * ssr / buf[_Z * W + j]
-            # ---- pixel level of the slice: the centre depth and the normal ---------------------------------
-            for j in range(W):
-                if need_pos and n_z:
-                    buf[_AZ * W + j] = buf[_AZ * W + j] - (buf[_KX * W + j] * buf[_SDX * W + j] +
-                                                           ky * buf[_SDY * W + j] + buf[_SDZ * W + j])
-                if n_n:
-                    n_ang = buf[_NANG * W + j]
-                    plen_f = buf[_PLF * W + j]
-                    cos_n = buf[_COSN * W + j]
-                    g_n = buf[_SS1 * W + j] - buf[_SA * W + j] * buf[_GL0 * W + j] - \
-                        buf[_SB * W + j] * buf[_GL1 * W + j]
-                    g_cos = plen_f * half + g_n * buf[_SGN * W + j] * _dfacos(cos_n, one, zero, fk, fhp, eps, mhalf)
-                    plen = buf[_PLEN * W + j]
-                    plen2 = buf[_PLEN2 * W + j]
-                    cos_q = buf[_COSQ * W + j]
+                        # the bilinear lookup's grid gradient (grid_sampler_2d_backward's, border padding,
+                        # align_corners=False), the offsets' chain to ssr, R, z and the distribution power
+                        for side in range(2):
+                            rr = r0 if side == 0 else r1
+                            for j in range(L):
+                                p0 = tb + s_ix[rr, j]
+                                s_v[0, j] = tex[p0]
+                                s_v[1, j] = tex[p0 + 1]
+                                s_v[2, j] = tex[p0 + W]
+                                s_v[3, j] = tex[p0 + W + 1]
+                            for j in range(L):
+                                u = (_cast_like(j0 + j, one) + half) * iw
+                                gx_c = two * u - one
+                                s = bpt[b, k, t, ir, j0 + j] + buf[_MINS * _TL + j]
+                                s_ssr = s * buf[_SSR * _TL + j]
+                                o2x = s_ssr * cph[k, ir, j0 + j] * w2
+                                o2y = s_ssr * (-sph[k, ir, j0 + j]) * h2
+                                gx = gx_c + o2x if side == 0 else gx_c - o2x
+                                gy = gy_c + o2y if side == 0 else gy_c - o2y
+                                ix = _fma(gx + one, wh, -half)
+                                iy = _fma(gy + one, hh, -half)
+                                gmx = wh if ((ix > zero) & (ix < wm1)) else zero
+                                gmy = hh if ((iy > zero) & (iy < hm1)) else zero
+                                fx = s_fx[rr, j]
+                                fy = s_fy[rr, j]
+                                cf = buf[(_CF0 + side) * _TL + j]
+                                v00 = s_v[0, j]
+                                v01 = s_v[1, j]
+                                v10 = s_v[2, j]
+                                v11 = s_v[3, j]
+                                gix = ((one - fy) * (v01 - v00) + fy * (v11 - v10)) * gmx * cf
+                                giy = ((one - fx) * (v10 - v00) + fx * (v11 - v01)) * gmy * cf
+                                buf[(_GX0 + side) * _TL + j] = buf[(_GX0 + side) * _TL + j] + gix
+                                buf[(_GY0 + side) * _TL + j] = buf[(_GY0 + side) * _TL + j] + giy
+                        for j in range(L):
+                            ssr = buf[_SSR * _TL + j]
+                            mins = buf[_MINS * _TL + j]
+                            bp = bpt[b, k, t, ir, j0 + j]
+                            s = bp + mins
+                            g_offx = (buf[_GX0 * _TL + j] - buf[_GX1 * _TL + j]) * w2
+                            g_offy = (buf[_GY0 * _TL + j] - buf[_GY1 * _TL + j]) * h2
+                            g_sssr = g_offx * cph[k, ir, j0 + j] - g_offy * sph[k, ir, j0 + j]
+                            g_s = g_sssr * ssr
+                            buf[_ASDP * _TL + j] = buf[_ASDP * _TL + j] + g_s * bp * lgb[k, t, ir, j0 + j]
+                            gssr = g_sssr * s - g_s * mins / ssr
+                            buf[_AR * _TL + j] = buf[_AR * _TL + j] + gssr * ssr / R
+                            buf[_AZ * _TL + j] = buf[_AZ * _TL + j] - gssr * ssr / buf[_Z * _TL + j]
+                # ---- (8) pixel level of the slice: the centre depth and the normal -----------------------------
+                for j in range(L):
+                    buf[_AZ * _TL + j] = buf[_AZ * _TL + j] - (buf[_KX * _TL + j] * buf[_SDX * _TL + j] +
+                                                               ky * buf[_SDY * _TL + j] + buf[_SDZ * _TL + j])
+                    plen_f = buf[_PLF * _TL + j]
+                    cos_n = buf[_COSN * _TL + j]
+                    g_n = buf[_GN * _TL + j] - buf[_SA * _TL + j] * buf[_GL0 * _TL + j] - \
+                        buf[_SB * _TL + j] * buf[_GL1 * _TL + j]
+                    g_cos = plen_f * half + g_n * buf[_SGN * _TL + j] * _dfacos(cos_n, one, zero, fk, fhp, eps, mhalf)
+                    plen = buf[_PLEN * _TL + j]
+                    plen2 = buf[_PLEN2 * _TL + j]
+                    cos_q = buf[_COSQ * _TL + j]
                     pc = plen if plen > lenf else lenf
                     g_r = g_cos if cos_q == cos_n else zero
                     g_pdv = g_r / pc
-                    g_plen = buf[_SS2 * W + j] - (g_r * cos_q / pc if plen >= lenf else zero)
+                    g_plen = buf[_GP * _TL + j] - (g_r * cos_q / pc if plen >= lenf else zero)
                     g_pl = g_plen / plen if plen2 >= eps else zero
-                    gpx = g_pl * buf[_PX * W + j] + g_pdv * buf[_VX * W + j]
-                    gpy = g_pl * buf[_PY * W + j] + g_pdv * buf[_VY * W + j]
-                    gpz = g_pl * buf[_PZ * W + j] + g_pdv * buf[_VZ * W + j]
-                    axx = buf[_AXX * W + j]
-                    axy = buf[_AXY * W + j]
-                    axz = buf[_AXZ * W + j]
+                    gpx = g_pl * buf[_PX * _TL + j] + g_pdv * buf[_VX * _TL + j]
+                    gpy = g_pl * buf[_PY * _TL + j] + g_pdv * buf[_VY * _TL + j]
+                    gpz = g_pl * buf[_PZ * _TL + j] + g_pdv * buf[_VZ * _TL + j]
+                    axx = buf[_AXX * _TL + j]
+                    axy = buf[_AXY * _TL + j]
+                    axz = buf[_AXZ * _TL + j]
                     dot = axx * gpx + axy * gpy + axz * gpz
-                    buf[_AN0 * W + j] = buf[_AN0 * W + j] + (gpx - axx * dot)
-                    buf[_AN1 * W + j] = buf[_AN1 * W + j] + (gpy - axy * dot)
-                    buf[_AN2 * W + j] = buf[_AN2 * W + j] + (gpz - axz * dot)
-        for j in range(W):
-            out[b, i, j] = buf[_TOT * W + j]
-        if n_z:
-            for j in range(W):
-                J[b, 0, i, j] = buf[_AZ * W + j]
-        if n_n:
-            for j in range(W):
-                J[b, 1, i, j] = buf[_AN0 * W + j]
-                J[b, 2, i, j] = buf[_AN1 * W + j]
-                J[b, 3, i, j] = buf[_AN2 * W + j]
-        if n_R:
-            for j in range(W):
-                J[b, 4, i, j] = buf[_AR * W + j]
-        if n_fr:
-            for j in range(W):
-                J[b, 5, i, j] = buf[_AFR * W + j]
-        if n_sdp:
-            for j in range(W):
-                J[b, 6, i, j] = buf[_ASDP * W + j]
-        if n_thin:
-            for j in range(W):
-                J[b, 7, i, j] = buf[_ATHIN * W + j]
+                    buf[_AN0 * _TL + j] = buf[_AN0 * _TL + j] + (gpx - axx * dot)
+                    buf[_AN1 * _TL + j] = buf[_AN1 * _TL + j] + (gpy - axy * dot)
+                    buf[_AN2 * _TL + j] = buf[_AN2 * _TL + j] + (gpz - axz * dot)
+            for j in range(L):
+                out[b, i, j0 + j] = buf[_TOT * _TL + j]
+            if grad:
+                if n_z:
+                    for j in range(L):
+                        J[b, 0, i, j0 + j] = buf[_AZ * _TL + j]
+                if n_n:
+                    for j in range(L):
+                        J[b, 1, i, j0 + j] = buf[_AN0 * _TL + j]
+                        J[b, 2, i, j0 + j] = buf[_AN1 * _TL + j]
+                        J[b, 3, i, j0 + j] = buf[_AN2 * _TL + j]
+                if n_R:
+                    for j in range(L):
+                        J[b, 4, i, j0 + j] = buf[_AR * _TL + j]
+                if n_fr:
+                    for j in range(L):
+                        J[b, 5, i, j0 + j] = buf[_AFR * _TL + j]
+                if n_sdp:
+                    for j in range(L):
+                        J[b, 6, i, j0 + j] = buf[_ASDP * _TL + j]
+                if n_thin:
+                    for j in range(L):
+                        J[b, 7, i, j0 + j] = buf[_ATHIN * _TL + j]
 
 
 def _constants(dtype, H: int, W: int, tau: float) -> np.ndarray:
@@ -1016,18 +780,21 @@ def slice_sums(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H: int, W: int
         relaxed = tau > 0.0
         from .gtao import _EXP_FLOOR
         floor = relaxed and _EXP_FLOOR * tau < 2.5
-        flg = np.array([H, W, slices, steps, int(lookup == "bilinear"), int(relaxed), int(floor), int(soft_edge), P],
-                       dtype=np.int64)
+        flg = np.array([H, W, slices, steps, int(lookup == "bilinear"), int(relaxed), int(floor), int(soft_edge), P]
+                       + [0] * 8, dtype=np.int64)
+        e = torch.empty((0,) * 6, dtype=dtype)
         args = (_np(texp.reshape(-1)), _np(d_c.detach().reshape(B, H, W)), _np(nrm.detach()), _constants(dtype, H, W, tau),
-                _np(prm.detach().contiguous()), _np(cph), _np(sph), _np(bpt), flg, _np(out))
-        _blocks(lambda q0, q1, _b, *a: _values_kernel(q0, q1, *a), B * H, args)
+                _np(prm.detach().contiguous()), _np(cph), _np(sph), _np(bpt), _np(torch.empty((0,) * 4, dtype=dtype)),
+                flg, _np(out), _np(torch.empty((0,) * 4, dtype=dtype)), _np(e), _np(torch.empty((0,) * 6, dtype=torch.int32)),
+                _np(torch.empty((0,) * 7, dtype=dtype)))
+        _blocks(lambda q0, q1, _b, *a: _kernel(q0, q1, *a), B * H, args)
     return out
 
 
 def pass_jacobians(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H: int, W: int, slices: int, steps: int,
                    lookup: str, tau: float, soft_edge: bool, period: int, needs: dict):
     """The values and the hand-derived per-pixel derivatives of :class:`ssao_torch._gtao_chunk._GTAOPass`'s
-    forward in one pass (:func:`_grad_kernel`; the formulas of ``_slice_reverse`` and
+    forward in one pass (:func:`_kernel`; the formulas of ``_slice_reverse`` and
     ``_normal_reverse``, to rounding). Inputs as :func:`slice_sums`; ``needs``: which derivatives
     (keys ``tex, z, n, R, fr, sdp, thin``).
 
@@ -1058,11 +825,11 @@ def pass_jacobians(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H: int, W:
         from .gtao import _EXP_FLOOR
         floor = relaxed and _EXP_FLOOR * tau < 2.5
         flg = np.array([H, W, slices, steps, int(bil), int(relaxed), int(floor), int(soft_edge), P]
-                       + [int(bool(needs[k])) for k in ("tex", "z", "n", "R", "fr", "sdp", "thin")], dtype=np.int64)
+                       + [int(bool(needs[k])) for k in ("tex", "z", "n", "R", "fr", "sdp", "thin")] + [1], dtype=np.int64)
         args = (_np(texp.reshape(-1)), _np(d_c.detach().reshape(B, H, W)), _np(nrm.detach()),
                 _constants(dtype, H, W, tau), _np(prm.detach().contiguous()), _np(cph), _np(sph), _np(bpt), _np(lgb),
                 flg, _np(out), _np(J), _np(coef), _np(look_i), _np(look_g))
-        _blocks(lambda q0, q1, _b, *a: _grad_kernel(q0, q1, *a), B * H, args)
+        _blocks(lambda q0, q1, _b, *a: _kernel(q0, q1, *a), B * H, args)
     if not needs["tex"]:
         return out, J, None, None
     return out, J, coef, (look_g if bil else look_i)
