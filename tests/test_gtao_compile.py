@@ -93,7 +93,7 @@ def test_compiled_without_graph_is_one_opaque_op(sponza, small_chunks):
     code = "\n".join(str(g.graph) for g in graphs)
     assert len(graphs) == 1 and _op_calls(graphs) == 1 and "index_select" not in code
     with torch.no_grad():
-        assert torch.equal(out, f(gb.depth))         # the op runs the eager chunks: the same values
+        assert torch.equal(out, f(gb.depth))         # the op runs the eager call's sums (the Numba kernel on the CPU)
 
 
 @pytest.mark.numerics
@@ -153,6 +153,7 @@ def test_compiled_chunk_switch_equals_eager(sponza, small_chunks, monkeypatch):
     (``dynamic=True``: one graph for the 3-row blocks and the ragged 2-row one; dynamo's graph run
     eagerly here, inductor's compile of the chunk takes minutes) equals the eager call."""
     gb, d = sponza
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "0")       # the op's chunk loop (else the Numba kernel computes the sums)
     monkeypatch.setattr(G, "_COMPILED_CHUNK", True)
     monkeypatch.setattr(G, "_CHUNK_BACKEND", "eager")
     G._compiled_chunk.cache_clear()

@@ -34,6 +34,15 @@ def sponza():
     return gb, 0.1 * float(sc.scale)
 
 
+@pytest.fixture(autouse=True)
+def torch_path(monkeypatch):
+    """Pin the torch path (``SSAO_TORCH_NUMBA=0``): these tests exercise its row blocks, its in-place
+    forward and their bit-identity with the graph forward; a no-grad CPU call would otherwise run the
+    fused Numba kernel (``ssao_torch._gtao_numba``, equal to rounding only; tested in
+    tests/test_gtao_numba.py)."""
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "0")
+
+
 @pytest.fixture
 def budget(monkeypatch):
     """``budget(points)``: the sample points per chunk (``None``: one block for the whole image)."""
