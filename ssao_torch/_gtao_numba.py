@@ -1,46 +1,60 @@
-"""The fused CPU kernel of the GTAO pass's values (private; Numba).
+"""The fused CPU kernel of the GTAO pass: its values and its hand-derived derivatives (private; Numba).
 
-:func:`slice_sums` computes, without a graph, what :func:`ssao_torch.gtao._chunk_sum` computes
-chunk by chunk — per pixel ``Σ_k projectedNormalVecLength · (iarc0 + iarc1)`` over the slices —
-in one pass over the image: per row of pixels and slice, the slice-level terms (view vector,
-slice plane, projected normal, low horizons), then per step the two sides' sample offsets, their
+One kernel, :func:`_kernel`, computes what :func:`ssao_torch.gtao._chunk_sum` computes chunk by
+chunk — per pixel ``Σ_k projectedNormalVecLength · (iarc0 + iarc1)`` over the slices — in one
+pass over the image: per tile of pixels and slice, the slice-level terms (view vector, slice
+plane, projected normal, low horizons), then per step the two sides' sample offsets, their
 texel reads and the falloff-weighted horizon cosines, the per-side max (τ = 0) or the relaxed
 max (τ > 0, the same ``m + Σ e·(v − m)/Σ e`` with the exponents floored at −60 as
-:func:`ssao_torch.gtao._smooth_max`), and the analytic integral. Nothing of sample size is
-written to memory (the torch path: ~40 elementwise passes over ``2 · slices · steps`` values per
-pixel).
+:func:`ssao_torch.gtao._smooth_max`), and the analytic integral. With its gradient switch it
+also runs, per slice right after the samples, the reverse pass of
+:func:`ssao_torch._gtao_chunk._slice_reverse` and ``_normal_reverse`` with output gradient 1
+(the same formulas and autograd conventions: ties of the exact max split as ``maximum``/``amax``
+split them, clamps pass the gradient at their bounds, the square roots' floors): the per-pixel
+``J`` and, with a depth gradient, each sample's derivative to the depth it read and its lookup.
+Nothing of sample size is written to memory except those per-sample outputs (the torch path:
+~40 elementwise passes over ``2 · slices · steps`` values per pixel, as many again for the
+reverse).
 
-Used by :func:`ssao_torch.gtao._gtao` for every graph-free forward on the CPU when
-:func:`usable` (Numba enabled, plain CPU float32/float64 tensors, not under ``torch.compile`` /
-``torch.func``) — the eager no-grad forward and the compiled no-grad forward's opaque op; the
-torch path (:func:`~ssao_torch.gtao._chunk_sum`) stays the reference and runs elsewhere
-(``SSAO_TORCH_NUMBA=0`` selects it on the CPU). Gradients take the torch paths.
+* :func:`slice_sums` — every graph-free forward on the CPU (:func:`ssao_torch.gtao._gtao`'s eager
+  no-grad forward and the compiled no-grad forward's opaque op ``ssao_torch::gtao_slice_sums``);
+* :func:`pass_jacobians` — the forward of the hand-derived backward
+  (:class:`ssao_torch._gtao_chunk._GTAOPass`): the backward is then ``g · J`` and one
+  ``index_add_`` / ``grid_sampler_2d_backward`` as before.
+
+Both where :func:`usable` (Numba enabled, plain CPU float32/float64 tensors, not under
+``torch.compile`` / ``torch.func``); the torch path (:func:`~ssao_torch.gtao._chunk_sum` and its
+hand reverse) stays the reference and runs elsewhere (CUDA, ``SSAO_TORCH_NUMBA=0`` on the CPU).
 
 Same formulas, same order of operations, in the tensors' dtype; where the torch path calls a
 transcendental function the kernel either takes the torch path's own values or its own:
 
 * the slice directions ``cos φ, sin φ`` and the step distances ``base^SampleDistributionPower``
-  depend only on the noise (periodic: 64×64 for ``"hilbert"``, 4×4 ``"tile4"``, 1×1 ``"none"``),
-  the slice, the step and the view: they are computed by torch with the torch path's ops on one
-  period of rows (:func:`_tables`) and read by the kernel, so the sample offsets — and with
-  ``lookup="nearest"`` the texels they round to — are the torch path's;
+  (and ``log base``) depend only on the noise (periodic: 64×64 for ``"hilbert"``, 4×4 ``"tile4"``,
+  1×1 ``"none"``), the slice, the step and the view: they are computed by torch with the torch
+  path's ops on one period of rows (:func:`_tables`) and read by the kernel, so the sample
+  offsets — and with ``lookup="nearest"`` the texels they round to — are the torch path's;
 * ``sin``/``cos`` of the projected normal's angle and of the integral's ``2h − n`` are computed in
   float64 (:func:`_sincos`: a Cody–Waite reduction by π/2 and Taylor polynomials, arithmetic
   only, so that the loops vectorise; within ~1 float64 ulp) and rounded to the dtype; the relaxed
   max's ``exp`` is :mod:`ssao_torch._ssao_numba`'s arithmetic one (float32: within one ulp);
 * the bilinear lookup rounds as ``grid_sample``'s CPU kernel (its fused multiply-adds).
 
-So the results agree with the torch path to rounding, not bit for bit (measured and tested:
-``tests/test_gtao_numba.py``). Non-finite inputs (possible with ``validate=False``) never index
-out of bounds (a NaN coordinate reads texel 0); their values may differ from the torch path's.
+So the results agree with the torch path to rounding, not bit for bit (``tests/test_gtao_numba.py``;
+measured on the synthetic 48×64 G-buffer: values and every gradient within 1e-13 relative in
+float64; in float32 the values within 5e-5 and the gradients as far from the float64 truth as
+the torch path's own float32 ones). Non-finite inputs (possible with ``validate=False``) never
+index out of bounds (a NaN coordinate reads texel 0); their values may differ from the torch
+path's.
 
-Layout: one row of ``W`` pixels at a time; per row a flat scratch buffer with constant row
-offsets (so that LLVM vectorises the per-pixel loops without alias checks): (1) pixel terms,
-(2) per slice the slice terms, (3) per step the offsets and lookup coordinates (vectorised),
-the texel reads (scalar gathers), the horizon cosines and the running max (vectorised), (4) the
-relaxed max and the integral. Rows are split into ``nb`` contiguous blocks (``nb`` = torch's
-intra-op thread count), one serial kernel call per block on a Python thread pool (the kernel
-releases the GIL), as :mod:`ssao_torch._ssao_numba`.
+Layout: tiles of :data:`_TL` pixels of one image row; per tile a flat scratch buffer whose rows
+sit at constant offsets, per-side-and-step rows in their own small arrays, the two sides' loops
+outside the pixel loops and no branch inside a pixel loop (switches select whole loops), so that
+LLVM vectorises every per-pixel loop (checked in its IR: the pixel, slice, sample, integral and
+reverse loops are 8-wide in float32); the texel reads are scalar gathers. Rows are split into
+``nb`` contiguous blocks (``nb`` = torch's intra-op thread count), one serial kernel call per
+block on a Python thread pool (the kernel releases the GIL), as :mod:`ssao_torch._ssao_numba`.
+Compiled once per dtype and machine (Numba's cache).
 """
 from __future__ import annotations
 
@@ -51,7 +65,7 @@ from . import _numba
 from ._ssao_numba import _blocks, _cast_like, _exp_like, _fma, _np
 from .gtao import _NOISE_PERIODS
 
-__all__ = ["usable", "slice_sums"]
+__all__ = ["usable", "slice_sums", "pass_jacobians"]
 
 #: the largest flat index + 1 of the kernel's int32 texel indices
 _MAX_INDEX = 2 ** 31 - 1

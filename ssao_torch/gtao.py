@@ -72,11 +72,15 @@ already piecewise linear. Gradients reach every continuous setting (``radius``,
 so only with ``"bilinear"``; with ``"nearest"`` the rounded positions are piecewise constant —,
 ``thin_occluder_compensation``, ``final_value_power``) and the G-buffer (depth, normal).
 
-Cost and memory: the pass runs in chunks of pixel rows with every slice (about ``2^16`` sample
-points per slice of a chunk on the CPU): the pixel- and slice-level work runs once per pixel on
-the chunk's tensors, the samples one slice at a time — without a graph in place, into a few
-reused buffers that stay in the CPU's cache (the same elementwise ops as with a graph: the same
-values bit for bit). Nearest lookups read the texel of the rounded offset by index. With
+Cost and memory: on the CPU (where :func:`ssao_torch._gtao_numba.usable`: Numba, plain float32 /
+float64 tensors, eager, outside ``torch.func``) one fused Numba kernel runs the pass —
+without a graph the values, with gradients the values and the hand-derived reverse below in the
+same pass (:mod:`ssao_torch._gtao_numba`; equal to the torch path to rounding). Elsewhere (CUDA,
+``SSAO_TORCH_NUMBA=0``) the pass runs in chunks of pixel rows with every slice (about ``2^16``
+sample points per slice of a chunk on the CPU): the pixel- and slice-level work runs once per
+pixel on the chunk's tensors, the samples one slice at a time — without a graph in place, into a
+few reused buffers that stay in the CPU's cache (the same elementwise ops as with a graph: the
+same values bit for bit). Nearest lookups read the texel of the rounded offset by index. With
 gradients, the forward also runs each chunk's reverse pass by hand (:mod:`ssao_torch._gtao_chunk`:
 every pixel's slice sum depends on its own depth and normal, the per-view settings and the depths
 its samples read), each slice's part right after its samples, keeping per pixel the derivatives
@@ -84,15 +88,8 @@ to its depth, normal and the four settings inside the chunk, and — only with a
 per sample the derivative to the depth it read and its lookup (texel index or grid point); the
 backward is then ``g · J`` plus one ``index_add_`` (nearest) or ``grid_sampler_2d_backward``
 (bilinear) per chunk (no recomputation). Memory is ``O(B·H·W)`` plus, with a depth gradient, at
-most 3 numbers per sample point (fwd+bwd at 1024², High: 0.31–0.37 GiB above the inputs).
-512², High, one thread, process CPU time on a shared 2-core machine (medians of 5,
-``benchmarks/bench_gtao.py --threads 1 --clock cpu``): forward 1.2–1.4× classic SSAO S = 32 of
-the same run; fwd+bwd 2.5–3.0× the forward (τ = 0.05) with gradients to the settings, depth and
-normal, 1.5–1.9× to the settings only (autograd's graph, same runs: 5.1–6.1× and 3.1–3.6×);
-under heavier load single runs reached 1.7×, 3.9× and 2.4× (the machine was shared: compare
-same-run ratios of quiet runs). After the relaxed max's rewrite, four runs at load 4–7 on 2
-cores: forward 1.41–1.88×, fwd+bwd 2.14–2.91×, settings only 1.53–2.58×, the τ = 0.05 forward
-1.02–1.27× the τ = 0 one; 1024² fwd+bwd 0.325–0.353 GiB above the inputs.
+most 3 numbers per sample point (fwd+bwd at 1024², High: 0.31–0.40 GiB above the inputs).
+Speed: README "GTAO, the guard band and the yardstick" (``benchmarks/bench_gtao.py``).
 
 The autograd graph of the same chunk forward is the reference (``_gtao(..., backward="autograd")``,
 chunks checkpointed once the whole graph would exceed 1 GiB); it is also the path inside
@@ -103,8 +100,9 @@ the chunks with autograd, so second derivatives are exact. :func:`gtao_loop` is 
 per-pixel loop.
 
 ``torch.compile``: ``gtao(..., validate=False)`` traces as one graph (``fullgraph=True``).
-Without a graph to record, the chunks run in one opaque op (``ssao_torch::gtao_slice_sums``: the
-eager in-place loop, the values of an eager call) and the rest of the call is compiled; inductor
+Without a graph to record, the chunks run in one opaque op (``ssao_torch::gtao_slice_sums``: on
+the CPU the fused kernel, else the eager in-place loop — the values of an eager call) and the
+rest of the call is compiled; inductor
 compiling the chunk itself takes 1–2 minutes on a shared 2-core CPU (69–149 s, ``dynamic=True``;
 a traced loop over the chunks multiplies that) for ~10 % less time per call at 512² (compiled
 0.79× the eager call with the compiled chunk, 0.88× with the eager one, same run), so it is

@@ -2,10 +2,13 @@
 
 The reference is autograd's graph of the same chunk forward (``backward="autograd"`` of
 :func:`ssao_torch.gtao._gtao`, the path used before the hand-derived one); the fast path
-(``"analytic"``, the default) must give the same values exactly and the same gradients to depth,
+(``"analytic"``, the default) must give the same values and the same gradients to depth,
 normal and the six settings, in every configuration (lookups, tau = 0 and > 0, the hard-edge
 falloff, several chunks, per-view settings, partial requirements), keep double backward exact,
-and actually be the path taken.
+and actually be the path taken. The tests taking the ``path`` fixture run the fast path twice:
+its torch form (``SSAO_TORCH_NUMBA=0``: the chunk forward with the hand reverse, the same values
+as the reference bit for bit) and the fused CPU kernel (:mod:`ssao_torch._gtao_numba`: values and
+derivatives to rounding, float64).
 """
 from __future__ import annotations
 
@@ -72,10 +75,23 @@ def _run(gb, d, backward, *, lookup="nearest", tau=0.05, falloff=0.5, per_view=F
     return ao, dict(zip(names, grads)), inputs
 
 
-def _assert_same(a, b):
+@pytest.fixture(params=["torch", "kernel"])
+def path(request, monkeypatch):
+    """The fast path's form: ``"torch"`` (the chunk forward and its hand reverse) or ``"kernel"``
+    (the fused Numba pass of :mod:`ssao_torch._gtao_numba`)."""
+    monkeypatch.setenv("SSAO_TORCH_NUMBA", "1" if request.param == "kernel" else "0")
+    return request.param
+
+
+def _assert_same(a, b, path="torch"):
+    """Same values (bit for bit on the torch form; within 1e-12 from the kernel, float64: the same
+    formulas, other transcendental implementations and summation orders) and gradients."""
     ao_a, g_a, _ = a
     ao_b, g_b, _ = b
-    assert torch.equal(ao_a.detach(), ao_b.detach())
+    if path == "torch":
+        assert torch.equal(ao_a.detach(), ao_b.detach())
+    else:
+        torch.testing.assert_close(ao_a.detach(), ao_b.detach(), rtol=0, atol=1e-12)
     assert g_a.keys() == g_b.keys()
     for k in g_a:
         scale = max(1.0, float(g_b[k].abs().max()))
@@ -85,13 +101,16 @@ def _assert_same(a, b):
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
 @pytest.mark.parametrize("tau", [0.0, 0.05])
 @pytest.mark.parametrize("falloff", [0.5, 0.0])
-def test_analytic_equals_autograd_reference(sponza, lookup, tau, falloff):
-    """Values (bit for bit) and gradients to depth, normal and all six per-view settings, including
-    the hard edge (falloff 0 in one view: both branches selected per view) and tau = 0's ties."""
+def test_analytic_equals_autograd_reference(sponza, lookup, tau, falloff, path):
+    """Values (bit for bit on the torch form) and gradients to depth, normal and all six per-view
+    settings, including the hard edge (falloff 0 in one view: both branches selected per view)
+    and tau = 0's ties."""
     gb, d = sponza
+    kernel = _count_kernel_calls()
     a = _run(gb, d, "analytic", lookup=lookup, tau=tau, falloff=falloff, per_view=True)
+    assert kernel["n"] == (1 if path == "kernel" else 0)
     b = _run(gb, d, "autograd", lookup=lookup, tau=tau, falloff=falloff, per_view=True)
-    _assert_same(a, b)
+    _assert_same(a, b, path)
     assert _pass_node(a[0]) is not None and _pass_node(b[0]) is None
     if falloff == 0.5 and tau == 0.0:                # the values with a graph are XeGTAO's main pass (the loop)
         s = GTAOSettings(**{k: v.detach() for k, v in a[2].items() if k in PARAM_NAMES}, lookup=lookup, tau=tau)
@@ -140,14 +159,14 @@ def test_non_finite_derivatives_where_the_gradient_is_zero_stay_zero():
 @pytest.mark.parametrize("wants", [("depth",), ("normal",), ("radius", "falloff_range"), PARAM_NAMES,
                                    ("sample_distribution_power",), ("thin_occluder_compensation", "normal")])
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
-def test_partial_requirements_equal_reference(sponza, wants, lookup):
+def test_partial_requirements_equal_reference(sponza, wants, lookup, path):
     """Only some inputs need gradients (the Jacobian's channels are computed as needed)."""
     gb, d = sponza
     _assert_same(_run(gb, d, "analytic", lookup=lookup, wants=wants),
-                 _run(gb, d, "autograd", lookup=lookup, wants=wants))
+                 _run(gb, d, "autograd", lookup=lookup, wants=wants), path)
 
 
-def test_settings_only_keeps_no_sample_sized_tensors(sponza):
+def test_settings_only_keeps_no_sample_sized_tensors(sponza, path):
     """Settings-only (the fitting case): the backward is ``g · J`` from the forward, nothing per
     sample is kept; with a depth gradient, one derivative and the lookup per sample (nearest: the
     texel's int32 index; bilinear: the grid point) — at most 3 numbers' worth per sample."""
@@ -168,6 +187,30 @@ def test_settings_only_keeps_no_sample_sized_tensors(sponza):
     assert sum(c.numel() for c in extra[0::2]) == samples and sum(g.numel() for g in extra[1::2]) == 2 * samples
 
 
+#: the fused kernel's gradient passes counted by :func:`_spy_kernel`
+_KERNEL_CALLS: dict = {"n": 0}
+
+
+def _count_kernel_calls() -> dict:
+    """Count the fused kernel's gradient passes (``{"n": calls}``) from here on."""
+    _KERNEL_CALLS["n"] = 0
+    return _KERNEL_CALLS
+
+
+@pytest.fixture(autouse=True)
+def _spy_kernel(monkeypatch):
+    """Every test of the file: :func:`ssao_torch._gtao_numba.pass_jacobians` counts its calls into
+    ``_KERNEL_CALLS`` (read through :func:`_count_kernel_calls`)."""
+    from ssao_torch import _gtao_numba
+
+    real = _gtao_numba.pass_jacobians
+
+    def spy(*a, **k):
+        _KERNEL_CALLS["n"] += 1
+        return real(*a, **k)
+    monkeypatch.setattr(_gtao_numba, "pass_jacobians", spy)
+
+
 def _count_chunk_calls(monkeypatch) -> dict:
     """Count the chunk forwards (``{"n": calls}``) run from here on."""
     calls = {"n": 0}
@@ -180,22 +223,28 @@ def _count_chunk_calls(monkeypatch) -> dict:
     return calls
 
 
-def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch):
+def test_fast_path_runs_no_reverse_recomputation(sponza, monkeypatch, path):
     """A plain backward calls no chunk forward (no recomputation) and autograd records no
-    per-chunk graph; the reference path records the chunks."""
+    per-chunk graph; the reference path records the chunks. The kernel form runs one fused pass
+    per forward and no chunk at all."""
     gb, d = sponza
     calls = _count_chunk_calls(monkeypatch)
+    kernel = _count_kernel_calls()
     ao, _, _ = _run(gb, d, "analytic")
     n_fwd = calls["n"]
-    assert n_fwd == len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20))
+    if path == "kernel":
+        assert n_fwd == 0 and kernel["n"] == 1
+    else:
+        assert n_fwd == len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20))
+        assert kernel["n"] == 0
     ao2, _, _ = _run(gb, d, "analytic")          # forward + backward: still only the forward's chunks
-    assert calls["n"] == 2 * n_fwd
+    assert calls["n"] == 2 * n_fwd and kernel["n"] == (2 if path == "kernel" else 0)
     assert len(_graph_nodes(ao)) < 60
     ref, _, _ = _run(gb, d, "autograd")
     assert len(_graph_nodes(ref)) > 200
 
 
-def test_depth_gradient_over_the_memory_budget_takes_the_checkpointed_path(sponza, monkeypatch):
+def test_depth_gradient_over_the_memory_budget_takes_the_checkpointed_path(sponza, monkeypatch, path):
     """With a depth gradient the hand backward keeps 3 numbers per sample point; above the graph
     budget the pass falls back to the checkpointed autograd path (bounded memory), same values and
     gradients. Settings-only gradients keep nothing per sample and stay on the fast path."""
@@ -207,23 +256,32 @@ def test_depth_gradient_over_the_memory_budget_takes_the_checkpointed_path(sponz
     assert _pass_node(ao) is None                           # not the hand-derived Function
     r = torch.tensor(d, dtype=F64, requires_grad=True)
     assert _pass_node(G._gtao(GTAOSettings(radius=r, tau=0.05), gb)) is not None
-    _assert_same(_run(gb, d, "analytic"), _run(gb, d, "autograd"))
+    _assert_same(_run(gb, d, "analytic"), _run(gb, d, "autograd"), path)
     monkeypatch.setattr(G, "_GRAPH_BUDGET", budget + 1)    # exactly what it keeps: the fast path
     ao = G._gtao(GTAOSettings.scaled(d, tau=0.05), dep, gb.normal, gb.camera.proj, mask=gb.mask)
     assert _pass_node(ao) is not None
 
 
-def test_chunks_and_row_blocks_equal_reference(sponza, monkeypatch):
+def test_chunks_and_row_blocks_equal_reference(sponza, monkeypatch, path):
+    """Many row blocks (the kernel form: one pass, its per-sample outputs split by the blocks for
+    the backward) and chunks of 2 slices (the kernel form falls back to the torch form)."""
     gb, d = sponza
     monkeypatch.setattr(G, "_POINTS_CPU", 1000)   # many row blocks, one slice per chunk
+    kernel = _count_kernel_calls()
     a = _run(gb, d, "analytic", lookup="bilinear")
+    assert kernel["n"] == (1 if path == "kernel" else 0)
     assert len(G._plan(G._prepare(GTAOSettings(), gb, None, None, None), None, 2, 14, 20)) > 6
-    _assert_same(a, _run(gb, d, "autograd", lookup="bilinear"))
-    monkeypatch.undo()
-    _assert_same(_run(gb, d, "analytic", chunk=2), _run(gb, d, "autograd", chunk=2))
+    _assert_same(a, _run(gb, d, "autograd", lookup="bilinear"), path)
+    a = _run(gb, d, "analytic")                   # nearest: the texel indices split by the blocks
+    _assert_same(a, _run(gb, d, "autograd"), path)
+    monkeypatch.setattr(G, "_POINTS_CPU", 2 ** 16)
+    kernel = _count_kernel_calls()
+    a = _run(gb, d, "analytic", chunk=2)
+    assert kernel["n"] == 0                       # slices split across chunks: the torch form
+    _assert_same(a, _run(gb, d, "autograd", chunk=2))
 
 
-def test_gradcheck_through_the_analytic_path():
+def test_gradcheck_through_the_analytic_path(path):
     """float64 gradcheck of the fast path to depth, normal and the six settings (both lookups)."""
     gb = planes_gbuffer(view_camera(5, 6, 60.0), [((1.0, 0.0, 1.0), (0.0, 0.0, -3.0)),
                                                   ((-1.0, 0.0, 1.0), (0.0, 0.0, -3.0))], jitter=0.05, dtype=F64)
@@ -237,7 +295,7 @@ def test_gradcheck_through_the_analytic_path():
         assert torch.autograd.gradcheck(f, (depth, normal, *vals), eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
-def test_double_backward_equals_reference(sponza):
+def test_double_backward_equals_reference(sponza, path):
     """create_graph: the backward recomputes with autograd, so Hessian-vector products (to the
     settings, depth and normal) equal the reference's, and the Jacobian from two reverse passes
     (the fitter's ``double_vjp``) too."""
@@ -263,7 +321,7 @@ def test_double_backward_equals_reference(sponza):
 
 
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
-def test_second_pass_to_the_output_gradient_equals_reference(lookup):
+def test_second_pass_to_the_output_gradient_equals_reference(lookup, path):
     """``∂⟨∂⟨u, ao⟩/∂x, v⟩/∂u = J v`` (x = depth, normal, radius): the create_graph backward's own
     backward to ``u`` comes from the forward's Jacobian (texture adjoint included) and equals autograd's;
     one order further (a graph again) is exact too."""
@@ -288,7 +346,7 @@ def test_second_pass_to_the_output_gradient_equals_reference(lookup):
     torch.testing.assert_close(res["analytic"][1], res["autograd"][1], rtol=1e-9, atol=1e-12)
 
 
-def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponza, monkeypatch):
+def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponza, monkeypatch, path):
     """The fitter's Jacobian (:func:`ssao_torch.fit.bridge.jacobian_double_vjp`: a create_graph
     backward, then a batched second pass to ``u``) equals the reference's and recomputes no chunk."""
     from ssao_torch.fit.bridge import jacobian_double_vjp
@@ -301,10 +359,15 @@ def test_fitter_double_vjp_jacobian_equals_reference_without_recomputation(sponz
         s = GTAOSettings(**dict(zip(PARAM_NAMES, x.unbind())), lookup="bilinear", tau=0.05, quality="medium")
         return G._gtao(s, gb, backward=backward).reshape(-1)
     calls = _count_chunk_calls(monkeypatch)
+    kernel = _count_kernel_calls()
     r1, J1 = jacobian_double_vjp(lambda x: f(x, "analytic"), x0)
-    assert calls["n"] == len(G._plan(G._prepare(GTAOSettings(quality="medium"), gb, None, None, None), None, 1, 14, 20))
+    if path == "kernel":
+        assert calls["n"] == 0 and kernel["n"] == 1
+    else:
+        assert calls["n"] == len(G._plan(G._prepare(GTAOSettings(quality="medium"), gb, None, None, None), None, 1,
+                                         14, 20))
     r2, J2 = jacobian_double_vjp(lambda x: f(x, "autograd"), x0)
-    torch.testing.assert_close(r1, r2, rtol=0, atol=0)
+    torch.testing.assert_close(r1, r2, rtol=0, atol=0 if path == "torch" else 1e-12)
     torch.testing.assert_close(J1, J2, rtol=1e-9, atol=1e-11 * float(J2.abs().max()))
     assert bool((J1.abs().sum(0) > 0).all())
 
@@ -328,21 +391,37 @@ def test_torch_func_transforms_take_the_reference_path(sponza):
 
 @pytest.mark.numerics
 @pytest.mark.parametrize("lookup", ["nearest", "bilinear"])
-def test_float32_gradients_close_to_reference(sponza, lookup):
-    """float32: the same values as the reference (the one forward) and gradients within float32
-    rounding of the reference's (both branch on the same float32 values)."""
+def test_float32_gradients_close_to_reference(sponza, lookup, path):
+    """float32: the torch form gives the reference's values (the one forward) and gradients within
+    float32 rounding of the reference's (both branch on the same float32 values). The kernel's
+    float32 values are within float32 rounding of the reference's, and its gradients as close to
+    the float64 gradients as the float32 reference's own (the normal's gradient goes through
+    FastACos' ``1/sqrt(1 − |x|)``: a float32 ulp of a horizon cosine near 1 moves it by up to ~1e-2
+    in either path, so the kernel cannot be held to the reference's own bits there)."""
     gb, d = sponza
-    gb = gb.to(dtype=torch.float32)
-    a = _run(gb, d, "analytic", lookup=lookup)
-    b = _run(gb, d, "autograd", lookup=lookup)
-    assert a[0].dtype == torch.float32 and torch.equal(a[0], b[0])
+    gb32 = gb.to(dtype=torch.float32)
+    a = _run(gb32, d, "analytic", lookup=lookup)
+    b = _run(gb32, d, "autograd", lookup=lookup)
+    assert a[0].dtype == torch.float32
+    if path == "torch":
+        assert torch.equal(a[0], b[0])
+        for k in a[1]:
+            ref = b[1][k].double()
+            err = float((a[1][k].double() - ref).abs().max())
+            assert err <= 1e-4 * max(1.0, float(ref.abs().max())), (k, err)
+        return
+    torch.testing.assert_close(a[0], b[0], rtol=0, atol=5e-4)
+    c = _run(gb, d, "autograd", lookup=lookup)                    # the float64 gradients
     for k in a[1]:
-        ref = b[1][k].double()
-        err = float((a[1][k].double() - ref).abs().max())
-        assert err <= 1e-4 * max(1.0, float(ref.abs().max())), (k, err)
+        ref = c[1][k]
+        scale = max(1.0, float(ref.abs().max()))
+        e_kernel = (a[1][k].double() - ref).abs()
+        e_ref32 = (b[1][k].double() - ref).abs()
+        assert float(e_kernel.max()) <= 2.0 * float(e_ref32.max()) + 1e-4 * scale, k
+        assert float(e_kernel.mean()) <= 1.5 * float(e_ref32.mean()) + 1e-6 * scale, k
 
 
-def test_background_and_extremes_finite_and_equal_reference():
+def test_background_and_extremes_finite_and_equal_reference(path):
     """Grazing normals, huge radius (samples off-screen, clamped), tiny radius, falloff 0 and
     power 0, tau → 0: finite gradients, equal to the reference."""
     H, W = 6, 8
@@ -391,7 +470,7 @@ def test_adjoint_keeps_a_live_non_finite_derivative():
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
-def test_non_finite_depth_without_checks_does_not_crash(bad):
+def test_non_finite_depth_without_checks_does_not_crash(bad, path):
     """``validate=False`` with a non-finite covered position: with the bilinear lookup forward and
     backward complete (a NaN lookup coordinate crashed ATen's ``grid_sampler_2d_backward``, a
     segfault; now ``_math.finite_grid`` sends it to the centre) and pixels far from the bad one
