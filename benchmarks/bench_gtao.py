@@ -9,6 +9,9 @@ interleaved with the GTAO rows (its median is used):
   forward of the same call without a graph; also gradients to the settings only (the fitting case);
   both with the hand-derived backward (the default, :mod:`ssao_torch._gtao_chunk`) and with the
   autograd reference (``backward="autograd"``: the path before it), nearest and bilinear;
+* the forwards and fwd+bwd rows again on the torch path (``SSAO_TORCH_NUMBA=0``: the chunked
+  torch pass, what runs without Numba and on CUDA) against the CPU kernel
+  (:mod:`ssao_torch._gtao_numba`, the default on the CPU), same run;
 * peak resident memory of GTAO High fwd+bwd at ``--memory-size`` (1024²) in a fresh subprocess;
 * with ``--compile``: GTAO High forward under ``torch.compile`` (inductor, ``fullgraph=True``,
   ``validate=False``: the chunks in one opaque op, eager) against the eager forward of the same
@@ -27,6 +30,7 @@ Writes ``benchmarks/results/gtao.json`` and prints a table.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -50,6 +54,20 @@ from ssao_torch.ssao import ssao  # noqa: E402
 
 TARGETS = {"gtao_high_forward / ssao_s32_forward": 1.5, "gtao_fwd_bwd / gtao_forward (tau=0.05)": 3.0,
            "gtao_fwd_bwd settings only / gtao_forward (tau=0.05)": 2.0, "peak_memory_gb_1024_high": 1.5}
+
+
+@contextlib.contextmanager
+def _torch_path():
+    """``SSAO_TORCH_NUMBA=0`` inside (read on each call): GTAO's torch path instead of the CPU kernel."""
+    old = os.environ.get("SSAO_TORCH_NUMBA")
+    os.environ["SSAO_TORCH_NUMBA"] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["SSAO_TORCH_NUMBA"]
+        else:
+            os.environ["SSAO_TORCH_NUMBA"] = old
 
 
 def peak_memory_child(size: int) -> dict:
@@ -130,6 +148,14 @@ def main(argv=None):
     rows["gtao_fwd_bwd_settings_only_bilinear"] = t(lambda: fwd_bwd(False, lookup="bilinear"))
     rows["gtao_fwd_bwd_bilinear_autograd"] = t(lambda: fwd_bwd(True, "autograd", "bilinear"))
     rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] = t(lambda: fwd_bwd(False, "autograd", "bilinear"))
+    # the same GTAO rows on the torch path (SSAO_TORCH_NUMBA=0: the chunked torch pass and its hand
+    # reverse, what runs without Numba or on CUDA), interleaved in the same run
+    with _torch_path():
+        with torch.no_grad():
+            rows["gtao_high_forward_torch_path"] = t(lambda: gtao(gb, gs))
+            rows["gtao_forward_tau_torch_path"] = t(lambda: gtao(gb, gs.replace(tau=0.05)))
+        rows["gtao_fwd_bwd_torch_path"] = t(lambda: fwd_bwd(True))
+        rows["gtao_fwd_bwd_settings_only_torch_path"] = t(lambda: fwd_bwd(False))
     with torch.no_grad():
         rows["ssao_s32_forward_3"] = t(lambda: ssao(gb, ss))
     compile_s = {}
@@ -169,6 +195,8 @@ def main(argv=None):
             rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] / rows["gtao_forward_tau_bilinear"],
         "gtao_forward (tau=0.05) / gtao_high_forward (tau=0)": rows["gtao_forward_tau"] / rows["gtao_high_forward"],
     }
+    for name in ("gtao_high_forward", "gtao_forward_tau", "gtao_fwd_bwd", "gtao_fwd_bwd_settings_only"):
+        ratios[f"{name}: CPU kernel / torch path (same run)"] = rows[name] / rows[name + "_torch_path"]
     for name in compile_s:
         ratios[f"{name} / eager (same run)"] = rows[name] / rows[name + "_eager"]
     mem = None if a.no_memory else peak_memory_child(a.memory_size)
