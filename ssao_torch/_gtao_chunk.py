@@ -387,6 +387,8 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
     if needs[0]:
         d_tex = torch.zeros_like(tex)
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
+            if lookup != "bilinear" and _scatter(d_tex, coef, grid, gl, r0):
+                continue                                    # the CPU's fused scatter (same sums)
             gc = coef * gl[:, None, r0:r1]
             if not _all_finite(coef):
                 gc = torch.where((gl != 0)[:, None, r0:r1], gc, zero)
@@ -407,6 +409,19 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
     d_sdp = (red(_JSDP, sdp) if lookup == "bilinear" else torch.zeros_like(sdp)) if needs[5] else None
     d_thin = red(_JTHIN, thin) if needs[6] else None
     return d_tex, d_z, d_n, d_R, d_fr, d_sdp, d_thin
+
+
+def _scatter(d_tex, coef, look, g, r0: int) -> bool:
+    """The nearest texture gradient of one chunk by :func:`ssao_torch._gtao_numba.scatter_texture`
+    (one pass: no ``coef · g`` temporary, the ``index_add_``'s additions in its order) where it
+    may run (the CPU, Numba on, plain tensors); ``False`` elsewhere (the caller's torch ops run)."""
+    from . import _numba
+
+    if not _numba.switched_on() or d_tex.device.type != "cpu" or not _numba.plain_cpu(d_tex, coef, look, g):
+        return False
+    from . import _gtao_numba
+
+    return _gtao_numba.scatter_texture(d_tex, coef, look, g, r0)
 
 
 def _will_run(x: torch.Tensor) -> bool:

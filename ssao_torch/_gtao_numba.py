@@ -168,8 +168,8 @@ _TL = 64
  _AXX, _AXY, _AXZ, _PX, _PY, _PZ, _PLEN, _PLEN2, _COSQ, _SGN, _SA, _SB, _CN,
  _DEN0, _DEN1, _NUM0, _NUM1, _CR0, _CR1, _G40, _G41, _GL0, _GL1, _SH0, _SH1, _GN, _GP,
  _OX, _OY, _GC0, _GC1, _CF0, _CF1, _GX0, _GX1, _GY0, _GY1,
- _SDX, _SDY, _SDZ, _AZ, _AN0, _AN1, _AN2, _AR, _AFR, _ASDP, _ATHIN) = range(69)
-_NROWS = 69
+ _SDX, _SDY, _SDZ, _AZ, _AN0, _AN1, _AN2, _AR, _AFR, _ASDP, _ATHIN, _FA0, _FA1, _WG0, _WG1) = range(73)
+_NROWS = 73
 
 # the constants array (dtype): indices
 (_C_CZS, _C_PI, _C_PIH, _C_FPI, _C_FHP, _C_FK, _C_CLOSE, _C_FUDGE, _C_EPS, _C_LEN, _C_IW, _C_IH, _C_2W, _C_2H,
@@ -218,6 +218,7 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                                                  flg[_F_FR] != 0, flg[_F_SDP] != 0, flg[_F_THIN] != 0)
     n_sdp = n_sdp and bil
     need_gg = grad and bil and (n_z or n_R or n_sdp)
+    need_pos = n_tex or n_z or need_gg               # the reverse through the sample positions
     czs, pih, fpi, fhp, fk, close, fudge, eps, lenf = (cst[_C_CZS], cst[_C_PIH], cst[_C_FPI], cst[_C_FHP],
                                                        cst[_C_FK], cst[_C_CLOSE], cst[_C_FUDGE], cst[_C_EPS],
                                                        cst[_C_LEN])
@@ -225,6 +226,7 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                                                cst[_C_HH], cst[_C_HALF], cst[_C_ONE], cst[_C_ZERO])
     wm1, hm1, two, four, itau, efl = cst[_C_WM1], cst[_C_HM1], cst[_C_TWO], cst[_C_FOUR], cst[_C_ITAU], cst[_C_FLOOR]
     mhalf = -half
+    three = two + one
     quarter = one / four
     one_m_fudge = one - fudge
     ninf = -one / zero
@@ -235,6 +237,11 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
     s_fy = np.zeros((2 * T, _TL), dtype=dc.dtype)
     s_ix = np.zeros((2 * T, _TL), dtype=np.int32)          # the texel index (bilinear: the top-left corner)
     s_v = np.zeros((4, _TL), dtype=dc.dtype)               # bilinear corners (the grid gradient)
+    g_rows = 2 * T if grad else 1                          # with gradients, kept for the reverse:
+    s_raw = np.zeros((g_rows, _TL), dtype=dc.dtype)        # the horizon cosine before the falloff,
+    s_dist = np.zeros((g_rows, _TL), dtype=dc.dtype)       # the sample distance,
+    s_fb = np.zeros((g_rows, _TL), dtype=dc.dtype)         # the falloff distance,
+    s_ok = np.zeros((g_rows, _TL), dtype=dc.dtype)         # 1 where the sqrt floors did not act (else 0 / 1 / 2 / 3)
     W32 = np.int32(W)
     HW = H * W
     for q in range(q0, q1):
@@ -415,43 +422,86 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                         for j in range(L):
                             s_sz[r0, j] = tex[tb + s_ix[r0, j]]
                             s_sz[r1, j] = tex[tb + s_ix[r1, j]]
-                    for side in range(2):
-                        for j in range(L):
-                            offx = buf[_OX * _TL + j]
-                            offy = buf[_OY * _TL + j]
-                            kx = buf[_KX * _TL + j]
-                            cx = buf[_CX * _TL + j]
-                            cy = buf[_CY * _TL + j]
-                            cz = buf[_CZ * _TL + j]
-                            vx = buf[_VX * _TL + j]
-                            vy = buf[_VY * _TL + j]
-                            vz = buf[_VZ * _TL + j]
-                            dqx = offx * mxw
-                            dqy = offy * myh
-                            rr = r0 if side == 0 else r1
-                            sz = s_sz[rr, j]
-                            qx = kx + dqx if side == 0 else kx - dqx
-                            qy = ky + dqy if side == 0 else ky - dqy
-                            dx = qx * sz - cx
-                            dy = qy * sz - cy
-                            dz = sz - cz
-                            dz2 = dz * dz
-                            dxy2 = dx * dx + dy * dy
-                            ad = dxy2 + dz2
-                            dist = np.sqrt(ad if ad > eps else eps)
-                            shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                            af = dxy2 + dz2 * tk2
-                            fbase = np.sqrt(af if af > eps else eps)
-                            num = R - fbase
-                            wq = num * inv_fr if soft else num / den_fr
-                            wgt = wq if wq > zero else zero
-                            wgt = wgt if wgt < one else one
-                            wgt = wgt if (soft | pos) else (one if fbase < R else zero)
-                            low = buf[(_LOW0 + side) * _TL + j]
-                            shc = (shc_raw - low) * wgt + low
-                            s_shc[rr, j] = shc
-                            mv = buf[(_MV0 + side) * _TL + j]
-                            buf[(_MV0 + side) * _TL + j] = shc if shc > mv else mv
+                    if grad:
+                        for side in range(2):
+                            for j in range(L):
+                                offx = buf[_OX * _TL + j]
+                                offy = buf[_OY * _TL + j]
+                                kx = buf[_KX * _TL + j]
+                                cx = buf[_CX * _TL + j]
+                                cy = buf[_CY * _TL + j]
+                                cz = buf[_CZ * _TL + j]
+                                vx = buf[_VX * _TL + j]
+                                vy = buf[_VY * _TL + j]
+                                vz = buf[_VZ * _TL + j]
+                                dqx = offx * mxw
+                                dqy = offy * myh
+                                rr = r0 if side == 0 else r1
+                                sz = s_sz[rr, j]
+                                qx = kx + dqx if side == 0 else kx - dqx
+                                qy = ky + dqy if side == 0 else ky - dqy
+                                dx = qx * sz - cx
+                                dy = qy * sz - cy
+                                dz = sz - cz
+                                dz2 = dz * dz
+                                dxy2 = dx * dx + dy * dy
+                                ad = dxy2 + dz2
+                                dist = np.sqrt(ad if ad > eps else eps)
+                                shc_raw = (dx * vx + dy * vy + dz * vz) / dist
+                                af = dxy2 + dz2 * tk2
+                                fbase = np.sqrt(af if af > eps else eps)
+                                num = R - fbase
+                                wq = num * inv_fr if soft else num / den_fr
+                                wgt = wq if wq > zero else zero
+                                wgt = wgt if wgt < one else one
+                                wgt = wgt if (soft | pos) else (one if fbase < R else zero)
+                                low = buf[(_LOW0 + side) * _TL + j]
+                                shc = (shc_raw - low) * wgt + low
+                                s_shc[rr, j] = shc
+                                s_raw[rr, j] = shc_raw
+                                s_dist[rr, j] = dist
+                                s_fb[rr, j] = fbase
+                                s_ok[rr, j] = (one if ad >= eps else zero) + (two if af >= eps else zero)
+                                mv = buf[(_MV0 + side) * _TL + j]
+                                buf[(_MV0 + side) * _TL + j] = shc if shc > mv else mv
+                    else:
+                        for side in range(2):
+                            for j in range(L):
+                                offx = buf[_OX * _TL + j]
+                                offy = buf[_OY * _TL + j]
+                                kx = buf[_KX * _TL + j]
+                                cx = buf[_CX * _TL + j]
+                                cy = buf[_CY * _TL + j]
+                                cz = buf[_CZ * _TL + j]
+                                vx = buf[_VX * _TL + j]
+                                vy = buf[_VY * _TL + j]
+                                vz = buf[_VZ * _TL + j]
+                                dqx = offx * mxw
+                                dqy = offy * myh
+                                rr = r0 if side == 0 else r1
+                                sz = s_sz[rr, j]
+                                qx = kx + dqx if side == 0 else kx - dqx
+                                qy = ky + dqy if side == 0 else ky - dqy
+                                dx = qx * sz - cx
+                                dy = qy * sz - cy
+                                dz = sz - cz
+                                dz2 = dz * dz
+                                dxy2 = dx * dx + dy * dy
+                                ad = dxy2 + dz2
+                                dist = np.sqrt(ad if ad > eps else eps)
+                                shc_raw = (dx * vx + dy * vy + dz * vz) / dist
+                                af = dxy2 + dz2 * tk2
+                                fbase = np.sqrt(af if af > eps else eps)
+                                num = R - fbase
+                                wq = num * inv_fr if soft else num / den_fr
+                                wgt = wq if wq > zero else zero
+                                wgt = wgt if wgt < one else one
+                                wgt = wgt if (soft | pos) else (one if fbase < R else zero)
+                                low = buf[(_LOW0 + side) * _TL + j]
+                                shc = (shc_raw - low) * wgt + low
+                                s_shc[rr, j] = shc
+                                mv = buf[(_MV0 + side) * _TL + j]
+                                buf[(_MV0 + side) * _TL + j] = shc if shc > mv else mv
                 # ---- (4) the per-side max (exact or relaxed) ------------------------------------------------
                 for side in range(2):
                     for j in range(L):
@@ -555,6 +605,38 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                                 sv = s_shc[r0 if side == 0 else r1, j]
                                 hit = sv == buf[(_MV0 + side) * _TL + j]
                                 buf[(_GC0 + side) * _TL + j] = buf[(_G40 + side) * _TL + j] if hit else zero
+                    # the falloff and the settings (every case): the kept sample terms
+                    for side in range(2):
+                        for j in range(L):
+                            rr = r0 if side == 0 else r1
+                            g_c = buf[(_GC0 + side) * _TL + j]
+                            low = buf[(_LOW0 + side) * _TL + j]
+                            dz = s_sz[rr, j] - buf[_CZ * _TL + j]
+                            dz2 = dz * dz
+                            shc_raw = s_raw[rr, j]
+                            fbase = s_fb[rr, j]
+                            af_ok = s_ok[rr, j] >= two
+                            num = R - fbase
+                            wq = num * inv_fr if soft else num / den_fr
+                            wgt = wq if wq > zero else zero
+                            wgt = wgt if wgt < one else one
+                            # d/dq of clamp passes where the clamp left q as it was (soft), 0 <= q <= 1 and
+                            # fr > 0 (both branches)
+                            gate = (one if wq == wgt else zero) if soft else \
+                                (one if ((wq >= zero) & (wq <= one) & pos) else zero)
+                            wgt = wgt if (soft | pos) else (one if fbase < R else zero)
+                            buf[(_GL0 + side) * _TL + j] = buf[(_GL0 + side) * _TL + j] + (g_c - g_c * wgt)
+                            g_q = g_c * (shc_raw - low) * gate * ifr
+                            gqq = g_q * wq
+                            buf[_AR * _TL + j] = buf[_AR * _TL + j] + (g_q - fr * gqq)
+                            buf[_AFR * _TL + j] = buf[_AFR * _TL + j] - gqq * R
+                            g_fa = (g_q if af_ok else zero) / fbase
+                            buf[_ATHIN * _TL + j] = buf[_ATHIN * _TL + j] + g_fa * dz2 * (-tk)
+                            buf[(_FA0 + side) * _TL + j] = g_fa
+                            buf[(_WG0 + side) * _TL + j] = wgt
+                    if not need_pos:
+                        continue
+                    # the sample positions (a depth gradient, or the bilinear offsets' chain)
                     for side in range(2):
                         for j in range(L):
                             s = bpt[b, k, t, ir, j0 + j] + buf[_MINS * _TL + j]
@@ -575,38 +657,18 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                             dqy = offy * myh
                             rr = r0 if side == 0 else r1
                             g_c = buf[(_GC0 + side) * _TL + j]
-                            low = buf[(_LOW0 + side) * _TL + j]
                             sz = s_sz[rr, j]
                             qx = kx + dqx if side == 0 else kx - dqx
                             qy = ky + dqy if side == 0 else ky - dqy
                             dx = qx * sz - cx
                             dy = qy * sz - cy
                             dz = sz - cz
-                            dz2 = dz * dz
-                            dxy2 = dx * dx + dy * dy
-                            ad = dxy2 + dz2
-                            dist = np.sqrt(ad if ad > eps else eps)
-                            shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                            af = dxy2 + dz2 * tk2
-                            fbase = np.sqrt(af if af > eps else eps)
-                            num = R - fbase
-                            wq = num * inv_fr if soft else num / den_fr
-                            wgt = wq if wq > zero else zero
-                            wgt = wgt if wgt < one else one
-                            # d/dq of clamp passes where the clamp left q as it was (soft), 0 <= q <= 1 and
-                            # fr > 0 (both branches)
-                            gate = (one if wq == wgt else zero) if soft else \
-                                (one if ((wq >= zero) & (wq <= one) & pos) else zero)
-                            wgt = wgt if (soft | pos) else (one if fbase < R else zero)
-                            buf[(_GL0 + side) * _TL + j] = buf[(_GL0 + side) * _TL + j] + (g_c - g_c * wgt)
-                            g_q = g_c * (shc_raw - low) * gate * ifr
-                            gqq = g_q * wq
-                            buf[_AR * _TL + j] = buf[_AR * _TL + j] + (g_q - fr * gqq)
-                            buf[_AFR * _TL + j] = buf[_AFR * _TL + j] - gqq * R
-                            g_fa = (g_q if af >= eps else zero) / fbase
-                            buf[_ATHIN * _TL + j] = buf[_ATHIN * _TL + j] + g_fa * dz2 * (-tk)
-                            g_nd = g_c * wgt / dist
-                            g_da = (g_nd * shc_raw if ad >= eps else zero) / dist
+                            dist = s_dist[rr, j]
+                            shc_raw = s_raw[rr, j]
+                            ad_ok = (s_ok[rr, j] == one) | (s_ok[rr, j] == three)
+                            g_fa = buf[(_FA0 + side) * _TL + j]
+                            g_nd = g_c * buf[(_WG0 + side) * _TL + j] / dist
+                            g_da = (g_nd * shc_raw if ad_ok else zero) / dist
                             g_z2 = g_da + g_fa * tk2
                             g_xy2 = g_fa + g_da
                             g_dx = g_nd * vx - dx * g_xy2
@@ -686,9 +748,13 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                             buf[_AR * _TL + j] = buf[_AR * _TL + j] + gssr * ssr / R
                             buf[_AZ * _TL + j] = buf[_AZ * _TL + j] - gssr * ssr / buf[_Z * _TL + j]
                 # ---- (8) pixel level of the slice: the centre depth and the normal -----------------------------
+                if need_pos:
+                    for j in range(L):
+                        buf[_AZ * _TL + j] = buf[_AZ * _TL + j] - (buf[_KX * _TL + j] * buf[_SDX * _TL + j] +
+                                                                   ky * buf[_SDY * _TL + j] + buf[_SDZ * _TL + j])
+                if not n_n:
+                    continue
                 for j in range(L):
-                    buf[_AZ * _TL + j] = buf[_AZ * _TL + j] - (buf[_KX * _TL + j] * buf[_SDX * _TL + j] +
-                                                               ky * buf[_SDY * _TL + j] + buf[_SDZ * _TL + j])
                     plen_f = buf[_PLF * _TL + j]
                     cos_n = buf[_COSN * _TL + j]
                     g_n = buf[_GN * _TL + j] - buf[_SA * _TL + j] * buf[_GL0 * _TL + j] - \
@@ -862,3 +928,32 @@ def _log_base(noise, slices: int, steps: int, P: int, dtype) -> torch.Tensor:
     sn = sn - torch.floor(sn)
     base = (js + sn) / steps
     return torch.where(base > 0, torch.log(torch.where(base > 0, base, 1.0)), 0.0).contiguous()
+
+
+@_numba.njit(error_model="numpy")
+def _scatter_kernel(dtex, coef, look, g, r0):  # pragma: no cover - compiled
+    """``dtex[look[n]] += coef[n] · g[pixel of n]`` over one chunk's samples, in the flat order of
+    ``coef (B, C, h, W)`` / ``look (B, C, h, W)`` (the order of ``index_add_``); ``g (B, H, W)``,
+    the chunk's rows from ``r0``. A zero ``g`` contributes exactly 0 even where ``coef`` is not
+    finite (a background pixel's overflowing derivative: 0, not 0 · inf = NaN)."""
+    B, C, h, W = coef.shape
+    zero = dtex.dtype.type(0)
+    for b in range(B):
+        for c in range(C):
+            for i in range(h):
+                for j in range(W):
+                    gv = g[b, r0 + i, j]
+                    v = coef[b, c, i, j] * gv if gv != zero else zero
+                    dtex[look[b, c, i, j]] += v
+
+
+def scatter_texture(dtex: torch.Tensor, coef: torch.Tensor, look: torch.Tensor, g: torch.Tensor, r0: int) -> bool:
+    """The nearest lookup's texture gradient of one chunk into ``dtex (B, 1, H, W)`` in place
+    (:func:`_scatter_kernel`; ``coef, look (B, C, h, W)``, ``look`` int32 flat texel indices,
+    ``g (B, H, W)``), where :func:`usable`; returns ``False`` (nothing done) elsewhere."""
+    if not (usable(dtex, coef, g) and look.dtype == torch.int32 and dtex.is_contiguous()
+            and dtex.dtype == coef.dtype == g.dtype):
+        return False
+    _scatter_kernel(np.from_dlpack(dtex.detach().view(-1)), np.from_dlpack(coef.detach()),
+                    np.from_dlpack(look.detach()), np.from_dlpack(g.detach()), r0)
+    return True

@@ -392,3 +392,28 @@ def test_compiled_no_grad_forward_runs_the_kernel(monkeypatch, calls, scene_gbuf
         _assert_f32((off,), (ref,))
     finally:
         torch._dynamo.reset()
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_scatter_equals_index_add(dtype):
+    """The nearest texture gradient's fused scatter (:func:`ssao_torch._gtao_numba.scatter_texture`)
+    equals ``index_add_`` of ``coef · g`` (the torch form of ``_gtao_chunk._vjp_from_jacobian``) on
+    a row block given as a strided view, with repeated indices across views, and an infinite
+    ``coef`` where ``g`` is 0 contributes 0 (not NaN)."""
+    gen = torch.Generator().manual_seed(3)
+    B, C, H, W, r0, r1 = 2, 6, 9, 7, 3, 8
+    full = torch.randn(B, C, H, W, generator=gen, dtype=dtype)
+    coef = full[:, :, r0:r1]                                            # non-contiguous, as the kernel's blocks
+    look = torch.randint(0, B * H * W, (B, C, H, W), generator=gen, dtype=torch.int32)[:, :, r0:r1]
+    g = torch.randn(B, H, W, generator=gen, dtype=dtype)
+    g[1, r0 + 1, 2] = 0.0
+    coef[1, 4, 1, 2] = float("inf")
+    ref = torch.zeros(B, 1, H, W, dtype=dtype)
+    gc = coef * g[:, None, r0:r1]
+    gc = torch.where((g != 0)[:, None, r0:r1], gc, torch.zeros((), dtype=dtype))
+    ref.view(-1).index_add_(0, look.reshape(-1).long(), gc.reshape(-1))
+    out = torch.zeros(B, 1, H, W, dtype=dtype)
+    assert GN.scatter_texture(out, coef, look, g, r0)
+    assert bool(torch.isfinite(out).all())
+    torch.testing.assert_close(out, ref, rtol=1e-6 if dtype == F32 else 1e-13, atol=1e-6 if dtype == F32 else 1e-13)
+    assert not GN.scatter_texture(out, coef, look.long(), g, r0)          # int64 indices: the torch ops' job
