@@ -67,6 +67,23 @@ def median_time(fn, repeats: int, *, device=None, clock=time.perf_counter) -> fl
     return statistics.median(ts)
 
 
+def interleaved_times(fns: dict, repeats: int, *, device=None, clock=time.perf_counter) -> dict:
+    """``{name: [seconds, ...]}``: ``repeats`` timed calls of each ``fns[name]``, round-robin (one
+    call of each per round, after one warm-up of each), so that a machine whose speed drifts
+    (a shared VM) slows every row of a ratio alike; the device is synchronised around each call."""
+    for fn in fns.values():
+        fn()
+    sync(device)
+    out = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = clock()
+            fn()
+            sync(device)
+            out[k].append(clock() - t0)
+    return out
+
+
 def load_module_copy(text: str, name: str, path: Path):
     """Module source ``text`` (another revision's) as ``sys.modules[name]`` (``name`` inside the
     ``ssao_torch`` package, so that its relative imports resolve), from a copy written to ``path``

@@ -1,7 +1,9 @@
 """Benchmark of :func:`ssao_torch.gtao.gtao` (XeGTAO's main pass) against classic SSAO, same run.
 
-Measured, medians of ``--repeats`` after a warm-up, the SSAO baseline timed three times
-interleaved with the GTAO rows (its median is used):
+Measured, medians of ``--repeats`` after a warm-up; the rows of the targets' ratios (SSAO, GTAO
+High forward at τ = 0 and 0.05, both fwd+bwd) are timed interleaved, one call of each per round
+(:func:`benchmarks._common.interleaved_times`: the machine's drift slows numerator and denominator
+alike; the per-round ratios' medians are reported too):
 
 * classic SSAO, ``S = 32`` (the shipped shader: hard range check, nearest lookup), forward;
 * GTAO High (3×3) forward (nearest, τ = 0: XeGTAO's) and bilinear;
@@ -45,7 +47,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import median_time, synthetic_gbuffer  # noqa: E402
+from benchmarks._common import interleaved_times, median_time, synthetic_gbuffer  # noqa: E402
 from ssao_torch.gtao import PARAM_NAMES, GTAOSettings, gtao  # noqa: E402
 
 _G = sys.modules["ssao_torch.gtao"]      # the module (ssao_torch.gtao is the function, the package's export)
@@ -126,13 +128,6 @@ def main(argv=None):
     ss = SSAOSettings(radius=0.3, samples=32, range_check="hard", lookup="nearest")
     gs = GTAOSettings(radius=0.3)
     rows = {}
-    with torch.no_grad():
-        rows["ssao_s32_forward"] = t(lambda: ssao(gb, ss))
-        rows["gtao_high_forward"] = t(lambda: gtao(gb, gs))
-        rows["ssao_s32_forward_2"] = t(lambda: ssao(gb, ss))
-        rows["gtao_high_forward_bilinear"] = t(lambda: gtao(gb, gs.replace(lookup="bilinear")))
-        rows["gtao_forward_tau"] = t(lambda: gtao(gb, gs.replace(tau=0.05)))
-        rows["gtao_forward_tau_bilinear"] = t(lambda: gtao(gb, gs.replace(tau=0.05, lookup="bilinear")))
     dg, ng = dep.clone().requires_grad_(True), nrm.clone().requires_grad_(True)
 
     def fwd_bwd(full: bool, backward: str = "analytic", lookup: str = "nearest"):
@@ -140,8 +135,25 @@ def main(argv=None):
         s = gs.replace(tau=0.05, lookup=lookup, **ps)
         ao = _G._gtao(s, dg if full else dep, ng if full else nrm, P, mask=mask, backward=backward)
         ao.mean().backward()
-    rows["gtao_fwd_bwd"] = t(lambda: fwd_bwd(True))
-    rows["gtao_fwd_bwd_settings_only"] = t(lambda: fwd_bwd(False))
+
+    def no_grad(fn):
+        def run():
+            with torch.no_grad():
+                fn()
+        return run
+    # the rows of the targets' ratios, interleaved (one call of each per round): the machine's drift
+    # slows numerator and denominator alike
+    inter = interleaved_times({
+        "ssao_s32_forward": no_grad(lambda: ssao(gb, ss)),
+        "gtao_high_forward": no_grad(lambda: gtao(gb, gs)),
+        "gtao_forward_tau": no_grad(lambda: gtao(gb, gs.replace(tau=0.05))),
+        "gtao_fwd_bwd": lambda: fwd_bwd(True),
+        "gtao_fwd_bwd_settings_only": lambda: fwd_bwd(False),
+    }, a.repeats, clock=clock)
+    rows.update({k: statistics.median(v) for k, v in inter.items()})
+    with torch.no_grad():
+        rows["gtao_high_forward_bilinear"] = t(lambda: gtao(gb, gs.replace(lookup="bilinear")))
+        rows["gtao_forward_tau_bilinear"] = t(lambda: gtao(gb, gs.replace(tau=0.05, lookup="bilinear")))
     rows["gtao_fwd_bwd_autograd"] = t(lambda: fwd_bwd(True, "autograd"))
     rows["gtao_fwd_bwd_settings_only_autograd"] = t(lambda: fwd_bwd(False, "autograd"))
     rows["gtao_fwd_bwd_bilinear"] = t(lambda: fwd_bwd(True, lookup="bilinear"))
@@ -156,8 +168,6 @@ def main(argv=None):
             rows["gtao_forward_tau_torch_path"] = t(lambda: gtao(gb, gs.replace(tau=0.05)))
         rows["gtao_fwd_bwd_torch_path"] = t(lambda: fwd_bwd(True))
         rows["gtao_fwd_bwd_settings_only_torch_path"] = t(lambda: fwd_bwd(False))
-    with torch.no_grad():
-        rows["ssao_s32_forward_3"] = t(lambda: ssao(gb, ss))
     compile_s = {}
     if a.compile:
         variants = [("gtao_high_forward_compiled", False)] + ([("gtao_high_forward_compiled_chunk", True)]
@@ -195,6 +205,12 @@ def main(argv=None):
             rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] / rows["gtao_forward_tau_bilinear"],
         "gtao_forward (tau=0.05) / gtao_high_forward (tau=0)": rows["gtao_forward_tau"] / rows["gtao_high_forward"],
     }
+    per_round = lambda num, den: statistics.median(x / y for x, y in zip(inter[num], inter[den]))
+    ratios["per-round median: gtao_high_forward / ssao_s32_forward"] = per_round("gtao_high_forward",
+                                                                                 "ssao_s32_forward")
+    ratios["per-round median: gtao_fwd_bwd / gtao_forward (tau=0.05)"] = per_round("gtao_fwd_bwd", "gtao_forward_tau")
+    ratios["per-round median: gtao_fwd_bwd settings only / gtao_forward (tau=0.05)"] = per_round(
+        "gtao_fwd_bwd_settings_only", "gtao_forward_tau")
     for name in ("gtao_high_forward", "gtao_forward_tau", "gtao_fwd_bwd", "gtao_fwd_bwd_settings_only"):
         ratios[f"{name}: CPU kernel / torch path (same run)"] = rows[name] / rows[name + "_torch_path"]
     for name in compile_s:
