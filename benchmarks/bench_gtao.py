@@ -74,7 +74,9 @@ def _torch_path():
 
 def peak_memory_child(size: int) -> dict:
     """GTAO High fwd+bwd (τ = 0.05, grads to settings, depth, normal) in a fresh process: peak RSS
-    above the inputs (Linux ``/proc/self/clear_refs`` resets ``VmHWM`` after the inputs are built)."""
+    above the inputs (Linux ``/proc/self/clear_refs`` resets ``VmHWM`` after the inputs are built
+    and after a 16×16 warm-up call, so that the imports — Numba — and the compiled kernel are not
+    counted as the op's memory)."""
     code = f"""
 import gc, json, sys, torch
 sys.path.insert(0, {str(ROOT)!r})
@@ -84,6 +86,10 @@ def status(key):
     for line in open("/proc/self/status"):
         if line.startswith(key):
             return int(line.split()[1]) * 1024
+small = synthetic_gbuffer(16, 16)   # a warm-up call: imports (Numba) and the compiled kernel loaded before the reset
+d0, n0 = small.depth.clone().requires_grad_(True), small.normal.clone().requires_grad_(True)
+r0 = torch.tensor(0.3, requires_grad=True)
+gtao(d0, GTAOSettings(radius=r0, tau=0.05), n0, small.camera.proj, mask=small.mask).mean().backward()
 gb = synthetic_gbuffer({size}, {size})
 dep = gb.depth.clone().requires_grad_(True); nrm = gb.normal.clone().requires_grad_(True)
 r = torch.tensor(0.3, requires_grad=True)
