@@ -13,7 +13,8 @@ alike; the per-round ratios' medians are reported too):
   autograd reference (``backward="autograd"``: the path before it), nearest and bilinear;
 * the forwards and fwd+bwd rows again on the torch path (``SSAO_TORCH_NUMBA=0``: the chunked
   torch pass, what runs without Numba and on CUDA) against the CPU kernel
-  (:mod:`ssao_torch._gtao_numba`, the default on the CPU), same run;
+  (:mod:`ssao_torch._gtao_numba`, the default on the CPU), same run (these rows sequential, so
+  their ratios are as exposed to the machine's drift as before);
 * peak resident memory of GTAO High fwd+bwd at ``--memory-size`` (1024²) in a fresh subprocess;
 * with ``--compile``: GTAO High forward under ``torch.compile`` (inductor, ``fullgraph=True``,
   ``validate=False``: the chunks in one opaque op, eager) against the eager forward of the same
@@ -167,7 +168,7 @@ def main(argv=None):
     rows["gtao_fwd_bwd_bilinear_autograd"] = t(lambda: fwd_bwd(True, "autograd", "bilinear"))
     rows["gtao_fwd_bwd_settings_only_bilinear_autograd"] = t(lambda: fwd_bwd(False, "autograd", "bilinear"))
     # the same GTAO rows on the torch path (SSAO_TORCH_NUMBA=0: the chunked torch pass and its hand
-    # reverse, what runs without Numba or on CUDA), interleaved in the same run
+    # reverse, what runs without Numba or on CUDA), in the same run (sequential rows, not interleaved)
     with _torch_path():
         with torch.no_grad():
             rows["gtao_high_forward_torch_path"] = t(lambda: gtao(gb, gs))

@@ -15,8 +15,16 @@ and, per sample, the derivative to the depth it read (``coef``, kept with the sa
 the bilinear grid point, or the nearest texel's int32 index — only when the depth texture needs
 a gradient). A plain backward is then ``g · J`` (summed over the pixels for the settings) and,
 per chunk for the texture, one ``grid_sampler_2d_backward`` (bilinear) or ``index_add_``
-(nearest) of ``g · coef``: no recomputation, no autograd graph of sample size (memory
-``O(B·H·W)`` plus, with a depth gradient, 3 numbers per sample point).
+(nearest; on the CPU :func:`ssao_torch._gtao_numba.scatter_texture`, the same additions in one
+pass) of ``g · coef``: no recomputation, no autograd graph of sample size (memory ``O(B·H·W)``
+plus, with a depth gradient, 3 numbers per sample point).
+
+On the CPU, where the fused Numba kernel may run (:func:`_kernel_jacobians`), the forward is one
+pass of :func:`ssao_torch._gtao_numba.pass_jacobians` instead of the chunks: the same values,
+``J`` and per-sample outputs to rounding (the same formulas and conventions), the per-sample
+outputs written once for the whole view and handed to the backward as views of the plan's row
+blocks. The chunk forward and its hand reverse here stay the reference form (CUDA,
+``SSAO_TORCH_NUMBA=0``) that the tests compare it with.
 
 Under ``create_graph=True`` the backward is the Function :class:`_PassVJP` (the same ``g · J``):
 its own backward to ``g`` — the second pass of the fitter's ``double_vjp`` Jacobian — is the
@@ -359,12 +367,9 @@ def _kernel_jacobians(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg, ne
     if needs["tex"]:
         B, K, T = d_c.shape[0], slices, steps
         coef = coef.view(B, 2 * K * T, H, W)
-        for ids, (r0, r1) in plan:
-            if lookup == "bilinear":
-                lk = look.view(B, 2 * K * T, H, W, 2)[:, :, r0:r1].reshape(B, -1, W, 2)
-            else:
-                lk = look.view(B, 2 * K * T, H, W)[:, :, r0:r1]
-            coefs.append((coef[:, :, r0:r1], lk))
+        look = look.view((B, 2 * K * T, H, W, 2) if lookup == "bilinear" else (B, 2 * K * T, H, W))
+        for ids, (r0, r1) in plan:                  # views of the row blocks (no copy: a bilinear grid
+            coefs.append((coef[:, :, r0:r1], look[:, :, r0:r1]))   # block is reshaped in the backward)
     return total, J, coefs
 
 
@@ -392,9 +397,10 @@ def _vjp_from_jacobian(g, tex, d_c, J, flat, cfg, needs, settings):
             gc = coef * gl[:, None, r0:r1]
             if not _all_finite(coef):
                 gc = torch.where((gl != 0)[:, None, r0:r1], gc, zero)
-            if lookup == "bilinear":
+            if lookup == "bilinear":                    # (grid: (B, 2·K·T·h, W, 2), or the kernel's block view)
                 d_tex += torch.ops.aten.grid_sampler_2d_backward(
-                    gc.reshape(B, 1, -1, W), tex, finite_grid(grid), 0, 1, False, [True, False])[0]
+                    gc.reshape(B, 1, -1, W), tex, finite_grid(grid.reshape(B, -1, W, 2)), 0, 1, False,
+                    [True, False])[0]
             else:                                           # grid: the texel indices (nearest)
                 d_tex.view(-1).index_add_(0, grid.reshape(-1), gc.reshape(-1))
     d_z = (pix(_JZ) * _CENTER_Z_SCALE)[:, None] if needs[1] else None
@@ -499,7 +505,7 @@ def _adjoint(J, flat, G_, cfg, g):
         parts = []
         for (ids, (r0, r1)), coef, grid in zip(plan, flat[0::2], flat[1::2]):
             if lookup == "bilinear":
-                smp = torch.nn.functional.grid_sample(Gt, finite_grid(grid), mode="bilinear",
+                smp = torch.nn.functional.grid_sample(Gt, finite_grid(grid.reshape(B, -1, W, 2)), mode="bilinear",
                                                       padding_mode="border", align_corners=False)
             else:                                           # grid: the texel indices (nearest)
                 smp = Gt.reshape(-1).index_select(0, grid.reshape(-1))

@@ -19,8 +19,9 @@ reverse).
 * :func:`slice_sums` — every graph-free forward on the CPU (:func:`ssao_torch.gtao._gtao`'s eager
   no-grad forward and the compiled no-grad forward's opaque op ``ssao_torch::gtao_slice_sums``);
 * :func:`pass_jacobians` — the forward of the hand-derived backward
-  (:class:`ssao_torch._gtao_chunk._GTAOPass`): the backward is then ``g · J`` and one
-  ``index_add_`` / ``grid_sampler_2d_backward`` as before.
+  (:class:`ssao_torch._gtao_chunk._GTAOPass`): the backward is then ``g · J`` and, with a depth
+  gradient, the texture's: :func:`scatter_texture` (nearest: one pass, ``index_add_``'s order) or
+  ``grid_sampler_2d_backward`` (bilinear) per row block.
 
 Both where :func:`usable` (Numba enabled, plain CPU float32/float64 tensors, not under
 ``torch.compile`` / ``torch.func``); the torch path (:func:`~ssao_torch.gtao._chunk_sum` and its
@@ -43,7 +44,10 @@ transcendental function the kernel either takes the torch path's own values or i
 So the results agree with the torch path to rounding, not bit for bit (``tests/test_gtao_numba.py``;
 measured on the synthetic 48×64 G-buffer: values and every gradient within 1e-13 relative in
 float64; in float32 the values within 5e-5 and the gradients as far from the float64 truth as
-the torch path's own float32 ones). Non-finite inputs (possible with ``validate=False``) never
+the torch path's own float32 ones; a reviewer's rough random scenes and exact planes reached 1e-7
+relative at single pixels of the normal's gradient in float64 — conditioning, not a formula:
+FastACos' ``1/sqrt(1 − |x|)`` near ±1 amplifies rounding, and moving the depth by 1 ± 1e-15
+moves the torch path itself by up to 3e-8 there). Non-finite inputs (possible with ``validate=False``) never
 index out of bounds (a NaN coordinate reads texel 0); their values may differ from the torch
 path's.
 
@@ -63,9 +67,8 @@ import torch
 
 from . import _numba
 from ._ssao_numba import _blocks, _cast_like, _exp_like, _fma, _np
-from .gtao import _NOISE_PERIODS
 
-__all__ = ["usable", "slice_sums", "pass_jacobians"]
+__all__ = ["usable", "slice_sums", "pass_jacobians", "scatter_texture"]
 
 #: the largest flat index + 1 of the kernel's int32 texel indices
 _MAX_INDEX = 2 ** 31 - 1
@@ -74,8 +77,9 @@ _MAX_INDEX = 2 ** 31 - 1
 def usable(*tensors) -> bool:
     """True if the kernel may run on these tensors: :func:`ssao_torch._numba.plain_cpu` (Numba
     enabled, not under ``torch.compile`` or a ``torch.func`` transform, plain CPU tensors) and
-    float32/float64; a texture whose padded size ``numel + B·(W + 1)`` passes 2^31 − 1 takes the
-    torch path (int32 indices)."""
+    float32/float64; any 4-D tensor (the texture, but also the normals: conservative) whose
+    padded size ``numel + B·(W + 1)`` passes 2^31 − 1 sends the call to the torch path (the texel
+    indices are int32)."""
     if not _numba.plain_cpu(*tensors):
         return False
     for t in tensors:
@@ -814,11 +818,6 @@ def _constants(dtype, H: int, W: int, tau: float) -> np.ndarray:
     return np.array(vals, dtype=np.float32 if dtype == torch.float32 else np.float64)
 
 
-#: the noise's period in rows by kind (:func:`ssao_torch.gtao.gtao_noise`: ``(x mod n, y mod n)``
-#: of the Hilbert table)
-PERIODS = _NOISE_PERIODS
-
-
 def _tables(noise, sdp, slices: int, steps: int, P: int, dtype):
     """``cos φ, sin φ (K, P, W)`` and ``base^sdp (B, K, T, P, W)`` of rows ``0 .. P − 1`` with the
     ops of :func:`ssao_torch.gtao._chunk_sum` (so the same values; the noise repeats every ``P``
@@ -847,7 +846,7 @@ def slice_sums(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H: int, W: int
     W)``, ``nrm (B, 3, H, W)`` (XeGTAO space, unit), ``noise (H, W, 2)``, ``consts (B, 4)``,
     ``effr, fr, sdp, thin (B,)``, all in one dtype on the CPU. ``soft_edge``: every falloff range
     is known to be ``> 0`` (the soft form only; else both, selected per view). ``period``: the
-    noise's period in rows (:data:`PERIODS`; the slice and step tables are built for
+    noise's period in rows (:func:`ssao_torch.gtao._noise_period`; the slice and step tables are built for
     ``min(period, H)`` rows)."""
     dtype = d_c.dtype
     B = d_c.shape[0]

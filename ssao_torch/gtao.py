@@ -86,8 +86,8 @@ every pixel's slice sum depends on its own depth and normal, the per-view settin
 its samples read), each slice's part right after its samples, keeping per pixel the derivatives
 to its depth, normal and the four settings inside the chunk, and — only with a depth gradient —
 per sample the derivative to the depth it read and its lookup (texel index or grid point); the
-backward is then ``g · J`` plus one ``index_add_`` (nearest) or ``grid_sampler_2d_backward``
-(bilinear) per chunk (no recomputation). Memory is ``O(B·H·W)`` plus, with a depth gradient, at
+backward is then ``g · J`` plus one ``index_add_`` (nearest; on the CPU the kernel module's fused
+scatter) or ``grid_sampler_2d_backward`` (bilinear) per chunk (no recomputation). Memory is ``O(B·H·W)`` plus, with a depth gradient, at
 most 3 numbers per sample point (fwd+bwd at 1024², High: 0.31–0.40 GiB above the inputs).
 Speed: README "GTAO, the guard band and the yardstick" (``benchmarks/bench_gtao.py``).
 
@@ -418,8 +418,11 @@ def gtao_noise(height: int, width: int, kind: str = "hilbert", noise_index: int 
 @functools.lru_cache(maxsize=8)
 def _noise(height: int, width: int, kind: str, noise_index: int, dtype, device: str) -> torch.Tensor:
     """:func:`gtao_noise` of the pass, cached (built in a few ms per 512² call; the pass only reads
-    it, never in place, and it depends on nothing but these arguments)."""
-    return gtao_noise(height, width, kind, noise_index, dtype=dtype, device=device)
+    it, never in place, and it depends on nothing but these arguments). Built outside inference
+    mode: a first call under ``torch.inference_mode()`` would otherwise cache an inference tensor,
+    which a later call with gradients cannot save for its backward."""
+    with torch.inference_mode(False), torch.no_grad():
+        return gtao_noise(height, width, kind, noise_index, dtype=dtype, device=device)
 
 
 def _traced_noise(height, width, kind: str, noise_index, dtype, device) -> torch.Tensor:
@@ -1002,7 +1005,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
 
         total = _gtao_numba.slice_sums(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices,
                                        p.steps, p.lookup, p.tau, hard_edge is False,
-                                       _NOISE_PERIODS[settings.noise])[:, None]
+                                       _noise_period(settings.noise))[:, None]
         return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     if torch.compiler.is_compiling():
         if not (grad or torch.is_grad_enabled() and p.consts.requires_grad):
@@ -1012,7 +1015,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
             kc, rows = len(inner[0][0]), inner[0][1][1] - inner[0][1][0]
             total = _gtao_sums_opaque(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices, p.steps,
                                       p.lookup, p.tau, rows, kc, hard_edge is False,
-                                      _NOISE_PERIODS[settings.noise])[:, None]
+                                      _noise_period(settings.noise))[:, None]
             return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
         # with a graph: whole views (a traced loop over row blocks multiplies the compile time)
         plan = _plan(p, chunk, B, H, W, whole=True)
@@ -1021,7 +1024,7 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
         from ._gtao_chunk import pass_sums
 
         total = pass_sums(tex, d_c, nrm, effr, fr, sdp, thin, p.noise, p.consts, plan, H, W, p.slices, p.steps,
-                          p.lookup, p.tau, hard_edge, _NOISE_PERIODS[settings.noise])[:, None]
+                          p.lookup, p.tau, hard_edge, _noise_period(settings.noise))[:, None]
         return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     # checkpoint the chunks (recompute in backward) unless the whole graph is small
     graph_bytes = n_points * _GRAPH_TENSORS * depth.element_size()
@@ -1067,7 +1070,7 @@ def _gtao_sums_opaque(tex: torch.Tensor, d_c: torch.Tensor, nrm: torch.Tensor, n
     is known to be ``> 0`` (:func:`_hard_edge`; else both branches are computed — no value is read
     on the host here). On the CPU, where :func:`ssao_torch._gtao_numba.usable`, the fused Numba
     kernel computes the sums instead (called outside dynamo's frame hook, as the eager no-grad
-    forward does; ``period``: the noise's period in rows, :data:`ssao_torch._gtao_numba.PERIODS`)."""
+    forward does; ``period``: the noise's period in rows, :func:`_noise_period`)."""
     out = _numba_sums_outside_dynamo()(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lookup,
                                        tau, soft_edge, period)
     if out is not None:
@@ -1092,8 +1095,11 @@ def _(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H, W, slices, steps, lo
     return d_c.new_empty(d_c.shape[0], H, W)
 
 
-#: the noise's period in rows, by kind (:func:`gtao_noise` repeats every 64 / 4 / 1 rows)
-_NOISE_PERIODS = {"hilbert": 64, "tile4": 4, "none": 1}
+def _noise_period(kind: str) -> int:
+    """The rows after which :func:`gtao_noise` of ``kind`` repeats: its Hilbert table's size (64
+    for ``"hilbert"``, 4 for ``"tile4"``), 1 for ``"none"`` (the CPU kernel's tables hold one
+    period)."""
+    return 1 if kind == "none" else len(_hilbert_table(kind))
 
 
 def _kernel_usable(*tensors) -> bool:

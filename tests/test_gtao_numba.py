@@ -417,3 +417,18 @@ def test_scatter_equals_index_add(dtype):
     assert bool(torch.isfinite(out).all())
     torch.testing.assert_close(out, ref, rtol=1e-6 if dtype == F32 else 1e-13, atol=1e-6 if dtype == F32 else 1e-13)
     assert not GN.scatter_texture(out, coef, look.long(), g, r0)          # int64 indices: the torch ops' job
+
+
+def test_noise_cached_under_inference_mode_serves_a_gradient_call():
+    """The cached noise table is a normal tensor even when its first use is under
+    ``torch.inference_mode()`` (an inference tensor cannot be saved for a backward: the next call
+    with gradients failed)."""
+    G._noise.cache_clear()
+    gb = planes_gbuffer(view_camera(7, 9, 60.0), [((0.0, 0.0, 1.0), (0.0, 0.0, -3.0))], jitter=0.05, dtype=F64)
+    with torch.inference_mode():
+        G.gtao(gb, GTAOSettings(radius=0.5))
+    r = torch.tensor(0.5, dtype=F64, requires_grad=True)
+    dep = gb.depth.clone().requires_grad_(True)
+    ao = G.gtao(dep, GTAOSettings(radius=r), gb.normal, gb.camera.proj, mask=gb.mask)
+    ao.sum().backward()
+    assert r.grad is not None and bool(torch.isfinite(dep.grad).all())
