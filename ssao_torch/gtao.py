@@ -88,7 +88,7 @@ to its depth, normal and the four settings inside the chunk, and — only with a
 per sample the derivative to the depth it read and its lookup (texel index or grid point); the
 backward is then ``g · J`` plus one ``index_add_`` (nearest; on the CPU the kernel module's fused
 scatter) or ``grid_sampler_2d_backward`` (bilinear) per chunk (no recomputation). Memory is ``O(B·H·W)`` plus, with a depth gradient, at
-most 3 numbers per sample point (fwd+bwd at 1024², High: 0.31–0.40 GiB above the inputs).
+most 3 numbers per sample point (fwd+bwd at 1024², High: 0.27–0.30 GiB above the inputs).
 Speed: README "GTAO, the guard band and the yardstick" (``benchmarks/bench_gtao.py``).
 
 The autograd graph of the same chunk forward is the reference (``_gtao(..., backward="autograd")``,
