@@ -349,9 +349,10 @@ def _kernel_jacobians(tex, d_c, nrm, effr, fr, sdp, thin, noise, consts, cfg, ne
     derivatives in one pass, no torch ops of sample size) where it may run — the CPU,
     :func:`ssao_torch.gtao._kernel_usable`, every chunk of the plan holding all slices — else
     ``None``. Returns ``(total (B, H, W), J (B, 8, H, W), coefs)``, ``coefs`` per chunk of the
-    plan ``(coef (B, 2·K·T, h, W), lookup)`` in the torch path's layout (slice-major; the texel
-    indices ``(B, 2·K·T, h, W)`` or the grid ``(B, 2·K·T·h, W, 2)``), empty without a texture
-    gradient."""
+    plan ``(coef (B, 2·K·T, h, W), lookup)`` in the torch path's order (slice-major; the texel
+    indices ``(B, 2·K·T, h, W)`` or the grid as a ``(B, 2·K·T, h, W, 2)`` view, which the backward
+    reshapes to the torch path's ``(B, 2·K·T·h, W, 2)``), views of one whole-view tensor, empty
+    without a texture gradient."""
     from .gtao import _kernel_usable
 
     plan, H, W, slices, steps, lookup, tau, hard_edge = cfg

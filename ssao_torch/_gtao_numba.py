@@ -861,11 +861,10 @@ def slice_sums(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H: int, W: int
         floor = relaxed and _EXP_FLOOR * tau < 2.5
         flg = np.array([H, W, slices, steps, int(lookup == "bilinear"), int(relaxed), int(floor), int(soft_edge), P]
                        + [0] * 8, dtype=np.int64)
-        e = torch.empty((0,) * 6, dtype=dtype)
-        args = (_np(texp.reshape(-1)), _np(d_c.detach().reshape(B, H, W)), _np(nrm.detach()), _constants(dtype, H, W, tau),
-                _np(prm.detach().contiguous()), _np(cph), _np(sph), _np(bpt), _np(torch.empty((0,) * 4, dtype=dtype)),
-                flg, _np(out), _np(torch.empty((0,) * 4, dtype=dtype)), _np(e), _np(torch.empty((0,) * 6, dtype=torch.int32)),
-                _np(torch.empty((0,) * 7, dtype=dtype)))
+        empty = lambda n, dt=dtype: _np(torch.empty((0,) * n, dtype=dt))   # the gradient outputs: unused
+        args = (_np(texp.reshape(-1)), _np(d_c.detach().reshape(B, H, W)), _np(nrm.detach()),
+                _constants(dtype, H, W, tau), _np(prm.detach().contiguous()), _np(cph), _np(sph), _np(bpt), empty(4),
+                flg, _np(out), empty(4), empty(6), empty(6, torch.int32), empty(7))
         _blocks(lambda q0, q1, _b, *a: _kernel(q0, q1, *a), B * H, args)
     return out
 
@@ -904,7 +903,8 @@ def pass_jacobians(tex, d_c, nrm, noise, consts, effr, fr, sdp, thin, H: int, W:
         from .gtao import _EXP_FLOOR
         floor = relaxed and _EXP_FLOOR * tau < 2.5
         flg = np.array([H, W, slices, steps, int(bil), int(relaxed), int(floor), int(soft_edge), P]
-                       + [int(bool(needs[k])) for k in ("tex", "z", "n", "R", "fr", "sdp", "thin")] + [1], dtype=np.int64)
+                       + [int(bool(needs[k])) for k in ("tex", "z", "n", "R", "fr", "sdp", "thin")] + [1],
+                       dtype=np.int64)
         args = (_np(texp.reshape(-1)), _np(d_c.detach().reshape(B, H, W)), _np(nrm.detach()),
                 _constants(dtype, H, W, tau), _np(prm.detach().contiguous()), _np(cph), _np(sph), _np(bpt), _np(lgb),
                 flg, _np(out), _np(J), _np(coef), _np(look_i), _np(look_g))

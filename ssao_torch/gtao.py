@@ -87,8 +87,9 @@ its samples read), each slice's part right after its samples, keeping per pixel 
 to its depth, normal and the four settings inside the chunk, and — only with a depth gradient —
 per sample the derivative to the depth it read and its lookup (texel index or grid point); the
 backward is then ``g · J`` plus one ``index_add_`` (nearest; on the CPU the kernel module's fused
-scatter) or ``grid_sampler_2d_backward`` (bilinear) per chunk (no recomputation). Memory is ``O(B·H·W)`` plus, with a depth gradient, at
-most 3 numbers per sample point (fwd+bwd at 1024², High: 0.27–0.30 GiB above the inputs).
+scatter) or ``grid_sampler_2d_backward`` (bilinear) per chunk (no recomputation). Memory is
+``O(B·H·W)`` plus, with a depth gradient, at most 3 numbers per sample point (fwd+bwd at 1024²,
+High: 0.27–0.30 GiB above the inputs).
 Speed: README "GTAO, the guard band and the yardstick" (``benchmarks/bench_gtao.py``).
 
 The autograd graph of the same chunk forward is the reference (``_gtao(..., backward="autograd")``,
@@ -1009,8 +1010,9 @@ def _gtao(settings: GTAOSettings, x, normal=None, proj=None, *, mask=None, chunk
         return _finish(p, total, d_c, effr, covered, one, W, return_visibility)
     if torch.compiler.is_compiling():
         if not (grad or torch.is_grad_enabled() and p.consts.requires_grad):
-            # nothing to record: one opaque op, an eager loop over the chunks (see _gtao_sums_opaque;
-            # a traced chunk costs inductor 1-2 minutes on a 2-core CPU, a traced loop its multiple)
+            # nothing to record: one opaque op — the CPU kernel, else an eager loop over the chunks (see
+            # _gtao_sums_opaque; a traced chunk costs inductor 1-2 minutes on a 2-core CPU, a traced loop
+            # its multiple)
             inner = _plan(p, chunk, B, H, W, per_slice=not _COMPILED_CHUNK)
             kc, rows = len(inner[0][0]), inner[0][1][1] - inner[0][1][0]
             total = _gtao_sums_opaque(tex, d_c, nrm, p.noise, p.consts, effr, fr, sdp, thin, H, W, p.slices, p.steps,
