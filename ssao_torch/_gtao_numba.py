@@ -195,6 +195,45 @@ def _relax(v, m, itau, floor, efl, one, zero):  # pragma: no cover - compiled
     return _exp_like(e, one)
 
 
+@_numba.njit(inline="always", error_model="numpy")
+def _falloff(fbase, R, inv_fr, den_fr, soft, pos, one, zero):  # pragma: no cover - compiled
+    """``(q, clamp(q, 0, 1), weight)`` of :func:`ssao_torch.gtao._horizons`' falloff: ``q = (R −
+    falloffBase)·(1/fr_abs)`` (every falloff range > 0: ``soft``) or ``/ den`` (both branches, the
+    hard edge ``[falloffBase < R]`` where ``fr_abs <= 0``: ``not pos``)."""
+    num = R - fbase
+    wq = num * inv_fr if soft else num / den_fr
+    wcl = wq if wq > zero else zero
+    wcl = wcl if wcl < one else one
+    return wq, wcl, (wcl if (soft | pos) else (one if fbase < R else zero))
+
+
+@_numba.njit(inline="always", error_model="numpy")
+def _horizon_cos(buf, j, side, sz, mxw, myh, ky, tk2, R, inv_fr, den_fr, soft, pos, eps, one,
+                 zero):  # pragma: no cover - compiled
+    """Pixel ``j``'s sample on ``side`` (0: + offset, 1: −) with read depth ``sz``: ``(horizon cosine
+    lerped to the low horizon by the falloff weight, the raw cosine, the sample distance, the
+    falloff distance, the two sqrt arguments)`` — :func:`ssao_torch.gtao._horizons`' ops in order;
+    the offsets, pixel terms and low horizons from the tile's scratch rows."""
+    dqx = buf[_OX * _TL + j] * mxw
+    dqy = buf[_OY * _TL + j] * myh
+    kx = buf[_KX * _TL + j]
+    qx = kx + dqx if side == 0 else kx - dqx
+    qy = ky + dqy if side == 0 else ky - dqy
+    dx = qx * sz - buf[_CX * _TL + j]
+    dy = qy * sz - buf[_CY * _TL + j]
+    dz = sz - buf[_CZ * _TL + j]
+    dz2 = dz * dz
+    dxy2 = dx * dx + dy * dy
+    ad = dxy2 + dz2
+    dist = np.sqrt(ad if ad > eps else eps)
+    shc_raw = (dx * buf[_VX * _TL + j] + dy * buf[_VY * _TL + j] + dz * buf[_VZ * _TL + j]) / dist
+    af = dxy2 + dz2 * tk2
+    fbase = np.sqrt(af if af > eps else eps)
+    wgt = _falloff(fbase, R, inv_fr, den_fr, soft, pos, one, zero)[2]
+    low = buf[(_LOW0 + side) * _TL + j]
+    return (shc_raw - low) * wgt + low, shc_raw, dist, fbase, ad, af
+
+
 @_numba.njit(error_model="numpy")
 def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coef, look_i,
             look_g):  # pragma: no cover - compiled
@@ -426,41 +465,13 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                         for j in range(L):
                             s_sz[r0, j] = tex[tb + s_ix[r0, j]]
                             s_sz[r1, j] = tex[tb + s_ix[r1, j]]
-                    if grad:
+                    if grad:                                        # (two loops: no branch in a pixel loop)
                         for side in range(2):
                             for j in range(L):
-                                offx = buf[_OX * _TL + j]
-                                offy = buf[_OY * _TL + j]
-                                kx = buf[_KX * _TL + j]
-                                cx = buf[_CX * _TL + j]
-                                cy = buf[_CY * _TL + j]
-                                cz = buf[_CZ * _TL + j]
-                                vx = buf[_VX * _TL + j]
-                                vy = buf[_VY * _TL + j]
-                                vz = buf[_VZ * _TL + j]
-                                dqx = offx * mxw
-                                dqy = offy * myh
                                 rr = r0 if side == 0 else r1
-                                sz = s_sz[rr, j]
-                                qx = kx + dqx if side == 0 else kx - dqx
-                                qy = ky + dqy if side == 0 else ky - dqy
-                                dx = qx * sz - cx
-                                dy = qy * sz - cy
-                                dz = sz - cz
-                                dz2 = dz * dz
-                                dxy2 = dx * dx + dy * dy
-                                ad = dxy2 + dz2
-                                dist = np.sqrt(ad if ad > eps else eps)
-                                shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                                af = dxy2 + dz2 * tk2
-                                fbase = np.sqrt(af if af > eps else eps)
-                                num = R - fbase
-                                wq = num * inv_fr if soft else num / den_fr
-                                wgt = wq if wq > zero else zero
-                                wgt = wgt if wgt < one else one
-                                wgt = wgt if (soft | pos) else (one if fbase < R else zero)
-                                low = buf[(_LOW0 + side) * _TL + j]
-                                shc = (shc_raw - low) * wgt + low
+                                shc, shc_raw, dist, fbase, ad, af = _horizon_cos(
+                                    buf, j, side, s_sz[rr, j], mxw, myh, ky, tk2, R, inv_fr, den_fr, soft, pos, eps,
+                                    one, zero)
                                 s_shc[rr, j] = shc
                                 s_raw[rr, j] = shc_raw
                                 s_dist[rr, j] = dist
@@ -471,38 +482,9 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                     else:
                         for side in range(2):
                             for j in range(L):
-                                offx = buf[_OX * _TL + j]
-                                offy = buf[_OY * _TL + j]
-                                kx = buf[_KX * _TL + j]
-                                cx = buf[_CX * _TL + j]
-                                cy = buf[_CY * _TL + j]
-                                cz = buf[_CZ * _TL + j]
-                                vx = buf[_VX * _TL + j]
-                                vy = buf[_VY * _TL + j]
-                                vz = buf[_VZ * _TL + j]
-                                dqx = offx * mxw
-                                dqy = offy * myh
                                 rr = r0 if side == 0 else r1
-                                sz = s_sz[rr, j]
-                                qx = kx + dqx if side == 0 else kx - dqx
-                                qy = ky + dqy if side == 0 else ky - dqy
-                                dx = qx * sz - cx
-                                dy = qy * sz - cy
-                                dz = sz - cz
-                                dz2 = dz * dz
-                                dxy2 = dx * dx + dy * dy
-                                ad = dxy2 + dz2
-                                dist = np.sqrt(ad if ad > eps else eps)
-                                shc_raw = (dx * vx + dy * vy + dz * vz) / dist
-                                af = dxy2 + dz2 * tk2
-                                fbase = np.sqrt(af if af > eps else eps)
-                                num = R - fbase
-                                wq = num * inv_fr if soft else num / den_fr
-                                wgt = wq if wq > zero else zero
-                                wgt = wgt if wgt < one else one
-                                wgt = wgt if (soft | pos) else (one if fbase < R else zero)
-                                low = buf[(_LOW0 + side) * _TL + j]
-                                shc = (shc_raw - low) * wgt + low
+                                shc = _horizon_cos(buf, j, side, s_sz[rr, j], mxw, myh, ky, tk2, R, inv_fr, den_fr,
+                                                   soft, pos, eps, one, zero)[0]
                                 s_shc[rr, j] = shc
                                 mv = buf[(_MV0 + side) * _TL + j]
                                 buf[(_MV0 + side) * _TL + j] = shc if shc > mv else mv
@@ -620,15 +602,11 @@ def _kernel(q0, q1, tex, dc, nrm, cst, prm, cph, sph, bpt, lgb, flg, out, J, coe
                             shc_raw = s_raw[rr, j]
                             fbase = s_fb[rr, j]
                             af_ok = s_ok[rr, j] >= two
-                            num = R - fbase
-                            wq = num * inv_fr if soft else num / den_fr
-                            wgt = wq if wq > zero else zero
-                            wgt = wgt if wgt < one else one
+                            wq, wcl, wgt = _falloff(fbase, R, inv_fr, den_fr, soft, pos, one, zero)
                             # d/dq of clamp passes where the clamp left q as it was (soft), 0 <= q <= 1 and
                             # fr > 0 (both branches)
-                            gate = (one if wq == wgt else zero) if soft else \
+                            gate = (one if wq == wcl else zero) if soft else \
                                 (one if ((wq >= zero) & (wq <= one) & pos) else zero)
-                            wgt = wgt if (soft | pos) else (one if fbase < R else zero)
                             buf[(_GL0 + side) * _TL + j] = buf[(_GL0 + side) * _TL + j] + (g_c - g_c * wgt)
                             g_q = g_c * (shc_raw - low) * gate * ifr
                             gqq = g_q * wq
