@@ -50,16 +50,7 @@ F32_NEAR, F32_FRAC, F32_MAX = 1e-5, 0.01, 5e-4
 F32_MEAN_RATIO = 1.5
 
 
-@pytest.fixture(scope="module")
-def scene_gbuffers():
-    """Real G-buffers (float64): Sponza and the Cornell box at 32×24, one view each, with ``d``
-    (as tests/test_gtao.py)."""
-    out = {}
-    for name in ("sponza", "cornell_box"):
-        sc = st.load_scene(name)
-        gb = st.rasterize(sc.mesh, sc.camera(32, 24, views=[0]))
-        out[name] = (gb.to(dtype=F64), 0.1 * float(sc.scale))
-    return out
+from test_gtao import scene_gbuffers  # noqa: E402,F401 - the same fixture (Sponza and the Cornell box at 32×24, float64)
 
 
 @pytest.fixture
